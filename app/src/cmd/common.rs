@@ -1,0 +1,95 @@
+//! Arguments and set-up shared by the subcommands.
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use render_backend::io::LoadOptions;
+use render_backend::{Interp, RenderSettings, TransferFunction, Volume};
+use reprojection::{DepthHeuristic, DepthPrecision};
+
+/// Which volume and transfer function.
+#[derive(Args, Clone, Debug)]
+pub struct SceneArgs {
+    /// Volume: a file (.raw + .json sidecar, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME[:SIZE]
+    /// (marschner-lobb, nested-spheres, gradient, sphere) or brainsmall.
+    #[arg(long, default_value = "builtin:marschner-lobb")]
+    pub volume: String,
+    /// Transfer function: ramp, gray, iso[:LEVEL], translucent, or a JSON file {"points": [[x, r, g, b, a], …]}.
+    #[arg(long, default_value = "ramp")]
+    pub tf: String,
+    /// Largest voxel payload a loader may allocate, in MiB.
+    #[arg(long, default_value_t = 4096)]
+    pub max_volume_mb: u64,
+}
+
+impl SceneArgs {
+    pub fn load(&self) -> Result<(Volume, TransferFunction)> {
+        let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20) };
+        let vol = render_backend::io::load(&self.volume, &opts)?;
+        let tf = TransferFunction::from_spec(&self.tf)?;
+        Ok((vol, tf))
+    }
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InterpArg {
+    Nearest,
+    Trilinear,
+}
+
+/// How rays are cast.
+#[derive(Args, Clone, Debug)]
+pub struct RayArgs {
+    /// Reconstruction filter.
+    #[arg(long, value_enum, default_value = "trilinear")]
+    pub interp: InterpArg,
+    /// Step width in voxels (of the shortest voxel edge); opacities are corrected for it.
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f32,
+    /// Depth heuristic: entry, exit, midpoint, peak, threshold, gradient, relative-threshold, entry-exit-mean.
+    #[arg(long, default_value = "relative-threshold")]
+    pub heuristic: String,
+    /// Maximum intensity projection instead of front-to-back compositing.
+    #[arg(long)]
+    pub mip: bool,
+    /// Blinn–Phong shading from central-difference gradients.
+    #[arg(long)]
+    pub shading: bool,
+    /// Bits per depth sample.
+    #[arg(long, default_value_t = 8)]
+    pub depth_bits: u8,
+    /// Accumulated opacity at which a ray stops (front-to-back).
+    #[arg(long, default_value_t = 0.99)]
+    pub early_termination: f32,
+}
+
+impl RayArgs {
+    pub fn settings(&self) -> Result<RenderSettings> {
+        anyhow::ensure!(self.step > 0.0 && self.step.is_finite() && self.step <= 64.0, "--step {} must be in (0, 64]", self.step);
+        anyhow::ensure!(
+            self.early_termination > 0.0 && self.early_termination <= 1.0,
+            "--early-termination {} must be in (0, 1]",
+            self.early_termination
+        );
+        anyhow::ensure!(matches!(self.depth_bits, 8 | 16), "--depth-bits {} must be 8 or 16", self.depth_bits);
+        let heuristic: DepthHeuristic = self.heuristic.parse().context("--heuristic")?;
+        Ok(RenderSettings {
+            interp: match self.interp {
+                InterpArg::Nearest => Interp::Nearest,
+                InterpArg::Trilinear => Interp::Trilinear,
+            },
+            compositing: if self.mip { render_backend::Compositing::Mip } else { render_backend::Compositing::FrontToBack },
+            shading: self.shading.then(Default::default),
+            step_voxels: self.step,
+            heuristic,
+            early_termination: self.early_termination,
+            depth_precision: if self.depth_bits == 16 { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
+            ..RenderSettings::default()
+        })
+    }
+}
+
+/// Runs `f` on a rayon pool of `threads` workers (0: one per core).
+pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("cannot start worker threads")?;
+    Ok(pool.install(f))
+}

@@ -1,0 +1,143 @@
+//! `voxwarp render`: one 2.5D frame to PNGs and JSON.
+
+use super::common::{with_threads, RayArgs, SceneArgs};
+use crate::{machine, output};
+use anyhow::{bail, Result};
+use clap::ValueEnum;
+use render_backend::raycast::Reference;
+use reprojection::{Camera, Viewport};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendArg {
+    /// The scalar reference ray caster (one ray at a time; rows spread over threads).
+    Reference,
+    /// SIMD ray packets over a tile queue (issue 3; not built yet).
+    Cpu,
+    /// wgpu compute ray caster (issue 6; not built yet).
+    Gpu,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SimdArg {
+    Auto,
+    Avx512,
+    Avx2,
+    Sse41,
+    Scalar,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[command(flatten)]
+    pub ray: RayArgs,
+    #[arg(long, default_value_t = 960)]
+    pub width: u32,
+    #[arg(long, default_value_t = 540)]
+    pub height: u32,
+    /// Orbit angle about the volume's y axis, in degrees.
+    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
+    pub yaw: f64,
+    /// Elevation, in degrees.
+    #[arg(long, default_value_t = 20.0, allow_negative_numbers = true)]
+    pub pitch: f64,
+    /// Roll about the view axis, in degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub roll: f64,
+    /// Camera distance as a multiple of the "view all" distance (the bounding sphere fills the view at 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub distance: f64,
+    /// Vertical field of view in degrees.
+    #[arg(long, default_value_t = 45.0)]
+    pub fovy: f64,
+    #[arg(long, value_enum, default_value = "reference")]
+    pub backend: BackendArg,
+    /// SIMD path for the cpu backend.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub simd: SimdArg,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Color PNG (premultiplied color over black).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Depth PNG: near is bright, holes are black.
+    #[arg(long)]
+    pub depth_out: Option<PathBuf>,
+    /// Stats JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.width == 0 || a.height == 0 || a.width > 16384 || a.height > 16384 {
+        bail!("--width and --height must be 1..=16384, got {}x{}", a.width, a.height);
+    }
+    if !(a.distance > 0.0 && a.distance.is_finite()) || !(a.fovy > 1.0 && a.fovy < 179.0) {
+        bail!("--distance must be positive and --fovy in (1, 179) degrees");
+    }
+    match a.backend {
+        BackendArg::Reference => {}
+        BackendArg::Cpu => bail!("backend 'cpu' (SIMD ray packets) is not built yet; use --backend reference"),
+        BackendArg::Gpu => bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend reference"),
+    }
+    if a.simd != SimdArg::Auto {
+        bail!("--simd applies to the cpu backend, which is not built yet");
+    }
+    let settings = a.ray.settings()?;
+    let (vol, tf) = a.scene.load()?;
+    let lut = settings.lut(&tf);
+    let camera = Camera::orbit(
+        vol.bounding_radius(),
+        a.yaw,
+        a.pitch,
+        a.roll,
+        a.distance,
+        a.fovy,
+        Viewport::new(a.width, a.height),
+    );
+    let caster = Reference::new(&vol, &lut, &settings);
+    let start = Instant::now();
+    let out = with_threads(a.threads, || caster.render(&camera))?;
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    let frame = &out.frame;
+    output::write_rgba_png(&a.out, frame.width, frame.height, &frame.color)?;
+    if let Some(p) = &a.depth_out {
+        output::write_depth_png(p, frame)?;
+    }
+    let stats = json!({
+        "width": frame.width,
+        "height": frame.height,
+        "backend": "reference",
+        "simd": "scalar",
+        "ms": ms,
+        "covered_fraction": out.stats.covered_fraction(frame.pixel_count()),
+        "depth_range": [frame.depth_range.near, frame.depth_range.far],
+        "heuristic": settings.heuristic.name(),
+        "holes_fraction": out.stats.holes_fraction(),
+        "samples": out.stats.samples,
+        "volume": vol.name,
+        "dims": vol.dims,
+        "tf": tf.name,
+        "machine": machine::machine(),
+        "version": machine::VERSION,
+    });
+    if let Some(p) = &a.json {
+        output::write_json(p, &stats)?;
+    }
+    tracing::info!(
+        "rendered {} ({}x{}) in {ms:.1} ms, {:.1}% covered, depth range [{:.4}, {:.4}] -> {}",
+        vol.name,
+        frame.width,
+        frame.height,
+        100.0 * out.stats.covered_fraction(frame.pixel_count()),
+        frame.depth_range.near,
+        frame.depth_range.far,
+        a.out.display()
+    );
+    Ok(())
+}

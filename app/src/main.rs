@@ -1,0 +1,36 @@
+//! `voxwarp`: one binary for rendering, serving, viewing, benchmarks and evaluations.
+
+mod cmd;
+mod machine;
+mod output;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "voxwarp", version, about = "Latency-hiding remote volume rendering for VR: 2.5D frames, reprojected every vsync")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render one 2.5D frame: a color PNG, a depth PNG and JSON stats.
+    Render(cmd::render::Args),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match Cli::parse().command {
+        Command::Render(a) => cmd::render::run(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,84 @@
+//! Analytic test volumes, all cubes with unit spacing over [−1, 1]³, stored as u8.
+//!
+//! `builtin:NAME[:SIZE]` picks one; SIZE is the edge length in voxels.
+
+use crate::volume::{Volume, VolumeError, VoxelData};
+
+/// Radius (in [−1, 1] units) of `builtin:sphere`, whose 0.5 level set is this sphere.
+pub const SPHERE_RADIUS: f64 = 0.75;
+/// Shell radii of `builtin:nested-spheres`, inner to outer, and their densities.
+pub const NESTED_SHELLS: [(f64, f64); 3] = [(0.3, 1.0), (0.55, 0.7), (0.8, 0.45)];
+/// Half thickness of each nested shell.
+pub const SHELL_HALF_WIDTH: f64 = 0.06;
+
+pub const NAMES: [&str; 4] = ["marschner-lobb", "nested-spheres", "gradient", "sphere"];
+
+pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
+    let (name, size) = match spec.split_once(':') {
+        Some((n, s)) => {
+            let size = s
+                .parse::<usize>()
+                .ok()
+                .filter(|s| (2..=1024).contains(s))
+                .ok_or_else(|| VolumeError::UnknownBuiltin(format!("{spec} (SIZE must be 2..=1024)")))?;
+            (n, Some(size))
+        }
+        None => (spec, None),
+    };
+    match name {
+        "marschner-lobb" => Ok(marschner_lobb(size.unwrap_or(64))),
+        "nested-spheres" => Ok(nested_spheres(size.unwrap_or(96))),
+        "gradient" => Ok(gradient(size.unwrap_or(32))),
+        "sphere" => Ok(sphere(size.unwrap_or(64))),
+        _ => Err(VolumeError::UnknownBuiltin(spec.to_string())),
+    }
+}
+
+/// Fills an n³ u8 volume from a function of the voxel centre in [−1, 1]³ returning [0, 1].
+fn generate(name: &str, n: usize, f: impl Fn(f64, f64, f64) -> f64) -> Volume {
+    let c = |i: usize| (i as f64 + 0.5) / n as f64 * 2.0 - 1.0;
+    let mut data = Vec::with_capacity(n * n * n);
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                data.push((f(c(x), c(y), c(z)).clamp(0.0, 1.0) * 255.0).round() as u8);
+            }
+        }
+    }
+    Volume::new(format!("builtin:{name}"), name, [n, n, n], [1.0; 3], VoxelData::U8(data))
+        .expect("builtin dims match their data")
+}
+
+/// Marschner & Lobb 1994: f_M = 6, α = 0.25.
+pub fn marschner_lobb(n: usize) -> Volume {
+    use std::f64::consts::PI;
+    let (fm, a) = (6.0, 0.25);
+    generate("marschner-lobb", n, |x, y, z| {
+        let r = (x * x + y * y).sqrt();
+        let rho_r = (2.0 * PI * fm * (PI * r / 2.0).cos()).cos();
+        (1.0 - (PI * z / 2.0).sin() + a * (1.0 + rho_r)) / (2.0 * (1.0 + a))
+    })
+}
+
+/// Three nested translucent shells (thesis Fig. 6.3): each a tent profile in radius.
+pub fn nested_spheres(n: usize) -> Volume {
+    generate("nested-spheres", n, |x, y, z| {
+        let r = (x * x + y * y + z * z).sqrt();
+        NESTED_SHELLS
+            .iter()
+            .map(|&(radius, density)| density * (1.0 - (r - radius).abs() / SHELL_HALF_WIDTH).max(0.0))
+            .fold(0.0, f64::max)
+    })
+}
+
+/// Density ramps linearly along x, from 0 to 1.
+pub fn gradient(n: usize) -> Volume {
+    generate("gradient", n, |x, _, _| (x + 1.0) * 0.5)
+}
+
+/// A solid ball of radius [`SPHERE_RADIUS`]: the value falls linearly with distance across two
+/// voxels around the surface, so its 0.5 level set is the sphere, to within u8 rounding.
+pub fn sphere(n: usize) -> Volume {
+    let h = 2.0 / n as f64;
+    generate("sphere", n, |x, y, z| 0.5 - ((x * x + y * y + z * z).sqrt() - SPHERE_RADIUS) / (2.0 * h))
+}

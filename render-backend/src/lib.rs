@@ -1,0 +1,18 @@
+//! The render side of voxwarp: volume → ray caster → 2.5D frame.
+//!
+//! - [`volume`]: the scalar field in its stored type, and how it is sampled;
+//! - [`io`]: loaders (raw + JSON sidecar, NRRD, NIfTI-1, VolPack `.den`) and writers;
+//! - [`builtin`]: analytic test volumes;
+//! - [`tf`]: transfer functions and their lookup tables;
+//! - [`raycast`]: render settings, ray setup and the scalar reference ray caster, the oracle for
+//!   every faster backend.
+
+pub mod builtin;
+pub mod io;
+pub mod raycast;
+pub mod tf;
+pub mod volume;
+
+pub use raycast::{Compositing, Interp, RenderOutput, RenderSettings, RenderStats, Shading};
+pub use tf::{Lut, TransferFunction};
+pub use volume::{Volume, VolumeError, VoxelData};

@@ -1,0 +1,80 @@
+//! The depth heuristics of thesis 6.2.3 as a per-ray state machine that sees every sample once.
+//! The two-pass heuristics get their target opacity from it and find the crossing in a second
+//! march over the same samples.
+
+use super::VISIBLE_ALPHA;
+use reprojection::DepthHeuristic;
+
+#[derive(Clone, Copy, Debug)]
+pub struct DepthTracker {
+    threshold: f32,
+    entry: Option<(f32, f32)>,
+    exit: Option<f32>,
+    peak: Option<(f32, f32)>,
+    gradient: Option<(f32, f32)>,
+    prev_alpha: f32,
+    crossed: Option<f32>,
+}
+
+impl DepthTracker {
+    pub fn new(threshold: f32) -> Self {
+        Self { threshold, entry: None, exit: None, peak: None, gradient: None, prev_alpha: 0.0, crossed: None }
+    }
+
+    /// One sample at ray parameter `t`, of step-corrected opacity `alpha`, after which the ray's
+    /// accumulated opacity is `acc`.
+    #[inline]
+    pub fn push(&mut self, t: f32, alpha: f32, acc: f32) {
+        if alpha > VISIBLE_ALPHA {
+            if self.entry.is_none() {
+                self.entry = Some((t, acc));
+            }
+            self.exit = Some(t);
+        }
+        if alpha > 0.0 && self.peak.is_none_or(|(a, _)| alpha > a) {
+            self.peak = Some((alpha, t));
+        }
+        let g = (alpha - self.prev_alpha).abs();
+        if g > 0.0 && self.gradient.is_none_or(|(v, _)| g > v) {
+            self.gradient = Some((g, t));
+        }
+        self.prev_alpha = alpha;
+        if self.crossed.is_none() && acc >= self.threshold {
+            self.crossed = Some(t);
+        }
+    }
+
+    fn peak_t(&self) -> Option<f32> {
+        self.peak.map(|(_, t)| t)
+    }
+
+    fn entry_t(&self) -> Option<f32> {
+        self.entry.map(|(t, _)| t).or(self.peak_t())
+    }
+
+    fn exit_t(&self) -> Option<f32> {
+        self.exit.or(self.peak_t())
+    }
+
+    /// The depth point of a one-pass heuristic. Fallbacks: entry and exit use the peak when no
+    /// sample was visible; threshold uses exit when the threshold is never reached.
+    pub fn one_pass(&self, h: DepthHeuristic) -> Option<f32> {
+        match h {
+            DepthHeuristic::Entry => self.entry_t(),
+            DepthHeuristic::Exit => self.exit_t(),
+            DepthHeuristic::Midpoint => Some((self.entry_t()? + self.exit_t()?) * 0.5),
+            DepthHeuristic::Peak => self.peak_t(),
+            DepthHeuristic::Threshold => self.crossed.or(self.exit_t()),
+            DepthHeuristic::Gradient => self.gradient.map(|(_, t)| t).or(self.peak_t()),
+            DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => None,
+        }
+    }
+
+    /// The accumulated opacity the second pass looks for, given the ray's total.
+    pub fn second_pass_target(&self, h: DepthHeuristic, total: f32, relative: f32) -> f32 {
+        match h {
+            DepthHeuristic::EntryExitMean => (self.entry.map_or(0.0, |(_, acc)| acc) + total) * 0.5,
+            _ => relative * total,
+        }
+    }
+}

@@ -1,0 +1,229 @@
+//! Ray casting into 2.5D frames: settings, ray setup (thesis Algorithm 2), the box intersection,
+//! the per-frame driver every backend shares, and the scalar reference ray caster.
+//!
+//! Samples lie at t = t_enter + (k + ½)·Δs for k = 0, 1, … while t < t_exit, where Δs is
+//! `step_voxels` times the shortest voxel edge. Every backend uses this same sample grid.
+
+mod heuristics;
+mod reference;
+
+pub use heuristics::DepthTracker;
+pub use reference::Reference;
+
+use crate::tf::{Lut, TransferFunction};
+use crate::volume::Volume;
+use glam::DVec3;
+use rayon::prelude::*;
+use reprojection::{Camera, DepthHeuristic, DepthPrecision, DepthRange, Frame25D};
+use serde::{Deserialize, Serialize};
+use std::str::FromStr;
+
+/// A sample counts as non-transparent (for entry and exit) above this opacity.
+pub const VISIBLE_ALPHA: f32 = 1.0 / 255.0;
+/// A ray that gathers less opacity than this is a hole: it gets no depth.
+pub const HOLE_ALPHA: f32 = 1.0 / 255.0;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Interp {
+    Nearest,
+    Trilinear,
+}
+
+impl FromStr for Interp {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nearest" => Ok(Interp::Nearest),
+            "trilinear" => Ok(Interp::Trilinear),
+            _ => Err(format!("unknown interpolation '{s}' (expected nearest or trilinear)")),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Compositing {
+    /// Front-to-back "under" with early ray termination.
+    FrontToBack,
+    /// Maximum intensity projection.
+    Mip,
+}
+
+/// Blinn–Phong with a headlight, from central-difference gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Shading {
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+}
+
+impl Default for Shading {
+    fn default() -> Self {
+        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24.0 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RenderSettings {
+    pub interp: Interp,
+    pub compositing: Compositing,
+    pub shading: Option<Shading>,
+    /// Step in units of the shortest voxel edge (Δs₀).
+    pub step_voxels: f32,
+    pub heuristic: DepthHeuristic,
+    /// Accumulated opacity of the `threshold` heuristic.
+    pub threshold: f32,
+    /// Fraction of the ray's total opacity for `relative-threshold`.
+    pub relative_threshold: f32,
+    /// Front-to-back stops once accumulated opacity reaches this.
+    pub early_termination: f32,
+    pub depth_precision: DepthPrecision,
+    pub lut_size: usize,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self {
+            interp: Interp::Trilinear,
+            compositing: Compositing::FrontToBack,
+            shading: None,
+            step_voxels: 1.0,
+            heuristic: DepthHeuristic::RelativeThreshold,
+            threshold: 0.8,
+            relative_threshold: 0.8,
+            early_termination: 0.99,
+            depth_precision: DepthPrecision::Bits8,
+            lut_size: 4096,
+        }
+    }
+}
+
+impl RenderSettings {
+    /// Δs in object units for a volume.
+    pub fn step(&self, vol: &Volume) -> f32 {
+        (vol.unit_step() * self.step_voxels as f64) as f32
+    }
+
+    /// The transfer function baked for this step.
+    pub fn lut(&self, tf: &TransferFunction) -> Lut {
+        tf.lut(self.lut_size, self.step_voxels)
+    }
+}
+
+/// What one ray produced.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RayResult {
+    /// Premultiplied RGBA.
+    pub rgba: [f32; 4],
+    /// Whether the ray met the volume's box.
+    pub hit: bool,
+    /// Ray parameter of the depth point; `None` for a hole.
+    pub depth_t: Option<f32>,
+    pub samples: u32,
+}
+
+impl RayResult {
+    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0 };
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RenderStats {
+    /// Pixels whose ray meets the volume's box.
+    pub covered_pixels: usize,
+    /// Covered pixels whose ray gathered no opacity.
+    pub hole_pixels: usize,
+    pub samples: u64,
+}
+
+impl RenderStats {
+    pub fn covered_fraction(&self, pixels: usize) -> f64 {
+        self.covered_pixels as f64 / pixels.max(1) as f64
+    }
+
+    /// Share of covered pixels without depth.
+    pub fn holes_fraction(&self) -> f64 {
+        self.hole_pixels as f64 / self.covered_pixels.max(1) as f64
+    }
+}
+
+pub struct RenderOutput {
+    pub frame: Frame25D,
+    pub stats: RenderStats,
+}
+
+/// Slab test, robust to rays parallel to a face (no division by zero) and to origins on a face.
+/// Returns the parameter interval inside the box, starting no earlier than the origin.
+pub fn intersect_box(o: DVec3, d: DVec3, lo: DVec3, hi: DVec3) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+    for a in 0..3 {
+        if d[a] == 0.0 {
+            if o[a] < lo[a] || o[a] > hi[a] {
+                return None;
+            }
+        } else {
+            let inv = 1.0 / d[a];
+            let (ta, tb) = ((lo[a] - o[a]) * inv, (hi[a] - o[a]) * inv);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+    }
+    (t1 > t0).then_some((t0, t1))
+}
+
+fn to_u8(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// Renders a frame with any per-ray function: ray setup, depth encoding and statistics are the
+/// same for every backend. Rows go to the current rayon pool.
+pub fn render_rays(
+    vol: &Volume,
+    camera: &Camera,
+    precision: DepthPrecision,
+    trace: impl Fn(DVec3, DVec3) -> RayResult + Sync,
+) -> RenderOutput {
+    let vp = camera.view_proj();
+    let inv = vp.inverse();
+    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
+    let mut frame = Frame25D::empty(camera, precision, range);
+    let w = frame.width as usize;
+    let mut codes = vec![0u16; frame.pixel_count()];
+    let stats = frame
+        .color
+        .par_chunks_mut(w * 4)
+        .zip(codes.par_chunks_mut(w))
+        .enumerate()
+        .map(|(row, (color, codes))| {
+            let mut st = RenderStats::default();
+            for col in 0..w {
+                let win = camera.viewport.pixel_center(col as u32, row as u32);
+                let (o, d) = camera.ray_through(&inv, win);
+                let r = trace(o, d);
+                st.samples += r.samples as u64;
+                if !r.hit {
+                    continue;
+                }
+                st.covered_pixels += 1;
+                for k in 0..4 {
+                    color[col * 4 + k] = to_u8(r.rgba[k]);
+                }
+                match r.depth_t {
+                    Some(t) => {
+                        let clip = vp * (o + d * t as f64).extend(1.0);
+                        codes[col] = precision.quantize(range.normalize(clip.z / clip.w));
+                    }
+                    None => st.hole_pixels += 1,
+                }
+            }
+            st
+        })
+        .reduce(RenderStats::default, |a, b| RenderStats {
+            covered_pixels: a.covered_pixels + b.covered_pixels,
+            hole_pixels: a.hole_pixels + b.hole_pixels,
+            samples: a.samples + b.samples,
+        });
+    for (i, q) in codes.into_iter().enumerate() {
+        frame.depth.set_code(i, q);
+    }
+    RenderOutput { frame, stats }
+}

@@ -1,0 +1,152 @@
+//! The scalar reference ray caster: one ray at a time, written for clarity. It is the oracle
+//! every faster backend is tested against.
+
+use super::{intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput, RenderSettings, HOLE_ALPHA};
+use crate::tf::Lut;
+use crate::volume::Volume;
+use glam::{DVec3, Vec3};
+use reprojection::Camera;
+use std::ops::ControlFlow;
+
+pub struct Reference<'a> {
+    vol: &'a Volume,
+    lut: &'a Lut,
+    s: &'a RenderSettings,
+    dt: f32,
+    /// One voxel along each axis, in object units (for gradients).
+    voxel: Vec3,
+}
+
+impl<'a> Reference<'a> {
+    pub fn new(vol: &'a Volume, lut: &'a Lut, s: &'a RenderSettings) -> Self {
+        let e = vol.extent();
+        let voxel = Vec3::new(
+            (e.x / vol.dims[0] as f64) as f32,
+            (e.y / vol.dims[1] as f64) as f32,
+            (e.z / vol.dims[2] as f64) as f32,
+        );
+        Self { vol, lut, s, dt: s.step(vol), voxel }
+    }
+
+    pub fn render(&self, camera: &Camera) -> RenderOutput {
+        render_rays(self.vol, camera, self.s.depth_precision, |o, d| self.trace(o, d))
+    }
+
+    fn sample(&self, p: Vec3) -> f32 {
+        let v = self.vol.to_voxel(p.to_array());
+        match self.s.interp {
+            Interp::Nearest => self.vol.sample_nearest(v),
+            Interp::Trilinear => self.vol.sample_trilinear(v),
+        }
+    }
+
+    /// Blinn–Phong with a headlight (so H = L), two-sided, only where the gradient is defined.
+    fn shade(&self, p: Vec3, dir: Vec3, rgb: [f32; 3]) -> [f32; 3] {
+        let Some(sh) = self.s.shading else { return rgb };
+        let mut g = Vec3::ZERO;
+        for a in 0..3 {
+            let mut e = Vec3::ZERO;
+            e[a] = self.voxel[a];
+            g[a] = (self.sample(p + e) - self.sample(p - e)) * 0.5;
+        }
+        if g.length() < 2e-3 {
+            return rgb;
+        }
+        let n = -(g / self.voxel).normalize();
+        let ndl = n.dot(-dir).abs();
+        let spec = sh.specular * ndl.powf(sh.shininess);
+        rgb.map(|c| (c * (sh.ambient + sh.diffuse * ndl) + spec).min(1.0))
+    }
+
+    /// Visits the samples of a ray in order with (t, position); stops when `f` breaks.
+    fn march(&self, o: Vec3, d: Vec3, t0: f32, t1: f32, mut f: impl FnMut(f32, Vec3) -> ControlFlow<()>) -> u32 {
+        let mut k = 0u32;
+        loop {
+            let t = t0 + (k as f32 + 0.5) * self.dt;
+            if t >= t1 {
+                return k;
+            }
+            k += 1;
+            if f(t, o + d * t).is_break() {
+                return k;
+            }
+        }
+    }
+
+    pub fn trace(&self, o: DVec3, d: DVec3) -> RayResult {
+        let Some((t0, t1)) = intersect_box(o, d, self.vol.box_min(), self.vol.box_max()) else {
+            return RayResult::MISS;
+        };
+        let (o, d, t0, t1) = (o.as_vec3(), d.as_vec3(), t0 as f32, t1 as f32);
+        match self.s.compositing {
+            Compositing::Mip => self.trace_mip(o, d, t0, t1),
+            Compositing::FrontToBack => self.trace_front_to_back(o, d, t0, t1),
+        }
+    }
+
+    fn classify(&self, p: Vec3, d: Vec3) -> [f32; 4] {
+        let [r, g, b, a] = self.lut.lookup(self.sample(p));
+        if a <= 0.0 {
+            return [r, g, b, a];
+        }
+        let [r, g, b] = self.shade(p, d, [r, g, b]);
+        [r, g, b, a]
+    }
+
+    fn trace_front_to_back(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
+        let s = self.s;
+        let mut acc = [0f32; 4];
+        let mut tracker = DepthTracker::new(s.threshold);
+        let mut samples = self.march(o, d, t0, t1, |t, p| {
+            let c = self.classify(p, d);
+            let a = c[3];
+            let w = (1.0 - acc[3]) * a;
+            for k in 0..3 {
+                acc[k] += w * c[k];
+            }
+            acc[3] += w;
+            tracker.push(t, a, acc[3]);
+            if acc[3] >= s.early_termination { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+        });
+        let depth_t = if acc[3] < HOLE_ALPHA {
+            None
+        } else if s.heuristic.is_two_pass() {
+            let target = tracker.second_pass_target(s.heuristic, acc[3], s.relative_threshold);
+            let (mut a_acc, mut found) = (0f32, None);
+            samples += self.march(o, d, t0, t1, |t, p| {
+                let a = self.lut.lookup(self.sample(p))[3];
+                a_acc += (1.0 - a_acc) * a;
+                if a_acc >= target {
+                    found = Some(t);
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            });
+            found.or(tracker.one_pass(reprojection::DepthHeuristic::Exit))
+        } else {
+            tracker.one_pass(s.heuristic)
+        };
+        RayResult { rgba: acc, hit: true, depth_t, samples }
+    }
+
+    fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
+        let (mut best, mut best_t) = (f32::NEG_INFINITY, t0);
+        let samples = self.march(o, d, t0, t1, |t, p| {
+            let v = self.sample(p);
+            if v > best {
+                best = v;
+                best_t = t;
+            }
+            ControlFlow::Continue(())
+        });
+        if samples == 0 {
+            return RayResult { rgba: [0.0; 4], hit: true, depth_t: None, samples };
+        }
+        let i = self.lut.index(best);
+        let a = self.lut.alpha_raw[i];
+        let [r, g, b, _] = self.lut.rgba[i];
+        let rgba = [r * a, g * a, b * a, a];
+        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples }
+    }
+}

@@ -1,0 +1,203 @@
+//! Transfer functions: piecewise-linear RGBA control points over the normalized value, baked into
+//! a lookup table whose opacities are corrected for the sampling step.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// One control point: value `x` ∈ [0, 1] and straight (not premultiplied) RGBA.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ControlPoint {
+    pub x: f32,
+    pub rgba: [f32; 4],
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TransferFunction {
+    pub name: String,
+    /// Sorted by `x`. Opacities are per unit step Δs₀ (one voxel).
+    pub points: Vec<ControlPoint>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TfError {
+    #[error("unknown transfer function '{0}': expected ramp, gray, iso[:LEVEL], translucent, or a .json file")]
+    Unknown(String),
+    #[error("{path}: cannot read transfer function: {msg}")]
+    File { path: String, msg: String },
+    #[error("{0}: a transfer function needs at least one control point, with x and RGBA in [0, 1]")]
+    Invalid(String),
+}
+
+/// α' = 1 − (1 − α)^(Δs/Δs₀): opacity for a step `ratio` = Δs/Δs₀ times the reference step.
+/// Exact at α = 0 and α = 1.
+#[inline]
+pub fn opacity_correction(alpha: f32, ratio: f32) -> f32 {
+    if alpha <= 0.0 {
+        0.0
+    } else if alpha >= 1.0 {
+        1.0
+    } else {
+        1.0 - (1.0 - alpha).powf(ratio)
+    }
+}
+
+impl TransferFunction {
+    pub fn new(name: impl Into<String>, mut points: Vec<ControlPoint>) -> Result<Self, TfError> {
+        let name = name.into();
+        let ok = |v: f32| (0.0..=1.0).contains(&v);
+        if points.is_empty() || points.iter().any(|p| !ok(p.x) || !p.rgba.iter().all(|&c| ok(c))) {
+            return Err(TfError::Invalid(name));
+        }
+        points.sort_by(|a, b| a.x.total_cmp(&b.x));
+        Ok(Self { name, points })
+    }
+
+    /// `ramp`, `gray`, `iso[:LEVEL]`, `translucent`, or a JSON file of control points.
+    pub fn from_spec(spec: &str) -> Result<Self, TfError> {
+        if spec.ends_with(".json") {
+            return Self::load(Path::new(spec));
+        }
+        let p = |x: f32, r: f32, g: f32, b: f32, a: f32| ControlPoint { x, rgba: [r, g, b, a] };
+        let (name, level) = match spec.split_once(':') {
+            Some(("iso", l)) => {
+                (spec, l.parse::<f32>().ok().filter(|l| (0.05..=0.95).contains(l)).ok_or_else(|| TfError::Unknown(spec.into()))?)
+            }
+            _ => (spec, 0.5),
+        };
+        let points = match spec.split(':').next().unwrap_or("") {
+            // The thesis's linear alpha ramp, with a cool-to-warm color ramp.
+            "ramp" => vec![p(0.0, 0.1, 0.2, 0.6, 0.0), p(0.5, 0.9, 0.6, 0.3, 0.5), p(1.0, 1.0, 0.95, 0.8, 1.0)],
+            "gray" => vec![p(0.0, 0.0, 0.0, 0.0, 0.0), p(1.0, 1.0, 1.0, 1.0, 0.6)],
+            // A sharp step at `level`: isosurface-like.
+            "iso" => vec![
+                p(0.0, 0.9, 0.85, 0.7, 0.0),
+                p(level - 0.02, 0.9, 0.85, 0.7, 0.0),
+                p(level + 0.02, 0.95, 0.9, 0.8, 1.0),
+                p(1.0, 1.0, 1.0, 1.0, 1.0),
+            ],
+            "translucent" => vec![
+                p(0.0, 0.2, 0.3, 0.8, 0.0),
+                p(0.15, 0.2, 0.4, 0.9, 0.0),
+                p(0.5, 0.9, 0.5, 0.2, 0.04),
+                p(1.0, 1.0, 0.9, 0.6, 0.08),
+            ],
+            _ => return Err(TfError::Unknown(spec.into())),
+        };
+        Self::new(name, points)
+    }
+
+    /// Loads `{"points": [[x, r, g, b, a], …]}`.
+    pub fn load(path: &Path) -> Result<Self, TfError> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct File {
+            points: Vec<[f32; 5]>,
+        }
+        let err = |msg: String| TfError::File { path: path.display().to_string(), msg };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let f: File = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        let points = f.points.iter().map(|p| ControlPoint { x: p[0], rgba: [p[1], p[2], p[3], p[4]] }).collect();
+        Self::new(path.display().to_string(), points)
+    }
+
+    /// Linear interpolation between control points; constant beyond the ends.
+    pub fn eval(&self, x: f32) -> [f32; 4] {
+        let pts = &self.points;
+        if x <= pts[0].x {
+            return pts[0].rgba;
+        }
+        for w in pts.windows(2) {
+            if x <= w[1].x {
+                let span = w[1].x - w[0].x;
+                let t = if span > 0.0 { (x - w[0].x) / span } else { 1.0 };
+                return std::array::from_fn(|k| w[0].rgba[k] + (w[1].rgba[k] - w[0].rgba[k]) * t);
+            }
+        }
+        pts[pts.len() - 1].rgba
+    }
+
+    /// Bakes a `size`-entry table for a step of `ratio` = Δs/Δs₀.
+    pub fn lut(&self, size: usize, ratio: f32) -> Lut {
+        let size = size.max(2);
+        let mut rgba = Vec::with_capacity(size);
+        let mut alpha_raw = Vec::with_capacity(size);
+        for i in 0..size {
+            let [r, g, b, a] = self.eval(i as f32 / (size - 1) as f32);
+            rgba.push([r, g, b, opacity_correction(a, ratio)]);
+            alpha_raw.push(a);
+        }
+        Lut { rgba, alpha_raw }
+    }
+}
+
+/// A baked transfer function: entry `i` holds the value i/(size − 1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Lut {
+    /// Straight RGB and step-corrected α.
+    pub rgba: Vec<[f32; 4]>,
+    /// α before correction, for MIP.
+    pub alpha_raw: Vec<f32>,
+}
+
+impl Lut {
+    pub fn len(&self) -> usize {
+        self.rgba.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rgba.is_empty()
+    }
+
+    /// Index of a normalized value: nearest entry, clamped.
+    #[inline]
+    pub fn index(&self, s: f32) -> usize {
+        let n = self.rgba.len();
+        ((s * (n - 1) as f32 + 0.5) as isize).clamp(0, n as isize - 1) as usize
+    }
+
+    #[inline]
+    pub fn lookup(&self, s: f32) -> [f32; 4] {
+        self.rgba[self.index(s)]
+    }
+
+    /// Whether every value in [lo, hi] maps to zero opacity (for empty-space skipping).
+    pub fn is_transparent(&self, lo: f32, hi: f32) -> bool {
+        self.rgba[self.index(lo)..=self.index(hi)].iter().all(|e| e[3] == 0.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn opacity_correction_is_exact_at_the_ends_and_composes() {
+        for r in [0.25, 0.5, 1.0, 2.0, 7.3] {
+            assert_eq!(opacity_correction(0.0, r), 0.0);
+            assert_eq!(opacity_correction(1.0, r), 1.0);
+        }
+        // Two half steps make one full step: 1 − (1 − α')² = α.
+        let a = 0.37f32;
+        let h = opacity_correction(a, 0.5);
+        assert!((1.0 - (1.0 - h) * (1.0 - h) - a).abs() < 1e-6);
+        assert_eq!(opacity_correction(a, 1.0), a);
+    }
+
+    #[test]
+    fn presets_parse_and_bad_specs_fail() {
+        for s in ["ramp", "gray", "iso", "iso:0.3", "translucent"] {
+            let tf = TransferFunction::from_spec(s).unwrap();
+            assert!(tf.lut(256, 1.0).rgba.iter().any(|e| e[3] > 0.0), "{s}");
+        }
+        assert!(TransferFunction::from_spec("rainbow").is_err());
+        assert!(TransferFunction::from_spec("iso:2").is_err());
+    }
+
+    #[test]
+    fn iso_is_a_step_at_its_level() {
+        let tf = TransferFunction::from_spec("iso:0.4").unwrap();
+        assert_eq!(tf.eval(0.37)[3], 0.0);
+        assert_eq!(tf.eval(0.43)[3], 1.0);
+        assert!((tf.eval(0.4)[3] - 0.5).abs() < 1e-5);
+    }
+}

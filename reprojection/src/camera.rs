@@ -1,0 +1,202 @@
+//! Views, projections and viewports. All of it is f64: the f32 hand-off happens once, in
+//! [`crate::warp`], after the whole chain is composed.
+
+use glam::{DMat4, DVec2, DVec3, DVec4};
+use serde::{Deserialize, Serialize};
+
+/// A viewport in window coordinates: `l`, `b` are its left and bottom edges, `w`, `h` its size.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Viewport {
+    pub l: f64,
+    pub b: f64,
+    pub w: f64,
+    pub h: f64,
+}
+
+impl Viewport {
+    /// A `width`×`height` viewport at the origin.
+    pub fn new(width: u32, height: u32) -> Self {
+        Self { l: 0.0, b: 0.0, w: width as f64, h: height as f64 }
+    }
+
+    pub fn width(&self) -> u32 {
+        self.w as u32
+    }
+
+    pub fn height(&self) -> u32 {
+        self.h as u32
+    }
+
+    pub fn aspect(&self) -> f64 {
+        self.w / self.h
+    }
+
+    /// Window coordinates of the centre of the pixel in image column `col`, row `row` (row 0 on top).
+    #[inline]
+    pub fn pixel_center(&self, col: u32, row: u32) -> DVec2 {
+        DVec2::new(self.l + col as f64 + 0.5, self.b + self.h - row as f64 - 0.5)
+    }
+
+    /// Normalized device coordinates of a window position: x_ndc = 2(x_win − l)/w − 1.
+    #[inline]
+    pub fn window_to_ndc(&self, win: DVec2) -> DVec2 {
+        DVec2::new(2.0 * (win.x - self.l) / self.w - 1.0, 2.0 * (win.y - self.b) / self.h - 1.0)
+    }
+
+    /// The image pixel (column, row) that contains a window position, if it lies inside.
+    #[inline]
+    pub fn window_to_pixel(&self, win: DVec2) -> Option<(u32, u32)> {
+        let cx = (win.x - self.l).floor();
+        let ry = (self.b + self.h - win.y).floor();
+        if cx >= 0.0 && ry >= 0.0 && cx < self.w && ry < self.h {
+            Some((cx as u32, ry as u32))
+        } else {
+            None
+        }
+    }
+}
+
+/// A field of view as four angles in radians, as in OpenXR's `XrFovf`: `left` and `down` are
+/// usually negative.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Fov {
+    pub left: f64,
+    pub right: f64,
+    pub up: f64,
+    pub down: f64,
+}
+
+impl Fov {
+    /// A symmetric fov with vertical angle `fovy` and the given aspect ratio.
+    pub fn symmetric(fovy: f64, aspect: f64) -> Self {
+        let ty = (fovy * 0.5).tan();
+        let tx = ty * aspect;
+        Self { left: -tx.atan(), right: tx.atan(), up: ty.atan(), down: -ty.atan() }
+    }
+}
+
+/// Symmetric perspective projection, NDC z ∈ [0, 1].
+pub fn perspective(fovy: f64, aspect: f64, near: f64, far: f64) -> DMat4 {
+    glam::dcamera::rh::proj::directx::perspective(fovy, aspect, near, far)
+}
+
+/// Off-axis projection from four tangent angles (an OpenXR fov).
+pub fn off_axis_from_fov(fov: Fov, near: f64, far: f64) -> DMat4 {
+    glam::dcamera::rh::proj::directx::frustum(
+        near * fov.left.tan(),
+        near * fov.right.tan(),
+        near * fov.down.tan(),
+        near * fov.up.tan(),
+        near,
+        far,
+    )
+}
+
+/// Kooima's generalized perspective projection for a planar screen: `pa`, `pb`, `pc` are its
+/// lower-left, lower-right and upper-left corners and `eye` the tracked eye, all in one space.
+/// Returns `(view, projection)`: the view looks along the screen normal, so the projection is a
+/// plain off-axis frustum.
+pub fn off_axis_from_screen(
+    pa: DVec3,
+    pb: DVec3,
+    pc: DVec3,
+    eye: DVec3,
+    near: f64,
+    far: f64,
+) -> (DMat4, DMat4) {
+    let vr = (pb - pa).normalize();
+    let vu = (pc - pa).normalize();
+    let vn = vr.cross(vu).normalize();
+    let va = pa - eye;
+    let vb = pb - eye;
+    let vc = pc - eye;
+    let dist = -va.dot(vn);
+    let s = near / dist;
+    let proj = glam::dcamera::rh::proj::directx::frustum(
+        vr.dot(va) * s,
+        vr.dot(vb) * s,
+        vu.dot(va) * s,
+        vu.dot(vc) * s,
+        near,
+        far,
+    );
+    let rot = DMat4::from_cols(
+        DVec4::new(vr.x, vu.x, vn.x, 0.0),
+        DVec4::new(vr.y, vu.y, vn.y, 0.0),
+        DVec4::new(vr.z, vu.z, vn.z, 0.0),
+        DVec4::W,
+    );
+    (rot * DMat4::from_translation(-eye), proj)
+}
+
+pub fn look_at(eye: DVec3, center: DVec3, up: DVec3) -> DMat4 {
+    glam::dcamera::rh::view::look_at_mat4(eye, center, up)
+}
+
+/// One eye's view of the scene: the model-view (object → eye), the projection and the viewport.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Camera {
+    pub view: DMat4,
+    pub proj: DMat4,
+    pub viewport: Viewport,
+}
+
+impl Camera {
+    /// A "view all" orbit camera around a bounding sphere of `radius` at the origin: the sphere
+    /// fills the vertical fov at `distance_scale` = 1. Angles are in degrees; yaw turns about +y,
+    /// pitch about the camera's x axis, roll about its view axis.
+    pub fn orbit(
+        radius: f64,
+        yaw_deg: f64,
+        pitch_deg: f64,
+        roll_deg: f64,
+        distance_scale: f64,
+        fovy_deg: f64,
+        viewport: Viewport,
+    ) -> Self {
+        let fovy = fovy_deg.to_radians();
+        let distance = radius / (fovy * 0.5).sin() * distance_scale;
+        let rot = DMat4::from_rotation_z(roll_deg.to_radians())
+            * DMat4::from_rotation_x(pitch_deg.to_radians())
+            * DMat4::from_rotation_y(-yaw_deg.to_radians());
+        let view = DMat4::from_translation(DVec3::new(0.0, 0.0, -distance)) * rot;
+        let (near, far) = Self::clip_planes(distance, radius);
+        Self { view, proj: perspective(fovy, viewport.aspect(), near, far), viewport }
+    }
+
+    /// Near and far planes that enclose a sphere of `radius` seen from `distance`; the near plane
+    /// stays positive when the camera is inside the sphere.
+    pub fn clip_planes(distance: f64, radius: f64) -> (f64, f64) {
+        let near = ((distance - radius) * 0.9).max(radius * 0.01);
+        (near, distance + radius * 1.1)
+    }
+
+    pub fn view_proj(&self) -> DMat4 {
+        self.proj * self.view
+    }
+
+    /// The eye position in object space.
+    pub fn eye_position(&self) -> DVec3 {
+        self.view.inverse().transform_point3(DVec3::ZERO)
+    }
+
+    /// Ray setup of thesis Algorithm 2: the object-space origin on the near plane and the unit
+    /// direction through a window position.
+    pub fn ray_through(&self, inv_view_proj: &DMat4, win: DVec2) -> (DVec3, DVec3) {
+        let ndc = self.viewport.window_to_ndc(win);
+        let o = inv_view_proj.project_point3(DVec3::new(ndc.x, ndc.y, 0.0));
+        let f = inv_view_proj.project_point3(DVec3::new(ndc.x, ndc.y, 1.0));
+        (o, (f - o).normalize())
+    }
+
+    /// Window position (x, y, z) of an object-space point, or `None` behind the eye.
+    pub fn project(&self, p: DVec3) -> Option<DVec3> {
+        let clip = self.view_proj() * p.extend(1.0);
+        if clip.w <= 0.0 {
+            return None;
+        }
+        let ndc = clip.truncate() / clip.w;
+        let vp = &self.viewport;
+        Some(DVec3::new(vp.l + (ndc.x + 1.0) * 0.5 * vp.w, vp.b + (ndc.y + 1.0) * 0.5 * vp.h, ndc.z))
+    }
+}
