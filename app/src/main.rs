@@ -7,7 +7,11 @@ mod output;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "voxwarp", version, about = "Latency-hiding remote volume rendering for VR: 2.5D frames, reprojected every vsync")]
+#[command(
+    name = "voxwarp",
+    version,
+    about = "Latency-hiding remote volume rendering for VR: 2.5D frames, reprojected every vsync"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -83,7 +83,10 @@ impl DepthRange {
             near = near.min(z);
             far = far.max(z);
         }
-        any_front.then(|| Self { near: near.clamp(0.0, 1.0), far: far.clamp(0.0, 1.0) })
+        any_front.then(|| Self {
+            near: near.clamp(0.0, 1.0),
+            far: far.clamp(0.0, 1.0),
+        })
     }
 
     /// Window z of a normalized depth: the inverse depth range map, a_near + d·(a_far − a_near).
@@ -212,7 +215,10 @@ impl DepthHeuristic {
 
     /// Whether it needs the ray's total opacity first (a second pass).
     pub fn is_two_pass(self) -> bool {
-        matches!(self, DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean)
+        matches!(
+            self,
+            DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean
+        )
     }
 }
 
@@ -274,7 +280,11 @@ impl Frame25D {
     }
 
     pub fn camera(&self) -> Camera {
-        Camera { view: self.view, proj: self.proj, viewport: self.viewport }
+        Camera {
+            view: self.view,
+            proj: self.proj,
+            viewport: self.viewport,
+        }
     }
 
     pub fn pixel_count(&self) -> usize {
@@ -321,11 +331,24 @@ mod tests {
 
     #[test]
     fn depth_range_of_box_in_front_and_straddling() {
-        let cam = Camera::orbit(3f64.sqrt() * 0.5, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(8, 8));
-        let r = DepthRange::of_box(&cam.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
+        let cam = Camera::orbit(
+            3f64.sqrt() * 0.5,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            45.0,
+            Viewport::new(8, 8),
+        );
+        let r =
+            DepthRange::of_box(&cam.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
         assert!(0.0 < r.near && r.near < r.far && r.far < 1.0, "{r:?}");
-        let inside = Camera { view: DMat4::IDENTITY, ..cam };
-        let r = DepthRange::of_box(&inside.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
+        let inside = Camera {
+            view: DMat4::IDENTITY,
+            ..cam
+        };
+        let r =
+            DepthRange::of_box(&inside.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
         assert_eq!(r.near, 0.0);
     }
 }

@@ -50,7 +50,10 @@ pub struct UnknownMethod(pub String);
 impl FromStr for Method {
     type Err = UnknownMethod;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| UnknownMethod(s.to_string()))
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| UnknownMethod(s.to_string()))
     }
 }
 
@@ -91,7 +94,12 @@ impl Default for Reprojector {
 
 impl Reprojector {
     pub fn new() -> Self {
-        Self { background: [0; 4], discontinuity: 0.04, zbuf: Vec::new(), out: Image::default() }
+        Self {
+            background: [0; 4],
+            discontinuity: 0.04,
+            zbuf: Vec::new(),
+            out: Image::default(),
+        }
     }
 
     /// Warps `frame` into `target` and returns the image, valid until the next call.
@@ -108,11 +116,19 @@ impl Reprojector {
                 hole: vec![false; n],
             };
         }
-        self.zbuf.par_iter().for_each(|z| z.store(EMPTY, Ordering::Relaxed));
+        self.zbuf
+            .par_iter()
+            .for_each(|z| z.store(EMPTY, Ordering::Relaxed));
 
         let target_cam = Target::new(target);
         let m = WarpChain::new(frame, target).window_matrix();
-        let ctx = Ctx { frame, m, target: target_cam, zbuf: &self.zbuf, disc: self.discontinuity };
+        let ctx = Ctx {
+            frame,
+            m,
+            target: target_cam,
+            zbuf: &self.zbuf,
+            disc: self.discontinuity,
+        };
         let h = frame.height as usize;
         (0..h).into_par_iter().for_each(|row| {
             ctx.points_row(row);
@@ -126,8 +142,15 @@ impl Reprojector {
 
     fn resolve(&mut self) {
         let bg = self.background;
-        let Image { color, depth, hole, .. } = &mut self.out;
-        (self.zbuf.par_iter(), color.par_chunks_mut(4), depth.par_iter_mut(), hole.par_iter_mut())
+        let Image {
+            color, depth, hole, ..
+        } = &mut self.out;
+        (
+            self.zbuf.par_iter(),
+            color.par_chunks_mut(4),
+            depth.par_iter_mut(),
+            hole.par_iter_mut(),
+        )
             .into_par_iter()
             .for_each(|(z, c, d, h)| {
                 let v = z.load(Ordering::Relaxed);
@@ -156,7 +179,12 @@ struct Target {
 impl Target {
     fn new(cam: &Camera) -> Self {
         let vp = cam.viewport;
-        Self { l: vp.l as f32, b: vp.b as f32, w: vp.width(), h: vp.height() }
+        Self {
+            l: vp.l as f32,
+            b: vp.b as f32,
+            w: vp.width(),
+            h: vp.height(),
+        }
     }
 
     /// Buffer index of the pixel that contains window (x, y).
@@ -200,7 +228,10 @@ impl Ctx<'_> {
     #[inline(always)]
     fn window(&self, col: usize, row: usize) -> (f32, f32) {
         let vp = &self.frame.viewport;
-        (vp.l as f32 + col as f32 + 0.5, (vp.b + vp.h) as f32 - row as f32 - 0.5)
+        (
+            vp.l as f32 + col as f32 + 0.5,
+            (vp.b + vp.h) as f32 - row as f32 - 0.5,
+        )
     }
 
     #[inline(always)]
@@ -217,7 +248,9 @@ impl Ctx<'_> {
             let i = row * w + col;
             let Some(d) = self.depth(i) else { continue };
             let (xw, yw) = self.window(col, row);
-            let Some([x, y, z]) = self.m.apply(xw, yw, d) else { continue };
+            let Some([x, y, z]) = self.m.apply(xw, yw, d) else {
+                continue;
+            };
             if let Some(idx) = self.target.index(x, y) {
                 let c = &self.frame.color[i * 4..i * 4 + 4];
                 self.plot(idx, z, u32::from_le_bytes([c[0], c[1], c[2], c[3]]));
@@ -231,7 +264,13 @@ impl Ctx<'_> {
         let (xw, yw) = self.window(col, row);
         let [x, y, z] = self.m.apply(xw, yw, d)?;
         let c = &self.frame.color[i * 4..i * 4 + 4];
-        Some(Vert { x, y, z, d, rgba: [c[0] as f32, c[1] as f32, c[2] as f32, c[3] as f32] })
+        Some(Vert {
+            x,
+            y,
+            z,
+            d,
+            rgba: [c[0] as f32, c[1] as f32, c[2] as f32, c[3] as f32],
+        })
     }
 
     /// Triangles between rows `row` and `row + 1`.
@@ -286,9 +325,15 @@ impl Ctx<'_> {
                 let z = wa * a.z + wb * b.z + wc * c.z;
                 let mut px_rgba = [0u8; 4];
                 for k in 0..4 {
-                    px_rgba[k] = (wa * a.rgba[k] + wb * b.rgba[k] + wc * c.rgba[k]).round().clamp(0.0, 255.0) as u8;
+                    px_rgba[k] = (wa * a.rgba[k] + wb * b.rgba[k] + wc * c.rgba[k])
+                        .round()
+                        .clamp(0.0, 255.0) as u8;
                 }
-                self.plot(r as usize * t.w as usize + cx as usize, z, u32::from_le_bytes(px_rgba));
+                self.plot(
+                    r as usize * t.w as usize + cx as usize,
+                    z,
+                    u32::from_le_bytes(px_rgba),
+                );
             }
         }
     }

@@ -83,7 +83,10 @@ impl WarpChain {
     pub fn between(source: &Camera, range: &DepthRange, target: &Camera) -> Self {
         let w = unwarp(&source.view, &source.proj, &source.viewport, range);
         let to_clip = target.proj * target.view * w;
-        Self { to_clip, to_window: viewport(&target.viewport) * to_clip }
+        Self {
+            to_clip,
+            to_window: viewport(&target.viewport) * to_clip,
+        }
     }
 
     /// The f64 reference: target window (x, y, z) of a source sample, `None` behind the eye.
@@ -127,7 +130,12 @@ pub fn unproject_pixel(frame: &Frame25D, col: u32, row: u32) -> Option<glam::DVe
     let i = row as usize * frame.width as usize + col as usize;
     let d = frame.depth.depth(i)?;
     let win = frame.viewport.pixel_center(col, row);
-    let w = unwarp(&frame.view, &frame.proj, &frame.viewport, &frame.depth_range);
+    let w = unwarp(
+        &frame.view,
+        &frame.proj,
+        &frame.viewport,
+        &frame.depth_range,
+    );
     let p = w * DVec4::new(win.x, win.y, d, 1.0);
     Some(p.truncate() / p.w)
 }

@@ -23,7 +23,9 @@ pub struct SceneArgs {
 
 impl SceneArgs {
     pub fn load(&self) -> Result<(Volume, TransferFunction)> {
-        let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20) };
+        let opts = LoadOptions {
+            max_bytes: self.max_volume_mb.saturating_mul(1 << 20),
+        };
         let vol = render_backend::io::load(&self.volume, &opts)?;
         let tf = TransferFunction::from_spec(&self.tf)?;
         Ok((vol, tf))
@@ -64,25 +66,41 @@ pub struct RayArgs {
 
 impl RayArgs {
     pub fn settings(&self) -> Result<RenderSettings> {
-        anyhow::ensure!(self.step > 0.0 && self.step.is_finite() && self.step <= 64.0, "--step {} must be in (0, 64]", self.step);
+        anyhow::ensure!(
+            self.step > 0.0 && self.step.is_finite() && self.step <= 64.0,
+            "--step {} must be in (0, 64]",
+            self.step
+        );
         anyhow::ensure!(
             self.early_termination > 0.0 && self.early_termination <= 1.0,
             "--early-termination {} must be in (0, 1]",
             self.early_termination
         );
-        anyhow::ensure!(matches!(self.depth_bits, 8 | 16), "--depth-bits {} must be 8 or 16", self.depth_bits);
+        anyhow::ensure!(
+            matches!(self.depth_bits, 8 | 16),
+            "--depth-bits {} must be 8 or 16",
+            self.depth_bits
+        );
         let heuristic: DepthHeuristic = self.heuristic.parse().context("--heuristic")?;
         Ok(RenderSettings {
             interp: match self.interp {
                 InterpArg::Nearest => Interp::Nearest,
                 InterpArg::Trilinear => Interp::Trilinear,
             },
-            compositing: if self.mip { render_backend::Compositing::Mip } else { render_backend::Compositing::FrontToBack },
+            compositing: if self.mip {
+                render_backend::Compositing::Mip
+            } else {
+                render_backend::Compositing::FrontToBack
+            },
             shading: self.shading.then(Default::default),
             step_voxels: self.step,
             heuristic,
             early_termination: self.early_termination,
-            depth_precision: if self.depth_bits == 16 { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
+            depth_precision: if self.depth_bits == 16 {
+                DepthPrecision::Bits16
+            } else {
+                DepthPrecision::Bits8
+            },
             ..RenderSettings::default()
         })
     }
@@ -90,6 +108,9 @@ impl RayArgs {
 
 /// Runs `f` on a rayon pool of `threads` workers (0: one per core).
 pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("cannot start worker threads")?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start worker threads")?;
     Ok(pool.install(f))
 }

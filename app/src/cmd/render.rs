@@ -75,15 +75,23 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     if a.width == 0 || a.height == 0 || a.width > 16384 || a.height > 16384 {
-        bail!("--width and --height must be 1..=16384, got {}x{}", a.width, a.height);
+        bail!(
+            "--width and --height must be 1..=16384, got {}x{}",
+            a.width,
+            a.height
+        );
     }
     if !(a.distance > 0.0 && a.distance.is_finite()) || !(a.fovy > 1.0 && a.fovy < 179.0) {
         bail!("--distance must be positive and --fovy in (1, 179) degrees");
     }
     match a.backend {
         BackendArg::Reference => {}
-        BackendArg::Cpu => bail!("backend 'cpu' (SIMD ray packets) is not built yet; use --backend reference"),
-        BackendArg::Gpu => bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend reference"),
+        BackendArg::Cpu => {
+            bail!("backend 'cpu' (SIMD ray packets) is not built yet; use --backend reference")
+        }
+        BackendArg::Gpu => {
+            bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend reference")
+        }
     }
     if a.simd != SimdArg::Auto {
         bail!("--simd applies to the cpu backend, which is not built yet");

@@ -1,8 +1,10 @@
 //! The depth heuristics of thesis 6.2.3 as a per-ray state machine that sees every sample once.
 //! The two-pass heuristics get their target opacity from it and find the crossing in a second
 //! march over the same samples.
+//!
+//! "Non-transparent" is literal: step-corrected opacity above zero. So every threshold crossing
+//! lies between entry and exit by construction.
 
-use super::VISIBLE_ALPHA;
 use reprojection::DepthHeuristic;
 
 #[derive(Clone, Copy, Debug)]
@@ -18,14 +20,22 @@ pub struct DepthTracker {
 
 impl DepthTracker {
     pub fn new(threshold: f32) -> Self {
-        Self { threshold, entry: None, exit: None, peak: None, gradient: None, prev_alpha: 0.0, crossed: None }
+        Self {
+            threshold,
+            entry: None,
+            exit: None,
+            peak: None,
+            gradient: None,
+            prev_alpha: 0.0,
+            crossed: None,
+        }
     }
 
     /// One sample at ray parameter `t`, of step-corrected opacity `alpha`, after which the ray's
     /// accumulated opacity is `acc`.
     #[inline]
     pub fn push(&mut self, t: f32, alpha: f32, acc: f32) {
-        if alpha > VISIBLE_ALPHA {
+        if alpha > 0.0 {
             if self.entry.is_none() {
                 self.entry = Some((t, acc));
             }
@@ -49,15 +59,15 @@ impl DepthTracker {
     }
 
     fn entry_t(&self) -> Option<f32> {
-        self.entry.map(|(t, _)| t).or(self.peak_t())
+        self.entry.map(|(t, _)| t)
     }
 
     fn exit_t(&self) -> Option<f32> {
-        self.exit.or(self.peak_t())
+        self.exit
     }
 
-    /// The depth point of a one-pass heuristic. Fallbacks: entry and exit use the peak when no
-    /// sample was visible; threshold uses exit when the threshold is never reached.
+    /// The depth point of a one-pass heuristic; `threshold` falls back to exit when the ray never
+    /// reaches it.
     pub fn one_pass(&self, h: DepthHeuristic) -> Option<f32> {
         match h {
             DepthHeuristic::Entry => self.entry_t(),
@@ -65,7 +75,7 @@ impl DepthTracker {
             DepthHeuristic::Midpoint => Some((self.entry_t()? + self.exit_t()?) * 0.5),
             DepthHeuristic::Peak => self.peak_t(),
             DepthHeuristic::Threshold => self.crossed.or(self.exit_t()),
-            DepthHeuristic::Gradient => self.gradient.map(|(_, t)| t).or(self.peak_t()),
+            DepthHeuristic::Gradient => self.gradient.map(|(_, t)| t),
             DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => None,
         }
     }

@@ -18,8 +18,6 @@ use reprojection::{Camera, DepthHeuristic, DepthPrecision, DepthRange, Frame25D}
 use serde::{Deserialize, Serialize};
 use std::str::FromStr;
 
-/// A sample counts as non-transparent (for entry and exit) above this opacity.
-pub const VISIBLE_ALPHA: f32 = 1.0 / 255.0;
 /// A ray that gathers less opacity than this is a hole: it gets no depth.
 pub const HOLE_ALPHA: f32 = 1.0 / 255.0;
 
@@ -35,7 +33,9 @@ impl FromStr for Interp {
         match s {
             "nearest" => Ok(Interp::Nearest),
             "trilinear" => Ok(Interp::Trilinear),
-            _ => Err(format!("unknown interpolation '{s}' (expected nearest or trilinear)")),
+            _ => Err(format!(
+                "unknown interpolation '{s}' (expected nearest or trilinear)"
+            )),
         }
     }
 }
@@ -59,7 +59,12 @@ pub struct Shading {
 
 impl Default for Shading {
     fn default() -> Self {
-        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24.0 }
+        Self {
+            ambient: 0.3,
+            diffuse: 0.7,
+            specular: 0.25,
+            shininess: 24.0,
+        }
     }
 }
 
@@ -123,7 +128,12 @@ pub struct RayResult {
 }
 
 impl RayResult {
-    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0 };
+    pub const MISS: Self = Self {
+        rgba: [0.0; 4],
+        hit: false,
+        depth_t: None,
+        samples: 0,
+    };
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -184,7 +194,10 @@ pub fn render_rays(
 ) -> RenderOutput {
     let vp = camera.view_proj();
     let inv = vp.inverse();
-    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
+    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange {
+        near: 0.0,
+        far: 1.0,
+    });
     let mut frame = Frame25D::empty(camera, precision, range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];

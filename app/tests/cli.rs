@@ -1,0 +1,172 @@
+//! The real `voxwarp` binary, run as a user would.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn voxwarp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(args)
+        .output()
+        .expect("voxwarp runs")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("voxwarp-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn brainsmall_installed() -> bool {
+    let p = std::path::Path::new("/usr/share/doc/libvolpack1-dev/examples/brainsmall.den");
+    if !p.exists() {
+        assert!(
+            std::env::var("CI").map_or(true, |v| v != "true"),
+            "CI=true but brainsmall is not installed"
+        );
+        eprintln!("SKIP brainsmall: {} missing", p.display());
+    }
+    p.exists()
+}
+
+#[test]
+fn render_writes_pngs_and_stats_for_every_volume_and_heuristic() {
+    let dir = scratch("render");
+    let mut volumes = vec![
+        "builtin:marschner-lobb",
+        "builtin:nested-spheres",
+        "builtin:gradient",
+        "builtin:sphere",
+    ];
+    if brainsmall_installed() {
+        volumes.push("brainsmall");
+    }
+    let heuristics = [
+        "entry",
+        "exit",
+        "midpoint",
+        "peak",
+        "threshold",
+        "gradient",
+        "relative-threshold",
+        "entry-exit-mean",
+    ];
+    for vol in &volumes {
+        for h in heuristics {
+            let color = dir.join("c.png");
+            let depth = dir.join("d.png");
+            let json = dir.join("s.json");
+            let out = voxwarp(&[
+                "render",
+                "--volume",
+                vol,
+                "--width",
+                "48",
+                "--height",
+                "32",
+                "--heuristic",
+                h,
+                "--out",
+                color.to_str().unwrap(),
+                "--depth-out",
+                depth.to_str().unwrap(),
+                "--json",
+                json.to_str().unwrap(),
+            ]);
+            assert!(
+                out.status.success(),
+                "{vol} {h}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let stats: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+            for key in [
+                "width",
+                "height",
+                "backend",
+                "simd",
+                "ms",
+                "covered_fraction",
+                "depth_range",
+                "heuristic",
+                "holes_fraction",
+                "machine",
+                "version",
+            ] {
+                assert!(stats.get(key).is_some(), "{vol} {h}: key {key} missing");
+            }
+            assert_eq!(stats["heuristic"], h);
+            assert!(
+                stats["covered_fraction"].as_f64().unwrap() > 0.05,
+                "{vol}: volume not in view"
+            );
+            let r = stats["depth_range"].as_array().unwrap();
+            let (n, f) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
+            assert!(
+                (0.0..=1.0).contains(&n) && n < f && f <= 1.0,
+                "{vol}: depth range {n}..{f}"
+            );
+            let img = image::open(&color).unwrap().to_rgb8();
+            assert_eq!(img.dimensions(), (48, 32));
+            assert!(
+                img.pixels().any(|p| p.0.iter().any(|&c| c > 20)),
+                "{vol} {h}: blank image"
+            );
+            let d = image::open(&depth).unwrap().to_luma8();
+            assert!(d.pixels().any(|p| p.0[0] > 0), "{vol} {h}: no depth");
+        }
+    }
+}
+
+#[test]
+fn bad_flags_and_files_get_clear_errors() {
+    let dir = scratch("bad");
+    let out_png = dir.join("x.png");
+    let out = out_png.to_str().unwrap();
+    let cases: [(&[&str], &str); 6] = [
+        (
+            &["render", "--heuristic", "deepest", "--out", out],
+            "unknown depth heuristic 'deepest'",
+        ),
+        (
+            &["render", "--volume", "/nonexistent/head.nrrd", "--out", out],
+            "/nonexistent/head.nrrd",
+        ),
+        (
+            &["render", "--volume", "builtin:teapot", "--out", out],
+            "unknown builtin 'teapot'",
+        ),
+        (
+            &["render", "--tf", "rainbow", "--out", out],
+            "unknown transfer function 'rainbow'",
+        ),
+        (
+            &["render", "--depth-bits", "12", "--out", out],
+            "--depth-bits 12",
+        ),
+        (&["render", "--step", "0", "--out", out], "--step 0"),
+    ];
+    for (args, needle) in cases {
+        let o = voxwarp(args);
+        assert!(!o.status.success(), "{args:?} should fail");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains(needle),
+            "{args:?}: stderr lacks '{needle}':\n{err}"
+        );
+        assert!(!err.contains("panicked"), "{args:?} panicked:\n{err}");
+    }
+    assert!(
+        !out_png.exists(),
+        "a failed run must not leave an output file"
+    );
+}
+
+#[test]
+fn every_subcommand_has_help() {
+    for args in [&["--help"][..], &["render", "--help"]] {
+        let o = voxwarp(args);
+        assert!(o.status.success());
+        assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"));
+    }
+}
