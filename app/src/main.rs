@@ -3,6 +3,7 @@
 mod cmd;
 mod machine;
 mod output;
+mod plot;
 
 use clap::{Parser, Subcommand};
 
@@ -21,6 +22,12 @@ struct Cli {
 enum Command {
     /// Render one 2.5D frame: a color PNG, a depth PNG and JSON stats.
     Render(cmd::render::Args),
+    /// Benchmarks that print figures.
+    #[command(subcommand)]
+    Bench(cmd::bench::Bench),
+    /// Evaluations: speed against error.
+    #[command(subcommand)]
+    Eval(cmd::eval::Eval),
 }
 
 fn main() {
@@ -32,6 +39,8 @@ fn main() {
         .init();
     let result = match Cli::parse().command {
         Command::Render(a) => cmd::render::run(a),
+        Command::Eval(e) => cmd::eval::run(e),
+        Command::Bench(b) => cmd::bench::run(b),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

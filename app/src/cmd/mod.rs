@@ -1,4 +1,6 @@
 //! One module per subcommand, plus the arguments they share.
 
+pub mod bench;
 pub mod common;
+pub mod eval;
 pub mod render;

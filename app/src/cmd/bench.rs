@@ -1,0 +1,118 @@
+//! `voxwarp bench …`: timings that print figures (markdown on stdout, JSON with --json).
+
+use super::common::{with_threads, SceneArgs};
+use crate::machine;
+use crate::output::{markdown_table, median_p99, split_list, write_json};
+use anyhow::{bail, Result};
+use clap::{Subcommand, ValueEnum};
+use render_backend::raycast::Reference;
+use render_backend::RenderSettings;
+use reprojection::reproject::{Method, Reprojector};
+use reprojection::{Camera, Eye, Viewport};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Subcommand)]
+pub enum Bench {
+    /// Reprojection time per eye and frame size.
+    Reproject(ReprojectArgs),
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReprojectBackend {
+    Cpu,
+    Gpu,
+}
+
+#[derive(clap::Args)]
+pub struct ReprojectArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub backend: ReprojectBackend,
+    /// Methods, comma-separated: points, mesh.
+    #[arg(long, default_value = "points,mesh")]
+    pub methods: String,
+    /// Frame sizes WxH, comma-separated.
+    #[arg(long, default_value = "1920x1080")]
+    pub sizes: String,
+    /// Timed frames per method and size (each frame reprojects both eyes).
+    #[arg(long, default_value_t = 100)]
+    pub frames: usize,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(b: Bench) -> Result<()> {
+    match b {
+        Bench::Reproject(a) => {
+            let threads = a.threads;
+            with_threads(threads, || reproject(a))?
+        }
+    }
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s.split_once('x').ok_or_else(|| anyhow::anyhow!("size '{s}' is not WxH"))?;
+    let (w, h): (u32, u32) = (w.parse()?, h.parse()?);
+    anyhow::ensure!((16..=8192).contains(&w) && (16..=8192).contains(&h), "size {s} out of range");
+    Ok((w, h))
+}
+
+fn reproject(a: ReprojectArgs) -> Result<()> {
+    if a.backend == ReprojectBackend::Gpu {
+        bail!("the GPU reprojector is not built yet (issue 6); use --backend cpu");
+    }
+    anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
+    let methods: Vec<Method> = split_list(&a.methods).iter().map(|m| m.parse()).collect::<Result<_, _>>()?;
+    let (vol, tf) = a.scene.load()?;
+    let settings = RenderSettings::default();
+    let lut = settings.lut(&tf);
+    let mut rows = Vec::new();
+    let mut runs = Vec::new();
+    for size in split_list(&a.sizes) {
+        let (w, h) = parse_size(&size)?;
+        let vp = Viewport::new(w, h);
+        let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 0.8, 45.0, vp);
+        let mut frame = Reference::new(&vol, &lut, &settings).render(&cam(30.0)).frame;
+        frame.eye = Eye::Left;
+        let mut rp = Reprojector::new();
+        for &m in &methods {
+            let mut per_eye = Vec::with_capacity(a.frames * 2);
+            rp.reproject(&frame, &cam(31.0), m); // warm-up
+            for k in 0..a.frames {
+                // Two eyes 6.4 cm apart (of a ~2 m head-sized volume), drifting like a head.
+                let yaw = 30.0 + (k as f64 * 0.1).sin() * 3.0;
+                for eye_yaw in [yaw - 0.9, yaw + 0.9] {
+                    let t = Instant::now();
+                    let img = rp.reproject(&frame, &cam(eye_yaw), m);
+                    std::hint::black_box(img.color.first());
+                    per_eye.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            let (med, p99) = median_p99(&mut per_eye);
+            rows.push(vec![
+                "cpu".into(),
+                m.to_string(),
+                format!("{w}x{h}"),
+                format!("{med:.2}"),
+                format!("{p99:.2}"),
+                format!("{:.1}", 1e3 / (2.0 * med)),
+            ]);
+            runs.push(json!({
+                "backend": "cpu", "method": m.name(), "width": w, "height": h,
+                "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
+            }));
+        }
+    }
+    println!("## Reprojection timing ({}, {} threads)\n", vol.name, rayon::current_num_threads());
+    println!("{}", markdown_table(&["backend", "method", "size", "ms/eye median", "ms/eye p99", "stereo fps"], &rows));
+    if let Some(p) = &a.json {
+        write_json(p, &json!({"runs": runs, "volume": vol.name, "threads": rayon::current_num_threads(), "machine": machine::machine(), "version": machine::VERSION}))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,258 @@
+//! `voxwarp eval reproject`: speed against error of reprojection (thesis 6.5.2).
+//!
+//! For each volume and transfer function: render a start view per depth heuristic, reproject it
+//! to views rotated about the volume's y axis, and compare with a fresh rendering of each.
+
+use super::common::{with_threads, SceneArgs};
+use crate::output::{markdown_table, median_p99, split_list, write_json};
+use crate::{machine, plot};
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use render_backend::raycast::Reference;
+use render_backend::RenderSettings;
+use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
+use reprojection::reproject::{Method, Reprojector};
+use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Subcommand)]
+pub enum Eval {
+    /// Speed against error of reprojection, per depth heuristic, method and angle.
+    Reproject(ReprojectArgs),
+}
+
+#[derive(clap::Args)]
+pub struct ReprojectArgs {
+    /// Volumes, comma-separated (see `render --help`).
+    #[arg(long, default_value = "builtin:marschner-lobb")]
+    pub volume: String,
+    /// Transfer functions, comma-separated: the thesis's two setups by default.
+    #[arg(long, default_value = "iso,translucent")]
+    pub tf: String,
+    /// Rotations about the volume's y axis, in degrees, comma-separated.
+    #[arg(long, default_value = "1,2,5,10,20")]
+    pub angles: String,
+    /// Depth heuristics, comma-separated, or all.
+    #[arg(long, default_value = "all")]
+    pub heuristics: String,
+    /// Reprojection methods, comma-separated: points (the thesis), mesh.
+    #[arg(long, default_value = "points,mesh")]
+    pub methods: String,
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    #[arg(long, default_value_t = 360)]
+    pub height: u32,
+    /// Start view: yaw and pitch in degrees.
+    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
+    pub yaw: f64,
+    #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
+    pub pitch: f64,
+    /// Camera distance as a multiple of the view-all distance.
+    #[arg(long, default_value_t = 0.8)]
+    pub distance: f64,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value_t = 4096)]
+    pub max_volume_mb: u64,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// PSNR-against-angle plot.
+    #[arg(long, default_value = "out/eval-reproject.png")]
+    pub plot: PathBuf,
+}
+
+pub fn run(e: Eval) -> Result<()> {
+    match e {
+        Eval::Reproject(a) => {
+            let threads = a.threads;
+            with_threads(threads, || reproject(a))?
+        }
+    }
+}
+
+struct Run {
+    volume: String,
+    tf: String,
+    heuristic: DepthHeuristic,
+    method: Method,
+    angle: f64,
+    psnr: f64,
+    ssim: f64,
+    holes: f64,
+    ms: f64,
+}
+
+fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> Result<Vec<T>>
+where
+    T::Err: std::fmt::Display,
+{
+    split_list(s).iter().map(|x| x.parse::<T>().map_err(|e| anyhow::anyhow!("--{what}: {e}"))).collect()
+}
+
+fn reproject(a: ReprojectArgs) -> Result<()> {
+    anyhow::ensure!(a.width >= 8 && a.height >= 8 && a.width <= 8192 && a.height <= 8192, "--width/--height must be 8..=8192");
+    let angles: Vec<f64> = parse_list(&a.angles, "angles")?;
+    anyhow::ensure!(!angles.is_empty() && angles.iter().all(|x| x.is_finite() && x.abs() <= 180.0), "--angles must be degrees in [-180, 180]");
+    let heuristics: Vec<DepthHeuristic> =
+        if a.heuristics == "all" { DepthHeuristic::ALL.to_vec() } else { parse_list(&a.heuristics, "heuristics")? };
+    let methods: Vec<Method> = parse_list(&a.methods, "methods")?;
+    let vp = Viewport::new(a.width, a.height);
+    let mut runs = Vec::new();
+    let mut rp = Reprojector::new();
+    for volume in split_list(&a.volume) {
+        for tf_spec in split_list(&a.tf) {
+            let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.max_volume_mb };
+            let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
+            let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.pitch, 0.0, a.distance, 45.0, vp);
+            let render = |h: DepthHeuristic, yaw: f64| -> Frame25D {
+                let settings = RenderSettings { heuristic: h, ..RenderSettings::default() };
+                let lut = settings.lut(&tf);
+                Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame
+            };
+            // Ground-truth color and coverage do not depend on the heuristic.
+            let truths: Vec<Frame25D> = angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.yaw + ang)).collect();
+            for &h in &heuristics {
+                let src = render(h, a.yaw);
+                for &method in &methods {
+                    for (ang, truth) in angles.iter().zip(&truths) {
+                        let target = truth.camera();
+                        let mut times = Vec::with_capacity(3);
+                        for _ in 0..3 {
+                            let t = Instant::now();
+                            rp.reproject(&src, &target, method);
+                            times.push(t.elapsed().as_secs_f64() * 1e3);
+                        }
+                        let img = rp.reproject(&src, &target, method);
+                        runs.push(Run {
+                            volume: vol.name.clone(),
+                            tf: tf.name.clone(),
+                            heuristic: h,
+                            method,
+                            angle: *ang,
+                            psnr: rectified_psnr(&img.color, &img.hole, &truth.color),
+                            ssim: ssim(&img.color, &truth.color, a.width as usize, a.height as usize),
+                            holes: hole_fraction(&img.hole, |i| !truth.depth.is_hole(i)),
+                            ms: median_p99(&mut times).0,
+                        });
+                    }
+                }
+            }
+            tracing::info!("evaluated {} / {}", vol.name, tf.name);
+        }
+    }
+    report(&a, &angles, &methods, &runs)
+}
+
+fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -> Result<()> {
+    let rows: Vec<Vec<String>> = runs
+        .iter()
+        .map(|r| {
+            vec![
+                r.volume.clone(),
+                r.tf.clone(),
+                r.heuristic.to_string(),
+                r.method.to_string(),
+                format!("{}", r.angle),
+                format!("{:.2}", r.psnr),
+                format!("{:.3}", r.ssim),
+                format!("{:.1}", r.holes * 100.0),
+                format!("{:.2}", r.ms),
+            ]
+        })
+        .collect();
+    println!("## Reprojection: speed against error ({}x{})\n", a.width, a.height);
+    println!("{}", markdown_table(&["volume", "tf", "heuristic", "method", "angle °", "PSNR dB", "SSIM", "holes %", "ms"], &rows));
+
+    // Best configuration against the thesis method (points + relative-threshold), per setup and angle.
+    let mut summary = Vec::new();
+    let mut summary_json = Vec::new();
+    let setups: Vec<(String, String)> = {
+        let mut s: Vec<(String, String)> = runs.iter().map(|r| (r.volume.clone(), r.tf.clone())).collect();
+        s.dedup();
+        s
+    };
+    for (vol, tf) in &setups {
+        for &ang in angles {
+            let here: Vec<&Run> = runs.iter().filter(|r| &r.volume == vol && &r.tf == tf && r.angle == ang).collect();
+            let thesis = here.iter().find(|r| r.method == Method::Points && r.heuristic == DepthHeuristic::RelativeThreshold);
+            let Some(best) = here.iter().max_by(|x, y| x.psnr.total_cmp(&y.psnr)) else { continue };
+            let (tp, th) = thesis.map_or((f64::NAN, f64::NAN), |t| (t.psnr, t.holes));
+            summary.push(vec![
+                vol.clone(),
+                tf.clone(),
+                format!("{ang}"),
+                format!("{tp:.2} / {:.1}%", th * 100.0),
+                format!("{} + {}", best.method, best.heuristic),
+                format!("{:.2} / {:.1}%", best.psnr, best.holes * 100.0),
+                format!("{:+.2}", best.psnr - tp),
+                format!("{:.2}", best.holes / th),
+            ]);
+            summary_json.push(json!({
+                "volume": vol, "tf": tf, "angle_deg": ang,
+                "thesis_psnr_db": tp, "thesis_holes_fraction": th,
+                "best_method": best.method.name(), "best_heuristic": best.heuristic.name(),
+                "best_psnr_db": best.psnr, "best_holes_fraction": best.holes,
+            }));
+        }
+    }
+    println!("## Best against the thesis method (points + relative-threshold)\n");
+    println!(
+        "{}",
+        markdown_table(&["volume", "tf", "angle °", "thesis PSNR / holes", "best", "best PSNR / holes", "Δ dB", "holes ratio"], &summary)
+    );
+
+    // Plot: per method, mean PSNR over setups for its best heuristic at each angle.
+    let series: Vec<(String, Vec<(f64, f64)>)> = methods
+        .iter()
+        .flat_map(|&m| {
+            [("relative-threshold", Some(DepthHeuristic::RelativeThreshold)), ("best heuristic", None)].map(|(label, h)| {
+                let pts = angles
+                    .iter()
+                    .map(|&ang| {
+                        let vals: Vec<f64> = setups
+                            .iter()
+                            .map(|(v, t)| {
+                                runs.iter()
+                                    .filter(|r| &r.volume == v && &r.tf == t && r.angle == ang && r.method == m)
+                                    .filter(|r| h.is_none_or(|h| r.heuristic == h))
+                                    .map(|r| r.psnr)
+                                    .fold(f64::NEG_INFINITY, f64::max)
+                            })
+                            .collect();
+                        (ang, vals.iter().sum::<f64>() / vals.len().max(1) as f64)
+                    })
+                    .collect();
+                (format!("{m} ({label})"), pts)
+            })
+        })
+        .collect();
+    if let Some(dir) = a.plot.parent() {
+        std::fs::create_dir_all(dir).ok();
+    }
+    plot::lines(&a.plot, "Rectified PSNR against warp angle", "rotation about y (degrees)", "PSNR (dB)", &series)?;
+    println!("plot: {}", a.plot.display());
+
+    if let Some(p) = &a.json {
+        let runs_json: Vec<_> = runs
+            .iter()
+            .map(|r| {
+                json!({
+                    "volume": r.volume, "tf": r.tf, "heuristic": r.heuristic.name(), "method": r.method.name(),
+                    "angle_deg": r.angle, "psnr_db": r.psnr, "ssim": r.ssim, "holes_fraction": r.holes, "ms": r.ms,
+                })
+            })
+            .collect();
+        write_json(
+            p,
+            &json!({
+                "width": a.width, "height": a.height,
+                "runs": runs_json, "summary": summary_json,
+                "machine": machine::machine(), "version": machine::VERSION,
+            }),
+        )?;
+    }
+    Ok(())
+}

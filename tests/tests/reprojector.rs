@@ -1,0 +1,78 @@
+//! The CPU reprojector on real frames from the reference ray caster.
+
+use render_backend::builtin;
+use render_backend::raycast::Reference;
+use render_backend::{RenderSettings, TransferFunction};
+use reprojection::metrics::{hole_fraction, rectified_psnr};
+use reprojection::reproject::{Method, Reprojector};
+use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
+
+fn render(yaw: f64, tf: &str, h: DepthHeuristic, vp: Viewport) -> Frame25D {
+    let vol = builtin::marschner_lobb(48);
+    let tf = TransferFunction::from_spec(tf).unwrap();
+    let settings = RenderSettings { heuristic: h, ..RenderSettings::default() };
+    let lut = settings.lut(&tf);
+    let cam = Camera::orbit(vol.bounding_radius(), yaw, 20.0, 0.0, 0.8, 45.0, vp);
+    Reference::new(&vol, &lut, &settings).render(&cam).frame
+}
+
+#[test]
+fn identity_warp_reproduces_the_input_exactly() {
+    let frame = render(30.0, "iso", DepthHeuristic::Entry, Viewport::new(160, 120));
+    let mut rp = Reprojector::new();
+    for method in Method::ALL {
+        let img = rp.reproject(&frame, &frame.camera(), method);
+        for i in 0..frame.pixel_count() {
+            if frame.depth.is_hole(i) {
+                assert!(img.hole[i], "{method}: pixel {i} is a hole in the input");
+            } else {
+                assert!(!img.hole[i], "{method}: pixel {i} lost");
+                assert_eq!(&img.color[i * 4..i * 4 + 4], &frame.color[i * 4..i * 4 + 4], "{method}: pixel {i}");
+                assert!((img.depth[i] as f64 - frame.window_z(i).unwrap()).abs() < 1e-6);
+            }
+        }
+    }
+}
+
+/// Warped by 10°, the mesh must leave far fewer holes than points and stay at least as close to
+/// the ground truth.
+#[test]
+fn mesh_fills_the_holes_points_leave() {
+    let vp = Viewport::new(192, 144);
+    let src = render(0.0, "iso", DepthHeuristic::Entry, vp);
+    let truth = render(10.0, "iso", DepthHeuristic::Entry, vp);
+    let mut rp = Reprojector::new();
+    let mut results = Vec::new();
+    for method in Method::ALL {
+        let img = rp.reproject(&src, &truth.camera(), method);
+        let holes = hole_fraction(&img.hole, |i| !truth.depth.is_hole(i));
+        let psnr = rectified_psnr(&img.color, &img.hole, &truth.color);
+        println!("{method}: holes {:.1}%, rectified PSNR {psnr:.1} dB", holes * 100.0);
+        results.push((holes, psnr));
+    }
+    let ((hp, pp), (hm, pm)) = (results[0], results[1]);
+    assert!(hp > 0.02, "points should leave visible holes at 10°, left {hp}");
+    assert!(hm < hp * 0.5, "mesh holes {hm} not well below points' {hp}");
+    assert!(pm > pp - 1.0, "mesh PSNR {pm} much worse than points' {pp}");
+    assert!(pp > 15.0 && pm > 15.0, "warped image unrelated to the truth: {pp} / {pm} dB");
+}
+
+#[test]
+fn holes_get_the_background_and_the_mask() {
+    let vp = Viewport::new(96, 72);
+    let src = render(0.0, "iso", DepthHeuristic::Entry, vp);
+    let target = render(25.0, "iso", DepthHeuristic::Entry, vp).camera();
+    let mut rp = Reprojector::new();
+    rp.background = [10, 20, 30, 255];
+    let img = rp.reproject(&src, &target, Method::Points);
+    let holes = img.hole_count();
+    assert!(holes > 0 && holes < img.hole.len());
+    for (i, &h) in img.hole.iter().enumerate() {
+        if h {
+            assert_eq!(&img.color[i * 4..i * 4 + 4], &[10, 20, 30, 255]);
+            assert!(img.depth[i].is_infinite());
+        } else {
+            assert!((0.0..=1.0).contains(&img.depth[i]));
+        }
+    }
+}
