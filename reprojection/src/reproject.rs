@@ -3,10 +3,15 @@
 //! Visibility is resolved without locks: each target pixel is one `AtomicU64` holding
 //! `(z bits << 32) | rgba`. Window z of a visible point is in [0, 1], where IEEE-754 bit
 //! patterns order like the values, so `fetch_min` is the z-test and the color write in one step.
+//! Resolving a pixel also resets it, so a frame costs one pass over the target, not two.
+//!
+//! Source rows are processed in bands of [`BAND`] rows, one rayon task each, with per-band
+//! scratch rows that live as long as the reprojector: no allocation per frame in steady state.
 
 use crate::camera::Camera;
-use crate::frame::Frame25D;
-use crate::warp::{WarpChain, WarpMatrix};
+use crate::frame::{DepthBuffer, Frame25D};
+use crate::warp::WarpChain;
+use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -14,13 +19,17 @@ use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 const EMPTY: u64 = u64::MAX;
+const BAND: usize = 16;
+/// A mesh quad whose target bounding box holds more pixel centres than this is a stretched
+/// discontinuity the depth test missed, not surface.
+const MAX_QUAD_PIXELS: i32 = 64;
 
 /// How source pixels become target pixels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Method {
     /// The thesis method: one point per pixel, z-buffered, point size 1.
     Points,
-    /// A grid mesh over the frame: each 2×2 block of pixels with depth becomes two triangles,
+    /// A grid mesh over the frame: each 2×2 block of pixels with depth is a quad (two triangles),
     /// dropped where depth jumps (a discontinuity), rasterized with interpolated color and z.
     /// Points are drawn too, so pixels at discontinuities survive.
     Mesh,
@@ -50,10 +59,7 @@ pub struct UnknownMethod(pub String);
 impl FromStr for Method {
     type Err = UnknownMethod;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| UnknownMethod(s.to_string()))
+        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| UnknownMethod(s.to_string()))
     }
 }
 
@@ -76,13 +82,34 @@ impl Image {
     }
 }
 
-/// A CPU reprojector that keeps its buffers between frames: no allocation in steady state.
+/// A warped source pixel. `z` is NaN when the pixel is a hole or lies behind the eye.
+#[derive(Clone, Copy, Default)]
+struct Vert {
+    x: f32,
+    y: f32,
+    z: f32,
+    /// Normalized source depth, for the discontinuity test.
+    d: f32,
+    rgba: u32,
+}
+
+impl Vert {
+    const NONE: Vert = Vert { x: 0.0, y: 0.0, z: f32::NAN, d: 0.0, rgba: 0 };
+
+    #[inline(always)]
+    fn valid(&self) -> bool {
+        !self.z.is_nan()
+    }
+}
+
+/// A CPU reprojector that keeps its buffers between frames.
 pub struct Reprojector {
     /// Background color written into holes (premultiplied RGBA8).
     pub background: [u8; 4],
-    /// Largest normalized source-depth difference a mesh triangle may span (of the depth range).
+    /// Largest normalized source-depth difference a mesh quad may span (of the depth range).
     pub discontinuity: f32,
     zbuf: Vec<AtomicU64>,
+    scratch: Vec<Vec<Vert>>,
     out: Image,
 }
 
@@ -94,12 +121,7 @@ impl Default for Reprojector {
 
 impl Reprojector {
     pub fn new() -> Self {
-        Self {
-            background: [0; 4],
-            discontinuity: 0.04,
-            zbuf: Vec::new(),
-            out: Image::default(),
-        }
+        Self { background: [0; 4], discontinuity: 0.04, zbuf: Vec::new(), scratch: Vec::new(), out: Image::default() }
     }
 
     /// Warps `frame` into `target` and returns the image, valid until the next call.
@@ -108,233 +130,258 @@ impl Reprojector {
         let n = tw as usize * th as usize;
         if self.zbuf.len() != n {
             self.zbuf = (0..n).map(|_| AtomicU64::new(EMPTY)).collect();
-            self.out = Image {
-                width: tw,
-                height: th,
-                color: vec![0; n * 4],
-                depth: vec![0.0; n],
-                hole: vec![false; n],
-            };
+            self.out = Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
         }
-        self.zbuf
-            .par_iter()
-            .for_each(|z| z.store(EMPTY, Ordering::Relaxed));
-
-        let target_cam = Target::new(target);
-        let m = WarpChain::new(frame, target).window_matrix();
-        let ctx = Ctx {
-            frame,
-            m,
-            target: target_cam,
-            zbuf: &self.zbuf,
-            disc: self.discontinuity,
-        };
-        let h = frame.height as usize;
-        (0..h).into_par_iter().for_each(|row| {
-            ctx.points_row(row);
-            if method == Method::Mesh && row + 1 < h {
-                ctx.mesh_row(row);
+        let (sw, sh) = (frame.width as usize, frame.height as usize);
+        let bands = sh.div_ceil(BAND);
+        if self.scratch.len() != bands || self.scratch.first().is_some_and(|s| s.len() != 2 * sw) {
+            self.scratch = (0..bands).map(|_| vec![Vert::NONE; 2 * sw]).collect();
+        }
+        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity);
+        let mesh = method == Method::Mesh;
+        self.scratch.par_iter_mut().enumerate().for_each(|(band, rows)| {
+            let (mut prev, mut cur) = rows.split_at_mut(sw);
+            let r0 = band * BAND;
+            // Each band draws the quads between its rows and the row above it.
+            let mut has_prev = mesh && r0 > 0;
+            if has_prev {
+                ctx.warp_row(r0 - 1, prev);
+            }
+            for row in r0..(r0 + BAND).min(sh) {
+                ctx.warp_row(row, cur);
+                ctx.plot_points(cur);
+                if has_prev {
+                    ctx.quads(prev, cur);
+                }
+                std::mem::swap(&mut prev, &mut cur);
+                has_prev = mesh;
             }
         });
         self.resolve();
         &self.out
     }
 
+    /// Copies the z-buffer into the image and resets it for the next frame.
     fn resolve(&mut self) {
-        let bg = self.background;
-        let Image {
-            color, depth, hole, ..
-        } = &mut self.out;
-        (
-            self.zbuf.par_iter(),
-            color.par_chunks_mut(4),
-            depth.par_iter_mut(),
-            hole.par_iter_mut(),
-        )
+        let bg = u32::from_le_bytes(self.background);
+        let Image { color, depth, hole, .. } = &mut self.out;
+        const CHUNK: usize = 4096;
+        (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), depth.par_chunks_mut(CHUNK), hole.par_chunks_mut(CHUNK))
             .into_par_iter()
             .for_each(|(z, c, d, h)| {
-                let v = z.load(Ordering::Relaxed);
-                if v == EMPTY {
-                    c.copy_from_slice(&bg);
-                    *d = f32::INFINITY;
-                    *h = true;
-                } else {
-                    c.copy_from_slice(&(v as u32).to_le_bytes());
-                    *d = f32::from_bits((v >> 32) as u32);
-                    *h = false;
+                for i in 0..z.len() {
+                    // No writer runs now: a plain load and store, not a locked swap.
+                    let v = z[i].load(Ordering::Relaxed);
+                    z[i].store(EMPTY, Ordering::Relaxed);
+                    let empty = v == EMPTY;
+                    let rgba = if empty { bg } else { v as u32 };
+                    c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
+                    d[i] = if empty { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
+                    h[i] = empty;
                 }
             });
     }
 }
 
-/// Target viewport bounds, in window coordinates.
-#[derive(Clone, Copy)]
-struct Target {
-    l: f32,
-    b: f32,
-    w: u32,
-    h: u32,
+/// Floor for |v| < 2³¹ without a libm call (baseline x86-64 has no SSE4.1 `roundss`).
+#[inline(always)]
+fn floor_i32(v: f32) -> i32 {
+    let i = v as i32;
+    i - ((i as f32) > v) as i32
 }
 
-impl Target {
-    fn new(cam: &Camera) -> Self {
-        let vp = cam.viewport;
-        Self {
-            l: vp.l as f32,
-            b: vp.b as f32,
-            w: vp.width(),
-            h: vp.height(),
-        }
-    }
-
-    /// Buffer index of the pixel that contains window (x, y).
-    #[inline(always)]
-    fn index(&self, x: f32, y: f32) -> Option<usize> {
-        let cx = (x - self.l).floor();
-        let ry = (self.b + self.h as f32 - y).floor();
-        if cx >= 0.0 && ry >= 0.0 && cx < self.w as f32 && ry < self.h as f32 {
-            Some(ry as usize * self.w as usize + cx as usize)
-        } else {
-            None
-        }
-    }
-}
-
+/// Everything one frame's warp needs, shared by the band tasks.
 struct Ctx<'a> {
     frame: &'a Frame25D,
-    m: WarpMatrix,
-    target: Target,
     zbuf: &'a [AtomicU64],
+    /// Columns of the source → target window matrix.
+    c0: Vec4,
+    c1: Vec4,
+    c2: Vec4,
+    c3: Vec4,
+    inv_steps: f32,
+    src_left: f32,
+    src_top: f32,
+    /// Target bounds in window coordinates.
+    tl: f32,
+    tb: f32,
+    tw: i32,
+    th: i32,
     disc: f32,
 }
 
-/// A warped source pixel: target window position, z, and color.
-#[derive(Clone, Copy)]
-struct Vert {
-    x: f32,
-    y: f32,
-    z: f32,
-    d: f32,
-    rgba: [f32; 4],
-}
+impl<'a> Ctx<'a> {
+    fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32) -> Self {
+        let m = WarpChain::new(frame, target).window_matrix().0;
+        let vp = target.viewport;
+        Self {
+            frame,
+            zbuf,
+            c0: m.x_axis,
+            c1: m.y_axis,
+            c2: m.z_axis,
+            c3: m.w_axis,
+            inv_steps: 1.0 / frame.depth.precision().steps() as f32,
+            src_left: frame.viewport.l as f32,
+            src_top: (frame.viewport.b + frame.viewport.h) as f32,
+            tl: vp.l as f32,
+            tb: vp.b as f32,
+            tw: vp.width() as i32,
+            th: vp.height() as i32,
+            disc,
+        }
+    }
 
-impl Ctx<'_> {
-    #[inline(always)]
-    fn depth(&self, i: usize) -> Option<f32> {
-        let q = self.frame.depth.code(i);
-        (q != 0).then(|| (q as f32 - 1.0) / self.frame.depth.precision().steps() as f32)
+    /// Warps one source row into `out`: one matrix column add per pixel along the row.
+    fn warp_row(&self, row: usize, out: &mut [Vert]) {
+        let w = self.frame.width as usize;
+        let y = self.src_top - row as f32 - 0.5;
+        let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
+        let color = &self.frame.color[row * w * 4..(row + 1) * w * 4];
+        match &self.frame.depth {
+            DepthBuffer::U8(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
+            DepthBuffer::U16(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
+        }
     }
 
     #[inline(always)]
-    fn window(&self, col: usize, row: usize) -> (f32, f32) {
-        let vp = &self.frame.viewport;
-        (
-            vp.l as f32 + col as f32 + 0.5,
-            (vp.b + vp.h) as f32 - row as f32 - 0.5,
-        )
+    fn warp_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8], out: &mut [Vert]) {
+        for ((q, c), v) in codes.iter().zip(color.chunks_exact(4)).zip(out.iter_mut()) {
+            let q: u32 = (*q).into();
+            let d = (q as f32 - 1.0) * self.inv_steps;
+            let p = p0 + self.c2 * d;
+            p0 += self.c0;
+            *v = if q == 0 || p.w <= 0.0 {
+                Vert::NONE
+            } else {
+                let inv = 1.0 / p.w;
+                Vert { x: p.x * inv, y: p.y * inv, z: p.z * inv, d, rgba: u32::from_le_bytes([c[0], c[1], c[2], c[3]]) }
+            };
+        }
     }
 
     #[inline(always)]
-    fn plot(&self, idx: usize, z: f32, rgba: u32) {
+    fn plot(&self, col: i32, row: i32, z: f32, rgba: u32) {
         if (0.0..=1.0).contains(&z) {
             let key = ((z.to_bits() as u64) << 32) | rgba as u64;
-            self.zbuf[idx].fetch_min(key, Ordering::Relaxed);
-        }
-    }
-
-    fn points_row(&self, row: usize) {
-        let w = self.frame.width as usize;
-        for col in 0..w {
-            let i = row * w + col;
-            let Some(d) = self.depth(i) else { continue };
-            let (xw, yw) = self.window(col, row);
-            let Some([x, y, z]) = self.m.apply(xw, yw, d) else {
-                continue;
-            };
-            if let Some(idx) = self.target.index(x, y) {
-                let c = &self.frame.color[i * 4..i * 4 + 4];
-                self.plot(idx, z, u32::from_le_bytes([c[0], c[1], c[2], c[3]]));
+            let cell = &self.zbuf[(row * self.tw + col) as usize];
+            // Most pixels are hit once: skip the locked CAS when the point is not nearer.
+            if key < cell.load(Ordering::Relaxed) {
+                cell.fetch_min(key, Ordering::Relaxed);
             }
         }
     }
 
-    fn vert(&self, col: usize, row: usize) -> Option<Vert> {
-        let i = row * self.frame.width as usize + col;
-        let d = self.depth(i)?;
-        let (xw, yw) = self.window(col, row);
-        let [x, y, z] = self.m.apply(xw, yw, d)?;
-        let c = &self.frame.color[i * 4..i * 4 + 4];
-        Some(Vert {
-            x,
-            y,
-            z,
-            d,
-            rgba: [c[0] as f32, c[1] as f32, c[2] as f32, c[3] as f32],
-        })
+    fn plot_points(&self, verts: &[Vert]) {
+        let top = self.tb + self.th as f32;
+        for v in verts.iter().filter(|v| v.valid()) {
+            let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
+            if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
+                self.plot(cx, ry, v.z, v.rgba);
+            }
+        }
     }
 
-    /// Triangles between rows `row` and `row + 1`.
-    fn mesh_row(&self, row: usize) {
-        let w = self.frame.width as usize;
-        let mut left = (self.vert(0, row), self.vert(0, row + 1));
-        for col in 0..w.saturating_sub(1) {
-            let right = (self.vert(col + 1, row), self.vert(col + 1, row + 1));
-            let (a, c) = left; // a: top-left, c: bottom-left
-            let (b, e) = right; // b: top-right, e: bottom-right
-            if let (Some(a), Some(b), Some(c)) = (a, b, c) {
-                self.triangle(a, b, c);
+    /// Quads between two warped rows: `a b` above `c e`.
+    fn quads(&self, upper: &[Vert], lower: &[Vert]) {
+        for k in 0..upper.len().saturating_sub(1) {
+            let (a, b, c, e) = (upper[k], upper[k + 1], lower[k], lower[k + 1]);
+            match (a.valid(), b.valid(), c.valid(), e.valid()) {
+                (true, true, true, true) => self.quad(a, b, c, e),
+                (true, true, true, false) => self.triangle(a, b, c),
+                (false, true, true, true) => self.triangle(b, e, c),
+                (true, false, true, true) => self.triangle(a, e, c),
+                (true, true, false, true) => self.triangle(a, b, e),
+                _ => {}
             }
-            if let (Some(b), Some(c), Some(e)) = (b, c, e) {
-                self.triangle(b, e, c);
-            }
-            left = right;
         }
+    }
+
+    /// Pixel-centre bounds (columns, rows) of a set of target points, or `None` when the box
+    /// holds no centre (the usual case under minification) or is implausibly large.
+    #[inline(always)]
+    fn bounds(&self, xs: [f32; 4], ys: [f32; 4]) -> Option<(i32, i32, i32, i32)> {
+        let (x0, x1) = (xs[0].min(xs[1]).min(xs[2].min(xs[3])), xs[0].max(xs[1]).max(xs[2].max(xs[3])));
+        let (y0, y1) = (ys[0].min(ys[1]).min(ys[2].min(ys[3])), ys[0].max(ys[1]).max(ys[2].max(ys[3])));
+        let top = self.tb + self.th as f32;
+        // Centre of column cx is tl + cx + 0.5: columns with x0 ≤ centre ≤ x1.
+        let c0 = (-floor_i32(-(x0 - self.tl - 0.5))).max(0);
+        let c1 = floor_i32(x1 - self.tl - 0.5).min(self.tw - 1);
+        let r0 = (-floor_i32(-(top - y1 - 0.5))).max(0);
+        let r1 = floor_i32(top - y0 - 0.5).min(self.th - 1);
+        let ok = c1 >= c0 && r1 >= r0 && (c1 - c0 + 1) * (r1 - r0 + 1) <= MAX_QUAD_PIXELS;
+        ok.then_some((c0, c1, r0, r1))
+    }
+
+    fn continuous(&self, ds: &[f32]) -> bool {
+        let (lo, hi) = ds.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &d| (l.min(d), h.max(d)));
+        hi - lo <= self.disc
+    }
+
+    #[inline(always)]
+    fn quad(&self, a: Vert, b: Vert, c: Vert, e: Vert) {
+        if !self.continuous(&[a.d, b.d, c.d, e.d]) {
+            // A discontinuity through the quad may still leave one triangle on one surface.
+            self.triangle(a, b, c);
+            self.triangle(b, e, c);
+            return;
+        }
+        let Some(bb) = self.bounds([a.x, b.x, c.x, e.x], [a.y, b.y, c.y, e.y]) else { return };
+        let (t1, t2) = (Tri::new(a, b, c), Tri::new(b, e, c));
+        self.raster(bb, |px, py| t1.as_ref().and_then(|t| t.at(px, py)).or_else(|| t2.as_ref().and_then(|t| t.at(px, py))));
     }
 
     fn triangle(&self, a: Vert, b: Vert, c: Vert) {
-        let (dmin, dmax) = (a.d.min(b.d).min(c.d), a.d.max(b.d).max(c.d));
-        if dmax - dmin > self.disc {
+        if !self.continuous(&[a.d, b.d, c.d]) {
             return;
         }
-        let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
-        if area.abs() < 1e-12 {
-            return;
-        }
-        let t = &self.target;
-        // Pixel centres inside the bounding box, clamped to the target.
-        let x0 = ((a.x.min(b.x).min(c.x) - t.l - 0.5).ceil()).max(0.0);
-        let x1 = ((a.x.max(b.x).max(c.x) - t.l - 0.5).floor()).min(t.w as f32 - 1.0);
-        let top = t.b + t.h as f32;
-        let r0 = ((top - a.y.max(b.y).max(c.y) - 0.5).ceil()).max(0.0);
-        let r1 = ((top - a.y.min(b.y).min(c.y) - 0.5).floor()).min(t.h as f32 - 1.0);
-        // A triangle of a grid mesh covers a few pixels; a huge one is a stretched edge.
-        if x1 < x0 || r1 < r0 || (x1 - x0 + 1.0) * (r1 - r0 + 1.0) > 64.0 {
-            return;
-        }
-        let inv = 1.0 / area;
-        for r in r0 as u32..=r1 as u32 {
+        let Some(bb) = self.bounds([a.x, b.x, c.x, c.x], [a.y, b.y, c.y, c.y]) else { return };
+        let Some(t) = Tri::new(a, b, c) else { return };
+        self.raster(bb, |px, py| t.at(px, py));
+    }
+
+    #[inline(always)]
+    fn raster(&self, (c0, c1, r0, r1): (i32, i32, i32, i32), sample: impl Fn(f32, f32) -> Option<(f32, u32)>) {
+        let top = self.tb + self.th as f32;
+        for r in r0..=r1 {
             let py = top - r as f32 - 0.5;
-            for cx in x0 as u32..=x1 as u32 {
-                let px = t.l + cx as f32 + 0.5;
-                let wa = ((b.x - px) * (c.y - py) - (b.y - py) * (c.x - px)) * inv;
-                let wb = ((c.x - px) * (a.y - py) - (c.y - py) * (a.x - px)) * inv;
-                let wc = 1.0 - wa - wb;
-                if wa < -1e-5 || wb < -1e-5 || wc < -1e-5 {
-                    continue;
+            for cx in c0..=c1 {
+                if let Some((z, rgba)) = sample(self.tl + cx as f32 + 0.5, py) {
+                    self.plot(cx, r, z, rgba);
                 }
-                let z = wa * a.z + wb * b.z + wc * c.z;
-                let mut px_rgba = [0u8; 4];
-                for k in 0..4 {
-                    px_rgba[k] = (wa * a.rgba[k] + wb * b.rgba[k] + wc * c.rgba[k])
-                        .round()
-                        .clamp(0.0, 255.0) as u8;
-                }
-                self.plot(
-                    r as usize * t.w as usize + cx as usize,
-                    z,
-                    u32::from_le_bytes(px_rgba),
-                );
             }
         }
+    }
+}
+
+/// A target-space triangle with barycentric set-up done once.
+struct Tri {
+    a: Vert,
+    b: Vert,
+    c: Vert,
+    inv_area: f32,
+}
+
+impl Tri {
+    #[inline(always)]
+    fn new(a: Vert, b: Vert, c: Vert) -> Option<Self> {
+        let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+        (area.abs() > 1e-12).then(|| Tri { a, b, c, inv_area: 1.0 / area })
+    }
+
+    /// z and interpolated color at a pixel centre inside the triangle.
+    #[inline(always)]
+    fn at(&self, px: f32, py: f32) -> Option<(f32, u32)> {
+        let (a, b, c) = (&self.a, &self.b, &self.c);
+        let wa = ((b.x - px) * (c.y - py) - (b.y - py) * (c.x - px)) * self.inv_area;
+        let wb = ((c.x - px) * (a.y - py) - (c.y - py) * (a.x - px)) * self.inv_area;
+        let wc = 1.0 - wa - wb;
+        const EPS: f32 = -1e-5;
+        if wa < EPS || wb < EPS || wc < EPS {
+            return None;
+        }
+        let (ca, cb, cc) = (a.rgba.to_le_bytes(), b.rgba.to_le_bytes(), c.rgba.to_le_bytes());
+        let mix = |k: usize| (wa * ca[k] as f32 + wb * cb[k] as f32 + wc * cc[k] as f32 + 0.5).clamp(0.0, 255.0) as u8;
+        Some((wa * a.z + wb * b.z + wc * c.z, u32::from_le_bytes([mix(0), mix(1), mix(2), mix(3)])))
     }
 }
