@@ -18,12 +18,7 @@ pub fn machine() -> Machine {
                 .map(|(_, v)| v.trim().to_string())
         })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
-    Machine {
-        cpu,
-        cores: std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1),
-    }
+    Machine { cpu, cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) }
 }
 
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -14,10 +14,7 @@ fn ensure_parent(path: &Path) -> Result<()> {
 /// Writes premultiplied RGBA8 as an opaque RGB PNG over black.
 pub fn write_rgba_png(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Result<()> {
     ensure_parent(path)?;
-    let rgb: Vec<u8> = rgba
-        .chunks_exact(4)
-        .flat_map(|p| [p[0], p[1], p[2]])
-        .collect();
+    let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
     image::save_buffer(path, &rgb, width, height, image::ExtendedColorType::Rgb8)
         .with_context(|| format!("cannot write {}", path.display()))
 }
@@ -26,21 +23,10 @@ pub fn write_rgba_png(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Resu
 pub fn write_depth_png(path: &Path, frame: &Frame25D) -> Result<()> {
     ensure_parent(path)?;
     let gray: Vec<u8> = (0..frame.pixel_count())
-        .map(|i| {
-            frame
-                .depth
-                .depth(i)
-                .map_or(0, |d| (255.0 - d * 230.0).round() as u8)
-        })
+        .map(|i| frame.depth.depth(i).map_or(0, |d| (255.0 - d * 230.0).round() as u8))
         .collect();
-    image::save_buffer(
-        path,
-        &gray,
-        frame.width,
-        frame.height,
-        image::ExtendedColorType::L8,
-    )
-    .with_context(|| format!("cannot write {}", path.display()))
+    image::save_buffer(path, &gray, frame.width, frame.height, image::ExtendedColorType::L8)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {

@@ -4,10 +4,7 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn voxwarp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(args)
-        .output()
-        .expect("voxwarp runs")
+    Command::new(env!("CARGO_BIN_EXE_voxwarp")).args(args).output().expect("voxwarp runs")
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -20,10 +17,7 @@ fn scratch(name: &str) -> PathBuf {
 fn brainsmall_installed() -> bool {
     let p = std::path::Path::new("/usr/share/doc/libvolpack1-dev/examples/brainsmall.den");
     if !p.exists() {
-        assert!(
-            std::env::var("CI").map_or(true, |v| v != "true"),
-            "CI=true but brainsmall is not installed"
-        );
+        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true but brainsmall is not installed");
         eprintln!("SKIP brainsmall: {} missing", p.display());
     }
     p.exists()
@@ -32,25 +26,12 @@ fn brainsmall_installed() -> bool {
 #[test]
 fn render_writes_pngs_and_stats_for_every_volume_and_heuristic() {
     let dir = scratch("render");
-    let mut volumes = vec![
-        "builtin:marschner-lobb",
-        "builtin:nested-spheres",
-        "builtin:gradient",
-        "builtin:sphere",
-    ];
+    let mut volumes = vec!["builtin:marschner-lobb", "builtin:nested-spheres", "builtin:gradient", "builtin:sphere"];
     if brainsmall_installed() {
         volumes.push("brainsmall");
     }
-    let heuristics = [
-        "entry",
-        "exit",
-        "midpoint",
-        "peak",
-        "threshold",
-        "gradient",
-        "relative-threshold",
-        "entry-exit-mean",
-    ];
+    let heuristics =
+        ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"];
     for vol in &volumes {
         for h in heuristics {
             let color = dir.join("c.png");
@@ -73,13 +54,8 @@ fn render_writes_pngs_and_stats_for_every_volume_and_heuristic() {
                 "--json",
                 json.to_str().unwrap(),
             ]);
-            assert!(
-                out.status.success(),
-                "{vol} {h}: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-            let stats: serde_json::Value =
-                serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+            assert!(out.status.success(), "{vol} {h}: {}", String::from_utf8_lossy(&out.stderr));
+            let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
             for key in [
                 "width",
                 "height",
@@ -96,22 +72,13 @@ fn render_writes_pngs_and_stats_for_every_volume_and_heuristic() {
                 assert!(stats.get(key).is_some(), "{vol} {h}: key {key} missing");
             }
             assert_eq!(stats["heuristic"], h);
-            assert!(
-                stats["covered_fraction"].as_f64().unwrap() > 0.05,
-                "{vol}: volume not in view"
-            );
+            assert!(stats["covered_fraction"].as_f64().unwrap() > 0.05, "{vol}: volume not in view");
             let r = stats["depth_range"].as_array().unwrap();
             let (n, f) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
-            assert!(
-                (0.0..=1.0).contains(&n) && n < f && f <= 1.0,
-                "{vol}: depth range {n}..{f}"
-            );
+            assert!((0.0..=1.0).contains(&n) && n < f && f <= 1.0, "{vol}: depth range {n}..{f}");
             let img = image::open(&color).unwrap().to_rgb8();
             assert_eq!(img.dimensions(), (48, 32));
-            assert!(
-                img.pixels().any(|p| p.0.iter().any(|&c| c > 20)),
-                "{vol} {h}: blank image"
-            );
+            assert!(img.pixels().any(|p| p.0.iter().any(|&c| c > 20)), "{vol} {h}: blank image");
             let d = image::open(&depth).unwrap().to_luma8();
             assert!(d.pixels().any(|p| p.0[0] > 0), "{vol} {h}: no depth");
         }
@@ -124,42 +91,21 @@ fn bad_flags_and_files_get_clear_errors() {
     let out_png = dir.join("x.png");
     let out = out_png.to_str().unwrap();
     let cases: [(&[&str], &str); 6] = [
-        (
-            &["render", "--heuristic", "deepest", "--out", out],
-            "unknown depth heuristic 'deepest'",
-        ),
-        (
-            &["render", "--volume", "/nonexistent/head.nrrd", "--out", out],
-            "/nonexistent/head.nrrd",
-        ),
-        (
-            &["render", "--volume", "builtin:teapot", "--out", out],
-            "unknown builtin 'teapot'",
-        ),
-        (
-            &["render", "--tf", "rainbow", "--out", out],
-            "unknown transfer function 'rainbow'",
-        ),
-        (
-            &["render", "--depth-bits", "12", "--out", out],
-            "--depth-bits 12",
-        ),
+        (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
+        (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
+        (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
+        (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),
+        (&["render", "--depth-bits", "12", "--out", out], "--depth-bits 12"),
         (&["render", "--step", "0", "--out", out], "--step 0"),
     ];
     for (args, needle) in cases {
         let o = voxwarp(args);
         assert!(!o.status.success(), "{args:?} should fail");
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            err.contains(needle),
-            "{args:?}: stderr lacks '{needle}':\n{err}"
-        );
+        assert!(err.contains(needle), "{args:?}: stderr lacks '{needle}':\n{err}");
         assert!(!err.contains("panicked"), "{args:?} panicked:\n{err}");
     }
-    assert!(
-        !out_png.exists(),
-        "a failed run must not leave an output file"
-    );
+    assert!(!out_png.exists(), "a failed run must not leave an output file");
 }
 
 #[test]

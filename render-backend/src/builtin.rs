@@ -20,9 +20,7 @@ pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
                 .parse::<usize>()
                 .ok()
                 .filter(|s| (2..=1024).contains(s))
-                .ok_or_else(|| {
-                    VolumeError::UnknownBuiltin(format!("{spec} (SIZE must be 2..=1024)"))
-                })?;
+                .ok_or_else(|| VolumeError::UnknownBuiltin(format!("{spec} (SIZE must be 2..=1024)")))?;
             (n, Some(size))
         }
         None => (spec, None),
@@ -47,14 +45,8 @@ fn generate(name: &str, n: usize, f: impl Fn(f64, f64, f64) -> f64) -> Volume {
             }
         }
     }
-    Volume::new(
-        format!("builtin:{name}"),
-        name,
-        [n, n, n],
-        [1.0; 3],
-        VoxelData::U8(data),
-    )
-    .expect("builtin dims match their data")
+    Volume::new(format!("builtin:{name}"), name, [n, n, n], [1.0; 3], VoxelData::U8(data))
+        .expect("builtin dims match their data")
 }
 
 /// Marschner & Lobb 1994: f_M = 6, α = 0.25.
@@ -74,9 +66,7 @@ pub fn nested_spheres(n: usize) -> Volume {
         let r = (x * x + y * y + z * z).sqrt();
         NESTED_SHELLS
             .iter()
-            .map(|&(radius, density)| {
-                density * (1.0 - (r - radius).abs() / SHELL_HALF_WIDTH).max(0.0)
-            })
+            .map(|&(radius, density)| density * (1.0 - (r - radius).abs() / SHELL_HALF_WIDTH).max(0.0))
             .fold(0.0, f64::max)
     })
 }
@@ -90,7 +80,5 @@ pub fn gradient(n: usize) -> Volume {
 /// voxels around the surface, so its 0.5 level set is the sphere, to within u8 rounding.
 pub fn sphere(n: usize) -> Volume {
     let h = 2.0 / n as f64;
-    generate("sphere", n, |x, y, z| {
-        0.5 - ((x * x + y * y + z * z).sqrt() - SPHERE_RADIUS) / (2.0 * h)
-    })
+    generate("sphere", n, |x, y, z| 0.5 - ((x * x + y * y + z * z).sqrt() - SPHERE_RADIUS) / (2.0 * h))
 }

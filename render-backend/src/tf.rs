@@ -24,9 +24,7 @@ pub enum TfError {
     Unknown(String),
     #[error("{path}: cannot read transfer function: {msg}")]
     File { path: String, msg: String },
-    #[error(
-        "{0}: a transfer function needs at least one control point, with x and RGBA in [0, 1]"
-    )]
+    #[error("{0}: a transfer function needs at least one control point, with x and RGBA in [0, 1]")]
     Invalid(String),
 }
 
@@ -47,11 +45,7 @@ impl TransferFunction {
     pub fn new(name: impl Into<String>, mut points: Vec<ControlPoint>) -> Result<Self, TfError> {
         let name = name.into();
         let ok = |v: f32| (0.0..=1.0).contains(&v);
-        if points.is_empty()
-            || points
-                .iter()
-                .any(|p| !ok(p.x) || !p.rgba.iter().all(|&c| ok(c)))
-        {
+        if points.is_empty() || points.iter().any(|p| !ok(p.x) || !p.rgba.iter().all(|&c| ok(c))) {
             return Err(TfError::Invalid(name));
         }
         points.sort_by(|a, b| a.x.total_cmp(&b.x));
@@ -63,10 +57,7 @@ impl TransferFunction {
         if spec.ends_with(".json") {
             return Self::load(Path::new(spec));
         }
-        let p = |x: f32, r: f32, g: f32, b: f32, a: f32| ControlPoint {
-            x,
-            rgba: [r, g, b, a],
-        };
+        let p = |x: f32, r: f32, g: f32, b: f32, a: f32| ControlPoint { x, rgba: [r, g, b, a] };
         let (name, level) = match spec.split_once(':') {
             Some(("iso", l)) => (
                 spec,
@@ -79,11 +70,7 @@ impl TransferFunction {
         };
         let points = match spec.split(':').next().unwrap_or("") {
             // The thesis's linear alpha ramp, with a cool-to-warm color ramp.
-            "ramp" => vec![
-                p(0.0, 0.1, 0.2, 0.6, 0.0),
-                p(0.5, 0.9, 0.6, 0.3, 0.5),
-                p(1.0, 1.0, 0.95, 0.8, 1.0),
-            ],
+            "ramp" => vec![p(0.0, 0.1, 0.2, 0.6, 0.0), p(0.5, 0.9, 0.6, 0.3, 0.5), p(1.0, 1.0, 0.95, 0.8, 1.0)],
             "gray" => vec![p(0.0, 0.0, 0.0, 0.0, 0.0), p(1.0, 1.0, 1.0, 1.0, 0.6)],
             // A sharp step at `level`: isosurface-like.
             "iso" => vec![
@@ -110,20 +97,10 @@ impl TransferFunction {
         struct File {
             points: Vec<[f32; 5]>,
         }
-        let err = |msg: String| TfError::File {
-            path: path.display().to_string(),
-            msg,
-        };
+        let err = |msg: String| TfError::File { path: path.display().to_string(), msg };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let f: File = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
-        let points = f
-            .points
-            .iter()
-            .map(|p| ControlPoint {
-                x: p[0],
-                rgba: [p[1], p[2], p[3], p[4]],
-            })
-            .collect();
+        let points = f.points.iter().map(|p| ControlPoint { x: p[0], rgba: [p[1], p[2], p[3], p[4]] }).collect();
         Self::new(path.display().to_string(), points)
     }
 
@@ -189,9 +166,7 @@ impl Lut {
 
     /// Whether every value in [lo, hi] maps to zero opacity (for empty-space skipping).
     pub fn is_transparent(&self, lo: f32, hi: f32) -> bool {
-        self.rgba[self.index(lo)..=self.index(hi)]
-            .iter()
-            .all(|e| e[3] == 0.0)
+        self.rgba[self.index(lo)..=self.index(hi)].iter().all(|e| e[3] == 0.0)
     }
 }
 

@@ -58,51 +58,32 @@ impl VoxelData {
 #[derive(Debug, thiserror::Error)]
 pub enum VolumeError {
     #[error("{path}: cannot read: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error(
-        "{path}: truncated: dims need {expected} bytes of voxel data but only {found} are there"
-    )]
-    Truncated {
-        path: PathBuf,
-        expected: u64,
-        found: u64,
-    },
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: truncated: dims need {expected} bytes of voxel data but only {found} are there")]
+    Truncated { path: PathBuf, expected: u64, found: u64 },
     #[error("{path}: dims {dims:?} need {expected} bytes of voxel data but there are {found}")]
-    SizeMismatch {
-        path: PathBuf,
-        dims: [u64; 3],
-        expected: u64,
-        found: u64,
-    },
+    SizeMismatch { path: PathBuf, dims: [u64; 3], expected: u64, found: u64 },
     #[error("{path}: dims {dims:?} overflow when multiplied out")]
     DimsOverflow { path: PathBuf, dims: [u64; 3] },
-    #[error("{path}: dims {dims:?} are {bytes} bytes, over the memory cap of {cap} bytes (raise it with --max-volume-mb)")]
-    TooLarge {
-        path: PathBuf,
-        dims: [u64; 3],
-        bytes: u64,
-        cap: u64,
-    },
+    #[error(
+        "{path}: dims {dims:?} are {bytes} bytes, over the memory cap of {cap} bytes (raise it with --max-volume-mb)"
+    )]
+    TooLarge { path: PathBuf, dims: [u64; 3], bytes: u64, cap: u64 },
     #[error("{path}: unknown dtype '{dtype}' (expected u8, u16 or f32)")]
     UnknownDtype { path: PathBuf, dtype: String },
     #[error("{path}: corrupt gzip data: {msg}")]
     Gzip { path: PathBuf, msg: String },
     #[error("{path}: voxel {index} is {value}; float volumes must be finite (NaN and inf are rejected, not clamped)")]
-    NonFinite {
-        path: PathBuf,
-        index: usize,
-        value: f32,
-    },
+    NonFinite { path: PathBuf, index: usize, value: f32 },
     #[error("{path}: bad header: {msg}")]
     Header { path: PathBuf, msg: String },
     #[error("{path}: unsupported: {msg}")]
     Unsupported { path: PathBuf, msg: String },
     #[error("unknown volume '{0}': expected a file (.raw + .json, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME or brainsmall")]
     UnknownSource(String),
-    #[error("unknown builtin '{0}' (expected marschner-lobb, nested-spheres, gradient or sphere, optionally with :SIZE)")]
+    #[error(
+        "unknown builtin '{0}' (expected marschner-lobb, nested-spheres, gradient or sphere, optionally with :SIZE)"
+    )]
     UnknownBuiltin(String),
     #[error("brainsmall is not installed: expected {0} (install Debian's libvolpack1-dev, or set VOXWARP_BRAINSMALL)")]
     BrainsmallMissing(PathBuf),
@@ -137,10 +118,7 @@ impl Volume {
         let n = dims[0]
             .checked_mul(dims[1])
             .and_then(|v| v.checked_mul(dims[2]))
-            .ok_or(VolumeError::DimsOverflow {
-                path: path.clone(),
-                dims: d64,
-            })?;
+            .ok_or(VolumeError::DimsOverflow { path: path.clone(), dims: d64 })?;
         let bpv = data.bytes_per_voxel() as u64;
         if n != data.len() || n == 0 {
             return Err(VolumeError::SizeMismatch {
@@ -151,40 +129,24 @@ impl Volume {
             });
         }
         if spacing.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(VolumeError::Header {
-                path,
-                msg: format!("spacing {spacing:?} must be positive and finite"),
-            });
+            return Err(VolumeError::Header { path, msg: format!("spacing {spacing:?} must be positive and finite") });
         }
         let value_range = match &data {
             VoxelData::U8(_) => [0.0, 255.0],
             VoxelData::U16(v) => {
-                let (lo, hi) = v
-                    .iter()
-                    .fold((u16::MAX, 0), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                let (lo, hi) = v.iter().fold((u16::MAX, 0), |(lo, hi), &x| (lo.min(x), hi.max(x)));
                 [lo as f32, hi as f32]
             }
             VoxelData::F32(v) => {
                 if let Some((index, &value)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
                     return Err(VolumeError::NonFinite { path, index, value });
                 }
-                v.iter()
-                    .fold([f32::INFINITY, f32::NEG_INFINITY], |[lo, hi], &x| {
-                        [lo.min(x), hi.max(x)]
-                    })
+                v.iter().fold([f32::INFINITY, f32::NEG_INFINITY], |[lo, hi], &x| [lo.min(x), hi.max(x)])
             }
         };
         let span = value_range[1] - value_range[0];
         let scale = if span > 0.0 { 1.0 / span } else { 0.0 };
-        Ok(Self {
-            name: name.into(),
-            dims,
-            spacing,
-            data,
-            value_range,
-            scale,
-            offset: -value_range[0] * scale,
-        })
+        Ok(Self { name: name.into(), dims, spacing, data, value_range, scale, offset: -value_range[0] * scale })
     }
 
     pub fn voxel_count(&self) -> usize {
@@ -222,9 +184,7 @@ impl Volume {
     /// transfer function's opacities are defined for (Δs₀).
     pub fn unit_step(&self) -> f64 {
         let e = self.extent();
-        (0..3)
-            .map(|a| e[a] / self.dims[a] as f64)
-            .fold(f64::INFINITY, f64::min)
+        (0..3).map(|a| e[a] / self.dims[a] as f64).fold(f64::INFINITY, f64::min)
     }
 
     /// Scale and offset that normalize raw values: `raw · scale + offset` ∈ [0, 1].
@@ -275,26 +235,10 @@ impl Volume {
             f[a] = c - fl;
         }
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-        let c00 = lerp(
-            self.voxel(i0[0], i0[1], i0[2]),
-            self.voxel(i1[0], i0[1], i0[2]),
-            f[0],
-        );
-        let c10 = lerp(
-            self.voxel(i0[0], i1[1], i0[2]),
-            self.voxel(i1[0], i1[1], i0[2]),
-            f[0],
-        );
-        let c01 = lerp(
-            self.voxel(i0[0], i0[1], i1[2]),
-            self.voxel(i1[0], i0[1], i1[2]),
-            f[0],
-        );
-        let c11 = lerp(
-            self.voxel(i0[0], i1[1], i1[2]),
-            self.voxel(i1[0], i1[1], i1[2]),
-            f[0],
-        );
+        let c00 = lerp(self.voxel(i0[0], i0[1], i0[2]), self.voxel(i1[0], i0[1], i0[2]), f[0]);
+        let c10 = lerp(self.voxel(i0[0], i1[1], i0[2]), self.voxel(i1[0], i1[1], i0[2]), f[0]);
+        let c01 = lerp(self.voxel(i0[0], i0[1], i1[2]), self.voxel(i1[0], i0[1], i1[2]), f[0]);
+        let c11 = lerp(self.voxel(i0[0], i1[1], i1[2]), self.voxel(i1[0], i1[1], i1[2]), f[0]);
         lerp(lerp(c00, c10, f[1]), lerp(c01, c11, f[1]), f[2])
     }
 }

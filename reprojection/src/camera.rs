@@ -16,12 +16,7 @@ pub struct Viewport {
 impl Viewport {
     /// A `width`×`height` viewport at the origin.
     pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            l: 0.0,
-            b: 0.0,
-            w: width as f64,
-            h: height as f64,
-        }
+        Self { l: 0.0, b: 0.0, w: width as f64, h: height as f64 }
     }
 
     pub fn width(&self) -> u32 {
@@ -39,19 +34,13 @@ impl Viewport {
     /// Window coordinates of the centre of the pixel in image column `col`, row `row` (row 0 on top).
     #[inline]
     pub fn pixel_center(&self, col: u32, row: u32) -> DVec2 {
-        DVec2::new(
-            self.l + col as f64 + 0.5,
-            self.b + self.h - row as f64 - 0.5,
-        )
+        DVec2::new(self.l + col as f64 + 0.5, self.b + self.h - row as f64 - 0.5)
     }
 
     /// Normalized device coordinates of a window position: x_ndc = 2(x_win − l)/w − 1.
     #[inline]
     pub fn window_to_ndc(&self, win: DVec2) -> DVec2 {
-        DVec2::new(
-            2.0 * (win.x - self.l) / self.w - 1.0,
-            2.0 * (win.y - self.b) / self.h - 1.0,
-        )
+        DVec2::new(2.0 * (win.x - self.l) / self.w - 1.0, 2.0 * (win.y - self.b) / self.h - 1.0)
     }
 
     /// The image pixel (column, row) that contains a window position, if it lies inside.
@@ -82,12 +71,7 @@ impl Fov {
     pub fn symmetric(fovy: f64, aspect: f64) -> Self {
         let ty = (fovy * 0.5).tan();
         let tx = ty * aspect;
-        Self {
-            left: -tx.atan(),
-            right: tx.atan(),
-            up: ty.atan(),
-            down: -ty.atan(),
-        }
+        Self { left: -tx.atan(), right: tx.atan(), up: ty.atan(), down: -ty.atan() }
     }
 }
 
@@ -112,14 +96,7 @@ pub fn off_axis_from_fov(fov: Fov, near: f64, far: f64) -> DMat4 {
 /// lower-left, lower-right and upper-left corners and `eye` the tracked eye, all in one space.
 /// Returns `(view, projection)`: the view looks along the screen normal, so the projection is a
 /// plain off-axis frustum.
-pub fn off_axis_from_screen(
-    pa: DVec3,
-    pb: DVec3,
-    pc: DVec3,
-    eye: DVec3,
-    near: f64,
-    far: f64,
-) -> (DMat4, DMat4) {
+pub fn off_axis_from_screen(pa: DVec3, pb: DVec3, pc: DVec3, eye: DVec3, near: f64, far: f64) -> (DMat4, DMat4) {
     let vr = (pb - pa).normalize();
     let vu = (pc - pa).normalize();
     let vn = vr.cross(vu).normalize();
@@ -177,11 +154,7 @@ impl Camera {
             * DMat4::from_rotation_y(-yaw_deg.to_radians());
         let view = DMat4::from_translation(DVec3::new(0.0, 0.0, -distance)) * rot;
         let (near, far) = Self::clip_planes(distance, radius);
-        Self {
-            view,
-            proj: perspective(fovy, viewport.aspect(), near, far),
-            viewport,
-        }
+        Self { view, proj: perspective(fovy, viewport.aspect(), near, far), viewport }
     }
 
     /// Near and far planes that enclose a sphere of `radius` seen from `distance`; the near plane
@@ -217,10 +190,6 @@ impl Camera {
         }
         let ndc = clip.truncate() / clip.w;
         let vp = &self.viewport;
-        Some(DVec3::new(
-            vp.l + (ndc.x + 1.0) * 0.5 * vp.w,
-            vp.b + (ndc.y + 1.0) * 0.5 * vp.h,
-            ndc.z,
-        ))
+        Some(DVec3::new(vp.l + (ndc.x + 1.0) * 0.5 * vp.w, vp.b + (ndc.y + 1.0) * 0.5 * vp.h, ndc.z))
     }
 }

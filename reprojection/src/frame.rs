@@ -83,10 +83,7 @@ impl DepthRange {
             near = near.min(z);
             far = far.max(z);
         }
-        any_front.then(|| Self {
-            near: near.clamp(0.0, 1.0),
-            far: far.clamp(0.0, 1.0),
-        })
+        any_front.then(|| Self { near: near.clamp(0.0, 1.0), far: far.clamp(0.0, 1.0) })
     }
 
     /// Window z of a normalized depth: the inverse depth range map, a_near + d·(a_far − a_near).
@@ -215,10 +212,7 @@ impl DepthHeuristic {
 
     /// Whether it needs the ray's total opacity first (a second pass).
     pub fn is_two_pass(self) -> bool {
-        matches!(
-            self,
-            DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean
-        )
+        matches!(self, DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean)
     }
 }
 
@@ -235,10 +229,7 @@ pub struct UnknownHeuristic(pub String);
 impl FromStr for DepthHeuristic {
     type Err = UnknownHeuristic;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|h| h.name() == s)
-            .ok_or_else(|| UnknownHeuristic(s.to_string()))
+        Self::ALL.into_iter().find(|h| h.name() == s).ok_or_else(|| UnknownHeuristic(s.to_string()))
     }
 }
 
@@ -280,11 +271,7 @@ impl Frame25D {
     }
 
     pub fn camera(&self) -> Camera {
-        Camera {
-            view: self.view,
-            proj: self.proj,
-            viewport: self.viewport,
-        }
+        Camera { view: self.view, proj: self.proj, viewport: self.viewport }
     }
 
     pub fn pixel_count(&self) -> usize {
@@ -331,24 +318,12 @@ mod tests {
 
     #[test]
     fn depth_range_of_box_in_front_and_straddling() {
-        let cam = Camera::orbit(
-            3f64.sqrt() * 0.5,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-            45.0,
-            Viewport::new(8, 8),
-        );
-        let r =
-            DepthRange::of_box(&cam.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
+        let cam = Camera::orbit(3f64.sqrt() * 0.5, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(8, 8));
+        let r = DepthRange::of_box(&cam.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
         assert!(0.0 < r.near && r.near < r.far && r.far < 1.0, "{r:?}");
-        let inside = Camera {
-            view: DMat4::IDENTITY,
-            ..cam
-        };
-        let r =
-            DepthRange::of_box(&inside.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
+        let proj = crate::camera::perspective(1.0, 1.0, 0.01, 10.0);
+        let inside = Camera { view: DMat4::IDENTITY, proj, ..cam };
+        let r = DepthRange::of_box(&inside.view_proj(), DVec3::splat(-0.5), DVec3::splat(0.5)).unwrap();
         assert_eq!(r.near, 0.0);
     }
 }

@@ -60,11 +60,7 @@ pub fn hole_fraction(hole: &[bool], truth_has_depth: impl Fn(usize) -> bool) -> 
 
 fn luma(rgba: &[u8], width: usize, height: usize) -> Vec<f64> {
     (0..width * height)
-        .map(|i| {
-            0.299 * rgba[i * 4] as f64
-                + 0.587 * rgba[i * 4 + 1] as f64
-                + 0.114 * rgba[i * 4 + 2] as f64
-        })
+        .map(|i| 0.299 * rgba[i * 4] as f64 + 0.587 * rgba[i * 4 + 1] as f64 + 0.114 * rgba[i * 4 + 2] as f64)
         .collect()
 }
 
@@ -94,8 +90,7 @@ pub fn ssim(a: &[u8], b: &[u8], width: usize, height: usize) -> f64 {
             ma /= n;
             mb /= n;
             let (sa, sb, sab) = (vaa / n - ma * ma, vbb / n - mb * mb, vab / n - ma * mb);
-            sum += ((2.0 * ma * mb + c1) * (2.0 * sab + c2))
-                / ((ma * ma + mb * mb + c1) * (sa + sb + c2));
+            sum += ((2.0 * ma * mb + c1) * (2.0 * sab + c2)) / ((ma * ma + mb * mb + c1) * (sa + sb + c2));
             count += 1;
             x0 += STRIDE;
         }
@@ -119,9 +114,7 @@ mod tests {
         assert_eq!(psnr(&a, &a), f64::INFINITY);
         assert!((ssim(&a, &a, w, h) - 1.0).abs() < 1e-12);
         let mut b = a.clone();
-        b.iter_mut()
-            .step_by(3)
-            .for_each(|v| *v = v.wrapping_add(40));
+        b.iter_mut().step_by(3).for_each(|v| *v = v.wrapping_add(40));
         assert!(psnr(&a, &b) < 30.0);
         assert!(ssim(&a, &b, w, h) < 0.99);
     }

@@ -130,7 +130,8 @@ impl Reprojector {
         let n = tw as usize * th as usize;
         if self.zbuf.len() != n {
             self.zbuf = (0..n).map(|_| AtomicU64::new(EMPTY)).collect();
-            self.out = Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
+            self.out =
+                Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
         }
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let bands = sh.div_ceil(BAND);
@@ -166,7 +167,12 @@ impl Reprojector {
         let bg = u32::from_le_bytes(self.background);
         let Image { color, depth, hole, .. } = &mut self.out;
         const CHUNK: usize = 4096;
-        (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), depth.par_chunks_mut(CHUNK), hole.par_chunks_mut(CHUNK))
+        (
+            self.zbuf.par_chunks(CHUNK),
+            color.par_chunks_mut(CHUNK * 4),
+            depth.par_chunks_mut(CHUNK),
+            hole.par_chunks_mut(CHUNK),
+        )
             .into_par_iter()
             .for_each(|(z, c, d, h)| {
                 for i in 0..z.len() {
@@ -328,7 +334,9 @@ impl<'a> Ctx<'a> {
         }
         let Some(bb) = self.bounds([a.x, b.x, c.x, e.x], [a.y, b.y, c.y, e.y]) else { return };
         let (t1, t2) = (Tri::new(a, b, c), Tri::new(b, e, c));
-        self.raster(bb, |px, py| t1.as_ref().and_then(|t| t.at(px, py)).or_else(|| t2.as_ref().and_then(|t| t.at(px, py))));
+        self.raster(bb, |px, py| {
+            t1.as_ref().and_then(|t| t.at(px, py)).or_else(|| t2.as_ref().and_then(|t| t.at(px, py)))
+        });
     }
 
     fn triangle(&self, a: Vert, b: Vert, c: Vert) {

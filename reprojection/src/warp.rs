@@ -60,10 +60,7 @@ pub fn inverse_model_view(view: &DMat4) -> DMat4 {
 /// W = MV⁻¹ · PR⁻¹ · D⁻¹ · V⁻¹ of the view a frame was rendered for: (x_win, y_win, d, 1) →
 /// homogeneous object space.
 pub fn unwarp(view: &DMat4, proj: &DMat4, viewport: &Viewport, range: &DepthRange) -> DMat4 {
-    inverse_model_view(view)
-        * inverse_projection(proj)
-        * inverse_depth_range(range)
-        * inverse_viewport(viewport)
+    inverse_model_view(view) * inverse_projection(proj) * inverse_depth_range(range) * inverse_viewport(viewport)
 }
 
 /// The whole chain for one frame and one target eye, in f64.
@@ -83,10 +80,7 @@ impl WarpChain {
     pub fn between(source: &Camera, range: &DepthRange, target: &Camera) -> Self {
         let w = unwarp(&source.view, &source.proj, &source.viewport, range);
         let to_clip = target.proj * target.view * w;
-        Self {
-            to_clip,
-            to_window: viewport(&target.viewport) * to_clip,
-        }
+        Self { to_clip, to_window: viewport(&target.viewport) * to_clip }
     }
 
     /// The f64 reference: target window (x, y, z) of a source sample, `None` behind the eye.
@@ -130,12 +124,7 @@ pub fn unproject_pixel(frame: &Frame25D, col: u32, row: u32) -> Option<glam::DVe
     let i = row as usize * frame.width as usize + col as usize;
     let d = frame.depth.depth(i)?;
     let win = frame.viewport.pixel_center(col, row);
-    let w = unwarp(
-        &frame.view,
-        &frame.proj,
-        &frame.viewport,
-        &frame.depth_range,
-    );
+    let w = unwarp(&frame.view, &frame.proj, &frame.viewport, &frame.depth_range);
     let p = w * DVec4::new(win.x, win.y, d, 1.0);
     Some(p.truncate() / p.w)
 }

@@ -12,28 +12,15 @@ pub fn brainsmall() -> Option<PathBuf> {
         return Some(p);
     }
     if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!(
-            "CI=true but {} is missing: scripts/test.sh installs libvolpack1-dev",
-            p.display()
-        );
+        panic!("CI=true but {} is missing: scripts/test.sh installs libvolpack1-dev", p.display());
     }
-    eprintln!(
-        "SKIP: {} not installed (apt-get install libvolpack1-dev)",
-        p.display()
-    );
+    eprintln!("SKIP: {} not installed (apt-get install libvolpack1-dev)", p.display());
     None
 }
 
 /// A transfer function with the same color and opacity everywhere.
 pub fn constant_tf(alpha: f32) -> TransferFunction {
-    TransferFunction::new(
-        "constant",
-        vec![ControlPoint {
-            x: 0.0,
-            rgba: [1.0, 1.0, 1.0, alpha],
-        }],
-    )
-    .unwrap()
+    TransferFunction::new("constant", vec![ControlPoint { x: 0.0, rgba: [1.0, 1.0, 1.0, alpha] }]).unwrap()
 }
 
 /// A fresh, empty folder under the system temp dir for one test.

@@ -15,14 +15,8 @@ fn sample_volumes() -> Vec<Volume> {
     let dims = [5, 4, 3];
     let n = 60;
     vec![
-        Volume::new(
-            "t",
-            "u8",
-            dims,
-            [1.0, 1.5, 2.0],
-            VoxelData::U8((0..n).map(|i| (i * 7 % 256) as u8).collect()),
-        )
-        .unwrap(),
+        Volume::new("t", "u8", dims, [1.0, 1.5, 2.0], VoxelData::U8((0..n).map(|i| (i * 7 % 256) as u8).collect()))
+            .unwrap(),
         Volume::new(
             "t",
             "u16",
@@ -46,12 +40,7 @@ fn assert_same(a: &Volume, b: &Volume, what: &str) {
     assert_eq!(a.dims, b.dims, "{what}: dims");
     assert_eq!(a.data, b.data, "{what}: data");
     for k in 0..3 {
-        assert!(
-            (a.spacing[k] - b.spacing[k]).abs() < 1e-6,
-            "{what}: spacing {:?} vs {:?}",
-            a.spacing,
-            b.spacing
-        );
+        assert!((a.spacing[k] - b.spacing[k]).abs() < 1e-6, "{what}: spacing {:?} vs {:?}", a.spacing, b.spacing);
     }
 }
 
@@ -62,30 +51,17 @@ fn every_format_round_trips_every_dtype_it_holds() {
         let t = v.data.dtype();
         let cases: Vec<(String, Box<dyn Fn(&Path) -> Result<(), VolumeError>>)> = vec![
             (format!("{t}.raw"), Box::new(|p| io::save_raw(&v, p))),
-            (
-                format!("{t}.nrrd"),
-                Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Raw)),
-            ),
-            (
-                format!("{t}-gz.nrrd"),
-                Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Gzip)),
-            ),
-            (
-                format!("{t}.nhdr"),
-                Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Raw)),
-            ),
-            (
-                format!("{t}-gz.nhdr"),
-                Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Gzip)),
-            ),
+            (format!("{t}.nrrd"), Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Raw))),
+            (format!("{t}-gz.nrrd"), Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Gzip))),
+            (format!("{t}.nhdr"), Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Raw))),
+            (format!("{t}-gz.nhdr"), Box::new(|p| io::save_nrrd(&v, p, NrrdEncoding::Gzip))),
             (format!("{t}.nii"), Box::new(|p| io::save_nifti(&v, p))),
             (format!("{t}.nii.gz"), Box::new(|p| io::save_nifti(&v, p))),
         ];
         for (name, save) in cases {
             let p = dir.join(&name);
             save(&p).unwrap();
-            let back =
-                io::load(p.to_str().unwrap(), &opts()).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let back = io::load(p.to_str().unwrap(), &opts()).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_same(&v, &back, &name);
         }
     }
@@ -94,10 +70,7 @@ fn every_format_round_trips_every_dtype_it_holds() {
     io::save_den(u8_vol, &p).unwrap();
     let back = io::load(p.to_str().unwrap(), &opts()).unwrap();
     assert_eq!((back.dims, &back.data), (u8_vol.dims, &u8_vol.data));
-    assert!(matches!(
-        io::save_den(&sample_volumes()[1], &dir.join("b.den")),
-        Err(VolumeError::Unsupported { .. })
-    ));
+    assert!(matches!(io::save_den(&sample_volumes()[1], &dir.join("b.den")), Err(VolumeError::Unsupported { .. })));
 }
 
 fn write_raw(dir: &Path, name: &str, sidecar: &str, bytes: &[u8]) -> String {
@@ -110,117 +83,37 @@ fn write_raw(dir: &Path, name: &str, sidecar: &str, bytes: &[u8]) -> String {
 #[test]
 fn bad_raw_input_gets_its_own_error() {
     let dir = scratch_dir("bad-raw");
-    let side = |dims: &str, dtype: &str| {
-        format!(r#"{{"dims":{dims},"dtype":"{dtype}","spacing":[1,1,1],"endian":"little"}}"#)
-    };
-    let e = io::load(
-        &write_raw(&dir, "short", &side("[4,4,4]", "u8"), &[0; 63]),
-        &opts(),
-    )
-    .unwrap_err();
-    assert!(
-        matches!(
-            e,
-            VolumeError::Truncated {
-                expected: 64,
-                found: 63,
-                ..
-            }
-        ),
-        "{e}"
-    );
-    assert!(
-        e.to_string().contains("short.raw"),
-        "error names the file: {e}"
-    );
-    let e = io::load(
-        &write_raw(&dir, "long", &side("[4,4,4]", "u16"), &[0; 130]),
-        &opts(),
-    )
-    .unwrap_err();
-    assert!(
-        matches!(
-            e,
-            VolumeError::SizeMismatch {
-                expected: 128,
-                found: 130,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    let side =
+        |dims: &str, dtype: &str| format!(r#"{{"dims":{dims},"dtype":"{dtype}","spacing":[1,1,1],"endian":"little"}}"#);
+    let e = io::load(&write_raw(&dir, "short", &side("[4,4,4]", "u8"), &[0; 63]), &opts()).unwrap_err();
+    assert!(matches!(e, VolumeError::Truncated { expected: 64, found: 63, .. }), "{e}");
+    assert!(e.to_string().contains("short.raw"), "error names the file: {e}");
+    let e = io::load(&write_raw(&dir, "long", &side("[4,4,4]", "u16"), &[0; 130]), &opts()).unwrap_err();
+    assert!(matches!(e, VolumeError::SizeMismatch { expected: 128, found: 130, .. }), "{e}");
     let huge = "[4294967296,4294967296,4294967296]";
-    let e = io::load(
-        &write_raw(&dir, "overflow", &side(huge, "u8"), &[0; 8]),
-        &opts(),
-    )
-    .unwrap_err();
+    let e = io::load(&write_raw(&dir, "overflow", &side(huge, "u8"), &[0; 8]), &opts()).unwrap_err();
     assert!(matches!(e, VolumeError::DimsOverflow { .. }), "{e}");
     // 1 GiB of dims against a 1 MiB cap: refused before anything is allocated or read.
     let capped = LoadOptions { max_bytes: 1 << 20 };
-    let e = io::load(
-        &write_raw(&dir, "big", &side("[1024,1024,1024]", "u8"), &[0; 8]),
-        &capped,
-    )
-    .unwrap_err();
-    assert!(
-        matches!(
-            e,
-            VolumeError::TooLarge {
-                bytes: 1073741824,
-                cap: 1048576,
-                ..
-            }
-        ),
-        "{e}"
-    );
-    let e = io::load(
-        &write_raw(&dir, "i64", &side("[2,2,2]", "i64"), &[0; 64]),
-        &opts(),
-    )
-    .unwrap_err();
-    assert!(
-        matches!(e, VolumeError::UnknownDtype { ref dtype, .. } if dtype == "i64"),
-        "{e}"
-    );
+    let e = io::load(&write_raw(&dir, "big", &side("[1024,1024,1024]", "u8"), &[0; 8]), &capped).unwrap_err();
+    assert!(matches!(e, VolumeError::TooLarge { bytes: 1073741824, cap: 1048576, .. }), "{e}");
+    let e = io::load(&write_raw(&dir, "i64", &side("[2,2,2]", "i64"), &[0; 64]), &opts()).unwrap_err();
+    assert!(matches!(e, VolumeError::UnknownDtype { ref dtype, .. } if dtype == "i64"), "{e}");
     let mut nan = vec![0u8; 32];
     nan[12..16].copy_from_slice(&f32::NAN.to_le_bytes());
-    let e = io::load(
-        &write_raw(&dir, "nan", &side("[2,2,2]", "f32"), &nan),
-        &opts(),
-    )
-    .unwrap_err();
+    let e = io::load(&write_raw(&dir, "nan", &side("[2,2,2]", "f32"), &nan), &opts()).unwrap_err();
     assert!(matches!(e, VolumeError::NonFinite { index: 3, .. }), "{e}");
     let mut inf = vec![0u8; 32];
     inf[28..32].copy_from_slice(&f32::INFINITY.to_le_bytes());
-    let e = io::load(
-        &write_raw(&dir, "inf", &side("[2,2,2]", "f32"), &inf),
-        &opts(),
-    )
-    .unwrap_err();
+    let e = io::load(&write_raw(&dir, "inf", &side("[2,2,2]", "f32"), &inf), &opts()).unwrap_err();
     assert!(matches!(e, VolumeError::NonFinite { index: 7, .. }), "{e}");
     let e = io::load(&write_raw(&dir, "junk", "{not json", &[0; 8]), &opts()).unwrap_err();
-    assert!(
-        matches!(e, VolumeError::Header { .. }) && e.to_string().contains("junk.json"),
-        "{e}"
-    );
+    assert!(matches!(e, VolumeError::Header { .. }) && e.to_string().contains("junk.json"), "{e}");
     let e = io::load(dir.join("absent.raw").to_str().unwrap(), &opts()).unwrap_err();
-    assert!(
-        matches!(e, VolumeError::Io { .. }) && e.to_string().contains("absent.json"),
-        "{e}"
-    );
-    assert!(matches!(
-        io::load("volume.xyz", &opts()),
-        Err(VolumeError::UnknownSource(_))
-    ));
-    assert!(matches!(
-        io::load("builtin:teapot", &opts()),
-        Err(VolumeError::UnknownBuiltin(_))
-    ));
-    assert!(matches!(
-        io::load("builtin:sphere:1", &opts()),
-        Err(VolumeError::UnknownBuiltin(_))
-    ));
+    assert!(matches!(e, VolumeError::Io { .. }) && e.to_string().contains("absent.json"), "{e}");
+    assert!(matches!(io::load("volume.xyz", &opts()), Err(VolumeError::UnknownSource(_))));
+    assert!(matches!(io::load("builtin:teapot", &opts()), Err(VolumeError::UnknownBuiltin(_))));
+    assert!(matches!(io::load("builtin:sphere:1", &opts()), Err(VolumeError::UnknownBuiltin(_))));
 }
 
 #[test]
@@ -229,81 +122,45 @@ fn bad_compressed_and_header_input_gets_its_own_error() {
     let v = &sample_volumes()[1];
     // Corrupt gzip: a valid NRRD header followed by bytes that are not a gzip stream.
     let p = dir.join("corrupt.nrrd");
-    std::fs::write(
-        &p,
-        b"NRRD0004\ntype: uint16\ndimension: 3\nsizes: 5 4 3\nencoding: gzip\n\nthis is not gzip",
-    )
-    .unwrap();
+    std::fs::write(&p, b"NRRD0004\ntype: uint16\ndimension: 3\nsizes: 5 4 3\nencoding: gzip\n\nthis is not gzip")
+        .unwrap();
     let e = io::load(p.to_str().unwrap(), &opts()).unwrap_err();
     assert!(matches!(e, VolumeError::Gzip { .. }), "{e}");
     // A valid gzip stream that holds too few bytes.
     let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
     gz.write_all(&[0u8; 100]).unwrap();
-    let mut bytes =
-        b"NRRD0004\ntype: uint16\ndimension: 3\nsizes: 5 4 3\nencoding: gzip\n\n".to_vec();
+    let mut bytes = b"NRRD0004\ntype: uint16\ndimension: 3\nsizes: 5 4 3\nencoding: gzip\n\n".to_vec();
     bytes.extend(gz.finish().unwrap());
     let p = dir.join("short-gz.nrrd");
     std::fs::write(&p, bytes).unwrap();
     let e = io::load(p.to_str().unwrap(), &opts()).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            VolumeError::Truncated {
-                expected: 120,
-                found: 100,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, VolumeError::Truncated { expected: 120, found: 100, .. }), "{e}");
     // A gzip bomb's worth of dims is refused by the cap, not decompressed.
     let p = dir.join("bomb.nrrd");
-    std::fs::write(
-        &p,
-        b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 4096 4096 4096\nencoding: gzip\n\n",
-    )
-    .unwrap();
+    std::fs::write(&p, b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 4096 4096 4096\nencoding: gzip\n\n").unwrap();
     let e = io::load(p.to_str().unwrap(), &LoadOptions { max_bytes: 1 << 24 }).unwrap_err();
     assert!(matches!(e, VolumeError::TooLarge { .. }), "{e}");
     // NIfTI: corrupt .nii.gz, a truncated .nii, an unsupported datatype.
     let p = dir.join("corrupt.nii.gz");
     std::fs::write(&p, b"\x1f\x8b\x08\x00garbage garbage garbage").unwrap();
-    assert!(matches!(
-        io::load(p.to_str().unwrap(), &opts()),
-        Err(VolumeError::Gzip { .. })
-    ));
+    assert!(matches!(io::load(p.to_str().unwrap(), &opts()), Err(VolumeError::Gzip { .. })));
     let p = dir.join("ok.nii");
     io::save_nifti(v, &p).unwrap();
     let full = std::fs::read(&p).unwrap();
     std::fs::write(&p, &full[..full.len() - 10]).unwrap();
-    assert!(matches!(
-        io::load(p.to_str().unwrap(), &opts()),
-        Err(VolumeError::Truncated { .. })
-    ));
+    assert!(matches!(io::load(p.to_str().unwrap(), &opts()), Err(VolumeError::Truncated { .. })));
     let mut i16_type = full.clone();
     i16_type[70..72].copy_from_slice(&4i16.to_le_bytes());
     std::fs::write(&p, &i16_type).unwrap();
     let e = io::load(p.to_str().unwrap(), &opts()).unwrap_err();
-    assert!(
-        matches!(e, VolumeError::UnknownDtype { .. }) && e.to_string().contains("int16"),
-        "{e}"
-    );
+    assert!(matches!(e, VolumeError::UnknownDtype { .. }) && e.to_string().contains("int16"), "{e}");
     std::fs::write(&p, &full[..100]).unwrap();
-    assert!(matches!(
-        io::load(p.to_str().unwrap(), &opts()),
-        Err(VolumeError::Header { .. })
-    ));
+    assert!(matches!(io::load(p.to_str().unwrap(), &opts()), Err(VolumeError::Header { .. })));
     // NRRD: unknown type, missing magic, 4D.
     for (name, text) in [
-        (
-            "type.nrrd",
-            "NRRD0004\ntype: double\ndimension: 3\nsizes: 1 1 1\n\n",
-        ),
+        ("type.nrrd", "NRRD0004\ntype: double\ndimension: 3\nsizes: 1 1 1\n\n"),
         ("magic.nrrd", "NRRX\ntype: uint8\n\n"),
-        (
-            "4d.nrrd",
-            "NRRD0004\ntype: uint8\ndimension: 4\nsizes: 1 1 1 1\n\n",
-        ),
+        ("4d.nrrd", "NRRD0004\ntype: uint8\ndimension: 4\nsizes: 1 1 1 1\n\n"),
     ] {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
@@ -311,9 +168,7 @@ fn bad_compressed_and_header_input_gets_its_own_error() {
         assert!(
             matches!(
                 e,
-                VolumeError::UnknownDtype { .. }
-                    | VolumeError::Header { .. }
-                    | VolumeError::Unsupported { .. }
+                VolumeError::UnknownDtype { .. } | VolumeError::Header { .. } | VolumeError::Unsupported { .. }
             ),
             "{name}: {e}"
         );
@@ -322,20 +177,13 @@ fn bad_compressed_and_header_input_gets_its_own_error() {
     // .den: wrong version short, and a truncated body.
     let p = dir.join("bad.den");
     std::fs::write(&p, [7u8; 80]).unwrap();
-    assert!(matches!(
-        io::load(p.to_str().unwrap(), &opts()),
-        Err(VolumeError::Header { .. })
-    ));
+    assert!(matches!(io::load(p.to_str().unwrap(), &opts()), Err(VolumeError::Header { .. })));
     io::save_den(&sample_volumes()[0], &p).unwrap();
     let full = std::fs::read(&p).unwrap();
     std::fs::write(&p, &full[..full.len() - 1]).unwrap();
     assert!(matches!(
         io::load(p.to_str().unwrap(), &opts()),
-        Err(VolumeError::Truncated {
-            expected: 60,
-            found: 59,
-            ..
-        })
+        Err(VolumeError::Truncated { expected: 60, found: 59, .. })
     ));
 }
 
@@ -345,14 +193,9 @@ fn brainsmall_loads_as_the_volpack_mri() {
     let v = io::load("brainsmall", &opts()).unwrap();
     assert_eq!(v.dims, [128, 128, 84]);
     assert_eq!(v.data.dtype(), "u8");
-    assert_eq!(
-        v.voxel_bytes() as u64 + 62,
-        std::fs::metadata(path).unwrap().len()
-    );
+    assert_eq!(v.voxel_bytes() as u64 + 62, std::fs::metadata(path).unwrap().len());
     // An MRI of a head: mostly dark air, a bright skull and brain.
-    let VoxelData::U8(d) = &v.data else {
-        unreachable!()
-    };
+    let VoxelData::U8(d) = &v.data else { unreachable!() };
     let dark = d.iter().filter(|&&x| x < 30).count() as f64 / d.len() as f64;
     let max = *d.iter().max().unwrap();
     assert!(dark > 0.3 && max > 150, "dark fraction {dark}, max {max}");

@@ -8,15 +8,7 @@ use reprojection::warp::unproject_pixel;
 use reprojection::{Camera, DepthHeuristic, Viewport};
 use voxwarp_tests::constant_tf;
 
-fn camera_looking(
-    eye: DVec3,
-    center: DVec3,
-    up: DVec3,
-    w: u32,
-    h: u32,
-    near: f64,
-    far: f64,
-) -> Camera {
+fn camera_looking(eye: DVec3, center: DVec3, up: DVec3, w: u32, h: u32, near: f64, far: f64) -> Camera {
     let vp = Viewport::new(w, h);
     Camera {
         view: reprojection::camera::look_at(eye, center, up),
@@ -26,14 +18,7 @@ fn camera_looking(
 }
 
 fn constant_volume(dims: [usize; 3]) -> Volume {
-    Volume::new(
-        "test",
-        "constant",
-        dims,
-        [1.0; 3],
-        VoxelData::U8(vec![200; dims.iter().product()]),
-    )
-    .unwrap()
+    Volume::new("test", "constant", dims, [1.0; 3], VoxelData::U8(vec![200; dims.iter().product()])).unwrap()
 }
 
 /// Emission–absorption: a slab of constant extinction τ and thickness L has opacity 1 − e^{−τL}.
@@ -50,21 +35,15 @@ fn constant_slab_matches_beer_lambert_at_every_step() {
     let expected = 1.0 - (-tau_l).exp();
     let mut seen = Vec::new();
     for step in [0.25f32, 0.5, 1.0, 2.0, 4.0] {
-        let settings = RenderSettings {
-            step_voxels: step,
-            heuristic: DepthHeuristic::Entry,
-            ..RenderSettings::default()
-        };
+        let settings =
+            RenderSettings { step_voxels: step, heuristic: DepthHeuristic::Entry, ..RenderSettings::default() };
         let lut = settings.lut(&tf);
         let rc = Reference::new(&vol, &lut, &settings);
         let r = rc.trace(DVec3::new(0.0, 0.0, 3.0), DVec3::new(0.0, 0.0, -1.0));
         assert!(r.hit);
         assert_eq!(r.samples as f32, 32.0 / step, "step {step}");
         let a = r.rgba[3] as f64;
-        assert!(
-            (a - expected).abs() < 2e-5,
-            "step {step}: opacity {a}, Beer–Lambert {expected}"
-        );
+        assert!((a - expected).abs() < 2e-5, "step {step}: opacity {a}, Beer–Lambert {expected}");
         seen.push(a);
     }
     // And without correction the answer would depend on the step: the test can tell.
@@ -73,15 +52,7 @@ fn constant_slab_matches_beer_lambert_at_every_step() {
     // Through a whole frame: the centre pixel of an odd-sized image looks straight down the axis.
     let settings = RenderSettings::default();
     let lut = settings.lut(&tf);
-    let cam = camera_looking(
-        DVec3::new(0.0, 0.0, 3.0),
-        DVec3::ZERO,
-        DVec3::Y,
-        5,
-        5,
-        0.1,
-        10.0,
-    );
+    let cam = camera_looking(DVec3::new(0.0, 0.0, 3.0), DVec3::ZERO, DVec3::Y, 5, 5, 0.1, 10.0);
     let frame = Reference::new(&vol, &lut, &settings).render(&cam).frame;
     let centre = (2 * 5 + 2) * 4 + 3;
     assert!((frame.color[centre] as f64 - expected * 255.0).abs() <= 0.5 + 255.0 * 2e-5);
@@ -98,25 +69,10 @@ fn sphere_depth_reconstructs_the_surface() {
     let vol = builtin::sphere(n);
     let r_true = builtin::SPHERE_RADIUS * 0.5; // [−1, 1] maps onto the unit box
     let tf = TransferFunction::from_spec("iso").unwrap();
-    for (h, yaw) in [
-        (DepthHeuristic::Entry, 0.0),
-        (DepthHeuristic::Threshold, 35.0),
-        (DepthHeuristic::Entry, 200.0),
-    ] {
-        let settings = RenderSettings {
-            heuristic: h,
-            ..RenderSettings::default()
-        };
+    for (h, yaw) in [(DepthHeuristic::Entry, 0.0), (DepthHeuristic::Threshold, 35.0), (DepthHeuristic::Entry, 200.0)] {
+        let settings = RenderSettings { heuristic: h, ..RenderSettings::default() };
         let lut = settings.lut(&tf);
-        let cam = Camera::orbit(
-            vol.bounding_radius(),
-            yaw,
-            15.0,
-            0.0,
-            1.0,
-            45.0,
-            Viewport::new(96, 72),
-        );
+        let cam = Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 1.0, 45.0, Viewport::new(96, 72));
         let frame = Reference::new(&vol, &lut, &settings).render(&cam).frame;
         let dt = settings.step(&vol) as f64;
         let voxel = 1.0 / n as f64;
@@ -133,10 +89,7 @@ fn sphere_depth_reconstructs_the_surface() {
                 let step_len = (unproject_pixel(&next, col, row).unwrap() - p).length();
                 let err = p.length() - r_true;
                 let tol = 0.5 * step_len + dt + 0.1 * voxel + 1e-9;
-                assert!(
-                    err.abs() <= tol,
-                    "{h} pixel ({col},{row}): radial error {err:.5} > {tol:.5}"
-                );
+                assert!(err.abs() <= tol, "{h} pixel ({col},{row}): radial error {err:.5} > {tol:.5}");
                 checked += 1;
             }
         }
@@ -150,25 +103,11 @@ fn sphere_depth_reconstructs_the_surface() {
 fn nested_spheres_order_the_heuristics() {
     let vol = builtin::nested_spheres(64);
     let tf = TransferFunction::from_spec("gray").unwrap();
-    let cam = Camera::orbit(
-        vol.bounding_radius(),
-        10.0,
-        5.0,
-        0.0,
-        0.6,
-        45.0,
-        Viewport::new(64, 48),
-    );
+    let cam = Camera::orbit(vol.bounding_radius(), 10.0, 5.0, 0.0, 0.6, 45.0, Viewport::new(64, 48));
     let depth_of = |h: DepthHeuristic| {
-        let settings = RenderSettings {
-            heuristic: h,
-            ..RenderSettings::default()
-        };
+        let settings = RenderSettings { heuristic: h, ..RenderSettings::default() };
         let lut = settings.lut(&tf);
-        Reference::new(&vol, &lut, &settings)
-            .render(&cam)
-            .frame
-            .depth
+        Reference::new(&vol, &lut, &settings).render(&cam).frame.depth
     };
     let [entry, mid, exit, thr, rel, mean] = [
         DepthHeuristic::Entry,
@@ -183,21 +122,11 @@ fn nested_spheres_order_the_heuristics() {
     for i in 0..entry.len() {
         let (e, m, x) = (entry.code(i), mid.code(i), exit.code(i));
         if e == 0 {
-            assert!(
-                m == 0 && x == 0,
-                "pixel {i}: holes must agree across heuristics"
-            );
+            assert!(m == 0 && x == 0, "pixel {i}: holes must agree across heuristics");
             continue;
         }
-        assert!(
-            e <= m && m <= x,
-            "pixel {i}: entry {e}, midpoint {m}, exit {x}"
-        );
-        for (name, c) in [
-            ("threshold", thr.code(i)),
-            ("relative", rel.code(i)),
-            ("entry-exit-mean", mean.code(i)),
-        ] {
+        assert!(e <= m && m <= x, "pixel {i}: entry {e}, midpoint {m}, exit {x}");
+        for (name, c) in [("threshold", thr.code(i)), ("relative", rel.code(i)), ("entry-exit-mean", mean.code(i))] {
             assert!(e <= c && c <= x, "pixel {i}: {name} {c} outside [{e}, {x}]");
         }
         n += 1;
@@ -205,11 +134,7 @@ fn nested_spheres_order_the_heuristics() {
     }
     assert!(n > 1000, "only {n} pixels with depth");
     // Rays through the shells cross several of them: exit lies well behind entry on average.
-    assert!(
-        spread as f64 / n as f64 > 20.0,
-        "mean entry–exit spread {} codes",
-        spread as f64 / n as f64
-    );
+    assert!(spread as f64 / n as f64 > 20.0, "mean entry–exit spread {} codes", spread as f64 / n as f64);
 }
 
 #[test]
@@ -224,8 +149,7 @@ fn box_intersection_handles_parallel_rays_and_origins_on_faces() {
     let (t0, t1) = intersect_box(DVec3::new(-0.5, 0.1, 0.1), DVec3::X, lo, hi).unwrap();
     assert_eq!((t0, t1), (0.0, 1.0));
     // Origin inside: starts at the origin.
-    let (t0, _) =
-        intersect_box(DVec3::ZERO, DVec3::new(1.0, 1.0, 1.0).normalize(), lo, hi).unwrap();
+    let (t0, _) = intersect_box(DVec3::ZERO, DVec3::new(1.0, 1.0, 1.0).normalize(), lo, hi).unwrap();
     assert_eq!(t0, 0.0);
     // Pointing away.
     assert!(intersect_box(DVec3::new(0.0, 0.0, 2.0), DVec3::Z, lo, hi).is_none());
@@ -254,10 +178,7 @@ fn chord(o: DVec3, d: DVec3) -> f64 {
 fn axis_aligned_and_inside_cameras_leave_no_missing_pixels() {
     let vol = builtin::gradient(32);
     let tf = constant_tf(1.0);
-    let settings = RenderSettings {
-        heuristic: DepthHeuristic::Entry,
-        ..RenderSettings::default()
-    };
+    let settings = RenderSettings { heuristic: DepthHeuristic::Entry, ..RenderSettings::default() };
     let lut = settings.lut(&tf);
     let rc = Reference::new(&vol, &lut, &settings);
     let dt = settings.step(&vol) as f64;
@@ -265,17 +186,9 @@ fn axis_aligned_and_inside_cameras_leave_no_missing_pixels() {
         (DVec3::new(0.0, 0.0, 2.5), DVec3::ZERO, DVec3::Y),
         (DVec3::new(2.5, 0.0, 0.0), DVec3::ZERO, DVec3::Y),
         (DVec3::new(0.0, 2.5, 0.0), DVec3::ZERO, DVec3::Z),
-        (
-            DVec3::new(0.5, 0.5, 2.5),
-            DVec3::new(0.5, 0.5, 0.0),
-            DVec3::Y,
-        ), // eye on two face planes
-        (DVec3::new(0.1, 0.05, 0.2), DVec3::ZERO, DVec3::Y), // inside
-        (
-            DVec3::new(0.49, -0.49, 0.49),
-            DVec3::new(-1.0, 1.0, -1.0),
-            DVec3::Y,
-        ), // inside, at a corner
+        (DVec3::new(0.5, 0.5, 2.5), DVec3::new(0.5, 0.5, 0.0), DVec3::Y), // eye on two face planes
+        (DVec3::new(0.1, 0.05, 0.2), DVec3::ZERO, DVec3::Y),              // inside
+        (DVec3::new(0.49, -0.49, 0.49), DVec3::new(-1.0, 1.0, -1.0), DVec3::Y), // inside, at a corner
     ];
     for (eye, center, up) in views {
         let cam = camera_looking(eye, center, up, 41, 31, 0.01, 10.0);
@@ -284,10 +197,7 @@ fn axis_aligned_and_inside_cameras_leave_no_missing_pixels() {
         let inv = cam.view_proj().inverse();
         let inside = eye.abs().max_element() < 0.5;
         if inside {
-            assert_eq!(
-                frame.depth_range.near, 0.0,
-                "camera inside: a_near touches the near plane"
-            );
+            assert_eq!(frame.depth_range.near, 0.0, "camera inside: a_near touches the near plane");
         }
         for row in 0..frame.height {
             for col in 0..frame.width {
@@ -295,15 +205,8 @@ fn axis_aligned_and_inside_cameras_leave_no_missing_pixels() {
                 let (o, d) = cam.ray_through(&inv, cam.viewport.pixel_center(col, row));
                 let long_enough = chord(o, d) >= dt;
                 if long_enough || inside {
-                    assert_eq!(
-                        frame.color[i * 4 + 3],
-                        255,
-                        "eye {eye}: pixel ({col},{row}) not opaque"
-                    );
-                    assert!(
-                        !frame.depth.is_hole(i),
-                        "eye {eye}: pixel ({col},{row}) has no depth"
-                    );
+                    assert_eq!(frame.color[i * 4 + 3], 255, "eye {eye}: pixel ({col},{row}) not opaque");
+                    assert!(!frame.depth.is_hole(i), "eye {eye}: pixel ({col},{row}) has no depth");
                 }
             }
         }
@@ -316,22 +219,12 @@ fn axis_aligned_and_inside_cameras_leave_no_missing_pixels() {
 fn mip_takes_the_maximum_and_its_position() {
     let vol = builtin::sphere(32);
     let tf = TransferFunction::from_spec("gray").unwrap();
-    let settings = RenderSettings {
-        compositing: Compositing::Mip,
-        ..RenderSettings::default()
-    };
+    let settings = RenderSettings { compositing: Compositing::Mip, ..RenderSettings::default() };
     let lut = settings.lut(&tf);
     let r = Reference::new(&vol, &lut, &settings).trace(DVec3::new(0.0, 0.0, 3.0), DVec3::NEG_Z);
     // The ball's interior is 1: gray maps it to white at α = 0.6 (premultiplied).
-    assert!(
-        (r.rgba[3] - 0.6).abs() < 1e-3 && (r.rgba[0] - 0.6).abs() < 1e-3,
-        "{:?}",
-        r.rgba
-    );
+    assert!((r.rgba[3] - 0.6).abs() < 1e-3 && (r.rgba[0] - 0.6).abs() < 1e-3, "{:?}", r.rgba);
     let t = r.depth_t.unwrap() as f64;
-    assert!(
-        3.0 - t <= builtin::SPHERE_RADIUS * 0.5 + 1e-3,
-        "max found outside the ball at t = {t}"
-    );
+    assert!(3.0 - t <= builtin::SPHERE_RADIUS * 0.5 + 1e-3, "max found outside the ball at t = {t}");
     let _ = DMat4::IDENTITY;
 }

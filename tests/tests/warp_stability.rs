@@ -222,7 +222,14 @@ fn depth_precision_8_vs_16_bits_by_distance() {
                 err[j] = err[j].max((back.z - p.z).abs());
             }
         }
-        println!("| {scale} | {:.4} | {:.4} | {:.2e} | {:.2e} | {:.0} |", range.near, range.far, err[0], err[1], err[0] / err[1]);
+        println!(
+            "| {scale} | {:.4} | {:.4} | {:.2e} | {:.2e} | {:.0} |",
+            range.near,
+            range.far,
+            err[0],
+            err[1],
+            err[0] / err[1]
+        );
         // Half a step of 254 (8-bit) or 65534 (16-bit) codes across the box's depth (1 unit),
         // stretched by the perspective nonlinearity of window z, which is largest near the camera.
         assert!(err[0] < 0.5 / 254.0 * 4.0, "8-bit error {} at {scale} R", err[0]);

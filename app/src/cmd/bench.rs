@@ -112,7 +112,10 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     println!("## Reprojection timing ({}, {} threads)\n", vol.name, rayon::current_num_threads());
     println!("{}", markdown_table(&["backend", "method", "size", "ms/eye median", "ms/eye p99", "stereo fps"], &rows));
     if let Some(p) = &a.json {
-        write_json(p, &json!({"runs": runs, "volume": vol.name, "threads": rayon::current_num_threads(), "machine": machine::machine(), "version": machine::VERSION}))?;
+        write_json(
+            p,
+            &json!({"runs": runs, "volume": vol.name, "threads": rayon::current_num_threads(), "machine": machine::machine(), "version": machine::VERSION}),
+        )?;
     }
     Ok(())
 }

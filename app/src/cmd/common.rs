@@ -23,9 +23,7 @@ pub struct SceneArgs {
 
 impl SceneArgs {
     pub fn load(&self) -> Result<(Volume, TransferFunction)> {
-        let opts = LoadOptions {
-            max_bytes: self.max_volume_mb.saturating_mul(1 << 20),
-        };
+        let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20) };
         let vol = render_backend::io::load(&self.volume, &opts)?;
         let tf = TransferFunction::from_spec(&self.tf)?;
         Ok((vol, tf))
@@ -76,11 +74,7 @@ impl RayArgs {
             "--early-termination {} must be in (0, 1]",
             self.early_termination
         );
-        anyhow::ensure!(
-            matches!(self.depth_bits, 8 | 16),
-            "--depth-bits {} must be 8 or 16",
-            self.depth_bits
-        );
+        anyhow::ensure!(matches!(self.depth_bits, 8 | 16), "--depth-bits {} must be 8 or 16", self.depth_bits);
         let heuristic: DepthHeuristic = self.heuristic.parse().context("--heuristic")?;
         Ok(RenderSettings {
             interp: match self.interp {
@@ -96,11 +90,7 @@ impl RayArgs {
             step_voxels: self.step,
             heuristic,
             early_termination: self.early_termination,
-            depth_precision: if self.depth_bits == 16 {
-                DepthPrecision::Bits16
-            } else {
-                DepthPrecision::Bits8
-            },
+            depth_precision: if self.depth_bits == 16 { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
             ..RenderSettings::default()
         })
     }
@@ -108,9 +98,6 @@ impl RayArgs {
 
 /// Runs `f` on a rayon pool of `threads` workers (0: one per core).
 pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("cannot start worker threads")?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("cannot start worker threads")?;
     Ok(pool.install(f))
 }

@@ -93,9 +93,15 @@ where
 }
 
 fn reproject(a: ReprojectArgs) -> Result<()> {
-    anyhow::ensure!(a.width >= 8 && a.height >= 8 && a.width <= 8192 && a.height <= 8192, "--width/--height must be 8..=8192");
+    anyhow::ensure!(
+        a.width >= 8 && a.height >= 8 && a.width <= 8192 && a.height <= 8192,
+        "--width/--height must be 8..=8192"
+    );
     let angles: Vec<f64> = parse_list(&a.angles, "angles")?;
-    anyhow::ensure!(!angles.is_empty() && angles.iter().all(|x| x.is_finite() && x.abs() <= 180.0), "--angles must be degrees in [-180, 180]");
+    anyhow::ensure!(
+        !angles.is_empty() && angles.iter().all(|x| x.is_finite() && x.abs() <= 180.0),
+        "--angles must be degrees in [-180, 180]"
+    );
     let heuristics: Vec<DepthHeuristic> =
         if a.heuristics == "all" { DepthHeuristic::ALL.to_vec() } else { parse_list(&a.heuristics, "heuristics")? };
     let methods: Vec<Method> = parse_list(&a.methods, "methods")?;
@@ -164,7 +170,10 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
         })
         .collect();
     println!("## Reprojection: speed against error ({}x{})\n", a.width, a.height);
-    println!("{}", markdown_table(&["volume", "tf", "heuristic", "method", "angle °", "PSNR dB", "SSIM", "holes %", "ms"], &rows));
+    println!(
+        "{}",
+        markdown_table(&["volume", "tf", "heuristic", "method", "angle °", "PSNR dB", "SSIM", "holes %", "ms"], &rows)
+    );
 
     // Best configuration against the thesis method (points + relative-threshold), per setup and angle.
     let mut summary = Vec::new();
@@ -177,7 +186,8 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
     for (vol, tf) in &setups {
         for &ang in angles {
             let here: Vec<&Run> = runs.iter().filter(|r| &r.volume == vol && &r.tf == tf && r.angle == ang).collect();
-            let thesis = here.iter().find(|r| r.method == Method::Points && r.heuristic == DepthHeuristic::RelativeThreshold);
+            let thesis =
+                here.iter().find(|r| r.method == Method::Points && r.heuristic == DepthHeuristic::RelativeThreshold);
             let Some(best) = here.iter().max_by(|x, y| x.psnr.total_cmp(&y.psnr)) else { continue };
             let (tp, th) = thesis.map_or((f64::NAN, f64::NAN), |t| (t.psnr, t.holes));
             summary.push(vec![
@@ -201,32 +211,37 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
     println!("## Best against the thesis method (points + relative-threshold)\n");
     println!(
         "{}",
-        markdown_table(&["volume", "tf", "angle °", "thesis PSNR / holes", "best", "best PSNR / holes", "Δ dB", "holes ratio"], &summary)
+        markdown_table(
+            &["volume", "tf", "angle °", "thesis PSNR / holes", "best", "best PSNR / holes", "Δ dB", "holes ratio"],
+            &summary
+        )
     );
 
     // Plot: per method, mean PSNR over setups for its best heuristic at each angle.
     let series: Vec<(String, Vec<(f64, f64)>)> = methods
         .iter()
         .flat_map(|&m| {
-            [("relative-threshold", Some(DepthHeuristic::RelativeThreshold)), ("best heuristic", None)].map(|(label, h)| {
-                let pts = angles
-                    .iter()
-                    .map(|&ang| {
-                        let vals: Vec<f64> = setups
-                            .iter()
-                            .map(|(v, t)| {
-                                runs.iter()
-                                    .filter(|r| &r.volume == v && &r.tf == t && r.angle == ang && r.method == m)
-                                    .filter(|r| h.is_none_or(|h| r.heuristic == h))
-                                    .map(|r| r.psnr)
-                                    .fold(f64::NEG_INFINITY, f64::max)
-                            })
-                            .collect();
-                        (ang, vals.iter().sum::<f64>() / vals.len().max(1) as f64)
-                    })
-                    .collect();
-                (format!("{m} ({label})"), pts)
-            })
+            [("relative-threshold", Some(DepthHeuristic::RelativeThreshold)), ("best heuristic", None)].map(
+                |(label, h)| {
+                    let pts = angles
+                        .iter()
+                        .map(|&ang| {
+                            let vals: Vec<f64> = setups
+                                .iter()
+                                .map(|(v, t)| {
+                                    runs.iter()
+                                        .filter(|r| &r.volume == v && &r.tf == t && r.angle == ang && r.method == m)
+                                        .filter(|r| h.is_none_or(|h| r.heuristic == h))
+                                        .map(|r| r.psnr)
+                                        .fold(f64::NEG_INFINITY, f64::max)
+                                })
+                                .collect();
+                            (ang, vals.iter().sum::<f64>() / vals.len().max(1) as f64)
+                        })
+                        .collect();
+                    (format!("{m} ({label})"), pts)
+                },
+            )
         })
         .collect();
     if let Some(dir) = a.plot.parent() {

@@ -75,11 +75,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     if a.width == 0 || a.height == 0 || a.width > 16384 || a.height > 16384 {
-        bail!(
-            "--width and --height must be 1..=16384, got {}x{}",
-            a.width,
-            a.height
-        );
+        bail!("--width and --height must be 1..=16384, got {}x{}", a.width, a.height);
     }
     if !(a.distance > 0.0 && a.distance.is_finite()) || !(a.fovy > 1.0 && a.fovy < 179.0) {
         bail!("--distance must be positive and --fovy in (1, 179) degrees");

@@ -36,9 +36,7 @@ impl Default for LoadOptions {
 
 /// The brainsmall file: `$VOXWARP_BRAINSMALL`, else Debian's path.
 pub fn brainsmall_path() -> PathBuf {
-    std::env::var_os("VOXWARP_BRAINSMALL")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(BRAINSMALL_PATH))
+    std::env::var_os("VOXWARP_BRAINSMALL").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(BRAINSMALL_PATH))
 }
 
 /// Loads `builtin:NAME[:SIZE]`, `brainsmall`, or a file chosen by its extension.
@@ -59,10 +57,7 @@ pub fn load(spec: &str, opts: &LoadOptions) -> Result<Volume, VolumeError> {
 }
 
 pub fn load_file(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_lowercase())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().to_lowercase()).unwrap_or_default();
     if name.ends_with(".raw") {
         load_raw(path, opts)
     } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
@@ -103,73 +98,40 @@ impl Dtype {
 }
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> VolumeError + '_ {
-    move |source| VolumeError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| VolumeError::Io { path: path.to_path_buf(), source }
 }
 
 pub(crate) fn header_err(path: &Path, msg: impl Into<String>) -> VolumeError {
-    VolumeError::Header {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
+    VolumeError::Header { path: path.to_path_buf(), msg: msg.into() }
 }
 
 /// Payload size for `dims`, checked against overflow and the cap.
-pub(crate) fn payload_bytes(
-    path: &Path,
-    dims: [u64; 3],
-    dtype: Dtype,
-    opts: &LoadOptions,
-) -> Result<u64, VolumeError> {
+pub(crate) fn payload_bytes(path: &Path, dims: [u64; 3], dtype: Dtype, opts: &LoadOptions) -> Result<u64, VolumeError> {
     let bytes = dims[0]
         .checked_mul(dims[1])
         .and_then(|v| v.checked_mul(dims[2]))
         .and_then(|v| v.checked_mul(dtype.size()))
         .filter(|&b| usize::try_from(b).is_ok())
-        .ok_or(VolumeError::DimsOverflow {
-            path: path.to_path_buf(),
-            dims,
-        })?;
+        .ok_or(VolumeError::DimsOverflow { path: path.to_path_buf(), dims })?;
     if dims.contains(&0) {
         return Err(header_err(path, format!("dims {dims:?} contain a zero")));
     }
     if bytes > opts.max_bytes {
-        return Err(VolumeError::TooLarge {
-            path: path.to_path_buf(),
-            dims,
-            bytes,
-            cap: opts.max_bytes,
-        });
+        return Err(VolumeError::TooLarge { path: path.to_path_buf(), dims, bytes, cap: opts.max_bytes });
     }
     Ok(bytes)
 }
 
 /// Reads exactly `expected` bytes at `offset` of an uncompressed file, after checking its length.
-pub(crate) fn read_payload(
-    path: &Path,
-    offset: u64,
-    expected: u64,
-    dims: [u64; 3],
-) -> Result<Vec<u8>, VolumeError> {
+pub(crate) fn read_payload(path: &Path, offset: u64, expected: u64, dims: [u64; 3]) -> Result<Vec<u8>, VolumeError> {
     let mut f = File::open(path).map_err(io_err(path))?;
     let len = f.metadata().map_err(io_err(path))?.len();
     let found = len.saturating_sub(offset);
     if found < expected {
-        return Err(VolumeError::Truncated {
-            path: path.to_path_buf(),
-            expected,
-            found,
-        });
+        return Err(VolumeError::Truncated { path: path.to_path_buf(), expected, found });
     }
     if found > expected {
-        return Err(VolumeError::SizeMismatch {
-            path: path.to_path_buf(),
-            dims,
-            expected,
-            found,
-        });
+        return Err(VolumeError::SizeMismatch { path: path.to_path_buf(), dims, expected, found });
     }
     f.seek(SeekFrom::Start(offset)).map_err(io_err(path))?;
     let mut buf = vec![0u8; expected as usize];
@@ -188,25 +150,13 @@ pub(crate) fn read_gzip_payload(
     reader
         .take(expected + 1)
         .read_to_end(&mut buf)
-        .map_err(|e| VolumeError::Gzip {
-            path: path.to_path_buf(),
-            msg: e.to_string(),
-        })?;
+        .map_err(|e| VolumeError::Gzip { path: path.to_path_buf(), msg: e.to_string() })?;
     let found = buf.len() as u64;
     if found < expected {
-        return Err(VolumeError::Truncated {
-            path: path.to_path_buf(),
-            expected,
-            found,
-        });
+        return Err(VolumeError::Truncated { path: path.to_path_buf(), expected, found });
     }
     if found > expected {
-        return Err(VolumeError::SizeMismatch {
-            path: path.to_path_buf(),
-            dims,
-            expected,
-            found: expected + 1,
-        });
+        return Err(VolumeError::SizeMismatch { path: path.to_path_buf(), dims, expected, found: expected + 1 });
     }
     Ok(buf)
 }
@@ -214,18 +164,20 @@ pub(crate) fn read_gzip_payload(
 pub(crate) fn decode(bytes: &[u8], dtype: Dtype, little_endian: bool) -> VoxelData {
     match dtype {
         Dtype::U8 => VoxelData::U8(bytes.to_vec()),
-        Dtype::U16 => VoxelData::U16(
-            bytes
-                .chunks_exact(2)
-                .map(|c| {
-                    if little_endian {
-                        u16::from_le_bytes([c[0], c[1]])
-                    } else {
-                        u16::from_be_bytes([c[0], c[1]])
-                    }
-                })
-                .collect(),
-        ),
+        Dtype::U16 => {
+            VoxelData::U16(
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| {
+                        if little_endian {
+                            u16::from_le_bytes([c[0], c[1]])
+                        } else {
+                            u16::from_be_bytes([c[0], c[1]])
+                        }
+                    })
+                    .collect(),
+            )
+        }
         Dtype::F32 => VoxelData::F32(
             bytes
                 .chunks_exact(4)
@@ -252,10 +204,7 @@ pub(crate) fn encode_le(data: &VoxelData) -> Vec<u8> {
 }
 
 pub(crate) fn file_stem(path: &Path) -> String {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     for ext in [".nii.gz", ".nrrd", ".nhdr", ".nii", ".raw", ".den"] {
         if let Some(s) = name.strip_suffix(ext) {
             return s.to_string();

@@ -1,8 +1,8 @@
 //! NIfTI-1 single-file volumes (`.nii`, `.nii.gz`), 3D scalar u8/u16/f32, either byte order.
 
 use super::{
-    dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_gzip_payload,
-    read_payload, Dtype, LoadOptions,
+    dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_gzip_payload, read_payload, Dtype,
+    LoadOptions,
 };
 use crate::volume::{Volume, VolumeError};
 use flate2::read::GzDecoder;
@@ -22,24 +22,14 @@ struct Header {
 }
 
 fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
-    let little = match (
-        i32::from_le_bytes(h[0..4].try_into().unwrap()),
-        i32::from_be_bytes(h[0..4].try_into().unwrap()),
-    ) {
-        (348, _) => true,
-        (_, 348) => false,
-        _ => {
-            return Err(header_err(
-                path,
-                "sizeof_hdr is not 348: not a NIfTI-1 file",
-            ))
-        }
-    };
+    let little =
+        match (i32::from_le_bytes(h[0..4].try_into().unwrap()), i32::from_be_bytes(h[0..4].try_into().unwrap())) {
+            (348, _) => true,
+            (_, 348) => false,
+            _ => return Err(header_err(path, "sizeof_hdr is not 348: not a NIfTI-1 file")),
+        };
     if &h[344..348] != b"n+1\0" {
-        return Err(VolumeError::Unsupported {
-            path: path.into(),
-            msg: "only single-file NIfTI-1 (magic n+1)".into(),
-        });
+        return Err(VolumeError::Unsupported { path: path.into(), msg: "only single-file NIfTI-1 (magic n+1)".into() });
     }
     let i16_at = |o: usize| {
         let b = [h[o], h[o + 1]];
@@ -58,9 +48,7 @@ fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
         }
     };
     let ndim = i16_at(40);
-    let extra: Vec<i16> = (4..=ndim.clamp(0, 7) as usize)
-        .map(|k| i16_at(40 + 2 * k))
-        .collect();
+    let extra: Vec<i16> = (4..=ndim.clamp(0, 7) as usize).map(|k| i16_at(40 + 2 * k)).collect();
     if !(3..=7).contains(&ndim) || extra.iter().any(|&d| d > 1) {
         return Err(VolumeError::Unsupported {
             path: path.into(),
@@ -99,38 +87,22 @@ fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
     });
     let off = f32_at(108);
     if !(off.is_finite() && off >= HEADER as f32 && (off as u64) <= MAX_VOX_OFFSET) {
-        return Err(header_err(
-            path,
-            format!("vox_offset {off} is out of range"),
-        ));
+        return Err(header_err(path, format!("vox_offset {off} is out of range")));
     }
-    Ok(Header {
-        dtype,
-        dims: dims.map(|d| d as u64),
-        spacing,
-        little,
-        vox_offset: off as u64,
-    })
+    Ok(Header { dtype, dims: dims.map(|d| d as u64), spacing, little, vox_offset: off as u64 })
 }
 
 pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     let gz = path.to_string_lossy().to_lowercase().ends_with(".gz");
     let file = File::open(path).map_err(io_err(path))?;
-    let gzip_err = |e: std::io::Error| VolumeError::Gzip {
-        path: path.into(),
-        msg: e.to_string(),
-    };
+    let gzip_err = |e: std::io::Error| VolumeError::Gzip { path: path.into(), msg: e.to_string() };
     let mut head = [0u8; HEADER];
     let (h, bytes) = if gz {
         let mut r = GzDecoder::new(file);
         r.read_exact(&mut head).map_err(gzip_err)?;
         let h = parse(path, &head)?;
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
-        std::io::copy(
-            &mut (&mut r).take(h.vox_offset - HEADER as u64),
-            &mut std::io::sink(),
-        )
-        .map_err(gzip_err)?;
+        std::io::copy(&mut (&mut r).take(h.vox_offset - HEADER as u64), &mut std::io::sink()).map_err(gzip_err)?;
         let bytes = read_gzip_payload(path, r, expected, h.dims)?;
         (h, bytes)
     } else {
@@ -138,25 +110,14 @@ pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
         (&file)
             .take(HEADER as u64)
             .read_exact(&mut head)
-            .map_err(|_| {
-                header_err(
-                    path,
-                    format!("only {found} bytes, shorter than a NIfTI-1 header"),
-                )
-            })?;
+            .map_err(|_| header_err(path, format!("only {found} bytes, shorter than a NIfTI-1 header")))?;
         let h = parse(path, &head)?;
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
         let bytes = read_payload(path, h.vox_offset, expected, h.dims)?;
         (h, bytes)
     };
     let dims = h.dims.map(|d| d as usize);
-    Volume::new(
-        path,
-        file_stem(path),
-        dims,
-        h.spacing,
-        super::decode(&bytes, h.dtype, h.little),
-    )
+    Volume::new(path, file_stem(path), dims, h.spacing, super::decode(&bytes, h.dtype, h.little))
 }
 
 /// Writes a little-endian single-file NIfTI-1; gzip-compressed when `path` ends in `.gz`.
@@ -165,21 +126,9 @@ pub fn save_nifti(vol: &Volume, path: &Path) -> Result<(), VolumeError> {
     h[0..4].copy_from_slice(&348i32.to_le_bytes());
     let dims = dims_u64(vol.dims);
     if dims.iter().any(|&d| d > i16::MAX as u64) {
-        return Err(VolumeError::Unsupported {
-            path: path.into(),
-            msg: "NIfTI-1 dims must fit in i16".into(),
-        });
+        return Err(VolumeError::Unsupported { path: path.into(), msg: "NIfTI-1 dims must fit in i16".into() });
     }
-    let dim = [
-        3i16,
-        dims[0] as i16,
-        dims[1] as i16,
-        dims[2] as i16,
-        1,
-        1,
-        1,
-        1,
-    ];
+    let dim = [3i16, dims[0] as i16, dims[1] as i16, dims[2] as i16, 1, 1, 1, 1];
     for (k, d) in dim.iter().enumerate() {
         h[40 + 2 * k..42 + 2 * k].copy_from_slice(&d.to_le_bytes());
     }
@@ -190,16 +139,7 @@ pub fn save_nifti(vol: &Volume, path: &Path) -> Result<(), VolumeError> {
     };
     h[70..72].copy_from_slice(&code.to_le_bytes());
     h[72..74].copy_from_slice(&bitpix.to_le_bytes());
-    let pixdim = [
-        1.0f32,
-        vol.spacing[0] as f32,
-        vol.spacing[1] as f32,
-        vol.spacing[2] as f32,
-        1.0,
-        1.0,
-        1.0,
-        1.0,
-    ];
+    let pixdim = [1.0f32, vol.spacing[0] as f32, vol.spacing[1] as f32, vol.spacing[2] as f32, 1.0, 1.0, 1.0, 1.0];
     for (k, p) in pixdim.iter().enumerate() {
         h[76 + 4 * k..80 + 4 * k].copy_from_slice(&p.to_le_bytes());
     }

@@ -2,8 +2,8 @@
 //! raw or gzip encoding, 3D scalar u8/u16/f32.
 
 use super::{
-    dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_gzip_payload,
-    read_payload, Dtype, LoadOptions,
+    dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_gzip_payload, read_payload, Dtype,
+    LoadOptions,
 };
 use crate::volume::{Volume, VolumeError};
 use flate2::read::GzDecoder;
@@ -33,19 +33,13 @@ struct Header {
 fn parse_header(path: &Path) -> Result<Header, VolumeError> {
     let f = File::open(path).map_err(io_err(path))?;
     let mut head = Vec::new();
-    f.take(MAX_HEADER)
-        .read_to_end(&mut head)
-        .map_err(io_err(path))?;
+    f.take(MAX_HEADER).read_to_end(&mut head).map_err(io_err(path))?;
     let end = head.windows(2).position(|w| w == b"\n\n");
     let text_end = end.map(|e| e + 1).unwrap_or(head.len());
     if end.is_none() && head.len() as u64 >= MAX_HEADER {
-        return Err(header_err(
-            path,
-            format!("no end of header within {MAX_HEADER} bytes"),
-        ));
+        return Err(header_err(path, format!("no end of header within {MAX_HEADER} bytes")));
     }
-    let text = std::str::from_utf8(&head[..text_end])
-        .map_err(|_| header_err(path, "header is not text"))?;
+    let text = std::str::from_utf8(&head[..text_end]).map_err(|_| header_err(path, "header is not text"))?;
     let mut lines = text.lines();
     match lines.next() {
         Some(m) if m.starts_with("NRRD000") => {}
@@ -59,26 +53,16 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
             continue;
         }
         let Some((key, value)) = line.split_once(':') else {
-            return Err(header_err(
-                path,
-                format!("line '{line}' is not 'field: value'"),
-            ));
+            return Err(header_err(path, format!("line '{line}' is not 'field: value'")));
         };
         let value = value.trim();
         match key.trim() {
             "type" => {
                 dtype = Some(match value {
                     "uchar" | "unsigned char" | "uint8" | "uint8_t" => Dtype::U8,
-                    "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => {
-                        Dtype::U16
-                    }
+                    "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => Dtype::U16,
                     "float" => Dtype::F32,
-                    other => {
-                        return Err(VolumeError::UnknownDtype {
-                            path: path.into(),
-                            dtype: other.into(),
-                        })
-                    }
+                    other => return Err(VolumeError::UnknownDtype { path: path.into(), dtype: other.into() }),
                 })
             }
             "dimension" => dimension = value.parse::<u32>().ok(),
@@ -86,19 +70,11 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
                 let v: Result<Vec<u64>, _> = value.split_whitespace().map(str::parse).collect();
                 match v.as_deref() {
                     Ok([x, y, z]) => dims = Some([*x, *y, *z]),
-                    _ => {
-                        return Err(header_err(
-                            path,
-                            format!("sizes '{value}' must be three whole numbers"),
-                        ))
-                    }
+                    _ => return Err(header_err(path, format!("sizes '{value}' must be three whole numbers"))),
                 }
             }
             "spacings" => {
-                let v: Vec<f64> = value
-                    .split_whitespace()
-                    .filter_map(|s| s.parse().ok())
-                    .collect();
+                let v: Vec<f64> = value.split_whitespace().filter_map(|s| s.parse().ok()).collect();
                 if let [x, y, z] = v[..] {
                     spacing = [x, y, z];
                 }
@@ -106,11 +82,8 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
             "space directions" => {
                 let mut norms = Vec::new();
                 for vec in value.split_whitespace() {
-                    let comps: Vec<f64> = vec
-                        .trim_matches(|c| c == '(' || c == ')')
-                        .split(',')
-                        .filter_map(|s| s.parse().ok())
-                        .collect();
+                    let comps: Vec<f64> =
+                        vec.trim_matches(|c| c == '(' || c == ')').split(',').filter_map(|s| s.parse().ok()).collect();
                     norms.push(comps.iter().map(|c| c * c).sum::<f64>().sqrt());
                 }
                 if let [x, y, z] = norms[..] {
@@ -122,20 +95,14 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
                     "raw" => NrrdEncoding::Raw,
                     "gzip" | "gz" => NrrdEncoding::Gzip,
                     other => {
-                        return Err(VolumeError::Unsupported {
-                            path: path.into(),
-                            msg: format!("encoding '{other}'"),
-                        })
+                        return Err(VolumeError::Unsupported { path: path.into(), msg: format!("encoding '{other}'") })
                     }
                 }
             }
             "endian" => little = value != "big",
             "data file" | "datafile" => data_file = Some(value.to_string()),
             "byte skip" | "line skip" if value != "0" => {
-                return Err(VolumeError::Unsupported {
-                    path: path.into(),
-                    msg: format!("{} {value}", key.trim()),
-                })
+                return Err(VolumeError::Unsupported { path: path.into(), msg: format!("{} {value}", key.trim()) })
             }
             _ => {}
         }
@@ -162,10 +129,7 @@ pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError>
     let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
     let (data_path, offset) = match &h.data_file {
         Some(f) if f.starts_with("LIST") || f.contains('%') => {
-            return Err(VolumeError::Unsupported {
-                path: path.into(),
-                msg: "multi-file data".into(),
-            })
+            return Err(VolumeError::Unsupported { path: path.into(), msg: "multi-file data".into() })
         }
         Some(f) => (path.parent().unwrap_or(Path::new(".")).join(f), 0),
         None => (path.to_path_buf(), h.data_offset),
@@ -174,19 +138,12 @@ pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError>
         NrrdEncoding::Raw => read_payload(&data_path, offset, expected, h.dims)?,
         NrrdEncoding::Gzip => {
             let mut f = File::open(&data_path).map_err(io_err(&data_path))?;
-            f.seek(SeekFrom::Start(offset))
-                .map_err(io_err(&data_path))?;
+            f.seek(SeekFrom::Start(offset)).map_err(io_err(&data_path))?;
             read_gzip_payload(&data_path, GzDecoder::new(f), expected, h.dims)?
         }
     };
     let dims = h.dims.map(|d| d as usize);
-    Volume::new(
-        path,
-        file_stem(path),
-        dims,
-        h.spacing,
-        super::decode(&bytes, h.dtype, h.little),
-    )
+    Volume::new(path, file_stem(path), dims, h.spacing, super::decode(&bytes, h.dtype, h.little))
 }
 
 /// Writes a NRRD. A `.nhdr` path writes a detached header and the data beside it (`.raw` or
@@ -214,15 +171,7 @@ pub fn save_nrrd(vol: &Volume, path: &Path, encoding: NrrdEncoding) -> Result<()
     }
     let detached = path.extension().is_some_and(|e| e == "nhdr");
     if detached {
-        let data_name = format!(
-            "{}.raw{}",
-            file_stem(path),
-            if encoding == NrrdEncoding::Gzip {
-                ".gz"
-            } else {
-                ""
-            }
-        );
+        let data_name = format!("{}.raw{}", file_stem(path), if encoding == NrrdEncoding::Gzip { ".gz" } else { "" });
         header.push_str(&format!("data file: {data_name}\n\n"));
         let data_path = path.with_file_name(&data_name);
         std::fs::write(&data_path, payload).map_err(io_err(&data_path))?;

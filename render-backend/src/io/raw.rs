@@ -1,10 +1,7 @@
 //! Raw voxels with a JSON sidecar (`name.json` beside `name.raw`):
 //! `{"dims":[x,y,z],"dtype":"u8|u16|f32","spacing":[sx,sy,sz],"endian":"little"}`.
 
-use super::{
-    dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_payload, Dtype,
-    LoadOptions,
-};
+use super::{dims_u64, encode_le, file_stem, header_err, io_err, payload_bytes, read_payload, Dtype, LoadOptions};
 use crate::volume::{Volume, VolumeError};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -35,39 +32,22 @@ fn sidecar_path(raw: &Path) -> PathBuf {
 pub fn load_raw(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     let side = sidecar_path(path);
     let text = std::fs::read_to_string(&side).map_err(io_err(&side))?;
-    let meta: Sidecar =
-        serde_json::from_str(&text).map_err(|e| header_err(&side, e.to_string()))?;
+    let meta: Sidecar = serde_json::from_str(&text).map_err(|e| header_err(&side, e.to_string()))?;
     let dtype = match meta.dtype.as_str() {
         "u8" => Dtype::U8,
         "u16" => Dtype::U16,
         "f32" => Dtype::F32,
-        other => {
-            return Err(VolumeError::UnknownDtype {
-                path: side,
-                dtype: other.into(),
-            })
-        }
+        other => return Err(VolumeError::UnknownDtype { path: side, dtype: other.into() }),
     };
     let little = match meta.endian.as_str() {
         "little" => true,
         "big" => false,
-        other => {
-            return Err(header_err(
-                &side,
-                format!("endian '{other}' must be little or big"),
-            ))
-        }
+        other => return Err(header_err(&side, format!("endian '{other}' must be little or big"))),
     };
     let bytes = payload_bytes(path, meta.dims, dtype, opts)?;
     let buf = read_payload(path, 0, bytes, meta.dims)?;
     let dims = meta.dims.map(|d| d as usize);
-    Volume::new(
-        path,
-        file_stem(path),
-        dims,
-        meta.spacing,
-        super::decode(&buf, dtype, little),
-    )
+    Volume::new(path, file_stem(path), dims, meta.spacing, super::decode(&buf, dtype, little))
 }
 
 /// Writes `path` (.raw, little-endian) and its JSON sidecar.
@@ -79,10 +59,6 @@ pub fn save_raw(vol: &Volume, path: &Path) -> Result<(), VolumeError> {
         endian: "little".into(),
     };
     let side = sidecar_path(path);
-    std::fs::write(
-        &side,
-        serde_json::to_string(&meta).expect("sidecar serializes"),
-    )
-    .map_err(io_err(&side))?;
+    std::fs::write(&side, serde_json::to_string(&meta).expect("sidecar serializes")).map_err(io_err(&side))?;
     std::fs::write(path, encode_le(&vol.data)).map_err(io_err(path))
 }

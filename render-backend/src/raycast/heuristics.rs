@@ -20,15 +20,7 @@ pub struct DepthTracker {
 
 impl DepthTracker {
     pub fn new(threshold: f32) -> Self {
-        Self {
-            threshold,
-            entry: None,
-            exit: None,
-            peak: None,
-            gradient: None,
-            prev_alpha: 0.0,
-            crossed: None,
-        }
+        Self { threshold, entry: None, exit: None, peak: None, gradient: None, prev_alpha: 0.0, crossed: None }
     }
 
     /// One sample at ray parameter `t`, of step-corrected opacity `alpha`, after which the ray's

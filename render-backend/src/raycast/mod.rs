@@ -33,9 +33,7 @@ impl FromStr for Interp {
         match s {
             "nearest" => Ok(Interp::Nearest),
             "trilinear" => Ok(Interp::Trilinear),
-            _ => Err(format!(
-                "unknown interpolation '{s}' (expected nearest or trilinear)"
-            )),
+            _ => Err(format!("unknown interpolation '{s}' (expected nearest or trilinear)")),
         }
     }
 }
@@ -59,12 +57,7 @@ pub struct Shading {
 
 impl Default for Shading {
     fn default() -> Self {
-        Self {
-            ambient: 0.3,
-            diffuse: 0.7,
-            specular: 0.25,
-            shininess: 24.0,
-        }
+        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24.0 }
     }
 }
 
@@ -128,12 +121,7 @@ pub struct RayResult {
 }
 
 impl RayResult {
-    pub const MISS: Self = Self {
-        rgba: [0.0; 4],
-        hit: false,
-        depth_t: None,
-        samples: 0,
-    };
+    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0 };
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -194,10 +182,7 @@ pub fn render_rays(
 ) -> RenderOutput {
     let vp = camera.view_proj();
     let inv = vp.inverse();
-    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange {
-        near: 0.0,
-        far: 1.0,
-    });
+    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
     let mut frame = Frame25D::empty(camera, precision, range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];

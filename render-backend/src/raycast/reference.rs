@@ -2,8 +2,7 @@
 //! every faster backend is tested against.
 
 use super::{
-    intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput,
-    RenderSettings, HOLE_ALPHA,
+    intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput, RenderSettings, HOLE_ALPHA,
 };
 use crate::tf::Lut;
 use crate::volume::Volume;
@@ -28,19 +27,11 @@ impl<'a> Reference<'a> {
             (e.y / vol.dims[1] as f64) as f32,
             (e.z / vol.dims[2] as f64) as f32,
         );
-        Self {
-            vol,
-            lut,
-            s,
-            dt: s.step(vol),
-            voxel,
-        }
+        Self { vol, lut, s, dt: s.step(vol), voxel }
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
-        render_rays(self.vol, camera, self.s.depth_precision, |o, d| {
-            self.trace(o, d)
-        })
+        render_rays(self.vol, camera, self.s.depth_precision, |o, d| self.trace(o, d))
     }
 
     fn sample(&self, p: Vec3) -> f32 {
@@ -70,14 +61,7 @@ impl<'a> Reference<'a> {
     }
 
     /// Visits the samples of a ray in order with (t, position); stops when `f` breaks.
-    fn march(
-        &self,
-        o: Vec3,
-        d: Vec3,
-        t0: f32,
-        t1: f32,
-        mut f: impl FnMut(f32, Vec3) -> ControlFlow<()>,
-    ) -> u32 {
+    fn march(&self, o: Vec3, d: Vec3, t0: f32, t1: f32, mut f: impl FnMut(f32, Vec3) -> ControlFlow<()>) -> u32 {
         let mut k = 0u32;
         loop {
             let t = t0 + (k as f32 + 0.5) * self.dt;
@@ -149,12 +133,7 @@ impl<'a> Reference<'a> {
         } else {
             tracker.one_pass(s.heuristic)
         };
-        RayResult {
-            rgba: acc,
-            hit: true,
-            depth_t,
-            samples,
-        }
+        RayResult { rgba: acc, hit: true, depth_t, samples }
     }
 
     fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
@@ -168,22 +147,12 @@ impl<'a> Reference<'a> {
             ControlFlow::Continue(())
         });
         if samples == 0 {
-            return RayResult {
-                rgba: [0.0; 4],
-                hit: true,
-                depth_t: None,
-                samples,
-            };
+            return RayResult { rgba: [0.0; 4], hit: true, depth_t: None, samples };
         }
         let i = self.lut.index(best);
         let a = self.lut.alpha_raw[i];
         let [r, g, b, _] = self.lut.rgba[i];
         let rgba = [r * a, g * a, b * a, a];
-        RayResult {
-            rgba,
-            hit: true,
-            depth_t: (a >= HOLE_ALPHA).then_some(best_t),
-            samples,
-        }
+        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples }
     }
 }
