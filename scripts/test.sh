@@ -4,7 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-packages=(libvolpack1-dev)   # brainsmall.den, the real MRI the tests render
+packages=(
+  libvolpack1-dev     # brainsmall.den, the real MRI the tests render
+  fonts-dejavu-core   # labels in the plots of eval reproject
+)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

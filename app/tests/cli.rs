@@ -116,3 +116,61 @@ fn every_subcommand_has_help() {
         assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"));
     }
 }
+
+#[test]
+fn eval_reproject_reports_speed_against_error() {
+    let dir = scratch("eval");
+    let json = dir.join("e.json");
+    let plot = dir.join("e.png");
+    let o = voxwarp(&[
+        "eval", "reproject", "--volume", "builtin:sphere:32", "--tf", "iso,translucent", "--angles", "2,20",
+        "--heuristics", "entry,relative-threshold", "--width", "64", "--height", "48",
+        "--json", json.to_str().unwrap(), "--plot", plot.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("| volume | tf | heuristic | method |"), "no markdown table:\n{stdout}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2 * 2 * 2 * 2, "tf × heuristic × method × angle");
+    for r in runs {
+        for key in ["volume", "tf", "heuristic", "method", "angle_deg", "psnr_db", "ssim", "holes_fraction", "ms"] {
+            assert!(r.get(key).is_some(), "key {key} missing in {r}");
+        }
+        let (psnr, holes) = (r["psnr_db"].as_f64().unwrap(), r["holes_fraction"].as_f64().unwrap());
+        assert!(psnr > 10.0 && (0.0..=1.0).contains(&holes), "{r}");
+    }
+    // Warping further is harder: at 20° the thesis method leaves more holes than at 2°.
+    let holes = |ang: f64| {
+        runs.iter()
+            .find(|r| r["angle_deg"] == ang && r["method"] == "points" && r["tf"] == "iso" && r["heuristic"] == "entry")
+            .unwrap()["holes_fraction"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(holes(20.0) > holes(2.0));
+    assert!(v.get("machine").is_some() && v.get("version").is_some());
+    let img = image::open(&plot).unwrap().to_rgb8();
+    assert!(img.width() > 100 && img.pixels().any(|p| p.0 != [255, 255, 255]), "plot is blank");
+}
+
+#[test]
+fn bench_reproject_prints_per_eye_timings() {
+    let dir = scratch("bench-rp");
+    let json = dir.join("b.json");
+    let o = voxwarp(&[
+        "bench", "reproject", "--volume", "builtin:sphere:32", "--sizes", "64x48,96x64", "--frames", "3",
+        "--json", json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("ms/eye median"));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 4);
+    for r in runs {
+        for key in ["backend", "method", "width", "height", "ms_per_eye_median", "ms_per_eye_p99"] {
+            assert!(r.get(key).is_some(), "key {key} missing");
+        }
+        assert!(r["ms_per_eye_p99"].as_f64().unwrap() >= r["ms_per_eye_median"].as_f64().unwrap());
+    }
+}
