@@ -123,9 +123,24 @@ fn eval_reproject_reports_speed_against_error() {
     let json = dir.join("e.json");
     let plot = dir.join("e.png");
     let o = voxwarp(&[
-        "eval", "reproject", "--volume", "builtin:sphere:32", "--tf", "iso,translucent", "--angles", "2,20",
-        "--heuristics", "entry,relative-threshold", "--width", "64", "--height", "48",
-        "--json", json.to_str().unwrap(), "--plot", plot.to_str().unwrap(),
+        "eval",
+        "reproject",
+        "--volume",
+        "builtin:sphere:32",
+        "--tf",
+        "iso,translucent",
+        "--angles",
+        "2,20",
+        "--heuristics",
+        "entry,relative-threshold",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--json",
+        json.to_str().unwrap(),
+        "--plot",
+        plot.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
@@ -159,8 +174,16 @@ fn bench_reproject_prints_per_eye_timings() {
     let dir = scratch("bench-rp");
     let json = dir.join("b.json");
     let o = voxwarp(&[
-        "bench", "reproject", "--volume", "builtin:sphere:32", "--sizes", "64x48,96x64", "--frames", "3",
-        "--json", json.to_str().unwrap(),
+        "bench",
+        "reproject",
+        "--volume",
+        "builtin:sphere:32",
+        "--sizes",
+        "64x48,96x64",
+        "--frames",
+        "3",
+        "--json",
+        json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("ms/eye median"));

@@ -5,9 +5,11 @@
 //! - [`builtin`]: analytic test volumes;
 //! - [`tf`]: transfer functions and their lookup tables;
 //! - [`raycast`]: render settings, ray setup and the scalar reference ray caster, the oracle for
-//!   every faster backend.
+//!   every faster backend;
+//! - [`cpu`]: the SIMD packet ray caster over a tile queue.
 
 pub mod builtin;
+pub mod cpu;
 pub mod io;
 pub mod raycast;
 pub mod tf;

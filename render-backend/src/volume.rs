@@ -203,15 +203,19 @@ impl Volume {
         self.data.raw(self.index(x, y, z)) * self.scale + self.offset
     }
 
-    /// Object-space point → continuous voxel coordinates (voxel centres at integers).
-    #[inline]
-    pub fn to_voxel(&self, p: [f32; 3]) -> [f32; 3] {
+    /// Per-axis `(scale, offset)` with voxel = p · scale + offset: object space → continuous voxel
+    /// coordinates (voxel centres at integers). Every backend uses this same f32 map.
+    pub fn voxel_transform(&self) -> ([f32; 3], [f32; 3]) {
         let e = self.extent();
-        let mut v = [0.0; 3];
-        for a in 0..3 {
-            v[a] = (p[a] / e[a] as f32 + 0.5) * self.dims[a] as f32 - 0.5;
-        }
-        v
+        let scale = std::array::from_fn(|a| (self.dims[a] as f64 / e[a]) as f32);
+        let offset = std::array::from_fn(|a| (self.dims[a] as f64 * 0.5 - 0.5) as f32);
+        (scale, offset)
+    }
+
+    /// Object-space point → continuous voxel coordinates, by [`Self::voxel_transform`].
+    #[inline]
+    pub fn to_voxel(&self, p: [f32; 3], (scale, offset): &([f32; 3], [f32; 3])) -> [f32; 3] {
+        std::array::from_fn(|a| p[a] * scale[a] + offset[a])
     }
 
     /// Nearest-neighbour sample at continuous voxel coordinates, clamped to the edge.

@@ -52,12 +52,13 @@ pub struct Shading {
     pub ambient: f32,
     pub diffuse: f32,
     pub specular: f32,
-    pub shininess: f32,
+    /// A whole exponent, so every backend computes the same power by squaring.
+    pub shininess: u32,
 }
 
 impl Default for Shading {
     fn default() -> Self {
-        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24.0 }
+        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24 }
     }
 }
 
@@ -166,6 +167,20 @@ pub fn intersect_box(o: DVec3, d: DVec3, lo: DVec3, hi: DVec3) -> Option<(f64, f
         }
     }
     (t1 > t0).then_some((t0, t1))
+}
+
+/// x^n by squaring: the one power function every backend uses for specular highlights.
+#[inline(always)]
+pub fn pow_int<T: Copy>(x: T, n: u32, one: T, mul: impl Fn(T, T) -> T) -> T {
+    let (mut r, mut b, mut n) = (one, x, n);
+    while n > 0 {
+        if n & 1 == 1 {
+            r = mul(r, b);
+        }
+        b = mul(b, b);
+        n >>= 1;
+    }
+    r
 }
 
 fn to_u8(v: f32) -> u8 {

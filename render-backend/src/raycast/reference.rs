@@ -17,6 +17,7 @@ pub struct Reference<'a> {
     dt: f32,
     /// One voxel along each axis, in object units (for gradients).
     voxel: Vec3,
+    to_voxel: ([f32; 3], [f32; 3]),
 }
 
 impl<'a> Reference<'a> {
@@ -27,7 +28,7 @@ impl<'a> Reference<'a> {
             (e.y / vol.dims[1] as f64) as f32,
             (e.z / vol.dims[2] as f64) as f32,
         );
-        Self { vol, lut, s, dt: s.step(vol), voxel }
+        Self { vol, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
@@ -35,7 +36,7 @@ impl<'a> Reference<'a> {
     }
 
     fn sample(&self, p: Vec3) -> f32 {
-        let v = self.vol.to_voxel(p.to_array());
+        let v = self.vol.to_voxel(p.to_array(), &self.to_voxel);
         match self.s.interp {
             Interp::Nearest => self.vol.sample_nearest(v),
             Interp::Trilinear => self.vol.sample_trilinear(v),
@@ -56,7 +57,7 @@ impl<'a> Reference<'a> {
         }
         let n = -(g / self.voxel).normalize();
         let ndl = n.dot(-dir).abs();
-        let spec = sh.specular * ndl.powf(sh.shininess);
+        let spec = sh.specular * super::pow_int(ndl, sh.shininess, 1.0, |a, b| a * b);
         rgb.map(|c| (c * (sh.ambient + sh.diffuse * ndl) + spec).min(1.0))
     }
 

@@ -1,0 +1,474 @@
+//! The packet traversal (thesis Algorithms 4–8), generic over the vector type. It mirrors the
+//! reference ray caster operation by operation — same sample grid, same lerp order, same LUT
+//! indexing, same heuristic state machine — so that the two agree to rounding.
+
+use super::grid::MacroGrid;
+use super::simd::Simd;
+use crate::raycast::{Compositing, Interp, RenderSettings, HOLE_ALPHA};
+use crate::tf::Lut;
+use crate::volume::{Volume, VoxelData};
+use reprojection::DepthHeuristic;
+
+/// The transfer function, structure of arrays, for gathers.
+pub(crate) struct LutSoa {
+    pub r: Vec<f32>,
+    pub g: Vec<f32>,
+    pub b: Vec<f32>,
+    pub a: Vec<f32>,
+    pub a_raw: Vec<f32>,
+}
+
+impl LutSoa {
+    pub fn new(lut: &Lut) -> Self {
+        let ch = |k: usize| lut.rgba.iter().map(|e| e[k]).collect();
+        Self { r: ch(0), g: ch(1), b: ch(2), a: ch(3), a_raw: lut.alpha_raw.clone() }
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.r.len() * 5 * 4
+    }
+}
+
+/// Voxel data as the gathers read it, in its stored type.
+#[derive(Clone, Copy)]
+pub(crate) enum Voxels<'a> {
+    U8(&'a [u8]),
+    /// u16 voxels viewed as bytes.
+    U16(&'a [u8]),
+    F32(&'a [f32]),
+}
+
+impl<'a> Voxels<'a> {
+    pub fn of(vol: &'a Volume) -> Self {
+        match &vol.data {
+            VoxelData::U8(v) => Voxels::U8(v),
+            VoxelData::U16(v) => Voxels::U16(bytemuck::cast_slice(v)),
+            VoxelData::F32(v) => Voxels::F32(v),
+        }
+    }
+
+    /// Raw values at voxel `idx` and `idx + 1` (the x neighbour), as f32. The second value is
+    /// only ever weighted by 0 when `idx` is the last voxel of a row, but is always finite.
+    #[inline(always)]
+    fn pair<S: Simd>(self, s: S, idx: S::I, m: S::M) -> (S::F, S::F) {
+        match self {
+            Voxels::U8(bytes) => {
+                // One 32-bit gather fetches both neighbours: read at base ≤ idx, shift down.
+                let base = s.imin(idx, s.splat_i(bytes.len() as i32 - 4));
+                let shift = s.imul(s.iadd(idx, s.imul(base, s.splat_i(-1))), s.splat_i(8));
+                let g = s.gather_u32(bytes, base, m);
+                let byte = s.splat_i(0xff);
+                let v0 = s.iand(s.shr(g, shift), byte);
+                let v1 = s.iand(s.shr(g, s.iadd(shift, s.splat_i(8))), byte);
+                (s.to_f(v0), s.to_f(v1))
+            }
+            Voxels::U16(bytes) => {
+                let n = (bytes.len() / 2) as i32;
+                let base = s.imin(idx, s.splat_i(n - 2));
+                let shift = s.imul(s.iadd(idx, s.imul(base, s.splat_i(-1))), s.splat_i(16));
+                let g = s.gather_u32(bytes, s.imul(base, s.splat_i(2)), m);
+                let half = s.splat_i(0xffff);
+                let v0 = s.iand(s.shr(g, shift), half);
+                let v1 = s.iand(s.shr(g, s.iadd(shift, s.splat_i(16))), half);
+                (s.to_f(v0), s.to_f(v1))
+            }
+            Voxels::F32(v) => {
+                let next = s.imin(s.iadd(idx, s.splat_i(1)), s.splat_i(v.len() as i32 - 1));
+                (s.gather(v, idx, m), s.gather(v, next, m))
+            }
+        }
+    }
+}
+
+/// Everything a packet needs, prepared once per frame.
+pub(crate) struct Scene<'a> {
+    pub voxels: Voxels<'a>,
+    pub lut: &'a LutSoa,
+    pub grid: Option<&'a MacroGrid>,
+    pub settings: &'a RenderSettings,
+    pub dt: f32,
+    pub vscale: [f32; 3],
+    pub voff: [f32; 3],
+    pub dim_max: [f32; 3],
+    pub dim_max_i: [i32; 3],
+    pub stride: [i32; 3],
+    pub norm: (f32, f32),
+    pub voxel: [f32; 3],
+    pub lo: [f32; 3],
+    pub hi: [f32; 3],
+}
+
+impl<'a> Scene<'a> {
+    pub fn new(vol: &'a Volume, lut: &'a LutSoa, grid: Option<&'a MacroGrid>, settings: &'a RenderSettings) -> Self {
+        let (vscale, voff) = vol.voxel_transform();
+        let e = vol.extent();
+        let d = vol.dims;
+        Self {
+            voxels: Voxels::of(vol),
+            lut,
+            grid,
+            settings,
+            dt: settings.step(vol),
+            vscale,
+            voff,
+            dim_max: std::array::from_fn(|a| (d[a] - 1) as f32),
+            dim_max_i: std::array::from_fn(|a| d[a] as i32 - 1),
+            stride: [1, d[0] as i32, (d[0] * d[1]) as i32],
+            norm: vol.normalization(),
+            voxel: std::array::from_fn(|a| (e[a] / d[a] as f64) as f32),
+            lo: vol.box_min().as_vec3().to_array(),
+            hi: vol.box_max().as_vec3().to_array(),
+        }
+    }
+}
+
+/// A packet of rays in SoA layout: origins, directions and their box interval.
+#[derive(Clone, Copy)]
+pub(crate) struct Packet<S: Simd> {
+    pub o: [S::F; 3],
+    pub d: [S::F; 3],
+    pub t0: S::F,
+    pub t1: S::F,
+    pub hit: S::M,
+}
+
+pub(crate) struct PacketResult<S: Simd> {
+    pub rgba: [S::F; 4],
+    pub depth_t: S::F,
+    pub has_depth: S::M,
+    pub samples: u32,
+}
+
+/// The depth-heuristic state machine of [`crate::raycast::DepthTracker`], lane-wise.
+struct Tracker<S: Simd> {
+    has_entry: S::M,
+    entry_t: S::F,
+    entry_acc: S::F,
+    exit_t: S::F,
+    peak_a: S::F,
+    peak_t: S::F,
+    grad_v: S::F,
+    grad_t: S::F,
+    has_grad: S::M,
+    prev_a: S::F,
+    crossed: S::M,
+    crossed_t: S::F,
+}
+
+impl<S: Simd> Tracker<S> {
+    fn new(s: S) -> Self {
+        let (z, f) = (s.splat(0.0), s.from_bits(0));
+        Self {
+            has_entry: f,
+            entry_t: z,
+            entry_acc: z,
+            exit_t: z,
+            peak_a: z,
+            peak_t: z,
+            grad_v: z,
+            grad_t: z,
+            has_grad: f,
+            prev_a: z,
+            crossed: f,
+            crossed_t: z,
+        }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, s: S, m: S::M, t: S::F, alpha: S::F, acc: S::F, threshold: S::F) {
+        let zero = s.splat(0.0);
+        let vis = s.and(m, s.gt(alpha, zero));
+        let first = s.andnot(vis, self.has_entry);
+        self.entry_t = s.select(first, t, self.entry_t);
+        self.entry_acc = s.select(first, acc, self.entry_acc);
+        self.has_entry = s.or(self.has_entry, vis);
+        self.exit_t = s.select(vis, t, self.exit_t);
+        let peak = s.and(vis, s.gt(alpha, self.peak_a));
+        self.peak_a = s.select(peak, alpha, self.peak_a);
+        self.peak_t = s.select(peak, t, self.peak_t);
+        let d = s.sub(alpha, self.prev_a);
+        let g = s.max(d, s.sub(zero, d));
+        let grad = s.and(m, s.gt(g, self.grad_v));
+        self.grad_v = s.select(grad, g, self.grad_v);
+        self.grad_t = s.select(grad, t, self.grad_t);
+        self.has_grad = s.or(self.has_grad, grad);
+        self.prev_a = s.select(m, alpha, self.prev_a);
+        let cross = s.andnot(s.and(m, s.ge(acc, threshold)), self.crossed);
+        self.crossed_t = s.select(cross, t, self.crossed_t);
+        self.crossed = s.or(self.crossed, cross);
+    }
+}
+
+#[inline(always)]
+fn lerp<S: Simd>(s: S, a: S::F, b: S::F, t: S::F) -> S::F {
+    s.add(a, s.mul(s.sub(b, a), t))
+}
+
+impl Scene<'_> {
+    /// Normalized value at object-space `p`, as [`crate::Volume`]'s samplers compute it.
+    #[inline(always)]
+    fn sample<S: Simd>(&self, s: S, p: [S::F; 3], m: S::M) -> S::F {
+        let v: [S::F; 3] = std::array::from_fn(|a| s.add(s.mul(p[a], s.splat(self.vscale[a])), s.splat(self.voff[a])));
+        let (ns, no) = (s.splat(self.norm.0), s.splat(self.norm.1));
+        let norm = |x: S::F| s.add(s.mul(x, ns), no);
+        match self.settings.interp {
+            Interp::Nearest => {
+                let i: [S::I; 3] = std::array::from_fn(|a| {
+                    let r = s.max(s.floor(s.add(v[a], s.splat(0.5))), s.splat(0.0));
+                    s.imin(s.to_i(r), s.splat_i(self.dim_max_i[a]))
+                });
+                let idx = self.index(s, i[0], i[1], i[2]);
+                norm(self.voxels.pair(s, idx, m).0)
+            }
+            Interp::Trilinear => {
+                let mut i0 = [s.splat_i(0); 3];
+                let mut i1 = [s.splat_i(0); 3];
+                let mut f = [s.splat(0.0); 3];
+                for a in 0..3 {
+                    let c = s.min(s.max(v[a], s.splat(0.0)), s.splat(self.dim_max[a]));
+                    let fl = s.floor(c);
+                    i0[a] = s.to_i(fl);
+                    i1[a] = s.imin(s.iadd(i0[a], s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
+                    f[a] = s.sub(c, fl);
+                }
+                let pair = |y: S::I, z: S::I| {
+                    let (a, b) = self.voxels.pair(s, self.index(s, i0[0], y, z), m);
+                    lerp(s, norm(a), norm(b), f[0])
+                };
+                let c00 = pair(i0[1], i0[2]);
+                let c10 = pair(i1[1], i0[2]);
+                let c01 = pair(i0[1], i1[2]);
+                let c11 = pair(i1[1], i1[2]);
+                lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn index<S: Simd>(&self, s: S, x: S::I, y: S::I, z: S::I) -> S::I {
+        s.iadd(x, s.iadd(s.imul(y, s.splat_i(self.stride[1])), s.imul(z, s.splat_i(self.stride[2]))))
+    }
+
+    #[inline(always)]
+    fn lut_index<S: Simd>(&self, s: S, v: S::F) -> S::I {
+        let n = self.lut.a.len() as i32;
+        let i = s.to_i(s.add(s.mul(v, s.splat((n - 1) as f32)), s.splat(0.5)));
+        s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
+    }
+
+    /// Blinn–Phong with a headlight from central differences, as the reference shades.
+    #[inline(always)]
+    fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> [S::F; 3] {
+        let Some(sh) = self.settings.shading else { return rgb };
+        let mut g = [s.splat(0.0); 3];
+        for a in 0..3 {
+            let (mut pp, mut pm) = (p, p);
+            pp[a] = s.add(p[a], s.splat(self.voxel[a]));
+            pm[a] = s.sub(p[a], s.splat(self.voxel[a]));
+            g[a] = s.mul(s.sub(self.sample(s, pp, m), self.sample(s, pm, m)), s.splat(0.5));
+        }
+        let dot = |v: [S::F; 3]| s.add(s.add(s.mul(v[0], v[0]), s.mul(v[1], v[1])), s.mul(v[2], v[2]));
+        let defined = s.ge(s.sqrt(dot(g)), s.splat(2e-3));
+        let q: [S::F; 3] = std::array::from_fn(|a| s.div(g[a], s.splat(self.voxel[a])));
+        let inv = s.div(s.splat(1.0), s.sqrt(dot(q)));
+        let n: [S::F; 3] = std::array::from_fn(|a| s.sub(s.splat(0.0), s.mul(q[a], inv)));
+        let neg = |x: S::F| s.sub(s.splat(0.0), x);
+        let ndl = s.add(s.add(s.mul(n[0], neg(d[0])), s.mul(n[1], neg(d[1]))), s.mul(n[2], neg(d[2])));
+        let ndl = s.max(ndl, neg(ndl));
+        let spec =
+            s.mul(s.splat(sh.specular), crate::raycast::pow_int(ndl, sh.shininess, s.splat(1.0), |a, b| s.mul(a, b)));
+        let k = s.add(s.splat(sh.ambient), s.mul(s.splat(sh.diffuse), ndl));
+        rgb.map(|c| s.select(defined, s.min(s.add(s.mul(c, k), spec), s.splat(1.0)), c))
+    }
+
+    #[inline(always)]
+    fn position<S: Simd>(&self, s: S, r: &Packet<S>, t: S::F) -> [S::F; 3] {
+        std::array::from_fn(|a| s.add(r.o[a], s.mul(r.d[a], t)))
+    }
+
+    /// For lanes `m` whose sample at `p` lies in a macro cell the transfer function makes
+    /// transparent: the next sample index past the cell. Returns (skip mask, next k).
+    #[inline(always)]
+    fn skip<S: Simd>(&self, s: S, r: &Packet<S>, p: [S::F; 3], t: S::F, k: S::F, m: S::M) -> (S::M, S::F) {
+        let Some(grid) = self.grid else { return (s.from_bits(0), k) };
+        let cell = grid.cell as f32;
+        let inv_cell = s.splat(1.0 / cell);
+        let mut c = [s.splat_i(0); 3];
+        let mut t_exit = s.splat(f32::INFINITY);
+        for a in 0..3 {
+            let v = s.add(s.mul(p[a], s.splat(self.vscale[a])), s.splat(self.voff[a]));
+            let vc = s.min(s.max(v, s.splat(0.0)), s.splat(self.dim_max[a]));
+            let cf = s.floor(s.mul(vc, inv_cell));
+            c[a] = s.to_i(cf);
+            // Where this axis leaves the cell, in ray parameter.
+            let dv = s.mul(r.d[a], s.splat(self.vscale[a]));
+            let pos = s.gt(dv, s.splat(0.0));
+            let bound = s.mul(s.add(cf, s.select(pos, s.splat(1.0), s.splat(0.0))), s.splat(cell));
+            let moving = s.gt(s.max(dv, s.sub(s.splat(0.0), dv)), s.splat(1e-12));
+            let ta = s.add(t, s.div(s.sub(bound, v), dv));
+            t_exit = s.min(t_exit, s.select(moving, ta, s.splat(f32::INFINITY)));
+        }
+        let ci = s.iadd(
+            c[0],
+            s.iadd(
+                s.imul(c[1], s.splat_i(grid.cells[0] as i32)),
+                s.imul(c[2], s.splat_i((grid.cells[0] * grid.cells[1]) as i32)),
+            ),
+        );
+        let empty = s.and(m, s.gt(s.gather(&grid.empty, ci, m), s.splat(0.5)));
+        // First k with t0 + (k + ½)·Δs ≥ t_exit, and always past the current one.
+        let kk = s.sub(s.div(s.sub(t_exit, r.t0), s.splat(self.dt)), s.splat(0.5));
+        let next = s.max(s.sub(s.splat(0.0), s.floor(s.sub(s.splat(0.0), kk))), s.add(k, s.splat(1.0)));
+        (empty, next)
+    }
+
+    /// Front-to-back compositing with early termination and the depth heuristic.
+    #[inline(always)]
+    pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
+        match self.settings.compositing {
+            Compositing::FrontToBack => self.front_to_back(s, r),
+            Compositing::Mip => self.mip(s, r),
+        }
+    }
+
+    #[inline(always)]
+    fn t_of<S: Simd>(&self, s: S, r: &Packet<S>, k: S::F) -> S::F {
+        s.add(r.t0, s.mul(s.add(k, s.splat(0.5)), s.splat(self.dt)))
+    }
+
+    #[inline(always)]
+    fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
+        let st = self.settings;
+        let (zero, one) = (s.splat(0.0), s.splat(1.0));
+        let (et, thr) = (s.splat(st.early_termination), s.splat(st.threshold));
+        let mut acc = [zero; 4];
+        let mut tr = Tracker::new(s);
+        let mut k = zero;
+        let mut active = r.hit;
+        let mut samples = 0u32;
+        loop {
+            let t = self.t_of(s, r, k);
+            active = s.and(active, s.lt(t, r.t1));
+            if !s.any(active) {
+                break;
+            }
+            let p = self.position(s, r, t);
+            let (empty, k_skip) = self.skip(s, r, p, t, k, active);
+            let m = s.andnot(active, empty);
+            // A skipped cell is a run of zero-opacity samples: its first one still counts.
+            tr.push(s, empty, t, zero, acc[3], thr);
+            if s.any(m) {
+                samples += s.bits(m).count_ones();
+                let v = self.sample(s, p, m);
+                let li = self.lut_index(s, v);
+                let a = s.gather(&self.lut.a, li, m);
+                let lit = s.and(m, s.gt(a, zero));
+                if s.any(lit) {
+                    let rgb = [
+                        s.gather(&self.lut.r, li, lit),
+                        s.gather(&self.lut.g, li, lit),
+                        s.gather(&self.lut.b, li, lit),
+                    ];
+                    let rgb = self.shade(s, p, r.d, rgb, lit);
+                    let w = s.mul(s.sub(one, acc[3]), a);
+                    for c in 0..3 {
+                        acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
+                    }
+                    acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
+                }
+                tr.push(s, m, t, a, acc[3], thr);
+                active = s.andnot(active, s.and(m, s.ge(acc[3], et)));
+            }
+            k = s.select(empty, k_skip, s.add(k, one));
+        }
+        let has = s.and(r.hit, s.ge(acc[3], s.splat(HOLE_ALPHA)));
+        let h = st.heuristic;
+        let (depth_t, found) = match h {
+            DepthHeuristic::Entry => (tr.entry_t, tr.has_entry),
+            DepthHeuristic::Exit => (tr.exit_t, tr.has_entry),
+            DepthHeuristic::Midpoint => (s.mul(s.add(tr.entry_t, tr.exit_t), s.splat(0.5)), tr.has_entry),
+            DepthHeuristic::Peak => (tr.peak_t, tr.has_entry),
+            DepthHeuristic::Threshold => {
+                (s.select(tr.crossed, tr.crossed_t, tr.exit_t), s.or(tr.crossed, tr.has_entry))
+            }
+            DepthHeuristic::Gradient => (tr.grad_t, tr.has_grad),
+            DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => {
+                let target = if h == DepthHeuristic::EntryExitMean {
+                    s.mul(s.add(s.select(tr.has_entry, tr.entry_acc, zero), acc[3]), s.splat(0.5))
+                } else {
+                    s.mul(s.splat(st.relative_threshold), acc[3])
+                };
+                let (t2, f2, n2) = self.second_pass(s, r, target, has);
+                samples += n2;
+                (s.select(f2, t2, tr.exit_t), s.or(f2, tr.has_entry))
+            }
+        };
+        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples }
+    }
+
+    /// The second pass of the two-pass heuristics: the first sample where accumulated opacity
+    /// reaches `target`.
+    #[inline(always)]
+    fn second_pass<S: Simd>(&self, s: S, r: &Packet<S>, target: S::F, lanes: S::M) -> (S::F, S::M, u32) {
+        let (zero, one) = (s.splat(0.0), s.splat(1.0));
+        let (mut a_acc, mut k, mut found_t) = (zero, zero, zero);
+        let (mut active, mut found) = (lanes, s.from_bits(0));
+        let mut samples = 0;
+        loop {
+            let t = self.t_of(s, r, k);
+            active = s.and(active, s.lt(t, r.t1));
+            if !s.any(active) {
+                break;
+            }
+            let p = self.position(s, r, t);
+            let (empty, k_skip) = self.skip(s, r, p, t, k, active);
+            let m = s.andnot(active, empty);
+            if s.any(m) {
+                samples += s.bits(m).count_ones();
+                let a = s.gather(&self.lut.a, self.lut_index(s, self.sample(s, p, m)), m);
+                a_acc = s.select(m, s.add(a_acc, s.mul(s.sub(one, a_acc), a)), a_acc);
+                let hit = s.and(m, s.ge(a_acc, target));
+                found_t = s.select(hit, t, found_t);
+                found = s.or(found, hit);
+                active = s.andnot(active, hit);
+            }
+            k = s.select(empty, k_skip, s.add(k, one));
+        }
+        (found_t, found, samples)
+    }
+
+    /// Maximum intensity projection (no empty-space skipping: the maximum may sit in a cell the
+    /// transfer function hides).
+    #[inline(always)]
+    fn mip<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
+        let mut best = s.splat(f32::NEG_INFINITY);
+        let (mut best_t, mut k) = (r.t0, s.splat(0.0));
+        let mut active = r.hit;
+        let mut any_sample = s.from_bits(0);
+        let mut samples = 0;
+        loop {
+            let t = self.t_of(s, r, k);
+            active = s.and(active, s.lt(t, r.t1));
+            if !s.any(active) {
+                break;
+            }
+            samples += s.bits(active).count_ones();
+            any_sample = s.or(any_sample, active);
+            let v = self.sample(s, self.position(s, r, t), active);
+            let better = s.and(active, s.gt(v, best));
+            best = s.select(better, v, best);
+            best_t = s.select(better, t, best_t);
+            k = s.add(k, s.splat(1.0));
+        }
+        let li = self.lut_index(s, best);
+        let m = any_sample;
+        let a = s.gather(&self.lut.a_raw, li, m);
+        let rgba = [
+            s.mul(s.gather(&self.lut.r, li, m), a),
+            s.mul(s.gather(&self.lut.g, li, m), a),
+            s.mul(s.gather(&self.lut.b, li, m), a),
+            a,
+        ];
+        PacketResult { rgba, depth_t: best_t, has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))), samples }
+    }
+}

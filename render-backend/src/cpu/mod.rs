@@ -1,0 +1,288 @@
+//! The `cpu` backend (thesis chapter 5): SIMD ray packets in SoA layout, fed from a queue of
+//! screen tiles, with empty-space skipping over a macro-cell grid.
+//!
+//! - [`simd`]: the vector-type layer and run-time path selection (all `unsafe` intrinsics);
+//! - [`kernel`]: the packet traversal, generic over the vector type;
+//! - [`grid`]: the min/max macro cells;
+//! - [`tiles`]: the tile queue and the workers.
+//!
+//! The volume is read in its stored type through gathers; the backend's own memory is the LUT
+//! and the grid (see [`CpuRenderer::resident_bytes`]).
+
+mod grid;
+mod kernel;
+pub mod simd;
+pub mod tiles;
+
+pub use grid::MacroGrid;
+pub use simd::SimdPath;
+pub use tiles::{Scheduler, TileSize};
+
+use crate::raycast::{RenderOutput, RenderSettings, RenderStats};
+use crate::tf::TransferFunction;
+use crate::volume::Volume;
+use glam::{DVec4, Vec4};
+use kernel::{LutSoa, Packet, Scene};
+use reprojection::{Camera, DepthBuffer, DepthRange, Frame25D};
+use simd::{Simd, WithSimd};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+use tiles::{DepthOut, TileTarget};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CpuConfig {
+    pub simd: SimdPath,
+    /// Worker threads; 0 means one per core.
+    pub threads: usize,
+    pub tile: TileSize,
+    pub scheduler: Scheduler,
+    pub empty_space_skipping: bool,
+}
+
+impl Default for CpuConfig {
+    fn default() -> Self {
+        Self {
+            simd: SimdPath::best(),
+            threads: 0,
+            tile: TileSize::default(),
+            scheduler: Scheduler::Rayon,
+            empty_space_skipping: true,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CpuError {
+    #[error("the cpu backend needs at least 4 bytes of voxels and fewer than 2^31 bytes (32-bit gather offsets); {0} has {1}")]
+    VolumeSize(String, usize),
+}
+
+pub struct CpuRenderer<'a> {
+    vol: &'a Volume,
+    settings: RenderSettings,
+    lut: LutSoa,
+    grid: Option<MacroGrid>,
+    cfg: CpuConfig,
+    /// Time to build the min/max grid (once per volume).
+    pub grid_build_ms: f64,
+    /// Time of the last transfer-function change (LUT and empty flags).
+    pub classify_ms: f64,
+}
+
+impl<'a> CpuRenderer<'a> {
+    pub fn new(
+        vol: &'a Volume,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: CpuConfig,
+    ) -> Result<Self, CpuError> {
+        let bytes = vol.voxel_bytes();
+        if bytes < 4 || bytes >= i32::MAX as usize / 2 {
+            return Err(CpuError::VolumeSize(vol.name.clone(), bytes));
+        }
+        let t = Instant::now();
+        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(vol));
+        let grid_build_ms = t.elapsed().as_secs_f64() * 1e3;
+        let lut = LutSoa::new(&settings.lut(tf));
+        let mut r = Self { vol, settings, lut, grid, cfg, grid_build_ms, classify_ms: 0.0 };
+        r.set_transfer_function(tf);
+        Ok(r)
+    }
+
+    /// Rebakes the LUT and the grid's empty flags.
+    pub fn set_transfer_function(&mut self, tf: &TransferFunction) {
+        let t = Instant::now();
+        let lut = self.settings.lut(tf);
+        if let Some(g) = &mut self.grid {
+            g.classify(&lut);
+        }
+        self.lut = LutSoa::new(&lut);
+        self.classify_ms = t.elapsed().as_secs_f64() * 1e3;
+    }
+
+    pub fn settings(&self) -> &RenderSettings {
+        &self.settings
+    }
+
+    pub fn config(&self) -> &CpuConfig {
+        &self.cfg
+    }
+
+    /// Share of macro cells the transfer function makes invisible.
+    pub fn empty_fraction(&self) -> f64 {
+        self.grid.as_ref().map_or(0.0, |g| g.empty_fraction())
+    }
+
+    /// Memory the backend holds beyond the (borrowed, stored-type) voxels: LUT and grid.
+    pub fn resident_bytes(&self) -> usize {
+        self.lut.bytes() + self.grid.as_ref().map_or(0, |g| g.bytes())
+    }
+
+    pub fn render(&self, camera: &Camera) -> RenderOutput {
+        let vol = self.vol;
+        let vp = camera.view_proj();
+        let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
+        let mut frame = Frame25D::empty(camera, self.settings.depth_precision, range);
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let depth = match &mut frame.depth {
+            DepthBuffer::U8(d) => DepthOut::U8(d),
+            DepthBuffer::U16(d) => DepthOut::U16(d),
+        };
+        let target = TileTarget::new(&mut frame.color, depth, w, h, self.cfg.tile);
+        let scene = Scene::new(vol, &self.lut, self.grid.as_ref(), &self.settings);
+        let setup = FrameSetup::new(camera, &range, self.settings.depth_precision.steps() as f32);
+        let totals = [AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)];
+        let threads = if self.cfg.threads == 0 { rayon::current_num_threads() } else { self.cfg.threads };
+        tiles::run_workers(threads, self.cfg.scheduler, || {
+            let st = simd::dispatch(self.cfg.simd, TileJob { scene: &scene, setup: &setup, target: &target });
+            totals[0].fetch_add(st.covered_pixels as u64, Ordering::Relaxed);
+            totals[1].fetch_add(st.hole_pixels as u64, Ordering::Relaxed);
+            totals[2].fetch_add(st.samples, Ordering::Relaxed);
+        });
+        let stats = RenderStats {
+            covered_pixels: totals[0].load(Ordering::Relaxed) as usize,
+            hole_pixels: totals[1].load(Ordering::Relaxed) as usize,
+            samples: totals[2].load(Ordering::Relaxed),
+        };
+        RenderOutput { frame, stats }
+    }
+}
+
+/// Per-frame constants of ray setup and depth encoding, in f32.
+struct FrameSetup {
+    /// Columns of (P·MV)⁻¹.
+    inv: [Vec4; 4],
+    /// Rows 2 and 3 of P·MV: clip z and w.
+    clip_z: Vec4,
+    clip_w: Vec4,
+    vp: [f32; 4],
+    range: (f32, f32),
+    steps: f32,
+}
+
+impl FrameSetup {
+    fn new(cam: &Camera, range: &DepthRange, steps: f32) -> Self {
+        let m = cam.view_proj();
+        let inv = m.inverse();
+        let row = |r: usize| -> Vec4 { DVec4::new(m.col(0)[r], m.col(1)[r], m.col(2)[r], m.col(3)[r]).as_vec4() };
+        let v = cam.viewport;
+        Self {
+            inv: [0, 1, 2, 3].map(|c| inv.col(c).as_vec4()),
+            clip_z: row(2),
+            clip_w: row(3),
+            vp: [v.l as f32, v.b as f32, v.w as f32, v.h as f32],
+            range: (range.near as f32, range.far as f32),
+            steps,
+        }
+    }
+}
+
+struct TileJob<'s, 'a> {
+    scene: &'s Scene<'a>,
+    setup: &'s FrameSetup,
+    target: &'s TileTarget<'s>,
+}
+
+impl WithSimd for TileJob<'_, '_> {
+    type Output = RenderStats;
+
+    #[inline(always)]
+    fn run<S: Simd>(self, s: S) -> RenderStats {
+        let mut st = RenderStats::default();
+        while let Some(mut tw) = self.target.next_tile() {
+            let t = tw.tile;
+            for y in t.y0..t.y1 {
+                let mut x = t.x0;
+                while x < t.x1 {
+                    let n = (t.x1 - x).min(S::LANES);
+                    self.packet(s, x, y, n, &mut tw, &mut st);
+                    x += n;
+                }
+            }
+        }
+        st
+    }
+}
+
+impl TileJob<'_, '_> {
+    /// Ray setup (thesis Algorithm 2) for `n` pixels of row `y` from column `x`, traversal, and
+    /// the pixels written out.
+    #[inline(always)]
+    fn packet<S: Simd>(&self, s: S, x: usize, y: usize, n: usize, tw: &mut tiles::TileWriter, st: &mut RenderStats) {
+        let f = self.setup;
+        let sc = self.scene;
+        let [l, b, vw, vh] = f.vp;
+        let mut u = [0f32; 16];
+        for (k, u) in u.iter_mut().enumerate() {
+            let xw = l + (x + k) as f32 + 0.5;
+            *u = 2.0 * (xw - l) / vw - 1.0;
+        }
+        let yw = b + vh - y as f32 - 0.5;
+        let v = 2.0 * (yw - b) / vh - 1.0;
+        let u = s.load(&u);
+        let valid = s.from_bits((1u32 << n) - 1);
+        // Homogeneous near (z = 0) and far (z = 1) points: inv · (u, v, z, 1).
+        let near: [S::F; 4] =
+            std::array::from_fn(|r| s.mul_add(u, s.splat(f.inv[0][r]), s.splat(v * f.inv[1][r] + f.inv[3][r])));
+        let far: [S::F; 4] = std::array::from_fn(|r| s.add(near[r], s.splat(f.inv[2][r])));
+        let o: [S::F; 3] = std::array::from_fn(|r| s.div(near[r], near[3]));
+        let p1: [S::F; 3] = std::array::from_fn(|r| s.div(far[r], far[3]));
+        let dir: [S::F; 3] = std::array::from_fn(|r| s.sub(p1[r], o[r]));
+        let len = s.sqrt(s.add(s.add(s.mul(dir[0], dir[0]), s.mul(dir[1], dir[1])), s.mul(dir[2], dir[2])));
+        let d: [S::F; 3] = std::array::from_fn(|r| s.div(dir[r], len));
+        // Slab test, robust to rays parallel to a face.
+        let (inf, zero) = (s.splat(f32::INFINITY), s.splat(0.0));
+        let (mut t0, mut t1) = (zero, inf);
+        for a in 0..3 {
+            let (lo, hi) = (s.splat(sc.lo[a]), s.splat(sc.hi[a]));
+            let inv = s.div(s.splat(1.0), d[a]);
+            let (ta, tb) = (s.mul(s.sub(lo, o[a]), inv), s.mul(s.sub(hi, o[a]), inv));
+            let parallel = s.eq(d[a], zero);
+            let inside = s.and(s.ge(o[a], lo), s.le(o[a], hi));
+            let neg_inf = s.splat(f32::NEG_INFINITY);
+            let tmin = s.select(parallel, s.select(inside, neg_inf, inf), s.min(ta, tb));
+            let tmax = s.select(parallel, s.select(inside, inf, neg_inf), s.max(ta, tb));
+            t0 = s.max(t0, tmin);
+            t1 = s.min(t1, tmax);
+        }
+        let hit = s.and(valid, s.gt(t1, t0));
+        let bits = s.bits(hit);
+        if bits == 0 {
+            return;
+        }
+        let r = sc.trace(s, &Packet { o, d, t0, t1, hit });
+        st.samples += r.samples as u64;
+        st.covered_pixels += bits.count_ones() as usize;
+        st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
+        // Depth: window z of the depth point, normalized to the depth range and quantized.
+        let p: [S::F; 3] = std::array::from_fn(|a| s.add(o[a], s.mul(d[a], r.depth_t)));
+        let dot = |row: Vec4| {
+            s.add(
+                s.add(s.add(s.mul(p[0], s.splat(row.x)), s.mul(p[1], s.splat(row.y))), s.mul(p[2], s.splat(row.z))),
+                s.splat(row.w),
+            )
+        };
+        let z = s.div(dot(f.clip_z), dot(f.clip_w));
+        let span = f.range.1 - f.range.0;
+        let dn = if span > 0.0 { s.div(s.sub(z, s.splat(f.range.0)), s.splat(span)) } else { zero };
+        let dn = s.min(s.max(dn, zero), s.splat(1.0));
+        let code = s.to_i(s.floor(s.add(s.mul(dn, s.splat(f.steps)), s.splat(1.5))));
+        let code = s.select_i(r.has_depth, code, s.splat_i(0));
+        let to8 = |c: S::F| {
+            let c = s.min(s.max(c, zero), s.splat(1.0));
+            s.to_i(s.floor(s.add(s.mul(c, s.splat(255.0)), s.splat(0.5))))
+        };
+        let (cr, cg, cb, ca) = (
+            s.to_array_i(to8(r.rgba[0])),
+            s.to_array_i(to8(r.rgba[1])),
+            s.to_array_i(to8(r.rgba[2])),
+            s.to_array_i(to8(r.rgba[3])),
+        );
+        let code = s.to_array_i(code);
+        for k in 0..n {
+            if bits & (1 << k) != 0 {
+                tw.put(x + k, y, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16);
+            }
+        }
+    }
+}

@@ -1,0 +1,178 @@
+//! The thin vector-type layer (thesis 5.1.3): one trait, so the packet traversal reads like the
+//! scalar code, and one implementation per instruction set.
+//!
+//! All `unsafe` of the CPU backend lives in this module and in [`super::tiles`]. The invariant
+//! that makes the intrinsics sound is that a value of an ISA type (e.g. [`Avx512`]) exists only
+//! after run-time detection found that ISA: its constructor is `detect()`, which checks
+//! `is_x86_feature_detected!`. Gathers clamp their indices into the slice they read, so no
+//! lane ever reads out of bounds, whatever the caller passes.
+
+mod scalar;
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
+pub use scalar::Scalar;
+#[cfg(target_arch = "x86_64")]
+pub use x86::{Avx2, Avx512, Sse41};
+
+/// Lane-wise f32 (`F`), i32 (`I`) and mask (`M`) vectors of one instruction set.
+pub trait Simd: Copy + Send + Sync + 'static {
+    const LANES: usize;
+    const NAME: &'static str;
+    type F: Copy;
+    type I: Copy;
+    type M: Copy;
+
+    fn splat(self, v: f32) -> Self::F;
+    fn splat_i(self, v: i32) -> Self::I;
+    /// Loads the first `LANES` values.
+    fn load(self, v: &[f32; 16]) -> Self::F;
+    fn to_array(self, v: Self::F) -> [f32; 16];
+    fn to_array_i(self, v: Self::I) -> [i32; 16];
+
+    fn add(self, a: Self::F, b: Self::F) -> Self::F;
+    fn sub(self, a: Self::F, b: Self::F) -> Self::F;
+    fn mul(self, a: Self::F, b: Self::F) -> Self::F;
+    fn div(self, a: Self::F, b: Self::F) -> Self::F;
+    /// a·b + c, fused where the ISA has FMA.
+    fn mul_add(self, a: Self::F, b: Self::F, c: Self::F) -> Self::F;
+    fn min(self, a: Self::F, b: Self::F) -> Self::F;
+    fn max(self, a: Self::F, b: Self::F) -> Self::F;
+    fn sqrt(self, a: Self::F) -> Self::F;
+    fn floor(self, a: Self::F) -> Self::F;
+    /// Truncation toward zero; NaN and out-of-range give i32::MIN.
+    fn to_i(self, a: Self::F) -> Self::I;
+    fn to_f(self, a: Self::I) -> Self::F;
+
+    fn iadd(self, a: Self::I, b: Self::I) -> Self::I;
+    fn imul(self, a: Self::I, b: Self::I) -> Self::I;
+    fn imin(self, a: Self::I, b: Self::I) -> Self::I;
+    fn imax(self, a: Self::I, b: Self::I) -> Self::I;
+    fn iand(self, a: Self::I, b: Self::I) -> Self::I;
+    /// Logical right shift per lane; counts of 32 or more give 0.
+    fn shr(self, a: Self::I, count: Self::I) -> Self::I;
+
+    fn lt(self, a: Self::F, b: Self::F) -> Self::M;
+    fn le(self, a: Self::F, b: Self::F) -> Self::M;
+    fn gt(self, a: Self::F, b: Self::F) -> Self::M;
+    fn ge(self, a: Self::F, b: Self::F) -> Self::M;
+    fn eq(self, a: Self::F, b: Self::F) -> Self::M;
+    fn and(self, a: Self::M, b: Self::M) -> Self::M;
+    fn or(self, a: Self::M, b: Self::M) -> Self::M;
+    /// a ∧ ¬b.
+    fn andnot(self, a: Self::M, b: Self::M) -> Self::M;
+    fn any(self, m: Self::M) -> bool;
+    /// Bit k set when lane k is.
+    fn bits(self, m: Self::M) -> u32;
+    fn from_bits(self, bits: u32) -> Self::M;
+    /// m ? a : b.
+    fn select(self, m: Self::M, a: Self::F, b: Self::F) -> Self::F;
+    fn select_i(self, m: Self::M, a: Self::I, b: Self::I) -> Self::I;
+
+    /// `table[idx]` on active lanes (idx clamped into the table), 0 elsewhere.
+    fn gather(self, table: &[f32], idx: Self::I, m: Self::M) -> Self::F;
+    /// Four little-endian bytes at `clamp(idx, 0, len − 4)` on active lanes, 0 elsewhere.
+    /// `bytes` must hold at least 4 bytes.
+    fn gather_u32(self, bytes: &[u8], idx: Self::I, m: Self::M) -> Self::I;
+}
+
+/// The instruction sets, best first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum SimdPath {
+    Avx512,
+    Avx2,
+    Sse41,
+    Scalar,
+}
+
+impl SimdPath {
+    pub const ALL: [SimdPath; 4] = [SimdPath::Avx512, SimdPath::Avx2, SimdPath::Sse41, SimdPath::Scalar];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SimdPath::Avx512 => "avx512",
+            SimdPath::Avx2 => "avx2",
+            SimdPath::Sse41 => "sse41",
+            SimdPath::Scalar => "scalar",
+        }
+    }
+
+    pub fn lanes(self) -> usize {
+        match self {
+            SimdPath::Avx512 => 16,
+            SimdPath::Avx2 => 8,
+            SimdPath::Sse41 => 4,
+            SimdPath::Scalar => 1,
+        }
+    }
+
+    /// Whether this CPU runs the path.
+    pub fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                SimdPath::Avx512 => Avx512::detect().is_some(),
+                SimdPath::Avx2 => Avx2::detect().is_some(),
+                SimdPath::Sse41 => Sse41::detect().is_some(),
+                SimdPath::Scalar => true,
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == SimdPath::Scalar
+        }
+    }
+
+    /// The best path this CPU runs.
+    pub fn best() -> Self {
+        Self::ALL.into_iter().find(|p| p.supported()).unwrap_or(SimdPath::Scalar)
+    }
+}
+
+impl std::str::FromStr for SimdPath {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::best()),
+            _ => Self::ALL
+                .into_iter()
+                .find(|p| p.name() == s)
+                .ok_or_else(|| format!("unknown SIMD path '{s}' (expected auto, avx512, avx2, sse41 or scalar)")),
+        }
+    }
+}
+
+/// Code generic over the vector type, run on one path by [`dispatch`]. Implementations must
+/// mark `run` `#[inline(always)]` (and everything it calls), so that it compiles inside the
+/// path's `#[target_feature]` entry point and the intrinsics inline.
+pub trait WithSimd {
+    type Output;
+    fn run<S: Simd>(self, s: S) -> Self::Output;
+}
+
+/// Runs `w` on `path`, or on the scalar path when this CPU lacks it.
+pub fn dispatch<W: WithSimd>(path: SimdPath, w: W) -> W::Output {
+    #[cfg(target_arch = "x86_64")]
+    {
+        match path {
+            SimdPath::Avx512 => {
+                if let Some(s) = Avx512::detect() {
+                    return x86::run_avx512(s, w);
+                }
+            }
+            SimdPath::Avx2 => {
+                if let Some(s) = Avx2::detect() {
+                    return x86::run_avx2(s, w);
+                }
+            }
+            SimdPath::Sse41 => {
+                if let Some(s) = Sse41::detect() {
+                    return x86::run_sse41(s, w);
+                }
+            }
+            SimdPath::Scalar => {}
+        }
+    }
+    let _ = path;
+    w.run(Scalar)
+}

@@ -1,0 +1,584 @@
+//! AVX-512 (16 lanes, mask registers, hardware gathers), AVX2 + FMA (8 lanes, gathers) and
+//! SSE4.1 (4 lanes; gathers emulated by storing the indices and loading one by one, thesis 5.1.4).
+//!
+//! SAFETY, for every `unsafe` block in this file: the intrinsics need the ISA of the type whose
+//! method runs, and a value of that type exists only through its `detect()`, which returns `None`
+//! unless the CPU reports the features. Pointer-taking gathers read `slice.as_ptr()` at indices
+//! clamped to the slice first (see `clamp_idx`), so every lane reads inside the slice.
+#![allow(clippy::missing_safety_doc)]
+
+use super::Simd;
+use std::arch::x86_64::*;
+
+macro_rules! detect_type {
+    ($name:ident, $($feat:tt),+) => {
+        #[derive(Clone, Copy, Debug)]
+        pub struct $name(());
+        impl $name {
+            /// `Some` only when the CPU supports the instruction set.
+            pub fn detect() -> Option<Self> {
+                ($(std::arch::is_x86_feature_detected!($feat))&&+).then_some(Self(()))
+            }
+        }
+    };
+}
+
+detect_type!(Avx512, "avx512f", "avx512bw", "avx512vl", "avx2", "fma");
+detect_type!(Avx2, "avx2", "fma");
+detect_type!(Sse41, "sse4.1");
+
+// ---------------------------------------------------------------------------------------------
+// AVX-512
+
+impl Simd for Avx512 {
+    const LANES: usize = 16;
+    const NAME: &'static str = "avx512";
+    type F = __m512;
+    type I = __m512i;
+    type M = __mmask16;
+
+    #[inline(always)]
+    fn splat(self, v: f32) -> __m512 {
+        unsafe { _mm512_set1_ps(v) }
+    }
+    #[inline(always)]
+    fn splat_i(self, v: i32) -> __m512i {
+        unsafe { _mm512_set1_epi32(v) }
+    }
+    #[inline(always)]
+    fn load(self, v: &[f32; 16]) -> __m512 {
+        unsafe { _mm512_loadu_ps(v.as_ptr()) }
+    }
+    #[inline(always)]
+    fn to_array(self, v: __m512) -> [f32; 16] {
+        let mut a = [0f32; 16];
+        unsafe { _mm512_storeu_ps(a.as_mut_ptr(), v) };
+        a
+    }
+    #[inline(always)]
+    fn to_array_i(self, v: __m512i) -> [i32; 16] {
+        let mut a = [0i32; 16];
+        unsafe { _mm512_storeu_si512(a.as_mut_ptr() as *mut _, v) };
+        a
+    }
+    #[inline(always)]
+    fn add(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn div(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_div_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul_add(self, a: __m512, b: __m512, c: __m512) -> __m512 {
+        unsafe { _mm512_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    fn min(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn max(self, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(self, a: __m512) -> __m512 {
+        unsafe { _mm512_sqrt_ps(a) }
+    }
+    #[inline(always)]
+    fn floor(self, a: __m512) -> __m512 {
+        unsafe { _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(a) }
+    }
+    #[inline(always)]
+    fn to_i(self, a: __m512) -> __m512i {
+        unsafe { _mm512_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    fn to_f(self, a: __m512i) -> __m512 {
+        unsafe { _mm512_cvtepi32_ps(a) }
+    }
+    #[inline(always)]
+    fn iadd(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_add_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imul(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_mullo_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imin(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_min_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imax(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_max_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn iand(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_and_si512(a, b) }
+    }
+    #[inline(always)]
+    fn shr(self, a: __m512i, count: __m512i) -> __m512i {
+        unsafe { _mm512_srlv_epi32(a, count) }
+    }
+    #[inline(always)]
+    fn lt(self, a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn le(self, a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_LE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn gt(self, a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn ge(self, a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_GE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn eq(self, a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn and(self, a: __mmask16, b: __mmask16) -> __mmask16 {
+        a & b
+    }
+    #[inline(always)]
+    fn or(self, a: __mmask16, b: __mmask16) -> __mmask16 {
+        a | b
+    }
+    #[inline(always)]
+    fn andnot(self, a: __mmask16, b: __mmask16) -> __mmask16 {
+        a & !b
+    }
+    #[inline(always)]
+    fn any(self, m: __mmask16) -> bool {
+        m != 0
+    }
+    #[inline(always)]
+    fn bits(self, m: __mmask16) -> u32 {
+        m as u32
+    }
+    #[inline(always)]
+    fn from_bits(self, bits: u32) -> __mmask16 {
+        bits as u16
+    }
+    #[inline(always)]
+    fn select(self, m: __mmask16, a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_mask_blend_ps(m, b, a) }
+    }
+    #[inline(always)]
+    fn select_i(self, m: __mmask16, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_mask_blend_epi32(m, b, a) }
+    }
+    #[inline(always)]
+    fn gather(self, table: &[f32], idx: __m512i, m: __mmask16) -> __m512 {
+        let idx = clamp_idx(self, idx, table.len() as i32 - 1);
+        unsafe { _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, table.as_ptr() as _) }
+    }
+    #[inline(always)]
+    fn gather_u32(self, bytes: &[u8], idx: __m512i, m: __mmask16) -> __m512i {
+        let idx = clamp_idx(self, idx, bytes.len() as i32 - 4);
+        unsafe { _mm512_mask_i32gather_epi32::<1>(_mm512_setzero_si512(), m, idx, bytes.as_ptr() as _) }
+    }
+}
+
+/// Indices clamped to [0, max]: the bound that keeps gathers inside their slice.
+#[inline(always)]
+fn clamp_idx<S: Simd>(s: S, idx: S::I, max: i32) -> S::I {
+    s.imin(s.imax(idx, s.splat_i(0)), s.splat_i(max))
+}
+
+// ---------------------------------------------------------------------------------------------
+// AVX2 + FMA
+
+impl Simd for Avx2 {
+    const LANES: usize = 8;
+    const NAME: &'static str = "avx2";
+    type F = __m256;
+    type I = __m256i;
+    type M = __m256;
+
+    #[inline(always)]
+    fn splat(self, v: f32) -> __m256 {
+        unsafe { _mm256_set1_ps(v) }
+    }
+    #[inline(always)]
+    fn splat_i(self, v: i32) -> __m256i {
+        unsafe { _mm256_set1_epi32(v) }
+    }
+    #[inline(always)]
+    fn load(self, v: &[f32; 16]) -> __m256 {
+        unsafe { _mm256_loadu_ps(v.as_ptr()) }
+    }
+    #[inline(always)]
+    fn to_array(self, v: __m256) -> [f32; 16] {
+        let mut a = [0f32; 16];
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
+        a
+    }
+    #[inline(always)]
+    fn to_array_i(self, v: __m256i) -> [i32; 16] {
+        let mut a = [0i32; 16];
+        unsafe { _mm256_storeu_si256(a.as_mut_ptr() as *mut __m256i, v) };
+        a
+    }
+    #[inline(always)]
+    fn add(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn div(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_div_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul_add(self, a: __m256, b: __m256, c: __m256) -> __m256 {
+        unsafe { _mm256_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    fn min(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn max(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(self, a: __m256) -> __m256 {
+        unsafe { _mm256_sqrt_ps(a) }
+    }
+    #[inline(always)]
+    fn floor(self, a: __m256) -> __m256 {
+        unsafe { _mm256_floor_ps(a) }
+    }
+    #[inline(always)]
+    fn to_i(self, a: __m256) -> __m256i {
+        unsafe { _mm256_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    fn to_f(self, a: __m256i) -> __m256 {
+        unsafe { _mm256_cvtepi32_ps(a) }
+    }
+    #[inline(always)]
+    fn iadd(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_add_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imul(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_mullo_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imin(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_min_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imax(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_max_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn iand(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_and_si256(a, b) }
+    }
+    #[inline(always)]
+    fn shr(self, a: __m256i, count: __m256i) -> __m256i {
+        unsafe { _mm256_srlv_epi32(a, count) }
+    }
+    #[inline(always)]
+    fn lt(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_LT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn le(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_LE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn gt(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_GT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn ge(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_GE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn eq(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_EQ_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn and(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_and_ps(a, b) }
+    }
+    #[inline(always)]
+    fn or(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_or_ps(a, b) }
+    }
+    #[inline(always)]
+    fn andnot(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_andnot_ps(b, a) }
+    }
+    #[inline(always)]
+    fn any(self, m: __m256) -> bool {
+        unsafe { _mm256_movemask_ps(m) != 0 }
+    }
+    #[inline(always)]
+    fn bits(self, m: __m256) -> u32 {
+        unsafe { _mm256_movemask_ps(m) as u32 }
+    }
+    #[inline(always)]
+    fn from_bits(self, bits: u32) -> __m256 {
+        unsafe {
+            let lane = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+            let b = _mm256_and_si256(_mm256_set1_epi32(bits as i32), lane);
+            _mm256_castsi256_ps(_mm256_cmpeq_epi32(b, lane))
+        }
+    }
+    #[inline(always)]
+    fn select(self, m: __m256, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_blendv_ps(b, a, m) }
+    }
+    #[inline(always)]
+    fn select_i(self, m: __m256, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(b), _mm256_castsi256_ps(a), m)) }
+    }
+    #[inline(always)]
+    fn gather(self, table: &[f32], idx: __m256i, m: __m256) -> __m256 {
+        let idx = clamp_idx(self, idx, table.len() as i32 - 1);
+        unsafe { _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), table.as_ptr() as _, idx, m) }
+    }
+    #[inline(always)]
+    fn gather_u32(self, bytes: &[u8], idx: __m256i, m: __m256) -> __m256i {
+        let idx = clamp_idx(self, idx, bytes.len() as i32 - 4);
+        unsafe {
+            _mm256_mask_i32gather_epi32::<1>(_mm256_setzero_si256(), bytes.as_ptr() as _, idx, _mm256_castps_si256(m))
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// SSE4.1
+
+impl Simd for Sse41 {
+    const LANES: usize = 4;
+    const NAME: &'static str = "sse41";
+    type F = __m128;
+    type I = __m128i;
+    type M = __m128;
+
+    #[inline(always)]
+    fn splat(self, v: f32) -> __m128 {
+        unsafe { _mm_set1_ps(v) }
+    }
+    #[inline(always)]
+    fn splat_i(self, v: i32) -> __m128i {
+        unsafe { _mm_set1_epi32(v) }
+    }
+    #[inline(always)]
+    fn load(self, v: &[f32; 16]) -> __m128 {
+        unsafe { _mm_loadu_ps(v.as_ptr()) }
+    }
+    #[inline(always)]
+    fn to_array(self, v: __m128) -> [f32; 16] {
+        let mut a = [0f32; 16];
+        unsafe { _mm_storeu_ps(a.as_mut_ptr(), v) };
+        a
+    }
+    #[inline(always)]
+    fn to_array_i(self, v: __m128i) -> [i32; 16] {
+        let mut a = [0i32; 16];
+        unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
+        a
+    }
+    #[inline(always)]
+    fn add(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn div(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_div_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul_add(self, a: __m128, b: __m128, c: __m128) -> __m128 {
+        unsafe { _mm_add_ps(_mm_mul_ps(a, b), c) }
+    }
+    #[inline(always)]
+    fn min(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn max(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(self, a: __m128) -> __m128 {
+        unsafe { _mm_sqrt_ps(a) }
+    }
+    #[inline(always)]
+    fn floor(self, a: __m128) -> __m128 {
+        unsafe { _mm_floor_ps(a) }
+    }
+    #[inline(always)]
+    fn to_i(self, a: __m128) -> __m128i {
+        unsafe { _mm_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    fn to_f(self, a: __m128i) -> __m128 {
+        unsafe { _mm_cvtepi32_ps(a) }
+    }
+    #[inline(always)]
+    fn iadd(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_add_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imul(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_mullo_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imin(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_min_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn imax(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_max_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn iand(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_and_si128(a, b) }
+    }
+    #[inline(always)]
+    fn shr(self, a: __m128i, count: __m128i) -> __m128i {
+        // No variable shift before AVX2: lane by lane.
+        let (a, c) = (self.to_array_i(a), self.to_array_i(count));
+        let s = |k: usize| if (0..32).contains(&c[k]) { ((a[k] as u32) >> c[k]) as i32 } else { 0 };
+        unsafe { _mm_setr_epi32(s(0), s(1), s(2), s(3)) }
+    }
+    #[inline(always)]
+    fn lt(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmplt_ps(a, b) }
+    }
+    #[inline(always)]
+    fn le(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmple_ps(a, b) }
+    }
+    #[inline(always)]
+    fn gt(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmpgt_ps(a, b) }
+    }
+    #[inline(always)]
+    fn ge(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmpge_ps(a, b) }
+    }
+    #[inline(always)]
+    fn eq(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmpeq_ps(a, b) }
+    }
+    #[inline(always)]
+    fn and(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_and_ps(a, b) }
+    }
+    #[inline(always)]
+    fn or(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_or_ps(a, b) }
+    }
+    #[inline(always)]
+    fn andnot(self, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_andnot_ps(b, a) }
+    }
+    #[inline(always)]
+    fn any(self, m: __m128) -> bool {
+        unsafe { _mm_movemask_ps(m) != 0 }
+    }
+    #[inline(always)]
+    fn bits(self, m: __m128) -> u32 {
+        unsafe { _mm_movemask_ps(m) as u32 }
+    }
+    #[inline(always)]
+    fn from_bits(self, bits: u32) -> __m128 {
+        unsafe {
+            let lane = _mm_setr_epi32(1, 2, 4, 8);
+            let b = _mm_and_si128(_mm_set1_epi32(bits as i32), lane);
+            _mm_castsi128_ps(_mm_cmpeq_epi32(b, lane))
+        }
+    }
+    #[inline(always)]
+    fn select(self, m: __m128, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_blendv_ps(b, a, m) }
+    }
+    #[inline(always)]
+    fn select_i(self, m: __m128, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_castps_si128(_mm_blendv_ps(_mm_castsi128_ps(b), _mm_castsi128_ps(a), m)) }
+    }
+    #[inline(always)]
+    fn gather(self, table: &[f32], idx: __m128i, m: __m128) -> __m128 {
+        let (i, on) = (self.to_array_i(idx), self.bits(m));
+        let g = |k: usize| if on & (1 << k) != 0 { table[(i[k].max(0) as usize).min(table.len() - 1)] } else { 0.0 };
+        unsafe { _mm_setr_ps(g(0), g(1), g(2), g(3)) }
+    }
+    #[inline(always)]
+    fn gather_u32(self, bytes: &[u8], idx: __m128i, m: __m128) -> __m128i {
+        let (i, on) = (self.to_array_i(idx), self.bits(m));
+        let g = |k: usize| {
+            if on & (1 << k) == 0 {
+                return 0;
+            }
+            let j = (i[k].max(0) as usize).min(bytes.len() - 4);
+            i32::from_le_bytes([bytes[j], bytes[j + 1], bytes[j + 2], bytes[j + 3]])
+        };
+        unsafe { _mm_setr_epi32(g(0), g(1), g(2), g(3)) }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Entry points: the generic code compiles inside these, with the path's features enabled.
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+unsafe fn avx512_entry<W: super::WithSimd>(s: Avx512, w: W) -> W::Output {
+    w.run(s)
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2_entry<W: super::WithSimd>(s: Avx2, w: W) -> W::Output {
+    w.run(s)
+}
+
+#[target_feature(enable = "sse4.1")]
+unsafe fn sse41_entry<W: super::WithSimd>(s: Sse41, w: W) -> W::Output {
+    w.run(s)
+}
+
+/// The token proves the CPU has the features.
+pub(super) fn run_avx512<W: super::WithSimd>(s: Avx512, w: W) -> W::Output {
+    unsafe { avx512_entry(s, w) }
+}
+
+pub(super) fn run_avx2<W: super::WithSimd>(s: Avx2, w: W) -> W::Output {
+    unsafe { avx2_entry(s, w) }
+}
+
+pub(super) fn run_sse41<W: super::WithSimd>(s: Sse41, w: W) -> W::Output {
+    unsafe { sse41_entry(s, w) }
+}

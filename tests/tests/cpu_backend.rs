@@ -1,0 +1,182 @@
+//! The SIMD packet ray caster against the scalar reference, generated once per SIMD path (as
+//! vello does per backend). Tolerances, from the issue: max channel difference ≤ 2/255, PSNR ≥
+//! 50 dB, and depth within one quantization step on ≥ 99.9 % of pixels. The fast paths differ
+//! from the reference only by f32 rounding (ray setup in f32 instead of f64, FMA), which moves a
+//! sample by far less than a voxel; the budget covers the rare LUT-bin or early-termination flip
+//! that rounding causes at a sharp transfer-function step.
+
+use render_backend::cpu::{CpuConfig, CpuRenderer, Scheduler, SimdPath, TileSize};
+use render_backend::raycast::Reference;
+use render_backend::{io, Compositing, Interp, RenderSettings, Shading, TransferFunction, Volume};
+use reprojection::metrics::psnr_masked;
+use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
+use voxwarp_tests::brainsmall;
+
+const MAX_CHANNEL_DIFF: u8 = 2;
+const MIN_PSNR_DB: f64 = 50.0;
+const MIN_DEPTH_AGREEMENT: f64 = 0.999;
+
+fn volumes() -> Vec<(Volume, &'static str)> {
+    let mut v: Vec<(Volume, &str)> =
+        ["builtin:marschner-lobb:48", "builtin:nested-spheres:48", "builtin:gradient", "builtin:sphere:48"]
+            .iter()
+            .zip(["ramp", "gray", "translucent", "iso"])
+            .map(|(s, tf)| (io::load(s, &Default::default()).unwrap(), tf))
+            .collect();
+    if brainsmall().is_some() {
+        v.push((io::load("brainsmall", &Default::default()).unwrap(), "iso:0.25"));
+    }
+    v
+}
+
+struct Compare {
+    max_diff: u8,
+    psnr: f64,
+    depth_agree: f64,
+}
+
+fn compare(a: &Frame25D, b: &Frame25D) -> Compare {
+    let max_diff = a.color.iter().zip(&b.color).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+    let psnr = psnr_masked(&a.color, &b.color, |_| true);
+    let n = a.pixel_count();
+    let ok = (0..n)
+        .filter(|&i| {
+            let (p, q) = (a.depth.code(i), b.depth.code(i));
+            (p == 0) == (q == 0) && p.abs_diff(q) <= 1
+        })
+        .count();
+    Compare { max_diff, psnr: if psnr.is_nan() { f64::INFINITY } else { psnr }, depth_agree: ok as f64 / n as f64 }
+}
+
+fn check_path(path: SimdPath) {
+    if !path.supported() {
+        if std::env::var("CI").is_ok_and(|v| v == "true") && path == SimdPath::Sse41 {
+            panic!("CI machine lacks SSE4.1");
+        }
+        println!("SKIP {}: this CPU lacks it", path.name());
+        return;
+    }
+    let settings_sets: Vec<(&str, RenderSettings)> = vec![
+        ("trilinear", RenderSettings::default()),
+        ("nearest", RenderSettings { interp: Interp::Nearest, heuristic: DepthHeuristic::Entry, ..Default::default() }),
+        (
+            "shaded",
+            RenderSettings {
+                shading: Some(Shading::default()),
+                heuristic: DepthHeuristic::Threshold,
+                ..Default::default()
+            },
+        ),
+        ("mip", RenderSettings { compositing: Compositing::Mip, ..Default::default() }),
+        (
+            "16-bit half-step",
+            RenderSettings {
+                depth_precision: DepthPrecision::Bits16,
+                step_voxels: 0.5,
+                heuristic: DepthHeuristic::EntryExitMean,
+                ..Default::default()
+            },
+        ),
+    ];
+    let vp = Viewport::new(61, 47); // odd sizes: partial packets at every tile edge
+    let mut checked = 0;
+    let mut worst = (0u8, f64::INFINITY, 1.0f64);
+    for (vol, tf_name) in volumes() {
+        let tf = TransferFunction::from_spec(tf_name).unwrap();
+        for (yaw, pitch, dist) in [(0.0, 0.0, 1.0), (37.0, 21.0, 0.8), (200.0, -65.0, 0.6)] {
+            let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, dist, 45.0, vp);
+            let mut cases = settings_sets.clone();
+            if yaw == 37.0 {
+                for h in DepthHeuristic::ALL {
+                    cases.push(("heuristic", RenderSettings { heuristic: h, ..Default::default() }));
+                }
+            }
+            for (label, settings) in cases {
+                let lut = settings.lut(&tf);
+                let want = Reference::new(&vol, &lut, &settings).render(&cam);
+                for skip in [true, false] {
+                    let cfg = CpuConfig {
+                        simd: path,
+                        empty_space_skipping: skip,
+                        tile: TileSize { w: 16, h: 8 },
+                        ..Default::default()
+                    };
+                    let got = CpuRenderer::new(&vol, &tf, settings.clone(), cfg).unwrap().render(&cam);
+                    let c = compare(&want.frame, &got.frame);
+                    worst = (worst.0.max(c.max_diff), worst.1.min(c.psnr), worst.2.min(c.depth_agree));
+                    let what = format!(
+                        "{} {} {tf_name} yaw {yaw} {label} {} skip={skip}",
+                        path.name(),
+                        vol.name,
+                        settings.heuristic
+                    );
+                    assert!(c.max_diff <= MAX_CHANNEL_DIFF, "{what}: max channel diff {}", c.max_diff);
+                    assert!(c.psnr >= MIN_PSNR_DB, "{what}: PSNR {:.1} dB", c.psnr);
+                    assert!(c.depth_agree >= MIN_DEPTH_AGREEMENT, "{what}: depth agrees on {:.4}", c.depth_agree);
+                    assert_eq!(got.stats.covered_pixels, want.stats.covered_pixels, "{what}: coverage");
+                    checked += 1;
+                }
+            }
+        }
+    }
+    println!(
+        "{}: {checked} frames within tolerance; worst channel diff {}, PSNR {:.1} dB, depth agreement {:.5}",
+        path.name(),
+        worst.0,
+        worst.1,
+        worst.2
+    );
+}
+
+macro_rules! per_path {
+    ($($name:ident => $path:expr),*) => {$(
+        #[test]
+        fn $name() {
+            check_path($path);
+        }
+    )*};
+}
+
+per_path!(avx512_matches_reference => SimdPath::Avx512, avx2_matches_reference => SimdPath::Avx2,
+          sse41_matches_reference => SimdPath::Sse41, scalar_packets_match_reference => SimdPath::Scalar);
+
+#[test]
+fn skipping_keeps_samples_and_schedulers_agree() {
+    let vol = io::load("builtin:nested-spheres:64", &Default::default()).unwrap();
+    let tf = TransferFunction::from_spec("iso").unwrap();
+    let cam = Camera::orbit(vol.bounding_radius(), 20.0, 10.0, 0.0, 1.0, 45.0, Viewport::new(96, 64));
+    let render = |cfg: CpuConfig| CpuRenderer::new(&vol, &tf, RenderSettings::default(), cfg).unwrap().render(&cam);
+    let base = render(CpuConfig { empty_space_skipping: false, ..Default::default() });
+    let skip = render(CpuConfig::default());
+    assert_eq!(base.frame.color, skip.frame.color, "skipping changed the image");
+    assert_eq!(base.frame.depth, skip.frame.depth);
+    assert!(
+        skip.stats.samples * 2 < base.stats.samples,
+        "skipping saved little: {} vs {}",
+        skip.stats.samples,
+        base.stats.samples
+    );
+    for (threads, sched, tile) in [
+        (1, Scheduler::Pinned, TileSize { w: 16, h: 16 }),
+        (2, Scheduler::Pinned, TileSize { w: 96, h: 1 }),
+        (3, Scheduler::Rayon, TileSize { w: 7, h: 5 }),
+    ] {
+        let other = render(CpuConfig { threads, scheduler: sched, tile, ..Default::default() });
+        assert_eq!(other.frame.color, skip.frame.color, "{threads} threads {sched:?} {tile:?}");
+        assert_eq!(other.stats, skip.stats);
+    }
+    let r = CpuRenderer::new(&vol, &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
+    assert!(r.empty_fraction() > 0.2 && r.empty_fraction() < 1.0, "empty fraction {}", r.empty_fraction());
+}
+
+/// Volumes stay in their stored type: the backend adds only its LUT and grid, well under a
+/// quarter of the voxel bytes for a volume of brainsmall's size.
+#[test]
+fn resident_memory_stays_under_a_quarter_of_the_voxels() {
+    let vol = io::load("builtin:marschner-lobb:128", &Default::default()).unwrap();
+    let tf = TransferFunction::from_spec("ramp").unwrap();
+    let r = CpuRenderer::new(&vol, &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
+    let (extra, voxels) = (r.resident_bytes(), vol.voxel_bytes());
+    println!("voxels {voxels} B, backend {extra} B ({:.1} %)", 100.0 * extra as f64 / voxels as f64);
+    assert!(extra * 4 <= voxels, "backend memory {extra} vs voxels {voxels}");
+}
