@@ -8,6 +8,7 @@
 //!   every faster backend;
 //! - [`cpu`]: the SIMD packet ray caster over a tile queue.
 
+pub mod backend;
 pub mod builtin;
 pub mod cpu;
 pub mod io;
@@ -15,6 +16,7 @@ pub mod raycast;
 pub mod tf;
 pub mod volume;
 
+pub use backend::{BackendKind, Renderer};
 pub use raycast::{Compositing, Interp, RenderOutput, RenderSettings, RenderStats, Shading};
 pub use tf::{Lut, TransferFunction};
 pub use volume::{Volume, VolumeError, VoxelData};

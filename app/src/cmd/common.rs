@@ -2,8 +2,9 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use render_backend::cpu::{CpuConfig, SimdPath, TileSize};
 use render_backend::io::LoadOptions;
-use render_backend::{Interp, RenderSettings, TransferFunction, Volume};
+use render_backend::{BackendKind, Interp, RenderSettings, TransferFunction, Volume};
 use reprojection::{DepthHeuristic, DepthPrecision};
 
 /// Which volume and transfer function.
@@ -100,4 +101,72 @@ impl RayArgs {
 pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("cannot start worker threads")?;
     Ok(pool.install(f))
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendArg {
+    /// The scalar reference ray caster: one ray at a time, the oracle.
+    Reference,
+    /// SIMD ray packets over a tile queue.
+    Cpu,
+    /// wgpu compute ray caster (issue 6; not built yet).
+    Gpu,
+}
+
+/// Which ray caster, and how it spreads work.
+#[derive(Args, Clone, Debug)]
+pub struct BackendArgs {
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub backend: BackendArg,
+    /// SIMD path of the cpu backend: auto, avx512, avx2, sse41 or scalar.
+    #[arg(long, default_value = "auto")]
+    pub simd: String,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Tile size WxH of the cpu backend's queue (e.g. 16x16; 1920x1 gives stripes).
+    #[arg(long, default_value = "16x16")]
+    pub tile: String,
+    /// Workers of the cpu backend: rayon, or pinned (own threads pinned to cores).
+    #[arg(long, default_value = "rayon")]
+    pub scheduler: String,
+    /// Turn off empty-space skipping.
+    #[arg(long)]
+    pub no_skip: bool,
+}
+
+impl BackendArgs {
+    pub fn kind(&self) -> Result<BackendKind> {
+        match self.backend {
+            BackendArg::Reference => {
+                anyhow::ensure!(self.simd == "auto" || self.simd == "scalar", "--simd applies to the cpu backend");
+                Ok(BackendKind::Reference)
+            }
+            BackendArg::Gpu => {
+                anyhow::bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend cpu or reference")
+            }
+            BackendArg::Cpu => {
+                let simd: SimdPath = self.simd.parse().map_err(|e: String| anyhow::anyhow!("--simd: {e}"))?;
+                if !simd.supported() {
+                    anyhow::bail!("--simd {}: this CPU does not support it", simd.name());
+                }
+                let (w, h) = parse_size(&self.tile).context("--tile")?;
+                Ok(BackendKind::Cpu(CpuConfig {
+                    simd,
+                    threads: self.threads,
+                    tile: TileSize { w: w as usize, h: h as usize },
+                    scheduler: self.scheduler.parse().map_err(|e: String| anyhow::anyhow!("--scheduler: {e}"))?,
+                    empty_space_skipping: !self.no_skip,
+                }))
+            }
+        }
+    }
+}
+
+/// `WxH`, each 1..=16384.
+pub fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s.split_once('x').ok_or_else(|| anyhow::anyhow!("'{s}' is not WxH"))?;
+    let (w, h): (u32, u32) = (w.trim().parse().context("width")?, h.trim().parse().context("height")?);
+    anyhow::ensure!((1..=16384).contains(&w) && (1..=16384).contains(&h), "size {s} must be 1..=16384 on each side");
+    Ok((w, h))
 }

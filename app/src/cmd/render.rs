@@ -1,33 +1,13 @@
 //! `voxwarp render`: one 2.5D frame to PNGs and JSON.
 
-use super::common::{with_threads, RayArgs, SceneArgs};
+use super::common::{with_threads, BackendArgs, RayArgs, SceneArgs};
 use crate::{machine, output};
 use anyhow::{bail, Result};
-use clap::ValueEnum;
-use render_backend::raycast::Reference;
+use render_backend::Renderer;
 use reprojection::{Camera, Viewport};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
-
-#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BackendArg {
-    /// The scalar reference ray caster (one ray at a time; rows spread over threads).
-    Reference,
-    /// SIMD ray packets over a tile queue (issue 3; not built yet).
-    Cpu,
-    /// wgpu compute ray caster (issue 6; not built yet).
-    Gpu,
-}
-
-#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SimdArg {
-    Auto,
-    Avx512,
-    Avx2,
-    Sse41,
-    Scalar,
-}
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -54,14 +34,8 @@ pub struct Args {
     /// Vertical field of view in degrees.
     #[arg(long, default_value_t = 45.0)]
     pub fovy: f64,
-    #[arg(long, value_enum, default_value = "reference")]
-    pub backend: BackendArg,
-    /// SIMD path for the cpu backend.
-    #[arg(long, value_enum, default_value = "auto")]
-    pub simd: SimdArg,
-    /// Worker threads (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub backend: BackendArgs,
     /// Color PNG (premultiplied color over black).
     #[arg(long)]
     pub out: PathBuf,
@@ -80,21 +54,9 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.distance > 0.0 && a.distance.is_finite()) || !(a.fovy > 1.0 && a.fovy < 179.0) {
         bail!("--distance must be positive and --fovy in (1, 179) degrees");
     }
-    match a.backend {
-        BackendArg::Reference => {}
-        BackendArg::Cpu => {
-            bail!("backend 'cpu' (SIMD ray packets) is not built yet; use --backend reference")
-        }
-        BackendArg::Gpu => {
-            bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend reference")
-        }
-    }
-    if a.simd != SimdArg::Auto {
-        bail!("--simd applies to the cpu backend, which is not built yet");
-    }
+    let kind = a.backend.kind()?;
     let settings = a.ray.settings()?;
     let (vol, tf) = a.scene.load()?;
-    let lut = settings.lut(&tf);
     let camera = Camera::orbit(
         vol.bounding_radius(),
         a.yaw,
@@ -104,9 +66,9 @@ pub fn run(a: Args) -> Result<()> {
         a.fovy,
         Viewport::new(a.width, a.height),
     );
-    let caster = Reference::new(&vol, &lut, &settings);
+    let renderer = Renderer::new(&vol, &tf, settings.clone(), kind)?;
     let start = Instant::now();
-    let out = with_threads(a.threads, || caster.render(&camera))?;
+    let out = with_threads(a.backend.threads, || renderer.render(&camera))?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
     let frame = &out.frame;
     output::write_rgba_png(&a.out, frame.width, frame.height, &frame.color)?;
@@ -116,8 +78,8 @@ pub fn run(a: Args) -> Result<()> {
     let stats = json!({
         "width": frame.width,
         "height": frame.height,
-        "backend": "reference",
-        "simd": "scalar",
+        "backend": renderer.backend_name(),
+        "simd": renderer.simd_name(),
         "ms": ms,
         "covered_fraction": out.stats.covered_fraction(frame.pixel_count()),
         "depth_range": [frame.depth_range.near, frame.depth_range.far],

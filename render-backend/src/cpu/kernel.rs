@@ -199,46 +199,84 @@ impl<S: Simd> Tracker<S> {
     }
 }
 
+// No closures and no `array::from_fn` on the hot path: a closure is its own function, compiled
+// without the path's target features, and the intrinsics inside it would not inline.
+
 #[inline(always)]
 fn lerp<S: Simd>(s: S, a: S::F, b: S::F, t: S::F) -> S::F {
     s.add(a, s.mul(s.sub(b, a), t))
 }
 
+#[inline(always)]
+pub(crate) fn dot3<S: Simd>(s: S, a: [S::F; 3], b: [S::F; 3]) -> S::F {
+    s.add(s.add(s.mul(a[0], b[0]), s.mul(a[1], b[1])), s.mul(a[2], b[2]))
+}
+
+#[inline(always)]
+fn neg<S: Simd>(s: S, x: S::F) -> S::F {
+    s.sub(s.splat(0.0), x)
+}
+
+/// x^n by squaring, as [`crate::raycast::pow_int`] computes it.
+#[inline(always)]
+fn powi<S: Simd>(s: S, x: S::F, mut n: u32) -> S::F {
+    let (mut r, mut b) = (s.splat(1.0), x);
+    while n > 0 {
+        if n & 1 == 1 {
+            r = s.mul(r, b);
+        }
+        b = s.mul(b, b);
+        n >>= 1;
+    }
+    r
+}
+
 impl Scene<'_> {
+    #[inline(always)]
+    fn voxel_coord<S: Simd>(&self, s: S, p: S::F, a: usize) -> S::F {
+        s.add(s.mul(p, s.splat(self.vscale[a])), s.splat(self.voff[a]))
+    }
+
+    #[inline(always)]
+    fn norm<S: Simd>(&self, s: S, raw: S::F) -> S::F {
+        s.add(s.mul(raw, s.splat(self.norm.0)), s.splat(self.norm.1))
+    }
+
+    /// Voxels (x0, y, z) and (x0 + 1, y, z), normalized and blended by `fx`.
+    #[inline(always)]
+    fn lerp_x<S: Simd>(&self, s: S, x0: S::I, y: S::I, z: S::I, fx: S::F, m: S::M) -> S::F {
+        let (a, b) = self.voxels.pair(s, self.index(s, x0, y, z), m);
+        lerp(s, self.norm(s, a), self.norm(s, b), fx)
+    }
+
     /// Normalized value at object-space `p`, as [`crate::Volume`]'s samplers compute it.
     #[inline(always)]
     fn sample<S: Simd>(&self, s: S, p: [S::F; 3], m: S::M) -> S::F {
-        let v: [S::F; 3] = std::array::from_fn(|a| s.add(s.mul(p[a], s.splat(self.vscale[a])), s.splat(self.voff[a])));
-        let (ns, no) = (s.splat(self.norm.0), s.splat(self.norm.1));
-        let norm = |x: S::F| s.add(s.mul(x, ns), no);
         match self.settings.interp {
             Interp::Nearest => {
-                let i: [S::I; 3] = std::array::from_fn(|a| {
-                    let r = s.max(s.floor(s.add(v[a], s.splat(0.5))), s.splat(0.0));
-                    s.imin(s.to_i(r), s.splat_i(self.dim_max_i[a]))
-                });
+                let mut i = [s.splat_i(0); 3];
+                for a in 0..3 {
+                    let r = s.max(s.floor(s.add(self.voxel_coord(s, p[a], a), s.splat(0.5))), s.splat(0.0));
+                    i[a] = s.imin(s.to_i(r), s.splat_i(self.dim_max_i[a]));
+                }
                 let idx = self.index(s, i[0], i[1], i[2]);
-                norm(self.voxels.pair(s, idx, m).0)
+                self.norm(s, self.voxels.pair(s, idx, m).0)
             }
             Interp::Trilinear => {
                 let mut i0 = [s.splat_i(0); 3];
                 let mut i1 = [s.splat_i(0); 3];
                 let mut f = [s.splat(0.0); 3];
                 for a in 0..3 {
-                    let c = s.min(s.max(v[a], s.splat(0.0)), s.splat(self.dim_max[a]));
+                    let c = s.min(s.max(self.voxel_coord(s, p[a], a), s.splat(0.0)), s.splat(self.dim_max[a]));
                     let fl = s.floor(c);
                     i0[a] = s.to_i(fl);
                     i1[a] = s.imin(s.iadd(i0[a], s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
                     f[a] = s.sub(c, fl);
                 }
-                let pair = |y: S::I, z: S::I| {
-                    let (a, b) = self.voxels.pair(s, self.index(s, i0[0], y, z), m);
-                    lerp(s, norm(a), norm(b), f[0])
-                };
-                let c00 = pair(i0[1], i0[2]);
-                let c10 = pair(i1[1], i0[2]);
-                let c01 = pair(i0[1], i1[2]);
-                let c11 = pair(i1[1], i1[2]);
+                let c00 = self.lerp_x(s, i0[0], i0[1], i0[2], f[0], m);
+                let c10 = self.lerp_x(s, i0[0], i1[1], i0[2], f[0], m);
+                let c01 = self.lerp_x(s, i0[0], i0[1], i1[2], f[0], m);
+                let c11 = self.lerp_x(s, i0[0], i1[1], i1[2], f[0], m);
                 lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
             }
         }
@@ -267,58 +305,73 @@ impl Scene<'_> {
             pm[a] = s.sub(p[a], s.splat(self.voxel[a]));
             g[a] = s.mul(s.sub(self.sample(s, pp, m), self.sample(s, pm, m)), s.splat(0.5));
         }
-        let dot = |v: [S::F; 3]| s.add(s.add(s.mul(v[0], v[0]), s.mul(v[1], v[1])), s.mul(v[2], v[2]));
-        let defined = s.ge(s.sqrt(dot(g)), s.splat(2e-3));
-        let q: [S::F; 3] = std::array::from_fn(|a| s.div(g[a], s.splat(self.voxel[a])));
-        let inv = s.div(s.splat(1.0), s.sqrt(dot(q)));
-        let n: [S::F; 3] = std::array::from_fn(|a| s.sub(s.splat(0.0), s.mul(q[a], inv)));
-        let neg = |x: S::F| s.sub(s.splat(0.0), x);
-        let ndl = s.add(s.add(s.mul(n[0], neg(d[0])), s.mul(n[1], neg(d[1]))), s.mul(n[2], neg(d[2])));
-        let ndl = s.max(ndl, neg(ndl));
-        let spec =
-            s.mul(s.splat(sh.specular), crate::raycast::pow_int(ndl, sh.shininess, s.splat(1.0), |a, b| s.mul(a, b)));
+        let defined = s.ge(s.sqrt(dot3(s, g, g)), s.splat(2e-3));
+        let mut q = g;
+        for a in 0..3 {
+            q[a] = s.div(g[a], s.splat(self.voxel[a]));
+        }
+        let inv = s.div(s.splat(1.0), s.sqrt(dot3(s, q, q)));
+        let mut n = q;
+        let mut l = d;
+        for a in 0..3 {
+            n[a] = neg(s, s.mul(q[a], inv));
+            l[a] = neg(s, d[a]);
+        }
+        let ndl = dot3(s, n, l);
+        let ndl = s.max(ndl, neg(s, ndl));
+        let spec = s.mul(s.splat(sh.specular), powi(s, ndl, sh.shininess));
         let k = s.add(s.splat(sh.ambient), s.mul(s.splat(sh.diffuse), ndl));
-        rgb.map(|c| s.select(defined, s.min(s.add(s.mul(c, k), spec), s.splat(1.0)), c))
+        let mut out = rgb;
+        for c in 0..3 {
+            out[c] = s.select(defined, s.min(s.add(s.mul(rgb[c], k), spec), s.splat(1.0)), rgb[c]);
+        }
+        out
     }
 
     #[inline(always)]
     fn position<S: Simd>(&self, s: S, r: &Packet<S>, t: S::F) -> [S::F; 3] {
-        std::array::from_fn(|a| s.add(r.o[a], s.mul(r.d[a], t)))
+        [s.add(r.o[0], s.mul(r.d[0], t)), s.add(r.o[1], s.mul(r.d[1], t)), s.add(r.o[2], s.mul(r.d[2], t))]
     }
 
     /// For lanes `m` whose sample at `p` lies in a macro cell the transfer function makes
-    /// transparent: the next sample index past the cell. Returns (skip mask, next k).
+    /// transparent: the next sample index past the cell. Returns (skip mask, next k). The exit
+    /// point is only worked out when some lane is in an empty cell.
     #[inline(always)]
     fn skip<S: Simd>(&self, s: S, r: &Packet<S>, p: [S::F; 3], t: S::F, k: S::F, m: S::M) -> (S::M, S::F) {
         let Some(grid) = self.grid else { return (s.from_bits(0), k) };
-        let cell = grid.cell as f32;
-        let inv_cell = s.splat(1.0 / cell);
-        let mut c = [s.splat_i(0); 3];
-        let mut t_exit = s.splat(f32::INFINITY);
+        let inv_cell = s.splat(1.0 / grid.cell as f32);
+        let mut v = [s.splat(0.0); 3];
+        let mut cf = v;
         for a in 0..3 {
-            let v = s.add(s.mul(p[a], s.splat(self.vscale[a])), s.splat(self.voff[a]));
-            let vc = s.min(s.max(v, s.splat(0.0)), s.splat(self.dim_max[a]));
-            let cf = s.floor(s.mul(vc, inv_cell));
-            c[a] = s.to_i(cf);
-            // Where this axis leaves the cell, in ray parameter.
-            let dv = s.mul(r.d[a], s.splat(self.vscale[a]));
-            let pos = s.gt(dv, s.splat(0.0));
-            let bound = s.mul(s.add(cf, s.select(pos, s.splat(1.0), s.splat(0.0))), s.splat(cell));
-            let moving = s.gt(s.max(dv, s.sub(s.splat(0.0), dv)), s.splat(1e-12));
-            let ta = s.add(t, s.div(s.sub(bound, v), dv));
-            t_exit = s.min(t_exit, s.select(moving, ta, s.splat(f32::INFINITY)));
+            v[a] = self.voxel_coord(s, p[a], a);
+            cf[a] = s.floor(s.mul(s.min(s.max(v[a], s.splat(0.0)), s.splat(self.dim_max[a])), inv_cell));
         }
+        let (c0, c1, c2) = (s.to_i(cf[0]), s.to_i(cf[1]), s.to_i(cf[2]));
         let ci = s.iadd(
-            c[0],
+            c0,
             s.iadd(
-                s.imul(c[1], s.splat_i(grid.cells[0] as i32)),
-                s.imul(c[2], s.splat_i((grid.cells[0] * grid.cells[1]) as i32)),
+                s.imul(c1, s.splat_i(grid.cells[0] as i32)),
+                s.imul(c2, s.splat_i((grid.cells[0] * grid.cells[1]) as i32)),
             ),
         );
         let empty = s.and(m, s.gt(s.gather(&grid.empty, ci, m), s.splat(0.5)));
+        if !s.any(empty) {
+            return (empty, k);
+        }
+        let cell = s.splat(grid.cell as f32);
+        let mut t_exit = s.splat(f32::INFINITY);
+        for a in 0..3 {
+            // Where this axis leaves the cell, in ray parameter.
+            let dv = s.mul(r.d[a], s.splat(self.vscale[a]));
+            let pos = s.gt(dv, s.splat(0.0));
+            let bound = s.mul(s.add(cf[a], s.select(pos, s.splat(1.0), s.splat(0.0))), cell);
+            let moving = s.gt(s.max(dv, neg(s, dv)), s.splat(1e-12));
+            let ta = s.add(t, s.div(s.sub(bound, v[a]), dv));
+            t_exit = s.min(t_exit, s.select(moving, ta, s.splat(f32::INFINITY)));
+        }
         // First k with t0 + (k + ½)·Δs ≥ t_exit, and always past the current one.
         let kk = s.sub(s.div(s.sub(t_exit, r.t0), s.splat(self.dt)), s.splat(0.5));
-        let next = s.max(s.sub(s.splat(0.0), s.floor(s.sub(s.splat(0.0), kk))), s.add(k, s.splat(1.0)));
+        let next = s.max(neg(s, s.floor(neg(s, kk))), s.add(k, s.splat(1.0)));
         (empty, next)
     }
 

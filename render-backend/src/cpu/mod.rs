@@ -148,6 +148,18 @@ impl<'a> CpuRenderer<'a> {
     }
 }
 
+#[inline(always)]
+fn clip_row<S: Simd>(s: S, p: [S::F; 3], row: Vec4) -> S::F {
+    s.add(kernel::dot3(s, p, [s.splat(row.x), s.splat(row.y), s.splat(row.z)]), s.splat(row.w))
+}
+
+/// round(clamp(c, 0, 1) · 255), as the reference writes color.
+#[inline(always)]
+fn to_u8<S: Simd>(s: S, c: S::F) -> S::I {
+    let c = s.min(s.max(c, s.splat(0.0)), s.splat(1.0));
+    s.to_i(s.floor(s.add(s.mul(c, s.splat(255.0)), s.splat(0.5))))
+}
+
 /// Per-frame constants of ray setup and depth encoding, in f32.
 struct FrameSetup {
     /// Columns of (P·MV)⁻¹.
@@ -190,13 +202,14 @@ impl WithSimd for TileJob<'_, '_> {
     fn run<S: Simd>(self, s: S) -> RenderStats {
         let mut st = RenderStats::default();
         while let Some(mut tw) = self.target.next_tile() {
+            // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
+            // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
+            let pw = S::LANES.min(4);
+            let ph = S::LANES / pw;
             let t = tw.tile;
-            for y in t.y0..t.y1 {
-                let mut x = t.x0;
-                while x < t.x1 {
-                    let n = (t.x1 - x).min(S::LANES);
-                    self.packet(s, x, y, n, &mut tw, &mut st);
-                    x += n;
+            for y in (t.y0..t.y1).step_by(ph) {
+                for x in (t.x0..t.x1).step_by(pw) {
+                    self.packet(s, x, y, pw, &mut tw, &mut st);
                 }
             }
         }
@@ -208,30 +221,42 @@ impl TileJob<'_, '_> {
     /// Ray setup (thesis Algorithm 2) for `n` pixels of row `y` from column `x`, traversal, and
     /// the pixels written out.
     #[inline(always)]
-    fn packet<S: Simd>(&self, s: S, x: usize, y: usize, n: usize, tw: &mut tiles::TileWriter, st: &mut RenderStats) {
+    fn packet<S: Simd>(&self, s: S, x: usize, y: usize, pw: usize, tw: &mut tiles::TileWriter, st: &mut RenderStats) {
         let f = self.setup;
         let sc = self.scene;
         let [l, b, vw, vh] = f.vp;
-        let mut u = [0f32; 16];
-        for (k, u) in u.iter_mut().enumerate() {
-            let xw = l + (x + k) as f32 + 0.5;
-            *u = 2.0 * (xw - l) / vw - 1.0;
+        let t = tw.tile;
+        let (mut u, mut v, mut valid_bits) = ([0f32; 16], [0f32; 16], 0u32);
+        let lane_pixel = |k: usize| (x + k % pw, y + k / pw);
+        for k in 0..S::LANES {
+            let (px, py) = lane_pixel(k);
+            u[k] = 2.0 * ((l + px as f32 + 0.5) - l) / vw - 1.0;
+            v[k] = 2.0 * ((b + vh - py as f32 - 0.5) - b) / vh - 1.0;
+            if px < t.x1 && py < t.y1 {
+                valid_bits |= 1 << k;
+            }
         }
-        let yw = b + vh - y as f32 - 0.5;
-        let v = 2.0 * (yw - b) / vh - 1.0;
-        let u = s.load(&u);
-        let valid = s.from_bits((1u32 << n) - 1);
+        let (u, v) = (s.load(&u), s.load(&v));
+        let valid = s.from_bits(valid_bits);
         // Homogeneous near (z = 0) and far (z = 1) points: inv · (u, v, z, 1).
-        let near: [S::F; 4] =
-            std::array::from_fn(|r| s.mul_add(u, s.splat(f.inv[0][r]), s.splat(v * f.inv[1][r] + f.inv[3][r])));
-        let far: [S::F; 4] = std::array::from_fn(|r| s.add(near[r], s.splat(f.inv[2][r])));
-        let o: [S::F; 3] = std::array::from_fn(|r| s.div(near[r], near[3]));
-        let p1: [S::F; 3] = std::array::from_fn(|r| s.div(far[r], far[3]));
-        let dir: [S::F; 3] = std::array::from_fn(|r| s.sub(p1[r], o[r]));
-        let len = s.sqrt(s.add(s.add(s.mul(dir[0], dir[0]), s.mul(dir[1], dir[1])), s.mul(dir[2], dir[2])));
-        let d: [S::F; 3] = std::array::from_fn(|r| s.div(dir[r], len));
+        let zero = s.splat(0.0);
+        let (mut near, mut far) = ([zero; 4], [zero; 4]);
+        for r in 0..4 {
+            near[r] = s.mul_add(u, s.splat(f.inv[0][r]), s.mul_add(v, s.splat(f.inv[1][r]), s.splat(f.inv[3][r])));
+            far[r] = s.add(near[r], s.splat(f.inv[2][r]));
+        }
+        let (mut o, mut dir) = ([zero; 3], [zero; 3]);
+        for r in 0..3 {
+            o[r] = s.div(near[r], near[3]);
+            dir[r] = s.sub(s.div(far[r], far[3]), o[r]);
+        }
+        let len = s.sqrt(kernel::dot3(s, dir, dir));
+        let mut d = dir;
+        for r in 0..3 {
+            d[r] = s.div(dir[r], len);
+        }
         // Slab test, robust to rays parallel to a face.
-        let (inf, zero) = (s.splat(f32::INFINITY), s.splat(0.0));
+        let inf = s.splat(f32::INFINITY);
         let (mut t0, mut t1) = (zero, inf);
         for a in 0..3 {
             let (lo, hi) = (s.splat(sc.lo[a]), s.splat(sc.hi[a]));
@@ -255,33 +280,27 @@ impl TileJob<'_, '_> {
         st.covered_pixels += bits.count_ones() as usize;
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
         // Depth: window z of the depth point, normalized to the depth range and quantized.
-        let p: [S::F; 3] = std::array::from_fn(|a| s.add(o[a], s.mul(d[a], r.depth_t)));
-        let dot = |row: Vec4| {
-            s.add(
-                s.add(s.add(s.mul(p[0], s.splat(row.x)), s.mul(p[1], s.splat(row.y))), s.mul(p[2], s.splat(row.z))),
-                s.splat(row.w),
-            )
-        };
-        let z = s.div(dot(f.clip_z), dot(f.clip_w));
+        let mut p = o;
+        for a in 0..3 {
+            p[a] = s.add(o[a], s.mul(d[a], r.depth_t));
+        }
+        let z = s.div(clip_row(s, p, f.clip_z), clip_row(s, p, f.clip_w));
         let span = f.range.1 - f.range.0;
         let dn = if span > 0.0 { s.div(s.sub(z, s.splat(f.range.0)), s.splat(span)) } else { zero };
         let dn = s.min(s.max(dn, zero), s.splat(1.0));
         let code = s.to_i(s.floor(s.add(s.mul(dn, s.splat(f.steps)), s.splat(1.5))));
         let code = s.select_i(r.has_depth, code, s.splat_i(0));
-        let to8 = |c: S::F| {
-            let c = s.min(s.max(c, zero), s.splat(1.0));
-            s.to_i(s.floor(s.add(s.mul(c, s.splat(255.0)), s.splat(0.5))))
-        };
         let (cr, cg, cb, ca) = (
-            s.to_array_i(to8(r.rgba[0])),
-            s.to_array_i(to8(r.rgba[1])),
-            s.to_array_i(to8(r.rgba[2])),
-            s.to_array_i(to8(r.rgba[3])),
+            s.to_array_i(to_u8(s, r.rgba[0])),
+            s.to_array_i(to_u8(s, r.rgba[1])),
+            s.to_array_i(to_u8(s, r.rgba[2])),
+            s.to_array_i(to_u8(s, r.rgba[3])),
         );
         let code = s.to_array_i(code);
-        for k in 0..n {
+        for k in 0..S::LANES {
             if bits & (1 << k) != 0 {
-                tw.put(x + k, y, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16);
+                let (px, py) = lane_pixel(k);
+                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16);
             }
         }
     }
