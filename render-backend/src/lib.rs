@@ -10,8 +10,10 @@
 
 pub mod backend;
 pub mod builtin;
+pub mod catalog;
 pub mod cpu;
 pub mod io;
+pub mod paths;
 pub mod raycast;
 pub mod tf;
 pub mod volume;

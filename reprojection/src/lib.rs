@@ -15,7 +15,9 @@ pub mod camera;
 pub mod frame;
 pub mod metrics;
 pub mod reproject;
+pub mod source;
 pub mod warp;
 
 pub use camera::{Camera, Fov, Viewport};
 pub use frame::{DepthBuffer, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D};
+pub use source::{Catalog, FrameSource};

@@ -10,6 +10,7 @@ use render_backend::raycast::Reference;
 use render_backend::{io, Compositing, Interp, RenderSettings, Shading, TransferFunction, Volume};
 use reprojection::metrics::psnr_masked;
 use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
+use std::sync::Arc;
 use voxwarp_tests::brainsmall;
 
 const MAX_CHANNEL_DIFF: u8 = 2;
@@ -101,7 +102,7 @@ fn check_path(path: SimdPath) {
                         tile: TileSize { w: 16, h: 8 },
                         ..Default::default()
                     };
-                    let got = CpuRenderer::new(&vol, &tf, settings.clone(), cfg).unwrap().render(&cam);
+                    let got = CpuRenderer::new(Arc::new(vol.clone()), &tf, settings.clone(), cfg).unwrap().render(&cam);
                     let c = compare(&want.frame, &got.frame);
                     worst = (worst.0.max(c.max_diff), worst.1.min(c.psnr), worst.2.min(c.depth_agree));
                     let what = format!(
@@ -145,7 +146,9 @@ fn skipping_keeps_samples_and_schedulers_agree() {
     let vol = io::load("builtin:nested-spheres:64", &Default::default()).unwrap();
     let tf = TransferFunction::from_spec("iso").unwrap();
     let cam = Camera::orbit(vol.bounding_radius(), 20.0, 10.0, 0.0, 1.0, 45.0, Viewport::new(96, 64));
-    let render = |cfg: CpuConfig| CpuRenderer::new(&vol, &tf, RenderSettings::default(), cfg).unwrap().render(&cam);
+    let render = |cfg: CpuConfig| {
+        CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), cfg).unwrap().render(&cam)
+    };
     let base = render(CpuConfig { empty_space_skipping: false, ..Default::default() });
     let skip = render(CpuConfig::default());
     assert_eq!(base.frame.color, skip.frame.color, "skipping changed the image");
@@ -165,7 +168,7 @@ fn skipping_keeps_samples_and_schedulers_agree() {
         assert_eq!(other.frame.color, skip.frame.color, "{threads} threads {sched:?} {tile:?}");
         assert_eq!(other.stats, skip.stats);
     }
-    let r = CpuRenderer::new(&vol, &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
+    let r = CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
     assert!(r.empty_fraction() > 0.2 && r.empty_fraction() < 1.0, "empty fraction {}", r.empty_fraction());
 }
 
@@ -175,7 +178,7 @@ fn skipping_keeps_samples_and_schedulers_agree() {
 fn resident_memory_stays_under_a_quarter_of_the_voxels() {
     let vol = io::load("builtin:marschner-lobb:128", &Default::default()).unwrap();
     let tf = TransferFunction::from_spec("ramp").unwrap();
-    let r = CpuRenderer::new(&vol, &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
+    let r = CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
     let (extra, voxels) = (r.resident_bytes(), vol.voxel_bytes());
     println!("voxels {voxels} B, backend {extra} B ({:.1} %)", 100.0 * extra as f64 / voxels as f64);
     assert!(extra * 4 <= voxels, "backend memory {extra} vs voxels {voxels}");

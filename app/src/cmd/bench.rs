@@ -15,6 +15,8 @@ use std::time::Instant;
 
 #[derive(Subcommand)]
 pub enum Bench {
+    /// Render timing, following the thesis protocol (5.4).
+    Render(super::bench_render::Args),
     /// Reprojection time per eye and frame size.
     Reproject(ReprojectArgs),
 }
@@ -49,6 +51,7 @@ pub struct ReprojectArgs {
 
 pub fn run(b: Bench) -> Result<()> {
     match b {
+        Bench::Render(a) => super::bench_render::run(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

@@ -57,6 +57,7 @@ pub fn run(a: Args) -> Result<()> {
     let kind = a.backend.kind()?;
     let settings = a.ray.settings()?;
     let (vol, tf) = a.scene.load()?;
+    let vol = std::sync::Arc::new(vol);
     let camera = Camera::orbit(
         vol.bounding_radius(),
         a.yaw,
@@ -66,7 +67,7 @@ pub fn run(a: Args) -> Result<()> {
         a.fovy,
         Viewport::new(a.width, a.height),
     );
-    let renderer = Renderer::new(&vol, &tf, settings.clone(), kind)?;
+    let renderer = Renderer::new(vol.clone(), &tf, settings.clone(), kind)?;
     let start = Instant::now();
     let out = with_threads(a.backend.threads, || renderer.render(&camera))?;
     let ms = start.elapsed().as_secs_f64() * 1e3;

@@ -26,6 +26,7 @@ use kernel::{LutSoa, Packet, Scene};
 use reprojection::{Camera, DepthBuffer, DepthRange, Frame25D};
 use simd::{Simd, WithSimd};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 use tiles::{DepthOut, TileTarget};
 
@@ -57,8 +58,8 @@ pub enum CpuError {
     VolumeSize(String, usize),
 }
 
-pub struct CpuRenderer<'a> {
-    vol: &'a Volume,
+pub struct CpuRenderer {
+    vol: Arc<Volume>,
     settings: RenderSettings,
     lut: LutSoa,
     grid: Option<MacroGrid>,
@@ -69,9 +70,9 @@ pub struct CpuRenderer<'a> {
     pub classify_ms: f64,
 }
 
-impl<'a> CpuRenderer<'a> {
+impl CpuRenderer {
     pub fn new(
-        vol: &'a Volume,
+        vol: Arc<Volume>,
         tf: &TransferFunction,
         settings: RenderSettings,
         cfg: CpuConfig,
@@ -81,7 +82,7 @@ impl<'a> CpuRenderer<'a> {
             return Err(CpuError::VolumeSize(vol.name.clone(), bytes));
         }
         let t = Instant::now();
-        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(vol));
+        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
         let grid_build_ms = t.elapsed().as_secs_f64() * 1e3;
         let lut = LutSoa::new(&settings.lut(tf));
         let mut r = Self { vol, settings, lut, grid, cfg, grid_build_ms, classify_ms: 0.0 };
@@ -119,18 +120,24 @@ impl<'a> CpuRenderer<'a> {
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
-        let vol = self.vol;
+        self.render_with(camera, &self.settings)
+    }
+
+    /// Renders with other settings of the same transfer function and step (e.g. another depth
+    /// heuristic); `settings.lut_size` and `step_voxels` must match the ones baked in.
+    pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> RenderOutput {
+        let vol = &*self.vol;
         let vp = camera.view_proj();
         let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
-        let mut frame = Frame25D::empty(camera, self.settings.depth_precision, range);
+        let mut frame = Frame25D::empty(camera, settings.depth_precision, range);
         let (w, h) = (frame.width as usize, frame.height as usize);
         let depth = match &mut frame.depth {
             DepthBuffer::U8(d) => DepthOut::U8(d),
             DepthBuffer::U16(d) => DepthOut::U16(d),
         };
         let target = TileTarget::new(&mut frame.color, depth, w, h, self.cfg.tile);
-        let scene = Scene::new(vol, &self.lut, self.grid.as_ref(), &self.settings);
-        let setup = FrameSetup::new(camera, &range, self.settings.depth_precision.steps() as f32);
+        let scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
+        let setup = FrameSetup::new(camera, &range, settings.depth_precision.steps() as f32);
         let totals = [AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)];
         let threads = if self.cfg.threads == 0 { rayon::current_num_threads() } else { self.cfg.threads };
         tiles::run_workers(threads, self.cfg.scheduler, || {

@@ -1,0 +1,306 @@
+//! `voxwarp bench render`: the thesis's timing protocol (5.4).
+//!
+//! A view-all camera at 1920×1080; the volume turns in 2° steps, 90 times about each principal
+//! axis, with a slight seeded random deviation: 270 views. The whole pass runs once as a
+//! warm-up, then is timed. `--frames` takes fewer views, spread over the three axes.
+
+use super::common::{with_threads, SceneArgs};
+use crate::machine;
+use crate::output::{markdown_table, median_p99, split_list, write_json};
+use anyhow::{Context, Result};
+use glam::{DMat4, DVec3};
+use indicatif::{ProgressBar, ProgressStyle};
+use render_backend::cpu::{CpuConfig, Scheduler, SimdPath, TileSize};
+use render_backend::{BackendKind, Interp, RenderSettings, Renderer};
+use reprojection::{Camera, Viewport};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[arg(long, default_value_t = 1920)]
+    pub width: u32,
+    #[arg(long, default_value_t = 1080)]
+    pub height: u32,
+    /// Views per pass (the protocol's 270 by default).
+    #[arg(long, default_value_t = 270)]
+    pub frames: usize,
+    /// Views for the reference ray caster, which is slow.
+    #[arg(long, default_value_t = 3)]
+    pub reference_frames: usize,
+    /// Reconstruction filters, comma-separated.
+    #[arg(long, default_value = "nearest,trilinear")]
+    pub interp: String,
+    /// SIMD paths, comma-separated, or all (every path this CPU runs).
+    #[arg(long, default_value = "all")]
+    pub simd: String,
+    /// Thread counts, comma-separated; default 1 up to the core count.
+    #[arg(long)]
+    pub threads: Option<String>,
+    /// Schedulers, comma-separated: rayon, pinned.
+    #[arg(long, default_value = "rayon")]
+    pub schedulers: String,
+    #[arg(long, default_value = "16x16")]
+    pub tile: String,
+    /// Turn off empty-space skipping.
+    #[arg(long)]
+    pub no_skip: bool,
+    /// Skip the reference ray caster.
+    #[arg(long)]
+    pub no_reference: bool,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// The protocol's views: (axis, angle) with a seeded ±0.5° deviation, axes x, y, z in turn.
+fn views(n: usize) -> Vec<DMat4> {
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut jitter = || {
+        // splitmix64: a deterministic deviation, the same on every run.
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) as f64 / u64::MAX as f64 - 0.5) * 1f64.to_radians()
+    };
+    let per_axis = n.div_ceil(3).max(1);
+    let step = 180.0 / per_axis as f64; // 2° for the full 90 views per axis
+    (0..n)
+        .map(|i| {
+            let axis = [DVec3::X, DVec3::Y, DVec3::Z][i / per_axis % 3];
+            let angle = ((i % per_axis) as f64 * step).to_radians() + jitter();
+            DMat4::from_axis_angle(axis, angle)
+        })
+        .collect()
+}
+
+struct Row {
+    backend: &'static str,
+    simd: &'static str,
+    scheduler: &'static str,
+    threads: usize,
+    interp: &'static str,
+    frames: usize,
+    mean: f64,
+    median: f64,
+    samples_per_s: f64,
+    covered: f64,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    anyhow::ensure!(a.frames >= 1 && a.width >= 16 && a.height >= 16, "--frames ≥ 1 and a size of at least 16x16");
+    let (vol, tf) = a.scene.load()?;
+    let vol = std::sync::Arc::new(vol);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads: Vec<usize> = match &a.threads {
+        Some(t) => split_list(t).iter().map(|x| x.parse::<usize>().context("--threads")).collect::<Result<_>>()?,
+        None => (1..=cores).collect(),
+    };
+    anyhow::ensure!(threads.iter().all(|&t| t >= 1 && t <= 256), "--threads must be 1..=256");
+    let paths: Vec<SimdPath> = if a.simd == "all" {
+        SimdPath::ALL.into_iter().filter(|p| p.supported()).collect()
+    } else {
+        split_list(&a.simd)
+            .iter()
+            .map(|p| p.parse::<SimdPath>().map_err(|e| anyhow::anyhow!(e)))
+            .collect::<Result<_>>()?
+    };
+    for p in SimdPath::ALL.iter().filter(|p| !p.supported()) {
+        eprintln!("skipping SIMD path {}: this CPU lacks it", p.name());
+    }
+    let interps: Vec<Interp> = split_list(&a.interp)
+        .iter()
+        .map(|i| i.parse().map_err(|e: String| anyhow::anyhow!(e)))
+        .collect::<Result<_>>()?;
+    let schedulers: Vec<Scheduler> = split_list(&a.schedulers)
+        .iter()
+        .map(|i| i.parse().map_err(|e: String| anyhow::anyhow!(e)))
+        .collect::<Result<_>>()?;
+    let (tw, th) = super::common::parse_size(&a.tile)?;
+    let vp = Viewport::new(a.width, a.height);
+    let base = Camera::orbit(vol.bounding_radius(), 0.0, 0.0, 0.0, 1.0, 45.0, vp);
+    let all_views = views(a.frames);
+
+    let mut configs: Vec<(BackendKind, usize, Interp, &'static str)> = Vec::new();
+    for &interp in &interps {
+        if !a.no_reference {
+            configs.push((BackendKind::Reference, 1, interp, "-"));
+        }
+        for &simd in &paths {
+            for &sched in &schedulers {
+                for &t in &threads {
+                    let cfg = CpuConfig {
+                        simd,
+                        threads: t,
+                        tile: TileSize { w: tw as usize, h: th as usize },
+                        scheduler: sched,
+                        empty_space_skipping: !a.no_skip,
+                    };
+                    configs.push((
+                        BackendKind::Cpu(cfg),
+                        t,
+                        interp,
+                        if sched == Scheduler::Rayon { "rayon" } else { "pinned" },
+                    ));
+                }
+            }
+        }
+    }
+    let total: usize = configs
+        .iter()
+        .map(|c| 2 * if c.0 == BackendKind::Reference { a.reference_frames.min(a.frames) } else { a.frames })
+        .sum();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames, {eta} left")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut rows = Vec::new();
+    let mut classify_ms = None;
+    let mut resident = None;
+    for (kind, t, interp, sched) in configs {
+        let settings = RenderSettings { interp, ..RenderSettings::default() };
+        let renderer = Renderer::new(vol.clone(), &tf, settings, kind)?;
+        if let Some(c) = renderer.cpu() {
+            classify_ms.get_or_insert((c.grid_build_ms, c.classify_ms, c.empty_fraction()));
+            resident.get_or_insert(c.resident_bytes());
+        }
+        let n = if kind == BackendKind::Reference { a.reference_frames.min(a.frames) } else { a.frames };
+        let cams: Vec<Camera> = all_views.iter().take(n).map(|r| Camera { view: base.view * *r, ..base }).collect();
+        let (times, samples, covered) = with_threads(t, || {
+            for c in &cams {
+                std::hint::black_box(renderer.render(c));
+                bar.inc(1);
+            }
+            let (mut times, mut samples, mut covered) = (Vec::new(), 0u64, 0.0);
+            for c in &cams {
+                let start = Instant::now();
+                let out = renderer.render(c);
+                times.push(start.elapsed().as_secs_f64() * 1e3);
+                samples += out.stats.samples;
+                covered += out.stats.covered_fraction(out.frame.pixel_count());
+                bar.inc(1);
+            }
+            (times, samples, covered / cams.len() as f64)
+        })?;
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        let median = median_p99(&mut times.clone()).0;
+        rows.push(Row {
+            backend: renderer.backend_name(),
+            simd: renderer.simd_name(),
+            scheduler: sched,
+            threads: t,
+            interp: if interp == Interp::Nearest { "nearest" } else { "trilinear" },
+            frames: n,
+            mean,
+            median,
+            samples_per_s: samples as f64 / (mean * 1e-3 * n as f64),
+            covered,
+        });
+    }
+    bar.finish_and_clear();
+    report(&a, &vol.name, &rows, classify_ms, resident, vol.voxel_bytes())
+}
+
+fn report(
+    a: &Args,
+    volume: &str,
+    rows: &[Row],
+    classify: Option<(f64, f64, f64)>,
+    resident: Option<usize>,
+    voxel_bytes: usize,
+) -> Result<()> {
+    // Parallel efficiency: t(1 thread) / (n · t(n)) for the same backend, path, scheduler, filter.
+    let efficiency = |r: &Row| {
+        rows.iter()
+            .find(|o| {
+                o.threads == 1
+                    && o.backend == r.backend
+                    && o.simd == r.simd
+                    && o.scheduler == r.scheduler
+                    && o.interp == r.interp
+            })
+            .map(|one| one.mean / (r.threads as f64 * r.mean))
+    };
+    let reference =
+        |r: &Row| rows.iter().find(|o| o.backend == "reference" && o.interp == r.interp).map(|o| o.mean / r.mean);
+    let table: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.backend.into(),
+                r.simd.into(),
+                r.scheduler.into(),
+                r.threads.to_string(),
+                r.interp.into(),
+                r.frames.to_string(),
+                format!("{:.1}", r.mean),
+                format!("{:.1}", r.median),
+                format!("{:.1}", 1e3 / r.mean),
+                format!("{:.0}", r.samples_per_s / 1e6),
+                format!("{:.1}", r.covered * 100.0),
+                efficiency(r).map_or("-".into(), |e| format!("{e:.2}")),
+                reference(r).map_or("-".into(), |x| format!("{x:.1}")),
+            ]
+        })
+        .collect();
+    println!("## Render timing: {volume}, {}x{}\n", a.width, a.height);
+    println!(
+        "{}",
+        markdown_table(
+            &[
+                "backend",
+                "simd",
+                "scheduler",
+                "threads",
+                "interp",
+                "frames",
+                "ms mean",
+                "ms median",
+                "fps",
+                "Msamples/s",
+                "covered %",
+                "parallel eff.",
+                "× reference"
+            ],
+            &table
+        )
+    );
+    if let Some((build, cls, empty)) = classify {
+        println!("empty-space grid: built in {build:.1} ms; rebuilt for a transfer function in {cls:.2} ms; {:.1}% of cells empty", empty * 100.0);
+    }
+    if let Some(b) = resident {
+        println!(
+            "cpu backend memory beyond the voxels: {b} B ({:.2}x the voxel bytes in all)",
+            (voxel_bytes + b) as f64 / voxel_bytes as f64
+        );
+    }
+    if let Some(p) = &a.json {
+        let runs: Vec<_> = rows
+            .iter()
+            .map(|r| {
+                json!({
+                    "backend": r.backend, "simd": r.simd, "scheduler": r.scheduler, "threads": r.threads, "interp": r.interp,
+                    "volume": volume, "width": a.width, "height": a.height, "frames": r.frames,
+                    "ms_per_frame_mean": r.mean, "ms_per_frame_median": r.median,
+                    "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,
+                    "parallel_efficiency": efficiency(r), "speedup_vs_reference": reference(r),
+                })
+            })
+            .collect();
+        write_json(
+            p,
+            &json!({
+                "runs": runs,
+                "grid_build_ms": classify.map(|c| c.0), "grid_classify_ms": classify.map(|c| c.1),
+                "grid_empty_fraction": classify.map(|c| c.2),
+                "resident_bytes": resident, "voxel_bytes": voxel_bytes,
+                "machine": machine::machine(), "version": machine::VERSION,
+            }),
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,283 @@
+//! The display client's network side (thesis 6.2.1): a background task sends the newest pose —
+//! updates it could not send yet are merged — and another receives 2.5D frame pairs into a
+//! [`FrameSlot`]. The display reads the slot and never waits. When the server goes away the
+//! client reconnects with backoff while the display keeps reprojecting the last pair.
+
+use crate::codec::{self, CodecError};
+use crate::link::{self, LinkParams};
+use crate::slot::{FramePair, FrameSlot};
+use crate::wire::{
+    self, ErrorMsg, FramePairHeader, Hello, Kind, Message, RenderRequest, SelectScene, SetTransferFunction, Welcome,
+};
+use reprojection::Frame25D;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::net::TcpStream;
+use tokio::sync::watch;
+
+#[derive(Clone, Debug)]
+pub struct ClientConfig {
+    pub addr: SocketAddr,
+    pub token: Option<String>,
+    pub name: String,
+    /// Simulated link towards the server (requests).
+    pub uplink: LinkParams,
+    /// Simulated link from the server (frames).
+    pub downlink: LinkParams,
+    pub scene: Option<String>,
+    pub tf: Option<String>,
+    pub backoff_min: Duration,
+    pub backoff_max: Duration,
+}
+
+impl ClientConfig {
+    pub fn new(addr: SocketAddr) -> Self {
+        Self {
+            addr,
+            token: None,
+            name: "voxwarp-client".into(),
+            uplink: LinkParams::NONE,
+            downlink: LinkParams::NONE,
+            scene: None,
+            tf: None,
+            backoff_min: Duration::from_millis(50),
+            backoff_max: Duration::from_secs(2),
+        }
+    }
+}
+
+#[derive(Default)]
+pub struct ClientStats {
+    pub connected: AtomicBool,
+    pub connects: AtomicU64,
+    pub requests_sent: AtomicU64,
+    pub pairs_received: AtomicU64,
+    pub bytes_received: AtomicU64,
+    /// Scenes the server offered in its last Welcome.
+    pub scenes: Mutex<Vec<String>>,
+    pub last_error: Mutex<Option<String>>,
+}
+
+pub struct Client {
+    pose: watch::Sender<Option<RenderRequest>>,
+    slot: Arc<FrameSlot>,
+    stats: Arc<ClientStats>,
+    task: tokio::task::JoinHandle<()>,
+    epoch: Instant,
+}
+
+impl Drop for Client {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error("{0}")]
+    Wire(#[from] wire::WireError),
+    #[error("{0}")]
+    Codec(#[from] CodecError),
+    #[error("server said: {0}")]
+    Server(String),
+    #[error("frame pair blobs are {got} bytes, the header announces {want}")]
+    BlobSize { want: usize, got: usize },
+    #[error("connect: {0}")]
+    Connect(std::io::Error),
+    #[error("frame of {0}x{1} is larger than any viewport")]
+    FrameSize(u32, u32),
+}
+
+impl Client {
+    /// Starts the background tasks on the current tokio runtime.
+    pub fn spawn(cfg: ClientConfig) -> Client {
+        let (pose, pose_rx) = watch::channel(None);
+        let slot = FrameSlot::new();
+        let stats = Arc::new(ClientStats::default());
+        let epoch = Instant::now();
+        let task = tokio::spawn(run(cfg, pose_rx, slot.clone(), stats.clone(), epoch));
+        Client { pose, slot, stats, task, epoch }
+    }
+
+    /// Queues the newest pose; one not yet sent is replaced (merged). Never blocks.
+    pub fn request(&self, req: RenderRequest) {
+        self.pose.send_replace(Some(req));
+    }
+
+    pub fn slot(&self) -> &Arc<FrameSlot> {
+        &self.slot
+    }
+
+    pub fn stats(&self) -> &Arc<ClientStats> {
+        &self.stats
+    }
+
+    /// Nanoseconds since the client started: the clock of timestamps and `received_ns`.
+    pub fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos() as u64
+    }
+}
+
+async fn run(
+    cfg: ClientConfig,
+    mut pose: watch::Receiver<Option<RenderRequest>>,
+    slot: Arc<FrameSlot>,
+    stats: Arc<ClientStats>,
+    epoch: Instant,
+) {
+    let mut backoff = cfg.backoff_min;
+    loop {
+        let started = Instant::now();
+        let result = session(&cfg, &mut pose, &slot, &stats, epoch).await;
+        stats.connected.store(false, Ordering::Relaxed);
+        if let Err(e) = &result {
+            tracing::debug!("session with {} ended: {e}", cfg.addr);
+            if let Ok(mut l) = stats.last_error.lock() {
+                *l = Some(e.to_string());
+            }
+        }
+        // A session that ran a while resets the backoff; quick failures double it.
+        backoff = if started.elapsed() > Duration::from_secs(2) {
+            cfg.backoff_min
+        } else {
+            (backoff * 2).min(cfg.backoff_max)
+        };
+        tokio::time::sleep(backoff).await;
+    }
+}
+
+async fn session(
+    cfg: &ClientConfig,
+    pose: &mut watch::Receiver<Option<RenderRequest>>,
+    slot: &Arc<FrameSlot>,
+    stats: &Arc<ClientStats>,
+    epoch: Instant,
+) -> Result<(), SessionError> {
+    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(cfg.addr))
+        .await
+        .map_err(|_| SessionError::Connect(std::io::ErrorKind::TimedOut.into()))?
+        .map_err(SessionError::Connect)?;
+    let _ = sock.set_nodelay(true);
+    let (mut rd, mut wr) = sock.into_split();
+    let hello = Hello { version: wire::VERSION, client: cfg.name.clone(), token: cfg.token.clone() };
+    wire::write_message(&mut wr, &Message::new(Kind::Hello, &hello, Vec::new())).await?;
+    let reply = tokio::time::timeout(Duration::from_secs(5), wire::read_message(&mut rd))
+        .await
+        .map_err(|_| SessionError::Server("no welcome".into()))??;
+    if reply.kind == Kind::Error {
+        return Err(SessionError::Server(reply.decode::<ErrorMsg>()?.message));
+    }
+    let welcome: Welcome = reply.expect(Kind::Welcome)?;
+    if let Ok(mut s) = stats.scenes.lock() {
+        *s = welcome.scenes;
+    }
+    if let Some(scene) = &cfg.scene {
+        wire::write_message(
+            &mut wr,
+            &Message::new(Kind::SelectScene, &SelectScene { scene: scene.clone() }, Vec::new()),
+        )
+        .await?;
+    }
+    if let Some(tf) = &cfg.tf {
+        wire::write_message(
+            &mut wr,
+            &Message::new(Kind::SetTransferFunction, &SetTransferFunction { tf: tf.clone() }, Vec::new()),
+        )
+        .await?;
+    }
+    stats.connected.store(true, Ordering::Relaxed);
+    stats.connects.fetch_add(1, Ordering::Relaxed);
+    // After a reconnect, resend the newest pose at once.
+    pose.mark_changed();
+
+    let (up_tx, mut up_rx) = link::link::<Message>(cfg.uplink, 4, 1);
+    let (down_tx, mut down_rx) = link::link::<Message>(cfg.downlink, 2, 2);
+    let sender = async {
+        while pose.changed().await.is_ok() {
+            let Some(req) = pose.borrow_and_update().clone() else { continue };
+            let m = Message::new(Kind::RenderRequest, &req, Vec::new());
+            let n = m.header.len();
+            if up_tx.send(m, n).await.is_err() {
+                break;
+            }
+        }
+        Ok::<(), SessionError>(())
+    };
+    let writer = async {
+        while let Some(m) = up_rx.recv().await {
+            wire::write_message(&mut wr, &m).await?;
+            stats.requests_sent.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok::<(), SessionError>(())
+    };
+    let reader = async {
+        loop {
+            let m = wire::read_message(&mut rd).await?;
+            match m.kind {
+                Kind::FramePair => {
+                    let n = m.header.len() + m.blobs.len();
+                    stats.bytes_received.fetch_add(n as u64, Ordering::Relaxed);
+                    if down_tx.send(m, n).await.is_err() {
+                        return Ok(());
+                    }
+                }
+                Kind::Error => return Err(SessionError::Server(m.decode::<ErrorMsg>()?.message)),
+                Kind::Bye => return Ok(()),
+                other => return Err(SessionError::Server(format!("unexpected {other:?}"))),
+            }
+        }
+    };
+    let decoder = async {
+        while let Some(m) = down_rx.recv().await {
+            let pair = tokio::task::spawn_blocking(move || decode_pair(&m))
+                .await
+                .map_err(|e| SessionError::Server(e.to_string()))??;
+            stats.pairs_received.fetch_add(1, Ordering::Relaxed);
+            slot.store(FramePair { received_ns: epoch.elapsed().as_nanos() as u64, ..pair });
+        }
+        Ok::<(), SessionError>(())
+    };
+    tokio::select! {
+        r = sender => r,
+        r = writer => r,
+        r = reader => r,
+        r = decoder => r,
+    }
+}
+
+/// Decodes a FramePair message into frames.
+pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
+    let h: FramePairHeader = m.expect(Kind::FramePair)?;
+    let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize).sum();
+    if want != m.blobs.len() {
+        return Err(SessionError::BlobSize { want, got: m.blobs.len() });
+    }
+    let mut at = 0;
+    let (mut eyes, mut render_ms, mut compress_ms) = (Vec::new(), Vec::new(), Vec::new());
+    for e in &h.eyes {
+        if e.width == 0 || e.height == 0 || e.width > 16384 || e.height > 16384 {
+            return Err(SessionError::FrameSize(e.width, e.height));
+        }
+        let color = &m.blobs[at..at + e.color_len as usize];
+        at += e.color_len as usize;
+        let depth = &m.blobs[at..at + e.depth_len as usize];
+        at += e.depth_len as usize;
+        eyes.push(Frame25D {
+            width: e.width,
+            height: e.height,
+            color: codec::decode_color(color, e.width, e.height, e.color_codec)?,
+            depth: codec::decode_depth(depth, e.width, e.height, e.precision, e.depth_codec)?,
+            depth_range: e.depth_range,
+            view: e.view,
+            proj: e.proj,
+            viewport: e.viewport,
+            eye: e.eye,
+            timestamp_ns: h.timestamp_ns,
+        });
+        render_ms.push(e.render_ms);
+        compress_ms.push(e.compress_ms);
+    }
+    Ok(FramePair { timestamp_ns: h.timestamp_ns, eyes, render_ms, compress_ms, received_ns: 0 })
+}

@@ -1,0 +1,413 @@
+//! The render server (thesis 6.3.1): per client a reader that merges render requests (only the
+//! newest waits), a render stage, and a compress-and-send stage that runs concurrently with the
+//! render stage, so sending frame N overlaps rendering frame N+1.
+//!
+//! Per client at most one request waits, one pair is rendered, one waits for the sender and one
+//! is sent: memory per client is bounded. A client that misbehaves — wrong handshake, oversize
+//! or garbled message, a reader that stops reading — is disconnected with the reason logged;
+//! the others are not affected.
+
+use crate::codec;
+use crate::wire::{
+    self, ColorCodec, DepthCodec, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message, RenderRequest,
+    SelectScene, SetTransferFunction, Welcome, WireError,
+};
+pub use reprojection::Catalog;
+use reprojection::{Camera, Frame25D, FrameSource};
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use subtle::ConstantTimeEq;
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, watch};
+
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    pub bind: SocketAddr,
+    /// Required when `bind` is not a loopback address.
+    pub token: Option<String>,
+    pub name: String,
+    pub handshake_timeout: Duration,
+    /// A client that takes longer than this to accept one frame pair is cut off.
+    pub write_timeout: Duration,
+    pub color_codec: ColorCodec,
+    pub depth_codec: DepthCodec,
+    /// Largest viewport side a request may ask for.
+    pub max_viewport: u32,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            bind: "127.0.0.1:7420".parse().expect("a socket address"),
+            token: None,
+            name: format!("voxwarp {}", env!("CARGO_PKG_VERSION")),
+            handshake_timeout: Duration::from_secs(5),
+            write_timeout: Duration::from_secs(5),
+            color_codec: ColorCodec::Snappy,
+            depth_codec: DepthCodec::PredictSnappy,
+            max_viewport: 8192,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("binding {0} (not loopback) requires a shared token (--token)")]
+    TokenRequired(SocketAddr),
+    #[error("cannot listen on {0}: {1}")]
+    Bind(SocketAddr, std::io::Error),
+}
+
+/// What a pipeline stage did when; for tests and benchmarks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Render,
+    Send,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Span {
+    pub stage: Stage,
+    pub timestamp_ns: u64,
+    pub start: Instant,
+    pub end: Instant,
+}
+
+#[derive(Default)]
+pub struct ServerStats {
+    pub frames_rendered: AtomicU64,
+    pub frames_sent: AtomicU64,
+    pub requests_merged: AtomicU64,
+    pub clients_accepted: AtomicU64,
+    pub clients_dropped: AtomicU64,
+    spans: Mutex<Vec<Span>>,
+}
+
+const MAX_SPANS: usize = 4096;
+
+impl ServerStats {
+    fn span(&self, s: Span) {
+        if let Ok(mut v) = self.spans.lock() {
+            if v.len() >= MAX_SPANS {
+                v.remove(0);
+            }
+            v.push(s);
+        }
+    }
+
+    /// The most recent stage spans, oldest first.
+    pub fn spans(&self) -> Vec<Span> {
+        self.spans.lock().map(|v| v.clone()).unwrap_or_default()
+    }
+}
+
+pub struct Server {
+    addr: SocketAddr,
+    stats: Arc<ServerStats>,
+    stop: watch::Sender<bool>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Server {
+    /// Binds and starts accepting clients on the current tokio runtime.
+    pub async fn start(cfg: ServerConfig, catalog: Arc<dyn Catalog>) -> Result<Server, ServerError> {
+        if !cfg.bind.ip().is_loopback() && cfg.token.as_deref().is_none_or(str::is_empty) {
+            return Err(ServerError::TokenRequired(cfg.bind));
+        }
+        let listener = TcpListener::bind(cfg.bind).await.map_err(|e| ServerError::Bind(cfg.bind, e))?;
+        let addr = listener.local_addr().map_err(|e| ServerError::Bind(cfg.bind, e))?;
+        let stats = Arc::new(ServerStats::default());
+        let (stop, stop_rx) = watch::channel(false);
+        let cfg = Arc::new(cfg);
+        let st = stats.clone();
+        let task = tokio::spawn(async move {
+            let mut stop_rx = stop_rx;
+            loop {
+                tokio::select! {
+                    _ = stop_rx.changed() => break,
+                    acc = listener.accept() => match acc {
+                        Ok((sock, peer)) => {
+                            st.clients_accepted.fetch_add(1, Ordering::Relaxed);
+                            let (cfg, catalog, st, stop_rx) = (cfg.clone(), catalog.clone(), st.clone(), stop_rx.clone());
+                            tokio::spawn(async move {
+                                let _ = sock.set_nodelay(true);
+                                let result = serve_client(sock, &cfg, catalog, &st, stop_rx).await;
+                                match result {
+                                    Ok(()) => tracing::info!("{peer}: session ended"),
+                                    Err(reason) => {
+                                        st.clients_dropped.fetch_add(1, Ordering::Relaxed);
+                                        tracing::warn!("{peer}: disconnected: {reason}");
+                                    }
+                                }
+                            });
+                        }
+                        Err(e) => tracing::warn!("accept failed: {e}"),
+                    },
+                }
+            }
+        });
+        tracing::info!("serving on {addr}");
+        Ok(Server { addr, stats, stop, task })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn stats(&self) -> &Arc<ServerStats> {
+        &self.stats
+    }
+
+    /// Stops accepting and ends every session.
+    pub async fn shutdown(self) {
+        let _ = self.stop.send(true);
+        let _ = self.task.await;
+    }
+}
+
+async fn send_error(w: &mut OwnedWriteHalf, message: &str) {
+    let m = Message::new(Kind::Error, &ErrorMsg { message: message.into() }, Vec::new());
+    let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(w, &m)).await;
+}
+
+struct Current {
+    scene: String,
+    tf: String,
+    source: Arc<dyn FrameSource>,
+}
+
+/// A rendered pair on its way to the sender.
+struct Rendered {
+    req: RenderRequest,
+    frames: Vec<(Frame25D, f64)>,
+    merged: u64,
+}
+
+async fn serve_client(
+    sock: TcpStream,
+    cfg: &ServerConfig,
+    catalog: Arc<dyn Catalog>,
+    stats: &Arc<ServerStats>,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), String> {
+    let (mut rd, mut wr) = sock.into_split();
+    // Handshake.
+    let first = match tokio::time::timeout(cfg.handshake_timeout, wire::read_message(&mut rd)).await {
+        Err(_) => return Err("no hello within the handshake timeout".into()),
+        Ok(Err(e)) => return Err(format!("bad handshake: {e}")),
+        Ok(Ok(m)) => m,
+    };
+    let hello: Hello = match first.expect(Kind::Hello) {
+        Ok(h) => h,
+        Err(e) => {
+            send_error(&mut wr, &format!("bad handshake: {e}")).await;
+            return Err(format!("bad handshake: {e}"));
+        }
+    };
+    if hello.version != wire::VERSION {
+        let msg = format!("protocol version {} is not supported (server speaks {})", hello.version, wire::VERSION);
+        send_error(&mut wr, &msg).await;
+        return Err(msg);
+    }
+    if let Some(token) = &cfg.token {
+        let given = hello.token.as_deref().unwrap_or("");
+        if !bool::from(given.as_bytes().ct_eq(token.as_bytes())) {
+            send_error(&mut wr, "wrong or missing token").await;
+            return Err("wrong or missing token".into());
+        }
+    }
+    let (scene, tf) = catalog.default_scene();
+    let source = {
+        let (c, s, t) = (catalog.clone(), scene.clone(), tf.clone());
+        tokio::task::spawn_blocking(move || c.open(&s, &t)).await.map_err(|e| e.to_string())??
+    };
+    let welcome = Welcome { version: wire::VERSION, server: cfg.name.clone(), scenes: catalog.scenes() };
+    wire::write_message(&mut wr, &Message::new(Kind::Welcome, &welcome, Vec::new()))
+        .await
+        .map_err(|e| e.to_string())?;
+    tracing::info!("client '{}' connected, scene {scene}", hello.client);
+
+    let current = Arc::new(Mutex::new(Current { scene, tf, source }));
+    let pending = Arc::new(AtomicU64::new(0));
+    let (req_tx, req_rx) = watch::channel::<Option<RenderRequest>>(None);
+    let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
+
+    let reader = tokio::spawn(read_loop(rd, cfg.max_viewport, catalog, current.clone(), req_tx, pending.clone()));
+    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone()));
+    let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), stats.clone()));
+    let (reader_abort, render_abort, sender_abort) =
+        (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
+    let result = tokio::select! {
+        _ = stop.changed() => Ok(()),
+        r = reader => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
+        r = sender => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
+    };
+    reader_abort.abort();
+    render_abort.abort();
+    sender_abort.abort();
+    result
+}
+
+fn validate(req: &RenderRequest, max_viewport: u32) -> Result<(), String> {
+    if req.eyes.is_empty() || req.eyes.len() > 2 {
+        return Err(format!("a render request needs 1 or 2 eyes, got {}", req.eyes.len()));
+    }
+    for e in &req.eyes {
+        let vp = e.viewport;
+        let ok = |v: f64| v.is_finite() && v >= 1.0 && v <= max_viewport as f64 && v.fract() == 0.0;
+        if !ok(vp.w) || !ok(vp.h) || !vp.l.is_finite() || !vp.b.is_finite() {
+            return Err(format!("viewport {}x{} must be whole and 1..={max_viewport}", vp.w, vp.h));
+        }
+        let finite = |m: &glam::DMat4| m.to_cols_array().iter().all(|v| v.is_finite());
+        if !finite(&e.view) || !finite(&e.proj) || e.proj.determinant() == 0.0 || e.view.determinant() == 0.0 {
+            return Err("view and projection must be finite and invertible".into());
+        }
+    }
+    Ok(())
+}
+
+async fn read_loop(
+    mut rd: OwnedReadHalf,
+    max_viewport: u32,
+    catalog: Arc<dyn Catalog>,
+    current: Arc<Mutex<Current>>,
+    req_tx: watch::Sender<Option<RenderRequest>>,
+    pending: Arc<AtomicU64>,
+) -> Result<(), String> {
+    loop {
+        let m = match wire::read_message(&mut rd).await {
+            Ok(m) => m,
+            Err(WireError::Closed) => return Ok(()),
+            Err(e) => return Err(e.to_string()),
+        };
+        match m.kind {
+            Kind::RenderRequest => {
+                let req: RenderRequest = m.decode().map_err(|e| e.to_string())?;
+                validate(&req, max_viewport)?;
+                // The merging of thesis Fig. 6.7: a newer request replaces one not yet taken.
+                pending.fetch_add(1, Ordering::Relaxed);
+                req_tx.send_replace(Some(req));
+            }
+            Kind::SelectScene | Kind::SetTransferFunction => {
+                let (scene, tf) = {
+                    let c = current.lock().map_err(|_| "poisoned")?;
+                    (c.scene.clone(), c.tf.clone())
+                };
+                let (scene, tf) = if m.kind == Kind::SelectScene {
+                    (m.decode::<SelectScene>().map_err(|e| e.to_string())?.scene, tf)
+                } else {
+                    (scene, m.decode::<SetTransferFunction>().map_err(|e| e.to_string())?.tf)
+                };
+                let c = catalog.clone();
+                let (s2, t2) = (scene.clone(), tf.clone());
+                match tokio::task::spawn_blocking(move || c.open(&s2, &t2)).await.map_err(|e| e.to_string())? {
+                    Ok(source) => {
+                        *current.lock().map_err(|_| "poisoned")? = Current { scene, tf, source };
+                    }
+                    // A scene the server does not offer is the client's mistake, not a protocol
+                    // violation: say so and keep the session.
+                    Err(e) => tracing::info!("refused scene change: {e}"),
+                }
+            }
+            Kind::Bye => return Ok(()),
+            other => return Err(format!("unexpected {other:?} from a client")),
+        }
+    }
+}
+
+async fn render_loop(
+    mut req_rx: watch::Receiver<Option<RenderRequest>>,
+    current: Arc<Mutex<Current>>,
+    out_tx: mpsc::Sender<Rendered>,
+    pending: Arc<AtomicU64>,
+    stats: Arc<ServerStats>,
+) {
+    while req_rx.changed().await.is_ok() {
+        let Some(req) = req_rx.borrow_and_update().clone() else { continue };
+        let merged = pending.swap(0, Ordering::Relaxed).saturating_sub(1);
+        stats.requests_merged.fetch_add(merged, Ordering::Relaxed);
+        let Ok(source) = current.lock().map(|c| c.source.clone()) else { return };
+        let start = Instant::now();
+        let r = req.clone();
+        let frames = tokio::task::spawn_blocking(move || {
+            r.eyes
+                .iter()
+                .map(|e| {
+                    let t = Instant::now();
+                    let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport };
+                    let mut f = source.render_frame(&cam, r.heuristic);
+                    f.eye = e.eye;
+                    f.timestamp_ns = r.timestamp_ns;
+                    (f, t.elapsed().as_secs_f64() * 1e3)
+                })
+                .collect::<Vec<_>>()
+        })
+        .await;
+        let Ok(frames) = frames else { return };
+        stats.span(Span { stage: Stage::Render, timestamp_ns: req.timestamp_ns, start, end: Instant::now() });
+        stats.frames_rendered.fetch_add(1, Ordering::Relaxed);
+        if out_tx.send(Rendered { req, frames, merged }).await.is_err() {
+            return;
+        }
+    }
+}
+
+/// Compresses and sends; the render stage meanwhile renders the next pair.
+async fn send_loop(
+    mut wr: OwnedWriteHalf,
+    mut out_rx: mpsc::Receiver<Rendered>,
+    cfg: ServerConfig,
+    stats: Arc<ServerStats>,
+) -> Result<(), String> {
+    while let Some(r) = out_rx.recv().await {
+        let start = Instant::now();
+        let (cc, dc) = (cfg.color_codec, cfg.depth_codec);
+        let msg = tokio::task::spawn_blocking(move || encode_pair(r, cc, dc)).await.map_err(|e| e.to_string())?;
+        let ts = r_timestamp(&msg);
+        match tokio::time::timeout(cfg.write_timeout, wire::write_message(&mut wr, &msg)).await {
+            Err(_) => return Err(format!("slow reader: a frame pair took over {:?} to send", cfg.write_timeout)),
+            Ok(Err(e)) => return Err(e.to_string()),
+            Ok(Ok(())) => {}
+        }
+        stats.span(Span { stage: Stage::Send, timestamp_ns: ts, start, end: Instant::now() });
+        stats.frames_sent.fetch_add(1, Ordering::Relaxed);
+    }
+    Ok(())
+}
+
+fn r_timestamp(m: &Message) -> u64 {
+    m.decode::<FramePairHeader>().map(|h| h.timestamp_ns).unwrap_or(0)
+}
+
+/// One FramePair message: header, then per eye the color and depth blobs.
+fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
+    let mut blobs = Vec::new();
+    let mut eyes = Vec::new();
+    for (f, render_ms) in &r.frames {
+        let t = Instant::now();
+        let color = codec::encode_color(&f.color, cc);
+        let depth = codec::encode_depth(&f.depth, f.width, dc);
+        eyes.push(EyeFrameHeader {
+            eye: f.eye,
+            width: f.width,
+            height: f.height,
+            depth_range: f.depth_range,
+            precision: f.depth.precision(),
+            view: f.view,
+            proj: f.proj,
+            viewport: f.viewport,
+            color_codec: cc,
+            color_len: color.len() as u32,
+            depth_codec: dc,
+            depth_len: depth.len() as u32,
+            render_ms: *render_ms,
+            compress_ms: t.elapsed().as_secs_f64() * 1e3,
+        });
+        blobs.extend_from_slice(&color);
+        blobs.extend_from_slice(&depth);
+    }
+    Message::new(Kind::FramePair, &FramePairHeader { timestamp_ns: r.req.timestamp_ns, merged: r.merged, eyes }, blobs)
+}

@@ -1,0 +1,217 @@
+//! Messages and their framing. See the crate docs for the byte layout.
+
+use glam::DMat4;
+use reprojection::{DepthHeuristic, DepthPrecision, DepthRange, Eye, Viewport};
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+
+pub const VERSION: u32 = 1;
+/// No message may be longer: a Full-HD stereo pair is ~20 MB raw, so this leaves room while
+/// bounding what a peer can make us allocate.
+pub const MAX_MESSAGE: usize = 64 << 20;
+const MAX_HEADER: usize = 1 << 20;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum Kind {
+    Hello = 1,
+    Welcome = 2,
+    SelectScene = 3,
+    SetTransferFunction = 4,
+    RenderRequest = 5,
+    FramePair = 6,
+    Error = 7,
+    Bye = 8,
+}
+
+impl Kind {
+    fn from_u8(b: u8) -> Option<Self> {
+        use Kind::*;
+        [Hello, Welcome, SelectScene, SetTransferFunction, RenderRequest, FramePair, Error, Bye]
+            .into_iter()
+            .find(|k| *k as u8 == b)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub version: u32,
+    pub client: String,
+    #[serde(default)]
+    pub token: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Welcome {
+    pub version: u32,
+    pub server: String,
+    pub scenes: Vec<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SelectScene {
+    pub scene: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SetTransferFunction {
+    /// A preset name or inline JSON control points, as `--tf` takes them (files are not opened).
+    pub tf: String,
+}
+
+/// One eye of a render request.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EyeView {
+    pub eye: Eye,
+    pub view: DMat4,
+    pub proj: DMat4,
+    pub viewport: Viewport,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RenderRequest {
+    /// When the pose was sampled, client clock, ns. Both eyes of the reply carry it.
+    pub timestamp_ns: u64,
+    pub eyes: Vec<EyeView>,
+    pub heuristic: DepthHeuristic,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ColorCodec {
+    Raw,
+    Snappy,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DepthCodec {
+    Raw,
+    Snappy,
+    /// voxwarp's depth codec: MED prediction, then snap (see [`crate::codec`]).
+    PredictSnappy,
+}
+
+/// Header of one eye in a frame pair; its blobs follow in order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EyeFrameHeader {
+    pub eye: Eye,
+    pub width: u32,
+    pub height: u32,
+    pub depth_range: DepthRange,
+    pub precision: DepthPrecision,
+    pub view: DMat4,
+    pub proj: DMat4,
+    pub viewport: Viewport,
+    pub color_codec: ColorCodec,
+    pub color_len: u32,
+    pub depth_codec: DepthCodec,
+    pub depth_len: u32,
+    pub render_ms: f64,
+    pub compress_ms: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FramePairHeader {
+    pub timestamp_ns: u64,
+    /// Render requests merged away (superseded) since the previous reply.
+    pub merged: u64,
+    pub eyes: Vec<EyeFrameHeader>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ErrorMsg {
+    pub message: String,
+}
+
+/// A decoded message: kind, JSON header and blobs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Message {
+    pub kind: Kind,
+    pub header: Vec<u8>,
+    pub blobs: Vec<u8>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WireError {
+    #[error("connection: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("message of {0} bytes exceeds the limit of {MAX_MESSAGE}")]
+    TooLarge(usize),
+    #[error("message of {0} bytes is too short")]
+    TooShort(usize),
+    #[error("unknown message kind {0}")]
+    UnknownKind(u8),
+    #[error("header of {0} bytes does not fit the message or the limit")]
+    BadHeaderLength(usize),
+    #[error("bad {kind:?} header: {msg}")]
+    BadHeader { kind: Kind, msg: String },
+    #[error("expected {expected:?}, got {got:?}")]
+    Unexpected { expected: Kind, got: Kind },
+    #[error("peer closed the connection")]
+    Closed,
+}
+
+impl Message {
+    pub fn new<T: Serialize>(kind: Kind, header: &T, blobs: Vec<u8>) -> Self {
+        Self { kind, header: serde_json::to_vec(header).expect("wire headers serialize"), blobs }
+    }
+
+    pub fn decode<T: for<'de> Deserialize<'de>>(&self) -> Result<T, WireError> {
+        serde_json::from_slice(&self.header).map_err(|e| WireError::BadHeader { kind: self.kind, msg: e.to_string() })
+    }
+
+    pub fn expect<T: for<'de> Deserialize<'de>>(&self, kind: Kind) -> Result<T, WireError> {
+        if self.kind != kind {
+            return Err(WireError::Unexpected { expected: kind, got: self.kind });
+        }
+        self.decode()
+    }
+
+    /// The framed bytes.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let len = 1 + 4 + self.header.len() + self.blobs.len();
+        let mut out = Vec::with_capacity(4 + len);
+        out.extend_from_slice(&(len as u32).to_le_bytes());
+        out.push(self.kind as u8);
+        out.extend_from_slice(&(self.header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&self.header);
+        out.extend_from_slice(&self.blobs);
+        out
+    }
+}
+
+pub async fn write_message<W: AsyncWrite + Unpin>(w: &mut W, m: &Message) -> Result<(), WireError> {
+    let bytes = m.to_bytes();
+    if bytes.len() - 4 > MAX_MESSAGE {
+        return Err(WireError::TooLarge(bytes.len() - 4));
+    }
+    w.write_all(&bytes).await?;
+    w.flush().await?;
+    Ok(())
+}
+
+/// Reads one message; the length is checked before anything is allocated.
+pub async fn read_message<R: AsyncRead + Unpin>(r: &mut R) -> Result<Message, WireError> {
+    let mut len = [0u8; 4];
+    match r.read_exact(&mut len).await {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Err(WireError::Closed),
+        Err(e) => return Err(e.into()),
+    }
+    let len = u32::from_le_bytes(len) as usize;
+    if len > MAX_MESSAGE {
+        return Err(WireError::TooLarge(len));
+    }
+    if len < 5 {
+        return Err(WireError::TooShort(len));
+    }
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body).await?;
+    let kind = Kind::from_u8(body[0]).ok_or(WireError::UnknownKind(body[0]))?;
+    let hlen = u32::from_le_bytes([body[1], body[2], body[3], body[4]]) as usize;
+    if hlen > MAX_HEADER || 5 + hlen > len {
+        return Err(WireError::BadHeaderLength(hlen));
+    }
+    let blobs = body.split_off(5 + hlen);
+    let header = body[5..].to_vec();
+    Ok(Message { kind, header, blobs })
+}

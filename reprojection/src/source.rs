@@ -1,0 +1,23 @@
+//! The seam between whatever renders 2.5D frames and whatever ships or shows them: the render
+//! server is generic over this trait, and render-backend implements it.
+
+use crate::camera::Camera;
+use crate::frame::{DepthHeuristic, Frame25D};
+
+pub trait FrameSource: Send + Sync {
+    /// Renders one eye's 2.5D frame for `camera` with the given depth heuristic.
+    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Frame25D;
+    /// What is being rendered, for logs and reports.
+    fn describe(&self) -> String;
+}
+
+/// Where a render server's scenes come from: it opens what a client selects. Implementations
+/// decide what may be named; nothing else is ever opened on a client's behalf.
+pub trait Catalog: Send + Sync + 'static {
+    /// Scene names clients may select.
+    fn scenes(&self) -> Vec<String>;
+    /// The scene and transfer function a new client starts with.
+    fn default_scene(&self) -> (String, String);
+    /// Opens a scene with a transfer function; the error names the problem for the client.
+    fn open(&self, scene: &str, tf: &str) -> Result<std::sync::Arc<dyn FrameSource>, String>;
+}
