@@ -1,0 +1,248 @@
+//! The render server and client over real TCP on loopback, with the real CPU ray caster.
+
+use glam::DMat4;
+use net::client::{Client, ClientConfig};
+use net::link::LinkParams;
+use net::server::{Server, ServerConfig, Stage};
+use net::wire::{self, ColorCodec, ErrorMsg, EyeView, FramePairHeader, Hello, Kind, Message, RenderRequest};
+use render_backend::catalog::VolumeCatalog;
+use render_backend::cpu::CpuConfig;
+use render_backend::{BackendKind, RenderSettings};
+use reprojection::{Camera, DepthHeuristic, Eye, Viewport};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+
+fn catalog() -> Arc<VolumeCatalog> {
+    Arc::new(VolumeCatalog::new(
+        vec!["builtin:sphere:32".into(), "builtin:marschner-lobb:32".into()],
+        None,
+        "iso".into(),
+        RenderSettings::default(),
+        BackendKind::Cpu(CpuConfig::default()),
+    ))
+}
+
+async fn server(cfg: ServerConfig) -> Server {
+    Server::start(ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), ..cfg }, catalog()).await.unwrap()
+}
+
+fn stereo(ts: u64, size: u32) -> RenderRequest {
+    let vp = Viewport::new(size, size);
+    let eye = |yaw: f64, eye: Eye| {
+        let c = Camera::orbit(0.87, yaw, 10.0, 0.0, 1.0, 45.0, vp);
+        EyeView { eye, view: c.view, proj: c.proj, viewport: vp }
+    };
+    RenderRequest { timestamp_ns: ts, eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)], heuristic: DepthHeuristic::Entry }
+}
+
+async fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let end = Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(Instant::now() < end, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+async fn hello(addr: std::net::SocketAddr, version: u32) -> TcpStream {
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    let h = Hello { version, client: "raw".into(), token: None };
+    wire::write_message(&mut s, &Message::new(Kind::Hello, &h, vec![])).await.unwrap();
+    s
+}
+
+/// Reads until the server closes; true if it did within `secs`.
+async fn closed_by_server(s: &mut TcpStream, secs: u64) -> bool {
+    let mut buf = vec![0u8; 1 << 16];
+    let end = Instant::now() + Duration::from_secs(secs);
+    while Instant::now() < end {
+        match tokio::time::timeout(Duration::from_millis(200), s.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => return true,
+            _ => {}
+        }
+    }
+    false
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stereo_request_gets_a_pair_for_its_timestamp() {
+    let srv = server(ServerConfig::default()).await;
+    let client = Client::spawn(ClientConfig::new(srv.local_addr()));
+    client.request(stereo(42, 64));
+    wait_until("a frame pair", 20, || client.slot().latest().is_some()).await;
+    let pair = client.slot().latest().unwrap();
+    assert_eq!(pair.timestamp_ns, 42);
+    assert_eq!(pair.eyes.iter().map(|f| f.eye).collect::<Vec<_>>(), [Eye::Left, Eye::Right]);
+    for f in &pair.eyes {
+        assert_eq!(f.timestamp_ns, 42);
+        assert!(f.depth_coverage() > 0.1, "the sphere should be in view");
+    }
+    // The two eyes were rendered from different poses, so their images differ.
+    assert_ne!(pair.eyes[0].color, pair.eyes[1].color);
+    assert_eq!(client.stats().scenes.lock().unwrap().len(), 2);
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queued_requests_merge_to_the_newest() {
+    let srv = server(ServerConfig::default()).await;
+    let mut s = hello(srv.local_addr(), wire::VERSION).await;
+    assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
+    // A burst of 20 requests in one write: they all arrive while the first renders.
+    let mut burst = Vec::new();
+    for ts in 1..=20 {
+        burst.extend(Message::new(Kind::RenderRequest, &stereo(ts, 192), vec![]).to_bytes());
+    }
+    s.write_all(&burst).await.unwrap();
+    let mut seen = Vec::new();
+    while seen.last() != Some(&20) {
+        let m = tokio::time::timeout(Duration::from_secs(20), wire::read_message(&mut s)).await.unwrap().unwrap();
+        seen.push(m.decode::<FramePairHeader>().unwrap().timestamp_ns);
+    }
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "replies out of order: {seen:?}");
+    assert!(seen.len() < 10, "requests were not merged: {seen:?}");
+    assert!(srv.stats().requests_merged.load(Ordering::Relaxed) >= 10);
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sending_one_pair_overlaps_rendering_the_next() {
+    let srv = server(ServerConfig { color_codec: ColorCodec::Raw, ..ServerConfig::default() }).await;
+    let client = Client::spawn(ClientConfig::new(srv.local_addr()));
+    // Keep a new request waiting at all times, as a head-tracked display does.
+    let end = Instant::now() + Duration::from_secs(30);
+    let mut ts = 0;
+    while client.stats().pairs_received.load(Ordering::Relaxed) < 10 {
+        assert!(Instant::now() < end, "timed out waiting for ten pairs");
+        ts += 1;
+        client.request(stereo(ts, 384));
+        tokio::time::sleep(Duration::from_millis(3)).await;
+    }
+    let spans = srv.stats().spans();
+    let overlaps = spans
+        .iter()
+        .filter(|s| s.stage == Stage::Send)
+        .filter(|send| {
+            spans.iter().any(|r| r.stage == Stage::Render && r.timestamp_ns > send.timestamp_ns && r.start < send.end && r.end > send.start)
+        })
+        .count();
+    assert!(overlaps >= 1, "no send overlapped a later render: {spans:?}");
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_clients_are_cut_off_alone() {
+    let srv = server(ServerConfig { write_timeout: Duration::from_millis(500), color_codec: ColorCodec::Raw, ..ServerConfig::default() }).await;
+    let addr = srv.local_addr();
+    let good = Client::spawn(ClientConfig::new(addr));
+    let mut ts = 0u64;
+    let mut tick = |c: &Client| {
+        ts += 1;
+        c.request(stereo(ts, 48));
+    };
+    tick(&good);
+    wait_until("the good client's first pair", 20, || good.stats().pairs_received.load(Ordering::Relaxed) >= 1).await;
+
+    // Garbage: an HTTP request reads as a 542 MB length.
+    let mut g = TcpStream::connect(addr).await.unwrap();
+    g.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
+    assert!(closed_by_server(&mut g, 5).await, "garbage not cut off");
+    // A huge length after a valid hello.
+    let mut h = hello(addr, wire::VERSION).await;
+    let _ = wire::read_message(&mut h).await.unwrap();
+    h.write_all(&[0xff, 0xff, 0xff, 0x7f, 5]).await.unwrap();
+    assert!(closed_by_server(&mut h, 5).await, "huge length not cut off");
+    // A wrong protocol version gets an error that says so.
+    let mut v = hello(addr, 99).await;
+    let m = wire::read_message(&mut v).await.unwrap();
+    assert_eq!(m.kind, Kind::Error);
+    assert!(m.decode::<ErrorMsg>().unwrap().message.contains("version 99"));
+    assert!(closed_by_server(&mut v, 5).await);
+    // An unknown message kind after the handshake.
+    let mut k = hello(addr, wire::VERSION).await;
+    let _ = wire::read_message(&mut k).await.unwrap();
+    k.write_all(&[6, 0, 0, 0, 99, 0, 0, 0, 0, 0]).await.unwrap();
+    assert!(closed_by_server(&mut k, 5).await, "unknown kind not cut off");
+    // A truncated message: the length promises 1000 bytes, 10 arrive, then the client goes.
+    let dropped = srv.stats().clients_dropped.load(Ordering::Relaxed);
+    let mut t = hello(addr, wire::VERSION).await;
+    let _ = wire::read_message(&mut t).await.unwrap();
+    t.write_all(&[0xe8, 0x03, 0, 0, 5, 1, 2, 3, 4, 5]).await.unwrap();
+    drop(t);
+    wait_until("the truncated client to be dropped", 5, || srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped).await;
+    // A slow reader: asks for big raw frames and never reads them.
+    let dropped = srv.stats().clients_dropped.load(Ordering::Relaxed);
+    let mut slow = hello(addr, wire::VERSION).await;
+    let _ = wire::read_message(&mut slow).await.unwrap();
+    for i in 0..12 {
+        let m = Message::new(Kind::RenderRequest, &stereo(1000 + i, 1024), vec![]);
+        if slow.write_all(&m.to_bytes()).await.is_err() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    wait_until("the slow reader to be dropped", 20, || srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped).await;
+
+    // Meanwhile the good client was never disconnected and still gets frames.
+    let before = good.stats().pairs_received.load(Ordering::Relaxed);
+    for _ in 0..5 {
+        tick(&good);
+        tokio::time::sleep(Duration::from_millis(30)).await;
+    }
+    wait_until("more pairs for the good client", 20, || good.stats().pairs_received.load(Ordering::Relaxed) > before).await;
+    assert_eq!(good.stats().connects.load(Ordering::Relaxed), 1, "the good client had to reconnect");
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_client_reconnects_when_the_server_returns() {
+    let srv = server(ServerConfig::default()).await;
+    let addr = srv.local_addr();
+    let client = Client::spawn(ClientConfig { backoff_max: Duration::from_millis(200), ..ClientConfig::new(addr) });
+    client.request(stereo(1, 48));
+    wait_until("a first pair", 20, || client.stats().pairs_received.load(Ordering::Relaxed) >= 1).await;
+    srv.shutdown().await;
+    wait_until("the client to notice", 10, || !client.stats().connected.load(Ordering::Relaxed)).await;
+    // The display still has the last pair to reproject.
+    assert_eq!(client.slot().latest().unwrap().timestamp_ns, 1);
+    client.request(stereo(2, 48));
+    let srv = Server::start(ServerConfig { bind: addr, ..ServerConfig::default() }, catalog()).await.unwrap();
+    wait_until("a pair from the new server", 20, || client.slot().latest().is_some_and(|p| p.timestamp_ns == 2)).await;
+    assert!(client.stats().connects.load(Ordering::Relaxed) >= 2);
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_guard_non_loopback_binds_and_sessions() {
+    let err = Server::start(ServerConfig { bind: "0.0.0.0:0".parse().unwrap(), ..ServerConfig::default() }, catalog()).await;
+    assert!(matches!(err, Err(net::server::ServerError::TokenRequired(_))));
+    let srv = server(ServerConfig { token: Some("s3cret".into()), ..ServerConfig::default() }).await;
+    let wrong = Client::spawn(ClientConfig { token: Some("guess".into()), ..ClientConfig::new(srv.local_addr()) });
+    wait_until("the refusal", 10, || wrong.stats().last_error.lock().unwrap().as_deref().is_some_and(|e| e.contains("token"))).await;
+    assert_eq!(wrong.stats().connects.load(Ordering::Relaxed), 0);
+    let right = Client::spawn(ClientConfig { token: Some("s3cret".into()), ..ClientConfig::new(srv.local_addr()) });
+    right.request(stereo(7, 32));
+    wait_until("a pair with the right token", 20, || right.slot().latest().is_some()).await;
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn simulated_latency_delays_frames() {
+    let srv = server(ServerConfig::default()).await;
+    let client = Client::spawn(ClientConfig {
+        uplink: LinkParams::latency(60.0),
+        downlink: LinkParams::latency(60.0),
+        ..ClientConfig::new(srv.local_addr())
+    });
+    wait_until("connection", 10, || client.stats().connected.load(Ordering::Relaxed)).await;
+    let sent = client.now_ns();
+    client.request(RenderRequest { timestamp_ns: sent, ..stereo(0, 32) });
+    wait_until("the delayed pair", 20, || client.slot().latest().is_some()).await;
+    let pair = client.slot().latest().unwrap();
+    let rtt_ms = (pair.received_ns - sent) as f64 * 1e-6;
+    assert!(rtt_ms >= 120.0, "round trip {rtt_ms} ms under the simulated 2 × 60 ms");
+    let _ = DMat4::IDENTITY;
+    srv.shutdown().await;
+}
