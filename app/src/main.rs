@@ -22,6 +22,8 @@ struct Cli {
 enum Command {
     /// Render one 2.5D frame: a color PNG, a depth PNG and JSON stats.
     Render(cmd::render::Args),
+    /// The render server: renders 2.5D frame pairs for clients over TCP.
+    Serve(cmd::serve::Args),
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
@@ -37,6 +39,7 @@ fn main() {
         .init();
     let result = match Cli::parse().command {
         Command::Render(a) => cmd::render::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
         Command::Eval(e) => cmd::eval::run(e),
         Command::Bench(b) => cmd::bench::run(b),
     };

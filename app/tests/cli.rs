@@ -197,3 +197,126 @@ fn bench_reproject_prints_per_eye_timings() {
         assert!(r["ms_per_eye_p99"].as_f64().unwrap() >= r["ms_per_eye_median"].as_f64().unwrap());
     }
 }
+
+#[test]
+fn bench_codec_and_link_print_tables_and_json() {
+    let dir = scratch("bench-net");
+    let codec_json = dir.join("c.json");
+    let o = voxwarp(&[
+        "bench",
+        "codec",
+        "--volume",
+        "builtin:sphere:32",
+        "--width",
+        "96",
+        "--height",
+        "64",
+        "--reps",
+        "1",
+        "--json",
+        codec_json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&codec_json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 3 * (3 + 4), "views × (color + depth codecs)");
+    for r in runs {
+        for key in ["codec", "buffer", "view", "ratio", "compress_mb_per_s", "decompress_mb_per_s"] {
+            assert!(r.get(key).is_some(), "{key} missing");
+        }
+        if r["codec"] == "raw" {
+            assert_eq!(r["ratio"], 1.0);
+        }
+    }
+    let link_json = dir.join("l.json");
+    let o = voxwarp(&[
+        "bench",
+        "link",
+        "--volume",
+        "builtin:sphere:32",
+        "--latencies",
+        "0,40",
+        "--bandwidths",
+        "0",
+        "--seconds",
+        "0.5",
+        "--size",
+        "48x32",
+        "--json",
+        link_json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&link_json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for r in runs {
+        assert!(r["frames_rendered_per_s"].as_f64().unwrap() > 1.0, "{r}");
+        assert!(r["frames_received_per_s"].as_f64().unwrap() > 1.0, "{r}");
+    }
+}
+
+#[test]
+fn serve_refuses_a_public_bind_without_a_token() {
+    let o = voxwarp(&["serve", "--bind", "0.0.0.0:0", "--volume", "builtin:sphere:16"]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("requires a shared token"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = voxwarp(&["serve", "--volume", "/nonexistent.nrrd"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent.nrrd"));
+}
+
+#[test]
+fn bench_render_follows_the_protocol_keys() {
+    let dir = scratch("bench-render");
+    let json = dir.join("r.json");
+    let o = voxwarp(&[
+        "bench",
+        "render",
+        "--volume",
+        "builtin:sphere:32",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--frames",
+        "3",
+        "--reference-frames",
+        "1",
+        "--simd",
+        "scalar",
+        "--threads",
+        "1,2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2 * (1 + 2), "interp × (reference + thread counts)");
+    for r in runs {
+        for key in [
+            "backend",
+            "simd",
+            "threads",
+            "interp",
+            "volume",
+            "width",
+            "height",
+            "frames",
+            "ms_per_frame_mean",
+            "ms_per_frame_median",
+            "samples_per_second",
+            "covered_fraction",
+            "parallel_efficiency",
+        ] {
+            assert!(r.get(key).is_some(), "{key} missing");
+        }
+        assert!(r["covered_fraction"].as_f64().unwrap() > 0.05);
+        assert!(r["samples_per_second"].as_f64().unwrap() > 0.0);
+    }
+    assert!(v["resident_bytes"].as_u64().unwrap() > 0);
+}

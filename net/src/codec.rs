@@ -4,8 +4,10 @@
 //! **The depth codec** (thesis 6.3.3 leaves depth compression as future work): depth of a volume
 //! is piecewise smooth, so each code is replaced by its residual against the LOCO-I median edge
 //! detector (MED) prediction from the left, upper and upper-left neighbours — near zero on
-//! smooth surfaces, large only at silhouettes — and the residuals go through snap, which turns
-//! the long runs of small values into short copies. Lossless, one pass each way.
+//! smooth surfaces and in holes, large only at silhouettes. For 8-bit depth the residuals are
+//! then written as 2-bit symbols (0, +1, −1, escape) with escaped bytes in a second stream, and
+//! both streams go through snap, which collapses the runs of zero symbols. 16-bit residuals go
+//! through snap as they are. Lossless, one pass each way.
 //!
 //! Decoders check the decompressed size against the frame's dimensions before allocating.
 
@@ -130,8 +132,132 @@ fn mask(p: DepthPrecision) -> u32 {
     }
 }
 
+/// MED prediction of pixel `col` > 0 from the row above (`up`) and the current row.
+#[inline(always)]
+fn med8(left: u8, up: u8, upleft: u8) -> u8 {
+    let (mn, mx) = (left.min(up), left.max(up));
+    if upleft >= mx {
+        mn
+    } else if upleft <= mn {
+        mx
+    } else {
+        left.wrapping_add(up).wrapping_sub(upleft)
+    }
+}
+
+const ZERO16: [u8; 16] = [0; 16];
+
+/// 8-bit depth: [u32 symbol-stream length][snap(2-bit symbols)][snap(escaped residuals)].
+/// Symbols are row-major, each row padded to whole bytes; runs of holes (zero codes above zero
+/// codes) are skipped 16 pixels at a time.
+fn encode_depth8(codes: &[u8], w: usize) -> Vec<u8> {
+    let row_bytes = w.div_ceil(4);
+    let h = codes.len() / w;
+    let mut sym = vec![0u8; row_bytes * h];
+    let mut esc = Vec::new();
+    for row in 0..h {
+        let src = &codes[row * w..(row + 1) * w];
+        let up = if row > 0 { &codes[(row - 1) * w..row * w] } else { &ZERO16[..0] };
+        let out = &mut sym[row * row_bytes..(row + 1) * row_bytes];
+        let mut col = 0;
+        while col < w {
+            if col % 16 == 0
+                && col + 16 <= w
+                && src[col..col + 16] == ZERO16
+                && (row == 0 || up[col..col + 16] == ZERO16)
+                && (col == 0 || src[col - 1] == 0)
+            {
+                col += 16; // all residuals 0: symbols already 0
+                continue;
+            }
+            let pred = match (col, row) {
+                (0, 0) => 0,
+                (_, 0) => src[col - 1],
+                (0, _) => up[0],
+                _ => med8(src[col - 1], up[col], up[col - 1]),
+            };
+            let r = src[col].wrapping_sub(pred);
+            let code = match r {
+                0 => 0,
+                1 => 1,
+                255 => 2,
+                _ => {
+                    esc.push(r);
+                    3
+                }
+            };
+            out[col / 4] |= code << ((col % 4) * 2);
+            col += 1;
+        }
+    }
+    let (s, e) = (snap_encode(&sym), snap_encode(&esc));
+    let mut out = Vec::with_capacity(4 + s.len() + e.len());
+    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    out.extend_from_slice(&s);
+    out.extend_from_slice(&e);
+    out
+}
+
+fn decode_depth8(data: &[u8], n: usize, w: usize) -> Result<Vec<u8>, CodecError> {
+    let bad = |m: &str| CodecError::Snappy(m.to_string());
+    let h = n / w;
+    let row_bytes = w.div_ceil(4);
+    let head: [u8; 4] = data.get(..4).and_then(|h| h.try_into().ok()).ok_or_else(|| bad("no stream header"))?;
+    let slen = u32::from_le_bytes(head) as usize;
+    let s = data.get(4..4 + slen).ok_or_else(|| bad("symbol stream cut short"))?;
+    let sym = snap_decode(s, row_bytes * h)?;
+    let e = &data[4 + slen..];
+    let elen = snap::raw::decompress_len(e).map_err(|x| bad(&x.to_string()))?;
+    if elen > n {
+        return Err(CodecError::WrongSize { expected: n, got: elen });
+    }
+    let esc = snap_decode(e, elen)?;
+    let mut codes = vec![0u8; n];
+    let mut k = 0;
+    for row in 0..h {
+        let (done, rest) = codes.split_at_mut(row * w);
+        let up = if row > 0 { &done[(row - 1) * w..] } else { &ZERO16[..0] };
+        let cur = &mut rest[..w];
+        let syms = &sym[row * row_bytes..(row + 1) * row_bytes];
+        let mut col = 0;
+        while col < w {
+            if col % 16 == 0
+                && col + 16 <= w
+                && syms[col / 4..col / 4 + 4] == [0; 4]
+                && (row == 0 || up[col..col + 16] == ZERO16)
+                && (col == 0 || cur[col - 1] == 0)
+            {
+                col += 16; // zero residuals over zero neighbours: codes stay 0
+                continue;
+            }
+            let r = match (syms[col / 4] >> ((col % 4) * 2)) & 3 {
+                0 => 0,
+                1 => 1,
+                2 => 255,
+                _ => {
+                    let v = *esc.get(k).ok_or_else(|| bad("escape stream cut short"))?;
+                    k += 1;
+                    v
+                }
+            };
+            let pred = match (col, row) {
+                (0, 0) => 0,
+                (_, 0) => cur[col - 1],
+                (0, _) => up[0],
+                _ => med8(cur[col - 1], up[col], up[col - 1]),
+            };
+            cur[col] = r.wrapping_add(pred);
+            col += 1;
+        }
+    }
+    Ok(codes)
+}
+
 pub fn encode_depth(depth: &DepthBuffer, width: u32, codec: DepthCodec) -> Vec<u8> {
     let p = depth.precision();
+    if let (DepthCodec::PredictSnappy, DepthBuffer::U8(codes)) = (codec, depth) {
+        return encode_depth8(codes, width.max(1) as usize);
+    }
     match codec {
         DepthCodec::Raw => to_bytes(&codes_of(depth), p),
         DepthCodec::Snappy => snap_encode(&to_bytes(&codes_of(depth), p)),
@@ -151,6 +277,9 @@ pub fn decode_depth(
     codec: DepthCodec,
 ) -> Result<DepthBuffer, CodecError> {
     let n = width as usize * height as usize;
+    if codec == DepthCodec::PredictSnappy && p == DepthPrecision::Bits8 {
+        return Ok(DepthBuffer::U8(decode_depth8(data, n, width.max(1) as usize)?));
+    }
     let expected = n * if p == DepthPrecision::Bits8 { 1 } else { 2 };
     let bytes = match codec {
         DepthCodec::Raw if data.len() == expected => data.to_vec(),

@@ -35,7 +35,11 @@ fn stereo(ts: u64, size: u32) -> RenderRequest {
         let c = Camera::orbit(0.87, yaw, 10.0, 0.0, 1.0, 45.0, vp);
         EyeView { eye, view: c.view, proj: c.proj, viewport: vp }
     };
-    RenderRequest { timestamp_ns: ts, eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)], heuristic: DepthHeuristic::Entry }
+    RenderRequest {
+        timestamp_ns: ts,
+        eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
+        heuristic: DepthHeuristic::Entry,
+    }
 }
 
 async fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
@@ -125,7 +129,12 @@ async fn sending_one_pair_overlaps_rendering_the_next() {
         .iter()
         .filter(|s| s.stage == Stage::Send)
         .filter(|send| {
-            spans.iter().any(|r| r.stage == Stage::Render && r.timestamp_ns > send.timestamp_ns && r.start < send.end && r.end > send.start)
+            spans.iter().any(|r| {
+                r.stage == Stage::Render
+                    && r.timestamp_ns > send.timestamp_ns
+                    && r.start < send.end
+                    && r.end > send.start
+            })
         })
         .count();
     assert!(overlaps >= 1, "no send overlapped a later render: {spans:?}");
@@ -134,7 +143,12 @@ async fn sending_one_pair_overlaps_rendering_the_next() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_clients_are_cut_off_alone() {
-    let srv = server(ServerConfig { write_timeout: Duration::from_millis(500), color_codec: ColorCodec::Raw, ..ServerConfig::default() }).await;
+    let srv = server(ServerConfig {
+        write_timeout: Duration::from_millis(500),
+        color_codec: ColorCodec::Raw,
+        ..ServerConfig::default()
+    })
+    .await;
     let addr = srv.local_addr();
     let good = Client::spawn(ClientConfig::new(addr));
     let mut ts = 0u64;
@@ -171,7 +185,10 @@ async fn malformed_clients_are_cut_off_alone() {
     let _ = wire::read_message(&mut t).await.unwrap();
     t.write_all(&[0xe8, 0x03, 0, 0, 5, 1, 2, 3, 4, 5]).await.unwrap();
     drop(t);
-    wait_until("the truncated client to be dropped", 5, || srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped).await;
+    wait_until("the truncated client to be dropped", 5, || {
+        srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped
+    })
+    .await;
     // A slow reader: asks for big raw frames and never reads them.
     let dropped = srv.stats().clients_dropped.load(Ordering::Relaxed);
     let mut slow = hello(addr, wire::VERSION).await;
@@ -183,7 +200,8 @@ async fn malformed_clients_are_cut_off_alone() {
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    wait_until("the slow reader to be dropped", 20, || srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped).await;
+    wait_until("the slow reader to be dropped", 20, || srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped)
+        .await;
 
     // Meanwhile the good client was never disconnected and still gets frames.
     let before = good.stats().pairs_received.load(Ordering::Relaxed);
@@ -191,7 +209,8 @@ async fn malformed_clients_are_cut_off_alone() {
         tick(&good);
         tokio::time::sleep(Duration::from_millis(30)).await;
     }
-    wait_until("more pairs for the good client", 20, || good.stats().pairs_received.load(Ordering::Relaxed) > before).await;
+    wait_until("more pairs for the good client", 20, || good.stats().pairs_received.load(Ordering::Relaxed) > before)
+        .await;
     assert_eq!(good.stats().connects.load(Ordering::Relaxed), 1, "the good client had to reconnect");
     srv.shutdown().await;
 }
@@ -216,11 +235,15 @@ async fn the_client_reconnects_when_the_server_returns() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_guard_non_loopback_binds_and_sessions() {
-    let err = Server::start(ServerConfig { bind: "0.0.0.0:0".parse().unwrap(), ..ServerConfig::default() }, catalog()).await;
+    let err =
+        Server::start(ServerConfig { bind: "0.0.0.0:0".parse().unwrap(), ..ServerConfig::default() }, catalog()).await;
     assert!(matches!(err, Err(net::server::ServerError::TokenRequired(_))));
     let srv = server(ServerConfig { token: Some("s3cret".into()), ..ServerConfig::default() }).await;
     let wrong = Client::spawn(ClientConfig { token: Some("guess".into()), ..ClientConfig::new(srv.local_addr()) });
-    wait_until("the refusal", 10, || wrong.stats().last_error.lock().unwrap().as_deref().is_some_and(|e| e.contains("token"))).await;
+    wait_until("the refusal", 10, || {
+        wrong.stats().last_error.lock().unwrap().as_deref().is_some_and(|e| e.contains("token"))
+    })
+    .await;
     assert_eq!(wrong.stats().connects.load(Ordering::Relaxed), 0);
     let right = Client::spawn(ClientConfig { token: Some("s3cret".into()), ..ClientConfig::new(srv.local_addr()) });
     right.request(stereo(7, 32));

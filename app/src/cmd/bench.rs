@@ -17,6 +17,10 @@ use std::time::Instant;
 pub enum Bench {
     /// Render timing, following the thesis protocol (5.4).
     Render(super::bench_render::Args),
+    /// Compression ratio and speed for color and depth.
+    Codec(super::bench_net::CodecArgs),
+    /// Frames rendered per second against frames received per second under simulated links.
+    Link(super::bench_net::LinkArgs),
     /// Reprojection time per eye and frame size.
     Reproject(ReprojectArgs),
 }
@@ -52,6 +56,8 @@ pub struct ReprojectArgs {
 pub fn run(b: Bench) -> Result<()> {
     match b {
         Bench::Render(a) => super::bench_render::run(a),
+        Bench::Codec(a) => super::bench_net::codec(a),
+        Bench::Link(a) => super::bench_net::link(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

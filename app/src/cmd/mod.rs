@@ -1,7 +1,9 @@
 //! One module per subcommand, plus the arguments they share.
 
 pub mod bench;
+pub mod bench_net;
 pub mod bench_render;
 pub mod common;
 pub mod eval;
 pub mod render;
+pub mod serve;

@@ -1,0 +1,298 @@
+//! `voxwarp bench codec` and `voxwarp bench link`: compression (thesis Tables 6.1–6.5) and
+//! frames rendered against frames received under simulated links (thesis Table 6.6).
+
+use super::common::SceneArgs;
+use crate::machine;
+use crate::output::{markdown_table, median_p99, split_list, write_json};
+use anyhow::{Context, Result};
+use net::client::{Client, ClientConfig};
+use net::codec;
+use net::link::LinkParams;
+use net::server::{Server, ServerConfig};
+use net::wire::{ColorCodec, DepthCodec, EyeView, RenderRequest};
+use render_backend::catalog::VolumeCatalog;
+use render_backend::cpu::CpuConfig;
+use render_backend::{BackendKind, RenderSettings, Renderer};
+use reprojection::{Camera, DepthHeuristic, DepthPrecision, Eye, Frame25D, Viewport};
+use serde_json::json;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args)]
+pub struct CodecArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[arg(long, default_value_t = 1920)]
+    pub width: u32,
+    #[arg(long, default_value_t = 1080)]
+    pub height: u32,
+    /// Timed repetitions per codec (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub reps: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// (name, compress, decompress) over one buffer.
+type Codec<'a> = (&'static str, Box<dyn Fn() -> Vec<u8> + 'a>, Box<dyn Fn(&[u8]) + 'a>);
+
+fn png(bytes: &[u8], w: u32, h: u32, ty: image::ExtendedColorType) -> Vec<u8> {
+    use image::ImageEncoder;
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out).write_image(bytes, w, h, ty).expect("in-memory PNG");
+    out
+}
+
+fn unpng(data: &[u8]) {
+    std::hint::black_box(image::load_from_memory_with_format(data, image::ImageFormat::Png).expect("own PNG"));
+}
+
+fn time_ms(reps: usize, f: &dyn Fn()) -> f64 {
+    let mut t: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    median_p99(&mut t).0
+}
+
+pub fn codec(a: CodecArgs) -> Result<()> {
+    let (vol, tf) = a.scene.load()?;
+    let vol = Arc::new(vol);
+    let r = Renderer::new(vol.clone(), &tf, RenderSettings::default(), BackendKind::Cpu(CpuConfig::default()))?;
+    let vp = Viewport::new(a.width, a.height);
+    let mut rows = Vec::new();
+    let mut runs = Vec::new();
+    for (view, dist) in [("far", 2.5), ("default", 1.0), ("near", 0.55)] {
+        let f: Frame25D = r.render(&Camera::orbit(vol.bounding_radius(), 30.0, 15.0, 0.0, dist, 45.0, vp)).frame;
+        let (w, h) = (f.width, f.height);
+        let depth_raw = codec::encode_depth(&f.depth, w, DepthCodec::Raw);
+        let p = f.depth.precision();
+        let color_codecs: Vec<Codec> = vec![
+            (
+                "raw",
+                Box::new(|| codec::encode_color(&f.color, ColorCodec::Raw)),
+                Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Raw))),
+            ),
+            (
+                "snappy",
+                Box::new(|| codec::encode_color(&f.color, ColorCodec::Snappy)),
+                Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Snappy))),
+            ),
+            ("png", Box::new(|| png(&f.color, w, h, image::ExtendedColorType::Rgba8)), Box::new(unpng)),
+        ];
+        let depth_codecs: Vec<Codec> = vec![
+            (
+                "raw",
+                Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::Raw)),
+                Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::Raw))),
+            ),
+            (
+                "snappy",
+                Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::Snappy)),
+                Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::Snappy))),
+            ),
+            (
+                "png",
+                Box::new(|| {
+                    png(
+                        &depth_raw,
+                        w,
+                        h,
+                        if p == DepthPrecision::Bits8 {
+                            image::ExtendedColorType::L8
+                        } else {
+                            image::ExtendedColorType::L16
+                        },
+                    )
+                }),
+                Box::new(unpng),
+            ),
+            (
+                "med+snappy",
+                Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::PredictSnappy)),
+                Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy))),
+            ),
+        ];
+        for (buffer, raw_len, codecs) in
+            [("color", f.color.len(), color_codecs), ("depth", depth_raw.len(), depth_codecs)]
+        {
+            for (name, enc, dec) in codecs {
+                let data = enc();
+                let c_ms = time_ms(a.reps, &|| drop(std::hint::black_box(enc())));
+                let d_ms = time_ms(a.reps, &|| dec(&data));
+                let mb = raw_len as f64 / 1e6;
+                let ratio = raw_len as f64 / data.len() as f64;
+                rows.push(vec![
+                    view.into(),
+                    buffer.into(),
+                    name.into(),
+                    format!("{:.0}", raw_len as f64 / 1e3),
+                    format!("{:.0}", data.len() as f64 / 1e3),
+                    format!("{ratio:.1}"),
+                    format!("{c_ms:.2}"),
+                    format!("{d_ms:.2}"),
+                    format!("{:.0}", mb / (c_ms * 1e-3)),
+                    format!("{:.0}", mb / (d_ms * 1e-3)),
+                ]);
+                runs.push(json!({
+                    "codec": name, "buffer": buffer, "view": view, "ratio": ratio,
+                    "raw_bytes": raw_len, "compressed_bytes": data.len(),
+                    "compress_ms": c_ms, "decompress_ms": d_ms,
+                    "compress_mb_per_s": mb / (c_ms * 1e-3), "decompress_mb_per_s": mb / (d_ms * 1e-3),
+                }));
+            }
+        }
+    }
+    println!("## Codecs: {} at {}x{}\n", vol.name, a.width, a.height);
+    println!(
+        "{}",
+        markdown_table(
+            &[
+                "view",
+                "buffer",
+                "codec",
+                "raw kB",
+                "packed kB",
+                "ratio",
+                "compress ms",
+                "decompress ms",
+                "compress MB/s",
+                "decompress MB/s"
+            ],
+            &rows
+        )
+    );
+    if let Some(p) = &a.json {
+        write_json(
+            p,
+            &json!({"runs": runs, "volume": vol.name, "width": a.width, "height": a.height, "machine": machine::machine(), "version": machine::VERSION}),
+        )?;
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct LinkArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// One-way latencies in ms, comma-separated.
+    #[arg(long, default_value = "0,50,100,200")]
+    pub latencies: String,
+    /// Bandwidth caps in Mbit/s, comma-separated; 0 means unlimited.
+    #[arg(long, default_value = "0,1000,100")]
+    pub bandwidths: String,
+    /// Jitter as a fraction of the latency.
+    #[arg(long, default_value_t = 0.1)]
+    pub jitter: f64,
+    /// Seconds measured per link.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Per-eye frame size.
+    #[arg(long, default_value = "640x360")]
+    pub size: String,
+    /// Pose updates per second the client sends.
+    #[arg(long, default_value_t = 90.0)]
+    pub rate: f64,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn stereo_request(ts: u64, radius: f64, yaw: f64, vp: Viewport) -> RenderRequest {
+    let eye = |dy: f64, eye: Eye| {
+        let c = Camera::orbit(radius, yaw + dy, 15.0, 0.0, 1.0, 45.0, vp);
+        EyeView { eye, view: c.view, proj: c.proj, viewport: vp }
+    };
+    RenderRequest {
+        timestamp_ns: ts,
+        eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
+        heuristic: DepthHeuristic::RelativeThreshold,
+    }
+}
+
+pub fn link(a: LinkArgs) -> Result<()> {
+    let (w, h) = super::common::parse_size(&a.size)?;
+    let vp = Viewport::new(w, h);
+    let lat: Vec<f64> =
+        split_list(&a.latencies).iter().map(|x| x.parse().context("--latencies")).collect::<Result<_>>()?;
+    let bw: Vec<f64> =
+        split_list(&a.bandwidths).iter().map(|x| x.parse().context("--bandwidths")).collect::<Result<_>>()?;
+    anyhow::ensure!(
+        a.seconds > 0.0 && a.rate > 0.0 && a.rate <= 1000.0,
+        "--seconds and --rate must be positive (rate ≤ 1000)"
+    );
+    let (vol, _) = a.scene.load()?;
+    let radius = vol.bounding_radius();
+    let catalog = Arc::new(VolumeCatalog::new(
+        vec![a.scene.volume.clone()],
+        None,
+        a.scene.tf.clone(),
+        RenderSettings::default(),
+        BackendKind::Cpu(CpuConfig::default()),
+    ));
+    let rt = tokio::runtime::Runtime::new()?;
+    let mut rows = Vec::new();
+    let mut runs = Vec::new();
+    rt.block_on(async {
+        let server =
+            Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog).await?;
+        for &l in &lat {
+            for &b in &bw {
+                let params = LinkParams { latency_ms: l, jitter: a.jitter, bandwidth_mbit: (b > 0.0).then_some(b) };
+                let client = Client::spawn(ClientConfig {
+                    uplink: params,
+                    downlink: params,
+                    ..ClientConfig::new(server.local_addr())
+                });
+                let tick = Duration::from_secs_f64(1.0 / a.rate);
+                // Warm up until frames flow, then measure.
+                let warm = Instant::now();
+                let mut k = 0u64;
+                while client.stats().pairs_received.load(Ordering::Relaxed) < 2
+                    && warm.elapsed() < Duration::from_secs(20)
+                {
+                    k += 1;
+                    client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
+                    tokio::time::sleep(tick).await;
+                }
+                let (r0, c0, t0) = (
+                    server.stats().frames_rendered.load(Ordering::Relaxed),
+                    client.stats().pairs_received.load(Ordering::Relaxed),
+                    Instant::now(),
+                );
+                while t0.elapsed().as_secs_f64() < a.seconds {
+                    k += 1;
+                    client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
+                    tokio::time::sleep(tick).await;
+                }
+                let secs = t0.elapsed().as_secs_f64();
+                let rendered = (server.stats().frames_rendered.load(Ordering::Relaxed) - r0) as f64 / secs;
+                let received = (client.stats().pairs_received.load(Ordering::Relaxed) - c0) as f64 / secs;
+                let bw_s = if b > 0.0 { format!("{b}") } else { "unlimited".into() };
+                rows.push(vec![format!("{l}"), bw_s, format!("{rendered:.1}"), format!("{received:.1}")]);
+                runs.push(json!({"latency_ms": l, "bandwidth_mbit": (b > 0.0).then_some(b), "jitter": a.jitter,
+                    "frames_rendered_per_s": rendered, "frames_received_per_s": received}));
+                drop(client);
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+        server.shutdown().await;
+        anyhow::Ok(())
+    })?;
+    println!("## Link: frames rendered against received ({}, stereo {w}x{h}, {} Hz poses)\n", vol.name, a.rate);
+    println!(
+        "{}",
+        markdown_table(&["latency ms (each way)", "bandwidth Mbit/s", "rendered pairs/s", "received pairs/s"], &rows)
+    );
+    if let Some(p) = &a.json {
+        write_json(
+            p,
+            &json!({"runs": runs, "volume": vol.name, "width": w, "height": h, "machine": machine::machine(), "version": machine::VERSION}),
+        )?;
+    }
+    Ok(())
+}
