@@ -4,6 +4,7 @@ mod cmd;
 mod machine;
 mod output;
 mod plot;
+mod viewer;
 
 use clap::{Parser, Subcommand};
 
@@ -20,6 +21,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: an in-process server and the display client on loopback, with simulated latency.
+    Demo(cmd::demo::DemoArgs),
+    /// The display client against a running `voxwarp serve`.
+    View(cmd::demo::ViewArgs),
     /// Render one 2.5D frame: a color PNG, a depth PNG and JSON stats.
     Render(cmd::render::Args),
     /// The render server: renders 2.5D frame pairs for clients over TCP.
@@ -38,6 +43,8 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
+        Command::Demo(a) => cmd::demo::demo(a),
+        Command::View(a) => cmd::demo::view(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Eval(e) => cmd::eval::run(e),

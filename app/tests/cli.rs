@@ -320,3 +320,53 @@ fn bench_render_follows_the_protocol_keys() {
     }
     assert!(v["resident_bytes"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn demo_falls_back_to_headless_and_reports() {
+    let dir = scratch("demo");
+    let out = dir.join("demo");
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args([
+            "demo",
+            "--volume",
+            "builtin:sphere:32",
+            "--tf",
+            "iso",
+            "--seconds",
+            "1.5",
+            "--size",
+            "96x64",
+            "--latency",
+            "60",
+            "--out",
+        ])
+        .arg(&out)
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("falling back to headless"));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    for key in [
+        "displayed_frames",
+        "missed_vsyncs",
+        "vsync_hz",
+        "frame_age_ms",
+        "server_fps",
+        "display_fps",
+        "latency_ms",
+        "psnr_db",
+        "holes_fraction",
+    ] {
+        assert!(r.get(key).is_some(), "report lacks {key}");
+    }
+    let shown = r["displayed_frames"].as_u64().unwrap() + r["missed_vsyncs"].as_u64().unwrap();
+    assert!((130..=140).contains(&shown), "1.5 s at 90 Hz is 135 vsyncs, saw {shown}");
+    // Frames are at least as old as the simulated round trip.
+    assert!(r["frame_age_ms"]["p50"].as_f64().unwrap() >= 60.0);
+    assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "reprojected frames unlike the truth: {}", r["psnr_db"]);
+    assert!(out.join("strip.png").exists());
+    let strip = image::open(out.join("strip.png")).unwrap();
+    assert_eq!((strip.width(), strip.height()), (96 * 3, 64));
+}

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bench_net;
 pub mod bench_render;
 pub mod common;
+pub mod demo;
 pub mod eval;
 pub mod render;
 pub mod serve;

@@ -1,0 +1,282 @@
+//! `voxwarp demo`: an in-process render server and the display client on loopback, with a
+//! simulated link, so latency hiding can be seen (or, headless, measured) on one machine.
+//! `voxwarp view`: the display client against a running `voxwarp serve`.
+
+use super::common::{parse_size, BackendArgs};
+use crate::viewer::{self, path::Walk, HeadlessOptions};
+use anyhow::{bail, Context, Result};
+use clap::ValueEnum;
+use net::client::{Client, ClientConfig};
+use net::link::LinkParams;
+use net::server::{Server, ServerConfig};
+use render_backend::catalog::VolumeCatalog;
+use render_backend::RenderSettings;
+use reprojection::{Catalog, DepthHeuristic, Viewport};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Desktop,
+    Powerwall,
+    Openxr,
+    Headless,
+}
+
+#[derive(clap::Args)]
+pub struct DisplayArgs {
+    #[arg(long, value_enum, default_value = "desktop")]
+    pub mode: Mode,
+    /// Same as --mode headless.
+    #[arg(long)]
+    pub headless: bool,
+    /// Simulated round-trip latency in ms (half each way), with --jitter.
+    #[arg(long, default_value_t = 100.0)]
+    pub latency: f64,
+    /// Jitter as a fraction of the latency.
+    #[arg(long, default_value_t = 0.1)]
+    pub jitter: f64,
+    /// Bandwidth cap of the simulated link in Mbit/s (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub bandwidth: f64,
+    /// Seconds to run (headless).
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+    /// Simulated vsync rate (headless): 60, 90 or 120.
+    #[arg(long, default_value_t = 90.0)]
+    pub vsync: f64,
+    /// Head motion: builtin:walk.
+    #[arg(long, default_value = "builtin:walk")]
+    pub trace: String,
+    /// Frame size WxH.
+    #[arg(long, default_value = "640x360")]
+    pub size: String,
+    /// Reprojection method: points (the thesis) or mesh.
+    #[arg(long, default_value = "mesh")]
+    pub method: String,
+    /// Depth heuristic the frames carry.
+    #[arg(long, default_value = "relative-threshold")]
+    pub heuristic: String,
+    /// Show the newest frame as it arrived, without hiding latency, for comparison.
+    #[arg(long)]
+    pub no_reprojection: bool,
+    /// Where headless runs write report.json and PNGs.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+}
+
+impl DisplayArgs {
+    fn headless_options(&self) -> Result<HeadlessOptions> {
+        anyhow::ensure!([60.0, 90.0, 120.0].contains(&self.vsync), "--vsync must be 60, 90 or 120");
+        anyhow::ensure!(self.seconds > 0.0 && self.seconds <= 3600.0, "--seconds must be in (0, 3600]");
+        anyhow::ensure!(
+            self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
+            "--latency 0..=10000 ms, --jitter 0..=1"
+        );
+        if self.trace != "builtin:walk" {
+            bail!(
+                "--trace {}: only builtin:walk is available yet (trace files come with the powerwall mode)",
+                self.trace
+            );
+        }
+        let (w, h) = parse_size(&self.size)?;
+        Ok(HeadlessOptions {
+            vsync_hz: self.vsync,
+            seconds: self.seconds,
+            viewport: Viewport::new(w, h),
+            method: self.method.parse()?,
+            reproject: !self.no_reprojection,
+            out: self.out.clone(),
+            latency_ms: self.latency,
+            sample_every: ((self.seconds * self.vsync) as usize / 24).max(1),
+            display_threads: 1,
+        })
+    }
+
+    fn link(&self) -> LinkParams {
+        LinkParams {
+            latency_ms: self.latency / 2.0,
+            jitter: self.jitter,
+            bandwidth_mbit: (self.bandwidth > 0.0).then_some(self.bandwidth),
+        }
+    }
+
+    /// Whether to run headless, saying why when falling back.
+    fn resolve_headless(&self) -> Result<bool> {
+        match (self.mode, self.headless) {
+            (Mode::Headless, _) | (_, true) => Ok(true),
+            (Mode::Powerwall | Mode::Openxr, _) => {
+                bail!("--mode {:?} is not built yet; use --mode headless", self.mode)
+            }
+            (Mode::Desktop, false) => {
+                let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+                if display {
+                    eprintln!("voxwarp: the desktop window is not built yet: falling back to headless");
+                } else {
+                    eprintln!("voxwarp: no display found: falling back to headless");
+                }
+                Ok(true)
+            }
+        }
+    }
+}
+
+#[derive(clap::Args)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub display: DisplayArgs,
+    /// Volume (default brainsmall when installed, else builtin:marschner-lobb).
+    #[arg(long)]
+    pub volume: Option<String>,
+    #[arg(long, default_value = "iso:0.25")]
+    pub tf: String,
+    /// Render servers: 1 (2 = one per eye comes with stereo).
+    #[arg(long, default_value_t = 1)]
+    pub servers: u32,
+    #[command(flatten)]
+    pub backend: BackendArgs,
+}
+
+fn report_summary(r: &serde_json::Value, out: &std::path::Path) {
+    println!(
+        "displayed {} frames at {} Hz, {} missed vsyncs; frame age p50 {:.0} ms, p99 {:.0} ms; server {:.1} fps; PSNR p50 {:.1} dB; holes p50 {:.1}%",
+        r["displayed_frames"], r["vsync_hz"], r["missed_vsyncs"],
+        r["frame_age_ms"]["p50"].as_f64().unwrap_or(f64::NAN), r["frame_age_ms"]["p99"].as_f64().unwrap_or(f64::NAN),
+        r["server_fps"].as_f64().unwrap_or(f64::NAN), r["psnr_db"]["p50"].as_f64().unwrap_or(f64::NAN),
+        100.0 * r["holes_fraction"]["p50"].as_f64().unwrap_or(f64::NAN),
+    );
+    println!("wrote {}", out.join("report.json").display());
+}
+
+pub fn demo(a: DemoArgs) -> Result<()> {
+    if a.servers != 1 {
+        bail!("--servers {}: one server per eye comes with stereo (not built yet); use --servers 1", a.servers);
+    }
+    a.display.resolve_headless()?;
+    let opts = a.display.headless_options()?;
+    let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
+    let volume = a.volume.clone().unwrap_or_else(|| {
+        if render_backend::io::brainsmall_path().exists() {
+            "brainsmall".into()
+        } else {
+            "builtin:marschner-lobb".into()
+        }
+    });
+    // One machine runs both sides: unless told otherwise the server leaves a core to the display.
+    let mut backend = a.backend.clone();
+    if backend.threads == 0 {
+        backend.threads = std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1));
+    }
+    let kind = backend.kind()?;
+    let settings = RenderSettings { shading: Some(Default::default()), ..RenderSettings::default() };
+    let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
+    let truth =
+        catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
+    let radius = render_backend::io::load(&volume, &Default::default())?.bounding_radius();
+    let rt = tokio::runtime::Runtime::new()?;
+    let server =
+        rt.block_on(Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog))?;
+    let link = a.display.link();
+    let client = {
+        let _g = rt.enter();
+        Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(server.local_addr()) })
+    };
+    println!(
+        "voxwarp demo: {volume} through a simulated {} ms link, headless at {} Hz for {} s",
+        a.display.latency, opts.vsync_hz, opts.seconds
+    );
+    let stats = server.stats().clone();
+    let report = viewer::run_headless(
+        &client,
+        Walk { radius },
+        Some(&*truth),
+        heuristic,
+        || stats.frames_rendered.load(Ordering::Relaxed),
+        &opts,
+    )?;
+    drop(client);
+    rt.block_on(server.shutdown());
+    report_summary(&report.json, &opts.out);
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct ViewArgs {
+    /// The render server, e.g. 127.0.0.1:7420.
+    #[arg(long)]
+    pub connect: String,
+    #[command(flatten)]
+    pub display: DisplayArgs,
+    /// Token the server asks for.
+    #[arg(long)]
+    pub token: Option<String>,
+    /// Scene to select on the server.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// A local copy of the volume, to measure quality against ground truth.
+    #[arg(long)]
+    pub volume: Option<String>,
+    #[arg(long, default_value = "iso:0.25")]
+    pub tf: String,
+    /// Display configuration file (powerwall screens come with the powerwall mode).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn view(a: ViewArgs) -> Result<()> {
+    if a.config.is_some() {
+        bail!("--config is for the powerwall mode, which is not built yet");
+    }
+    a.display.resolve_headless()?;
+    let opts = a.display.headless_options()?;
+    let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
+    use std::net::ToSocketAddrs;
+    let addr = a
+        .connect
+        .to_socket_addrs()
+        .with_context(|| format!("--connect {}", a.connect))?
+        .next()
+        .with_context(|| format!("--connect {}: no address", a.connect))?;
+    let truth = match &a.volume {
+        Some(v) => {
+            let c = VolumeCatalog::new(
+                vec![v.clone()],
+                None,
+                a.tf.clone(),
+                RenderSettings::default(),
+                render_backend::BackendKind::Cpu(Default::default()),
+            );
+            Some(c.open(v, &a.tf).map_err(anyhow::Error::msg)?)
+        }
+        None => None,
+    };
+    let radius = match &a.volume {
+        Some(v) => render_backend::io::load(v, &Default::default())?.bounding_radius(),
+        None => 0.87,
+    };
+    let rt = tokio::runtime::Runtime::new()?;
+    let link = a.display.link();
+    let client = {
+        let _g = rt.enter();
+        Client::spawn(ClientConfig {
+            uplink: link,
+            downlink: link,
+            token: a.token.clone(),
+            scene: a.scene.clone(),
+            tf: Some(a.tf.clone()),
+            ..ClientConfig::new(addr)
+        })
+    };
+    let stats = client.stats().clone();
+    let report = viewer::run_headless(
+        &client,
+        Walk { radius },
+        truth.as_deref(),
+        heuristic,
+        || stats.pairs_received.load(Ordering::Relaxed),
+        &opts,
+    )?;
+    report_summary(&report.json, &opts.out);
+    Ok(())
+}
