@@ -192,8 +192,10 @@ async fn session(
     // After a reconnect, resend the newest pose at once.
     pose.mark_changed();
 
-    let (up_tx, mut up_rx) = link::link::<Message>(cfg.uplink, 4, 1);
-    let (down_tx, mut down_rx) = link::link::<Message>(cfg.downlink, 2, 2);
+    // Room for what a real link holds in flight (latency × rate); smaller queues would hold
+    // frames back in TCP buffers instead and make them arrive stale.
+    let (up_tx, mut up_rx) = link::link::<Message>(cfg.uplink, 256, 1);
+    let (down_tx, mut down_rx) = link::link::<Message>(cfg.downlink, 32, 2);
     let sender = async {
         while pose.changed().await.is_ok() {
             let Some(req) = pose.borrow_and_update().clone() else { continue };

@@ -147,9 +147,25 @@ fn med8(left: u8, up: u8, upleft: u8) -> u8 {
 
 const ZERO16: [u8; 16] = [0; 16];
 
+/// Symbol of a residual: 0 → 0, +1 → 1, −1 → 2, anything else → 3 (escaped).
+const SYMBOL: [u8; 256] = {
+    let mut t = [3u8; 256];
+    t[0] = 0;
+    t[1] = 1;
+    t[255] = 2;
+    t
+};
+const RESIDUAL: [u8; 3] = [0, 1, 255];
+
+/// Whether the 16 pixels from `col` (a multiple of 16) are holes over holes: MED predicts 0
+/// there and every residual is 0, so their symbols stay 0.
+#[inline(always)]
+fn hole_run(cur: &[u8], up: Option<&[u8]>, col: usize, w: usize) -> bool {
+    col + 16 <= w && (col == 0 || cur[col - 1] == 0) && up.is_none_or(|u| u[col..col + 16] == ZERO16)
+}
+
 /// 8-bit depth: [u32 symbol-stream length][snap(2-bit symbols)][snap(escaped residuals)].
-/// Symbols are row-major, each row padded to whole bytes; runs of holes (zero codes above zero
-/// codes) are skipped 16 pixels at a time.
+/// Symbols are row-major, each row padded to whole bytes.
 fn encode_depth8(codes: &[u8], w: usize) -> Vec<u8> {
     let row_bytes = w.div_ceil(4);
     let h = codes.len() / w;
@@ -157,36 +173,28 @@ fn encode_depth8(codes: &[u8], w: usize) -> Vec<u8> {
     let mut esc = Vec::new();
     for row in 0..h {
         let src = &codes[row * w..(row + 1) * w];
-        let up = if row > 0 { &codes[(row - 1) * w..row * w] } else { &ZERO16[..0] };
+        let up = (row > 0).then(|| &codes[(row - 1) * w..row * w]);
         let out = &mut sym[row * row_bytes..(row + 1) * row_bytes];
-        let mut col = 0;
+        let mut put = |col: usize, r: u8| {
+            let code = SYMBOL[r as usize];
+            if code == 3 {
+                esc.push(r);
+            }
+            out[col / 4] |= code << ((col % 4) * 2);
+        };
+        put(0, src[0].wrapping_sub(up.map_or(0, |u| u[0])));
+        let mut col = 1;
         while col < w {
-            if col % 16 == 0
-                && col + 16 <= w
-                && src[col..col + 16] == ZERO16
-                && (row == 0 || up[col..col + 16] == ZERO16)
-                && (col == 0 || src[col - 1] == 0)
+            if col % 16 == 0 && src[col..(col + 16).min(w)] == ZERO16[..(16).min(w - col)] && hole_run(src, up, col, w)
             {
-                col += 16; // all residuals 0: symbols already 0
+                col += 16;
                 continue;
             }
-            let pred = match (col, row) {
-                (0, 0) => 0,
-                (_, 0) => src[col - 1],
-                (0, _) => up[0],
-                _ => med8(src[col - 1], up[col], up[col - 1]),
+            let pred = match up {
+                None => src[col - 1],
+                Some(u) => med8(src[col - 1], u[col], u[col - 1]),
             };
-            let r = src[col].wrapping_sub(pred);
-            let code = match r {
-                0 => 0,
-                1 => 1,
-                255 => 2,
-                _ => {
-                    esc.push(r);
-                    3
-                }
-            };
-            out[col / 4] |= code << ((col % 4) * 2);
+            put(col, src[col].wrapping_sub(pred));
             col += 1;
         }
     }
@@ -212,41 +220,34 @@ fn decode_depth8(data: &[u8], n: usize, w: usize) -> Result<Vec<u8>, CodecError>
         return Err(CodecError::WrongSize { expected: n, got: elen });
     }
     let esc = snap_decode(e, elen)?;
+    let mut esc = esc.iter();
     let mut codes = vec![0u8; n];
-    let mut k = 0;
     for row in 0..h {
         let (done, rest) = codes.split_at_mut(row * w);
-        let up = if row > 0 { &done[(row - 1) * w..] } else { &ZERO16[..0] };
+        let up = (row > 0).then(|| &done[(row - 1) * w..]);
         let cur = &mut rest[..w];
         let syms = &sym[row * row_bytes..(row + 1) * row_bytes];
-        let mut col = 0;
+        let mut residual = |col: usize| -> Result<u8, CodecError> {
+            match (syms[col / 4] >> ((col % 4) * 2)) & 3 {
+                3 => esc.next().copied().ok_or_else(|| bad("escape stream cut short")),
+                c => Ok(RESIDUAL[c as usize]),
+            }
+        };
+        cur[0] = residual(0)?.wrapping_add(up.map_or(0, |u| u[0]));
+        let mut col = 1;
         while col < w {
             if col % 16 == 0
-                && col + 16 <= w
-                && syms[col / 4..col / 4 + 4] == [0; 4]
-                && (row == 0 || up[col..col + 16] == ZERO16)
-                && (col == 0 || cur[col - 1] == 0)
+                && syms[col / 4..(col / 4 + 4).min(row_bytes)].iter().all(|&b| b == 0)
+                && hole_run(cur, up, col, w)
             {
-                col += 16; // zero residuals over zero neighbours: codes stay 0
+                col += 16; // zero residuals over zero neighbours: the codes stay 0
                 continue;
             }
-            let r = match (syms[col / 4] >> ((col % 4) * 2)) & 3 {
-                0 => 0,
-                1 => 1,
-                2 => 255,
-                _ => {
-                    let v = *esc.get(k).ok_or_else(|| bad("escape stream cut short"))?;
-                    k += 1;
-                    v
-                }
+            let pred = match up {
+                None => cur[col - 1],
+                Some(u) => med8(cur[col - 1], u[col], u[col - 1]),
             };
-            let pred = match (col, row) {
-                (0, 0) => 0,
-                (_, 0) => cur[col - 1],
-                (0, _) => up[0],
-                _ => med8(cur[col - 1], up[col], up[col - 1]),
-            };
-            cur[col] = r.wrapping_add(pred);
+            cur[col] = residual(col)?.wrapping_add(pred);
             col += 1;
         }
     }

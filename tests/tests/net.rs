@@ -269,3 +269,37 @@ async fn simulated_latency_delays_frames() {
     let _ = DMat4::IDENTITY;
     srv.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clients_can_only_select_offered_scenes() {
+    let data = voxwarp_tests::scratch_dir("net-data");
+    let vol = render_backend::builtin::gradient(16);
+    render_backend::io::save_nrrd(&vol, &data.join("ramp.nrrd"), render_backend::io::NrrdEncoding::Raw).unwrap();
+    std::fs::write(data.join("../outside.raw"), [0u8; 8]).unwrap();
+    let catalog = Arc::new(VolumeCatalog::new(
+        vec!["builtin:sphere:32".into()],
+        Some(data.clone()),
+        "iso".into(),
+        RenderSettings::default(),
+        BackendKind::Cpu(CpuConfig::default()),
+    ));
+    use reprojection::Catalog;
+    assert!(catalog.open("ramp.nrrd", "gray").is_ok(), "a file in the data folder opens");
+    for bad in
+        ["/etc/passwd", "../outside.raw", "builtin:teapot", "/usr/share/doc/libvolpack1-dev/examples/brainsmall.den"]
+    {
+        let e = catalog.open(bad, "iso").err().unwrap_or_else(|| panic!("{bad} must be refused"));
+        assert!(e.contains(bad) || e.contains("not a scene"), "{bad}: {e}");
+    }
+    assert!(catalog.open("builtin:sphere:32", "/etc/passwd.json").is_err(), "clients may not name TF files");
+    // Over the wire: a refused selection keeps the session and the old scene.
+    let srv = Server::start(ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), ..ServerConfig::default() }, catalog)
+        .await
+        .unwrap();
+    let client =
+        Client::spawn(ClientConfig { scene: Some("../outside.raw".into()), ..ClientConfig::new(srv.local_addr()) });
+    client.request(stereo(5, 32));
+    wait_until("a pair of the default scene", 20, || client.slot().latest().is_some()).await;
+    assert_eq!(client.stats().connects.load(Ordering::Relaxed), 1);
+    srv.shutdown().await;
+}

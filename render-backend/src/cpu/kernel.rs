@@ -139,6 +139,14 @@ pub(crate) struct PacketResult<S: Simd> {
     pub samples: u32,
 }
 
+struct Step<S: Simd> {
+    t: S::F,
+    p: [S::F; 3],
+    empty: S::M,
+    k_skip: S::F,
+    m: S::M,
+}
+
 /// The depth-heuristic state machine of [`crate::raycast::DepthTracker`], lane-wise.
 struct Tracker<S: Simd> {
     has_entry: S::M,
@@ -384,6 +392,20 @@ impl Scene<'_> {
         }
     }
 
+    /// The head of every march step: drops lanes past their exit, then gives this step's t and
+    /// position, the lanes that skip an empty cell (and where to), and the lanes that sample.
+    #[inline(always)]
+    fn step<S: Simd>(&self, s: S, r: &Packet<S>, k: S::F, active: &mut S::M) -> Option<Step<S>> {
+        let t = self.t_of(s, r, k);
+        *active = s.and(*active, s.lt(t, r.t1));
+        if !s.any(*active) {
+            return None;
+        }
+        let p = self.position(s, r, t);
+        let (empty, k_skip) = self.skip(s, r, p, t, k, *active);
+        Some(Step { t, p, empty, k_skip, m: s.andnot(*active, empty) })
+    }
+
     #[inline(always)]
     fn t_of<S: Simd>(&self, s: S, r: &Packet<S>, k: S::F) -> S::F {
         s.add(r.t0, s.mul(s.add(k, s.splat(0.5)), s.splat(self.dt)))
@@ -399,15 +421,7 @@ impl Scene<'_> {
         let mut k = zero;
         let mut active = r.hit;
         let mut samples = 0u32;
-        loop {
-            let t = self.t_of(s, r, k);
-            active = s.and(active, s.lt(t, r.t1));
-            if !s.any(active) {
-                break;
-            }
-            let p = self.position(s, r, t);
-            let (empty, k_skip) = self.skip(s, r, p, t, k, active);
-            let m = s.andnot(active, empty);
+        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active) {
             // A skipped cell is a run of zero-opacity samples: its first one still counts.
             tr.push(s, empty, t, zero, acc[3], thr);
             if s.any(m) {
@@ -467,15 +481,7 @@ impl Scene<'_> {
         let (mut a_acc, mut k, mut found_t) = (zero, zero, zero);
         let (mut active, mut found) = (lanes, s.from_bits(0));
         let mut samples = 0;
-        loop {
-            let t = self.t_of(s, r, k);
-            active = s.and(active, s.lt(t, r.t1));
-            if !s.any(active) {
-                break;
-            }
-            let p = self.position(s, r, t);
-            let (empty, k_skip) = self.skip(s, r, p, t, k, active);
-            let m = s.andnot(active, empty);
+        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active) {
             if s.any(m) {
                 samples += s.bits(m).count_ones();
                 let a = s.gather(&self.lut.a, self.lut_index(s, self.sample(s, p, m)), m);
