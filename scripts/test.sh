@@ -7,6 +7,10 @@ cd "$(dirname "$0")/.."
 packages=(
   libvolpack1-dev     # brainsmall.den, the real MRI the tests render
   fonts-dejavu-core   # labels in the plots of eval reproject
+  xvfb                # the window test's X server
+  mesa-vulkan-drivers # lavapipe: the wgpu adapter without a GPU
+  libvulkan1
+  libxkbcommon-x11-0 libxcursor1 libxrandr2 libxi6  # what winit opens on X11
 )
 missing=()
 for p in "${packages[@]}"; do
@@ -19,4 +23,6 @@ if ((${#missing[@]})); then
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 fi
 
+# A private runtime folder quiets lavapipe's warning about a missing XDG_RUNTIME_DIR.
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 cargo test --workspace --release "$@"

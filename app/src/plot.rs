@@ -13,19 +13,25 @@ const FONTS: [&str; 4] = [
     "/usr/share/fonts/truetype/noto/NotoMono-Regular.ttf",
 ];
 
+/// The first TrueType font of [`FONTS`] that exists, loaded once.
+pub fn system_font() -> Option<&'static [u8]> {
+    static FONT: OnceLock<Option<&'static [u8]>> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        let found = FONTS.iter().find_map(|f| std::fs::read(f).ok());
+        if found.is_none() {
+            tracing::warn!(
+                "no TrueType font found (apt-get install fonts-dejavu-core): plots and the HUD have no text"
+            );
+        }
+        found.map(|b| &*Box::leak(b.into_boxed_slice()))
+    })
+}
+
 fn font_registered() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();
     *OK.get_or_init(|| {
-        for f in FONTS {
-            if let Ok(bytes) = std::fs::read(f) {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                    return true;
-                }
-            }
-        }
-        tracing::warn!("no TrueType font found (apt-get install fonts-dejavu-core): plots have no labels");
-        false
+        system_font()
+            .is_some_and(|bytes| plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok())
     })
 }
 

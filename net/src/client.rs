@@ -62,6 +62,8 @@ pub struct ClientStats {
 
 pub struct Client {
     pose: watch::Sender<Option<RenderRequest>>,
+    tf: watch::Sender<Option<String>>,
+    links: Links,
     slot: Arc<FrameSlot>,
     stats: Arc<ClientStats>,
     task: tokio::task::JoinHandle<()>,
@@ -94,11 +96,13 @@ impl Client {
     /// Starts the background tasks on the current tokio runtime.
     pub fn spawn(cfg: ClientConfig) -> Client {
         let (pose, pose_rx) = watch::channel(None);
+        let (tf, tf_rx) = watch::channel(cfg.tf.clone());
+        let links = Links { up: Arc::new(Mutex::new(cfg.uplink)), down: Arc::new(Mutex::new(cfg.downlink)) };
         let slot = FrameSlot::new();
         let stats = Arc::new(ClientStats::default());
         let epoch = Instant::now();
-        let task = tokio::spawn(run(cfg, pose_rx, slot.clone(), stats.clone(), epoch));
-        Client { pose, slot, stats, task, epoch }
+        let task = tokio::spawn(run(cfg, pose_rx, tf_rx, links.clone(), slot.clone(), stats.clone(), epoch));
+        Client { pose, tf, links, slot, stats, task, epoch }
     }
 
     /// Queues the newest pose; one not yet sent is replaced (merged). Never blocks.
@@ -114,15 +118,39 @@ impl Client {
         &self.stats
     }
 
+    /// Asks the server for another transfer function (a preset name), now and after reconnects.
+    pub fn set_transfer_function(&self, tf: &str) {
+        self.tf.send_replace(Some(tf.to_string()));
+    }
+
+    /// Changes the simulated links; messages sent from now on see the new parameters.
+    pub fn set_links(&self, up: LinkParams, down: LinkParams) {
+        if let Ok(mut p) = self.links.up.lock() {
+            *p = up;
+        }
+        if let Ok(mut p) = self.links.down.lock() {
+            *p = down;
+        }
+    }
+
     /// Nanoseconds since the client started: the clock of timestamps and `received_ns`.
     pub fn now_ns(&self) -> u64 {
         self.epoch.elapsed().as_nanos() as u64
     }
 }
 
+/// The simulated links' parameters, shared with every session's links.
+#[derive(Clone)]
+struct Links {
+    up: Arc<Mutex<LinkParams>>,
+    down: Arc<Mutex<LinkParams>>,
+}
+
 async fn run(
     cfg: ClientConfig,
     mut pose: watch::Receiver<Option<RenderRequest>>,
+    mut tf: watch::Receiver<Option<String>>,
+    links: Links,
     slot: Arc<FrameSlot>,
     stats: Arc<ClientStats>,
     epoch: Instant,
@@ -130,7 +158,7 @@ async fn run(
     let mut backoff = cfg.backoff_min;
     loop {
         let started = Instant::now();
-        let result = session(&cfg, &mut pose, &slot, &stats, epoch).await;
+        let result = session(&cfg, &mut pose, &mut tf, &links, &slot, &stats, epoch).await;
         stats.connected.store(false, Ordering::Relaxed);
         if let Err(e) = &result {
             tracing::debug!("session with {} ended: {e}", cfg.addr);
@@ -151,6 +179,8 @@ async fn run(
 async fn session(
     cfg: &ClientConfig,
     pose: &mut watch::Receiver<Option<RenderRequest>>,
+    tf: &mut watch::Receiver<Option<String>>,
+    links: &Links,
     slot: &Arc<FrameSlot>,
     stats: &Arc<ClientStats>,
     epoch: Instant,
@@ -180,26 +210,30 @@ async fn session(
         )
         .await?;
     }
-    if let Some(tf) = &cfg.tf {
-        wire::write_message(
-            &mut wr,
-            &Message::new(Kind::SetTransferFunction, &SetTransferFunction { tf: tf.clone() }, Vec::new()),
-        )
-        .await?;
-    }
     stats.connected.store(true, Ordering::Relaxed);
     stats.connects.fetch_add(1, Ordering::Relaxed);
-    // After a reconnect, resend the newest pose at once.
+    // After a reconnect, resend the transfer function and the newest pose at once.
     pose.mark_changed();
+    tf.mark_changed();
 
     // Room for what a real link holds in flight (latency × rate); smaller queues would hold
     // frames back in TCP buffers instead and make them arrive stale.
-    let (up_tx, mut up_rx) = link::link::<Message>(cfg.uplink, 256, 1);
-    let (down_tx, mut down_rx) = link::link::<Message>(cfg.downlink, 32, 2);
+    let (up_tx, mut up_rx) = link::link_shared::<Message>(links.up.clone(), 256, 1);
+    let (down_tx, mut down_rx) = link::link_shared::<Message>(links.down.clone(), 32, 2);
     let sender = async {
-        while pose.changed().await.is_ok() {
-            let Some(req) = pose.borrow_and_update().clone() else { continue };
-            let m = Message::new(Kind::RenderRequest, &req, Vec::new());
+        loop {
+            let m = tokio::select! {
+                r = pose.changed() => {
+                    if r.is_err() { break }
+                    let Some(req) = pose.borrow_and_update().clone() else { continue };
+                    Message::new(Kind::RenderRequest, &req, Vec::new())
+                }
+                r = tf.changed() => {
+                    if r.is_err() { break }
+                    let Some(t) = tf.borrow_and_update().clone() else { continue };
+                    Message::new(Kind::SetTransferFunction, &SetTransferFunction { tf: t }, Vec::new())
+                }
+            };
             let n = m.header.len();
             if up_tx.send(m, n).await.is_err() {
                 break;

@@ -30,7 +30,7 @@ impl LinkParams {
 }
 
 struct State {
-    params: LinkParams,
+    params: Arc<Mutex<LinkParams>>,
     free_at: Instant,
     last_arrival: Instant,
     rng: fastrand::Rng,
@@ -38,14 +38,15 @@ struct State {
 
 impl State {
     fn arrival(&mut self, now: Instant, bytes: usize) -> Instant {
+        let params = self.params.lock().map(|p| *p).unwrap_or(LinkParams::NONE);
         let start = now.max(self.free_at);
-        let tx = match self.params.bandwidth_mbit {
+        let tx = match params.bandwidth_mbit {
             Some(mbit) if mbit > 0.0 => Duration::from_secs_f64(bytes as f64 * 8.0 / (mbit * 1e6)),
             _ => Duration::ZERO,
         };
         self.free_at = start + tx;
-        let j = (self.rng.f64() * 2.0 - 1.0) * self.params.jitter;
-        let latency = Duration::from_secs_f64((self.params.latency_ms * (1.0 + j)).max(0.0) * 1e-3);
+        let j = (self.rng.f64() * 2.0 - 1.0) * params.jitter;
+        let latency = Duration::from_secs_f64((params.latency_ms * (1.0 + j)).max(0.0) * 1e-3);
         let arrival = (self.free_at + latency).max(self.last_arrival);
         self.last_arrival = arrival;
         arrival
@@ -74,6 +75,15 @@ impl<T: Send + 'static> LinkSender<T> {
 
 /// A link with at most `capacity` items in flight. Must be called inside a tokio runtime.
 pub fn link<T: Send + 'static>(params: LinkParams, capacity: usize, seed: u64) -> (LinkSender<T>, mpsc::Receiver<T>) {
+    link_shared(Arc::new(Mutex::new(params)), capacity, seed)
+}
+
+/// A link whose parameters can change while it runs (they apply to messages sent afterwards).
+pub fn link_shared<T: Send + 'static>(
+    params: Arc<Mutex<LinkParams>>,
+    capacity: usize,
+    seed: u64,
+) -> (LinkSender<T>, mpsc::Receiver<T>) {
     let now = Instant::now();
     let state =
         Arc::new(Mutex::new(State { params, free_at: now, last_arrival: now, rng: fastrand::Rng::with_seed(seed) }));

@@ -64,6 +64,9 @@ pub struct DisplayArgs {
     /// Where headless runs write report.json and PNGs.
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
+    /// Close the window after this many seconds (default: when closed).
+    #[arg(long)]
+    pub window_seconds: Option<f64>,
 }
 
 impl DisplayArgs {
@@ -107,18 +110,32 @@ impl DisplayArgs {
         match (self.mode, self.headless) {
             (Mode::Headless, _) | (_, true) => Ok(true),
             (Mode::Powerwall | Mode::Openxr, _) => {
-                bail!("--mode {:?} is not built yet; use --mode headless", self.mode)
+                bail!("--mode {:?} is not built yet; use --mode desktop or headless", self.mode)
             }
+            (Mode::Desktop, false) if viewer::window::display_available() => Ok(false),
             (Mode::Desktop, false) => {
-                let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
-                if display {
-                    eprintln!("voxwarp: the desktop window is not built yet: falling back to headless");
-                } else {
-                    eprintln!("voxwarp: no display found: falling back to headless");
-                }
+                eprintln!(
+                    "voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless"
+                );
                 Ok(true)
             }
         }
+    }
+
+    fn window_options(&self, radius: f64, tf: &str) -> Result<viewer::window::WindowOptions> {
+        let (w, h) = parse_size(&self.size)?;
+        let mut tfs = vec![tf.to_string()];
+        tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| t.to_string()));
+        Ok(viewer::window::WindowOptions {
+            size: (w.max(320), h.max(240)),
+            radius,
+            heuristic: self.heuristic.parse()?,
+            method: self.method.parse()?,
+            tfs,
+            latency_ms: self.latency,
+            jitter: self.jitter,
+            seconds: self.window_seconds,
+        })
     }
 }
 
@@ -153,7 +170,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     if a.servers != 1 {
         bail!("--servers {}: one server per eye comes with stereo (not built yet); use --servers 1", a.servers);
     }
-    a.display.resolve_headless()?;
+    let headless = a.display.resolve_headless()?;
     let opts = a.display.headless_options()?;
     let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
     let volume = a.volume.clone().unwrap_or_else(|| {
@@ -182,6 +199,17 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         let _g = rt.enter();
         Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(server.local_addr()) })
     };
+    if !headless {
+        println!("voxwarp demo: {volume} through a simulated {} ms link, in a window", a.display.latency);
+        match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
+            Ok(()) => {
+                drop(client);
+                rt.block_on(server.shutdown());
+                return Ok(());
+            }
+            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
+        }
+    }
     println!(
         "voxwarp demo: {volume} through a simulated {} ms link, headless at {} Hz for {} s",
         a.display.latency, opts.vsync_hz, opts.seconds
@@ -228,7 +256,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
     if a.config.is_some() {
         bail!("--config is for the powerwall mode, which is not built yet");
     }
-    a.display.resolve_headless()?;
+    let headless = a.display.resolve_headless()?;
     let opts = a.display.headless_options()?;
     let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
     use std::net::ToSocketAddrs;
@@ -268,6 +296,12 @@ pub fn view(a: ViewArgs) -> Result<()> {
             ..ClientConfig::new(addr)
         })
     };
+    if !headless {
+        match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
+            Ok(()) => return Ok(()),
+            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
+        }
+    }
     let stats = client.stats().clone();
     let report = viewer::run_headless(
         &client,

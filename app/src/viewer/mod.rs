@@ -7,6 +7,7 @@
 //! run they are compared with a fresh rendering of that pose.
 
 pub mod path;
+pub mod window;
 
 use crate::machine;
 use crate::output::{median_p99, write_json, write_rgba_png};
@@ -175,7 +176,7 @@ pub fn run_headless(
     Ok(HeadlessReport { json })
 }
 
-fn request(ts: u64, cam: &Camera, heuristic: reprojection::DepthHeuristic) -> net::wire::RenderRequest {
+pub(crate) fn request(ts: u64, cam: &Camera, heuristic: reprojection::DepthHeuristic) -> net::wire::RenderRequest {
     net::wire::RenderRequest {
         timestamp_ns: ts,
         eyes: vec![net::wire::EyeView {

@@ -1,0 +1,104 @@
+//! The real window under Xvfb: `voxwarp demo --mode desktop` opens it on lavapipe, renders, and
+//! a screenshot of the X screen must show the volume (not a blank or uniform image).
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use x11rb::connection::Connection;
+use x11rb::protocol::xproto::{ConnectionExt, ImageFormat};
+
+struct Kill(Child);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn xvfb_binary() -> Option<&'static str> {
+    ["/usr/bin/Xvfb", "/usr/local/bin/Xvfb"].into_iter().find(|p| Path::new(p).exists())
+}
+
+fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true")
+}
+
+/// Mean and standard deviation of luma over a rectangle of a 32-bit BGRX screenshot.
+fn stats(data: &[u8], stride: usize, x0: usize, y0: usize, w: usize, h: usize) -> (f64, f64) {
+    let mut v = Vec::with_capacity(w * h);
+    for y in y0..y0 + h {
+        for x in x0..x0 + w {
+            let p = &data[(y * stride + x) * 4..];
+            v.push(0.114 * p[0] as f64 + 0.587 * p[1] as f64 + 0.299 * p[2] as f64);
+        }
+    }
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64;
+    (mean, var.sqrt())
+}
+
+#[test]
+fn the_window_shows_the_volume_under_xvfb() {
+    let Some(xvfb) = xvfb_binary() else {
+        assert!(!ci(), "CI=true but Xvfb is missing: scripts/test.sh installs xvfb");
+        eprintln!("SKIP: Xvfb not installed (apt-get install xvfb mesa-vulkan-drivers)");
+        return;
+    };
+    let display = format!(":{}", 90 + std::process::id() % 100);
+    let runtime = std::env::temp_dir().join(format!("voxwarp-xdg-{}", std::process::id()));
+    std::fs::create_dir_all(&runtime).unwrap();
+    let _x = Kill(
+        Command::new(xvfb)
+            // -br: a black root window, not the default weave, so only our window can pass.
+            .args([display.as_str(), "-screen", "0", "800x600x24", "-nolisten", "tcp", "-br"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let start = Instant::now();
+    let (conn, screen) = loop {
+        match x11rb::connect(Some(&display)) {
+            Ok(c) => break c,
+            Err(e) => {
+                assert!(start.elapsed() < Duration::from_secs(15), "Xvfb did not come up: {e}");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    };
+    let root = conn.setup().roots[screen].root;
+    let log = runtime.join("demo.log");
+    let demo = Kill(
+        Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+            .args(["demo", "--mode", "desktop", "--volume", "builtin:sphere:48", "--tf", "iso", "--size", "640x480"])
+            .args(["--latency", "50", "--window-seconds", "60"])
+            .env("DISPLAY", &display)
+            .env("XDG_RUNTIME_DIR", &runtime)
+            .env_remove("WAYLAND_DISPLAY")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let mut best = (0.0, 0.0);
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(500));
+        let img = conn.get_image(ImageFormat::Z_PIXMAP, root, 0, 0, 800, 600, !0).unwrap().reply().unwrap();
+        // The window sits at the origin; the sphere fills the middle of its 640x480, the corner
+        // below the HUD stays background, and outside the window the root is black.
+        let centre = stats(&img.data, 800, 270, 190, 100, 100);
+        let corner = stats(&img.data, 800, 560, 400, 60, 60);
+        let outside = stats(&img.data, 800, 700, 0, 100, 600);
+        best = centre;
+        if centre.0 > 80.0 && corner.0 < 20.0 && outside.0 < 5.0 {
+            drop(demo);
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            assert!(!text.contains("falling back to headless"), "the demo fell back:\n{text}");
+            return;
+        }
+    }
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    panic!("the window never showed the volume (centre mean/std {best:?}); demo log:\n{text}");
+}
