@@ -370,3 +370,37 @@ fn demo_falls_back_to_headless_and_reports() {
     let strip = image::open(out.join("strip.png")).unwrap();
     assert_eq!((strip.width(), strip.height()), (96 * 3, 64));
 }
+
+#[test]
+fn view_connects_to_a_running_serve() {
+    let dir = scratch("view");
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:32", "--tf", "iso"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while std::net::TcpStream::connect(&addr).is_err() {
+        assert!(start.elapsed().as_secs() < 30, "serve did not start listening");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let out = dir.join("view");
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "64x48", "--tf", "iso"])
+        .args(["--volume", "builtin:sphere:32", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let _ = server.kill();
+    let _ = server.wait();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert!(r["displayed_frames"].as_u64().unwrap() >= 80, "{r}");
+    assert!(r["pairs_received"].as_u64().unwrap() > 0);
+    assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "{r}");
+}

@@ -25,10 +25,27 @@ pub struct SceneArgs {
 impl SceneArgs {
     pub fn load(&self) -> Result<(Volume, TransferFunction)> {
         let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20) };
-        let vol = render_backend::io::load(&self.volume, &opts)?;
+        let vol = load_with_progress(&self.volume, &opts)?;
         let tf = TransferFunction::from_spec(&self.tf)?;
         Ok((vol, tf))
     }
+}
+
+/// Loads a volume behind a spinner (drawn only when stderr is a terminal).
+pub fn load_with_progress(spec: &str, opts: &LoadOptions) -> Result<Volume> {
+    let bar = indicatif::ProgressBar::new_spinner().with_message(format!("loading {spec}"));
+    bar.enable_steady_tick(std::time::Duration::from_millis(100));
+    let vol = render_backend::io::load(spec, opts);
+    bar.finish_and_clear();
+    let vol = vol?;
+    tracing::info!(
+        "loaded {} ({:?} {}, {:.1} MB)",
+        vol.name,
+        vol.dims,
+        vol.data.dtype(),
+        vol.voxel_bytes() as f64 / 1e6
+    );
+    Ok(vol)
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]

@@ -190,7 +190,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
     let truth =
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
-    let radius = render_backend::io::load(&volume, &Default::default())?.bounding_radius();
+    let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     let rt = tokio::runtime::Runtime::new()?;
     let server =
         rt.block_on(Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog))?;
@@ -280,7 +280,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
         None => None,
     };
     let radius = match &a.volume {
-        Some(v) => render_backend::io::load(v, &Default::default())?.bounding_radius(),
+        Some(v) => super::common::load_with_progress(v, &Default::default())?.bounding_radius(),
         None => 0.87,
     };
     let rt = tokio::runtime::Runtime::new()?;
