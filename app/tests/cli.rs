@@ -404,3 +404,70 @@ fn view_connects_to_a_running_serve() {
     assert!(r["pairs_received"].as_u64().unwrap() > 0);
     assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "{r}");
 }
+
+fn powerwall(args: &[&str], out: &std::path::Path) -> serde_json::Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["demo", "--mode", "powerwall", "--volume", "builtin:sphere:32", "--tf", "iso", "--size", "96x64"])
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn powerwall_pairs_never_mix_timestamps_with_one_or_two_servers() {
+    let dir = scratch("powerwall");
+    for servers in ["1", "2"] {
+        let r = powerwall(
+            &["--servers", servers, "--seconds", "2", "--latency", "60", "--jitter", "0.5"],
+            &dir.join(servers),
+        );
+        let st = &r["stereo"];
+        assert_eq!(st["eye_timestamp_mismatches"], 0, "{servers} server(s): {st}");
+        assert_eq!(st["eye_order"], "left-first");
+        assert_eq!(st["output"], "frame-sequential");
+        assert_eq!(r["vsync_hz"], 120.0, "frame-sequential runs at 120 Hz");
+        assert!(
+            st["frame_age_ms_left"]["p50"].as_f64().unwrap() >= 60.0
+                && st["frame_age_ms_right"]["p50"].as_f64().unwrap() >= 60.0
+        );
+        assert!(st.get("unmatched_pairs").is_some());
+        assert!(r["displayed_frames"].as_u64().unwrap() >= 200, "{r}");
+        assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 18.0, "{r}");
+        // The two eyes see the volume from different positions.
+        let (l, rt) = (
+            image::open(dir.join(servers).join("left.png")).unwrap(),
+            image::open(dir.join(servers).join("right.png")).unwrap(),
+        );
+        assert_ne!(l.as_bytes(), rt.as_bytes());
+    }
+    // Frame packing from a wall configuration: side by side doubles the width.
+    let wall = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/walls/wall.toml");
+    let r = powerwall(&["--config", wall, "--seconds", "1"], &dir.join("sbs"));
+    assert_eq!(r["stereo"]["output"], "side-by-side");
+    let packed = image::open(dir.join("sbs").join("packed.png")).unwrap();
+    assert_eq!((packed.width(), packed.height()), (192, 64));
+}
+
+#[test]
+fn bad_wall_configurations_are_refused_with_reasons() {
+    let dir = scratch("walls");
+    let cases = [
+        ("[screen]\nlower_left = [0,0,0]\nlower_right = [0,0,0]\nupper_left = [0,1,0]\nresolution = [64,64]\n", "distinct"),
+        ("[screen]\nlower_left = [0,0,0]\nlower_right = [1,0,0]\nupper_left = [0.5,1,0]\nresolution = [64,64]\n", "right angles"),
+        ("[screen]\nlower_left = [0,0,0]\nlower_right = [1,0,0]\nupper_left = [0,1,0]\nresolution = [64,64]\n[stereo]\noutput = \"anaglyph\"\n", "anaglyph"),
+        ("[screen]\nlower_left = [0,0,0]\n", "bad wall configuration"),
+    ];
+    for (i, (text, needle)) in cases.iter().enumerate() {
+        let p = dir.join(format!("w{i}.toml"));
+        std::fs::write(&p, text).unwrap();
+        let o = voxwarp(&["demo", "--mode", "powerwall", "--config", p.to_str().unwrap(), "--seconds", "1"]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "case {i}: {err}");
+    }
+}

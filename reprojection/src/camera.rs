@@ -193,3 +193,91 @@ impl Camera {
         Some(DVec3::new(vp.l + (ndc.x + 1.0) * 0.5 * vp.w, vp.b + (ndc.y + 1.0) * 0.5 * vp.h, ndc.z))
     }
 }
+
+/// A planar projection screen (a powerwall), in tracker space: lower-left, lower-right and
+/// upper-left corners, and its resolution.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Screen {
+    pub lower_left: DVec3,
+    pub lower_right: DVec3,
+    pub upper_left: DVec3,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Screen {
+    /// The head-tracked off-axis camera of an eye at `eye` (tracker space). `model` maps the
+    /// volume's object space into tracker space.
+    pub fn camera(&self, eye: DVec3, model: DMat4, near: f64, far: f64) -> Camera {
+        let (view, proj) = off_axis_from_screen(self.lower_left, self.lower_right, self.upper_left, eye, near, far);
+        Camera { view: view * model, proj, viewport: Viewport::new(self.width, self.height) }
+    }
+}
+
+/// The two eyes of a head at `head` whose right-pointing axis is `right`, `separation` apart.
+pub fn eye_positions(head: DVec3, right: DVec3, separation: f64) -> (DVec3, DVec3) {
+    let half = right.normalize() * (separation * 0.5);
+    (head - half, head + half)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DMat3;
+
+    /// A 4 m × 2 m wall in the z = 0 plane, eye 2 m in front of a point 1 m right of centre and
+    /// 0.5 m up: by hand, the frustum at the near plane n is l = (−2 − 1)·n/2, r = (2 − 1)·n/2,
+    /// b = (−1 − 0.5)·n/2, t = (1 − 0.5)·n/2, and the view is a pure translation by −eye.
+    #[test]
+    fn off_axis_projection_from_known_corners_matches_the_hand_derived_matrix() {
+        let s = Screen {
+            lower_left: DVec3::new(-2.0, -1.0, 0.0),
+            lower_right: DVec3::new(2.0, -1.0, 0.0),
+            upper_left: DVec3::new(-2.0, 1.0, 0.0),
+            width: 1920,
+            height: 960,
+        };
+        let eye = DVec3::new(1.0, 0.5, 2.0);
+        let (n, f) = (0.1, 100.0);
+        let cam = s.camera(eye, DMat4::IDENTITY, n, f);
+        let (l, r, b, t) = (-3.0 * n / 2.0, 1.0 * n / 2.0, -1.5 * n / 2.0, 0.5 * n / 2.0);
+        // The 0..1-depth off-axis frustum, written out.
+        let hand = DMat4::from_cols(
+            DVec4::new(2.0 * n / (r - l), 0.0, 0.0, 0.0),
+            DVec4::new(0.0, 2.0 * n / (t - b), 0.0, 0.0),
+            DVec4::new((r + l) / (r - l), (t + b) / (t - b), f / (n - f), -1.0),
+            DVec4::new(0.0, 0.0, n * f / (n - f), 0.0),
+        );
+        assert!(cam.proj.abs_diff_eq(hand, 1e-12), "{:?}\n{:?}", cam.proj, hand);
+        assert!(cam.view.abs_diff_eq(DMat4::from_translation(-eye), 1e-12));
+        // The screen's corners land on the corners of NDC, on the wall plane.
+        let corner = |p: DVec3| cam.view_proj().project_point3(p);
+        assert!(corner(s.lower_left).truncate().abs_diff_eq(glam::DVec2::new(-1.0, -1.0), 1e-12));
+        assert!(corner(s.upper_left).truncate().abs_diff_eq(glam::DVec2::new(-1.0, 1.0), 1e-12));
+        assert!(corner(s.lower_right).truncate().abs_diff_eq(glam::DVec2::new(1.0, -1.0), 1e-12));
+    }
+
+    #[test]
+    fn the_two_eyes_differ_by_the_separation_along_the_head_x_axis() {
+        let s = Screen {
+            lower_left: DVec3::new(-1.5, 0.0, -1.0),
+            lower_right: DVec3::new(1.5, 0.0, -1.0),
+            upper_left: DVec3::new(-1.5, 2.0, -1.0),
+            width: 1600,
+            height: 1000,
+        };
+        let head = DVec3::new(0.2, 1.6, 1.5);
+        let right = DMat3::from_rotation_y(0.3) * DVec3::X; // the head turned 17° left
+        let sep = 0.064;
+        let (le, re) = eye_positions(head, right, sep);
+        let (cl, cr) = (s.camera(le, DMat4::IDENTITY, 0.05, 50.0), s.camera(re, DMat4::IDENTITY, 0.05, 50.0));
+        // The view matrices share the screen's rotation; the eyes they put at the origin are
+        // `sep` apart along the head's x axis.
+        let (pl, pr) =
+            (cl.view.inverse().transform_point3(DVec3::ZERO), cr.view.inverse().transform_point3(DVec3::ZERO));
+        assert!((pr - pl - right.normalize() * sep).length() < 1e-12);
+        assert!(((pr - pl).length() - sep).abs() < 1e-12);
+        let rot = |m: DMat4| DMat3::from_mat4(m);
+        assert!(rot(cl.view).abs_diff_eq(rot(cr.view), 1e-12));
+    }
+}

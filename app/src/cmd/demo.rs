@@ -43,9 +43,12 @@ pub struct DisplayArgs {
     /// Seconds to run (headless).
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
-    /// Simulated vsync rate (headless): 60, 90 or 120.
-    #[arg(long, default_value_t = 90.0)]
-    pub vsync: f64,
+    /// Simulated vsync rate (headless): 60, 90 or 120; default 90, and 120 for frame-sequential stereo.
+    #[arg(long)]
+    pub vsync: Option<f64>,
+    /// Powerwall configuration (wall.toml: screen corners, resolution, eye separation, output, tracker).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Head motion: builtin:walk.
     #[arg(long, default_value = "builtin:walk")]
     pub trace: String,
@@ -71,7 +74,8 @@ pub struct DisplayArgs {
 
 impl DisplayArgs {
     fn headless_options(&self) -> Result<HeadlessOptions> {
-        anyhow::ensure!([60.0, 90.0, 120.0].contains(&self.vsync), "--vsync must be 60, 90 or 120");
+        let vsync = self.vsync.unwrap_or(90.0);
+        anyhow::ensure!([60.0, 90.0, 120.0].contains(&vsync), "--vsync must be 60, 90 or 120");
         anyhow::ensure!(self.seconds > 0.0 && self.seconds <= 3600.0, "--seconds must be in (0, 3600]");
         anyhow::ensure!(
             self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
@@ -85,14 +89,14 @@ impl DisplayArgs {
         }
         let (w, h) = parse_size(&self.size)?;
         Ok(HeadlessOptions {
-            vsync_hz: self.vsync,
+            vsync_hz: vsync,
             seconds: self.seconds,
             viewport: Viewport::new(w, h),
             method: self.method.parse()?,
             reproject: !self.no_reprojection,
             out: self.out.clone(),
             latency_ms: self.latency,
-            sample_every: ((self.seconds * self.vsync) as usize / 24).max(1),
+            sample_every: ((self.seconds * vsync) as usize / 24).max(1),
             display_threads: 1,
         })
     }
@@ -109,8 +113,12 @@ impl DisplayArgs {
     fn resolve_headless(&self) -> Result<bool> {
         match (self.mode, self.headless) {
             (Mode::Headless, _) | (_, true) => Ok(true),
-            (Mode::Powerwall | Mode::Openxr, _) => {
-                bail!("--mode {:?} is not built yet; use --mode desktop or headless", self.mode)
+            (Mode::Openxr, _) => bail!("--mode openxr is not built yet; use --mode desktop, powerwall or headless"),
+            (Mode::Powerwall, _) => {
+                if viewer::window::display_available() {
+                    eprintln!("voxwarp: powerwall output to a window is not built yet: running headless");
+                }
+                Ok(true)
             }
             (Mode::Desktop, false) if viewer::window::display_available() => Ok(false),
             (Mode::Desktop, false) => {
@@ -167,8 +175,11 @@ fn report_summary(r: &serde_json::Value, out: &std::path::Path) {
 }
 
 pub fn demo(a: DemoArgs) -> Result<()> {
-    if a.servers != 1 {
-        bail!("--servers {}: one server per eye comes with stereo (not built yet); use --servers 1", a.servers);
+    if !matches!(a.servers, 1 | 2) {
+        bail!("--servers {} must be 1 or 2 (one per eye)", a.servers);
+    }
+    if a.servers == 2 && a.display.mode != Mode::Powerwall {
+        bail!("--servers 2 (one server per eye) needs a stereo mode: --mode powerwall");
     }
     let headless = a.display.resolve_headless()?;
     let opts = a.display.headless_options()?;
@@ -192,6 +203,9 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     let rt = tokio::runtime::Runtime::new()?;
+    if a.display.mode == Mode::Powerwall {
+        return powerwall_demo(&a, &rt, catalog, &*truth, heuristic);
+    }
     let server =
         rt.block_on(Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog))?;
     let link = a.display.link();
@@ -229,6 +243,63 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
+/// Head-tracked stereo on a simulated powerwall: one stereo server, or one server per eye.
+fn powerwall_demo(
+    a: &DemoArgs,
+    rt: &tokio::runtime::Runtime,
+    catalog: Arc<VolumeCatalog>,
+    truth: &dyn reprojection::FrameSource,
+    heuristic: DepthHeuristic,
+) -> Result<()> {
+    use viewer::powerwall::{Head, Output, Wall};
+    let wall = match &a.display.config {
+        Some(p) => Wall::load(p)?,
+        None => Wall::default_wall(),
+    };
+    let mut opts = a.display.headless_options()?;
+    if a.display.vsync.is_none() && wall.output == Output::FrameSequential {
+        opts.vsync_hz = 120.0;
+        opts.sample_every = ((opts.seconds * 120.0) as usize / 24).max(1);
+    }
+    let source = if a.display.trace != "builtin:walk" { a.display.trace.clone() } else { wall.tracker.clone() };
+    let head = Head::from_source(&source, wall.body)?;
+    let mut servers = Vec::new();
+    for _ in 0..a.servers {
+        servers.push(rt.block_on(Server::start(
+            ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() },
+            catalog.clone(),
+        ))?);
+    }
+    let link = a.display.link();
+    let clients: Vec<Client> = {
+        let _g = rt.enter();
+        servers
+            .iter()
+            .map(|s| Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(s.local_addr()) }))
+            .collect()
+    };
+    println!(
+        "voxwarp demo: powerwall {:?}, {} server(s), head from {source}, {} Hz for {} s",
+        wall.output, a.servers, opts.vsync_hz, opts.seconds
+    );
+    let refs: Vec<&Client> = clients.iter().collect();
+    let report = viewer::powerwall::run_headless(&refs, &wall, &head, Some(truth), heuristic, &opts)?;
+    drop(refs);
+    drop(clients);
+    for s in servers {
+        rt.block_on(s.shutdown());
+    }
+    report_summary(&report, &opts.out);
+    println!(
+        "stereo: {} eye timestamp mismatches, {} unmatched, {} dropped; eye order {}",
+        report["stereo"]["eye_timestamp_mismatches"],
+        report["stereo"]["unmatched_pairs"],
+        report["stereo"]["dropped_pairs"],
+        report["stereo"]["eye_order"]
+    );
+    Ok(())
+}
+
 #[derive(clap::Args)]
 pub struct ViewArgs {
     /// The render server, e.g. 127.0.0.1:7420.
@@ -247,15 +318,9 @@ pub struct ViewArgs {
     pub volume: Option<String>,
     #[arg(long, default_value = "iso:0.25")]
     pub tf: String,
-    /// Display configuration file (powerwall screens come with the powerwall mode).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
-    if a.config.is_some() {
-        bail!("--config is for the powerwall mode, which is not built yet");
-    }
     let headless = a.display.resolve_headless()?;
     let opts = a.display.headless_options()?;
     let heuristic: DepthHeuristic = a.display.heuristic.parse()?;

@@ -7,6 +7,8 @@
 //! run they are compared with a fresh rendering of that pose.
 
 pub mod path;
+pub mod powerwall;
+pub mod tracker;
 pub mod window;
 
 use crate::machine;
