@@ -81,11 +81,9 @@ impl DisplayArgs {
             self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
             "--latency 0..=10000 ms, --jitter 0..=1"
         );
-        if self.trace != "builtin:walk" {
-            bail!(
-                "--trace {}: only builtin:walk is available yet (trace files come with the powerwall mode)",
-                self.trace
-            );
+        let tracked = self.mode == Mode::Powerwall && self.trace.starts_with("udp:");
+        if self.trace != "builtin:walk" && !tracked {
+            bail!("--trace {}: expected builtin:walk, or udp:ADDR:PORT (DTrack) with --mode powerwall", self.trace);
         }
         let (w, h) = parse_size(&self.size)?;
         Ok(HeadlessOptions {
