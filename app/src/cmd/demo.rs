@@ -112,10 +112,11 @@ impl DisplayArgs {
         match (self.mode, self.headless) {
             (Mode::Headless, _) | (_, true) => Ok(true),
             (Mode::Openxr, _) => bail!("--mode openxr is not built yet; use --mode desktop, powerwall or headless"),
+            (Mode::Powerwall, _) if viewer::window::display_available() => Ok(false),
             (Mode::Powerwall, _) => {
-                if viewer::window::display_available() {
-                    eprintln!("voxwarp: powerwall output to a window is not built yet: running headless");
-                }
+                eprintln!(
+                    "voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless"
+                );
                 Ok(true)
             }
             (Mode::Desktop, false) if viewer::window::display_available() => Ok(false),
@@ -202,7 +203,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     let rt = tokio::runtime::Runtime::new()?;
     if a.display.mode == Mode::Powerwall {
-        return powerwall_demo(&a, &rt, catalog, &*truth, heuristic);
+        return powerwall_demo(&a, &rt, catalog, &*truth, heuristic, headless, radius);
     }
     let server =
         rt.block_on(Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog))?;
@@ -248,6 +249,8 @@ fn powerwall_demo(
     catalog: Arc<VolumeCatalog>,
     truth: &dyn reprojection::FrameSource,
     heuristic: DepthHeuristic,
+    headless: bool,
+    radius: f64,
 ) -> Result<()> {
     use viewer::powerwall::{Head, Output, Wall};
     let wall = match &a.display.config {
@@ -281,6 +284,14 @@ fn powerwall_demo(
         wall.output, a.servers, opts.vsync_hz, opts.seconds
     );
     let refs: Vec<&Client> = clients.iter().collect();
+    if !headless {
+        let stereo = viewer::window::Stereo { wall: &wall, head: &head, clients: &refs };
+        let wopts = a.display.window_options(radius, &a.tf)?;
+        match viewer::window::run_with(refs[0], wopts, Some(stereo)) {
+            Ok(()) => return Ok(()),
+            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
+        }
+    }
     let report = viewer::powerwall::run_headless(&refs, &wall, &head, Some(truth), heuristic, &opts)?;
     drop(refs);
     drop(clients);

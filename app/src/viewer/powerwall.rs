@@ -49,7 +49,7 @@ pub enum Output {
 }
 
 impl Output {
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Output::FrameSequential => "frame-sequential",
             Output::SideBySide => "side-by-side",
@@ -216,7 +216,7 @@ impl Head {
         }
     }
 
-    fn pose(&self, t: f64) -> Pose {
+    pub fn pose(&self, t: f64) -> Pose {
         match self {
             Head::Walk => walk(t),
             // Until the first datagram: a viewer standing 2 m in front of the wall's centre.
@@ -239,8 +239,25 @@ fn pct(xs: &mut [f64], q: f64) -> f64 {
     xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
 }
 
+/// Asks for both eyes at `ts`: one stereo request, or one request per eye-server.
+pub(crate) fn request_stereo(clients: &[&Client], ts: u64, cams: &[Camera; 2], heuristic: DepthHeuristic) {
+    match clients {
+        [one] => one.request(RenderRequest {
+            timestamp_ns: ts,
+            eyes: vec![eye_view(Eye::Left, &cams[0]), eye_view(Eye::Right, &cams[1])],
+            heuristic,
+        }),
+        _ => {
+            for (k, c) in clients.iter().enumerate() {
+                let eye = if k == 0 { Eye::Left } else { Eye::Right };
+                c.request(RenderRequest { timestamp_ns: ts, eyes: vec![eye_view(eye, &cams[k])], heuristic });
+            }
+        }
+    }
+}
+
 /// Both eyes for `ts`, from one stereo server or from two (one per eye), matched by timestamp.
-fn matched(clients: &[&Client]) -> Option<(Arc<FramePair>, usize, Arc<FramePair>, usize)> {
+pub(crate) fn matched(clients: &[&Client]) -> Option<(Arc<FramePair>, usize, Arc<FramePair>, usize)> {
     match clients {
         [one] => one.slot().latest().filter(|p| p.eyes.len() == 2).map(|p| (p.clone(), 0, p, 1)),
         [l, r] => newest_common(l.slot(), r.slot()).map(|(a, b)| (a, 0, b, 0)),
@@ -261,19 +278,7 @@ pub fn run_headless(
     let clock = clients[0];
     let vp = o.viewport;
     let period = Duration::from_secs_f64(1.0 / o.vsync_hz);
-    let request = |ts: u64, cams: &[Camera; 2]| match clients {
-        [one] => one.request(RenderRequest {
-            timestamp_ns: ts,
-            eyes: vec![eye_view(Eye::Left, &cams[0]), eye_view(Eye::Right, &cams[1])],
-            heuristic,
-        }),
-        _ => {
-            for (k, c) in clients.iter().enumerate() {
-                let eye = if k == 0 { Eye::Left } else { Eye::Right };
-                c.request(RenderRequest { timestamp_ns: ts, eyes: vec![eye_view(eye, &cams[k])], heuristic });
-            }
-        }
-    };
+    let request = |ts: u64, cams: &[Camera; 2]| request_stereo(clients, ts, cams, heuristic);
     // Wait, outside the measured run, for a first matched pair. Two servers share the clock of
     // the first client: both got the same timestamps.
     let first = Instant::now();

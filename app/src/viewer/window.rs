@@ -42,8 +42,20 @@ pub fn display_available() -> bool {
     std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some()
 }
 
+/// Powerwall stereo in the window: the wall, the head source and one client per server.
+pub struct Stereo<'a> {
+    pub wall: &'a super::powerwall::Wall,
+    pub head: &'a super::powerwall::Head,
+    pub clients: &'a [&'a Client],
+}
+
 /// Runs the window until it is closed (or `seconds` pass). Errors say why no window could open.
 pub fn run(client: &Client, opts: WindowOptions) -> Result<()> {
+    run_with(client, opts, None)
+}
+
+/// The window, mono (orbit camera) or, with `stereo`, head-tracked powerwall output.
+pub fn run_with(client: &Client, opts: WindowOptions, stereo: Option<Stereo<'_>>) -> Result<()> {
     let event_loop = EventLoop::new().map_err(|e| anyhow!("cannot open a window: {e}"))?;
     event_loop.set_control_flow(ControlFlow::Poll);
     let mut app = App {
@@ -55,6 +67,9 @@ pub fn run(client: &Client, opts: WindowOptions) -> Result<()> {
         drag: None,
         cursor: (0.0, 0.0),
         reprojector: Reprojector::new(),
+        reprojector_right: Reprojector::new(),
+        packed: Vec::new(),
+        stereo,
         reproject: true,
         tf_index: 0,
         latency_index: 0,
@@ -386,6 +401,9 @@ impl Gfx {
 
 struct App<'c> {
     client: &'c Client,
+    stereo: Option<Stereo<'c>>,
+    reprojector_right: Reprojector,
+    packed: Vec<u8>,
     opts: WindowOptions,
     gfx: Option<Gfx>,
     error: Option<anyhow::Error>,
@@ -440,13 +458,57 @@ impl App<'_> {
         }
     }
 
+    /// Powerwall output: frame-sequential shows one eye per frame (left first); the packed modes
+    /// put both eyes side by side or top and bottom into one image.
+    fn redraw_stereo(&mut self, st_wall: &super::powerwall::Wall, head: &super::powerwall::Head, clients: &[&Client]) {
+        use super::powerwall::{matched, request_stereo, Output};
+        let vp = self.viewport();
+        let (w, h) = (vp.width(), vp.height());
+        let (ew, eh) = match st_wall.output {
+            Output::FrameSequential => (w, h),
+            Output::SideBySide => ((w / 2).max(1), h),
+            Output::TopBottom => (w, (h / 2).max(1)),
+        };
+        let cams = st_wall.eyes(&head.pose(self.start.elapsed().as_secs_f64()), Viewport::new(ew, eh));
+        request_stereo(clients, self.client.now_ns(), &cams, self.opts.heuristic);
+        let Some((lp, li, rp, ri)) = matched(clients) else { return };
+        let frames = [&lp.eyes[li], &rp.eyes[ri]];
+        self.age_ms = self.client.now_ns().saturating_sub(lp.timestamp_ns) as f64 * 1e-6;
+        let method = self.opts.method;
+        let gfx = self.gfx.as_mut().expect("redraw after resume");
+        if st_wall.output == Output::FrameSequential {
+            let e = (self.frames % 2) as usize;
+            let rp = if e == 0 { &mut self.reprojector } else { &mut self.reprojector_right };
+            let img = rp.reproject(frames[e], &cams[e], method);
+            gfx.upload(&img.color, img.width, img.height);
+            return;
+        }
+        let l = self.reprojector.reproject(frames[0], &cams[0], method);
+        let r = self.reprojector_right.reproject(frames[1], &cams[1], method);
+        self.packed.clear();
+        match st_wall.output {
+            Output::TopBottom => self.packed.extend(l.color.iter().chain(&r.color)),
+            _ => {
+                let row = ew as usize * 4;
+                for y in 0..eh as usize {
+                    self.packed.extend_from_slice(&l.color[y * row..(y + 1) * row]);
+                    self.packed.extend_from_slice(&r.color[y * row..(y + 1) * row]);
+                }
+            }
+        }
+        let (pw, ph) = if st_wall.output == Output::TopBottom { (ew, 2 * eh) } else { (2 * ew, eh) };
+        gfx.upload(&self.packed, pw, ph);
+    }
+
     fn redraw(&mut self) -> Result<()> {
+        if let Some(st) = self.stereo.as_ref().map(|s| (s.wall, s.head, s.clients)) {
+            self.redraw_stereo(st.0, st.1, st.2);
+            return self.draw_hud();
+        }
         let vp = self.viewport();
         let cam = self.orbit.camera(self.opts.radius, vp);
         self.client.request(super::request(self.client.now_ns(), &cam, self.opts.heuristic));
         let pair = self.client.slot().latest();
-        let fps = self.fps.update(self.frames);
-        let server_fps = self.server.update(self.client.stats().pairs_received.load(Ordering::Relaxed));
         if let Some(pair) = &pair {
             let frame = &pair.eyes[0];
             self.age_ms = self.client.now_ns().saturating_sub(pair.timestamp_ns) as f64 * 1e-6;
@@ -464,6 +526,13 @@ impl App<'_> {
                 gfx.upload(&frame.color, frame.width, frame.height);
             }
         }
+        self.draw_hud()
+    }
+
+    fn draw_hud(&mut self) -> Result<()> {
+        let fps = self.fps.update(self.frames);
+        let server_fps = self.server.update(self.client.stats().pairs_received.load(Ordering::Relaxed));
+        let stereo = self.stereo.as_ref().map(|s| s.wall.output.name());
         let (heuristic, method, latency, age, holes, reproject) =
             (self.opts.heuristic, self.opts.method, self.opts.latency_ms, self.age_ms, self.holes, self.reproject);
         let tf = self.opts.tfs.get(self.tf_index).cloned().unwrap_or_default();
@@ -477,6 +546,9 @@ impl App<'_> {
                     if reproject { method.name() } else { "no reprojection" }
                 ));
                 ui.label(format!("heuristic {heuristic} · tf {tf}"));
+                if let Some(out) = stereo {
+                    ui.label(format!("stereo {out}, left eye first"));
+                }
                 ui.small("drag: orbit · right drag: pan · wheel: zoom · H M T L R");
             });
         })?;
