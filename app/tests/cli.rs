@@ -471,3 +471,16 @@ fn bad_wall_configurations_are_refused_with_reasons() {
         assert!(err.contains(needle), "case {i}: {err}");
     }
 }
+
+#[test]
+fn powerwall_replays_a_recorded_dtrack_trace() {
+    let dir = scratch("trace");
+    let trace = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/traces/walk.trace");
+    let r = powerwall(&["--trace", &format!("file:{trace}"), "--seconds", "1.5", "--latency", "40"], &dir.join("t"));
+    assert_eq!(r["stereo"]["eye_timestamp_mismatches"], 0);
+    assert!(r["displayed_frames"].as_u64().unwrap() >= 150);
+    let o = voxwarp(&["demo", "--mode", "powerwall", "--trace", "file:/nonexistent.trace", "--seconds", "1"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("/nonexistent.trace"));
+    let o = voxwarp(&["demo", "--trace", "udp:127.0.0.1:5000", "--seconds", "1", "--headless"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("need --mode powerwall"));
+}

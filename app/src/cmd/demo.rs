@@ -49,7 +49,8 @@ pub struct DisplayArgs {
     /// Powerwall configuration (wall.toml: screen corners, resolution, eye separation, output, tracker).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Head motion: builtin:walk.
+    /// Head motion: builtin:walk; with --mode powerwall also udp:ADDR:PORT (live ART DTrack) or
+    /// file:PATH (a recorded trace of `SECONDS 6d …` lines).
     #[arg(long, default_value = "builtin:walk")]
     pub trace: String,
     /// Frame size WxH.
@@ -81,9 +82,11 @@ impl DisplayArgs {
             self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
             "--latency 0..=10000 ms, --jitter 0..=1"
         );
-        let tracked = self.mode == Mode::Powerwall && self.trace.starts_with("udp:");
-        if self.trace != "builtin:walk" && !tracked {
-            bail!("--trace {}: expected builtin:walk, or udp:ADDR:PORT (DTrack) with --mode powerwall", self.trace);
+        if self.trace != "builtin:walk" && self.mode != Mode::Powerwall {
+            bail!(
+                "--trace {}: tracked heads (udp:ADDR:PORT, file:PATH) need --mode powerwall; use builtin:walk",
+                self.trace
+            );
         }
         let (w, h) = parse_size(&self.size)?;
         Ok(HeadlessOptions {

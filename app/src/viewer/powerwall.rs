@@ -201,10 +201,41 @@ pub fn walk(t: f64) -> Pose {
 pub enum Head {
     Walk,
     Udp(UdpTracker),
+    /// A recorded trace: (seconds, pose), sorted by time.
+    Trace(Vec<(f64, Pose)>),
+}
+
+/// Reads a recorded DTrack trace: one `SECONDS 6d …` line per sample (other lines, blank lines
+/// and `#` comments are ignored; a malformed 6d line is logged and skipped).
+pub fn load_trace(path: &Path, body: u32) -> Result<Vec<(f64, Pose)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read trace {}", path.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let Some((t, rest)) = line.split_once(char::is_whitespace) else { continue };
+        let Ok(t) = t.parse::<f64>() else {
+            tracing::warn!("{}:{}: skipping a line without a time stamp", path.display(), n + 1);
+            continue;
+        };
+        if let Some(p) = super::tracker::body_in_datagram(rest, body).filter(|_| t.is_finite()) {
+            out.push((t, p));
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "trace {} holds no pose of body {body}", path.display());
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(out)
 }
 
 impl Head {
     pub fn from_source(src: &str, body: u32) -> Result<Self> {
+        if let Some(file) =
+            src.strip_prefix("file:").or_else(|| (src.ends_with(".trace") || src.ends_with(".txt")).then_some(src))
+        {
+            return Ok(Head::Trace(load_trace(Path::new(file), body)?));
+        }
         match src.strip_prefix("udp:") {
             Some(addr) => {
                 let t = UdpTracker::bind(addr, body).with_context(|| format!("tracker {src}"))?;
@@ -212,7 +243,7 @@ impl Head {
                 Ok(Head::Udp(t))
             }
             None if src == "builtin:walk" => Ok(Head::Walk),
-            None => bail!("tracker source '{src}' must be builtin:walk or udp:ADDR:PORT"),
+            None => bail!("tracker source '{src}' must be builtin:walk, udp:ADDR:PORT or a trace file (file:PATH)"),
         }
     }
 
@@ -222,6 +253,13 @@ impl Head {
             // Until the first datagram: a viewer standing 2 m in front of the wall's centre.
             Head::Udp(u) => {
                 u.pose().unwrap_or(Pose { position: DVec3::new(0.0, 1.65, 2.0), rotation: DMat3::IDENTITY })
+            }
+            // The newest sample at or before t, replayed in a loop.
+            Head::Trace(samples) => {
+                let span = samples.last().map_or(0.0, |s| s.0) - samples[0].0;
+                let t = samples[0].0 + if span > 0.0 { t.rem_euclid(span) } else { 0.0 };
+                let i = samples.partition_point(|s| s.0 <= t).saturating_sub(1);
+                samples[i].1
             }
         }
     }
