@@ -44,14 +44,18 @@ pub fn markdown_table(header: &[&str], rows: &[Vec<String>]) -> String {
     s
 }
 
-/// Median and 99th percentile of a sample (nearest rank).
-pub fn median_p99(xs: &mut [f64]) -> (f64, f64) {
+/// The q-quantile of a sample by nearest rank (sorts it); NaN when empty.
+pub fn percentile(xs: &mut [f64], q: f64) -> f64 {
     if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
+        return f64::NAN;
     }
     xs.sort_by(f64::total_cmp);
-    let rank = |q: f64| xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1];
-    (rank(0.5), rank(0.99))
+    xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
+}
+
+/// Median and 99th percentile of a sample (nearest rank).
+pub fn median_p99(xs: &mut [f64]) -> (f64, f64) {
+    (percentile(xs, 0.5), percentile(xs, 0.99))
 }
 
 /// Comma-separated list argument.

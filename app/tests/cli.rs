@@ -387,7 +387,9 @@ fn view_connects_to_a_running_serve() {
         .unwrap();
     let start = std::time::Instant::now();
     while std::net::TcpStream::connect(&addr).is_err() {
-        assert!(start.elapsed().as_secs() < 30, "serve did not start listening");
+        if start.elapsed().as_secs() > 30 {
+            panic!("timed out: serve did not start listening");
+        }
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let out = dir.join("view");

@@ -62,7 +62,9 @@ fn the_window_shows_the_volume_under_xvfb() {
         match x11rb::connect(Some(&display)) {
             Ok(c) => break c,
             Err(e) => {
-                assert!(start.elapsed() < Duration::from_secs(15), "Xvfb did not come up: {e}");
+                if start.elapsed() > Duration::from_secs(15) {
+                    panic!("timed out: Xvfb did not come up: {e}");
+                }
                 std::thread::sleep(Duration::from_millis(100));
             }
         }

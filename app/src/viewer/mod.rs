@@ -12,7 +12,7 @@ pub mod tracker;
 pub mod window;
 
 use crate::machine;
-use crate::output::{median_p99, write_json, write_rgba_png};
+use crate::output::{median_p99, percentile, write_json, write_rgba_png};
 use anyhow::Result;
 use net::client::Client;
 use path::Walk;
@@ -46,16 +46,51 @@ struct Sample {
     stale: Vec<u8>,
 }
 
-pub struct HeadlessReport {
-    pub json: serde_json::Value,
+/// The simulated vsync clock: tick k is due at start + k·period. A tick whose work ends after
+/// the next one was due missed the vsyncs in between, which show the previous image again.
+pub(crate) struct VsyncClock {
+    start: Instant,
+    period: Duration,
+    pub tick: usize,
+    pub missed: usize,
 }
 
-fn pct(xs: &mut [f64], q: f64) -> f64 {
-    if xs.is_empty() {
-        return f64::NAN;
+impl VsyncClock {
+    pub fn new(hz: f64) -> Self {
+        Self { start: Instant::now(), period: Duration::from_secs_f64(1.0 / hz), tick: 0, missed: 0 }
     }
-    xs.sort_by(f64::total_cmp);
-    xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
+
+    /// Sleeps until the current tick is due.
+    pub fn wait(&self) {
+        if let Some(d) = (self.start + self.period * self.tick as u32).checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+    }
+
+    /// When the current tick is due, after the start.
+    pub fn offset(&self) -> Duration {
+        self.period * self.tick as u32
+    }
+
+    /// Presents: moves to the next tick, past any the work overran.
+    pub fn end_tick(&mut self) {
+        let next_due = self.start + self.period * (self.tick as u32 + 1);
+        self.tick += 1;
+        let end = Instant::now();
+        if end > next_due {
+            let late = ((end - next_due).as_secs_f64() / self.period.as_secs_f64()).ceil() as usize;
+            self.missed += late;
+            self.tick += late;
+        }
+    }
+
+    pub fn elapsed(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+pub struct HeadlessReport {
+    pub json: serde_json::Value,
 }
 
 /// Runs the display loop on `rt` against `client`; `truth` renders ground truth afterwards.
@@ -74,7 +109,7 @@ pub fn run_headless(
         .num_threads(o.display_threads.max(1))
         .thread_name(|i| format!("display-{i}"))
         .build()?;
-    let (mut missed, mut displayed, mut ages, mut samples) = (0usize, 0usize, Vec::with_capacity(ticks), Vec::new());
+    let (mut displayed, mut ages, mut samples) = (0usize, Vec::with_capacity(ticks), Vec::new());
     let vp = o.viewport;
     // Wait (outside the measured run) until the first frame arrives.
     let first = Instant::now();
@@ -86,18 +121,14 @@ pub fn run_headless(
         warm += period.as_secs_f64();
     }
     let server0 = server_frames();
-    let start = Instant::now();
+    let mut clock = VsyncClock::new(o.vsync_hz);
     let start_ns = client.now_ns();
-    let mut k = 0usize;
-    while k < ticks {
-        let due = start + period * k as u32;
-        let now = Instant::now();
-        if now < due {
-            std::thread::sleep(due - now);
-        }
+    while clock.tick < ticks {
+        clock.wait();
+        let k = clock.tick;
         let t = warm + k as f64 / o.vsync_hz;
         let cam = walk.camera(t, vp);
-        let due_ns = start_ns + (period * k as u32).as_nanos() as u64;
+        let due_ns = start_ns + clock.offset().as_nanos() as u64;
         client.request(request(due_ns, &cam, heuristic));
         let pair = client.slot().latest().expect("a frame arrived before the run");
         let frame = &pair.eyes[0];
@@ -115,17 +146,10 @@ pub fn run_headless(
                 .unwrap_or_else(|| (0..frame.pixel_count()).map(|i| frame.depth.is_hole(i)).collect());
             samples.push(Sample { tick: k, camera: cam, shown: shown.to_vec(), hole, stale: frame.color.clone() });
         }
-        // Present: the image is complete. A tick that ends after the next is due missed it.
-        let next_due = start + period * (k as u32 + 1);
-        k += 1;
-        let end = Instant::now();
-        if end > next_due {
-            let late = ((end - next_due).as_secs_f64() / period.as_secs_f64()).ceil() as usize;
-            missed += late;
-            k += late; // those vsyncs showed the previous image again
-        }
+        // Present: the image is complete.
+        clock.end_tick();
     }
-    let elapsed = start.elapsed().as_secs_f64();
+    let (elapsed, missed) = (clock.elapsed(), clock.missed);
     let server_fps = (server_frames() - server0) as f64 / elapsed;
 
     // Quality against ground truth, after the run so it cannot disturb the loop.
@@ -162,7 +186,7 @@ pub fn run_headless(
         "displayed_frames": displayed,
         "missed_vsyncs": missed,
         "vsync_hz": o.vsync_hz,
-        "frame_age_ms": {"p50": pct(&mut ages.clone(), 0.5), "p95": pct(&mut ages.clone(), 0.95), "p99": pct(&mut ages, 0.99)},
+        "frame_age_ms": {"p50": percentile(&mut ages.clone(), 0.5), "p95": percentile(&mut ages.clone(), 0.95), "p99": percentile(&mut ages, 0.99)},
         "server_fps": server_fps,
         "display_fps": displayed as f64 / elapsed,
         "latency_ms": o.latency_ms,

@@ -21,9 +21,9 @@
 //! ```
 
 use super::tracker::{Pose, UdpTracker};
-use super::HeadlessOptions;
+use super::{HeadlessOptions, VsyncClock};
 use crate::machine;
-use crate::output::{write_json, write_rgba_png};
+use crate::output::{percentile, write_json, write_rgba_png};
 use anyhow::{bail, Context, Result};
 use glam::{DMat3, DMat4, DVec3};
 use net::client::Client;
@@ -269,14 +269,6 @@ fn eye_view(eye: Eye, c: &Camera) -> EyeView {
     EyeView { eye, view: c.view, proj: c.proj, viewport: c.viewport }
 }
 
-fn pct(xs: &mut [f64], q: f64) -> f64 {
-    if xs.is_empty() {
-        return f64::NAN;
-    }
-    xs.sort_by(f64::total_cmp);
-    xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
-}
-
 /// Asks for both eyes at `ts`: one stereo request, or one request per eye-server.
 pub(crate) fn request_stereo(clients: &[&Client], ts: u64, cams: &[Camera; 2], heuristic: DepthHeuristic) {
     match clients {
@@ -327,7 +319,7 @@ pub fn run_headless(
     }
     let mut rps = [Reprojector::new(), Reprojector::new()];
     let ticks = (o.seconds * o.vsync_hz).round() as usize;
-    let (mut displayed, mut missed, mut mismatches) = (0usize, 0usize, 0usize);
+    let (mut displayed, mut mismatches) = (0usize, 0usize);
     let mut ages = [Vec::new(), Vec::new()];
     let mut seen: [HashSet<u64>; 2] = Default::default();
     let mut shown_ts = HashSet::new();
@@ -335,15 +327,12 @@ pub fn run_headless(
     let mut holes = Vec::new();
     let mut samples = Vec::new();
     let mut sample: Option<[Vec<u8>; 2]> = None;
-    let start = Instant::now();
+    let mut vsync = VsyncClock::new(o.vsync_hz);
     let start_ns = clock.now_ns();
-    let mut k = 0;
-    while k < ticks {
-        let due = start + period * k as u32;
-        if let Some(wait) = due.checked_duration_since(Instant::now()) {
-            std::thread::sleep(wait);
-        }
-        let due_ns = start_ns + (period * k as u32).as_nanos() as u64;
+    while vsync.tick < ticks {
+        vsync.wait();
+        let k = vsync.tick;
+        let due_ns = start_ns + vsync.offset().as_nanos() as u64;
         let cams = wall.eyes(&head.pose(k as f64 / o.vsync_hz), vp);
         request(due_ns, &cams);
         for (e, c) in clients.iter().enumerate() {
@@ -372,16 +361,9 @@ pub fn run_headless(
                 Some([0, 1].map(|e| rps[e].reproject(if e == 0 { lf } else { rf }, &cams[e], o.method).color.clone()));
         }
         displayed += 1;
-        let next_due = start + period * (k as u32 + 1);
-        k += 1;
-        let end = Instant::now();
-        if end > next_due {
-            let late = ((end - next_due).as_secs_f64() / period.as_secs_f64()).ceil() as usize;
-            missed += late;
-            k += late;
-        }
+        vsync.end_tick();
     }
-    let elapsed = start.elapsed().as_secs_f64();
+    let (elapsed, missed) = (vsync.elapsed(), vsync.missed);
     // Quality against ground truth, after the run so it cannot disturb the loop.
     if let Some(t) = truth {
         for (e, cam, color, hole) in &samples {
@@ -408,7 +390,8 @@ pub fn run_headless(
     // Timestamps one eye received that the other never did: only possible with two servers.
     let unmatched = if clients.len() == 2 { seen[0].symmetric_difference(&seen[1]).count() } else { 0 };
     let received = seen[0].len().max(seen[1].len());
-    let age = |a: &mut Vec<f64>| json!({"p50": pct(a, 0.5), "p95": pct(a, 0.95), "p99": pct(a, 0.99)});
+    let age =
+        |a: &mut Vec<f64>| json!({"p50": percentile(a, 0.5), "p95": percentile(a, 0.95), "p99": percentile(a, 0.99)});
     let mut all_ages: Vec<f64> = ages.iter().flatten().copied().collect();
     let all_psnr: Vec<f64> = psnr.iter().flatten().copied().filter(|p| p.is_finite()).collect();
     let report = json!({
@@ -419,8 +402,8 @@ pub fn run_headless(
         "server_fps": received as f64 / elapsed,
         "display_fps": displayed as f64 / elapsed,
         "latency_ms": o.latency_ms,
-        "psnr_db": {"p50": pct(&mut all_psnr.clone(), 0.5), "min": all_psnr.iter().copied().fold(f64::INFINITY, f64::min)},
-        "holes_fraction": {"p50": pct(&mut holes.clone(), 0.5), "max": holes.iter().copied().fold(0.0, f64::max)},
+        "psnr_db": {"p50": percentile(&mut all_psnr.clone(), 0.5), "min": all_psnr.iter().copied().fold(f64::INFINITY, f64::min)},
+        "holes_fraction": {"p50": percentile(&mut holes.clone(), 0.5), "max": holes.iter().copied().fold(0.0, f64::max)},
         "stereo": {
             "unmatched_pairs": unmatched,
             "dropped_pairs": received.saturating_sub(shown_ts.len()),

@@ -161,7 +161,9 @@ mod tests {
         }
         let start = std::time::Instant::now();
         while t.pose().is_none_or(|p| (p.position.x - 0.19).abs() > 1e-9) {
-            assert!(start.elapsed() < Duration::from_secs(5), "last pose never arrived: {:?}", t.pose());
+            if start.elapsed() > Duration::from_secs(5) {
+                panic!("timed out: the last pose never arrived: {:?}", t.pose());
+            }
             std::thread::sleep(Duration::from_millis(10));
         }
         assert!((t.pose().unwrap().position - DVec3::new(0.19, 1.7, 2.0)).length() < 1e-9);
