@@ -486,3 +486,29 @@ fn powerwall_replays_a_recorded_dtrack_trace() {
     let o = voxwarp(&["demo", "--trace", "udp:127.0.0.1:5000", "--seconds", "1", "--headless"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("need --mode powerwall"));
 }
+
+#[test]
+fn the_shipped_transfer_function_file_renders() {
+    let dir = scratch("tf-file");
+    let tf = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/tf/bone.json");
+    let out = dir.join("bone.png");
+    let o = voxwarp(&[
+        "render",
+        "--volume",
+        "builtin:nested-spheres:32",
+        "--tf",
+        tf,
+        "--width",
+        "48",
+        "--height",
+        "32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(image::open(&out).unwrap().to_rgb8().pixels().any(|p| p.0.iter().any(|&c| c > 20)));
+    let bad = dir.join("bad.json");
+    std::fs::write(&bad, r#"{"points": [[0.5, 2.0, 0, 0, 1]]}"#).unwrap();
+    let o = voxwarp(&["render", "--tf", bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("bad.json"));
+}
