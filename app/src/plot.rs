@@ -53,39 +53,48 @@ pub fn lines(
     }
     let pad = ((y1 - y0) * 0.1).max(1.0);
     let labels = font_registered();
-    let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let mut b = ChartBuilder::on(&root);
-    b.margin(20);
-    if labels {
-        b.caption(title, ("sans-serif", 22)).x_label_area_size(40).y_label_area_size(55);
-    }
-    let mut chart = b.build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad)).map_err(|e| anyhow!("{e}"))?;
-    let mut mesh = chart.configure_mesh();
-    mesh.x_desc(x_label).y_desc(y_label);
-    if !labels {
-        mesh.disable_x_axis().disable_y_axis();
-    }
-    mesh.draw().map_err(|e| anyhow!("{e}"))?;
-    for (k, (name, p)) in series.iter().enumerate() {
-        let color = Palette99::pick(k).to_rgba();
-        let p: Vec<(f64, f64)> = p.iter().copied().filter(|(_, y)| y.is_finite()).collect();
-        let s = chart.draw_series(LineSeries::new(p.clone(), color.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
+    // Draw into memory and encode with the image crate (plotters' own encoder pulls a second
+    // version of it).
+    const SIZE: (u32, u32) = (900, 560);
+    let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+        let mut b = ChartBuilder::on(&root);
+        b.margin(20);
         if labels {
-            s.label(name.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            b.caption(title, ("sans-serif", 22)).x_label_area_size(40).y_label_area_size(55);
         }
-        chart
-            .draw_series(p.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
-            .map_err(|e| anyhow!("{e}"))?;
+        let mut chart =
+            b.build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad)).map_err(|e| anyhow!("{e}"))?;
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(x_label).y_desc(y_label);
+        if !labels {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| anyhow!("{e}"))?;
+        for (k, (name, p)) in series.iter().enumerate() {
+            let color = Palette99::pick(k).to_rgba();
+            let p: Vec<(f64, f64)> = p.iter().copied().filter(|(_, y)| y.is_finite()).collect();
+            let s = chart.draw_series(LineSeries::new(p.clone(), color.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
+            if labels {
+                s.label(name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            }
+            chart
+                .draw_series(p.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        if labels {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        root.present().map_err(|e| anyhow!("cannot draw {}: {e}", path.display()))?;
     }
-    if labels {
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
-    }
-    root.present().map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    image::save_buffer(path, &rgb, SIZE.0, SIZE.1, image::ExtendedColorType::Rgb8)
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
 }
