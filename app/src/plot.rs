@@ -76,9 +76,9 @@ pub fn lines(
         for (k, (name, p)) in series.iter().enumerate() {
             let color = Palette99::pick(k).to_rgba();
             let p: Vec<(f64, f64)> = p.iter().copied().filter(|(_, y)| y.is_finite()).collect();
-        if p.is_empty() {
-            continue; // e.g. a heuristic the run left out
-        }
+            if p.is_empty() {
+                continue; // e.g. a heuristic the run left out
+            }
             let s = chart.draw_series(LineSeries::new(p.clone(), color.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
             if labels {
                 s.label(name.as_str())

@@ -399,9 +399,20 @@ fn view_connects_to_a_running_serve() {
         .args(["--volume", "builtin:sphere:32", "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
+    // The same server, head-tracked stereo on the built-in wall.
+    let wall_out = dir.join("wall");
+    let w = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["view", "--connect", &addr, "--mode", "powerwall", "--headless", "--seconds", "1", "--size", "64x48"])
+        .args(["--tf", "iso", "--volume", "builtin:sphere:32", "--out", wall_out.to_str().unwrap()])
+        .output()
+        .unwrap();
     let _ = server.kill();
     let _ = server.wait();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(w.status.success(), "{}", String::from_utf8_lossy(&w.stderr));
+    let wr: serde_json::Value = serde_json::from_slice(&std::fs::read(wall_out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(wr["stereo"]["eye_timestamp_mismatches"], 0, "{wr}");
+    assert_eq!(wr["vsync_hz"], 120.0);
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert!(r["displayed_frames"].as_u64().unwrap() >= 80, "{r}");
     assert!(r["pairs_received"].as_u64().unwrap() > 0);

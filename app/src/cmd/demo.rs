@@ -373,6 +373,31 @@ pub fn view(a: ViewArgs) -> Result<()> {
             ..ClientConfig::new(addr)
         })
     };
+    if a.display.mode == Mode::Powerwall {
+        // One stereo server: both eyes in every request, matched by construction.
+        use viewer::powerwall::{Head, Wall};
+        let wall = match &a.display.config {
+            Some(p) => Wall::load(p)?,
+            None => Wall::default_wall(),
+        };
+        let source = if a.display.trace != "builtin:walk" { a.display.trace.clone() } else { wall.tracker.clone() };
+        let head = Head::from_source(&source, wall.body)?;
+        let refs = [&client];
+        if !headless {
+            let stereo = viewer::window::Stereo { wall: &wall, head: &head, clients: &refs };
+            match viewer::window::run_with(&client, a.display.window_options(radius, &a.tf)?, Some(stereo)) {
+                Ok(()) => return Ok(()),
+                Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
+            }
+        }
+        let mut opts = opts;
+        if a.display.vsync.is_none() && wall.output == viewer::powerwall::Output::FrameSequential {
+            opts.vsync_hz = 120.0;
+        }
+        let report = viewer::powerwall::run_headless(&refs, &wall, &head, truth.as_deref(), heuristic, &opts)?;
+        report_summary(&report, &opts.out);
+        return Ok(());
+    }
     if !headless {
         match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
             Ok(()) => return Ok(()),
