@@ -62,38 +62,32 @@ fn med(a: i32, b: i32, c: i32) -> i32 {
     }
 }
 
+/// MED's prediction for pixel `i` from its left, upper and upper-left neighbours in `codes`
+/// (already decoded ones, when unpredicting in place).
+#[inline(always)]
+fn med_at(codes: &[u16], i: usize, w: usize) -> i32 {
+    let (col, row) = (i % w, i / w);
+    let a = if col > 0 {
+        codes[i - 1] as i32
+    } else if row > 0 {
+        codes[i - w] as i32
+    } else {
+        0
+    };
+    let b = if row > 0 { codes[i - w] as i32 } else { a };
+    let c = if row > 0 && col > 0 { codes[i - w - 1] as i32 } else { b };
+    med(a, b, c)
+}
+
 /// Residuals against MED, wrapping modulo 2^bits.
 fn predict(codes: &[u16], w: usize, mask: u32, out: &mut Vec<u16>) {
     out.clear();
-    out.reserve(codes.len());
-    for (i, &x) in codes.iter().enumerate() {
-        let (col, row) = (i % w, i / w);
-        let a = if col > 0 {
-            codes[i - 1] as i32
-        } else if row > 0 {
-            codes[i - w] as i32
-        } else {
-            0
-        };
-        let b = if row > 0 { codes[i - w] as i32 } else { a };
-        let c = if row > 0 && col > 0 { codes[i - w - 1] as i32 } else { b };
-        out.push(((x as i32 - med(a, b, c)) as u32 & mask) as u16);
-    }
+    out.extend((0..codes.len()).map(|i| ((codes[i] as i32 - med_at(codes, i, w)) as u32 & mask) as u16));
 }
 
 fn unpredict(res: &mut [u16], w: usize, mask: u32) {
     for i in 0..res.len() {
-        let (col, row) = (i % w, i / w);
-        let a = if col > 0 {
-            res[i - 1] as i32
-        } else if row > 0 {
-            res[i - w] as i32
-        } else {
-            0
-        };
-        let b = if row > 0 { res[i - w] as i32 } else { a };
-        let c = if row > 0 && col > 0 { res[i - w - 1] as i32 } else { b };
-        res[i] = ((res[i] as i32 + med(a, b, c)) as u32 & mask) as u16;
+        res[i] = ((res[i] as i32 + med_at(res, i, w)) as u32 & mask) as u16;
     }
 }
 

@@ -102,6 +102,24 @@ impl DisplayArgs {
         })
     }
 
+    /// The powerwall of `--config` (or the built-in one), its head source (`--trace` overrides
+    /// the file's tracker), and the options with 120 Hz for frame-sequential unless `--vsync`.
+    fn powerwall(&self) -> Result<(viewer::powerwall::Wall, viewer::powerwall::Head, HeadlessOptions)> {
+        use viewer::powerwall::{Head, Output, Wall};
+        let wall = match &self.config {
+            Some(p) => Wall::load(p)?,
+            None => Wall::default_wall(),
+        };
+        let source = if self.trace != "builtin:walk" { self.trace.clone() } else { wall.tracker.clone() };
+        let head = Head::from_source(&source, wall.body)?;
+        let mut opts = self.headless_options()?;
+        if self.vsync.is_none() && wall.output == Output::FrameSequential {
+            opts.vsync_hz = 120.0;
+            opts.sample_every = ((opts.seconds * 120.0) as usize / 24).max(1);
+        }
+        Ok((wall, head, opts))
+    }
+
     fn link(&self) -> LinkParams {
         LinkParams {
             latency_ms: self.latency / 2.0,
@@ -255,18 +273,8 @@ fn powerwall_demo(
     headless: bool,
     radius: f64,
 ) -> Result<()> {
-    use viewer::powerwall::{Head, Output, Wall};
-    let wall = match &a.display.config {
-        Some(p) => Wall::load(p)?,
-        None => Wall::default_wall(),
-    };
-    let mut opts = a.display.headless_options()?;
-    if a.display.vsync.is_none() && wall.output == Output::FrameSequential {
-        opts.vsync_hz = 120.0;
-        opts.sample_every = ((opts.seconds * 120.0) as usize / 24).max(1);
-    }
-    let source = if a.display.trace != "builtin:walk" { a.display.trace.clone() } else { wall.tracker.clone() };
-    let head = Head::from_source(&source, wall.body)?;
+    let (wall, head, opts) = a.display.powerwall()?;
+    let source = if a.display.trace != "builtin:walk" { &a.display.trace } else { &wall.tracker };
     let mut servers = Vec::new();
     for _ in 0..a.servers {
         servers.push(rt.block_on(Server::start(
@@ -375,13 +383,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
     };
     if a.display.mode == Mode::Powerwall {
         // One stereo server: both eyes in every request, matched by construction.
-        use viewer::powerwall::{Head, Wall};
-        let wall = match &a.display.config {
-            Some(p) => Wall::load(p)?,
-            None => Wall::default_wall(),
-        };
-        let source = if a.display.trace != "builtin:walk" { a.display.trace.clone() } else { wall.tracker.clone() };
-        let head = Head::from_source(&source, wall.body)?;
+        let (wall, head, opts) = a.display.powerwall()?;
         let refs = [&client];
         if !headless {
             let stereo = viewer::window::Stereo { wall: &wall, head: &head, clients: &refs };
@@ -389,10 +391,6 @@ pub fn view(a: ViewArgs) -> Result<()> {
                 Ok(()) => return Ok(()),
                 Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
             }
-        }
-        let mut opts = opts;
-        if a.display.vsync.is_none() && wall.output == viewer::powerwall::Output::FrameSequential {
-            opts.vsync_hz = 120.0;
         }
         let report = viewer::powerwall::run_headless(&refs, &wall, &head, truth.as_deref(), heuristic, &opts)?;
         report_summary(&report, &opts.out);
