@@ -6,12 +6,16 @@
 //! - [`tf`]: transfer functions and their lookup tables;
 //! - [`raycast`]: render settings, ray setup and the scalar reference ray caster, the oracle for
 //!   every faster backend;
-//! - [`cpu`]: the SIMD packet ray caster over a tile queue.
+//! - [`grid`]: the min/max macro cells of empty-space skipping, shared by the fast backends;
+//! - [`cpu`]: the SIMD packet ray caster over a tile queue;
+//! - [`gpu`]: the wgpu compute ray caster.
 
 pub mod backend;
 pub mod builtin;
 pub mod catalog;
 pub mod cpu;
+pub mod gpu;
+pub mod grid;
 pub mod io;
 pub mod paths;
 pub mod raycast;

@@ -13,6 +13,8 @@
 
 pub mod camera;
 pub mod frame;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod metrics;
 pub mod reproject;
 pub mod source;

@@ -30,3 +30,19 @@ pub fn scratch_dir(name: &str) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// A headless wgpu context, or `None` with a printed reason. Under CI (`CI=true`) a missing
+/// adapter is a failure: the test script installs lavapipe (mesa-vulkan-drivers).
+pub fn gpu() -> Option<reprojection::gpu::GpuContext> {
+    match reprojection::gpu::GpuContext::new() {
+        Ok(ctx) => {
+            eprintln!("GPU: {}", ctx.describe());
+            Some(ctx)
+        }
+        Err(e) if std::env::var("CI").is_ok_and(|v| v == "true") => panic!("CI=true but {e}"),
+        Err(e) => {
+            eprintln!("SKIP: {e}");
+            None
+        }
+    }
+}

@@ -2,8 +2,8 @@
 //! reference ray caster operation by operation — same sample grid, same lerp order, same LUT
 //! indexing, same heuristic state machine — so that the two agree to rounding.
 
-use super::grid::MacroGrid;
 use super::simd::Simd;
+use crate::grid::MacroGrid;
 use crate::raycast::{Compositing, Interp, RenderSettings, HOLE_ALPHA};
 use crate::tf::Lut;
 use crate::volume::{Volume, VoxelData};

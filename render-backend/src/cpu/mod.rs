@@ -3,27 +3,25 @@
 //!
 //! - [`simd`]: the vector-type layer and run-time path selection (all `unsafe` intrinsics);
 //! - [`kernel`]: the packet traversal, generic over the vector type;
-//! - [`grid`]: the min/max macro cells;
 //! - [`tiles`]: the tile queue and the workers.
 //!
 //! The volume is read in its stored type through gathers; the backend's own memory is the LUT
 //! and the grid (see [`CpuRenderer::resident_bytes`]).
 
-mod grid;
 mod kernel;
 pub mod simd;
 pub mod tiles;
 
-pub use grid::MacroGrid;
 pub use simd::SimdPath;
 pub use tiles::{Scheduler, TileSize};
 
-use crate::raycast::{RenderOutput, RenderSettings, RenderStats};
+use crate::grid::MacroGrid;
+use crate::raycast::{FrameSetup, RenderOutput, RenderSettings, RenderStats};
 use crate::tf::TransferFunction;
 use crate::volume::Volume;
-use glam::{DVec4, Vec4};
+use glam::Vec4;
 use kernel::{LutSoa, Packet, Scene};
-use reprojection::{Camera, DepthBuffer, DepthRange, Frame25D};
+use reprojection::{Camera, DepthBuffer, Frame25D};
 use simd::{Simd, WithSimd};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -127,8 +125,7 @@ impl CpuRenderer {
     /// heuristic); `settings.lut_size` and `step_voxels` must match the ones baked in.
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> RenderOutput {
         let vol = &*self.vol;
-        let vp = camera.view_proj();
-        let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
+        let range = crate::raycast::frame_depth_range(vol, camera);
         let mut frame = Frame25D::empty(camera, settings.depth_precision, range);
         let (w, h) = (frame.width as usize, frame.height as usize);
         let depth = match &mut frame.depth {
@@ -165,35 +162,6 @@ fn clip_row<S: Simd>(s: S, p: [S::F; 3], row: Vec4) -> S::F {
 fn to_u8<S: Simd>(s: S, c: S::F) -> S::I {
     let c = s.min(s.max(c, s.splat(0.0)), s.splat(1.0));
     s.to_i(s.floor(s.add(s.mul(c, s.splat(255.0)), s.splat(0.5))))
-}
-
-/// Per-frame constants of ray setup and depth encoding, in f32.
-struct FrameSetup {
-    /// Columns of (P·MV)⁻¹.
-    inv: [Vec4; 4],
-    /// Rows 2 and 3 of P·MV: clip z and w.
-    clip_z: Vec4,
-    clip_w: Vec4,
-    vp: [f32; 4],
-    range: (f32, f32),
-    steps: f32,
-}
-
-impl FrameSetup {
-    fn new(cam: &Camera, range: &DepthRange, steps: f32) -> Self {
-        let m = cam.view_proj();
-        let inv = m.inverse();
-        let row = |r: usize| -> Vec4 { DVec4::new(m.col(0)[r], m.col(1)[r], m.col(2)[r], m.col(3)[r]).as_vec4() };
-        let v = cam.viewport;
-        Self {
-            inv: [0, 1, 2, 3].map(|c| inv.col(c).as_vec4()),
-            clip_z: row(2),
-            clip_w: row(3),
-            vp: [v.l as f32, v.b as f32, v.w as f32, v.h as f32],
-            range: (range.near as f32, range.far as f32),
-            steps,
-        }
-    }
 }
 
 struct TileJob<'s, 'a> {

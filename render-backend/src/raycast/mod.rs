@@ -12,7 +12,7 @@ pub use reference::Reference;
 
 use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
-use glam::DVec3;
+use glam::{DVec3, DVec4, Vec4};
 use rayon::prelude::*;
 use reprojection::{Camera, DepthHeuristic, DepthPrecision, DepthRange, Frame25D};
 use serde::{Deserialize, Serialize};
@@ -183,6 +183,42 @@ pub fn pow_int<T: Copy>(x: T, n: u32, one: T, mul: impl Fn(T, T) -> T) -> T {
     r
 }
 
+/// The depth range `[a_near, a_far]` of the volume's box in this view ([0, 1] when it is behind
+/// the eye).
+pub fn frame_depth_range(vol: &Volume, camera: &Camera) -> DepthRange {
+    DepthRange::of_box(&camera.view_proj(), vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 })
+}
+
+/// Per-frame constants of ray setup and depth encoding, in f32, shared by the SIMD and GPU ray
+/// casters.
+pub(crate) struct FrameSetup {
+    /// Columns of (P·MV)⁻¹.
+    pub inv: [Vec4; 4],
+    /// Rows 2 and 3 of P·MV: clip z and w.
+    pub clip_z: Vec4,
+    pub clip_w: Vec4,
+    pub vp: [f32; 4],
+    pub range: (f32, f32),
+    pub steps: f32,
+}
+
+impl FrameSetup {
+    pub fn new(cam: &Camera, range: &DepthRange, steps: f32) -> Self {
+        let m = cam.view_proj();
+        let inv = m.inverse();
+        let row = |r: usize| -> Vec4 { DVec4::new(m.col(0)[r], m.col(1)[r], m.col(2)[r], m.col(3)[r]).as_vec4() };
+        let v = cam.viewport;
+        Self {
+            inv: [0, 1, 2, 3].map(|c| inv.col(c).as_vec4()),
+            clip_z: row(2),
+            clip_w: row(3),
+            vp: [v.l as f32, v.b as f32, v.w as f32, v.h as f32],
+            range: (range.near as f32, range.far as f32),
+            steps,
+        }
+    }
+}
+
 fn to_u8(v: f32) -> u8 {
     (v.clamp(0.0, 1.0) * 255.0).round() as u8
 }
@@ -197,7 +233,7 @@ pub fn render_rays(
 ) -> RenderOutput {
     let vp = camera.view_proj();
     let inv = vp.inverse();
-    let range = DepthRange::of_box(&vp, vol.box_min(), vol.box_max()).unwrap_or(DepthRange { near: 0.0, far: 1.0 });
+    let range = frame_depth_range(vol, camera);
     let mut frame = Frame25D::empty(camera, precision, range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];

@@ -1,0 +1,459 @@
+//! The `gpu` backend: a WGSL compute ray caster, one invocation per pixel, over the volume in a 3D
+//! texture with hardware trilinear filtering and the transfer function in a texture. It computes
+//! what the reference computes (same sample grid, compositing, early termination, empty-space
+//! skipping and depth heuristics) and returns the same [`Frame25D`].
+//!
+//! Texture formats: u8 volumes are `R8Unorm` (exact: it is how the CPU normalizes them); u16 and
+//! f32 volumes are normalized and stored as `R32Float` where the adapter can filter it
+//! (`FLOAT32_FILTERABLE`), else `R16Float` (11 significant bits).
+
+use crate::grid::MacroGrid;
+use crate::raycast::HOLE_ALPHA;
+use crate::raycast::{frame_depth_range, Compositing, FrameSetup, Interp, RenderOutput, RenderSettings, RenderStats};
+use crate::tf::TransferFunction;
+use crate::volume::{Volume, VoxelData};
+use reprojection::gpu::{GpuContext, GpuError, PassTimer};
+use reprojection::{Camera, DepthBuffer, DepthHeuristic, Frame25D};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+const WORKGROUP: u32 = 8;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GpuConfig {
+    pub empty_space_skipping: bool,
+}
+
+impl Default for GpuConfig {
+    fn default() -> Self {
+        Self { empty_space_skipping: true }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum GpuRenderError {
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    #[error("{name}: dims {dims:?} exceed this adapter's 3D texture limit of {limit} texels per side")]
+    VolumeTooLarge { name: String, dims: [usize; 3], limit: u32 },
+    #[error("a {size}-entry transfer-function table exceeds this adapter's 2D texture limit of {limit}")]
+    LutTooLarge { size: usize, limit: u32 },
+    #[error("a {w}x{h} frame needs {bytes} bytes of output buffer, over this adapter's limit of {limit}")]
+    FrameTooLarge { w: u32, h: u32, bytes: u64, limit: u64 },
+}
+
+/// Time of one frame.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct GpuTiming {
+    /// The compute pass on the GPU, from timestamp queries (`None` without them).
+    pub gpu_ms: Option<f64>,
+    /// Upload of the per-frame constants, dispatch, read-back and conversion, on the CPU clock.
+    pub wall_ms: f64,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    inv: [[f32; 4]; 4],
+    clip_z: [f32; 4],
+    clip_w: [f32; 4],
+    viewport: [f32; 4],
+    depth: [f32; 4],
+    lo: [f32; 4],
+    hi: [f32; 4],
+    vscale: [f32; 4],
+    voff: [f32; 4],
+    dims: [f32; 4],
+    voxel: [f32; 4],
+    shading: [f32; 4],
+    thr: [f32; 4],
+    cfg: [u32; 4],
+    grid: [u32; 4],
+    extra: [u32; 4],
+}
+
+/// Output buffers for one frame size, kept until the size changes.
+struct FrameBuffers {
+    pixels: u64,
+    bind: wgpu::BindGroup,
+    color: wgpu::Buffer,
+    depth: wgpu::Buffer,
+    stats: wgpu::Buffer,
+    staging: wgpu::Buffer,
+}
+
+pub struct GpuRenderer {
+    ctx: GpuContext,
+    vol: Arc<Volume>,
+    settings: RenderSettings,
+    cfg: GpuConfig,
+    grid: Option<MacroGrid>,
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    volume: wgpu::Texture,
+    sampler: wgpu::Sampler,
+    lut: wgpu::Texture,
+    empty: wgpu::Buffer,
+    params: wgpu::Buffer,
+    frame: Mutex<Option<FrameBuffers>>,
+    timer: Option<PassTimer>,
+    /// Volume upload time (once per volume).
+    pub upload_ms: f64,
+}
+
+impl GpuRenderer {
+    pub fn new(
+        ctx: &GpuContext,
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: GpuConfig,
+    ) -> Result<Self, GpuRenderError> {
+        let device = &ctx.device;
+        let limits = device.limits();
+        if vol.dims.iter().any(|&d| d > limits.max_texture_dimension_3d as usize) {
+            return Err(GpuRenderError::VolumeTooLarge {
+                name: vol.name.clone(),
+                dims: vol.dims,
+                limit: limits.max_texture_dimension_3d,
+            });
+        }
+        if settings.lut_size.max(2) > limits.max_texture_dimension_2d as usize {
+            return Err(GpuRenderError::LutTooLarge {
+                size: settings.lut_size,
+                limit: limits.max_texture_dimension_2d,
+            });
+        }
+        let t = Instant::now();
+        let volume = upload_volume(ctx, &vol);
+        let upload_ms = t.elapsed().as_secs_f64() * 1e3;
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("raycast.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("raycast.wgsl").into()),
+        });
+        let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty,
+            count: None,
+        };
+        let storage = |read_only| wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("raycast"),
+            entries: &[
+                entry(
+                    0,
+                    wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                ),
+                entry(
+                    1,
+                    wgpu::BindingType::Texture {
+                        // Every format `upload_volume` picks is filterable on this device.
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D3,
+                        multisampled: false,
+                    },
+                ),
+                entry(2, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
+                entry(
+                    3,
+                    wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                ),
+                entry(4, storage(true)),
+                entry(5, storage(false)),
+                entry(6, storage(false)),
+                entry(7, storage(false)),
+            ],
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("raycast"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("raycast"),
+            layout: Some(&pl),
+            module: &shader,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("volume"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
+        let lut = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("transfer function"),
+            size: wgpu::Extent3d { width: settings.lut_size.max(2) as u32, height: 2, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
+        let empty = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("empty macro cells"),
+            size: 4 * grid.as_ref().map_or(1, |g| g.empty.len()) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let params = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("raycast params"),
+            size: std::mem::size_of::<Params>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut r = Self {
+            ctx: ctx.clone(),
+            vol,
+            settings,
+            cfg,
+            grid,
+            pipeline,
+            layout,
+            volume,
+            sampler,
+            lut,
+            empty,
+            params,
+            frame: Mutex::new(None),
+            timer: PassTimer::new(ctx),
+            upload_ms,
+        };
+        r.set_transfer_function(tf);
+        Ok(r)
+    }
+
+    /// Rebakes the LUT texture and the macro cells' empty flags.
+    pub fn set_transfer_function(&mut self, tf: &TransferFunction) {
+        let lut = self.settings.lut(tf);
+        let texels: Vec<[f32; 4]> =
+            lut.rgba.iter().copied().chain(lut.alpha_raw.iter().map(|&a| [a, 0.0, 0.0, 0.0])).collect();
+        let n = lut.len() as u32;
+        self.ctx.queue.write_texture(
+            self.lut.as_image_copy(),
+            bytemuck::cast_slice(&texels),
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(n * 16), rows_per_image: Some(2) },
+            self.lut.size(),
+        );
+        if let Some(g) = &mut self.grid {
+            g.classify(&lut);
+            let flags: Vec<u32> = g.empty.iter().map(|&e| (e > 0.5) as u32).collect();
+            self.ctx.queue.write_buffer(&self.empty, 0, bytemuck::cast_slice(&flags));
+        }
+    }
+
+    pub fn settings(&self) -> &RenderSettings {
+        &self.settings
+    }
+
+    pub fn config(&self) -> &GpuConfig {
+        &self.cfg
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// The volume texture's format, for reports.
+    pub fn volume_format(&self) -> wgpu::TextureFormat {
+        self.volume.format()
+    }
+
+    /// Share of macro cells the transfer function makes invisible.
+    pub fn empty_fraction(&self) -> f64 {
+        self.grid.as_ref().map_or(0.0, |g| g.empty_fraction())
+    }
+
+    pub fn render(&self, camera: &Camera) -> Result<RenderOutput, GpuRenderError> {
+        self.render_with(camera, &self.settings)
+    }
+
+    /// Renders with other settings of the same transfer function and step; `lut_size` and
+    /// `step_voxels` must match the ones baked in.
+    pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, GpuRenderError> {
+        self.render_timed(camera, settings).map(|(out, _)| out)
+    }
+
+    pub fn render_timed(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+    ) -> Result<(RenderOutput, GpuTiming), GpuRenderError> {
+        let start = Instant::now();
+        let vol = &*self.vol;
+        let range = frame_depth_range(vol, camera);
+        let mut frame = Frame25D::empty(camera, settings.depth_precision, range);
+        let (w, h) = (frame.width, frame.height);
+        let pixels = w as u64 * h as u64;
+        let limit = self.ctx.device.limits().max_storage_buffer_binding_size;
+        if pixels * 4 > limit {
+            return Err(GpuRenderError::FrameTooLarge { w, h, bytes: pixels * 4, limit });
+        }
+        let params = self.params(camera, &range, settings, w, h);
+        self.ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        let mut slot = self.frame.lock().unwrap_or_else(|p| p.into_inner());
+        if slot.as_ref().is_none_or(|f| f.pixels != pixels) {
+            *slot = Some(self.frame_buffers(pixels));
+        }
+        let fb = slot.as_ref().expect("made above");
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(&fb.stats, 0, None);
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("raycast"),
+                timestamp_writes: self.timer.as_ref().map(|t| t.compute_writes()),
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &fb.bind, &[]);
+            pass.dispatch_workgroups(w.div_ceil(WORKGROUP), h.div_ceil(WORKGROUP), 1);
+        }
+        if let Some(t) = &self.timer {
+            t.resolve(&mut enc);
+        }
+        let n = pixels * 4;
+        enc.copy_buffer_to_buffer(&fb.color, 0, &fb.staging, 0, n);
+        enc.copy_buffer_to_buffer(&fb.depth, 0, &fb.staging, n, n);
+        enc.copy_buffer_to_buffer(&fb.stats, 0, &fb.staging, 2 * n, 16);
+        self.ctx.queue.submit([enc.finish()]);
+        let raw = self.ctx.read_buffer(&fb.staging, 2 * n + 16)?;
+        let gpu_ms = match &self.timer {
+            Some(t) => Some(t.read_ms(&self.ctx)?),
+            None => None,
+        };
+        drop(slot);
+        frame.color.copy_from_slice(&raw[..n as usize]);
+        let codes: &[u32] = bytemuck::cast_slice(&raw[n as usize..2 * n as usize]);
+        match &mut frame.depth {
+            DepthBuffer::U8(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u8),
+            DepthBuffer::U16(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u16),
+        }
+        let st: [u32; 4] = bytemuck::pod_read_unaligned(&raw[2 * n as usize..]);
+        let stats = RenderStats {
+            covered_pixels: st[0] as usize,
+            hole_pixels: st[1] as usize,
+            samples: st[2] as u64 | (st[3] as u64) << 32,
+        };
+        let timing = GpuTiming { gpu_ms, wall_ms: start.elapsed().as_secs_f64() * 1e3 };
+        Ok((RenderOutput { frame, stats }, timing))
+    }
+
+    fn params(&self, camera: &Camera, range: &reprojection::DepthRange, s: &RenderSettings, w: u32, h: u32) -> Params {
+        let vol = &*self.vol;
+        let f = FrameSetup::new(camera, range, s.depth_precision.steps() as f32);
+        let (vscale, voff) = vol.voxel_transform();
+        let e = vol.extent();
+        let v4 = |a: [f32; 3], w: f32| [a[0], a[1], a[2], w];
+        let heuristic = DepthHeuristic::ALL.iter().position(|&x| x == s.heuristic).unwrap_or(0) as u32;
+        let flags = (s.interp == Interp::Trilinear) as u32
+            | ((s.compositing == Compositing::Mip) as u32) << 1
+            | (s.shading.is_some() as u32) << 2
+            | (self.grid.is_some() as u32) << 3;
+        let sh = s.shading.unwrap_or_default();
+        let cells = self.grid.as_ref().map_or([1, 1, 1], |g| g.cells.map(|c| c as u32));
+        Params {
+            inv: f.inv.map(|c| c.to_array()),
+            clip_z: f.clip_z.to_array(),
+            clip_w: f.clip_w.to_array(),
+            viewport: f.vp,
+            depth: [f.range.0, f.range.1, f.steps, s.step(vol)],
+            lo: v4(vol.box_min().as_vec3().to_array(), 0.0),
+            hi: v4(vol.box_max().as_vec3().to_array(), 0.0),
+            vscale: v4(vscale, 0.0),
+            voff: v4(voff, 0.0),
+            dims: v4(vol.dims.map(|d| d as f32), s.lut_size.max(2) as f32),
+            voxel: v4(std::array::from_fn(|a| (e[a] / vol.dims[a] as f64) as f32), 0.0),
+            shading: [sh.ambient, sh.diffuse, sh.specular, 0.0],
+            thr: [s.threshold, s.relative_threshold, s.early_termination, HOLE_ALPHA],
+            cfg: [w, h, heuristic, flags],
+            grid: [cells[0], cells[1], cells[2], crate::grid::CELL as u32],
+            extra: [sh.shininess, 0, 0, 0],
+        }
+    }
+
+    fn frame_buffers(&self, pixels: u64) -> FrameBuffers {
+        let device = &self.ctx.device;
+        let buf = |label, size, usage| {
+            device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
+        };
+        let out = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let color = buf("frame color", pixels * 4, out);
+        let depth = buf("frame depth codes", pixels * 4, out);
+        let stats = buf("frame stats", 16, out);
+        let staging =
+            buf("frame read-back", pixels * 8 + 16, wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ);
+        let volume_view = self.volume.create_view(&Default::default());
+        let lut_view = self.lut.create_view(&Default::default());
+        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("raycast"),
+            layout: &self.layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: self.params.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&volume_view) },
+                wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::Sampler(&self.sampler) },
+                wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&lut_view) },
+                wgpu::BindGroupEntry { binding: 4, resource: self.empty.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 5, resource: color.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 6, resource: depth.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 7, resource: stats.as_entire_binding() },
+            ],
+        });
+        FrameBuffers { pixels, bind, color, depth, stats, staging }
+    }
+}
+
+/// The volume as a 3D texture in the most precise format the adapter can filter.
+fn upload_volume(ctx: &GpuContext, vol: &Volume) -> wgpu::Texture {
+    let [w, h, d] = vol.dims.map(|x| x as u32);
+    let (format, bytes, bpp): (_, Vec<u8>, u32) = match &vol.data {
+        VoxelData::U8(v) => (wgpu::TextureFormat::R8Unorm, v.clone(), 1),
+        _ => {
+            let (scale, offset) = vol.normalization();
+            let norm = |i: usize| match &vol.data {
+                VoxelData::U16(v) => v[i] as f32 * scale + offset,
+                VoxelData::F32(v) => v[i] * scale + offset,
+                VoxelData::U8(v) => v[i] as f32 / 255.0,
+            };
+            if ctx.has(wgpu::Features::FLOAT32_FILTERABLE) {
+                let v: Vec<f32> = (0..vol.voxel_count()).map(norm).collect();
+                (wgpu::TextureFormat::R32Float, bytemuck::cast_slice(&v).to_vec(), 4)
+            } else {
+                let v: Vec<u16> = (0..vol.voxel_count()).map(|i| half::f16::from_f32(norm(i)).to_bits()).collect();
+                (wgpu::TextureFormat::R16Float, bytemuck::cast_slice(&v).to_vec(), 2)
+            }
+        }
+    };
+    let tex = ctx.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(&vol.name),
+        size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: d },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D3,
+        format,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    ctx.queue.write_texture(
+        tex.as_image_copy(),
+        &bytes,
+        wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(w * bpp), rows_per_image: Some(h) },
+        tex.size(),
+    );
+    tex
+}

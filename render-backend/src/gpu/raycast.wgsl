@@ -1,0 +1,364 @@
+// The `gpu` backend's ray caster: one invocation per pixel. It mirrors the reference ray caster
+// step by step (sample grid, LUT indexing, compositing, the depth-heuristic state machine,
+// empty-space skipping), with the volume read through the texture unit: hardware trilinear
+// filtering, or texel loads for nearest.
+
+struct Params {
+    inv: array<vec4f, 4>,   // columns of (P·MV)^-1, f32
+    clip_z: vec4f,          // rows 2 and 3 of P·MV
+    clip_w: vec4f,
+    viewport: vec4f,        // l, b, w, h
+    depth: vec4f,           // a_near, a_far, quantization steps, Δs
+    lo: vec4f,              // volume box
+    hi: vec4f,
+    vscale: vec4f,          // object -> continuous voxel coordinates
+    voff: vec4f,
+    dims: vec4f,            // voxel counts; w: LUT entries
+    voxel: vec4f,           // one voxel per axis, object units
+    shading: vec4f,         // ambient, diffuse, specular
+    thr: vec4f,             // threshold, relative threshold, early termination, hole alpha
+    cfg: vec4u,             // width, height, heuristic, flags
+    grid: vec4u,            // macro cells per axis, cell edge in voxels
+    extra: vec4u,           // shininess
+};
+
+const TRILINEAR: u32 = 1u;
+const MIP: u32 = 2u;
+const SHADED: u32 = 4u;
+const SKIP: u32 = 8u;
+
+// DepthHeuristic::ALL order.
+const H_ENTRY: u32 = 0u;
+const H_EXIT: u32 = 1u;
+const H_MIDPOINT: u32 = 2u;
+const H_PEAK: u32 = 3u;
+const H_THRESHOLD: u32 = 4u;
+const H_GRADIENT: u32 = 5u;
+const H_RELATIVE: u32 = 6u;
+const H_ENTRY_EXIT_MEAN: u32 = 7u;
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var volume: texture_3d<f32>;
+@group(0) @binding(2) var trilinear: sampler;
+// Row 0: straight RGB and step-corrected alpha; row 1: uncorrected alpha (for MIP) in r.
+@group(0) @binding(3) var lut: texture_2d<f32>;
+// 1 where a macro cell is invisible under the transfer function.
+@group(0) @binding(4) var<storage, read> empty_cells: array<u32>;
+@group(0) @binding(5) var<storage, read_write> out_color: array<u32>;
+@group(0) @binding(6) var<storage, read_write> out_depth: array<u32>;
+// covered, holes, samples (low, high).
+@group(0) @binding(7) var<storage, read_write> stats: array<atomic<u32>, 4>;
+
+var<workgroup> wg_covered: atomic<u32>;
+var<workgroup> wg_holes: atomic<u32>;
+var<workgroup> wg_samples: atomic<u32>;
+
+fn flag(f: u32) -> bool {
+    return (P.cfg.w & f) != 0u;
+}
+
+fn voxel_coord(p: vec3f) -> vec3f {
+    return p * P.vscale.xyz + P.voff.xyz;
+}
+
+fn sample(p: vec3f) -> f32 {
+    let v = voxel_coord(p);
+    if flag(TRILINEAR) {
+        // Voxel centres sit at texel centres; clamp-to-edge matches the CPU's clamp.
+        return textureSampleLevel(volume, trilinear, (v + 0.5) / P.dims.xyz, 0.0).r;
+    }
+    let i = min(vec3i(max(floor(v + 0.5), vec3f(0.0))), vec3i(P.dims.xyz) - 1);
+    return textureLoad(volume, i, 0).r;
+}
+
+fn lut_index(s: f32) -> i32 {
+    let n = i32(P.dims.w);
+    return clamp(i32(s * f32(n - 1) + 0.5), 0, n - 1);
+}
+
+fn pow_int(x: f32, n0: u32) -> f32 {
+    var r = 1.0;
+    var b = x;
+    var n = n0;
+    while n > 0u {
+        if (n & 1u) == 1u { r *= b; }
+        b *= b;
+        n >>= 1u;
+    }
+    return r;
+}
+
+// Blinn-Phong with a headlight from central differences, as the reference shades.
+fn shade(p: vec3f, d: vec3f, rgb: vec3f) -> vec3f {
+    let e = P.voxel.xyz;
+    let g = vec3f(
+        sample(p + vec3f(e.x, 0.0, 0.0)) - sample(p - vec3f(e.x, 0.0, 0.0)),
+        sample(p + vec3f(0.0, e.y, 0.0)) - sample(p - vec3f(0.0, e.y, 0.0)),
+        sample(p + vec3f(0.0, 0.0, e.z)) - sample(p - vec3f(0.0, 0.0, e.z)),
+    ) * 0.5;
+    if length(g) < 2e-3 { return rgb; }
+    let n = -normalize(g / e);
+    let ndl = abs(dot(n, -d));
+    let spec = P.shading.z * pow_int(ndl, P.extra.x);
+    return min(rgb * (P.shading.x + P.shading.y * ndl) + spec, vec3f(1.0));
+}
+
+struct Ray {
+    o: vec3f,
+    d: vec3f,
+    t0: f32,
+    t1: f32,
+};
+
+fn t_of(r: Ray, k: f32) -> f32 {
+    return r.t0 + (k + 0.5) * P.depth.w;
+}
+
+// For a sample in a transparent macro cell: the next sample index past the cell; else -1.
+fn skip_to(r: Ray, p: vec3f, t: f32, k: f32) -> f32 {
+    if !flag(SKIP) { return -1.0; }
+    let cell = f32(P.grid.w);
+    let v = voxel_coord(p);
+    let cf = floor(clamp(v, vec3f(0.0), P.dims.xyz - 1.0) * (1.0 / cell));
+    let c = vec3u(cf);
+    let ci = c.x + c.y * P.grid.x + c.z * P.grid.x * P.grid.y;
+    if empty_cells[ci] == 0u { return -1.0; }
+    var t_exit = 3.4e38;
+    for (var a = 0; a < 3; a++) {
+        let dv = r.d[a] * P.vscale[a];
+        let bound = (cf[a] + select(0.0, 1.0, dv > 0.0)) * cell;
+        if abs(dv) > 1e-12 {
+            t_exit = min(t_exit, t + (bound - v[a]) / dv);
+        }
+    }
+    let kk = (t_exit - r.t0) / P.depth.w - 0.5;
+    return max(ceil(kk), k + 1.0);
+}
+
+struct Tracker {
+    has_entry: bool,
+    entry_t: f32,
+    entry_acc: f32,
+    exit_t: f32,
+    peak_a: f32,
+    peak_t: f32,
+    grad_v: f32,
+    grad_t: f32,
+    has_grad: bool,
+    prev_a: f32,
+    crossed: bool,
+    crossed_t: f32,
+};
+
+fn push(tr: ptr<function, Tracker>, t: f32, alpha: f32, acc: f32) {
+    if alpha > 0.0 {
+        if !(*tr).has_entry {
+            (*tr).has_entry = true;
+            (*tr).entry_t = t;
+            (*tr).entry_acc = acc;
+        }
+        (*tr).exit_t = t;
+        if alpha > (*tr).peak_a {
+            (*tr).peak_a = alpha;
+            (*tr).peak_t = t;
+        }
+    }
+    let g = abs(alpha - (*tr).prev_a);
+    if g > (*tr).grad_v {
+        (*tr).grad_v = g;
+        (*tr).grad_t = t;
+        (*tr).has_grad = true;
+    }
+    (*tr).prev_a = alpha;
+    if !(*tr).crossed && acc >= P.thr.x {
+        (*tr).crossed = true;
+        (*tr).crossed_t = t;
+    }
+}
+
+struct RayOut {
+    rgba: vec4f,
+    depth_t: f32,
+    has_depth: bool,
+    samples: u32,
+};
+
+// Second pass of the two-pass heuristics: the first sample where accumulated opacity reaches
+// `goal`; x: its t, y: 1 if found, z: samples taken.
+fn second_pass(r: Ray, goal: f32) -> vec3f {
+    var a_acc = 0.0;
+    var k = 0.0;
+    var n = 0u;
+    loop {
+        let t = t_of(r, k);
+        if t >= r.t1 { break; }
+        let p = r.o + r.d * t;
+        let next = skip_to(r, p, t, k);
+        if next >= 0.0 { k = next; continue; }
+        n++;
+        let a = textureLoad(lut, vec2i(lut_index(sample(p)), 0), 0).a;
+        a_acc += (1.0 - a_acc) * a;
+        if a_acc >= goal { return vec3f(t, 1.0, f32(n)); }
+        k += 1.0;
+    }
+    return vec3f(0.0, 0.0, f32(n));
+}
+
+fn front_to_back(r: Ray) -> RayOut {
+    var acc = vec4f(0.0);
+    var tr = Tracker(false, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, false, 0.0, false, 0.0);
+    var k = 0.0;
+    var n = 0u;
+    loop {
+        let t = t_of(r, k);
+        if t >= r.t1 { break; }
+        let p = r.o + r.d * t;
+        let next = skip_to(r, p, t, k);
+        if next >= 0.0 {
+            // A skipped cell is a run of zero-opacity samples: its first one still counts.
+            push(&tr, t, 0.0, acc.a);
+            k = next;
+            continue;
+        }
+        n++;
+        let c = textureLoad(lut, vec2i(lut_index(sample(p)), 0), 0);
+        if c.a > 0.0 {
+            var rgb = c.rgb;
+            if flag(SHADED) { rgb = shade(p, r.d, rgb); }
+            let w = (1.0 - acc.a) * c.a;
+            acc = vec4f(acc.rgb + w * rgb, acc.a + w);
+        }
+        push(&tr, t, c.a, acc.a);
+        if acc.a >= P.thr.z { break; }
+        k += 1.0;
+    }
+    let has = acc.a >= P.thr.w;
+    let h = P.cfg.z;
+    var depth_t = tr.exit_t;
+    var found = tr.has_entry;
+    switch h {
+        case H_ENTRY: { depth_t = tr.entry_t; }
+        case H_EXIT: { depth_t = tr.exit_t; }
+        case H_MIDPOINT: { depth_t = (tr.entry_t + tr.exit_t) * 0.5; }
+        case H_PEAK: { depth_t = tr.peak_t; }
+        case H_THRESHOLD: {
+            depth_t = select(tr.exit_t, tr.crossed_t, tr.crossed);
+            found = tr.crossed || tr.has_entry;
+        }
+        case H_GRADIENT: { depth_t = tr.grad_t; found = tr.has_grad; }
+        default: {
+            if has {
+                var goal = P.thr.y * acc.a;
+                if h == H_ENTRY_EXIT_MEAN {
+                    goal = (select(0.0, tr.entry_acc, tr.has_entry) + acc.a) * 0.5;
+                }
+                let s = second_pass(r, goal);
+                n += u32(s.z);
+                depth_t = select(tr.exit_t, s.x, s.y > 0.5);
+                found = s.y > 0.5 || tr.has_entry;
+            }
+        }
+    }
+    return RayOut(acc, depth_t, has && found, n);
+}
+
+// Maximum intensity projection (no skipping: the maximum may sit in a cell the TF hides).
+fn mip(r: Ray) -> RayOut {
+    var best = -3.4e38;
+    var best_t = r.t0;
+    var k = 0.0;
+    var n = 0u;
+    loop {
+        let t = t_of(r, k);
+        if t >= r.t1 { break; }
+        n++;
+        let v = sample(r.o + r.d * t);
+        if v > best {
+            best = v;
+            best_t = t;
+        }
+        k += 1.0;
+    }
+    if n == 0u { return RayOut(vec4f(0.0), 0.0, false, 0u); }
+    let li = lut_index(best);
+    let a = textureLoad(lut, vec2i(li, 1), 0).r;
+    let c = textureLoad(lut, vec2i(li, 0), 0);
+    return RayOut(vec4f(c.rgb * a, a), best_t, a >= P.thr.w, n);
+}
+
+fn to_u8(c: f32) -> u32 {
+    return u32(floor(clamp(c, 0.0, 1.0) * 255.0 + 0.5));
+}
+
+fn clip_row(p: vec3f, row: vec4f) -> f32 {
+    return dot(p, row.xyz) + row.w;
+}
+
+@compute @workgroup_size(8, 8)
+fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_index) li: u32) {
+    let w = P.cfg.x;
+    let h = P.cfg.y;
+    let inside = gid.x < w && gid.y < h;
+    var hit = false;
+    var res = RayOut(vec4f(0.0), 0.0, false, 0u);
+    var r: Ray;
+    if inside {
+        // Ray setup (thesis Algorithm 2) exactly as the SIMD packets do it, in f32.
+        let u = 2.0 * ((P.viewport.x + f32(gid.x) + 0.5) - P.viewport.x) / P.viewport.z - 1.0;
+        let v = 2.0 * ((P.viewport.y + P.viewport.w - f32(gid.y) - 0.5) - P.viewport.y) / P.viewport.w - 1.0;
+        let near = u * P.inv[0] + v * P.inv[1] + P.inv[3];
+        let far = near + P.inv[2];
+        let o = near.xyz / near.w;
+        let d = normalize(far.xyz / far.w - o);
+        // Slab test, robust to rays parallel to a face.
+        var t0 = 0.0;
+        var t1 = 3.4e38;
+        for (var a = 0; a < 3; a++) {
+            if d[a] == 0.0 {
+                if o[a] < P.lo[a] || o[a] > P.hi[a] { t1 = -1.0; }
+            } else {
+                let inv = 1.0 / d[a];
+                let ta = (P.lo[a] - o[a]) * inv;
+                let tb = (P.hi[a] - o[a]) * inv;
+                t0 = max(t0, min(ta, tb));
+                t1 = min(t1, max(ta, tb));
+            }
+        }
+        hit = t1 > t0;
+        r = Ray(o, d, t0, t1);
+        if hit {
+            if flag(MIP) { res = mip(r); } else { res = front_to_back(r); }
+        }
+    }
+    if inside {
+        let i = gid.y * w + gid.x;
+        var color = 0u;
+        var code = 0u;
+        if hit {
+            color = to_u8(res.rgba.r) | (to_u8(res.rgba.g) << 8u) | (to_u8(res.rgba.b) << 16u)
+                | (to_u8(res.rgba.a) << 24u);
+            if res.has_depth {
+                let p = r.o + r.d * res.depth_t;
+                let z = clip_row(p, P.clip_z) / clip_row(p, P.clip_w);
+                let span = P.depth.y - P.depth.x;
+                let dn = clamp(select(0.0, (z - P.depth.x) / span, span > 0.0), 0.0, 1.0);
+                code = u32(floor(dn * P.depth.z + 1.5));
+            }
+        }
+        out_color[i] = color;
+        out_depth[i] = code;
+        if hit {
+            atomicAdd(&wg_covered, 1u);
+            if !res.has_depth { atomicAdd(&wg_holes, 1u); }
+        }
+        atomicAdd(&wg_samples, res.samples);
+    }
+    workgroupBarrier();
+    if li == 0u {
+        atomicAdd(&stats[0], atomicLoad(&wg_covered));
+        atomicAdd(&stats[1], atomicLoad(&wg_holes));
+        let s = atomicLoad(&wg_samples);
+        let old = atomicAdd(&stats[2], s);
+        if old > 0xffffffffu - s { atomicAdd(&stats[3], 1u); }
+    }
+}

@@ -1,0 +1,380 @@
+//! The GPU reprojector: a wgpu render pipeline that draws a 2.5D frame as one point per source
+//! pixel (and, for [`Method::Mesh`], a triangle mesh under the points) into a per-eye target.
+//!
+//! Per frame only the two source textures change ([`GpuReprojector::upload`], thesis 6.2.1); per
+//! eye and vsync only the warp matrix does ([`GpuReprojector::draw`]).
+
+use super::{GpuContext, GpuError, PassTimer};
+use crate::camera::Camera;
+use crate::frame::{DepthBuffer, DepthPrecision, DepthRange, Frame25D};
+use crate::reproject::{Image, Method};
+use crate::warp::WarpChain;
+use std::time::Instant;
+
+/// Matches the CPU reprojector's `MAX_QUAD_PIXELS`.
+const MAX_QUAD_PIXELS: f32 = 64.0;
+const TARGET_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    to_clip: [[f32; 4]; 4],
+    src: [f32; 4],
+    tgt: [f32; 4],
+    size: [u32; 4],
+}
+
+struct Source {
+    color: wgpu::Texture,
+    depth: wgpu::Texture,
+    precision: DepthPrecision,
+    camera: Camera,
+    range: DepthRange,
+    width: u32,
+    height: u32,
+}
+
+/// One eye's render target and its uniforms.
+struct Target {
+    color: wgpu::Texture,
+    depth: wgpu::Texture,
+    params: wgpu::Buffer,
+    bind: Option<wgpu::BindGroup>,
+}
+
+/// Time of one [`GpuReprojector::reproject_timed`] call.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ReprojectTiming {
+    /// The render pass on the GPU, from timestamp queries (`None` without them).
+    pub gpu_ms: Option<f64>,
+    /// Encode, submit and wait, on the CPU clock.
+    pub wall_ms: f64,
+}
+
+pub struct GpuReprojector {
+    ctx: GpuContext,
+    /// Background color of holes (premultiplied RGBA8).
+    pub background: [u8; 4],
+    /// Largest normalized source-depth difference a mesh triangle may span.
+    pub discontinuity: f32,
+    layout: wgpu::BindGroupLayout,
+    points: wgpu::RenderPipeline,
+    mesh: wgpu::RenderPipeline,
+    source: Option<Source>,
+    targets: Vec<Target>,
+    timer: Option<PassTimer>,
+}
+
+impl GpuReprojector {
+    pub fn new(ctx: &GpuContext) -> Self {
+        let device = &ctx.device;
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("reproject.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("reproject.wgsl").into()),
+        });
+        let tex = |binding, sample_type| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::VERTEX,
+            ty: wgpu::BindingType::Texture {
+                sample_type,
+                view_dimension: wgpu::TextureViewDimension::D2,
+                multisampled: false,
+            },
+            count: None,
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("reproject"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::VERTEX,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+                tex(1, wgpu::TextureSampleType::Float { filterable: false }),
+                tex(2, wgpu::TextureSampleType::Uint),
+            ],
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("reproject"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = |entry: &str, topology| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(entry),
+                layout: Some(&pl),
+                vertex: wgpu::VertexState {
+                    module: &shader,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    buffers: &[],
+                },
+                primitive: wgpu::PrimitiveState { topology, cull_mode: None, ..Default::default() },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: DEPTH_FORMAT,
+                    depth_write_enabled: Some(true),
+                    depth_compare: Some(wgpu::CompareFunction::Less),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &shader,
+                    entry_point: Some("fs"),
+                    compilation_options: Default::default(),
+                    targets: &[Some(TARGET_FORMAT.into())],
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        Self {
+            ctx: ctx.clone(),
+            background: [0; 4],
+            discontinuity: 0.04,
+            points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList),
+            mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList),
+            layout,
+            source: None,
+            targets: Vec::new(),
+            timer: PassTimer::new(ctx),
+        }
+    }
+
+    /// Uploads a new frame with `queue.write_texture`; textures are made again only when the
+    /// frame's size or depth precision changes.
+    pub fn upload(&mut self, frame: &Frame25D) {
+        let (w, h) = (frame.width, frame.height);
+        let precision = frame.depth.precision();
+        let fits = self.source.as_ref().is_some_and(|s| s.width == w && s.height == h && s.precision == precision);
+        if !fits {
+            let make = |label, format| {
+                self.ctx.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some(label),
+                    size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format,
+                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                    view_formats: &[],
+                })
+            };
+            let depth_format = match precision {
+                DepthPrecision::Bits8 => wgpu::TextureFormat::R8Uint,
+                DepthPrecision::Bits16 => wgpu::TextureFormat::R16Uint,
+            };
+            self.source = Some(Source {
+                color: make("source color", wgpu::TextureFormat::Rgba8Unorm),
+                depth: make("source depth", depth_format),
+                precision,
+                camera: frame.camera(),
+                range: frame.depth_range,
+                width: w,
+                height: h,
+            });
+            for t in &mut self.targets {
+                t.bind = None;
+            }
+        }
+        let src = self.source.as_mut().expect("made above");
+        src.camera = frame.camera();
+        src.range = frame.depth_range;
+        let write = |tex: &wgpu::Texture, data: &[u8], bpp: u32| {
+            self.ctx.queue.write_texture(
+                tex.as_image_copy(),
+                data,
+                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(w * bpp), rows_per_image: Some(h) },
+                tex.size(),
+            )
+        };
+        write(&src.color, &frame.color, 4);
+        match &frame.depth {
+            DepthBuffer::U8(d) => write(&src.depth, d, 1),
+            DepthBuffer::U16(d) => write(&src.depth, bytemuck::cast_slice(d), 2),
+        }
+    }
+
+    fn target(&mut self, eye: usize, w: u32, h: u32) -> &mut Target {
+        while self.targets.len() <= eye {
+            let params = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("reproject params"),
+                size: std::mem::size_of::<Params>() as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let (color, depth) = self.attachments(1, 1);
+            self.targets.push(Target { color, depth, params, bind: None });
+        }
+        if self.targets[eye].color.width() != w || self.targets[eye].color.height() != h {
+            let (color, depth) = self.attachments(w, h);
+            let t = &mut self.targets[eye];
+            (t.color, t.depth) = (color, depth);
+        }
+        &mut self.targets[eye]
+    }
+
+    fn attachments(&self, w: u32, h: u32) -> (wgpu::Texture, wgpu::Texture) {
+        let make = |label, format, usage| {
+            self.ctx.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let u = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
+        (
+            make("reprojected color", TARGET_FORMAT, u | wgpu::TextureUsages::TEXTURE_BINDING),
+            make("reprojected depth", DEPTH_FORMAT, u),
+        )
+    }
+
+    /// Records the warp of the uploaded frame into eye slot `eye`'s own target, sized to
+    /// `target`'s viewport. Nothing is drawn before the first upload.
+    pub fn draw(&mut self, enc: &mut wgpu::CommandEncoder, eye: usize, target: &Camera, method: Method) {
+        let (w, h) = (target.viewport.width(), target.viewport.height());
+        let (color, depth) = {
+            let t = self.target(eye, w, h);
+            (t.color.create_view(&Default::default()), t.depth.create_view(&Default::default()))
+        };
+        self.draw_into(enc, eye, &color, &depth, target, method, false);
+    }
+
+    /// Records the warp into views the caller owns (a swapchain image, a window's texture).
+    /// `color` must be [`Self::TARGET_FORMAT`] and `depth` [`Self::DEPTH_FORMAT`], both sized to
+    /// `target`'s viewport.
+    #[allow(clippy::too_many_arguments)]
+    pub fn draw_into(
+        &mut self,
+        enc: &mut wgpu::CommandEncoder,
+        eye: usize,
+        color: &wgpu::TextureView,
+        depth: &wgpu::TextureView,
+        target: &Camera,
+        method: Method,
+        timed: bool,
+    ) {
+        let (w, h) = (target.viewport.width(), target.viewport.height());
+        self.target(eye, w.max(1), h.max(1));
+        let Some(src) = &self.source else { return };
+        let chain = WarpChain::between(&src.camera, &src.range, target);
+        let p = Params {
+            to_clip: chain.clip_matrix().0.to_cols_array_2d(),
+            src: [
+                src.camera.viewport.l as f32,
+                (src.camera.viewport.b + src.camera.viewport.h) as f32,
+                (1.0 / src.precision.steps()) as f32,
+                self.discontinuity,
+            ],
+            tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, 0.0],
+            size: [src.width, src.height, 0, 0],
+        };
+        let t = &mut self.targets[eye];
+        self.ctx.queue.write_buffer(&t.params, 0, bytemuck::bytes_of(&p));
+        if t.bind.is_none() {
+            t.bind = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("reproject"),
+                layout: &self.layout,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: t.params.as_entire_binding() },
+                    wgpu::BindGroupEntry {
+                        binding: 1,
+                        resource: wgpu::BindingResource::TextureView(&src.color.create_view(&Default::default())),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 2,
+                        resource: wgpu::BindingResource::TextureView(&src.depth.create_view(&Default::default())),
+                    },
+                ],
+            }));
+        }
+        let [r, g, b, a] = self.background.map(|c| c as f64 / 255.0);
+        let timer = self.timer.as_ref().filter(|_| timed);
+        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("reproject"),
+            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                view: color,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
+                    store: wgpu::StoreOp::Store,
+                },
+            })],
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                view: depth,
+                depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
+                stencil_ops: None,
+            }),
+            timestamp_writes: timer.map(|t| t.render_writes()),
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_bind_group(0, t.bind.as_ref(), &[]);
+        pass.set_pipeline(&self.points);
+        pass.draw(0..src.width * src.height, 0..1);
+        if method == Method::Mesh && src.width > 1 && src.height > 1 {
+            pass.set_pipeline(&self.mesh);
+            pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
+        }
+    }
+
+    pub const TARGET_FORMAT: wgpu::TextureFormat = TARGET_FORMAT;
+    pub const DEPTH_FORMAT: wgpu::TextureFormat = DEPTH_FORMAT;
+
+    /// Eye slot `eye`'s color target after [`Self::draw`], for sampling or presenting.
+    pub fn target_texture(&self, eye: usize) -> Option<&wgpu::Texture> {
+        self.targets.get(eye).map(|t| &t.color)
+    }
+
+    /// Draws, submits, waits and reports the time, with the GPU pass time where the device has
+    /// timestamp queries.
+    pub fn reproject_timed(&mut self, target: &Camera, method: Method) -> Result<ReprojectTiming, GpuError> {
+        let t0 = Instant::now();
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        let (w, h) = (target.viewport.width(), target.viewport.height());
+        let (color, depth) = {
+            let t = self.target(0, w, h);
+            (t.color.create_view(&Default::default()), t.depth.create_view(&Default::default()))
+        };
+        self.draw_into(&mut enc, 0, &color, &depth, target, method, true);
+        if let Some(t) = &self.timer {
+            t.resolve(&mut enc);
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.wait()?;
+        let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let gpu_ms = match &self.timer {
+            Some(t) => Some(t.read_ms(&self.ctx)?),
+            None => None,
+        };
+        Ok(ReprojectTiming { gpu_ms, wall_ms })
+    }
+
+    /// Warps the uploaded frame into `target` and reads the image back (for tests and
+    /// evaluation; the display path samples [`Self::target_texture`] instead).
+    pub fn reproject(&mut self, target: &Camera, method: Method) -> Result<Image, GpuError> {
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        self.draw(&mut enc, 0, target, method);
+        self.ctx.queue.submit([enc.finish()]);
+        let t = &self.targets[0];
+        let color = self.ctx.read_texture(&t.color, wgpu::TextureAspect::All, 4)?;
+        let raw = self.ctx.read_texture(&t.depth, wgpu::TextureAspect::DepthOnly, 4)?;
+        let depth: Vec<f32> = bytemuck::cast_slice::<u8, f32>(&raw).to_vec();
+        // Nothing drawn keeps the cleared depth of 1.0 (points at exactly z = 1 fail `Less`).
+        let hole: Vec<bool> = depth.iter().map(|&z| z >= 1.0).collect();
+        let depth = depth.iter().zip(&hole).map(|(&z, &h)| if h { f32::INFINITY } else { z }).collect();
+        Ok(Image { width: t.color.width(), height: t.color.height(), color, depth, hole })
+    }
+}

@@ -1,0 +1,130 @@
+// Point-cloud reprojection of a 2.5D frame (thesis 6.2.1), by vertex pulling: no vertex buffer,
+// the vertex index names the source pixel. Only the two source textures change between frames.
+
+struct Params {
+    // Source (x_win, y_win, d, 1) -> target clip space: PR_t · MV_t · W.
+    to_clip: mat4x4f,
+    // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, discontinuity.
+    src: vec4f,
+    // Target width, height (pixels), largest quad in pixel centres.
+    tgt: vec4f,
+    // Source width, height.
+    size: vec4u,
+};
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var src_color: texture_2d<f32>;
+@group(0) @binding(2) var src_depth: texture_2d<u32>;
+
+struct VsOut {
+    @builtin(position) pos: vec4f,
+    // Screen-space linear, as the CPU rasterizer interpolates.
+    @location(0) @interpolate(linear) color: vec4f,
+};
+
+// Clipped away: outside x and z.
+const OFF: vec4f = vec4f(2.0, 2.0, -1.0, 1.0);
+
+struct Warped {
+    clip: vec4f,
+    d: f32,
+    ok: bool,
+};
+
+fn warp(col: u32, row: u32) -> Warped {
+    let q = textureLoad(src_depth, vec2u(col, row), 0).r;
+    let d = (f32(q) - 1.0) * P.src.z;
+    let win = vec2f(P.src.x + f32(col) + 0.5, P.src.y - f32(row) - 0.5);
+    let c = P.to_clip * vec4f(win, d, 1.0);
+    return Warped(c, d, q != 0u && c.w > 0.0);
+}
+
+@vertex
+fn vs_points(@builtin(vertex_index) i: u32) -> VsOut {
+    let col = i % P.size.x;
+    let row = i / P.size.x;
+    let w = warp(col, row);
+    var o: VsOut;
+    o.pos = select(OFF, w.clip, w.ok);
+    o.color = textureLoad(src_color, vec2u(col, row), 0);
+    return o;
+}
+
+// Target window x, y (y down, in pixels) of a clip position.
+fn screen(c: vec4f) -> vec2f {
+    let n = c.xy / c.w;
+    return vec2f((n.x + 1.0) * 0.5 * P.tgt.x, (1.0 - n.y) * 0.5 * P.tgt.y);
+}
+
+// Whether the pixel-centre box of these screen points is small enough to be surface (a larger one
+// is a stretched discontinuity the depth test missed). An empty box draws nothing either way.
+fn small(a: vec2f, b: vec2f, c: vec2f, e: vec2f) -> bool {
+    let lo = min(min(a, b), min(c, e));
+    let hi = max(max(a, b), max(c, e));
+    let first = ceil(lo - 0.5);
+    let last = floor(hi - 0.5);
+    let n = max(last - first + 1.0, vec2f(0.0));
+    return n.x * n.y <= P.tgt.z;
+}
+
+fn continuous(lo: f32, hi: f32) -> bool {
+    return hi - lo <= P.src.w;
+}
+
+// The hole-reducing mesh: each 2x2 block of source pixels is two triangles (a b / c e), dropped at
+// depth discontinuities; with one corner missing, the other three make one triangle.
+@vertex
+fn vs_mesh(@builtin(vertex_index) i: u32) -> VsOut {
+    let quad = i / 6u;
+    let tri = (i % 6u) / 3u;
+    let corner = i % 3u;
+    let qw = P.size.x - 1u;
+    let qx = quad % qw;
+    let qy = quad / qw;
+    var px = array<vec2u, 4>(vec2u(qx, qy), vec2u(qx + 1u, qy), vec2u(qx, qy + 1u), vec2u(qx + 1u, qy + 1u));
+    var w: array<Warped, 4>;
+    var n_ok = 0u;
+    var missing = 4u;
+    for (var k = 0u; k < 4u; k++) {
+        w[k] = warp(px[k].x, px[k].y);
+        if w[k].ok { n_ok++; } else { missing = k; }
+    }
+    // Corner indices of this triangle (a = 0, b = 1, c = 2, e = 3).
+    var ids = vec3u(0u, 1u, 2u);
+    var draw = false;
+    if n_ok == 4u {
+        ids = select(vec3u(0u, 1u, 2u), vec3u(1u, 3u, 2u), tri == 1u);
+        draw = true;
+    } else if n_ok == 3u {
+        draw = (missing == 0u && tri == 1u) || (missing != 0u && tri == 0u);
+        if missing == 0u { ids = vec3u(1u, 3u, 2u); }
+        if missing == 1u { ids = vec3u(0u, 3u, 2u); }
+        if missing == 2u { ids = vec3u(0u, 1u, 3u); }
+    }
+    if draw {
+        let sa = screen(w[ids.x].clip);
+        let sb = screen(w[ids.y].clip);
+        let sc = screen(w[ids.z].clip);
+        let da = w[ids.x].d;
+        let db = w[ids.y].d;
+        let dc = w[ids.z].d;
+        let whole = n_ok == 4u && continuous(min(min(w[0].d, w[1].d), min(w[2].d, w[3].d)),
+                                             max(max(w[0].d, w[1].d), max(w[2].d, w[3].d)));
+        if whole {
+            // A continuous quad is judged by its whole box, as the CPU does.
+            draw = small(screen(w[0].clip), screen(w[1].clip), screen(w[2].clip), screen(w[3].clip));
+        } else {
+            draw = continuous(min(min(da, db), dc), max(max(da, db), dc)) && small(sa, sb, sc, sc);
+        }
+    }
+    let k = ids[corner];
+    var o: VsOut;
+    o.pos = select(OFF, w[k].clip, draw);
+    o.color = textureLoad(src_color, px[k], 0);
+    return o;
+}
+
+@fragment
+fn fs(v: VsOut) -> @location(0) vec4f {
+    return v.color;
+}
