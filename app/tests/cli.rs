@@ -525,3 +525,95 @@ fn the_shipped_transfer_function_file_renders() {
     let o = voxwarp(&["render", "--tf", bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("bad.json"));
 }
+
+/// `--backend gpu` on the real adapter (lavapipe in CI): the image matches the cpu backend's within
+/// the GPU tolerance (hardware trilinear), and both GPU benchmarks print their keys.
+#[test]
+fn gpu_backend_renders_and_benchmarks() {
+    let dir = scratch("gpu");
+    let render = |backend: &str| {
+        let png = dir.join(format!("{backend}.png"));
+        let o = voxwarp(&[
+            "render",
+            "--volume",
+            "builtin:marschner-lobb:48",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--backend",
+            backend,
+            "--out",
+            png.to_str().unwrap(),
+        ]);
+        (o, png)
+    };
+    let (o, gpu_png) = render("gpu");
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    if !o.status.success() && err.contains("no GPU adapter") && std::env::var("CI").map_or(true, |v| v != "true") {
+        eprintln!("SKIP: {err}");
+        return;
+    }
+    assert!(o.status.success(), "{err}");
+    let (o, cpu_png) = render("cpu");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (a, b) = (image::open(&gpu_png).unwrap().to_rgba8(), image::open(&cpu_png).unwrap().to_rgba8());
+    let mse = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>()
+        / a.as_raw().len() as f64;
+    let psnr = 10.0 * (255.0f64 * 255.0 / mse.max(1e-12)).log10();
+    assert!(psnr >= 40.0, "gpu vs cpu PSNR {psnr:.1} dB");
+
+    let json = dir.join("r.json");
+    let o = voxwarp(&[
+        "bench",
+        "render",
+        "--backend",
+        "gpu",
+        "--volume",
+        "builtin:sphere:32",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--frames",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "one run per filter");
+    for r in runs {
+        assert_eq!(r["backend"], "gpu");
+        assert!(r["ms_per_frame_mean"].as_f64().unwrap() > 0.0);
+        assert!(r.get("gpu_pass_ms_median").is_some());
+        assert!(r["covered_fraction"].as_f64().unwrap() > 0.05);
+    }
+
+    let json = dir.join("rp.json");
+    let o = voxwarp(&[
+        "bench",
+        "reproject",
+        "--backend",
+        "gpu",
+        "--volume",
+        "builtin:sphere:32",
+        "--sizes",
+        "64x48",
+        "--frames",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "points and mesh");
+    for r in runs {
+        assert_eq!(r["backend"], "gpu");
+        assert!(r["ms_per_eye_p99"].as_f64().unwrap() >= r["ms_per_eye_median"].as_f64().unwrap());
+        assert!(r["upload_ms_median"].as_f64().is_some());
+    }
+    assert!(v["adapter"].as_str().is_some());
+}

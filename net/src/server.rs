@@ -338,15 +338,23 @@ async fn render_loop(
                 .map(|e| {
                     let t = Instant::now();
                     let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport };
-                    let mut f = source.render_frame(&cam, r.heuristic);
+                    let mut f = source.render_frame(&cam, r.heuristic)?;
                     f.eye = e.eye;
                     f.timestamp_ns = r.timestamp_ns;
-                    (f, t.elapsed().as_secs_f64() * 1e3)
+                    Ok((f, t.elapsed().as_secs_f64() * 1e3))
                 })
-                .collect::<Vec<_>>()
+                .collect::<Result<Vec<_>, String>>()
         })
         .await;
-        let Ok(frames) = frames else { return };
+        let frames = match frames {
+            Ok(Ok(f)) => f,
+            // The request is dropped, the client keeps its last pair and asks again.
+            Ok(Err(e)) => {
+                tracing::error!("rendering timestamp {} failed: {e}", req.timestamp_ns);
+                continue;
+            }
+            Err(_) => return,
+        };
         stats.span(Span { stage: Stage::Render, timestamp_ns: req.timestamp_ns, start, end: Instant::now() });
         stats.frames_rendered.fetch_add(1, Ordering::Relaxed);
         if out_tx.send(Rendered { req, frames, merged }).await.is_err() {

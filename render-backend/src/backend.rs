@@ -1,17 +1,29 @@
 //! One handle over the backends, so callers pick one by name and render frames.
 
 use crate::cpu::{CpuConfig, CpuError, CpuRenderer};
+use crate::gpu::{GpuConfig, GpuRenderError, GpuRenderer};
 use crate::raycast::{Reference, RenderOutput, RenderSettings};
 use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
+use reprojection::gpu::GpuContext;
 use reprojection::{Camera, DepthHeuristic, Frame25D, FrameSource};
 use std::sync::Arc;
 
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub enum BackendKind {
     /// The scalar reference ray caster (rows spread over the rayon pool).
     Reference,
     Cpu(CpuConfig),
+    /// The wgpu compute ray caster on this context's device.
+    Gpu(Box<GpuContext>, GpuConfig),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error(transparent)]
+    Cpu(#[from] CpuError),
+    #[error(transparent)]
+    Gpu(#[from] GpuRenderError),
 }
 
 pub struct Renderer {
@@ -23,6 +35,7 @@ pub struct Renderer {
 enum Inner {
     Reference { lut: Lut, settings: RenderSettings },
     Cpu(CpuRenderer),
+    Gpu(Box<GpuRenderer>),
 }
 
 impl Renderer {
@@ -31,25 +44,27 @@ impl Renderer {
         tf: &TransferFunction,
         settings: RenderSettings,
         kind: BackendKind,
-    ) -> Result<Self, CpuError> {
+    ) -> Result<Self, BackendError> {
         let inner = match kind {
             BackendKind::Reference => Inner::Reference { lut: settings.lut(tf), settings },
             BackendKind::Cpu(cfg) => Inner::Cpu(CpuRenderer::new(vol.clone(), tf, settings, cfg)?),
+            BackendKind::Gpu(ctx, cfg) => Inner::Gpu(Box::new(GpuRenderer::new(&ctx, vol.clone(), tf, settings, cfg)?)),
         };
         Ok(Self { vol, tf_name: tf.name.clone(), inner })
     }
 
-    pub fn render(&self, camera: &Camera) -> RenderOutput {
+    pub fn render(&self, camera: &Camera) -> Result<RenderOutput, BackendError> {
         self.render_with(camera, self.settings())
     }
 
     /// Renders with other settings of the same transfer function and step (another heuristic,
-    /// depth precision or compositing).
-    pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> RenderOutput {
-        match &self.inner {
+    /// depth precision or compositing). Only the GPU backend can fail (a lost device).
+    pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
+        Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
             Inner::Cpu(c) => c.render_with(camera, settings),
-        }
+            Inner::Gpu(g) => g.render_with(camera, settings)?,
+        })
     }
 
     pub fn set_transfer_function(&mut self, tf: &TransferFunction) {
@@ -57,6 +72,7 @@ impl Renderer {
         match &mut self.inner {
             Inner::Reference { lut, settings } => *lut = settings.lut(tf),
             Inner::Cpu(c) => c.set_transfer_function(tf),
+            Inner::Gpu(g) => g.set_transfer_function(tf),
         }
     }
 
@@ -64,6 +80,7 @@ impl Renderer {
         match &self.inner {
             Inner::Reference { settings, .. } => settings,
             Inner::Cpu(c) => c.settings(),
+            Inner::Gpu(g) => g.settings(),
         }
     }
 
@@ -75,28 +92,38 @@ impl Renderer {
         match self.inner {
             Inner::Reference { .. } => "reference",
             Inner::Cpu(_) => "cpu",
+            Inner::Gpu(_) => "gpu",
         }
     }
 
-    pub fn simd_name(&self) -> &'static str {
+    /// The SIMD path, or for the GPU the adapter.
+    pub fn simd_name(&self) -> String {
         match &self.inner {
-            Inner::Reference { .. } => "scalar",
-            Inner::Cpu(c) => c.config().simd.name(),
+            Inner::Reference { .. } => "scalar".into(),
+            Inner::Cpu(c) => c.config().simd.name().into(),
+            Inner::Gpu(g) => g.context().describe(),
         }
     }
 
     pub fn cpu(&self) -> Option<&CpuRenderer> {
         match &self.inner {
             Inner::Cpu(c) => Some(c),
-            Inner::Reference { .. } => None,
+            _ => None,
+        }
+    }
+
+    pub fn gpu(&self) -> Option<&GpuRenderer> {
+        match &self.inner {
+            Inner::Gpu(g) => Some(g),
+            _ => None,
         }
     }
 }
 
 impl FrameSource for Renderer {
-    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Frame25D {
+    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Result<Frame25D, String> {
         let settings = RenderSettings { heuristic, ..self.settings().clone() };
-        self.render_with(camera, &settings).frame
+        self.render_with(camera, &settings).map(|o| o.frame).map_err(|e| e.to_string())
     }
 
     fn describe(&self) -> String {

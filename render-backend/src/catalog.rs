@@ -74,7 +74,7 @@ impl Catalog for VolumeCatalog {
         }
         let tf = TransferFunction::from_spec(tf).map_err(|e| e.to_string())?;
         let vol = self.volume(scene)?;
-        let r = Renderer::new(vol, &tf, self.settings.clone(), self.backend).map_err(|e| e.to_string())?;
+        let r = Renderer::new(vol, &tf, self.settings.clone(), self.backend.clone()).map_err(|e| e.to_string())?;
         Ok(Arc::new(r))
     }
 }

@@ -22,7 +22,7 @@ pub mod raycast;
 pub mod tf;
 pub mod volume;
 
-pub use backend::{BackendKind, Renderer};
+pub use backend::{BackendError, BackendKind, Renderer};
 pub use raycast::{Compositing, Interp, RenderOutput, RenderSettings, RenderStats, Shading};
 pub use tf::{Lut, TransferFunction};
 pub use volume::{Volume, VolumeError, VoxelData};

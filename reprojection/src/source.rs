@@ -5,8 +5,9 @@ use crate::camera::Camera;
 use crate::frame::{DepthHeuristic, Frame25D};
 
 pub trait FrameSource: Send + Sync {
-    /// Renders one eye's 2.5D frame for `camera` with the given depth heuristic.
-    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Frame25D;
+    /// Renders one eye's 2.5D frame for `camera` with the given depth heuristic. The error (a lost
+    /// GPU device, say) names the problem.
+    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Result<Frame25D, String>;
     /// What is being rendered, for logs and reports.
     fn describe(&self) -> String;
 }

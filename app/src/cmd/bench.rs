@@ -3,10 +3,11 @@
 use super::common::{with_threads, SceneArgs};
 use crate::machine;
 use crate::output::{markdown_table, median_p99, split_list, write_json};
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use render_backend::raycast::Reference;
 use render_backend::RenderSettings;
+use reprojection::gpu::{GpuContext, GpuReprojector};
 use reprojection::reproject::{Method, Reprojector};
 use reprojection::{Camera, Eye, Viewport};
 use serde_json::json;
@@ -73,14 +74,20 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
 }
 
 fn reproject(a: ReprojectArgs) -> Result<()> {
-    if a.backend == ReprojectBackend::Gpu {
-        bail!("the GPU reprojector is not built yet (issue 6); use --backend cpu");
-    }
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     let methods: Vec<Method> = split_list(&a.methods).iter().map(|m| m.parse()).collect::<Result<_, _>>()?;
     let (vol, tf) = a.scene.load()?;
     let settings = RenderSettings::default();
     let lut = settings.lut(&tf);
+    let gpu = match a.backend {
+        ReprojectBackend::Gpu => {
+            let ctx = GpuContext::new()?;
+            eprintln!("GPU: {}", ctx.describe());
+            Some(ctx)
+        }
+        ReprojectBackend::Cpu => None,
+    };
+    let backend = if gpu.is_some() { "gpu" } else { "cpu" };
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     for size in split_list(&a.sizes) {
@@ -90,40 +97,96 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let mut frame = Reference::new(&vol, &lut, &settings).render(&cam(30.0)).frame;
         frame.eye = Eye::Left;
         let mut rp = Reprojector::new();
+        let mut grp = gpu.as_ref().map(GpuReprojector::new);
         for &m in &methods {
-            let mut per_eye = Vec::with_capacity(a.frames * 2);
-            rp.reproject(&frame, &cam(31.0), m); // warm-up
+            let (mut per_eye, mut gpu_pass, mut uploads) = (Vec::new(), Vec::new(), Vec::new());
+            // Warm-up.
+            match &mut grp {
+                Some(g) => {
+                    g.upload(&frame);
+                    g.reproject_timed(&cam(31.0), m)?;
+                }
+                None => {
+                    rp.reproject(&frame, &cam(31.0), m);
+                }
+            }
             for k in 0..a.frames {
+                if let (Some(g), Some(ctx)) = (&mut grp, &gpu) {
+                    // A new frame arrives: only the two textures change.
+                    let t = Instant::now();
+                    g.upload(&frame);
+                    ctx.wait()?;
+                    uploads.push(t.elapsed().as_secs_f64() * 1e3);
+                }
                 // Two eyes 6.4 cm apart (of a ~2 m head-sized volume), drifting like a head.
                 let yaw = 30.0 + (k as f64 * 0.1).sin() * 3.0;
                 for eye_yaw in [yaw - 0.9, yaw + 0.9] {
-                    let t = Instant::now();
-                    let img = rp.reproject(&frame, &cam(eye_yaw), m);
-                    std::hint::black_box(img.color.first());
-                    per_eye.push(t.elapsed().as_secs_f64() * 1e3);
+                    match &mut grp {
+                        Some(g) => {
+                            let t = g.reproject_timed(&cam(eye_yaw), m)?;
+                            per_eye.push(t.wall_ms);
+                            gpu_pass.extend(t.gpu_ms);
+                        }
+                        None => {
+                            let t = Instant::now();
+                            let img = rp.reproject(&frame, &cam(eye_yaw), m);
+                            std::hint::black_box(img.color.first());
+                            per_eye.push(t.elapsed().as_secs_f64() * 1e3);
+                        }
+                    }
                 }
             }
             let (med, p99) = median_p99(&mut per_eye);
+            let gpu_med = (!gpu_pass.is_empty()).then(|| median_p99(&mut gpu_pass));
+            let upload = (!uploads.is_empty()).then(|| median_p99(&mut uploads).0);
+            let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
             rows.push(vec![
-                "cpu".into(),
+                backend.into(),
                 m.to_string(),
                 format!("{w}x{h}"),
                 format!("{med:.2}"),
                 format!("{p99:.2}"),
+                opt(gpu_med.map(|g| g.0)),
+                opt(upload),
                 format!("{:.1}", 1e3 / (2.0 * med)),
             ]);
             runs.push(json!({
-                "backend": "cpu", "method": m.name(), "width": w, "height": h,
+                "backend": backend, "method": m.name(), "width": w, "height": h,
                 "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
+                "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),
+                "upload_ms_median": upload,
             }));
         }
     }
-    println!("## Reprojection timing ({}, {} threads)\n", vol.name, rayon::current_num_threads());
-    println!("{}", markdown_table(&["backend", "method", "size", "ms/eye median", "ms/eye p99", "stereo fps"], &rows));
+    let adapter = gpu.as_ref().map(|g| g.describe());
+    match &adapter {
+        Some(d) => println!("## Reprojection timing ({}, {d})\n", vol.name),
+        None => println!("## Reprojection timing ({}, {} threads)\n", vol.name, rayon::current_num_threads()),
+    }
+    println!(
+        "{}",
+        markdown_table(
+            &[
+                "backend",
+                "method",
+                "size",
+                "ms/eye median",
+                "ms/eye p99",
+                "GPU pass ms median",
+                "upload ms",
+                "stereo fps"
+            ],
+            &rows
+        )
+    );
+    if gpu.is_some() {
+        println!("ms/eye is encode + submit + wait on the CPU clock; the GPU pass is timed with timestamp queries.");
+    }
     if let Some(p) = &a.json {
         write_json(
             p,
-            &json!({"runs": runs, "volume": vol.name, "threads": rayon::current_num_threads(), "machine": machine::machine(), "version": machine::VERSION}),
+            &json!({"runs": runs, "volume": vol.name, "threads": rayon::current_num_threads(), "adapter": adapter,
+                    "machine": machine::machine(), "version": machine::VERSION}),
         )?;
     }
     Ok(())

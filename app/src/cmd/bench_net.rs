@@ -68,7 +68,7 @@ pub fn codec(a: CodecArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     for (view, dist) in [("far", 2.5), ("default", 1.0), ("near", 0.55)] {
-        let f: Frame25D = r.render(&Camera::orbit(vol.bounding_radius(), 30.0, 15.0, 0.0, dist, 45.0, vp)).frame;
+        let f: Frame25D = r.render(&Camera::orbit(vol.bounding_radius(), 30.0, 15.0, 0.0, dist, 45.0, vp))?.frame;
         let (w, h) = (f.width, f.height);
         let depth_raw = codec::encode_depth(&f.depth, w, DepthCodec::Raw);
         let p = f.depth.precision();

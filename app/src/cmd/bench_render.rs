@@ -51,6 +51,10 @@ pub struct Args {
     /// Skip the reference ray caster.
     #[arg(long)]
     pub no_reference: bool,
+    /// Which backends: all (reference and cpu), reference, cpu or gpu (wgpu compute; the GPU
+    /// pass is timed with timestamp queries where the adapter has them).
+    #[arg(long, default_value = "all")]
+    pub backend: String,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -79,7 +83,7 @@ fn views(n: usize) -> Vec<DMat4> {
 
 struct Row {
     backend: &'static str,
-    simd: &'static str,
+    simd: String,
     scheduler: &'static str,
     threads: usize,
     interp: &'static str,
@@ -88,6 +92,8 @@ struct Row {
     median: f64,
     samples_per_s: f64,
     covered: f64,
+    /// Median of the GPU pass alone (timestamp queries).
+    gpu_median: Option<f64>,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -124,10 +130,30 @@ pub fn run(a: Args) -> Result<()> {
     let base = Camera::orbit(vol.bounding_radius(), 0.0, 0.0, 0.0, 1.0, 45.0, vp);
     let all_views = views(a.frames);
 
+    let which = a.backend.as_str();
+    anyhow::ensure!(
+        matches!(which, "all" | "reference" | "cpu" | "gpu"),
+        "--backend {which}: expected all, reference, cpu or gpu"
+    );
+    let gpu = if which == "gpu" {
+        let ctx = reprojection::gpu::GpuContext::new()?;
+        eprintln!("GPU: {}", ctx.describe());
+        Some(ctx)
+    } else {
+        None
+    };
     let mut configs: Vec<(BackendKind, usize, Interp, &'static str)> = Vec::new();
     for &interp in &interps {
-        if !a.no_reference {
+        if let Some(ctx) = &gpu {
+            let cfg = render_backend::gpu::GpuConfig { empty_space_skipping: !a.no_skip };
+            configs.push((BackendKind::Gpu(Box::new(ctx.clone()), cfg), 1, interp, "-"));
+            continue;
+        }
+        if !a.no_reference && which != "cpu" {
             configs.push((BackendKind::Reference, 1, interp, "-"));
+        }
+        if which == "reference" {
+            continue;
         }
         for &simd in &paths {
             for &sched in &schedulers {
@@ -151,7 +177,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let total: usize = configs
         .iter()
-        .map(|c| 2 * if c.0 == BackendKind::Reference { a.reference_frames.min(a.frames) } else { a.frames })
+        .map(|c| 2 * if matches!(c.0, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames })
         .sum();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -163,29 +189,36 @@ pub fn run(a: Args) -> Result<()> {
     let mut resident = None;
     for (kind, t, interp, sched) in configs {
         let settings = RenderSettings { interp, ..RenderSettings::default() };
+        let n = if matches!(kind, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames };
         let renderer = Renderer::new(vol.clone(), &tf, settings, kind)?;
         if let Some(c) = renderer.cpu() {
             classify_ms.get_or_insert((c.grid_build_ms, c.classify_ms, c.empty_fraction()));
             resident.get_or_insert(c.resident_bytes());
         }
-        let n = if kind == BackendKind::Reference { a.reference_frames.min(a.frames) } else { a.frames };
         let cams: Vec<Camera> = all_views.iter().take(n).map(|r| Camera { view: base.view * *r, ..base }).collect();
-        let (times, samples, covered) = with_threads(t, || {
+        let (times, gpu_times, samples, covered) = with_threads(t, || -> Result<_> {
             for c in &cams {
-                std::hint::black_box(renderer.render(c));
+                std::hint::black_box(renderer.render(c)?);
                 bar.inc(1);
             }
-            let (mut times, mut samples, mut covered) = (Vec::new(), 0u64, 0.0);
+            let (mut times, mut gpu_times, mut samples, mut covered) = (Vec::new(), Vec::new(), 0u64, 0.0);
             for c in &cams {
                 let start = Instant::now();
-                let out = renderer.render(c);
+                let out = match renderer.gpu() {
+                    Some(g) => {
+                        let (out, timing) = g.render_timed(c, renderer.settings())?;
+                        gpu_times.extend(timing.gpu_ms);
+                        out
+                    }
+                    None => renderer.render(c)?,
+                };
                 times.push(start.elapsed().as_secs_f64() * 1e3);
                 samples += out.stats.samples;
                 covered += out.stats.covered_fraction(out.frame.pixel_count());
                 bar.inc(1);
             }
-            (times, samples, covered / cams.len() as f64)
-        })?;
+            Ok((times, gpu_times, samples, covered / cams.len() as f64))
+        })??;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let median = median_p99(&mut times.clone()).0;
         rows.push(Row {
@@ -199,6 +232,7 @@ pub fn run(a: Args) -> Result<()> {
             median,
             samples_per_s: samples as f64 / (mean * 1e-3 * n as f64),
             covered,
+            gpu_median: (!gpu_times.is_empty()).then(|| median_p99(&mut gpu_times.clone()).0),
         });
     }
     bar.finish_and_clear();
@@ -232,13 +266,14 @@ fn report(
         .map(|r| {
             vec![
                 r.backend.into(),
-                r.simd.into(),
+                r.simd.clone(),
                 r.scheduler.into(),
                 r.threads.to_string(),
                 r.interp.into(),
                 r.frames.to_string(),
                 format!("{:.1}", r.mean),
                 format!("{:.1}", r.median),
+                r.gpu_median.map_or("-".into(), |g| format!("{g:.2}")),
                 format!("{:.1}", 1e3 / r.mean),
                 format!("{:.0}", r.samples_per_s / 1e6),
                 format!("{:.1}", r.covered * 100.0),
@@ -260,6 +295,7 @@ fn report(
                 "frames",
                 "ms mean",
                 "ms median",
+                "GPU pass ms",
                 "fps",
                 "Msamples/s",
                 "covered %",
@@ -288,6 +324,7 @@ fn report(
                     "ms_per_frame_mean": r.mean, "ms_per_frame_median": r.median,
                     "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,
                     "parallel_efficiency": efficiency(r), "speedup_vs_reference": reference(r),
+                    "gpu_pass_ms_median": r.gpu_median,
                 })
             })
             .collect();

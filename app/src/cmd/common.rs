@@ -126,7 +126,7 @@ pub enum BackendArg {
     Reference,
     /// SIMD ray packets over a tile queue.
     Cpu,
-    /// wgpu compute ray caster (issue 6; not built yet).
+    /// wgpu compute ray caster (a GPU, or lavapipe where there is none).
     Gpu,
 }
 
@@ -160,7 +160,10 @@ impl BackendArgs {
                 Ok(BackendKind::Reference)
             }
             BackendArg::Gpu => {
-                anyhow::bail!("backend 'gpu' (wgpu compute) is not built yet; use --backend cpu or reference")
+                anyhow::ensure!(self.simd == "auto", "--simd applies to the cpu backend");
+                let ctx = reprojection::gpu::GpuContext::new()?;
+                tracing::info!("gpu backend on {}", ctx.describe());
+                Ok(BackendKind::Gpu(Box::new(ctx), render_backend::gpu::GpuConfig { empty_space_skipping: !self.no_skip }))
             }
             BackendArg::Cpu => {
                 let simd: SimdPath = self.simd.parse().map_err(|e: String| anyhow::anyhow!("--simd: {e}"))?;

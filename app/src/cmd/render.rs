@@ -69,7 +69,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     let renderer = Renderer::new(vol.clone(), &tf, settings.clone(), kind)?;
     let start = Instant::now();
-    let out = with_threads(a.backend.threads, || renderer.render(&camera))?;
+    let out = with_threads(a.backend.threads, || renderer.render(&camera))??;
     let ms = start.elapsed().as_secs_f64() * 1e3;
     let frame = &out.frame;
     output::write_rgba_png(&a.out, frame.width, frame.height, &frame.color)?;

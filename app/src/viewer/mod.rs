@@ -162,7 +162,7 @@ pub fn run_headless(
             }
             continue;
         };
-        let gt = truth.render_frame(&s.camera, heuristic);
+        let gt = truth.render_frame(&s.camera, heuristic).map_err(anyhow::Error::msg)?;
         psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
         holes.push(hole_fraction(&s.hole, |i| !gt.depth.is_hole(i)));
         if n < 3 || n == samples.len() / 2 {

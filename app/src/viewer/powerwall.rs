@@ -367,7 +367,7 @@ pub fn run_headless(
     // Quality against ground truth, after the run so it cannot disturb the loop.
     if let Some(t) = truth {
         for (e, cam, color, hole) in &samples {
-            let gt = t.render_frame(cam, heuristic);
+            let gt = t.render_frame(cam, heuristic).map_err(anyhow::Error::msg)?;
             psnr[*e].push(rectified_psnr(color, hole, &gt.color));
             holes.push(hole_fraction(hole, |i| !gt.depth.is_hole(i)));
         }

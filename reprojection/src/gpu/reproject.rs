@@ -267,37 +267,39 @@ impl GpuReprojector {
     ) {
         let (w, h) = (target.viewport.width(), target.viewport.height());
         self.target(eye, w.max(1), h.max(1));
-        let Some(src) = &self.source else { return };
-        let chain = WarpChain::between(&src.camera, &src.range, target);
-        let p = Params {
-            to_clip: chain.clip_matrix().0.to_cols_array_2d(),
-            src: [
-                src.camera.viewport.l as f32,
-                (src.camera.viewport.b + src.camera.viewport.h) as f32,
-                (1.0 / src.precision.steps()) as f32,
-                self.discontinuity,
-            ],
-            tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, 0.0],
-            size: [src.width, src.height, 0, 0],
-        };
-        let t = &mut self.targets[eye];
-        self.ctx.queue.write_buffer(&t.params, 0, bytemuck::bytes_of(&p));
-        if t.bind.is_none() {
-            t.bind = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("reproject"),
-                layout: &self.layout,
-                entries: &[
-                    wgpu::BindGroupEntry { binding: 0, resource: t.params.as_entire_binding() },
-                    wgpu::BindGroupEntry {
-                        binding: 1,
-                        resource: wgpu::BindingResource::TextureView(&src.color.create_view(&Default::default())),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 2,
-                        resource: wgpu::BindingResource::TextureView(&src.depth.create_view(&Default::default())),
-                    },
+        // Without a frame the pass still clears the target: holes everywhere.
+        if let Some(src) = &self.source {
+            let chain = WarpChain::between(&src.camera, &src.range, target);
+            let p = Params {
+                to_clip: chain.clip_matrix().0.to_cols_array_2d(),
+                src: [
+                    src.camera.viewport.l as f32,
+                    (src.camera.viewport.b + src.camera.viewport.h) as f32,
+                    (1.0 / src.precision.steps()) as f32,
+                    self.discontinuity,
                 ],
-            }));
+                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, 0.0],
+                size: [src.width, src.height, 0, 0],
+            };
+            let t = &mut self.targets[eye];
+            self.ctx.queue.write_buffer(&t.params, 0, bytemuck::bytes_of(&p));
+            if t.bind.is_none() {
+                t.bind = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("reproject"),
+                    layout: &self.layout,
+                    entries: &[
+                        wgpu::BindGroupEntry { binding: 0, resource: t.params.as_entire_binding() },
+                        wgpu::BindGroupEntry {
+                            binding: 1,
+                            resource: wgpu::BindingResource::TextureView(&src.color.create_view(&Default::default())),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 2,
+                            resource: wgpu::BindingResource::TextureView(&src.depth.create_view(&Default::default())),
+                        },
+                    ],
+                }));
+            }
         }
         let [r, g, b, a] = self.background.map(|c| c as f64 / 255.0);
         let timer = self.timer.as_ref().filter(|_| timed);
@@ -321,7 +323,8 @@ impl GpuReprojector {
             occlusion_query_set: None,
             multiview_mask: None,
         });
-        pass.set_bind_group(0, t.bind.as_ref(), &[]);
+        let (Some(src), Some(bind)) = (&self.source, self.targets[eye].bind.as_ref()) else { return };
+        pass.set_bind_group(0, bind, &[]);
         pass.set_pipeline(&self.points);
         pass.draw(0..src.width * src.height, 0..1);
         if method == Method::Mesh && src.width > 1 && src.height > 1 {

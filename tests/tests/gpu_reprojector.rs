@@ -1,0 +1,113 @@
+//! The wgpu reprojection pipeline against the CPU reprojector, on real frames from the reference
+//! ray caster, run on a real adapter (lavapipe in CI).
+//!
+//! Tolerances: both warp with the same f32 matrix, but the GPU rasterizes: a point exactly on a
+//! pixel edge, or a triangle edge through a pixel centre, may land one pixel over (top-left fill
+//! rule against the CPU's inclusive edges), and z ties resolve by draw order instead of by color.
+//! So per pixel the images agree except along such edges: hole masks on ≥ 99 % of pixels, and
+//! color within 2/255 (interpolation rounding) on ≥ 98 % of pixels drawn by both.
+
+use render_backend::builtin;
+use render_backend::raycast::Reference;
+use render_backend::{RenderSettings, TransferFunction};
+use reprojection::gpu::GpuReprojector;
+use reprojection::metrics::{hole_fraction, rectified_psnr};
+use reprojection::reproject::{Image, Method, Reprojector};
+use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
+use voxwarp_tests::gpu;
+
+fn render(yaw: f64, tf: &str, precision: DepthPrecision, vp: Viewport) -> Frame25D {
+    let vol = builtin::marschner_lobb(48);
+    let tf = TransferFunction::from_spec(tf).unwrap();
+    let settings =
+        RenderSettings { heuristic: DepthHeuristic::Entry, depth_precision: precision, ..RenderSettings::default() };
+    let lut = settings.lut(&tf);
+    let cam = Camera::orbit(vol.bounding_radius(), yaw, 20.0, 0.0, 0.8, 45.0, vp);
+    Reference::new(&vol, &lut, &settings).render(&cam).frame
+}
+
+/// (hole masks agree, color within 2/255 where both drew).
+fn agreement(a: &Image, b: &Image) -> (f64, f64) {
+    let n = a.hole.len();
+    let holes = (0..n).filter(|&i| a.hole[i] == b.hole[i]).count();
+    let both: Vec<usize> = (0..n).filter(|&i| !a.hole[i] && !b.hole[i]).collect();
+    let close = both.iter().filter(|&&i| (0..4).all(|k| a.color[i * 4 + k].abs_diff(b.color[i * 4 + k]) <= 2)).count();
+    (holes as f64 / n as f64, close as f64 / both.len().max(1) as f64)
+}
+
+#[test]
+fn gpu_identity_warp_reproduces_the_input() {
+    let Some(ctx) = gpu() else { return };
+    let frame = render(30.0, "iso", DepthPrecision::Bits8, Viewport::new(160, 120));
+    let mut rp = GpuReprojector::new(&ctx);
+    rp.upload(&frame);
+    for method in Method::ALL {
+        let img = rp.reproject(&frame.camera(), method).unwrap();
+        let mut wrong = 0;
+        for i in 0..frame.pixel_count() {
+            let ok = if frame.depth.is_hole(i) {
+                img.hole[i]
+            } else {
+                !img.hole[i]
+                    && img.color[i * 4..i * 4 + 4] == frame.color[i * 4..i * 4 + 4]
+                    && (img.depth[i] as f64 - frame.window_z(i).unwrap()).abs() < 1e-5
+            };
+            wrong += !ok as usize;
+        }
+        assert_eq!(wrong, 0, "{method}: {wrong} pixels differ from the input");
+    }
+}
+
+#[test]
+fn gpu_reprojector_matches_the_cpu_reprojector() {
+    let Some(ctx) = gpu() else { return };
+    let vp = Viewport::new(192, 144);
+    let mut gpu_rp = GpuReprojector::new(&ctx);
+    let mut cpu_rp = Reprojector::new();
+    for (tf, precision) in [("iso", DepthPrecision::Bits8), ("ramp", DepthPrecision::Bits16)] {
+        let src = render(0.0, tf, precision, vp);
+        gpu_rp.upload(&src);
+        for yaw in [3.0, 10.0, -25.0] {
+            let truth = render(yaw, tf, precision, vp);
+            for method in Method::ALL {
+                let want = cpu_rp.reproject(&src, &truth.camera(), method).clone();
+                let got = gpu_rp.reproject(&truth.camera(), method).unwrap();
+                let (holes, close) = agreement(&want, &got);
+                let keep = |i: usize| !truth.depth.is_hole(i);
+                let (hc, hg) = (hole_fraction(&want.hole, keep), hole_fraction(&got.hole, keep));
+                let (pc, pg) = (
+                    rectified_psnr(&want.color, &want.hole, &truth.color),
+                    rectified_psnr(&got.color, &got.hole, &truth.color),
+                );
+                let what = format!("{tf} {precision:?} yaw {yaw} {method}");
+                println!(
+                    "{what}: holes agree {holes:.4}, color close {close:.4}; holes cpu {hc:.4} gpu {hg:.4}; \
+                     PSNR cpu {pc:.2} gpu {pg:.2} dB"
+                );
+                assert!(holes >= 0.99, "{what}: hole masks agree on {holes}");
+                assert!(close >= 0.98, "{what}: colors agree on {close}");
+                assert!((pc - pg).abs() < 0.5, "{what}: PSNR {pc} vs {pg}");
+            }
+        }
+    }
+}
+
+/// A new frame of another size and precision replaces the textures; drawing before any upload
+/// draws nothing.
+#[test]
+fn gpu_reprojector_follows_frame_changes() {
+    let Some(ctx) = gpu() else { return };
+    let mut rp = GpuReprojector::new(&ctx);
+    let cam = Camera::orbit(0.8, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(40, 30));
+    let empty = rp.reproject(&cam, Method::Points).unwrap();
+    assert!(empty.hole.iter().all(|&h| h), "drew without a frame");
+    for (vp, p) in [(Viewport::new(64, 48), DepthPrecision::Bits8), (Viewport::new(50, 70), DepthPrecision::Bits16)] {
+        let f = render(15.0, "iso", p, vp);
+        rp.upload(&f);
+        let img = rp.reproject(&f.camera(), Method::Points).unwrap();
+        assert_eq!((img.width, img.height), (vp.width(), vp.height()));
+        let drawn = img.hole.iter().filter(|&&h| !h).count();
+        let covered = (0..f.pixel_count()).filter(|&i| !f.depth.is_hole(i)).count();
+        assert_eq!(drawn, covered, "{vp:?} {p:?}");
+    }
+}
