@@ -10,6 +10,7 @@ packages=(
   xvfb                # the window test's X server
   mesa-vulkan-drivers # lavapipe: the wgpu adapter without a GPU
   libvulkan1
+  libopenxr-loader1   # the Khronos OpenXR loader; the OpenXR test loads a scripted runtime through it
   libxkbcommon-x11-0 libxcursor1 libxrandr2 libxi6  # what winit opens on X11
 )
 missing=()
@@ -25,4 +26,6 @@ fi
 
 # A private runtime folder quiets lavapipe's warning about a missing XDG_RUNTIME_DIR.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
+# The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
+cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release "$@"

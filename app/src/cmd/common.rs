@@ -163,7 +163,10 @@ impl BackendArgs {
                 anyhow::ensure!(self.simd == "auto", "--simd applies to the cpu backend");
                 let ctx = reprojection::gpu::GpuContext::new()?;
                 tracing::info!("gpu backend on {}", ctx.describe());
-                Ok(BackendKind::Gpu(Box::new(ctx), render_backend::gpu::GpuConfig { empty_space_skipping: !self.no_skip }))
+                Ok(BackendKind::Gpu(
+                    Box::new(ctx),
+                    render_backend::gpu::GpuConfig { empty_space_skipping: !self.no_skip },
+                ))
             }
             BackendArg::Cpu => {
                 let simd: SimdPath = self.simd.parse().map_err(|e: String| anyhow::anyhow!("--simd: {e}"))?;

@@ -71,6 +71,13 @@ pub struct DisplayArgs {
     /// Close the window after this many seconds (default: when closed).
     #[arg(long)]
     pub window_seconds: Option<f64>,
+    /// With --mode openxr: fail instead of falling back to the desktop mode when no OpenXR
+    /// runtime (or no Vulkan through it) is available.
+    #[arg(long)]
+    pub no_fallback: bool,
+    /// With --mode openxr: end the session (xrRequestExitSession) after this many frames.
+    #[arg(long)]
+    pub xr_frames: Option<usize>,
 }
 
 impl DisplayArgs {
@@ -132,7 +139,6 @@ impl DisplayArgs {
     fn resolve_headless(&self) -> Result<bool> {
         match (self.mode, self.headless) {
             (Mode::Headless, _) | (_, true) => Ok(true),
-            (Mode::Openxr, _) => bail!("--mode openxr is not built yet; use --mode desktop, powerwall or headless"),
             (Mode::Powerwall, _) if viewer::window::display_available() => Ok(false),
             (Mode::Powerwall, _) => {
                 eprintln!(
@@ -140,13 +146,50 @@ impl DisplayArgs {
                 );
                 Ok(true)
             }
-            (Mode::Desktop, false) if viewer::window::display_available() => Ok(false),
+            // OpenXR falls back to the desktop mode (it says so itself when it does).
+            (Mode::Desktop | Mode::Openxr, false) if viewer::window::display_available() => Ok(false),
+            (Mode::Openxr, false) => Ok(true),
             (Mode::Desktop, false) => {
                 eprintln!(
                     "voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless"
                 );
                 Ok(true)
             }
+        }
+    }
+
+    /// Runs an OpenXR session when `--mode openxr`: `Ok(true)` when it ran, `Ok(false)` to go
+    /// on in the desktop mode (after a one-line reason), an error with `--no-fallback`.
+    fn try_openxr(&self, client: &Client) -> Result<bool> {
+        if self.mode != Mode::Openxr {
+            return Ok(false);
+        }
+        let opts = viewer::xr::XrOptions {
+            frames: self.xr_frames,
+            method: self.method.parse()?,
+            heuristic: self.heuristic.parse()?,
+            distance: 0.8,
+            size: 0.5,
+            out: self.out.clone(),
+        };
+        match viewer::xr::run(client, &opts) {
+            Ok(r) => {
+                println!(
+                    "openxr: {} frames ({} rendered, {} with a stereo pair) on {}, {}x{} per eye; frame age p50 {:.0} ms",
+                    r["frames"], r["rendered_frames"], r["frames_with_pair"], r["runtime"], r["width"], r["height"],
+                    r["frame_age_ms"]["p50"].as_f64().unwrap_or(f64::NAN)
+                );
+                println!("wrote {}", self.out.join("report.json").display());
+                Ok(true)
+            }
+            Err(viewer::xr::XrError::Unavailable(why)) if self.no_fallback => {
+                bail!("OpenXR unavailable: {why} (--no-fallback given)")
+            }
+            Err(viewer::xr::XrError::Unavailable(why)) => {
+                eprintln!("voxwarp: OpenXR unavailable: {why}: falling back to the desktop mode");
+                Ok(false)
+            }
+            Err(viewer::xr::XrError::Failed(e)) => Err(e.context("OpenXR session")),
         }
     }
 
@@ -233,6 +276,11 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         let _g = rt.enter();
         Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(server.local_addr()) })
     };
+    if a.display.try_openxr(&client)? {
+        drop(client);
+        rt.block_on(server.shutdown());
+        return Ok(());
+    }
     if !headless {
         println!("voxwarp demo: {volume} through a simulated {} ms link, in a window", a.display.latency);
         match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
@@ -394,6 +442,9 @@ pub fn view(a: ViewArgs) -> Result<()> {
         }
         let report = viewer::powerwall::run_headless(&refs, &wall, &head, truth.as_deref(), heuristic, &opts)?;
         report_summary(&report, &opts.out);
+        return Ok(());
+    }
+    if a.display.try_openxr(&client)? {
         return Ok(());
     }
     if !headless {

@@ -10,6 +10,7 @@ pub mod path;
 pub mod powerwall;
 pub mod tracker;
 pub mod window;
+pub mod xr;
 
 use crate::machine;
 use crate::output::{median_p99, percentile, write_json, write_rgba_png};

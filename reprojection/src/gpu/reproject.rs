@@ -54,6 +54,7 @@ pub struct ReprojectTiming {
 
 pub struct GpuReprojector {
     ctx: GpuContext,
+    format: wgpu::TextureFormat,
     /// Background color of holes (premultiplied RGBA8).
     pub background: [u8; 4],
     /// Largest normalized source-depth difference a mesh triangle may span.
@@ -67,7 +68,14 @@ pub struct GpuReprojector {
 }
 
 impl GpuReprojector {
+    /// Draws into `Rgba8Unorm` targets.
     pub fn new(ctx: &GpuContext) -> Self {
+        Self::with_format(ctx, TARGET_FORMAT)
+    }
+
+    /// Draws into targets of `format` (an XR runtime's swapchain format, say). An sRGB format
+    /// encodes on write: the frames' colors are taken as linear then.
+    pub fn with_format(ctx: &GpuContext, format: wgpu::TextureFormat) -> Self {
         let device = &ctx.device;
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("reproject.wgsl"),
@@ -128,7 +136,7 @@ impl GpuReprojector {
                     module: &shader,
                     entry_point: Some("fs"),
                     compilation_options: Default::default(),
-                    targets: &[Some(TARGET_FORMAT.into())],
+                    targets: &[Some(format.into())],
                 }),
                 multiview_mask: None,
                 cache: None,
@@ -136,6 +144,7 @@ impl GpuReprojector {
         };
         Self {
             ctx: ctx.clone(),
+            format,
             background: [0; 4],
             discontinuity: 0.04,
             points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList),
@@ -235,7 +244,7 @@ impl GpuReprojector {
         };
         let u = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
         (
-            make("reprojected color", TARGET_FORMAT, u | wgpu::TextureUsages::TEXTURE_BINDING),
+            make("reprojected color", self.format, u | wgpu::TextureUsages::TEXTURE_BINDING),
             make("reprojected depth", DEPTH_FORMAT, u),
         )
     }
@@ -244,29 +253,27 @@ impl GpuReprojector {
     /// `target`'s viewport. Nothing is drawn before the first upload.
     pub fn draw(&mut self, enc: &mut wgpu::CommandEncoder, eye: usize, target: &Camera, method: Method) {
         let (w, h) = (target.viewport.width(), target.viewport.height());
-        let (color, depth) = {
-            let t = self.target(eye, w, h);
-            (t.color.create_view(&Default::default()), t.depth.create_view(&Default::default()))
-        };
-        self.draw_into(enc, eye, &color, &depth, target, method, false);
+        let color = self.target(eye, w, h).color.create_view(&Default::default());
+        self.draw_into(enc, eye, &color, None, target, method, false);
     }
 
-    /// Records the warp into views the caller owns (a swapchain image, a window's texture).
-    /// `color` must be [`Self::TARGET_FORMAT`] and `depth` [`Self::DEPTH_FORMAT`], both sized to
-    /// `target`'s viewport.
+    /// Records the warp into a color view the caller owns (a swapchain image, a window's
+    /// texture), of this reprojector's format and sized to `target`'s viewport. The depth goes
+    /// to `depth` ([`Self::DEPTH_FORMAT`], same size) where given, else to eye slot `eye`'s own.
     #[allow(clippy::too_many_arguments)]
     pub fn draw_into(
         &mut self,
         enc: &mut wgpu::CommandEncoder,
         eye: usize,
         color: &wgpu::TextureView,
-        depth: &wgpu::TextureView,
+        depth: Option<&wgpu::TextureView>,
         target: &Camera,
         method: Method,
         timed: bool,
     ) {
         let (w, h) = (target.viewport.width(), target.viewport.height());
-        self.target(eye, w.max(1), h.max(1));
+        let own_depth = self.target(eye, w.max(1), h.max(1)).depth.create_view(&Default::default());
+        let depth = depth.unwrap_or(&own_depth);
         // Without a frame the pass still clears the target: holes everywhere.
         if let Some(src) = &self.source {
             let chain = WarpChain::between(&src.camera, &src.range, target);
@@ -347,11 +354,8 @@ impl GpuReprojector {
         let t0 = Instant::now();
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         let (w, h) = (target.viewport.width(), target.viewport.height());
-        let (color, depth) = {
-            let t = self.target(0, w, h);
-            (t.color.create_view(&Default::default()), t.depth.create_view(&Default::default()))
-        };
-        self.draw_into(&mut enc, 0, &color, &depth, target, method, true);
+        let color = self.target(0, w, h).color.create_view(&Default::default());
+        self.draw_into(&mut enc, 0, &color, None, target, method, true);
         if let Some(t) = &self.timer {
             t.resolve(&mut enc);
         }

@@ -1,0 +1,213 @@
+//! XR_KHR_vulkan_enable2 interop: the runtime creates the Vulkan instance and device (with the
+//! extensions wgpu needs), wgpu wraps them through wgpu-hal, and the runtime's swapchain images
+//! are wrapped as wgpu textures. All the `unsafe` of the OpenXR path is here.
+
+use anyhow::{anyhow, Context, Result};
+use ash::vk::{self, Handle};
+use openxr as xr;
+use reprojection::gpu::GpuContext;
+use std::ffi::c_void;
+
+/// wgpu-hal loads 1.2 core entry points (timeline semaphores) where the device has them, and
+/// those resolve only when the instance asked for 1.2.
+const API_VERSION: u32 = vk::make_api_version(0, 1, 2, 0);
+
+pub struct XrVulkan {
+    pub ctx: GpuContext,
+    pub instance: vk::Instance,
+    pub physical_device: vk::PhysicalDevice,
+    pub device: vk::Device,
+    pub queue_family_index: u32,
+}
+
+/// Why the runtime would not give us Vulkan, worded for the one-line fallback message.
+#[derive(Debug, thiserror::Error)]
+pub enum VulkanRefused {
+    #[error("the runtime refused Vulkan: {0}")]
+    Refused(String),
+}
+
+/// Creates the Vulkan instance and device through the runtime and wraps them in wgpu.
+pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan> {
+    let reqs = instance
+        .graphics_requirements::<xr::Vulkan>(system)
+        .map_err(|e| VulkanRefused::Refused(format!("xrGetVulkanGraphicsRequirements2KHR: {e}")))?;
+    let want = xr::Version::new(1, 2, 0);
+    if reqs.min_api_version_supported > want || reqs.max_api_version_supported < want {
+        return Err(VulkanRefused::Refused(format!(
+            "it supports Vulkan {}..{}, voxwarp needs 1.2",
+            reqs.min_api_version_supported, reqs.max_api_version_supported
+        ))
+        .into());
+    }
+    // SAFETY: loads the system's Vulkan loader (libvulkan.so.1); its entry points outlive every
+    // object made from them because `entry` moves into wgpu-hal's instance below.
+    let entry = unsafe { ash::Entry::load() }.context("cannot load the Vulkan loader (libvulkan1)")?;
+    let flags = wgpu::InstanceFlags::empty();
+    let extensions = wgpu::hal::vulkan::Instance::desired_extensions(&entry, API_VERSION, flags)
+        .map_err(|e| anyhow!("Vulkan instance extensions: {e}"))?;
+    let ext_ptrs: Vec<*const i8> = extensions.iter().map(|e| e.as_ptr()).collect();
+    let app = vk::ApplicationInfo::default().application_name(c"voxwarp").api_version(API_VERSION);
+    let create_info = vk::InstanceCreateInfo::default().application_info(&app).enabled_extension_names(&ext_ptrs);
+    let gipa = entry.static_fn().get_instance_proc_addr;
+    // SAFETY: `create_info` and everything it points to live until the call returns; the
+    // runtime calls back into `gipa`, the loader's own vkGetInstanceProcAddr.
+    let raw_instance = unsafe {
+        instance.create_vulkan_instance(
+            system,
+            std::mem::transmute::<vk::PFN_vkGetInstanceProcAddr, xr::sys::platform::VkGetInstanceProcAddr>(gipa),
+            &create_info as *const _ as *const c_void,
+        )
+    }
+    .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanInstanceKHR: {e}")))?
+    .map_err(|r| VulkanRefused::Refused(format!("vkCreateInstance: {:?}", vk::Result::from_raw(r))))?;
+    let vk_instance = vk::Instance::from_raw(raw_instance as u64);
+    // SAFETY: the handle was just created from `entry`.
+    let ash_instance = unsafe { ash::Instance::load(entry.static_fn(), vk_instance) };
+    // SAFETY: the instance was created from `entry` with `extensions` (a superset of wgpu's
+    // desired ones) at API_VERSION; wgpu-hal takes ownership and destroys it last.
+    let hal_instance = unsafe {
+        wgpu::hal::vulkan::Instance::from_raw(
+            entry,
+            ash_instance.clone(),
+            API_VERSION,
+            0,
+            None,
+            extensions,
+            flags,
+            Default::default(),
+            false,
+            None,
+        )
+    }
+    .map_err(|e| anyhow!("wrapping the runtime's Vulkan instance: {e}"))?;
+    // SAFETY: `raw_instance` came from xrCreateVulkanInstanceKHR for this system.
+    let raw_pd = unsafe { instance.vulkan_graphics_device(system, raw_instance) }
+        .map_err(|e| VulkanRefused::Refused(format!("xrGetVulkanGraphicsDevice2KHR: {e}")))?;
+    let physical_device = vk::PhysicalDevice::from_raw(raw_pd as u64);
+    let exposed = hal_instance
+        .expose_adapter(physical_device)
+        .ok_or_else(|| anyhow!("the runtime's Vulkan device cannot run wgpu"))?;
+    // SAFETY: a valid physical device of this instance.
+    let families = unsafe { ash_instance.get_physical_device_queue_family_properties(physical_device) };
+    let queue_family_index = families
+        .iter()
+        .position(|f| f.queue_flags.contains(vk::QueueFlags::GRAPHICS))
+        .ok_or_else(|| anyhow!("the runtime's Vulkan device has no graphics queue"))?
+        as u32;
+    let features = exposed.features & wgpu::Features::TIMESTAMP_QUERY;
+    let limits = exposed.capabilities.limits.clone();
+    let dev_exts = exposed.adapter.required_device_extensions(features);
+    let dev_ext_ptrs: Vec<*const i8> = dev_exts.iter().map(|e| e.as_ptr()).collect();
+    let mut phd_features = exposed.adapter.physical_device_features(&dev_exts, features);
+    let priorities = [1.0f32];
+    let queue_info =
+        [vk::DeviceQueueCreateInfo::default().queue_family_index(queue_family_index).queue_priorities(&priorities)];
+    let device_info = phd_features
+        .add_to_device_create(vk::DeviceCreateInfo::default().queue_create_infos(&queue_info))
+        .enabled_extension_names(&dev_ext_ptrs);
+    // SAFETY: as for the instance; `device_info` and its chain live until the call returns.
+    let raw_device = unsafe {
+        instance.create_vulkan_device(
+            system,
+            std::mem::transmute::<vk::PFN_vkGetInstanceProcAddr, xr::sys::platform::VkGetInstanceProcAddr>(gipa),
+            raw_pd,
+            &device_info as *const _ as *const c_void,
+        )
+    }
+    .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanDeviceKHR: {e}")))?
+    .map_err(|r| VulkanRefused::Refused(format!("vkCreateDevice: {:?}", vk::Result::from_raw(r))))?;
+    let device = vk::Device::from_raw(raw_device as u64);
+    // SAFETY: created from this instance's physical device.
+    let ash_device = unsafe { ash::Device::load(ash_instance.fp_v1_0(), device) };
+    // SAFETY: the device was created for this adapter with `dev_exts` and `phd_features` on
+    // queue family `queue_family_index`, queue 0; wgpu-hal takes ownership.
+    let open = unsafe {
+        exposed.adapter.device_from_raw(
+            ash_device,
+            None,
+            &dev_exts,
+            features,
+            &limits,
+            &Default::default(),
+            queue_family_index,
+            0,
+        )
+    }
+    .map_err(|e| anyhow!("wrapping the runtime's Vulkan device: {e}"))?;
+    // SAFETY: the adapter and device come from this hal instance.
+    let wgpu_instance = unsafe { wgpu::Instance::from_hal::<wgpu::hal::api::Vulkan>(hal_instance) };
+    let adapter = unsafe { wgpu_instance.create_adapter_from_hal(exposed) };
+    let (device_w, queue) = unsafe {
+        adapter.create_device_from_hal(
+            open,
+            &wgpu::DeviceDescriptor {
+                label: Some("voxwarp xr"),
+                required_features: features,
+                required_limits: limits,
+                ..Default::default()
+            },
+        )
+    }
+    .context("creating the wgpu device on the runtime's Vulkan device")?;
+    Ok(XrVulkan {
+        ctx: GpuContext::from_device(adapter, device_w, queue),
+        instance: vk_instance,
+        physical_device,
+        device,
+        queue_family_index,
+    })
+}
+
+/// Wraps one swapchain image as a wgpu texture. The runtime owns the image: the drop callback
+/// does nothing.
+///
+/// # Safety
+/// `image` must be a live image of a swapchain made with `format`, `width`×`height`, one layer,
+/// one mip, color-attachment usage, on `ctx`'s device, and must outlive the texture.
+pub unsafe fn wrap_swapchain_image(
+    ctx: &GpuContext,
+    image: u64,
+    format: wgpu::TextureFormat,
+    usage: wgpu::TextureUses,
+    width: u32,
+    height: u32,
+) -> wgpu::Texture {
+    let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
+    let hal_desc = wgpu::hal::TextureDescriptor {
+        label: Some("xr swapchain image"),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format,
+        usage,
+        memory_flags: wgpu::hal::MemoryFlags::empty(),
+        view_formats: vec![],
+    };
+    let desc = wgpu::TextureDescriptor {
+        label: Some("xr swapchain image"),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format,
+        usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+        view_formats: &[],
+    };
+    // SAFETY: see the function's contract; the no-op callback leaves the image to the runtime.
+    unsafe {
+        let hal_texture =
+            ctx.device.as_hal::<wgpu::hal::api::Vulkan>().expect("an XR context is a Vulkan device").texture_from_raw(
+                vk::Image::from_raw(image),
+                &hal_desc,
+                Some(Box::new(|| {})),
+                wgpu::hal::vulkan::TextureMemory::External,
+            );
+        ctx.device.create_texture_from_hal::<wgpu::hal::api::Vulkan>(
+            hal_texture,
+            &desc,
+            wgpu::TextureUses::UNINITIALIZED,
+        )
+    }
+}

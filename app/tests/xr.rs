@@ -1,0 +1,150 @@
+//! The real OpenXR path end to end: the Khronos loader (libopenxr-loader1) loads the scripted
+//! test runtime (tests/xr-runtime, a cdylib) through XR_RUNTIME_JSON, and `voxwarp demo --mode
+//! openxr` runs a session of N frames on lavapipe. The runtime checks every submitted layer
+//! against its scripted head and reads the submitted images back; its report is asserted here.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("voxwarp-xr-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The test runtime next to the binary (scripts/test.sh builds it first), or `None` with a reason.
+fn runtime() -> Option<PathBuf> {
+    let bin = PathBuf::from(env!("CARGO_BIN_EXE_voxwarp"));
+    let so = bin.parent().unwrap().join("libvoxwarp_xr_test_runtime.so");
+    let loader = Path::new("/usr/lib/x86_64-linux-gnu/libopenxr_loader.so.1");
+    let missing = if !so.exists() {
+        Some(format!("{} (cargo build --release -p voxwarp-xr-test-runtime)", so.display()))
+    } else if !loader.exists() {
+        Some(format!("{} (apt-get install libopenxr-loader1)", loader.display()))
+    } else {
+        None
+    };
+    match missing {
+        None => Some(so),
+        Some(m) if ci() => panic!("CI=true but {m} is missing: scripts/test.sh installs and builds it"),
+        Some(m) => {
+            eprintln!("SKIP: {m} is missing");
+            None
+        }
+    }
+}
+
+fn manifest(dir: &Path, so: &Path) -> PathBuf {
+    let p = dir.join("runtime.json");
+    let json = serde_json::json!({
+        "file_format_version": "1.0.0",
+        "runtime": {"name": "voxwarp scripted test runtime", "library_path": so},
+    });
+    std::fs::write(&p, serde_json::to_vec(&json).unwrap()).unwrap();
+    p
+}
+
+fn demo(dir: &Path, so: &Path, env: &[(&str, &str)], extra: &[&str]) -> (Output, Option<serde_json::Value>) {
+    let report = dir.join("runtime-report.json");
+    let _ = std::fs::remove_file(&report);
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_voxwarp"));
+    cmd.args(["demo", "--mode", "openxr", "--volume", "builtin:marschner-lobb:48", "--tf", "ramp", "--latency", "20"])
+        .args(["--out", dir.join("out").to_str().unwrap()])
+        .args(extra)
+        .env("XR_RUNTIME_JSON", manifest(dir, so))
+        .env("VOXWARP_XR_REPORT", &report)
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("voxwarp runs");
+    let r = std::fs::read(&report).ok().map(|b| serde_json::from_slice(&b).unwrap());
+    (out, r)
+}
+
+#[test]
+fn openxr_session_submits_the_volume_at_the_scripted_poses() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("session");
+    let frames = 40;
+    let (out, report) = demo(&dir, &so, &[], &["--no-fallback", "--xr-frames", &frames.to_string()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let r = report.expect("the runtime wrote its report");
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "runtime saw errors: {}", r["errors"]);
+    // The session ran through the whole lifecycle and ended on request.
+    let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    for s in ["READY", "SYNCHRONIZED", "VISIBLE", "FOCUSED", "STOPPING", "EXITING"] {
+        assert!(states.contains(&s), "state {s} never reached: {states:?}");
+    }
+    let ended = r["frames_ended"].as_u64().unwrap();
+    assert!(ended >= frames as u64, "{ended} frames ended");
+    assert_eq!(r["layers"].as_u64().unwrap(), ended, "one projection layer per frame");
+    assert_eq!(r["views_checked"].as_u64().unwrap(), 2 * ended);
+    // Poses and fovs are the scripted ones at each frame's predicted display time: passed
+    // through, so only f32 rounding may differ.
+    assert!(r["max_position_error_m"].as_f64().unwrap() < 1e-6, "{}", r["max_position_error_m"]);
+    assert!(r["max_orientation_error"].as_f64().unwrap() < 1e-6, "{}", r["max_orientation_error"]);
+    assert!(r["max_fov_error_rad"].as_f64().unwrap() < 1e-6, "{}", r["max_fov_error_rad"]);
+    // Depth went with every view (the runtime offers XR_KHR_composition_layer_depth).
+    assert_eq!(r["depth_infos"].as_u64().unwrap(), 2 * ended);
+    // Once frames arrive, both eyes show the volume, the left eye's copy further right (the
+    // volume is in front of the viewer).
+    let cov = r["coverage"].as_array().unwrap();
+    let cx = r["centroid_x"].as_array().unwrap();
+    let last: Vec<usize> = (cov.len().saturating_sub(10)..cov.len()).collect();
+    for &i in &last {
+        let (l, rr) = (cov[i][0].as_f64().unwrap(), cov[i][1].as_f64().unwrap());
+        assert!(l > 0.05 && rr > 0.05, "frame {i}: coverage {l:.3} / {rr:.3}");
+        let (xl, xr) = (cx[i][0].as_f64().unwrap(), cx[i][1].as_f64().unwrap());
+        assert!(xl > xr, "frame {i}: left centroid {xl:.1} not right of the right one {xr:.1}");
+    }
+    let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
+    assert_eq!(ours["mode"], "openxr");
+    assert!(ours["frames_with_pair"].as_u64().unwrap() > 0);
+    assert!(ours["depth_layer"].as_bool().unwrap());
+}
+
+#[test]
+fn a_runtime_refusing_vulkan_falls_back_with_one_line_or_fails_with_no_fallback() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("refuse");
+    let env = [("VOXWARP_XR_VULKAN", "0")];
+    let (out, _) = demo(&dir, &so, &env, &["--no-fallback"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("XR_KHR_vulkan_enable2"), "{stderr}");
+    let (out, _) = demo(&dir, &so, &env, &["--seconds", "0.5", "--size", "96x64"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let line: Vec<&str> = stderr.lines().filter(|l| l.contains("OpenXR unavailable")).collect();
+    assert_eq!(line.len(), 1, "{stderr}");
+    assert!(line[0].contains("falling back to the desktop mode"), "{}", line[0]);
+    // Desktop without a display runs headless and writes its report.
+    assert!(dir.join("out/report.json").exists());
+}
+
+#[test]
+fn no_runtime_names_the_cause() {
+    let dir = scratch("none");
+    let out = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["demo", "--mode", "openxr", "--no-fallback", "--volume", "builtin:sphere:32"])
+        .args(["--out", dir.join("out").to_str().unwrap()])
+        .env("XR_RUNTIME_JSON", dir.join("no-such-runtime.json"))
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    let line = stderr.lines().find(|l| l.contains("OpenXR unavailable")).unwrap_or_else(|| panic!("{stderr}"));
+    assert!(
+        line.contains("ERROR_RUNTIME_UNAVAILABLE") || line.contains("libopenxr_loader"),
+        "the cause is not named: {line}"
+    );
+}
