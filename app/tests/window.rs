@@ -39,14 +39,23 @@ fn stats(data: &[u8], stride: usize, x0: usize, y0: usize, w: usize, h: usize) -
 }
 
 #[test]
-fn the_window_shows_the_volume_under_xvfb() {
+fn the_window_shows_the_volume_under_xvfb_cpu_reprojection() {
+    window_shows_the_volume("cpu", 0);
+}
+
+#[test]
+fn the_window_shows_the_volume_under_xvfb_gpu_reprojection() {
+    window_shows_the_volume("gpu", 100);
+}
+
+fn window_shows_the_volume(on: &str, display_offset: u32) {
     let Some(xvfb) = xvfb_binary() else {
         assert!(!ci(), "CI=true but Xvfb is missing: scripts/test.sh installs xvfb");
         eprintln!("SKIP: Xvfb not installed (apt-get install xvfb mesa-vulkan-drivers)");
         return;
     };
-    let display = format!(":{}", 90 + std::process::id() % 100);
-    let runtime = std::env::temp_dir().join(format!("voxwarp-xdg-{}", std::process::id()));
+    let display = format!(":{}", 90 + display_offset + std::process::id() % 100);
+    let runtime = std::env::temp_dir().join(format!("voxwarp-xdg-{}-{on}", std::process::id()));
     std::fs::create_dir_all(&runtime).unwrap();
     let _x = Kill(
         Command::new(xvfb)
@@ -74,7 +83,8 @@ fn the_window_shows_the_volume_under_xvfb() {
     let demo = Kill(
         Command::new(env!("CARGO_BIN_EXE_voxwarp"))
             .args(["demo", "--mode", "desktop", "--volume", "builtin:sphere:48", "--tf", "iso", "--size", "640x480"])
-            .args(["--latency", "50", "--window-seconds", "60"])
+            .args(["--latency", "50", "--window-seconds", "60", "--reproject-on", on])
+            .env("RUST_LOG", "info")
             .env("DISPLAY", &display)
             .env("XDG_RUNTIME_DIR", &runtime)
             .env_remove("WAYLAND_DISPLAY")
@@ -98,6 +108,7 @@ fn the_window_shows_the_volume_under_xvfb() {
             drop(demo);
             let text = std::fs::read_to_string(&log).unwrap_or_default();
             assert!(!text.contains("falling back to headless"), "the demo fell back:\n{text}");
+            assert!(text.contains(&format!("reprojecting on the {}", on.to_uppercase())), "{text}");
             return;
         }
     }

@@ -71,6 +71,9 @@ pub struct DisplayArgs {
     /// Close the window after this many seconds (default: when closed).
     #[arg(long)]
     pub window_seconds: Option<f64>,
+    /// Where the window reprojects: auto (the GPU, but the CPU on a software adapter), cpu, gpu.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub reproject_on: viewer::window::ReprojectOn,
     /// With --mode openxr: fail instead of falling back to the desktop mode when no OpenXR
     /// runtime (or no Vulkan through it) is available.
     #[arg(long)]
@@ -199,6 +202,7 @@ impl DisplayArgs {
         tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| t.to_string()));
         Ok(viewer::window::WindowOptions {
             size: (w.max(320), h.max(240)),
+            reproject_on: self.reproject_on,
             radius,
             heuristic: self.heuristic.parse()?,
             method: self.method.parse()?,

@@ -1,8 +1,9 @@
 //! The desktop window: winit + a wgpu surface with Fifo presentation. Every redraw it takes the
-//! newest 2.5D frame from the slot, reprojects it on the CPU to the current orbit camera (the
-//! CPU path: the GPU reprojector is not built yet, and on lavapipe it would be slower), uploads
-//! the image with `queue.write_texture`, draws it as a full-screen triangle and the egui HUD on
-//! top.
+//! newest 2.5D frame from the slot and reprojects it to the current orbit camera: on the GPU
+//! (only the frame's two textures change when a new one arrives), or on the CPU with the image
+//! uploaded by `queue.write_texture` — the CPU is faster on a software adapter such as lavapipe.
+//! It draws the image as a full-screen triangle and the egui HUD on top. Powerwall stereo
+//! reprojects on the CPU.
 //!
 //! Mouse: left drag orbits, right drag pans, wheel zooms. Keys: H depth heuristic, M
 //! reprojection method, T transfer function, L simulated latency, R toggles reprojection,
@@ -12,6 +13,7 @@ use anyhow::{anyhow, Context, Result};
 use glam::{DMat4, DVec3};
 use net::client::Client;
 use net::link::LinkParams;
+use reprojection::gpu::{GpuContext, GpuReprojector};
 use reprojection::reproject::{Method, Reprojector};
 use reprojection::{Camera, DepthHeuristic, Viewport};
 use std::sync::atomic::Ordering;
@@ -23,8 +25,18 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::keyboard::{Key, NamedKey};
 use winit::window::{Window, WindowId};
 
+/// Where the window reprojects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReprojectOn {
+    /// The GPU, unless the adapter is a software one (lavapipe): then the CPU.
+    Auto,
+    Cpu,
+    Gpu,
+}
+
 pub struct WindowOptions {
     pub size: (u32, u32),
+    pub reproject_on: ReprojectOn,
     pub radius: f64,
     pub heuristic: DepthHeuristic,
     pub method: Method,
@@ -138,6 +150,9 @@ struct Gfx {
     sampler: wgpu::Sampler,
     image: Option<(wgpu::Texture, wgpu::BindGroup, u32, u32)>,
     image_format: wgpu::TextureFormat,
+    gpu: Option<GpuWarp>,
+    /// Whether the last image came from the GPU reprojector.
+    show_gpu: bool,
     egui_ctx: egui::Context,
     egui_state: egui_winit::State,
     egui_renderer: egui_wgpu::Renderer,
@@ -157,8 +172,15 @@ struct VsOut { @builtin(position) pos: vec4f, @location(0) uv: vec2f };
 @fragment fn fs(v: VsOut) -> @location(0) vec4f { return textureSample(image, samp, v.uv); }
 "#;
 
+/// The GPU reprojector and the blit's binding of its target.
+struct GpuWarp {
+    rp: GpuReprojector,
+    shown_ts: Option<u64>,
+    bind: Option<(wgpu::BindGroup, u32, u32)>,
+}
+
 impl Gfx {
-    fn new(window: Arc<Window>) -> Result<Self> {
+    fn new(window: Arc<Window>, on: ReprojectOn) -> Result<Self> {
         let instance = wgpu::Instance::default();
         let surface = instance.create_surface(window.clone()).context("creating a wgpu surface")?;
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
@@ -283,6 +305,27 @@ impl Gfx {
             Some(device.limits().max_texture_dimension_2d as usize),
         );
         let egui_renderer = egui_wgpu::Renderer::new(&device, format, Default::default());
+        let software = adapter.get_info().device_type == wgpu::DeviceType::Cpu;
+        // The GPU target is sampled as it is: only a plain (non-sRGB) image keeps colors as
+        // the CPU path shows them.
+        let gpu_ok = image_format == wgpu::TextureFormat::Rgba8Unorm;
+        let want = match on {
+            ReprojectOn::Auto => !software,
+            ReprojectOn::Cpu => false,
+            ReprojectOn::Gpu => true,
+        };
+        if on == ReprojectOn::Gpu && !gpu_ok {
+            tracing::warn!("the surface is sRGB-only: reprojecting on the CPU");
+        }
+        let gpu = (want && gpu_ok).then(|| GpuWarp {
+            rp: GpuReprojector::with_format(
+                &GpuContext::from_device(adapter.clone(), device.clone(), queue.clone()),
+                image_format,
+            ),
+            shown_ts: None,
+            bind: None,
+        });
+        tracing::info!("window: reprojecting on the {}", if gpu.is_some() { "GPU" } else { "CPU" });
         Ok(Self {
             window,
             surface,
@@ -294,6 +337,8 @@ impl Gfx {
             sampler,
             image: None,
             image_format,
+            gpu,
+            show_gpu: false,
             egui_ctx,
             egui_state,
             egui_renderer,
@@ -308,8 +353,37 @@ impl Gfx {
         }
     }
 
+    /// Reprojects `frame` on the GPU into its own target, uploading the frame's textures only
+    /// when it is new, and shows that target.
+    fn warp_gpu(&mut self, frame: &reprojection::Frame25D, cam: &Camera, method: Method) {
+        let Some(g) = self.gpu.as_mut() else { return };
+        if g.shown_ts != Some(frame.timestamp_ns) {
+            g.rp.upload(frame);
+            g.shown_ts = Some(frame.timestamp_ns);
+        }
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        g.rp.draw(&mut enc, 0, cam, method);
+        self.queue.submit([enc.finish()]);
+        let (w, h) = (cam.viewport.width(), cam.viewport.height());
+        if g.bind.as_ref().is_none_or(|(_, bw, bh)| (*bw, *bh) != (w, h)) {
+            let tex = g.rp.target_texture(0).expect("drawn above");
+            let view = tex.create_view(&Default::default());
+            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("gpu frame"),
+                layout: &self.layout,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::TextureView(&view) },
+                    wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::Sampler(&self.sampler) },
+                ],
+            });
+            g.bind = Some((bg, w, h));
+        }
+        self.show_gpu = true;
+    }
+
     /// Uploads the displayed image; only the texture changes between frames (thesis 6.2.1).
     fn upload(&mut self, rgba: &[u8], w: u32, h: u32) {
+        self.show_gpu = false;
         if self.image.as_ref().is_none_or(|(_, _, iw, ih)| (*iw, *ih) != (w, h)) {
             let tex = self.device.create_texture(&wgpu::TextureDescriptor {
                 label: Some("frame"),
@@ -382,7 +456,8 @@ impl Gfx {
                     ..Default::default()
                 })
                 .forget_lifetime();
-            if let Some((_, bg, ..)) = &self.image {
+            let gpu_bind = self.gpu.as_ref().and_then(|g| g.bind.as_ref()).filter(|_| self.show_gpu);
+            if let Some(bg) = gpu_bind.map(|(bg, ..)| bg).or(self.image.as_ref().map(|(_, bg, ..)| bg)) {
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, bg, &[]);
                 pass.draw(0..3, 0..1);
@@ -513,7 +588,11 @@ impl App<'_> {
             let frame = &pair.eyes[0];
             self.age_ms = self.client.now_ns().saturating_sub(pair.timestamp_ns) as f64 * 1e-6;
             let gfx = self.gfx.as_mut().expect("redraw after resume");
-            if self.reproject {
+            if self.reproject && gfx.gpu.is_some() {
+                // The hole share needs a read-back: not worth it every frame.
+                self.holes = f64::NAN;
+                gfx.warp_gpu(frame, &cam, self.opts.method);
+            } else if self.reproject {
                 let img = self.reprojector.reproject(frame, &cam, self.opts.method);
                 // Without ground truth in the window: pixels the warp lost, as a share of the
                 // frame's depth pixels.
@@ -536,13 +615,15 @@ impl App<'_> {
         let (heuristic, method, latency, age, holes, reproject) =
             (self.opts.heuristic, self.opts.method, self.opts.latency_ms, self.age_ms, self.holes, self.reproject);
         let tf = self.opts.tfs.get(self.tf_index).cloned().unwrap_or_default();
-        self.gfx.as_mut().expect("redraw after resume").draw(|ctx| {
+        let gfx = self.gfx.as_mut().expect("redraw after resume");
+        let on = if gfx.show_gpu { "gpu" } else { "cpu" };
+        gfx.draw(|ctx| {
             egui::Window::new("voxwarp").default_pos([10.0, 10.0]).resizable(false).show(ctx, |ui| {
                 ui.label(format!("display {fps:.0} fps · server {server_fps:.1} fps"));
                 ui.label(format!("frame age {age:.0} ms · link {latency:.0} ms round trip"));
+                let holes = if holes.is_nan() { "-".to_string() } else { format!("{:.1}", holes * 100.0) };
                 ui.label(format!(
-                    "holes {:.1} % · {}",
-                    holes * 100.0,
+                    "holes {holes} % · {} on the {on}",
                     if reproject { method.name() } else { "no reprojection" }
                 ));
                 ui.label(format!("heuristic {heuristic} · tf {tf}"));
@@ -568,7 +649,7 @@ impl ApplicationHandler for App<'_> {
         let made = el
             .create_window(attrs)
             .map_err(|e| anyhow!("cannot create a window: {e}"))
-            .and_then(|w| Gfx::new(Arc::new(w)));
+            .and_then(|w| Gfx::new(Arc::new(w), self.opts.reproject_on));
         match made {
             Ok(g) => self.gfx = Some(g),
             Err(e) => {
