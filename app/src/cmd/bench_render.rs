@@ -249,6 +249,9 @@ fn report(
 ) -> Result<()> {
     // Parallel efficiency: t(1 thread) / (n · t(n)) for the same backend, path, scheduler, filter.
     let efficiency = |r: &Row| {
+        if r.backend == "gpu" {
+            return None;
+        }
         rows.iter()
             .find(|o| {
                 o.threads == 1
