@@ -2,6 +2,8 @@
 
 use render_backend::io::brainsmall_path;
 use render_backend::tf::{ControlPoint, TransferFunction};
+use render_backend::{io, Compositing, Interp, RenderSettings, Shading, Volume};
+use reprojection::{DepthHeuristic, DepthPrecision};
 use std::path::PathBuf;
 
 /// The brainsmall MRI, or `None` with a printed reason. Under CI (`CI=true`) a missing file is a
@@ -45,4 +47,49 @@ pub fn gpu() -> Option<reprojection::gpu::GpuContext> {
             None
         }
     }
+}
+
+/// The render settings every fast backend is checked against the reference with: both filters,
+/// shading, MIP, and 16-bit depth at half steps with a two-pass heuristic.
+pub fn setting_cases() -> Vec<(&'static str, RenderSettings)> {
+    vec![
+        ("trilinear", RenderSettings::default()),
+        ("nearest", RenderSettings { interp: Interp::Nearest, heuristic: DepthHeuristic::Entry, ..Default::default() }),
+        (
+            "shaded",
+            RenderSettings {
+                shading: Some(Shading::default()),
+                heuristic: DepthHeuristic::Threshold,
+                ..Default::default()
+            },
+        ),
+        ("mip", RenderSettings { compositing: Compositing::Mip, ..Default::default() }),
+        (
+            "16-bit half-step",
+            RenderSettings {
+                depth_precision: DepthPrecision::Bits16,
+                step_voxels: 0.5,
+                heuristic: DepthHeuristic::EntryExitMean,
+                ..Default::default()
+            },
+        ),
+    ]
+}
+
+/// The volumes the fast backends are checked on, each with a transfer function that suits it:
+/// every builtin, and brainsmall where installed.
+pub fn reference_volumes() -> Vec<(Volume, &'static str)> {
+    let mut v: Vec<(Volume, &str)> = [
+        ("builtin:marschner-lobb:48", "ramp"),
+        ("builtin:nested-spheres:48", "gray"),
+        ("builtin:gradient", "translucent"),
+        ("builtin:sphere:48", "iso"),
+    ]
+    .iter()
+    .map(|(s, tf)| (io::load(s, &Default::default()).unwrap(), *tf))
+    .collect();
+    if brainsmall().is_some() {
+        v.push((io::load("brainsmall", &Default::default()).unwrap(), "iso:0.25"));
+    }
+    v
 }

@@ -7,28 +7,14 @@
 
 use render_backend::cpu::{CpuConfig, CpuRenderer, Scheduler, SimdPath, TileSize};
 use render_backend::raycast::Reference;
-use render_backend::{io, Compositing, Interp, RenderSettings, Shading, TransferFunction, Volume};
+use render_backend::{io, RenderSettings, TransferFunction};
 use reprojection::metrics::psnr_masked;
-use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
+use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
 use std::sync::Arc;
-use voxwarp_tests::brainsmall;
 
 const MAX_CHANNEL_DIFF: u8 = 2;
 const MIN_PSNR_DB: f64 = 50.0;
 const MIN_DEPTH_AGREEMENT: f64 = 0.999;
-
-fn volumes() -> Vec<(Volume, &'static str)> {
-    let mut v: Vec<(Volume, &str)> =
-        ["builtin:marschner-lobb:48", "builtin:nested-spheres:48", "builtin:gradient", "builtin:sphere:48"]
-            .iter()
-            .zip(["ramp", "gray", "translucent", "iso"])
-            .map(|(s, tf)| (io::load(s, &Default::default()).unwrap(), tf))
-            .collect();
-    if brainsmall().is_some() {
-        v.push((io::load("brainsmall", &Default::default()).unwrap(), "iso:0.25"));
-    }
-    v
-}
 
 struct Compare {
     max_diff: u8,
@@ -57,32 +43,11 @@ fn check_path(path: SimdPath) {
         println!("SKIP {}: this CPU lacks it", path.name());
         return;
     }
-    let settings_sets: Vec<(&str, RenderSettings)> = vec![
-        ("trilinear", RenderSettings::default()),
-        ("nearest", RenderSettings { interp: Interp::Nearest, heuristic: DepthHeuristic::Entry, ..Default::default() }),
-        (
-            "shaded",
-            RenderSettings {
-                shading: Some(Shading::default()),
-                heuristic: DepthHeuristic::Threshold,
-                ..Default::default()
-            },
-        ),
-        ("mip", RenderSettings { compositing: Compositing::Mip, ..Default::default() }),
-        (
-            "16-bit half-step",
-            RenderSettings {
-                depth_precision: DepthPrecision::Bits16,
-                step_voxels: 0.5,
-                heuristic: DepthHeuristic::EntryExitMean,
-                ..Default::default()
-            },
-        ),
-    ];
+    let settings_sets = voxwarp_tests::setting_cases();
     let vp = Viewport::new(61, 47); // odd sizes: partial packets at every tile edge
     let mut checked = 0;
     let mut worst = (0u8, f64::INFINITY, 1.0f64);
-    for (vol, tf_name) in volumes() {
+    for (vol, tf_name) in voxwarp_tests::reference_volumes() {
         let tf = TransferFunction::from_spec(tf_name).unwrap();
         for (yaw, pitch, dist) in [(0.0, 0.0, 1.0), (37.0, 21.0, 0.8), (200.0, -65.0, 0.6)] {
             let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, dist, 45.0, vp);

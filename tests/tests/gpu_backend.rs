@@ -18,12 +18,12 @@
 
 use render_backend::gpu::{GpuConfig, GpuRenderer};
 use render_backend::raycast::Reference;
-use render_backend::{io, Compositing, Interp, RenderSettings, Shading, TransferFunction, Volume};
+use render_backend::{io, Interp, RenderSettings, Shading, TransferFunction};
 use reprojection::metrics::psnr_masked;
 use reprojection::warp::unproject_pixel;
-use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
+use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
 use std::sync::Arc;
-use voxwarp_tests::{brainsmall, gpu};
+use voxwarp_tests::gpu;
 
 struct Bounds {
     max_diff: Option<u8>,
@@ -103,61 +103,24 @@ fn compare(a: &Frame25D, b: &Frame25D, step: f64) -> Compare {
     }
 }
 
-fn volumes() -> Vec<(Volume, &'static str)> {
-    let mut v: Vec<(Volume, &str)> = [
-        ("builtin:marschner-lobb:48", "ramp"),
-        ("builtin:nested-spheres:48", "gray"),
-        ("builtin:gradient", "translucent"),
-        ("builtin:sphere:48", "iso"),
-    ]
-    .iter()
-    .map(|(s, tf)| (io::load(s, &Default::default()).unwrap(), *tf))
-    .collect();
-    if brainsmall().is_some() {
-        v.push((io::load("brainsmall", &Default::default()).unwrap(), "iso:0.25"));
-    }
-    v
-}
-
 #[test]
 fn gpu_matches_reference() {
     let Some(ctx) = gpu() else { return };
-    let cases: Vec<(&str, RenderSettings)> = vec![
-        ("trilinear", RenderSettings::default()),
-        ("nearest", RenderSettings { interp: Interp::Nearest, heuristic: DepthHeuristic::Entry, ..Default::default() }),
-        (
-            "nearest shaded",
-            RenderSettings {
-                interp: Interp::Nearest,
-                shading: Some(Shading::default()),
-                heuristic: DepthHeuristic::Threshold,
-                ..Default::default()
-            },
-        ),
-        (
-            "shaded",
-            RenderSettings {
-                shading: Some(Shading::default()),
-                heuristic: DepthHeuristic::Threshold,
-                ..Default::default()
-            },
-        ),
-        ("mip", RenderSettings { compositing: Compositing::Mip, ..Default::default() }),
-        (
-            "16-bit half-step",
-            RenderSettings {
-                depth_precision: DepthPrecision::Bits16,
-                step_voxels: 0.5,
-                heuristic: DepthHeuristic::EntryExitMean,
-                ..Default::default()
-            },
-        ),
-    ];
+    let mut cases = voxwarp_tests::setting_cases();
+    cases.push((
+        "nearest shaded",
+        RenderSettings {
+            interp: Interp::Nearest,
+            shading: Some(Shading::default()),
+            heuristic: DepthHeuristic::Threshold,
+            ..Default::default()
+        },
+    ));
     let vp = Viewport::new(61, 47); // odd sizes: partial workgroups at the edges
     let mut worst = [(0u8, f64::INFINITY, 1.0f64, 1.0f64, 1.0f64); 2];
     let mut checked = 0;
     let mut failures = Vec::new();
-    for (vol, tf_name) in volumes() {
+    for (vol, tf_name) in voxwarp_tests::reference_volumes() {
         let tf = TransferFunction::from_spec(tf_name).unwrap();
         let vol = Arc::new(vol);
         for (yaw, pitch, dist) in [(0.0, 0.0, 1.0), (37.0, 21.0, 0.8), (200.0, -65.0, 0.6)] {

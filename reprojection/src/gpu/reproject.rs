@@ -164,16 +164,8 @@ impl GpuReprojector {
         let fits = self.source.as_ref().is_some_and(|s| s.width == w && s.height == h && s.precision == precision);
         if !fits {
             let make = |label, format| {
-                self.ctx.device.create_texture(&wgpu::TextureDescriptor {
-                    label: Some(label),
-                    size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format,
-                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                    view_formats: &[],
-                })
+                let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST;
+                self.ctx.texture_2d(label, (w, h), format, usage)
             };
             let depth_format = match precision {
                 DepthPrecision::Bits8 => wgpu::TextureFormat::R8Uint,
@@ -230,18 +222,7 @@ impl GpuReprojector {
     }
 
     fn attachments(&self, w: u32, h: u32) -> (wgpu::Texture, wgpu::Texture) {
-        let make = |label, format, usage| {
-            self.ctx.device.create_texture(&wgpu::TextureDescriptor {
-                label: Some(label),
-                size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format,
-                usage,
-                view_formats: &[],
-            })
-        };
+        let make = |label, format, usage| self.ctx.texture_2d(label, (w, h), format, usage);
         let u = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
         (
             make("reprojected color", self.format, u | wgpu::TextureUsages::TEXTURE_BINDING),

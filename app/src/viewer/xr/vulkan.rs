@@ -49,18 +49,19 @@ pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan>
     let ext_ptrs: Vec<*const i8> = extensions.iter().map(|e| e.as_ptr()).collect();
     let app = vk::ApplicationInfo::default().application_name(c"voxwarp").api_version(API_VERSION);
     let create_info = vk::InstanceCreateInfo::default().application_info(&app).enabled_extension_names(&ext_ptrs);
-    let gipa = entry.static_fn().get_instance_proc_addr;
+    // SAFETY: the same C function pointer type, spelled by two crates.
+    let gipa = unsafe {
+        std::mem::transmute::<vk::PFN_vkGetInstanceProcAddr, xr::sys::platform::VkGetInstanceProcAddr>(
+            entry.static_fn().get_instance_proc_addr,
+        )
+    };
+    let refused = |call: &str, r: i32| VulkanRefused::Refused(format!("{call}: {:?}", vk::Result::from_raw(r)));
     // SAFETY: `create_info` and everything it points to live until the call returns; the
     // runtime calls back into `gipa`, the loader's own vkGetInstanceProcAddr.
-    let raw_instance = unsafe {
-        instance.create_vulkan_instance(
-            system,
-            std::mem::transmute::<vk::PFN_vkGetInstanceProcAddr, xr::sys::platform::VkGetInstanceProcAddr>(gipa),
-            &create_info as *const _ as *const c_void,
-        )
-    }
-    .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanInstanceKHR: {e}")))?
-    .map_err(|r| VulkanRefused::Refused(format!("vkCreateInstance: {:?}", vk::Result::from_raw(r))))?;
+    let raw_instance =
+        unsafe { instance.create_vulkan_instance(system, gipa, &create_info as *const _ as *const c_void) }
+            .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanInstanceKHR: {e}")))?
+            .map_err(|r| refused("vkCreateInstance", r))?;
     let vk_instance = vk::Instance::from_raw(raw_instance as u64);
     // SAFETY: the handle was just created from `entry`.
     let ash_instance = unsafe { ash::Instance::load(entry.static_fn(), vk_instance) };
@@ -107,16 +108,10 @@ pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan>
         .add_to_device_create(vk::DeviceCreateInfo::default().queue_create_infos(&queue_info))
         .enabled_extension_names(&dev_ext_ptrs);
     // SAFETY: as for the instance; `device_info` and its chain live until the call returns.
-    let raw_device = unsafe {
-        instance.create_vulkan_device(
-            system,
-            std::mem::transmute::<vk::PFN_vkGetInstanceProcAddr, xr::sys::platform::VkGetInstanceProcAddr>(gipa),
-            raw_pd,
-            &device_info as *const _ as *const c_void,
-        )
-    }
-    .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanDeviceKHR: {e}")))?
-    .map_err(|r| VulkanRefused::Refused(format!("vkCreateDevice: {:?}", vk::Result::from_raw(r))))?;
+    let raw_device =
+        unsafe { instance.create_vulkan_device(system, gipa, raw_pd, &device_info as *const _ as *const c_void) }
+            .map_err(|e| VulkanRefused::Refused(format!("xrCreateVulkanDeviceKHR: {e}")))?
+            .map_err(|r| refused("vkCreateDevice", r))?;
     let device = vk::Device::from_raw(raw_device as u64);
     // SAFETY: created from this instance's physical device.
     let ash_device = unsafe { ash::Device::load(ash_instance.fp_v1_0(), device) };
