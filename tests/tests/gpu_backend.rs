@@ -198,3 +198,38 @@ fn gpu_skipping_changes_nothing_but_the_sample_count() {
     assert_eq!(base.stats.covered_pixels, skip.stats.covered_pixels);
     assert!(skip.stats.samples * 2 < base.stats.samples, "{} vs {}", skip.stats.samples, base.stats.samples);
 }
+
+/// The trilinear tolerance is about the texture unit's weight precision, not the algorithm: the
+/// same volume stored as f32 and filtered in float (`R32Float`, where the adapter can) meets the
+/// SIMD paths' tight bounds, while its u8 copy (`R8Unorm`, fixed-point weights) does not need to.
+#[test]
+fn float_filtering_meets_the_tight_bounds() {
+    let Some(ctx) = gpu() else { return };
+    if !ctx.has(wgpu::Features::FLOAT32_FILTERABLE) {
+        println!("SKIP: {} cannot filter R32Float", ctx.describe());
+        return;
+    }
+    let v8 = io::load("builtin:marschner-lobb:48", &Default::default()).unwrap();
+    let render_backend::VoxelData::U8(d) = &v8.data else { panic!("marschner-lobb is u8") };
+    // The same values as f32, with the full 0..255 range so both normalize alike.
+    let mut f: Vec<f32> = d.iter().map(|&x| x as f32).collect();
+    (f[0], f[1]) = (0.0, 255.0);
+    let mut v8_same = d.clone();
+    (v8_same[0], v8_same[1]) = (0, 255);
+    let tf = TransferFunction::from_spec("ramp").unwrap();
+    let s = RenderSettings::default();
+    let mut psnr = Vec::new();
+    for data in [render_backend::VoxelData::U8(v8_same), render_backend::VoxelData::F32(f)] {
+        let vol = Arc::new(render_backend::Volume::new("test", "ml", v8.dims, v8.spacing, data).unwrap());
+        let cam = Camera::orbit(vol.bounding_radius(), 37.0, 21.0, 0.0, 0.8, 45.0, Viewport::new(61, 47));
+        let want = Reference::new(&vol, &s.lut(&tf), &s).render(&cam);
+        let r = GpuRenderer::new(&ctx, vol.clone(), &tf, s.clone(), GpuConfig::default()).unwrap();
+        let c = compare(&want.frame, &r.render(&cam).unwrap().frame, s.step(&vol) as f64);
+        println!("{:?}: {c:?}", r.volume_format());
+        psnr.push((r.volume_format(), c));
+    }
+    let (fmt, c) = psnr[1];
+    assert_eq!(fmt, wgpu::TextureFormat::R32Float);
+    assert!(c.max_diff <= 2 && c.psnr >= 50.0 && c.depth_agree >= 0.999, "float filtering: {c:?}");
+    assert!(psnr[1].1.psnr >= psnr[0].1.psnr, "float filtering is not closer than 8-bit weights");
+}
