@@ -148,3 +148,19 @@ fn no_runtime_names_the_cause() {
         "the cause is not named: {line}"
     );
 }
+
+/// A runtime that loses the session (LOSS_PENDING) ends the loop cleanly: no more frames, the
+/// session and instance are destroyed (the runtime's report is written at xrDestroyInstance).
+#[test]
+fn a_lost_session_ends_cleanly() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("loss");
+    let (out, report) = demo(&dir, &so, &[("VOXWARP_XR_LOSS_AFTER", "12")], &["--no-fallback"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = report.expect("the runtime wrote its report at xrDestroyInstance");
+    let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    assert_eq!(states.last(), Some(&"LOSS_PENDING"), "{states:?}");
+    let ended = r["frames_ended"].as_u64().unwrap();
+    assert!((11..=12).contains(&ended), "{ended} frames ended after a loss at 12");
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
+}

@@ -8,7 +8,8 @@
 //! At xrDestroyInstance it writes a JSON report to `VOXWARP_XR_REPORT`.
 //!
 //! Environment: `VOXWARP_XR_SIZE=WxH` (default 160x144), `VOXWARP_XR_DEPTH=0` hides
-//! XR_KHR_composition_layer_depth, `VOXWARP_XR_VULKAN=0` refuses Vulkan.
+//! XR_KHR_composition_layer_depth, `VOXWARP_XR_VULKAN=0` refuses Vulkan, `VOXWARP_XR_LOSS_AFTER=N`
+//! loses the session (LOSS_PENDING) after N frames.
 
 #![allow(clippy::missing_safety_doc)]
 
@@ -815,6 +816,10 @@ unsafe extern "system" fn wait_frame(
         let now = s.now_ns();
         s.next_frame_ns = now.max(s.next_frame_ns) + PERIOD_NS;
         s.report.frames_waited += 1;
+        let loss_after = std::env::var("VOXWARP_XR_LOSS_AFTER").ok().and_then(|v| v.parse::<u64>().ok());
+        if loss_after == Some(s.report.frames_waited) {
+            s.push_state(xr::SessionState::LOSS_PENDING);
+        }
         let st = &mut *state;
         st.predicted_display_time = xr::Time::from_nanos(now + PERIOD_NS);
         st.predicted_display_period = xr::Duration::from_nanos(PERIOD_NS);
