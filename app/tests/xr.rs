@@ -164,3 +164,60 @@ fn a_lost_session_ends_cleanly() {
     assert!((11..=12).contains(&ended), "{ended} frames ended after a loss at 12");
     assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
 }
+
+/// `view --mode openxr` against a running `serve --backend gpu`: the display client's XR session
+/// gets its stereo pairs over real TCP from a GPU-rendering server.
+#[test]
+fn view_runs_an_openxr_session_against_serve() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("view");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _server = Kill(
+        Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+            .args([
+                "serve",
+                "--bind",
+                &addr,
+                "--backend",
+                "gpu",
+                "--volume",
+                "builtin:marschner-lobb:48",
+                "--tf",
+                "ramp",
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let start = std::time::Instant::now();
+    while std::net::TcpStream::connect(&addr).is_err() {
+        assert!(start.elapsed().as_secs() < 30, "timed out: serve did not start listening");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let report = dir.join("runtime-report.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["view", "--connect", &addr, "--mode", "openxr", "--no-fallback", "--xr-frames", "60", "--tf", "ramp"])
+        .args(["--latency", "0", "--out", dir.join("out").to_str().unwrap()])
+        .env("XR_RUNTIME_JSON", manifest(&dir, &so))
+        .env("VOXWARP_XR_REPORT", &report)
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
+    let cov = r["coverage"].as_array().unwrap();
+    let last = &cov[cov.len() - 1];
+    assert!(last[0].as_f64().unwrap() > 0.05 && last[1].as_f64().unwrap() > 0.05, "coverage {last:?}");
+    let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
+    assert!(ours["frames_with_pair"].as_u64().unwrap() > 0, "{ours}");
+}
