@@ -307,8 +307,10 @@ impl GpuRenderer {
             return Err(GpuRenderError::FrameTooLarge { w, h, bytes: pixels * 4, limit });
         }
         let params = self.params(camera, &range, settings, w, h);
-        self.ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        // One frame at a time: the lock covers the shared uniform buffer, from its write to the
+        // read-back, so concurrent callers never see each other's constants.
         let mut slot = self.frame.lock().unwrap_or_else(|p| p.into_inner());
+        self.ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
         if slot.as_ref().is_none_or(|f| f.pixels != pixels) {
             *slot = Some(self.frame_buffers(pixels));
         }
