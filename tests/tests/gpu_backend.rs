@@ -233,3 +233,31 @@ fn float_filtering_meets_the_tight_bounds() {
     assert!(c.max_diff <= 2 && c.psnr >= 50.0 && c.depth_agree >= 0.999, "float filtering: {c:?}");
     assert!(psnr[1].1.psnr >= psnr[0].1.psnr, "float filtering is not closer than 8-bit weights");
 }
+
+/// One renderer shared by threads (as the server's render stage may): each frame is the one its
+/// own camera gives alone.
+#[test]
+fn concurrent_frames_do_not_mix() {
+    let Some(ctx) = gpu() else { return };
+    let vol = Arc::new(io::load("builtin:marschner-lobb:32", &Default::default()).unwrap());
+    let tf = TransferFunction::from_spec("ramp").unwrap();
+    let r = GpuRenderer::new(&ctx, vol.clone(), &tf, RenderSettings::default(), GpuConfig::default()).unwrap();
+    let cams: Vec<Camera> = (0..4)
+        .map(|k| Camera::orbit(vol.bounding_radius(), 40.0 * k as f64, 10.0, 0.0, 1.0, 45.0, Viewport::new(48, 40)))
+        .collect();
+    let alone: Vec<_> = cams.iter().map(|c| r.render(c).unwrap().frame).collect();
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4)
+            .map(|k| {
+                let (r, c) = (&r, &cams[k]);
+                s.spawn(move || (0..3).map(|_| r.render(c).unwrap().frame).collect::<Vec<_>>())
+            })
+            .collect();
+        for (k, h) in handles.into_iter().enumerate() {
+            for f in h.join().unwrap() {
+                assert_eq!(f.color, alone[k].color, "camera {k}: a frame mixed with another's");
+                assert_eq!(f.depth, alone[k].depth);
+            }
+        }
+    });
+}
