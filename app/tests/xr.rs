@@ -200,7 +200,9 @@ fn view_runs_an_openxr_session_against_serve() {
     );
     let start = std::time::Instant::now();
     while std::net::TcpStream::connect(&addr).is_err() {
-        assert!(start.elapsed().as_secs() < 30, "timed out: serve did not start listening");
+        if start.elapsed().as_secs() > 30 {
+            panic!("timed out: serve did not start listening");
+        }
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let report = dir.join("runtime-report.json");
