@@ -49,6 +49,23 @@ fn manifest(dir: &Path, so: &Path) -> PathBuf {
     p
 }
 
+/// Once the first stereo pair has arrived, every submitted frame shows the volume in both eyes,
+/// the left eye's copy further right (the volume is in front of the viewer). Before it, the
+/// eyes show the background: the session does not wait for the network.
+fn shows_the_volume(r: &serde_json::Value) {
+    let cov = r["coverage"].as_array().unwrap();
+    let cx = r["centroid_x"].as_array().unwrap();
+    let at = |i: usize, e: usize| (cov[i][e].as_f64().unwrap(), cx[i][e].as_f64().unwrap());
+    let first =
+        (0..cov.len()).find(|&i| at(i, 0).0 > 0.0 || at(i, 1).0 > 0.0).expect("no frame ever showed the volume");
+    assert!(cov.len() - first >= 10, "the first pair came at frame {first} of {}", cov.len());
+    for i in first..cov.len() {
+        let ((l, xl), (rr, xr)) = (at(i, 0), at(i, 1));
+        assert!(l > 0.05 && rr > 0.05, "frame {i}: coverage {l:.3} / {rr:.3}");
+        assert!(xl > xr, "frame {i}: left centroid {xl:.1} not right of the right one {xr:.1}");
+    }
+}
+
 fn demo(dir: &Path, so: &Path, env: &[(&str, &str)], extra: &[&str]) -> (Output, Option<serde_json::Value>) {
     let report = dir.join("runtime-report.json");
     let _ = std::fs::remove_file(&report);
@@ -72,7 +89,8 @@ fn demo(dir: &Path, so: &Path, env: &[(&str, &str)], extra: &[&str]) -> (Output,
 fn openxr_session_submits_the_volume_at_the_scripted_poses() {
     let Some(so) = runtime() else { return };
     let dir = scratch("session");
-    let frames = 40;
+    // Enough frames that the first pair arrives well before the end, also on a loaded machine.
+    let frames = 180;
     let (out, report) = demo(&dir, &so, &[], &["--no-fallback", "--xr-frames", &frames.to_string()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
@@ -94,17 +112,7 @@ fn openxr_session_submits_the_volume_at_the_scripted_poses() {
     assert!(r["max_fov_error_rad"].as_f64().unwrap() < 1e-6, "{}", r["max_fov_error_rad"]);
     // Depth went with every view (the runtime offers XR_KHR_composition_layer_depth).
     assert_eq!(r["depth_infos"].as_u64().unwrap(), 2 * ended);
-    // Once frames arrive, both eyes show the volume, the left eye's copy further right (the
-    // volume is in front of the viewer).
-    let cov = r["coverage"].as_array().unwrap();
-    let cx = r["centroid_x"].as_array().unwrap();
-    let last: Vec<usize> = (cov.len().saturating_sub(10)..cov.len()).collect();
-    for &i in &last {
-        let (l, rr) = (cov[i][0].as_f64().unwrap(), cov[i][1].as_f64().unwrap());
-        assert!(l > 0.05 && rr > 0.05, "frame {i}: coverage {l:.3} / {rr:.3}");
-        let (xl, xr) = (cx[i][0].as_f64().unwrap(), cx[i][1].as_f64().unwrap());
-        assert!(xl > xr, "frame {i}: left centroid {xl:.1} not right of the right one {xr:.1}");
-    }
+    shows_the_volume(&r);
     let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
     assert_eq!(ours["mode"], "openxr");
     assert!(ours["frames_with_pair"].as_u64().unwrap() > 0);
@@ -207,7 +215,7 @@ fn view_runs_an_openxr_session_against_serve() {
     }
     let report = dir.join("runtime-report.json");
     let out = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(["view", "--connect", &addr, "--mode", "openxr", "--no-fallback", "--xr-frames", "60", "--tf", "ramp"])
+        .args(["view", "--connect", &addr, "--mode", "openxr", "--no-fallback", "--xr-frames", "300", "--tf", "ramp"])
         .args(["--latency", "0", "--out", dir.join("out").to_str().unwrap()])
         .env("XR_RUNTIME_JSON", manifest(&dir, &so))
         .env("VOXWARP_XR_REPORT", &report)
@@ -217,9 +225,7 @@ fn view_runs_an_openxr_session_against_serve() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
-    let cov = r["coverage"].as_array().unwrap();
-    let last = &cov[cov.len() - 1];
-    assert!(last[0].as_f64().unwrap() > 0.05 && last[1].as_f64().unwrap() > 0.05, "coverage {last:?}");
+    shows_the_volume(&r);
     let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
     assert!(ours["frames_with_pair"].as_u64().unwrap() > 0, "{ours}");
 }
