@@ -7,6 +7,16 @@ fn voxwarp(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_voxwarp")).args(args).output().expect("voxwarp runs")
 }
 
+/// Runs a command that writes `--json PATH` (appended here), asserts it succeeded, and returns
+/// the JSON.
+fn voxwarp_json(args: &[&str], json: &std::path::Path) -> serde_json::Value {
+    let mut all = args.to_vec();
+    all.extend(["--json", json.to_str().unwrap()]);
+    let o = voxwarp(&all);
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+}
+
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("voxwarp-cli-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -563,25 +573,12 @@ fn gpu_backend_renders_and_benchmarks() {
     let psnr = 10.0 * (255.0f64 * 255.0 / mse.max(1e-12)).log10();
     assert!(psnr >= 40.0, "gpu vs cpu PSNR {psnr:.1} dB");
 
-    let json = dir.join("r.json");
-    let o = voxwarp(&[
-        "bench",
-        "render",
-        "--backend",
-        "gpu",
-        "--volume",
-        "builtin:sphere:32",
-        "--width",
-        "64",
-        "--height",
-        "48",
-        "--frames",
-        "2",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let sphere = ["--volume", "builtin:sphere:32"];
+    let v = voxwarp_json(
+        &[&["bench", "render", "--backend", "gpu"][..], &sphere, &["--width", "64", "--height", "48", "--frames", "2"]]
+            .concat(),
+        &dir.join("r.json"),
+    );
     let runs = v["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 2, "one run per filter");
     for r in runs {
@@ -590,24 +587,10 @@ fn gpu_backend_renders_and_benchmarks() {
         assert!(r.get("gpu_pass_ms_median").is_some());
         assert!(r["covered_fraction"].as_f64().unwrap() > 0.05);
     }
-
-    let json = dir.join("rp.json");
-    let o = voxwarp(&[
-        "bench",
-        "reproject",
-        "--backend",
-        "gpu",
-        "--volume",
-        "builtin:sphere:32",
-        "--sizes",
-        "64x48",
-        "--frames",
-        "2",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let v = voxwarp_json(
+        &[&["bench", "reproject", "--backend", "gpu"][..], &sphere, &["--sizes", "64x48", "--frames", "2"]].concat(),
+        &dir.join("rp.json"),
+    );
     let runs = v["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 2, "points and mesh");
     for r in runs {

@@ -305,12 +305,12 @@ impl Gfx {
             Some(device.limits().max_texture_dimension_2d as usize),
         );
         let egui_renderer = egui_wgpu::Renderer::new(&device, format, Default::default());
-        let software = adapter.get_info().device_type == wgpu::DeviceType::Cpu;
+        let ctx = GpuContext::from_device(adapter.clone(), device.clone(), queue.clone());
         // The GPU target is sampled as it is: only a plain (non-sRGB) image keeps colors as
         // the CPU path shows them.
         let gpu_ok = image_format == wgpu::TextureFormat::Rgba8Unorm;
         let want = match on {
-            ReprojectOn::Auto => !software,
+            ReprojectOn::Auto => !ctx.is_software(),
             ReprojectOn::Cpu => false,
             ReprojectOn::Gpu => true,
         };
@@ -318,10 +318,7 @@ impl Gfx {
             tracing::warn!("the surface is sRGB-only: reprojecting on the CPU");
         }
         let gpu = (want && gpu_ok).then(|| GpuWarp {
-            rp: GpuReprojector::with_format(
-                &GpuContext::from_device(adapter.clone(), device.clone(), queue.clone()),
-                image_format,
-            ),
+            rp: GpuReprojector::with_format(&ctx, image_format),
             shown_ts: None,
             bind: None,
         });

@@ -19,8 +19,6 @@ pub enum GpuError {
     Device { adapter: String, msg: String },
     #[error("GPU read-back failed: {0}")]
     Readback(String),
-    #[error("{0}")]
-    Limit(String),
 }
 
 /// One adapter, its device and queue.

@@ -253,8 +253,15 @@ impl GpuReprojector {
         timed: bool,
     ) {
         let (w, h) = (target.viewport.width(), target.viewport.height());
-        let own_depth = self.target(eye, w.max(1), h.max(1)).depth.create_view(&Default::default());
-        let depth = depth.unwrap_or(&own_depth);
+        let t = self.target(eye, w.max(1), h.max(1));
+        let own_depth;
+        let depth = match depth {
+            Some(d) => d,
+            None => {
+                own_depth = t.depth.create_view(&Default::default());
+                &own_depth
+            }
+        };
         // Without a frame the pass still clears the target: holes everywhere.
         if let Some(src) = &self.source {
             let chain = WarpChain::between(&src.camera, &src.range, target);
