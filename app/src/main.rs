@@ -4,6 +4,7 @@ mod cmd;
 mod machine;
 mod output;
 mod plot;
+mod priority;
 mod viewer;
 
 use clap::{Parser, Subcommand};

@@ -62,3 +62,10 @@ pub fn median_p99(xs: &mut [f64]) -> (f64, f64) {
 pub fn split_list(s: &str) -> Vec<String> {
     s.split(',').map(str::trim).filter(|p| !p.is_empty()).map(String::from).collect()
 }
+
+/// Writes a serde report as pretty JSON.
+pub fn write_serialized<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    ensure_parent(path)?;
+    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
+}

@@ -30,6 +30,9 @@ pub struct ClientConfig {
     pub tf: Option<String>,
     pub backoff_min: Duration,
     pub backoff_max: Duration,
+    /// Seed of the simulated links' jitter (uplink; the downlink uses seed + 1), so two
+    /// clients of one display can jitter independently.
+    pub link_seed: u64,
 }
 
 impl ClientConfig {
@@ -44,6 +47,7 @@ impl ClientConfig {
             tf: None,
             backoff_min: Duration::from_millis(50),
             backoff_max: Duration::from_secs(2),
+            link_seed: 1,
         }
     }
 }
@@ -55,6 +59,10 @@ pub struct ClientStats {
     pub requests_sent: AtomicU64,
     pub pairs_received: AtomicU64,
     pub bytes_received: AtomicU64,
+    /// Pairs refused at decode (no eyes, wrong sizes, a repeated timestamp, bad blobs).
+    pub pairs_refused: AtomicU64,
+    /// Why the last pair was refused.
+    pub last_refusal: Mutex<Option<String>>,
     /// Scenes the server offered in its last Welcome.
     pub scenes: Mutex<Vec<String>>,
     pub last_error: Mutex<Option<String>>,
@@ -90,6 +98,16 @@ pub enum SessionError {
     Connect(std::io::Error),
     #[error("frame of {0}x{1} is larger than any viewport")]
     FrameSize(u32, u32),
+    #[error("a frame pair needs 1 or 2 eyes, this one has {0}")]
+    EyeCount(usize),
+    #[error("eye {eye} is {width}x{height}, its viewport {vw}x{vh}")]
+    EyeSize { eye: usize, width: u32, height: u32, vw: f64, vh: f64 },
+    #[error("the two eyes of a pair must differ, both are {0:?}")]
+    SameEye(reprojection::Eye),
+    #[error("timestamp {got} repeats or precedes the newest pair's ({newest})")]
+    Timestamp { got: u64, newest: u64 },
+    #[error("a view or projection is not finite and invertible")]
+    Matrix,
 }
 
 impl Client {
@@ -218,8 +236,8 @@ async fn session(
 
     // Room for what a real link holds in flight (latency × rate); smaller queues would hold
     // frames back in TCP buffers instead and make them arrive stale.
-    let (up_tx, mut up_rx) = link::link_shared::<Message>(links.up.clone(), 256, 1);
-    let (down_tx, mut down_rx) = link::link_shared::<Message>(links.down.clone(), 32, 2);
+    let (up_tx, mut up_rx) = link::link_shared::<Message>(links.up.clone(), 256, cfg.link_seed);
+    let (down_tx, mut down_rx) = link::link_shared::<Message>(links.down.clone(), 32, cfg.link_seed.wrapping_add(1));
     let sender = async {
         loop {
             let m = tokio::select! {
@@ -267,11 +285,31 @@ async fn session(
     };
     let decoder = async {
         while let Some(m) = down_rx.recv().await {
-            let pair = tokio::task::spawn_blocking(move || decode_pair(&m))
-                .await
-                .map_err(|e| SessionError::Server(e.to_string()))??;
-            stats.pairs_received.fetch_add(1, Ordering::Relaxed);
-            slot.store(FramePair { received_ns: epoch.elapsed().as_nanos() as u64, ..pair });
+            let newest = slot.latest().map(|p| p.timestamp_ns);
+            let decoded = tokio::task::spawn_blocking(move || {
+                let pair = decode_pair(&m)?;
+                match newest {
+                    Some(n) if pair.timestamp_ns <= n => Err(SessionError::Timestamp { got: pair.timestamp_ns, newest: n }),
+                    _ => Ok(pair),
+                }
+            })
+            .await
+            .map_err(|e| SessionError::Server(e.to_string()))?;
+            match decoded {
+                Ok(pair) => {
+                    stats.pairs_received.fetch_add(1, Ordering::Relaxed);
+                    slot.store(FramePair { received_ns: epoch.elapsed().as_nanos() as u64, ..pair });
+                }
+                // A bad pair is refused alone: the display keeps the last good one, and the
+                // session goes on (framing errors, which lose sync, end it in the reader).
+                Err(e) => {
+                    tracing::warn!("{}: refused a frame pair: {e}", cfg.addr);
+                    stats.pairs_refused.fetch_add(1, Ordering::Relaxed);
+                    if let Ok(mut l) = stats.last_refusal.lock() {
+                        *l = Some(e.to_string());
+                    }
+                }
+            }
         }
         Ok::<(), SessionError>(())
     };
@@ -286,6 +324,24 @@ async fn session(
 /// Decodes a FramePair message into frames.
 pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
     let h: FramePairHeader = m.expect(Kind::FramePair)?;
+    if !(1..=2).contains(&h.eyes.len()) {
+        return Err(SessionError::EyeCount(h.eyes.len()));
+    }
+    if h.eyes.len() == 2 && h.eyes[0].eye == h.eyes[1].eye {
+        return Err(SessionError::SameEye(h.eyes[0].eye));
+    }
+    for (k, e) in h.eyes.iter().enumerate() {
+        if e.width == 0 || e.height == 0 || e.width > 16384 || e.height > 16384 {
+            return Err(SessionError::FrameSize(e.width, e.height));
+        }
+        if e.viewport.w != e.width as f64 || e.viewport.h != e.height as f64 {
+            return Err(SessionError::EyeSize { eye: k, width: e.width, height: e.height, vw: e.viewport.w, vh: e.viewport.h });
+        }
+        let ok = |m: &glam::DMat4| m.is_finite() && m.determinant() != 0.0;
+        if !ok(&e.view) || !ok(&e.proj) {
+            return Err(SessionError::Matrix);
+        }
+    }
     let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize).sum();
     if want != m.blobs.len() {
         return Err(SessionError::BlobSize { want, got: m.blobs.len() });
@@ -293,9 +349,6 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
     let mut at = 0;
     let (mut eyes, mut render_ms, mut compress_ms) = (Vec::new(), Vec::new(), Vec::new());
     for e in &h.eyes {
-        if e.width == 0 || e.height == 0 || e.width > 16384 || e.height > 16384 {
-            return Err(SessionError::FrameSize(e.width, e.height));
-        }
         let color = &m.blobs[at..at + e.color_len as usize];
         at += e.color_len as usize;
         let depth = &m.blobs[at..at + e.depth_len as usize];
@@ -315,5 +368,5 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         render_ms.push(e.render_ms);
         compress_ms.push(e.compress_ms);
     }
-    Ok(FramePair { timestamp_ns: h.timestamp_ns, eyes, render_ms, compress_ms, received_ns: 0 })
+    Ok(FramePair { timestamp_ns: h.timestamp_ns, request: h.request, eyes, render_ms, compress_ms, received_ns: 0 })
 }

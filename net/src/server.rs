@@ -36,6 +36,9 @@ pub struct ServerConfig {
     pub depth_codec: DepthCodec,
     /// Largest viewport side a request may ask for.
     pub max_viewport: u32,
+    /// Makes this server slower by this fraction of each render's time (0: as fast as it is),
+    /// to test a display against servers of unequal speed.
+    pub slowdown: f64,
 }
 
 impl Default for ServerConfig {
@@ -49,6 +52,7 @@ impl Default for ServerConfig {
             color_codec: ColorCodec::Snappy,
             depth_codec: DepthCodec::PredictSnappy,
             max_viewport: 8192,
+            slowdown: 0.0,
         }
     }
 }
@@ -236,7 +240,7 @@ async fn serve_client(
     let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
 
     let reader = tokio::spawn(read_loop(rd, cfg.max_viewport, catalog, current.clone(), req_tx, pending.clone()));
-    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone()));
+    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone(), cfg.slowdown));
     let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), stats.clone()));
     let (reader_abort, render_abort, sender_abort) =
         (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
@@ -324,6 +328,7 @@ async fn render_loop(
     out_tx: mpsc::Sender<Rendered>,
     pending: Arc<AtomicU64>,
     stats: Arc<ServerStats>,
+    slowdown: f64,
 ) {
     while req_rx.changed().await.is_ok() {
         let Some(req) = req_rx.borrow_and_update().clone() else { continue };
@@ -355,6 +360,9 @@ async fn render_loop(
             }
             Err(_) => return,
         };
+        if slowdown > 0.0 {
+            tokio::time::sleep(start.elapsed().mul_f64(slowdown.min(100.0))).await;
+        }
         stats.span(Span { stage: Stage::Render, timestamp_ns: req.timestamp_ns, start, end: Instant::now() });
         stats.frames_rendered.fetch_add(1, Ordering::Relaxed);
         if out_tx.send(Rendered { req, frames, merged }).await.is_err() {
@@ -417,5 +425,5 @@ fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
         blobs.extend_from_slice(&color);
         blobs.extend_from_slice(&depth);
     }
-    Message::new(Kind::FramePair, &FramePairHeader { timestamp_ns: r.req.timestamp_ns, merged: r.merged, eyes }, blobs)
+    Message::new(Kind::FramePair, &FramePairHeader { timestamp_ns: r.req.timestamp_ns, request: r.req.request, merged: r.merged, eyes }, blobs)
 }

@@ -13,6 +13,8 @@ const HISTORY: usize = 16;
 #[derive(Clone, Debug)]
 pub struct FramePair {
     pub timestamp_ns: u64,
+    /// The id of the request it answers (see [`crate::wire::RenderRequest::request`]).
+    pub request: u64,
     pub eyes: Vec<Frame25D>,
     /// Server-side render and compress time per eye, ms.
     pub render_ms: Vec<f64>,
@@ -61,11 +63,16 @@ impl FrameSlot {
     }
 }
 
-/// Two-server stereo: the newest timestamp for which both slots (one per eye) hold a frame.
-/// Never returns eyes of different timestamps.
+/// Two-server stereo: the newest request for which both slots (one per eye) hold a frame.
+/// A match needs the same request id and the same timestamp, so it never mixes instants.
 pub fn newest_common(left: &FrameSlot, right: &FrameSlot) -> Option<(Arc<FramePair>, Arc<FramePair>)> {
     let (l, r) = (left.recent(), right.recent());
-    l.iter().rev().find_map(|a| r.iter().find(|b| b.timestamp_ns == a.timestamp_ns).map(|b| (a.clone(), b.clone())))
+    l.iter().rev().find_map(|a| r.iter().find(|b| same_instant(a, b)).map(|b| (a.clone(), b.clone())))
+}
+
+/// Whether two servers' pairs answer the same request.
+pub fn same_instant(a: &FramePair, b: &FramePair) -> bool {
+    a.request == b.request && a.timestamp_ns == b.timestamp_ns
 }
 
 #[cfg(test)]
@@ -73,11 +80,11 @@ mod tests {
     use super::*;
 
     fn pair(ts: u64) -> FramePair {
-        FramePair { timestamp_ns: ts, eyes: vec![], render_ms: vec![], compress_ms: vec![], received_ns: 0 }
+        FramePair { timestamp_ns: ts, request: ts, eyes: vec![], render_ms: vec![], compress_ms: vec![], received_ns: 0 }
     }
 
     #[test]
-    fn eyes_match_only_on_equal_timestamps() {
+    fn eyes_match_only_on_equal_requests() {
         let (l, r) = (FrameSlot::new(), FrameSlot::new());
         assert!(newest_common(&l, &r).is_none());
         for ts in [1, 2, 3, 5] {
@@ -89,6 +96,10 @@ mod tests {
         let (a, b) = newest_common(&l, &r).unwrap();
         assert_eq!((a.timestamp_ns, b.timestamp_ns), (2, 2));
         r.store(pair(5));
+        assert_eq!(newest_common(&l, &r).unwrap().0.timestamp_ns, 5);
+        // Same timestamp, another request: not the same instant.
+        l.store(FramePair { request: 99, ..pair(7) });
+        r.store(FramePair { request: 98, ..pair(7) });
         assert_eq!(newest_common(&l, &r).unwrap().0.timestamp_ns, 5);
     }
 }

@@ -72,6 +72,10 @@ pub struct EyeView {
 pub struct RenderRequest {
     /// When the pose was sampled, client clock, ns. Both eyes of the reply carry it.
     pub timestamp_ns: u64,
+    /// The display's request id, echoed in the reply: two servers of one display get the same
+    /// ids, so their frames are matched by it (thesis 6.4). 0 from clients that do not number.
+    #[serde(default)]
+    pub request: u64,
     pub eyes: Vec<EyeView>,
     pub heuristic: DepthHeuristic,
 }
@@ -112,6 +116,9 @@ pub struct EyeFrameHeader {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FramePairHeader {
     pub timestamp_ns: u64,
+    /// The id of the request this pair answers.
+    #[serde(default)]
+    pub request: u64,
     /// Render requests merged away (superseded) since the previous reply.
     pub merged: u64,
     pub eyes: Vec<EyeFrameHeader>,

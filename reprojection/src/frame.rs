@@ -289,6 +289,47 @@ impl Frame25D {
     pub fn window_z(&self, i: usize) -> Option<f64> {
         self.depth.depth(i).map(|d| self.depth_range.window_z(d))
     }
+
+    /// Every `s`-th pixel in each direction: the same view through a viewport `s` times
+    /// smaller, for a display that lowered its internal resolution (its warp cost follows the
+    /// source's pixel count, not the target's). Nearest sampling: each kept pixel is at most
+    /// half a full-resolution pixel from the small pixel's centre.
+    pub fn downsample(&self, s: u32) -> Frame25D {
+        let s = s.max(1);
+        if s == 1 {
+            return self.clone();
+        }
+        let vp = Viewport { l: self.viewport.l / s as f64, b: self.viewport.b / s as f64, w: self.viewport.w / s as f64, h: self.viewport.h / s as f64 };
+        let (w, h) = ((self.width / s).max(1), (self.height / s).max(1));
+        let mut depth = DepthBuffer::new(self.depth.precision(), w as usize * h as usize);
+        let mut color = vec![0u8; w as usize * h as usize * 4];
+        for j in 0..h {
+            let sy = (j * s + s / 2).min(self.height - 1) as usize;
+            for i in 0..w {
+                let sx = (i * s + s / 2).min(self.width - 1) as usize;
+                let (src, dst) = (sy * self.width as usize + sx, (j * w + i) as usize);
+                color[dst * 4..dst * 4 + 4].copy_from_slice(&self.color[src * 4..src * 4 + 4]);
+                depth.set_code(dst, self.depth.code(src));
+            }
+        }
+        Frame25D { width: w, height: h, color, depth, viewport: vp, ..self.clone_header() }
+    }
+
+    /// Everything but the pixel buffers.
+    fn clone_header(&self) -> Frame25D {
+        Frame25D {
+            width: 0,
+            height: 0,
+            color: Vec::new(),
+            depth: DepthBuffer::new(self.depth.precision(), 0),
+            depth_range: self.depth_range,
+            view: self.view,
+            proj: self.proj,
+            viewport: self.viewport,
+            eye: self.eye,
+            timestamp_ns: self.timestamp_ns,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -189,9 +189,11 @@ impl Reprojector {
     }
 }
 
-/// Floor for |v| < 2³¹ without a libm call (baseline x86-64 has no SSE4.1 `roundss`).
+/// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`). Far-off coordinates
+/// clamp to ±2³⁰, off any target, so neither the cast nor the correction can overflow.
 #[inline(always)]
 fn floor_i32(v: f32) -> i32 {
+    let v = v.clamp(-1.0e9, 1.0e9);
     let i = v as i32;
     i - ((i as f32) > v) as i32
 }
@@ -257,7 +259,10 @@ impl<'a> Ctx<'a> {
             let d = (q as f32 - 1.0) * self.inv_steps;
             let p = p0 + self.c2 * d;
             p0 += self.c0;
-            *v = if q == 0 || p.w <= 0.0 {
+            // Clip z in [0, w] is the view volume's depth: a point behind the near plane (or
+            // the eye) is dropped here, before its window x, y can blow up, and so is every
+            // mesh triangle it belongs to. The GPU reprojector applies the same rule.
+            *v = if q == 0 || !(p.w > 0.0 && p.z >= 0.0 && p.z <= p.w) {
                 Vert::NONE
             } else {
                 let inv = 1.0 / p.w;

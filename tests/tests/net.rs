@@ -37,6 +37,7 @@ fn stereo(ts: u64, size: u32) -> RenderRequest {
     };
     RenderRequest {
         timestamp_ns: ts,
+        request: ts,
         eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
         heuristic: DepthHeuristic::Entry,
     }

@@ -3,6 +3,11 @@
 //! `voxwarp view`: the display client against a running `voxwarp serve`.
 
 use super::common::{parse_size, BackendArgs};
+use crate::viewer::core::eye::CpuEye;
+use crate::viewer::core::headless::{self, Poses, Report};
+use crate::viewer::core::session::{LockstepDepth, Session};
+use crate::viewer::core::{DisplayCore, Layout};
+use crate::viewer::powerwall::{Head, Wall};
 use crate::viewer::{self, path::Walk, HeadlessOptions};
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
@@ -11,10 +16,17 @@ use net::link::LinkParams;
 use net::server::{Server, ServerConfig};
 use render_backend::catalog::VolumeCatalog;
 use render_backend::RenderSettings;
-use reprojection::{Catalog, DepthHeuristic, Viewport};
+use reprojection::reproject::Method;
+use reprojection::{Catalog, DepthHeuristic, FrameSource, Viewport};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnOff {
+    On,
+    Off,
+}
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
@@ -53,15 +65,27 @@ pub struct DisplayArgs {
     /// file:PATH (a recorded trace of `SECONDS 6d …` lines).
     #[arg(long, default_value = "builtin:walk")]
     pub trace: String,
-    /// Frame size WxH.
-    #[arg(long, default_value = "640x360")]
-    pub size: String,
+    /// Frame size WxH (default 640x360 headless; the window opens at 1280x720 and the frames
+    /// follow its size).
+    #[arg(long)]
+    pub size: Option<String>,
+    /// Let the display give up quality before it misses a vsync (mesh → points → half and
+    /// quarter internal resolution), and take it back when there is room.
+    #[arg(long, value_enum, default_value = "on")]
+    pub adapt: OnOff,
+    /// Two servers: how many requests the faster may run ahead of the slower (auto or 1..=64).
+    #[arg(long, default_value = "auto")]
+    pub lockstep_depth: LockstepDepth,
+    /// Threads of the display's own pool (default: every core; in-process servers render at a
+    /// lower priority, so they take what the display leaves).
+    #[arg(long)]
+    pub display_threads: Option<usize>,
     /// Reprojection method: points (the thesis) or mesh.
     #[arg(long, default_value = "mesh")]
-    pub method: String,
+    pub method: Method,
     /// Depth heuristic the frames carry.
     #[arg(long, default_value = "relative-threshold")]
-    pub heuristic: String,
+    pub heuristic: DepthHeuristic,
     /// Show the newest frame as it arrived, without hiding latency, for comparison.
     #[arg(long)]
     pub no_reprojection: bool,
@@ -84,6 +108,10 @@ pub struct DisplayArgs {
 }
 
 impl DisplayArgs {
+    fn size(&self, default: (u32, u32)) -> Result<(u32, u32)> {
+        self.size.as_deref().map_or(Ok(default), parse_size)
+    }
+
     fn headless_options(&self) -> Result<HeadlessOptions> {
         let vsync = self.vsync.unwrap_or(90.0);
         anyhow::ensure!([60.0, 90.0, 120.0].contains(&vsync), "--vsync must be 60, 90 or 120");
@@ -92,42 +120,34 @@ impl DisplayArgs {
             self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
             "--latency 0..=10000 ms, --jitter 0..=1"
         );
+        anyhow::ensure!(self.display_threads.is_none_or(|t| (1..=256).contains(&t)), "--display-threads 1..=256");
         if self.trace != "builtin:walk" && self.mode != Mode::Powerwall {
             bail!(
                 "--trace {}: tracked heads (udp:ADDR:PORT, file:PATH) need --mode powerwall; use builtin:walk",
                 self.trace
             );
         }
-        let (w, h) = parse_size(&self.size)?;
+        let (w, h) = self.size((640, 360))?;
         Ok(HeadlessOptions {
             vsync_hz: vsync,
             seconds: self.seconds,
             viewport: Viewport::new(w, h),
-            method: self.method.parse()?,
-            reproject: !self.no_reprojection,
             out: self.out.clone(),
             latency_ms: self.latency,
             sample_every: ((self.seconds * vsync) as usize / 24).max(1),
-            display_threads: 1,
         })
     }
 
-    /// The powerwall of `--config` (or the built-in one), its head source (`--trace` overrides
-    /// the file's tracker), and the options with 120 Hz for frame-sequential unless `--vsync`.
-    fn powerwall(&self) -> Result<(viewer::powerwall::Wall, viewer::powerwall::Head, HeadlessOptions)> {
-        use viewer::powerwall::{Head, Output, Wall};
+    /// The powerwall of `--config` (or the built-in one) and its head source (`--trace`
+    /// overrides the file's tracker).
+    fn powerwall(&self) -> Result<(Wall, Head)> {
         let wall = match &self.config {
             Some(p) => Wall::load(p)?,
             None => Wall::default_wall(),
         };
         let source = if self.trace != "builtin:walk" { self.trace.clone() } else { wall.tracker.clone() };
         let head = Head::from_source(&source, wall.body)?;
-        let mut opts = self.headless_options()?;
-        if self.vsync.is_none() && wall.output == Output::FrameSequential {
-            opts.vsync_hz = 120.0;
-            opts.sample_every = ((opts.seconds * 120.0) as usize / 24).max(1);
-        }
-        Ok((wall, head, opts))
+        Ok((wall, head))
     }
 
     fn link(&self) -> LinkParams {
@@ -138,80 +158,123 @@ impl DisplayArgs {
         }
     }
 
-    /// Whether to run headless, saying why when falling back.
-    fn resolve_headless(&self) -> Result<bool> {
-        match (self.mode, self.headless) {
-            (Mode::Headless, _) | (_, true) => Ok(true),
-            (Mode::Powerwall, _) if viewer::window::display_available() => Ok(false),
-            (Mode::Powerwall, _) => {
-                eprintln!(
-                    "voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless"
-                );
-                Ok(true)
-            }
-            // OpenXR falls back to the desktop mode (it says so itself when it does).
-            (Mode::Desktop | Mode::Openxr, false) if viewer::window::display_available() => Ok(false),
-            (Mode::Openxr, false) => Ok(true),
-            (Mode::Desktop, false) => {
-                eprintln!(
-                    "voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless"
-                );
-                Ok(true)
-            }
-        }
+    fn client_config(&self, addr: std::net::SocketAddr) -> ClientConfig {
+        let link = self.link();
+        ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(addr) }
     }
 
-    /// Runs an OpenXR session when `--mode openxr`: `Ok(true)` when it ran, `Ok(false)` to go
-    /// on in the desktop mode (after a one-line reason), an error with `--no-fallback`.
-    fn try_openxr(&self, client: &Client) -> Result<bool> {
-        if self.mode != Mode::Openxr {
-            return Ok(false);
+    fn display_threads(&self) -> usize {
+        self.display_threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+
+    /// Whether a window can be tried, saying why not when falling back.
+    fn window_possible(&self) -> bool {
+        if self.mode == Mode::Headless || self.headless {
+            return false;
         }
-        let opts = viewer::xr::XrOptions {
+        let ok = viewer::window::display_available();
+        if !ok {
+            eprintln!("voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless");
+        }
+        ok
+    }
+
+    fn xr_options(&self) -> viewer::xr::XrOptions {
+        viewer::xr::XrOptions {
             frames: self.xr_frames,
-            method: self.method.parse()?,
-            heuristic: self.heuristic.parse()?,
+            method: self.method,
+            heuristic: self.heuristic,
             distance: 0.8,
             size: 0.5,
             out: self.out.clone(),
-        };
-        match viewer::xr::run(client, &opts) {
-            Ok(r) => {
-                println!(
-                    "openxr: {} frames ({} rendered, {} with a stereo pair) on {}, {}x{} per eye; frame age p50 {:.0} ms",
-                    r["frames"], r["rendered_frames"], r["frames_with_pair"], r["runtime"], r["width"], r["height"],
-                    r["frame_age_ms"]["p50"].as_f64().unwrap_or(f64::NAN)
-                );
-                println!("wrote {}", self.out.join("report.json").display());
-                Ok(true)
-            }
-            Err(viewer::xr::XrError::Unavailable(why)) if self.no_fallback => {
-                bail!("OpenXR unavailable: {why} (--no-fallback given)")
-            }
-            Err(viewer::xr::XrError::Unavailable(why)) => {
-                eprintln!("voxwarp: OpenXR unavailable: {why}: falling back to the desktop mode");
-                Ok(false)
-            }
-            Err(viewer::xr::XrError::Failed(e)) => Err(e.context("OpenXR session")),
+            adapt: self.adapt == OnOff::On,
         }
     }
 
     fn window_options(&self, radius: f64, tf: &str) -> Result<viewer::window::WindowOptions> {
-        let (w, h) = parse_size(&self.size)?;
+        let (w, h) = self.size((1280, 720))?;
         let mut tfs = vec![tf.to_string()];
         tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| t.to_string()));
         Ok(viewer::window::WindowOptions {
             size: (w.max(320), h.max(240)),
             reproject_on: self.reproject_on,
             radius,
-            heuristic: self.heuristic.parse()?,
-            method: self.method.parse()?,
+            heuristic: self.heuristic,
+            method: self.method,
             tfs,
             latency_ms: self.latency,
             jitter: self.jitter,
             seconds: self.window_seconds,
+            adapt: self.adapt == OnOff::On,
+            lockstep: self.lockstep_depth,
+            display_threads: self.display_threads(),
+            out: self.out.clone(),
         })
     }
+}
+
+/// What a display needs besides its clients: the scene's size, ground truth, a server counter.
+struct Scene<'a> {
+    radius: f64,
+    tf: String,
+    truth: Option<&'a dyn FrameSource>,
+    server_frames: Box<dyn Fn() -> u64 + 'a>,
+}
+
+/// The one fallback chain of every display: OpenXR → window → headless.
+fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()> {
+    let stereo = if d.mode == Mode::Powerwall { Some(d.powerwall()?) } else { None };
+    if d.mode == Mode::Openxr {
+        anyhow::ensure!(clients.len() == 1, "--mode openxr takes one stereo server");
+        match viewer::xr::run(clients[0], &d.xr_options()) {
+            Ok(r) => {
+                println!(
+                    "openxr: {} frames ({} rendered, {} with a stereo pair) on {}, {}x{} per eye; frame age p50 {:.0} ms; {} mismatches",
+                    r.frames, r.rendered_frames, r.frames_with_pair, r.runtime, r.width, r.height, r.frame_age_ms.p50,
+                    r.stereo.mismatches
+                );
+                println!("wrote {}", d.out.join("report.json").display());
+                return Ok(());
+            }
+            Err(viewer::xr::XrError::Unavailable(why)) if d.no_fallback => {
+                bail!("OpenXR unavailable: {why} (--no-fallback given)")
+            }
+            Err(viewer::xr::XrError::Unavailable(why)) => {
+                eprintln!("voxwarp: OpenXR unavailable: {why}: falling back to the desktop mode")
+            }
+            Err(viewer::xr::XrError::Failed(e)) => return Err(e.context("OpenXR session")),
+        }
+    }
+    if d.window_possible() {
+        let st = stereo.as_ref().map(|(wall, head)| viewer::window::Stereo { wall, head });
+        match viewer::window::run(clients, d.window_options(scene.radius, &scene.tf)?, st) {
+            Ok(()) => return Ok(()),
+            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
+        }
+    }
+    let mut o = d.headless_options()?;
+    let (layout, poses) = match &stereo {
+        Some((wall, head)) => {
+            if d.vsync.is_none() && wall.output == viewer::powerwall::Output::FrameSequential {
+                o.vsync_hz = 120.0;
+                o.sample_every = ((o.seconds * 120.0) as usize / 24).max(1);
+            }
+            (wall.output.layout(), Poses::Wall { wall, head })
+        }
+        None => (Layout::Mono, Poses::Walk(Walk { radius: scene.radius })),
+    };
+    println!(
+        "voxwarp: headless {} at {} Hz for {} s, {} server(s), simulated {} ms round trip",
+        layout.name(), o.vsync_hz, o.seconds, clients.len(), d.latency
+    );
+    let session = Session::new(clients.to_vec(), layout.stereo(), d.heuristic, d.lockstep_depth);
+    let eyes = (0..if layout.stereo() { 2 } else { 1 }).map(|_| CpuEye::default()).collect();
+    let mut core =
+        DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
+    core.reproject = !d.no_reprojection;
+    let report = headless::run(&mut core, &poses, scene.truth, scene.server_frames, &o)?;
+    report_summary(&report, &o.out);
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -226,31 +289,82 @@ pub struct DemoArgs {
     /// Render servers: 1 (2 = one per eye comes with stereo).
     #[arg(long, default_value_t = 1)]
     pub servers: u32,
+    /// Makes the right eye's server (with --servers 2) slower by this fraction of its render
+    /// time: a test of the lockstep between unequal servers.
+    #[arg(long, default_value_t = 0.0)]
+    pub slowdown_right: f64,
     #[command(flatten)]
     pub backend: BackendArgs,
 }
 
-fn report_summary(r: &serde_json::Value, out: &std::path::Path) {
+fn report_summary(r: &Report, out: &std::path::Path) {
     println!(
-        "displayed {} frames at {} Hz, {} missed vsyncs; frame age p50 {:.0} ms, p99 {:.0} ms; server {:.1} fps; PSNR p50 {:.1} dB; holes p50 {:.1}%",
-        r["displayed_frames"], r["vsync_hz"], r["missed_vsyncs"],
-        r["frame_age_ms"]["p50"].as_f64().unwrap_or(f64::NAN), r["frame_age_ms"]["p99"].as_f64().unwrap_or(f64::NAN),
-        r["server_fps"].as_f64().unwrap_or(f64::NAN), r["psnr_db"]["p50"].as_f64().unwrap_or(f64::NAN),
-        100.0 * r["holes_fraction"]["p50"].as_f64().unwrap_or(f64::NAN),
+        "displayed {} frames at {} Hz, {} missed vsyncs; frame age p50 {:.0} ms, p99 {:.0} ms; server {:.1} fps; PSNR p50 {:.1} dB (stale {:.1} dB); holes p50 {:.1}%; quality {}",
+        r.displayed_frames, r.vsync_hz, r.missed_vsyncs, r.frame_age_ms.p50, r.frame_age_ms.p99, r.server_fps,
+        r.psnr_db.p50, r.psnr_no_reprojection_db.p50, 100.0 * r.holes_fraction.p50, r.quality.final_level,
     );
-    println!("wrote {}", out.join("report.json").display());
+    if let Some(s) = &r.stereo {
+        println!(
+            "stereo {}: matched {:.1}% of vsyncs, {} mismatches, {} stale pairs shown, {} unmatched, eye order {}",
+            s.output, 100.0 * s.stats.matched_fraction, s.stats.mismatches, s.stats.stale_pairs_shown, s.unmatched_pairs,
+            s.stats.eye_order
+        );
+    }
+    println!("wrote {} and frames.jsonl", out.join("report.json").display());
+}
+
+/// In-process render servers on loopback, on a runtime of their own whose threads (and the
+/// global rayon pool they render on) run at render priority, and one client per server.
+struct Local {
+    servers: Vec<Server>,
+    clients: Vec<Client>,
+    server_rt: tokio::runtime::Runtime,
+    _client_rt: tokio::runtime::Runtime,
+}
+
+impl Local {
+    fn start(n: u32, catalog: Arc<VolumeCatalog>, d: &DisplayArgs, slowdown_right: f64) -> Result<Self> {
+        let server_rt = crate::priority::server_runtime()?;
+        let client_rt = tokio::runtime::Runtime::new()?;
+        let mut servers = Vec::new();
+        for k in 0..n {
+            let slowdown = if k == 1 { slowdown_right } else { 0.0 };
+            let cfg = ServerConfig { bind: "127.0.0.1:0".parse()?, slowdown, ..ServerConfig::default() };
+            servers.push(server_rt.block_on(Server::start(cfg, catalog.clone()))?);
+        }
+        let clients = {
+            let _g = client_rt.enter();
+            // Each eye's link jitters on its own.
+            (0..n as u64)
+                .zip(&servers)
+                .map(|(k, s)| Client::spawn(ClientConfig { link_seed: 1 + 2 * k, ..d.client_config(s.local_addr()) }))
+                .collect()
+        };
+        Ok(Self { servers, clients, server_rt, _client_rt: client_rt })
+    }
+
+    fn shutdown(self) {
+        drop(self.clients);
+        for s in self.servers {
+            self.server_rt.block_on(s.shutdown());
+        }
+    }
 }
 
 pub fn demo(a: DemoArgs) -> Result<()> {
+    // Before anything touches the global pool: the servers render there, below the display.
+    crate::priority::lower_global_render_pool();
     if !matches!(a.servers, 1 | 2) {
         bail!("--servers {} must be 1 or 2 (one per eye)", a.servers);
     }
     if a.servers == 2 && a.display.mode != Mode::Powerwall {
         bail!("--servers 2 (one server per eye) needs a stereo mode: --mode powerwall");
     }
-    let headless = a.display.resolve_headless()?;
-    let opts = a.display.headless_options()?;
-    let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
+    // Flags are checked before anything starts.
+    a.display.headless_options()?;
+    if a.display.mode == Mode::Powerwall {
+        a.display.powerwall()?;
+    }
     let volume = a.volume.clone().unwrap_or_else(|| {
         if render_backend::io::brainsmall_path().exists() {
             "brainsmall".into()
@@ -269,107 +383,21 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     let truth =
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
-    let rt = tokio::runtime::Runtime::new()?;
-    if a.display.mode == Mode::Powerwall {
-        return powerwall_demo(&a, &rt, catalog, &*truth, heuristic, headless, radius);
-    }
-    let server =
-        rt.block_on(Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog))?;
-    let link = a.display.link();
-    let client = {
-        let _g = rt.enter();
-        Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(server.local_addr()) })
+    anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
+    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right)?;
+    println!("voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip", a.servers, a.display.latency);
+    let stats: Vec<_> = local.servers.iter().map(|s| s.stats().clone()).collect();
+    let refs: Vec<&Client> = local.clients.iter().collect();
+    let scene = Scene {
+        radius,
+        tf: a.tf.clone(),
+        truth: Some(&*truth),
+        server_frames: Box::new(move || stats.iter().map(|s| s.frames_rendered.load(Ordering::Relaxed)).sum()),
     };
-    if a.display.try_openxr(&client)? {
-        drop(client);
-        rt.block_on(server.shutdown());
-        return Ok(());
-    }
-    if !headless {
-        println!("voxwarp demo: {volume} through a simulated {} ms link, in a window", a.display.latency);
-        match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
-            Ok(()) => {
-                drop(client);
-                rt.block_on(server.shutdown());
-                return Ok(());
-            }
-            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
-        }
-    }
-    println!(
-        "voxwarp demo: {volume} through a simulated {} ms link, headless at {} Hz for {} s",
-        a.display.latency, opts.vsync_hz, opts.seconds
-    );
-    let stats = server.stats().clone();
-    let report = viewer::run_headless(
-        &client,
-        Walk { radius },
-        Some(&*truth),
-        heuristic,
-        || stats.frames_rendered.load(Ordering::Relaxed),
-        &opts,
-    )?;
-    drop(client);
-    rt.block_on(server.shutdown());
-    report_summary(&report.json, &opts.out);
-    Ok(())
-}
-
-/// Head-tracked stereo on a simulated powerwall: one stereo server, or one server per eye.
-fn powerwall_demo(
-    a: &DemoArgs,
-    rt: &tokio::runtime::Runtime,
-    catalog: Arc<VolumeCatalog>,
-    truth: &dyn reprojection::FrameSource,
-    heuristic: DepthHeuristic,
-    headless: bool,
-    radius: f64,
-) -> Result<()> {
-    let (wall, head, opts) = a.display.powerwall()?;
-    let source = if a.display.trace != "builtin:walk" { &a.display.trace } else { &wall.tracker };
-    let mut servers = Vec::new();
-    for _ in 0..a.servers {
-        servers.push(rt.block_on(Server::start(
-            ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() },
-            catalog.clone(),
-        ))?);
-    }
-    let link = a.display.link();
-    let clients: Vec<Client> = {
-        let _g = rt.enter();
-        servers
-            .iter()
-            .map(|s| Client::spawn(ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(s.local_addr()) }))
-            .collect()
-    };
-    println!(
-        "voxwarp demo: powerwall {:?}, {} server(s), head from {source}, {} Hz for {} s",
-        wall.output, a.servers, opts.vsync_hz, opts.seconds
-    );
-    let refs: Vec<&Client> = clients.iter().collect();
-    if !headless {
-        let stereo = viewer::window::Stereo { wall: &wall, head: &head, clients: &refs };
-        let wopts = a.display.window_options(radius, &a.tf)?;
-        match viewer::window::run_with(refs[0], wopts, Some(stereo)) {
-            Ok(()) => return Ok(()),
-            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
-        }
-    }
-    let report = viewer::powerwall::run_headless(&refs, &wall, &head, Some(truth), heuristic, &opts)?;
+    let r = display(&a.display, &refs, scene);
     drop(refs);
-    drop(clients);
-    for s in servers {
-        rt.block_on(s.shutdown());
-    }
-    report_summary(&report, &opts.out);
-    println!(
-        "stereo: {} eye timestamp mismatches, {} unmatched, {} dropped; eye order {}",
-        report["stereo"]["eye_timestamp_mismatches"],
-        report["stereo"]["unmatched_pairs"],
-        report["stereo"]["dropped_pairs"],
-        report["stereo"]["eye_order"]
-    );
-    Ok(())
+    local.shutdown();
+    r
 }
 
 #[derive(clap::Args)]
@@ -393,9 +421,7 @@ pub struct ViewArgs {
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
-    let headless = a.display.resolve_headless()?;
-    let opts = a.display.headless_options()?;
-    let heuristic: DepthHeuristic = a.display.heuristic.parse()?;
+    a.display.headless_options()?;
     use std::net::ToSocketAddrs;
     let addr = a
         .connect
@@ -421,51 +447,21 @@ pub fn view(a: ViewArgs) -> Result<()> {
         None => 0.87,
     };
     let rt = tokio::runtime::Runtime::new()?;
-    let link = a.display.link();
     let client = {
         let _g = rt.enter();
         Client::spawn(ClientConfig {
-            uplink: link,
-            downlink: link,
             token: a.token.clone(),
             scene: a.scene.clone(),
             tf: Some(a.tf.clone()),
-            ..ClientConfig::new(addr)
+            ..a.display.client_config(addr)
         })
     };
-    if a.display.mode == Mode::Powerwall {
-        // One stereo server: both eyes in every request, matched by construction.
-        let (wall, head, opts) = a.display.powerwall()?;
-        let refs = [&client];
-        if !headless {
-            let stereo = viewer::window::Stereo { wall: &wall, head: &head, clients: &refs };
-            match viewer::window::run_with(&client, a.display.window_options(radius, &a.tf)?, Some(stereo)) {
-                Ok(()) => return Ok(()),
-                Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
-            }
-        }
-        let report = viewer::powerwall::run_headless(&refs, &wall, &head, truth.as_deref(), heuristic, &opts)?;
-        report_summary(&report, &opts.out);
-        return Ok(());
-    }
-    if a.display.try_openxr(&client)? {
-        return Ok(());
-    }
-    if !headless {
-        match viewer::window::run(&client, a.display.window_options(radius, &a.tf)?) {
-            Ok(()) => return Ok(()),
-            Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
-        }
-    }
     let stats = client.stats().clone();
-    let report = viewer::run_headless(
-        &client,
-        Walk { radius },
-        truth.as_deref(),
-        heuristic,
-        || stats.pairs_received.load(Ordering::Relaxed),
-        &opts,
-    )?;
-    report_summary(&report.json, &opts.out);
-    Ok(())
+    let scene = Scene {
+        radius,
+        tf: a.tf.clone(),
+        truth: truth.as_deref(),
+        server_frames: Box::new(move || stats.pairs_received.load(Ordering::Relaxed)),
+    };
+    display(&a.display, &[&client], scene)
 }

@@ -20,25 +20,14 @@
 //! body = 0
 //! ```
 
+use super::core::Layout;
 use super::tracker::{Pose, UdpTracker};
-use super::{HeadlessOptions, VsyncClock};
-use crate::machine;
-use crate::output::{percentile, write_json, write_rgba_png};
 use anyhow::{bail, Context, Result};
 use glam::{DMat3, DMat4, DVec3};
-use net::client::Client;
-use net::slot::{newest_common, FramePair};
-use net::wire::{EyeView, RenderRequest};
 use reprojection::camera::{eye_positions, Screen};
-use reprojection::metrics::{hole_fraction, rectified_psnr};
-use reprojection::reproject::Reprojector;
-use reprojection::{Camera, DepthHeuristic, Eye, FrameSource, Viewport};
+use reprojection::{Camera, Viewport};
 use serde::Deserialize;
-use serde_json::json;
-use std::collections::HashSet;
 use std::path::Path;
-use std::sync::Arc;
-use std::time::{Duration, Instant};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Output {
@@ -50,10 +39,14 @@ pub enum Output {
 
 impl Output {
     pub fn name(self) -> &'static str {
+        self.layout().name()
+    }
+
+    pub fn layout(self) -> Layout {
         match self {
-            Output::FrameSequential => "frame-sequential",
-            Output::SideBySide => "side-by-side",
-            Output::TopBottom => "top-bottom",
+            Output::FrameSequential => Layout::FrameSequential,
+            Output::SideBySide => Layout::SideBySide,
+            Output::TopBottom => Layout::TopBottom,
         }
     }
 }
@@ -263,160 +256,4 @@ impl Head {
             }
         }
     }
-}
-
-fn eye_view(eye: Eye, c: &Camera) -> EyeView {
-    EyeView { eye, view: c.view, proj: c.proj, viewport: c.viewport }
-}
-
-/// Asks for both eyes at `ts`: one stereo request, or one request per eye-server.
-pub(crate) fn request_stereo(clients: &[&Client], ts: u64, cams: &[Camera; 2], heuristic: DepthHeuristic) {
-    match clients {
-        [one] => one.request(RenderRequest {
-            timestamp_ns: ts,
-            eyes: vec![eye_view(Eye::Left, &cams[0]), eye_view(Eye::Right, &cams[1])],
-            heuristic,
-        }),
-        _ => {
-            for (k, c) in clients.iter().enumerate() {
-                let eye = if k == 0 { Eye::Left } else { Eye::Right };
-                c.request(RenderRequest { timestamp_ns: ts, eyes: vec![eye_view(eye, &cams[k])], heuristic });
-            }
-        }
-    }
-}
-
-/// Both eyes for `ts`, from one stereo server or from two (one per eye), matched by timestamp.
-pub(crate) fn matched(clients: &[&Client]) -> Option<(Arc<FramePair>, usize, Arc<FramePair>, usize)> {
-    match clients {
-        [one] => one.slot().latest().filter(|p| p.eyes.len() == 2).map(|p| (p.clone(), 0, p, 1)),
-        [l, r] => newest_common(l.slot(), r.slot()).map(|(a, b)| (a, 0, b, 0)),
-        _ => None,
-    }
-}
-
-/// The stereo display loop on a simulated vsync clock; writes both eyes and report.json.
-pub fn run_headless(
-    clients: &[&Client],
-    wall: &Wall,
-    head: &Head,
-    truth: Option<&dyn FrameSource>,
-    heuristic: DepthHeuristic,
-    o: &HeadlessOptions,
-) -> Result<serde_json::Value> {
-    anyhow::ensure!(matches!(clients.len(), 1 | 2), "one stereo server or one server per eye");
-    let clock = clients[0];
-    let vp = o.viewport;
-    let period = Duration::from_secs_f64(1.0 / o.vsync_hz);
-    let request = |ts: u64, cams: &[Camera; 2]| request_stereo(clients, ts, cams, heuristic);
-    // Wait, outside the measured run, for a first matched pair. Two servers share the clock of
-    // the first client: both got the same timestamps.
-    let first = Instant::now();
-    while matched(clients).is_none() {
-        anyhow::ensure!(first.elapsed() < Duration::from_secs(60), "no matched stereo pair within 60 s");
-        request(clock.now_ns(), &wall.eyes(&head.pose(0.0), vp));
-        std::thread::sleep(period);
-    }
-    let mut rps = [Reprojector::new(), Reprojector::new()];
-    let ticks = (o.seconds * o.vsync_hz).round() as usize;
-    let (mut displayed, mut mismatches) = (0usize, 0usize);
-    let mut ages = [Vec::new(), Vec::new()];
-    let mut seen: [HashSet<u64>; 2] = Default::default();
-    let mut shown_ts = HashSet::new();
-    let mut psnr = [Vec::new(), Vec::new()];
-    let mut holes = Vec::new();
-    let mut samples = Vec::new();
-    let mut sample: Option<[Vec<u8>; 2]> = None;
-    let mut vsync = VsyncClock::new(o.vsync_hz);
-    let start_ns = clock.now_ns();
-    while vsync.tick < ticks {
-        vsync.wait();
-        let k = vsync.tick;
-        let due_ns = start_ns + vsync.offset().as_nanos() as u64;
-        let cams = wall.eyes(&head.pose(k as f64 / o.vsync_hz), vp);
-        request(due_ns, &cams);
-        for (e, c) in clients.iter().enumerate() {
-            seen[if clients.len() == 2 { e } else { 0 }].extend(c.slot().recent().iter().map(|p| p.timestamp_ns));
-        }
-        let (lp, li, rp, ri) = matched(clients).expect("matched once, the slots never empty");
-        let (lf, rf) = (&lp.eyes[li], &rp.eyes[ri]);
-        mismatches += (lf.timestamp_ns != rf.timestamp_ns) as usize;
-        shown_ts.insert(lf.timestamp_ns);
-        // Frame-sequential shows one eye per vsync, left on even vsyncs; packed modes both.
-        let eyes: &[usize] = match wall.output {
-            Output::FrameSequential => &[k % 2][..],
-            _ => &[0, 1],
-        };
-        let take_sample = k % o.sample_every.max(1) == 0;
-        for &e in eyes {
-            let f = if e == 0 { lf } else { rf };
-            ages[e].push(due_ns.saturating_sub(f.timestamp_ns) as f64 * 1e-6);
-            let img = rps[e].reproject(f, &cams[e], o.method);
-            if take_sample && samples.len() < 48 {
-                samples.push((e, cams[e], img.color.clone(), img.hole.clone()));
-            }
-        }
-        if take_sample && sample.is_none() && k > ticks / 2 {
-            sample =
-                Some([0, 1].map(|e| rps[e].reproject(if e == 0 { lf } else { rf }, &cams[e], o.method).color.clone()));
-        }
-        displayed += 1;
-        vsync.end_tick();
-    }
-    let (elapsed, missed) = (vsync.elapsed(), vsync.missed);
-    // Quality against ground truth, after the run so it cannot disturb the loop.
-    if let Some(t) = truth {
-        for (e, cam, color, hole) in &samples {
-            let gt = t.render_frame(cam, heuristic).map_err(anyhow::Error::msg)?;
-            psnr[*e].push(rectified_psnr(color, hole, &gt.color));
-            holes.push(hole_fraction(hole, |i| !gt.depth.is_hole(i)));
-        }
-    }
-    std::fs::create_dir_all(&o.out)?;
-    if let Some([l, r]) = &sample {
-        let (w, h) = (vp.width() as usize, vp.height() as usize);
-        write_rgba_png(&o.out.join("left.png"), w as u32, h as u32, l)?;
-        write_rgba_png(&o.out.join("right.png"), w as u32, h as u32, r)?;
-        let packed: Vec<u8> = match wall.output {
-            Output::TopBottom => l.iter().chain(r).copied().collect(),
-            _ => (0..h)
-                .flat_map(|row| l[row * w * 4..(row + 1) * w * 4].iter().chain(&r[row * w * 4..(row + 1) * w * 4]))
-                .copied()
-                .collect(),
-        };
-        let (pw, ph) = if wall.output == Output::TopBottom { (w, 2 * h) } else { (2 * w, h) };
-        write_rgba_png(&o.out.join("packed.png"), pw as u32, ph as u32, &packed)?;
-    }
-    // Timestamps one eye received that the other never did: only possible with two servers.
-    let unmatched = if clients.len() == 2 { seen[0].symmetric_difference(&seen[1]).count() } else { 0 };
-    let received = seen[0].len().max(seen[1].len());
-    let age =
-        |a: &mut Vec<f64>| json!({"p50": percentile(a, 0.5), "p95": percentile(a, 0.95), "p99": percentile(a, 0.99)});
-    let mut all_ages: Vec<f64> = ages.iter().flatten().copied().collect();
-    let all_psnr: Vec<f64> = psnr.iter().flatten().copied().filter(|p| p.is_finite()).collect();
-    let report = json!({
-        "displayed_frames": displayed,
-        "missed_vsyncs": missed,
-        "vsync_hz": o.vsync_hz,
-        "frame_age_ms": age(&mut all_ages),
-        "server_fps": received as f64 / elapsed,
-        "display_fps": displayed as f64 / elapsed,
-        "latency_ms": o.latency_ms,
-        "psnr_db": {"p50": percentile(&mut all_psnr.clone(), 0.5), "min": all_psnr.iter().copied().fold(f64::INFINITY, f64::min)},
-        "holes_fraction": {"p50": percentile(&mut holes.clone(), 0.5), "max": holes.iter().copied().fold(0.0, f64::max)},
-        "stereo": {
-            "unmatched_pairs": unmatched,
-            "dropped_pairs": received.saturating_sub(shown_ts.len()),
-            "eye_timestamp_mismatches": mismatches,
-            "eye_order": "left-first",
-            "output": wall.output.name(),
-            "servers": clients.len(),
-            "frame_age_ms_left": age(&mut ages[0]),
-            "frame_age_ms_right": age(&mut ages[1]),
-        },
-        "width": vp.width(), "height": vp.height(),
-        "machine": machine::machine(), "version": machine::VERSION,
-    });
-    write_json(&o.out.join("report.json"), &report)?;
-    Ok(report)
 }

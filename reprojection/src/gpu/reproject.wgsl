@@ -36,7 +36,8 @@ fn warp(col: u32, row: u32) -> Warped {
     let d = (f32(q) - 1.0) * P.src.z;
     let win = vec2f(P.src.x + f32(col) + 0.5, P.src.y - f32(row) - 0.5);
     let c = P.to_clip * vec4f(win, d, 1.0);
-    return Warped(c, d, q != 0u && c.w > 0.0);
+    // In front of the near plane and before the far one (clip z in [0, w]), as the CPU rule.
+    return Warped(c, d, q != 0u && c.w > 0.0 && c.z >= 0.0 && c.z <= c.w);
 }
 
 @vertex

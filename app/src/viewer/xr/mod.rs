@@ -2,27 +2,29 @@
 //!
 //! - [`seam`]: the loop's logic without a runtime (poses, fovs, timestamps, lifecycle);
 //! - [`vulkan`]: XR_KHR_vulkan_enable2 interop with wgpu (all the `unsafe`);
-//! - this module: the frame loop. Every frame: xrWaitFrame's predicted display time locates the
-//!   views and stamps the stereo request; the newest matched pair is reprojected on the GPU into
-//!   each eye's swapchain image; xrEndFrame submits a projection layer, with depth
-//!   (XR_KHR_composition_layer_depth) where the runtime offers it.
+//! - this module: the display core's OpenXR driver, in named steps: [`XrApp::open`],
+//!   [`XrApp::poll_events`], `xrWaitFrame`, [`XrApp::locate`] (the predicted display time
+//!   locates the views and stamps the stereo request), the core's `begin` (request and match),
+//!   [`XrApp::draw_eyes`] (the GPU warp into each eye's swapchain image), and [`end_frame`]
+//!   (a projection layer, with depth where the runtime offers XR_KHR_composition_layer_depth).
 
 pub mod seam;
 mod vulkan;
 
-use super::powerwall::{matched, request_stereo};
+use super::core::eye::GpuEye;
+use super::core::log::{StereoStats, P3};
+use super::core::session::{LockstepDepth, Session};
+use super::core::{DisplayCore, Layout, Tick};
 use crate::machine;
-use crate::output::{percentile, write_json};
+use crate::output::write_serialized;
 use anyhow::{anyhow, Context, Result};
 use ash::vk::{self, Handle};
 use glam::{DQuat, DVec3};
 use net::client::Client;
 use openxr as xr;
-use reprojection::gpu::GpuReprojector;
 use reprojection::reproject::Method;
 use reprojection::{DepthHeuristic, Fov, Viewport};
 use seam::{Lifecycle, Step, XrState, XrView};
-use serde_json::json;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -39,6 +41,8 @@ pub struct XrOptions {
     pub distance: f64,
     pub size: f64,
     pub out: PathBuf,
+    /// Let the governor step down (mesh → points) when the frame work nears the budget.
+    pub adapt: bool,
 }
 
 /// Why a session did not run.
@@ -106,232 +110,378 @@ fn color_format(offered: &[u32]) -> Option<(u32, wgpu::TextureFormat)> {
     .map(|(f, w)| (f.as_raw() as u32, w))
 }
 
-struct Eye {
+/// One eye's swapchains (color, and depth where the runtime takes depth layers).
+struct EyeChain {
     swapchain: xr::Swapchain<xr::Vulkan>,
     images: Vec<wgpu::Texture>,
     depth: Option<(xr::Swapchain<xr::Vulkan>, Vec<wgpu::Texture>)>,
-    reprojector: GpuReprojector,
-    shown_ts: Option<u64>,
 }
 
-/// Runs one session against `client` (one stereo server) and writes `report.json`.
-pub fn run(client: &Client, o: &XrOptions) -> Result<serde_json::Value, XrError> {
-    // SAFETY: the Khronos loader conforms to the OpenXR spec (Debian's libopenxr-loader1).
-    let entry = unsafe { xr::Entry::load(&()) }.map_err(|e| {
-        XrError::Unavailable(format!(
-            "cannot load the OpenXR loader libopenxr_loader.so.1 ({e}); install libopenxr-loader1"
-        ))
-    })?;
-    let offered = entry.enumerate_extensions().map_err(unavailable("xrEnumerateInstanceExtensionProperties"))?;
-    if !offered.khr_vulkan_enable2 {
-        return Err(XrError::Unavailable("the runtime does not offer XR_KHR_vulkan_enable2 (Vulkan)".into()));
-    }
-    let mut exts = xr::ExtensionSet::default();
-    exts.khr_vulkan_enable2 = true;
-    exts.khr_composition_layer_depth = offered.khr_composition_layer_depth;
-    let app = xr::ApplicationInfo {
-        application_name: "voxwarp",
-        application_version: 1,
-        engine_name: "voxwarp",
-        engine_version: 1,
-        api_version: xr::Version::new(1, 0, 0),
-    };
-    let instance = entry.create_instance(&app, &exts, &[], &()).map_err(unavailable("xrCreateInstance"))?;
-    let props = instance.properties().map_err(unavailable("xrGetInstanceProperties"))?;
-    let system = instance.system(xr::FormFactor::HEAD_MOUNTED_DISPLAY).map_err(unavailable("xrGetSystem"))?;
-    let config_views = instance.enumerate_view_configuration_views(system, VIEW_TYPE)?;
-    if config_views.len() != 2 {
-        return Err(anyhow!("the stereo view configuration has {} views", config_views.len()).into());
-    }
-    let (w, h) = (config_views[0].recommended_image_rect_width, config_views[0].recommended_image_rect_height);
-    let blend = *instance
-        .enumerate_environment_blend_modes(system, VIEW_TYPE)?
-        .first()
-        .ok_or_else(|| anyhow!("the runtime offers no environment blend mode"))?;
-    let vk = vulkan::create(&instance, system).map_err(|e| match e.downcast_ref::<vulkan::VulkanRefused>() {
-        Some(r) => XrError::Unavailable(r.to_string()),
-        None => XrError::Failed(e),
-    })?;
-    let ctx = vk.ctx.clone();
-    // SAFETY: the handles were created through this instance and system and live until the
-    // session is dropped (wgpu-hal owns them, and `ctx` outlives the session below).
-    let (session, mut waiter, mut stream) = unsafe {
-        instance.create_session::<xr::Vulkan>(
-            system,
-            &xr::vulkan::SessionCreateInfo {
-                instance: vk.instance.as_raw() as _,
-                physical_device: vk.physical_device.as_raw() as _,
-                device: vk.device.as_raw() as _,
-                queue_family_index: vk.queue_family_index,
-                queue_index: 0,
-            },
-        )
-    }?;
-    let space = session.create_reference_space(xr::ReferenceSpaceType::LOCAL, xr::Posef::IDENTITY)?;
-    let formats = session.enumerate_swapchain_formats()?;
-    let (vk_format, format) =
-        color_format(&formats).ok_or_else(|| anyhow!("no swapchain format voxwarp can draw into among {formats:?}"))?;
-    let depth_ok = exts.khr_composition_layer_depth && formats.contains(&(vk::Format::D32_SFLOAT.as_raw() as u32));
-    let make = |fmt: u32, usage: xr::SwapchainUsageFlags, wfmt: wgpu::TextureFormat, uses: wgpu::TextureUses| {
-        let sc = session.create_swapchain(&xr::SwapchainCreateInfo {
-            create_flags: xr::SwapchainCreateFlags::EMPTY,
-            usage_flags: usage,
-            format: fmt,
-            sample_count: 1,
-            width: w,
-            height: h,
-            face_count: 1,
-            array_size: 1,
-            mip_count: 1,
-        })?;
-        let images = sc
-            .enumerate_images()?
-            .into_iter()
-            // SAFETY: each image belongs to `sc`, made above with this format, size and usage
-            // on `ctx`'s device; `sc` outlives its textures (both live in one `Eye`).
-            .map(|img| unsafe { vulkan::wrap_swapchain_image(&ctx, img, wfmt, uses, w, h) })
-            .collect();
-        Ok::<_, xr::sys::Result>((sc, images))
-    };
-    let mut eyes = Vec::new();
-    for _ in 0..2 {
-        let (swapchain, images) = make(
-            vk_format,
-            xr::SwapchainUsageFlags::COLOR_ATTACHMENT | xr::SwapchainUsageFlags::TRANSFER_SRC,
-            format,
-            wgpu::TextureUses::COLOR_TARGET,
-        )?;
-        let depth = if depth_ok {
-            Some(make(
-                vk::Format::D32_SFLOAT.as_raw() as u32,
-                xr::SwapchainUsageFlags::DEPTH_STENCIL_ATTACHMENT,
-                wgpu::TextureFormat::Depth32Float,
-                wgpu::TextureUses::DEPTH_STENCIL_WRITE,
-            )?)
-        } else {
-            None
-        };
-        let reprojector = GpuReprojector::with_format(&ctx, format);
-        eyes.push(Eye { swapchain, images, depth, reprojector, shown_ts: None });
-    }
-    tracing::info!(
-        "OpenXR: {} {}, {w}x{h} per eye, {format:?}, depth layer {}, on {}",
-        props.runtime_name,
-        props.runtime_version,
-        if depth_ok { "on" } else { "off" },
-        ctx.describe()
-    );
+/// `report.json` of an OpenXR session.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct XrReport {
+    pub mode: &'static str,
+    pub runtime: String,
+    pub adapter: String,
+    pub width: u32,
+    pub height: u32,
+    pub frames: usize,
+    pub rendered_frames: usize,
+    pub frames_with_pair: usize,
+    /// Frames whose located views were not valid: the last valid views were used.
+    pub invalid_views: usize,
+    pub depth_layer: bool,
+    pub states: Vec<String>,
+    pub frame_age_ms: P3,
+    pub display_fps: f64,
+    pub displayed_frames: usize,
+    pub missed_vsyncs: usize,
+    pub stereo: StereoStats,
+    /// Left after STOPPING without the runtime's EXITING (timed out).
+    pub exit_timed_out: bool,
+    pub machine: machine::Machine,
+    pub version: &'static str,
+}
+
+/// How long to wait for EXITING after STOPPING before leaving anyway.
+const EXIT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// An open OpenXR session with its swapchains, ready for the frame loop.
+struct XrApp {
+    instance: xr::Instance,
+    props: xr::InstanceProperties,
+    session: xr::Session<xr::Vulkan>,
+    waiter: xr::FrameWaiter,
+    stream: xr::FrameStream<xr::Vulkan>,
+    space: xr::Space,
+    blend: xr::EnvironmentBlendMode,
+    chains: Vec<EyeChain>,
+    format: wgpu::TextureFormat,
+    depth_ok: bool,
+    ctx: reprojection::gpu::GpuContext,
+    size: (u32, u32),
+    life: Lifecycle,
+    events: xr::EventDataBuffer,
+    states: Vec<String>,
+    stopping_since: Option<Instant>,
+    exit_timed_out: bool,
+    last_views: Option<(Vec<xr::View>, [XrView; 2])>,
+    invalid_views: usize,
+}
+
+/// Runs one session against `client` (one stereo server) and writes `report.json` and
+/// `frames.jsonl`.
+pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
+    let mut app = XrApp::open()?;
+    let (w, h) = app.size;
+    let session = Session::new(vec![client], true, o.heuristic, LockstepDepth::Auto);
+    let eyes = (0..2).map(|_| GpuEye::new(&app.ctx, app.format)).collect();
+    // 90 Hz until the runtime says its period.
+    let mut core = DisplayCore::new(session, eyes, Layout::PerEye, o.method, 90.0, o.adapt, 1)?;
     let model = seam::volume_model(o.distance, o.size);
     let vp = Viewport::new(w, h);
-    let mut life = Lifecycle::default();
-    let mut events = xr::EventDataBuffer::new();
     let (mut frames, mut rendered, mut with_pair) = (0usize, 0usize, 0usize);
-    let mut ages = Vec::new();
-    let mut states = Vec::new();
+    let mut first_time: Option<i64> = None;
     let start = Instant::now();
-    'session: loop {
-        while let Some(ev) = instance.poll_event(&mut events)? {
-            match ev {
-                xr::Event::SessionStateChanged(e) => {
-                    let Some(s) = state(e.state()) else { continue };
-                    states.push(format!("{s:?}"));
-                    match life.on_state(s) {
-                        Step::Begin => {
-                            session.begin(VIEW_TYPE)?;
-                        }
-                        Step::End => {
-                            session.end()?;
-                        }
-                        Step::Exit => break 'session,
-                        Step::Nothing => {}
-                    }
-                }
-                xr::Event::InstanceLossPending(_) => break 'session,
-                _ => {}
-            }
+    loop {
+        if app.poll_events()? == Flow::Exit {
+            break;
         }
-        if !life.frames_run() {
+        if !app.life.frames_run() {
             if start.elapsed() > Duration::from_secs(60) && frames == 0 {
                 return Err(anyhow!("the session never became ready within 60 s").into());
             }
             std::thread::sleep(Duration::from_millis(5));
             continue;
         }
-        if o.frames.is_some_and(|n| frames >= n) && !life.exit_requested {
-            session.request_exit()?;
-            life.exit_requested = true;
+        if o.frames.is_some_and(|n| frames >= n) && !app.life.exit_requested {
+            app.session.request_exit()?;
+            app.life.exit_requested = true;
         }
-        let fs = waiter.wait()?;
-        stream.begin()?;
+        let fs = app.waiter.wait()?;
+        app.stream.begin()?;
         frames += 1;
         let display_time = fs.predicted_display_time;
-        if !fs.should_render || !life.visible() {
-            stream.end(display_time, blend, &[])?;
+        if !fs.should_render || !app.life.visible() {
+            app.stream.end(display_time, app.blend, &[])?;
             continue;
         }
-        let (_, views) = session.locate_views(VIEW_TYPE, display_time, &space)?;
-        if views.len() != 2 {
-            return Err(anyhow!("xrLocateViews gave {} views", views.len()).into());
-        }
-        let xv = [xr_view(&views[0]), xr_view(&views[1])];
+        let Some((views, xv)) = app.locate(display_time)? else {
+            // No valid pose yet: submit no layer (the compositor shows nothing of ours).
+            app.stream.end(display_time, app.blend, &[])?;
+            continue;
+        };
+        let t0 = *first_time.get_or_insert(display_time.as_nanos());
+        let period = fs.predicted_display_period.as_nanos().max(1);
+        let tick = Tick {
+            vsync: ((display_time.as_nanos() - t0).max(0) / period) as u64,
+            t_ms: (display_time.as_nanos() - t0) as f64 * 1e-6,
+            due_ns: seam::request_timestamp(display_time.as_nanos()),
+        };
         let cams = seam::eye_cameras(&xv, model, vp, NEAR, FAR);
-        let ts = seam::request_timestamp(display_time.as_nanos());
-        request_stereo(&[client], ts, &cams, o.heuristic);
-        if let Some((lp, li, rp, ri)) = matched(&[client]) {
-            with_pair += 1;
-            for (e, f) in [&lp.eyes[li], &rp.eyes[ri]].into_iter().enumerate() {
-                if eyes[e].shown_ts != Some(f.timestamp_ns) {
-                    eyes[e].reprojector.upload(f);
-                    eyes[e].shown_ts = Some(f.timestamp_ns);
-                }
-                ages.push(ts.saturating_sub(f.timestamp_ns) as f64 * 1e-6);
-            }
-        }
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        let mut index = [0u32; 2];
-        let mut depth_index = [0u32; 2];
-        for (e, eye) in eyes.iter_mut().enumerate() {
-            index[e] = eye.swapchain.acquire_image()?;
-            eye.swapchain.wait_image(xr::Duration::INFINITE)?;
-            let color = eye.images[index[e] as usize].create_view(&Default::default());
-            let depth = match &mut eye.depth {
-                Some((sc, imgs)) => {
-                    depth_index[e] = sc.acquire_image()?;
-                    sc.wait_image(xr::Duration::INFINITE)?;
-                    Some(imgs[depth_index[e] as usize].create_view(&Default::default()))
-                }
-                None => None,
-            };
-            eye.reprojector.draw_into(&mut enc, 0, &color, depth.as_ref(), &cams[e], o.method, false);
-        }
-        ctx.queue.submit([enc.finish()]);
-        for eye in &mut eyes {
-            eye.swapchain.release_image()?;
-            if let Some((sc, _)) = &mut eye.depth {
-                sc.release_image()?;
-            }
-        }
-        end_frame(&instance, &session, &space, display_time, blend, &views, &eyes, (w, h))?;
+        let plan = core.begin(&tick, &cams);
+        with_pair += plan.is_some() as usize;
+        app.draw_eyes(&mut core, plan.as_ref(), &cams)?;
+        end_frame(&app.instance, &app.session, &app.space, display_time, app.blend, &views, &app.chains, (w, h))?;
+        core.end(&tick);
         rendered += 1;
     }
     let elapsed = start.elapsed().as_secs_f64();
-    let report = json!({
-        "mode": "openxr",
-        "runtime": format!("{} {}", props.runtime_name, props.runtime_version),
-        "adapter": ctx.describe(),
-        "width": w, "height": h,
-        "frames": frames,
-        "rendered_frames": rendered,
-        "frames_with_pair": with_pair,
-        "depth_layer": depth_ok,
-        "states": states,
-        "frame_age_ms": {"p50": percentile(&mut ages.clone(), 0.5), "p99": percentile(&mut ages, 0.99)},
-        "display_fps": frames as f64 / elapsed.max(1e-9),
-        "machine": machine::machine(), "version": machine::VERSION,
-    });
+    let report = XrReport {
+        mode: "openxr",
+        runtime: format!("{} {}", app.props.runtime_name, app.props.runtime_version),
+        adapter: app.ctx.describe(),
+        width: w,
+        height: h,
+        frames,
+        rendered_frames: rendered,
+        frames_with_pair: with_pair,
+        invalid_views: app.invalid_views,
+        depth_layer: app.depth_ok,
+        states: app.states.clone(),
+        frame_age_ms: P3::of(&core.log.ages()),
+        display_fps: frames as f64 / elapsed.max(1e-9),
+        displayed_frames: core.log.displayed(),
+        missed_vsyncs: core.log.missed(),
+        stereo: core.log.stereo(false),
+        exit_timed_out: app.exit_timed_out,
+        machine: machine::machine(),
+        version: machine::VERSION,
+    };
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
-    write_json(&o.out.join("report.json"), &report)?;
+    core.log.write_jsonl(&o.out.join("frames.jsonl"))?;
+    write_serialized(&o.out.join("report.json"), &report)?;
     Ok(report)
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Flow {
+    Run,
+    Exit,
+}
+
+impl XrApp {
+    /// Loader, instance, system, Vulkan shared with wgpu, session, space and swapchains.
+    fn open() -> Result<Self, XrError> {
+        // SAFETY: the Khronos loader conforms to the OpenXR spec (Debian's libopenxr-loader1).
+        let entry = unsafe { xr::Entry::load(&()) }.map_err(|e| {
+            XrError::Unavailable(format!(
+                "cannot load the OpenXR loader libopenxr_loader.so.1 ({e}); install libopenxr-loader1"
+            ))
+        })?;
+        let offered = entry.enumerate_extensions().map_err(unavailable("xrEnumerateInstanceExtensionProperties"))?;
+        if !offered.khr_vulkan_enable2 {
+            return Err(XrError::Unavailable("the runtime does not offer XR_KHR_vulkan_enable2 (Vulkan)".into()));
+        }
+        let mut exts = xr::ExtensionSet::default();
+        exts.khr_vulkan_enable2 = true;
+        exts.khr_composition_layer_depth = offered.khr_composition_layer_depth;
+        let app = xr::ApplicationInfo {
+            application_name: "voxwarp",
+            application_version: 1,
+            engine_name: "voxwarp",
+            engine_version: 1,
+            api_version: xr::Version::new(1, 0, 0),
+        };
+        let instance = entry.create_instance(&app, &exts, &[], &()).map_err(unavailable("xrCreateInstance"))?;
+        let props = instance.properties().map_err(unavailable("xrGetInstanceProperties"))?;
+        let system = instance.system(xr::FormFactor::HEAD_MOUNTED_DISPLAY).map_err(unavailable("xrGetSystem"))?;
+        let config_views = instance.enumerate_view_configuration_views(system, VIEW_TYPE)?;
+        if config_views.len() != 2 {
+            return Err(anyhow!("the stereo view configuration has {} views", config_views.len()).into());
+        }
+        let (w, h) = (config_views[0].recommended_image_rect_width, config_views[0].recommended_image_rect_height);
+        let blend = *instance
+            .enumerate_environment_blend_modes(system, VIEW_TYPE)?
+            .first()
+            .ok_or_else(|| anyhow!("the runtime offers no environment blend mode"))?;
+        let vk = vulkan::create(&instance, system).map_err(|e| match e.downcast_ref::<vulkan::VulkanRefused>() {
+            Some(r) => XrError::Unavailable(r.to_string()),
+            None => XrError::Failed(e),
+        })?;
+        let ctx = vk.ctx.clone();
+        // SAFETY: the handles were created through this instance and system and live until the
+        // session is dropped (wgpu-hal owns them, and `ctx` outlives the session: both are
+        // fields of the returned `XrApp`, and the session is declared first, so dropped first).
+        let (session, waiter, stream) = unsafe {
+            instance.create_session::<xr::Vulkan>(
+                system,
+                &xr::vulkan::SessionCreateInfo {
+                    instance: vk.instance.as_raw() as _,
+                    physical_device: vk.physical_device.as_raw() as _,
+                    device: vk.device.as_raw() as _,
+                    queue_family_index: vk.queue_family_index,
+                    queue_index: 0,
+                },
+            )
+        }?;
+        let space = session.create_reference_space(xr::ReferenceSpaceType::LOCAL, xr::Posef::IDENTITY)?;
+        let formats = session.enumerate_swapchain_formats()?;
+        let (vk_format, format) = color_format(&formats)
+            .ok_or_else(|| anyhow!("no swapchain format voxwarp can draw into among {formats:?}"))?;
+        let depth_ok =
+            exts.khr_composition_layer_depth && formats.contains(&(vk::Format::D32_SFLOAT.as_raw() as u32));
+        let make = |fmt: u32, usage: xr::SwapchainUsageFlags, wfmt: wgpu::TextureFormat, uses: wgpu::TextureUses| {
+            let sc = session.create_swapchain(&xr::SwapchainCreateInfo {
+                create_flags: xr::SwapchainCreateFlags::EMPTY,
+                usage_flags: usage,
+                format: fmt,
+                sample_count: 1,
+                width: w,
+                height: h,
+                face_count: 1,
+                array_size: 1,
+                mip_count: 1,
+            })?;
+            let images = sc
+                .enumerate_images()?
+                .into_iter()
+                // SAFETY: each image belongs to `sc`, made above with this format, size and usage
+                // on `ctx`'s device; `sc` outlives its textures (both live in one `EyeChain`).
+                .map(|img| unsafe { vulkan::wrap_swapchain_image(&ctx, img, wfmt, uses, w, h) })
+                .collect();
+            Ok::<_, xr::sys::Result>((sc, images))
+        };
+        let mut chains = Vec::new();
+        for _ in 0..2 {
+            let (swapchain, images) = make(
+                vk_format,
+                xr::SwapchainUsageFlags::COLOR_ATTACHMENT | xr::SwapchainUsageFlags::TRANSFER_SRC,
+                format,
+                wgpu::TextureUses::COLOR_TARGET,
+            )?;
+            let depth = if depth_ok {
+                Some(make(
+                    vk::Format::D32_SFLOAT.as_raw() as u32,
+                    xr::SwapchainUsageFlags::DEPTH_STENCIL_ATTACHMENT,
+                    wgpu::TextureFormat::Depth32Float,
+                    wgpu::TextureUses::DEPTH_STENCIL_WRITE,
+                )?)
+            } else {
+                None
+            };
+            chains.push(EyeChain { swapchain, images, depth });
+        }
+        tracing::info!(
+            "OpenXR: {} {}, {w}x{h} per eye, {format:?}, depth layer {}, on {}",
+            props.runtime_name,
+            props.runtime_version,
+            if depth_ok { "on" } else { "off" },
+            ctx.describe()
+        );
+        Ok(Self {
+            session,
+            instance,
+            props,
+            waiter,
+            stream,
+            space,
+            blend,
+            chains,
+            format,
+            depth_ok,
+            ctx,
+            size: (w, h),
+            life: Lifecycle::default(),
+            events: xr::EventDataBuffer::new(),
+            states: Vec::new(),
+            stopping_since: None,
+            exit_timed_out: false,
+            last_views: None,
+            invalid_views: 0,
+        })
+    }
+
+    /// Session state changes: begin, end, leave. Leaves after [`EXIT_TIMEOUT`] when the
+    /// runtime never sends EXITING after STOPPING.
+    fn poll_events(&mut self) -> Result<Flow, XrError> {
+        while let Some(ev) = self.instance.poll_event(&mut self.events)? {
+            match ev {
+                xr::Event::SessionStateChanged(e) => {
+                    let Some(s) = state(e.state()) else { continue };
+                    self.states.push(format!("{s:?}"));
+                    match self.life.on_state(s) {
+                        Step::Begin => {
+                            self.session.begin(VIEW_TYPE)?;
+                        }
+                        Step::End => {
+                            self.session.end()?;
+                            self.stopping_since = Some(Instant::now());
+                        }
+                        Step::Exit => return Ok(Flow::Exit),
+                        Step::Nothing => {}
+                    }
+                }
+                xr::Event::InstanceLossPending(_) => return Ok(Flow::Exit),
+                _ => {}
+            }
+        }
+        if self.stopping_since.is_some_and(|t| t.elapsed() > EXIT_TIMEOUT) {
+            tracing::warn!("OpenXR: no EXITING within {EXIT_TIMEOUT:?} of STOPPING; leaving");
+            self.exit_timed_out = true;
+            return Ok(Flow::Exit);
+        }
+        Ok(Flow::Run)
+    }
+
+    /// The views at `time`, checked: when the runtime says orientation or position is not
+    /// valid, the last valid views stand in (`None` before the first valid ones).
+    fn locate(&mut self, time: xr::Time) -> Result<Option<(Vec<xr::View>, [XrView; 2])>, XrError> {
+        let (flags, views) = self.session.locate_views(VIEW_TYPE, time, &self.space)?;
+        if views.len() != 2 {
+            return Err(anyhow!("xrLocateViews gave {} views", views.len()).into());
+        }
+        let valid = flags.contains(xr::ViewStateFlags::ORIENTATION_VALID | xr::ViewStateFlags::POSITION_VALID);
+        let finite = views.iter().all(|v| {
+            let (o, p, f) = (v.pose.orientation, v.pose.position, v.fov);
+            [o.x, o.y, o.z, o.w, p.x, p.y, p.z, f.angle_left, f.angle_right, f.angle_up, f.angle_down]
+                .iter()
+                .all(|x| x.is_finite())
+                && f.angle_left < f.angle_right
+                && f.angle_down < f.angle_up
+        });
+        if valid && finite {
+            let xv = [xr_view(&views[0]), xr_view(&views[1])];
+            self.last_views = Some((views, xv));
+        } else {
+            self.invalid_views += 1;
+        }
+        Ok(self.last_views.clone())
+    }
+
+    /// Acquires each eye's images, warps the plan's frames into them, submits and releases.
+    fn draw_eyes(
+        &mut self,
+        core: &mut DisplayCore<'_, GpuEye>,
+        plan: Option<&super::core::Plan>,
+        cams: &[reprojection::Camera; 2],
+    ) -> Result<(), XrError> {
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        let method = plan.map_or(Method::Points, |p| p.level.method);
+        for (e, chain) in self.chains.iter_mut().enumerate() {
+            let i = chain.swapchain.acquire_image()?;
+            chain.swapchain.wait_image(xr::Duration::INFINITE)?;
+            let color = chain.images[i as usize].create_view(&Default::default());
+            let depth = match &mut chain.depth {
+                Some((sc, imgs)) => {
+                    let d = sc.acquire_image()?;
+                    sc.wait_image(xr::Duration::INFINITE)?;
+                    Some(imgs[d as usize].create_view(&Default::default()))
+                }
+                None => None,
+            };
+            // Before the first pair the pass still clears the image.
+            core.eyes[e].draw_into(&mut enc, &color, depth.as_ref(), &cams[e], method);
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        for chain in &mut self.chains {
+            chain.swapchain.release_image()?;
+            if let Some((sc, _)) = &mut chain.depth {
+                sc.release_image()?;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// xrEndFrame with one projection layer, its views chained to depth info when depth swapchains
@@ -344,7 +494,7 @@ fn end_frame(
     display_time: xr::Time,
     blend: xr::EnvironmentBlendMode,
     views: &[xr::View],
-    eyes: &[Eye],
+    eyes: &[EyeChain],
     (w, h): (u32, u32),
 ) -> Result<(), XrError> {
     let rect = xr::Rect2Di {

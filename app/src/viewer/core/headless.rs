@@ -1,0 +1,366 @@
+//! The headless driver: a simulated vsync clock and an offscreen presenter. Tick k is due at
+//! k/Hz after the start; a tick whose work ends after the next one was due missed the vsyncs in
+//! between. Sampled vsyncs keep their pose and image; after the run (so it cannot disturb the
+//! loop) each is compared with a fresh rendering of that pose, and with the frame it came from
+//! shown stale.
+
+use super::eye::{EyeReprojector, Warped};
+use super::log::{StereoStats, P3};
+use super::session::EyeFrame;
+use super::{upscale, DisplayCore, Layout, Tick};
+use reprojection::reproject::Image;
+use crate::machine;
+use crate::output::{percentile, write_rgba_png};
+use crate::viewer::path::Walk;
+use crate::viewer::powerwall::{Head, Wall};
+use anyhow::Result;
+use reprojection::metrics::{hole_fraction, rectified_psnr};
+use reprojection::{Camera, FrameSource, Viewport};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+pub struct HeadlessOptions {
+    pub vsync_hz: f64,
+    pub seconds: f64,
+    /// The output's size (both eyes together for packed stereo).
+    pub viewport: Viewport,
+    pub out: PathBuf,
+    pub latency_ms: f64,
+    /// Every how many vsyncs to keep one for the quality check.
+    pub sample_every: usize,
+}
+
+/// Where eye cameras come from.
+pub enum Poses<'a> {
+    /// `builtin:walk` around the volume, mono.
+    Walk(Walk),
+    /// A tracked (or scripted) head in front of a wall: off-axis stereo.
+    Wall { wall: &'a Wall, head: &'a Head },
+}
+
+impl Poses<'_> {
+    /// The eye cameras at `t` seconds, each `vp` large.
+    pub fn cameras(&self, t: f64, vp: Viewport) -> Vec<Camera> {
+        match self {
+            Poses::Walk(w) => vec![w.camera(t, vp)],
+            Poses::Wall { wall, head } => wall.eyes(&head.pose(t), vp).to_vec(),
+        }
+    }
+}
+
+/// The simulated vsync clock.
+pub struct VsyncClock {
+    start: Instant,
+    period: Duration,
+    pub tick: u64,
+}
+
+impl VsyncClock {
+    pub fn new(hz: f64) -> Self {
+        Self { start: Instant::now(), period: Duration::from_secs_f64(1.0 / hz), tick: 0 }
+    }
+
+    fn due(&self, k: u64) -> Duration {
+        self.period.mul_f64(k as f64)
+    }
+
+    /// Sleeps until the current tick is due.
+    pub fn wait(&self) {
+        if let Some(d) = (self.start + self.due(self.tick)).checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+    }
+
+    /// Presents: the next tick is the first one still ahead (past any the work overran).
+    pub fn present(&mut self) {
+        let since = self.start.elapsed();
+        let next = (since.as_secs_f64() / self.period.as_secs_f64()).floor() as u64 + 1;
+        self.tick = next.max(self.tick + 1);
+    }
+
+    pub fn elapsed(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct PMin {
+    pub p50: f64,
+    pub min: f64,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct PMax {
+    pub p50: f64,
+    pub max: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct StereoReport {
+    #[serde(flatten)]
+    pub stats: StereoStats,
+    /// Timestamps one eye-server delivered that the other never did (two servers).
+    pub unmatched_pairs: usize,
+    pub output: &'static str,
+    pub servers: usize,
+    /// Lockstep depth at the end (two servers), in requests.
+    pub lockstep_depth: u64,
+    /// Requests held back by the lockstep.
+    pub requests_held: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct QualityReport {
+    pub budget_ms: f64,
+    pub work_ms: P3,
+    pub final_level: &'static str,
+    pub steps: Vec<super::governor::QualityStep>,
+}
+
+/// `report.json` of a headless run. Counts come from the frame log's records.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub mode: &'static str,
+    pub displayed_frames: usize,
+    pub missed_vsyncs: usize,
+    pub vsync_hz: f64,
+    pub frame_age_ms: P3,
+    pub server_fps: f64,
+    pub display_fps: f64,
+    pub latency_ms: f64,
+    pub psnr_db: PMin,
+    pub psnr_no_reprojection_db: PMin,
+    pub holes_fraction: PMax,
+    pub reprojection: &'static str,
+    pub reproject_on: &'static str,
+    pub sampled_frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub pairs_received: u64,
+    pub pairs_refused: u64,
+    /// Vsyncs that found nothing newer matched and showed the last matched frames again.
+    pub no_new_match: u64,
+    pub quality: QualityReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stereo: Option<StereoReport>,
+    pub machine: machine::Machine,
+    pub version: &'static str,
+}
+
+enum Shown {
+    Warped(Image),
+    /// Reprojection off: the source as it arrived.
+    Stale,
+}
+
+struct Sample {
+    vsync: u64,
+    eye: usize,
+    cam: Camera,
+    shown: Shown,
+    src: EyeFrame,
+}
+
+/// A sample's image at the output size and its holes, and the source shown stale.
+struct Judged {
+    vsync: u64,
+    eye: usize,
+    cam: Camera,
+    shown: Vec<u8>,
+    hole: Vec<bool>,
+    stale: Vec<u8>,
+    stale_hole: Vec<bool>,
+}
+
+fn judge(s: Sample, w: u32, h: u32) -> Judged {
+    let f = s.src.frame();
+    let stale_hole: Vec<bool> = (0..f.pixel_count()).map(|i| f.depth.is_hole(i)).collect();
+    let (shown, hole) = match &s.shown {
+        Shown::Warped(img) => upscale(img, w, h),
+        Shown::Stale => (f.color.clone(), stale_hole.clone()),
+    };
+    Judged { vsync: s.vsync, eye: s.eye, cam: s.cam, shown, hole, stale: f.color.clone(), stale_hole }
+}
+
+fn pmin(xs: &[f64]) -> PMin {
+    let mut f: Vec<f64> = xs.iter().copied().filter(|p| p.is_finite()).collect();
+    let min = f.iter().copied().fold(f64::INFINITY, f64::min);
+    PMin { p50: percentile(&mut f, 0.5), min }
+}
+
+/// Runs the display core headless; writes `report.json`, `frames.jsonl` and PNGs to `o.out`.
+pub fn run<E: EyeReprojector>(
+    core: &mut DisplayCore<'_, E>,
+    poses: &Poses<'_>,
+    truth: Option<&dyn FrameSource>,
+    server_frames: impl Fn() -> u64,
+    o: &HeadlessOptions,
+) -> Result<Report> {
+    let ticks = (o.seconds * o.vsync_hz).round() as u64;
+    let period = Duration::from_secs_f64(1.0 / o.vsync_hz);
+    let eye_vp = core.layout.eye_viewport(o.viewport);
+    let clock_client = core.session.clients()[0];
+    // Outside the measured run: until the first (matched) frame arrives.
+    let first = Instant::now();
+    let mut warm = 0.0;
+    loop {
+        let cams = poses.cameras(warm, eye_vp);
+        core.session.request(clock_client.now_ns(), &cams);
+        if core.session.newest().is_some() {
+            break;
+        }
+        anyhow::ensure!(first.elapsed() < Duration::from_secs(60), "no frame from the server within 60 s");
+        std::thread::sleep(period);
+        warm += period.as_secs_f64();
+    }
+    let server0 = server_frames();
+    let mut samples: Vec<Sample> = Vec::new();
+    let max_samples = if core.layout.stereo() { 48 } else { 64 };
+    let mut clock = VsyncClock::new(o.vsync_hz);
+    let start_ns = clock_client.now_ns();
+    while clock.tick < ticks {
+        clock.wait();
+        let k = clock.tick;
+        let tick = Tick { vsync: k, t_ms: clock.due(k).as_secs_f64() * 1e3, due_ns: start_ns + clock.due(k).as_nanos() as u64 };
+        let cams = poses.cameras(warm + k as f64 / o.vsync_hz, eye_vp);
+        let sample = k % o.sample_every.max(1) as u64 == 0 && samples.len() < max_samples;
+        if let Some(plan) = core.begin(&tick, &cams) {
+            for &e in plan.draw {
+                // A sample keeps the image as warped (small when the level is) and the source
+                // frame by reference: upscaling and the rest wait until after the run.
+                let shown = match core.warp(&plan, e) {
+                    Warped::Image(img) if sample => {
+                        Shown::Warped(Image { color: img.color.clone(), hole: img.hole.clone(), depth: vec![], ..*img })
+                    }
+                    Warped::Frame(_) if sample => Shown::Stale,
+                    _ => continue,
+                };
+                samples.push(Sample { vsync: k, eye: e, cam: plan.cams[e], shown, src: plan.frames[e].clone() });
+            }
+        }
+        // Keeping a sample is the harness's work, not the display's: the governor does not
+        // see it (the vsync clock does).
+        if !sample {
+            core.end(&tick);
+        } else {
+            core.skip_end();
+        }
+        clock.present();
+    }
+    let elapsed = clock.elapsed();
+    let server_fps = (server_frames() - server0) as f64 / elapsed;
+    std::fs::create_dir_all(&o.out)?;
+    core.log.write_jsonl(&o.out.join("frames.jsonl"))?;
+
+    // Quality against ground truth at the displayed pose.
+    let (mut psnr, mut stale_psnr, mut holes) = (Vec::new(), Vec::new(), Vec::new());
+    let (w, h) = (eye_vp.width(), eye_vp.height());
+    let samples: Vec<Judged> = samples.into_iter().map(|s| judge(s, w, h)).collect();
+    let mid = samples.len() / 2;
+    for (n, s) in samples.iter().enumerate() {
+        let stale_ok = s.stale.len() == s.shown.len();
+        if let Some(truth) = truth {
+            let heuristic = core.session.heuristic;
+            let gt = truth.render_frame(&s.cam, heuristic).map_err(anyhow::Error::msg)?;
+            psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
+            if stale_ok {
+                stale_psnr.push(rectified_psnr(&s.stale, &s.stale_hole, &gt.color));
+            }
+            holes.push(hole_fraction(&s.hole, |i| !gt.depth.is_hole(i)));
+            if n == mid && !core.layout.stereo() && stale_ok {
+                // Reprojected | ground truth | no reprojection (the newest frame as it arrived).
+                let (wu, hu) = (w as usize, h as usize);
+                let mut strip = vec![0u8; wu * 3 * hu * 4];
+                for row in 0..hu {
+                    for (j, img) in [&s.shown, &gt.color, &s.stale].into_iter().enumerate() {
+                        let dst = (row * wu * 3 + j * wu) * 4;
+                        strip[dst..dst + wu * 4].copy_from_slice(&img[row * wu * 4..(row + 1) * wu * 4]);
+                    }
+                }
+                write_rgba_png(&o.out.join("strip.png"), w * 3, h, &strip)?;
+            }
+        }
+        if !core.layout.stereo() && (n < 3 || n == mid) {
+            write_rgba_png(&o.out.join(format!("frame-{:05}.png", s.vsync)), w, h, &s.shown)?;
+        }
+    }
+    if core.layout.stereo() {
+        write_stereo_pngs(&samples, core.layout, w, h, o)?;
+    }
+    let stereo = core.layout.stereo().then(|| {
+        let cs = core.session.clients();
+        let unmatched = if cs.len() == 2 {
+            let ts = |c: &net::client::Client| c.slot().recent().iter().map(|p| p.request).collect::<std::collections::HashSet<_>>();
+            ts(cs[0]).symmetric_difference(&ts(cs[1])).count()
+        } else {
+            0
+        };
+        StereoReport {
+            stats: core.log.stereo(core.layout == Layout::FrameSequential),
+            unmatched_pairs: unmatched,
+            output: core.layout.name(),
+            servers: cs.len(),
+            lockstep_depth: core.session.lockstep_depth(),
+            requests_held: core.session.held,
+        }
+    });
+    let clients = core.session.clients();
+    let sum = |f: &dyn Fn(&net::client::ClientStats) -> u64| clients.iter().map(|c| f(c.stats())).sum::<u64>();
+    let displayed = core.log.displayed();
+    let report = Report {
+        mode: if core.layout.stereo() { "powerwall" } else { "headless" },
+        displayed_frames: displayed,
+        missed_vsyncs: core.log.missed(),
+        vsync_hz: o.vsync_hz,
+        frame_age_ms: P3::of(&core.log.ages()),
+        server_fps,
+        display_fps: displayed as f64 / elapsed,
+        latency_ms: o.latency_ms,
+        psnr_db: pmin(&psnr),
+        psnr_no_reprojection_db: pmin(&stale_psnr),
+        holes_fraction: PMax {
+            p50: percentile(&mut holes.clone(), 0.5),
+            max: holes.iter().copied().fold(0.0, f64::max),
+        },
+        reprojection: if core.reproject { core.governor.level().method.name() } else { "none" },
+        reproject_on: core.eyes[0].on(),
+        sampled_frames: samples.len(),
+        width: o.viewport.width(),
+        height: o.viewport.height(),
+        pairs_received: sum(&|s| s.pairs_received.load(Ordering::Relaxed)),
+        pairs_refused: sum(&|s| s.pairs_refused.load(Ordering::Relaxed)),
+        no_new_match: core.session.fallbacks,
+        quality: QualityReport {
+            budget_ms: core.governor.budget_ms,
+            work_ms: P3::of(&core.work_ms),
+            final_level: core.governor.level().name(),
+            steps: core.governor.steps.clone(),
+        },
+        stereo,
+        machine: machine::machine(),
+        version: machine::VERSION,
+    };
+    crate::output::write_serialized(&o.out.join("report.json"), &report)?;
+    Ok(report)
+}
+
+/// left.png, right.png and the packed image of one stereo vsync from the second half.
+fn write_stereo_pngs(samples: &[Judged], layout: Layout, w: u32, h: u32, o: &HeadlessOptions) -> Result<()> {
+    let half = samples.iter().map(|s| s.vsync).max().unwrap_or(0) / 2;
+    let pick = |e: usize| samples.iter().find(|s| s.eye == e && s.vsync >= half).or(samples.iter().find(|s| s.eye == e));
+    let (Some(l), Some(r)) = (pick(0), pick(1)) else { return Ok(()) };
+    write_rgba_png(&o.out.join("left.png"), w, h, &l.shown)?;
+    write_rgba_png(&o.out.join("right.png"), w, h, &r.shown)?;
+    let (wu, hu) = (w as usize, h as usize);
+    let packed: Vec<u8> = match layout {
+        Layout::TopBottom => l.shown.iter().chain(&r.shown).copied().collect(),
+        _ => (0..hu)
+            .flat_map(|row| l.shown[row * wu * 4..(row + 1) * wu * 4].iter().chain(&r.shown[row * wu * 4..(row + 1) * wu * 4]))
+            .copied()
+            .collect(),
+    };
+    let (pw, ph) = if layout == Layout::TopBottom { (w, 2 * h) } else { (2 * w, h) };
+    write_rgba_png(&o.out.join("packed.png"), pw, ph, &packed)
+}

@@ -1,0 +1,157 @@
+//! The per-vsync frame log (`frames.jsonl`) and the statistics derived from it. The report's
+//! counts come from these records and nothing else, so they can be checked from outside.
+
+use super::session::EyeSource;
+use crate::output::percentile;
+use serde::Serialize;
+use std::io::Write;
+use std::path::Path;
+
+/// Which eye(s) a vsync put on screen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Shown {
+    Mono,
+    Left,
+    Right,
+    Both,
+}
+
+/// One vsync. `left` carries the mono eye.
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameRecord {
+    pub vsync: u64,
+    pub t_ms: f64,
+    pub shown: Shown,
+    /// The work of an earlier vsync overran this one: its image is shown again.
+    pub missed: bool,
+    pub left: Option<EyeSource>,
+    pub right: Option<EyeSource>,
+    /// The frames shown are at most one request older than the newest delivered.
+    pub fresh: bool,
+    /// Display time minus each shown eye's source timestamp, ms.
+    pub age_ms: Vec<f64>,
+    /// The quality level in force (see `governor`).
+    pub level: &'static str,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct P3 {
+    pub p50: f64,
+    pub p95: f64,
+    pub p99: f64,
+}
+
+impl P3 {
+    pub fn of(xs: &[f64]) -> Self {
+        let mut v = xs.to_vec();
+        Self { p50: percentile(&mut v, 0.5), p95: percentile(&mut v, 0.95), p99: percentile(&mut v, 0.99) }
+    }
+}
+
+/// Stereo facts, all from the records.
+#[derive(Clone, Debug, Serialize)]
+pub struct StereoStats {
+    /// Share of stereo vsyncs that showed a matched pair at most one request old.
+    pub matched_fraction: f64,
+    /// Vsyncs whose two eyes came from different instants. Must be 0.
+    pub mismatches: u64,
+    /// The same count under its earlier name.
+    pub eye_timestamp_mismatches: u64,
+    /// Vsyncs that showed a matched pair more than one request old.
+    pub stale_pairs_shown: u64,
+    /// Frame-sequential vsyncs (not missed) whose eye is not vsync % 2 (left on even). Must be 0.
+    pub eye_order_violations: u64,
+    pub eye_order: &'static str,
+    pub frame_age_ms_left: P3,
+    pub frame_age_ms_right: P3,
+}
+
+#[derive(Default)]
+pub struct FrameLog {
+    pub records: Vec<FrameRecord>,
+}
+
+impl FrameLog {
+    pub fn push(&mut self, r: FrameRecord) {
+        self.records.push(r);
+    }
+
+    pub fn displayed(&self) -> usize {
+        self.records.iter().filter(|r| !r.missed && r.left.is_some()).count()
+    }
+
+    pub fn missed(&self) -> usize {
+        self.records.iter().filter(|r| r.missed).count()
+    }
+
+    pub fn ages(&self) -> Vec<f64> {
+        self.records.iter().filter(|r| !r.missed).flat_map(|r| r.age_ms.iter().copied()).collect()
+    }
+
+    /// Writes one JSON object per vsync.
+    pub fn write_jsonl(&self, path: &Path) -> anyhow::Result<()> {
+        let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+        for r in &self.records {
+            serde_json::to_writer(&mut f, r)?;
+            f.write_all(b"\n")?;
+        }
+        f.flush()?;
+        Ok(())
+    }
+
+    pub fn stereo(&self, frame_sequential: bool) -> StereoStats {
+        stereo_stats(&self.records, frame_sequential)
+    }
+}
+
+/// Stereo statistics of a run's records (also used on a `frames.jsonl` read back in tests).
+pub fn stereo_stats(records: &[FrameRecord], frame_sequential: bool) -> StereoStats {
+    let (mut matched, mut mismatches, mut stale, mut order, mut n) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut al, mut ar) = (Vec::new(), Vec::new());
+    for r in records {
+        n += 1;
+        match (r.left, r.right) {
+            (Some(l), Some(rr)) if l == rr => {
+                if r.fresh {
+                    matched += 1;
+                } else {
+                    stale += 1;
+                }
+            }
+            (Some(_), Some(_)) => mismatches += 1,
+            _ => {}
+        }
+        if frame_sequential && !r.missed && r.left.is_some() {
+            let want = if r.vsync % 2 == 0 { Shown::Left } else { Shown::Right };
+            order += (r.shown != want) as u64;
+        }
+        if !r.missed {
+            match r.shown {
+                Shown::Left => al.extend(r.age_ms.first()),
+                Shown::Right => ar.extend(r.age_ms.first()),
+                Shown::Both => {
+                    al.extend(r.age_ms.first());
+                    ar.extend(r.age_ms.get(1));
+                }
+                Shown::Mono => {}
+            }
+        }
+    }
+    StereoStats {
+        matched_fraction: if n > 0 { matched as f64 / n as f64 } else { 0.0 },
+        mismatches,
+        eye_timestamp_mismatches: mismatches,
+        stale_pairs_shown: stale,
+        eye_order_violations: order,
+        eye_order: if !frame_sequential {
+            "both"
+        } else if order == 0 {
+            "left on even vsyncs"
+        } else {
+            "violated"
+        },
+        frame_age_ms_left: P3::of(&al),
+        frame_age_ms_right: P3::of(&ar),
+    }
+}

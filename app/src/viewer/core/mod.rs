@@ -1,0 +1,266 @@
+//! One display core for every mode (`../shared/design-display-core.md`). Each vsync:
+//!
+//! 1. the driver's clock gives the vsync and its due time;
+//! 2. the driver's pose source gives the eye cameras;
+//! 3. [`DisplayCore::begin`] stamps and sends the request and takes the newest matched
+//!    frames ([`session`]), logs the vsync ([`log`]) and sets each eye's source;
+//! 4. the driver warps the eyes shown now ([`DisplayCore::warp`], or its own target for XR)
+//!    and presents them;
+//! 5. [`DisplayCore::end`] measures the vsync's work for the [`governor`].
+//!
+//! A mode is then a clock and a presenter: [`headless`] (a simulated clock, an offscreen
+//! buffer), the window (surface Fifo), and OpenXR (`xrWaitFrame`, swapchain images).
+
+pub mod eye;
+pub mod governor;
+pub mod headless;
+pub mod log;
+pub mod session;
+
+use anyhow::Result;
+use eye::{EyeReprojector, Warped};
+use governor::{Governor, Level};
+use log::{FrameLog, FrameRecord, Shown};
+use reprojection::reproject::{Image, Method};
+use reprojection::{Camera, Viewport};
+use session::{EyeFrame, Session};
+use std::time::Instant;
+
+/// How the eyes reach the screen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    Mono,
+    /// Left on even vsyncs, right on odd ones (shutter glasses). Locked to the vsync counter,
+    /// so a missed vsync repeats an eye instead of swapping them.
+    FrameSequential,
+    SideBySide,
+    TopBottom,
+    /// Both eyes, each to its own image (XR swapchains).
+    PerEye,
+}
+
+impl Layout {
+    pub fn stereo(self) -> bool {
+        self != Layout::Mono
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Mono => "mono",
+            Layout::FrameSequential => "frame-sequential",
+            Layout::SideBySide => "side-by-side",
+            Layout::TopBottom => "top-bottom",
+            Layout::PerEye => "per-eye",
+        }
+    }
+
+    /// One eye's viewport in an output of `out`.
+    pub fn eye_viewport(self, out: Viewport) -> Viewport {
+        let (w, h) = (out.width(), out.height());
+        match self {
+            Layout::SideBySide => Viewport::new((w / 2).max(1), h),
+            Layout::TopBottom => Viewport::new(w, (h / 2).max(1)),
+            _ => Viewport::new(w, h),
+        }
+    }
+
+    /// Eye `e`'s rectangle (x, y, w, h; y down) in an output of `w`×`h`.
+    pub fn rect(self, e: usize, w: u32, h: u32) -> (u32, u32, u32, u32) {
+        let ev = self.eye_viewport(Viewport::new(w, h));
+        match self {
+            Layout::SideBySide => (e as u32 * ev.width(), 0, ev.width(), ev.height()),
+            Layout::TopBottom => (0, e as u32 * ev.height(), ev.width(), ev.height()),
+            _ => (0, 0, w, h),
+        }
+    }
+
+    /// What vsync `k` shows, and which eyes.
+    pub fn shown(self, k: u64) -> (Shown, &'static [usize]) {
+        match self {
+            Layout::Mono => (Shown::Mono, &[0]),
+            Layout::FrameSequential if k % 2 == 0 => (Shown::Left, &[0]),
+            Layout::FrameSequential => (Shown::Right, &[1]),
+            _ => (Shown::Both, &[0, 1]),
+        }
+    }
+}
+
+/// One vsync from the driver's clock.
+#[derive(Clone, Copy, Debug)]
+pub struct Tick {
+    /// The vsync counter: missed vsyncs count.
+    pub vsync: u64,
+    /// Since the run started.
+    pub t_ms: f64,
+    /// When it is on screen, in the clock request timestamps use.
+    pub due_ns: u64,
+}
+
+/// What [`DisplayCore::begin`] decided for one vsync.
+pub struct Plan {
+    /// The eyes to warp and present now.
+    pub draw: &'static [usize],
+    /// Each eye's frame.
+    pub frames: Vec<EyeFrame>,
+    /// Each eye's target camera, at the output's size.
+    pub cams: Vec<Camera>,
+    pub level: Level,
+}
+
+impl Plan {
+    /// Eye `e`'s camera at the level's internal resolution.
+    pub fn warp_camera(&self, e: usize) -> Camera {
+        let c = self.cams[e];
+        let s = self.level.scale;
+        Camera { viewport: Viewport::new((c.viewport.width() / s).max(1), (c.viewport.height() / s).max(1)), ..c }
+    }
+}
+
+pub struct DisplayCore<'c, E> {
+    pub session: Session<'c>,
+    pub eyes: Vec<E>,
+    pub layout: Layout,
+    pub reproject: bool,
+    pub governor: Governor,
+    pub log: FrameLog,
+    period_ms: f64,
+    pool: rayon::ThreadPool,
+    last: Option<FrameRecord>,
+    began: Option<Instant>,
+    /// Each vsync's work (begin → end), ms.
+    pub work_ms: Vec<f64>,
+}
+
+impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
+    /// `eyes`: one (mono) or two. The display's CPU work runs on its own pool of
+    /// `display_threads`, never on the global pool the in-process servers render on.
+    pub fn new(
+        session: Session<'c>,
+        eyes: Vec<E>,
+        layout: Layout,
+        method: Method,
+        vsync_hz: f64,
+        adapt: bool,
+        display_threads: usize,
+    ) -> Result<Self> {
+        anyhow::ensure!(eyes.len() == if layout.stereo() { 2 } else { 1 }, "one reprojector per eye");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(display_threads.max(1))
+            .thread_name(|i| format!("display-{i}"))
+            .build()?;
+        let period_ms = 1e3 / vsync_hz;
+        Ok(Self {
+            session,
+            eyes,
+            layout,
+            reproject: true,
+            governor: Governor::new(method, period_ms, adapt),
+            log: FrameLog::default(),
+            period_ms,
+            pool,
+            last: None,
+            began: None,
+            work_ms: Vec::new(),
+        })
+    }
+
+    /// Request, match and log one vsync (steps 3 and 4); `cams` holds one camera per eye.
+    /// `None` before the first frame arrived.
+    pub fn begin(&mut self, tick: &Tick, cams: &[Camera]) -> Option<Plan> {
+        self.began = Some(Instant::now());
+        self.log_missed(tick);
+        self.session.request(tick.due_ns, cams);
+        let (shown, draw) = self.layout.shown(tick.vsync);
+        let level = self.governor.level();
+        let Some(m) = self.session.newest() else {
+            self.record(FrameRecord {
+                vsync: tick.vsync,
+                t_ms: tick.t_ms,
+                shown,
+                missed: false,
+                left: None,
+                right: None,
+                fresh: false,
+                age_ms: vec![],
+                level: level.name(),
+            });
+            return None;
+        };
+        for (eye, f) in self.eyes.iter_mut().zip(&m.eyes) {
+            if self.reproject {
+                eye.set_source(f);
+            }
+        }
+        let age = |f: &EyeFrame| tick.due_ns as f64 * 1e-6 - f.pair.timestamp_ns as f64 * 1e-6;
+        self.record(FrameRecord {
+            vsync: tick.vsync,
+            t_ms: tick.t_ms,
+            shown,
+            missed: false,
+            left: Some(m.eyes[0].source()),
+            right: m.eyes.get(1).map(EyeFrame::source),
+            fresh: m.fresh,
+            age_ms: draw.iter().map(|&e| age(&m.eyes[e])).collect(),
+            level: level.name(),
+        });
+        Some(Plan { draw, frames: m.eyes, cams: cams.to_vec(), level })
+    }
+
+    /// Warps eye `e` of `plan` into its own target (step 5).
+    pub fn warp<'a>(&'a mut self, plan: &'a Plan, e: usize) -> Warped<'a> {
+        if !self.reproject {
+            return Warped::Frame(plan.frames[e].frame());
+        }
+        let (cam, method, scale) = (plan.warp_camera(e), plan.level.method, plan.level.scale);
+        let eye = &mut self.eyes[e];
+        self.pool.install(move || eye.warp(&cam, method, scale))
+    }
+
+    /// Ends the vsync's work (step 6): the governor sees what it cost.
+    pub fn end(&mut self, tick: &Tick) {
+        if let Some(t) = self.began.take() {
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            self.work_ms.push(ms);
+            self.governor.observe(tick.vsync, ms);
+        }
+    }
+
+    /// Ends a vsync whose time the governor should not judge (a test harness's extra work).
+    pub fn skip_end(&mut self) {
+        self.began = None;
+    }
+
+    fn record(&mut self, r: FrameRecord) {
+        self.last = Some(r.clone());
+        self.log.push(r);
+    }
+
+    /// Vsyncs between the last one logged and `tick` were missed: the screen showed the last
+    /// image again.
+    fn log_missed(&mut self, tick: &Tick) {
+        let Some(last) = self.last.clone() else { return };
+        for k in last.vsync + 1..tick.vsync {
+            let dt = (k - last.vsync) as f64 * self.period_ms;
+            self.log.push(FrameRecord { vsync: k, t_ms: last.t_ms + dt, missed: true, ..last.clone() });
+        }
+    }
+}
+
+/// Nearest-neighbour upscale of a reprojected image to `w`×`h` (a lowered internal resolution,
+/// shown full size).
+pub fn upscale(img: &Image, w: u32, h: u32) -> (Vec<u8>, Vec<bool>) {
+    if (img.width, img.height) == (w, h) {
+        return (img.color.clone(), img.hole.clone());
+    }
+    let (mut color, mut hole) = (vec![0u8; w as usize * h as usize * 4], vec![true; w as usize * h as usize]);
+    for y in 0..h as usize {
+        let sy = (y * img.height as usize / h as usize).min(img.height as usize - 1);
+        for x in 0..w as usize {
+            let sx = (x * img.width as usize / w as usize).min(img.width as usize - 1);
+            let (s, d) = (sy * img.width as usize + sx, y * w as usize + x);
+            color[d * 4..d * 4 + 4].copy_from_slice(&img.color[s * 4..s * 4 + 4]);
+            hole[d] = img.hole[s];
+        }
+    }
+    (color, hole)
+}
