@@ -367,10 +367,15 @@ fn demo_falls_back_to_headless_and_reports() {
         "display_fps",
         "latency_ms",
         "psnr_db",
+        "psnr_no_reprojection_db",
         "holes_fraction",
     ] {
         assert!(r.get(key).is_some(), "report lacks {key}");
     }
+    // The report's counts are the frame log's.
+    let log = frames_log(&out);
+    assert_eq!(log.len() as u64, r["displayed_frames"].as_u64().unwrap() + r["missed_vsyncs"].as_u64().unwrap());
+    assert!(log.iter().all(|v| v["shown"] == "mono" && v["right"].is_null()));
     let shown = r["displayed_frames"].as_u64().unwrap() + r["missed_vsyncs"].as_u64().unwrap();
     // Displayed plus missed covers the 135 vsyncs of 1.5 s at 90 Hz (a last overrun may add a few).
     assert!((135..=150).contains(&shown), "1.5 s at 90 Hz is 135 vsyncs, saw {shown}");
@@ -429,6 +434,46 @@ fn view_connects_to_a_running_serve() {
     assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "{r}");
 }
 
+/// `frames.jsonl` of a run, one value per vsync.
+fn frames_log(out: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("frames.jsonl")).expect("the run wrote frames.jsonl");
+    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+/// Two servers, one per eye, whose links jitter with different seeds and the right one 30 %
+/// slower: the lockstep keeps them on the same requests. Judged from `frames.jsonl` alone.
+///
+/// What the check catches: a matcher that paired each server's newest frame (the per-server
+/// `latest()` the stereo loop once used) shows eyes of different requests whenever the slower
+/// server lags, which is most vsyncs here; those records have `left != right` and fail the
+/// mismatch assertion. The unit test `a_broken_matcher_fails_the_match_check` (in
+/// `viewer::core::session`) shows that check failing on such a pair.
+#[test]
+fn two_unequal_servers_show_matched_pairs() {
+    let dir = scratch("lockstep");
+    let out = dir.join("run");
+    let r = powerwall(
+        &["--servers", "2", "--slowdown-right", "0.3", "--seconds", "6", "--latency", "80", "--jitter", "0.2"],
+        &out,
+    );
+    let log = frames_log(&out);
+    assert!(log.len() >= 600, "6 s at 120 Hz: {}", log.len());
+    let mismatches = log.iter().filter(|v| !v["left"].is_null() && v["left"] != v["right"]).count();
+    assert_eq!(mismatches, 0);
+    // A matched pair at most one request old: fresh, and both eyes of the same request.
+    let matched = log.iter().filter(|v| v["fresh"] == true && !v["left"].is_null() && v["left"] == v["right"]).count();
+    let frac = matched as f64 / log.len() as f64;
+    // The target is 95 % on an idle box (the README measures 98.6 %); tests share the two
+    // cores with each other here, which lags both servers by uneven amounts, so 90 %.
+    assert!(frac >= 0.90, "matched fraction {frac:.3}");
+    assert_eq!(r["stereo"]["mismatches"], 0);
+    assert!((r["stereo"]["matched_fraction"].as_f64().unwrap() - frac).abs() < 1e-9, "the report is the log's");
+    // Both servers rendered every request shown: ids of left and right advance together.
+    let ids: Vec<u64> = log.iter().filter_map(|v| v["left"]["request"].as_u64()).collect();
+    assert!(ids.windows(2).all(|w| w[0] <= w[1]), "requests shown never go back");
+    assert!(ids.last().unwrap() - ids[0] > 50, "the pairs kept coming: {} .. {}", ids[0], ids.last().unwrap());
+}
+
 fn powerwall(args: &[&str], out: &std::path::Path) -> serde_json::Value {
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["demo", "--mode", "powerwall", "--volume", "builtin:sphere:32", "--tf", "iso", "--size", "96x64"])
@@ -452,7 +497,16 @@ fn powerwall_pairs_never_mix_timestamps_with_one_or_two_servers() {
         );
         let st = &r["stereo"];
         assert_eq!(st["eye_timestamp_mismatches"], 0, "{servers} server(s): {st}");
-        assert_eq!(st["eye_order"], "left-first");
+        assert_eq!(st["mismatches"], 0, "{servers} server(s): {st}");
+        assert_eq!(st["eye_order_violations"], 0, "{st}");
+        // Checked from outside, in the frames log: frame-sequential shows left on even vsyncs,
+        // and every vsync's two eyes come from one instant.
+        let log = frames_log(&dir.join(servers));
+        for v in log.iter().filter(|v| v["missed"] == false && !v["left"].is_null()) {
+            let even = v["vsync"].as_u64().unwrap() % 2 == 0;
+            assert_eq!(v["shown"], if even { "left" } else { "right" }, "{v}");
+            assert_eq!(v["left"], v["right"], "{v}");
+        }
         assert_eq!(st["output"], "frame-sequential");
         assert_eq!(r["vsync_hz"], 120.0, "frame-sequential runs at 120 Hz");
         assert!(
@@ -470,12 +524,16 @@ fn powerwall_pairs_never_mix_timestamps_with_one_or_two_servers() {
         );
         assert_ne!(l.as_bytes(), rt.as_bytes());
     }
-    // Frame packing from a wall configuration: side by side doubles the width.
+    // Frame packing from a wall configuration: side by side puts two half-width eyes into the
+    // output's size, as a packed-stereo projector takes them.
     let wall = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/walls/wall.toml");
     let r = powerwall(&["--config", wall, "--seconds", "1"], &dir.join("sbs"));
     assert_eq!(r["stereo"]["output"], "side-by-side");
     let packed = image::open(dir.join("sbs").join("packed.png")).unwrap();
-    assert_eq!((packed.width(), packed.height()), (192, 64));
+    assert_eq!((packed.width(), packed.height()), (96, 64));
+    let left = image::open(dir.join("sbs").join("left.png")).unwrap();
+    assert_eq!((left.width(), left.height()), (48, 64));
+    assert!(frames_log(&dir.join("sbs")).iter().all(|v| v["shown"] == "both" || v["left"].is_null()));
 }
 
 #[test]

@@ -98,9 +98,10 @@ fn window_shows_the_volume(on: &str, display_offset: u32) {
     while Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(500));
         let img = conn.get_image(ImageFormat::Z_PIXMAP, root, 0, 0, 800, 600, !0).unwrap().reply().unwrap();
-        // The window sits at the origin; the sphere fills the middle of its 640x480, the corner
-        // below the HUD stays background, and outside the window the root is black.
-        let centre = stats(&img.data, 800, 270, 190, 100, 100);
+        // The window sits at the origin. The HUD takes a 254-pixel strip at its right edge, and
+        // the volume is framed in the 386x480 left of it: the sphere fills that space's middle,
+        // the strip below the HUD stays background, and outside the window the root is black.
+        let centre = stats(&img.data, 800, 143, 190, 100, 100);
         let corner = stats(&img.data, 800, 560, 400, 60, 60);
         let outside = stats(&img.data, 800, 700, 0, 100, 600);
         best = centre;

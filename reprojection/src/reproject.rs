@@ -398,3 +398,29 @@ impl Tri {
         Some((wa * a.z + wb * b.z + wc * c.z, u32::from_le_bytes([mix(0), mix(1), mix(2), mix(3)])))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A point a hair in front of the eye plane has a window x of any size, even infinite.
+    /// Before the clamp, `floor_i32` of one below −2³¹ subtracted one from `i32::MIN`: a panic
+    /// in release builds, which check overflow here.
+    #[test]
+    fn floor_of_far_off_coordinates_does_not_overflow() {
+        for (v, want) in [(-1e10f32, -1_000_000_000), (f32::NEG_INFINITY, -1_000_000_000), (1e10, 1_000_000_000), (-2.5, -3), (2.5, 2), (-0.0, 0)] {
+            assert_eq!(floor_i32(v), want, "floor_i32({v})");
+        }
+        // The bounds of a quad with corners far off either side stay inside the target.
+        let zbuf: Vec<AtomicU64> = (0..16).map(|_| AtomicU64::new(EMPTY)).collect();
+        let frame = Frame25D::empty(
+            &Camera::orbit(1.0, 0.0, 0.0, 0.0, 1.0, 45.0, crate::Viewport::new(4, 4)),
+            crate::DepthPrecision::Bits8,
+            crate::DepthRange { near: 0.1, far: 0.9 },
+        );
+        let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04);
+        if let Some((c0, c1, r0, r1)) = ctx.bounds([-1e12, -1e12, 3e9, f32::INFINITY], [1.0, 2.0, 1.0, 2.0]) {
+            assert!(c0 >= 0 && c1 < 4 && r0 >= 0 && r1 < 4, "{c0}..{c1} × {r0}..{r1}");
+        }
+    }
+}

@@ -225,7 +225,10 @@ pub fn run<E: EyeReprojector>(
         let k = clock.tick;
         let tick = Tick { vsync: k, t_ms: clock.due(k).as_secs_f64() * 1e3, due_ns: start_ns + clock.due(k).as_nanos() as u64 };
         let cams = poses.cameras(warm + k as f64 / o.vsync_hz, eye_vp);
-        let sample = k % o.sample_every.max(1) as u64 == 0 && samples.len() < max_samples;
+        // Frame-sequential shows one eye per vsync: sample two in a row, so both eyes are judged.
+        let every = o.sample_every.max(2) as u64;
+        let sample = (k % every == 0 || (core.layout == Layout::FrameSequential && k % every == 1))
+            && samples.len() < max_samples;
         if let Some(plan) = core.begin(&tick, &cams) {
             for &e in plan.draw {
                 // A sample keeps the image as warped (small when the level is) and the source

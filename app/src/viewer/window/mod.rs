@@ -104,6 +104,7 @@ pub fn run(clients: &[&Client], opts: WindowOptions, stereo: Option<Stereo<'_>>)
         holes: 0.0,
         age_ms: 0.0,
         hud_open: true,
+        last_vsync: None,
         content: None,
     };
     event_loop.run_app(&mut app).map_err(|e| anyhow!("window event loop: {e}"))?;
@@ -178,6 +179,7 @@ struct App<'c> {
     holes: f64,
     age_ms: f64,
     hud_open: bool,
+    last_vsync: Option<u64>,
     /// The volume's rectangle (x, y, w, h in pixels) the HUD left in the last frame.
     content: Option<(u32, u32, u32, u32)>,
 }
@@ -230,7 +232,8 @@ impl App<'_> {
     /// so a late frame skips a count (and frame-sequential stereo keeps its eye order).
     fn tick(&self) -> Tick {
         let t = self.start.elapsed().as_secs_f64();
-        let vsync = (t / self.period_s).floor() as u64;
+        // Each present takes at least one vsync, even where the refresh rate reported is off.
+        let vsync = ((t / self.period_s).floor() as u64).max(self.last_vsync.map_or(0, |v| v + 1));
         Tick { vsync, t_ms: t * 1e3, due_ns: self.clients[0].now_ns() }
     }
 
@@ -290,9 +293,11 @@ impl App<'_> {
             stereo: self.stereo.as_ref().map(|s| s.wall.output.name()),
             refused: self.clients.iter().map(|c| c.stats().pairs_refused.load(Ordering::Relaxed)).sum(),
         };
+        // The core's work ends here: presenting waits for the vsync (Fifo), which is no cost.
+        core.end(&tick);
+        self.last_vsync = Some(tick.vsync);
         let (open, mut toggled) = (self.hud_open, false);
         gfx.draw(&rects, |ctx| toggled = hud::show(ctx, open, &state))?;
-        core.end(&tick);
         if toggled {
             self.hud_open = !self.hud_open;
         }
