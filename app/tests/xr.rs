@@ -229,3 +229,30 @@ fn view_runs_an_openxr_session_against_serve() {
     let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
     assert!(ours["frames_with_pair"].as_u64().unwrap() > 0, "{ours}");
 }
+
+/// Tracking lost for a stretch (views without the valid flags, NaN poses): those frames submit
+/// no layer, the rest go on at the scripted poses. A runtime that never sends EXITING after
+/// STOPPING: the app leaves on its own after its timeout.
+#[test]
+fn invalid_views_and_a_runtime_that_never_exits() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("invalid");
+    let env = [("VOXWARP_XR_INVALID_VIEWS", "20-29"), ("VOXWARP_XR_NO_EXITING", "1")];
+    let start = std::time::Instant::now();
+    let (out, report) = demo(&dir, &so, &env, &["--no-fallback", "--xr-frames", "90"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(start.elapsed() < std::time::Duration::from_secs(60), "left after its timeout, not hung");
+    let r = report.expect("the runtime wrote its report at xrDestroyInstance");
+    // Poses checked against the script: none of the NaN ones was submitted.
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
+    assert_eq!(r["invalid_views_sent"].as_u64().unwrap(), 10);
+    let ended = r["frames_ended"].as_u64().unwrap();
+    assert_eq!(r["layers"].as_u64().unwrap(), ended - 10, "frames with invalid views submit no layer");
+    let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    assert!(!states.contains(&"EXITING"), "{states:?}");
+    let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
+    assert_eq!(ours["invalid_views"], 10, "{ours}");
+    assert_eq!(ours["exit_timed_out"], true, "{ours}");
+    assert_eq!(ours["stereo"]["mismatches"], 0, "{ours}");
+    assert!(dir.join("out/frames.jsonl").exists());
+}

@@ -9,7 +9,9 @@
 //!
 //! Environment: `VOXWARP_XR_SIZE=WxH` (default 160x144), `VOXWARP_XR_DEPTH=0` hides
 //! XR_KHR_composition_layer_depth, `VOXWARP_XR_VULKAN=0` refuses Vulkan, `VOXWARP_XR_LOSS_AFTER=N`
-//! loses the session (LOSS_PENDING) after N frames.
+//! loses the session (LOSS_PENDING) after N frames, `VOXWARP_XR_INVALID_VIEWS=A-B` locates views
+//! without the valid flags (and with NaN poses) for frames A to B, and `VOXWARP_XR_NO_EXITING=1`
+//! never sends EXITING after xrEndSession.
 
 #![allow(clippy::missing_safety_doc)]
 
@@ -73,6 +75,8 @@ struct Swapchain {
 #[derive(Default)]
 struct Report {
     frames_waited: u64,
+    /// Frames whose located views were marked not valid (VOXWARP_XR_INVALID_VIEWS).
+    invalid_views_sent: u64,
     frames_ended: u64,
     layers: u64,
     views_checked: u64,
@@ -345,6 +349,7 @@ fn write_report(s: &State) {
     let r = &s.report;
     let json = serde_json::json!({
         "frames_waited": r.frames_waited,
+        "invalid_views_sent": r.invalid_views_sent,
         "frames_ended": r.frames_ended,
         "layers": r.layers,
         "views_checked": r.views_checked,
@@ -626,6 +631,10 @@ unsafe extern "system" fn request_exit_session(_session: xr::Session) -> xr::Res
 unsafe extern "system" fn end_session(_session: xr::Session) -> xr::Result {
     with(|s| {
         s.push_state(xr::SessionState::IDLE);
+        // A runtime that never says EXITING: the app must leave on its own.
+        if std::env::var("VOXWARP_XR_NO_EXITING").is_ok_and(|v| v == "1") {
+            return xr::Result::SUCCESS;
+        }
         s.push_state(xr::SessionState::EXITING);
         xr::Result::SUCCESS
     })
@@ -842,10 +851,20 @@ unsafe extern "system" fn locate_views(
     views: *mut xr::View,
 ) -> xr::Result {
     let t = (*info).display_time.as_nanos();
-    (*view_state).view_state_flags = xr::ViewStateFlags::ORIENTATION_VALID
-        | xr::ViewStateFlags::POSITION_VALID
-        | xr::ViewStateFlags::ORIENTATION_TRACKED
-        | xr::ViewStateFlags::POSITION_TRACKED;
+    // Tracking lost for these frames: no valid flag, and poses an app must not use.
+    let frame = with(|s| s.report.frames_waited).unwrap_or(0);
+    let lost = std::env::var("VOXWARP_XR_INVALID_VIEWS")
+        .ok()
+        .and_then(|r| r.split_once('-').and_then(|(a, b)| Some((a.parse::<u64>().ok()?, b.parse::<u64>().ok()?))))
+        .is_some_and(|(a, b)| (a..=b).contains(&frame));
+    (*view_state).view_state_flags = if lost {
+        xr::ViewStateFlags::EMPTY
+    } else {
+        xr::ViewStateFlags::ORIENTATION_VALID
+            | xr::ViewStateFlags::POSITION_VALID
+            | xr::ViewStateFlags::ORIENTATION_TRACKED
+            | xr::ViewStateFlags::POSITION_TRACKED
+    };
     *count = 2;
     if cap == 0 {
         return xr::Result::SUCCESS;
@@ -857,6 +876,13 @@ unsafe extern "system" fn locate_views(
         let v = &mut *views.add(e);
         v.pose = eye_pose(e, t);
         v.fov = fov(e);
+        if lost {
+            v.pose.position.x = f32::NAN;
+            v.pose.orientation = xr::Quaternionf { x: 0.0, y: 0.0, z: 0.0, w: 0.0 };
+        }
+    }
+    if lost {
+        with(|s| s.report.invalid_views_sent += 1);
     }
     xr::Result::SUCCESS
 }

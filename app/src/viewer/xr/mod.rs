@@ -128,7 +128,7 @@ pub struct XrReport {
     pub frames: usize,
     pub rendered_frames: usize,
     pub frames_with_pair: usize,
-    /// Frames whose located views were not valid: the last valid views were used.
+    /// Frames whose located views were not valid: they submitted no layer.
     pub invalid_views: usize,
     pub depth_layer: bool,
     pub states: Vec<String>,
@@ -165,7 +165,6 @@ struct XrApp {
     states: Vec<String>,
     stopping_since: Option<Instant>,
     exit_timed_out: bool,
-    last_views: Option<(Vec<xr::View>, [XrView; 2])>,
     invalid_views: usize,
 }
 
@@ -207,7 +206,6 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
             continue;
         }
         let Some((views, xv)) = app.locate(display_time)? else {
-            // No valid pose yet: submit no layer (the compositor shows nothing of ours).
             app.stream.end(display_time, app.blend, &[])?;
             continue;
         };
@@ -387,7 +385,6 @@ impl XrApp {
             states: Vec::new(),
             stopping_since: None,
             exit_timed_out: false,
-            last_views: None,
             invalid_views: 0,
         })
     }
@@ -424,8 +421,9 @@ impl XrApp {
         Ok(Flow::Run)
     }
 
-    /// The views at `time`, checked: when the runtime says orientation or position is not
-    /// valid, the last valid views stand in (`None` before the first valid ones).
+    /// The views at `time`, checked: `None` when the runtime says orientation or position is
+    /// not valid (or a pose or fov is not finite). Such a frame submits no layer, since a layer
+    /// must carry the pose its image was drawn for (the compositor keeps showing the last one).
     fn locate(&mut self, time: xr::Time) -> Result<Option<(Vec<xr::View>, [XrView; 2])>, XrError> {
         let (flags, views) = self.session.locate_views(VIEW_TYPE, time, &self.space)?;
         if views.len() != 2 {
@@ -440,13 +438,12 @@ impl XrApp {
                 && f.angle_left < f.angle_right
                 && f.angle_down < f.angle_up
         });
-        if valid && finite {
-            let xv = [xr_view(&views[0]), xr_view(&views[1])];
-            self.last_views = Some((views, xv));
-        } else {
+        if !(valid && finite) {
             self.invalid_views += 1;
+            return Ok(None);
         }
-        Ok(self.last_views.clone())
+        let xv = [xr_view(&views[0]), xr_view(&views[1])];
+        Ok(Some((views, xv)))
     }
 
     /// Acquires each eye's images, warps the plan's frames into them, submits and releases.
