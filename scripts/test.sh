@@ -11,6 +11,8 @@ packages=(
   mesa-vulkan-drivers # lavapipe: the wgpu adapter without a GPU
   libvulkan1
   libopenxr-loader1   # the Khronos OpenXR loader; the OpenXR test loads a scripted runtime through it
+  openxr-layer-corevalidation  # XR_APILAYER_LUNARG_core_validation, for the validation test
+  vulkan-validationlayers      # VK_LAYER_KHRONOS_validation, for the validation tests
   libxkbcommon-x11-0 libxcursor1 libxrandr2 libxi6  # what winit opens on X11
 )
 missing=()
@@ -29,3 +31,19 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
 cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release "$@"
+
+# The GPU tests once more under the Vulkan validation layer (app/tests/validation.rs covers the
+# binary's GPU and OpenXR paths). The layer reports on stdout from C, past the test harness's
+# capture: the run fails on any report, or if the layer never loaded. A fresh cache, or shader
+# modules the layer checked in an earlier run would not be checked again.
+if (($# == 0)); then
+  log="$(mktemp)"
+  XDG_CACHE_HOME="$(mktemp -d)" VK_INSTANCE_LAYERS=VK_LAYER_KHRONOS_validation VK_LOADER_DEBUG=layer \
+    cargo test --release -p voxwarp-tests --test gpu_backend --test gpu_reprojector --test near_plane >"$log" 2>&1 \
+    || { cat "$log"; exit 1; }
+  grep -q 'Inserted device layer "VK_LAYER_KHRONOS_validation"' "$log" || { echo "validation layer not loaded"; exit 1; }
+  if grep "Validation Error" "$log"; then
+    echo "scripts/test.sh: Vulkan validation errors in the GPU tests"; exit 1
+  fi
+  grep "test result" "$log"
+fi

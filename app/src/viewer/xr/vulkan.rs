@@ -10,7 +10,8 @@ use std::ffi::c_void;
 
 /// wgpu-hal loads 1.2 core entry points (timeline semaphores) where the device has them, and
 /// those resolve only when the instance asked for 1.2.
-const API_VERSION: u32 = vk::make_api_version(0, 1, 2, 0);
+const API_1_2: u32 = vk::make_api_version(0, 1, 2, 0);
+const API_1_3: u32 = vk::make_api_version(0, 1, 3, 0);
 
 pub struct XrVulkan {
     pub ctx: GpuContext,
@@ -40,14 +41,18 @@ pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan>
         ))
         .into());
     }
+    // wgpu-hal picks the SPIR-V version from the device's Vulkan version (1.6 on a 1.3
+    // device), not the instance's: an instance at 1.2 then runs 1.6 modules, which the Vulkan
+    // validation layer reports (VUID InconsistentSpirv). So 1.3 where the runtime takes it.
+    let api_version = if reqs.max_api_version_supported >= xr::Version::new(1, 3, 0) { API_1_3 } else { API_1_2 };
     // SAFETY: loads the system's Vulkan loader (libvulkan.so.1); its entry points outlive every
     // object made from them because `entry` moves into wgpu-hal's instance below.
     let entry = unsafe { ash::Entry::load() }.context("cannot load the Vulkan loader (libvulkan1)")?;
     let flags = wgpu::InstanceFlags::empty();
-    let extensions = wgpu::hal::vulkan::Instance::desired_extensions(&entry, API_VERSION, flags)
+    let extensions = wgpu::hal::vulkan::Instance::desired_extensions(&entry, api_version, flags)
         .map_err(|e| anyhow!("Vulkan instance extensions: {e}"))?;
     let ext_ptrs: Vec<*const i8> = extensions.iter().map(|e| e.as_ptr()).collect();
-    let app = vk::ApplicationInfo::default().application_name(c"voxwarp").api_version(API_VERSION);
+    let app = vk::ApplicationInfo::default().application_name(c"voxwarp").api_version(api_version);
     let create_info = vk::InstanceCreateInfo::default().application_info(&app).enabled_extension_names(&ext_ptrs);
     // SAFETY: the same C function pointer type, spelled by two crates.
     let gipa = unsafe {
@@ -66,12 +71,12 @@ pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan>
     // SAFETY: the handle was just created from `entry`.
     let ash_instance = unsafe { ash::Instance::load(entry.static_fn(), vk_instance) };
     // SAFETY: the instance was created from `entry` with `extensions` (a superset of wgpu's
-    // desired ones) at API_VERSION; wgpu-hal takes ownership and destroys it last.
+    // desired ones) at `api_version`; wgpu-hal takes ownership and destroys it last.
     let hal_instance = unsafe {
         wgpu::hal::vulkan::Instance::from_raw(
             entry,
             ash_instance.clone(),
-            API_VERSION,
+            api_version,
             0,
             None,
             extensions,
