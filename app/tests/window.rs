@@ -116,3 +116,58 @@ fn window_shows_the_volume(on: &str, display_offset: u32) {
     let text = std::fs::read_to_string(&log).unwrap_or_default();
     panic!("the window never showed the volume (centre mean/std {best:?}); demo log:\n{text}");
 }
+
+/// Powerwall stereo in the window, reprojected on the GPU through the same per-eye interface
+/// as mono: frame-sequential, the eye locked to the vsync counter, both eyes of one instant.
+/// Judged from the window's own frame log and summary line.
+#[test]
+fn the_window_runs_powerwall_stereo_on_the_gpu() {
+    let Some(xvfb) = xvfb_binary() else {
+        assert!(!ci(), "CI=true but Xvfb is missing: scripts/test.sh installs xvfb");
+        eprintln!("SKIP: Xvfb not installed");
+        return;
+    };
+    let display = format!(":{}", 290 + std::process::id() % 100);
+    let dir = std::env::temp_dir().join(format!("voxwarp-window-wall-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let _x = Kill(
+        Command::new(xvfb)
+            .args([display.as_str(), "-screen", "0", "800x600x24", "-nolisten", "tcp", "-br"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let start = Instant::now();
+    while x11rb::connect(Some(&display)).is_err() {
+        assert!(start.elapsed() < Duration::from_secs(15), "timed out: Xvfb did not come up");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = dir.join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["demo", "--mode", "powerwall", "--volume", "builtin:sphere:32", "--tf", "iso", "--size", "320x240"])
+        .args(["--latency", "20", "--window-seconds", "6", "--reproject-on", "gpu", "--out", out.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .env("DISPLAY", &display)
+        .env("XDG_RUNTIME_DIR", &dir)
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{stderr}");
+    assert!(!stderr.contains("falling back to headless"), "{stderr}");
+    assert!(stderr.contains("reprojecting on the GPU"), "{stderr}");
+    assert!(stdout.contains("window:") && stdout.contains("0 mismatches"), "{stdout}");
+    let text = std::fs::read_to_string(out.join("frames.jsonl")).expect("the window wrote frames.jsonl");
+    let log: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let shown: Vec<&serde_json::Value> = log.iter().filter(|v| v["missed"] == false && !v["left"].is_null()).collect();
+    assert!(shown.len() >= 20, "{} vsyncs showed a pair", shown.len());
+    for v in &shown {
+        let even = v["vsync"].as_u64().unwrap() % 2 == 0;
+        assert_eq!(v["shown"], if even { "left" } else { "right" }, "{v}");
+        assert_eq!(v["left"], v["right"], "{v}");
+    }
+    let vsyncs: Vec<u64> = log.iter().map(|v| v["vsync"].as_u64().unwrap()).collect();
+    assert!(vsyncs.windows(2).all(|w| w[1] == w[0] + 1), "the log has one record per vsync, in order");
+}

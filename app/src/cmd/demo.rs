@@ -23,6 +23,12 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ServerPriority {
+    Low,
+    Normal,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OnOff {
     On,
     Off,
@@ -73,7 +79,8 @@ pub struct DisplayArgs {
     /// quarter internal resolution), and take it back when there is room.
     #[arg(long, value_enum, default_value = "on")]
     pub adapt: OnOff,
-    /// Two servers: how many requests the faster may run ahead of the slower (auto or 1..=64).
+    /// Two servers: how many requests may be unanswered by the slower (auto, 1..=64, or off:
+    /// both asked every vsync, as before the lockstep).
     #[arg(long, default_value = "auto")]
     pub lockstep_depth: LockstepDepth,
     /// Threads of the display's own pool (default: every core; in-process servers render at a
@@ -289,6 +296,10 @@ pub struct DemoArgs {
     /// Render servers: 1 (2 = one per eye comes with stereo).
     #[arg(long, default_value_t = 1)]
     pub servers: u32,
+    /// Priority of the in-process servers' threads: low (they take what the display leaves) or
+    /// normal (for comparison).
+    #[arg(long, value_enum, default_value = "low")]
+    pub server_priority: ServerPriority,
     /// Makes the right eye's server (with --servers 2) slower by this fraction of its render
     /// time: a test of the lockstep between unequal servers.
     #[arg(long, default_value_t = 0.0)]
@@ -323,9 +334,9 @@ struct Local {
 }
 
 impl Local {
-    fn start(n: u32, catalog: Arc<VolumeCatalog>, d: &DisplayArgs, slowdown_right: f64) -> Result<Self> {
-        let server_rt = crate::priority::server_runtime()?;
-        let client_rt = tokio::runtime::Runtime::new()?;
+    fn start(n: u32, catalog: Arc<VolumeCatalog>, d: &DisplayArgs, slowdown_right: f64, low: bool) -> Result<Self> {
+        let server_rt = crate::priority::server_runtime(low)?;
+        let client_rt = if low { crate::priority::client_runtime()? } else { tokio::runtime::Runtime::new()? };
         let mut servers = Vec::new();
         for k in 0..n {
             let slowdown = if k == 1 { slowdown_right } else { 0.0 };
@@ -353,7 +364,10 @@ impl Local {
 
 pub fn demo(a: DemoArgs) -> Result<()> {
     // Before anything touches the global pool: the servers render there, below the display.
-    crate::priority::lower_global_render_pool();
+    let low = a.server_priority == ServerPriority::Low;
+    if low {
+        crate::priority::lower_global_render_pool();
+    }
     if !matches!(a.servers, 1 | 2) {
         bail!("--servers {} must be 1 or 2 (one per eye)", a.servers);
     }
@@ -384,7 +398,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
-    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right)?;
+    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low)?;
     println!("voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip", a.servers, a.display.latency);
     let stats: Vec<_> = local.servers.iter().map(|s| s.stats().clone()).collect();
     let refs: Vec<&Client> = local.clients.iter().collect();
@@ -446,7 +460,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
         Some(v) => super::common::load_with_progress(v, &Default::default())?.bounding_radius(),
         None => 0.87,
     };
-    let rt = tokio::runtime::Runtime::new()?;
+    let rt = crate::priority::client_runtime()?;
     let client = {
         let _g = rt.enter();
         Client::spawn(ClientConfig {

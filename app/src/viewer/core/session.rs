@@ -31,9 +31,11 @@ impl std::str::FromStr for LockstepDepth {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "auto" => Ok(Self::Auto),
+            // Every vsync to both servers, as before the lockstep (for comparison).
+            "off" => Ok(Self::Fixed(u64::MAX)),
             n => match n.parse::<u64>() {
                 Ok(d) if (1..=64).contains(&d) => Ok(Self::Fixed(d)),
-                _ => Err(format!("lockstep depth '{s}' must be auto or 1..=64")),
+                _ => Err(format!("lockstep depth '{s}' must be auto, off or 1..=64")),
             },
         }
     }
@@ -136,7 +138,7 @@ impl<'c> Session<'c> {
             ([one], [l, r]) => one.request(req(vec![view(Eye::Left, l), view(Eye::Right, r)])),
             ([lc, rc], [l, r]) => {
                 let behind = self.seen[0].min(self.seen[1]);
-                if id - 1 - behind >= self.lockstep_depth() {
+                if (id - 1).saturating_sub(behind) >= self.lockstep_depth() {
                     self.held += 1;
                     return None;
                 }
