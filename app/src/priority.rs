@@ -72,7 +72,11 @@ pub fn lower_global_render_pool() {
 
 /// A tokio runtime for the display's clients: its threads (network, decode) below the display.
 pub fn client_runtime() -> std::io::Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().thread_name("client").on_thread_start(below_display).enable_all().build()
+    tokio::runtime::Builder::new_multi_thread()
+        .thread_name("client")
+        .on_thread_start(below_display)
+        .enable_all()
+        .build()
 }
 
 /// A tokio runtime for in-process servers, its threads at render priority when `low`.

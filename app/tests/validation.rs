@@ -78,7 +78,21 @@ fn gpu_render_serve_and_reprojection_pass_vulkan_validation() {
             .collect::<Vec<_>>(),
         &[],
     );
-    validated(&["bench", "reproject", "--backend", "gpu", "--volume", "builtin:sphere:32", "--sizes", "96x64", "--frames", "5"], &[]);
+    validated(
+        &[
+            "bench",
+            "reproject",
+            "--backend",
+            "gpu",
+            "--volume",
+            "builtin:sphere:32",
+            "--sizes",
+            "96x64",
+            "--frames",
+            "5",
+        ],
+        &[],
+    );
     // A display against an in-process GPU render server.
     let out = dir.join("demo");
     validated(

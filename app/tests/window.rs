@@ -38,6 +38,27 @@ fn stats(data: &[u8], stride: usize, x0: usize, y0: usize, w: usize, h: usize) -
     (mean, var.sqrt())
 }
 
+/// An 800x600 Xvfb on `display`, and a connection to it once it is up.
+fn xvfb_on(xvfb: &str, display: &str) -> (Kill, (x11rb::rust_connection::RustConnection, usize)) {
+    let x = Kill(
+        Command::new(xvfb)
+            // -br: a black root window, not the default weave, so only our window can pass.
+            .args([display, "-screen", "0", "800x600x24", "-nolisten", "tcp", "-br"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let start = Instant::now();
+    loop {
+        match x11rb::connect(Some(display)) {
+            Ok(c) => return (x, c),
+            Err(e) if start.elapsed() > Duration::from_secs(15) => panic!("timed out: Xvfb did not come up: {e}"),
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    }
+}
+
 #[test]
 fn the_window_shows_the_volume_under_xvfb_cpu_reprojection() {
     window_shows_the_volume("cpu", 0);
@@ -57,27 +78,7 @@ fn window_shows_the_volume(on: &str, display_offset: u32) {
     let display = format!(":{}", 90 + display_offset + std::process::id() % 100);
     let runtime = std::env::temp_dir().join(format!("voxwarp-xdg-{}-{on}", std::process::id()));
     std::fs::create_dir_all(&runtime).unwrap();
-    let _x = Kill(
-        Command::new(xvfb)
-            // -br: a black root window, not the default weave, so only our window can pass.
-            .args([display.as_str(), "-screen", "0", "800x600x24", "-nolisten", "tcp", "-br"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let start = Instant::now();
-    let (conn, screen) = loop {
-        match x11rb::connect(Some(&display)) {
-            Ok(c) => break c,
-            Err(e) => {
-                if start.elapsed() > Duration::from_secs(15) {
-                    panic!("timed out: Xvfb did not come up: {e}");
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        }
-    };
+    let (_x, (conn, screen)) = xvfb_on(xvfb, &display);
     let root = conn.setup().roots[screen].root;
     let log = runtime.join("demo.log");
     let demo = Kill(
@@ -131,19 +132,7 @@ fn the_window_runs_powerwall_stereo_on_the_gpu() {
     let dir = std::env::temp_dir().join(format!("voxwarp-window-wall-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let _x = Kill(
-        Command::new(xvfb)
-            .args([display.as_str(), "-screen", "0", "800x600x24", "-nolisten", "tcp", "-br"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let start = Instant::now();
-    while x11rb::connect(Some(&display)).is_err() {
-        assert!(start.elapsed() < Duration::from_secs(15), "timed out: Xvfb did not come up");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (_x, _conn) = xvfb_on(xvfb, &display);
     let out = dir.join("out");
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["demo", "--mode", "powerwall", "--volume", "builtin:sphere:32", "--tf", "iso", "--size", "320x240"])

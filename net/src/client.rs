@@ -289,7 +289,9 @@ async fn session(
             let decoded = tokio::task::spawn_blocking(move || {
                 let pair = decode_pair(&m)?;
                 match newest {
-                    Some(n) if pair.timestamp_ns <= n => Err(SessionError::Timestamp { got: pair.timestamp_ns, newest: n }),
+                    Some(n) if pair.timestamp_ns <= n => {
+                        Err(SessionError::Timestamp { got: pair.timestamp_ns, newest: n })
+                    }
                     _ => Ok(pair),
                 }
             })
@@ -335,7 +337,13 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             return Err(SessionError::FrameSize(e.width, e.height));
         }
         if e.viewport.w != e.width as f64 || e.viewport.h != e.height as f64 {
-            return Err(SessionError::EyeSize { eye: k, width: e.width, height: e.height, vw: e.viewport.w, vh: e.viewport.h });
+            return Err(SessionError::EyeSize {
+                eye: k,
+                width: e.width,
+                height: e.height,
+                vw: e.viewport.w,
+                vh: e.viewport.h,
+            });
         }
         let ok = |m: &glam::DMat4| m.is_finite() && m.determinant() != 0.0;
         if !ok(&e.view) || !ok(&e.proj) {

@@ -425,5 +425,9 @@ fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
         blobs.extend_from_slice(&color);
         blobs.extend_from_slice(&depth);
     }
-    Message::new(Kind::FramePair, &FramePairHeader { timestamp_ns: r.req.timestamp_ns, request: r.req.request, merged: r.merged, eyes }, blobs)
+    Message::new(
+        Kind::FramePair,
+        &FramePairHeader { timestamp_ns: r.req.timestamp_ns, request: r.req.request, merged: r.merged, eyes },
+        blobs,
+    )
 }

@@ -80,7 +80,14 @@ mod tests {
     use super::*;
 
     fn pair(ts: u64) -> FramePair {
-        FramePair { timestamp_ns: ts, request: ts, eyes: vec![], render_ms: vec![], compress_ms: vec![], received_ns: 0 }
+        FramePair {
+            timestamp_ns: ts,
+            request: ts,
+            eyes: vec![],
+            render_ms: vec![],
+            compress_ms: vec![],
+            received_ns: 0,
+        }
     }
 
     #[test]

@@ -299,7 +299,12 @@ impl Frame25D {
         if s == 1 {
             return self.clone();
         }
-        let vp = Viewport { l: self.viewport.l / s as f64, b: self.viewport.b / s as f64, w: self.viewport.w / s as f64, h: self.viewport.h / s as f64 };
+        let vp = Viewport {
+            l: self.viewport.l / s as f64,
+            b: self.viewport.b / s as f64,
+            w: self.viewport.w / s as f64,
+            h: self.viewport.h / s as f64,
+        };
         let (w, h) = ((self.width / s).max(1), (self.height / s).max(1));
         let mut depth = DepthBuffer::new(self.depth.precision(), w as usize * h as usize);
         let mut color = vec![0u8; w as usize * h as usize * 4];

@@ -408,7 +408,14 @@ mod tests {
     /// in release builds, which check overflow here.
     #[test]
     fn floor_of_far_off_coordinates_does_not_overflow() {
-        for (v, want) in [(-1e10f32, -1_000_000_000), (f32::NEG_INFINITY, -1_000_000_000), (1e10, 1_000_000_000), (-2.5, -3), (2.5, 2), (-0.0, 0)] {
+        for (v, want) in [
+            (-1e10f32, -1_000_000_000),
+            (f32::NEG_INFINITY, -1_000_000_000),
+            (1e10, 1_000_000_000),
+            (-2.5, -3),
+            (2.5, 2),
+            (-0.0, 0),
+        ] {
             assert_eq!(floor_i32(v), want, "floor_i32({v})");
         }
         // The bounds of a quad with corners far off either side stay inside the target.

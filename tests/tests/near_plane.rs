@@ -101,10 +101,11 @@ fn allowed(f: &Frame25D, t: &Camera, method: Method) -> (Vec<bool>, usize) {
         let w = f.width as usize;
         for row in 0..f.height as usize - 1 {
             for col in 0..w - 1 {
-                let corners: Vec<DVec2> = [row * w + col, row * w + col + 1, (row + 1) * w + col, (row + 1) * w + col + 1]
-                    .iter()
-                    .filter_map(|&i| clip[i].filter(in_front).map(|c| window(t, &c)))
-                    .collect();
+                let corners: Vec<DVec2> =
+                    [row * w + col, row * w + col + 1, (row + 1) * w + col, (row + 1) * w + col + 1]
+                        .iter()
+                        .filter_map(|&i| clip[i].filter(in_front).map(|c| window(t, &c)))
+                        .collect();
                 if corners.len() >= 3 {
                     let lo = corners.iter().fold(DVec2::INFINITY, |a, b| a.min(*b));
                     let hi = corners.iter().fold(DVec2::NEG_INFINITY, |a, b| a.max(*b));
@@ -117,7 +118,10 @@ fn allowed(f: &Frame25D, t: &Camera, method: Method) -> (Vec<bool>, usize) {
 }
 
 /// The one body, for any backend's warp.
-fn nothing_is_drawn_from_behind_the_near_plane(backend: &str, mut warp: impl FnMut(&Frame25D, &Camera, Method) -> Image) {
+fn nothing_is_drawn_from_behind_the_near_plane(
+    backend: &str,
+    mut warp: impl FnMut(&Frame25D, &Camera, Method) -> Image,
+) {
     let vp = Viewport::new(96, 72);
     let src = source(vp);
     let radius = builtin::marschner_lobb(48).bounding_radius();
@@ -128,8 +132,14 @@ fn nothing_is_drawn_from_behind_the_near_plane(backend: &str, mut warp: impl FnM
             let (ok, behind) = allowed(&src, &t, method);
             cases_with_points_behind += (behind > 0) as usize;
             let bad = (0..img.hole.len()).filter(|&i| !img.hole[i] && !ok[i]).count();
-            assert_eq!(bad, 0, "{backend} {method}, {name}: {bad} pixels drawn where only points behind the near plane land");
-            assert!(img.depth.iter().zip(&img.hole).all(|(z, h)| *h || (0.0..=1.0).contains(z)), "{backend} {method}, {name}");
+            assert_eq!(
+                bad, 0,
+                "{backend} {method}, {name}: {bad} pixels drawn where only points behind the near plane land"
+            );
+            assert!(
+                img.depth.iter().zip(&img.hole).all(|(z, h)| *h || (0.0..=1.0).contains(z)),
+                "{backend} {method}, {name}"
+            );
         }
     }
     // The cases do put points between the eye and the near plane.

@@ -272,7 +272,11 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
     };
     println!(
         "voxwarp: headless {} at {} Hz for {} s, {} server(s), simulated {} ms round trip",
-        layout.name(), o.vsync_hz, o.seconds, clients.len(), d.latency
+        layout.name(),
+        o.vsync_hz,
+        o.seconds,
+        clients.len(),
+        d.latency
     );
     let session = Session::new(clients.to_vec(), layout.stereo(), d.heuristic, d.lockstep_depth);
     let eyes = (0..if layout.stereo() { 2 } else { 1 }).map(|_| CpuEye::default()).collect();
@@ -317,7 +321,11 @@ fn report_summary(r: &Report, out: &std::path::Path) {
     if let Some(s) = &r.stereo {
         println!(
             "stereo {}: matched {:.1}% of vsyncs, {} mismatches, {} stale pairs shown, {} unmatched, eye order {}",
-            s.output, 100.0 * s.stats.matched_fraction, s.stats.mismatches, s.stats.stale_pairs_shown, s.unmatched_pairs,
+            s.output,
+            100.0 * s.stats.matched_fraction,
+            s.stats.mismatches,
+            s.stats.stale_pairs_shown,
+            s.unmatched_pairs,
             s.stats.eye_order
         );
     }
@@ -399,7 +407,10 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
     let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low)?;
-    println!("voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip", a.servers, a.display.latency);
+    println!(
+        "voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip",
+        a.servers, a.display.latency
+    );
     let stats: Vec<_> = local.servers.iter().map(|s| s.stats().clone()).collect();
     let refs: Vec<&Client> = local.clients.iter().collect();
     let scene = Scene {

@@ -8,13 +8,13 @@ use super::eye::{EyeReprojector, Warped};
 use super::log::{StereoStats, P3};
 use super::session::EyeFrame;
 use super::{upscale, DisplayCore, Layout, Tick};
-use reprojection::reproject::Image;
 use crate::machine;
 use crate::output::{percentile, write_rgba_png};
 use crate::viewer::path::Walk;
 use crate::viewer::powerwall::{Head, Wall};
 use anyhow::Result;
 use reprojection::metrics::{hole_fraction, rectified_psnr};
+use reprojection::reproject::Image;
 use reprojection::{Camera, FrameSource, Viewport};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -223,7 +223,11 @@ pub fn run<E: EyeReprojector>(
     while clock.tick < ticks {
         clock.wait();
         let k = clock.tick;
-        let tick = Tick { vsync: k, t_ms: clock.due(k).as_secs_f64() * 1e3, due_ns: start_ns + clock.due(k).as_nanos() as u64 };
+        let tick = Tick {
+            vsync: k,
+            t_ms: clock.due(k).as_secs_f64() * 1e3,
+            due_ns: start_ns + clock.due(k).as_nanos() as u64,
+        };
         let cams = poses.cameras(warm + k as f64 / o.vsync_hz, eye_vp);
         // Frame-sequential shows one eye per vsync: sample two in a row, so both eyes are judged.
         let every = o.sample_every.max(2) as u64;
@@ -295,7 +299,9 @@ pub fn run<E: EyeReprojector>(
     let stereo = core.layout.stereo().then(|| {
         let cs = core.session.clients();
         let unmatched = if cs.len() == 2 {
-            let ts = |c: &net::client::Client| c.slot().recent().iter().map(|p| p.request).collect::<std::collections::HashSet<_>>();
+            let ts = |c: &net::client::Client| {
+                c.slot().recent().iter().map(|p| p.request).collect::<std::collections::HashSet<_>>()
+            };
             ts(cs[0]).symmetric_difference(&ts(cs[1])).count()
         } else {
             0
@@ -352,7 +358,8 @@ pub fn run<E: EyeReprojector>(
 /// left.png, right.png and the packed image of one stereo vsync from the second half.
 fn write_stereo_pngs(samples: &[Judged], layout: Layout, w: u32, h: u32, o: &HeadlessOptions) -> Result<()> {
     let half = samples.iter().map(|s| s.vsync).max().unwrap_or(0) / 2;
-    let pick = |e: usize| samples.iter().find(|s| s.eye == e && s.vsync >= half).or(samples.iter().find(|s| s.eye == e));
+    let pick =
+        |e: usize| samples.iter().find(|s| s.eye == e && s.vsync >= half).or(samples.iter().find(|s| s.eye == e));
     let (Some(l), Some(r)) = (pick(0), pick(1)) else { return Ok(()) };
     write_rgba_png(&o.out.join("left.png"), w, h, &l.shown)?;
     write_rgba_png(&o.out.join("right.png"), w, h, &r.shown)?;
@@ -360,7 +367,9 @@ fn write_stereo_pngs(samples: &[Judged], layout: Layout, w: u32, h: u32, o: &Hea
     let packed: Vec<u8> = match layout {
         Layout::TopBottom => l.shown.iter().chain(&r.shown).copied().collect(),
         _ => (0..hu)
-            .flat_map(|row| l.shown[row * wu * 4..(row + 1) * wu * 4].iter().chain(&r.shown[row * wu * 4..(row + 1) * wu * 4]))
+            .flat_map(|row| {
+                l.shown[row * wu * 4..(row + 1) * wu * 4].iter().chain(&r.shown[row * wu * 4..(row + 1) * wu * 4])
+            })
             .copied()
             .collect(),
     };

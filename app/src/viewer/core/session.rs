@@ -277,7 +277,14 @@ mod tests {
     use super::*;
 
     fn pair(request: u64, ts: u64) -> Arc<FramePair> {
-        Arc::new(FramePair { timestamp_ns: ts, request, eyes: vec![], render_ms: vec![], compress_ms: vec![], received_ns: 0 })
+        Arc::new(FramePair {
+            timestamp_ns: ts,
+            request,
+            eyes: vec![],
+            render_ms: vec![],
+            compress_ms: vec![],
+            received_ns: 0,
+        })
     }
 
     fn frame(p: &Arc<FramePair>) -> EyeFrame {

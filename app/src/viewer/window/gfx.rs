@@ -243,7 +243,8 @@ impl Gfx {
     /// Uploads a CPU image for eye `e`; only the texture's contents change between frames
     /// (thesis 6.2.1).
     pub fn upload(&mut self, e: usize, rgba: &[u8], w: u32, h: u32) {
-        let fits = self.images[e].as_ref().is_some_and(|i| i.owned && (i.texture.width(), i.texture.height()) == (w, h));
+        let fits =
+            self.images[e].as_ref().is_some_and(|i| i.owned && (i.texture.width(), i.texture.height()) == (w, h));
         if !fits {
             let texture = self.device.create_texture(&wgpu::TextureDescriptor {
                 label: Some("eye image"),
@@ -332,4 +333,3 @@ impl Gfx {
         Ok(())
     }
 }
-

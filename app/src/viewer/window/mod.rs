@@ -281,7 +281,9 @@ impl App<'_> {
         }
         let state = hud::HudState {
             fps: self.fps.update(self.frames),
-            server_fps: self.server.update(self.clients.iter().map(|c| c.stats().pairs_received.load(Ordering::Relaxed)).sum()),
+            server_fps: self
+                .server
+                .update(self.clients.iter().map(|c| c.stats().pairs_received.load(Ordering::Relaxed)).sum()),
             age_ms: self.age_ms,
             latency_ms: self.opts.latency_ms,
             holes: self.holes,

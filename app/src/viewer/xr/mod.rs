@@ -317,8 +317,7 @@ impl XrApp {
         let formats = session.enumerate_swapchain_formats()?;
         let (vk_format, format) = color_format(&formats)
             .ok_or_else(|| anyhow!("no swapchain format voxwarp can draw into among {formats:?}"))?;
-        let depth_ok =
-            exts.khr_composition_layer_depth && formats.contains(&(vk::Format::D32_SFLOAT.as_raw() as u32));
+        let depth_ok = exts.khr_composition_layer_depth && formats.contains(&(vk::Format::D32_SFLOAT.as_raw() as u32));
         let make = |fmt: u32, usage: xr::SwapchainUsageFlags, wfmt: wgpu::TextureFormat, uses: wgpu::TextureUses| {
             let sc = session.create_swapchain(&xr::SwapchainCreateInfo {
                 create_flags: xr::SwapchainCreateFlags::EMPTY,
