@@ -434,6 +434,44 @@ fn view_connects_to_a_running_serve() {
     assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "{r}");
 }
 
+/// Pose prediction on the demo's walk: the request's pose, extrapolated over the measured
+/// round trip, is much nearer the pose seen when its frame is shown than the pose the request
+/// was made at; and the warp each vsync still needs shrinks with it.
+#[test]
+fn prediction_shortens_the_warp() {
+    let dir = scratch("predict");
+    let run = |predict: &str| {
+        let out = dir.join(predict);
+        let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+            .args(["demo", "--headless", "--volume", "builtin:sphere:32", "--tf", "iso", "--seconds", "3"])
+            .args(["--size", "96x64", "--latency", "150", "--predict", predict, "--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+    };
+    let (on, off) = (run("auto"), run("off"));
+    let p = &on["prediction"];
+    // The horizon is the measured round trip (150 ms simulated, plus a render) plus a vsync.
+    let h = p["horizon_ms"]["p50"].as_f64().unwrap();
+    assert!((150.0..400.0).contains(&h), "horizon {h} ms");
+    let q = |v: &serde_json::Value, k: &str| v[k]["p95"].as_f64().unwrap();
+    let (err, motion) = (q(p, "error_deg"), q(p, "unpredicted_deg"));
+    assert!(p["scored"].as_u64().unwrap() > 50, "{p}");
+    // The walk turns at 12 °/s plus a ±8° head turn at 0.7 Hz (up to 47 °/s and 155 °/s²).
+    // Over ~250 ms a constant-velocity fit cannot follow the turn's reversals (it overshoots
+    // by up to a·h²/2 ≈ 5°), so it removes most of the fast motion, the p95, and about half of
+    // the median (README: p95 7.2° → 2.4°, p50 3.4° → 1.6° at 100 ms).
+    assert!(motion > 2.0 && err < 0.6 * motion, "prediction error p95 {err:.2}° against {motion:.2}° of motion");
+    assert!(p["error_deg"]["p50"].as_f64().unwrap() < 0.8 * p["unpredicted_deg"]["p50"].as_f64().unwrap(), "{p}");
+    assert!(q(p, "error_mm").is_finite());
+    assert_eq!(off["prediction"]["predict"], "off");
+    let (w_on, w_off) = (q(&on, "warp_deg"), q(&off, "warp_deg"));
+    // The warp also covers how long a frame stays on screen (no prediction can), so it shrinks
+    // less than the prediction error: here to about two thirds.
+    assert!(w_on < 0.8 * w_off, "warp p95 with prediction {w_on:.2}° against {w_off:.2}° without");
+}
+
 /// `frames.jsonl` of a run, one value per vsync.
 fn frames_log(out: &std::path::Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(out.join("frames.jsonl")).expect("the run wrote frames.jsonl");

@@ -117,6 +117,14 @@ fn openxr_session_submits_the_volume_at_the_scripted_poses() {
     assert_eq!(ours["mode"], "openxr");
     assert!(ours["frames_with_pair"].as_u64().unwrap() > 0);
     assert!(ours["depth_layer"].as_bool().unwrap());
+    // Requests look ahead through the runtime: the views are located at the time their frame
+    // will be seen, so the error left is the pose's change within the one vsync of scoring,
+    // far below the motion over the horizon.
+    let p = &ours["prediction"];
+    assert_eq!(p["predict"], "auto");
+    assert!(p["scored"].as_u64().unwrap() > 20, "{p}");
+    let (err, motion) = (p["error_deg"]["p50"].as_f64().unwrap(), p["unpredicted_deg"]["p50"].as_f64().unwrap());
+    assert!(err < 0.3 * motion, "prediction error {err}° against {motion}° of motion: {p}");
 }
 
 #[test]

@@ -16,6 +16,7 @@ pub mod frame;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod metrics;
+pub mod predict;
 pub mod reproject;
 pub mod source;
 pub mod warp;

@@ -16,6 +16,7 @@ use net::link::LinkParams;
 use net::server::{Server, ServerConfig};
 use render_backend::catalog::VolumeCatalog;
 use render_backend::RenderSettings;
+use reprojection::predict::Horizon;
 use reprojection::reproject::Method;
 use reprojection::{Catalog, DepthHeuristic, FrameSource, Viewport};
 use std::path::PathBuf;
@@ -75,6 +76,10 @@ pub struct DisplayArgs {
     /// follow its size).
     #[arg(long)]
     pub size: Option<String>,
+    /// Pose prediction: each request carries the eye pose predicted for when its frame will
+    /// be on screen: off, auto (the measured round trip plus one vsync) or a horizon in ms.
+    #[arg(long, default_value = "auto")]
+    pub predict: Horizon,
     /// Let the display give up quality before it misses a vsync (mesh → points → half and
     /// quarter internal resolution), and take it back when there is room.
     #[arg(long, value_enum, default_value = "on")]
@@ -195,6 +200,7 @@ impl DisplayArgs {
             size: 0.5,
             out: self.out.clone(),
             adapt: self.adapt == OnOff::On,
+            predict: self.predict,
         }
     }
 
@@ -216,6 +222,7 @@ impl DisplayArgs {
             lockstep: self.lockstep_depth,
             display_threads: self.display_threads(),
             out: self.out.clone(),
+            predict: self.predict,
         })
     }
 }
@@ -283,6 +290,7 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
     let mut core =
         DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
     core.reproject = !d.no_reprojection;
+    core.horizon = d.predict;
     let report = headless::run(&mut core, &poses, scene.truth, scene.server_frames, &o)?;
     report_summary(&report, &o.out);
     Ok(())
@@ -317,6 +325,12 @@ fn report_summary(r: &Report, out: &std::path::Path) {
         "displayed {} frames at {} Hz, {} missed vsyncs; frame age p50 {:.0} ms, p99 {:.0} ms; server {:.1} fps; PSNR p50 {:.1} dB (stale {:.1} dB); holes p50 {:.1}%; quality {}",
         r.displayed_frames, r.vsync_hz, r.missed_vsyncs, r.frame_age_ms.p50, r.frame_age_ms.p99, r.server_fps,
         r.psnr_db.p50, r.psnr_no_reprojection_db.p50, 100.0 * r.holes_fraction.p50, r.quality.final_level,
+    );
+    let p = &r.prediction;
+    println!(
+        "prediction {}: horizon p50 {:.0} ms, error p50/p95 {:.2}/{:.2}° and {:.1}/{:.1} mm (unpredicted {:.2}/{:.2}°); warp p50/p95 {:.2}/{:.2}°",
+        p.predict, p.horizon_ms.p50, p.error_deg.p50, p.error_deg.p95, p.error_mm.p50, p.error_mm.p95,
+        p.unpredicted_deg.p50, p.unpredicted_deg.p95, r.warp_deg.p50, r.warp_deg.p95
     );
     if let Some(s) = &r.stereo {
         println!(

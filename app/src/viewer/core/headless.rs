@@ -5,7 +5,7 @@
 //! shown stale.
 
 use super::eye::{EyeReprojector, Warped};
-use super::log::{StereoStats, P3};
+use super::log::{PredictionReport, StereoStats, P2, P3};
 use super::session::EyeFrame;
 use super::{upscale, DisplayCore, Layout, Tick};
 use crate::machine;
@@ -143,6 +143,9 @@ pub struct Report {
     /// Vsyncs that found nothing newer matched and showed the last matched frames again.
     pub no_new_match: u64,
     pub quality: QualityReport,
+    pub prediction: PredictionReport,
+    /// The rotation each vsync's warp made (frame pose → eye pose), degrees.
+    pub warp_deg: P2,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stereo: Option<StereoReport>,
     pub machine: machine::Machine,
@@ -347,6 +350,8 @@ pub fn run<E: EyeReprojector>(
             final_level: core.governor.level().name(),
             steps: core.governor.steps.clone(),
         },
+        prediction: PredictionReport::of(&core.horizon, &core.prediction),
+        warp_deg: P2::of(&core.log.warp_deg()),
         stereo,
         machine: machine::machine(),
         version: machine::VERSION,

@@ -33,6 +33,8 @@ pub struct FrameRecord {
     pub age_ms: Vec<f64>,
     /// The quality level in force (see `governor`).
     pub level: &'static str,
+    /// The rotation the warp made for the first eye shown: its frame's pose to the eye's now.
+    pub warp_deg: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -46,6 +48,51 @@ impl P3 {
     pub fn of(xs: &[f64]) -> Self {
         let mut v = xs.to_vec();
         Self { p50: percentile(&mut v, 0.5), p95: percentile(&mut v, 0.95), p99: percentile(&mut v, 0.99) }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct P2 {
+    pub p50: f64,
+    pub p95: f64,
+}
+
+impl P2 {
+    pub fn of(xs: &[f64]) -> Self {
+        let mut v = xs.to_vec();
+        Self { p50: percentile(&mut v, 0.5), p95: percentile(&mut v, 0.95) }
+    }
+}
+
+/// What pose prediction did (see `reprojection::predict`).
+#[derive(Clone, Debug, Serialize)]
+pub struct PredictionReport {
+    /// off, auto, or the fixed horizon in ms.
+    pub predict: String,
+    pub horizon_ms: P2,
+    /// Predicted against the pose seen at the target time.
+    pub error_deg: P2,
+    pub error_mm: P2,
+    /// The same horizon's motion: what the warp would have had to cover without prediction.
+    pub unpredicted_deg: P2,
+    pub scored: usize,
+}
+
+impl PredictionReport {
+    pub fn of(predict: &reprojection::predict::Horizon, s: &super::PredictionStats) -> Self {
+        use reprojection::predict::Horizon;
+        Self {
+            predict: match predict {
+                Horizon::Off => "off".into(),
+                Horizon::Auto => "auto".into(),
+                Horizon::Ms(ms) => format!("{ms}"),
+            },
+            horizon_ms: P2::of(&s.horizon_ms),
+            error_deg: P2::of(&s.error_deg),
+            error_mm: P2::of(&s.error_mm),
+            unpredicted_deg: P2::of(&s.unpredicted_deg),
+            scored: s.error_deg.len(),
+        }
     }
 }
 
@@ -83,6 +130,10 @@ impl FrameLog {
 
     pub fn missed(&self) -> usize {
         self.records.iter().filter(|r| r.missed).count()
+    }
+
+    pub fn warp_deg(&self) -> Vec<f64> {
+        self.records.iter().filter(|r| !r.missed).filter_map(|r| r.warp_deg).collect()
     }
 
     pub fn ages(&self) -> Vec<f64> {

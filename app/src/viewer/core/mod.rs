@@ -21,6 +21,7 @@ use anyhow::Result;
 use eye::{EyeReprojector, Warped};
 use governor::{Governor, Level};
 use log::{FrameLog, FrameRecord, Shown};
+use reprojection::predict::{Horizon, Predictor, RigidPose};
 use reprojection::reproject::{Image, Method};
 use reprojection::{Camera, Viewport};
 use session::{EyeFrame, Session};
@@ -129,6 +130,25 @@ pub struct DisplayCore<'c, E> {
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
+    /// How far ahead requests are predicted (step 3).
+    pub horizon: Horizon,
+    predictors: Vec<Predictor>,
+    /// Predictions not yet due: (target time ms, eye, predicted pose, pose when asked).
+    pending: std::collections::VecDeque<(f64, usize, RigidPose, RigidPose)>,
+    pub prediction: PredictionStats,
+}
+
+/// Prediction error, scored at the first vsync at or after each prediction's target time
+/// against the pose seen then (within a vsync of the target).
+#[derive(Clone, Debug, Default)]
+pub struct PredictionStats {
+    pub horizon_ms: Vec<f64>,
+    pub error_deg: Vec<f64>,
+    /// Position error in scene units × 1000 (millimetres where a unit is a metre: the wall's
+    /// tracker space, and the walk's volume of 1 m).
+    pub error_mm: Vec<f64>,
+    /// The same, had the request carried the current pose (prediction off).
+    pub unpredicted_deg: Vec<f64>,
 }
 
 impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
@@ -161,15 +181,54 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             last: None,
             began: None,
             work_ms: Vec::new(),
+            horizon: Horizon::Off,
+            predictors: (0..2).map(|_| Predictor::default()).collect(),
+            pending: Default::default(),
+            prediction: PredictionStats::default(),
         })
     }
 
-    /// Request, match and log one vsync (steps 3 and 4); `cams` holds one camera per eye.
-    /// `None` before the first frame arrived.
+    /// The prediction horizon now, ms: 0 when off; auto is the measured round trip plus one
+    /// vsync (a frame that arrives waits on average half a vsync for its turn, and is on
+    /// screen half a vsync later).
+    pub fn horizon_ms(&self) -> f64 {
+        match self.horizon {
+            Horizon::Off => 0.0,
+            Horizon::Ms(ms) => ms,
+            Horizon::Auto => self.session.round_trip_ms().unwrap_or(0.0) + self.period_ms,
+        }
+    }
+
+    /// Requests `cams` predicted `horizon_ms` ahead (constant velocity, per eye; see
+    /// `reprojection::predict`), then as [`Self::begin_with`].
     pub fn begin(&mut self, tick: &Tick, cams: &[Camera]) -> Option<Plan> {
+        let h = self.horizon_ms();
+        let mut request = cams.to_vec();
+        for (e, c) in cams.iter().enumerate() {
+            self.predictors[e].push(tick.t_ms * 1e-3, RigidPose::of_view(&c.view));
+            if h > 0.0 {
+                if let Some(p) = self.predictors[e].predict(h * 1e-3) {
+                    request[e].view = p.view_like(&c.view);
+                }
+            }
+        }
+        self.begin_with(tick, cams, &request, h)
+    }
+
+    /// Request, match and log one vsync (steps 3 and 4): `cams` are the eyes shown now,
+    /// `request` the eyes asked for (predicted `horizon_ms` ahead by the driver, or `cams`).
+    /// `None` before the first frame arrived.
+    pub fn begin_with(&mut self, tick: &Tick, cams: &[Camera], request: &[Camera], horizon_ms: f64) -> Option<Plan> {
         self.began = Some(Instant::now());
         self.log_missed(tick);
-        self.session.request(tick.due_ns, cams);
+        self.score_predictions(tick, cams);
+        if self.session.request(tick.due_ns, request).is_some() && horizon_ms > 0.0 && self.pending.len() < 4096 {
+            for (e, (r, c)) in request.iter().zip(cams).enumerate() {
+                let (predicted, asked) = (RigidPose::of_view(&r.view), RigidPose::of_view(&c.view));
+                self.pending.push_back((tick.t_ms + horizon_ms, e, predicted, asked));
+            }
+            self.prediction.horizon_ms.push(horizon_ms);
+        }
         let (shown, draw) = self.layout.shown(tick.vsync);
         let level = self.governor.level();
         let Some(m) = self.session.newest() else {
@@ -183,6 +242,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 fresh: false,
                 age_ms: vec![],
                 level: level.name(),
+                warp_deg: None,
             });
             return None;
         };
@@ -192,6 +252,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             }
         }
         let age = |f: &EyeFrame| tick.due_ns as f64 * 1e-6 - f.pair.timestamp_ns as f64 * 1e-6;
+        // The rotation the warp still has to make: the frame's pose to the eye's now.
+        let warp_deg = draw
+            .first()
+            .map(|&e| RigidPose::of_view(&m.eyes[e].frame().view).angle_deg(&RigidPose::of_view(&cams[e].view)));
         self.record(FrameRecord {
             vsync: tick.vsync,
             t_ms: tick.t_ms,
@@ -202,6 +266,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             fresh: m.fresh,
             age_ms: draw.iter().map(|&e| age(&m.eyes[e])).collect(),
             level: level.name(),
+            warp_deg,
         });
         Some(Plan { draw, frames: m.eyes, cams: cams.to_vec(), level })
     }
@@ -222,6 +287,23 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             let ms = t.elapsed().as_secs_f64() * 1e3;
             self.work_ms.push(ms);
             self.governor.observe(tick.vsync, ms);
+        }
+    }
+
+    /// Scores the predictions due by now against the poses shown now.
+    fn score_predictions(&mut self, tick: &Tick, cams: &[Camera]) {
+        while self.pending.front().is_some_and(|(t, ..)| *t <= tick.t_ms) {
+            let (target, e, p, asked) = self.pending.pop_front().expect("checked");
+            // Stale by more than two vsyncs (the loop stalled): not a fair score.
+            if tick.t_ms - target > 2.0 * self.period_ms {
+                continue;
+            }
+            let Some(c) = cams.get(e) else { continue };
+            let now = RigidPose::of_view(&c.view);
+            self.prediction.error_deg.push(p.angle_deg(&now));
+            self.prediction.error_mm.push((p.position - now.position).length() * 1e3);
+            // What prediction saves: the motion over the horizon, had the pose asked been sent.
+            self.prediction.unpredicted_deg.push(asked.angle_deg(&now));
         }
     }
 

@@ -172,6 +172,12 @@ impl<'c> Session<'c> {
         }
     }
 
+    /// The round trip request → pair found, smoothed over the last arrivals, ms.
+    pub fn round_trip_ms(&self) -> Option<f64> {
+        let n = self.rtt_ms.len().min(16);
+        (n > 0).then(|| self.rtt_ms.iter().rev().take(n).sum::<f64>() / n as f64)
+    }
+
     /// The most requests in flight that can help: the unqueued round trip over the slower
     /// render time, plus one waiting. Deeper only queues (and ages frames).
     fn depth_cap(&self) -> u64 {
@@ -313,6 +319,7 @@ mod tests {
             fresh: true,
             age_ms: vec![1.0],
             level: "mesh",
+            warp_deg: None,
         };
         let st = super::super::log::stereo_stats(&[rec(&a, &b), rec(&l, &r)], true);
         assert_eq!(st.mismatches, 1);

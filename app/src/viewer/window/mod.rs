@@ -59,6 +59,7 @@ pub struct WindowOptions {
     pub display_threads: usize,
     /// Where `frames.jsonl` goes when the window closes.
     pub out: PathBuf,
+    pub predict: reprojection::predict::Horizon,
 }
 
 const LATENCIES: [f64; 6] = [0.0, 50.0, 100.0, 200.0, 300.0, 500.0];
@@ -323,15 +324,10 @@ impl App<'_> {
             .collect();
         let hz = 1.0 / self.period_s;
         let session = self.session.take().expect("built once");
-        self.core = Some(DisplayCore::new(
-            session,
-            eyes,
-            self.layout,
-            self.opts.method,
-            hz,
-            self.opts.adapt,
-            self.opts.display_threads,
-        )?);
+        let mut core =
+            DisplayCore::new(session, eyes, self.layout, self.opts.method, hz, self.opts.adapt, self.opts.display_threads)?;
+        core.horizon = self.opts.predict;
+        self.core = Some(core);
         Ok(())
     }
 }

@@ -43,6 +43,9 @@ pub struct XrOptions {
     pub out: PathBuf,
     /// Let the governor step down (mesh → points) when the frame work nears the budget.
     pub adapt: bool,
+    /// How far ahead requests look: the views are located at that future time, so the
+    /// runtime's own predictor is used.
+    pub predict: reprojection::predict::Horizon,
 }
 
 /// Why a session did not run.
@@ -133,6 +136,7 @@ pub struct XrReport {
     pub depth_layer: bool,
     pub states: Vec<String>,
     pub frame_age_ms: P3,
+    pub prediction: super::core::log::PredictionReport,
     pub display_fps: f64,
     pub displayed_frames: usize,
     pub missed_vsyncs: usize,
@@ -177,6 +181,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
     let eyes = (0..2).map(|_| GpuEye::new(&app.ctx, app.format)).collect();
     // 90 Hz until the runtime says its period.
     let mut core = DisplayCore::new(session, eyes, Layout::PerEye, o.method, 90.0, o.adapt, 1)?;
+    core.horizon = o.predict;
     let model = seam::volume_model(o.distance, o.size);
     let vp = Viewport::new(w, h);
     let (mut frames, mut rendered, mut with_pair) = (0usize, 0usize, 0usize);
@@ -217,7 +222,18 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
             due_ns: seam::request_timestamp(display_time.as_nanos()),
         };
         let cams = seam::eye_cameras(&xv, model, vp, NEAR, FAR);
-        let plan = core.begin(&tick, &cams);
+        // The request's views: located at the time its frame will be seen.
+        let horizon = core.horizon_ms();
+        let ahead = if horizon > 0.0 {
+            app.locate(xr::Time::from_nanos(display_time.as_nanos() + (horizon * 1e6) as i64))?
+        } else {
+            None
+        };
+        let (request, used) = match ahead {
+            Some((_, av)) => (seam::eye_cameras(&av, model, vp, NEAR, FAR), horizon),
+            None => (cams, 0.0),
+        };
+        let plan = core.begin_with(&tick, &cams, &request, used);
         with_pair += plan.is_some() as usize;
         app.draw_eyes(&mut core, plan.as_ref(), &cams)?;
         end_frame(&app.instance, &app.session, &app.space, display_time, app.blend, &views, &app.chains, (w, h))?;
@@ -238,6 +254,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         depth_layer: app.depth_ok,
         states: app.states.clone(),
         frame_age_ms: P3::of(&core.log.ages()),
+        prediction: super::core::log::PredictionReport::of(&core.horizon, &core.prediction),
         display_fps: frames as f64 / elapsed.max(1e-9),
         displayed_frames: core.log.displayed(),
         missed_vsyncs: core.log.missed(),

@@ -1,0 +1,204 @@
+//! Pose prediction: where an eye will be when a frame asked for now is on screen, so the warp
+//! has to cover only the prediction's error, not the whole latency.
+//!
+//! Model: constant linear and angular velocity, each the least-squares slope over the samples of
+//! the last `window` seconds (position directly; rotation as the rotation vector of each sample
+//! relative to the newest, so the fit is linear). Why this model: over the 50–500 ms horizons
+//! here an acceleration term multiplies tracker noise by the horizon squared and overshoots
+//! every reversal of a head turn, while a constant-velocity fit through a short window lags by
+//! only half the window. Its error at a reversal is bounded: a turn of peak angular
+//! acceleration `a` is overshot by at most `a · horizon · (horizon + window) / 2` — the
+//! second-order term a straight extrapolation leaves, plus the window's lag — which the tests
+//! check.
+
+use glam::{DMat4, DQuat, DVec3};
+use std::collections::VecDeque;
+
+/// A rigid pose: eye (or head) → world.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RigidPose {
+    pub rotation: DQuat,
+    pub position: DVec3,
+}
+
+impl RigidPose {
+    /// The pose of a camera whose view matrix (world → eye) is `view`. Only its rigid part is
+    /// kept: scale (a model's) is factored out and restored by [`Self::view_like`].
+    pub fn of_view(view: &DMat4) -> Self {
+        let (_, rotation, position) = view.inverse().to_scale_rotation_translation();
+        Self { rotation, position }
+    }
+
+    /// The view matrix of this pose, with the scale of `like` (a view with the same model).
+    pub fn view_like(&self, like: &DMat4) -> DMat4 {
+        let (scale, _, _) = like.inverse().to_scale_rotation_translation();
+        DMat4::from_scale_rotation_translation(scale, self.rotation, self.position).inverse()
+    }
+
+    /// The angle between two poses' orientations, degrees.
+    pub fn angle_deg(&self, other: &RigidPose) -> f64 {
+        self.rotation.angle_between(other.rotation).to_degrees()
+    }
+}
+
+/// How far ahead to predict.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Horizon {
+    Off,
+    /// The measured round trip plus the display's own delay.
+    Auto,
+    Ms(f64),
+}
+
+impl std::str::FromStr for Horizon {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "off" => Ok(Self::Off),
+            "auto" => Ok(Self::Auto),
+            ms => match ms.parse::<f64>() {
+                Ok(v) if (0.0..=2000.0).contains(&v) => Ok(Self::Ms(v)),
+                _ => Err(format!("--predict '{s}' must be off, auto or a horizon of 0..=2000 ms")),
+            },
+        }
+    }
+}
+
+pub struct Predictor {
+    samples: VecDeque<(f64, RigidPose)>,
+    /// Seconds of samples the velocity is fitted over.
+    pub window: f64,
+}
+
+impl Default for Predictor {
+    fn default() -> Self {
+        Self { samples: VecDeque::new(), window: 0.05 }
+    }
+}
+
+/// Least-squares slope of `ys` over `ts`.
+fn slope(ts: &[f64], ys: &[DVec3]) -> DVec3 {
+    let n = ts.len() as f64;
+    let tm = ts.iter().sum::<f64>() / n;
+    let ym = ys.iter().copied().sum::<DVec3>() / n;
+    let (mut num, mut den) = (DVec3::ZERO, 0.0);
+    for (t, y) in ts.iter().zip(ys) {
+        num += (*y - ym) * (t - tm);
+        den += (t - tm) * (t - tm);
+    }
+    if den > 0.0 {
+        num / den
+    } else {
+        DVec3::ZERO
+    }
+}
+
+impl Predictor {
+    /// Adds the pose sampled at `t` seconds (samples must come in time order).
+    pub fn push(&mut self, t: f64, pose: RigidPose) {
+        if self.samples.back().is_some_and(|(last, _)| t <= *last) {
+            return;
+        }
+        self.samples.push_back((t, pose));
+        while self.samples.front().is_some_and(|(t0, _)| t - t0 > self.window) && self.samples.len() > 2 {
+            self.samples.pop_front();
+        }
+    }
+
+    /// The pose `horizon` seconds after the newest sample; the newest itself with fewer than
+    /// two samples.
+    pub fn predict(&self, horizon: f64) -> Option<RigidPose> {
+        let &(tn, newest) = self.samples.back()?;
+        if self.samples.len() < 2 || horizon <= 0.0 {
+            return Some(newest);
+        }
+        let ts: Vec<f64> = self.samples.iter().map(|(t, _)| t - tn).collect();
+        let ps: Vec<DVec3> = self.samples.iter().map(|(_, p)| p.position).collect();
+        let inv = newest.rotation.inverse();
+        // Rotation vectors relative to the newest, in world axes; the shorter way round.
+        let rs: Vec<DVec3> = self
+            .samples
+            .iter()
+            .map(|(_, p)| {
+                let mut d = p.rotation * inv;
+                if d.w < 0.0 {
+                    d = -d;
+                }
+                let (axis, angle) = d.to_axis_angle();
+                axis * angle
+            })
+            .collect();
+        let (v, w) = (slope(&ts, &ps), slope(&ts, &rs));
+        let turn = w * horizon;
+        let rotation = if turn.length() > 1e-12 {
+            DQuat::from_axis_angle(turn.normalize(), turn.length()) * newest.rotation
+        } else {
+            newest.rotation
+        };
+        Some(RigidPose { rotation: rotation.normalize(), position: newest.position + v * horizon })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn yawed(deg: f64) -> RigidPose {
+        RigidPose { rotation: DQuat::from_rotation_y(deg.to_radians()), position: DVec3::new(0.0, 1.6, 2.0) }
+    }
+
+    #[test]
+    fn constant_angular_velocity_is_predicted_to_a_hundredth_of_a_degree() {
+        // 90 °/s about a tilted axis, sampled at 90 Hz, while walking at 1 m/s.
+        let axis = DVec3::new(0.2, 1.0, 0.1).normalize();
+        let pose = |t: f64| RigidPose {
+            rotation: DQuat::from_axis_angle(axis, (90.0 * t).to_radians()),
+            position: DVec3::new(t, 1.6, 0.0),
+        };
+        let mut p = Predictor::default();
+        for k in 0..30 {
+            p.push(k as f64 / 90.0, pose(k as f64 / 90.0));
+        }
+        let t = 29.0 / 90.0;
+        for horizon in [0.02, 0.1, 0.5] {
+            let got = p.predict(horizon).unwrap();
+            let want = pose(t + horizon);
+            assert!(got.angle_deg(&want) < 0.01, "{horizon}: {} °", got.angle_deg(&want));
+            assert!((got.position - want.position).length() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn a_reversal_is_not_overshot_by_more_than_the_bound() {
+        // A head turn of ±10° at 0.7 Hz (the demo walk's), sampled at 90 Hz.
+        let (a, f) = (10.0, 0.7);
+        let w = std::f64::consts::TAU * f;
+        let yaw = |t: f64| a * (w * t).sin();
+        let accel = a * w * w; // peak angular acceleration, °/s²
+        let mut p = Predictor::default();
+        let horizon = 0.1;
+        let bound = 0.5 * accel * horizon * (horizon + p.window);
+        let mut worst = 0.0f64;
+        for k in 0..400 {
+            let t = k as f64 / 90.0;
+            p.push(t, yawed(yaw(t)));
+            let got = p.predict(horizon).unwrap();
+            let (_, ang) = {
+                let (axis, angle) = got.rotation.to_axis_angle();
+                (axis, angle.to_degrees() * axis.y.signum())
+            };
+            // Beyond the turn's extremes: overshoot.
+            worst = worst.max(ang.abs() - a);
+        }
+        assert!(worst <= bound * 1.1, "overshoot {worst:.3}° over the bound {bound:.3}°");
+        assert!(worst > 0.0, "a constant-velocity predictor does overshoot a reversal");
+    }
+
+    #[test]
+    fn views_round_trip_through_poses() {
+        let view = crate::camera::look_at(DVec3::new(1.0, 2.0, 3.0), DVec3::ZERO, DVec3::Y) * DMat4::from_scale(DVec3::splat(0.5));
+        let p = RigidPose::of_view(&view);
+        assert!(p.view_like(&view).abs_diff_eq(view, 1e-12));
+        assert!(" 12.5".trim().parse::<Horizon>().is_ok() && "x".parse::<Horizon>().is_err());
+    }
+}
