@@ -159,4 +159,12 @@ fn the_window_runs_powerwall_stereo_on_the_gpu() {
     }
     let vsyncs: Vec<u64> = log.iter().map(|v| v["vsync"].as_u64().unwrap()).collect();
     assert!(vsyncs.windows(2).all(|w| w[1] == w[0] + 1), "the log has one record per vsync, in order");
+    // The window's report is the log's.
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["mode"], "window-powerwall");
+    assert_eq!(r["reproject_on"], "gpu");
+    assert_eq!(r["vsyncs"].as_u64().unwrap() as usize, log.len());
+    assert_eq!(r["displayed_frames"].as_u64().unwrap() as usize, shown.len());
+    assert_eq!(r["stereo"]["mismatches"], 0);
+    assert_eq!(r["stereo"]["eye_order_violations"], 0);
 }

@@ -196,7 +196,8 @@ mod tests {
 
     #[test]
     fn views_round_trip_through_poses() {
-        let view = crate::camera::look_at(DVec3::new(1.0, 2.0, 3.0), DVec3::ZERO, DVec3::Y) * DMat4::from_scale(DVec3::splat(0.5));
+        let view = crate::camera::look_at(DVec3::new(1.0, 2.0, 3.0), DVec3::ZERO, DVec3::Y)
+            * DMat4::from_scale(DVec3::splat(0.5));
         let p = RigidPose::of_view(&view);
         assert!(p.view_like(&view).abs_diff_eq(view, 1e-12));
         assert!(" 12.5".trim().parse::<Horizon>().is_ok() && "x".parse::<Horizon>().is_err());

@@ -177,8 +177,20 @@ impl Wall {
     /// Both eyes' cameras for a head pose, each `viewport` large.
     pub fn eyes(&self, head: &Pose, viewport: Viewport) -> [Camera; 2] {
         let (l, r) = eye_positions(head.position, head.rotation * DVec3::X, self.eye_separation);
+        [self.eye_camera(l, viewport), self.eye_camera(r, viewport)]
+    }
+
+    /// The off-axis camera of an eye at `eye` (tracker space): view and projection both follow
+    /// the eye, so points on the screen plane keep their pixel.
+    pub fn eye_camera(&self, eye: DVec3, viewport: Viewport) -> Camera {
         let s = Screen { width: viewport.width(), height: viewport.height(), ..self.screen };
-        [s.camera(l, self.model, 0.05, 50.0), s.camera(r, self.model, 0.05, 50.0)]
+        s.camera(eye, self.model, 0.05, 50.0)
+    }
+
+    /// The request camera for a predicted eye pose (in the volume's object space, as a view
+    /// matrix gives it): rebuilt off-axis from the predicted eye's position.
+    pub fn predicted_camera(&self, current: &Camera, pose: reprojection::predict::RigidPose) -> Camera {
+        self.eye_camera(self.model.transform_point3(pose.position), current.viewport)
     }
 }
 
@@ -253,6 +265,34 @@ impl Head {
                 let t = samples[0].0 + if span > 0.0 { t.rem_euclid(span) } else { 0.0 };
                 let i = samples.partition_point(|s| s.0 <= t).saturating_sub(1);
                 samples[i].1
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use reprojection::predict::RigidPose;
+
+    #[test]
+    fn a_predicted_wall_camera_is_the_wall_camera_at_that_eye() {
+        let wall = Wall::default_wall();
+        let vp = Viewport::new(64, 48);
+        let (now, later) = (wall.eyes(&walk(1.0), vp), wall.eyes(&walk(1.2), vp));
+        for e in 0..2 {
+            let got = wall.predicted_camera(&now[e], RigidPose::of_view(&later[e].view));
+            assert!(got.view.abs_diff_eq(later[e].view, 1e-9) && got.proj.abs_diff_eq(later[e].proj, 1e-9));
+        }
+    }
+
+    #[test]
+    fn wall_views_round_trip_through_poses() {
+        let wall = Wall::default_wall();
+        for t in [0.0, 1.0, 2.5] {
+            for c in wall.eyes(&walk(t), Viewport::new(64, 48)) {
+                let back = RigidPose::of_view(&c.view).view_like(&c.view);
+                assert!(back.abs_diff_eq(c.view, 1e-9), "{:?}\n{:?}", c.view, back);
             }
         }
     }

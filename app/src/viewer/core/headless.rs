@@ -236,7 +236,11 @@ pub fn run<E: EyeReprojector>(
         let every = o.sample_every.max(2) as u64;
         let sample = (k % every == 0 || (core.layout == Layout::FrameSequential && k % every == 1))
             && samples.len() < max_samples;
-        if let Some(plan) = core.begin(&tick, &cams) {
+        let plan = match poses {
+            Poses::Wall { wall, .. } => core.begin_remade(&tick, &cams, &|_, c, p| wall.predicted_camera(c, p)),
+            Poses::Walk(_) => core.begin(&tick, &cams),
+        };
+        if let Some(plan) = plan {
             for &e in plan.draw {
                 // A sample keeps the image as warped (small when the level is) and the source
                 // frame by reference: upscaling and the rest wait until after the run.

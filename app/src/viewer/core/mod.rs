@@ -200,15 +200,27 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     }
 
     /// Requests `cams` predicted `horizon_ms` ahead (constant velocity, per eye; see
-    /// `reprojection::predict`), then as [`Self::begin_with`].
+    /// `reprojection::predict`), then as [`Self::begin_with`]. The predicted pose replaces
+    /// the view; the projection stays.
     pub fn begin(&mut self, tick: &Tick, cams: &[Camera]) -> Option<Plan> {
+        self.begin_remade(tick, cams, &|_, c, p| Camera { view: p.view_like(&c.view), ..*c })
+    }
+
+    /// As [`Self::begin`], with the request's camera for eye `e` made by `remake` from the
+    /// current camera and the predicted pose (a wall's off-axis projection follows the eye).
+    pub fn begin_remade(
+        &mut self,
+        tick: &Tick,
+        cams: &[Camera],
+        remake: &dyn Fn(usize, &Camera, RigidPose) -> Camera,
+    ) -> Option<Plan> {
         let h = self.horizon_ms();
         let mut request = cams.to_vec();
         for (e, c) in cams.iter().enumerate() {
             self.predictors[e].push(tick.t_ms * 1e-3, RigidPose::of_view(&c.view));
             if h > 0.0 {
                 if let Some(p) = self.predictors[e].predict(h * 1e-3) {
-                    request[e].view = p.view_like(&c.view);
+                    request[e] = remake(e, c, p);
                 }
             }
         }

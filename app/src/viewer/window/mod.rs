@@ -14,6 +14,7 @@ mod input;
 
 use super::core::eye::{CpuEye, EyeReprojector, GpuEye, Warped};
 use super::core::governor::Governor;
+use super::core::log::{PredictionReport, StereoStats, P2, P3};
 use super::core::session::{LockstepDepth, Session};
 use super::core::{DisplayCore, Layout, Tick};
 use super::powerwall::{Head, Wall};
@@ -113,6 +114,23 @@ pub fn run(clients: &[&Client], opts: WindowOptions, stereo: Option<Stereo<'_>>)
         std::fs::create_dir_all(&app.opts.out)?;
         core.log.write_jsonl(&app.opts.out.join("frames.jsonl"))?;
         let st = core.log.stereo(layout == Layout::FrameSequential);
+        let report = WindowReport {
+            mode: if layout.stereo() { "window-powerwall" } else { "window" },
+            vsyncs: core.log.records.len(),
+            displayed_frames: core.log.displayed(),
+            missed_vsyncs: core.log.missed(),
+            frame_age_ms: P3::of(&core.log.ages()),
+            warp_deg: P2::of(&core.log.warp_deg()),
+            reproject_on: core.eyes[0].on(),
+            final_level: core.governor.level().name(),
+            quality_steps: core.governor.steps.clone(),
+            prediction: PredictionReport::of(&core.horizon, &core.prediction),
+            stereo: layout.stereo().then(|| st.clone()),
+            pairs_refused: app.clients.iter().map(|c| c.stats().pairs_refused.load(Ordering::Relaxed)).sum(),
+            machine: crate::machine::machine(),
+            version: crate::machine::VERSION,
+        };
+        crate::output::write_serialized(&app.opts.out.join("report.json"), &report)?;
         println!(
             "window: {} vsyncs, {} displayed, {} missed; quality {}{}",
             core.log.records.len(),
@@ -130,6 +148,26 @@ pub fn run(clients: &[&Client], opts: WindowOptions, stereo: Option<Stereo<'_>>)
         Some(e) => Err(e),
         None => Ok(()),
     }
+}
+
+/// `report.json` of a window session, from its frame log.
+#[derive(serde::Serialize)]
+struct WindowReport {
+    mode: &'static str,
+    vsyncs: usize,
+    displayed_frames: usize,
+    missed_vsyncs: usize,
+    frame_age_ms: P3,
+    warp_deg: P2,
+    reproject_on: &'static str,
+    final_level: &'static str,
+    quality_steps: Vec<super::core::governor::QualityStep>,
+    prediction: PredictionReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    stereo: Option<StereoStats>,
+    pairs_refused: u64,
+    machine: crate::machine::Machine,
+    version: &'static str,
 }
 
 /// Events per second over the last second.
@@ -251,7 +289,11 @@ impl App<'_> {
         core.reproject = self.reproject;
         let mut rects = Vec::new();
         let mut level = core.governor.level().name();
-        if let Some(plan) = core.begin(&tick, &cams) {
+        let plan = match &self.stereo {
+            Some(st) => core.begin_remade(&tick, &cams, &|_, c, p| st.wall.predicted_camera(c, p)),
+            None => core.begin(&tick, &cams),
+        };
+        if let Some(plan) = plan {
             level = plan.level.name();
             self.age_ms = core.log.records.last().and_then(|r| r.age_ms.first().copied()).unwrap_or(f64::NAN);
             for &e in plan.draw {
@@ -324,8 +366,15 @@ impl App<'_> {
             .collect();
         let hz = 1.0 / self.period_s;
         let session = self.session.take().expect("built once");
-        let mut core =
-            DisplayCore::new(session, eyes, self.layout, self.opts.method, hz, self.opts.adapt, self.opts.display_threads)?;
+        let mut core = DisplayCore::new(
+            session,
+            eyes,
+            self.layout,
+            self.opts.method,
+            hz,
+            self.opts.adapt,
+            self.opts.display_threads,
+        )?;
         core.horizon = self.opts.predict;
         self.core = Some(core);
         Ok(())

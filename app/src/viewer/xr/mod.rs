@@ -1,11 +1,12 @@
 //! `--mode openxr`: a head-tracked OpenXR session through the Khronos loader.
 //!
 //! - [`seam`]: the loop's logic without a runtime (poses, fovs, timestamps, lifecycle);
-//! - [`vulkan`]: XR_KHR_vulkan_enable2 interop with wgpu (all the `unsafe`);
+//! - [`vulkan`]: the FFI: the loader, XR_KHR_vulkan_enable2 interop with wgpu, the session,
+//!   swapchain images as wgpu textures, xrEndFrame with depth infos (all the `unsafe`);
 //! - this module: the display core's OpenXR driver, in named steps: [`XrApp::open`],
 //!   [`XrApp::poll_events`], `xrWaitFrame`, [`XrApp::locate`] (the predicted display time
 //!   locates the views and stamps the stereo request), the core's `begin` (request and match),
-//!   [`XrApp::draw_eyes`] (the GPU warp into each eye's swapchain image), and [`end_frame`]
+//!   [`XrApp::draw_eyes`] (the GPU warp into each eye's swapchain image), and `end_frame`
 //!   (a projection layer, with depth where the runtime offers XR_KHR_composition_layer_depth).
 
 pub mod seam;
@@ -18,7 +19,7 @@ use super::core::{DisplayCore, Layout, Tick};
 use crate::machine;
 use crate::output::write_serialized;
 use anyhow::{anyhow, Context, Result};
-use ash::vk::{self, Handle};
+use ash::vk;
 use glam::{DQuat, DVec3};
 use net::client::Client;
 use openxr as xr;
@@ -236,7 +237,19 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         let plan = core.begin_with(&tick, &cams, &request, used);
         with_pair += plan.is_some() as usize;
         app.draw_eyes(&mut core, plan.as_ref(), &cams)?;
-        end_frame(&app.instance, &app.session, &app.space, display_time, app.blend, &views, &app.chains, (w, h))?;
+        let chains: Vec<_> = app.chains.iter().map(|c| (&c.swapchain, c.depth.as_ref().map(|d| &d.0))).collect();
+        vulkan::end_frame(
+            &app.instance,
+            &app.session,
+            &app.space,
+            display_time,
+            app.blend,
+            &views,
+            &chains,
+            (w, h),
+            (NEAR, FAR),
+        )
+        .map_err(|r| XrError::Failed(anyhow!("xrEndFrame: {r}")))?;
         core.end(&tick);
         rendered += 1;
     }
@@ -278,8 +291,7 @@ enum Flow {
 impl XrApp {
     /// Loader, instance, system, Vulkan shared with wgpu, session, space and swapchains.
     fn open() -> Result<Self, XrError> {
-        // SAFETY: the Khronos loader conforms to the OpenXR spec (Debian's libopenxr-loader1).
-        let entry = unsafe { xr::Entry::load(&()) }.map_err(|e| {
+        let entry = vulkan::load_loader().map_err(|e| {
             XrError::Unavailable(format!(
                 "cannot load the OpenXR loader libopenxr_loader.so.1 ({e}); install libopenxr-loader1"
             ))
@@ -315,28 +327,16 @@ impl XrApp {
             None => XrError::Failed(e),
         })?;
         let ctx = vk.ctx.clone();
-        // SAFETY: the handles were created through this instance and system and live until the
-        // session is dropped (wgpu-hal owns them, and `ctx` outlives the session: both are
-        // fields of the returned `XrApp`, and the session is declared first, so dropped first).
-        let (session, waiter, stream) = unsafe {
-            instance.create_session::<xr::Vulkan>(
-                system,
-                &xr::vulkan::SessionCreateInfo {
-                    instance: vk.instance.as_raw() as _,
-                    physical_device: vk.physical_device.as_raw() as _,
-                    device: vk.device.as_raw() as _,
-                    queue_family_index: vk.queue_family_index,
-                    queue_index: 0,
-                },
-            )
-        }?;
+        // The session is dropped before `ctx`: both are fields of the returned `XrApp`, the
+        // session declared first.
+        let (session, waiter, stream) = vulkan::create_session(&instance, system, &vk)?;
         let space = session.create_reference_space(xr::ReferenceSpaceType::LOCAL, xr::Posef::IDENTITY)?;
         let formats = session.enumerate_swapchain_formats()?;
         let (vk_format, format) = color_format(&formats)
             .ok_or_else(|| anyhow!("no swapchain format voxwarp can draw into among {formats:?}"))?;
         let depth_ok = exts.khr_composition_layer_depth && formats.contains(&(vk::Format::D32_SFLOAT.as_raw() as u32));
         let make = |fmt: u32, usage: xr::SwapchainUsageFlags, wfmt: wgpu::TextureFormat, uses: wgpu::TextureUses| {
-            let sc = session.create_swapchain(&xr::SwapchainCreateInfo {
+            let info = xr::SwapchainCreateInfo {
                 create_flags: xr::SwapchainCreateFlags::EMPTY,
                 usage_flags: usage,
                 format: fmt,
@@ -346,15 +346,8 @@ impl XrApp {
                 face_count: 1,
                 array_size: 1,
                 mip_count: 1,
-            })?;
-            let images = sc
-                .enumerate_images()?
-                .into_iter()
-                // SAFETY: each image belongs to `sc`, made above with this format, size and usage
-                // on `ctx`'s device; `sc` outlives its textures (both live in one `EyeChain`).
-                .map(|img| unsafe { vulkan::wrap_swapchain_image(&ctx, img, wfmt, uses, w, h) })
-                .collect();
-            Ok::<_, xr::sys::Result>((sc, images))
+            };
+            vulkan::swapchain_textures(&session, &ctx, &info, wfmt, uses)
         };
         let mut chains = Vec::new();
         for _ in 0..2 {
@@ -495,74 +488,4 @@ impl XrApp {
         }
         Ok(())
     }
-}
-
-/// xrEndFrame with one projection layer, its views chained to depth info when depth swapchains
-/// exist. Built from the raw structs: the safe builder cannot chain the depth info.
-#[allow(clippy::too_many_arguments)]
-fn end_frame(
-    instance: &xr::Instance,
-    session: &xr::Session<xr::Vulkan>,
-    space: &xr::Space,
-    display_time: xr::Time,
-    blend: xr::EnvironmentBlendMode,
-    views: &[xr::View],
-    eyes: &[EyeChain],
-    (w, h): (u32, u32),
-) -> Result<(), XrError> {
-    let rect = xr::Rect2Di {
-        offset: xr::Offset2Di { x: 0, y: 0 },
-        extent: xr::Extent2Di { width: w as i32, height: h as i32 },
-    };
-    let sub = |sc: &xr::Swapchain<xr::Vulkan>| xr::sys::SwapchainSubImage {
-        swapchain: sc.as_raw(),
-        image_rect: rect,
-        image_array_index: 0,
-    };
-    let depth: Vec<xr::sys::CompositionLayerDepthInfoKHR> = eyes
-        .iter()
-        .filter_map(|e| e.depth.as_ref())
-        .map(|(sc, _)| xr::sys::CompositionLayerDepthInfoKHR {
-            ty: xr::sys::CompositionLayerDepthInfoKHR::TYPE,
-            next: std::ptr::null(),
-            sub_image: sub(sc),
-            min_depth: 0.0,
-            max_depth: 1.0,
-            near_z: NEAR as f32,
-            far_z: FAR as f32,
-        })
-        .collect();
-    let proj_views: Vec<xr::sys::CompositionLayerProjectionView> = (0..2)
-        .map(|e| xr::sys::CompositionLayerProjectionView {
-            ty: xr::sys::CompositionLayerProjectionView::TYPE,
-            next: depth.get(e).map_or(std::ptr::null(), |d| d as *const _ as *const _),
-            pose: views[e].pose,
-            fov: views[e].fov,
-            sub_image: sub(&eyes[e].swapchain),
-        })
-        .collect();
-    let layer = xr::sys::CompositionLayerProjection {
-        ty: xr::sys::CompositionLayerProjection::TYPE,
-        next: std::ptr::null(),
-        layer_flags: xr::CompositionLayerFlags::EMPTY,
-        space: space.as_raw(),
-        view_count: 2,
-        views: proj_views.as_ptr(),
-    };
-    let layers = [&layer as *const _ as *const xr::sys::CompositionLayerBaseHeader];
-    let info = xr::sys::FrameEndInfo {
-        ty: xr::sys::FrameEndInfo::TYPE,
-        next: std::ptr::null(),
-        display_time,
-        environment_blend_mode: blend,
-        layer_count: 1,
-        layers: layers.as_ptr(),
-    };
-    // SAFETY: every pointer in `info` (layer, views, depth infos) points into locals that live
-    // until the call returns; the swapchains and space belong to `session`.
-    let r = unsafe { (instance.fp().end_frame)(session.as_raw(), &info) };
-    if r.into_raw() < 0 {
-        return Err(XrError::Failed(anyhow!("xrEndFrame: {r}")));
-    }
-    Ok(())
 }

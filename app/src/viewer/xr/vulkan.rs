@@ -1,6 +1,8 @@
-//! XR_KHR_vulkan_enable2 interop: the runtime creates the Vulkan instance and device (with the
-//! extensions wgpu needs), wgpu wraps them through wgpu-hal, and the runtime's swapchain images
-//! are wrapped as wgpu textures. All the `unsafe` of the OpenXR path is here.
+//! The OpenXR path's FFI, behind safe functions: the loader; XR_KHR_vulkan_enable2 interop (the
+//! runtime creates the Vulkan instance and device with the extensions wgpu needs, wgpu wraps
+//! them through wgpu-hal); the session on that device; swapchains whose images are wrapped as
+//! wgpu textures; and xrEndFrame with depth infos chained to the projection views, which the
+//! safe builder cannot express. All the `unsafe` of the OpenXR path is here.
 
 use anyhow::{anyhow, Context, Result};
 use ash::vk::{self, Handle};
@@ -159,13 +161,61 @@ pub fn create(instance: &xr::Instance, system: xr::SystemId) -> Result<XrVulkan>
     })
 }
 
+/// The system's OpenXR loader (Debian's libopenxr-loader1).
+pub fn load_loader() -> Result<xr::Entry, String> {
+    // SAFETY: loading runs the loader's initializers; the Khronos loader conforms to the spec.
+    unsafe { xr::Entry::load(&()) }.map_err(|e| e.to_string())
+}
+
+/// A session on `vk`'s device. The caller drops the session before `vk.ctx` (whose wgpu-hal
+/// device owns the Vulkan handles the session uses).
+pub fn create_session(
+    instance: &xr::Instance,
+    system: xr::SystemId,
+    vk: &XrVulkan,
+) -> xr::Result<(xr::Session<xr::Vulkan>, xr::FrameWaiter, xr::FrameStream<xr::Vulkan>)> {
+    // SAFETY: the handles were created through this instance and system (see `create`) and
+    // stay alive while `vk.ctx` does, which the caller keeps past the session.
+    unsafe {
+        instance.create_session::<xr::Vulkan>(
+            system,
+            &xr::vulkan::SessionCreateInfo {
+                instance: vk.instance.as_raw() as _,
+                physical_device: vk.physical_device.as_raw() as _,
+                device: vk.device.as_raw() as _,
+                queue_family_index: vk.queue_family_index,
+                queue_index: 0,
+            },
+        )
+    }
+}
+
+/// A swapchain of `info` and its images as wgpu textures of `format` on `ctx`'s device.
+pub fn swapchain_textures(
+    session: &xr::Session<xr::Vulkan>,
+    ctx: &GpuContext,
+    info: &xr::SwapchainCreateInfo<xr::Vulkan>,
+    format: wgpu::TextureFormat,
+    uses: wgpu::TextureUses,
+) -> xr::Result<(xr::Swapchain<xr::Vulkan>, Vec<wgpu::Texture>)> {
+    let sc = session.create_swapchain(info)?;
+    let images = sc
+        .enumerate_images()?
+        .into_iter()
+        // SAFETY: each image belongs to `sc`, made just now from `info` (format, size, one
+        // layer, one mip) on `ctx`'s device; the caller keeps `sc` as long as its textures.
+        .map(|img| unsafe { wrap_swapchain_image(ctx, img, format, uses, info.width, info.height) })
+        .collect();
+    Ok((sc, images))
+}
+
 /// Wraps one swapchain image as a wgpu texture. The runtime owns the image: the drop callback
 /// does nothing.
 ///
 /// # Safety
 /// `image` must be a live image of a swapchain made with `format`, `width`×`height`, one layer,
 /// one mip, color-attachment usage, on `ctx`'s device, and must outlive the texture.
-pub unsafe fn wrap_swapchain_image(
+unsafe fn wrap_swapchain_image(
     ctx: &GpuContext,
     image: u64,
     format: wgpu::TextureFormat,
@@ -210,4 +260,75 @@ pub unsafe fn wrap_swapchain_image(
             wgpu::TextureUses::UNINITIALIZED,
         )
     }
+}
+
+/// xrEndFrame with one projection layer, its views chained to depth info when depth swapchains
+/// exist. Built from the raw structs: the safe builder cannot chain the depth info.
+#[allow(clippy::too_many_arguments)]
+pub fn end_frame(
+    instance: &xr::Instance,
+    session: &xr::Session<xr::Vulkan>,
+    space: &xr::Space,
+    display_time: xr::Time,
+    blend: xr::EnvironmentBlendMode,
+    views: &[xr::View],
+    eyes: &[(&xr::Swapchain<xr::Vulkan>, Option<&xr::Swapchain<xr::Vulkan>>)],
+    (w, h): (u32, u32),
+    (near, far): (f64, f64),
+) -> Result<(), xr::sys::Result> {
+    let rect = xr::Rect2Di {
+        offset: xr::Offset2Di { x: 0, y: 0 },
+        extent: xr::Extent2Di { width: w as i32, height: h as i32 },
+    };
+    let sub = |sc: &xr::Swapchain<xr::Vulkan>| xr::sys::SwapchainSubImage {
+        swapchain: sc.as_raw(),
+        image_rect: rect,
+        image_array_index: 0,
+    };
+    let depth: Vec<xr::sys::CompositionLayerDepthInfoKHR> = eyes
+        .iter()
+        .filter_map(|(_, d)| *d)
+        .map(|sc| xr::sys::CompositionLayerDepthInfoKHR {
+            ty: xr::sys::CompositionLayerDepthInfoKHR::TYPE,
+            next: std::ptr::null(),
+            sub_image: sub(sc),
+            min_depth: 0.0,
+            max_depth: 1.0,
+            near_z: near as f32,
+            far_z: far as f32,
+        })
+        .collect();
+    let proj_views: Vec<xr::sys::CompositionLayerProjectionView> = (0..2)
+        .map(|e| xr::sys::CompositionLayerProjectionView {
+            ty: xr::sys::CompositionLayerProjectionView::TYPE,
+            next: depth.get(e).map_or(std::ptr::null(), |d| d as *const _ as *const _),
+            pose: views[e].pose,
+            fov: views[e].fov,
+            sub_image: sub(eyes[e].0),
+        })
+        .collect();
+    let layer = xr::sys::CompositionLayerProjection {
+        ty: xr::sys::CompositionLayerProjection::TYPE,
+        next: std::ptr::null(),
+        layer_flags: xr::CompositionLayerFlags::EMPTY,
+        space: space.as_raw(),
+        view_count: 2,
+        views: proj_views.as_ptr(),
+    };
+    let layers = [&layer as *const _ as *const xr::sys::CompositionLayerBaseHeader];
+    let info = xr::sys::FrameEndInfo {
+        ty: xr::sys::FrameEndInfo::TYPE,
+        next: std::ptr::null(),
+        display_time,
+        environment_blend_mode: blend,
+        layer_count: 1,
+        layers: layers.as_ptr(),
+    };
+    // SAFETY: every pointer in `info` (layer, views, depth infos) points into locals that live
+    // until the call returns; the swapchains and space belong to `session`.
+    let r = unsafe { (instance.fp().end_frame)(session.as_raw(), &info) };
+    if r.into_raw() < 0 {
+        return Err(r);
+    }
+    Ok(())
 }
