@@ -19,8 +19,9 @@ pub fn below_display() {
     set_this_thread(DECODE_NICE, false);
 }
 
-/// The niceness of the client's network and decode threads.
-pub const DECODE_NICE: i32 = 5;
+/// The niceness of the client's network and decode threads: the lowest of the normal class,
+/// so a waking display thread preempts them at once, and still above the idle-class renderers.
+pub const DECODE_NICE: i32 = 19;
 
 fn set_this_thread(nice: i32, idle: bool) {
     #[cfg(target_os = "linux")]

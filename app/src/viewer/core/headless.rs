@@ -240,13 +240,17 @@ pub fn run<E: EyeReprojector>(
             Poses::Wall { wall, .. } => core.begin_remade(&tick, &cams, &|_, c, p| wall.predicted_camera(c, p)),
             Poses::Walk(_) => core.begin(&tick, &cams),
         };
+        let mut harness = Duration::ZERO;
         if let Some(plan) = plan {
             for &e in plan.draw {
                 // A sample keeps the image as warped (small when the level is) and the source
                 // frame by reference: upscaling and the rest wait until after the run.
                 let shown = match core.warp(&plan, e) {
                     Warped::Image(img) if sample => {
-                        Shown::Warped(Image { color: img.color.clone(), hole: img.hole.clone(), depth: vec![], ..*img })
+                        let t = Instant::now();
+                        let kept = Image { color: img.color.clone(), hole: img.hole.clone(), depth: vec![], ..*img };
+                        harness += t.elapsed();
+                        Shown::Warped(kept)
                     }
                     Warped::Frame(_) if sample => Shown::Stale,
                     _ => continue,
@@ -255,12 +259,8 @@ pub fn run<E: EyeReprojector>(
             }
         }
         // Keeping a sample is the harness's work, not the display's: the governor does not
-        // see it (the vsync clock does).
-        if !sample {
-            core.end(&tick);
-        } else {
-            core.skip_end();
-        }
+        // count it (the vsync clock does).
+        core.end_less(&tick, harness);
         clock.present();
     }
     let elapsed = clock.elapsed();

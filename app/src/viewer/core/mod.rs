@@ -319,9 +319,14 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         }
     }
 
-    /// Ends a vsync whose time the governor should not judge (a test harness's extra work).
-    pub fn skip_end(&mut self) {
-        self.began = None;
+    /// Ends a vsync, less `harness` of work that was not the display's (a test harness
+    /// keeping a sample): the governor judges the rest.
+    pub fn end_less(&mut self, tick: &Tick, harness: std::time::Duration) {
+        if let Some(t) = self.began.take() {
+            let ms = t.elapsed().saturating_sub(harness).as_secs_f64() * 1e3;
+            self.work_ms.push(ms);
+            self.governor.observe(tick.vsync, ms);
+        }
     }
 
     fn record(&mut self, r: FrameRecord) {
