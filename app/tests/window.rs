@@ -85,6 +85,8 @@ fn window_shows_the_volume(on: &str, display_offset: u32) {
         Command::new(env!("CARGO_BIN_EXE_voxwarp"))
             .args(["demo", "--mode", "desktop", "--volume", "builtin:sphere:48", "--tf", "iso", "--size", "640x480"])
             .args(["--latency", "50", "--window-seconds", "60", "--reproject-on", on])
+            .arg("--out")
+            .arg(runtime.join("out"))
             .env("RUST_LOG", "info")
             .env("DISPLAY", &display)
             .env("XDG_RUNTIME_DIR", &runtime)
