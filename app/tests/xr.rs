@@ -80,9 +80,30 @@ fn demo(dir: &Path, so: &Path, env: &[(&str, &str)], extra: &[&str]) -> (Output,
     for (k, v) in env {
         cmd.env(k, v);
     }
-    let out = cmd.output().expect("voxwarp runs");
+    let out = output_or_hang(&mut cmd, HANG_GUARD);
     let r = std::fs::read(&report).ok().map(|b| serde_json::from_slice(&b).unwrap());
     (out, r)
+}
+
+/// Far beyond any session here (a few seconds, 5 s more without EXITING): only a hang reaches it.
+const HANG_GUARD: std::time::Duration = std::time::Duration::from_secs(120);
+
+/// Runs `cmd` to its end; a run still going after `guard` is killed and the test panics as hung.
+fn output_or_hang(cmd: &mut Command, guard: std::time::Duration) -> Output {
+    use std::process::Stdio;
+    let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("voxwarp runs");
+    let id = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(guard) {
+        Ok(out) => out.expect("voxwarp runs"),
+        Err(_) => {
+            let _ = Command::new("kill").args(["-9", &id.to_string()]).status();
+            panic!("timed out: voxwarp did not end within {guard:?} (hung)");
+        }
+    }
 }
 
 #[test]
@@ -246,10 +267,9 @@ fn invalid_views_and_a_runtime_that_never_exits() {
     let Some(so) = runtime() else { return };
     let dir = scratch("invalid");
     let env = [("VOXWARP_XR_INVALID_VIEWS", "20-29"), ("VOXWARP_XR_NO_EXITING", "1")];
-    let start = std::time::Instant::now();
+    // `demo` panics if the app hangs; that it left on its own timeout is `exit_timed_out` below.
     let (out, report) = demo(&dir, &so, &env, &["--no-fallback", "--xr-frames", "90"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(start.elapsed() < std::time::Duration::from_secs(60), "left after its timeout, not hung");
     let r = report.expect("the runtime wrote its report at xrDestroyInstance");
     // Poses checked against the script: none of the NaN ones was submitted.
     assert_eq!(r["errors"].as_array().unwrap().len(), 0, "{}", r["errors"]);
