@@ -244,8 +244,8 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
             Ok(r) => {
                 println!(
                     "openxr: {} frames ({} rendered, {} with a stereo pair) on {}, {}x{} per eye; frame age p50 {:.0} ms; {} mismatches",
-                    r.frames, r.rendered_frames, r.frames_with_pair, r.runtime, r.width, r.height, r.frame_age_ms.p50,
-                    r.stereo.mismatches
+                    r.frames, r.rendered_frames, r.frames_with_pair, r.runtime, r.width, r.height,
+                    r.display.frame_age_ms.p50, r.display.stereo.as_ref().map_or(0, |s| s.stats.mismatches)
                 );
                 println!("wrote {}", d.out.join("report.json").display());
                 return Ok(());
@@ -321,18 +321,19 @@ pub struct DemoArgs {
 }
 
 fn report_summary(r: &Report, out: &std::path::Path) {
+    let d = &r.display;
     println!(
         "displayed {} frames at {} Hz, {} missed vsyncs; frame age p50 {:.0} ms, p99 {:.0} ms; server {:.1} fps; PSNR p50 {:.1} dB (stale {:.1} dB); holes p50 {:.1}%; quality {}",
-        r.displayed_frames, r.vsync_hz, r.missed_vsyncs, r.frame_age_ms.p50, r.frame_age_ms.p99, r.server_fps,
-        r.psnr_db.p50, r.psnr_no_reprojection_db.p50, 100.0 * r.holes_fraction.p50, r.quality.final_level,
+        d.displayed_frames, r.vsync_hz, d.missed_vsyncs, d.frame_age_ms.p50, d.frame_age_ms.p99, r.server_fps,
+        r.psnr_db.p50, r.psnr_no_reprojection_db.p50, 100.0 * r.holes_fraction.p50, d.quality.final_level,
     );
-    let p = &r.prediction;
+    let p = &d.prediction;
     println!(
         "prediction {}: horizon p50 {:.0} ms, error p50/p95 {:.2}/{:.2}° and {:.1}/{:.1} mm (unpredicted {:.2}/{:.2}°); warp p50/p95 {:.2}/{:.2}°",
         p.predict, p.horizon_ms.p50, p.error_deg.p50, p.error_deg.p95, p.error_mm.p50, p.error_mm.p95,
-        p.unpredicted_deg.p50, p.unpredicted_deg.p95, r.warp_deg.p50, r.warp_deg.p95
+        p.unpredicted_deg.p50, p.unpredicted_deg.p95, d.warp_deg.p50, d.warp_deg.p95
     );
-    if let Some(s) = &r.stereo {
+    if let Some(s) = &d.stereo {
         println!(
             "stereo {}: matched {:.1}% of vsyncs, {} mismatches, {} stale pairs shown, {} unmatched, eye order {}",
             s.output,

@@ -5,10 +5,9 @@
 //! shown stale.
 
 use super::eye::{EyeReprojector, Warped};
-use super::log::{PredictionReport, StereoStats, P2, P3};
+use super::log::DisplayStats;
 use super::session::EyeFrame;
 use super::{upscale, DisplayCore, Layout, Tick};
-use crate::machine;
 use crate::output::{percentile, write_rgba_png};
 use crate::viewer::path::Walk;
 use crate::viewer::powerwall::{Head, Wall};
@@ -18,7 +17,6 @@ use reprojection::reproject::Image;
 use reprojection::{Camera, FrameSource, Viewport};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 pub struct HeadlessOptions {
@@ -97,59 +95,23 @@ pub struct PMax {
     pub max: f64,
 }
 
-#[derive(Clone, Debug, Serialize)]
-pub struct StereoReport {
-    #[serde(flatten)]
-    pub stats: StereoStats,
-    /// Timestamps one eye-server delivered that the other never did (two servers).
-    pub unmatched_pairs: usize,
-    pub output: &'static str,
-    pub servers: usize,
-    /// Lockstep depth at the end (two servers), in requests.
-    pub lockstep_depth: u64,
-    /// Requests held back by the lockstep.
-    pub requests_held: u64,
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct QualityReport {
-    pub budget_ms: f64,
-    pub work_ms: P3,
-    pub final_level: &'static str,
-    pub steps: Vec<super::governor::QualityStep>,
-}
-
-/// `report.json` of a headless run. Counts come from the frame log's records.
+/// `report.json` of a headless run: the display's statistics and the quality against ground
+/// truth.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub mode: &'static str,
-    pub displayed_frames: usize,
-    pub missed_vsyncs: usize,
     pub vsync_hz: f64,
-    pub frame_age_ms: P3,
     pub server_fps: f64,
     pub display_fps: f64,
     pub latency_ms: f64,
     pub psnr_db: PMin,
     pub psnr_no_reprojection_db: PMin,
     pub holes_fraction: PMax,
-    pub reprojection: &'static str,
-    pub reproject_on: &'static str,
     pub sampled_frames: usize,
     pub width: u32,
     pub height: u32,
-    pub pairs_received: u64,
-    pub pairs_refused: u64,
-    /// Vsyncs that found nothing newer matched and showed the last matched frames again.
-    pub no_new_match: u64,
-    pub quality: QualityReport,
-    pub prediction: PredictionReport,
-    /// The rotation each vsync's warp made (frame pose → eye pose), degrees.
-    pub warp_deg: P2,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub stereo: Option<StereoReport>,
-    pub machine: machine::Machine,
-    pub version: &'static str,
+    #[serde(flatten)]
+    pub display: DisplayStats,
 }
 
 enum Shown {
@@ -303,36 +265,12 @@ pub fn run<E: EyeReprojector>(
     if core.layout.stereo() {
         write_stereo_pngs(&samples, core.layout, w, h, o)?;
     }
-    let stereo = core.layout.stereo().then(|| {
-        let cs = core.session.clients();
-        let unmatched = if cs.len() == 2 {
-            let ts = |c: &net::client::Client| {
-                c.slot().recent().iter().map(|p| p.request).collect::<std::collections::HashSet<_>>()
-            };
-            ts(cs[0]).symmetric_difference(&ts(cs[1])).count()
-        } else {
-            0
-        };
-        StereoReport {
-            stats: core.log.stereo(core.layout == Layout::FrameSequential),
-            unmatched_pairs: unmatched,
-            output: core.layout.name(),
-            servers: cs.len(),
-            lockstep_depth: core.session.lockstep_depth(),
-            requests_held: core.session.held,
-        }
-    });
-    let clients = core.session.clients();
-    let sum = |f: &dyn Fn(&net::client::ClientStats) -> u64| clients.iter().map(|c| f(c.stats())).sum::<u64>();
-    let displayed = core.log.displayed();
+    let display = core.stats();
     let report = Report {
         mode: if core.layout.stereo() { "powerwall" } else { "headless" },
-        displayed_frames: displayed,
-        missed_vsyncs: core.log.missed(),
         vsync_hz: o.vsync_hz,
-        frame_age_ms: P3::of(&core.log.ages()),
         server_fps,
-        display_fps: displayed as f64 / elapsed,
+        display_fps: display.displayed_frames as f64 / elapsed,
         latency_ms: o.latency_ms,
         psnr_db: pmin(&psnr),
         psnr_no_reprojection_db: pmin(&stale_psnr),
@@ -340,25 +278,10 @@ pub fn run<E: EyeReprojector>(
             p50: percentile(&mut holes.clone(), 0.5),
             max: holes.iter().copied().fold(0.0, f64::max),
         },
-        reprojection: if core.reproject { core.governor.level().method.name() } else { "none" },
-        reproject_on: core.eyes[0].on(),
         sampled_frames: samples.len(),
         width: o.viewport.width(),
         height: o.viewport.height(),
-        pairs_received: sum(&|s| s.pairs_received.load(Ordering::Relaxed)),
-        pairs_refused: sum(&|s| s.pairs_refused.load(Ordering::Relaxed)),
-        no_new_match: core.session.fallbacks,
-        quality: QualityReport {
-            budget_ms: core.governor.budget_ms,
-            work_ms: P3::of(&core.work_ms),
-            final_level: core.governor.level().name(),
-            steps: core.governor.steps.clone(),
-        },
-        prediction: PredictionReport::of(&core.horizon, &core.prediction),
-        warp_deg: P2::of(&core.log.warp_deg()),
-        stereo,
-        machine: machine::machine(),
-        version: machine::VERSION,
+        display,
     };
     crate::output::write_serialized(&o.out.join("report.json"), &report)?;
     Ok(report)

@@ -206,3 +206,50 @@ pub fn stereo_stats(records: &[FrameRecord], frame_sequential: bool) -> StereoSt
         frame_age_ms_right: P3::of(&ar),
     }
 }
+
+/// Stereo facts of a run: the frame log's, and the session's.
+#[derive(Clone, Debug, Serialize)]
+pub struct StereoReport {
+    #[serde(flatten)]
+    pub stats: StereoStats,
+    /// Requests one eye-server delivered that the other never did (two servers).
+    pub unmatched_pairs: u64,
+    pub output: &'static str,
+    pub servers: usize,
+    /// Lockstep depth at the end (two servers), in requests.
+    pub lockstep_depth: u64,
+    /// Requests held back by the lockstep.
+    pub requests_held: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct QualityReport {
+    pub budget_ms: f64,
+    pub work_ms: P3,
+    pub final_level: &'static str,
+    pub steps: Vec<super::governor::QualityStep>,
+}
+
+/// What every display mode reports, from its frame log and its core; each mode's
+/// `report.json` flattens it next to its own fields.
+#[derive(Clone, Debug, Serialize)]
+pub struct DisplayStats {
+    pub displayed_frames: usize,
+    pub missed_vsyncs: usize,
+    pub frame_age_ms: P3,
+    /// The rotation each vsync's warp made (frame pose → eye pose), degrees.
+    pub warp_deg: P2,
+    /// The method at the end, or "none".
+    pub reprojection: &'static str,
+    pub reproject_on: &'static str,
+    pub pairs_received: u64,
+    pub pairs_refused: u64,
+    /// Vsyncs that found nothing newer matched and showed the last matched frames again.
+    pub no_new_match: u64,
+    pub quality: QualityReport,
+    pub prediction: PredictionReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stereo: Option<StereoReport>,
+    pub machine: crate::machine::Machine,
+    pub version: &'static str,
+}

@@ -20,7 +20,7 @@ pub mod session;
 use anyhow::Result;
 use eye::{EyeReprojector, Warped};
 use governor::{Governor, Level};
-use log::{FrameLog, FrameRecord, Shown};
+use log::{DisplayStats, FrameLog, FrameRecord, PredictionReport, QualityReport, Shown, StereoReport, P2, P3};
 use reprojection::predict::{Horizon, Predictor, RigidPose};
 use reprojection::reproject::{Image, Method};
 use reprojection::{Camera, Viewport};
@@ -316,6 +316,41 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             self.prediction.error_mm.push((p.position - now.position).length() * 1e3);
             // What prediction saves: the motion over the horizon, had the pose asked been sent.
             self.prediction.unpredicted_deg.push(asked.angle_deg(&now));
+        }
+    }
+
+    /// The run's statistics, from the frame log, the governor, the predictor and the session.
+    pub fn stats(&self) -> DisplayStats {
+        use std::sync::atomic::Ordering::Relaxed;
+        let clients = self.session.clients();
+        let sum = |f: &dyn Fn(&net::client::ClientStats) -> u64| clients.iter().map(|c| f(c.stats())).sum::<u64>();
+        DisplayStats {
+            displayed_frames: self.log.displayed(),
+            missed_vsyncs: self.log.missed(),
+            frame_age_ms: P3::of(&self.log.ages()),
+            warp_deg: P2::of(&self.log.warp_deg()),
+            reprojection: if self.reproject { self.governor.level().method.name() } else { "none" },
+            reproject_on: self.eyes[0].on(),
+            pairs_received: sum(&|s| s.pairs_received.load(Relaxed)),
+            pairs_refused: sum(&|s| s.pairs_refused.load(Relaxed)),
+            no_new_match: self.session.fallbacks,
+            quality: QualityReport {
+                budget_ms: self.governor.budget_ms,
+                work_ms: P3::of(&self.work_ms),
+                final_level: self.governor.level().name(),
+                steps: self.governor.steps.clone(),
+            },
+            prediction: PredictionReport::of(&self.horizon, &self.prediction),
+            stereo: self.layout.stereo().then(|| StereoReport {
+                stats: self.log.stereo(self.layout == Layout::FrameSequential),
+                unmatched_pairs: self.session.unmatched_pairs(),
+                output: self.layout.name(),
+                servers: clients.len(),
+                lockstep_depth: self.session.lockstep_depth(),
+                requests_held: self.session.held,
+            }),
+            machine: crate::machine::machine(),
+            version: crate::machine::VERSION,
         }
     }
 

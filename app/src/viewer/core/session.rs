@@ -92,6 +92,10 @@ pub struct Session<'c> {
     pub fallbacks: u64,
     /// Requests not sent because the lockstep depth was reached.
     pub held: u64,
+    /// Two servers: ids each delivered lately, and the ids one delivered that the other never
+    /// did (settled once both are well past them, so the sets stay small).
+    delivered: [std::collections::BTreeSet<u64>; 2],
+    pub unmatched: u64,
 }
 
 impl<'c> Session<'c> {
@@ -113,6 +117,8 @@ impl<'c> Session<'c> {
             last: None,
             fallbacks: 0,
             held: 0,
+            delivered: Default::default(),
+            unmatched: 0,
         }
     }
 
@@ -168,8 +174,28 @@ impl<'c> Session<'c> {
                     }
                 }
                 self.render_ms[e] = p.render_ms.iter().sum();
+                if self.clients.len() == 2 {
+                    self.delivered[e].extend(c.slot().recent().iter().map(|p| p.request));
+                }
             }
         }
+        if self.clients.len() == 2 {
+            self.settle_unmatched();
+        }
+    }
+
+    /// Ids below both servers' newest by more than a slot's history can no longer arrive.
+    fn settle_unmatched(&mut self) {
+        let settled = self.seen[0].min(self.seen[1]).saturating_sub(64);
+        let [a, b] = &mut self.delivered;
+        let (old_a, old_b) = (a.split_off(&settled), b.split_off(&settled));
+        let (done_a, done_b) = (std::mem::replace(a, old_a), std::mem::replace(b, old_b));
+        self.unmatched += done_a.symmetric_difference(&done_b).count() as u64;
+    }
+
+    /// Ids one server delivered that the other did not: settled ones, and those still open.
+    pub fn unmatched_pairs(&self) -> u64 {
+        self.unmatched + self.delivered[0].symmetric_difference(&self.delivered[1]).count() as u64
     }
 
     /// The round trip request → pair found, smoothed over the last arrivals, ms.

@@ -14,7 +14,7 @@ mod input;
 
 use super::core::eye::{CpuEye, EyeReprojector, GpuEye, Warped};
 use super::core::governor::Governor;
-use super::core::log::{PredictionReport, StereoStats, P2, P3};
+use super::core::log::DisplayStats;
 use super::core::session::{LockstepDepth, Session};
 use super::core::{DisplayCore, Layout, Tick};
 use super::powerwall::{Head, Wall};
@@ -117,18 +117,7 @@ pub fn run(clients: &[&Client], opts: WindowOptions, stereo: Option<Stereo<'_>>)
         let report = WindowReport {
             mode: if layout.stereo() { "window-powerwall" } else { "window" },
             vsyncs: core.log.records.len(),
-            displayed_frames: core.log.displayed(),
-            missed_vsyncs: core.log.missed(),
-            frame_age_ms: P3::of(&core.log.ages()),
-            warp_deg: P2::of(&core.log.warp_deg()),
-            reproject_on: core.eyes[0].on(),
-            final_level: core.governor.level().name(),
-            quality_steps: core.governor.steps.clone(),
-            prediction: PredictionReport::of(&core.horizon, &core.prediction),
-            stereo: layout.stereo().then(|| st.clone()),
-            pairs_refused: app.clients.iter().map(|c| c.stats().pairs_refused.load(Ordering::Relaxed)).sum(),
-            machine: crate::machine::machine(),
-            version: crate::machine::VERSION,
+            display: core.stats(),
         };
         crate::output::write_serialized(&app.opts.out.join("report.json"), &report)?;
         println!(
@@ -150,24 +139,13 @@ pub fn run(clients: &[&Client], opts: WindowOptions, stereo: Option<Stereo<'_>>)
     }
 }
 
-/// `report.json` of a window session, from its frame log.
+/// `report.json` of a window session.
 #[derive(serde::Serialize)]
 struct WindowReport {
     mode: &'static str,
     vsyncs: usize,
-    displayed_frames: usize,
-    missed_vsyncs: usize,
-    frame_age_ms: P3,
-    warp_deg: P2,
-    reproject_on: &'static str,
-    final_level: &'static str,
-    quality_steps: Vec<super::core::governor::QualityStep>,
-    prediction: PredictionReport,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    stereo: Option<StereoStats>,
-    pairs_refused: u64,
-    machine: crate::machine::Machine,
-    version: &'static str,
+    #[serde(flatten)]
+    display: DisplayStats,
 }
 
 /// Events per second over the last second.

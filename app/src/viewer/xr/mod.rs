@@ -13,10 +13,9 @@ pub mod seam;
 mod vulkan;
 
 use super::core::eye::GpuEye;
-use super::core::log::{StereoStats, P3};
+use super::core::log::DisplayStats;
 use super::core::session::{LockstepDepth, Session};
 use super::core::{DisplayCore, Layout, Tick};
-use crate::machine;
 use crate::output::write_serialized;
 use anyhow::{anyhow, Context, Result};
 use ash::vk;
@@ -136,16 +135,11 @@ pub struct XrReport {
     pub invalid_views: usize,
     pub depth_layer: bool,
     pub states: Vec<String>,
-    pub frame_age_ms: P3,
-    pub prediction: super::core::log::PredictionReport,
     pub display_fps: f64,
-    pub displayed_frames: usize,
-    pub missed_vsyncs: usize,
-    pub stereo: StereoStats,
     /// Left after STOPPING without the runtime's EXITING (timed out).
     pub exit_timed_out: bool,
-    pub machine: machine::Machine,
-    pub version: &'static str,
+    #[serde(flatten)]
+    pub display: DisplayStats,
 }
 
 /// How long to wait for EXITING after STOPPING before leaving anyway.
@@ -266,15 +260,9 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         invalid_views: app.invalid_views,
         depth_layer: app.depth_ok,
         states: app.states.clone(),
-        frame_age_ms: P3::of(&core.log.ages()),
-        prediction: super::core::log::PredictionReport::of(&core.horizon, &core.prediction),
         display_fps: frames as f64 / elapsed.max(1e-9),
-        displayed_frames: core.log.displayed(),
-        missed_vsyncs: core.log.missed(),
-        stereo: core.log.stereo(false),
         exit_timed_out: app.exit_timed_out,
-        machine: machine::machine(),
-        version: machine::VERSION,
+        display: core.stats(),
     };
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     core.log.write_jsonl(&o.out.join("frames.jsonl"))?;
