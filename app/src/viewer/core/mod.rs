@@ -126,7 +126,6 @@ pub struct DisplayCore<'c, E> {
     pub log: FrameLog,
     period_ms: f64,
     pool: rayon::ThreadPool,
-    last: Option<FrameRecord>,
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
@@ -178,7 +177,6 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             log: FrameLog::default(),
             period_ms,
             pool,
-            last: None,
             began: None,
             work_ms: Vec::new(),
             horizon: Horizon::Off,
@@ -244,7 +242,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         let (shown, draw) = self.layout.shown(tick.vsync);
         let level = self.governor.level();
         let Some(m) = self.session.newest() else {
-            self.record(FrameRecord {
+            self.log.push(FrameRecord {
                 vsync: tick.vsync,
                 t_ms: tick.t_ms,
                 shown,
@@ -268,7 +266,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         let warp_deg = draw
             .first()
             .map(|&e| RigidPose::of_view(&m.eyes[e].frame().view).angle_deg(&RigidPose::of_view(&cams[e].view)));
-        self.record(FrameRecord {
+        self.log.push(FrameRecord {
             vsync: tick.vsync,
             t_ms: tick.t_ms,
             shown,
@@ -364,15 +362,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         }
     }
 
-    fn record(&mut self, r: FrameRecord) {
-        self.last = Some(r.clone());
-        self.log.push(r);
-    }
-
     /// Vsyncs between the last one logged and `tick` were missed: the screen showed the last
     /// image again.
     fn log_missed(&mut self, tick: &Tick) {
-        let Some(last) = self.last.clone() else { return };
+        let Some(last) = self.log.records.last().filter(|l| l.vsync + 1 < tick.vsync).cloned() else { return };
         for k in last.vsync + 1..tick.vsync {
             let dt = (k - last.vsync) as f64 * self.period_ms;
             self.log.push(FrameRecord { vsync: k, t_ms: last.t_ms + dt, missed: true, ..last.clone() });
