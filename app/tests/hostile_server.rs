@@ -5,8 +5,8 @@
 //! displaying.
 
 use glam::DVec3;
-use net::codec::{encode_color, encode_depth};
-use net::wire::{self, ColorCodec, DepthCodec, EyeFrameHeader, FramePairHeader, Kind, Message, RenderRequest, Welcome};
+use net::server::encode_frame_pair;
+use net::wire::{self, ColorCodec, DepthCodec, FramePairHeader, Kind, Message, RenderRequest, Welcome};
 use reprojection::{Camera, DepthPrecision, DepthRange, Frame25D};
 use std::process::Command;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -33,33 +33,12 @@ fn frame(req: &RenderRequest) -> Frame25D {
     f
 }
 
-/// A FramePair message for `req`; `mutate` edits the header and blobs first.
+/// The FramePair a real server would send for `req` (its own encoder), at timestamp `ts`,
+/// after `mutate` has edited the header and blobs.
 fn pair(req: &RenderRequest, ts: u64, mutate: impl FnOnce(&mut FramePairHeader, &mut Vec<u8>)) -> Message {
-    let f = frame(req);
-    let color = encode_color(&f.color, ColorCodec::Snappy);
-    let depth = encode_depth(&f.depth, f.width, DepthCodec::PredictSnappy);
-    let mut h = FramePairHeader {
-        timestamp_ns: ts,
-        request: req.request,
-        merged: 0,
-        eyes: vec![EyeFrameHeader {
-            eye: f.eye,
-            width: f.width,
-            height: f.height,
-            depth_range: f.depth_range,
-            precision: f.depth.precision(),
-            view: f.view,
-            proj: f.proj,
-            viewport: f.viewport,
-            color_codec: ColorCodec::Snappy,
-            color_len: color.len() as u32,
-            depth_codec: DepthCodec::PredictSnappy,
-            depth_len: depth.len() as u32,
-            render_ms: 1.0,
-            compress_ms: 0.1,
-        }],
-    };
-    let mut blobs = [color, depth].concat();
+    let req = RenderRequest { timestamp_ns: ts, ..req.clone() };
+    let m = encode_frame_pair(&req, 0, &[(frame(&req), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+    let (mut h, mut blobs): (FramePairHeader, _) = (m.decode().unwrap(), m.blobs);
     mutate(&mut h, &mut blobs);
     Message::new(Kind::FramePair, &h, blobs)
 }

@@ -398,11 +398,22 @@ fn r_timestamp(m: &Message) -> u64 {
     m.decode::<FramePairHeader>().map(|h| h.timestamp_ns).unwrap_or(0)
 }
 
-/// One FramePair message: header, then per eye the color and depth blobs.
 fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
+    encode_frame_pair(&r.req, r.merged, &r.frames, cc, dc)
+}
+
+/// The FramePair message answering `req`: header, then per eye the color and depth blobs.
+/// `frames` holds each eye's frame and its render time (ms).
+pub fn encode_frame_pair(
+    req: &RenderRequest,
+    merged: u64,
+    frames: &[(Frame25D, f64)],
+    cc: ColorCodec,
+    dc: DepthCodec,
+) -> Message {
     let mut blobs = Vec::new();
     let mut eyes = Vec::new();
-    for (f, render_ms) in &r.frames {
+    for (f, render_ms) in frames {
         let t = Instant::now();
         let color = codec::encode_color(&f.color, cc);
         let depth = codec::encode_depth(&f.depth, f.width, dc);
@@ -427,7 +438,7 @@ fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
     }
     Message::new(
         Kind::FramePair,
-        &FramePairHeader { timestamp_ns: r.req.timestamp_ns, request: r.req.request, merged: r.merged, eyes },
+        &FramePairHeader { timestamp_ns: req.timestamp_ns, request: req.request, merged, eyes },
         blobs,
     )
 }
