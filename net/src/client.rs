@@ -108,6 +108,8 @@ pub enum SessionError {
     Timestamp { got: u64, newest: u64 },
     #[error("a view or projection is not finite and invertible")]
     Matrix,
+    #[error("eye {0}: a normal buffer needs a shading model, and a shading model a normal buffer")]
+    Normals(usize),
 }
 
 impl Client {
@@ -349,8 +351,12 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         if !ok(&e.view) || !ok(&e.proj) {
             return Err(SessionError::Matrix);
         }
+        if (e.normal_len > 0) != e.shading.is_some() {
+            return Err(SessionError::Normals(k));
+        }
     }
-    let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize).sum();
+    let want: usize =
+        h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize + e.normal_len as usize).sum();
     if want != m.blobs.len() {
         return Err(SessionError::BlobSize { want, got: m.blobs.len() });
     }
@@ -361,6 +367,15 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         at += e.color_len as usize;
         let depth = &m.blobs[at..at + e.depth_len as usize];
         at += e.depth_len as usize;
+        let normals = &m.blobs[at..at + e.normal_len as usize];
+        at += e.normal_len as usize;
+        let normals = match e.shading {
+            Some(shading) => Some(reprojection::Normals {
+                shading,
+                oct: codec::decode_normals(normals, e.width, e.height)?,
+            }),
+            None => None,
+        };
         eyes.push(Frame25D {
             width: e.width,
             height: e.height,
@@ -372,6 +387,7 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             viewport: e.viewport,
             eye: e.eye,
             timestamp_ns: h.timestamp_ns,
+            normals,
         });
         render_ms.push(e.render_ms);
         compress_ms.push(e.compress_ms);

@@ -50,6 +50,27 @@ pub fn decode_color(data: &[u8], width: u32, height: u32, codec: ColorCodec) -> 
     }
 }
 
+/// Deferred shading's normal buffer (octahedral codes, see `reprojection::shading`): the x and
+/// y halves as two planes of little-endian u16, then snap. Planes keep each half's slowly
+/// varying high bytes together, which is most of what snap finds.
+pub fn encode_normals(oct: &[u32]) -> Vec<u8> {
+    let mut planes = Vec::with_capacity(oct.len() * 4);
+    for half in [0, 16] {
+        planes.extend(oct.iter().flat_map(|c| ((c >> half) as u16).to_le_bytes()));
+    }
+    snap_encode(&planes)
+}
+
+pub fn decode_normals(data: &[u8], width: u32, height: u32) -> Result<Vec<u32>, CodecError> {
+    let n = width as usize * height as usize;
+    let planes = snap_decode(data, n * 4)?;
+    let (x, y) = planes.split_at(n * 2);
+    Ok(x.chunks_exact(2)
+        .zip(y.chunks_exact(2))
+        .map(|(x, y)| u16::from_le_bytes([x[0], x[1]]) as u32 | (u16::from_le_bytes([y[0], y[1]]) as u32) << 16)
+        .collect())
+}
+
 /// LOCO-I's median edge detector.
 #[inline(always)]
 fn med(a: i32, b: i32, c: i32) -> i32 {
@@ -307,6 +328,13 @@ mod tests {
                 let enc = encode_depth(&depth, w, codec);
                 prop_assert_eq!(&decode_depth(&enc, w, h, p, codec).unwrap(), &depth);
             }
+        }
+
+        #[test]
+        fn normal_codec_round_trips_exactly(oct in proptest::collection::vec(any::<u32>(), 1..300)) {
+            let n = oct.len() as u32;
+            prop_assert_eq!(decode_normals(&encode_normals(&oct), n, 1).unwrap(), oct.clone());
+            prop_assert!(decode_normals(&encode_normals(&oct), n + 1, 1).is_err());
         }
 
         #[test]

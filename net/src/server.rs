@@ -343,7 +343,7 @@ async fn render_loop(
                 .map(|e| {
                     let t = Instant::now();
                     let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport };
-                    let mut f = source.render_frame(&cam, r.heuristic)?;
+                    let mut f = source.render_frame(&cam, r.heuristic, r.lighting)?;
                     f.eye = e.eye;
                     f.timestamp_ns = r.timestamp_ns;
                     Ok((f, t.elapsed().as_secs_f64() * 1e3))
@@ -417,6 +417,7 @@ pub fn encode_frame_pair(
         let t = Instant::now();
         let color = codec::encode_color(&f.color, cc);
         let depth = codec::encode_depth(&f.depth, f.width, dc);
+        let normals = f.normals.as_ref().map(|n| codec::encode_normals(&n.oct)).unwrap_or_default();
         eyes.push(EyeFrameHeader {
             eye: f.eye,
             width: f.width,
@@ -430,11 +431,14 @@ pub fn encode_frame_pair(
             color_len: color.len() as u32,
             depth_codec: dc,
             depth_len: depth.len() as u32,
+            normal_len: normals.len() as u32,
+            shading: f.normals.as_ref().map(|n| n.shading),
             render_ms: *render_ms,
             compress_ms: t.elapsed().as_secs_f64() * 1e3,
         });
         blobs.extend_from_slice(&color);
         blobs.extend_from_slice(&depth);
+        blobs.extend_from_slice(&normals);
     }
     Message::new(
         Kind::FramePair,

@@ -78,6 +78,9 @@ pub struct RenderRequest {
     pub request: u64,
     pub eyes: Vec<EyeView>,
     pub heuristic: DepthHeuristic,
+    /// Lit color, or unlit color and normals for the display to light (deferred shading).
+    #[serde(default)]
+    pub lighting: reprojection::Lighting,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -109,6 +112,12 @@ pub struct EyeFrameHeader {
     pub color_len: u32,
     pub depth_codec: DepthCodec,
     pub depth_len: u32,
+    /// Deferred shading: the normal blob's length (after the depth blob; 0 = lit color) and
+    /// the model the display lights with.
+    #[serde(default)]
+    pub normal_len: u32,
+    #[serde(default)]
+    pub shading: Option<reprojection::Shading>,
     pub render_ms: f64,
     pub compress_ms: f64,
 }

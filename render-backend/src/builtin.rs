@@ -11,7 +11,7 @@ pub const NESTED_SHELLS: [(f64, f64); 3] = [(0.3, 1.0), (0.55, 0.7), (0.8, 0.45)
 /// Half thickness of each nested shell.
 pub const SHELL_HALF_WIDTH: f64 = 0.06;
 
-pub const NAMES: [&str; 4] = ["marschner-lobb", "nested-spheres", "gradient", "sphere"];
+pub const NAMES: [&str; 5] = ["marschner-lobb", "nested-spheres", "gradient", "sphere", "occluder"];
 
 pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
     let (name, size) = match spec.split_once(':') {
@@ -30,8 +30,28 @@ pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
         "nested-spheres" => Ok(nested_spheres(size.unwrap_or(96))),
         "gradient" => Ok(gradient(size.unwrap_or(32))),
         "sphere" => Ok(sphere(size.unwrap_or(64))),
+        "occluder" => Ok(occluder(size.unwrap_or(64))),
         _ => Err(VolumeError::UnknownBuiltin(spec.to_string())),
     }
+}
+
+/// Density of the occluder's block, and of the wall behind it.
+pub const OCCLUDER_DENSITY: f64 = 1.0;
+pub const WALL_DENSITY: f64 = 0.6;
+
+/// A scene made for hole filling: an opaque block (|x|, |y| < 0.25, 0.2 < z < 0.6, in
+/// [−1, 1]³) in front of a wall (z < −0.5) seen from +z. Any sideways step uncovers wall
+/// that the block hid, and the two densities map to two colors under `iso:0.5`.
+pub fn occluder(n: usize) -> Volume {
+    generate("occluder", n, |x, y, z| {
+        if x.abs() < 0.25 && y.abs() < 0.25 && (0.2..0.6).contains(&z) {
+            OCCLUDER_DENSITY
+        } else if z < -0.5 {
+            WALL_DENSITY
+        } else {
+            0.0
+        }
+    })
 }
 
 /// Fills an n³ u8 volume from a function of the voxel centre in [−1, 1]³ returning [0, 1].

@@ -82,7 +82,7 @@ pub enum VolumeError {
     #[error("unknown volume '{0}': expected a file (.raw + .json, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME or brainsmall")]
     UnknownSource(String),
     #[error(
-        "unknown builtin '{0}' (expected marschner-lobb, nested-spheres, gradient or sphere, optionally with :SIZE)"
+        "unknown builtin '{0}' (expected marschner-lobb, nested-spheres, gradient, sphere or occluder, optionally with :SIZE)"
     )]
     UnknownBuiltin(String),
     #[error("brainsmall is not installed: expected {0} (install Debian's libvolpack1-dev, or set VOXWARP_BRAINSMALL)")]

@@ -194,6 +194,72 @@ impl Camera {
     }
 }
 
+impl Camera {
+    /// The frustum's tangents at unit distance (left, right, bottom, top) and its near and far
+    /// planes, read back from the projection (any perspective frustum, off-axis included).
+    pub fn frustum(&self) -> ([f64; 4], f64, f64) {
+        let inv = self.proj.inverse();
+        let at = |x: f64, y: f64, z: f64| inv.project_point3(DVec3::new(x, y, z));
+        let (lb, rt) = (at(-1.0, -1.0, 0.0), at(1.0, 1.0, 0.0));
+        let near = -lb.z;
+        ([lb.x / near, rt.x / near, lb.y / near, rt.y / near], near, -at(0.0, 0.0, 1.0).z)
+    }
+
+    /// The same eye with its field of view widened by `deg` on every side (a guard band), at
+    /// the same pixel pitch at the centre: the viewport grows with the tangents. A target
+    /// inside the old frustum then stays inside the frame for any turn of less than `deg`.
+    pub fn with_guard_band(&self, deg: f64) -> Camera {
+        if deg <= 0.0 {
+            return *self;
+        }
+        let ([l, r, b, t], near, far) = self.frustum();
+        let g = deg.to_radians();
+        // Keep each side short of 90°, where a tangent has no finite frustum.
+        let widen = |tan: f64, dir: f64| (tan.atan() + dir * g).clamp(-1.45, 1.45).tan();
+        let (l2, r2, b2, t2) = (widen(l, -1.0), widen(r, 1.0), widen(b, -1.0), widen(t, 1.0));
+        let vp = &self.viewport;
+        let w = (vp.w * (r2 - l2) / (r - l)).round().max(1.0);
+        let h = (vp.h * (t2 - b2) / (t - b)).round().max(1.0);
+        let proj = glam::dcamera::rh::proj::directx::frustum(l2 * near, r2 * near, b2 * near, t2 * near, near, far);
+        Camera { view: self.view, proj, viewport: Viewport { l: 0.0, b: 0.0, w, h } }
+    }
+}
+
+/// How much wider than the display a request's field of view is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum GuardBand {
+    /// A fixed margin, degrees on every side (0 = none).
+    Deg(f64),
+    /// The measured angular speed × latency, capped at [`GuardBand::AUTO_CAP_DEG`].
+    Auto,
+}
+
+impl GuardBand {
+    pub const AUTO_CAP_DEG: f64 = 10.0;
+
+    /// The margin for a pose turning at `speed_deg_s` over `latency_ms`.
+    pub fn margin_deg(self, speed_deg_s: f64, latency_ms: f64) -> f64 {
+        match self {
+            GuardBand::Deg(d) => d,
+            GuardBand::Auto => (speed_deg_s * latency_ms * 1e-3).clamp(0.0, Self::AUTO_CAP_DEG),
+        }
+    }
+}
+
+impl std::str::FromStr for GuardBand {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "off" => Ok(Self::Deg(0.0)),
+            _ => match s.parse::<f64>() {
+                Ok(v) if (0.0..=30.0).contains(&v) => Ok(Self::Deg(v)),
+                _ => Err(format!("--guard-band '{s}' must be auto, off or a margin of 0..=30 degrees")),
+            },
+        }
+    }
+}
+
 /// A planar projection screen (a powerwall), in tracker space: lower-left, lower-right and
 /// upper-left corners, and its resolution.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

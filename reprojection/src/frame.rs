@@ -7,6 +7,7 @@
 //! opacity), so `d = (q − 1) / (2^bits − 2)`. A flat range (`a_near == a_far`) stores q = 1.
 
 use crate::camera::{Camera, Viewport};
+use crate::shading::Normals;
 use glam::{DMat4, DVec3};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -249,6 +250,10 @@ pub struct Frame25D {
     pub eye: Eye,
     /// When the pose was sampled, in nanoseconds of the client's clock.
     pub timestamp_ns: u64,
+    /// Deferred shading ([`crate::shading`]): the color is unlit, and the display lights it
+    /// with these normals. `None`: the color is lit.
+    #[serde(default)]
+    pub normals: Option<Normals>,
 }
 
 impl Frame25D {
@@ -267,6 +272,7 @@ impl Frame25D {
             viewport: camera.viewport,
             eye: Eye::Mono,
             timestamp_ns: 0,
+            normals: None,
         }
     }
 
@@ -308,6 +314,7 @@ impl Frame25D {
         let (w, h) = ((self.width / s).max(1), (self.height / s).max(1));
         let mut depth = DepthBuffer::new(self.depth.precision(), w as usize * h as usize);
         let mut color = vec![0u8; w as usize * h as usize * 4];
+        let mut normals = self.normals.as_ref().map(|n| Normals { shading: n.shading, oct: vec![0; (w * h) as usize] });
         for j in 0..h {
             let sy = (j * s + s / 2).min(self.height - 1) as usize;
             for i in 0..w {
@@ -315,9 +322,12 @@ impl Frame25D {
                 let (src, dst) = (sy * self.width as usize + sx, (j * w + i) as usize);
                 color[dst * 4..dst * 4 + 4].copy_from_slice(&self.color[src * 4..src * 4 + 4]);
                 depth.set_code(dst, self.depth.code(src));
+                if let (Some(out), Some(n)) = (normals.as_mut(), &self.normals) {
+                    out.oct[dst] = n.oct[src];
+                }
             }
         }
-        Frame25D { width: w, height: h, color, depth, viewport: vp, ..self.clone_header() }
+        Frame25D { width: w, height: h, color, depth, viewport: vp, normals, ..self.clone_header() }
     }
 
     /// Everything but the pixel buffers.
@@ -333,6 +343,7 @@ impl Frame25D {
             viewport: self.viewport,
             eye: self.eye,
             timestamp_ns: self.timestamp_ns,
+            normals: None,
         }
     }
 }

@@ -18,9 +18,11 @@ pub mod gpu;
 pub mod metrics;
 pub mod predict;
 pub mod reproject;
+pub mod shading;
 pub mod source;
 pub mod warp;
 
 pub use camera::{Camera, Fov, Viewport};
 pub use frame::{DepthBuffer, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D};
+pub use shading::{Lighting, Normals, Shading};
 pub use source::{Catalog, FrameSource};

@@ -105,12 +105,12 @@ impl Predictor {
         }
     }
 
-    /// The pose `horizon` seconds after the newest sample; the newest itself with fewer than
-    /// two samples.
-    pub fn predict(&self, horizon: f64) -> Option<RigidPose> {
+    /// Linear (units/s) and angular (rad/s, a rotation vector in world axes) velocity: the
+    /// least-squares slopes over the window. `None` with fewer than two samples.
+    pub fn velocities(&self) -> Option<(DVec3, DVec3)> {
         let &(tn, newest) = self.samples.back()?;
-        if self.samples.len() < 2 || horizon <= 0.0 {
-            return Some(newest);
+        if self.samples.len() < 2 {
+            return None;
         }
         let ts: Vec<f64> = self.samples.iter().map(|(t, _)| t - tn).collect();
         let ps: Vec<DVec3> = self.samples.iter().map(|(_, p)| p.position).collect();
@@ -128,7 +128,19 @@ impl Predictor {
                 axis * angle
             })
             .collect();
-        let (v, w) = (slope(&ts, &ps), slope(&ts, &rs));
+        Some((slope(&ts, &ps), slope(&ts, &rs)))
+    }
+
+    /// How fast the pose turns now, degrees per second (0 before two samples).
+    pub fn angular_speed_deg_s(&self) -> f64 {
+        self.velocities().map_or(0.0, |(_, w)| w.length().to_degrees())
+    }
+
+    /// The pose `horizon` seconds after the newest sample; the newest itself with fewer than
+    /// two samples.
+    pub fn predict(&self, horizon: f64) -> Option<RigidPose> {
+        let &(_, newest) = self.samples.back()?;
+        let Some((v, w)) = self.velocities().filter(|_| horizon > 0.0) else { return Some(newest) };
         let turn = w * horizon;
         let rotation = if turn.length() > 1e-12 {
             DQuat::from_axis_angle(turn.normalize(), turn.length()) * newest.rotation

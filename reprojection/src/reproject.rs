@@ -10,8 +10,9 @@
 
 use crate::camera::Camera;
 use crate::frame::{DepthBuffer, Frame25D};
-use crate::warp::WarpChain;
-use glam::Vec4;
+use crate::shading::{decode_normal, Shading};
+use crate::warp::{unwarp, WarpChain};
+use glam::{DMat4, Vec4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -124,8 +125,20 @@ impl Reprojector {
         Self { background: [0; 4], discontinuity: 0.04, zbuf: Vec::new(), scratch: Vec::new(), out: Image::default() }
     }
 
-    /// Warps `frame` into `target` and returns the image, valid until the next call.
+    /// Warps `frame` into `target` and returns the image, valid until the next call. A frame
+    /// with normals carries unlit color, and is lit for `target`'s eye (deferred shading).
     pub fn reproject(&mut self, frame: &Frame25D, target: &Camera, method: Method) -> &Image {
+        self.reproject_all(&[frame], target, method)
+    }
+
+    /// Warps several frames of one scene into `target` with one depth test (post-rendering 3D
+    /// warping, Mark et al. 1997): each fills the others' disocclusions. `frames[0]` (the
+    /// newest) wins ties: the others' points count [`fill_bias`] farther, so they
+    /// show only where they are clearly nearer or where the first left a hole, and their
+    /// older shading does not speckle a surface both frames cover. Only `frames[0]` is drawn
+    /// with `method`; the others only fill holes, and are drawn as points, at a third of the
+    /// mesh's cost.
+    pub fn reproject_all(&mut self, frames: &[&Frame25D], target: &Camera, method: Method) -> &Image {
         let (tw, th) = (target.viewport.width(), target.viewport.height());
         let n = tw as usize * th as usize;
         if self.zbuf.len() != n {
@@ -133,15 +146,27 @@ impl Reprojector {
             self.out =
                 Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
         }
+        for (k, frame) in frames.iter().enumerate() {
+            let bias = if k == 0 { 0.0 } else { fill_bias(frame) };
+            self.warp_frame(frame, target, method, bias);
+        }
+        self.resolve();
+        &self.out
+    }
+
+    /// Warps one frame into the z-buffer, its target z pushed back by `z_bias`.
+    fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, z_bias: f32) {
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let bands = sh.div_ceil(BAND);
-        if self.scratch.len() != bands || self.scratch.first().is_some_and(|s| s.len() != 2 * sw) {
-            self.scratch = (0..bands).map(|_| vec![Vert::NONE; 2 * sw]).collect();
+        if self.scratch.len() < bands || self.scratch.first().is_some_and(|s| s.len() < 2 * sw) {
+            let w = self.scratch.first().map_or(0, |s| s.len() / 2).max(sw);
+            self.scratch = (0..bands.max(self.scratch.len())).map(|_| vec![Vert::NONE; 2 * w]).collect();
         }
-        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity);
+        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, z_bias);
         let mesh = method == Method::Mesh;
-        self.scratch.par_iter_mut().enumerate().for_each(|(band, rows)| {
-            let (mut prev, mut cur) = rows.split_at_mut(sw);
+        self.scratch[..bands].par_iter_mut().enumerate().for_each(|(band, rows)| {
+            let (mut prev, rest) = rows.split_at_mut(sw);
+            let mut cur = &mut rest[..sw];
             let r0 = band * BAND;
             // Each band draws the quads between its rows and the row above it.
             let mut has_prev = mesh && r0 > 0;
@@ -158,8 +183,6 @@ impl Reprojector {
                 has_prev = mesh;
             }
         });
-        self.resolve();
-        &self.out
     }
 
     /// Copies the z-buffer into the image and resets it for the next frame.
@@ -189,6 +212,15 @@ impl Reprojector {
     }
 }
 
+/// How much farther a fill frame's points count in the depth test: 1 % of its depth range
+/// (in window z), a quarter of the mesh's discontinuity threshold. Smaller, and the two frames'
+/// quantized and interpolated depths of one surface (which differ by a few codes) would
+/// interleave their shading; larger, and a fill frame could not show a surface just in front
+/// of the newest's.
+pub fn fill_bias(frame: &Frame25D) -> f32 {
+    (0.01 * (frame.depth_range.far - frame.depth_range.near)) as f32
+}
+
 /// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`). Far-off coordinates
 /// clamp to ±2³⁰, off any target, so neither the cast nor the correction can overflow.
 #[inline(always)]
@@ -216,12 +248,33 @@ struct Ctx<'a> {
     tw: i32,
     th: i32,
     disc: f32,
+    z_bias: f32,
+    light: Option<Light<'a>>,
+}
+
+/// Deferred shading at the display: what lighting a source pixel for the target eye needs.
+struct Light<'a> {
+    normals: &'a [u32],
+    shading: Shading,
+    /// Columns of source (x_win, y_win, d, 1) → object space relative to the target eye
+    /// (composed in f64, so far from the origin nothing cancels in f32).
+    u0: Vec4,
+    u1: Vec4,
+    u2: Vec4,
+    u3: Vec4,
 }
 
 impl<'a> Ctx<'a> {
-    fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32) -> Self {
+    fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32, z_bias: f32) -> Self {
         let m = WarpChain::new(frame, target).window_matrix().0;
         let vp = target.viewport;
+        let light = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()).map(|n| {
+            let eye = target.eye_position();
+            let u = (DMat4::from_translation(-eye)
+                * unwarp(&frame.view, &frame.proj, &frame.viewport, &frame.depth_range))
+            .as_mat4();
+            Light { normals: &n.oct, shading: n.shading, u0: u.x_axis, u1: u.y_axis, u2: u.z_axis, u3: u.w_axis }
+        });
         Self {
             frame,
             zbuf,
@@ -237,6 +290,8 @@ impl<'a> Ctx<'a> {
             tw: vp.width() as i32,
             th: vp.height() as i32,
             disc,
+            z_bias,
+            light,
         }
     }
 
@@ -249,6 +304,25 @@ impl<'a> Ctx<'a> {
         match &self.frame.depth {
             DepthBuffer::U8(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
             DepthBuffer::U16(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
+        }
+        if let Some(l) = &self.light {
+            self.light_row(l, row, y, out);
+        }
+    }
+
+    /// Lights a warped row's unlit colors for the target eye: the view direction from the
+    /// eye to each source point, and its normal.
+    fn light_row(&self, l: &Light, row: usize, y: f32, out: &mut [Vert]) {
+        let w = self.frame.width as usize;
+        let normals = &l.normals[row * w..(row + 1) * w];
+        let mut p0 = l.u3 + l.u1 * y + l.u0 * (self.src_left + 0.5);
+        for (v, &n) in out.iter_mut().zip(normals) {
+            let q = p0 + l.u2 * v.d;
+            p0 += l.u0;
+            if v.valid() {
+                let dir = (q.truncate() / q.w).normalize_or_zero();
+                v.rgba = u32::from_le_bytes(l.shading.light(v.rgba.to_le_bytes(), decode_normal(n), dir));
+            }
         }
     }
 
@@ -274,6 +348,8 @@ impl<'a> Ctx<'a> {
     #[inline(always)]
     fn plot(&self, col: i32, row: i32, z: f32, rgba: u32) {
         if (0.0..=1.0).contains(&z) {
+            // Biased past 1 still sorts behind every unbiased point, as IEEE bits order.
+            let z = z + self.z_bias;
             let key = ((z.to_bits() as u64) << 32) | rgba as u64;
             let cell = &self.zbuf[(row * self.tw + col) as usize];
             // Most pixels are hit once: skip the locked CAS when the point is not nearer.
@@ -425,9 +501,69 @@ mod tests {
             crate::DepthPrecision::Bits8,
             crate::DepthRange { near: 0.1, far: 0.9 },
         );
-        let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04);
+        let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04, 0.0);
         if let Some((c0, c1, r0, r1)) = ctx.bounds([-1e12, -1e12, 3e9, f32::INFINITY], [1.0, 2.0, 1.0, 2.0]) {
             assert!(c0 >= 0 && c1 < 4 && r0 >= 0 && r1 < 4, "{c0}..{c1} × {r0}..{r1}");
         }
+    }
+
+    /// A frame whose every pixel is surface: a wall facing the eye at normalized depth ½.
+    fn wall(cam: &Camera) -> Frame25D {
+        let range = crate::DepthRange { near: 0.2, far: 0.8 };
+        let mut f = Frame25D::empty(cam, crate::DepthPrecision::Bits16, range);
+        for i in 0..f.pixel_count() {
+            f.depth.set_code(i, crate::DepthPrecision::Bits16.quantize(0.5));
+            f.color[i * 4..i * 4 + 4].copy_from_slice(&[200, 100, 50, 255]);
+        }
+        f
+    }
+
+    /// A guard band of `g` degrees covers any turn of the eye of less than `g` (yaw, pitch or
+    /// both), and a turn past it opens the border. Without one, any turn opens it. The mesh
+    /// method, whose only holes are at borders and discontinuities (points also crack where
+    /// the pixel pitch changes, which is not what a guard band is for).
+    #[test]
+    fn a_guard_band_of_g_degrees_leaves_no_border_holes_for_a_turn_under_g() {
+        let display = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 60.0, crate::Viewport::new(160, 90));
+        let turned = |yaw: f64, pitch: f64| Camera {
+            view: glam::DMat4::from_rotation_x(pitch.to_radians())
+                * glam::DMat4::from_rotation_y(yaw.to_radians())
+                * display.view,
+            ..display
+        };
+        let mut r = Reprojector::new();
+        let method = Method::Mesh;
+        {
+            for g in [2.0, 5.0] {
+                let frame = wall(&display.with_guard_band(g));
+                assert!(frame.width > 160 && frame.height > 90);
+                for (yaw, pitch) in [(g - 0.3, 0.0), (-(g - 0.3), 0.0), (0.0, -(g - 0.3)), (0.5 - g / 2.0, g / 2.0 - 0.5)] {
+                    let holes = r.reproject(&frame, &turned(yaw, pitch), method).hole_count();
+                    assert_eq!(holes, 0, "{method} g {g}: yaw {yaw} pitch {pitch}");
+                }
+                let past = r.reproject(&frame, &turned(g + 1.0, 0.0), method).hole_count();
+                assert!(past >= 90, "{method} g {g}: a turn past the band shows {past} holes");
+                let none = r.reproject(&wall(&display), &turned(g - 0.3, 0.0), method).hole_count();
+                assert!(none >= 90, "{method}: without a band a {g}° turn shows {none} holes");
+            }
+        }
+    }
+
+    #[test]
+    fn a_guard_band_keeps_the_frustum_planes_and_the_centre_pitch() {
+        let c = Camera::orbit(1.0, 10.0, 5.0, 0.0, 1.5, 45.0, crate::Viewport::new(640, 360));
+        let ([l, r, b, t], n, f) = c.frustum();
+        let w = c.with_guard_band(4.0);
+        let ([l2, r2, b2, t2], n2, f2) = w.frustum();
+        assert!((n - n2).abs() < 1e-9 * n && (f - f2).abs() < 1e-9 * f);
+        for (a, b_) in [(l2, l), (b2, b)] {
+            assert!((a.atan() - (b_.atan() - 4f64.to_radians())).abs() < 1e-9);
+        }
+        for (a, b_) in [(r2, r), (t2, t)] {
+            assert!((a.atan() - (b_.atan() + 4f64.to_radians())).abs() < 1e-9);
+        }
+        // Pixels per unit tangent, within the rounding of one pixel.
+        assert!((w.viewport.w / (r2 - l2) - 640.0 / (r - l)).abs() < 1.0 / (r2 - l2));
+        assert_eq!(c.with_guard_band(0.0), c);
     }
 }

@@ -3,11 +3,13 @@
 
 use crate::camera::Camera;
 use crate::frame::{DepthHeuristic, Frame25D};
+use crate::shading::Lighting;
 
 pub trait FrameSource: Send + Sync {
-    /// Renders one eye's 2.5D frame for `camera` with the given depth heuristic. The error (a lost
-    /// GPU device, say) names the problem.
-    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic) -> Result<Frame25D, String>;
+    /// Renders one eye's 2.5D frame for `camera` with the given depth heuristic, lit or (with
+    /// [`Lighting::Display`]) unlit with normals. The error (a lost GPU device, a lighting
+    /// the backend lacks) names the problem.
+    fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic, lighting: Lighting) -> Result<Frame25D, String>;
     /// What is being rendered, for logs and reports.
     fn describe(&self) -> String;
 }

@@ -40,6 +40,7 @@ fn stereo(ts: u64, size: u32) -> RenderRequest {
         request: ts,
         eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
         heuristic: DepthHeuristic::Entry,
+        lighting: Default::default(),
     }
 }
 

@@ -6,7 +6,7 @@ use super::common::{parse_size, BackendArgs};
 use crate::viewer::core::eye::CpuEye;
 use crate::viewer::core::headless::{self, Poses, Report};
 use crate::viewer::core::session::{LockstepDepth, Session};
-use crate::viewer::core::{DisplayCore, Layout};
+use crate::viewer::core::{DisplayCore, Fill, Layout, Levers};
 use crate::viewer::powerwall::{Head, Wall};
 use crate::viewer::{self, path::Walk, HeadlessOptions};
 use anyhow::{bail, Context, Result};
@@ -16,9 +16,10 @@ use net::link::LinkParams;
 use net::server::{Server, ServerConfig};
 use render_backend::catalog::VolumeCatalog;
 use render_backend::RenderSettings;
+use reprojection::camera::GuardBand;
 use reprojection::predict::Horizon;
 use reprojection::reproject::Method;
-use reprojection::{Catalog, DepthHeuristic, FrameSource, Viewport};
+use reprojection::{Catalog, DepthHeuristic, FrameSource, Lighting, Viewport};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -80,6 +81,18 @@ pub struct DisplayArgs {
     /// be on screen: off, auto (the measured round trip plus one vsync) or a horizon in ms.
     #[arg(long, default_value = "auto")]
     pub predict: Horizon,
+    /// Render wider than the display by this margin on every side, and crop on display: auto
+    /// (the measured angular speed × latency, at most 10°), off, or degrees.
+    #[arg(long, default_value = "auto")]
+    pub guard_band: GuardBand,
+    /// Hole filling: two-frame warps an older frame (or the other eye's) with the newest into
+    /// one depth test, so each fills the other's disocclusions.
+    #[arg(long, value_enum, default_value = "two-frame")]
+    pub fill: Fill,
+    /// Where shaded transfer functions are lit: at the display every vsync from a normal
+    /// buffer (deferred shading), or baked in at the server.
+    #[arg(long, default_value = "display")]
+    pub lighting: Lighting,
     /// Let the display give up quality before it misses a vsync (mesh → points → half and
     /// quarter internal resolution), and take it back when there is room.
     #[arg(long, value_enum, default_value = "on")]
@@ -120,6 +133,10 @@ pub struct DisplayArgs {
 }
 
 impl DisplayArgs {
+    pub fn levers(&self) -> Levers {
+        Levers { predict: self.predict, guard_band: self.guard_band, fill: self.fill, lighting: self.lighting }
+    }
+
     fn size(&self, default: (u32, u32)) -> Result<(u32, u32)> {
         self.size.as_deref().map_or(Ok(default), parse_size)
     }
@@ -200,7 +217,7 @@ impl DisplayArgs {
             size: 0.5,
             out: self.out.clone(),
             adapt: self.adapt == OnOff::On,
-            predict: self.predict,
+            levers: self.levers(),
         }
     }
 
@@ -222,7 +239,7 @@ impl DisplayArgs {
             lockstep: self.lockstep_depth,
             display_threads: self.display_threads(),
             out: self.out.clone(),
-            predict: self.predict,
+            levers: self.levers(),
         })
     }
 }
@@ -290,7 +307,7 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
     let mut core =
         DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
     core.reproject = !d.no_reprojection;
-    core.horizon = d.predict;
+    core.set_levers(d.levers());
     let report = headless::run(&mut core, &poses, scene.truth, scene.server_frames, &o)?;
     report_summary(&report, &o.out);
     Ok(())

@@ -137,6 +137,8 @@ pub(crate) struct PacketResult<S: Simd> {
     pub depth_t: S::F,
     pub has_depth: S::M,
     pub samples: u32,
+    /// Deferred shading's opacity-weighted normal (zero when lit here).
+    pub normal: [S::F; 3],
 }
 
 struct Step<S: Simd> {
@@ -225,7 +227,7 @@ fn neg<S: Simd>(s: S, x: S::F) -> S::F {
     s.sub(s.splat(0.0), x)
 }
 
-/// x^n by squaring, as [`crate::raycast::pow_int`] computes it.
+/// x^n by squaring, as [`reprojection::shading::pow_int`] computes it.
 #[inline(always)]
 fn powi<S: Simd>(s: S, x: S::F, mut n: u32) -> S::F {
     let (mut r, mut b) = (s.splat(1.0), x);
@@ -302,10 +304,12 @@ impl Scene<'_> {
         s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
     }
 
-    /// Blinn–Phong with a headlight from central differences, as the reference shades.
+    /// Blinn–Phong with a headlight from central differences, as the reference shades; when
+    /// deferred, the color stays unlit. Also returns the normal turned toward the eye (zero
+    /// where the gradient is undefined).
     #[inline(always)]
-    fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> [S::F; 3] {
-        let Some(sh) = self.settings.shading else { return rgb };
+    fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> ([S::F; 3], [S::F; 3]) {
+        let Some(sh) = self.settings.shading else { return (rgb, [s.splat(0.0); 3]) };
         let mut g = [s.splat(0.0); 3];
         for a in 0..3 {
             let (mut pp, mut pm) = (p, p);
@@ -326,6 +330,14 @@ impl Scene<'_> {
             l[a] = neg(s, d[a]);
         }
         let ndl = dot3(s, n, l);
+        // Turned toward the eye, and zero where undefined.
+        let facing = s.ge(ndl, s.splat(0.0));
+        for a in 0..3 {
+            n[a] = s.select(defined, s.select(facing, n[a], neg(s, n[a])), s.splat(0.0));
+        }
+        if self.settings.deferred() {
+            return (rgb, n);
+        }
         let ndl = s.max(ndl, neg(s, ndl));
         let spec = s.mul(s.splat(sh.specular), powi(s, ndl, sh.shininess));
         let k = s.add(s.splat(sh.ambient), s.mul(s.splat(sh.diffuse), ndl));
@@ -333,7 +345,7 @@ impl Scene<'_> {
         for c in 0..3 {
             out[c] = s.select(defined, s.min(s.add(s.mul(rgb[c], k), spec), s.splat(1.0)), rgb[c]);
         }
-        out
+        (out, n)
     }
 
     #[inline(always)]
@@ -417,6 +429,8 @@ impl Scene<'_> {
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
         let (et, thr) = (s.splat(st.early_termination), s.splat(st.threshold));
         let mut acc = [zero; 4];
+        let mut nacc = [zero; 3];
+        let deferred = st.deferred();
         let mut tr = Tracker::new(s);
         let mut k = zero;
         let mut active = r.hit;
@@ -436,10 +450,15 @@ impl Scene<'_> {
                         s.gather(&self.lut.g, li, lit),
                         s.gather(&self.lut.b, li, lit),
                     ];
-                    let rgb = self.shade(s, p, r.d, rgb, lit);
+                    let (rgb, n) = self.shade(s, p, r.d, rgb, lit);
                     let w = s.mul(s.sub(one, acc[3]), a);
                     for c in 0..3 {
                         acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
+                    }
+                    if deferred {
+                        for c in 0..3 {
+                            nacc[c] = s.select(lit, s.add(nacc[c], s.mul(w, n[c])), nacc[c]);
+                        }
                     }
                     acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
                 }
@@ -470,7 +489,7 @@ impl Scene<'_> {
                 (s.select(f2, t2, tr.exit_t), s.or(f2, tr.has_entry))
             }
         };
-        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples }
+        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples, normal: nacc }
     }
 
     /// The second pass of the two-pass heuristics: the first sample where accumulated opacity
@@ -528,6 +547,7 @@ impl Scene<'_> {
             s.mul(s.gather(&self.lut.b, li, m), a),
             a,
         ];
-        PacketResult { rgba, depth_t: best_t, has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))), samples }
+        let normal = [s.splat(0.0); 3];
+        PacketResult { rgba, depth_t: best_t, has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))), samples, normal }
     }
 }

@@ -132,7 +132,10 @@ impl CpuRenderer {
             DepthBuffer::U8(d) => DepthOut::U8(d),
             DepthBuffer::U16(d) => DepthOut::U16(d),
         };
-        let target = TileTarget::new(&mut frame.color, depth, w, h, self.cfg.tile);
+        let deferred = settings.shading.filter(|_| settings.deferred());
+        let mut oct = vec![0u32; if deferred.is_some() { w * h } else { 0 }];
+        let normals = deferred.is_some().then_some(&mut oct[..]);
+        let target = TileTarget::new(&mut frame.color, depth, normals, w, h, self.cfg.tile);
         let scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
         let setup = FrameSetup::new(camera, &range, settings.depth_precision.steps() as f32);
         let totals = [AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)];
@@ -148,6 +151,7 @@ impl CpuRenderer {
             hole_pixels: totals[1].load(Ordering::Relaxed) as usize,
             samples: totals[2].load(Ordering::Relaxed),
         };
+        frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
         RenderOutput { frame, stats }
     }
 }
@@ -272,10 +276,20 @@ impl TileJob<'_, '_> {
             s.to_array_i(to_u8(s, r.rgba[3])),
         );
         let code = s.to_array_i(code);
+        let deferred = sc.settings.deferred();
+        let n = r.normal.map(|c| s.to_array(c));
+        let alpha = s.to_array(r.rgba[3]);
         for k in 0..S::LANES {
             if bits & (1 << k) != 0 {
                 let (px, py) = lane_pixel(k);
-                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16);
+                let oct = if deferred {
+                    // The mean normal: the weighted sum over the ray's opacity.
+                    let m = glam::Vec3::new(n[0][k], n[1][k], n[2][k]) / alpha[k].max(1e-6);
+                    reprojection::shading::encode_normal(m)
+                } else {
+                    0
+                };
+                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct);
             }
         }
     }

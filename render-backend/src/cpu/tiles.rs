@@ -51,6 +51,8 @@ pub struct TileTarget<'a> {
     color: *mut u8,
     depth8: *mut u8,
     depth16: *mut u16,
+    /// Deferred shading's normal codes, or null.
+    normals: *mut u32,
     width: usize,
     height: usize,
     tile: TileSize,
@@ -70,8 +72,22 @@ pub enum DepthOut<'a> {
 }
 
 impl<'a> TileTarget<'a> {
-    pub fn new(color: &'a mut [u8], depth: DepthOut<'a>, width: usize, height: usize, tile: TileSize) -> Self {
+    pub fn new(
+        color: &'a mut [u8],
+        depth: DepthOut<'a>,
+        normals: Option<&'a mut [u32]>,
+        width: usize,
+        height: usize,
+        tile: TileSize,
+    ) -> Self {
         assert_eq!(color.len(), width * height * 4);
+        let normals = match normals {
+            Some(n) => {
+                assert_eq!(n.len(), width * height);
+                n.as_mut_ptr()
+            }
+            None => std::ptr::null_mut(),
+        };
         let (depth8, depth16) = match depth {
             DepthOut::U8(d) => {
                 assert_eq!(d.len(), width * height);
@@ -89,6 +105,7 @@ impl<'a> TileTarget<'a> {
             color,
             depth8,
             depth16,
+            normals,
             width,
             height,
             tile,
@@ -126,7 +143,7 @@ pub struct TileWriter<'t> {
 impl TileWriter<'_> {
     /// Writes pixel (x, y), which must lie in this tile (checked).
     #[inline]
-    pub fn put(&mut self, x: usize, y: usize, rgba: [u8; 4], depth_code: u16) {
+    pub fn put(&mut self, x: usize, y: usize, rgba: [u8; 4], depth_code: u16, normal: u32) {
         let t = self.tile;
         assert!(x >= t.x0 && x < t.x1 && y >= t.y0 && y < t.y1, "pixel outside its tile");
         let i = y * self.target.width + x;
@@ -138,6 +155,9 @@ impl TileWriter<'_> {
                 *self.target.depth16.add(i) = depth_code;
             } else {
                 *self.target.depth8.add(i) = depth_code as u8;
+            }
+            if !self.target.normals.is_null() {
+                *self.target.normals.add(i) = normal;
             }
         }
     }

@@ -46,27 +46,17 @@ pub enum Compositing {
     Mip,
 }
 
-/// Blinn–Phong with a headlight, from central-difference gradients.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Shading {
-    pub ambient: f32,
-    pub diffuse: f32,
-    pub specular: f32,
-    /// A whole exponent, so every backend computes the same power by squaring.
-    pub shininess: u32,
-}
-
-impl Default for Shading {
-    fn default() -> Self {
-        Self { ambient: 0.3, diffuse: 0.7, specular: 0.25, shininess: 24 }
-    }
-}
+pub use reprojection::shading::{Lighting, Shading};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RenderSettings {
     pub interp: Interp,
     pub compositing: Compositing,
     pub shading: Option<Shading>,
+    /// With shading: light each sample here, or composite unlit color and normals for the
+    /// display to light (`reprojection::shading`).
+    #[serde(default)]
+    pub lighting: Lighting,
     /// Step in units of the shortest voxel edge (Δs₀).
     pub step_voxels: f32,
     pub heuristic: DepthHeuristic,
@@ -86,6 +76,7 @@ impl Default for RenderSettings {
             interp: Interp::Trilinear,
             compositing: Compositing::FrontToBack,
             shading: None,
+            lighting: Lighting::Server,
             step_voxels: 1.0,
             heuristic: DepthHeuristic::RelativeThreshold,
             threshold: 0.8,
@@ -98,6 +89,11 @@ impl Default for RenderSettings {
 }
 
 impl RenderSettings {
+    /// Whether frames carry unlit color and normals.
+    pub fn deferred(&self) -> bool {
+        self.shading.is_some() && self.lighting == Lighting::Display
+    }
+
     /// Δs in object units for a volume.
     pub fn step(&self, vol: &Volume) -> f32 {
         (vol.unit_step() * self.step_voxels as f64) as f32
@@ -119,10 +115,12 @@ pub struct RayResult {
     /// Ray parameter of the depth point; `None` for a hole.
     pub depth_t: Option<f32>,
     pub samples: u32,
+    /// Deferred shading: the opacity-weighted normal (zero where no sample had one).
+    pub normal: [f32; 3],
 }
 
 impl RayResult {
-    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0 };
+    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0, normal: [0.0; 3] };
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -167,20 +165,6 @@ pub fn intersect_box(o: DVec3, d: DVec3, lo: DVec3, hi: DVec3) -> Option<(f64, f
         }
     }
     (t1 > t0).then_some((t0, t1))
-}
-
-/// x^n by squaring: the one power function every backend uses for specular highlights.
-#[inline(always)]
-pub fn pow_int<T: Copy>(x: T, n: u32, one: T, mul: impl Fn(T, T) -> T) -> T {
-    let (mut r, mut b, mut n) = (one, x, n);
-    while n > 0 {
-        if n & 1 == 1 {
-            r = mul(r, b);
-        }
-        b = mul(b, b);
-        n >>= 1;
-    }
-    r
 }
 
 /// The depth range `[a_near, a_far]` of the volume's box in this view ([0, 1] when it is behind
@@ -229,6 +213,7 @@ pub fn render_rays(
     vol: &Volume,
     camera: &Camera,
     precision: DepthPrecision,
+    deferred: Option<Shading>,
     trace: impl Fn(DVec3, DVec3) -> RayResult + Sync,
 ) -> RenderOutput {
     let vp = camera.view_proj();
@@ -237,12 +222,16 @@ pub fn render_rays(
     let mut frame = Frame25D::empty(camera, precision, range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];
+    let mut oct = vec![0u32; if deferred.is_some() { frame.pixel_count() } else { 0 }];
+    let oct_rows: Vec<&mut [u32]> =
+        if deferred.is_some() { oct.chunks_mut(w).collect() } else { (0..frame.height).map(|_| &mut [][..]).collect() };
     let stats = frame
         .color
         .par_chunks_mut(w * 4)
         .zip(codes.par_chunks_mut(w))
+        .zip(oct_rows)
         .enumerate()
-        .map(|(row, (color, codes))| {
+        .map(|(row, ((color, codes), oct))| {
             let mut st = RenderStats::default();
             for col in 0..w {
                 let win = camera.viewport.pixel_center(col as u32, row as u32);
@@ -255,6 +244,10 @@ pub fn render_rays(
                 st.covered_pixels += 1;
                 for k in 0..4 {
                     color[col * 4 + k] = to_u8(r.rgba[k]);
+                }
+                if let Some(o) = oct.get_mut(col) {
+                    // The mean normal: the weighted sum over the ray's opacity.
+                    *o = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
                 }
                 match r.depth_t {
                     Some(t) => {
@@ -274,5 +267,6 @@ pub fn render_rays(
     for (i, q) in codes.into_iter().enumerate() {
         frame.depth.set_code(i, q);
     }
+    frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
     RenderOutput { frame, stats }
 }

@@ -32,7 +32,8 @@ impl<'a> Reference<'a> {
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
-        render_rays(self.vol, camera, self.s.depth_precision, |o, d| self.trace(o, d))
+        let deferred = self.s.shading.filter(|_| self.s.deferred());
+        render_rays(self.vol, camera, self.s.depth_precision, deferred, |o, d| self.trace(o, d))
     }
 
     fn sample(&self, p: Vec3) -> f32 {
@@ -43,9 +44,9 @@ impl<'a> Reference<'a> {
         }
     }
 
-    /// Blinn–Phong with a headlight (so H = L), two-sided, only where the gradient is defined.
-    fn shade(&self, p: Vec3, dir: Vec3, rgb: [f32; 3]) -> [f32; 3] {
-        let Some(sh) = self.s.shading else { return rgb };
+    /// The unit normal (minus the gradient, from central differences) turned toward the eye,
+    /// where the gradient is defined.
+    fn normal(&self, p: Vec3, dir: Vec3) -> Option<Vec3> {
         let mut g = Vec3::ZERO;
         for a in 0..3 {
             let mut e = Vec3::ZERO;
@@ -53,12 +54,17 @@ impl<'a> Reference<'a> {
             g[a] = (self.sample(p + e) - self.sample(p - e)) * 0.5;
         }
         if g.length() < 2e-3 {
-            return rgb;
+            return None;
         }
         let n = -(g / self.voxel).normalize();
-        let ndl = n.dot(-dir).abs();
-        let spec = sh.specular * super::pow_int(ndl, sh.shininess, 1.0, |a, b| a * b);
-        rgb.map(|c| (c * (sh.ambient + sh.diffuse * ndl) + spec).min(1.0))
+        Some(if n.dot(dir) > 0.0 { -n } else { n })
+    }
+
+    /// Blinn–Phong with a headlight (so H = L), two-sided, only where the gradient is defined.
+    fn shade(&self, n: Option<Vec3>, dir: Vec3, rgb: [f32; 3]) -> [f32; 3] {
+        let (Some(sh), Some(n)) = (self.s.shading, n) else { return rgb };
+        let (k, spec) = sh.terms(n.dot(-dir).abs());
+        rgb.map(|c| (c * k + spec).min(1.0))
     }
 
     /// Visits the samples of a ray in order with (t, position); stops when `f` breaks.
@@ -87,26 +93,33 @@ impl<'a> Reference<'a> {
         }
     }
 
-    fn classify(&self, p: Vec3, d: Vec3) -> [f32; 4] {
+    /// A sample's color, lit unless deferred, and (when shading) its normal.
+    fn classify(&self, p: Vec3, d: Vec3) -> ([f32; 4], Option<Vec3>) {
         let [r, g, b, a] = self.lut.lookup(self.sample(p));
-        if a <= 0.0 {
-            return [r, g, b, a];
+        if a <= 0.0 || self.s.shading.is_none() {
+            return ([r, g, b, a], None);
         }
-        let [r, g, b] = self.shade(p, d, [r, g, b]);
-        [r, g, b, a]
+        let n = self.normal(p, d);
+        if self.s.deferred() {
+            return ([r, g, b, a], n);
+        }
+        let [r, g, b] = self.shade(n, d, [r, g, b]);
+        ([r, g, b, a], n)
     }
 
     fn trace_front_to_back(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
         let s = self.s;
         let mut acc = [0f32; 4];
+        let mut normal = Vec3::ZERO;
         let mut tracker = DepthTracker::new(s.threshold);
         let mut samples = self.march(o, d, t0, t1, |t, p| {
-            let c = self.classify(p, d);
+            let (c, n) = self.classify(p, d);
             let a = c[3];
             let w = (1.0 - acc[3]) * a;
             for k in 0..3 {
                 acc[k] += w * c[k];
             }
+            normal += w * n.unwrap_or(Vec3::ZERO);
             acc[3] += w;
             tracker.push(t, a, acc[3]);
             if acc[3] >= s.early_termination {
@@ -134,7 +147,8 @@ impl<'a> Reference<'a> {
         } else {
             tracker.one_pass(s.heuristic)
         };
-        RayResult { rgba: acc, hit: true, depth_t, samples }
+        let normal = if s.deferred() { normal.to_array() } else { [0.0; 3] };
+        RayResult { rgba: acc, hit: true, depth_t, samples, normal }
     }
 
     fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
@@ -148,12 +162,12 @@ impl<'a> Reference<'a> {
             ControlFlow::Continue(())
         });
         if samples == 0 {
-            return RayResult { rgba: [0.0; 4], hit: true, depth_t: None, samples };
+            return RayResult { rgba: [0.0; 4], hit: true, depth_t: None, samples, normal: [0.0; 3] };
         }
         let i = self.lut.index(best);
         let a = self.lut.alpha_raw[i];
         let [r, g, b, _] = self.lut.rgba[i];
         let rgba = [r * a, g * a, b * a, a];
-        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples }
+        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples, normal: [0.0; 3] }
     }
 }

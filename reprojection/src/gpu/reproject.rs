@@ -1,14 +1,18 @@
 //! The GPU reprojector: a wgpu render pipeline that draws a 2.5D frame as one point per source
 //! pixel (and, for [`Method::Mesh`], a triangle mesh under the points) into a per-eye target.
 //!
-//! Per frame only the two source textures change ([`GpuReprojector::upload`], thesis 6.2.1); per
-//! eye and vsync only the warp matrix does ([`GpuReprojector::draw`]).
+//! Per frame only the source textures change ([`GpuReprojector::upload`], thesis 6.2.1); per
+//! eye and vsync only the warp matrix does ([`GpuReprojector::draw`]). Several sources (slots)
+//! are drawn into one target with one depth test, slot 0 winning ties
+//! ([`GpuReprojector::upload_slot`], as `Reprojector::reproject_all`); a source with normals is
+//! lit per vertex for the target eye (deferred shading).
 
 use super::{GpuContext, GpuError, PassTimer};
 use crate::camera::Camera;
 use crate::frame::{DepthBuffer, DepthPrecision, DepthRange, Frame25D};
 use crate::reproject::{Image, Method};
-use crate::warp::WarpChain;
+use crate::warp::{unwarp, WarpChain};
+use glam::DMat4;
 use std::time::Instant;
 
 /// Matches the CPU reprojector's `MAX_QUAD_PIXELS`.
@@ -16,18 +20,28 @@ const MAX_QUAD_PIXELS: f32 = 64.0;
 const TARGET_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
+/// Keep in sync with `Params` in reproject.wgsl, field by field.
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
     to_clip: [[f32; 4]; 4],
+    /// Source (x_win, y_win, d, 1) → object space relative to the target eye.
+    to_eye: [[f32; 4]; 4],
     src: [f32; 4],
+    /// Target width, height, largest quad, z bias.
     tgt: [f32; 4],
+    /// Ambient, diffuse, specular, shininess.
+    light: [f32; 4],
+    /// Source width, height, 1 when deferred.
     size: [u32; 4],
 }
 
 struct Source {
     color: wgpu::Texture,
     depth: wgpu::Texture,
+    /// Octahedral normal codes (R32Uint); 1×1 when the frame has none.
+    normals: wgpu::Texture,
+    shading: Option<crate::Shading>,
     precision: DepthPrecision,
     camera: Camera,
     range: DepthRange,
@@ -35,12 +49,12 @@ struct Source {
     height: u32,
 }
 
-/// One eye's render target and its uniforms.
+/// One eye's render target and, per source slot, its uniforms.
 struct Target {
     color: wgpu::Texture,
     depth: wgpu::Texture,
-    params: wgpu::Buffer,
-    bind: Option<wgpu::BindGroup>,
+    params: Vec<wgpu::Buffer>,
+    bind: Vec<Option<wgpu::BindGroup>>,
 }
 
 /// Time of one [`GpuReprojector::reproject_timed`] call.
@@ -62,7 +76,9 @@ pub struct GpuReprojector {
     layout: wgpu::BindGroupLayout,
     points: wgpu::RenderPipeline,
     mesh: wgpu::RenderPipeline,
-    source: Option<Source>,
+    sources: Vec<Option<Source>>,
+    /// Slots drawn: the first `active` of `sources`.
+    active: usize,
     targets: Vec<Target>,
     timer: Option<PassTimer>,
 }
@@ -106,6 +122,7 @@ impl GpuReprojector {
                 },
                 tex(1, wgpu::TextureSampleType::Float { filterable: false }),
                 tex(2, wgpu::TextureSampleType::Uint),
+                tex(3, wgpu::TextureSampleType::Uint),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -150,30 +167,50 @@ impl GpuReprojector {
             points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList),
             mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList),
             layout,
-            source: None,
+            sources: Vec::new(),
+            active: 1,
             targets: Vec::new(),
             timer: PassTimer::new(ctx),
         }
     }
 
-    /// Uploads a new frame with `queue.write_texture`; textures are made again only when the
-    /// frame's size or depth precision changes.
+    /// Uploads a new frame into slot 0 and draws only it.
     pub fn upload(&mut self, frame: &Frame25D) {
+        self.upload_slot(0, frame);
+        self.active = 1;
+    }
+
+    /// Draws the first `n` slots (those uploaded), slot 0 winning depth ties.
+    pub fn set_active(&mut self, n: usize) {
+        self.active = n.clamp(1, self.sources.len().max(1));
+    }
+
+    /// Uploads a frame into source slot `slot` with `queue.write_texture`; textures are made
+    /// again only when the frame's size, depth precision or normals change.
+    pub fn upload_slot(&mut self, slot: usize, frame: &Frame25D) {
         let (w, h) = (frame.width, frame.height);
         let precision = frame.depth.precision();
-        let fits = self.source.as_ref().is_some_and(|s| s.width == w && s.height == h && s.precision == precision);
+        let lit = frame.normals.is_some();
+        while self.sources.len() <= slot {
+            self.sources.push(None);
+        }
+        let fits = self.sources[slot].as_ref().is_some_and(|s| {
+            s.width == w && s.height == h && s.precision == precision && s.shading.is_some() == lit
+        });
         if !fits {
-            let make = |label, format| {
+            let make = |label, size, format| {
                 let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST;
-                self.ctx.texture_2d(label, (w, h), format, usage)
+                self.ctx.texture_2d(label, size, format, usage)
             };
             let depth_format = match precision {
                 DepthPrecision::Bits8 => wgpu::TextureFormat::R8Uint,
                 DepthPrecision::Bits16 => wgpu::TextureFormat::R16Uint,
             };
-            self.source = Some(Source {
-                color: make("source color", wgpu::TextureFormat::Rgba8Unorm),
-                depth: make("source depth", depth_format),
+            self.sources[slot] = Some(Source {
+                color: make("source color", (w, h), wgpu::TextureFormat::Rgba8Unorm),
+                depth: make("source depth", (w, h), depth_format),
+                normals: make("source normals", if lit { (w, h) } else { (1, 1) }, wgpu::TextureFormat::R32Uint),
+                shading: None,
                 precision,
                 camera: frame.camera(),
                 range: frame.depth_range,
@@ -181,12 +218,15 @@ impl GpuReprojector {
                 height: h,
             });
             for t in &mut self.targets {
-                t.bind = None;
+                if let Some(b) = t.bind.get_mut(slot) {
+                    *b = None;
+                }
             }
         }
-        let src = self.source.as_mut().expect("made above");
+        let src = self.sources[slot].as_mut().expect("made above");
         src.camera = frame.camera();
         src.range = frame.depth_range;
+        src.shading = frame.normals.as_ref().map(|n| n.shading);
         let write = |tex: &wgpu::Texture, data: &[u8], bpp: u32| {
             self.ctx.queue.write_texture(
                 tex.as_image_copy(),
@@ -200,18 +240,26 @@ impl GpuReprojector {
             DepthBuffer::U8(d) => write(&src.depth, d, 1),
             DepthBuffer::U16(d) => write(&src.depth, bytemuck::cast_slice(d), 2),
         }
+        if let Some(n) = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()) {
+            write(&src.normals, bytemuck::cast_slice(&n.oct), 4);
+        }
     }
 
     fn target(&mut self, eye: usize, w: u32, h: u32) -> &mut Target {
         while self.targets.len() <= eye {
+            let (color, depth) = self.attachments(1, 1);
+            self.targets.push(Target { color, depth, params: Vec::new(), bind: Vec::new() });
+        }
+        while self.targets[eye].params.len() < self.sources.len().max(1) {
             let params = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("reproject params"),
                 size: std::mem::size_of::<Params>() as u64,
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            let (color, depth) = self.attachments(1, 1);
-            self.targets.push(Target { color, depth, params, bind: None });
+            let t = &mut self.targets[eye];
+            t.params.push(params);
+            t.bind.push(None);
         }
         if self.targets[eye].color.width() != w || self.targets[eye].color.height() != h {
             let (color, depth) = self.attachments(w, h);
@@ -263,35 +311,40 @@ impl GpuReprojector {
             }
         };
         // Without a frame the pass still clears the target: holes everywhere.
-        if let Some(src) = &self.source {
+        for (slot, src) in self.sources.iter().enumerate().take(self.active) {
+            let Some(src) = src else { continue };
             let chain = WarpChain::between(&src.camera, &src.range, target);
+            let to_eye = DMat4::from_translation(-target.eye_position())
+                * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
+            let sh = src.shading.unwrap_or_default();
+            // Slots after the first yield ties, as the CPU reprojector's (`fill_bias`).
+            let bias = if slot == 0 { 0.0 } else { 0.01 * (src.range.far - src.range.near) };
             let p = Params {
                 to_clip: chain.clip_matrix().0.to_cols_array_2d(),
+                to_eye: to_eye.as_mat4().to_cols_array_2d(),
                 src: [
                     src.camera.viewport.l as f32,
                     (src.camera.viewport.b + src.camera.viewport.h) as f32,
                     (1.0 / src.precision.steps()) as f32,
                     self.discontinuity,
                 ],
-                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, 0.0],
-                size: [src.width, src.height, 0, 0],
+                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias as f32],
+                light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
+                size: [src.width, src.height, src.shading.is_some() as u32, 0],
             };
             let t = &mut self.targets[eye];
-            self.ctx.queue.write_buffer(&t.params, 0, bytemuck::bytes_of(&p));
-            if t.bind.is_none() {
-                t.bind = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            self.ctx.queue.write_buffer(&t.params[slot], 0, bytemuck::bytes_of(&p));
+            if t.bind[slot].is_none() {
+                let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
+                let (c, d, n) = (view(&src.color), view(&src.depth), view(&src.normals));
+                t.bind[slot] = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("reproject"),
                     layout: &self.layout,
                     entries: &[
-                        wgpu::BindGroupEntry { binding: 0, resource: t.params.as_entire_binding() },
-                        wgpu::BindGroupEntry {
-                            binding: 1,
-                            resource: wgpu::BindingResource::TextureView(&src.color.create_view(&Default::default())),
-                        },
-                        wgpu::BindGroupEntry {
-                            binding: 2,
-                            resource: wgpu::BindingResource::TextureView(&src.depth.create_view(&Default::default())),
-                        },
+                        wgpu::BindGroupEntry { binding: 0, resource: t.params[slot].as_entire_binding() },
+                        wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&c) },
+                        wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&d) },
+                        wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&n) },
                     ],
                 }));
             }
@@ -318,13 +371,16 @@ impl GpuReprojector {
             occlusion_query_set: None,
             multiview_mask: None,
         });
-        let (Some(src), Some(bind)) = (&self.source, self.targets[eye].bind.as_ref()) else { return };
-        pass.set_bind_group(0, bind, &[]);
-        pass.set_pipeline(&self.points);
-        pass.draw(0..src.width * src.height, 0..1);
-        if method == Method::Mesh && src.width > 1 && src.height > 1 {
-            pass.set_pipeline(&self.mesh);
-            pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
+        for (slot, src) in self.sources.iter().enumerate().take(self.active) {
+            let (Some(src), Some(Some(bind))) = (src, self.targets[eye].bind.get(slot)) else { continue };
+            pass.set_bind_group(0, bind, &[]);
+            pass.set_pipeline(&self.points);
+            pass.draw(0..src.width * src.height, 0..1);
+            // Later slots only fill holes: points, as the CPU reprojector draws them.
+            if slot == 0 && method == Method::Mesh && src.width > 1 && src.height > 1 {
+                pass.set_pipeline(&self.mesh);
+                pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
+            }
         }
     }
 

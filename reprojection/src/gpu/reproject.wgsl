@@ -1,20 +1,26 @@
 // Point-cloud reprojection of a 2.5D frame (thesis 6.2.1), by vertex pulling: no vertex buffer,
 // the vertex index names the source pixel. Only the two source textures change between frames.
 
+// Keep in sync with `Params` in reproject.rs, field by field.
 struct Params {
     // Source (x_win, y_win, d, 1) -> target clip space: PR_t · MV_t · W.
     to_clip: mat4x4f,
+    // Source (x_win, y_win, d, 1) -> object space relative to the target eye (deferred shading).
+    to_eye: mat4x4f,
     // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, discontinuity.
     src: vec4f,
-    // Target width, height (pixels), largest quad in pixel centres.
+    // Target width, height (pixels), largest quad in pixel centres, z bias of this source.
     tgt: vec4f,
-    // Source width, height.
+    // Ambient, diffuse, specular, shininess.
+    light: vec4f,
+    // Source width, height, 1 when the color is unlit and normals come with it.
     size: vec4u,
 };
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var src_color: texture_2d<f32>;
 @group(0) @binding(2) var src_depth: texture_2d<u32>;
+@group(0) @binding(3) var src_normals: texture_2d<u32>;
 
 struct VsOut {
     @builtin(position) pos: vec4f,
@@ -37,7 +43,54 @@ fn warp(col: u32, row: u32) -> Warped {
     let win = vec2f(P.src.x + f32(col) + 0.5, P.src.y - f32(row) - 0.5);
     let c = P.to_clip * vec4f(win, d, 1.0);
     // In front of the near plane and before the far one (clip z in [0, w]), as the CPU rule.
-    return Warped(c, d, q != 0u && c.w > 0.0 && c.z >= 0.0 && c.z <= c.w);
+    let ok = q != 0u && c.w > 0.0 && c.z >= 0.0 && c.z <= c.w;
+    // A later source yields ties to the first: its window z counts `bias` farther.
+    let biased = vec4f(c.xy, min(c.z + P.tgt.w * c.w, c.w), c.w);
+    return Warped(biased, d, ok);
+}
+
+// x^n by squaring, as `reprojection::shading::pow_int`.
+fn pow_int(x: f32, n0: u32) -> f32 {
+    var r = 1.0;
+    var b = x;
+    var n = n0;
+    loop {
+        if n == 0u { break; }
+        if (n & 1u) == 1u { r = r * b; }
+        b = b * b;
+        n = n >> 1u;
+    }
+    return r;
+}
+
+// The mean normal of an octahedral 12+12-bit direction and 8-bit length
+// (`reprojection::shading::decode_normal`); zero for none.
+fn decode_normal(code: u32) -> vec3f {
+    let qx = code & 0xfffu;
+    let qy = (code >> 12u) & 0xfffu;
+    if qx == 0u || qy == 0u { return vec3f(0.0); }
+    var e = vec2f(f32(qx - 1u), f32(qy - 1u)) / 4094.0 * 2.0 - 1.0;
+    let z = 1.0 - abs(e.x) - abs(e.y);
+    if z < 0.0 {
+        e = (1.0 - abs(e.yx)) * select(vec2f(-1.0), vec2f(1.0), e >= vec2f(0.0));
+    }
+    return normalize(vec3f(e, z)) * (f32(code >> 24u) / 255.0);
+}
+
+// A source pixel's color for the target: as stored, or (deferred) lit for the target eye with
+// the headlight model of `reprojection::shading::Shading::light`.
+fn color_at(col: u32, row: u32, d: f32) -> vec4f {
+    let c = textureLoad(src_color, vec2u(col, row), 0);
+    if P.size.z == 0u { return c; }
+    let n = decode_normal(textureLoad(src_normals, vec2u(col, row), 0).r);
+    if all(n == vec3f(0.0)) { return c; }
+    let win = vec2f(P.src.x + f32(col) + 0.5, P.src.y - f32(row) - 0.5);
+    let q = P.to_eye * vec4f(win, d, 1.0);
+    let v = normalize(q.xyz / q.w);
+    let ndl = abs(dot(n, v));
+    let k = P.light.x + P.light.y * ndl;
+    let spec = P.light.z * pow_int(ndl, u32(P.light.w));
+    return vec4f(min(c.rgb * k + c.a * spec, vec3f(c.a)), c.a);
 }
 
 @vertex
@@ -47,7 +100,7 @@ fn vs_points(@builtin(vertex_index) i: u32) -> VsOut {
     let w = warp(col, row);
     var o: VsOut;
     o.pos = select(OFF, w.clip, w.ok);
-    o.color = textureLoad(src_color, vec2u(col, row), 0);
+    o.color = color_at(col, row, w.d);
     return o;
 }
 
@@ -121,7 +174,7 @@ fn vs_mesh(@builtin(vertex_index) i: u32) -> VsOut {
     let k = ids[corner];
     var o: VsOut;
     o.pos = select(OFF, w[k].clip, draw);
-    o.color = textureLoad(src_color, px[k], 0);
+    o.color = color_at(px[k].x, px[k].y, w[k].d);
     return o;
 }
 

@@ -19,8 +19,9 @@ pub enum Warped<'a> {
 }
 
 pub trait EyeReprojector: Send {
-    /// Makes `src` this eye's source frame; uploads only when it is not the current one.
-    fn set_source(&mut self, src: &EyeFrame);
+    /// Makes `src` this eye's source frame, and `fill` (an older frame, or the other eye's)
+    /// the one warped with it into the same depth test; uploads only what changed.
+    fn set_source(&mut self, src: &EyeFrame, fill: Option<&EyeFrame>);
     /// Warps the source to `cam` into this eye's own target. `scale` > 1: the display lowered
     /// its internal resolution by that much (`cam`'s viewport is already that small).
     fn warp(&mut self, cam: &Camera, method: Method, scale: u32) -> Warped<'_>;
@@ -32,26 +33,32 @@ pub trait EyeReprojector: Send {
 pub struct CpuEye {
     rp: Reprojector,
     src: Option<EyeFrame>,
-    /// The source subsampled for a lowered resolution, made once per frame and scale.
-    small: Option<(EyeSource, u32, reprojection::Frame25D)>,
+    fill: Option<EyeFrame>,
+    /// Sources subsampled for a lowered resolution, made once per frame and scale.
+    small: [Option<((EyeSource, usize), u32, reprojection::Frame25D)>; 2],
 }
 
 impl EyeReprojector for CpuEye {
-    fn set_source(&mut self, src: &EyeFrame) {
+    fn set_source(&mut self, src: &EyeFrame, fill: Option<&EyeFrame>) {
         self.src = Some(src.clone());
+        self.fill = fill.cloned();
     }
 
     fn warp(&mut self, cam: &Camera, method: Method, scale: u32) -> Warped<'_> {
         let Some(s) = &self.src else { return Warped::Nothing };
+        let frames: Vec<&EyeFrame> = std::iter::once(s).chain(self.fill.as_ref()).collect();
         if scale <= 1 {
-            return Warped::Image(self.rp.reproject(s.frame(), cam, method));
+            let fs: Vec<_> = frames.iter().map(|f| f.frame()).collect();
+            return Warped::Image(self.rp.reproject_all(&fs, cam, method));
         }
-        let key = s.source();
-        if self.small.as_ref().is_none_or(|(k, sc, _)| (*k, *sc) != (key, scale)) {
-            self.small = Some((key, scale, s.frame().downsample(scale)));
+        for (slot, f) in frames.iter().enumerate() {
+            let key = (f.source(), f.index);
+            if self.small[slot].as_ref().is_none_or(|(k, sc, _)| (*k, *sc) != (key, scale)) {
+                self.small[slot] = Some((key, scale, f.frame().downsample(scale)));
+            }
         }
-        let small = &self.small.as_ref().expect("made above").2;
-        Warped::Image(self.rp.reproject(small, cam, method))
+        let fs: Vec<_> = self.small[..frames.len()].iter().map(|s| &s.as_ref().expect("made above").2).collect();
+        Warped::Image(self.rp.reproject_all(&fs, cam, method))
     }
 
     fn on(&self) -> &'static str {
@@ -63,12 +70,13 @@ impl EyeReprojector for CpuEye {
 pub struct GpuEye {
     rp: GpuReprojector,
     ctx: GpuContext,
-    uploaded: Option<(EyeSource, usize)>,
+    /// What each source slot holds (0: the newest, 1: the fill frame).
+    uploaded: [Option<(EyeSource, usize)>; 2],
 }
 
 impl GpuEye {
     pub fn new(ctx: &GpuContext, format: wgpu::TextureFormat) -> Self {
-        Self { rp: GpuReprojector::with_format(ctx, format), ctx: ctx.clone(), uploaded: None }
+        Self { rp: GpuReprojector::with_format(ctx, format), ctx: ctx.clone(), uploaded: [None, None] }
     }
 
     /// Records the warp into views the caller owns (XR swapchain images).
@@ -85,16 +93,19 @@ impl GpuEye {
 }
 
 impl EyeReprojector for GpuEye {
-    fn set_source(&mut self, src: &EyeFrame) {
-        let key = (src.source(), src.index);
-        if self.uploaded != Some(key) {
-            self.rp.upload(src.frame());
-            self.uploaded = Some(key);
+    fn set_source(&mut self, src: &EyeFrame, fill: Option<&EyeFrame>) {
+        for (slot, f) in std::iter::once(src).chain(fill).enumerate() {
+            let key = (f.source(), f.index);
+            if self.uploaded[slot] != Some(key) {
+                self.rp.upload_slot(slot, f.frame());
+                self.uploaded[slot] = Some(key);
+            }
         }
+        self.rp.set_active(1 + fill.is_some() as usize);
     }
 
     fn warp(&mut self, cam: &Camera, method: Method, _scale: u32) -> Warped<'_> {
-        if self.uploaded.is_none() {
+        if self.uploaded[0].is_none() {
             return Warped::Nothing;
         }
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
@@ -109,8 +120,8 @@ impl EyeReprojector for GpuEye {
 }
 
 impl<E: EyeReprojector + ?Sized> EyeReprojector for Box<E> {
-    fn set_source(&mut self, src: &EyeFrame) {
-        (**self).set_source(src)
+    fn set_source(&mut self, src: &EyeFrame, fill: Option<&EyeFrame>) {
+        (**self).set_source(src, fill)
     }
     fn warp(&mut self, cam: &Camera, method: Method, scale: u32) -> Warped<'_> {
         (**self).warp(cam, method, scale)

@@ -13,8 +13,8 @@ use crate::viewer::path::Walk;
 use crate::viewer::powerwall::{Head, Wall};
 use anyhow::Result;
 use reprojection::metrics::{hole_fraction, rectified_psnr};
-use reprojection::reproject::Image;
-use reprojection::{Camera, FrameSource, Viewport};
+use reprojection::reproject::{Image, Method, Reprojector};
+use reprojection::{Camera, Frame25D, FrameSource, Lighting, Viewport};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -107,11 +107,24 @@ pub struct Report {
     pub psnr_db: PMin,
     pub psnr_no_reprojection_db: PMin,
     pub holes_fraction: PMax,
+    /// Where the error comes from (each against real renders, never the frames judged).
+    pub error_split: ErrorSplit,
     pub sampled_frames: usize,
     pub width: u32,
     pub height: u32,
     #[serde(flatten)]
     pub display: DisplayStats,
+}
+
+/// The displayed error split in two. `warp_of_truth_db`: the ground truth rendered at each
+/// frame's own camera, warped to the displayed pose, against the ground truth there: what the
+/// warp (and the view-dependence of the render, which no warp can follow) loses with a perfect
+/// frame. `frame_db`: each frame as the display lights it at its own pose, against that ground
+/// truth: what the frame lost before any warp (deferred lighting's one normal per pixel, say).
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct ErrorSplit {
+    pub warp_of_truth_db: PMin,
+    pub frame_db: PMin,
 }
 
 enum Shown {
@@ -137,16 +150,32 @@ struct Judged {
     hole: Vec<bool>,
     stale: Vec<u8>,
     stale_hole: Vec<bool>,
+    src: EyeFrame,
 }
 
-fn judge(s: Sample, w: u32, h: u32) -> Judged {
+/// The frame as it would look shown without reprojection: at its own pose, through the
+/// displayed projection and viewport (a guard band cropped), lit at its own eye when deferred.
+/// Points at an unchanged pose land each pixel on itself.
+fn stale_image(rp: &mut Reprojector, f: &Frame25D, cam: &Camera) -> (Vec<u8>, Vec<bool>) {
+    if f.normals.is_none() && f.viewport == cam.viewport && f.proj == cam.proj {
+        return (f.color.clone(), (0..f.pixel_count()).map(|i| f.depth.is_hole(i)).collect());
+    }
+    let img = rp.reproject(f, &Camera { view: f.view, ..*cam }, Method::Points);
+    (img.color.clone(), img.hole.clone())
+}
+
+fn judge(s: Sample, w: u32, h: u32, rp: &mut Reprojector) -> Judged {
     let f = s.src.frame();
-    let stale_hole: Vec<bool> = (0..f.pixel_count()).map(|i| f.depth.is_hole(i)).collect();
+    let (stale, stale_hole) = stale_image(rp, f, &s.cam);
     let (shown, hole) = match &s.shown {
         Shown::Warped(img) => upscale(img, w, h),
-        Shown::Stale => (f.color.clone(), stale_hole.clone()),
+        Shown::Stale => (stale.clone(), stale_hole.clone()),
     };
-    Judged { vsync: s.vsync, eye: s.eye, cam: s.cam, shown, hole, stale: f.color.clone(), stale_hole }
+    Judged { vsync: s.vsync, eye: s.eye, cam: s.cam, shown, hole, stale, stale_hole, src: s.src }
+}
+
+fn rectified_psnr_of(img: &Image, truth: &[u8]) -> f64 {
+    rectified_psnr(&img.color, &img.hole, truth)
 }
 
 fn pmin(xs: &[f64]) -> PMin {
@@ -232,14 +261,22 @@ pub fn run<E: EyeReprojector>(
 
     // Quality against ground truth at the displayed pose.
     let (mut psnr, mut stale_psnr, mut holes) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut warp_of_truth, mut frame_db) = (Vec::new(), Vec::new());
     let (w, h) = (eye_vp.width(), eye_vp.height());
-    let samples: Vec<Judged> = samples.into_iter().map(|s| judge(s, w, h)).collect();
+    let mut rp = Reprojector::new();
+    let samples: Vec<Judged> = samples.into_iter().map(|s| judge(s, w, h, &mut rp)).collect();
+    let method = core.governor.level().method;
     let mid = samples.len() / 2;
     for (n, s) in samples.iter().enumerate() {
         let stale_ok = s.stale.len() == s.shown.len();
         if let Some(truth) = truth {
             let heuristic = core.session.heuristic;
-            let gt = truth.render_frame(&s.cam, heuristic).map_err(anyhow::Error::msg)?;
+            let render = |cam: &Camera| truth.render_frame(cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
+            let gt = render(&s.cam)?;
+            let f = s.src.frame();
+            let own = render(&f.camera())?;
+            warp_of_truth.push(rectified_psnr_of(rp.reproject(&own, &s.cam, method), &gt.color));
+            frame_db.push(rectified_psnr_of(rp.reproject(f, &f.camera(), Method::Points), &own.color));
             psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
             if stale_ok {
                 stale_psnr.push(rectified_psnr(&s.stale, &s.stale_hole, &gt.color));
@@ -274,6 +311,7 @@ pub fn run<E: EyeReprojector>(
         latency_ms: o.latency_ms,
         psnr_db: pmin(&psnr),
         psnr_no_reprojection_db: pmin(&stale_psnr),
+        error_split: ErrorSplit { warp_of_truth_db: pmin(&warp_of_truth), frame_db: pmin(&frame_db) },
         holes_fraction: PMax {
             p50: percentile(&mut holes.clone(), 0.5),
             max: holes.iter().copied().fold(0.0, f64::max),

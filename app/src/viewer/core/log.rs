@@ -96,6 +96,20 @@ impl PredictionReport {
     }
 }
 
+/// The other latency-hiding levers: the guard band, two-frame filling and where lighting is.
+#[derive(Clone, Debug, Serialize)]
+pub struct LeverReport {
+    /// auto, or the fixed margin in degrees.
+    pub guard_band: String,
+    /// The margin each request was widened by, degrees.
+    pub guard_band_deg: P2,
+    pub fill: &'static str,
+    /// Share of shown vsyncs that warped a fill frame, and its parallax to the newest (°).
+    pub fill_fraction: f64,
+    pub fill_parallax_deg: P2,
+    pub lighting: &'static str,
+}
+
 /// Stereo facts, all from the records.
 #[derive(Clone, Debug, Serialize)]
 pub struct StereoStats {
@@ -248,6 +262,7 @@ pub struct DisplayStats {
     pub no_new_match: u64,
     pub quality: QualityReport,
     pub prediction: PredictionReport,
+    pub levers: LeverReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stereo: Option<StereoReport>,
     pub machine: crate::machine::Machine,

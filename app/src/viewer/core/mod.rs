@@ -20,10 +20,13 @@ pub mod session;
 use anyhow::Result;
 use eye::{EyeReprojector, Warped};
 use governor::{Governor, Level};
-use log::{DisplayStats, FrameLog, FrameRecord, PredictionReport, QualityReport, Shown, StereoReport, P2, P3};
+use log::{
+    DisplayStats, FrameLog, FrameRecord, LeverReport, PredictionReport, QualityReport, Shown, StereoReport, P2, P3,
+};
+use reprojection::camera::GuardBand;
 use reprojection::predict::{Horizon, Predictor, RigidPose};
 use reprojection::reproject::{Image, Method};
-use reprojection::{Camera, Viewport};
+use reprojection::{Camera, Lighting, Viewport};
 use session::{EyeFrame, Session};
 use std::time::Instant;
 
@@ -86,6 +89,60 @@ impl Layout {
     }
 }
 
+/// Two-frame hole filling (post-rendering 3D warping, Mark et al. 1997).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Fill {
+    /// Warp only the newest frame.
+    Off,
+    /// Warp the newest and one older frame (or, in stereo, the other eye's) with one depth test.
+    TwoFrame,
+}
+
+impl Fill {
+    pub fn name(self) -> &'static str {
+        match self {
+            Fill::Off => "off",
+            Fill::TwoFrame => "two-frame",
+        }
+    }
+}
+
+/// The latency-hiding levers, each on or off by itself (issue: latency hiding that looks right).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Levers {
+    /// How far ahead requests are predicted.
+    pub predict: Horizon,
+    /// How much wider than the display each request's field of view is.
+    pub guard_band: GuardBand,
+    pub fill: Fill,
+    /// Lit at the server, or at the display from a normal buffer.
+    pub lighting: Lighting,
+}
+
+impl Default for Levers {
+    /// Every lever off: the display as it was before them.
+    fn default() -> Self {
+        Self { predict: Horizon::Off, guard_band: GuardBand::Deg(0.0), fill: Fill::Off, lighting: Lighting::Server }
+    }
+}
+
+/// The fill frame: of the frames kept, the one seen from farthest away (the largest angle at
+/// the volume's centre between its eye and the newest's), as it sees most of what the newest
+/// does not. Past [`FILL_MAX_DEG`] a frame shares too little with the newest to fill its holes.
+/// The candidates are the eye's recent frames and, in stereo, the other eye's newest.
+pub const FILL_MAX_DEG: f64 = 25.0;
+/// Frames kept per eye as fill candidates.
+const FILL_KEEP: usize = 12;
+
+fn parallax_deg(a: &reprojection::Frame25D, b: &reprojection::Frame25D) -> f64 {
+    let eye = |f: &reprojection::Frame25D| f.view.inverse().transform_point3(glam::DVec3::ZERO);
+    let (ea, eb) = (eye(a), eye(b));
+    if ea.length() < 1e-9 || eb.length() < 1e-9 {
+        return 0.0;
+    }
+    ea.angle_between(eb).to_degrees()
+}
+
 /// One vsync from the driver's clock.
 #[derive(Clone, Copy, Debug)]
 pub struct Tick {
@@ -129,9 +186,15 @@ pub struct DisplayCore<'c, E> {
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
-    /// How far ahead requests are predicted (step 3).
-    pub horizon: Horizon,
+    /// The latency-hiding levers; set with [`Self::set_levers`].
+    pub levers: Levers,
     predictors: Vec<Predictor>,
+    /// Each vsync's guard band, degrees.
+    pub guard_deg: Vec<f64>,
+    /// Per eye: recent frames, newest last (fill candidates).
+    history: Vec<std::collections::VecDeque<EyeFrame>>,
+    /// Vsyncs that warped a fill frame, and its parallax to the newest, degrees.
+    pub fill_deg: Vec<f64>,
     /// Predictions not yet due: (target time ms, eye, predicted pose, pose when asked).
     pending: std::collections::VecDeque<(f64, usize, RigidPose, RigidPose)>,
     pub prediction: PredictionStats,
@@ -179,8 +242,11 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             pool,
             began: None,
             work_ms: Vec::new(),
-            horizon: Horizon::Off,
+            levers: Levers::default(),
             predictors: (0..2).map(|_| Predictor::default()).collect(),
+            guard_deg: Vec::new(),
+            history: vec![Default::default(); 2],
+            fill_deg: Vec::new(),
             pending: Default::default(),
             prediction: PredictionStats::default(),
         })
@@ -190,11 +256,57 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// vsync (a frame that arrives waits on average half a vsync for its turn, and is on
     /// screen half a vsync later).
     pub fn horizon_ms(&self) -> f64 {
-        match self.horizon {
+        match self.levers.predict {
             Horizon::Off => 0.0,
             Horizon::Ms(ms) => ms,
-            Horizon::Auto => self.session.round_trip_ms().unwrap_or(0.0) + self.period_ms,
+            Horizon::Auto => self.latency_ms(),
         }
+    }
+
+    /// Request to screen: the measured round trip plus one vsync.
+    fn latency_ms(&self) -> f64 {
+        self.session.round_trip_ms().unwrap_or(0.0) + self.period_ms
+    }
+
+    /// Sets the levers; without reprojection the frame is shown as it came, so it must come
+    /// lit.
+    pub fn set_levers(&mut self, levers: Levers) {
+        let lighting = if self.reproject { levers.lighting } else { Lighting::Server };
+        self.levers = Levers { lighting, ..levers };
+        self.session.lighting = lighting;
+    }
+
+    /// The guard band now, degrees: none without reprojection (the frame is shown as is).
+    pub fn guard_band_deg(&self) -> f64 {
+        if !self.reproject {
+            return 0.0;
+        }
+        self.levers.guard_band.margin_deg(self.predictors[0].angular_speed_deg_s(), self.latency_ms())
+    }
+
+    /// Keeps eye `e`'s newest frame as a future fill candidate, and picks this vsync's fill.
+    fn fill_for(&mut self, e: usize, m: &session::Matched) -> Option<EyeFrame> {
+        let newest = &m.eyes[e];
+        let h = &mut self.history[e];
+        if h.back().is_none_or(|b| b.source() != newest.source()) {
+            h.push_back(newest.clone());
+            if h.len() > FILL_KEEP {
+                h.pop_front();
+            }
+        }
+        if self.levers.fill == Fill::Off {
+            return None;
+        }
+        let other = m.eyes.get(1 - e.min(1)).filter(|_| m.eyes.len() == 2);
+        let best = h
+            .iter()
+            .filter(|c| c.source() != newest.source())
+            .chain(other)
+            .map(|c| (parallax_deg(c.frame(), newest.frame()), c))
+            .filter(|(deg, _)| *deg <= FILL_MAX_DEG)
+            .max_by(|a, b| a.0.total_cmp(&b.0))?;
+        self.fill_deg.push(best.0);
+        Some(best.1.clone())
     }
 
     /// Requests `cams` predicted `horizon_ms` ahead (constant velocity, per eye; see
@@ -232,7 +344,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.began = Some(Instant::now());
         self.log_missed(tick);
         self.score_predictions(tick, cams);
-        if self.session.request(tick.due_ns, request).is_some() && horizon_ms > 0.0 && self.pending.len() < 4096 {
+        let g = self.guard_band_deg();
+        self.guard_deg.push(g);
+        let request: Vec<Camera> = request.iter().map(|c| c.with_guard_band(g)).collect();
+        if self.session.request(tick.due_ns, &request).is_some() && horizon_ms > 0.0 && self.pending.len() < 4096 {
             for (e, (r, c)) in request.iter().zip(cams).enumerate() {
                 let (predicted, asked) = (RigidPose::of_view(&r.view), RigidPose::of_view(&c.view));
                 self.pending.push_back((tick.t_ms + horizon_ms, e, predicted, asked));
@@ -256,9 +371,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             });
             return None;
         };
-        for (eye, f) in self.eyes.iter_mut().zip(&m.eyes) {
-            if self.reproject {
-                eye.set_source(f);
+        if self.reproject {
+            for e in 0..m.eyes.len() {
+                let fill = self.fill_for(e, &m);
+                self.eyes[e].set_source(&m.eyes[e], fill.as_ref());
             }
         }
         let age = |f: &EyeFrame| tick.due_ns as f64 * 1e-6 - f.pair.timestamp_ns as f64 * 1e-6;
@@ -338,7 +454,19 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 final_level: self.governor.level().name(),
                 steps: self.governor.steps.clone(),
             },
-            prediction: PredictionReport::of(&self.horizon, &self.prediction),
+            prediction: PredictionReport::of(&self.levers.predict, &self.prediction),
+            levers: LeverReport {
+                guard_band: match self.levers.guard_band {
+                    GuardBand::Auto => "auto".into(),
+                    GuardBand::Deg(d) => format!("{d}"),
+                },
+                guard_band_deg: P2::of(&self.guard_deg),
+                fill: self.levers.fill.name(),
+                fill_fraction: self.fill_deg.len() as f64
+                    / (self.log.displayed() * self.eyes.len()).max(1) as f64,
+                fill_parallax_deg: P2::of(&self.fill_deg),
+                lighting: self.levers.lighting.name(),
+            },
             stereo: self.layout.stereo().then(|| StereoReport {
                 stats: self.log.stereo(self.layout == Layout::FrameSequential),
                 unmatched_pairs: self.session.unmatched_pairs(),

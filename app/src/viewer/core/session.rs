@@ -78,6 +78,8 @@ pub struct Session<'c> {
     clients: Vec<&'c Client>,
     stereo: bool,
     pub heuristic: DepthHeuristic,
+    /// Lit frames, or unlit frames with normals (deferred shading).
+    pub lighting: reprojection::Lighting,
     next_id: u64,
     depth: LockstepDepth,
     /// Ids sent and when (session clock), for the round trip.
@@ -107,6 +109,7 @@ impl<'c> Session<'c> {
             clients,
             stereo,
             heuristic,
+            lighting: reprojection::Lighting::Server,
             next_id: 1,
             depth,
             sent: VecDeque::new(),
@@ -138,7 +141,8 @@ impl<'c> Session<'c> {
     pub fn request(&mut self, timestamp_ns: u64, cams: &[Camera]) -> Option<u64> {
         let view = |eye, c: &Camera| EyeView { eye, view: c.view, proj: c.proj, viewport: c.viewport };
         let id = self.next_id;
-        let req = |eyes| RenderRequest { timestamp_ns, request: id, eyes, heuristic: self.heuristic };
+        let req =
+            |eyes| RenderRequest { timestamp_ns, request: id, eyes, heuristic: self.heuristic, lighting: self.lighting };
         match (self.clients.as_slice(), cams) {
             ([one], [c]) => one.request(req(vec![view(Eye::Mono, c)])),
             ([one], [l, r]) => one.request(req(vec![view(Eye::Left, l), view(Eye::Right, r)])),

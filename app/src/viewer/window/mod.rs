@@ -60,7 +60,7 @@ pub struct WindowOptions {
     pub display_threads: usize,
     /// Where `frames.jsonl` goes when the window closes.
     pub out: PathBuf,
-    pub predict: reprojection::predict::Horizon,
+    pub levers: crate::viewer::core::Levers,
 }
 
 const LATENCIES: [f64; 6] = [0.0, 50.0, 100.0, 200.0, 300.0, 500.0];
@@ -353,7 +353,7 @@ impl App<'_> {
             self.opts.adapt,
             self.opts.display_threads,
         )?;
-        core.horizon = self.opts.predict;
+        core.set_levers(self.opts.levers);
         self.core = Some(core);
         Ok(())
     }

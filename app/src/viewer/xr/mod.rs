@@ -43,9 +43,9 @@ pub struct XrOptions {
     pub out: PathBuf,
     /// Let the governor step down (mesh → points) when the frame work nears the budget.
     pub adapt: bool,
-    /// How far ahead requests look: the views are located at that future time, so the
-    /// runtime's own predictor is used.
-    pub predict: reprojection::predict::Horizon,
+    /// The latency-hiding levers. With prediction, the views are located at the predicted
+    /// time, so the runtime's own predictor is used.
+    pub levers: crate::viewer::core::Levers,
 }
 
 /// Why a session did not run.
@@ -176,7 +176,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
     let eyes = (0..2).map(|_| GpuEye::new(&app.ctx, app.format)).collect();
     // 90 Hz until the runtime says its period.
     let mut core = DisplayCore::new(session, eyes, Layout::PerEye, o.method, 90.0, o.adapt, 1)?;
-    core.horizon = o.predict;
+    core.set_levers(o.levers);
     let model = seam::volume_model(o.distance, o.size);
     let vp = Viewport::new(w, h);
     let (mut frames, mut rendered, mut with_pair) = (0usize, 0usize, 0usize);
