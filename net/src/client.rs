@@ -355,8 +355,7 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             return Err(SessionError::Normals(k));
         }
     }
-    let want: usize =
-        h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize + e.normal_len as usize).sum();
+    let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize + e.normal_len as usize).sum();
     if want != m.blobs.len() {
         return Err(SessionError::BlobSize { want, got: m.blobs.len() });
     }
@@ -370,10 +369,9 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         let normals = &m.blobs[at..at + e.normal_len as usize];
         at += e.normal_len as usize;
         let normals = match e.shading {
-            Some(shading) => Some(reprojection::Normals {
-                shading,
-                oct: codec::decode_normals(normals, e.width, e.height)?,
-            }),
+            Some(shading) => {
+                Some(reprojection::Normals { shading, oct: codec::decode_normals(normals, e.width, e.height)? })
+            }
             None => None,
         };
         eyes.push(Frame25D {

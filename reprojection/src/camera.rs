@@ -230,7 +230,9 @@ impl Camera {
 pub enum GuardBand {
     /// A fixed margin, degrees on every side (0 = none).
     Deg(f64),
-    /// The measured angular speed × latency, capped at [`GuardBand::AUTO_CAP_DEG`].
+    /// The measured angular speed × latency, rounded up to whole degrees and capped at
+    /// [`GuardBand::AUTO_CAP_DEG`] (whole degrees, so the frame size changes seldom: each
+    /// change makes the display's source buffers again).
     Auto,
 }
 
@@ -241,7 +243,7 @@ impl GuardBand {
     pub fn margin_deg(self, speed_deg_s: f64, latency_ms: f64) -> f64 {
         match self {
             GuardBand::Deg(d) => d,
-            GuardBand::Auto => (speed_deg_s * latency_ms * 1e-3).clamp(0.0, Self::AUTO_CAP_DEG),
+            GuardBand::Auto => (speed_deg_s * latency_ms * 1e-3).ceil().clamp(0.0, Self::AUTO_CAP_DEG),
         }
     }
 }

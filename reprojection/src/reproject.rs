@@ -148,7 +148,7 @@ impl Reprojector {
         }
         for (k, frame) in frames.iter().enumerate() {
             let bias = if k == 0 { 0.0 } else { fill_bias(frame) };
-            self.warp_frame(frame, target, method, bias);
+            self.warp_frame(frame, target, if k == 0 { method } else { Method::Points }, bias);
         }
         self.resolve();
         &self.out
@@ -537,7 +537,9 @@ mod tests {
             for g in [2.0, 5.0] {
                 let frame = wall(&display.with_guard_band(g));
                 assert!(frame.width > 160 && frame.height > 90);
-                for (yaw, pitch) in [(g - 0.3, 0.0), (-(g - 0.3), 0.0), (0.0, -(g - 0.3)), (0.5 - g / 2.0, g / 2.0 - 0.5)] {
+                for (yaw, pitch) in
+                    [(g - 0.3, 0.0), (-(g - 0.3), 0.0), (0.0, -(g - 0.3)), (0.5 - g / 2.0, g / 2.0 - 0.5)]
+                {
                     let holes = r.reproject(&frame, &turned(yaw, pitch), method).hole_count();
                     assert_eq!(holes, 0, "{method} g {g}: yaw {yaw} pitch {pitch}");
                 }

@@ -181,7 +181,14 @@ mod tests {
             (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
         };
         let mut dirs: Vec<glam::DVec3> = (0..20000).map(|_| glam::DVec3::new(next(), next(), next())).collect();
-        dirs.extend([glam::DVec3::X, -glam::DVec3::X, glam::DVec3::Y, -glam::DVec3::Y, glam::DVec3::Z, -glam::DVec3::Z]);
+        dirs.extend([
+            glam::DVec3::X,
+            -glam::DVec3::X,
+            glam::DVec3::Y,
+            -glam::DVec3::Y,
+            glam::DVec3::Z,
+            -glam::DVec3::Z,
+        ]);
         dirs.push(glam::DVec3::new(1.0, 1.0, -1e-9));
         for d in dirs.into_iter().filter(|d| d.length() > 1e-3) {
             // Lengths from 0.05 to 1.

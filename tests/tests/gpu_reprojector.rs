@@ -111,3 +111,51 @@ fn gpu_reprojector_follows_frame_changes() {
         assert_eq!(drawn, covered, "{vp:?} {p:?}");
     }
 }
+
+/// The latency levers on the GPU, against the CPU reprojector under the tolerances above: a fill
+/// frame in slot 1 (two frames, one depth test, the newest winning ties) and deferred shading
+/// (unlit frames with normals, lit per vertex for the target eye), each alone and together.
+#[test]
+fn gpu_two_frame_fill_and_deferred_shading_match_the_cpu() {
+    let Some(ctx) = gpu() else { return };
+    let vp = Viewport::new(192, 144);
+    let vol = builtin::marschner_lobb(48);
+    let tf = TransferFunction::from_spec("iso").unwrap();
+    let frame = |yaw: f64, lighting| {
+        let settings = RenderSettings {
+            heuristic: DepthHeuristic::Entry,
+            shading: Some(Default::default()),
+            lighting,
+            ..RenderSettings::default()
+        };
+        let cam = Camera::orbit(vol.bounding_radius(), yaw, 20.0, 0.0, 0.8, 45.0, vp);
+        Reference::new(&vol, &settings.lut(&tf), &settings).render(&cam).frame
+    };
+    let target = Camera::orbit(vol.bounding_radius(), 6.0, 20.0, 0.0, 0.8, 45.0, vp);
+    let (mut gpu_rp, mut cpu_rp) = (GpuReprojector::new(&ctx), Reprojector::new());
+    for lighting in [render_backend::Lighting::Server, render_backend::Lighting::Display] {
+        let (newest, older) = (frame(0.0, lighting), frame(12.0, lighting));
+        assert_eq!(newest.normals.is_some(), lighting == render_backend::Lighting::Display);
+        for two in [false, true] {
+            gpu_rp.upload_slot(0, &newest);
+            gpu_rp.upload_slot(1, &older);
+            gpu_rp.set_active(1 + two as usize);
+            let frames: Vec<&Frame25D> = if two { vec![&newest, &older] } else { vec![&newest] };
+            for method in Method::ALL {
+                let want = cpu_rp.reproject_all(&frames, &target, method).clone();
+                let got = gpu_rp.reproject(&target, method).unwrap();
+                let (holes, close) = agreement(&want, &got);
+                assert!(
+                    holes >= 0.99 && close >= 0.98,
+                    "{lighting:?} two {two} {method}: holes {holes:.4}, color {close:.4}"
+                );
+            }
+        }
+        // The fill frame changes the image: what the newest alone leaves open, it covers.
+        gpu_rp.set_active(1);
+        let one = gpu_rp.reproject(&target, Method::Mesh).unwrap().hole_count();
+        gpu_rp.set_active(2);
+        let two = gpu_rp.reproject(&target, Method::Mesh).unwrap().hole_count();
+        assert!(two < one, "{lighting:?}: holes {one} with one frame, {two} with two");
+    }
+}

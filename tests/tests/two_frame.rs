@@ -73,9 +73,12 @@ fn the_older_frame_fills_the_disocclusion_with_the_true_color() {
         // Where the newest covered, the older frame wins only where it is clearly nearer: at
         // most 1 % of those pixels change, and the mean error against the truth does not grow.
         let kept: Vec<usize> = (0..one.hole.len()).filter(|&i| !one.hole[i]).collect();
-        let err = |img: &Image, i: usize| (0..3).map(|k| (img.color[i * 4 + k] as f64 - truth.color[i * 4 + k] as f64).abs()).sum::<f64>();
+        let err = |img: &Image, i: usize| {
+            (0..3).map(|k| (img.color[i * 4 + k] as f64 - truth.color[i * 4 + k] as f64).abs()).sum::<f64>()
+        };
         let changed = kept.iter().filter(|&&i| two.color[i * 4..i * 4 + 4] != one.color[i * 4..i * 4 + 4]).count();
-        let (e1, e2) = (kept.iter().map(|&i| err(&one, i)).sum::<f64>(), kept.iter().map(|&i| err(&two, i)).sum::<f64>());
+        let (e1, e2) =
+            (kept.iter().map(|&i| err(&one, i)).sum::<f64>(), kept.iter().map(|&i| err(&two, i)).sum::<f64>());
         assert!(kept.iter().all(|&i| !two.hole[i]));
         assert!(changed * 100 <= kept.len(), "{method}: {changed} of {} covered pixels changed", kept.len());
         assert!(e2 <= e1 * 1.01, "{method}: error over covered pixels {e1} → {e2}");

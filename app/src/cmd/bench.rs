@@ -3,13 +3,14 @@
 use super::common::{with_threads, SceneArgs};
 use crate::machine;
 use crate::output::{markdown_table, median_p99, split_list, write_json};
+use crate::viewer::core::Fill;
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use render_backend::raycast::Reference;
 use render_backend::RenderSettings;
 use reprojection::gpu::{GpuContext, GpuReprojector};
 use reprojection::reproject::{Method, Reprojector};
-use reprojection::{Camera, Eye, Viewport};
+use reprojection::{Camera, Eye, Lighting, Viewport};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -44,6 +45,14 @@ pub struct ReprojectArgs {
     /// Frame sizes WxH, comma-separated.
     #[arg(long, default_value = "1920x1080")]
     pub sizes: String,
+    /// Hole filling, comma-separated: off, two-frame (a second, older frame 4° away warped
+    /// into the same depth test).
+    #[arg(long, default_value = "off")]
+    pub fill: String,
+    /// Lighting, comma-separated: server (lit frames), display (unlit frames with normals,
+    /// lit by the reprojector).
+    #[arg(long, default_value = "server")]
+    pub lighting: String,
     /// Timed frames per method and size (each frame reprojects both eyes).
     #[arg(long, default_value_t = 100)]
     pub frames: usize,
@@ -77,8 +86,12 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     let methods: Vec<Method> = split_list(&a.methods).iter().map(|m| m.parse()).collect::<Result<_, _>>()?;
     let (vol, tf) = a.scene.load()?;
-    let settings = RenderSettings::default();
-    let lut = settings.lut(&tf);
+    let fills: Vec<Fill> = split_list(&a.fill)
+        .iter()
+        .map(|f| Fill::from_str(f, true).map_err(|e| anyhow::anyhow!("--fill: {e}")))
+        .collect::<Result<_>>()?;
+    let lightings: Vec<Lighting> =
+        split_list(&a.lighting).iter().map(|l| l.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?;
     let gpu = match a.backend {
         ReprojectBackend::Gpu => {
             let ctx = GpuContext::new()?;
@@ -94,68 +107,87 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let (w, h) = parse_size(&size)?;
         let vp = Viewport::new(w, h);
         let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 0.8, 45.0, vp);
-        let mut frame = Reference::new(&vol, &lut, &settings).render(&cam(30.0)).frame;
-        frame.eye = Eye::Left;
-        let mut rp = Reprojector::new();
-        let mut grp = gpu.as_ref().map(GpuReprojector::new);
+        let mut combos = Vec::new();
         for &m in &methods {
-            let (mut per_eye, mut gpu_pass, mut uploads) = (Vec::new(), Vec::new(), Vec::new());
-            // Warm-up.
-            match &mut grp {
-                Some(g) => {
-                    g.upload(&frame);
-                    g.reproject_timed(&cam(31.0), m)?;
-                }
-                None => {
-                    rp.reproject(&frame, &cam(31.0), m);
-                }
+            for &f in &fills {
+                combos.extend(lightings.iter().map(|&l| (m, f, l)));
             }
-            for k in 0..a.frames {
-                if let (Some(g), Some(ctx)) = (&mut grp, &gpu) {
-                    // A new frame arrives: only the two textures change.
-                    let t = Instant::now();
-                    g.upload(&frame);
-                    ctx.wait()?;
-                    uploads.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                // Two eyes 6.4 cm apart (of a ~2 m head-sized volume), drifting like a head.
-                let yaw = 30.0 + (k as f64 * 0.1).sin() * 3.0;
-                for eye_yaw in [yaw - 0.9, yaw + 0.9] {
-                    match &mut grp {
-                        Some(g) => {
-                            let t = g.reproject_timed(&cam(eye_yaw), m)?;
-                            per_eye.push(t.wall_ms);
-                            gpu_pass.extend(t.gpu_ms);
+        }
+        for (m, fill, lighting) in combos {
+            let settings = RenderSettings { shading: Some(Default::default()), lighting, ..RenderSettings::default() };
+            let lut = settings.lut(&tf);
+            let render = |yaw: f64| Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame;
+            let mut frame = render(30.0);
+            frame.eye = Eye::Left;
+            let older = (fill == Fill::TwoFrame).then(|| render(26.0));
+            let frames: Vec<&reprojection::Frame25D> = std::iter::once(&frame).chain(older.as_ref()).collect();
+            let mut rp = Reprojector::new();
+            let mut grp = gpu.as_ref().map(GpuReprojector::new);
+            {
+                let (mut per_eye, mut gpu_pass, mut uploads) = (Vec::new(), Vec::new(), Vec::new());
+                // Warm-up.
+                match &mut grp {
+                    Some(g) => {
+                        for (slot, f) in frames.iter().enumerate() {
+                            g.upload_slot(slot, f);
                         }
-                        None => {
-                            let t = Instant::now();
-                            let img = rp.reproject(&frame, &cam(eye_yaw), m);
-                            std::hint::black_box(img.color.first());
-                            per_eye.push(t.elapsed().as_secs_f64() * 1e3);
+                        g.set_active(frames.len());
+                        g.reproject_timed(&cam(31.0), m)?;
+                    }
+                    None => {
+                        rp.reproject_all(&frames, &cam(31.0), m);
+                    }
+                }
+                for k in 0..a.frames {
+                    if let (Some(g), Some(ctx)) = (&mut grp, &gpu) {
+                        // A new frame arrives: only the two textures change.
+                        let t = Instant::now();
+                        g.upload_slot(0, &frame);
+                        ctx.wait()?;
+                        uploads.push(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                    // Two eyes 6.4 cm apart (of a ~2 m head-sized volume), drifting like a head.
+                    let yaw = 30.0 + (k as f64 * 0.1).sin() * 3.0;
+                    for eye_yaw in [yaw - 0.9, yaw + 0.9] {
+                        match &mut grp {
+                            Some(g) => {
+                                let t = g.reproject_timed(&cam(eye_yaw), m)?;
+                                per_eye.push(t.wall_ms);
+                                gpu_pass.extend(t.gpu_ms);
+                            }
+                            None => {
+                                let t = Instant::now();
+                                let img = rp.reproject_all(&frames, &cam(eye_yaw), m);
+                                std::hint::black_box(img.color.first());
+                                per_eye.push(t.elapsed().as_secs_f64() * 1e3);
+                            }
                         }
                     }
                 }
+                let (med, p99) = median_p99(&mut per_eye);
+                let gpu_med = (!gpu_pass.is_empty()).then(|| median_p99(&mut gpu_pass));
+                let upload = (!uploads.is_empty()).then(|| median_p99(&mut uploads).0);
+                let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+                rows.push(vec![
+                    backend.into(),
+                    m.to_string(),
+                    fill.name().into(),
+                    lighting.name().into(),
+                    format!("{w}x{h}"),
+                    format!("{med:.2}"),
+                    format!("{p99:.2}"),
+                    opt(gpu_med.map(|g| g.0)),
+                    opt(upload),
+                    format!("{:.1}", 1e3 / (2.0 * med)),
+                ]);
+                runs.push(json!({
+                    "backend": backend, "method": m.name(), "fill": fill.name(), "lighting": lighting.name(),
+                    "width": w, "height": h,
+                    "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
+                    "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),
+                    "upload_ms_median": upload,
+                }));
             }
-            let (med, p99) = median_p99(&mut per_eye);
-            let gpu_med = (!gpu_pass.is_empty()).then(|| median_p99(&mut gpu_pass));
-            let upload = (!uploads.is_empty()).then(|| median_p99(&mut uploads).0);
-            let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
-            rows.push(vec![
-                backend.into(),
-                m.to_string(),
-                format!("{w}x{h}"),
-                format!("{med:.2}"),
-                format!("{p99:.2}"),
-                opt(gpu_med.map(|g| g.0)),
-                opt(upload),
-                format!("{:.1}", 1e3 / (2.0 * med)),
-            ]);
-            runs.push(json!({
-                "backend": backend, "method": m.name(), "width": w, "height": h,
-                "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
-                "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),
-                "upload_ms_median": upload,
-            }));
         }
     }
     let adapter = gpu.as_ref().map(|g| g.describe());
@@ -169,6 +201,8 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             &[
                 "backend",
                 "method",
+                "fill",
+                "lighting",
                 "size",
                 "ms/eye median",
                 "ms/eye p99",

@@ -283,8 +283,15 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
             Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
         }
     }
+    let report = headless(d, clients, &scene, stereo.as_ref().map(|(w, h)| (w, h)))?;
+    report_summary(&report, &d.out);
+    Ok(())
+}
+
+/// The headless display: a simulated vsync clock, judged against the ground truth.
+fn headless(d: &DisplayArgs, clients: &[&Client], scene: &Scene<'_>, stereo: Option<(&Wall, &Head)>) -> Result<Report> {
     let mut o = d.headless_options()?;
-    let (layout, poses) = match &stereo {
+    let (layout, poses) = match stereo {
         Some((wall, head)) => {
             if d.vsync.is_none() && wall.output == viewer::powerwall::Output::FrameSequential {
                 o.vsync_hz = 120.0;
@@ -308,9 +315,7 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
         DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
     core.reproject = !d.no_reprojection;
     core.set_levers(d.levers());
-    let report = headless::run(&mut core, &poses, scene.truth, scene.server_frames, &o)?;
-    report_summary(&report, &o.out);
-    Ok(())
+    headless::run(&mut core, &poses, scene.truth, &scene.server_frames, &o)
 }
 
 #[derive(clap::Args)]
@@ -404,10 +409,24 @@ impl Local {
 
 pub fn demo(a: DemoArgs) -> Result<()> {
     // Before anything touches the global pool: the servers render there, below the display.
-    let low = a.server_priority == ServerPriority::Low;
-    if low {
+    if a.server_priority == ServerPriority::Low {
         crate::priority::lower_global_render_pool();
     }
+    with_local(&a, |clients, scene| display(&a.display, clients, scene))
+}
+
+/// One headless run of the demo, as `eval latency` makes them: mono or the wall's stereo.
+pub fn headless_report(a: &DemoArgs) -> Result<Report> {
+    with_local(a, |clients, scene| {
+        let stereo = if a.display.mode == Mode::Powerwall { Some(a.display.powerwall()?) } else { None };
+        headless(&a.display, clients, &scene, stereo.as_ref().map(|(w, h)| (w, h)))
+    })
+}
+
+/// Checks the flags, starts the in-process servers and their clients, runs `f`, and shuts
+/// them down.
+fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T>) -> Result<T> {
+    let low = a.server_priority == ServerPriority::Low;
     if !matches!(a.servers, 1 | 2) {
         bail!("--servers {} must be 1 or 2 (one per eye)", a.servers);
     }
@@ -451,7 +470,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         truth: Some(&*truth),
         server_frames: Box::new(move || stats.iter().map(|s| s.frames_rendered.load(Ordering::Relaxed)).sum()),
     };
-    let r = display(&a.display, &refs, scene);
+    let r = f(&refs, scene);
     drop(refs);
     local.shutdown();
     r

@@ -21,6 +21,34 @@ use std::time::Instant;
 pub enum Eval {
     /// Speed against error of reprojection, per depth heuristic, method and angle.
     Reproject(ReprojectArgs),
+    /// What each latency-hiding lever buys: the demo's walk, headless, with each lever on and
+    /// off (an ablation), judged against the ground truth at the displayed pose.
+    Latency(LatencyArgs),
+}
+
+#[derive(clap::Args)]
+pub struct LatencyArgs {
+    /// Volume (default brainsmall when installed, else builtin:marschner-lobb).
+    #[arg(long)]
+    pub volume: Option<String>,
+    #[arg(long, default_value = "iso:0.25")]
+    pub tf: String,
+    /// Simulated round trip, ms.
+    #[arg(long, default_value_t = 100.0)]
+    pub latency: f64,
+    /// Seconds per run.
+    #[arg(long, default_value_t = 6.0)]
+    pub seconds: f64,
+    #[arg(long, default_value = "640x360")]
+    pub size: String,
+    /// Where each run's report.json and PNGs go (one folder per run).
+    #[arg(long, default_value = "out/eval-latency")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// PSNR over time, one line per configuration.
+    #[arg(long, default_value = "out/eval-latency.png")]
+    pub plot: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -70,6 +98,7 @@ pub fn run(e: Eval) -> Result<()> {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?
         }
+        Eval::Latency(a) => super::eval_latency::run(a),
     }
 }
 

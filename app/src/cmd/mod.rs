@@ -6,5 +6,6 @@ pub mod bench_render;
 pub mod common;
 pub mod demo;
 pub mod eval;
+pub mod eval_latency;
 pub mod render;
 pub mod serve;

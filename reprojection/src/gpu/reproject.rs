@@ -194,9 +194,9 @@ impl GpuReprojector {
         while self.sources.len() <= slot {
             self.sources.push(None);
         }
-        let fits = self.sources[slot].as_ref().is_some_and(|s| {
-            s.width == w && s.height == h && s.precision == precision && s.shading.is_some() == lit
-        });
+        let fits = self.sources[slot]
+            .as_ref()
+            .is_some_and(|s| s.width == w && s.height == h && s.precision == precision && s.shading.is_some() == lit);
         if !fits {
             let make = |label, size, format| {
                 let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST;

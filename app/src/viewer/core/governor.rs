@@ -52,6 +52,8 @@ pub struct Governor {
     /// The smoothed cost last seen at each level.
     known: Vec<Option<f64>>,
     pub steps: Vec<QualityStep>,
+    /// Vsyncs with work still to ignore: the first ones make the display's buffers.
+    warmup: u32,
 }
 
 /// Step down above this share of the budget; step up when the level above was last seen below
@@ -61,6 +63,9 @@ const DOWN: f64 = 0.8;
 /// each halving of the resolution ≈ 0.3; the larger, so a jump never goes too far).
 const CUT: f64 = 0.6;
 const UP: f64 = 0.6;
+/// The first vsyncs that warp allocate the z-buffer, scratch rows and source copies; their cost
+/// says nothing about the steady state.
+const WARMUP: u32 = 3;
 
 impl Governor {
     /// `method`: the best level wanted; `period_ms`: the vsync period; `enabled`: adapt at all.
@@ -85,6 +90,7 @@ impl Governor {
             over: 0,
             known: vec![None; n],
             steps: Vec::new(),
+            warmup: WARMUP,
         }
     }
 
@@ -95,6 +101,10 @@ impl Governor {
     /// Records one vsync's work; may change the level for the next.
     pub fn observe(&mut self, vsync: u64, work_ms: f64) {
         if !self.enabled || !work_ms.is_finite() {
+            return;
+        }
+        if self.warmup > 0 {
+            self.warmup -= 1;
             return;
         }
         let c = self.cost.map_or(work_ms, |c| 0.75 * c + 0.25 * work_ms);
@@ -141,9 +151,21 @@ impl Governor {
 mod tests {
     use super::*;
 
+    /// A governor (10 ms vsyncs) past its warm-up: the first vsyncs' cost, however high, does
+    /// not change the level.
+    fn warm(method: Method) -> Governor {
+        let mut g = Governor::new(method, 10.0, true);
+        let start = g.level();
+        for k in 0..WARMUP {
+            g.observe(k as u64, 50.0);
+        }
+        assert_eq!(g.level(), start, "warm-up vsyncs changed the level");
+        g
+    }
+
     #[test]
     fn steps_down_when_over_budget_and_back_up_with_room() {
-        let mut g = Governor::new(Method::Mesh, 10.0, true);
+        let mut g = warm(Method::Mesh);
         assert_eq!(g.level().name(), "mesh");
         g.observe(0, 9.0); // the first vsync sets the cost: over 0.8 × 7 ms, 0.6 × 9 fits
         assert_eq!(g.level().name(), "points");
@@ -164,7 +186,7 @@ mod tests {
         assert_eq!(g.level().name(), "points", "{:?}", g.steps);
         // Off: the level never changes.
         // Far over budget: one jump to the level predicted to fit (22 × 0.6³ = 4.8 < 5.6).
-        let mut far = Governor::new(Method::Mesh, 10.0, true);
+        let mut far = warm(Method::Mesh);
         far.observe(0, 22.0);
         assert_eq!((far.level().name(), far.steps.len()), ("points/4", 1));
         let mut off = Governor::new(Method::Mesh, 10.0, false);
@@ -174,7 +196,7 @@ mod tests {
 
     #[test]
     fn a_single_stall_does_not_lower_quality_for_good() {
-        let mut g = Governor::new(Method::Points, 10.0, true);
+        let mut g = warm(Method::Points);
         g.observe(0, 1.0);
         g.observe(1, 20.0); // smoothed 5.75: over 0.8 × 7 ms
         assert_eq!(g.level().name(), "points/2");

@@ -12,7 +12,7 @@ use crate::output::{percentile, write_rgba_png};
 use crate::viewer::path::Walk;
 use crate::viewer::powerwall::{Head, Wall};
 use anyhow::Result;
-use reprojection::metrics::{hole_fraction, rectified_psnr};
+use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
 use reprojection::reproject::{Image, Method, Reprojector};
 use reprojection::{Camera, Frame25D, FrameSource, Lighting, Viewport};
 use serde::Serialize;
@@ -86,12 +86,14 @@ impl VsyncClock {
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct PMin {
     pub p50: f64,
+    pub p5: f64,
     pub min: f64,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct PMax {
     pub p50: f64,
+    pub p95: f64,
     pub max: f64,
 }
 
@@ -107,6 +109,13 @@ pub struct Report {
     pub psnr_db: PMin,
     pub psnr_no_reprojection_db: PMin,
     pub holes_fraction: PMax,
+    pub ssim: PMin,
+    /// Each sample's time (ms) and displayed PSNR (dB), in order.
+    pub psnr_over_time: Vec<[f64; 2]>,
+    /// The server's render time per eye of the sampled frames, ms (p50), and the bytes per
+    /// pair received (what a guard band or a normal buffer costs).
+    pub render_ms_per_eye: f64,
+    pub bytes_per_pair: f64,
     /// Where the error comes from (each against real renders, never the frames judged).
     pub error_split: ErrorSplit,
     pub sampled_frames: usize,
@@ -181,7 +190,7 @@ fn rectified_psnr_of(img: &Image, truth: &[u8]) -> f64 {
 fn pmin(xs: &[f64]) -> PMin {
     let mut f: Vec<f64> = xs.iter().copied().filter(|p| p.is_finite()).collect();
     let min = f.iter().copied().fold(f64::INFINITY, f64::min);
-    PMin { p50: percentile(&mut f, 0.5), min }
+    PMin { p50: percentile(&mut f.clone(), 0.5), p5: percentile(&mut f, 0.05), min }
 }
 
 /// Runs the display core headless; writes `report.json`, `frames.jsonl` and PNGs to `o.out`.
@@ -261,6 +270,7 @@ pub fn run<E: EyeReprojector>(
 
     // Quality against ground truth at the displayed pose.
     let (mut psnr, mut stale_psnr, mut holes) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut ssims, mut series, mut render_ms) = (Vec::new(), Vec::new(), Vec::new());
     let (mut warp_of_truth, mut frame_db) = (Vec::new(), Vec::new());
     let (w, h) = (eye_vp.width(), eye_vp.height());
     let mut rp = Reprojector::new();
@@ -271,13 +281,17 @@ pub fn run<E: EyeReprojector>(
         let stale_ok = s.stale.len() == s.shown.len();
         if let Some(truth) = truth {
             let heuristic = core.session.heuristic;
-            let render = |cam: &Camera| truth.render_frame(cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
+            let render =
+                |cam: &Camera| truth.render_frame(cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
             let gt = render(&s.cam)?;
             let f = s.src.frame();
             let own = render(&f.camera())?;
             warp_of_truth.push(rectified_psnr_of(rp.reproject(&own, &s.cam, method), &gt.color));
             frame_db.push(rectified_psnr_of(rp.reproject(f, &f.camera(), Method::Points), &own.color));
             psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
+            ssims.push(ssim(&s.shown, &gt.color, w as usize, h as usize));
+            series.push([s.vsync as f64 * 1e3 / o.vsync_hz, psnr[psnr.len() - 1]]);
+            render_ms.push(s.src.pair.render_ms.get(s.src.index).copied().unwrap_or(f64::NAN));
             if stale_ok {
                 stale_psnr.push(rectified_psnr(&s.stale, &s.stale_hole, &gt.color));
             }
@@ -314,7 +328,18 @@ pub fn run<E: EyeReprojector>(
         error_split: ErrorSplit { warp_of_truth_db: pmin(&warp_of_truth), frame_db: pmin(&frame_db) },
         holes_fraction: PMax {
             p50: percentile(&mut holes.clone(), 0.5),
+            p95: percentile(&mut holes.clone(), 0.95),
             max: holes.iter().copied().fold(0.0, f64::max),
+        },
+        ssim: pmin(&ssims),
+        psnr_over_time: series,
+        render_ms_per_eye: percentile(&mut render_ms, 0.5),
+        bytes_per_pair: {
+            use std::sync::atomic::Ordering::Relaxed;
+            let cs = core.session.clients();
+            let bytes: u64 = cs.iter().map(|c| c.stats().bytes_received.load(Relaxed)).sum();
+            let pairs: u64 = cs.iter().map(|c| c.stats().pairs_received.load(Relaxed)).sum();
+            bytes as f64 / pairs.max(1) as f64
         },
         sampled_frames: samples.len(),
         width: o.viewport.width(),

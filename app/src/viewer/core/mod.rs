@@ -276,12 +276,19 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.session.lighting = lighting;
     }
 
-    /// The guard band now, degrees: none without reprojection (the frame is shown as is).
+    /// The guard band now, degrees: none without reprojection (the frame is shown as is). An
+    /// auto margin holds its largest value of the last second, so a head that slows between
+    /// turns keeps the band it will need again.
     pub fn guard_band_deg(&self) -> f64 {
         if !self.reproject {
             return 0.0;
         }
-        self.levers.guard_band.margin_deg(self.predictors[0].angular_speed_deg_s(), self.latency_ms())
+        let now = self.levers.guard_band.margin_deg(self.predictors[0].angular_speed_deg_s(), self.latency_ms());
+        if self.levers.guard_band != GuardBand::Auto {
+            return now;
+        }
+        let hold = (1e3 / self.period_ms) as usize;
+        self.guard_deg.iter().rev().take(hold).copied().fold(now, f64::max)
     }
 
     /// Keeps eye `e`'s newest frame as a future fill candidate, and picks this vsync's fill.
@@ -462,8 +469,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 },
                 guard_band_deg: P2::of(&self.guard_deg),
                 fill: self.levers.fill.name(),
-                fill_fraction: self.fill_deg.len() as f64
-                    / (self.log.displayed() * self.eyes.len()).max(1) as f64,
+                fill_fraction: self.fill_deg.len() as f64 / (self.log.displayed() * self.eyes.len()).max(1) as f64,
                 fill_parallax_deg: P2::of(&self.fill_deg),
                 lighting: self.levers.lighting.name(),
             },

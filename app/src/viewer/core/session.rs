@@ -141,8 +141,13 @@ impl<'c> Session<'c> {
     pub fn request(&mut self, timestamp_ns: u64, cams: &[Camera]) -> Option<u64> {
         let view = |eye, c: &Camera| EyeView { eye, view: c.view, proj: c.proj, viewport: c.viewport };
         let id = self.next_id;
-        let req =
-            |eyes| RenderRequest { timestamp_ns, request: id, eyes, heuristic: self.heuristic, lighting: self.lighting };
+        let req = |eyes| RenderRequest {
+            timestamp_ns,
+            request: id,
+            eyes,
+            heuristic: self.heuristic,
+            lighting: self.lighting,
+        };
         match (self.clients.as_slice(), cams) {
             ([one], [c]) => one.request(req(vec![view(Eye::Mono, c)])),
             ([one], [l, r]) => one.request(req(vec![view(Eye::Left, l), view(Eye::Right, r)])),
