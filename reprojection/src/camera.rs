@@ -205,23 +205,31 @@ impl Camera {
         ([lb.x / near, rt.x / near, lb.y / near, rt.y / near], near, -at(0.0, 0.0, 1.0).z)
     }
 
-    /// The same eye with its field of view widened by `deg` on every side (a guard band), at
-    /// the same pixel pitch at the centre: the viewport grows with the tangents. A target
-    /// inside the old frustum then stays inside the frame for any turn of less than `deg`.
+    /// The same eye with its field of view widened by at least `deg` on every side (a guard
+    /// band): whole pixels at the same pitch are added to each side, so the display's pixel
+    /// grid is part of the frame's and a frame at an unchanged pose warps onto it without
+    /// resampling. A target inside the old frustum stays inside the frame for any turn of less
+    /// than `deg`.
     pub fn with_guard_band(&self, deg: f64) -> Camera {
         if deg <= 0.0 {
             return *self;
         }
         let ([l, r, b, t], near, far) = self.frustum();
-        let g = deg.to_radians();
-        // Keep each side short of 90°, where a tangent has no finite frustum.
-        let widen = |tan: f64, dir: f64| (tan.atan() + dir * g).clamp(-1.45, 1.45).tan();
-        let (l2, r2, b2, t2) = (widen(l, -1.0), widen(r, 1.0), widen(b, -1.0), widen(t, 1.0));
         let vp = &self.viewport;
-        let w = (vp.w * (r2 - l2) / (r - l)).round().max(1.0);
-        let h = (vp.h * (t2 - b2) / (t - b)).round().max(1.0);
+        let (px, py) = ((r - l) / vp.w, (t - b) / vp.h);
+        let g = deg.to_radians();
+        // Pixels to add beyond tangent `tan` (side `dir`) for `g` more; each side short of 90°,
+        // where a tangent has no finite frustum.
+        let pixels = |tan: f64, dir: f64, pitch: f64| {
+            let wide = (tan.atan() + dir * g).clamp(-1.45, 1.45).tan();
+            ((wide - tan).abs() / pitch).ceil().min(8192.0)
+        };
+        let (kl, kr) = (pixels(l, -1.0, px), pixels(r, 1.0, px));
+        let (kb, kt) = (pixels(b, -1.0, py), pixels(t, 1.0, py));
+        let (l2, r2, b2, t2) = (l - kl * px, r + kr * px, b - kb * py, t + kt * py);
         let proj = glam::dcamera::rh::proj::directx::frustum(l2 * near, r2 * near, b2 * near, t2 * near, near, far);
-        Camera { view: self.view, proj, viewport: Viewport { l: 0.0, b: 0.0, w, h } }
+        let viewport = Viewport { l: 0.0, b: 0.0, w: vp.w + kl + kr, h: vp.h + kb + kt };
+        Camera { view: self.view, proj, viewport }
     }
 }
 

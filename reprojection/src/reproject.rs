@@ -135,9 +135,10 @@ impl Reprojector {
     /// warping, Mark et al. 1997): each fills the others' disocclusions. `frames[0]` (the
     /// newest) wins ties: the others' points count [`fill_bias`] farther, so they
     /// show only where they are clearly nearer or where the first left a hole, and their
-    /// older shading does not speckle a surface both frames cover. Only `frames[0]` is drawn
-    /// with `method`; the others only fill holes, and are drawn as points, at a third of the
-    /// mesh's cost.
+    /// older shading does not speckle a surface both frames cover. With the mesh, the others
+    /// are drawn as triangles only: their points at silhouettes (kept by the newest so its
+    /// edges survive) carry depths of their own view and, warped farther, land beside the
+    /// truth's silhouette. With points, their nearly opaque points only ([`FILL_MIN_ALPHA`]).
     pub fn reproject_all(&mut self, frames: &[&Frame25D], target: &Camera, method: Method) -> &Image {
         let (tw, th) = (target.viewport.width(), target.viewport.height());
         let n = tw as usize * th as usize;
@@ -148,7 +149,7 @@ impl Reprojector {
         }
         for (k, frame) in frames.iter().enumerate() {
             let bias = if k == 0 { 0.0 } else { fill_bias(frame) };
-            self.warp_frame(frame, target, if k == 0 { method } else { Method::Points }, bias);
+            self.warp_frame(frame, target, method, bias);
         }
         self.resolve();
         &self.out
@@ -175,7 +176,9 @@ impl Reprojector {
             }
             for row in r0..(r0 + BAND).min(sh) {
                 ctx.warp_row(row, cur);
-                ctx.plot_points(cur);
+                if !(mesh && z_bias > 0.0) {
+                    ctx.plot_points(cur);
+                }
                 if has_prev {
                     ctx.quads(prev, cur);
                 }
@@ -212,14 +215,20 @@ impl Reprojector {
     }
 }
 
-/// How much farther a fill frame's points count in the depth test: 1 % of its depth range
-/// (in window z), a quarter of the mesh's discontinuity threshold. Smaller, and the two frames'
-/// quantized and interpolated depths of one surface (which differ by a few codes) would
-/// interleave their shading; larger, and a fill frame could not show a surface just in front
-/// of the newest's.
+/// How much farther a fill frame's points count in the depth test: 10 % of its depth range (in
+/// window z). The two frames' depths of one surface differ by the depth heuristic's
+/// view-dependence (a relative threshold lies inside the surface, deeper at grazing angles),
+/// which on a sphere reaches several percent of the range: a smaller bias let the older frame
+/// win on ~6 % of the surface and cost 10 dB (a 1 % bias, measured). A surface the newest missed
+/// that lies more than 10 % of the range in front still shows.
 pub fn fill_bias(frame: &Frame25D) -> f32 {
-    (0.01 * (frame.depth_range.far - frame.depth_range.near)) as f32
+    (0.1 * (frame.depth_range.far - frame.depth_range.near)) as f32
 }
+
+/// A fill frame's pixels count only when nearly opaque: a partly transparent pixel is a
+/// silhouette (or a translucent composite) whose color and depth belong to its own view, and
+/// warped from another view it lands beside the truth's edge.
+pub const FILL_MIN_ALPHA: u8 = 250;
 
 /// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`). Far-off coordinates
 /// clamp to ±2³⁰, off any target, so neither the cast nor the correction can overflow.
@@ -249,6 +258,8 @@ struct Ctx<'a> {
     th: i32,
     disc: f32,
     z_bias: f32,
+    /// Points below this alpha are skipped (fill frames: [`FILL_MIN_ALPHA`]).
+    min_alpha: u32,
     light: Option<Light<'a>>,
 }
 
@@ -291,6 +302,7 @@ impl<'a> Ctx<'a> {
             th: vp.height() as i32,
             disc,
             z_bias,
+            min_alpha: if z_bias > 0.0 { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
         }
     }
@@ -361,7 +373,7 @@ impl<'a> Ctx<'a> {
 
     fn plot_points(&self, verts: &[Vert]) {
         let top = self.tb + self.th as f32;
-        for v in verts.iter().filter(|v| v.valid()) {
+        for v in verts.iter().filter(|v| v.valid() && v.rgba >> 24 >= self.min_alpha) {
             let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
             if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
                 self.plot(cx, ry, v.z, v.rgba);
@@ -551,21 +563,43 @@ mod tests {
         }
     }
 
+    /// The band keeps the near and far planes and the pixel pitch, widens each side by at
+    /// least `g` and by less than `g` plus one pixel, and contains the display's pixel grid: a
+    /// frame at an unchanged pose warps onto the display pixel for pixel (the points method,
+    /// exactly; colors identical).
     #[test]
-    fn a_guard_band_keeps_the_frustum_planes_and_the_centre_pitch() {
+    fn a_guard_band_keeps_the_planes_the_pitch_and_the_display_grid() {
         let c = Camera::orbit(1.0, 10.0, 5.0, 0.0, 1.5, 45.0, crate::Viewport::new(640, 360));
         let ([l, r, b, t], n, f) = c.frustum();
+        let g = 4f64.to_radians();
         let w = c.with_guard_band(4.0);
         let ([l2, r2, b2, t2], n2, f2) = w.frustum();
         assert!((n - n2).abs() < 1e-9 * n && (f - f2).abs() < 1e-9 * f);
-        for (a, b_) in [(l2, l), (b2, b)] {
-            assert!((a.atan() - (b_.atan() - 4f64.to_radians())).abs() < 1e-9);
+        let (px, py) = ((r - l) / 640.0, (t - b) / 360.0);
+        assert!(((r2 - l2) / w.viewport.w - px).abs() < 1e-12 && ((t2 - b2) / w.viewport.h - py).abs() < 1e-12);
+        for (outer, inner, dir, pitch) in [(l2, l, -1.0, px), (r2, r, 1.0, px), (b2, b, -1.0, py), (t2, t, 1.0, py)] {
+            let margin = dir * (outer.atan() - inner.atan());
+            let one_pixel = ((inner + dir * pitch).atan() - inner.atan()).abs() * 1.5;
+            assert!(margin >= g - 1e-12 && margin < g + one_pixel, "margin {}°", margin.to_degrees());
         }
-        for (a, b_) in [(r2, r), (t2, t)] {
-            assert!((a.atan() - (b_.atan() + 4f64.to_radians())).abs() < 1e-9);
-        }
-        // Pixels per unit tangent, within the rounding of one pixel.
-        assert!((w.viewport.w / (r2 - l2) - 640.0 / (r - l)).abs() < 1.0 / (r2 - l2));
         assert_eq!(c.with_guard_band(0.0), c);
+        let frame = {
+            let mut f = wall(&w);
+            for (i, px) in f.color.chunks_exact_mut(4).enumerate() {
+                px.copy_from_slice(&[(i % 251) as u8, (i / 640 % 253) as u8, (i % 7) as u8 * 30, 255]);
+            }
+            f
+        };
+        let img = Reprojector::new().reproject(&frame, &c, Method::Points).clone();
+        assert_eq!(img.hole_count(), 0);
+        // The display's pixel (col, row) is the frame's (col + left band, row + top band).
+        let (kl, kt) = (((l - l2) / px).round() as usize, ((t2 - t) / py).round() as usize);
+        let fw = w.viewport.width() as usize;
+        for row in 0..360 {
+            for col in 0..640 {
+                let (s, d) = ((row + kt) * fw + col + kl, row * 640 + col);
+                assert_eq!(&img.color[d * 4..d * 4 + 4], &frame.color[s * 4..s * 4 + 4], "pixel {col}, {row}");
+            }
+        }
     }
 }

@@ -64,6 +64,8 @@ struct Run {
     ms_per_eye: f64,
     bytes_per_frame: f64,
     name: &'static str,
+    /// Holes counted (as the background they show): what reaches the eye.
+    psnr_shown_db_p50: f64,
     reprojection: bool,
     guard_band: String,
     missed_vsyncs: usize,
@@ -131,6 +133,7 @@ fn row(c: &Config, r: &Report) -> Run {
         ms_per_eye: d.quality.work_ms.p50,
         bytes_per_frame: r.bytes_per_pair,
         name: c.name,
+        psnr_shown_db_p50: r.psnr_shown_db.p50,
         reprojection: c.reproject,
         guard_band: d.levers.guard_band.clone(),
         missed_vsyncs: d.missed_vsyncs,
@@ -164,6 +167,7 @@ pub fn run(a: LatencyArgs) -> Result<()> {
             vec![
                 r.name.to_string(),
                 f(r.psnr_db_p50, 1),
+                f(r.psnr_shown_db_p50, 1),
                 f(r.psnr_db_p5, 1),
                 f(r.ssim_p50, 3),
                 format!("{} / {}", f(100.0 * r.holes_p50, 2), f(100.0 * r.holes_p95, 2)),
@@ -186,6 +190,7 @@ pub fn run(a: LatencyArgs) -> Result<()> {
             &[
                 "configuration",
                 "PSNR p50 dB",
+                "shown PSNR p50 dB",
                 "PSNR p5 dB",
                 "SSIM p50",
                 "holes p50 / p95 %",

@@ -32,7 +32,7 @@ struct Params {
     tgt: [f32; 4],
     /// Ambient, diffuse, specular, shininess.
     light: [f32; 4],
-    /// Source width, height, 1 when deferred.
+    /// Source width, height, 1 when deferred, the least alpha (of 255) a point needs.
     size: [u32; 4],
 }
 
@@ -318,7 +318,8 @@ impl GpuReprojector {
                 * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
             let sh = src.shading.unwrap_or_default();
             // Slots after the first yield ties, as the CPU reprojector's (`fill_bias`).
-            let bias = if slot == 0 { 0.0 } else { 0.01 * (src.range.far - src.range.near) };
+            let bias = if slot == 0 { 0.0 } else { 0.1 * (src.range.far - src.range.near) };
+            let min_alpha = if slot == 0 { 0 } else { crate::reproject::FILL_MIN_ALPHA as u32 };
             let p = Params {
                 to_clip: chain.clip_matrix().0.to_cols_array_2d(),
                 to_eye: to_eye.as_mat4().to_cols_array_2d(),
@@ -330,7 +331,7 @@ impl GpuReprojector {
                 ],
                 tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias as f32],
                 light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
-                size: [src.width, src.height, src.shading.is_some() as u32, 0],
+                size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
             };
             let t = &mut self.targets[eye];
             self.ctx.queue.write_buffer(&t.params[slot], 0, bytemuck::bytes_of(&p));
@@ -374,10 +375,13 @@ impl GpuReprojector {
         for (slot, src) in self.sources.iter().enumerate().take(self.active) {
             let (Some(src), Some(Some(bind))) = (src, self.targets[eye].bind.get(slot)) else { continue };
             pass.set_bind_group(0, bind, &[]);
-            pass.set_pipeline(&self.points);
-            pass.draw(0..src.width * src.height, 0..1);
-            // Later slots only fill holes: points, as the CPU reprojector draws them.
-            if slot == 0 && method == Method::Mesh && src.width > 1 && src.height > 1 {
+            let mesh = method == Method::Mesh && src.width > 1 && src.height > 1;
+            // A fill slot with the mesh draws triangles only, as the CPU reprojector does.
+            if slot == 0 || !mesh {
+                pass.set_pipeline(&self.points);
+                pass.draw(0..src.width * src.height, 0..1);
+            }
+            if mesh {
                 pass.set_pipeline(&self.mesh);
                 pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
             }

@@ -13,7 +13,8 @@ struct Params {
     tgt: vec4f,
     // Ambient, diffuse, specular, shininess.
     light: vec4f,
-    // Source width, height, 1 when the color is unlit and normals come with it.
+    // Source width, height, 1 when the color is unlit and normals come with it, the least alpha
+    // (of 255) a point needs (fill frames: `FILL_MIN_ALPHA`).
     size: vec4u,
 };
 
@@ -99,8 +100,9 @@ fn vs_points(@builtin(vertex_index) i: u32) -> VsOut {
     let row = i / P.size.x;
     let w = warp(col, row);
     var o: VsOut;
-    o.pos = select(OFF, w.clip, w.ok);
     o.color = color_at(col, row, w.d);
+    let opaque = o.color.a * 255.0 + 0.5 >= f32(P.size.w);
+    o.pos = select(OFF, w.clip, w.ok && opaque);
     return o;
 }
 

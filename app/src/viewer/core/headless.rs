@@ -12,7 +12,7 @@ use crate::output::{percentile, write_rgba_png};
 use crate::viewer::path::Walk;
 use crate::viewer::powerwall::{Head, Wall};
 use anyhow::Result;
-use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
+use reprojection::metrics::{hole_fraction, psnr_masked, rectified_psnr, ssim};
 use reprojection::reproject::{Image, Method, Reprojector};
 use reprojection::{Camera, Frame25D, FrameSource, Lighting, Viewport};
 use serde::Serialize;
@@ -109,6 +109,9 @@ pub struct Report {
     pub psnr_db: PMin,
     pub psnr_no_reprojection_db: PMin,
     pub holes_fraction: PMax,
+    /// PSNR of what reaches the eye: holes count, as the background they show, over every
+    /// pixel the truth or the image covers (`psnr_db` is rectified: filled pixels only).
+    pub psnr_shown_db: PMin,
     pub ssim: PMin,
     /// Each sample's time (ms) and displayed PSNR (dB), in order.
     pub psnr_over_time: Vec<[f64; 2]>,
@@ -271,6 +274,7 @@ pub fn run<E: EyeReprojector>(
     // Quality against ground truth at the displayed pose.
     let (mut psnr, mut stale_psnr, mut holes) = (Vec::new(), Vec::new(), Vec::new());
     let (mut ssims, mut series, mut render_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let mut shown_psnr = Vec::new();
     let (mut warp_of_truth, mut frame_db) = (Vec::new(), Vec::new());
     let (w, h) = (eye_vp.width(), eye_vp.height());
     let mut rp = Reprojector::new();
@@ -290,6 +294,7 @@ pub fn run<E: EyeReprojector>(
             frame_db.push(rectified_psnr_of(rp.reproject(f, &f.camera(), Method::Points), &own.color));
             psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
             ssims.push(ssim(&s.shown, &gt.color, w as usize, h as usize));
+            shown_psnr.push(psnr_masked(&s.shown, &gt.color, |i| !gt.depth.is_hole(i) || !s.hole[i]));
             series.push([s.vsync as f64 * 1e3 / o.vsync_hz, psnr[psnr.len() - 1]]);
             render_ms.push(s.src.pair.render_ms.get(s.src.index).copied().unwrap_or(f64::NAN));
             if stale_ok {
@@ -332,6 +337,7 @@ pub fn run<E: EyeReprojector>(
             max: holes.iter().copied().fold(0.0, f64::max),
         },
         ssim: pmin(&ssims),
+        psnr_shown_db: pmin(&shown_psnr),
         psnr_over_time: series,
         render_ms_per_eye: percentile(&mut render_ms, 0.5),
         bytes_per_pair: {

@@ -134,6 +134,18 @@ pub const FILL_MAX_DEG: f64 = 25.0;
 /// Frames kept per eye as fill candidates.
 const FILL_KEEP: usize = 12;
 
+/// The fill frame for `newest` among `candidates` (see [`FILL_MAX_DEG`]), with its parallax.
+pub fn choose_fill<'a>(
+    newest: &EyeFrame,
+    candidates: impl Iterator<Item = &'a EyeFrame>,
+) -> Option<(f64, &'a EyeFrame)> {
+    candidates
+        .filter(|c| (c.source(), c.index) != (newest.source(), newest.index))
+        .map(|c| (parallax_deg(c.frame(), newest.frame()), c))
+        .filter(|(deg, _)| *deg > 0.0 && *deg <= FILL_MAX_DEG)
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+}
+
 fn parallax_deg(a: &reprojection::Frame25D, b: &reprojection::Frame25D) -> f64 {
     let eye = |f: &reprojection::Frame25D| f.view.inverse().transform_point3(glam::DVec3::ZERO);
     let (ea, eb) = (eye(a), eye(b));
@@ -305,15 +317,9 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             return None;
         }
         let other = m.eyes.get(1 - e.min(1)).filter(|_| m.eyes.len() == 2);
-        let best = h
-            .iter()
-            .filter(|c| c.source() != newest.source())
-            .chain(other)
-            .map(|c| (parallax_deg(c.frame(), newest.frame()), c))
-            .filter(|(deg, _)| *deg <= FILL_MAX_DEG)
-            .max_by(|a, b| a.0.total_cmp(&b.0))?;
-        self.fill_deg.push(best.0);
-        Some(best.1.clone())
+        let (deg, best) = choose_fill(newest, h.iter().chain(other))?;
+        self.fill_deg.push(deg);
+        Some(best.clone())
     }
 
     /// Requests `cams` predicted `horizon_ms` ahead (constant velocity, per eye; see
@@ -524,4 +530,66 @@ pub fn upscale(img: &Image, w: u32, h: u32) -> (Vec<u8>, Vec<bool>) {
         }
     }
     (color, hole)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use net::slot::FramePair;
+    use reprojection::{DepthPrecision, DepthRange, Eye, Frame25D};
+    use std::sync::Arc;
+
+    /// A pair of frames seen from orbit yaws (one per eye), at request `id`.
+    fn pair(id: u64, yaws: &[f64]) -> Arc<FramePair> {
+        let eyes = yaws
+            .iter()
+            .map(|&y| {
+                let cam = Camera::orbit(1.0, y, 0.0, 0.0, 1.0, 45.0, Viewport::new(4, 4));
+                let mut f = Frame25D::empty(&cam, DepthPrecision::Bits8, DepthRange { near: 0.1, far: 0.9 });
+                f.eye = if yaws.len() == 1 {
+                    Eye::Mono
+                } else if y == yaws[0] {
+                    Eye::Left
+                } else {
+                    Eye::Right
+                };
+                f
+            })
+            .collect();
+        Arc::new(FramePair {
+            timestamp_ns: id,
+            request: id,
+            eyes,
+            render_ms: vec![0.0; yaws.len()],
+            compress_ms: vec![0.0; yaws.len()],
+            received_ns: 0,
+        })
+    }
+
+    fn eye(p: &Arc<FramePair>, index: usize) -> EyeFrame {
+        EyeFrame { pair: p.clone(), index }
+    }
+
+    /// The fill frame is the kept frame seen from farthest away, up to the limit; the newest
+    /// itself never is; in stereo the other eye's frame competes, and wins when the head stood
+    /// still (the kept frames are then nearly the newest's).
+    #[test]
+    fn the_fill_is_the_farthest_candidate_within_the_limit() {
+        let newest = eye(&pair(10, &[0.0]), 0);
+        let kept: Vec<EyeFrame> =
+            [(7, 4.0), (8, -9.0), (9, 2.0), (6, 40.0)].iter().map(|&(id, y)| eye(&pair(id, &[y]), 0)).collect();
+        let (deg, f) = choose_fill(&newest, kept.iter().chain([&newest])).unwrap();
+        assert_eq!(f.source().request, 8, "the farthest within {FILL_MAX_DEG}°");
+        assert!((deg - 9.0).abs() < 1e-6, "{deg}");
+        assert!(choose_fill(&newest, [&newest].into_iter()).is_none());
+        // Stereo: eyes 3° apart; the kept frames of the left eye all within 1°.
+        let now = pair(20, &[0.0, 3.0]);
+        let left = eye(&now, 0);
+        let kept: Vec<EyeFrame> =
+            [(18, 0.5), (19, -1.0)].iter().map(|&(id, y)| eye(&pair(id, &[y, y + 3.0]), 0)).collect();
+        let right = eye(&now, 1);
+        let (deg, f) = choose_fill(&left, kept.iter().chain([&right])).unwrap();
+        assert_eq!((f.source().request, f.index), (20, 1), "the other eye");
+        assert!((deg - 3.0).abs() < 1e-6);
+    }
 }
