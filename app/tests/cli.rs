@@ -696,3 +696,79 @@ fn gpu_backend_renders_and_benchmarks() {
     }
     assert!(v["adapter"].as_str().is_some());
 }
+
+/// `eval latency`: one headless run per configuration, each lever alone, all, and all but each,
+/// plus reprojection off; the interface's keys; and each lever doing what it is for, on
+/// marschner-lobb (whose views differ, unlike a sphere's). PSNR is against ground truth rendered
+/// at the displayed pose: a run that showed each frame as it came would score infinity against
+/// its own frames, and here scores far less.
+#[test]
+fn eval_latency_ablates_each_lever_against_ground_truth() {
+    let dir = scratch("eval-latency");
+    let (json, plot) = (dir.join("latency.json"), dir.join("latency.png"));
+    let out = dir.join("runs");
+    let v = voxwarp_json(
+        &[
+            "eval",
+            "latency",
+            "--volume",
+            "builtin:marschner-lobb:32",
+            "--tf",
+            "iso",
+            "--size",
+            "128x72",
+            "--seconds",
+            "2",
+            "--latency",
+            "150",
+            "--plot",
+            plot.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &json,
+    );
+    assert!(std::fs::metadata(&plot).unwrap().len() > 1000, "a PSNR-over-time plot");
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 11);
+    let keys = [
+        "predict",
+        "guard_band_deg",
+        "fill",
+        "lighting",
+        "psnr_db_p50",
+        "psnr_db_p5",
+        "ssim_p50",
+        "holes_p50",
+        "holes_p95",
+        "frame_age_ms_p50",
+        "warp_deg_p50",
+        "ms_per_eye",
+        "bytes_per_frame",
+    ];
+    for r in runs {
+        for k in keys {
+            assert!(!r[k].is_null(), "run {} lacks {k}: {r}", r["name"]);
+        }
+    }
+    let run = |name: &str| runs.iter().find(|r| r["name"] == name).unwrap_or_else(|| panic!("no run '{name}'"));
+    let num = |name: &str, k: &str| run(name)[k].as_f64().unwrap_or_else(|| panic!("{name}: {k}"));
+    assert_eq!(run("no reprojection")["reprojection"], false);
+    let stale = num("no reprojection", "psnr_db_p50");
+    assert!(stale.is_finite() && stale < 40.0, "no reprojection scored {stale} dB: not against its own frames");
+    // Prediction shortens the warp (measured to ~0.6×: the walk's motion over the round trip
+    // against a constant-velocity fit's error at its turns).
+    assert!(num("+ predict", "warp_deg_p50") < 0.8 * num("levers off", "warp_deg_p50"));
+    // A guard band widens the frames: more bytes; deferred lighting adds the normal buffer.
+    assert!(num("+ guard band", "guard_band_deg") >= 1.0);
+    assert!(num("+ guard band", "bytes_per_frame") > 1.05 * num("levers off", "bytes_per_frame"));
+    assert!(num("+ display lighting", "bytes_per_frame") > 1.2 * num("levers off", "bytes_per_frame"));
+    assert_eq!(run("+ display lighting")["lighting"], "display");
+    // A deferred frame lit at its own pose is close to the truth there.
+    assert!(num("+ display lighting", "frame_db_p50") > 30.0);
+    // Reprojection with every lever beats showing frames as they come.
+    let all = num("all levers", "psnr_db_p50");
+    eprintln!("no reprojection {stale:.1} dB, all levers {all:.1} dB");
+    assert!(all > stale + 0.5, "all levers {all:.1} dB against {stale:.1} dB (measured +1.4 dB)");
+    assert!(num("all levers", "warp_of_truth_db_p50").is_finite());
+}

@@ -327,6 +327,10 @@ pub struct DemoArgs {
     pub volume: Option<String>,
     #[arg(long, default_value = "iso:0.25")]
     pub tf: String,
+    /// Ray-casting step in voxels (servers and ground truth alike): below 1, a sharp transfer
+    /// function's render changes less from view to view, at more render time.
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f32,
     /// Render servers: 1 (2 = one per eye comes with stereo).
     #[arg(long, default_value_t = 1)]
     pub servers: u32,
@@ -451,7 +455,9 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         backend.threads = std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1));
     }
     let kind = backend.kind()?;
-    let settings = RenderSettings { shading: Some(Default::default()), ..RenderSettings::default() };
+    anyhow::ensure!(a.step > 0.0 && a.step <= 8.0, "--step {} must be in (0, 8]", a.step);
+    let settings =
+        RenderSettings { shading: Some(Default::default()), step_voxels: a.step, ..RenderSettings::default() };
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
     let truth =
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;

@@ -39,8 +39,18 @@ pub struct LatencyArgs {
     /// Seconds per run.
     #[arg(long, default_value_t = 6.0)]
     pub seconds: f64,
+    /// Ray-casting step in voxels (see `demo --step`).
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f32,
+    /// Only the configurations whose names contain this (e.g. "all levers").
+    #[arg(long)]
+    pub only: Option<String>,
     #[arg(long, default_value = "640x360")]
     pub size: String,
+    /// The quality governor: off (the default) judges every lever at the full mesh level, with
+    /// its cost in ms/eye and missed vsyncs; on lets each run step down as the demo does.
+    #[arg(long, value_enum, default_value = "off")]
+    pub adapt: super::demo::OnOff,
     /// Where each run's report.json and PNGs go (one folder per run).
     #[arg(long, default_value = "out/eval-latency")]
     pub out: PathBuf,

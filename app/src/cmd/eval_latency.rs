@@ -103,6 +103,8 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
         ("--guard-band", on(c.guard, "auto", "0")),
         ("--fill", on(c.fill, "two-frame", "off")),
         ("--lighting", on(c.deferred, "display", "server")),
+        ("--adapt", on(a.adapt == super::demo::OnOff::On, "on", "off")),
+        ("--step", a.step.to_string()),
     ] {
         v.extend([k.to_string(), val]);
     }
@@ -152,7 +154,12 @@ pub fn run(a: LatencyArgs) -> Result<()> {
     // The servers render on the global pool, below the display (as `demo` does).
     crate::priority::lower_global_render_pool();
     let (mut runs, mut series) = (Vec::new(), Vec::new());
-    for c in &CONFIGS {
+    anyhow::ensure!(
+        a.only.as_ref().is_none_or(|o| CONFIGS.iter().any(|c| c.name.contains(o.as_str()))),
+        "--only {:?} names no configuration",
+        a.only
+    );
+    for c in CONFIGS.iter().filter(|c| a.only.as_ref().is_none_or(|o| c.name.contains(o.as_str()))) {
         let dir = a.out.join(c.name.replace([' ', '+', '−'], "").replace("--", "-"));
         let cli = DemoCli::try_parse_from(args(&a, c, &dir)).context("eval latency: the demo's flags")?;
         eprintln!("eval latency: {}", c.name);
