@@ -70,7 +70,13 @@ async fn hostile(listener: TcpListener, sent_bad: Arc<AtomicU64>) {
                     h.eyes[0].viewport.w = h.eyes[0].width as f64 * 2.0;
                 }),
                 3 => pair(&req, last_ts, |_, _| {}),
-                4 => pair(&req, req.timestamp_ns, |_, b| b.truncate(b.len() / 2)),
+                4 if (n / 6) % 2 == 0 => pair(&req, req.timestamp_ns, |_, b| b.truncate(b.len() / 2)),
+                // Deferred shading's blob: a shading model with garbage for normals.
+                4 => pair(&req, req.timestamp_ns, |h, b| {
+                    h.eyes[0].shading = Some(Default::default());
+                    h.eyes[0].normal_len = 16;
+                    b.extend_from_slice(&[0xff; 16]);
+                }),
                 _ => {
                     last_ts = req.timestamp_ns;
                     pair(&req, req.timestamp_ns, |_, _| {})

@@ -138,7 +138,7 @@ fn the_window_runs_powerwall_stereo_on_the_gpu() {
     let out = dir.join("out");
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["demo", "--mode", "powerwall", "--volume", "builtin:sphere:32", "--tf", "iso", "--size", "320x240"])
-        .args(["--latency", "20", "--window-seconds", "6", "--reproject-on", "gpu", "--out", out.to_str().unwrap()])
+        .args(["--latency", "20", "--window-seconds", "9", "--reproject-on", "gpu", "--out", out.to_str().unwrap()])
         .env("RUST_LOG", "info")
         .env("DISPLAY", &display)
         .env("XDG_RUNTIME_DIR", &dir)

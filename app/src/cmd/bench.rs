@@ -107,6 +107,9 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let (w, h) = parse_size(&size)?;
         let vp = Viewport::new(w, h);
         let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 0.8, 45.0, vp);
+        // One reprojector per size, as a display keeps one.
+        let mut rp = Reprojector::new();
+        let mut grp = gpu.as_ref().map(GpuReprojector::new);
         let mut combos = Vec::new();
         for &m in &methods {
             for &f in &fills {
@@ -121,8 +124,6 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             frame.eye = Eye::Left;
             let older = (fill == Fill::TwoFrame).then(|| render(26.0));
             let frames: Vec<&reprojection::Frame25D> = std::iter::once(&frame).chain(older.as_ref()).collect();
-            let mut rp = Reprojector::new();
-            let mut grp = gpu.as_ref().map(GpuReprojector::new);
             {
                 let (mut per_eye, mut gpu_pass, mut uploads) = (Vec::new(), Vec::new(), Vec::new());
                 // Warm-up.
