@@ -24,8 +24,6 @@ pub enum BackendError {
     Cpu(#[from] CpuError),
     #[error(transparent)]
     Gpu(#[from] GpuRenderError),
-    #[error("the gpu backend lights at the server only; use --lighting server, or the cpu or reference backend")]
-    DeferredOnGpu,
 }
 
 pub struct Renderer {
@@ -65,7 +63,6 @@ impl Renderer {
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
             Inner::Cpu(c) => c.render_with(camera, settings),
-            Inner::Gpu(_) if settings.deferred() => return Err(BackendError::DeferredOnGpu),
             Inner::Gpu(g) => g.render_with(camera, settings)?,
         })
     }
@@ -124,10 +121,7 @@ impl Renderer {
 }
 
 impl FrameSource for Renderer {
-    /// The gpu backend lights at the server only: asked for display lighting, it sends lit
-    /// frames (without normals), which every display shows as they are.
     fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic, lighting: Lighting) -> Result<Frame25D, String> {
-        let lighting = if matches!(self.inner, Inner::Gpu(_)) { Lighting::Server } else { lighting };
         let settings = RenderSettings { heuristic, lighting, ..self.settings().clone() };
         self.render_with(camera, &settings).map(|o| o.frame).map_err(|e| e.to_string())
     }

@@ -79,6 +79,8 @@ struct FrameBuffers {
     color: wgpu::Buffer,
     depth: wgpu::Buffer,
     stats: wgpu::Buffer,
+    /// Deferred shading's normal codes (written only when deferred).
+    normals: wgpu::Buffer,
     staging: wgpu::Buffer,
 }
 
@@ -175,6 +177,7 @@ impl GpuRenderer {
                 entry(5, storage(false)),
                 entry(6, storage(false)),
                 entry(7, storage(false)),
+                entry(8, storage(false)),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -333,8 +336,12 @@ impl GpuRenderer {
         enc.copy_buffer_to_buffer(&fb.color, 0, &fb.staging, 0, n);
         enc.copy_buffer_to_buffer(&fb.depth, 0, &fb.staging, n, n);
         enc.copy_buffer_to_buffer(&fb.stats, 0, &fb.staging, 2 * n, 16);
+        let deferred = settings.deferred();
+        if deferred {
+            enc.copy_buffer_to_buffer(&fb.normals, 0, &fb.staging, 2 * n + 16, n);
+        }
         self.ctx.queue.submit([enc.finish()]);
-        let raw = self.ctx.read_buffer(&fb.staging, 2 * n + 16)?;
+        let raw = self.ctx.read_buffer(&fb.staging, 2 * n + 16 + if deferred { n } else { 0 })?;
         let gpu_ms = match &self.timer {
             Some(t) => Some(t.read_ms(&self.ctx)?),
             None => None,
@@ -346,7 +353,12 @@ impl GpuRenderer {
             DepthBuffer::U8(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u8),
             DepthBuffer::U16(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u16),
         }
-        let st: [u32; 4] = bytemuck::pod_read_unaligned(&raw[2 * n as usize..]);
+        let st: [u32; 4] = bytemuck::pod_read_unaligned(&raw[2 * n as usize..2 * n as usize + 16]);
+        if deferred {
+            let oct: &[u32] = bytemuck::cast_slice(&raw[2 * n as usize + 16..]);
+            let shading = settings.shading.unwrap_or_default();
+            frame.normals = Some(reprojection::Normals { shading, oct: oct.to_vec() });
+        }
         let stats = RenderStats {
             covered_pixels: st[0] as usize,
             hole_pixels: st[1] as usize,
@@ -366,7 +378,8 @@ impl GpuRenderer {
         let flags = (s.interp == Interp::Trilinear) as u32
             | ((s.compositing == Compositing::Mip) as u32) << 1
             | (s.shading.is_some() as u32) << 2
-            | (self.grid.is_some() as u32) << 3;
+            | (self.grid.is_some() as u32) << 3
+            | (s.deferred() as u32) << 4;
         let sh = s.shading.unwrap_or_default();
         let cells = self.grid.as_ref().map_or([1, 1, 1], |g| g.cells.map(|c| c as u32));
         Params {
@@ -398,8 +411,10 @@ impl GpuRenderer {
         let color = buf("frame color", pixels * 4, out);
         let depth = buf("frame depth codes", pixels * 4, out);
         let stats = buf("frame stats", 16, out);
+        let normals = buf("frame normals", pixels * 4, out);
+        // Color, depth, stats, then (when deferred) normals.
         let staging =
-            buf("frame read-back", pixels * 8 + 16, wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ);
+            buf("frame read-back", pixels * 12 + 16, wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ);
         let volume_view = self.volume.create_view(&Default::default());
         let lut_view = self.lut.create_view(&Default::default());
         let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -414,9 +429,10 @@ impl GpuRenderer {
                 wgpu::BindGroupEntry { binding: 5, resource: color.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 6, resource: depth.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 7, resource: stats.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 8, resource: normals.as_entire_binding() },
             ],
         });
-        FrameBuffers { pixels, bind, color, depth, stats, staging }
+        FrameBuffers { pixels, bind, color, depth, stats, normals, staging }
     }
 }
 

@@ -26,6 +26,8 @@ const TRILINEAR: u32 = 1u;
 const MIP: u32 = 2u;
 const SHADED: u32 = 4u;
 const SKIP: u32 = 8u;
+// Deferred shading: composite unlit color and the mean normal (`reprojection::shading`).
+const DEFERRED: u32 = 16u;
 
 // DepthHeuristic::ALL order.
 const H_ENTRY: u32 = 0u;
@@ -48,6 +50,8 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 @group(0) @binding(6) var<storage, read_write> out_depth: array<u32>;
 // covered, holes, samples (low, high).
 @group(0) @binding(7) var<storage, read_write> stats: array<atomic<u32>, 4>;
+// Octahedral mean normals (deferred shading only; one u32 per pixel).
+@group(0) @binding(8) var<storage, read_write> out_normal: array<u32>;
 
 var<workgroup> wg_covered: atomic<u32>;
 var<workgroup> wg_holes: atomic<u32>;
@@ -88,19 +92,45 @@ fn pow_int(x: f32, n0: u32) -> f32 {
     return r;
 }
 
-// Blinn-Phong with a headlight from central differences, as the reference shades.
-fn shade(p: vec3f, d: vec3f, rgb: vec3f) -> vec3f {
+// The unit normal from central differences turned toward the eye (zero where the gradient is
+// undefined), as the reference computes it.
+fn normal_at(p: vec3f, d: vec3f) -> vec3f {
     let e = P.voxel.xyz;
     let g = vec3f(
         sample(p + vec3f(e.x, 0.0, 0.0)) - sample(p - vec3f(e.x, 0.0, 0.0)),
         sample(p + vec3f(0.0, e.y, 0.0)) - sample(p - vec3f(0.0, e.y, 0.0)),
         sample(p + vec3f(0.0, 0.0, e.z)) - sample(p - vec3f(0.0, 0.0, e.z)),
     ) * 0.5;
-    if length(g) < 2e-3 { return rgb; }
+    if length(g) < 2e-3 { return vec3f(0.0); }
     let n = -normalize(g / e);
+    return select(n, -n, dot(n, d) > 0.0);
+}
+
+// Blinn-Phong with a headlight, as the reference shades.
+fn shade(n: vec3f, d: vec3f, rgb: vec3f) -> vec3f {
+    if all(n == vec3f(0.0)) { return rgb; }
     let ndl = abs(dot(n, -d));
     let spec = P.shading.z * pow_int(ndl, P.extra.x);
     return min(rgb * (P.shading.x + P.shading.y * ndl) + spec, vec3f(1.0));
+}
+
+fn sign_not_zero(v: f32) -> f32 {
+    return select(-1.0, 1.0, v >= 0.0);
+}
+
+// `reprojection::shading::encode_normal`: direction octahedral in 12 + 12 bits, length (≤ 1)
+// in the top 8; 0 for none. Keep in sync.
+fn encode_normal(m: vec3f) -> u32 {
+    let l1 = abs(m.x) + abs(m.y) + abs(m.z);
+    if !(l1 > 1e-20) { return 0u; }
+    let p = m / l1;
+    var e = p.xy;
+    if p.z < 0.0 {
+        e = vec2f((1.0 - abs(p.y)) * sign_not_zero(p.x), (1.0 - abs(p.x)) * sign_not_zero(p.y));
+    }
+    let q = vec2u(1u) + vec2u(round((clamp(e, vec2f(-1.0), vec2f(1.0)) * 0.5 + 0.5) * 4094.0));
+    let len = max(u32(round(min(length(m), 1.0) * 255.0)), 1u);
+    return q.x | (q.y << 12u) | (len << 24u);
 }
 
 struct Ray {
@@ -181,6 +211,8 @@ struct RayOut {
     depth_t: f32,
     has_depth: bool,
     samples: u32,
+    // Deferred: the opacity-weighted sum of normals.
+    normal: vec3f,
 };
 
 // Second pass of the two-pass heuristics: the first sample where accumulated opacity reaches
@@ -206,6 +238,7 @@ fn second_pass(r: Ray, goal: f32) -> vec3f {
 
 fn front_to_back(r: Ray) -> RayOut {
     var acc = vec4f(0.0);
+    var nacc = vec3f(0.0);
     var tr = Tracker(false, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, false, 0.0, false, 0.0);
     var k = 0.0;
     var n = 0u;
@@ -224,8 +257,11 @@ fn front_to_back(r: Ray) -> RayOut {
         let c = textureLoad(lut, vec2i(lut_index(sample(p)), 0), 0);
         if c.a > 0.0 {
             var rgb = c.rgb;
-            if flag(SHADED) { rgb = shade(p, r.d, rgb); }
             let w = (1.0 - acc.a) * c.a;
+            if flag(SHADED) {
+                let nrm = normal_at(p, r.d);
+                if flag(DEFERRED) { nacc += w * nrm; } else { rgb = shade(nrm, r.d, rgb); }
+            }
             acc = vec4f(acc.rgb + w * rgb, acc.a + w);
         }
         push(&tr, t, c.a, acc.a);
@@ -259,7 +295,7 @@ fn front_to_back(r: Ray) -> RayOut {
             }
         }
     }
-    return RayOut(acc, depth_t, has && found, n);
+    return RayOut(acc, depth_t, has && found, n, nacc);
 }
 
 // Maximum intensity projection (no skipping: the maximum may sit in a cell the TF hides).
@@ -279,11 +315,11 @@ fn mip(r: Ray) -> RayOut {
         }
         k += 1.0;
     }
-    if n == 0u { return RayOut(vec4f(0.0), 0.0, false, 0u); }
+    if n == 0u { return RayOut(vec4f(0.0), 0.0, false, 0u, vec3f(0.0)); }
     let li = lut_index(best);
     let a = textureLoad(lut, vec2i(li, 1), 0).r;
     let c = textureLoad(lut, vec2i(li, 0), 0);
-    return RayOut(vec4f(c.rgb * a, a), best_t, a >= P.thr.w, n);
+    return RayOut(vec4f(c.rgb * a, a), best_t, a >= P.thr.w, n, vec3f(0.0));
 }
 
 fn to_u8(c: f32) -> u32 {
@@ -300,7 +336,7 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
     let h = P.cfg.y;
     let inside = gid.x < w && gid.y < h;
     var hit = false;
-    var res = RayOut(vec4f(0.0), 0.0, false, 0u);
+    var res = RayOut(vec4f(0.0), 0.0, false, 0u, vec3f(0.0));
     var r: Ray;
     if inside {
         // Ray setup (thesis Algorithm 2) exactly as the SIMD packets do it, in f32.
@@ -347,6 +383,10 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
         }
         out_color[i] = color;
         out_depth[i] = code;
+        if flag(DEFERRED) {
+            // The mean normal: the weighted sum over the ray's opacity.
+            out_normal[i] = select(0u, encode_normal(res.normal / max(res.rgba.a, 1e-6)), hit);
+        }
         if hit {
             atomicAdd(&wg_covered, 1u);
             if !res.has_depth { atomicAdd(&wg_holes, 1u); }
