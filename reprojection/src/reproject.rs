@@ -328,10 +328,15 @@ impl<'a> Ctx<'a> {
         let w = self.frame.width as usize;
         let normals = &l.normals[row * w..(row + 1) * w];
         let mut p0 = l.u3 + l.u1 * y + l.u0 * (self.src_left + 0.5);
+        // Points that land off the target (a guard band, a turn) need no light; those within a
+        // largest quad's reach of it may still color a triangle that reaches in.
+        let reach = MAX_QUAD_PIXELS as f32 + 1.0;
+        let (x0, x1) = (self.tl - reach, self.tl + self.tw as f32 + reach);
+        let (y0, y1) = (self.tb - reach, self.tb + self.th as f32 + reach);
         for (v, &n) in out.iter_mut().zip(normals) {
             let q = p0 + l.u2 * v.d;
             p0 += l.u0;
-            if v.valid() {
+            if v.valid() && v.x >= x0 && v.x <= x1 && v.y >= y0 && v.y <= y1 {
                 let dir = (q.truncate() / q.w).normalize_or_zero();
                 v.rgba = u32::from_le_bytes(l.shading.light(v.rgba.to_le_bytes(), decode_normal(n), dir));
             }

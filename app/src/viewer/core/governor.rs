@@ -1,7 +1,7 @@
 //! The display never misses a vsync to keep quality: it gives up quality. The governor watches
-//! the core's own work per vsync against a budget and steps down a ladder (mesh → points →
-//! half, then quarter internal resolution, upscaled at present) when the cost nears it, and
-//! back up when there is room.
+//! the core's own work per vsync against a budget and steps down a ladder (two-frame filling
+//! first, where it is on, then mesh → points → half, then quarter internal resolution,
+//! upscaled at present) when the cost nears it, and back up when there is room.
 
 use reprojection::reproject::Method;
 use serde::Serialize;
@@ -11,10 +11,20 @@ pub struct Level {
     pub method: Method,
     /// Internal resolution divisor: 1, 2 or 4.
     pub scale: u32,
+    /// Two-frame hole filling (the ladder's top rung, where the display asked for it).
+    pub fill: bool,
 }
 
 impl Level {
     pub fn name(self) -> &'static str {
+        match (self.method, self.scale, self.fill) {
+            (Method::Mesh, _, true) => "mesh+fill",
+            (Method::Points, _, true) => "points+fill",
+            _ => self.plain_name(),
+        }
+    }
+
+    fn plain_name(self) -> &'static str {
         match (self.method, self.scale) {
             (Method::Mesh, 1) => "mesh",
             (Method::Points, 1) => "points",
@@ -64,7 +74,7 @@ const DOWN: f64 = 0.8;
 const CUT: f64 = 0.6;
 const UP: f64 = 0.6;
 /// The first vsyncs that warp allocate the z-buffer, scratch rows and source copies; their cost
-/// says nothing about the steady state.
+/// says little about the steady state, so it is not remembered against the level.
 const WARMUP: u32 = 3;
 
 impl Governor {
@@ -73,9 +83,9 @@ impl Governor {
         let mut ladder = vec![];
         for scale in [1, 2, 4] {
             if method == Method::Mesh && scale == 1 {
-                ladder.push(Level { method: Method::Mesh, scale });
+                ladder.push(Level { method: Method::Mesh, scale, fill: false });
             }
-            ladder.push(Level { method: Method::Points, scale });
+            ladder.push(Level { method: Method::Points, scale, fill: false });
         }
         let n = ladder.len();
         // Present and the rest of the vsync need the remainder.
@@ -98,18 +108,31 @@ impl Governor {
         self.ladder[self.at]
     }
 
+    /// Puts two-frame filling on top of the ladder: the first quality given up, as it costs a
+    /// second warp and buys the fewest dB (README, the lever ablation). Starts there.
+    pub fn offer_fill(&mut self) {
+        if self.ladder[0].fill {
+            return;
+        }
+        self.ladder.insert(0, Level { fill: true, ..self.ladder[0] });
+        self.known.insert(0, None);
+        self.at = 0;
+    }
+
     /// Records one vsync's work; may change the level for the next.
     pub fn observe(&mut self, vsync: u64, work_ms: f64) {
         if !self.enabled || !work_ms.is_finite() {
             return;
         }
-        if self.warmup > 0 {
-            self.warmup -= 1;
-            return;
-        }
         let c = self.cost.map_or(work_ms, |c| 0.75 * c + 0.25 * work_ms);
         self.cost = Some(c);
-        self.known[self.at] = Some(c);
+        // A warm-up vsync may step down (the vsync comes first) but does not brand the level
+        // too dear: it is retried after the usual calm spell.
+        if self.warmup > 0 {
+            self.warmup -= 1;
+        } else {
+            self.known[self.at] = Some(c);
+        }
         // Two vsyncs in a row over the whole budget step down at once: a single one is a stall
         // (the scheduler, a page fault) that a lower level would not have avoided.
         self.over = if work_ms > self.budget_ms { self.over + 1 } else { 0 };
@@ -151,16 +174,50 @@ impl Governor {
 mod tests {
     use super::*;
 
-    /// A governor (10 ms vsyncs) past its warm-up: the first vsyncs' cost, however high, does
-    /// not change the level.
+    /// A governor (10 ms vsyncs) past cheap warm-up vsyncs.
     fn warm(method: Method) -> Governor {
         let mut g = Governor::new(method, 10.0, true);
         let start = g.level();
         for k in 0..WARMUP {
-            g.observe(k as u64, 50.0);
+            g.observe(k as u64, 1.0);
         }
-        assert_eq!(g.level(), start, "warm-up vsyncs changed the level");
+        assert_eq!(g.level(), start);
+        // The cases below start from an unmeasured cost, as a fresh level does.
+        g.cost = None;
         g
+    }
+
+    /// A first vsync that allocates steps down at once (the vsync comes first), but the level
+    /// is tried again after the usual calm spell, not the four-times-longer one of a level
+    /// measured too dear.
+    #[test]
+    fn a_costly_first_vsync_steps_down_but_is_not_held_against_the_level() {
+        let mut g = Governor::new(Method::Mesh, 10.0, true);
+        g.observe(0, 30.0);
+        assert_ne!(g.level().name(), "mesh");
+        let mut k = 1;
+        while g.level().name() != "mesh" && k < 2000 {
+            g.observe(k, 1.0);
+            k += 1;
+        }
+        assert_eq!(g.level().name(), "mesh", "{:?}", g.steps);
+        assert!(k < 4 * 180, "back to the mesh after {k} vsyncs");
+    }
+
+    /// With filling offered, it is the first thing given up: a cost a little over the budget
+    /// steps to the mesh alone, and room brings it back.
+    #[test]
+    fn filling_is_given_up_first() {
+        let mut g = warm(Method::Mesh);
+        g.offer_fill();
+        g.offer_fill();
+        assert_eq!(g.level().name(), "mesh+fill");
+        g.observe(0, 7.0); // over 0.8 × 7 ms; 0.6 × 7 fits
+        assert_eq!((g.level().name(), g.level().fill), ("mesh", false));
+        for k in 1..1000 {
+            g.observe(k, 1.0);
+        }
+        assert_eq!(g.level().name(), "mesh+fill", "{:?}", g.steps);
     }
 
     #[test]

@@ -286,6 +286,9 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         let lighting = if self.reproject { levers.lighting } else { Lighting::Server };
         self.levers = Levers { lighting, ..levers };
         self.session.lighting = lighting;
+        if self.reproject && levers.fill == Fill::TwoFrame {
+            self.governor.offer_fill();
+        }
     }
 
     /// The guard band now, degrees: none without reprojection (the frame is shown as is). An
@@ -313,7 +316,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 h.pop_front();
             }
         }
-        if self.levers.fill == Fill::Off {
+        if self.levers.fill == Fill::Off || !self.governor.level().fill {
             return None;
         }
         let other = m.eyes.get(1 - e.min(1)).filter(|_| m.eyes.len() == 2);

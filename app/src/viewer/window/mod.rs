@@ -221,6 +221,9 @@ impl App<'_> {
                     self.opts.method = if self.opts.method == Method::Points { Method::Mesh } else { Method::Points };
                     if let Some(core) = &mut self.core {
                         core.governor = Governor::new(self.opts.method, self.period_s * 1e3, self.opts.adapt);
+                        if core.levers.fill == crate::viewer::core::Fill::TwoFrame {
+                            core.governor.offer_fill();
+                        }
                     }
                 }
                 "t" if !self.opts.tfs.is_empty() => {
