@@ -29,13 +29,28 @@ pub trait EyeReprojector: Send {
     fn on(&self) -> &'static str;
 }
 
-#[derive(Default)]
+/// The mesh's discontinuity threshold on the display (of the depth range; the reprojectors'
+/// default is 0.04). Measured on brainsmall `iso:0.25` shaded, 640×360, a 1° warp: holes among
+/// the truth's covered pixels 2.3 % at 0.04, 1.8 % at 0.08, 1.3 % at 0.16, with rectified PSNR
+/// unchanged (21.4 dB) and shown PSNR up 1.2 dB — most holes at 0.04 are cracks in the brain's
+/// folds, where neighbouring pixels lie a few percent of the range apart on one surface. Real
+/// occlusion edges (a block before a wall, tested) stay far beyond 0.16.
+pub const DISPLAY_DISCONTINUITY: f32 = 0.16;
+
 pub struct CpuEye {
     rp: Reprojector,
     src: Option<EyeFrame>,
     fill: Option<EyeFrame>,
     /// Sources subsampled for a lowered resolution, made once per frame and scale.
     small: [Option<((EyeSource, usize), u32, reprojection::Frame25D)>; 2],
+}
+
+impl Default for CpuEye {
+    fn default() -> Self {
+        let mut rp = Reprojector::new();
+        rp.discontinuity = DISPLAY_DISCONTINUITY;
+        Self { rp, src: None, fill: None, small: [None, None] }
+    }
 }
 
 impl EyeReprojector for CpuEye {
@@ -76,7 +91,9 @@ pub struct GpuEye {
 
 impl GpuEye {
     pub fn new(ctx: &GpuContext, format: wgpu::TextureFormat) -> Self {
-        Self { rp: GpuReprojector::with_format(ctx, format), ctx: ctx.clone(), uploaded: [None, None] }
+        let mut rp = GpuReprojector::with_format(ctx, format);
+        rp.discontinuity = DISPLAY_DISCONTINUITY;
+        Self { rp, ctx: ctx.clone(), uploaded: [None, None] }
     }
 
     /// Records the warp into views the caller owns (XR swapchain images).

@@ -277,7 +277,9 @@ pub fn run<E: EyeReprojector>(
     let mut shown_psnr = Vec::new();
     let (mut warp_of_truth, mut frame_db) = (Vec::new(), Vec::new());
     let (w, h) = (eye_vp.width(), eye_vp.height());
+    // Judged with the display's own mesh threshold.
     let mut rp = Reprojector::new();
+    rp.discontinuity = super::eye::DISPLAY_DISCONTINUITY;
     let samples: Vec<Judged> = samples.into_iter().map(|s| judge(s, w, h, &mut rp)).collect();
     let method = core.governor.level().method;
     let mid = samples.len() / 2;
