@@ -362,6 +362,8 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.score_predictions(tick, cams);
         let g = self.guard_band_deg();
         self.guard_deg.push(g);
+        // Shown as it comes (a window can switch reprojection off), a frame must come lit.
+        self.session.lighting = if self.reproject { self.levers.lighting } else { Lighting::Server };
         let request: Vec<Camera> = request.iter().map(|c| c.with_guard_band(g)).collect();
         if self.session.request(tick.due_ns, &request).is_some() && horizon_ms > 0.0 && self.pending.len() < 4096 {
             for (e, (r, c)) in request.iter().zip(cams).enumerate() {
@@ -416,7 +418,16 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// Warps eye `e` of `plan` into its own target (step 5).
     pub fn warp<'a>(&'a mut self, plan: &'a Plan, e: usize) -> Warped<'a> {
         if !self.reproject {
-            return Warped::Frame(plan.frames[e].frame());
+            let f = plan.frames[e].frame();
+            if f.normals.is_none() {
+                return Warped::Frame(f);
+            }
+            // Unlit (asked for before reprojection was switched off): lit at its own pose, by
+            // points onto its own pixels.
+            let eye = &mut self.eyes[e];
+            eye.set_source(&plan.frames[e], None);
+            let cam = f.camera();
+            return self.pool.install(move || eye.warp(&cam, Method::Points, 1));
         }
         let (cam, method, scale) = (plan.warp_camera(e), plan.level.method, plan.level.scale);
         let eye = &mut self.eyes[e];
