@@ -9,7 +9,7 @@
 //! scratch rows that live as long as the reprojector: no allocation per frame in steady state.
 
 use crate::camera::Camera;
-use crate::frame::{DepthBuffer, Frame25D};
+use crate::frame::{DepthBuffer, DepthRange, Frame25D};
 use crate::shading::{decode_normal, Shading};
 use crate::warp::{unwarp, WarpChain};
 use glam::{DMat4, Vec4};
@@ -148,22 +148,21 @@ impl Reprojector {
                 Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
         }
         for (k, frame) in frames.iter().enumerate() {
-            let bias = if k == 0 { 0.0 } else { fill_bias(frame) };
-            self.warp_frame(frame, target, method, bias);
+            self.warp_frame(frame, target, method, k > 0);
         }
         self.resolve();
         &self.out
     }
 
-    /// Warps one frame into the z-buffer, its target z pushed back by `z_bias`.
-    fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, z_bias: f32) {
+    /// Warps one frame into the z-buffer; a `fill` frame as [`Self::reproject_all`] says.
+    fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool) {
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let bands = sh.div_ceil(BAND);
         if self.scratch.len() < bands || self.scratch.first().is_some_and(|s| s.len() < 2 * sw) {
             let w = self.scratch.first().map_or(0, |s| s.len() / 2).max(sw);
             self.scratch = (0..bands.max(self.scratch.len())).map(|_| vec![Vert::NONE; 2 * w]).collect();
         }
-        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, z_bias);
+        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
         let mesh = method == Method::Mesh;
         self.scratch[..bands].par_iter_mut().enumerate().for_each(|(band, rows)| {
             let (mut prev, rest) = rows.split_at_mut(sw);
@@ -176,7 +175,7 @@ impl Reprojector {
             }
             for row in r0..(r0 + BAND).min(sh) {
                 ctx.warp_row(row, cur);
-                if !(mesh && z_bias > 0.0) {
+                if !(mesh && fill) {
                     ctx.plot_points(cur);
                 }
                 if has_prev {
@@ -221,8 +220,8 @@ impl Reprojector {
 /// which on a sphere reaches several percent of the range: a smaller bias let the older frame
 /// win on ~6 % of the surface and cost 10 dB (a 1 % bias, measured). A surface the newest missed
 /// that lies more than 10 % of the range in front still shows.
-pub fn fill_bias(frame: &Frame25D) -> f32 {
-    (0.1 * (frame.depth_range.far - frame.depth_range.near)) as f32
+pub fn fill_bias(range: &DepthRange) -> f32 {
+    (0.1 * (range.far - range.near)) as f32
 }
 
 /// A fill frame's pixels count only when nearly opaque: a partly transparent pixel is a
@@ -276,7 +275,7 @@ struct Light<'a> {
 }
 
 impl<'a> Ctx<'a> {
-    fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32, z_bias: f32) -> Self {
+    fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32, fill: bool) -> Self {
         let m = WarpChain::new(frame, target).window_matrix().0;
         let vp = target.viewport;
         let light = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()).map(|n| {
@@ -301,8 +300,8 @@ impl<'a> Ctx<'a> {
             tw: vp.width() as i32,
             th: vp.height() as i32,
             disc,
-            z_bias,
-            min_alpha: if z_bias > 0.0 { FILL_MIN_ALPHA as u32 } else { 0 },
+            z_bias: if fill { fill_bias(&frame.depth_range) } else { 0.0 },
+            min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
         }
     }
@@ -518,7 +517,7 @@ mod tests {
             crate::DepthPrecision::Bits8,
             crate::DepthRange { near: 0.1, far: 0.9 },
         );
-        let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04, 0.0);
+        let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04, false);
         if let Some((c0, c1, r0, r1)) = ctx.bounds([-1e12, -1e12, 3e9, f32::INFINITY], [1.0, 2.0, 1.0, 2.0]) {
             assert!(c0 >= 0 && c1 < 4 && r0 >= 0 && r1 < 4, "{c0}..{c1} × {r0}..{r1}");
         }
@@ -550,21 +549,17 @@ mod tests {
         };
         let mut r = Reprojector::new();
         let method = Method::Mesh;
-        {
-            for g in [2.0, 5.0] {
-                let frame = wall(&display.with_guard_band(g));
-                assert!(frame.width > 160 && frame.height > 90);
-                for (yaw, pitch) in
-                    [(g - 0.3, 0.0), (-(g - 0.3), 0.0), (0.0, -(g - 0.3)), (0.5 - g / 2.0, g / 2.0 - 0.5)]
-                {
-                    let holes = r.reproject(&frame, &turned(yaw, pitch), method).hole_count();
-                    assert_eq!(holes, 0, "{method} g {g}: yaw {yaw} pitch {pitch}");
-                }
-                let past = r.reproject(&frame, &turned(g + 1.0, 0.0), method).hole_count();
-                assert!(past >= 90, "{method} g {g}: a turn past the band shows {past} holes");
-                let none = r.reproject(&wall(&display), &turned(g - 0.3, 0.0), method).hole_count();
-                assert!(none >= 90, "{method}: without a band a {g}° turn shows {none} holes");
+        for g in [2.0, 5.0] {
+            let frame = wall(&display.with_guard_band(g));
+            assert!(frame.width > 160 && frame.height > 90);
+            for (yaw, pitch) in [(g - 0.3, 0.0), (-(g - 0.3), 0.0), (0.0, -(g - 0.3)), (0.5 - g / 2.0, g / 2.0 - 0.5)] {
+                let holes = r.reproject(&frame, &turned(yaw, pitch), method).hole_count();
+                assert_eq!(holes, 0, "{method} g {g}: yaw {yaw} pitch {pitch}");
             }
+            let past = r.reproject(&frame, &turned(g + 1.0, 0.0), method).hole_count();
+            assert!(past >= 90, "{method} g {g}: a turn past the band shows {past} holes");
+            let none = r.reproject(&wall(&display), &turned(g - 0.3, 0.0), method).hole_count();
+            assert!(none >= 90, "{method}: without a band a {g}° turn shows {none} holes");
         }
     }
 

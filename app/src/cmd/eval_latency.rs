@@ -66,6 +66,8 @@ struct Run {
     name: &'static str,
     /// Holes counted (as the background they show): what reaches the eye.
     psnr_shown_db_p50: f64,
+    /// Holes in the image's border ring, where the truth reaches it (NaN: it never does).
+    border_holes_p50: f64,
     reprojection: bool,
     guard_band: String,
     missed_vsyncs: usize,
@@ -136,6 +138,7 @@ fn row(c: &Config, r: &Report) -> Run {
         bytes_per_frame: r.bytes_per_pair,
         name: c.name,
         psnr_shown_db_p50: r.psnr_shown_db.p50,
+        border_holes_p50: r.border_holes_fraction.p50,
         reprojection: c.reproject,
         guard_band: d.levers.guard_band.clone(),
         missed_vsyncs: d.missed_vsyncs,

@@ -304,9 +304,9 @@ impl Scene<'_> {
         s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
     }
 
-    /// Blinn–Phong with a headlight from central differences, as the reference shades; when
-    /// deferred, the color stays unlit. Also returns the normal turned toward the eye (zero
-    /// where the gradient is undefined).
+    /// Blinn–Phong with a headlight from central differences, as the reference shades. When
+    /// deferred, the color stays unlit and the normal comes back, turned toward the eye (zero
+    /// where the gradient is undefined); lit here, the normal returned is not meant for use.
     #[inline(always)]
     fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> ([S::F; 3], [S::F; 3]) {
         let Some(sh) = self.settings.shading else { return (rgb, [s.splat(0.0); 3]) };
@@ -330,12 +330,12 @@ impl Scene<'_> {
             l[a] = neg(s, d[a]);
         }
         let ndl = dot3(s, n, l);
-        // Turned toward the eye, and zero where undefined.
-        let facing = s.ge(ndl, s.splat(0.0));
-        for a in 0..3 {
-            n[a] = s.select(defined, s.select(facing, n[a], neg(s, n[a])), s.splat(0.0));
-        }
         if self.settings.deferred() {
+            // Turned toward the eye, and zero where undefined.
+            let facing = s.ge(ndl, s.splat(0.0));
+            for a in 0..3 {
+                n[a] = s.select(defined, s.select(facing, n[a], neg(s, n[a])), s.splat(0.0));
+            }
             return (rgb, n);
         }
         let ndl = s.max(ndl, neg(s, ndl));

@@ -276,20 +276,19 @@ impl TileJob<'_, '_> {
             s.to_array_i(to_u8(s, r.rgba[3])),
         );
         let code = s.to_array_i(code);
-        let deferred = sc.settings.deferred();
-        let n = r.normal.map(|c| s.to_array(c));
-        let alpha = s.to_array(r.rgba[3]);
+        let mut oct = [0u32; 16];
+        if sc.settings.deferred() {
+            let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
+            for (k, o) in oct.iter_mut().enumerate().take(S::LANES) {
+                // The mean normal: the weighted sum over the ray's opacity.
+                let m = glam::Vec3::new(n[0][k], n[1][k], n[2][k]) / alpha[k].max(1e-6);
+                *o = reprojection::shading::encode_normal(m);
+            }
+        }
         for k in 0..S::LANES {
             if bits & (1 << k) != 0 {
                 let (px, py) = lane_pixel(k);
-                let oct = if deferred {
-                    // The mean normal: the weighted sum over the ray's opacity.
-                    let m = glam::Vec3::new(n[0][k], n[1][k], n[2][k]) / alpha[k].max(1e-6);
-                    reprojection::shading::encode_normal(m)
-                } else {
-                    0
-                };
-                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct);
+                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct[k]);
             }
         }
     }

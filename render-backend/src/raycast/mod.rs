@@ -222,14 +222,13 @@ pub fn render_rays(
     let mut frame = Frame25D::empty(camera, precision, range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];
-    let mut oct = vec![0u32; if deferred.is_some() { frame.pixel_count() } else { 0 }];
-    let oct_rows: Vec<&mut [u32]> =
-        if deferred.is_some() { oct.chunks_mut(w).collect() } else { (0..frame.height).map(|_| &mut [][..]).collect() };
+    // Written only when deferred; the reference is the oracle, not a fast path.
+    let mut oct = vec![0u32; frame.pixel_count()];
     let stats = frame
         .color
         .par_chunks_mut(w * 4)
         .zip(codes.par_chunks_mut(w))
-        .zip(oct_rows)
+        .zip(oct.par_chunks_mut(w))
         .enumerate()
         .map(|(row, ((color, codes), oct))| {
             let mut st = RenderStats::default();
@@ -245,9 +244,9 @@ pub fn render_rays(
                 for k in 0..4 {
                     color[col * 4 + k] = to_u8(r.rgba[k]);
                 }
-                if let Some(o) = oct.get_mut(col) {
+                if deferred.is_some() {
                     // The mean normal: the weighted sum over the ray's opacity.
-                    *o = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
+                    oct[col] = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
                 }
                 match r.depth_t {
                     Some(t) => {

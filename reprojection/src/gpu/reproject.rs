@@ -317,8 +317,8 @@ impl GpuReprojector {
             let to_eye = DMat4::from_translation(-target.eye_position())
                 * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
             let sh = src.shading.unwrap_or_default();
-            // Slots after the first yield ties, as the CPU reprojector's (`fill_bias`).
-            let bias = if slot == 0 { 0.0 } else { 0.1 * (src.range.far - src.range.near) };
+            // Slots after the first fill holes, as the CPU reprojector's fill frames.
+            let bias = if slot == 0 { 0.0 } else { crate::reproject::fill_bias(&src.range) };
             let min_alpha = if slot == 0 { 0 } else { crate::reproject::FILL_MIN_ALPHA as u32 };
             let p = Params {
                 to_clip: chain.clip_matrix().0.to_cols_array_2d(),
@@ -329,7 +329,7 @@ impl GpuReprojector {
                     (1.0 / src.precision.steps()) as f32,
                     self.discontinuity,
                 ],
-                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias as f32],
+                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias],
                 light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
                 size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
             };

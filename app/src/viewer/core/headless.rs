@@ -19,6 +19,9 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+/// The border ring of `border_holes_fraction`, pixels.
+pub const BORDER_PX: usize = 16;
+
 pub struct HeadlessOptions {
     pub vsync_hz: f64,
     pub seconds: f64,
@@ -112,6 +115,9 @@ pub struct Report {
     /// PSNR of what reaches the eye: holes count, as the background they show, over every
     /// pixel the truth or the image covers (`psnr_db` is rectified: filled pixels only).
     pub psnr_shown_db: PMin,
+    /// Holes among the truth's covered pixels within [`BORDER_PX`] of the image edge (what a
+    /// guard band saves), over the samples where the truth reaches that ring at all (NaN: none).
+    pub border_holes_fraction: PMax,
     pub ssim: PMin,
     /// Each sample's time (ms) and displayed PSNR (dB), in order.
     pub psnr_over_time: Vec<[f64; 2]>,
@@ -188,6 +194,11 @@ fn judge(s: Sample, w: u32, h: u32, rp: &mut Reprojector) -> Judged {
 
 fn rectified_psnr_of(img: &Image, truth: &[u8]) -> f64 {
     rectified_psnr(&img.color, &img.hole, truth)
+}
+
+fn pmax(xs: &[f64]) -> PMax {
+    let max = xs.iter().copied().fold(0.0, f64::max);
+    PMax { p50: percentile(&mut xs.to_vec(), 0.5), p95: percentile(&mut xs.to_vec(), 0.95), max }
 }
 
 fn pmin(xs: &[f64]) -> PMin {
@@ -274,7 +285,7 @@ pub fn run<E: EyeReprojector>(
     // Quality against ground truth at the displayed pose.
     let (mut psnr, mut stale_psnr, mut holes) = (Vec::new(), Vec::new(), Vec::new());
     let (mut ssims, mut series, mut render_ms) = (Vec::new(), Vec::new(), Vec::new());
-    let mut shown_psnr = Vec::new();
+    let (mut shown_psnr, mut border_holes) = (Vec::new(), Vec::new());
     let (mut warp_of_truth, mut frame_db) = (Vec::new(), Vec::new());
     let (w, h) = (eye_vp.width(), eye_vp.height());
     // Judged with the display's own mesh threshold.
@@ -303,6 +314,15 @@ pub fn run<E: EyeReprojector>(
                 stale_psnr.push(rectified_psnr(&s.stale, &s.stale_hole, &gt.color));
             }
             holes.push(hole_fraction(&s.hole, |i| !gt.depth.is_hole(i)));
+            // What a guard band is for: holes within the border ring the truth covers.
+            let (wu, hu) = (w as usize, h as usize);
+            let ring = |i: usize| {
+                let (x, y) = (i % wu, i / wu);
+                x.min(wu - 1 - x).min(y).min(hu - 1 - y) < BORDER_PX
+            };
+            if (0..wu * hu).any(|i| ring(i) && !gt.depth.is_hole(i)) {
+                border_holes.push(hole_fraction(&s.hole, |i| ring(i) && !gt.depth.is_hole(i)));
+            }
             if n == mid && !core.layout.stereo() && stale_ok {
                 // Reprojected | ground truth | no reprojection (the newest frame as it arrived).
                 let (wu, hu) = (w as usize, h as usize);
@@ -333,11 +353,8 @@ pub fn run<E: EyeReprojector>(
         psnr_db: pmin(&psnr),
         psnr_no_reprojection_db: pmin(&stale_psnr),
         error_split: ErrorSplit { warp_of_truth_db: pmin(&warp_of_truth), frame_db: pmin(&frame_db) },
-        holes_fraction: PMax {
-            p50: percentile(&mut holes.clone(), 0.5),
-            p95: percentile(&mut holes.clone(), 0.95),
-            max: holes.iter().copied().fold(0.0, f64::max),
-        },
+        holes_fraction: pmax(&holes),
+        border_holes_fraction: pmax(&border_holes),
         ssim: pmin(&ssims),
         psnr_shown_db: pmin(&shown_psnr),
         psnr_over_time: series,

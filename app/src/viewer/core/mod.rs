@@ -147,8 +147,7 @@ pub fn choose_fill<'a>(
 }
 
 fn parallax_deg(a: &reprojection::Frame25D, b: &reprojection::Frame25D) -> f64 {
-    let eye = |f: &reprojection::Frame25D| f.view.inverse().transform_point3(glam::DVec3::ZERO);
-    let (ea, eb) = (eye(a), eye(b));
+    let (ea, eb) = (a.camera().eye_position(), b.camera().eye_position());
     if ea.length() < 1e-9 || eb.length() < 1e-9 {
         return 0.0;
     }
@@ -280,12 +279,11 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.session.round_trip_ms().unwrap_or(0.0) + self.period_ms
     }
 
-    /// Sets the levers; without reprojection the frame is shown as it came, so it must come
-    /// lit.
+    /// Sets the levers. Without reprojection the frame is shown as it came, so it must come
+    /// lit (each request's lighting follows `reproject` as it is then: see `begin_with`).
     pub fn set_levers(&mut self, levers: Levers) {
         let lighting = if self.reproject { levers.lighting } else { Lighting::Server };
         self.levers = Levers { lighting, ..levers };
-        self.session.lighting = lighting;
         if self.reproject && levers.fill == Fill::TwoFrame {
             self.governor.offer_fill();
         }
