@@ -30,6 +30,10 @@ enum Command {
     Render(cmd::render::Args),
     /// The render server: renders 2.5D frame pairs for clients over TCP.
     Serve(cmd::serve::Args),
+    /// Lists the render servers and managers announced on mDNS.
+    Servers(cmd::resources::ServersArgs),
+    /// The resource manager: pairs clients with free servers, and queues them when none is.
+    Manager(cmd::resources::ManagerArgs),
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
@@ -48,6 +52,8 @@ fn main() {
         Command::View(a) => cmd::demo::view(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Serve(a) => cmd::serve::run(a),
+        Command::Servers(a) => cmd::resources::servers(a),
+        Command::Manager(a) => cmd::resources::manager(a),
         Command::Eval(e) => cmd::eval::run(e),
         Command::Bench(b) => cmd::bench::run(b),
     };

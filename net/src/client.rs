@@ -7,19 +7,38 @@ use crate::codec::{self, CodecError};
 use crate::link::{self, LinkParams};
 use crate::slot::{FramePair, FrameSlot};
 use crate::wire::{
-    self, ErrorMsg, FramePairHeader, Hello, Kind, Message, RenderRequest, SelectScene, SetTransferFunction, Welcome,
+    self, AssignRequest, Assigned, ErrorMsg, FramePairHeader, Hello, Kind, Lost, Message, Queued, RenderRequest,
+    SelectScene, SetTransferFunction, Welcome,
 };
 use reprojection::Frame25D;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::net::TcpStream;
 use tokio::sync::watch;
 
+/// Where sessions come from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Endpoint {
+    Server(SocketAddr),
+    /// A [`crate::manager`], asked for a server offering the scene (and backend) before every
+    /// session.
+    Manager { addr: SocketAddr, backend: Option<String> },
+}
+
+impl std::fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Endpoint::Server(a) => write!(f, "{a}"),
+            Endpoint::Manager { addr, .. } => write!(f, "manager {addr}"),
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct ClientConfig {
-    pub addr: SocketAddr,
+    pub endpoint: Endpoint,
     pub token: Option<String>,
     pub name: String,
     /// Simulated link towards the server (requests).
@@ -37,8 +56,12 @@ pub struct ClientConfig {
 
 impl ClientConfig {
     pub fn new(addr: SocketAddr) -> Self {
+        Self::to(Endpoint::Server(addr))
+    }
+
+    pub fn to(endpoint: Endpoint) -> Self {
         Self {
-            addr,
+            endpoint,
             token: None,
             name: "voxwarp-client".into(),
             uplink: LinkParams::NONE,
@@ -66,6 +89,13 @@ pub struct ClientStats {
     /// Scenes the server offered in its last Welcome.
     pub scenes: Mutex<Vec<String>>,
     pub last_error: Mutex<Option<String>>,
+    /// Through a manager: the place in its queue (0 when not waiting), and how often a server
+    /// was assigned, or lost while in use.
+    pub queue_position: AtomicU32,
+    pub assignments: AtomicU64,
+    pub servers_lost: AtomicU64,
+    /// The server of the current session.
+    pub server: Mutex<Option<SocketAddr>>,
 }
 
 pub struct Client {
@@ -96,6 +126,10 @@ pub enum SessionError {
     BlobSize { want: usize, got: usize },
     #[error("connect: {0}")]
     Connect(std::io::Error),
+    #[error("connect to the manager: {0}")]
+    Manager(std::io::Error),
+    #[error("the manager says server {server} is gone: {reason}")]
+    Lost { server: String, reason: String },
     #[error("frame of {0}x{1} is larger than any viewport")]
     FrameSize(u32, u32),
     #[error("a frame pair needs 1 or 2 eyes, this one has {0}")]
@@ -178,10 +212,18 @@ async fn run(
     let mut backoff = cfg.backoff_min;
     loop {
         let started = Instant::now();
-        let result = session(&cfg, &mut pose, &mut tf, &links, &slot, &stats, epoch).await;
+        let result = match &cfg.endpoint {
+            Endpoint::Server(addr) => session(*addr, &cfg, &mut pose, &mut tf, &links, &slot, &stats, epoch).await,
+            Endpoint::Manager { addr, backend } => {
+                managed(*addr, backend, &cfg, &mut pose, &mut tf, &links, &slot, &stats, epoch).await
+            }
+        };
         stats.connected.store(false, Ordering::Relaxed);
+        if let Ok(mut s) = stats.server.lock() {
+            *s = None;
+        }
         if let Err(e) = &result {
-            tracing::debug!("session with {} ended: {e}", cfg.addr);
+            tracing::debug!("session with {} ended: {e}", cfg.endpoint);
             if let Ok(mut l) = stats.last_error.lock() {
                 *l = Some(e.to_string());
             }
@@ -196,7 +238,12 @@ async fn run(
     }
 }
 
-async fn session(
+/// A session with the server a manager assigns; the manager connection stays open while it
+/// lasts, which holds the server.
+#[allow(clippy::too_many_arguments)]
+async fn managed(
+    manager: SocketAddr,
+    backend: &Option<String>,
     cfg: &ClientConfig,
     pose: &mut watch::Receiver<Option<RenderRequest>>,
     tf: &mut watch::Receiver<Option<String>>,
@@ -205,7 +252,70 @@ async fn session(
     stats: &Arc<ClientStats>,
     epoch: Instant,
 ) -> Result<(), SessionError> {
-    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(cfg.addr))
+    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(manager))
+        .await
+        .map_err(|_| SessionError::Manager(std::io::ErrorKind::TimedOut.into()))?
+        .map_err(SessionError::Manager)?;
+    let _ = sock.set_nodelay(true);
+    let (mut rd, mut wr) = sock.into_split();
+    let ask = AssignRequest { client: cfg.name.clone(), volume: cfg.scene.clone(), backend: backend.clone() };
+    wire::write_message(&mut wr, &Message::new(Kind::Assign, &ask, Vec::new())).await?;
+    let assigned = loop {
+        let m = wire::read_message(&mut rd).await?;
+        match m.kind {
+            Kind::Queued => {
+                let q: Queued = m.decode()?;
+                tracing::info!("waiting for a server, place {}: {}", q.position, q.reason);
+                stats.queue_position.store(q.position, Ordering::Relaxed);
+                if let Ok(mut l) = stats.last_error.lock() {
+                    *l = Some(format!("queued at place {}: {}", q.position, q.reason));
+                }
+            }
+            Kind::Assigned => break m.decode::<Assigned>()?,
+            Kind::Error => return Err(SessionError::Server(m.decode::<ErrorMsg>()?.message)),
+            other => return Err(SessionError::Server(format!("unexpected {other:?} from the manager"))),
+        }
+    };
+    stats.queue_position.store(0, Ordering::Relaxed);
+    stats.assignments.fetch_add(1, Ordering::Relaxed);
+    tracing::info!("the manager assigned {} at {}", assigned.server, assigned.addr);
+    let lost = async {
+        loop {
+            match wire::read_message(&mut rd).await {
+                Ok(m) if m.kind == Kind::Lost => {
+                    let l: Lost = m.decode()?;
+                    stats.servers_lost.fetch_add(1, Ordering::Relaxed);
+                    return Err(SessionError::Lost { server: l.server, reason: l.reason });
+                }
+                Ok(m) => return Err(SessionError::Server(format!("unexpected {:?} from the manager", m.kind))),
+                Err(e) => return Err(e.into()),
+            }
+        }
+    };
+    let r = tokio::select! {
+        r = session(assigned.addr, cfg, pose, tf, links, slot, stats, epoch) => r,
+        r = lost => r,
+    };
+    let _ = tokio::time::timeout(
+        Duration::from_millis(200),
+        wire::write_message(&mut wr, &Message::new(Kind::Bye, &(), Vec::new())),
+    )
+    .await;
+    r
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn session(
+    addr: SocketAddr,
+    cfg: &ClientConfig,
+    pose: &mut watch::Receiver<Option<RenderRequest>>,
+    tf: &mut watch::Receiver<Option<String>>,
+    links: &Links,
+    slot: &Arc<FrameSlot>,
+    stats: &Arc<ClientStats>,
+    epoch: Instant,
+) -> Result<(), SessionError> {
+    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(addr))
         .await
         .map_err(|_| SessionError::Connect(std::io::ErrorKind::TimedOut.into()))?
         .map_err(SessionError::Connect)?;
@@ -232,6 +342,9 @@ async fn session(
     }
     stats.connected.store(true, Ordering::Relaxed);
     stats.connects.fetch_add(1, Ordering::Relaxed);
+    if let Ok(mut s) = stats.server.lock() {
+        *s = Some(addr);
+    }
     // After a reconnect, resend the transfer function and the newest pose at once.
     pose.mark_changed();
     tf.mark_changed();
@@ -307,7 +420,7 @@ async fn session(
                 // A bad pair is refused alone: the display keeps the last good one, and the
                 // session goes on (framing errors, which lose sync, end it in the reader).
                 Err(e) => {
-                    tracing::warn!("{}: refused a frame pair: {e}", cfg.addr);
+                    tracing::warn!("{addr}: refused a frame pair: {e}");
                     stats.pairs_refused.fetch_add(1, Ordering::Relaxed);
                     if let Ok(mut l) = stats.last_refusal.lock() {
                         *l = Some(e.to_string());

@@ -10,24 +10,25 @@
 use crate::codec;
 use crate::wire::{
     self, ColorCodec, DepthCodec, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message, RenderRequest,
-    SelectScene, SetTransferFunction, Welcome, WireError,
+    SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
 };
 pub use reprojection::Catalog;
 use reprojection::{Camera, Frame25D, FrameSource};
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
 use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{Semaphore, mpsc, watch};
 
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
     pub bind: SocketAddr,
     /// Required when `bind` is not a loopback address.
     pub token: Option<String>,
+    /// Empty: `voxwarp@HOST:PORT`, with the port bound.
     pub name: String,
     pub handshake_timeout: Duration,
     /// A client that takes longer than this to accept one frame pair is cut off.
@@ -39,6 +40,14 @@ pub struct ServerConfig {
     /// Makes this server slower by this fraction of each render's time (0: as fast as it is),
     /// to test a display against servers of unequal speed.
     pub slowdown: f64,
+    /// Sessions past the handshake; one more is refused with a message.
+    pub max_clients: u32,
+    /// Frame pairs rendered at once, over all sessions. Sessions queue for these turns in
+    /// order (a fair semaphore), so none starves. One per core: measured here (2 cores, 16
+    /// clients, small frames) 1 turn gave 25 % fewer pairs than 2, and 64 no more than 2.
+    pub render_turns: usize,
+    /// What Status and the mDNS announcement say the backend is: `cpu`, `gpu`, `mpi`.
+    pub backend: String,
 }
 
 impl Default for ServerConfig {
@@ -53,6 +62,9 @@ impl Default for ServerConfig {
             depth_codec: DepthCodec::PredictSnappy,
             max_viewport: 8192,
             slowdown: 0.0,
+            max_clients: 16,
+            render_turns: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            backend: "cpu".into(),
         }
     }
 }
@@ -87,6 +99,10 @@ pub struct ServerStats {
     pub requests_merged: AtomicU64,
     pub clients_accepted: AtomicU64,
     pub clients_dropped: AtomicU64,
+    /// Refused because the server was full.
+    pub clients_refused: AtomicU64,
+    /// Sessions past the handshake now.
+    pub clients: AtomicU32,
     spans: Mutex<Vec<Span>>,
 }
 
@@ -110,6 +126,7 @@ impl ServerStats {
 
 pub struct Server {
     addr: SocketAddr,
+    name: String,
     stats: Arc<ServerStats>,
     stop: watch::Sender<bool>,
     task: tokio::task::JoinHandle<()>,
@@ -125,6 +142,12 @@ impl Server {
         let addr = listener.local_addr().map_err(|e| ServerError::Bind(cfg.bind, e))?;
         let stats = Arc::new(ServerStats::default());
         let (stop, stop_rx) = watch::channel(false);
+        let turns = Arc::new(Semaphore::new(cfg.render_turns.max(1)));
+        let mut cfg = cfg;
+        if cfg.name.is_empty() {
+            cfg.name = format!("voxwarp@{}:{}", crate::discovery::host_name(), addr.port());
+        }
+        let name = cfg.name.clone();
         let cfg = Arc::new(cfg);
         let st = stats.clone();
         let task = tokio::spawn(async move {
@@ -136,9 +159,10 @@ impl Server {
                         Ok((sock, peer)) => {
                             st.clients_accepted.fetch_add(1, Ordering::Relaxed);
                             let (cfg, catalog, st, stop_rx) = (cfg.clone(), catalog.clone(), st.clone(), stop_rx.clone());
+                            let turns = turns.clone();
                             tokio::spawn(async move {
                                 let _ = sock.set_nodelay(true);
-                                let result = serve_client(sock, &cfg, catalog, &st, stop_rx).await;
+                                let result = serve_client(sock, &cfg, catalog, &st, turns, stop_rx).await;
                                 match result {
                                     Ok(()) => tracing::info!("{peer}: session ended"),
                                     Err(reason) => {
@@ -154,11 +178,16 @@ impl Server {
             }
         });
         tracing::info!("serving on {addr}");
-        Ok(Server { addr, stats, stop, task })
+        Ok(Server { addr, name, stats, stop, task })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// What Welcome, Status and the announcement call this server.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     pub fn stats(&self) -> &Arc<ServerStats> {
@@ -175,6 +204,34 @@ impl Server {
 async fn send_error(w: &mut OwnedWriteHalf, message: &str) {
     let m = Message::new(Kind::Error, &ErrorMsg { message: message.into() }, Vec::new());
     let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(w, &m)).await;
+}
+
+/// A session's place among `max_clients`; given back on drop.
+struct Seat(Arc<ServerStats>);
+
+impl Seat {
+    fn take(stats: &Arc<ServerStats>, max: u32) -> Option<Seat> {
+        stats.clients.fetch_update(Ordering::AcqRel, Ordering::Acquire, |c| (c < max).then_some(c + 1)).ok()?;
+        Some(Seat(stats.clone()))
+    }
+}
+
+impl Drop for Seat {
+    fn drop(&mut self) {
+        self.0.clients.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+fn status(cfg: &ServerConfig, catalog: &dyn Catalog, stats: &ServerStats) -> ServerStatus {
+    ServerStatus {
+        server: cfg.name.clone(),
+        backend: cfg.backend.clone(),
+        volumes: catalog.scenes(),
+        clients: stats.clients.load(Ordering::Acquire),
+        max_clients: cfg.max_clients,
+        token: cfg.token.is_some(),
+        tls: false,
+    }
 }
 
 struct Current {
@@ -195,6 +252,7 @@ async fn serve_client(
     cfg: &ServerConfig,
     catalog: Arc<dyn Catalog>,
     stats: &Arc<ServerStats>,
+    turns: Arc<Semaphore>,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), String> {
     let (mut rd, mut wr) = sock.into_split();
@@ -204,6 +262,11 @@ async fn serve_client(
         Ok(Err(e)) => return Err(format!("bad handshake: {e}")),
         Ok(Ok(m)) => m,
     };
+    if first.kind == Kind::Status {
+        let m = Message::new(Kind::StatusReply, &status(cfg, catalog.as_ref(), stats), Vec::new());
+        let _ = tokio::time::timeout(cfg.write_timeout, wire::write_message(&mut wr, &m)).await;
+        return Ok(());
+    }
     let hello: Hello = match first.expect(Kind::Hello) {
         Ok(h) => h,
         Err(e) => {
@@ -223,6 +286,15 @@ async fn serve_client(
             return Err("wrong or missing token".into());
         }
     }
+    let Some(_seat) = Seat::take(stats, cfg.max_clients) else {
+        stats.clients_refused.fetch_add(1, Ordering::Relaxed);
+        let msg = format!(
+            "server full: {} clients is its --max-clients; try again later, or connect through a manager, which queues",
+            cfg.max_clients
+        );
+        send_error(&mut wr, &msg).await;
+        return Err(msg);
+    };
     let (scene, tf) = catalog.default_scene();
     let source = {
         let (c, s, t) = (catalog.clone(), scene.clone(), tf.clone());
@@ -240,7 +312,7 @@ async fn serve_client(
     let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
 
     let reader = tokio::spawn(read_loop(rd, cfg.max_viewport, catalog, current.clone(), req_tx, pending.clone()));
-    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone(), cfg.slowdown));
+    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone(), turns, cfg.slowdown));
     let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), stats.clone()));
     let (reader_abort, render_abort, sender_abort) =
         (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
@@ -328,9 +400,13 @@ async fn render_loop(
     out_tx: mpsc::Sender<Rendered>,
     pending: Arc<AtomicU64>,
     stats: Arc<ServerStats>,
+    turns: Arc<Semaphore>,
     slowdown: f64,
 ) {
     while req_rx.changed().await.is_ok() {
+        // Wait for this session's turn first, so the request rendered is the newest one when
+        // the turn comes.
+        let Ok(turn) = turns.clone().acquire_owned().await else { return };
         let Some(req) = req_rx.borrow_and_update().clone() else { continue };
         let merged = pending.swap(0, Ordering::Relaxed).saturating_sub(1);
         stats.requests_merged.fetch_add(merged, Ordering::Relaxed);
@@ -351,6 +427,7 @@ async fn render_loop(
                 .collect::<Result<Vec<_>, String>>()
         })
         .await;
+        drop(turn);
         let frames = match frames {
             Ok(Ok(f)) => f,
             // The request is dropped, the client keeps its last pair and asks again.

@@ -22,12 +22,38 @@ pub enum Kind {
     FramePair = 6,
     Error = 7,
     Bye = 8,
+    /// Before Hello, instead of it: what the server offers and how busy it is.
+    Status = 9,
+    StatusReply = 10,
+    /// Client → manager: a server, please.
+    Assign = 11,
+    /// Manager → client: none free yet; you wait at this place.
+    Queued = 12,
+    /// Manager → client: this server is yours while this connection stays open.
+    Assigned = 13,
+    /// Manager → client: your server went away; send Assign again for another.
+    Lost = 14,
 }
 
 impl Kind {
     fn from_u8(b: u8) -> Option<Self> {
         use Kind::*;
-        [Hello, Welcome, SelectScene, SetTransferFunction, RenderRequest, FramePair, Error, Bye]
+        [
+            Hello,
+            Welcome,
+            SelectScene,
+            SetTransferFunction,
+            RenderRequest,
+            FramePair,
+            Error,
+            Bye,
+            Status,
+            StatusReply,
+            Assign,
+            Queued,
+            Assigned,
+            Lost,
+        ]
             .into_iter()
             .find(|k| *k as u8 == b)
     }
@@ -46,6 +72,51 @@ pub struct Welcome {
     pub version: u32,
     pub server: String,
     pub scenes: Vec<String>,
+}
+
+/// A server's answer to [`Kind::Status`]. It says no more than its mDNS announcement, so it is
+/// answered before the token is checked; the manager polls it, which doubles as a health check.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ServerStatus {
+    pub server: String,
+    /// `cpu`, `gpu` or `mpi`.
+    pub backend: String,
+    pub volumes: Vec<String>,
+    /// Sessions past the handshake now.
+    pub clients: u32,
+    pub max_clients: u32,
+    pub token: bool,
+    pub tls: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AssignRequest {
+    pub client: String,
+    /// A volume the server must offer; any server when absent.
+    #[serde(default)]
+    pub volume: Option<String>,
+    /// `cpu`, `gpu` or `mpi`; any when absent.
+    #[serde(default)]
+    pub backend: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Queued {
+    /// 1 = next.
+    pub position: u32,
+    pub reason: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Assigned {
+    pub server: String,
+    pub addr: std::net::SocketAddr,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Lost {
+    pub server: String,
+    pub reason: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -150,8 +221,8 @@ pub struct Message {
 pub enum WireError {
     #[error("connection: {0}")]
     Io(#[from] std::io::Error),
-    #[error("message of {0} bytes exceeds the limit of {MAX_MESSAGE}")]
-    TooLarge(usize),
+    #[error("message of {len} bytes exceeds the limit of {max}")]
+    TooLarge { len: usize, max: usize },
     #[error("message of {0} bytes is too short")]
     TooShort(usize),
     #[error("unknown message kind {0}")]
@@ -198,7 +269,7 @@ impl Message {
 pub async fn write_message<W: AsyncWrite + Unpin>(w: &mut W, m: &Message) -> Result<(), WireError> {
     let bytes = m.to_bytes();
     if bytes.len() - 4 > MAX_MESSAGE {
-        return Err(WireError::TooLarge(bytes.len() - 4));
+        return Err(WireError::TooLarge { len: bytes.len() - 4, max: MAX_MESSAGE });
     }
     w.write_all(&bytes).await?;
     w.flush().await?;
@@ -207,6 +278,11 @@ pub async fn write_message<W: AsyncWrite + Unpin>(w: &mut W, m: &Message) -> Res
 
 /// Reads one message; the length is checked before anything is allocated.
 pub async fn read_message<R: AsyncRead + Unpin>(r: &mut R) -> Result<Message, WireError> {
+    read_message_limited(r, MAX_MESSAGE).await
+}
+
+/// [`read_message`] with a tighter cap, for peers that have no business sending much.
+pub async fn read_message_limited<R: AsyncRead + Unpin>(r: &mut R, max: usize) -> Result<Message, WireError> {
     let mut len = [0u8; 4];
     match r.read_exact(&mut len).await {
         Ok(_) => {}
@@ -214,8 +290,8 @@ pub async fn read_message<R: AsyncRead + Unpin>(r: &mut R) -> Result<Message, Wi
         Err(e) => return Err(e.into()),
     }
     let len = u32::from_le_bytes(len) as usize;
-    if len > MAX_MESSAGE {
-        return Err(WireError::TooLarge(len));
+    if len > max.min(MAX_MESSAGE) {
+        return Err(WireError::TooLarge { len, max: max.min(MAX_MESSAGE) });
     }
     if len < 5 {
         return Err(WireError::TooShort(len));

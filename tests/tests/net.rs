@@ -156,7 +156,7 @@ async fn malformed_clients_are_cut_off_alone() {
     let mut ts = 0u64;
     let mut tick = |c: &Client| {
         ts += 1;
-        c.request(stereo(ts, 48));
+        c.request(stereo(ts, 256));
     };
     tick(&good);
     wait_until("the good client's first pair", 20, || good.stats().pairs_received.load(Ordering::Relaxed) >= 1).await;
@@ -303,5 +303,64 @@ async fn clients_can_only_select_offered_scenes() {
     client.request(stereo(5, 32));
     wait_until("a pair of the default scene", 20, || client.slot().latest().is_some()).await;
     assert_eq!(client.stats().connects.load(Ordering::Relaxed), 1);
+    srv.shutdown().await;
+}
+
+/// Pairs each of `n` clients gets in `secs`, all keeping a new request waiting at all times.
+async fn pairs_per_client(srv: &Server, n: usize, secs: f64) -> Vec<u64> {
+    let clients: Vec<Client> = (0..n).map(|_| Client::spawn(ClientConfig::new(srv.local_addr()))).collect();
+    wait_until("every client connected", 20, || clients.iter().all(|c| c.stats().connected.load(Ordering::Relaxed)))
+        .await;
+    let start = Instant::now();
+    let mut ts = 0;
+    while start.elapsed().as_secs_f64() < secs {
+        ts += 1;
+        for c in &clients {
+            c.request(stereo(ts, 256));
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    clients.iter().map(|c| c.stats().pairs_received.load(Ordering::Relaxed)).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_take_fair_turns_on_the_render_pool() {
+    let srv = server(ServerConfig::default()).await;
+    let mut got = pairs_per_client(&srv, 16, 4.0).await;
+    got.sort();
+    let (slowest, median) = (got[0], got[got.len() / 2]);
+    eprintln!("pairs per client in 4 s, sorted: {got:?}");
+    // Issue 17's target: the slowest client gets at least half the median client's rate.
+    // The server must be the bottleneck (each client asks 200 times a second), or this
+    // shows nothing.
+    assert!(median >= 4 && median < 400, "too few frames to judge, or an idle server: {got:?}");
+    assert!(2 * slowest >= median, "a client starves: {got:?}");
+    srv.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_server_refuses_with_a_message_and_status_counts_its_clients() {
+    let srv = server(ServerConfig { max_clients: 2, ..ServerConfig::default() }).await;
+    let status = || net::manager::probe(srv.local_addr(), Duration::from_secs(2));
+    let s = status().await.unwrap();
+    assert_eq!((s.clients, s.max_clients, s.backend.as_str(), s.token), (0, 2, "cpu", false));
+    assert_eq!(s.volumes, ["builtin:sphere:32", "builtin:marschner-lobb:32"]);
+    let a = Client::spawn(ClientConfig::new(srv.local_addr()));
+    let b = Client::spawn(ClientConfig::new(srv.local_addr()));
+    wait_until("two sessions", 10, || srv.stats().clients.load(Ordering::Relaxed) == 2).await;
+    assert_eq!(status().await.unwrap().clients, 2);
+    let c = Client::spawn(ClientConfig { backoff_max: Duration::from_millis(100), ..ClientConfig::new(srv.local_addr()) });
+    wait_until("the third refused", 10, || srv.stats().clients_refused.load(Ordering::Relaxed) >= 1).await;
+    let why = || c.stats().last_error.lock().unwrap().clone().unwrap_or_default();
+    wait_until("the refusal reported", 10, || why().contains("server full")).await;
+    assert!(why().contains("--max-clients"), "{}", why());
+    assert!(!c.stats().connected.load(Ordering::Relaxed));
+    // A seat comes free: the third gets in on its next try.
+    drop(a);
+    wait_until("the third admitted", 10, || c.stats().connected.load(Ordering::Relaxed)).await;
+    c.request(stereo(1, 32));
+    wait_until("its frames", 20, || c.slot().latest().is_some()).await;
+    assert_eq!(srv.stats().clients.load(Ordering::Relaxed), 2);
+    drop((b, c));
     srv.shutdown().await;
 }

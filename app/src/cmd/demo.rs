@@ -187,9 +187,9 @@ impl DisplayArgs {
         }
     }
 
-    fn client_config(&self, addr: std::net::SocketAddr) -> ClientConfig {
+    fn client_config(&self, endpoint: net::client::Endpoint) -> ClientConfig {
         let link = self.link();
-        ClientConfig { uplink: link, downlink: link, ..ClientConfig::new(addr) }
+        ClientConfig { uplink: link, downlink: link, ..ClientConfig::to(endpoint) }
     }
 
     fn display_threads(&self) -> usize {
@@ -397,7 +397,7 @@ impl Local {
             // Each eye's link jitters on its own.
             (0..n as u64)
                 .zip(&servers)
-                .map(|(k, s)| Client::spawn(ClientConfig { link_seed: 1 + 2 * k, ..d.client_config(s.local_addr()) }))
+                .map(|(k, s)| Client::spawn(ClientConfig { link_seed: 1 + 2 * k, ..d.client_config(net::client::Endpoint::Server(s.local_addr())) }))
                 .collect()
         };
         Ok(Self { servers, clients, server_rt, _client_rt: client_rt })
@@ -484,9 +484,19 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
 
 #[derive(clap::Args)]
 pub struct ViewArgs {
-    /// The render server, e.g. 127.0.0.1:7420.
+    /// The render server (e.g. 127.0.0.1:7420), a manager (manager:ADDR), or auto: a manager
+    /// or server found on mDNS.
     #[arg(long)]
-    pub connect: String,
+    pub connect: super::resources::Connect,
+    /// The discovery pool for --connect auto.
+    #[arg(long, default_value = net::discovery::DEFAULT_POOL)]
+    pub pool: String,
+    /// How long --connect auto listens for announcements, in seconds.
+    #[arg(long, default_value_t = 3.0)]
+    pub discover_s: f64,
+    /// Ask the manager (or auto) for a server with this backend: cpu, gpu or mpi.
+    #[arg(long, value_parser = ["cpu", "gpu", "mpi"])]
+    pub server_backend: Option<String>,
     #[command(flatten)]
     pub display: DisplayArgs,
     /// Token the server asks for.
@@ -504,13 +514,18 @@ pub struct ViewArgs {
 
 pub fn view(a: ViewArgs) -> Result<()> {
     a.display.headless_options()?;
-    use std::net::ToSocketAddrs;
-    let addr = a
-        .connect
-        .to_socket_addrs()
-        .with_context(|| format!("--connect {}", a.connect))?
-        .next()
-        .with_context(|| format!("--connect {}: no address", a.connect))?;
+    anyhow::ensure!(
+        a.discover_s.is_finite() && (0.0..=600.0).contains(&a.discover_s),
+        "--discover-s {}: must be 0 to 600 seconds",
+        a.discover_s
+    );
+    let endpoint = super::resources::endpoint(
+        &a.connect,
+        &a.pool,
+        a.scene.as_deref(),
+        a.server_backend.as_deref(),
+        std::time::Duration::from_secs_f64(a.discover_s),
+    )?;
     let truth = match &a.volume {
         Some(v) => {
             let c = VolumeCatalog::new(
@@ -535,7 +550,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
             token: a.token.clone(),
             scene: a.scene.clone(),
             tf: Some(a.tf.clone()),
-            ..a.display.client_config(addr)
+            ..a.display.client_config(endpoint)
         })
     };
     let stats = client.stats().clone();

@@ -8,4 +8,5 @@ pub mod demo;
 pub mod eval;
 pub mod eval_latency;
 pub mod render;
+pub mod resources;
 pub mod serve;

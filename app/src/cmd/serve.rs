@@ -1,7 +1,8 @@
 //! `voxwarp serve`: the render server.
 
-use super::common::{BackendArgs, RayArgs};
+use super::common::{BackendArg, BackendArgs, RayArgs};
 use anyhow::{Context, Result};
+use net::discovery::{self, Announcement, Announcer};
 use net::server::{Server, ServerConfig};
 use render_backend::catalog::VolumeCatalog;
 use std::net::SocketAddr;
@@ -26,11 +27,24 @@ pub struct Args {
     /// Shared secret clients must present; compared in constant time. Required off loopback.
     #[arg(long)]
     pub token: Option<String>,
+    /// Sessions served at once; one more is refused with a message (a manager queues them).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub max_clients: u32,
+    /// The name clients and `voxwarp servers` see (default: voxwarp@HOST:PORT).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The discovery pool this server announces itself in on mDNS.
+    #[arg(long, default_value = discovery::DEFAULT_POOL)]
+    pub pool: String,
+    /// Do not announce this server on mDNS.
+    #[arg(long)]
+    pub no_announce: bool,
     #[command(flatten)]
     pub backend: BackendArgs,
     #[command(flatten)]
     pub ray: RayArgs,
 }
+
 
 pub fn run(a: Args) -> Result<()> {
     let kind = a.backend.kind()?;
@@ -41,12 +55,56 @@ pub fn run(a: Args) -> Result<()> {
     let catalog = Arc::new(VolumeCatalog::new(a.volume.clone(), a.data_dir.clone(), a.tf.clone(), settings, kind));
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
-        let cfg = ServerConfig { bind: a.bind, token: a.token.clone(), ..ServerConfig::default() };
+        let backend = match a.backend.backend {
+            BackendArg::Gpu => "gpu",
+            BackendArg::Cpu | BackendArg::Reference => "cpu",
+        };
+        let scenes = net::server::Catalog::scenes(catalog.as_ref());
+        let cfg = ServerConfig {
+            bind: a.bind,
+            token: a.token.clone(),
+            name: a.name.clone().unwrap_or_default(),
+            max_clients: a.max_clients,
+            backend: backend.into(),
+            ..ServerConfig::default()
+        };
         let server = Server::start(cfg, catalog).await?;
-        println!("voxwarp serve: listening on {} (volumes: {})", server.local_addr(), a.volume.join(", "));
-        tokio::signal::ctrl_c().await?;
+        let addr = server.local_addr();
+        let name = server.name().to_string();
+        println!("voxwarp serve: listening on {addr} (volumes: {})", a.volume.join(", "));
+        let announcement = Announcement {
+            name,
+            addr: addr.ip(),
+            port: addr.port(),
+            backend: backend.into(),
+            ranks: None,
+            volumes: scenes,
+            more_volumes: 0,
+            token: a.token.is_some(),
+            tls: false,
+            max_clients: Some(a.max_clients),
+            pool: a.pool.clone(),
+        };
+        // Discovery is a convenience: a server that cannot announce still serves.
+        let _announcer = if a.no_announce {
+            None
+        } else {
+            Announcer::start(discovery::SERVER_TYPE, &announcement)
+                .inspect_err(|e| tracing::warn!("not announced: {e}"))
+                .ok()
+        };
+        shutdown_signal().await?;
         println!("shutting down");
         server.shutdown().await;
         Ok(())
     })
+}
+
+/// Ctrl-C or SIGTERM: either ends a server cleanly, so its mDNS goodbye goes out.
+pub async fn shutdown_signal() -> std::io::Result<()> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    tokio::select! {
+        r = tokio::signal::ctrl_c() => r,
+        _ = term.recv() => Ok(()),
+    }
 }
