@@ -293,13 +293,15 @@ impl Live {
 
     fn handle(&mut self, ev: ServiceEvent) -> Option<Discovered> {
         match ev {
+            // Another pool's announcements are none of this browser's business, good or bad.
+            ServiceEvent::ServiceResolved(r)
+                if r.txt_properties.get_property_val_str("pool").unwrap_or(DEFAULT_POOL) != self.pool =>
+            {
+                None
+            }
             ServiceEvent::ServiceResolved(r) => match parse(&r) {
                 Err(e) => {
                     tracing::warn!("mDNS: ignored {e}");
-                    None
-                }
-                Ok(a) if a.pool != self.pool => {
-                    tracing::debug!("mDNS: {} is in pool {}, not {}", a.name, a.pool, self.pool);
                     None
                 }
                 Ok(a) => match self.map.get(&a.name) {

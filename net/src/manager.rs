@@ -89,9 +89,9 @@ impl Manager {
         let listener = TcpListener::bind(cfg.bind).await.map_err(|e| ManagerError::Bind(cfg.bind, e))?;
         let addr = listener.local_addr().map_err(|e| ManagerError::Bind(cfg.bind, e))?;
         let stats = Arc::new(ManagerStats::default());
-        let pool = Arc::new(Mutex::new(Pool::new(&cfg.servers, stats.clone())));
-        let (stop, stop_rx) = watch::channel(false);
         let wake = Arc::new(Notify::new());
+        let pool = Arc::new(Mutex::new(Pool::new(&cfg.servers, stats.clone(), wake.clone())));
+        let (stop, stop_rx) = watch::channel(false);
         let mut tasks = vec![
             tokio::spawn(accept_loop(listener, pool.clone(), cfg.request_timeout, stop_rx.clone())),
             tokio::spawn(poll_loop(pool.clone(), cfg.poll, cfg.probe_timeout, wake.clone(), stop_rx.clone())),
@@ -166,10 +166,12 @@ struct Pool {
     sessions: HashMap<u64, (SocketAddr, mpsc::UnboundedSender<Event>)>,
     next_id: u64,
     stats: Arc<ManagerStats>,
+    /// Asks the poller for fresh statuses now.
+    wake: Arc<Notify>,
 }
 
 impl Pool {
-    fn new(fixed: &[SocketAddr], stats: Arc<ManagerStats>) -> Pool {
+    fn new(fixed: &[SocketAddr], stats: Arc<ManagerStats>, wake: Arc<Notify>) -> Pool {
         Pool {
             fixed: fixed.to_vec(),
             announced: HashMap::new(),
@@ -178,6 +180,7 @@ impl Pool {
             sessions: HashMap::new(),
             next_id: 1,
             stats,
+            wake,
         }
     }
 
@@ -203,9 +206,10 @@ impl Pool {
         if let Some((addr, _)) = self.sessions.remove(&id) {
             if let Some(s) = self.servers.get_mut(&addr) {
                 s.assigned.retain(|c| *c != id);
-                // Its session there ends with it; the next poll confirms the count.
-                s.status.clients = s.status.clients.saturating_sub(1);
             }
+            // The seat is given again only once the server itself says it is free: a client
+            // also leaves because its server died, and that server must not get the next one.
+            self.wake.notify_one();
         }
         self.dispatch();
     }
@@ -514,7 +518,7 @@ mod tests {
 
     #[test]
     fn the_queue_is_served_in_order_and_a_waiter_nothing_fits_holds_up_nobody() {
-        let mut p = Pool::new(&[], Arc::new(ManagerStats::default()));
+        let mut p = Pool::new(&[], Arc::new(ManagerStats::default()), Arc::new(Notify::new()));
         let (a, b): (SocketAddr, SocketAddr) = ("127.0.0.1:1".parse().unwrap(), "127.0.0.1:2".parse().unwrap());
         p.server_up(a, status("a", &["x"], 0, 1));
         let mut rx: Vec<_> = (0..3).map(|_| mpsc::unbounded_channel()).collect();
@@ -531,8 +535,11 @@ mod tests {
         p.server_up(b, status("b", &["x", "y"], 0, 1));
         assert!(matches!(last(&mut rx[0].1), Some(Event::Assigned(s)) if s.addr == b));
         assert!(matches!(last(&mut rx[2].1), Some(Event::Queued(q)) if q.position == 1), "it moved up");
-        // The client on a leaves: the third gets a at once.
+        // The client on a leaves: the third gets a as soon as a confirms it is free.
+        p.server_up(a, status("a", &["x"], 1, 1));
         p.release(ids[1]);
+        assert!(last(&mut rx[2].1).is_none(), "a still counts the client that left");
+        p.server_up(a, status("a", &["x"], 0, 1));
         assert!(matches!(last(&mut rx[2].1), Some(Event::Assigned(s)) if s.addr == a));
         // b dies: its client is told, and the pool forgets b.
         p.server_failed(b, true, "refused");
@@ -543,7 +550,7 @@ mod tests {
 
     #[test]
     fn clients_the_server_counts_itself_take_places_too_and_timeouts_need_three_strikes() {
-        let mut p = Pool::new(&[], Arc::new(ManagerStats::default()));
+        let mut p = Pool::new(&[], Arc::new(ManagerStats::default()), Arc::new(Notify::new()));
         let a: SocketAddr = "127.0.0.1:1".parse().unwrap();
         p.server_up(a, status("a", &["x"], 2, 2));
         let (tx, mut rx) = mpsc::unbounded_channel();
