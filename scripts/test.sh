@@ -14,6 +14,7 @@ packages=(
   openxr-layer-corevalidation  # XR_APILAYER_LUNARG_core_validation, for the validation test
   vulkan-validationlayers      # VK_LAYER_KHRONOS_validation, for the validation tests
   libxkbcommon-x11-0 libxcursor1 libxrandr2 libxi6  # what winit opens on X11
+  iproute2            # ip: multicast on loopback for the mDNS tests
 )
 missing=()
 for p in "${packages[@]}"; do
@@ -24,6 +25,13 @@ if ((${#missing[@]})); then
   sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
   $sudo apt-get update -qq >/dev/null
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# The discovery tests (app/tests/resources.rs) run real mDNS on this machine. Loopback carries
+# no multicast unless told to; a machine with another multicast interface would do as well.
+if ! ip link show lo | grep -q MULTICAST; then
+  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo ip link set lo multicast on || echo "scripts/test.sh: could not turn on multicast on lo; the mDNS tests need it"
 fi
 
 # A private runtime folder quiets lavapipe's warning about a missing XDG_RUNTIME_DIR.

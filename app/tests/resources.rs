@@ -173,7 +173,7 @@ fn bad_announcements_are_ignored_with_a_log_line() {
 
 fn mono(ts: u64) -> RenderRequest {
     let vp = Viewport::new(48, 48);
-    let c = Camera::orbit(0.87, ts as f64 * 0.5, 10.0, 0.0, 1.0, 45.0, vp);
+    let c = Camera::orbit(0.87, (ts % 360) as f64, 10.0, 0.0, 1.0, 45.0, vp);
     RenderRequest {
         timestamp_ns: ts,
         request: ts,
@@ -302,4 +302,43 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
     assert!(seats[1].pairs > 0 && seats[2].pairs > 0);
     assert!(seats[0].c().stats().assignments.load(Ordering::Relaxed) >= 2);
     drop(mgr);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_named_server_that_comes_back_serves_the_queue() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let at = format!("127.0.0.1:{port}");
+    let mgr = Proc::start(&["manager", "--bind", "127.0.0.1:0", "--no-mdns", "--server", &at, "--poll-ms", "100"], None);
+    let client = Client::spawn(ClientConfig {
+        backoff_max: Duration::from_millis(200),
+        ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
+    });
+    let why = || client.stats().last_error.lock().unwrap().clone().unwrap_or_default();
+    wait_for(&client, "queued", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    assert!(why().contains("no server in the pool offers any volume"), "{}", why());
+    // The server starts, dies and comes back on the same address: each time the waiting client
+    // is served without a restart of anything.
+    for round in 1..=2 {
+        let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
+        let srv = Proc::start(&args, None);
+        let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
+        wait_for(&client, "served by it", 5.0, |c| {
+            *c.stats().server.lock().unwrap() == Some(srv.addr) && c.stats().pairs_received.load(Ordering::Relaxed) > pairs
+        })
+        .await;
+        assert_eq!(client.stats().assignments.load(Ordering::Relaxed), round);
+        srv.kill();
+        wait_for(&client, "queued again", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    }
+}
+
+/// Keeps `c` asking for frames until `f` holds.
+async fn wait_for(c: &Client, what: &str, secs: f64, f: impl Fn(&Client) -> bool) {
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    while !f(c) {
+        assert!(Instant::now() < end, "timed out after {secs} s waiting for {what}");
+        // The client's clock: timestamps keep rising across sessions, as a display's do.
+        c.request(mono(c.now_ns()));
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
 }

@@ -35,6 +35,8 @@ pub struct ManagerConfig {
     pub probe_timeout: Duration,
     /// A client must ask within this long after connecting.
     pub request_timeout: Duration,
+    /// Clients that may wait at once; one more is refused with a message.
+    pub max_waiting: usize,
 }
 
 impl Default for ManagerConfig {
@@ -46,6 +48,7 @@ impl Default for ManagerConfig {
             poll: Duration::from_millis(250),
             probe_timeout: Duration::from_millis(800),
             request_timeout: Duration::from_secs(5),
+            max_waiting: 1024,
         }
     }
 }
@@ -93,7 +96,7 @@ impl Manager {
         let pool = Arc::new(Mutex::new(Pool::new(&cfg.servers, stats.clone(), wake.clone())));
         let (stop, stop_rx) = watch::channel(false);
         let mut tasks = vec![
-            tokio::spawn(accept_loop(listener, pool.clone(), cfg.request_timeout, stop_rx.clone())),
+            tokio::spawn(accept_loop(listener, pool.clone(), cfg.request_timeout, cfg.max_waiting, stop_rx.clone())),
             tokio::spawn(poll_loop(pool.clone(), cfg.poll, cfg.probe_timeout, wake.clone(), stop_rx.clone())),
         ];
         if let Some(p) = &cfg.pool {
@@ -322,6 +325,7 @@ async fn accept_loop(
     listener: TcpListener,
     pool: Arc<Mutex<Pool>>,
     request_timeout: Duration,
+    max_waiting: usize,
     mut stop: watch::Receiver<bool>,
 ) {
     loop {
@@ -331,7 +335,7 @@ async fn accept_loop(
                 Ok((sock, peer)) => {
                     let pool = pool.clone();
                     tokio::spawn(async move {
-                        if let Err(e) = client_task(sock, pool, request_timeout).await {
+                        if let Err(e) = client_task(sock, pool, request_timeout, max_waiting).await {
                             tracing::info!("manager client {peer}: {e}");
                         }
                     });
@@ -356,7 +360,12 @@ impl Drop for Ticket {
     }
 }
 
-async fn client_task(sock: TcpStream, pool: Arc<Mutex<Pool>>, request_timeout: Duration) -> Result<(), String> {
+async fn client_task(
+    sock: TcpStream,
+    pool: Arc<Mutex<Pool>>,
+    request_timeout: Duration,
+    max_waiting: usize,
+) -> Result<(), String> {
     let _ = sock.set_nodelay(true);
     let (mut rd, mut wr) = sock.into_split();
     let first = tokio::time::timeout(request_timeout, wire::read_message_limited(&mut rd, MAX_CLIENT_MESSAGE))
@@ -370,6 +379,9 @@ async fn client_task(sock: TcpStream, pool: Arc<Mutex<Pool>>, request_timeout: D
         let mut p = pool.lock().map_err(|_| "poisoned")?;
         if let Some(old) = ticket.id.take() {
             p.release(old);
+        }
+        if p.queue.len() >= max_waiting {
+            return Err(format!("the manager's queue is full ({max_waiting} clients wait); try again later"));
         }
         tracing::info!("client '{}' asks for {}", want.client, describe(&want));
         ticket.id = Some(p.enqueue(want, tx.clone()));
@@ -396,7 +408,11 @@ async fn client_task(sock: TcpStream, pool: Arc<Mutex<Pool>>, request_timeout: D
             }
             m = wire::read_message_limited(&mut rd, MAX_CLIENT_MESSAGE) => match m {
                 Ok(m) if m.kind == Kind::Bye => return Ok(()),
-                Ok(m) => ask(&m, &mut ticket)?,
+                Ok(m) => if let Err(e) = ask(&m, &mut ticket) {
+                    let m = Message::new(Kind::Error, &ErrorMsg { message: e.clone() }, Vec::new());
+                    let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(&mut wr, &m)).await;
+                    return Err(e);
+                },
                 Err(WireError::Closed) => return Ok(()),
                 Err(e) => return Err(e.to_string()),
             },

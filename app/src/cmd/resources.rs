@@ -133,6 +133,10 @@ pub struct ManagerArgs {
     /// How often each server is asked for its status (a health check), in milliseconds.
     #[arg(long, default_value_t = 250, value_parser = clap::value_parser!(u64).range(20..=60_000))]
     pub poll_ms: u64,
+    /// Clients that may wait at once; one more is refused with a message.
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub max_waiting: u64,
+    /// The name `voxwarp servers` shows (default: voxwarp-manager@HOST:PORT).
     #[arg(long)]
     pub name: Option<String>,
 }
@@ -145,6 +149,7 @@ pub fn manager(a: ManagerArgs) -> Result<()> {
             servers: a.server.clone(),
             pool: (!a.no_mdns).then(|| a.pool.clone()),
             poll: Duration::from_millis(a.poll_ms),
+            max_waiting: a.max_waiting as usize,
             ..ManagerConfig::default()
         };
         let m = Manager::start(cfg).await?;
