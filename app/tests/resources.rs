@@ -342,3 +342,31 @@ async fn wait_for(c: &Client, what: &str, secs: f64, f: impl Fn(&Client) -> bool
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
 }
+
+#[test]
+fn connect_auto_prefers_a_manager_and_servers_lists_it() {
+    let pool = pool("auto-manager");
+    let srv = serve(&pool, &[]);
+    let mgr = Proc::start(&["manager", "--bind", "127.0.0.1:0", "--pool", &pool, "--name", "front desk"], None);
+    let (list, _) = servers_json(&pool, "3");
+    assert_eq!(list["managers"][0]["name"], "front desk");
+    assert_eq!(list["managers"][0]["port"], mgr.addr.port());
+    assert_eq!(list["managers"][0]["backend"], "manager");
+    assert_eq!(list["servers"][0]["port"], srv.addr.port());
+    let out = tempdir("auto-manager");
+    for connect in ["auto".to_string(), format!("manager:{}", mgr.addr)] {
+        let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+            .args(["view", "--connect", &connect, "--pool", &pool, "--scene", "builtin:sphere:24", "--mode", "headless"])
+            .args(["--seconds", "1", "--size", "64x48", "--tf", "iso", "--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{stdout}{}", String::from_utf8_lossy(&o.stderr));
+        if connect == "auto" {
+            assert!(stdout.contains(&format!("found manager front desk at {}", mgr.addr)), "{stdout}");
+        }
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        assert!(report["pairs_received"].as_u64().unwrap() > 0, "{connect}: {report}");
+    }
+}
