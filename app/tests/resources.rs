@@ -330,6 +330,18 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         srv.kill();
         wait_for(&client, "queued again", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     }
+    // A manager that dies does not take a running session with it.
+    let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
+    let _srv = Proc::start(&args, None);
+    wait_for(&client, "served", 5.0, |c| c.stats().connected.load(Ordering::Relaxed)).await;
+    mgr.kill();
+    let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
+    let t = Instant::now();
+    wait_for(&client, "frames after the manager died", 5.0, |c| {
+        t.elapsed() > Duration::from_millis(500) && c.stats().pairs_received.load(Ordering::Relaxed) > pairs + 5
+    })
+    .await;
+    assert_eq!(client.stats().connects.load(Ordering::Relaxed), 3, "the session never dropped");
 }
 
 /// Keeps `c` asking for frames until `f` holds.

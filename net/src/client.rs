@@ -280,15 +280,17 @@ async fn managed(
     stats.assignments.fetch_add(1, Ordering::Relaxed);
     tracing::info!("the manager assigned {} at {}", assigned.server, assigned.addr);
     let lost = async {
-        loop {
-            match wire::read_message(&mut rd).await {
-                Ok(m) if m.kind == Kind::Lost => {
-                    let l: Lost = m.decode()?;
-                    stats.servers_lost.fetch_add(1, Ordering::Relaxed);
-                    return Err(SessionError::Lost { server: l.server, reason: l.reason });
-                }
-                Ok(m) => return Err(SessionError::Server(format!("unexpected {:?} from the manager", m.kind))),
-                Err(e) => return Err(e.into()),
+        match wire::read_message(&mut rd).await {
+            Ok(m) if m.kind == Kind::Lost => {
+                let l: Lost = m.decode()?;
+                stats.servers_lost.fetch_add(1, Ordering::Relaxed);
+                Err(SessionError::Lost { server: l.server, reason: l.reason })
+            }
+            Ok(m) => Err(SessionError::Server(format!("unexpected {:?} from the manager", m.kind))),
+            // The server is fine: a manager that goes away does not end the session.
+            Err(e) => {
+                tracing::warn!("lost the manager at {manager} ({e}); the session with {} goes on", assigned.addr);
+                std::future::pending().await
             }
         }
     };
