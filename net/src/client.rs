@@ -355,12 +355,15 @@ async fn session(
     // frames back in TCP buffers instead and make them arrive stale.
     let (up_tx, mut up_rx) = link::link_shared::<Message>(links.up.clone(), 256, cfg.link_seed);
     let (down_tx, mut down_rx) = link::link_shared::<Message>(links.down.clone(), 32, cfg.link_seed.wrapping_add(1));
+    // No frame pair may be larger than the largest this session asked for could encode to.
+    let pair_cap = AtomicU64::new(0);
     let sender = async {
         loop {
             let m = tokio::select! {
                 r = pose.changed() => {
                     if r.is_err() { break }
                     let Some(req) = pose.borrow_and_update().clone() else { continue };
+                    pair_cap.fetch_max(largest_pair(&req) as u64, Ordering::Relaxed);
                     Message::new(Kind::RenderRequest, &req, Vec::new())
                 }
                 r = tf.changed() => {
@@ -385,7 +388,8 @@ async fn session(
     };
     let reader = async {
         loop {
-            let m = wire::read_message(&mut rd).await?;
+            let cap = (pair_cap.load(Ordering::Relaxed) as usize).max(PAIR_SLACK);
+            let m = wire::read_message_limited(&mut rd, cap).await?;
             match m.kind {
                 Kind::FramePair => {
                     let n = m.header.len() + m.blobs.len();
@@ -438,6 +442,16 @@ async fn session(
         r = reader => r,
         r = decoder => r,
     }
+}
+
+/// Room for a pair's JSON header and the codecs' worst-case growth.
+const PAIR_SLACK: usize = 1 << 20;
+
+/// The largest FramePair that answers `req`: per pixel at most 4 bytes of color, 2 of depth and
+/// 4 of normals, each grown by snap's worst case (n + n/6 + 32), under `PAIR_SLACK` for the rest.
+fn largest_pair(req: &RenderRequest) -> usize {
+    let px: f64 = req.eyes.iter().map(|e| e.viewport.w.max(0.0) * e.viewport.h.max(0.0)).sum();
+    (px.min(1e9) as usize) * 12 + PAIR_SLACK
 }
 
 /// Decodes a FramePair message into frames.

@@ -33,6 +33,11 @@ pub struct ServerConfig {
     pub handshake_timeout: Duration,
     /// A client that takes longer than this to accept one frame pair is cut off.
     pub write_timeout: Duration,
+    /// After the handshake: a client that sends nothing for this long is cut off (a display
+    /// asks every vsync) ...
+    pub idle_timeout: Duration,
+    /// ... and so is one that starts a message and does not finish it within this.
+    pub read_timeout: Duration,
     pub color_codec: ColorCodec,
     pub depth_codec: DepthCodec,
     /// Largest viewport side a request may ask for.
@@ -58,6 +63,8 @@ impl Default for ServerConfig {
             name: format!("voxwarp {}", env!("CARGO_PKG_VERSION")),
             handshake_timeout: Duration::from_secs(5),
             write_timeout: Duration::from_secs(5),
+            idle_timeout: Duration::from_secs(30),
+            read_timeout: Duration::from_secs(5),
             color_codec: ColorCodec::Snappy,
             depth_codec: DepthCodec::PredictSnappy,
             max_viewport: 8192,
@@ -257,7 +264,7 @@ async fn serve_client(
 ) -> Result<(), String> {
     let (mut rd, mut wr) = sock.into_split();
     // Handshake.
-    let first = match tokio::time::timeout(cfg.handshake_timeout, wire::read_message(&mut rd)).await {
+    let first = match tokio::time::timeout(cfg.handshake_timeout, wire::read_message_limited(&mut rd, wire::MAX_HELLO)).await {
         Err(_) => return Err("no hello within the handshake timeout".into()),
         Ok(Err(e)) => return Err(format!("bad handshake: {e}")),
         Ok(Ok(m)) => m,
@@ -311,7 +318,8 @@ async fn serve_client(
     let (req_tx, req_rx) = watch::channel::<Option<RenderRequest>>(None);
     let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
 
-    let reader = tokio::spawn(read_loop(rd, cfg.max_viewport, catalog, current.clone(), req_tx, pending.clone()));
+    let limits = Limits { max_viewport: cfg.max_viewport, idle: cfg.idle_timeout, body: cfg.read_timeout };
+    let reader = tokio::spawn(read_loop(rd, limits, catalog, current.clone(), req_tx, pending.clone()));
     let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone(), turns, cfg.slowdown));
     let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), stats.clone()));
     let (reader_abort, render_abort, sender_abort) =
@@ -345,16 +353,23 @@ fn validate(req: &RenderRequest, max_viewport: u32) -> Result<(), String> {
     Ok(())
 }
 
+#[derive(Clone, Copy)]
+struct Limits {
+    max_viewport: u32,
+    idle: Duration,
+    body: Duration,
+}
+
 async fn read_loop(
     mut rd: OwnedReadHalf,
-    max_viewport: u32,
+    limits: Limits,
     catalog: Arc<dyn Catalog>,
     current: Arc<Mutex<Current>>,
     req_tx: watch::Sender<Option<RenderRequest>>,
     pending: Arc<AtomicU64>,
 ) -> Result<(), String> {
     loop {
-        let m = match wire::read_message(&mut rd).await {
+        let m = match wire::read_message_timed(&mut rd, wire::MAX_CLIENT_MESSAGE, limits.idle, limits.body).await {
             Ok(m) => m,
             Err(WireError::Closed) => return Ok(()),
             Err(e) => return Err(e.to_string()),
@@ -362,7 +377,7 @@ async fn read_loop(
         match m.kind {
             Kind::RenderRequest => {
                 let req: RenderRequest = m.decode().map_err(|e| e.to_string())?;
-                validate(&req, max_viewport)?;
+                validate(&req, limits.max_viewport)?;
                 // The merging of thesis Fig. 6.7: a newer request replaces one not yet taken.
                 pending.fetch_add(1, Ordering::Relaxed);
                 req_tx.send_replace(Some(req));

@@ -10,6 +10,12 @@ pub const VERSION: u32 = 1;
 /// bounding what a peer can make us allocate.
 pub const MAX_MESSAGE: usize = 64 << 20;
 const MAX_HEADER: usize = 1 << 20;
+/// The first message (Hello or Status) is read before the token is checked: a few KiB at most,
+/// so a flood of unauthenticated connections costs little memory.
+pub const MAX_HELLO: usize = 4 << 10;
+/// A client's messages after the handshake: requests, scene and transfer-function changes.
+/// Inline transfer functions are the largest.
+pub const MAX_CLIENT_MESSAGE: usize = 64 << 10;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[repr(u8)]
@@ -235,6 +241,10 @@ pub enum WireError {
     Unexpected { expected: Kind, got: Kind },
     #[error("peer closed the connection")]
     Closed,
+    #[error("nothing received for {0:?}")]
+    Idle(std::time::Duration),
+    #[error("a message of {len} bytes stalled: not all of it within {timeout:?}")]
+    Stalled { len: usize, timeout: std::time::Duration },
 }
 
 impl Message {
@@ -283,6 +293,27 @@ pub async fn read_message<R: AsyncRead + Unpin>(r: &mut R) -> Result<Message, Wi
 
 /// [`read_message`] with a tighter cap, for peers that have no business sending much.
 pub async fn read_message_limited<R: AsyncRead + Unpin>(r: &mut R, max: usize) -> Result<Message, WireError> {
+    let len = read_length(r, max).await?;
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body).await?;
+    parse_body(body)
+}
+
+/// [`read_message_limited`] that waits at most `idle` for a message to begin, and `body` for
+/// the rest of it once it has: a peer that stalls mid-message does not pin its buffer.
+pub async fn read_message_timed<R: AsyncRead + Unpin>(
+    r: &mut R,
+    max: usize,
+    idle: std::time::Duration,
+    body: std::time::Duration,
+) -> Result<Message, WireError> {
+    let len = tokio::time::timeout(idle, read_length(r, max)).await.map_err(|_| WireError::Idle(idle))??;
+    let mut buf = vec![0u8; len];
+    tokio::time::timeout(body, r.read_exact(&mut buf)).await.map_err(|_| WireError::Stalled { len, timeout: body })??;
+    parse_body(buf)
+}
+
+async fn read_length<R: AsyncRead + Unpin>(r: &mut R, max: usize) -> Result<usize, WireError> {
     let mut len = [0u8; 4];
     match r.read_exact(&mut len).await {
         Ok(_) => {}
@@ -296,8 +327,11 @@ pub async fn read_message_limited<R: AsyncRead + Unpin>(r: &mut R, max: usize) -
     if len < 5 {
         return Err(WireError::TooShort(len));
     }
-    let mut body = vec![0u8; len];
-    r.read_exact(&mut body).await?;
+    Ok(len)
+}
+
+fn parse_body(mut body: Vec<u8>) -> Result<Message, WireError> {
+    let len = body.len();
     let kind = Kind::from_u8(body[0]).ok_or(WireError::UnknownKind(body[0]))?;
     let hlen = u32::from_le_bytes([body[1], body[2], body[3], body[4]]) as usize;
     if hlen > MAX_HEADER || 5 + hlen > len {

@@ -364,3 +364,49 @@ async fn a_full_server_refuses_with_a_message_and_status_counts_its_clients() {
     drop((b, c));
     srv.shutdown().await;
 }
+
+/// Issue 17, findings 1 and 2: memory before and after the handshake is bounded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversize_and_stalled_messages_are_cut_off_before_and_after_the_handshake() {
+    let cfg = ServerConfig {
+        idle_timeout: Duration::from_millis(600),
+        read_timeout: Duration::from_millis(300),
+        ..ServerConfig::default()
+    };
+    let srv = server(cfg).await;
+    let claim = |len: u32, kind: Kind| {
+        let mut b = len.to_le_bytes().to_vec();
+        b.push(kind as u8);
+        b
+    };
+    // Before the token is checked a Hello may not claim more than a few KiB: a 60 MiB claim is
+    // refused on its length alone, without waiting for (or buffering) the body.
+    let mut s = TcpStream::connect(srv.local_addr()).await.unwrap();
+    s.write_all(&claim(60 << 20, Kind::Hello)).await.unwrap();
+    let t = Instant::now();
+    assert!(closed_by_server(&mut s, 2).await, "a 60 MiB hello was not refused");
+    assert!(t.elapsed() < Duration::from_secs(1), "refused only after {:?}", t.elapsed());
+
+    // After the handshake: a 64 MiB claim is refused at once ...
+    let mut s = hello(srv.local_addr(), wire::VERSION).await;
+    assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
+    s.write_all(&claim(64 << 20, Kind::RenderRequest)).await.unwrap();
+    assert!(closed_by_server(&mut s, 1).await, "a 64 MiB request was not refused");
+    // ... a message begun and not finished is cut off at the read timeout ...
+    let mut s = hello(srv.local_addr(), wire::VERSION).await;
+    assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
+    let mut part = claim(60 << 10, Kind::RenderRequest);
+    part.extend(vec![b' '; 8 << 10]);
+    s.write_all(&part).await.unwrap();
+    let t = Instant::now();
+    assert!(closed_by_server(&mut s, 3).await, "a stalled message pinned its session");
+    assert!(t.elapsed() < Duration::from_millis(1000), "{:?}", t.elapsed());
+    // ... and so is a client that says nothing at all, at the idle timeout.
+    let mut s = hello(srv.local_addr(), wire::VERSION).await;
+    assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
+    let t = Instant::now();
+    assert!(closed_by_server(&mut s, 3).await, "an idle client was kept");
+    assert!(t.elapsed() >= Duration::from_millis(500), "cut off too early: {:?}", t.elapsed());
+    wait_until("the sessions counted out", 5, || srv.stats().clients.load(Ordering::Relaxed) == 0).await;
+    srv.shutdown().await;
+}
