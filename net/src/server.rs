@@ -213,6 +213,13 @@ async fn send_error(w: &mut OwnedWriteHalf, message: &str) {
     let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(w, &m)).await;
 }
 
+/// Compares digests, not the strings: `ct_eq` on slices returns early when their lengths differ,
+/// which would tell a client how long the token is.
+fn token_matches(given: &str, token: &str) -> bool {
+    use sha2::{Digest, Sha256};
+    bool::from(Sha256::digest(given.as_bytes()).ct_eq(&Sha256::digest(token.as_bytes())))
+}
+
 /// A session's place among `max_clients`; given back on drop.
 struct Seat(Arc<ServerStats>);
 
@@ -288,7 +295,7 @@ async fn serve_client(
     }
     if let Some(token) = &cfg.token {
         let given = hello.token.as_deref().unwrap_or("");
-        if !bool::from(given.as_bytes().ct_eq(token.as_bytes())) {
+        if !token_matches(given, token) {
             send_error(&mut wr, "wrong or missing token").await;
             return Err("wrong or missing token".into());
         }
@@ -537,4 +544,15 @@ pub fn encode_frame_pair(
         &FramePairHeader { timestamp_ns: req.timestamp_ns, request: req.request, merged, eyes },
         blobs,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn tokens_match_only_when_equal_whatever_their_lengths() {
+        assert!(super::token_matches("s3cret", "s3cret"));
+        for wrong in ["", "s3cre", "s3cret!", "S3cret", &"s".repeat(4000)] {
+            assert!(!super::token_matches(wrong, "s3cret"), "{wrong:?}");
+        }
+    }
 }
