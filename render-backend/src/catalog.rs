@@ -1,5 +1,7 @@
 //! The render server's scenes: the volumes it was started with, and files inside its data
-//! folder (see [`crate::paths`]). Loaded volumes are kept and shared between clients.
+//! folder (see [`crate::paths`]). Loaded volumes are shared between clients, and kept in a cache
+//! keyed by what was loaded (the canonical path, so `v.raw` and `./v.raw` are one entry) and
+//! bounded in bytes: the least recently used go first.
 
 use crate::backend::{BackendKind, Renderer};
 use crate::io::LoadOptions;
@@ -8,7 +10,6 @@ use crate::raycast::RenderSettings;
 use crate::tf::TransferFunction;
 use crate::volume::Volume;
 use reprojection::{Catalog, FrameSource};
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -20,7 +21,16 @@ pub struct VolumeCatalog {
     pub settings: RenderSettings,
     pub backend: BackendKind,
     pub load: LoadOptions,
-    cache: Mutex<HashMap<String, Arc<Volume>>>,
+    /// The most voxel bytes the cache keeps (a volume in use stays alive while it is used).
+    pub cache_bytes: u64,
+    cache: Mutex<Vec<(String, Arc<Volume>)>>,
+}
+
+/// What [`VolumeCatalog`] holds now.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CacheStats {
+    pub entries: usize,
+    pub bytes: u64,
 }
 
 impl VolumeCatalog {
@@ -38,23 +48,46 @@ impl VolumeCatalog {
             settings,
             backend,
             load: LoadOptions::default(),
-            cache: Mutex::new(HashMap::new()),
+            cache_bytes: 4 << 30,
+            cache: Mutex::new(Vec::new()),
         }
     }
 
+    pub fn cache_stats(&self) -> CacheStats {
+        let c = self.cache.lock().map(|c| c.iter().map(|(_, v)| v.voxel_bytes() as u64).collect::<Vec<_>>());
+        let sizes = c.unwrap_or_default();
+        CacheStats { entries: sizes.len(), bytes: sizes.iter().sum() }
+    }
+
     fn volume(&self, scene: &str) -> Result<Arc<Volume>, String> {
-        if let Some(v) = self.cache.lock().map_err(|_| "catalog poisoned")?.get(scene) {
-            return Ok(v.clone());
-        }
-        let spec = if self.volumes.iter().any(|v| v == scene) {
-            scene.to_string()
+        // The key: an offered spec as given, a data-folder file by its canonical path.
+        let (key, opts) = if self.volumes.iter().any(|v| v == scene) {
+            (scene.to_string(), self.load.clone())
         } else if let Some(dir) = &self.data_dir {
-            resolve_in(dir, scene).map_err(|e| e.to_string())?.to_string_lossy().into_owned()
+            let path = resolve_in(dir, scene).map_err(|e| e.to_string())?;
+            (path.to_string_lossy().into_owned(), LoadOptions { confine: Some(dir.clone()), ..self.load.clone() })
         } else {
             return Err(format!("'{scene}' is not a scene this server offers"));
         };
-        let vol = Arc::new(crate::io::load(&spec, &self.load).map_err(|e| e.to_string())?);
-        self.cache.lock().map_err(|_| "catalog poisoned")?.insert(scene.to_string(), vol.clone());
+        {
+            let mut c = self.cache.lock().map_err(|_| "catalog poisoned")?;
+            if let Some(k) = c.iter().position(|(k, _)| *k == key) {
+                let hit = c.remove(k);
+                let v = hit.1.clone();
+                c.push(hit);
+                return Ok(v);
+            }
+        }
+        let vol = Arc::new(crate::io::load(&key, &opts).map_err(|e| e.to_string())?);
+        let mut c = self.cache.lock().map_err(|_| "catalog poisoned")?;
+        c.push((key, vol.clone()));
+        let mut total: u64 = c.iter().map(|(_, v)| v.voxel_bytes() as u64).sum();
+        // Oldest first; the newest stays even when it alone is over the budget.
+        while total > self.cache_bytes && c.len() > 1 {
+            let (k, v) = c.remove(0);
+            total -= v.voxel_bytes() as u64;
+            tracing::info!("scene cache: dropped {k} ({} MiB)", v.voxel_bytes() >> 20);
+        }
         Ok(vol)
     }
 }

@@ -77,6 +77,8 @@ pub enum VolumeError {
     NonFinite { path: PathBuf, index: usize, value: f32 },
     #[error("{path}: bad header: {msg}")]
     Header { path: PathBuf, msg: String },
+    #[error("{path}: resolves outside the data folder {root}; only files inside it may be opened")]
+    Outside { path: PathBuf, root: PathBuf },
     #[error("{path}: unsupported: {msg}")]
     Unsupported { path: PathBuf, msg: String },
     #[error("unknown volume '{0}': expected a file (.raw + .json, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME or brainsmall")]

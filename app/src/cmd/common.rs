@@ -24,7 +24,7 @@ pub struct SceneArgs {
 
 impl SceneArgs {
     pub fn load(&self) -> Result<(Volume, TransferFunction)> {
-        let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20) };
+        let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
         let vol = load_with_progress(&self.volume, &opts)?;
         let tf = TransferFunction::from_spec(&self.tf)?;
         Ok((vol, tf))

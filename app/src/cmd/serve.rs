@@ -27,6 +27,12 @@ pub struct Args {
     /// Shared secret clients must present; compared in constant time. Required off loopback.
     #[arg(long)]
     pub token: Option<String>,
+    /// Largest voxel payload a volume may have, in MiB (default: what the cpu backend takes).
+    #[arg(long, default_value_t = (render_backend::cpu::MAX_VOXEL_BYTES >> 20) as u64)]
+    pub max_volume_mb: u64,
+    /// Voxel bytes the scene cache keeps, in MiB; the least recently used volume goes first.
+    #[arg(long, default_value_t = 4096)]
+    pub cache_mb: u64,
     /// Sessions served at once; one more is refused with a message (a manager queues them).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub max_clients: u32,
@@ -49,10 +55,14 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let kind = a.backend.kind()?;
     let settings = a.ray.settings()?;
+    let load = render_backend::io::LoadOptions { max_bytes: a.max_volume_mb.saturating_mul(1 << 20), confine: None };
     // Fail early on a bad default scene rather than on the first client.
-    render_backend::io::load(&a.volume[0], &Default::default()).with_context(|| format!("--volume {}", a.volume[0]))?;
+    render_backend::io::load(&a.volume[0], &load).with_context(|| format!("--volume {}", a.volume[0]))?;
     render_backend::TransferFunction::from_spec(&a.tf)?;
-    let catalog = Arc::new(VolumeCatalog::new(a.volume.clone(), a.data_dir.clone(), a.tf.clone(), settings, kind));
+    let mut catalog = VolumeCatalog::new(a.volume.clone(), a.data_dir.clone(), a.tf.clone(), settings, kind);
+    catalog.load = load;
+    catalog.cache_bytes = a.cache_mb.saturating_mul(1 << 20);
+    let catalog = Arc::new(catalog);
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
         let backend = match a.backend.backend {

@@ -52,7 +52,7 @@ impl Default for CpuConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CpuError {
-    #[error("the cpu backend needs at least 4 bytes of voxels and fewer than 2^31 bytes (32-bit gather offsets); {0} has {1}")]
+    #[error("the cpu backend needs 4 to {MAX_VOXEL_BYTES} bytes of voxels (just under 1 GiB: 32-bit gather offsets); {0} has {1}")]
     VolumeSize(String, usize),
 }
 
@@ -68,6 +68,10 @@ pub struct CpuRenderer {
     pub classify_ms: f64,
 }
 
+/// The largest volume the cpu backend takes: gathers use signed 32-bit offsets, and the 16-bit
+/// paths scale them by 2.
+pub const MAX_VOXEL_BYTES: usize = i32::MAX as usize / 2 - 1;
+
 impl CpuRenderer {
     pub fn new(
         vol: Arc<Volume>,
@@ -76,7 +80,7 @@ impl CpuRenderer {
         cfg: CpuConfig,
     ) -> Result<Self, CpuError> {
         let bytes = vol.voxel_bytes();
-        if bytes < 4 || bytes >= i32::MAX as usize / 2 {
+        if !(4..=MAX_VOXEL_BYTES).contains(&bytes) {
             return Err(CpuError::VolumeSize(vol.name.clone(), bytes));
         }
         let t = Instant::now();

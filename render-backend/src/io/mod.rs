@@ -22,15 +22,31 @@ use std::path::{Path, PathBuf};
 /// Where Debian's libvolpack1-dev puts the MRI scan.
 pub const BRAINSMALL_PATH: &str = "/usr/share/doc/libvolpack1-dev/examples/brainsmall.den";
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct LoadOptions {
     /// The largest voxel payload a loader will allocate.
     pub max_bytes: u64,
+    /// Loading for a client: every file opened — the one named, a raw file's sidecar, a
+    /// detached NRRD's data file — must resolve inside this folder, links followed.
+    pub confine: Option<PathBuf>,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        Self { max_bytes: 4 << 30 }
+        Self { max_bytes: 4 << 30, confine: None }
+    }
+}
+
+impl LoadOptions {
+    /// `path`, checked against [`LoadOptions::confine`].
+    pub(crate) fn check<'a>(&self, path: &'a Path) -> Result<&'a Path, VolumeError> {
+        let Some(root) = &self.confine else { return Ok(path) };
+        let root = root.canonicalize().map_err(io_err(root))?;
+        let full = path.canonicalize().map_err(io_err(path))?;
+        if !full.starts_with(&root) {
+            return Err(VolumeError::Outside { path: path.to_path_buf(), root });
+        }
+        Ok(path)
     }
 }
 
@@ -57,6 +73,7 @@ pub fn load(spec: &str, opts: &LoadOptions) -> Result<Volume, VolumeError> {
 }
 
 pub fn load_file(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    let path = opts.check(path)?;
     let name = path.file_name().map(|n| n.to_string_lossy().to_lowercase()).unwrap_or_default();
     if name.ends_with(".raw") {
         load_raw(path, opts)

@@ -134,6 +134,7 @@ pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError>
         Some(f) => (path.parent().unwrap_or(Path::new(".")).join(f), 0),
         None => (path.to_path_buf(), h.data_offset),
     };
+    opts.check(&data_path)?;
     let bytes = match h.encoding {
         NrrdEncoding::Raw => read_payload(&data_path, offset, expected, h.dims)?,
         NrrdEncoding::Gzip => {

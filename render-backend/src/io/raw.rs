@@ -31,6 +31,7 @@ fn sidecar_path(raw: &Path) -> PathBuf {
 
 pub fn load_raw(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     let side = sidecar_path(path);
+    opts.check(&side)?;
     let text = std::fs::read_to_string(&side).map_err(io_err(&side))?;
     let meta: Sidecar = serde_json::from_str(&text).map_err(|e| header_err(&side, e.to_string()))?;
     let dtype = match meta.dtype.as_str() {
