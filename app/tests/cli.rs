@@ -772,3 +772,91 @@ fn eval_latency_ablates_each_lever_against_ground_truth() {
     assert!(all > stale + 0.5, "all levers {all:.1} dB against {stale:.1} dB (measured +1.4 dB)");
     assert!(num("all levers", "warp_of_truth_db_p50").is_finite());
 }
+
+fn report(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()
+}
+
+/// Issue 17, finding 6: a viewer that gets no frame gives up, says why, and writes its report.
+#[test]
+fn view_gives_up_when_it_gets_no_frame_and_says_why() {
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let out = scratch("view-refused");
+    let o = voxwarp_out(&["view", "--connect", &free.to_string(), "--mode", "headless", "--connect-timeout", "1"], &out);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("no frame within 1.0 s: nothing listens at that address (connection refused)"), "{err}");
+    assert_eq!(report(&out)["failure"], "refused");
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--token", "right", "--no-announce"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let out = scratch("view-token");
+    let o = voxwarp_out(&["view", "--connect", &addr, "--token", "wrong", "--mode", "headless", "--connect-timeout", "2"], &out);
+    let _ = server.kill();
+    let _ = server.wait();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("the server refused the token (wrong or missing --token)"), "{err}");
+    let r = report(&out);
+    assert_eq!((r["failure"].as_str(), r["pairs_received"].as_u64()), (Some("wrong-token"), Some(0)), "{r}");
+}
+
+/// `voxwarp ARGS --out DIR`.
+fn voxwarp_out(args: &[&str], out: &std::path::Path) -> Output {
+    let mut all = args.to_vec();
+    all.extend(["--out", out.to_str().unwrap()]);
+    voxwarp(&all)
+}
+
+/// Issue 17, finding 7: a head on the screen plane has no frustum. Those vsyncs are refused
+/// and counted, the last good frame stays, and the run goes on; a head that never leaves the
+/// plane ends the run with that reason.
+#[test]
+fn a_head_on_the_wall_plane_is_refused_for_those_vsyncs_and_never_hangs() {
+    let dir = scratch("plane");
+    let line = |t: f64, z: f64| format!("{t} 6d 1 [0 1.000][0.0 1200.0 {z} 0 0 0][1 0 0 0 1 0 0 0 1]\n");
+    let trace = dir.join("plane.trace");
+    let text: String = [(0.0, 2000.0), (0.6, 2000.0), (0.7, 0.0), (1.2, 0.0), (1.3, 2000.0), (3.0, 2000.0)]
+        .iter()
+        .map(|&(t, z)| line(t, z))
+        .collect();
+    std::fs::write(&trace, text).unwrap();
+    let args = |trace: &std::path::Path| {
+        let t = format!("file:{}", trace.display());
+        let v: Vec<String> = ["demo", "--mode", "powerwall", "--headless", "--trace", &t, "--volume", "builtin:sphere:24"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain(["--seconds", "2", "--size", "128x64", "--connect-timeout", "5"].map(String::from))
+            .collect();
+        v
+    };
+    let a = args(&trace);
+    let o = voxwarp_out(&a.iter().map(String::as_str).collect::<Vec<_>>(), &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&dir);
+    // 0.6 s of 2 s at 120 Hz on the plane (the trace interpolates between samples).
+    let refused = r["degenerate_poses"].as_u64().unwrap();
+    assert!((60..=90).contains(&refused), "{refused} vsyncs refused");
+    assert!(r["displayed_frames"].as_u64().unwrap() >= 230, "{r}");
+    assert_eq!(r["stereo"]["mismatches"].as_u64(), Some(0), "{r}");
+    assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 30.0, "{r}");
+
+    let always = dir.join("always.trace");
+    std::fs::write(&always, [line(0.0, 0.0), line(5.0, 0.0)].concat()).unwrap();
+    let mut a = args(&always);
+    a.last_mut().unwrap().replace_range(.., "1");
+    let t = std::time::Instant::now();
+    let o = voxwarp_out(&a.iter().map(String::as_str).collect::<Vec<_>>(), &dir);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && t.elapsed().as_secs() < 20);
+    assert!(err.contains("every eye pose had no frustum (is the head on the screen plane?)"), "{err}");
+    assert!(report(&dir)["degenerate_poses"].as_u64().unwrap() > 0);
+}

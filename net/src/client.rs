@@ -96,6 +96,8 @@ pub struct ClientStats {
     pub servers_lost: AtomicU64,
     /// The server of the current session.
     pub server: Mutex<Option<SocketAddr>>,
+    /// Why the last session ended or never began (with `last_error`'s text).
+    pub failure: Mutex<Option<Failure>>,
 }
 
 pub struct Client {
@@ -122,6 +124,8 @@ pub enum SessionError {
     Codec(#[from] CodecError),
     #[error("server said: {0}")]
     Server(String),
+    #[error("server said: {}", .0.message)]
+    Refused(ErrorMsg),
     #[error("frame pair blobs are {got} bytes, the header announces {want}")]
     BlobSize { want: usize, got: usize },
     #[error("connect: {0}")]
@@ -144,6 +148,45 @@ pub enum SessionError {
     Matrix,
     #[error("eye {0}: a normal buffer needs a shading model, and a shading model a normal buffer")]
     Normals(usize),
+}
+
+/// Why a client has no session, in terms a user can act on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Failure {
+    /// The server refused the token (wrong or missing `--token`).
+    WrongToken,
+    /// Nothing listens at the address.
+    Refused,
+    /// No answer from the address (down, filtered, or no route).
+    Unreachable,
+    /// The server is at its `--max-clients`, or the manager's queue is full.
+    Full,
+    /// Waiting in a manager's queue.
+    Queued,
+    /// The server speaks another protocol version.
+    Version,
+    Other,
+}
+
+impl SessionError {
+    pub fn failure(&self) -> Failure {
+        use std::io::ErrorKind as K;
+        match self {
+            SessionError::Connect(e) | SessionError::Manager(e) => match e.kind() {
+                K::ConnectionRefused => Failure::Refused,
+                K::TimedOut | K::HostUnreachable | K::NetworkUnreachable | K::AddrNotAvailable => Failure::Unreachable,
+                _ => Failure::Other,
+            },
+            SessionError::Refused(m) => match m.code {
+                wire::ErrorCode::Token => Failure::WrongToken,
+                wire::ErrorCode::Full => Failure::Full,
+                wire::ErrorCode::Version => Failure::Version,
+                _ => Failure::Other,
+            },
+            _ => Failure::Other,
+        }
+    }
 }
 
 impl Client {
@@ -224,6 +267,9 @@ async fn run(
         }
         if let Err(e) = &result {
             tracing::debug!("session with {} ended: {e}", cfg.endpoint);
+            if let Ok(mut f) = stats.failure.lock() {
+                *f = Some(e.failure());
+            }
             if let Ok(mut l) = stats.last_error.lock() {
                 *l = Some(e.to_string());
             }
@@ -270,9 +316,12 @@ async fn managed(
                 if let Ok(mut l) = stats.last_error.lock() {
                     *l = Some(format!("queued at place {}: {}", q.position, q.reason));
                 }
+                if let Ok(mut f) = stats.failure.lock() {
+                    *f = Some(Failure::Queued);
+                }
             }
             Kind::Assigned => break m.decode::<Assigned>()?,
-            Kind::Error => return Err(SessionError::Server(m.decode::<ErrorMsg>()?.message)),
+            Kind::Error => return Err(SessionError::Refused(m.decode::<ErrorMsg>()?)),
             other => return Err(SessionError::Server(format!("unexpected {other:?} from the manager"))),
         }
     };
@@ -329,7 +378,7 @@ async fn session(
         .await
         .map_err(|_| SessionError::Server("no welcome".into()))??;
     if reply.kind == Kind::Error {
-        return Err(SessionError::Server(reply.decode::<ErrorMsg>()?.message));
+        return Err(SessionError::Refused(reply.decode::<ErrorMsg>()?));
     }
     let welcome: Welcome = reply.expect(Kind::Welcome)?;
     if let Ok(mut s) = stats.scenes.lock() {
@@ -398,7 +447,7 @@ async fn session(
                         return Ok(());
                     }
                 }
-                Kind::Error => return Err(SessionError::Server(m.decode::<ErrorMsg>()?.message)),
+                Kind::Error => return Err(SessionError::Refused(m.decode::<ErrorMsg>()?)),
                 Kind::Bye => return Ok(()),
                 other => return Err(SessionError::Server(format!("unexpected {other:?}"))),
             }

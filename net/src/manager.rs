@@ -10,7 +10,7 @@
 //! client leaves, a poll completes or an announcement arrives.
 
 use crate::discovery::{self, Browser, Discovered};
-use crate::wire::{self, AssignRequest, Assigned, ErrorMsg, Kind, Lost, Message, Queued, ServerStatus, WireError};
+use crate::wire::{self, AssignRequest, Assigned, ErrorCode, ErrorMsg, Kind, Lost, Message, Queued, ServerStatus, WireError};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -388,7 +388,7 @@ async fn client_task(
         Ok(())
     };
     if let Err(e) = ask(&first, &mut ticket) {
-        let m = Message::new(Kind::Error, &ErrorMsg { message: e.clone() }, Vec::new());
+        let m = Message::new(Kind::Error, &ErrorMsg::new(ErrorCode::Full, e.clone()), Vec::new());
         let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(&mut wr, &m)).await;
         return Err(e);
     }
@@ -409,7 +409,7 @@ async fn client_task(
             m = wire::read_message_limited(&mut rd, MAX_CLIENT_MESSAGE) => match m {
                 Ok(m) if m.kind == Kind::Bye => return Ok(()),
                 Ok(m) => if let Err(e) = ask(&m, &mut ticket) {
-                    let m = Message::new(Kind::Error, &ErrorMsg { message: e.clone() }, Vec::new());
+                    let m = Message::new(Kind::Error, &ErrorMsg::new(ErrorCode::Full, e.clone()), Vec::new());
                     let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(&mut wr, &m)).await;
                     return Err(e);
                 },

@@ -9,7 +9,7 @@
 
 use crate::codec;
 use crate::wire::{
-    self, ColorCodec, DepthCodec, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message, RenderRequest,
+    self, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message, RenderRequest,
     SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
 };
 pub use reprojection::Catalog;
@@ -208,8 +208,8 @@ impl Server {
     }
 }
 
-async fn send_error(w: &mut OwnedWriteHalf, message: &str) {
-    let m = Message::new(Kind::Error, &ErrorMsg { message: message.into() }, Vec::new());
+async fn send_error(w: &mut OwnedWriteHalf, code: ErrorCode, message: &str) {
+    let m = Message::new(Kind::Error, &ErrorMsg::new(code, message), Vec::new());
     let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(w, &m)).await;
 }
 
@@ -284,19 +284,19 @@ async fn serve_client(
     let hello: Hello = match first.expect(Kind::Hello) {
         Ok(h) => h,
         Err(e) => {
-            send_error(&mut wr, &format!("bad handshake: {e}")).await;
+            send_error(&mut wr, ErrorCode::Handshake, &format!("bad handshake: {e}")).await;
             return Err(format!("bad handshake: {e}"));
         }
     };
     if hello.version != wire::VERSION {
         let msg = format!("protocol version {} is not supported (server speaks {})", hello.version, wire::VERSION);
-        send_error(&mut wr, &msg).await;
+        send_error(&mut wr, ErrorCode::Version, &msg).await;
         return Err(msg);
     }
     if let Some(token) = &cfg.token {
         let given = hello.token.as_deref().unwrap_or("");
         if !token_matches(given, token) {
-            send_error(&mut wr, "wrong or missing token").await;
+            send_error(&mut wr, ErrorCode::Token, "wrong or missing token").await;
             return Err("wrong or missing token".into());
         }
     }
@@ -306,7 +306,7 @@ async fn serve_client(
             "server full: {} clients is its --max-clients; try again later, or connect through a manager, which queues",
             cfg.max_clients
         );
-        send_error(&mut wr, &msg).await;
+        send_error(&mut wr, ErrorCode::Full, &msg).await;
         return Err(msg);
     };
     let (scene, tf) = catalog.default_scene();

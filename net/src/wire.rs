@@ -213,6 +213,26 @@ pub struct FramePairHeader {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ErrorMsg {
     pub message: String,
+    /// What kind of refusal, for a client to act on (and explain) without reading the text.
+    #[serde(default)]
+    pub code: ErrorCode,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ErrorCode {
+    #[default]
+    Other,
+    Handshake,
+    Version,
+    Token,
+    Full,
+}
+
+impl ErrorMsg {
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
+        Self { message: message.into(), code }
+    }
 }
 
 /// A decoded message: kind, JSON header and blobs.

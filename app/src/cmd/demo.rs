@@ -120,6 +120,10 @@ pub struct DisplayArgs {
     /// Close the window after this many seconds (default: when closed).
     #[arg(long)]
     pub window_seconds: Option<f64>,
+    /// Give up when no frame came within this many seconds, and say why (default: 5 for view,
+    /// 60 for demo, whose servers load the volume first).
+    #[arg(long)]
+    pub connect_timeout: Option<f64>,
     /// Where the window reprojects: auto (the GPU, but the CPU on a software adapter), cpu, gpu.
     #[arg(long, value_enum, default_value = "auto")]
     pub reproject_on: viewer::window::ReprojectOn,
@@ -145,6 +149,11 @@ impl DisplayArgs {
         let vsync = self.vsync.unwrap_or(90.0);
         anyhow::ensure!([60.0, 90.0, 120.0].contains(&vsync), "--vsync must be 60, 90 or 120");
         anyhow::ensure!(self.seconds > 0.0 && self.seconds <= 3600.0, "--seconds must be in (0, 3600]");
+        let connect_timeout = self.connect_timeout.unwrap_or(60.0);
+        anyhow::ensure!(
+            connect_timeout.is_finite() && (0.1..=3600.0).contains(&connect_timeout),
+            "--connect-timeout must be 0.1 to 3600 seconds"
+        );
         anyhow::ensure!(
             self.latency >= 0.0 && self.latency <= 10_000.0 && (0.0..=1.0).contains(&self.jitter),
             "--latency 0..=10000 ms, --jitter 0..=1"
@@ -164,6 +173,7 @@ impl DisplayArgs {
             out: self.out.clone(),
             latency_ms: self.latency,
             sample_every: ((self.seconds * vsync) as usize / 24).max(1),
+            connect_timeout: std::time::Duration::from_secs_f64(connect_timeout),
         })
     }
 
@@ -315,7 +325,65 @@ fn headless(d: &DisplayArgs, clients: &[&Client], scene: &Scene<'_>, stereo: Opt
         DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
     core.reproject = !d.no_reprojection;
     core.set_levers(d.levers());
-    headless::run(&mut core, &poses, scene.truth, &scene.server_frames, &o)
+    match headless::run(&mut core, &poses, scene.truth, &scene.server_frames, &o) {
+        Err(e) if e.is::<headless::NoFrame>() => {
+            let nf = e.downcast::<headless::NoFrame>().expect("checked");
+            let why = unserved(clients, &nf);
+            let r = Unserved {
+                mode: layout.name(),
+                ended_because: why.clone(),
+                failure: clients.iter().find_map(|c| *c.stats().failure.lock().ok()?),
+                waited_s: nf.waited_s,
+                degenerate_poses: nf.degenerate_poses,
+                connects: clients.iter().map(|c| c.stats().connects.load(Ordering::Relaxed)).sum(),
+                pairs_received: clients.iter().map(|c| c.stats().pairs_received.load(Ordering::Relaxed)).sum(),
+                last_error: clients.iter().find_map(|c| c.stats().last_error.lock().ok()?.clone()),
+            };
+            std::fs::create_dir_all(&d.out)?;
+            crate::output::write_json(&d.out.join("report.json"), &serde_json::to_value(&r)?)?;
+            bail!("{why}; wrote {}", d.out.join("report.json").display())
+        }
+        r => r,
+    }
+}
+
+/// `report.json` of a run that never got a frame, and why.
+#[derive(serde::Serialize)]
+struct Unserved {
+    mode: &'static str,
+    ended_because: String,
+    failure: Option<net::client::Failure>,
+    waited_s: f64,
+    degenerate_poses: u64,
+    connects: u64,
+    pairs_received: u64,
+    last_error: Option<String>,
+}
+
+/// Why no frame came, in the words of what to do about it.
+fn unserved(clients: &[&Client], nf: &headless::NoFrame) -> String {
+    use net::client::Failure;
+    let waited = format!("no frame within {:.1} s", nf.waited_s);
+    if nf.degenerate_poses > 0 && clients.iter().all(|c| c.stats().connects.load(Ordering::Relaxed) > 0) {
+        return format!("{waited}: every eye pose had no frustum (is the head on the screen plane?)");
+    }
+    for c in clients {
+        let s = c.stats();
+        let text = s.last_error.lock().ok().and_then(|l| l.clone()).unwrap_or_default();
+        let because = match *s.failure.lock().unwrap_or_else(|p| p.into_inner()) {
+            Some(Failure::WrongToken) => "the server refused the token (wrong or missing --token)".to_string(),
+            Some(Failure::Refused) => "nothing listens at that address (connection refused)".into(),
+            Some(Failure::Unreachable) => "the address is unreachable (no answer)".into(),
+            Some(Failure::Full) => format!("the server is full: {text}"),
+            Some(Failure::Queued) => format!("still waiting for a server: {text}"),
+            Some(Failure::Version) => format!("the server speaks another protocol: {text}"),
+            Some(Failure::Other) => text,
+            None if s.connected.load(Ordering::Relaxed) => "connected, but the server sent no frame".into(),
+            None => "no answer yet".into(),
+        };
+        return format!("{waited}: {because}");
+    }
+    waited
 }
 
 #[derive(clap::Args)]
@@ -512,7 +580,8 @@ pub struct ViewArgs {
     pub tf: String,
 }
 
-pub fn view(a: ViewArgs) -> Result<()> {
+pub fn view(mut a: ViewArgs) -> Result<()> {
+    a.display.connect_timeout.get_or_insert(5.0);
     a.display.headless_options()?;
     anyhow::ensure!(
         a.discover_s.is_finite() && (0.0..=600.0).contains(&a.discover_s),

@@ -31,6 +31,17 @@ pub struct HeadlessOptions {
     pub latency_ms: f64,
     /// Every how many vsyncs to keep one for the quality check.
     pub sample_every: usize,
+    /// How long to wait for the first frame before giving up.
+    pub connect_timeout: Duration,
+}
+
+/// No frame came within the connect timeout.
+#[derive(Debug, thiserror::Error)]
+#[error("no frame from the server within {waited_s:.1} s")]
+pub struct NoFrame {
+    pub waited_s: f64,
+    /// Vsyncs whose pose had no frustum, so nothing could be asked for.
+    pub degenerate_poses: u64,
 }
 
 /// Where eye cameras come from.
@@ -224,11 +235,17 @@ pub fn run<E: EyeReprojector>(
     let mut warm = 0.0;
     loop {
         let cams = poses.cameras(warm, eye_vp);
-        core.session.request(clock_client.now_ns(), &cams);
+        if cams.iter().all(super::usable) {
+            core.session.request(clock_client.now_ns(), &cams);
+        } else {
+            core.degenerate += 1;
+        }
         if core.session.newest().is_some() {
             break;
         }
-        anyhow::ensure!(first.elapsed() < Duration::from_secs(60), "no frame from the server within 60 s");
+        if first.elapsed() >= o.connect_timeout {
+            return Err(NoFrame { waited_s: first.elapsed().as_secs_f64(), degenerate_poses: core.degenerate }.into());
+        }
         std::thread::sleep(period);
         warm += period.as_secs_f64();
     }

@@ -260,6 +260,9 @@ pub struct DisplayStats {
     pub pairs_refused: u64,
     /// Vsyncs that found nothing newer matched and showed the last matched frames again.
     pub no_new_match: u64,
+    /// Vsyncs whose eye pose had no frustum (a head on a wall's plane): refused, and the last
+    /// good frame shown again.
+    pub degenerate_poses: u64,
     pub quality: QualityReport,
     pub prediction: PredictionReport,
     pub levers: LeverReport,

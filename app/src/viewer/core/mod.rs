@@ -208,6 +208,10 @@ pub struct DisplayCore<'c, E> {
     pub fill_deg: Vec<f64>,
     /// Predictions not yet due: (target time ms, eye, predicted pose, pose when asked).
     pending: std::collections::VecDeque<(f64, usize, RigidPose, RigidPose)>,
+    /// The eyes of the last vsync whose cameras were usable, and how many were not (a head on
+    /// a wall's plane has no frustum).
+    last_good: Option<Vec<Camera>>,
+    degenerate: u64,
     pub prediction: PredictionStats,
 }
 
@@ -259,6 +263,8 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             history: vec![Default::default(); 2],
             fill_deg: Vec::new(),
             pending: Default::default(),
+            last_good: None,
+            degenerate: 0,
             prediction: PredictionStats::default(),
         })
     }
@@ -338,6 +344,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         cams: &[Camera],
         remake: &dyn Fn(usize, &Camera, RigidPose) -> Camera,
     ) -> Option<Plan> {
+        if !cams.iter().all(usable) {
+            // Nothing of this pose goes into the predictors; begin_with refuses it.
+            return self.begin_with(tick, cams, cams, 0.0);
+        }
         let h = self.horizon_ms();
         let mut request = cams.to_vec();
         for (e, c) in cams.iter().enumerate() {
@@ -355,6 +365,23 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// `request` the eyes asked for (predicted `horizon_ms` ahead by the driver, or `cams`).
     /// `None` before the first frame arrived.
     pub fn begin_with(&mut self, tick: &Tick, cams: &[Camera], request: &[Camera], horizon_ms: f64) -> Option<Plan> {
+        // A pose without a frustum is refused for this vsync: nothing is asked for it, and the
+        // last good eyes are shown again, so the last good frame stays on screen.
+        let refused;
+        let (cams, request, horizon_ms) = if cams.iter().chain(request).all(usable) {
+            self.last_good = Some(cams.to_vec());
+            (cams, request, horizon_ms)
+        } else {
+            self.degenerate += 1;
+            if self.degenerate.is_power_of_two() {
+                tracing::warn!("vsync {}: an eye pose has no frustum (head on the screen plane?); refused", tick.vsync);
+            }
+            refused = self.last_good.clone().unwrap_or_default();
+            if refused.len() != cams.len() {
+                return None;
+            }
+            (&refused[..], &[][..], 0.0)
+        };
         self.began = Some(Instant::now());
         self.log_missed(tick);
         self.score_predictions(tick, cams);
@@ -363,7 +390,8 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         // Shown as it comes (a window can switch reprojection off), a frame must come lit.
         self.session.lighting = if self.reproject { self.levers.lighting } else { Lighting::Server };
         let request: Vec<Camera> = request.iter().map(|c| c.with_guard_band(g)).collect();
-        if self.session.request(tick.due_ns, &request).is_some() && horizon_ms > 0.0 && self.pending.len() < 4096 {
+        let asked = !request.is_empty() && self.session.request(tick.due_ns, &request).is_some();
+        if asked && horizon_ms > 0.0 && self.pending.len() < 4096 {
             for (e, (r, c)) in request.iter().zip(cams).enumerate() {
                 let (predicted, asked) = (RigidPose::of_view(&r.view), RigidPose::of_view(&c.view));
                 self.pending.push_back((tick.t_ms + horizon_ms, e, predicted, asked));
@@ -473,6 +501,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             pairs_received: sum(&|s| s.pairs_received.load(Relaxed)),
             pairs_refused: sum(&|s| s.pairs_refused.load(Relaxed)),
             no_new_match: self.session.fallbacks,
+            degenerate_poses: self.degenerate,
             quality: QualityReport {
                 budget_ms: self.governor.budget_ms,
                 work_ms: P3::of(&self.work_ms),
@@ -604,4 +633,10 @@ mod tests {
         assert_eq!((f.source().request, f.index), (20, 1), "the other eye");
         assert!((deg - 3.0).abs() < 1e-6);
     }
+}
+
+/// A camera the warp and the server can use: finite, with an invertible view and projection.
+fn usable(c: &Camera) -> bool {
+    let ok = |m: &glam::DMat4| m.is_finite() && m.determinant().is_normal();
+    ok(&c.view) && ok(&c.proj)
 }
