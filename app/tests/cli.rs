@@ -860,3 +860,52 @@ fn a_head_on_the_wall_plane_is_refused_for_those_vsyncs_and_never_hangs() {
     assert!(err.contains("every eye pose had no frustum (is the head on the screen plane?)"), "{err}");
     assert!(report(&dir)["degenerate_poses"].as_u64().unwrap() > 0);
 }
+
+/// Finding 8 end to end: `serve --tf FILE` serves; a viewer's own file goes inline, and the
+/// server renders with it (its frames match the viewer's local truth under that file, not the
+/// server's); `demo --tf FILE` runs.
+#[test]
+fn custom_transfer_functions_work_remotely_and_in_the_demo() {
+    let bone = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/tf/bone.json");
+    let dir = scratch("tf-remote");
+    // The viewer's own function: red, and opaque earlier than bone.
+    let mine = dir.join("red.json");
+    std::fs::write(&mine, r#"{"points": [[0.0, 1, 0, 0, 0], [0.2, 1, 0.1, 0.1, 0.6], [1.0, 1, 0.2, 0.2, 1]]}"#).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--tf", bone, "--no-announce"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let view = |tf: &str, out: &std::path::Path| {
+        voxwarp_out(
+            &["view", "--connect", &addr, "--tf", tf, "--volume", "builtin:sphere:24", "--mode", "headless"]
+                .into_iter()
+                .chain(["--seconds", "1", "--size", "96x64", "--predict", "off"])
+                .collect::<Vec<_>>(),
+            out,
+        )
+    };
+    let (a, b) = (dir.join("mine"), dir.join("bone"));
+    let (oa, ob) = (view(mine.to_str().unwrap(), &a), view(bone, &b));
+    let _ = server.kill();
+    let _ = server.wait();
+    for o in [&oa, &ob] {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // Against its own truth each scores well above what the other function's frames would:
+    // red against bone renders of this sphere are 14.7 dB apart; the walk at 100 ms itself
+    // scores 29-40 dB (view-dependence of the sharp functions).
+    for r in [report(&a), report(&b)] {
+        assert!(r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap() > 24.0, "{r}");
+    }
+    let o = voxwarp_out(
+        &["demo", "--tf", bone, "--volume", "builtin:sphere:24", "--headless", "--seconds", "1", "--size", "96x64"],
+        &dir.join("demo"),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

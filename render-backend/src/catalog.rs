@@ -11,7 +11,10 @@ use crate::tf::TransferFunction;
 use crate::volume::Volume;
 use reprojection::{Catalog, FrameSource};
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// The longest inline transfer function a client may send, in bytes.
+pub const MAX_INLINE_TF: usize = 16 << 10;
 
 pub struct VolumeCatalog {
     /// Volume specs given at start (`--volume`), offered by that name.
@@ -24,6 +27,8 @@ pub struct VolumeCatalog {
     /// The most voxel bytes the cache keeps (a volume in use stays alive while it is used).
     pub cache_bytes: u64,
     cache: Mutex<Vec<(String, Arc<Volume>)>>,
+    /// `default_tf`, resolved once: it may be the server's own file.
+    default: OnceLock<Result<TransferFunction, String>>,
 }
 
 /// What [`VolumeCatalog`] holds now.
@@ -50,7 +55,29 @@ impl VolumeCatalog {
             load: LoadOptions::default(),
             cache_bytes: 4 << 30,
             cache: Mutex::new(Vec::new()),
+            default: OnceLock::new(),
         }
+    }
+
+    /// What a client's transfer-function spec names: the server's default (its own file, read
+    /// once), inline control points (`{"points": …}`, capped), or a preset. A client never
+    /// makes the server open a file.
+    pub fn transfer_function(&self, spec: &str) -> Result<TransferFunction, String> {
+        if spec == self.default_tf {
+            return self.default.get_or_init(|| TransferFunction::from_spec(spec).map_err(|e| e.to_string())).clone();
+        }
+        if spec.trim_start().starts_with('{') {
+            if spec.len() > MAX_INLINE_TF {
+                return Err(format!("an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed", spec.len()));
+            }
+            return TransferFunction::from_json("inline", spec).map_err(|e| e.to_string());
+        }
+        if spec.ends_with(".json") {
+            return Err(format!(
+                "transfer function '{spec}': clients may name presets or send inline control points, not files"
+            ));
+        }
+        TransferFunction::from_spec(spec).map_err(|e| e.to_string())
     }
 
     pub fn cache_stats(&self) -> CacheStats {
@@ -102,10 +129,7 @@ impl Catalog for VolumeCatalog {
     }
 
     fn open(&self, scene: &str, tf: &str) -> Result<Arc<dyn FrameSource>, String> {
-        if tf.ends_with(".json") {
-            return Err(format!("transfer function '{tf}': clients may name presets only, not files"));
-        }
-        let tf = TransferFunction::from_spec(tf).map_err(|e| e.to_string())?;
+        let tf = self.transfer_function(tf)?;
         let vol = self.volume(scene)?;
         let r = Renderer::new(vol, &tf, self.settings.clone(), self.backend.clone()).map_err(|e| e.to_string())?;
         Ok(Arc::new(r))

@@ -26,7 +26,12 @@ pub enum TfError {
     File { path: String, msg: String },
     #[error("{0}: a transfer function needs at least one control point, with x and RGBA in [0, 1]")]
     Invalid(String),
+    #[error("{name}: {count} control points, more than the {MAX_POINTS} allowed")]
+    TooMany { name: String, count: usize },
 }
+
+/// The most control points a transfer function may have (an inline one crosses the network).
+pub const MAX_POINTS: usize = 256;
 
 /// α' = 1 − (1 − α)^(Δs/Δs₀): opacity for a step `ratio` = Δs/Δs₀ times the reference step.
 /// Exact at α = 0 and α = 1.
@@ -44,6 +49,9 @@ pub fn opacity_correction(alpha: f32, ratio: f32) -> f32 {
 impl TransferFunction {
     pub fn new(name: impl Into<String>, mut points: Vec<ControlPoint>) -> Result<Self, TfError> {
         let name = name.into();
+        if points.len() > MAX_POINTS {
+            return Err(TfError::TooMany { name, count: points.len() });
+        }
         let ok = |v: f32| (0.0..=1.0).contains(&v);
         if points.is_empty() || points.iter().any(|p| !ok(p.x) || !p.rgba.iter().all(|&c| ok(c))) {
             return Err(TfError::Invalid(name));
@@ -92,16 +100,29 @@ impl TransferFunction {
 
     /// Loads `{"points": [[x, r, g, b, a], …]}`.
     pub fn load(path: &Path) -> Result<Self, TfError> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| TfError::File { path: name.clone(), msg: e.to_string() })?;
+        Self::from_json(&name, &text)
+    }
+
+    /// Parses `{"points": [[x, r, g, b, a], …]}` (a file's text, or inline points from a client).
+    pub fn from_json(name: &str, text: &str) -> Result<Self, TfError> {
         #[derive(Deserialize)]
         #[serde(deny_unknown_fields)]
         struct File {
             points: Vec<[f32; 5]>,
         }
-        let err = |msg: String| TfError::File { path: path.display().to_string(), msg };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        let f: File = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        let f: File =
+            serde_json::from_str(text).map_err(|e| TfError::File { path: name.to_string(), msg: e.to_string() })?;
         let points = f.points.iter().map(|p| ControlPoint { x: p[0], rgba: [p[1], p[2], p[3], p[4]] }).collect();
-        Self::new(path.display().to_string(), points)
+        Self::new(name, points)
+    }
+
+    /// The inline form [`Self::from_json`] reads: what a client sends for a file it has.
+    pub fn to_json(&self) -> String {
+        let points: Vec<[f32; 5]> =
+            self.points.iter().map(|p| [p.x, p.rgba[0], p.rgba[1], p.rgba[2], p.rgba[3]]).collect();
+        serde_json::json!({ "points": points }).to_string()
     }
 
     /// Linear interpolation between control points; constant beyond the ends.

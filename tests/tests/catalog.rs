@@ -120,3 +120,29 @@ fn the_cpu_limit_its_message_and_the_server_default_agree() {
     let e = io::load(data.join("big.nhdr").to_str().unwrap(), &opts).unwrap_err().to_string();
     assert!(e.contains("1073741824 bytes, over the memory cap of 1072693248"), "{e}");
 }
+
+/// Finding 8: the server's own `--tf FILE` is read once and used; a client sends inline control
+/// points, validated and capped; a client never names a file.
+#[test]
+fn transfer_functions_come_from_the_servers_file_inline_points_or_presets() {
+    let bone = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/tf/bone.json");
+    let data = scratch_dir("catalog-tf");
+    let mut c = catalog(&data);
+    c.default_tf = bone.into();
+    let file = render_backend::TransferFunction::load(Path::new(bone)).unwrap();
+    assert_eq!(c.transfer_function(bone).unwrap().points, file.points, "the server's own file");
+    assert!(c.open("builtin:sphere:16", bone).is_ok());
+    let inline = c.transfer_function(&file.to_json()).unwrap();
+    assert_eq!((inline.name.as_str(), inline.points), ("inline", file.points.clone()));
+    assert!(c.transfer_function("iso:0.3").is_ok());
+    let refused = |spec: &str| c.transfer_function(spec).unwrap_err();
+    assert!(refused("/etc/other.json").contains("not files"));
+    let many = format!("{{\"points\": [{}]}}", vec!["[0.5, 1, 1, 1, 0.5]"; 300].join(","));
+    assert!(refused(&many).contains("300 control points, more than the 256 allowed"), "{}", refused(&many));
+    let long = format!("{{\"points\": [[0.5, 1, 1, 1, 0.5]], \"pad\": \"{}\"}}", "x".repeat(20_000));
+    assert!(refused(&long).contains("over the 16384 allowed"), "{}", refused(&long));
+    assert!(refused("{\"points\": [[0.5, 2, 1, 1, 0.5]]}").contains("in [0, 1]"));
+    assert!(refused("{\"points\": []}").contains("at least one control point"));
+    assert!(refused("{\"points\": [[0.5, 1, 1]]}").contains("inline"));
+    assert!(refused("{\"points\": [[0.5, 1, 1, 1, 0.5]], \"evil\": 1}").contains("unknown field"));
+}

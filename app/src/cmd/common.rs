@@ -193,3 +193,14 @@ pub fn parse_size(s: &str) -> Result<(u32, u32)> {
     anyhow::ensure!((1..=16384).contains(&w) && (1..=16384).contains(&h), "size {s} must be 1..=16384 on each side");
     Ok((w, h))
 }
+
+/// What a client sends for a transfer-function spec: a preset as it is, and a file's control
+/// points inline (the server opens no file for a client, and may not have this one).
+pub fn wire_tf(spec: &str) -> Result<String> {
+    if spec.ends_with(".json") {
+        Ok(TransferFunction::load(std::path::Path::new(spec)).with_context(|| format!("--tf {spec}"))?.to_json())
+    } else {
+        TransferFunction::from_spec(spec).with_context(|| format!("--tf {spec}"))?;
+        Ok(spec.to_string())
+    }
+}

@@ -233,8 +233,8 @@ impl DisplayArgs {
 
     fn window_options(&self, radius: f64, tf: &str) -> Result<viewer::window::WindowOptions> {
         let (w, h) = self.size((1280, 720))?;
-        let mut tfs = vec![tf.to_string()];
-        tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| t.to_string()));
+        let mut tfs = vec![(tf.to_string(), super::common::wire_tf(tf)?)];
+        tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| (t.to_string(), t.to_string())));
         Ok(viewer::window::WindowOptions {
             size: (w.max(320), h.max(240)),
             reproject_on: self.reproject_on,
@@ -618,7 +618,7 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
         Client::spawn(ClientConfig {
             token: a.token.clone(),
             scene: a.scene.clone(),
-            tf: Some(a.tf.clone()),
+            tf: Some(super::common::wire_tf(&a.tf)?),
             ..a.display.client_config(endpoint)
         })
     };

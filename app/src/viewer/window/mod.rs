@@ -50,7 +50,8 @@ pub struct WindowOptions {
     pub radius: f64,
     pub heuristic: DepthHeuristic,
     pub method: Method,
-    pub tfs: Vec<String>,
+    /// The T key's cycle: each transfer function's name, and what goes to the server.
+    pub tfs: Vec<(String, String)>,
     pub latency_ms: f64,
     pub jitter: f64,
     /// Close after this long (tests, scripted runs).
@@ -229,7 +230,7 @@ impl App<'_> {
                 "t" if !self.opts.tfs.is_empty() => {
                     self.tf_index = (self.tf_index + 1) % self.opts.tfs.len();
                     for c in &self.clients {
-                        c.set_transfer_function(&self.opts.tfs[self.tf_index]);
+                        c.set_transfer_function(&self.opts.tfs[self.tf_index].1);
                     }
                 }
                 "l" => {
@@ -315,7 +316,7 @@ impl App<'_> {
             level,
             on: core.eyes[0].on(),
             heuristic: self.opts.heuristic.to_string(),
-            tf: self.opts.tfs.get(self.tf_index).cloned().unwrap_or_default(),
+            tf: self.opts.tfs.get(self.tf_index).map(|t| t.0.clone()).unwrap_or_default(),
             stereo: self.stereo.as_ref().map(|s| s.wall.output.name()),
             refused: self.clients.iter().map(|c| c.stats().pairs_refused.load(Ordering::Relaxed)).sum(),
         };
