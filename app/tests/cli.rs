@@ -782,7 +782,8 @@ fn report(dir: &std::path::Path) -> serde_json::Value {
 fn view_gives_up_when_it_gets_no_frame_and_says_why() {
     let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
     let out = scratch("view-refused");
-    let o = voxwarp_out(&["view", "--connect", &free.to_string(), "--mode", "headless", "--connect-timeout", "1"], &out);
+    let o =
+        voxwarp_out(&["view", "--connect", &free.to_string(), "--mode", "headless", "--connect-timeout", "1"], &out);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(err.contains("no frame within 1.0 s: nothing listens at that address (connection refused)"), "{err}");
@@ -799,7 +800,10 @@ fn view_gives_up_when_it_gets_no_frame_and_says_why() {
     let mut line = String::new();
     std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
     let out = scratch("view-token");
-    let o = voxwarp_out(&["view", "--connect", &addr, "--token", "wrong", "--mode", "headless", "--connect-timeout", "2"], &out);
+    let o = voxwarp_out(
+        &["view", "--connect", &addr, "--token", "wrong", "--mode", "headless", "--connect-timeout", "2"],
+        &out,
+    );
     let _ = server.kill();
     let _ = server.wait();
     let err = String::from_utf8_lossy(&o.stderr);
@@ -831,11 +835,12 @@ fn a_head_on_the_wall_plane_is_refused_for_those_vsyncs_and_never_hangs() {
     std::fs::write(&trace, text).unwrap();
     let args = |trace: &std::path::Path| {
         let t = format!("file:{}", trace.display());
-        let v: Vec<String> = ["demo", "--mode", "powerwall", "--headless", "--trace", &t, "--volume", "builtin:sphere:24"]
-            .iter()
-            .map(|s| s.to_string())
-            .chain(["--seconds", "2", "--size", "128x64", "--connect-timeout", "5"].map(String::from))
-            .collect();
+        let v: Vec<String> =
+            ["demo", "--mode", "powerwall", "--headless", "--trace", &t, "--volume", "builtin:sphere:24"]
+                .iter()
+                .map(|s| s.to_string())
+                .chain(["--seconds", "2", "--size", "128x64", "--connect-timeout", "5"].map(String::from))
+                .collect();
         v
     };
     let a = args(&trace);
@@ -870,7 +875,8 @@ fn custom_transfer_functions_work_remotely_and_in_the_demo() {
     let dir = scratch("tf-remote");
     // The viewer's own function: red, and opaque earlier than bone.
     let mine = dir.join("red.json");
-    std::fs::write(&mine, r#"{"points": [[0.0, 1, 0, 0, 0], [0.2, 1, 0.1, 0.1, 0.6], [1.0, 1, 0.2, 0.2, 1]]}"#).unwrap();
+    std::fs::write(&mine, r#"{"points": [[0.0, 1, 0, 0, 0], [0.2, 1, 0.1, 0.1, 0.6], [1.0, 1, 0.2, 0.2, 1]]}"#)
+        .unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let addr = format!("127.0.0.1:{port}");
     let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))

@@ -84,13 +84,15 @@ fn servers_lists_what_serve_announces_and_connect_auto_finds_it() {
     let pool = pool("auto");
     let srv = serve(&pool, &["--max-clients", "3", "--token", "s3cret", "--name", "lab box"]);
     let (list, _) = servers_json(&pool, "3");
-    let s = &list["servers"].as_array().unwrap().iter().find(|s| s["port"] == srv.addr.port()).expect("listed")
-        .clone();
+    let s = &list["servers"].as_array().unwrap().iter().find(|s| s["port"] == srv.addr.port()).expect("listed").clone();
     assert_eq!(s["name"], "lab box");
     assert_eq!(s["addr"], "127.0.0.1");
     assert_eq!(s["backend"], "cpu");
     assert_eq!(s["volumes"], serde_json::json!(["builtin:sphere:24"]));
-    assert_eq!((s["token"].as_bool(), s["tls"].as_bool(), s["max_clients"].as_u64()), (Some(true), Some(false), Some(3)));
+    assert_eq!(
+        (s["token"].as_bool(), s["tls"].as_bool(), s["max_clients"].as_u64()),
+        (Some(true), Some(false), Some(3))
+    );
     // Another pool does not see it.
     let (other, _) = servers_json(&format!("{pool}-other"), "1.5");
     assert!(other["servers"].as_array().unwrap().iter().all(|s| s["port"] != srv.addr.port()));
@@ -233,7 +235,10 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
     tokio::time::sleep(Duration::from_millis(2500)).await;
     let mut seats: Vec<Seat> = Vec::new();
     for k in 0..5 {
-        seats.push(Seat { client: Some(Client::spawn(ClientConfig { name: format!("c{k}"), ..cfg.clone() })), pairs: 0 });
+        seats.push(Seat {
+            client: Some(Client::spawn(ClientConfig { name: format!("c{k}"), ..cfg.clone() })),
+            pairs: 0,
+        });
         tokio::time::sleep(Duration::from_millis(150)).await;
     }
     let ts = std::sync::atomic::AtomicU64::new(1);
@@ -308,7 +313,8 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
 async fn a_named_server_that_comes_back_serves_the_queue() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let at = format!("127.0.0.1:{port}");
-    let mgr = Proc::start(&["manager", "--bind", "127.0.0.1:0", "--no-mdns", "--server", &at, "--poll-ms", "100"], None);
+    let mgr =
+        Proc::start(&["manager", "--bind", "127.0.0.1:0", "--no-mdns", "--server", &at, "--poll-ms", "100"], None);
     let client = Client::spawn(ClientConfig {
         backoff_max: Duration::from_millis(200),
         ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
@@ -323,7 +329,8 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         let srv = Proc::start(&args, None);
         let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
         wait_for(&client, "served by it", 5.0, |c| {
-            *c.stats().server.lock().unwrap() == Some(srv.addr) && c.stats().pairs_received.load(Ordering::Relaxed) > pairs
+            *c.stats().server.lock().unwrap() == Some(srv.addr)
+                && c.stats().pairs_received.load(Ordering::Relaxed) > pairs
         })
         .await;
         assert_eq!(client.stats().assignments.load(Ordering::Relaxed), round);
@@ -368,7 +375,17 @@ fn connect_auto_prefers_a_manager_and_servers_lists_it() {
     let out = tempdir("auto-manager");
     for connect in ["auto".to_string(), format!("manager:{}", mgr.addr)] {
         let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-            .args(["view", "--connect", &connect, "--pool", &pool, "--scene", "builtin:sphere:24", "--mode", "headless"])
+            .args([
+                "view",
+                "--connect",
+                &connect,
+                "--pool",
+                &pool,
+                "--scene",
+                "builtin:sphere:24",
+                "--mode",
+                "headless",
+            ])
             .args(["--seconds", "1", "--size", "64x48", "--tf", "iso", "--out", out.to_str().unwrap()])
             .output()
             .unwrap();

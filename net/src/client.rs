@@ -24,7 +24,10 @@ pub enum Endpoint {
     Server(SocketAddr),
     /// A [`crate::manager`], asked for a server offering the scene (and backend) before every
     /// session.
-    Manager { addr: SocketAddr, backend: Option<String> },
+    Manager {
+        addr: SocketAddr,
+        backend: Option<String>,
+    },
 }
 
 impl std::fmt::Display for Endpoint {

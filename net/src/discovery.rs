@@ -79,7 +79,11 @@ impl Announcement {
 }
 
 fn yes_no(b: bool) -> &'static str {
-    if b { "yes" } else { "no" }
+    if b {
+        "yes"
+    } else {
+        "no"
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
@@ -283,7 +287,6 @@ impl Browser {
         }
         Ok(None)
     }
-
 }
 
 impl Live {
@@ -399,8 +402,14 @@ mod tests {
             parse(&resolved("x", 9, &t)).unwrap_err()
         };
         assert!(matches!(parse(&resolved("x", 0, &base)), Err(BadAnnouncement::Port0 { .. })));
-        assert!(matches!(parse(&resolved("x", 9, &[("proto", "1")])), Err(BadAnnouncement::Missing { key: "backend", .. })));
-        assert!(matches!(parse(&resolved("x", 9, &[("backend", "cpu")])), Err(BadAnnouncement::Missing { key: "proto", .. })));
+        assert!(matches!(
+            parse(&resolved("x", 9, &[("proto", "1")])),
+            Err(BadAnnouncement::Missing { key: "backend", .. })
+        ));
+        assert!(matches!(
+            parse(&resolved("x", 9, &[("backend", "cpu")])),
+            Err(BadAnnouncement::Missing { key: "proto", .. })
+        ));
         assert!(matches!(with("proto", "99"), BadAnnouncement::Version { .. }));
         assert!(matches!(with("backend", "quantum"), BadAnnouncement::Bad { key: "backend", .. }));
         assert!(matches!(with("token", "maybe"), BadAnnouncement::Bad { key: "token", .. }));

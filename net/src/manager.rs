@@ -10,14 +10,16 @@
 //! client leaves, a poll completes or an announcement arrives.
 
 use crate::discovery::{self, Browser, Discovered};
-use crate::wire::{self, AssignRequest, Assigned, ErrorCode, ErrorMsg, Kind, Lost, Message, Queued, ServerStatus, WireError};
+use crate::wire::{
+    self, AssignRequest, Assigned, ErrorCode, ErrorMsg, Kind, Lost, Message, Queued, ServerStatus, WireError,
+};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{Notify, mpsc, watch};
+use tokio::sync::{mpsc, watch, Notify};
 
 /// No client message to a manager is anywhere near this; larger ones are cut off unread.
 const MAX_CLIENT_MESSAGE: usize = 16 << 10;
@@ -544,7 +546,9 @@ mod tests {
             .map(|(v, (tx, _))| p.enqueue(want(*v), tx.clone()))
             .collect();
         // y is offered nowhere: it waits first in line, and x goes past it to a.
-        assert!(matches!(last(&mut rx[0].1), Some(Event::Queued(q)) if q.position == 1 && q.reason.contains("no server")));
+        assert!(
+            matches!(last(&mut rx[0].1), Some(Event::Queued(q)) if q.position == 1 && q.reason.contains("no server"))
+        );
         assert!(matches!(last(&mut rx[1].1), Some(Event::Assigned(s)) if s.addr == a));
         assert!(matches!(last(&mut rx[2].1), Some(Event::Queued(q)) if q.position == 2 && q.reason.contains("busy")));
         // A server offering both joins: the first in line gets it.

@@ -9,8 +9,8 @@
 
 use crate::codec;
 use crate::wire::{
-    self, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message, RenderRequest,
-    SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
+    self, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message,
+    RenderRequest, SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
 };
 pub use reprojection::Catalog;
 use reprojection::{Camera, Frame25D, FrameSource};
@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
 use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{Semaphore, mpsc, watch};
+use tokio::sync::{mpsc, watch, Semaphore};
 
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
@@ -271,11 +271,12 @@ async fn serve_client(
 ) -> Result<(), String> {
     let (mut rd, mut wr) = sock.into_split();
     // Handshake.
-    let first = match tokio::time::timeout(cfg.handshake_timeout, wire::read_message_limited(&mut rd, wire::MAX_HELLO)).await {
-        Err(_) => return Err("no hello within the handshake timeout".into()),
-        Ok(Err(e)) => return Err(format!("bad handshake: {e}")),
-        Ok(Ok(m)) => m,
-    };
+    let first =
+        match tokio::time::timeout(cfg.handshake_timeout, wire::read_message_limited(&mut rd, wire::MAX_HELLO)).await {
+            Err(_) => return Err("no hello within the handshake timeout".into()),
+            Ok(Err(e)) => return Err(format!("bad handshake: {e}")),
+            Ok(Ok(m)) => m,
+        };
     if first.kind == Kind::Status {
         let m = Message::new(Kind::StatusReply, &status(cfg, catalog.as_ref(), stats), Vec::new());
         let _ = tokio::time::timeout(cfg.write_timeout, wire::write_message(&mut wr, &m)).await;

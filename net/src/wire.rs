@@ -60,8 +60,8 @@ impl Kind {
             Assigned,
             Lost,
         ]
-            .into_iter()
-            .find(|k| *k as u8 == b)
+        .into_iter()
+        .find(|k| *k as u8 == b)
     }
 }
 
@@ -329,7 +329,9 @@ pub async fn read_message_timed<R: AsyncRead + Unpin>(
 ) -> Result<Message, WireError> {
     let len = tokio::time::timeout(idle, read_length(r, max)).await.map_err(|_| WireError::Idle(idle))??;
     let mut buf = vec![0u8; len];
-    tokio::time::timeout(body, r.read_exact(&mut buf)).await.map_err(|_| WireError::Stalled { len, timeout: body })??;
+    tokio::time::timeout(body, r.read_exact(&mut buf))
+        .await
+        .map_err(|_| WireError::Stalled { len, timeout: body })??;
     parse_body(buf)
 }
 

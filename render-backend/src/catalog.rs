@@ -68,7 +68,10 @@ impl VolumeCatalog {
         }
         if spec.trim_start().starts_with('{') {
             if spec.len() > MAX_INLINE_TF {
-                return Err(format!("an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed", spec.len()));
+                return Err(format!(
+                    "an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed",
+                    spec.len()
+                ));
             }
             return TransferFunction::from_json("inline", spec).map_err(|e| e.to_string());
         }

@@ -101,7 +101,8 @@ impl TransferFunction {
     /// Loads `{"points": [[x, r, g, b, a], …]}`.
     pub fn load(path: &Path) -> Result<Self, TfError> {
         let name = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| TfError::File { path: name.clone(), msg: e.to_string() })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| TfError::File { path: name.clone(), msg: e.to_string() })?;
         Self::from_json(&name, &text)
     }
 

@@ -32,10 +32,11 @@ fn nhdr_pointing_at(dir: &Path, name: &str, target: &str) {
     let p = dir.join(format!("{name}.nhdr"));
     io::save_nrrd(&v, &p, NrrdEncoding::Raw).unwrap();
     let text = std::fs::read_to_string(&p).unwrap();
-    let text: String =
-        text.lines().map(|l| if l.starts_with("data file:") { format!("data file: {target}") } else { l.into() })
-            .map(|l| l + "\n")
-            .collect();
+    let text: String = text
+        .lines()
+        .map(|l| if l.starts_with("data file:") { format!("data file: {target}") } else { l.into() })
+        .map(|l| l + "\n")
+        .collect();
     std::fs::write(&p, text).unwrap();
 }
 
@@ -115,7 +116,11 @@ fn the_cpu_limit_its_message_and_the_server_default_agree() {
     assert!(MAX_VOXEL_BYTES < 1 << 30 && (MAX_VOXEL_BYTES >> 20) << 20 <= MAX_VOXEL_BYTES);
     // A 1 GiB header is refused by the loader under that cap, before anything is read.
     let data = scratch_dir("catalog-cap");
-    std::fs::write(data.join("big.nhdr"), "NRRD0004\ntype: uint8\ndimension: 3\nsizes: 1024 1024 1024\nencoding: raw\ndata file: big.raw\n\n").unwrap();
+    std::fs::write(
+        data.join("big.nhdr"),
+        "NRRD0004\ntype: uint8\ndimension: 3\nsizes: 1024 1024 1024\nencoding: raw\ndata file: big.raw\n\n",
+    )
+    .unwrap();
     let opts = io::LoadOptions { max_bytes: ((MAX_VOXEL_BYTES >> 20) << 20) as u64, confine: None };
     let e = io::load(data.join("big.nhdr").to_str().unwrap(), &opts).unwrap_err().to_string();
     assert!(e.contains("1073741824 bytes, over the memory cap of 1072693248"), "{e}");

@@ -349,7 +349,8 @@ async fn a_full_server_refuses_with_a_message_and_status_counts_its_clients() {
     let b = Client::spawn(ClientConfig::new(srv.local_addr()));
     wait_until("two sessions", 10, || srv.stats().clients.load(Ordering::Relaxed) == 2).await;
     assert_eq!(status().await.unwrap().clients, 2);
-    let c = Client::spawn(ClientConfig { backoff_max: Duration::from_millis(100), ..ClientConfig::new(srv.local_addr()) });
+    let c =
+        Client::spawn(ClientConfig { backoff_max: Duration::from_millis(100), ..ClientConfig::new(srv.local_addr()) });
     wait_until("the third refused", 10, || srv.stats().clients_refused.load(Ordering::Relaxed) >= 1).await;
     let why = || c.stats().last_error.lock().unwrap().clone().unwrap_or_default();
     wait_until("the refusal reported", 10, || why().contains("server full")).await;

@@ -234,7 +234,12 @@ impl DisplayArgs {
     fn window_options(&self, radius: f64, tf: &str) -> Result<viewer::window::WindowOptions> {
         let (w, h) = self.size((1280, 720))?;
         let mut tfs = vec![(tf.to_string(), super::common::wire_tf(tf)?)];
-        tfs.extend(["iso:0.25", "translucent", "ramp", "gray"].iter().filter(|t| **t != tf).map(|t| (t.to_string(), t.to_string())));
+        tfs.extend(
+            ["iso:0.25", "translucent", "ramp", "gray"]
+                .iter()
+                .filter(|t| **t != tf)
+                .map(|t| (t.to_string(), t.to_string())),
+        );
         Ok(viewer::window::WindowOptions {
             size: (w.max(320), h.max(240)),
             reproject_on: self.reproject_on,
@@ -465,7 +470,12 @@ impl Local {
             // Each eye's link jitters on its own.
             (0..n as u64)
                 .zip(&servers)
-                .map(|(k, s)| Client::spawn(ClientConfig { link_seed: 1 + 2 * k, ..d.client_config(net::client::Endpoint::Server(s.local_addr())) }))
+                .map(|(k, s)| {
+                    Client::spawn(ClientConfig {
+                        link_seed: 1 + 2 * k,
+                        ..d.client_config(net::client::Endpoint::Server(s.local_addr()))
+                    })
+                })
                 .collect()
         };
         Ok(Self { servers, clients, server_rt, _client_rt: client_rt })

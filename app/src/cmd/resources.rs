@@ -159,7 +159,10 @@ pub fn manager(a: ManagerArgs) -> Result<()> {
             None
         } else {
             let me = Announcement {
-                name: a.name.clone().unwrap_or_else(|| format!("voxwarp-manager@{}:{}", discovery::host_name(), addr.port())),
+                name: a
+                    .name
+                    .clone()
+                    .unwrap_or_else(|| format!("voxwarp-manager@{}:{}", discovery::host_name(), addr.port())),
                 addr: addr.ip(),
                 port: addr.port(),
                 backend: "manager".into(),

@@ -51,7 +51,6 @@ pub struct Args {
     pub ray: RayArgs,
 }
 
-
 pub fn run(a: Args) -> Result<()> {
     let kind = a.backend.kind()?;
     let settings = a.ray.settings()?;

@@ -10,6 +10,7 @@ pub mod core;
 pub mod path;
 pub mod powerwall;
 pub mod tracker;
+pub mod wall_file;
 pub mod window;
 pub mod xr;
 

@@ -26,16 +26,9 @@ use anyhow::{bail, Context, Result};
 use glam::{DMat3, DMat4, DVec3};
 use reprojection::camera::{eye_positions, Screen};
 use reprojection::{Camera, Viewport};
-use serde::Deserialize;
 use std::path::Path;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Output {
-    /// Left and right on alternating vsyncs (shutter glasses), left first.
-    FrameSequential,
-    SideBySide,
-    TopBottom,
-}
+pub use super::wall_file::Output;
 
 impl Output {
     pub fn name(self) -> &'static str {
@@ -62,66 +55,6 @@ pub struct Wall {
     pub body: u32,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct WallFile {
-    screen: ScreenFile,
-    #[serde(default)]
-    stereo: StereoFile,
-    #[serde(default)]
-    volume: VolumeFile,
-    #[serde(default)]
-    tracker: TrackerFile,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ScreenFile {
-    lower_left: [f64; 3],
-    lower_right: [f64; 3],
-    upper_left: [f64; 3],
-    resolution: [u32; 2],
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct StereoFile {
-    eye_separation: f64,
-    output: String,
-}
-
-impl Default for StereoFile {
-    fn default() -> Self {
-        Self { eye_separation: 0.064, output: "frame-sequential".into() }
-    }
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct VolumeFile {
-    center: [f64; 3],
-    size: f64,
-}
-
-impl Default for VolumeFile {
-    fn default() -> Self {
-        Self { center: [0.0, 1.2, -0.4], size: 1.0 }
-    }
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct TrackerFile {
-    source: String,
-    body: u32,
-}
-
-impl Default for TrackerFile {
-    fn default() -> Self {
-        Self { source: "builtin:walk".into(), body: 0 }
-    }
-}
-
 impl Wall {
     /// A 3 m × 2 m wall standing on the floor at z = 0.
     pub fn default_wall() -> Self {
@@ -135,42 +68,14 @@ impl Wall {
     }
 
     fn from_text(text: &str, name: &str) -> Result<Self> {
-        let f: WallFile = toml::from_str(text).with_context(|| format!("{name}: bad wall configuration"))?;
-        let v = |a: [f64; 3]| DVec3::from_array(a);
-        let (ll, lr, ul) = (v(f.screen.lower_left), v(f.screen.lower_right), v(f.screen.upper_left));
-        let (right, up) = (lr - ll, ul - ll);
-        let [w, h] = f.screen.resolution;
-        if !(ll.is_finite() && lr.is_finite() && ul.is_finite()) || right.length() < 1e-6 || up.length() < 1e-6 {
-            bail!("{name}: the screen corners must be finite and distinct");
-        }
-        if right.normalize().dot(up.normalize()).abs() > 1e-3 {
-            bail!(
-                "{name}: the screen's edges must be at right angles (lower_left→lower_right ⟂ lower_left→upper_left)"
-            );
-        }
-        if !(16..=16384).contains(&w) || !(16..=16384).contains(&h) {
-            bail!("{name}: resolution {w}x{h} must be 16..=16384 on each side");
-        }
-        if !(0.0..=0.2).contains(&f.stereo.eye_separation) {
-            bail!("{name}: eye_separation {} m must be in [0, 0.2]", f.stereo.eye_separation);
-        }
-        let output = match f.stereo.output.as_str() {
-            "frame-sequential" => Output::FrameSequential,
-            "side-by-side" => Output::SideBySide,
-            "top-bottom" => Output::TopBottom,
-            o => bail!("{name}: output '{o}' must be frame-sequential, side-by-side or top-bottom"),
-        };
-        if !(f.volume.size > 0.0 && f.volume.size.is_finite()) {
-            bail!("{name}: volume size must be positive");
-        }
-        let model = DMat4::from_translation(v(f.volume.center)) * DMat4::from_scale(DVec3::splat(f.volume.size));
+        let w = super::wall_file::parse(text, name)?;
         Ok(Self {
-            screen: Screen { lower_left: ll, lower_right: lr, upper_left: ul, width: w, height: h },
-            eye_separation: f.stereo.eye_separation,
-            output,
-            model,
-            tracker: f.tracker.source,
-            body: f.tracker.body,
+            screen: w.screen,
+            eye_separation: w.eye_separation,
+            output: w.output,
+            model: w.model,
+            tracker: w.tracker,
+            body: w.body,
         })
     }
 
