@@ -50,6 +50,9 @@ pub struct ClientConfig {
     pub downlink: LinkParams,
     pub scene: Option<String>,
     pub tf: Option<String>,
+    /// Sessions over TLS, verifying the server as `host` (the name or IP its certificate has;
+    /// empty: the IP of the address connected to).
+    pub tls: Option<(crate::tls::TlsClient, String)>,
     pub backoff_min: Duration,
     pub backoff_max: Duration,
     /// Seed of the simulated links' jitter (uplink; the downlink uses seed + 1), so two
@@ -71,6 +74,7 @@ impl ClientConfig {
             downlink: LinkParams::NONE,
             scene: None,
             tf: None,
+            tls: None,
             backoff_min: Duration::from_millis(50),
             backoff_max: Duration::from_secs(2),
             link_seed: 1,
@@ -133,6 +137,8 @@ pub enum SessionError {
     BlobSize { want: usize, got: usize },
     #[error("connect: {0}")]
     Connect(std::io::Error),
+    #[error("TLS: {0}")]
+    Tls(String),
     #[error("connect to the manager: {0}")]
     Manager(std::io::Error),
     #[error("the manager says server {server} is gone: {reason}")]
@@ -169,6 +175,8 @@ pub enum Failure {
     Queued,
     /// The server speaks another protocol version.
     Version,
+    /// The TLS handshake failed: an untrusted or mismatched certificate, or no TLS there.
+    Tls,
     Other,
 }
 
@@ -181,6 +189,7 @@ impl SessionError {
                 K::TimedOut | K::HostUnreachable | K::NetworkUnreachable | K::AddrNotAvailable => Failure::Unreachable,
                 _ => Failure::Other,
             },
+            SessionError::Tls(_) => Failure::Tls,
             SessionError::Refused(m) => match m.code {
                 wire::ErrorCode::Token => Failure::WrongToken,
                 wire::ErrorCode::Full => Failure::Full,
@@ -374,7 +383,16 @@ async fn session(
         .map_err(|_| SessionError::Connect(std::io::ErrorKind::TimedOut.into()))?
         .map_err(SessionError::Connect)?;
     let _ = sock.set_nodelay(true);
-    let (mut rd, mut wr) = sock.into_split();
+    let (mut rd, mut wr) = match &cfg.tls {
+        None => crate::tls::plain(sock),
+        Some((tls, host)) => {
+            let host = if host.is_empty() { addr.ip().to_string() } else { host.clone() };
+            tokio::time::timeout(Duration::from_secs(5), tls.connect(sock, &host))
+            .await
+            .map_err(|_| SessionError::Tls("no TLS handshake within 5 s".into()))?
+            .map_err(|e| SessionError::Tls(e.to_string()))?
+        }
+    };
     let hello = Hello { version: wire::VERSION, client: cfg.name.clone(), token: cfg.token.clone() };
     wire::write_message(&mut wr, &Message::new(Kind::Hello, &hello, Vec::new())).await?;
     let reply = tokio::time::timeout(Duration::from_secs(5), wire::read_message(&mut rd))

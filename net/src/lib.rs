@@ -44,4 +44,5 @@ pub mod link;
 pub mod manager;
 pub mod server;
 pub mod slot;
+pub mod tls;
 pub mod wire;

@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
-use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use crate::tls::{Reader, TlsServer, Writer};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{mpsc, watch, Semaphore};
 
@@ -28,6 +28,8 @@ pub struct ServerConfig {
     pub bind: SocketAddr,
     /// Required when `bind` is not a loopback address.
     pub token: Option<String>,
+    /// Sessions over TLS; required, with the token, when `bind` is not a loopback address.
+    pub tls: Option<TlsServer>,
     /// Empty: `voxwarp@HOST:PORT`, with the port bound.
     pub name: String,
     pub handshake_timeout: Duration,
@@ -60,6 +62,7 @@ impl Default for ServerConfig {
         Self {
             bind: "127.0.0.1:7420".parse().expect("a socket address"),
             token: None,
+            tls: None,
             name: format!("voxwarp {}", env!("CARGO_PKG_VERSION")),
             handshake_timeout: Duration::from_secs(5),
             write_timeout: Duration::from_secs(5),
@@ -80,6 +83,8 @@ impl Default for ServerConfig {
 pub enum ServerError {
     #[error("binding {0} (not loopback) requires a shared token (--token)")]
     TokenRequired(SocketAddr),
+    #[error("binding {0} (not loopback) requires TLS (--tls-cert and --tls-key): the token must not cross the network in the clear")]
+    TlsRequired(SocketAddr),
     #[error("cannot listen on {0}: {1}")]
     Bind(SocketAddr, std::io::Error),
 }
@@ -145,6 +150,9 @@ impl Server {
         if !cfg.bind.ip().is_loopback() && cfg.token.as_deref().is_none_or(str::is_empty) {
             return Err(ServerError::TokenRequired(cfg.bind));
         }
+        if !cfg.bind.ip().is_loopback() && cfg.tls.is_none() {
+            return Err(ServerError::TlsRequired(cfg.bind));
+        }
         let listener = TcpListener::bind(cfg.bind).await.map_err(|e| ServerError::Bind(cfg.bind, e))?;
         let addr = listener.local_addr().map_err(|e| ServerError::Bind(cfg.bind, e))?;
         let stats = Arc::new(ServerStats::default());
@@ -208,7 +216,7 @@ impl Server {
     }
 }
 
-async fn send_error(w: &mut OwnedWriteHalf, code: ErrorCode, message: &str) {
+async fn send_error(w: &mut Writer, code: ErrorCode, message: &str) {
     let m = Message::new(Kind::Error, &ErrorMsg::new(code, message), Vec::new());
     let _ = tokio::time::timeout(Duration::from_millis(200), wire::write_message(w, &m)).await;
 }
@@ -244,7 +252,7 @@ fn status(cfg: &ServerConfig, catalog: &dyn Catalog, stats: &ServerStats) -> Ser
         clients: stats.clients.load(Ordering::Acquire),
         max_clients: cfg.max_clients,
         token: cfg.token.is_some(),
-        tls: false,
+        tls: cfg.tls.is_some(),
     }
 }
 
@@ -269,7 +277,14 @@ async fn serve_client(
     turns: Arc<Semaphore>,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), String> {
-    let (mut rd, mut wr) = sock.into_split();
+    let (mut rd, mut wr) = match &cfg.tls {
+        None => crate::tls::plain(sock),
+        Some(tls) => match tokio::time::timeout(cfg.handshake_timeout, tls.accept(sock)).await {
+            Err(_) => return Err("no TLS handshake within the handshake timeout".into()),
+            Ok(Err(e)) => return Err(format!("TLS handshake: {e}")),
+            Ok(Ok(halves)) => halves,
+        },
+    };
     // Handshake.
     let first =
         match tokio::time::timeout(cfg.handshake_timeout, wire::read_message_limited(&mut rd, wire::MAX_HELLO)).await {
@@ -369,7 +384,7 @@ struct Limits {
 }
 
 async fn read_loop(
-    mut rd: OwnedReadHalf,
+    mut rd: Reader,
     limits: Limits,
     catalog: Arc<dyn Catalog>,
     current: Arc<Mutex<Current>>,
@@ -473,7 +488,7 @@ async fn render_loop(
 
 /// Compresses and sends; the render stage meanwhile renders the next pair.
 async fn send_loop(
-    mut wr: OwnedWriteHalf,
+    mut wr: Writer,
     mut out_rx: mpsc::Receiver<Rendered>,
     cfg: ServerConfig,
     stats: Arc<ServerStats>,

@@ -411,3 +411,51 @@ async fn oversize_and_stalled_messages_are_cut_off_before_and_after_the_handshak
     wait_until("the sessions counted out", 5, || srv.stats().clients.load(Ordering::Relaxed) == 0).await;
     srv.shutdown().await;
 }
+
+/// Issue 17, finding 5: off loopback a server needs TLS as well as the token; a client verifies
+/// the server's certificate before anything (the token) is sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_is_required_off_loopback_and_clients_verify_the_server() {
+    let any: std::net::SocketAddr = "0.0.0.0:0".parse().unwrap();
+    let token = Some("s3cret".to_string());
+    let err = Server::start(ServerConfig { bind: any, token: token.clone(), ..ServerConfig::default() }, catalog()).await;
+    assert!(matches!(err, Err(net::server::ServerError::TlsRequired(_))), "a token alone does not do off loopback");
+    let dir = voxwarp_tests::scratch_dir("tls");
+    let pki = voxwarp_tests::test_pki(&dir, &["localhost", "127.0.0.1"]);
+    let tls = net::tls::TlsServer::from_pem(&pki.cert, &pki.key).unwrap();
+    let off = Server::start(ServerConfig { bind: any, token: token.clone(), tls: Some(tls.clone()), ..ServerConfig::default() }, catalog())
+        .await
+        .expect("TLS and a token do");
+    off.shutdown().await;
+
+    let srv = server(ServerConfig { token: token.clone(), tls: Some(tls), ..ServerConfig::default() }).await;
+    assert!(net::manager::probe(srv.local_addr(), Duration::from_secs(1)).await.is_err(), "no plain text on a TLS port");
+    let trusted = net::tls::TlsClient::with_ca(&pki.ca).unwrap();
+    let c = |tls: Option<(net::tls::TlsClient, String)>| {
+        Client::spawn(ClientConfig { token: token.clone(), tls, backoff_max: Duration::from_millis(100), ..ClientConfig::new(srv.local_addr()) })
+    };
+    // By IP and by name: the certificate holds both.
+    for host in ["127.0.0.1", "localhost"] {
+        let good = c(Some((trusted.clone(), host.into())));
+        good.request(stereo(3, 32));
+        wait_until("a pair over TLS", 20, || good.slot().latest().is_some()).await;
+    }
+    // A name the certificate lacks, a CA that did not sign it, and no TLS at all: no session.
+    let other = voxwarp_tests::test_pki(&voxwarp_tests::scratch_dir("tls-other"), &["127.0.0.1"]);
+    for (tls, why) in [
+        (Some((trusted.clone(), "example.org".to_string())), "certificate"),
+        (Some((net::tls::TlsClient::with_ca(&other.ca).unwrap(), "127.0.0.1".into())), "certificate"),
+        (None, ""),
+    ] {
+        let bad = c(tls);
+        bad.request(stereo(4, 32));
+        wait_until("the failure", 10, || bad.stats().failure.lock().unwrap().is_some()).await;
+        let e = bad.stats().last_error.lock().unwrap().clone().unwrap_or_default();
+        assert!(e.contains(why), "{e}");
+        assert_eq!(bad.stats().connects.load(Ordering::Relaxed), 0, "{e}");
+        if !why.is_empty() {
+            assert_eq!(*bad.stats().failure.lock().unwrap(), Some(net::client::Failure::Tls));
+        }
+    }
+    srv.shutdown().await;
+}

@@ -352,6 +352,30 @@ fn headless(d: &DisplayArgs, clients: &[&Client], scene: &Scene<'_>, stereo: Opt
     }
 }
 
+/// TLS for `view`: with --ca or --tls, and always off loopback. The certificate is checked
+/// against the host as typed (or the address a manager or mDNS gave).
+fn tls_for(a: &ViewArgs, endpoint: &net::client::Endpoint) -> Result<Option<(net::tls::TlsClient, String)>> {
+    use super::resources::Connect;
+    use net::client::Endpoint;
+    let loopback = match endpoint {
+        Endpoint::Server(s) => s.ip().is_loopback(),
+        Endpoint::Manager { .. } => true,
+    };
+    if a.ca.is_none() && !a.tls && loopback {
+        return Ok(None);
+    }
+    let client = match &a.ca {
+        Some(ca) => net::tls::TlsClient::with_ca(ca).with_context(|| format!("--ca {}", ca.display()))?,
+        None => net::tls::TlsClient::system()?,
+    };
+    // The name as typed; empty: the address each session goes to.
+    let host = match &a.connect {
+        Connect::Addr(s) => s.rsplit_once(':').map_or(s.as_str(), |(h, _)| h).trim_matches(['[', ']']).to_string(),
+        _ => String::new(),
+    };
+    Ok(Some((client, host)))
+}
+
 /// `report.json` of a run that never got a frame, and why.
 #[derive(serde::Serialize)]
 struct Unserved {
@@ -382,6 +406,7 @@ fn unserved(clients: &[&Client], nf: &headless::NoFrame) -> String {
             Some(Failure::Full) => format!("the server is full: {text}"),
             Some(Failure::Queued) => format!("still waiting for a server: {text}"),
             Some(Failure::Version) => format!("the server speaks another protocol: {text}"),
+            Some(Failure::Tls) => format!("TLS failed (is the server's certificate from --ca, and for this address?): {text}"),
             Some(Failure::Other) => text,
             None if s.connected.load(Ordering::Relaxed) => "connected, but the server sent no frame".into(),
             None => "no answer yet".into(),
@@ -572,6 +597,12 @@ pub struct ViewArgs {
     /// How long --connect auto listens for announcements, in seconds.
     #[arg(long, default_value_t = 3.0)]
     pub discover_s: f64,
+    /// Verify the server's TLS certificate against this CA (PEM), and use TLS.
+    #[arg(long)]
+    pub ca: Option<PathBuf>,
+    /// Use TLS on loopback too (off loopback it is always on), trusting --ca or the system's roots.
+    #[arg(long)]
+    pub tls: bool,
     /// Ask the manager (or auto) for a server with this backend: cpu, gpu or mpi.
     #[arg(long, value_parser = ["cpu", "gpu", "mpi"])]
     pub server_backend: Option<String>,
@@ -605,6 +636,7 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
         a.server_backend.as_deref(),
         std::time::Duration::from_secs_f64(a.discover_s),
     )?;
+    let tls = tls_for(&a, &endpoint)?;
     let truth = match &a.volume {
         Some(v) => {
             let c = VolumeCatalog::new(
@@ -629,6 +661,7 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
             token: a.token.clone(),
             scene: a.scene.clone(),
             tf: Some(super::common::wire_tf(&a.tf)?),
+            tls,
             ..a.display.client_config(endpoint)
         })
     };

@@ -27,6 +27,12 @@ pub struct Args {
     /// Shared secret clients must present; compared in constant time. Required off loopback.
     #[arg(long)]
     pub token: Option<String>,
+    /// TLS certificate chain (PEM); with --tls-key, sessions use TLS. Required off loopback.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Largest voxel payload a volume may have, in MiB (default: what the cpu backend takes).
     #[arg(long, default_value_t = (render_backend::cpu::MAX_VOXEL_BYTES >> 20) as u64)]
     pub max_volume_mb: u64,
@@ -72,6 +78,10 @@ pub fn run(a: Args) -> Result<()> {
         let cfg = ServerConfig {
             bind: a.bind,
             token: a.token.clone(),
+            tls: match (&a.tls_cert, &a.tls_key) {
+                (Some(c), Some(k)) => Some(net::tls::TlsServer::from_pem(c, k).context("--tls-cert/--tls-key")?),
+                _ => None,
+            },
             name: a.name.clone().unwrap_or_default(),
             max_clients: a.max_clients,
             backend: backend.into(),
@@ -90,7 +100,7 @@ pub fn run(a: Args) -> Result<()> {
             volumes: scenes,
             more_volumes: 0,
             token: a.token.is_some(),
-            tls: false,
+            tls: a.tls_cert.is_some(),
             max_clients: Some(a.max_clients),
             pool: a.pool.clone(),
         };
