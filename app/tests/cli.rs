@@ -339,7 +339,9 @@ fn demo_falls_back_to_headless_and_reports() {
         .args([
             "demo",
             "--volume",
-            "builtin:sphere:32",
+            // Off-centre blocks: each view of them differs (a centred sphere would look the
+            // same from everywhere, and prove nothing about the warp).
+            "builtin:occluder:48",
             "--tf",
             "iso",
             "--seconds",
@@ -347,7 +349,10 @@ fn demo_falls_back_to_headless_and_reports() {
             "--size",
             "96x64",
             "--latency",
-            "60",
+            "200",
+            // Without prediction the stale frame is 200 ms behind, and only the warp catches up.
+            "--predict",
+            "off",
             "--out",
         ])
         .arg(&out)
@@ -380,8 +385,11 @@ fn demo_falls_back_to_headless_and_reports() {
     // Displayed plus missed covers the 135 vsyncs of 1.5 s at 90 Hz (a last overrun may add a few).
     assert!((135..=150).contains(&shown), "1.5 s at 90 Hz is 135 vsyncs, saw {shown}");
     // Frames are at least as old as the simulated round trip.
-    assert!(r["frame_age_ms"]["p50"].as_f64().unwrap() >= 60.0);
-    assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "reprojected frames unlike the truth: {}", r["psnr_db"]);
+    assert!(r["frame_age_ms"]["p50"].as_f64().unwrap() >= 200.0);
+    // Reprojection beats showing the frames stale by at least 3 dB (measured: 20.5 against
+    // 13.9 dB on this machine).
+    let (warped, stale) = (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
+    assert!(warped >= stale + 3.0, "reprojected {warped:.1} dB, stale {stale:.1} dB");
     assert!(out.join("strip.png").exists());
     let strip = image::open(out.join("strip.png")).unwrap();
     assert_eq!((strip.width(), strip.height()), (96 * 3, 64));
@@ -396,7 +404,7 @@ fn view_connects_to_a_running_serve() {
     };
     let addr = format!("127.0.0.1:{port}");
     let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:32", "--tf", "iso"])
+        .args(["serve", "--bind", &addr, "--volume", "builtin:occluder:48", "--tf", "iso", "--no-announce"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -411,14 +419,14 @@ fn view_connects_to_a_running_serve() {
     let out = dir.join("view");
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "64x48", "--tf", "iso"])
-        .args(["--volume", "builtin:sphere:32", "--out", out.to_str().unwrap()])
+        .args(["--volume", "builtin:occluder:48", "--latency", "200", "--predict", "off", "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
     // The same server, head-tracked stereo on the built-in wall.
     let wall_out = dir.join("wall");
     let w = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["view", "--connect", &addr, "--mode", "powerwall", "--headless", "--seconds", "1", "--size", "64x48"])
-        .args(["--tf", "iso", "--volume", "builtin:sphere:32", "--out", wall_out.to_str().unwrap()])
+        .args(["--tf", "iso", "--volume", "builtin:occluder:48", "--out", wall_out.to_str().unwrap()])
         .output()
         .unwrap();
     let _ = server.kill();
@@ -431,7 +439,9 @@ fn view_connects_to_a_running_serve() {
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert!(r["displayed_frames"].as_u64().unwrap() >= 80, "{r}");
     assert!(r["pairs_received"].as_u64().unwrap() > 0);
-    assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 20.0, "{r}");
+    // Off-centre blocks, 200 ms, no prediction: the warp must beat the stale frames by 3 dB.
+    let (warped, stale) = (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
+    assert!(warped >= stale + 3.0, "reprojected {warped:.1} dB, stale {stale:.1} dB");
 }
 
 /// Pose prediction on the demo's walk: the request's pose, extrapolated over the measured

@@ -36,7 +36,9 @@ pub struct CodecArgs {
 }
 
 /// (name, compress, decompress) over one buffer.
-type Codec<'a> = (&'static str, Box<dyn Fn() -> Vec<u8> + 'a>, Box<dyn Fn(&[u8]) + 'a>);
+/// A codec under test: its name, encoder, decoder (timed), and a check that decoding gives
+/// back exactly what was encoded (run once, untimed).
+type Codec<'a> = (&'static str, Box<dyn Fn() -> Vec<u8> + 'a>, Box<dyn Fn(&[u8]) + 'a>, Box<dyn Fn(&[u8]) -> bool + 'a>);
 
 fn png(bytes: &[u8], w: u32, h: u32, ty: image::ExtendedColorType) -> Vec<u8> {
     use image::ImageEncoder;
@@ -47,6 +49,13 @@ fn png(bytes: &[u8], w: u32, h: u32, ty: image::ExtendedColorType) -> Vec<u8> {
 
 fn unpng(data: &[u8]) {
     std::hint::black_box(image::load_from_memory_with_format(data, image::ImageFormat::Png).expect("own PNG"));
+}
+
+fn unpng_is(data: &[u8], raw: &[u8]) -> bool {
+    image::load_from_memory_with_format(data, image::ImageFormat::Png).is_ok_and(|i| match i {
+        image::DynamicImage::ImageLuma16(b) => b.as_raw().iter().flat_map(|v| v.to_le_bytes()).eq(raw.iter().copied()),
+        i => i.as_bytes() == raw,
+    })
 }
 
 fn time_ms(reps: usize, f: &dyn Fn()) -> f64 {
@@ -77,24 +86,33 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 "raw",
                 Box::new(|| codec::encode_color(&f.color, ColorCodec::Raw)),
                 Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Raw))),
+                Box::new(|d| codec::decode_color(d, w, h, ColorCodec::Raw).is_ok_and(|c| c == f.color)),
             ),
             (
                 "snappy",
                 Box::new(|| codec::encode_color(&f.color, ColorCodec::Snappy)),
                 Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Snappy))),
+                Box::new(|d| codec::decode_color(d, w, h, ColorCodec::Snappy).is_ok_and(|c| c == f.color)),
             ),
-            ("png", Box::new(|| png(&f.color, w, h, image::ExtendedColorType::Rgba8)), Box::new(unpng)),
+            (
+                "png",
+                Box::new(|| png(&f.color, w, h, image::ExtendedColorType::Rgba8)),
+                Box::new(unpng),
+                Box::new(|d| unpng_is(d, &f.color)),
+            ),
         ];
         let depth_codecs: Vec<Codec> = vec![
             (
                 "raw",
                 Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::Raw)),
                 Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::Raw))),
+                Box::new(|d| codec::decode_depth(d, w, h, p, DepthCodec::Raw).is_ok_and(|x| x == f.depth)),
             ),
             (
                 "snappy",
                 Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::Snappy)),
                 Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::Snappy))),
+                Box::new(|d| codec::decode_depth(d, w, h, p, DepthCodec::Snappy).is_ok_and(|x| x == f.depth)),
             ),
             (
                 "png",
@@ -111,18 +129,21 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                     )
                 }),
                 Box::new(unpng),
+                Box::new(|d| unpng_is(d, &depth_raw)),
             ),
             (
                 "med+snappy",
                 Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::PredictSnappy)),
                 Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy))),
+                Box::new(|d| codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy).is_ok_and(|x| x == f.depth)),
             ),
         ];
         for (buffer, raw_len, codecs) in
             [("color", f.color.len(), color_codecs), ("depth", depth_raw.len(), depth_codecs)]
         {
-            for (name, enc, dec) in codecs {
+            for (name, enc, dec, same) in codecs {
                 let data = enc();
+                anyhow::ensure!(same(&data), "{view} {buffer}: {name} does not round-trip");
                 let c_ms = time_ms(a.reps, &|| drop(std::hint::black_box(enc())));
                 let d_ms = time_ms(a.reps, &|| dec(&data));
                 let mb = raw_len as f64 / 1e6;
