@@ -88,6 +88,17 @@ pub fn reference_volumes() -> Vec<(Volume, &'static str)> {
     .iter()
     .map(|(s, tf)| (io::load(s, &Default::default()).unwrap(), *tf))
     .collect();
+    // The wider voxel types, whose gathers and normalization differ: a 12-bit CT-like u16
+    // volume, and a float one with negative values (both from u8 builtins, remapped).
+    let remap = |spec: &str, f: &dyn Fn(&[u8]) -> render_backend::VoxelData, name: &str| {
+        let v = io::load(spec, &Default::default()).unwrap();
+        let render_backend::VoxelData::U8(d) = &v.data else { panic!("{spec} is u8") };
+        Volume::new(name, name, v.dims, v.spacing, f(d)).unwrap()
+    };
+    let u16 = remap("builtin:nested-spheres:48", &|d| render_backend::VoxelData::U16(d.iter().map(|&x| x as u16 * 16 + 7).collect()), "nested-spheres-u16");
+    let f32 = remap("builtin:marschner-lobb:48", &|d| render_backend::VoxelData::F32(d.iter().map(|&x| x as f32 * 0.013 - 1.2).collect()), "marschner-lobb-f32");
+    v.push((u16, "gray"));
+    v.push((f32, "ramp"));
     if brainsmall().is_some() {
         v.push((io::load("brainsmall", &Default::default()).unwrap(), "iso:0.25"));
     }
