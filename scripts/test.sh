@@ -40,6 +40,11 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release "$@"
 
+# The fuzz targets' corpora, replayed on stable (tests/fuzz is its own workspace, for cargo fuzz).
+if (($# == 0)); then
+  cargo test --release --manifest-path tests/fuzz/Cargo.toml --lib
+fi
+
 # The GPU tests once more under the Vulkan validation layer (app/tests/validation.rs covers the
 # binary's GPU and OpenXR paths). The layer reports on stdout from C, past the test harness's
 # capture: the run fails on any report, or if the layer never loaded. A fresh cache, or shader

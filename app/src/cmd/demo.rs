@@ -250,6 +250,7 @@ impl DisplayArgs {
             latency_ms: self.latency,
             jitter: self.jitter,
             seconds: self.window_seconds,
+            connect_timeout: std::time::Duration::from_secs_f64(self.connect_timeout.unwrap_or(60.0)),
             adapt: self.adapt == OnOff::On,
             lockstep: self.lockstep_depth,
             display_threads: self.display_threads(),
@@ -295,6 +296,10 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
         let st = stereo.as_ref().map(|(wall, head)| viewer::window::Stereo { wall, head });
         match viewer::window::run(clients, d.window_options(scene.radius, &scene.tf)?, st) {
             Ok(()) => return Ok(()),
+            Err(e) if e.is::<headless::NoFrame>() => {
+                let nf = e.downcast::<headless::NoFrame>().expect("checked");
+                bail!("{}", unserved(clients, &nf))
+            }
             Err(e) => eprintln!("voxwarp: {e:#}: falling back to headless"),
         }
     }

@@ -211,7 +211,7 @@ pub struct DisplayCore<'c, E> {
     /// The eyes of the last vsync whose cameras were usable, and how many were not (a head on
     /// a wall's plane has no frustum).
     last_good: Option<Vec<Camera>>,
-    degenerate: u64,
+    pub(crate) degenerate: u64,
     pub prediction: PredictionStats,
 }
 

@@ -56,6 +56,8 @@ pub struct WindowOptions {
     pub jitter: f64,
     /// Close after this long (tests, scripted runs).
     pub seconds: Option<f64>,
+    /// Give up when no frame came within this long.
+    pub connect_timeout: Duration,
     pub adapt: bool,
     pub lockstep: LockstepDepth,
     pub display_threads: usize,
@@ -446,6 +448,16 @@ impl ApplicationHandler for App<'_> {
 
     fn about_to_wait(&mut self, el: &ActiveEventLoop) {
         if self.opts.seconds.is_some_and(|s| self.start.elapsed() >= Duration::from_secs_f64(s)) {
+            el.exit();
+            return;
+        }
+        let none = self.clients.iter().all(|c| c.stats().pairs_received.load(std::sync::atomic::Ordering::Relaxed) == 0);
+        if none && self.start.elapsed() >= self.opts.connect_timeout {
+            let degenerate_poses = self.core.as_ref().map_or(0, |c| c.degenerate);
+            self.error = Some(
+                crate::viewer::core::headless::NoFrame { waited_s: self.start.elapsed().as_secs_f64(), degenerate_poses }
+                    .into(),
+            );
             el.exit();
             return;
         }
