@@ -284,3 +284,26 @@ fn invalid_views_and_a_runtime_that_never_exits() {
     assert_eq!(ours["stereo"]["mismatches"], 0, "{ours}");
     assert!(dir.join("out/frames.jsonl").exists());
 }
+
+/// A headset viewer with no server gives up at --connect-timeout, ends its session cleanly and
+/// says why, instead of waiting for frames forever.
+#[test]
+fn openxr_view_without_a_server_gives_up_with_the_reason() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("no-server");
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_voxwarp"));
+    cmd.args(["view", "--connect", &free, "--mode", "openxr", "--no-fallback", "--connect-timeout", "1"])
+        .args(["--out", dir.join("out").to_str().unwrap()])
+        .env("XR_RUNTIME_JSON", manifest(&dir, &so))
+        .env("VOXWARP_XR_REPORT", dir.join("runtime-report.json"))
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY");
+    let out = output_or_hang(&mut cmd, HANG_GUARD);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("no frame within") && stderr.contains("connection refused"), "{stderr}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("runtime-report.json")).unwrap()).unwrap();
+    let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    assert!(states.contains(&"EXITING"), "the session did not end cleanly: {states:?}");
+}

@@ -228,6 +228,7 @@ impl DisplayArgs {
             out: self.out.clone(),
             adapt: self.adapt == OnOff::On,
             levers: self.levers(),
+            connect_timeout: std::time::Duration::from_secs_f64(self.connect_timeout.unwrap_or(60.0)),
         }
     }
 
@@ -288,6 +289,10 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
             }
             Err(viewer::xr::XrError::Unavailable(why)) => {
                 eprintln!("voxwarp: OpenXR unavailable: {why}: falling back to the desktop mode")
+            }
+            Err(viewer::xr::XrError::Failed(e)) if e.is::<headless::NoFrame>() => {
+                let nf = e.downcast::<headless::NoFrame>().expect("checked");
+                bail!("{}", unserved(clients, &nf))
             }
             Err(viewer::xr::XrError::Failed(e)) => return Err(e.context("OpenXR session")),
         }

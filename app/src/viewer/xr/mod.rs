@@ -46,6 +46,8 @@ pub struct XrOptions {
     /// The latency-hiding levers. With prediction, the views are located at the predicted
     /// time, so the runtime's own predictor is used.
     pub levers: crate::viewer::core::Levers,
+    /// Give up when no frame came within this long.
+    pub connect_timeout: Duration,
 }
 
 /// Why a session did not run.
@@ -181,6 +183,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
     let vp = Viewport::new(w, h);
     let (mut frames, mut rendered, mut with_pair) = (0usize, 0usize, 0usize);
     let mut first_time: Option<i64> = None;
+    let mut gave_up = None;
     let start = Instant::now();
     loop {
         if app.poll_events()? == Flow::Exit {
@@ -196,6 +199,16 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         if o.frames.is_some_and(|n| frames >= n) && !app.life.exit_requested {
             app.session.request_exit()?;
             app.life.exit_requested = true;
+        }
+        let waited = start.elapsed();
+        if waited >= o.connect_timeout
+            && client.stats().pairs_received.load(std::sync::atomic::Ordering::Relaxed) == 0
+            && !app.life.exit_requested
+        {
+            // The session ends cleanly; the caller says why.
+            app.session.request_exit()?;
+            app.life.exit_requested = true;
+            gave_up = Some(crate::viewer::core::headless::NoFrame { waited_s: waited.as_secs_f64(), degenerate_poses: 0 });
         }
         let fs = app.waiter.wait()?;
         app.stream.begin()?;
@@ -246,6 +259,9 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         .map_err(|r| XrError::Failed(anyhow!("xrEndFrame: {r}")))?;
         core.end(&tick);
         rendered += 1;
+    }
+    if let Some(nf) = gave_up {
+        return Err(XrError::Failed(nf.into()));
     }
     let elapsed = start.elapsed().as_secs_f64();
     let report = XrReport {
