@@ -388,7 +388,8 @@ fn demo_falls_back_to_headless_and_reports() {
     assert!(r["frame_age_ms"]["p50"].as_f64().unwrap() >= 200.0);
     // Reprojection beats showing the frames stale by at least 3 dB (measured: 20.5 against
     // 13.9 dB on this machine).
-    let (warped, stale) = (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
+    let (warped, stale) =
+        (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
     assert!(warped >= stale + 3.0, "reprojected {warped:.1} dB, stale {stale:.1} dB");
     assert!(out.join("strip.png").exists());
     let strip = image::open(out.join("strip.png")).unwrap();
@@ -419,7 +420,16 @@ fn view_connects_to_a_running_serve() {
     let out = dir.join("view");
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
         .args(["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "64x48", "--tf", "iso"])
-        .args(["--volume", "builtin:occluder:48", "--latency", "200", "--predict", "off", "--out", out.to_str().unwrap()])
+        .args([
+            "--volume",
+            "builtin:occluder:48",
+            "--latency",
+            "200",
+            "--predict",
+            "off",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     // The same server, head-tracked stereo on the built-in wall.
@@ -440,7 +450,8 @@ fn view_connects_to_a_running_serve() {
     assert!(r["displayed_frames"].as_u64().unwrap() >= 80, "{r}");
     assert!(r["pairs_received"].as_u64().unwrap() > 0);
     // Off-centre blocks, 200 ms, no prediction: the warp must beat the stale frames by 3 dB.
-    let (warped, stale) = (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
+    let (warped, stale) =
+        (r["psnr_db"]["p50"].as_f64().unwrap(), r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap());
     assert!(warped >= stale + 3.0, "reprojected {warped:.1} dB, stale {stale:.1} dB");
 }
 

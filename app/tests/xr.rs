@@ -303,7 +303,8 @@ fn openxr_view_without_a_server_gives_up_with_the_reason() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("no frame within") && stderr.contains("connection refused"), "{stderr}");
-    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("runtime-report.json")).unwrap()).unwrap();
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("runtime-report.json")).unwrap()).unwrap();
     let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
     assert!(states.contains(&"EXITING"), "the session did not end cleanly: {states:?}");
 }

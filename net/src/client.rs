@@ -296,6 +296,16 @@ async fn run(
     }
 }
 
+/// A TCP connection within 2 s, without Nagle's delay; `err` says to what.
+async fn connect(addr: SocketAddr, err: fn(std::io::Error) -> SessionError) -> Result<TcpStream, SessionError> {
+    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(addr))
+        .await
+        .map_err(|_| err(std::io::ErrorKind::TimedOut.into()))?
+        .map_err(err)?;
+    let _ = sock.set_nodelay(true);
+    Ok(sock)
+}
+
 /// A session with the server a manager assigns; the manager connection stays open while it
 /// lasts, which holds the server.
 #[allow(clippy::too_many_arguments)]
@@ -310,11 +320,7 @@ async fn managed(
     stats: &Arc<ClientStats>,
     epoch: Instant,
 ) -> Result<(), SessionError> {
-    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(manager))
-        .await
-        .map_err(|_| SessionError::Manager(std::io::ErrorKind::TimedOut.into()))?
-        .map_err(SessionError::Manager)?;
-    let _ = sock.set_nodelay(true);
+    let sock = connect(manager, SessionError::Manager).await?;
     let (mut rd, mut wr) = sock.into_split();
     let ask = AssignRequest { client: cfg.name.clone(), volume: cfg.scene.clone(), backend: backend.clone() };
     wire::write_message(&mut wr, &Message::new(Kind::Assign, &ask, Vec::new())).await?;
@@ -378,19 +384,15 @@ async fn session(
     stats: &Arc<ClientStats>,
     epoch: Instant,
 ) -> Result<(), SessionError> {
-    let sock = tokio::time::timeout(Duration::from_secs(2), TcpStream::connect(addr))
-        .await
-        .map_err(|_| SessionError::Connect(std::io::ErrorKind::TimedOut.into()))?
-        .map_err(SessionError::Connect)?;
-    let _ = sock.set_nodelay(true);
+    let sock = connect(addr, SessionError::Connect).await?;
     let (mut rd, mut wr) = match &cfg.tls {
         None => crate::tls::plain(sock),
         Some((tls, host)) => {
             let host = if host.is_empty() { addr.ip().to_string() } else { host.clone() };
             tokio::time::timeout(Duration::from_secs(5), tls.connect(sock, &host))
-            .await
-            .map_err(|_| SessionError::Tls("no TLS handshake within 5 s".into()))?
-            .map_err(|e| SessionError::Tls(e.to_string()))?
+                .await
+                .map_err(|_| SessionError::Tls("no TLS handshake within 5 s".into()))?
+                .map_err(|e| SessionError::Tls(e.to_string()))?
         }
     };
     let hello = Hello { version: wire::VERSION, client: cfg.name.clone(), token: cfg.token.clone() };

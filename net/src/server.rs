@@ -8,6 +8,7 @@
 //! the others are not affected.
 
 use crate::codec;
+use crate::tls::{Reader, TlsServer, Writer};
 use crate::wire::{
     self, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message,
     RenderRequest, SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
@@ -19,7 +20,6 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
-use crate::tls::{Reader, TlsServer, Writer};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{mpsc, watch, Semaphore};
 

@@ -38,7 +38,8 @@ pub struct CodecArgs {
 /// (name, compress, decompress) over one buffer.
 /// A codec under test: its name, encoder, decoder (timed), and a check that decoding gives
 /// back exactly what was encoded (run once, untimed).
-type Codec<'a> = (&'static str, Box<dyn Fn() -> Vec<u8> + 'a>, Box<dyn Fn(&[u8]) + 'a>, Box<dyn Fn(&[u8]) -> bool + 'a>);
+type Codec<'a> =
+    (&'static str, Box<dyn Fn() -> Vec<u8> + 'a>, Box<dyn Fn(&[u8]) + 'a>, Box<dyn Fn(&[u8]) -> bool + 'a>);
 
 fn png(bytes: &[u8], w: u32, h: u32, ty: image::ExtendedColorType) -> Vec<u8> {
     use image::ImageEncoder;

@@ -416,7 +416,9 @@ fn unserved(clients: &[&Client], nf: &headless::NoFrame) -> String {
             Some(Failure::Full) => format!("the server is full: {text}"),
             Some(Failure::Queued) => format!("still waiting for a server: {text}"),
             Some(Failure::Version) => format!("the server speaks another protocol: {text}"),
-            Some(Failure::Tls) => format!("TLS failed (is the server's certificate from --ca, and for this address?): {text}"),
+            Some(Failure::Tls) => {
+                format!("TLS failed (is the server's certificate from --ca, and for this address?): {text}")
+            }
             Some(Failure::Other) => text,
             None if s.connected.load(Ordering::Relaxed) => "connected, but the server sent no frame".into(),
             None => "no answer yet".into(),

@@ -23,7 +23,7 @@
 use super::core::Layout;
 use super::tracker::{Pose, UdpTracker};
 use anyhow::{bail, Context, Result};
-use glam::{DMat3, DMat4, DVec3};
+use glam::{DMat3, DVec3};
 use reprojection::camera::{eye_positions, Screen};
 use reprojection::{Camera, Viewport};
 use std::path::Path;
@@ -44,16 +44,8 @@ impl Output {
     }
 }
 
-#[derive(Clone, Debug)]
-pub struct Wall {
-    pub screen: Screen,
-    pub eye_separation: f64,
-    pub output: Output,
-    /// Volume object space → tracker space.
-    pub model: DMat4,
-    pub tracker: String,
-    pub body: u32,
-}
+/// A checked wall configuration (see [`super::wall_file`]).
+pub use super::wall_file::WallSpec as Wall;
 
 impl Wall {
     /// A 3 m × 2 m wall standing on the floor at z = 0.

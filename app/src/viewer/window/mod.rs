@@ -451,12 +451,16 @@ impl ApplicationHandler for App<'_> {
             el.exit();
             return;
         }
-        let none = self.clients.iter().all(|c| c.stats().pairs_received.load(std::sync::atomic::Ordering::Relaxed) == 0);
+        let none =
+            self.clients.iter().all(|c| c.stats().pairs_received.load(std::sync::atomic::Ordering::Relaxed) == 0);
         if none && self.start.elapsed() >= self.opts.connect_timeout {
             let degenerate_poses = self.core.as_ref().map_or(0, |c| c.degenerate);
             self.error = Some(
-                crate::viewer::core::headless::NoFrame { waited_s: self.start.elapsed().as_secs_f64(), degenerate_poses }
-                    .into(),
+                crate::viewer::core::headless::NoFrame {
+                    waited_s: self.start.elapsed().as_secs_f64(),
+                    degenerate_poses,
+                }
+                .into(),
             );
             el.exit();
             return;

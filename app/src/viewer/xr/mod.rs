@@ -208,7 +208,8 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
             // The session ends cleanly; the caller says why.
             app.session.request_exit()?;
             app.life.exit_requested = true;
-            gave_up = Some(crate::viewer::core::headless::NoFrame { waited_s: waited.as_secs_f64(), degenerate_poses: 0 });
+            gave_up =
+                Some(crate::viewer::core::headless::NoFrame { waited_s: waited.as_secs_f64(), degenerate_poses: 0 });
         }
         let fs = app.waiter.wait()?;
         app.stream.begin()?;
