@@ -157,6 +157,8 @@ pub enum SessionError {
     Matrix,
     #[error("eye {0}: a normal buffer needs a shading model, and a shading model a normal buffer")]
     Normals(usize),
+    #[error("eye {eye}: the rectangle {rect:?} is outside its {width}x{height} frame")]
+    Crop { eye: usize, rect: crate::crop::Rect, width: u32, height: u32 },
 }
 
 /// Why a client has no session, in terms a user can act on.
@@ -555,6 +557,11 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         if (e.normal_len > 0) != e.shading.is_some() {
             return Err(SessionError::Normals(k));
         }
+        if let Some(r) = e.crop {
+            if !r.inside(e.width, e.height) {
+                return Err(SessionError::Crop { eye: k, rect: r, width: e.width, height: e.height });
+            }
+        }
     }
     let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize + e.normal_len as usize).sum();
     if want != m.blobs.len() {
@@ -569,17 +576,28 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         at += e.depth_len as usize;
         let normals = &m.blobs[at..at + e.normal_len as usize];
         at += e.normal_len as usize;
-        let normals = match e.shading {
-            Some(shading) => {
-                Some(reprojection::Normals { shading, oct: codec::decode_normals(normals, e.width, e.height)? })
-            }
-            None => None,
+        // The blobs hold the rectangle sent: the whole frame, or the crop.
+        let r = e.crop.unwrap_or(crate::crop::Rect { x: 0, y: 0, w: e.width, h: e.height });
+        let (bw, bh) = (r.w.max(1), r.h.max(1));
+        let (color, depth, oct) = if r.area() == 0 {
+            (Vec::new(), reprojection::DepthBuffer::new(e.precision, 0), e.shading.map(|_| Vec::new()))
+        } else {
+            (
+                codec::decode_color(color, bw, bh, e.color_codec)?,
+                codec::decode_depth(depth, bw, bh, e.precision, e.depth_codec)?,
+                e.shading.map(|_| codec::decode_normals(normals, bw, bh)).transpose()?,
+            )
         };
+        let (color, depth, oct) = match e.crop {
+            None => (color, depth, oct),
+            Some(r) => crate::crop::place(e.width, e.height, r, &color, &depth, oct.as_deref()),
+        };
+        let normals = e.shading.zip(oct).map(|(shading, oct)| reprojection::Normals { shading, oct });
         eyes.push(Frame25D {
             width: e.width,
             height: e.height,
-            color: codec::decode_color(color, e.width, e.height, e.color_codec)?,
-            depth: codec::decode_depth(depth, e.width, e.height, e.precision, e.depth_codec)?,
+            color,
+            depth,
             depth_range: e.depth_range,
             view: e.view,
             proj: e.proj,

@@ -39,6 +39,7 @@
 
 pub mod client;
 pub mod codec;
+pub mod crop;
 pub mod discovery;
 pub mod link;
 pub mod manager;

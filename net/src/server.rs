@@ -530,9 +530,22 @@ pub fn encode_frame_pair(
     let mut eyes = Vec::new();
     for (f, render_ms) in frames {
         let t = Instant::now();
-        let color = codec::encode_color(&f.color, cc);
-        let depth = codec::encode_depth(&f.depth, f.width, dc);
-        let normals = f.normals.as_ref().map(|n| codec::encode_normals(&n.oct)).unwrap_or_default();
+        let crop = crate::crop::choose(f);
+        let (color, depth, normals) = match crop {
+            None => (
+                codec::encode_color(&f.color, cc),
+                codec::encode_depth(&f.depth, f.width, dc),
+                f.normals.as_ref().map(|n| codec::encode_normals(&n.oct)).unwrap_or_default(),
+            ),
+            Some(r) => {
+                let (c, d, n) = crate::crop::cut(f, r);
+                (
+                    codec::encode_color(&c, cc),
+                    codec::encode_depth(&d, r.w.max(1), dc),
+                    n.map(|n| codec::encode_normals(&n)).unwrap_or_default(),
+                )
+            }
+        };
         eyes.push(EyeFrameHeader {
             eye: f.eye,
             width: f.width,
@@ -548,6 +561,7 @@ pub fn encode_frame_pair(
             depth_len: depth.len() as u32,
             normal_len: normals.len() as u32,
             shading: f.normals.as_ref().map(|n| n.shading),
+            crop,
             render_ms: *render_ms,
             compress_ms: t.elapsed().as_secs_f64() * 1e3,
         });

@@ -195,6 +195,10 @@ pub struct EyeFrameHeader {
     pub normal_len: u32,
     #[serde(default)]
     pub shading: Option<reprojection::Shading>,
+    /// Only this rectangle's pixels are in the blobs; the rest of the frame is empty (holes,
+    /// transparent black). `None`: the whole frame.
+    #[serde(default)]
+    pub crop: Option<crate::crop::Rect>,
     pub render_ms: f64,
     pub compress_ms: f64,
 }

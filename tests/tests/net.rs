@@ -459,3 +459,75 @@ async fn tls_is_required_off_loopback_and_clients_verify_the_server() {
     }
     srv.shutdown().await;
 }
+
+/// Issue 19, first deliverable: only the rectangle the volume covers is sent, and the client's
+/// frame is the server's, bit for bit (so the identity warp of the two is the same).
+#[test]
+fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
+    use net::codec;
+    use net::wire::DepthCodec;
+    use reprojection::{Catalog, FrameSource, Lighting};
+    let c = catalog();
+    let src = c.open("builtin:sphere:32", "iso").unwrap();
+    let vp = Viewport::new(320, 200);
+    let mut figures = Vec::new();
+    for (view, dist, lighting) in [("far", 2.5, Lighting::Display), ("default", 1.0, Lighting::Server), ("near", 0.55, Lighting::Display)] {
+        let cam = Camera::orbit(0.87, 30.0, 15.0, 0.0, dist, 45.0, vp);
+        let f = src.render_frame(&cam, DepthHeuristic::Entry, lighting).unwrap();
+        let mut req = stereo(9, 320);
+        req.eyes.truncate(1);
+        let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+        let back = net::client::decode_pair(&m).unwrap();
+        let g = &back.eyes[0];
+        assert_eq!((&g.color, &g.depth, g.normals.as_ref().map(|n| &n.oct)), (&f.color, &f.depth, f.normals.as_ref().map(|n| &n.oct)), "{view}");
+        let full = codec::encode_color(&f.color, ColorCodec::Snappy).len()
+            + codec::encode_depth(&f.depth, f.width, DepthCodec::PredictSnappy).len()
+            + f.normals.as_ref().map_or(0, |n| codec::encode_normals(&n.oct).len());
+        let r = net::crop::covered(&f);
+        let area = r.area() as f64 / (320.0 * 200.0);
+        let sent = m.blobs.len();
+        figures.push(format!("{view}: covers {:.1} %, {sent} of {full} bytes ({:.0} %)", 100.0 * area, 100.0 * sent as f64 / full as f64));
+        // Compressed, never more; uncompressed, exactly in proportion to the area (snap and the
+        // depth codec already squeeze most of the empty part, so they gain less).
+        assert!(sent <= full, "{view}: {sent} > {full}");
+        let raw = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Raw, DepthCodec::Raw);
+        let h: FramePairHeader = raw.decode().unwrap();
+        let depth_bytes = match f.depth.precision() {
+            reprojection::DepthPrecision::Bits8 => 1,
+            reprojection::DepthPrecision::Bits16 => 2,
+        };
+        let px = if area < net::crop::CROP_BELOW { r.area() as usize } else { 320 * 200 };
+        assert_eq!((h.eyes[0].color_len as usize, h.eyes[0].depth_len as usize), (4 * px, depth_bytes * px), "{view}");
+    }
+    eprintln!("{}", figures.join("\n"));
+}
+
+#[test]
+fn a_rectangle_outside_its_frame_is_refused_with_a_reason() {
+    use net::wire::DepthCodec;
+    use reprojection::{Catalog, FrameSource};
+    let src = catalog().open("builtin:sphere:32", "iso").unwrap();
+    let cam = Camera::orbit(0.87, 0.0, 0.0, 0.0, 2.5, 45.0, Viewport::new(64, 64));
+    let f = src.render_frame(&cam, DepthHeuristic::Entry, Default::default()).unwrap();
+    let mut req = stereo(5, 64);
+    req.eyes.truncate(1);
+    let m = net::server::encode_frame_pair(&req, 0, &[(f, 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+    let mut h: FramePairHeader = m.decode().unwrap();
+    let r = h.eyes[0].crop.expect("a far sphere is cropped");
+    h.eyes[0].crop = Some(net::crop::Rect { x: 64 - r.w / 2, ..r });
+    let bad = Message::new(Kind::FramePair, &h, m.blobs.clone());
+    let e = net::client::decode_pair(&bad).unwrap_err().to_string();
+    assert!(e.contains("outside its 64x64 frame"), "{e}");
+    // An empty frame travels as an empty rectangle.
+    let cam = Camera::orbit(0.87, 0.0, 90.0, 0.0, 1.0, 45.0, Viewport::new(32, 32));
+    let mut empty = src.render_frame(&cam, DepthHeuristic::Entry, Default::default()).unwrap();
+    empty.color.fill(0);
+    empty.depth = reprojection::DepthBuffer::new(empty.depth.precision(), 32 * 32);
+    let mut req = stereo(6, 32);
+    req.eyes.truncate(1);
+    let m = net::server::encode_frame_pair(&req, 0, &[(empty.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+    let h: FramePairHeader = m.decode().unwrap();
+    assert_eq!(h.eyes[0].crop.map(|r| r.area()), Some(0));
+    let back = net::client::decode_pair(&m).unwrap();
+    assert_eq!((&back.eyes[0].color, &back.eyes[0].depth), (&empty.color, &empty.depth));
+}
