@@ -936,3 +936,51 @@ fn custom_transfer_functions_work_remotely_and_in_the_demo() {
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// TLS end to end with certificates made here: `serve --tls-cert/--tls-key`, `view --ca`; a
+/// viewer that does not trust the certificate, or speaks plain TCP, gets no frame.
+#[test]
+fn serve_and_view_over_tls_with_certificates_made_in_the_test() {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+    let dir = scratch("tls");
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca, KeyPair::generate().unwrap()).unwrap();
+    let key = KeyPair::generate().unwrap();
+    let cert = CertificateParams::new(vec!["127.0.0.1".to_string()]).unwrap().signed_by(&key, &ca).unwrap();
+    let stranger = CertifiedIssuer::self_signed(CertificateParams::new(Vec::<String>::new()).unwrap(), KeyPair::generate().unwrap()).unwrap();
+    for (name, pem) in [("ca.pem", ca.pem()), ("cert.pem", cert.pem()), ("key.pem", key.serialize_pem()), ("other.pem", stranger.pem())] {
+        std::fs::write(dir.join(name), pem).unwrap();
+    }
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--no-announce"])
+        .args(["--tls-cert", &p("cert.pem"), "--tls-key", &p("key.pem")])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let view = |extra: &[&str], out: &str| {
+        let mut a = vec!["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "64x48"];
+        a.extend(["--connect-timeout", "2"]);
+        a.extend(extra);
+        voxwarp_out(&a, &dir.join(out))
+    };
+    let ca_pem = p("ca.pem");
+    let other_pem = p("other.pem");
+    let good = view(&["--ca", &ca_pem], "good");
+    let untrusted = view(&["--ca", &other_pem], "untrusted");
+    let plain = view(&[], "plain");
+    let _ = server.kill();
+    let _ = server.wait();
+    assert!(good.status.success(), "{}", String::from_utf8_lossy(&good.stderr));
+    assert!(report(&dir.join("good"))["pairs_received"].as_u64().unwrap() > 0);
+    let err = String::from_utf8_lossy(&untrusted.stderr);
+    assert!(!untrusted.status.success() && err.contains("TLS failed"), "{err}");
+    assert_eq!(report(&dir.join("untrusted"))["failure"], "tls");
+    assert!(!plain.status.success(), "a plain client got frames from a TLS server");
+}
