@@ -94,7 +94,7 @@ fn bad_raw_input_gets_its_own_error() {
     let e = io::load(&write_raw(&dir, "overflow", &side(huge, "u8"), &[0; 8]), &opts()).unwrap_err();
     assert!(matches!(e, VolumeError::DimsOverflow { .. }), "{e}");
     // 1 GiB of dims against a 1 MiB cap: refused before anything is allocated or read.
-    let capped = LoadOptions { max_bytes: 1 << 20 };
+    let capped = LoadOptions { max_bytes: 1 << 20, confine: None };
     let e = io::load(&write_raw(&dir, "big", &side("[1024,1024,1024]", "u8"), &[0; 8]), &capped).unwrap_err();
     assert!(matches!(e, VolumeError::TooLarge { bytes: 1073741824, cap: 1048576, .. }), "{e}");
     let e = io::load(&write_raw(&dir, "i64", &side("[2,2,2]", "i64"), &[0; 64]), &opts()).unwrap_err();
@@ -138,7 +138,7 @@ fn bad_compressed_and_header_input_gets_its_own_error() {
     // A gzip bomb's worth of dims is refused by the cap, not decompressed.
     let p = dir.join("bomb.nrrd");
     std::fs::write(&p, b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 4096 4096 4096\nencoding: gzip\n\n").unwrap();
-    let e = io::load(p.to_str().unwrap(), &LoadOptions { max_bytes: 1 << 24 }).unwrap_err();
+    let e = io::load(p.to_str().unwrap(), &LoadOptions { max_bytes: 1 << 24, confine: None }).unwrap_err();
     assert!(matches!(e, VolumeError::TooLarge { .. }), "{e}");
     // NIfTI: corrupt .nii.gz, a truncated .nii, an unsupported datatype.
     let p = dir.join("corrupt.nii.gz");
