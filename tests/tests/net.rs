@@ -30,9 +30,15 @@ async fn server(cfg: ServerConfig) -> Server {
 }
 
 fn stereo(ts: u64, size: u32) -> RenderRequest {
+    stereo_at(ts, size, 1.0)
+}
+
+/// `dist`: a multiple of the view-all distance (below ~0.5 the volume fills the frame, so no
+/// crop makes it smaller).
+fn stereo_at(ts: u64, size: u32, dist: f64) -> RenderRequest {
     let vp = Viewport::new(size, size);
     let eye = |yaw: f64, eye: Eye| {
-        let c = Camera::orbit(0.87, yaw, 10.0, 0.0, 1.0, 45.0, vp);
+        let c = Camera::orbit(0.87, yaw, 10.0, 0.0, dist, 45.0, vp);
         EyeView { eye, view: c.view, proj: c.proj, viewport: vp }
     };
     RenderRequest {
@@ -191,12 +197,13 @@ async fn malformed_clients_are_cut_off_alone() {
         srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped
     })
     .await;
-    // A slow reader: asks for big raw frames and never reads them.
+    // A slow reader: asks for big raw frames (close, so the volume fills them and nothing is
+    // cropped) and never reads them.
     let dropped = srv.stats().clients_dropped.load(Ordering::Relaxed);
     let mut slow = hello(addr, wire::VERSION).await;
     let _ = wire::read_message(&mut slow).await.unwrap();
     for i in 0..12 {
-        let m = Message::new(Kind::RenderRequest, &stereo(1000 + i, 1024), vec![]);
+        let m = Message::new(Kind::RenderRequest, &stereo_at(1000 + i, 1024, 0.3), vec![]);
         if slow.write_all(&m.to_bytes()).await.is_err() {
             break;
         }
