@@ -948,8 +948,17 @@ fn serve_and_view_over_tls_with_certificates_made_in_the_test() {
     let ca = CertifiedIssuer::self_signed(ca, KeyPair::generate().unwrap()).unwrap();
     let key = KeyPair::generate().unwrap();
     let cert = CertificateParams::new(vec!["127.0.0.1".to_string()]).unwrap().signed_by(&key, &ca).unwrap();
-    let stranger = CertifiedIssuer::self_signed(CertificateParams::new(Vec::<String>::new()).unwrap(), KeyPair::generate().unwrap()).unwrap();
-    for (name, pem) in [("ca.pem", ca.pem()), ("cert.pem", cert.pem()), ("key.pem", key.serialize_pem()), ("other.pem", stranger.pem())] {
+    let stranger = CertifiedIssuer::self_signed(
+        CertificateParams::new(Vec::<String>::new()).unwrap(),
+        KeyPair::generate().unwrap(),
+    )
+    .unwrap();
+    for (name, pem) in [
+        ("ca.pem", ca.pem()),
+        ("cert.pem", cert.pem()),
+        ("key.pem", key.serialize_pem()),
+        ("other.pem", stranger.pem()),
+    ] {
         std::fs::write(dir.join(name), pem).unwrap();
     }
     let p = |n: &str| dir.join(n).to_str().unwrap().to_string();

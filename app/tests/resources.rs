@@ -399,3 +399,32 @@ fn connect_auto_prefers_a_manager_and_servers_lists_it() {
         assert!(report["pairs_received"].as_u64().unwrap() > 0, "{connect}: {report}");
     }
 }
+
+/// A server that hangs (SIGSTOP: its connections stay open, so the client's session does not
+/// fail by itself) leaves the pool after three unanswered polls, and the manager tells its
+/// client, which asks again and waits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_manager_tells_the_client_of_a_server_that_hangs() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let at = format!("127.0.0.1:{port}");
+    let srv =
+        Proc::start(&["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"], None);
+    let mgr =
+        Proc::start(&["manager", "--bind", "127.0.0.1:0", "--no-mdns", "--server", &at, "--poll-ms", "100"], None);
+    let client = Client::spawn(ClientConfig {
+        backoff_max: Duration::from_millis(200),
+        ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
+    });
+    wait_for(&client, "served", 10.0, |c| c.stats().pairs_received.load(Ordering::Relaxed) > 0).await;
+    let pid = srv.child.id().to_string();
+    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    wait_for(&client, "told", 10.0, |c| c.stats().servers_lost.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "queued again", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    let _ = Command::new("kill").args(["-CONT", &pid]).status();
+    // Back, it answers the polls again and serves its client anew.
+    wait_for(&client, "served again", 10.0, |c| {
+        c.stats().assignments.load(Ordering::Relaxed) == 2 && c.stats().connected.load(Ordering::Relaxed)
+    })
+    .await;
+    drop((srv, mgr));
+}
