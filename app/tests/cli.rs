@@ -798,6 +798,36 @@ fn report(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()
 }
 
+/// `voxwarp serve --bind 127.0.0.1:PORT --no-announce ARGS` on a free port, once it listens;
+/// killed when dropped.
+struct Serving {
+    child: std::process::Child,
+    addr: String,
+}
+
+impl Drop for Serving {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serving(args: &[&str]) -> Serving {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["serve", "--bind", &addr, "--no-announce"])
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+    assert!(line.contains("listening on"), "serve said {line:?}");
+    Serving { child, addr }
+}
+
 /// Issue 17, finding 6: a viewer that gets no frame gives up, says why, and writes its report.
 #[test]
 fn view_gives_up_when_it_gets_no_frame_and_says_why() {
@@ -810,23 +840,13 @@ fn view_gives_up_when_it_gets_no_frame_and_says_why() {
     assert!(err.contains("no frame within 1.0 s: nothing listens at that address (connection refused)"), "{err}");
     assert_eq!(report(&out)["failure"], "refused");
 
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
-    let addr = format!("127.0.0.1:{port}");
-    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--token", "right", "--no-announce"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let server = serving(&["--volume", "builtin:sphere:24", "--token", "right"]);
     let out = scratch("view-token");
     let o = voxwarp_out(
-        &["view", "--connect", &addr, "--token", "wrong", "--mode", "headless", "--connect-timeout", "2"],
+        &["view", "--connect", &server.addr, "--token", "wrong", "--mode", "headless", "--connect-timeout", "2"],
         &out,
     );
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(err.contains("the server refused the token (wrong or missing --token)"), "{err}");
@@ -898,16 +918,8 @@ fn custom_transfer_functions_work_remotely_and_in_the_demo() {
     let mine = dir.join("red.json");
     std::fs::write(&mine, r#"{"points": [[0.0, 1, 0, 0, 0], [0.2, 1, 0.1, 0.1, 0.6], [1.0, 1, 0.2, 0.2, 1]]}"#)
         .unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let addr = format!("127.0.0.1:{port}");
-    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--tf", bone, "--no-announce"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let server = serving(&["--volume", "builtin:sphere:24", "--tf", bone]);
+    let addr = server.addr.clone();
     let view = |tf: &str, out: &std::path::Path| {
         voxwarp_out(
             &["view", "--connect", &addr, "--tf", tf, "--volume", "builtin:sphere:24", "--mode", "headless"]
@@ -919,8 +931,7 @@ fn custom_transfer_functions_work_remotely_and_in_the_demo() {
     };
     let (a, b) = (dir.join("mine"), dir.join("bone"));
     let (oa, ob) = (view(mine.to_str().unwrap(), &a), view(bone, &b));
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     for o in [&oa, &ob] {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
@@ -962,17 +973,8 @@ fn serve_and_view_over_tls_with_certificates_made_in_the_test() {
         std::fs::write(dir.join(name), pem).unwrap();
     }
     let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let addr = format!("127.0.0.1:{port}");
-    let mut server = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
-        .args(["serve", "--bind", &addr, "--volume", "builtin:sphere:24", "--no-announce"])
-        .args(["--tls-cert", &p("cert.pem"), "--tls-key", &p("key.pem")])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line).unwrap();
+    let server = serving(&["--volume", "builtin:sphere:24", "--tls-cert", &p("cert.pem"), "--tls-key", &p("key.pem")]);
+    let addr = server.addr.clone();
     let view = |extra: &[&str], out: &str| {
         let mut a = vec!["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "64x48"];
         a.extend(["--connect-timeout", "2"]);
@@ -984,8 +986,7 @@ fn serve_and_view_over_tls_with_certificates_made_in_the_test() {
     let good = view(&["--ca", &ca_pem], "good");
     let untrusted = view(&["--ca", &other_pem], "untrusted");
     let plain = view(&[], "plain");
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     assert!(good.status.success(), "{}", String::from_utf8_lossy(&good.stderr));
     assert!(report(&dir.join("good"))["pairs_received"].as_u64().unwrap() > 0);
     let err = String::from_utf8_lossy(&untrusted.stderr);
