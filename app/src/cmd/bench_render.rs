@@ -55,6 +55,12 @@ pub struct Args {
     /// pass is timed with timestamp queries where the adapter has them).
     #[arg(long, default_value = "all")]
     pub backend: String,
+    /// Ray-casting step in voxels (opacities are corrected for it).
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f64,
+    /// Early ray termination at this accumulated opacity (the thesis protocol uses 0.95).
+    #[arg(long, default_value_t = 0.99)]
+    pub termination: f64,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -98,6 +104,8 @@ struct Row {
 
 pub fn run(a: Args) -> Result<()> {
     anyhow::ensure!(a.frames >= 1 && a.width >= 16 && a.height >= 16, "--frames ≥ 1 and a size of at least 16x16");
+    anyhow::ensure!(a.step.is_finite() && a.step > 0.0 && a.step <= 64.0, "--step {} must be in (0, 64]", a.step);
+    anyhow::ensure!(a.termination > 0.0 && a.termination <= 1.0, "--termination {} must be in (0, 1]", a.termination);
     let (vol, tf) = a.scene.load()?;
     let vol = std::sync::Arc::new(vol);
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
@@ -188,7 +196,12 @@ pub fn run(a: Args) -> Result<()> {
     let mut classify_ms = None;
     let mut resident = None;
     for (kind, t, interp, sched) in configs {
-        let settings = RenderSettings { interp, ..RenderSettings::default() };
+        let settings = RenderSettings {
+            interp,
+            step_voxels: a.step as f32,
+            early_termination: a.termination as f32,
+            ..RenderSettings::default()
+        };
         let n = if matches!(kind, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames };
         let renderer = Renderer::new(vol.clone(), &tf, settings, kind)?;
         if let Some(c) = renderer.cpu() {
@@ -327,7 +340,7 @@ fn report(
                     "ms_per_frame_mean": r.mean, "ms_per_frame_median": r.median,
                     "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,
                     "parallel_efficiency": efficiency(r), "speedup_vs_reference": reference(r),
-                    "gpu_pass_ms_median": r.gpu_median,
+                    "gpu_pass_ms_median": r.gpu_median, "step": a.step, "termination": a.termination,
                 })
             })
             .collect();
