@@ -300,12 +300,17 @@ fn bench_render_follows_the_protocol_keys() {
         "scalar",
         "--threads",
         "1,2",
+        "--step",
+        "0.5",
+        "--termination",
+        "0.95",
         "--json",
         json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let runs = v["runs"].as_array().unwrap();
+    assert!(runs.iter().all(|r| r["step"] == 0.5 && r["termination"] == 0.95), "{v}");
     assert_eq!(runs.len(), 2 * (1 + 2), "interp × (reference + thread counts)");
     for r in runs {
         for key in [
