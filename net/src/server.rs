@@ -3,9 +3,11 @@
 //! render stage, so sending frame N overlaps rendering frame N+1.
 //!
 //! Per client at most one request waits, one pair is rendered, one waits for the sender and one
-//! is sent: memory per client is bounded. A client that misbehaves — wrong handshake, oversize
-//! or garbled message, a reader that stops reading — is disconnected with the reason logged;
-//! the others are not affected.
+//! is sent: memory per client is bounded. Before the token is checked a client may send 4 KiB,
+//! after it 64 KiB per message, within the idle and read timeouts; `max_clients` bounds the
+//! sessions, and sessions take fair turns at rendering. A client that misbehaves — wrong
+//! handshake, oversize, stalled or garbled message, a reader that stops reading — is
+//! disconnected with the reason logged; the others are not affected.
 
 use crate::codec;
 use crate::tls::{Reader, TlsServer, Writer};
