@@ -100,13 +100,16 @@ fn bad_flags_and_files_get_clear_errors() {
     let dir = scratch("bad");
     let out_png = dir.join("x.png");
     let out = out_png.to_str().unwrap();
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 9] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
         (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
         (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),
         (&["render", "--depth-bits", "12", "--out", out], "--depth-bits 12"),
         (&["render", "--step", "0", "--out", out], "--step 0"),
+        (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
+        (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),
+        (&["demo", "--color-codec", "gif"], "unknown color codec 'gif'"),
     ];
     for (args, needle) in cases {
         let o = voxwarp(args);
@@ -229,7 +232,11 @@ fn bench_codec_and_link_print_tables_and_json() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&codec_json).unwrap()).unwrap();
     let runs = v["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 3 * (3 + 4), "views × (color + depth codecs)");
+    assert_eq!(runs.len(), 3 * (4 + 4), "views × (color + depth codecs)");
+    // Lossy JPEG reports its PSNR against the lossless colour; the others are exact.
+    for r in runs.iter().filter(|r| r["codec"] == "jpeg:85") {
+        assert!(r["psnr_db"].as_f64().unwrap() > 25.0, "{r}");
+    }
     for r in runs {
         for key in ["codec", "buffer", "view", "ratio", "compress_mb_per_s", "decompress_mb_per_s"] {
             assert!(r.get(key).is_some(), "{key} missing");

@@ -20,6 +20,8 @@ pub enum CodecError {
     WrongSize { expected: usize, got: usize },
     #[error("corrupt snappy data: {0}")]
     Snappy(String),
+    #[error("corrupt JPEG: {0}")]
+    Jpeg(String),
 }
 
 fn snap_encode(bytes: &[u8]) -> Vec<u8> {
@@ -34,10 +36,12 @@ fn snap_decode(data: &[u8], expected: usize) -> Result<Vec<u8>, CodecError> {
     snap::raw::Decoder::new().decompress_vec(data).map_err(|e| CodecError::Snappy(e.to_string()))
 }
 
-pub fn encode_color(rgba: &[u8], codec: ColorCodec) -> Vec<u8> {
+/// `rgba` is `width` × `height` premultiplied RGBA8.
+pub fn encode_color(rgba: &[u8], width: u32, height: u32, codec: ColorCodec) -> Vec<u8> {
     match codec {
         ColorCodec::Raw => rgba.to_vec(),
         ColorCodec::Snappy => snap_encode(rgba),
+        ColorCodec::Jpeg(q) => encode_jpeg(rgba, width, height, q),
     }
 }
 
@@ -47,7 +51,58 @@ pub fn decode_color(data: &[u8], width: u32, height: u32, codec: ColorCodec) -> 
         ColorCodec::Raw if data.len() == expected => Ok(data.to_vec()),
         ColorCodec::Raw => Err(CodecError::WrongSize { expected, got: data.len() }),
         ColorCodec::Snappy => snap_decode(data, expected),
+        ColorCodec::Jpeg(_) => decode_jpeg(data, width, height),
     }
+}
+
+/// JPEG blob: u32 LE length of the JPEG stream, the stream (the premultiplied RGB; JPEG has no
+/// alpha), then the alpha plane through snap, lossless: holes and edges keep their exact
+/// coverage, which the warp's hole test reads.
+fn encode_jpeg(rgba: &[u8], width: u32, height: u32, quality: u8) -> Vec<u8> {
+    let mut out = vec![0u8; 4];
+    if width > 0 && height > 0 {
+        let enc = jpeg_encoder::Encoder::new(&mut out, quality.clamp(1, 100));
+        // Dimensions up to 16384 (the wire's limit) fit JPEG's u16.
+        enc.encode(rgba, width as u16, height as u16, jpeg_encoder::ColorType::Rgba)
+            .expect("JPEG encodes any RGBA buffer of its size");
+    }
+    let len = (out.len() - 4) as u32;
+    out[..4].copy_from_slice(&len.to_le_bytes());
+    let alpha: Vec<u8> = rgba.chunks_exact(4).map(|p| p[3]).collect();
+    out.extend(snap_encode(&alpha));
+    out
+}
+
+fn decode_jpeg(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, CodecError> {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let bad = |m: String| CodecError::Jpeg(m);
+    let n = width as usize * height as usize;
+    let len = data.get(..4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize).ok_or_else(|| bad("no length".into()))?;
+    let (jpeg, alpha) = data[4..].split_at_checked(len).ok_or_else(|| bad(format!("a stream of {len} bytes in {}", data.len() - 4)))?;
+    let alpha = snap_decode(alpha, n)?;
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    // The size is checked from the header before anything is decoded: a forged header cannot
+    // make the decoder allocate more than this frame.
+    let opts = DecoderOptions::default()
+        .jpeg_set_out_colorspace(ColorSpace::RGB)
+        .set_max_width(width as usize)
+        .set_max_height(height as usize);
+    let mut d = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), opts);
+    d.decode_headers().map_err(|e| bad(e.to_string()))?;
+    let info = d.info().ok_or_else(|| bad("no header".into()))?;
+    if (info.width as u32, info.height as u32) != (width, height) {
+        return Err(bad(format!("{}x{} where the frame is {width}x{height}", info.width, info.height)));
+    }
+    let rgb = d.decode().map_err(|e| bad(e.to_string()))?;
+    if rgb.len() != 3 * n {
+        return Err(CodecError::WrongSize { expected: 3 * n, got: rgb.len() });
+    }
+    // Premultiplied: no channel may exceed the (exact) alpha, whatever JPEG's ringing did.
+    Ok(rgb.chunks_exact(3).zip(&alpha).flat_map(|(c, &a)| [c[0].min(a), c[1].min(a), c[2].min(a), a]).collect())
 }
 
 /// Deferred shading's normal buffer (octahedral codes, see `reprojection::shading`): the x and
@@ -342,7 +397,7 @@ mod tests {
             let n = data.len() / 4 * 4;
             let rgba = &data[..n];
             for codec in [ColorCodec::Raw, ColorCodec::Snappy] {
-                let enc = encode_color(rgba, codec);
+                let enc = encode_color(rgba, (n / 4) as u32, 1, codec);
                 prop_assert_eq!(decode_color(&enc, (n / 4) as u32, 1, codec).unwrap(), rgba.to_vec());
             }
         }
@@ -350,7 +405,7 @@ mod tests {
 
     #[test]
     fn wrong_sizes_and_garbage_are_errors_not_panics() {
-        let enc = encode_color(&[1, 2, 3, 4, 5, 6, 7, 8], ColorCodec::Snappy);
+        let enc = encode_color(&[1, 2, 3, 4, 5, 6, 7, 8], 2, 1, ColorCodec::Snappy);
         assert_eq!(decode_color(&enc, 4, 4, ColorCodec::Snappy), Err(CodecError::WrongSize { expected: 64, got: 8 }));
         assert!(decode_depth(&[0xff, 0xff, 0xff, 0xff, 0x0f, 1, 2], 8, 8, DepthPrecision::Bits8, DepthCodec::Snappy)
             .is_err());

@@ -535,14 +535,14 @@ pub fn encode_frame_pair(
         let crop = crate::crop::choose(f);
         let (color, depth, normals) = match crop {
             None => (
-                codec::encode_color(&f.color, cc),
+                codec::encode_color(&f.color, f.width, f.height, cc),
                 codec::encode_depth(&f.depth, f.width, dc),
                 f.normals.as_ref().map(|n| codec::encode_normals(&n.oct)).unwrap_or_default(),
             ),
             Some(r) => {
                 let (c, d, n) = crate::crop::cut(f, r);
                 (
-                    codec::encode_color(&c, cc),
+                    codec::encode_color(&c, r.w, r.h, cc),
                     codec::encode_depth(&d, r.w.max(1), dc),
                     n.map(|n| codec::encode_normals(&n)).unwrap_or_default(),
                 )

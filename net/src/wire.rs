@@ -164,6 +164,9 @@ pub struct RenderRequest {
 pub enum ColorCodec {
     Raw,
     Snappy,
+    /// Lossy: JPEG (quality 1..=100) of the premultiplied RGB, the alpha plane lossless
+    /// beside it ([`crate::codec`]).
+    Jpeg(u8),
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -487,7 +487,7 @@ fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
         let back = net::client::decode_pair(&m).unwrap();
         let g = &back.eyes[0];
         assert_eq!((&g.color, &g.depth, g.normals.as_ref().map(|n| &n.oct)), (&f.color, &f.depth, f.normals.as_ref().map(|n| &n.oct)), "{view}");
-        let full = codec::encode_color(&f.color, ColorCodec::Snappy).len()
+        let full = codec::encode_color(&f.color, f.width, f.height, ColorCodec::Snappy).len()
             + codec::encode_depth(&f.depth, f.width, DepthCodec::PredictSnappy).len()
             + f.normals.as_ref().map_or(0, |n| codec::encode_normals(&n.oct).len());
         let r = net::crop::covered(&f);
@@ -537,4 +537,44 @@ fn a_rectangle_outside_its_frame_is_refused_with_a_reason() {
     assert_eq!(h.eyes[0].crop.map(|r| r.area()), Some(0));
     let back = net::client::decode_pair(&m).unwrap();
     assert_eq!((&back.eyes[0].color, &back.eyes[0].depth), (&empty.color, &empty.depth));
+}
+
+/// Issue 19's lossy colour: JPEG of the premultiplied RGB, with alpha, depth and normals
+/// lossless. On a rendered frame (`builtin:marschner-lobb:32`, 320×200) quality 85 must reach
+/// the issue's 40 dB against the lossless colour and 95 must reach 45 dB (measured 43.1 and
+/// 48.7 dB); a corrupt or misdeclared stream is refused with a reason.
+#[test]
+fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
+    use net::wire::DepthCodec;
+    use reprojection::{Catalog, FrameSource, Lighting};
+    let c = catalog();
+    let src = c.open("builtin:marschner-lobb:32", "ramp").unwrap();
+    let cam = Camera::orbit(0.87, 30.0, 15.0, 0.0, 0.7, 45.0, Viewport::new(320, 200));
+    let mut req = stereo(9, 320);
+    req.eyes.truncate(1);
+    for (q, bound) in [(85u8, 40.0), (95, 45.0)] {
+        for lighting in [Lighting::Server, Lighting::Display] {
+            let f = src.render_frame(&cam, DepthHeuristic::Entry, lighting).unwrap();
+            let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Jpeg(q), DepthCodec::PredictSnappy);
+            let g = net::client::decode_pair(&m).unwrap().eyes.remove(0);
+            let psnr = reprojection::metrics::psnr_masked(&g.color, &f.color, |_| true);
+            eprintln!("jpeg q{q} {lighting:?}: {psnr:.1} dB, {} of {} bytes", m.blobs.len(), f.color.len());
+            assert!(psnr >= bound, "q{q}: {psnr:.1} dB");
+            assert_eq!(g.depth, f.depth);
+            assert!(g.color.chunks(4).zip(f.color.chunks(4)).all(|(a, b)| a[3] == b[3] && a[..3].iter().all(|&c| c <= a[3])));
+            assert_eq!(g.normals.map(|n| n.oct), f.normals.map(|n| n.oct));
+        }
+    }
+    // Corrupt the JPEG stream inside a real pair: that pair is refused, with a reason.
+    let f = src.render_frame(&cam, DepthHeuristic::Entry, Lighting::Server).unwrap();
+    let m = net::server::encode_frame_pair(&req, 0, &[(f, 1.0)], ColorCodec::Jpeg(85), DepthCodec::PredictSnappy);
+    let mut bad = m.clone();
+    for b in &mut bad.blobs[4..200] {
+        *b = 0xff;
+    }
+    let e = net::client::decode_pair(&bad).unwrap_err().to_string();
+    assert!(e.contains("corrupt JPEG"), "{e}");
+    let wrong = net::codec::decode_color(&net::codec::encode_color(&[9; 64], 4, 4, ColorCodec::Jpeg(80)), 2, 8, ColorCodec::Jpeg(80));
+    let e = wrong.unwrap_err().to_string();
+    assert!(e.contains("corrupt JPEG"), "{e}");
 }

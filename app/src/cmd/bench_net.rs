@@ -85,13 +85,13 @@ pub fn codec(a: CodecArgs) -> Result<()> {
         let color_codecs: Vec<Codec> = vec![
             (
                 "raw",
-                Box::new(|| codec::encode_color(&f.color, ColorCodec::Raw)),
+                Box::new(|| codec::encode_color(&f.color, w, h, ColorCodec::Raw)),
                 Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Raw))),
                 Box::new(|d| codec::decode_color(d, w, h, ColorCodec::Raw).is_ok_and(|c| c == f.color)),
             ),
             (
                 "snappy",
-                Box::new(|| codec::encode_color(&f.color, ColorCodec::Snappy)),
+                Box::new(|| codec::encode_color(&f.color, w, h, ColorCodec::Snappy)),
                 Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Snappy))),
                 Box::new(|d| codec::decode_color(d, w, h, ColorCodec::Snappy).is_ok_and(|c| c == f.color)),
             ),
@@ -100,6 +100,16 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 Box::new(|| png(&f.color, w, h, image::ExtendedColorType::Rgba8)),
                 Box::new(unpng),
                 Box::new(|d| unpng_is(d, &f.color)),
+            ),
+            // Lossy: the check is that the alpha plane is exact; the PSNR column says the rest.
+            (
+                "jpeg:85",
+                Box::new(|| codec::encode_color(&f.color, w, h, ColorCodec::Jpeg(85))),
+                Box::new(|d| drop(codec::decode_color(d, w, h, ColorCodec::Jpeg(85)))),
+                Box::new(|d| {
+                    codec::decode_color(d, w, h, ColorCodec::Jpeg(85))
+                        .is_ok_and(|c| c.iter().skip(3).step_by(4).eq(f.color.iter().skip(3).step_by(4)))
+                }),
             ),
         ];
         let depth_codecs: Vec<Codec> = vec![
@@ -149,6 +159,11 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 let d_ms = time_ms(a.reps, &|| dec(&data));
                 let mb = raw_len as f64 / 1e6;
                 let ratio = raw_len as f64 / data.len() as f64;
+                // Against the lossless colour; none for the lossless codecs.
+                let psnr = name.starts_with("jpeg").then(|| {
+                    let c = codec::decode_color(&data, w, h, ColorCodec::Jpeg(85)).unwrap_or_default();
+                    reprojection::metrics::psnr_masked(&c, &f.color, |_| true)
+                });
                 rows.push(vec![
                     view.into(),
                     buffer.into(),
@@ -160,12 +175,14 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                     format!("{d_ms:.2}"),
                     format!("{:.0}", mb / (c_ms * 1e-3)),
                     format!("{:.0}", mb / (d_ms * 1e-3)),
+                    psnr.map_or("lossless".into(), |p| format!("{p:.1}")),
                 ]);
                 runs.push(json!({
                     "codec": name, "buffer": buffer, "view": view, "ratio": ratio,
                     "raw_bytes": raw_len, "compressed_bytes": data.len(),
                     "compress_ms": c_ms, "decompress_ms": d_ms,
                     "compress_mb_per_s": mb / (c_ms * 1e-3), "decompress_mb_per_s": mb / (d_ms * 1e-3),
+                    "psnr_db": psnr,
                 }));
             }
         }
@@ -184,7 +201,8 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 "compress ms",
                 "decompress ms",
                 "compress MB/s",
-                "decompress MB/s"
+                "decompress MB/s",
+                "PSNR dB"
             ],
             &rows
         )

@@ -204,3 +204,19 @@ pub fn wire_tf(spec: &str) -> Result<String> {
         Ok(spec.to_string())
     }
 }
+
+/// `--color-codec`: `snap`, `raw`, or `jpeg[:Q]` (quality 1..=100, default 85).
+pub fn parse_color_codec(s: &str) -> Result<net::wire::ColorCodec, String> {
+    use net::wire::ColorCodec;
+    match s.split_once(':') {
+        None if s == "snap" => Ok(ColorCodec::Snappy),
+        None if s == "raw" => Ok(ColorCodec::Raw),
+        None if s == "jpeg" => Ok(ColorCodec::Jpeg(85)),
+        Some(("jpeg", q)) => match q.parse::<u8>() {
+            Ok(q) if (1..=100).contains(&q) => Ok(ColorCodec::Jpeg(q)),
+            _ => Err(format!("jpeg quality '{q}' must be 1 to 100")),
+        },
+        _ if s == "h264" || s == "auto" => Err(format!("'{s}' is not built yet: use snap, raw or jpeg[:Q]")),
+        _ => Err(format!("unknown color codec '{s}': expected snap, raw or jpeg[:Q]")),
+    }
+}

@@ -441,6 +441,9 @@ pub struct DemoArgs {
     /// function's render changes less from view to view, at more render time.
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
+    /// Colour on the wire: snap, raw or jpeg[:Q] (see `serve --color-codec`).
+    #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
+    pub color_codec: net::wire::ColorCodec,
     /// Render servers: 1 (2 = one per eye comes with stereo).
     #[arg(long, default_value_t = 1)]
     pub servers: u32,
@@ -493,13 +496,20 @@ struct Local {
 }
 
 impl Local {
-    fn start(n: u32, catalog: Arc<VolumeCatalog>, d: &DisplayArgs, slowdown_right: f64, low: bool) -> Result<Self> {
+    fn start(
+        n: u32,
+        catalog: Arc<VolumeCatalog>,
+        d: &DisplayArgs,
+        slowdown_right: f64,
+        low: bool,
+        color_codec: net::wire::ColorCodec,
+    ) -> Result<Self> {
         let server_rt = crate::priority::server_runtime(low)?;
         let client_rt = if low { crate::priority::client_runtime()? } else { tokio::runtime::Runtime::new()? };
         let mut servers = Vec::new();
         for k in 0..n {
             let slowdown = if k == 1 { slowdown_right } else { 0.0 };
-            let cfg = ServerConfig { bind: "127.0.0.1:0".parse()?, slowdown, ..ServerConfig::default() };
+            let cfg = ServerConfig { bind: "127.0.0.1:0".parse()?, slowdown, color_codec, ..ServerConfig::default() };
             servers.push(server_rt.block_on(Server::start(cfg, catalog.clone()))?);
         }
         let clients = {
@@ -578,7 +588,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
-    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low)?;
+    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low, a.color_codec)?;
     println!(
         "voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip",
         a.servers, a.display.latency

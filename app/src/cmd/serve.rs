@@ -39,6 +39,10 @@ pub struct Args {
     /// Voxel bytes the scene cache keeps, in MiB; the least recently used volume goes first.
     #[arg(long, default_value_t = 4096)]
     pub cache_mb: u64,
+    /// Colour on the wire: snap (lossless), raw, or jpeg[:Q] (lossy, quality 1..=100, default
+    /// 85; the alpha plane, depth and normals stay lossless).
+    #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
+    pub color_codec: net::wire::ColorCodec,
     /// Sessions served at once; one more is refused with a message (a manager queues them).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub max_clients: u32,
@@ -84,6 +88,7 @@ pub fn run(a: Args) -> Result<()> {
             },
             name: a.name.clone().unwrap_or_default(),
             max_clients: a.max_clients,
+            color_codec: a.color_codec,
             backend: backend.into(),
             ..ServerConfig::default()
         };

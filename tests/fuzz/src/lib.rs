@@ -42,7 +42,7 @@ pub fn codecs(data: &[u8]) {
     use reprojection::DepthPrecision;
     let [a, b, c, rest @ ..] = data else { return };
     let (w, h) = (1 + (*a as u32 % 64), 1 + (*b as u32 % 64));
-    let color = [ColorCodec::Raw, ColorCodec::Snappy][(*c & 1) as usize];
+    let color = [ColorCodec::Raw, ColorCodec::Snappy, ColorCodec::Jpeg(85), ColorCodec::Jpeg(85)][(*c & 3) as usize];
     let depth = [DepthCodec::Raw, DepthCodec::Snappy, DepthCodec::PredictSnappy][((*c >> 1) % 3) as usize];
     let precision = if *c & 8 == 0 { DepthPrecision::Bits8 } else { DepthPrecision::Bits16 };
     let _ = codec::decode_color(rest, w, h, color);
@@ -190,6 +190,10 @@ mod seeds {
         put("dtrack", "walk.trace", &std::fs::read(assets.join("traces/walk.trace")).unwrap());
         put("wall_toml", "wall.toml", &std::fs::read(assets.join("walls/wall.toml")).unwrap());
         put("codecs", "zeros", &[8, 8, 5, 0, 0, 0, 0]);
+        let rgba: Vec<u8> = (0..8 * 8 * 4).map(|k| (k * 7 % 256) as u8).collect();
+        let mut jpeg = vec![7, 7, 2];
+        jpeg.extend(net::codec::encode_color(&rgba, 8, 8, net::wire::ColorCodec::Jpeg(85)));
+        put("codecs", "jpeg8x8", &jpeg);
         // Messages: a handshake, a request, and a real frame pair (color, depth, normals).
         use net::wire::{Hello, Kind, Message};
         let hello = Message::new(Kind::Hello, &Hello { version: 1, client: "c".into(), token: Some("t".into()) }, vec![]);
@@ -212,7 +216,11 @@ mod seeds {
         )
         .unwrap();
         let f = reprojection::FrameSource::render_frame(&r, &cam, req.heuristic, req.lighting).unwrap();
-        let codecs = [(net::wire::ColorCodec::Snappy, net::wire::DepthCodec::PredictSnappy), (net::wire::ColorCodec::Raw, net::wire::DepthCodec::Raw)];
+        let codecs = [
+            (net::wire::ColorCodec::Snappy, net::wire::DepthCodec::PredictSnappy),
+            (net::wire::ColorCodec::Raw, net::wire::DepthCodec::Raw),
+            (net::wire::ColorCodec::Jpeg(85), net::wire::DepthCodec::PredictSnappy),
+        ];
         for (k, (cc, dc)) in codecs.into_iter().enumerate() {
             let pair = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], cc, dc);
             put("wire", &format!("pair{k}"), &pair.to_bytes());
