@@ -79,8 +79,12 @@ fn decode_jpeg(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, CodecErr
     use zune_core::options::DecoderOptions;
     let bad = |m: String| CodecError::Jpeg(m);
     let n = width as usize * height as usize;
-    let len = data.get(..4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize).ok_or_else(|| bad("no length".into()))?;
-    let (jpeg, alpha) = data[4..].split_at_checked(len).ok_or_else(|| bad(format!("a stream of {len} bytes in {}", data.len() - 4)))?;
+    let len = data
+        .get(..4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+        .ok_or_else(|| bad("no length".into()))?;
+    let (jpeg, alpha) =
+        data[4..].split_at_checked(len).ok_or_else(|| bad(format!("a stream of {len} bytes in {}", data.len() - 4)))?;
     let alpha = snap_decode(alpha, n)?;
     if n == 0 {
         return Ok(Vec::new());

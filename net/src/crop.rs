@@ -34,9 +34,7 @@ pub const CROP_BELOW: f64 = 0.9;
 pub fn covered(f: &Frame25D) -> Rect {
     let (w, h) = (f.width as usize, f.height as usize);
     let used = |i: usize| {
-        f.depth.code(i) != 0
-            || f.color[4 * i..4 * i + 4] != [0; 4]
-            || f.normals.as_ref().is_some_and(|n| n.oct[i] != 0)
+        f.depth.code(i) != 0 || f.color[4 * i..4 * i + 4] != [0; 4] || f.normals.as_ref().is_some_and(|n| n.oct[i] != 0)
     };
     let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
     for y in 0..h {

@@ -95,8 +95,16 @@ pub fn reference_volumes() -> Vec<(Volume, &'static str)> {
         let render_backend::VoxelData::U8(d) = &v.data else { panic!("{spec} is u8") };
         Volume::new(name, name, v.dims, v.spacing, f(d)).unwrap()
     };
-    let u16 = remap("builtin:nested-spheres:48", &|d| render_backend::VoxelData::U16(d.iter().map(|&x| x as u16 * 16 + 7).collect()), "nested-spheres-u16");
-    let f32 = remap("builtin:marschner-lobb:48", &|d| render_backend::VoxelData::F32(d.iter().map(|&x| x as f32 * 0.013 - 1.2).collect()), "marschner-lobb-f32");
+    let u16 = remap(
+        "builtin:nested-spheres:48",
+        &|d| render_backend::VoxelData::U16(d.iter().map(|&x| x as u16 * 16 + 7).collect()),
+        "nested-spheres-u16",
+    );
+    let f32 = remap(
+        "builtin:marschner-lobb:48",
+        &|d| render_backend::VoxelData::F32(d.iter().map(|&x| x as f32 * 0.013 - 1.2).collect()),
+        "marschner-lobb-f32",
+    );
     v.push((u16, "gray"));
     v.push((f32, "ramp"));
     if brainsmall().is_some() {

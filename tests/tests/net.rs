@@ -425,21 +425,33 @@ async fn oversize_and_stalled_messages_are_cut_off_before_and_after_the_handshak
 async fn tls_is_required_off_loopback_and_clients_verify_the_server() {
     let any: std::net::SocketAddr = "0.0.0.0:0".parse().unwrap();
     let token = Some("s3cret".to_string());
-    let err = Server::start(ServerConfig { bind: any, token: token.clone(), ..ServerConfig::default() }, catalog()).await;
+    let err =
+        Server::start(ServerConfig { bind: any, token: token.clone(), ..ServerConfig::default() }, catalog()).await;
     assert!(matches!(err, Err(net::server::ServerError::TlsRequired(_))), "a token alone does not do off loopback");
     let dir = voxwarp_tests::scratch_dir("tls");
     let pki = voxwarp_tests::test_pki(&dir, &["localhost", "127.0.0.1"]);
     let tls = net::tls::TlsServer::from_pem(&pki.cert, &pki.key).unwrap();
-    let off = Server::start(ServerConfig { bind: any, token: token.clone(), tls: Some(tls.clone()), ..ServerConfig::default() }, catalog())
-        .await
-        .expect("TLS and a token do");
+    let off = Server::start(
+        ServerConfig { bind: any, token: token.clone(), tls: Some(tls.clone()), ..ServerConfig::default() },
+        catalog(),
+    )
+    .await
+    .expect("TLS and a token do");
     off.shutdown().await;
 
     let srv = server(ServerConfig { token: token.clone(), tls: Some(tls), ..ServerConfig::default() }).await;
-    assert!(net::manager::probe(srv.local_addr(), Duration::from_secs(1)).await.is_err(), "no plain text on a TLS port");
+    assert!(
+        net::manager::probe(srv.local_addr(), Duration::from_secs(1)).await.is_err(),
+        "no plain text on a TLS port"
+    );
     let trusted = net::tls::TlsClient::with_ca(&pki.ca).unwrap();
     let c = |tls: Option<(net::tls::TlsClient, String)>| {
-        Client::spawn(ClientConfig { token: token.clone(), tls, backoff_max: Duration::from_millis(100), ..ClientConfig::new(srv.local_addr()) })
+        Client::spawn(ClientConfig {
+            token: token.clone(),
+            tls,
+            backoff_max: Duration::from_millis(100),
+            ..ClientConfig::new(srv.local_addr())
+        })
     };
     // By IP and by name: the certificate holds both.
     for host in ["127.0.0.1", "localhost"] {
@@ -478,22 +490,33 @@ fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
     let src = c.open("builtin:sphere:32", "iso").unwrap();
     let vp = Viewport::new(320, 200);
     let mut figures = Vec::new();
-    for (view, dist, lighting) in [("far", 2.5, Lighting::Display), ("default", 1.0, Lighting::Server), ("near", 0.55, Lighting::Display)] {
+    for (view, dist, lighting) in
+        [("far", 2.5, Lighting::Display), ("default", 1.0, Lighting::Server), ("near", 0.55, Lighting::Display)]
+    {
         let cam = Camera::orbit(0.87, 30.0, 15.0, 0.0, dist, 45.0, vp);
         let f = src.render_frame(&cam, DepthHeuristic::Entry, lighting).unwrap();
         let mut req = stereo(9, 320);
         req.eyes.truncate(1);
-        let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+        let m =
+            net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
         let back = net::client::decode_pair(&m).unwrap();
         let g = &back.eyes[0];
-        assert_eq!((&g.color, &g.depth, g.normals.as_ref().map(|n| &n.oct)), (&f.color, &f.depth, f.normals.as_ref().map(|n| &n.oct)), "{view}");
+        assert_eq!(
+            (&g.color, &g.depth, g.normals.as_ref().map(|n| &n.oct)),
+            (&f.color, &f.depth, f.normals.as_ref().map(|n| &n.oct)),
+            "{view}"
+        );
         let full = codec::encode_color(&f.color, f.width, f.height, ColorCodec::Snappy).len()
             + codec::encode_depth(&f.depth, f.width, DepthCodec::PredictSnappy).len()
             + f.normals.as_ref().map_or(0, |n| codec::encode_normals(&n.oct).len());
         let r = net::crop::covered(&f);
         let area = r.area() as f64 / (320.0 * 200.0);
         let sent = m.blobs.len();
-        figures.push(format!("{view}: covers {:.1} %, {sent} of {full} bytes ({:.0} %)", 100.0 * area, 100.0 * sent as f64 / full as f64));
+        figures.push(format!(
+            "{view}: covers {:.1} %, {sent} of {full} bytes ({:.0} %)",
+            100.0 * area,
+            100.0 * sent as f64 / full as f64
+        ));
         // Compressed, never more; uncompressed, exactly in proportion to the area (snap and the
         // depth codec already squeeze most of the empty part, so they gain less).
         assert!(sent <= full, "{view}: {sent} > {full}");
@@ -532,7 +555,8 @@ fn a_rectangle_outside_its_frame_is_refused_with_a_reason() {
     empty.depth = reprojection::DepthBuffer::new(empty.depth.precision(), 32 * 32);
     let mut req = stereo(6, 32);
     req.eyes.truncate(1);
-    let m = net::server::encode_frame_pair(&req, 0, &[(empty.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+    let m =
+        net::server::encode_frame_pair(&req, 0, &[(empty.clone(), 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
     let h: FramePairHeader = m.decode().unwrap();
     assert_eq!(h.eyes[0].crop.map(|r| r.area()), Some(0));
     let back = net::client::decode_pair(&m).unwrap();
@@ -555,13 +579,23 @@ fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
     for (q, bound) in [(85u8, 40.0), (95, 45.0)] {
         for lighting in [Lighting::Server, Lighting::Display] {
             let f = src.render_frame(&cam, DepthHeuristic::Entry, lighting).unwrap();
-            let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 1.0)], ColorCodec::Jpeg(q), DepthCodec::PredictSnappy);
+            let m = net::server::encode_frame_pair(
+                &req,
+                0,
+                &[(f.clone(), 1.0)],
+                ColorCodec::Jpeg(q),
+                DepthCodec::PredictSnappy,
+            );
             let g = net::client::decode_pair(&m).unwrap().eyes.remove(0);
             let psnr = reprojection::metrics::psnr_masked(&g.color, &f.color, |_| true);
             eprintln!("jpeg q{q} {lighting:?}: {psnr:.1} dB, {} of {} bytes", m.blobs.len(), f.color.len());
             assert!(psnr >= bound, "q{q}: {psnr:.1} dB");
             assert_eq!(g.depth, f.depth);
-            assert!(g.color.chunks(4).zip(f.color.chunks(4)).all(|(a, b)| a[3] == b[3] && a[..3].iter().all(|&c| c <= a[3])));
+            assert!(g
+                .color
+                .chunks(4)
+                .zip(f.color.chunks(4))
+                .all(|(a, b)| a[3] == b[3] && a[..3].iter().all(|&c| c <= a[3])));
             assert_eq!(g.normals.map(|n| n.oct), f.normals.map(|n| n.oct));
         }
     }
@@ -574,7 +608,12 @@ fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
     }
     let e = net::client::decode_pair(&bad).unwrap_err().to_string();
     assert!(e.contains("corrupt JPEG"), "{e}");
-    let wrong = net::codec::decode_color(&net::codec::encode_color(&[9; 64], 4, 4, ColorCodec::Jpeg(80)), 2, 8, ColorCodec::Jpeg(80));
+    let wrong = net::codec::decode_color(
+        &net::codec::encode_color(&[9; 64], 4, 4, ColorCodec::Jpeg(80)),
+        2,
+        8,
+        ColorCodec::Jpeg(80),
+    );
     let e = wrong.unwrap_err().to_string();
     assert!(e.contains("corrupt JPEG"), "{e}");
 }
