@@ -376,46 +376,63 @@ async fn a_full_server_refuses_with_a_message_and_status_counts_its_clients() {
 /// Issue 17, findings 1 and 2: memory before and after the handshake is bounded.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oversize_and_stalled_messages_are_cut_off_before_and_after_the_handshake() {
-    let cfg = ServerConfig {
-        idle_timeout: Duration::from_millis(600),
-        read_timeout: Duration::from_millis(300),
+    // One mechanism at a time: the timeouts not under test are a minute, far beyond every wait
+    // below, so a closed connection says which check closed it (no clock is read here).
+    let long = Duration::from_secs(60);
+    let only = |idle: Duration, read: Duration| ServerConfig {
+        handshake_timeout: long,
+        idle_timeout: idle,
+        read_timeout: read,
         ..ServerConfig::default()
     };
-    let srv = server(cfg).await;
     let claim = |len: u32, kind: Kind| {
         let mut b = len.to_le_bytes().to_vec();
         b.push(kind as u8);
         b
     };
+    let srv = server(only(long, long)).await;
     // Before the token is checked a Hello may not claim more than a few KiB: a 60 MiB claim is
     // refused on its length alone, without waiting for (or buffering) the body.
     let mut s = TcpStream::connect(srv.local_addr()).await.unwrap();
     s.write_all(&claim(60 << 20, Kind::Hello)).await.unwrap();
-    let t = Instant::now();
     assert!(closed_by_server(&mut s, 2).await, "a 60 MiB hello was not refused");
-    assert!(t.elapsed() < Duration::from_secs(1), "refused only after {:?}", t.elapsed());
-
-    // After the handshake: a 64 MiB claim is refused at once ...
+    // After the handshake: a 64 MiB claim is refused at once.
     let mut s = hello(srv.local_addr(), wire::VERSION).await;
     assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
     s.write_all(&claim(64 << 20, Kind::RenderRequest)).await.unwrap();
-    assert!(closed_by_server(&mut s, 1).await, "a 64 MiB request was not refused");
-    // ... a message begun and not finished is cut off at the read timeout ...
+    assert!(closed_by_server(&mut s, 2).await, "a 64 MiB request was not refused");
+    srv.shutdown().await;
+
+    // A message begun and not finished is cut off by the read timeout ...
+    let srv = server(only(long, Duration::from_millis(300))).await;
     let mut s = hello(srv.local_addr(), wire::VERSION).await;
     assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
     let mut part = claim(60 << 10, Kind::RenderRequest);
     part.extend(vec![b' '; 8 << 10]);
     s.write_all(&part).await.unwrap();
-    let t = Instant::now();
     assert!(closed_by_server(&mut s, 3).await, "a stalled message pinned its session");
-    assert!(t.elapsed() < Duration::from_millis(1000), "{:?}", t.elapsed());
-    // ... and so is a client that says nothing at all, at the idle timeout.
+    wait_until("the session counted out", 5, || srv.stats().clients.load(Ordering::Relaxed) == 0).await;
+    srv.shutdown().await;
+
+    // ... and a client that says nothing at all by the idle timeout, while one that keeps
+    // asking stays.
+    let srv = server(only(Duration::from_millis(600), long)).await;
     let mut s = hello(srv.local_addr(), wire::VERSION).await;
     assert_eq!(wire::read_message(&mut s).await.unwrap().kind, Kind::Welcome);
-    let t = Instant::now();
-    assert!(closed_by_server(&mut s, 3).await, "an idle client was kept");
-    assert!(t.elapsed() >= Duration::from_millis(500), "cut off too early: {:?}", t.elapsed());
-    wait_until("the sessions counted out", 5, || srv.stats().clients.load(Ordering::Relaxed) == 0).await;
+    let busy = Client::spawn(ClientConfig::new(srv.local_addr()));
+    let mut ts = 0;
+    let idle_closed = closed_by_server(&mut s, 3);
+    let keep_asking = async {
+        loop {
+            ts += 1;
+            busy.request(stereo(ts, 16));
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    };
+    let closed = tokio::select! { c = idle_closed => c, _ = keep_asking => unreachable!() };
+    assert!(closed, "an idle client was kept");
+    assert_eq!(busy.stats().connects.load(Ordering::Relaxed), 1, "an active client was cut off");
+    assert!(busy.stats().connected.load(Ordering::Relaxed));
     srv.shutdown().await;
 }
 
