@@ -152,17 +152,129 @@ impl TransferFunction {
             rgba.push([r, g, b, opacity_correction(a, ratio)]);
             alpha_raw.push(a);
         }
-        Lut { rgba, alpha_raw }
+        Lut { rgba, alpha_raw, pairs: None }
+    }
+}
+
+/// Entries per side of the pre-integrated table: 256² entries, 1 MiB as f32 RGBA, so a TF change
+/// rebuilds it in tens of milliseconds and the SIMD gathers mostly hit L2.
+pub const PAIR_TABLE_SIZE: usize = 256;
+
+/// A pre-integrated transfer function (Engel, Kraus and Ertl 2001). Entry (f, b) holds the colour
+/// and opacity of one full step Δs through a segment whose value runs linearly from f/(n − 1) to
+/// b/(n − 1), with the attenuation inside the segment: *premultiplied* RGB and α.
+///
+/// Lookups are bilinear, as a GPU's texture unit would filter: with nearest entries, 256 bins are
+/// coarse enough that a value a rounding error away from a bin edge jumps a whole bin (3/255 of
+/// colour was seen between the reference and SIMD paths), and an isosurface shows the bins as
+/// bands. Premultiplied, so an entry of zero opacity adds no colour to its neighbours.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairTable {
+    pub size: usize,
+    /// Row-major: entry `front · size + back`.
+    pub rgba: Vec<[f32; 4]>,
+}
+
+impl PairTable {
+    /// Integrates `lut` (already corrected for the step) over every pair of values. The segment is
+    /// cut into 2·|b − f| + 1 sub-steps of constant value, each looked up in `lut` with opacity
+    /// 1 − (1 − α)^(1/M). Reading `lut` (not the control points) keeps an entry transparent
+    /// wherever `lut` is transparent over the entry's value range, which empty-space skipping
+    /// relies on. The diagonal is `lut` itself, so a constant segment is exact.
+    pub fn build(lut: &Lut, size: usize) -> Self {
+        use rayon::prelude::*;
+        let size = size.max(2);
+        // ln(1 − α) per entry; −∞ for α = 1.
+        let ln_t: Vec<f32> = lut.rgba.iter().map(|e| (1.0 - e[3]).ln()).collect();
+        let value = |i: usize| i as f32 / (size - 1) as f32;
+        let mut rgba = vec![[0f32; 4]; size * size];
+        rgba.par_chunks_mut(size).enumerate().for_each(|(f, row)| {
+            for (b, out) in row.iter_mut().enumerate() {
+                if f == b {
+                    let [r, g, b, a] = lut.lookup(value(f));
+                    *out = [r * a, g * a, b * a, a];
+                    continue;
+                }
+                let m = 2 * f.abs_diff(b) + 1;
+                let (vf, vb) = (value(f), value(b));
+                let (mut c, mut trans) = ([0f32; 3], 1f32);
+                for k in 0..m {
+                    let i = lut.index(vf + (vb - vf) * (k as f32 + 0.5) / m as f32);
+                    let a = lut.rgba[i][3];
+                    if a <= 0.0 {
+                        continue;
+                    }
+                    let a = if a >= 1.0 { 1.0 } else { 1.0 - (ln_t[i] / m as f32).exp() };
+                    for (ch, acc) in c.iter_mut().enumerate() {
+                        *acc += trans * a * lut.rgba[i][ch];
+                    }
+                    trans *= 1.0 - a;
+                }
+                *out = [c[0], c[1], c[2], 1.0 - trans];
+            }
+        });
+        Self { size, rgba }
+    }
+
+    /// The lower bin of a value and the weight of the upper one, clamped to the table.
+    #[inline]
+    pub fn bin(&self, s: f32) -> (usize, f32) {
+        let top = (self.size - 1) as f32;
+        let x = (s * top).clamp(0.0, top);
+        let i = (x.floor() as usize).min(self.size - 2);
+        (i, x - i as f32)
+    }
+
+    /// Straight RGB and α of the segment from `front` to `back`, interpolated bilinearly (in the
+    /// order the SIMD and GPU paths use: along `back`, then `front`).
+    #[inline]
+    pub fn lookup(&self, front: f32, back: f32) -> [f32; 4] {
+        let ((i, fx), (j, fy)) = (self.bin(front), self.bin(back));
+        let n = self.size;
+        let e = |k: usize| self.rgba[k];
+        let (e00, e01, e10, e11) = (e(i * n + j), e(i * n + j + 1), e((i + 1) * n + j), e((i + 1) * n + j + 1));
+        let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+        let c: [f32; 4] = std::array::from_fn(|k| lerp(lerp(e00[k], e01[k], fy), lerp(e10[k], e11[k], fy), fx));
+        let a = c[3];
+        if a > 0.0 {
+            [c[0] / a, c[1] / a, c[2] / a, a]
+        } else {
+            [0.0; 4]
+        }
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.rgba.len() * 16
+    }
+}
+
+/// The opacity of a piece `ratio` times as long as the step a table entry holds: exact for a
+/// constant value. ½ (the half step before the first sample) takes a square root, which the SIMD
+/// and GPU paths compute the same way.
+#[inline]
+pub fn piece_alpha(alpha: f32, ratio: f32) -> f32 {
+    if alpha <= 0.0 {
+        0.0
+    } else if alpha >= 1.0 {
+        1.0
+    } else if ratio == 1.0 {
+        alpha
+    } else if ratio == 0.5 {
+        1.0 - (1.0 - alpha).sqrt()
+    } else {
+        1.0 - (1.0 - alpha).powf(ratio)
     }
 }
 
 /// A baked transfer function: entry `i` holds the value i/(size − 1).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Lut {
     /// Straight RGB and step-corrected α.
     pub rgba: Vec<[f32; 4]>,
     /// α before correction, for MIP.
     pub alpha_raw: Vec<f32>,
+    /// The pre-integrated table, when rendering with it.
+    pub pairs: Option<PairTable>,
 }
 
 impl Lut {
@@ -186,9 +298,12 @@ impl Lut {
         self.rgba[self.index(s)]
     }
 
-    /// Whether every value in [lo, hi] maps to zero opacity (for empty-space skipping).
+    /// Whether every value in [lo, hi] maps to zero opacity (for empty-space skipping). With a
+    /// pair table the range widens by one of its bins: a bilinear lookup reads the entries of the
+    /// bins around each value, and an entry integrates over its whole bin range.
     pub fn is_transparent(&self, lo: f32, hi: f32) -> bool {
-        self.rgba[self.index(lo)..=self.index(hi)].iter().all(|e| e[3] == 0.0)
+        let bin = self.pairs.as_ref().map_or(0.0, |p| 1.0 / (p.size - 1) as f32);
+        self.rgba[self.index(lo - bin)..=self.index(hi + bin)].iter().all(|e| e[3] == 0.0)
     }
 }
 

@@ -50,7 +50,7 @@ pub fn gpu() -> Option<reprojection::gpu::GpuContext> {
 }
 
 /// The render settings every fast backend is checked against the reference with: both filters,
-/// shading, MIP, and 16-bit depth at half steps with a two-pass heuristic.
+/// shading, MIP, 16-bit depth at half steps with a two-pass heuristic, and pre-integration.
 pub fn setting_cases() -> Vec<(&'static str, RenderSettings)> {
     vec![
         ("trilinear", RenderSettings::default()),
@@ -70,6 +70,18 @@ pub fn setting_cases() -> Vec<(&'static str, RenderSettings)> {
                 depth_precision: DepthPrecision::Bits16,
                 step_voxels: 0.5,
                 heuristic: DepthHeuristic::EntryExitMean,
+                ..Default::default()
+            },
+        ),
+        // Pre-integrated pieces: a step that divides nothing, a two-pass heuristic, and shading.
+        ("preintegrated", RenderSettings { preintegrated: true, step_voxels: 1.7, ..Default::default() }),
+        (
+            "preintegrated shaded",
+            RenderSettings {
+                preintegrated: true,
+                shading: Some(Shading::default()),
+                heuristic: DepthHeuristic::Gradient,
+                step_voxels: 0.6,
                 ..Default::default()
             },
         ),

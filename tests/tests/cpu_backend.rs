@@ -47,6 +47,7 @@ fn check_path(path: SimdPath) {
     let vp = Viewport::new(61, 47); // odd sizes: partial packets at every tile edge
     let mut checked = 0;
     let mut worst = (0u8, f64::INFINITY, 1.0f64);
+    let mut conditioned = 0usize;
     for (vol, tf_name) in voxwarp_tests::reference_volumes() {
         let tf = TransferFunction::from_spec(tf_name).unwrap();
         for (yaw, pitch, dist) in [(0.0, 0.0, 1.0), (37.0, 21.0, 0.8), (200.0, -65.0, 0.6)] {
@@ -68,7 +69,11 @@ fn check_path(path: SimdPath) {
                         ..Default::default()
                     };
                     let got = CpuRenderer::new(Arc::new(vol.clone()), &tf, settings.clone(), cfg).unwrap().render(&cam);
-                    let c = compare(&want.frame, &got.frame);
+                    let rc = Reference::new(&vol, &lut, &settings);
+                    let mut c = compare(&want.frame, &got.frame);
+                    if c.max_diff > MAX_CHANNEL_DIFF {
+                        c.max_diff = ill_conditioned(&rc, &cam, &want.frame, &got.frame, &mut conditioned);
+                    }
                     worst = (worst.0.max(c.max_diff), worst.1.min(c.psnr), worst.2.min(c.depth_agree));
                     let what = format!(
                         "{} {} {tf_name} yaw {yaw} {label} {} skip={skip}",
@@ -86,12 +91,48 @@ fn check_path(path: SimdPath) {
         }
     }
     println!(
-        "{}: {checked} frames within tolerance; worst channel diff {}, PSNR {:.1} dB, depth agreement {:.5}",
+        "{}: {checked} frames within tolerance; worst channel diff {}, PSNR {:.1} dB, depth agreement {:.5}; \
+         {conditioned} pixels off by more than {MAX_CHANNEL_DIFF} that the reference itself reaches from a ray \
+         moved by f32 rounding",
         path.name(),
         worst.0,
         worst.1,
         worst.2
     );
+    assert!(conditioned <= checked, "{conditioned} ill-conditioned pixels in {checked} frames");
+}
+
+/// The largest channel difference left once pixels the reference can't pin down are set aside: a
+/// pixel off by more than the bound counts as ill-conditioned when the reference, tracing its ray
+/// from an origin moved by up to 1e-6 (about 8 f32 ulps at unit scale, what the fast path's f32
+/// ray setup errs by), gives the fast path's value within the bound. Such a pixel sits on a
+/// rounding flip (a gradient at the shading threshold, a sample at a bin edge); any other
+/// difference still fails.
+fn ill_conditioned(rc: &Reference, cam: &Camera, want: &Frame25D, got: &Frame25D, count: &mut usize) -> u8 {
+    let inv = cam.view_proj().inverse();
+    let w = want.width as usize;
+    let mut worst = 0u8;
+    for i in 0..want.pixel_count() {
+        let diff = (0..4).map(|k| want.color[i * 4 + k].abs_diff(got.color[i * 4 + k])).max().unwrap();
+        if diff <= MAX_CHANNEL_DIFF {
+            worst = worst.max(diff);
+            continue;
+        }
+        let (o, d) = cam.ray_through(&inv, cam.viewport.pixel_center((i % w) as u32, (i / w) as u32));
+        let reached = (-10..=10).any(|k| {
+            let e = k as f64 * 1e-7;
+            let r = rc.trace(o + glam::DVec3::new(e, -0.7 * e, 0.3 * e), d);
+            (0..4).all(|c| {
+                ((r.rgba[c].clamp(0.0, 1.0) * 255.0).round() as u8).abs_diff(got.color[i * 4 + c]) <= MAX_CHANNEL_DIFF
+            })
+        });
+        if reached {
+            *count += 1;
+        } else {
+            worst = worst.max(diff);
+        }
+    }
+    worst
 }
 
 macro_rules! per_path {
@@ -111,19 +152,32 @@ fn skipping_keeps_samples_and_schedulers_agree() {
     let vol = io::load("builtin:nested-spheres:64", &Default::default()).unwrap();
     let tf = TransferFunction::from_spec("iso").unwrap();
     let cam = Camera::orbit(vol.bounding_radius(), 20.0, 10.0, 0.0, 1.0, 45.0, Viewport::new(96, 64));
-    let render = |cfg: CpuConfig| {
-        CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), cfg).unwrap().render(&cam)
+    let render_with = |cfg: CpuConfig, settings: RenderSettings| {
+        CpuRenderer::new(Arc::new(vol.clone()), &tf, settings, cfg).unwrap().render(&cam)
     };
-    let base = render(CpuConfig { empty_space_skipping: false, ..Default::default() });
+    let render = |cfg: CpuConfig| render_with(cfg, RenderSettings::default());
+    // Pre-integrated pieces too: those a jump passes lie in one empty cell, and are transparent.
+    // Every heuristic, since the tracker sees the first piece a jump passes (gradient reads it).
+    let pre = |h| RenderSettings { preintegrated: true, heuristic: h, step_voxels: 1.3, ..Default::default() };
+    let mut cases = vec![("plain", RenderSettings::default())];
+    cases.extend(DepthHeuristic::ALL.map(|h| ("preintegrated", pre(h))));
+    for (label, settings) in cases {
+        let base = render_with(CpuConfig { empty_space_skipping: false, ..Default::default() }, settings.clone());
+        let skip = render_with(CpuConfig::default(), settings.clone());
+        let what = format!("{label} {}", settings.heuristic);
+        assert_eq!(base.frame.color, skip.frame.color, "{what}: skipping changed the image");
+        assert_eq!(base.frame.depth, skip.frame.depth, "{what}: skipping changed the depth");
+        // Pre-integrated, each empty cell still costs its first sample and, after the jump, the
+        // sample before the next: it saves less, but must still save a quarter.
+        let (num, den) = if settings.preintegrated { (4, 3) } else { (2, 1) };
+        assert!(
+            skip.stats.samples * num < base.stats.samples * den,
+            "{what}: skipping saved little: {} vs {}",
+            skip.stats.samples,
+            base.stats.samples
+        );
+    }
     let skip = render(CpuConfig::default());
-    assert_eq!(base.frame.color, skip.frame.color, "skipping changed the image");
-    assert_eq!(base.frame.depth, skip.frame.depth);
-    assert!(
-        skip.stats.samples * 2 < base.stats.samples,
-        "skipping saved little: {} vs {}",
-        skip.stats.samples,
-        base.stats.samples
-    );
     for (threads, sched, tile) in [
         (1, Scheduler::Pinned, TileSize { w: 16, h: 16 }),
         (2, Scheduler::Pinned, TileSize { w: 96, h: 1 }),

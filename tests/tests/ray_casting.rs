@@ -59,6 +59,59 @@ fn constant_slab_matches_beer_lambert_at_every_step() {
     assert!(seen.windows(2).all(|w| (w[0] - w[1]).abs() < 4e-5));
 }
 
+/// Pre-integration covers the ray's whole length: a constant slab gets Beer–Lambert's opacity at
+/// any step, including steps that don't divide its thickness, where sampling alone is off by up
+/// to half a step of thickness. Tolerance 5e-5: f32 rounding over ≤ 140 pieces, one sqrt and one
+/// powf; sampling at the same steps errs by ≥ 1e-3 (asserted, so the test can tell).
+#[test]
+fn preintegrated_slab_has_the_analytic_opacity_at_any_step() {
+    let vol = constant_volume([8, 8, 32]); // L = 1 = 32 Δs₀
+    let tau_l = 1.5f64;
+    let alpha0 = 1.0 - (-tau_l * vol.unit_step()).exp();
+    let tf = constant_tf(alpha0 as f32);
+    let expected = 1.0 - (-tau_l).exp();
+    let mut sampled_worst = 0f64;
+    for step in [0.23f32, 0.5, 0.7, 1.0, 1.3, 2.9, 5.0, 11.0] {
+        let trace = |pre: bool| {
+            let settings = RenderSettings {
+                step_voxels: step,
+                preintegrated: pre,
+                heuristic: DepthHeuristic::Entry,
+                ..RenderSettings::default()
+            };
+            let lut = settings.lut(&tf);
+            assert_eq!(lut.pairs.is_some(), pre);
+            Reference::new(&vol, &lut, &settings).trace(DVec3::new(0.01, 0.02, 3.0), DVec3::new(0.0, 0.0, -1.0))
+        };
+        let a = trace(true).rgba[3] as f64;
+        assert!((a - expected).abs() < 5e-5, "step {step}: pre-integrated opacity {a}, Beer–Lambert {expected}");
+        sampled_worst = sampled_worst.max((trace(false).rgba[3] as f64 - expected).abs());
+    }
+    assert!(sampled_worst > 1e-3, "sampling alone was exact too ({sampled_worst}): the test can't tell");
+}
+
+/// The pair table integrates between its bins: a segment that crosses a thin opaque band gets the
+/// band's opacity even when neither end sample lies in it. Sampling with the same long step
+/// misses it. (An iso TF at 0.5, ±0.02, and a ramp from 0.3 to 0.7 along the ray.)
+#[test]
+fn a_long_preintegrated_step_does_not_miss_a_thin_surface() {
+    let tf = TransferFunction::from_spec("iso:0.5").unwrap();
+    let settings = RenderSettings { step_voxels: 8.0, preintegrated: true, ..RenderSettings::default() };
+    let lut = settings.lut(&tf);
+    let pairs = lut.pairs.as_ref().unwrap();
+    let across = pairs.lookup(0.3, 0.7)[3];
+    assert!(across > 0.999, "across the surface: α {across}");
+    assert_eq!(pairs.lookup(0.3, 0.45)[3], 0.0, "short of the surface");
+    assert_eq!(lut.lookup(0.3)[3] + lut.lookup(0.7)[3] - 1.0, 0.0, "the ends: 0 and 1");
+    // Symmetric in colour and opacity for a TF that is the same seen from both sides.
+    let c = TransferFunction::from_spec("gray").unwrap();
+    let gl = RenderSettings { preintegrated: true, ..RenderSettings::default() }.lut(&c);
+    let p = gl.pairs.as_ref().unwrap();
+    assert!((p.lookup(0.2, 0.9)[3] - p.lookup(0.9, 0.2)[3]).abs() < 1e-6);
+    // Front-heavy: going from bright to dark, the bright end is seen first.
+    assert!(p.lookup(0.9, 0.2)[0] > p.lookup(0.2, 0.9)[0]);
+}
+
 /// Depth points of `entry` and `threshold` on builtin:sphere reconstruct the analytic surface.
 /// Allowed radial error per pixel: half the world-space length of one depth quantization step
 /// there (measured by unprojecting the neighbouring code), plus one sampling step, plus 0.1 voxel

@@ -16,16 +16,30 @@ pub(crate) struct LutSoa {
     pub b: Vec<f32>,
     pub a: Vec<f32>,
     pub a_raw: Vec<f32>,
+    pub pairs: Option<PairSoa>,
+}
+
+/// The pre-integrated table, structure of arrays: entry `front · size + back`.
+pub(crate) struct PairSoa {
+    pub size: usize,
+    pub r: Vec<f32>,
+    pub g: Vec<f32>,
+    pub b: Vec<f32>,
+    pub a: Vec<f32>,
 }
 
 impl LutSoa {
     pub fn new(lut: &Lut) -> Self {
         let ch = |k: usize| lut.rgba.iter().map(|e| e[k]).collect();
-        Self { r: ch(0), g: ch(1), b: ch(2), a: ch(3), a_raw: lut.alpha_raw.clone() }
+        let pairs = lut.pairs.as_ref().map(|p| {
+            let ch = |k: usize| p.rgba.iter().map(|e| e[k]).collect();
+            PairSoa { size: p.size, r: ch(0), g: ch(1), b: ch(2), a: ch(3) }
+        });
+        Self { r: ch(0), g: ch(1), b: ch(2), a: ch(3), a_raw: lut.alpha_raw.clone(), pairs }
     }
 
     pub fn bytes(&self) -> usize {
-        self.r.len() * 5 * 4
+        self.r.len() * 5 * 4 + self.pairs.as_ref().map_or(0, |p| p.a.len() * 4 * 4)
     }
 }
 
@@ -209,6 +223,127 @@ impl<S: Simd> Tracker<S> {
     }
 }
 
+/// A bilinear read of the pair table: the lower-left entry, the other three beside it, and the
+/// weights of the upper neighbours.
+pub(crate) struct Bilerp<S: Simd> {
+    i00: S::I,
+    n: i32,
+    fx: S::F,
+    fy: S::F,
+    /// The table's opacity here (before a piece's length adjusts it).
+    a: S::F,
+}
+
+impl<S: Simd> Bilerp<S> {
+    /// One channel, along `back` then `front`, as [`crate::tf::PairTable::lookup`] interpolates.
+    #[inline(always)]
+    fn read(&self, s: S, ch: &[f32], m: S::M) -> S::F {
+        let i01 = s.iadd(self.i00, s.splat_i(1));
+        let i10 = s.iadd(self.i00, s.splat_i(self.n));
+        let i11 = s.iadd(i10, s.splat_i(1));
+        let lo = lerp(s, s.gather(ch, self.i00, m), s.gather(ch, i01, m), self.fy);
+        let hi = lerp(s, s.gather(ch, i10, m), s.gather(ch, i11, m), self.fy);
+        lerp(s, lo, hi, self.fx)
+    }
+}
+
+/// What the pre-integrated march hands each piece to: the first pass composites, the second
+/// accumulates opacity until it reaches its target.
+trait PieceSink<S: Simd> {
+    /// A piece on lanes `m`: its midpoint `t`, where its table entry is read, its opacity `a` for
+    /// its length, and the position `p` it is shaded at. Returns the lanes that stop.
+    #[allow(clippy::too_many_arguments)]
+    fn piece(
+        &mut self,
+        sc: &Scene,
+        s: S,
+        m: S::M,
+        t: S::F,
+        at: &Bilerp<S>,
+        a: S::F,
+        p: [S::F; 3],
+        d: [S::F; 3],
+    ) -> S::M;
+    /// The first of a run of transparent pieces a jump passes, at its midpoint `t`.
+    fn skipped(&mut self, s: S, m: S::M, t: S::F);
+}
+
+/// The first pass: front-to-back compositing with the depth heuristic's state.
+struct Composite<S: Simd> {
+    acc: [S::F; 4],
+    nacc: [S::F; 3],
+    tr: Tracker<S>,
+    et: S::F,
+    thr: S::F,
+}
+
+impl<S: Simd> PieceSink<S> for Composite<S> {
+    #[inline(always)]
+    fn piece(
+        &mut self,
+        sc: &Scene,
+        s: S,
+        m: S::M,
+        t: S::F,
+        at: &Bilerp<S>,
+        a: S::F,
+        p: [S::F; 3],
+        d: [S::F; 3],
+    ) -> S::M {
+        let Some(pairs) = &sc.lut.pairs else { return m };
+        let lit = s.and(m, s.gt(a, s.splat(0.0)));
+        if s.any(lit) {
+            // Premultiplied in the table: straight by the table's own (unadjusted) opacity.
+            let inv = s.div(s.splat(1.0), s.select(lit, at.a, s.splat(1.0)));
+            let rgb = [
+                s.mul(at.read(s, &pairs.r, lit), inv),
+                s.mul(at.read(s, &pairs.g, lit), inv),
+                s.mul(at.read(s, &pairs.b, lit), inv),
+            ];
+            let (rgb, n) = sc.shade(s, p, d, rgb, lit);
+            let w = s.mul(s.sub(s.splat(1.0), self.acc[3]), a);
+            for c in 0..3 {
+                self.acc[c] = s.select(lit, s.add(self.acc[c], s.mul(w, rgb[c])), self.acc[c]);
+            }
+            if sc.settings.deferred() {
+                for c in 0..3 {
+                    self.nacc[c] = s.select(lit, s.add(self.nacc[c], s.mul(w, n[c])), self.nacc[c]);
+                }
+            }
+            self.acc[3] = s.select(lit, s.add(self.acc[3], w), self.acc[3]);
+        }
+        self.tr.push(s, m, t, a, self.acc[3], self.thr);
+        s.and(m, s.ge(self.acc[3], self.et))
+    }
+
+    #[inline(always)]
+    fn skipped(&mut self, s: S, m: S::M, t: S::F) {
+        self.tr.push(s, m, t, s.splat(0.0), self.acc[3], self.thr);
+    }
+}
+
+/// The second pass of the two-pass heuristics: where accumulated opacity reaches `target`.
+struct Reach<S: Simd> {
+    a_acc: S::F,
+    target: S::F,
+    found_t: S::F,
+    found: S::M,
+}
+
+impl<S: Simd> PieceSink<S> for Reach<S> {
+    #[inline(always)]
+    fn piece(&mut self, _: &Scene, s: S, m: S::M, t: S::F, _: &Bilerp<S>, a: S::F, _: [S::F; 3], _: [S::F; 3]) -> S::M {
+        self.a_acc = s.select(m, s.add(self.a_acc, s.mul(s.sub(s.splat(1.0), self.a_acc), a)), self.a_acc);
+        let hit = s.and(m, s.ge(self.a_acc, self.target));
+        self.found_t = s.select(hit, t, self.found_t);
+        self.found = s.or(self.found, hit);
+        hit
+    }
+
+    #[inline(always)]
+    fn skipped(&mut self, _: S, _: S::M, _: S::F) {}
+}
+
 // No closures and no `array::from_fn` on the hot path: a closure is its own function, compiled
 // without the path's target features, and the intrinsics inside it would not inline.
 
@@ -299,9 +434,7 @@ impl Scene<'_> {
 
     #[inline(always)]
     fn lut_index<S: Simd>(&self, s: S, v: S::F) -> S::I {
-        let n = self.lut.a.len() as i32;
-        let i = s.to_i(s.add(s.mul(v, s.splat((n - 1) as f32)), s.splat(0.5)));
-        s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
+        self.entry(s, self.lut.a.len() as i32, v)
     }
 
     /// Blinn–Phong with a headlight from central differences, as the reference shades. When
@@ -426,12 +559,28 @@ impl Scene<'_> {
     #[inline(always)]
     fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
         let st = self.settings;
+        let zero = s.splat(0.0);
+        let mut sink = Composite {
+            acc: [zero; 4],
+            nacc: [zero; 3],
+            tr: Tracker::new(s),
+            et: s.splat(st.early_termination),
+            thr: s.splat(st.threshold),
+        };
+        let mut samples =
+            if self.lut.pairs.is_some() { self.pieces(s, r, r.hit, &mut sink) } else { self.samples(s, r, &mut sink) };
+        let Composite { acc, nacc, tr, .. } = sink;
+        self.finish(s, r, acc, nacc, tr, &mut samples)
+    }
+
+    /// The plain march: every sample composited on its own.
+    #[inline(always)]
+    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<S>) -> u32 {
+        let st = self.settings;
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
-        let (et, thr) = (s.splat(st.early_termination), s.splat(st.threshold));
-        let mut acc = [zero; 4];
-        let mut nacc = [zero; 3];
+        let (et, thr) = (sink.et, sink.thr);
+        let Composite { acc, nacc, tr, .. } = sink;
         let deferred = st.deferred();
-        let mut tr = Tracker::new(s);
         let mut k = zero;
         let mut active = r.hit;
         let mut samples = 0u32;
@@ -467,6 +616,115 @@ impl Scene<'_> {
             }
             k = s.select(empty, k_skip, s.add(k, one));
         }
+        samples
+    }
+
+    /// The pre-integrated march (module notes of [`crate::raycast`]): pieces between samples,
+    /// handed to `sink` in order on lanes `lanes`. Returns the samples taken.
+    #[inline(always)]
+    fn pieces<S: Simd, K: PieceSink<S>>(&self, s: S, r: &Packet<S>, lanes: S::M, sink: &mut K) -> u32 {
+        let Some(pairs) = &self.lut.pairs else { return 0 };
+        let (zero, one, half) = (s.splat(0.0), s.splat(1.0), s.splat(0.5));
+        let none = s.from_bits(0);
+        let (mut k, mut active, mut samples) = (zero, lanes, 0u32);
+        // s_{k−1} where known (not at k = 0, nor after a jump), and the last sample of lanes
+        // whose ray still has a rest piece to come.
+        let (mut prev_v, mut prev_ok) = (zero, none);
+        let (mut last_t, mut last_v, mut rest) = (zero, zero, none);
+        loop {
+            let t = self.t_of(s, r, k);
+            active = s.and(active, s.lt(t, r.t1));
+            if !s.any(active) {
+                break;
+            }
+            let m = active;
+            let p = self.position(s, r, t);
+            let (empty, k_skip) = self.skip(s, r, p, t, k, m);
+            samples += s.bits(m).count_ones();
+            let v = self.sample(s, p, m);
+            let first = s.and(m, s.eq(k, zero));
+            let t_prev = self.t_of(s, r, s.sub(k, one));
+            let need = s.andnot(s.andnot(m, first), prev_ok);
+            if s.any(need) {
+                samples += s.bits(need).count_ones();
+                prev_v = s.select(need, self.sample(s, self.position(s, r, t_prev), need), prev_v);
+            }
+            let at = self.pair_at(s, pairs, s.select(first, v, prev_v), v, m);
+            // The half step before the first sample: 1 − √(1 − α), as `piece_alpha` computes it.
+            let a = s.select(first, s.sub(one, s.sqrt(s.sub(one, at.a))), at.a);
+            let mid = s.mul(s.add(s.select(first, r.t0, t_prev), t), half);
+            let stop = sink.piece(self, s, m, mid, &at, a, p, r.d);
+            let go = s.andnot(m, stop);
+            active = s.andnot(active, stop);
+            // A jump passes pieces inside one empty cell: transparent, but the first still counts.
+            let jump = s.and(s.and(go, empty), s.gt(k_skip, s.add(k, one)));
+            if s.any(jump) {
+                let next = s.min(self.t_of(s, r, s.add(k, one)), r.t1);
+                sink.skipped(s, jump, s.mul(s.add(t, next), half));
+            }
+            let step = s.andnot(go, jump);
+            prev_v = s.select(step, v, prev_v);
+            prev_ok = step;
+            last_t = s.select(step, t, last_t);
+            last_v = s.select(step, v, last_v);
+            rest = s.or(s.andnot(rest, m), step);
+            k = s.select(jump, k_skip, s.add(k, one));
+        }
+        if s.any(rest) {
+            // The rest of the ray, a fraction of a step past the last sample, at its value.
+            let at = self.pair_at(s, pairs, last_v, last_v, rest);
+            let (a, ratio) = (s.to_array(at.a), s.to_array(s.div(s.sub(r.t1, last_t), s.splat(self.dt))));
+            let mut out = [0f32; 16];
+            for (k, o) in out.iter_mut().enumerate().take(S::LANES) {
+                *o = crate::tf::piece_alpha(a[k], ratio[k]);
+            }
+            let mid = s.mul(s.add(last_t, r.t1), half);
+            sink.piece(self, s, rest, mid, &at, s.load(&out), self.position(s, r, last_t), r.d);
+        }
+        samples
+    }
+
+    /// Where a bilinear pair-table lookup reads, and its opacity, as [`crate::tf::PairTable::lookup`].
+    #[inline(always)]
+    fn pair_at<S: Simd>(&self, s: S, pairs: &PairSoa, front: S::F, back: S::F, m: S::M) -> Bilerp<S> {
+        let n = pairs.size as i32;
+        let (i, fx) = self.bin(s, n, front);
+        let (j, fy) = self.bin(s, n, back);
+        let i00 = s.iadd(s.imul(i, s.splat_i(n)), j);
+        let mut b = Bilerp { i00, n, fx, fy, a: s.splat(0.0) };
+        b.a = b.read(s, &pairs.a, m);
+        b
+    }
+
+    #[inline(always)]
+    fn bin<S: Simd>(&self, s: S, n: i32, v: S::F) -> (S::I, S::F) {
+        let top = s.splat((n - 1) as f32);
+        let x = s.min(s.max(s.mul(v, top), s.splat(0.0)), top);
+        let i = s.imin(s.to_i(s.floor(x)), s.splat_i(n - 2));
+        (i, s.sub(x, s.to_f(i)))
+    }
+
+    /// The nearest of `n` table entries, clamped, as [`Lut::index`] rounds.
+    #[inline(always)]
+    fn entry<S: Simd>(&self, s: S, n: i32, v: S::F) -> S::I {
+        let i = s.to_i(s.add(s.mul(v, s.splat((n - 1) as f32)), s.splat(0.5)));
+        s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
+    }
+
+    /// The depth point from the first pass's state, with the second pass where the heuristic
+    /// needs one.
+    #[inline(always)]
+    fn finish<S: Simd>(
+        &self,
+        s: S,
+        r: &Packet<S>,
+        acc: [S::F; 4],
+        nacc: [S::F; 3],
+        tr: Tracker<S>,
+        samples: &mut u32,
+    ) -> PacketResult<S> {
+        let st = self.settings;
+        let zero = s.splat(0.0);
         let has = s.and(r.hit, s.ge(acc[3], s.splat(HOLE_ALPHA)));
         let h = st.heuristic;
         let (depth_t, found) = match h {
@@ -484,12 +742,18 @@ impl Scene<'_> {
                 } else {
                     s.mul(s.splat(st.relative_threshold), acc[3])
                 };
-                let (t2, f2, n2) = self.second_pass(s, r, target, has);
-                samples += n2;
+                let (t2, f2, n2) = if self.lut.pairs.is_some() {
+                    let mut sink = Reach { a_acc: zero, target, found_t: zero, found: s.from_bits(0) };
+                    let n = self.pieces(s, r, has, &mut sink);
+                    (sink.found_t, sink.found, n)
+                } else {
+                    self.second_pass(s, r, target, has)
+                };
+                *samples += n2;
                 (s.select(f2, t2, tr.exit_t), s.or(f2, tr.has_entry))
             }
         };
-        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples, normal: nacc }
+        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples: *samples, normal: nacc }
     }
 
     /// The second pass of the two-pass heuristics: the first sample where accumulated opacity

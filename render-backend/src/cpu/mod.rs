@@ -86,8 +86,8 @@ impl CpuRenderer {
         let t = Instant::now();
         let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
         let grid_build_ms = t.elapsed().as_secs_f64() * 1e3;
-        let lut = LutSoa::new(&settings.lut(tf));
-        let mut r = Self { vol, settings, lut, grid, cfg, grid_build_ms, classify_ms: 0.0 };
+        let mut r =
+            Self { vol, settings, lut: LutSoa::new(&Default::default()), grid, cfg, grid_build_ms, classify_ms: 0.0 };
         r.set_transfer_function(tf);
         Ok(r)
     }

@@ -3,6 +3,19 @@
 //!
 //! Samples lie at t = t_enter + (k + ½)·Δs for k = 0, 1, … while t < t_exit, where Δs is
 //! `step_voxels` times the shortest voxel edge. Every backend uses this same sample grid.
+//!
+//! With pre-integration a ray composites *pieces* between its n samples instead of the samples:
+//! - a half step [t_enter, t₀] at the constant value s₀ (opacity 1 − √(1 − α));
+//! - full steps [t_{k−1}, t_k] from s_{k−1} to s_k, from the pair table;
+//! - the rest [t_{n−1}, t_exit] at s_{n−1}, a fraction r ∈ (0, 1] of a step (1 − (1 − α)^r).
+//!
+//! So the pieces cover the ray's whole length, and a constant slab gets its exact opacity at any
+//! step. A piece is shaded with the normal at its back sample (the last one's at s_{n−1}), and
+//! the depth heuristics see it at its midpoint. Empty-space skipping still samples the first
+//! sample in an empty cell (its piece may start outside), and after a jump samples s_{k−1}
+//! again; the pieces in between lie inside one empty cell and are transparent
+//! ([`crate::tf::Lut::is_transparent`] widens the cell's range for this), so the image is the
+//! same as without skipping.
 
 mod heuristics;
 mod reference;
@@ -68,6 +81,10 @@ pub struct RenderSettings {
     pub early_termination: f32,
     pub depth_precision: DepthPrecision,
     pub lut_size: usize,
+    /// Composite pre-integrated segments between samples instead of the samples themselves
+    /// (see the module notes).
+    #[serde(default)]
+    pub preintegrated: bool,
 }
 
 impl Default for RenderSettings {
@@ -84,6 +101,7 @@ impl Default for RenderSettings {
             early_termination: 0.99,
             depth_precision: DepthPrecision::Bits8,
             lut_size: 4096,
+            preintegrated: false,
         }
     }
 }
@@ -99,9 +117,18 @@ impl RenderSettings {
         (vol.unit_step() * self.step_voxels as f64) as f32
     }
 
-    /// The transfer function baked for this step.
+    /// The transfer function baked for this step, with its pre-integrated table when used.
     pub fn lut(&self, tf: &TransferFunction) -> Lut {
-        tf.lut(self.lut_size, self.step_voxels)
+        let mut lut = tf.lut(self.lut_size, self.step_voxels);
+        if self.uses_pairs() {
+            lut.pairs = Some(crate::tf::PairTable::build(&lut, crate::tf::PAIR_TABLE_SIZE));
+        }
+        lut
+    }
+
+    /// Whether rays composite pre-integrated pieces (MIP has no segments).
+    pub fn uses_pairs(&self) -> bool {
+        self.preintegrated && self.compositing == Compositing::FrontToBack
     }
 }
 

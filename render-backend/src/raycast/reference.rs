@@ -4,7 +4,7 @@
 use super::{
     intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput, RenderSettings, HOLE_ALPHA,
 };
-use crate::tf::Lut;
+use crate::tf::{piece_alpha, Lut};
 use crate::volume::Volume;
 use glam::{DVec3, Vec3};
 use reprojection::Camera;
@@ -93,9 +93,47 @@ impl<'a> Reference<'a> {
         }
     }
 
-    /// A sample's color, lit unless deferred, and (when shading) its normal.
-    fn classify(&self, p: Vec3, d: Vec3) -> ([f32; 4], Option<Vec3>) {
-        let [r, g, b, a] = self.lut.lookup(self.sample(p));
+    /// Visits what a ray composites, in order, as (t, straight RGB and opacity, the position it is
+    /// shaded at): its samples, or with a pair table its pieces (module notes of
+    /// [`crate::raycast`]). Stops when `f` breaks; returns the samples taken.
+    fn composite_march(
+        &self,
+        o: Vec3,
+        d: Vec3,
+        t0: f32,
+        t1: f32,
+        mut f: impl FnMut(f32, [f32; 4], Vec3) -> ControlFlow<()>,
+    ) -> u32 {
+        let Some(pairs) = &self.lut.pairs else {
+            return self.march(o, d, t0, t1, |t, p| f(t, self.lut.lookup(self.sample(p)), p));
+        };
+        let mut prev: Option<(f32, f32, Vec3)> = None;
+        let mut stopped = false;
+        let n = self.march(o, d, t0, t1, |t, p| {
+            let v = self.sample(p);
+            let (c, mid) = match prev {
+                None => {
+                    let mut c = pairs.lookup(v, v);
+                    c[3] = piece_alpha(c[3], 0.5);
+                    (c, (t0 + t) * 0.5)
+                }
+                Some((tp, vp, _)) => (pairs.lookup(vp, v), (tp + t) * 0.5),
+            };
+            prev = Some((t, v, p));
+            let flow = f(mid, c, p);
+            stopped = flow.is_break();
+            flow
+        });
+        if let (false, Some((tp, vp, pp))) = (stopped, prev) {
+            let mut c = pairs.lookup(vp, vp);
+            c[3] = piece_alpha(c[3], (t1 - tp) / self.dt);
+            let _ = f((tp + t1) * 0.5, c, pp);
+        }
+        n
+    }
+
+    /// A sample's (or piece's) color, lit unless deferred, and (when shading) its normal at `p`.
+    fn classify(&self, [r, g, b, a]: [f32; 4], p: Vec3, d: Vec3) -> ([f32; 4], Option<Vec3>) {
         if a <= 0.0 || self.s.shading.is_none() {
             return ([r, g, b, a], None);
         }
@@ -112,8 +150,8 @@ impl<'a> Reference<'a> {
         let mut acc = [0f32; 4];
         let mut normal = Vec3::ZERO;
         let mut tracker = DepthTracker::new(s.threshold);
-        let mut samples = self.march(o, d, t0, t1, |t, p| {
-            let (c, n) = self.classify(p, d);
+        let mut samples = self.composite_march(o, d, t0, t1, |t, c, p| {
+            let (c, n) = self.classify(c, p, d);
             let a = c[3];
             let w = (1.0 - acc[3]) * a;
             for k in 0..3 {
@@ -133,8 +171,8 @@ impl<'a> Reference<'a> {
         } else if s.heuristic.is_two_pass() {
             let target = tracker.second_pass_target(s.heuristic, acc[3], s.relative_threshold);
             let (mut a_acc, mut found) = (0f32, None);
-            samples += self.march(o, d, t0, t1, |t, p| {
-                let a = self.lut.lookup(self.sample(p))[3];
+            samples += self.composite_march(o, d, t0, t1, |t, c, _| {
+                let a = c[3];
                 a_acc += (1.0 - a_acc) * a;
                 if a_acc >= target {
                     found = Some(t);
