@@ -188,15 +188,31 @@ fn gpu_skipping_changes_nothing_but_the_sample_count() {
     let vol = Arc::new(io::load("builtin:nested-spheres:64", &Default::default()).unwrap());
     let tf = TransferFunction::from_spec("iso").unwrap();
     let cam = Camera::orbit(vol.bounding_radius(), 20.0, 10.0, 0.0, 1.0, 45.0, Viewport::new(96, 64));
-    let render = |skip: bool| {
-        let cfg = GpuConfig { empty_space_skipping: skip };
-        GpuRenderer::new(&ctx, vol.clone(), &tf, RenderSettings::default(), cfg).unwrap().render(&cam).unwrap()
+    // Plain, and pre-integrated with a two-pass heuristic (the second pass jumps too), which still
+    // samples the first sample of each empty cell and saves less.
+    let pre = RenderSettings {
+        preintegrated: true,
+        step_voxels: 1.3,
+        heuristic: reprojection::DepthHeuristic::RelativeThreshold,
+        ..RenderSettings::default()
     };
-    let (base, skip) = (render(false), render(true));
-    assert_eq!(base.frame.color, skip.frame.color, "skipping changed the image");
-    assert_eq!(base.frame.depth, skip.frame.depth);
-    assert_eq!(base.stats.covered_pixels, skip.stats.covered_pixels);
-    assert!(skip.stats.samples * 2 < base.stats.samples, "{} vs {}", skip.stats.samples, base.stats.samples);
+    for (settings, num, den) in [(RenderSettings::default(), 2, 1), (pre, 4, 3)] {
+        let render = |skip: bool| {
+            let cfg = GpuConfig { empty_space_skipping: skip };
+            GpuRenderer::new(&ctx, vol.clone(), &tf, settings.clone(), cfg).unwrap().render(&cam).unwrap()
+        };
+        let (base, skip) = (render(false), render(true));
+        let what = if settings.preintegrated { "preintegrated" } else { "plain" };
+        assert_eq!(base.frame.color, skip.frame.color, "{what}: skipping changed the image");
+        assert_eq!(base.frame.depth, skip.frame.depth, "{what}");
+        assert_eq!(base.stats.covered_pixels, skip.stats.covered_pixels);
+        assert!(
+            skip.stats.samples * num < base.stats.samples * den,
+            "{what}: {} vs {}",
+            skip.stats.samples,
+            base.stats.samples
+        );
+    }
 }
 
 /// The trilinear tolerance is about the texture unit's weight precision, not the algorithm: the

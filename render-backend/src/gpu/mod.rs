@@ -95,6 +95,8 @@ pub struct GpuRenderer {
     volume: wgpu::Texture,
     sampler: wgpu::Sampler,
     lut: wgpu::Texture,
+    /// The pair table (1×1 when not pre-integrated).
+    pairs: wgpu::Texture,
     empty: wgpu::Buffer,
     params: wgpu::Buffer,
     frame: Mutex<Option<FrameBuffers>>,
@@ -178,6 +180,14 @@ impl GpuRenderer {
                 entry(6, storage(false)),
                 entry(7, storage(false)),
                 entry(8, storage(false)),
+                entry(
+                    9,
+                    wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                ),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -209,6 +219,17 @@ impl GpuRenderer {
             usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
+        let pair_size = if settings.uses_pairs() { crate::tf::PAIR_TABLE_SIZE as u32 } else { 1 };
+        let pairs = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("pre-integrated transfer function"),
+            size: wgpu::Extent3d { width: pair_size, height: pair_size, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
         let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
         let empty = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("empty macro cells"),
@@ -233,6 +254,7 @@ impl GpuRenderer {
             volume,
             sampler,
             lut,
+            pairs,
             empty,
             params,
             frame: Mutex::new(None),
@@ -255,6 +277,15 @@ impl GpuRenderer {
             wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(n * 16), rows_per_image: Some(2) },
             self.lut.size(),
         );
+        if let Some(p) = &lut.pairs {
+            let n = p.size as u32;
+            self.ctx.queue.write_texture(
+                self.pairs.as_image_copy(),
+                bytemuck::cast_slice(&p.rgba),
+                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(n * 16), rows_per_image: Some(n) },
+                self.pairs.size(),
+            );
+        }
         if let Some(g) = &mut self.grid {
             g.classify(&lut);
             let flags: Vec<u32> = g.empty.iter().map(|&e| (e > 0.5) as u32).collect();
@@ -379,7 +410,8 @@ impl GpuRenderer {
             | ((s.compositing == Compositing::Mip) as u32) << 1
             | (s.shading.is_some() as u32) << 2
             | (self.grid.is_some() as u32) << 3
-            | (s.deferred() as u32) << 4;
+            | (s.deferred() as u32) << 4
+            | ((s.uses_pairs() && self.pairs.width() > 1) as u32) << 5;
         let sh = s.shading.unwrap_or_default();
         let cells = self.grid.as_ref().map_or([1, 1, 1], |g| g.cells.map(|c| c as u32));
         Params {
@@ -398,7 +430,7 @@ impl GpuRenderer {
             thr: [s.threshold, s.relative_threshold, s.early_termination, HOLE_ALPHA],
             cfg: [w, h, heuristic, flags],
             grid: [cells[0], cells[1], cells[2], crate::grid::CELL as u32],
-            extra: [sh.shininess, 0, 0, 0],
+            extra: [sh.shininess, self.pairs.width(), 0, 0],
         }
     }
 
@@ -417,6 +449,7 @@ impl GpuRenderer {
             buf("frame read-back", pixels * 12 + 16, wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ);
         let volume_view = self.volume.create_view(&Default::default());
         let lut_view = self.lut.create_view(&Default::default());
+        let pairs_view = self.pairs.create_view(&Default::default());
         let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("raycast"),
             layout: &self.layout,
@@ -430,6 +463,7 @@ impl GpuRenderer {
                 wgpu::BindGroupEntry { binding: 6, resource: depth.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 7, resource: stats.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 8, resource: normals.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 9, resource: wgpu::BindingResource::TextureView(&pairs_view) },
             ],
         });
         FrameBuffers { pixels, bind, color, depth, stats, normals, staging }

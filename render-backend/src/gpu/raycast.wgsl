@@ -19,7 +19,7 @@ struct Params {
     thr: vec4f,             // threshold, relative threshold, early termination, hole alpha
     cfg: vec4u,             // width, height, heuristic, flags
     grid: vec4u,            // macro cells per axis, cell edge in voxels
-    extra: vec4u,           // shininess
+    extra: vec4u,           // shininess, pair-table entries per side
 };
 
 const TRILINEAR: u32 = 1u;
@@ -28,6 +28,8 @@ const SHADED: u32 = 4u;
 const SKIP: u32 = 8u;
 // Deferred shading: composite unlit color and the mean normal (`reprojection::shading`).
 const DEFERRED: u32 = 16u;
+// Pre-integrated pieces between samples (`crate::raycast` module notes).
+const PREINT: u32 = 32u;
 
 // DepthHeuristic::ALL order.
 const H_ENTRY: u32 = 0u;
@@ -52,6 +54,8 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 @group(0) @binding(7) var<storage, read_write> stats: array<atomic<u32>, 4>;
 // Octahedral mean normals (deferred shading only; one u32 per pixel).
 @group(0) @binding(8) var<storage, read_write> out_normal: array<u32>;
+// The pre-integrated table, premultiplied: texel (back, front). 1×1 when unused.
+@group(0) @binding(9) var pairs: texture_2d<f32>;
 
 var<workgroup> wg_covered: atomic<u32>;
 var<workgroup> wg_holes: atomic<u32>;
@@ -236,13 +240,136 @@ fn second_pass(r: Ray, goal: f32) -> vec3f {
     return vec3f(0.0, 0.0, f32(n));
 }
 
+// `tf::PairTable::lookup` before the division: premultiplied RGB and α, bilinear along back then
+// front. Keep in sync.
+fn pair(front: f32, back: f32) -> vec4f {
+    let n = i32(P.extra.y);
+    let top = f32(n - 1);
+    let x = clamp(front * top, 0.0, top);
+    let i = min(i32(floor(x)), n - 2);
+    let fx = x - f32(i);
+    let y = clamp(back * top, 0.0, top);
+    let j = min(i32(floor(y)), n - 2);
+    let fy = y - f32(j);
+    let e00 = textureLoad(pairs, vec2i(j, i), 0);
+    let e01 = textureLoad(pairs, vec2i(j + 1, i), 0);
+    let e10 = textureLoad(pairs, vec2i(j, i + 1), 0);
+    let e11 = textureLoad(pairs, vec2i(j + 1, i + 1), 0);
+    let lo = e00 + (e01 - e00) * fy;
+    let hi = e10 + (e11 - e10) * fy;
+    return lo + (hi - lo) * fx;
+}
+
+// `tf::piece_alpha`. Keep in sync.
+fn piece_alpha(a: f32, ratio: f32) -> f32 {
+    if a <= 0.0 { return 0.0; }
+    if a >= 1.0 { return 1.0; }
+    if ratio == 1.0 { return a; }
+    if ratio == 0.5 { return 1.0 - sqrt(1.0 - a); }
+    return 1.0 - pow(1.0 - a, ratio);
+}
+
+struct Pieces {
+    acc: vec4f,
+    nacc: vec3f,
+    // Second pass: accumulated opacity, and where it reached the goal.
+    a_acc: f32,
+    found: bool,
+    found_t: f32,
+    n: u32,
+};
+
+// One piece (`reach`: the second pass's opacity only). Returns true when the ray stops.
+fn piece(st: ptr<function, Pieces>, tr: ptr<function, Tracker>, reach: bool, goal: f32, t: f32, c: vec4f, a: f32,
+         p: vec3f, d: vec3f) -> bool {
+    if reach {
+        (*st).a_acc += (1.0 - (*st).a_acc) * a;
+        if (*st).a_acc >= goal {
+            (*st).found = true;
+            (*st).found_t = t;
+            return true;
+        }
+        return false;
+    }
+    if a > 0.0 {
+        var rgb = c.rgb / c.a;
+        let w = (1.0 - (*st).acc.a) * a;
+        if flag(SHADED) {
+            let nrm = normal_at(p, d);
+            if flag(DEFERRED) { (*st).nacc += w * nrm; } else { rgb = shade(nrm, d, rgb); }
+        }
+        (*st).acc = vec4f((*st).acc.rgb + w * rgb, (*st).acc.a + w);
+    }
+    push(tr, t, a, (*st).acc.a);
+    return (*st).acc.a >= P.thr.z;
+}
+
+// The pre-integrated march, as the SIMD kernel's `pieces`: the first sample of an empty cell is
+// still taken, and after a jump the sample before the next one is taken again.
+fn pieces(r: Ray, reach: bool, goal: f32, tr: ptr<function, Tracker>) -> Pieces {
+    var st = Pieces(vec4f(0.0), vec3f(0.0), 0.0, false, 0.0, 0u);
+    var k = 0.0;
+    var prev_v = 0.0;
+    var prev_ok = false;
+    var last_t = 0.0;
+    var last_v = 0.0;
+    var rest = false;
+    loop {
+        let t = t_of(r, k);
+        if t >= r.t1 { break; }
+        let p = r.o + r.d * t;
+        let next = skip_to(r, p, t, k);
+        st.n++;
+        let v = sample(p);
+        let first = k == 0.0;
+        let t_prev = t_of(r, k - 1.0);
+        if !first && !prev_ok {
+            st.n++;
+            prev_v = sample(r.o + r.d * t_prev);
+        }
+        let c = pair(select(prev_v, v, first), v);
+        let a = select(c.a, 1.0 - sqrt(1.0 - c.a), first);
+        if piece(&st, tr, reach, goal, (select(t_prev, r.t0, first) + t) * 0.5, c, a, p, r.d) {
+            return st;
+        }
+        if next > k + 1.0 {
+            // The pieces a jump passes lie in one empty cell; the first still counts.
+            if !reach { push(tr, (t + min(t_of(r, k + 1.0), r.t1)) * 0.5, 0.0, st.acc.a); }
+            prev_ok = false;
+            rest = false;
+            k = next;
+        } else {
+            prev_v = v;
+            prev_ok = true;
+            last_t = t;
+            last_v = v;
+            rest = true;
+            k += 1.0;
+        }
+    }
+    if rest {
+        // The rest of the ray past the last sample, at its value.
+        let c = pair(last_v, last_v);
+        let a = piece_alpha(c.a, (r.t1 - last_t) / P.depth.w);
+        let _stop = piece(&st, tr, reach, goal, (last_t + r.t1) * 0.5, c, a, r.o + r.d * last_t, r.d);
+    }
+    return st;
+}
+
 fn front_to_back(r: Ray) -> RayOut {
     var acc = vec4f(0.0);
     var nacc = vec3f(0.0);
     var tr = Tracker(false, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, false, 0.0, false, 0.0);
     var k = 0.0;
     var n = 0u;
+    if flag(PREINT) {
+        let st = pieces(r, false, 0.0, &tr);
+        acc = st.acc;
+        nacc = st.nacc;
+        n = st.n;
+    }
     loop {
+        if flag(PREINT) { break; }
         let t = t_of(r, k);
         if t >= r.t1 { break; }
         let p = r.o + r.d * t;
@@ -288,7 +415,14 @@ fn front_to_back(r: Ray) -> RayOut {
                 if h == H_ENTRY_EXIT_MEAN {
                     goal = (select(0.0, tr.entry_acc, tr.has_entry) + acc.a) * 0.5;
                 }
-                let s = second_pass(r, goal);
+                var s = vec3f(0.0);
+                if flag(PREINT) {
+                    var unused = tr;
+                    let st = pieces(r, true, goal, &unused);
+                    s = vec3f(st.found_t, select(0.0, 1.0, st.found), f32(st.n));
+                } else {
+                    s = second_pass(r, goal);
+                }
                 n += u32(s.z);
                 depth_t = select(tr.exit_t, s.x, s.y > 0.5);
                 found = s.y > 0.5 || tr.has_entry;
