@@ -78,6 +78,10 @@ pub struct RayArgs {
     /// Accumulated opacity at which a ray stops (front-to-back).
     #[arg(long, default_value_t = 0.99)]
     pub early_termination: f32,
+    /// Pre-integrated transfer function (Engel et al. 2001): composite the segments between
+    /// samples from a 256² table instead of the samples, so a longer step keeps thin features.
+    #[arg(long)]
+    pub preintegrated: bool,
 }
 
 impl RayArgs {
@@ -109,6 +113,7 @@ impl RayArgs {
             heuristic,
             early_termination: self.early_termination,
             depth_precision: if self.depth_bits == 16 { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
+            preintegrated: self.preintegrated,
             ..RenderSettings::default()
         })
     }

@@ -441,6 +441,10 @@ pub struct DemoArgs {
     /// function's render changes less from view to view, at more render time.
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
+    /// Pre-integrated transfer function on the servers and the ground truth (see `render
+    /// --preintegrated`): a longer step without the wood-grain rings that move with the view.
+    #[arg(long)]
+    pub preintegrated: bool,
     /// Colour on the wire: snap, raw or jpeg[:Q] (see `serve --color-codec`).
     #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
     pub color_codec: net::wire::ColorCodec,
@@ -581,8 +585,12 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
     }
     let kind = backend.kind()?;
     anyhow::ensure!(a.step > 0.0 && a.step <= 8.0, "--step {} must be in (0, 8]", a.step);
-    let settings =
-        RenderSettings { shading: Some(Default::default()), step_voxels: a.step, ..RenderSettings::default() };
+    let settings = RenderSettings {
+        shading: Some(Default::default()),
+        step_voxels: a.step,
+        preintegrated: a.preintegrated,
+        ..RenderSettings::default()
+    };
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
     let truth =
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;

@@ -24,6 +24,9 @@ pub enum Eval {
     /// What each latency-hiding lever buys: the demo's walk, headless, with each lever on and
     /// off (an ablation), judged against the ground truth at the displayed pose.
     Latency(LatencyArgs),
+    /// Speed against error of the ray caster: steps, with and without pre-integration, against a
+    /// supersampled render, with the view stability of each.
+    Render(super::eval_render::RenderEvalArgs),
 }
 
 #[derive(clap::Args)]
@@ -42,6 +45,9 @@ pub struct LatencyArgs {
     /// Ray-casting step in voxels (see `demo --step`).
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
+    /// Pre-integrated transfer function on the servers and the ground truth (see `demo`).
+    #[arg(long)]
+    pub preintegrated: bool,
     /// Only the configurations whose names contain this (e.g. "all levers").
     #[arg(long)]
     pub only: Option<String>,
@@ -82,6 +88,12 @@ pub struct ReprojectArgs {
     pub width: u32,
     #[arg(long, default_value_t = 360)]
     pub height: u32,
+    /// Ray-casting step in voxels, for the source frames and the ground truth alike.
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f32,
+    /// Pre-integrated transfer functions, for the source frames and the ground truth alike.
+    #[arg(long)]
+    pub preintegrated: bool,
     /// Start view: yaw and pitch in degrees.
     #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
     pub yaw: f64,
@@ -109,6 +121,7 @@ pub fn run(e: Eval) -> Result<()> {
             with_threads(threads, || reproject(a))?
         }
         Eval::Latency(a) => super::eval_latency::run(a),
+        Eval::Render(a) => super::eval_render::run(a),
     }
 }
 
@@ -136,6 +149,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         a.width >= 8 && a.height >= 8 && a.width <= 8192 && a.height <= 8192,
         "--width/--height must be 8..=8192"
     );
+    anyhow::ensure!(a.step > 0.0 && a.step <= 16.0, "--step {} must be in (0, 16]", a.step);
     let angles: Vec<f64> = parse_list(&a.angles, "angles")?;
     anyhow::ensure!(
         !angles.is_empty() && angles.iter().all(|x| x.is_finite() && x.abs() <= 180.0),
@@ -153,7 +167,12 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
             let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.pitch, 0.0, a.distance, 45.0, vp);
             let render = |h: DepthHeuristic, yaw: f64| -> Frame25D {
-                let settings = RenderSettings { heuristic: h, ..RenderSettings::default() };
+                let settings = RenderSettings {
+                    heuristic: h,
+                    step_voxels: a.step,
+                    preintegrated: a.preintegrated,
+                    ..RenderSettings::default()
+                };
                 let lut = settings.lut(&tf);
                 Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame
             };
@@ -302,7 +321,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
         write_json(
             p,
             &json!({
-                "width": a.width, "height": a.height,
+                "width": a.width, "height": a.height, "step": a.step, "preintegrated": a.preintegrated,
                 "runs": runs_json, "summary": summary_json,
                 "machine": machine::machine(), "version": machine::VERSION,
             }),

@@ -116,6 +116,9 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
     if !c.reproject {
         v.push("--no-reprojection".into());
     }
+    if a.preintegrated {
+        v.push("--preintegrated".into());
+    }
     v
 }
 

@@ -7,6 +7,7 @@ pub mod common;
 pub mod demo;
 pub mod eval;
 pub mod eval_latency;
+pub mod eval_render;
 pub mod render;
 pub mod resources;
 pub mod serve;
