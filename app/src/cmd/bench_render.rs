@@ -61,6 +61,10 @@ pub struct Args {
     /// Early ray termination at this accumulated opacity (the thesis protocol uses 0.95).
     #[arg(long, default_value_t = 0.99)]
     pub termination: f64,
+    /// Pre-integrated transfer function (see `render --preintegrated`); the table's build time is
+    /// the classify time.
+    #[arg(long)]
+    pub preintegrated: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -200,6 +204,7 @@ pub fn run(a: Args) -> Result<()> {
             interp,
             step_voxels: a.step as f32,
             early_termination: a.termination as f32,
+            preintegrated: a.preintegrated,
             ..RenderSettings::default()
         };
         let n = if matches!(kind, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames };

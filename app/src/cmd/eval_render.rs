@@ -253,10 +253,8 @@ fn print_tables(a: &RenderEvalArgs, runs: &[RenderRun], reference: &[ReferenceSt
     );
     let header = ["volume", "tf", "step", "sampling", "PSNR dB", "SSIM", "ms", "Msamples", "stability dB"];
     println!("{}", markdown_table(&header, &rows));
-    let rows: Vec<Vec<String>> = reference
-        .iter()
-        .map(|r| vec![r.volume.clone(), r.tf.clone(), format!("{:.2}", r.stability_db)])
-        .collect();
+    let rows: Vec<Vec<String>> =
+        reference.iter().map(|r| vec![r.volume.clone(), r.tf.clone(), format!("{:.2}", r.stability_db)]).collect();
     println!("Stability of the step-1/16 reference itself (what the ½° warp alone costs):\n");
     println!("{}", markdown_table(&["volume", "tf", "stability dB"], &rows));
 }
@@ -264,8 +262,7 @@ fn print_tables(a: &RenderEvalArgs, runs: &[RenderRun], reference: &[ReferenceSt
 fn plot_runs(path: &std::path::Path, runs: &[RenderRun]) -> Result<()> {
     let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for r in runs {
-        let label =
-            format!("{} {} {}", r.volume, r.tf, if r.preintegrated { "pre-integrated" } else { "sampled" });
+        let label = format!("{} {} {}", r.volume, r.tf, if r.preintegrated { "pre-integrated" } else { "sampled" });
         let point = (r.ms, r.psnr_db.min(99.0));
         match series.iter_mut().find(|(l, _)| *l == label) {
             Some((_, pts)) => pts.push(point),
