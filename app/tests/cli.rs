@@ -313,10 +313,59 @@ fn bench_codec_and_link_print_tables_and_json() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&link_json).unwrap()).unwrap();
     let runs = v["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 2);
+    assert_eq!(runs.len(), 4, "2 latencies × rate control on and off");
     for r in runs {
         assert!(r["frames_rendered_per_s"].as_f64().unwrap() > 1.0, "{r}");
         assert!(r["frames_received_per_s"].as_f64().unwrap() > 1.0, "{r}");
+        for key in ["mbit_used", "pairs_per_s", "psnr_db", "received_per_rendered", "age_ms_p50", "rate_control"] {
+            assert!(r.get(key).is_some(), "{key} missing in {r}");
+        }
+        // JPEG at quality 85 against the lossless render of the same pose.
+        assert!(r["psnr_db"].as_f64().unwrap() > 30.0, "{r}");
+    }
+    assert!(runs.iter().any(|r| r["rate_control"] == true && r["rate"]["window"].as_u64().is_some()));
+}
+
+/// Under a capped link and `--max-mbit`, the display keeps its vsync clock: the 135 vsyncs of
+/// 1.5 s at 90 Hz all come, most of them displayed, while the server trades quality for rate.
+#[test]
+fn a_rate_controlled_demo_keeps_its_vsyncs() {
+    let out = scratch("demo-rate");
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args([
+            "demo",
+            "--headless",
+            "--volume",
+            "builtin:occluder:48",
+            "--tf",
+            "iso",
+            "--seconds",
+            "1.5",
+            "--size",
+            "96x64",
+            "--latency",
+            "100",
+            "--bandwidth",
+            "2",
+            "--color-codec",
+            "jpeg:90",
+            "--max-mbit",
+            "1.5",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let shown = r["displayed_frames"].as_u64().unwrap() + r["missed_vsyncs"].as_u64().unwrap();
+    assert!((135..=150).contains(&shown), "1.5 s at 90 Hz is 135 vsyncs, saw {shown}");
+    assert!(r["displayed_frames"].as_u64().unwrap() >= 100, "{r}");
+    for bad in ["0", "-3", "nan"] {
+        let flag = format!("--max-mbit={bad}");
+        let o = voxwarp(&["demo", "--headless", &flag, "--seconds", "0.1"]);
+        assert!(!o.status.success(), "--max-mbit {bad} was taken");
+        assert!(String::from_utf8_lossy(&o.stderr).contains("max-mbit"), "{}", String::from_utf8_lossy(&o.stderr));
     }
 }
 

@@ -58,6 +58,9 @@ pub struct ClientConfig {
     /// Seed of the simulated links' jitter (uplink; the downlink uses seed + 1), so two
     /// clients of one display can jitter independently.
     pub link_seed: u64,
+    /// Acknowledge each pair on arrival, so the server renders only what the link delivers
+    /// (`net::rate`); off for comparison.
+    pub acks: bool,
 }
 
 impl ClientConfig {
@@ -78,6 +81,7 @@ impl ClientConfig {
             backoff_min: Duration::from_millis(50),
             backoff_max: Duration::from_secs(2),
             link_seed: 1,
+            acks: true,
         }
     }
 }
@@ -89,6 +93,8 @@ pub struct ClientStats {
     pub requests_sent: AtomicU64,
     pub pairs_received: AtomicU64,
     pub bytes_received: AtomicU64,
+    /// Bytes of the pairs that came out of the (simulated) link: what it delivered.
+    pub bytes_arrived: AtomicU64,
     /// Pairs refused at decode (no eyes, wrong sizes, a repeated timestamp, bad blobs).
     pub pairs_refused: AtomicU64,
     /// Why the last pair was refused.
@@ -397,7 +403,7 @@ async fn session(
                 .map_err(|e| SessionError::Tls(e.to_string()))?
         }
     };
-    let hello = Hello { version: wire::VERSION, client: cfg.name.clone(), token: cfg.token.clone() };
+    let hello = Hello { version: wire::VERSION, client: cfg.name.clone(), token: cfg.token.clone(), acks: cfg.acks };
     wire::write_message(&mut wr, &Message::new(Kind::Hello, &hello, Vec::new())).await?;
     let reply = tokio::time::timeout(Duration::from_secs(5), wire::read_message(&mut rd))
         .await
@@ -456,7 +462,9 @@ async fn session(
     let writer = async {
         while let Some(m) = up_rx.recv().await {
             wire::write_message(&mut wr, &m).await?;
-            stats.requests_sent.fetch_add(1, Ordering::Relaxed);
+            if m.kind == Kind::RenderRequest {
+                stats.requests_sent.fetch_add(1, Ordering::Relaxed);
+            }
         }
         Ok::<(), SessionError>(())
     };
@@ -478,8 +486,18 @@ async fn session(
             }
         }
     };
+    let ack_tx = up_tx.clone();
     let decoder = async {
         while let Some(m) = down_rx.recv().await {
+            stats.bytes_arrived.fetch_add((m.header.len() + m.blobs.len()) as u64, Ordering::Relaxed);
+            // Arrived: say so before decoding, so the server's round trip is the link's.
+            if let Some(h) = m.decode::<wire::FramePairHeader>().ok().filter(|_| cfg.acks) {
+                let ack = Message::new(Kind::Ack, &wire::Ack { timestamp_ns: h.timestamp_ns }, Vec::new());
+                let n = ack.header.len();
+                if ack_tx.send(ack, n).await.is_err() {
+                    return Ok(());
+                }
+            }
             let newest = slot.latest().map(|p| p.timestamp_ns);
             let decoded = tokio::task::spawn_blocking(move || {
                 let pair = decode_pair(&m)?;

@@ -10,9 +10,10 @@
 //! disconnected with the reason logged; the others are not affected.
 
 use crate::codec;
+use crate::rate::{RateConfig, RateControl, RateSnapshot};
 use crate::tls::{Reader, TlsServer, Writer};
 use crate::wire::{
-    self, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message,
+    self, Ack, ColorCodec, DepthCodec, ErrorCode, ErrorMsg, EyeFrameHeader, FramePairHeader, Hello, Kind, Message,
     RenderRequest, SelectScene, ServerStatus, SetTransferFunction, Welcome, WireError,
 };
 pub use reprojection::Catalog;
@@ -23,7 +24,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, watch, Semaphore};
+use tokio::sync::{mpsc, watch, Notify, Semaphore};
 
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
@@ -57,6 +58,8 @@ pub struct ServerConfig {
     pub render_turns: usize,
     /// What Status and the mDNS announcement say the backend is: `cpu`, `gpu`, `mpi`.
     pub backend: String,
+    /// Rate control for clients that acknowledge pairs ([`crate::rate`]).
+    pub rate: RateConfig,
 }
 
 impl Default for ServerConfig {
@@ -77,6 +80,7 @@ impl Default for ServerConfig {
             max_clients: 16,
             render_turns: std::thread::available_parallelism().map_or(2, |n| n.get()),
             backend: "cpu".into(),
+            rate: RateConfig { max_mbit: None, target_fps: 30.0 },
         }
     }
 }
@@ -117,6 +121,10 @@ pub struct ServerStats {
     pub clients_refused: AtomicU64,
     /// Sessions past the handshake now.
     pub clients: AtomicU32,
+    /// Acks received (clients that acknowledge pairs).
+    pub pairs_acked: AtomicU64,
+    /// The rate controller of the session that sent last.
+    pub rate: Mutex<Option<RateSnapshot>>,
     spans: Mutex<Vec<Span>>,
 }
 
@@ -340,13 +348,23 @@ async fn serve_client(
 
     let current = Arc::new(Mutex::new(Current { scene, tf, source }));
     let pending = Arc::new(AtomicU64::new(0));
+    let jpeg = match cfg.color_codec {
+        ColorCodec::Jpeg(q) => Some(q),
+        _ => None,
+    };
+    let rate = Rate {
+        control: Arc::new(Mutex::new(RateControl::new(cfg.rate, jpeg, Instant::now()))),
+        acked: Arc::new(Notify::new()),
+        gate: hello.acks,
+    };
     let (req_tx, req_rx) = watch::channel::<Option<RenderRequest>>(None);
     let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
 
     let limits = Limits { max_viewport: cfg.max_viewport, idle: cfg.idle_timeout, body: cfg.read_timeout };
-    let reader = tokio::spawn(read_loop(rd, limits, catalog, current.clone(), req_tx, pending.clone()));
-    let render = tokio::spawn(render_loop(req_rx, current, out_tx, pending, stats.clone(), turns, cfg.slowdown));
-    let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), stats.clone()));
+    let shared = Shared { current, pending, stats: stats.clone(), rate };
+    let reader = tokio::spawn(read_loop(rd, limits, catalog, req_tx, shared.clone()));
+    let render = tokio::spawn(render_loop(req_rx, out_tx, turns, cfg.slowdown, shared.clone()));
+    let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), shared));
     let (reader_abort, render_abort, sender_abort) =
         (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
     let result = tokio::select! {
@@ -378,6 +396,30 @@ fn validate(req: &RenderRequest, max_viewport: u32) -> Result<(), String> {
     Ok(())
 }
 
+/// A session's rate control: the controller, a wake-up for each ack, and whether the client
+/// acknowledges pairs (only then does the window hold rendering back; the `max_mbit` pacer and
+/// the quality levels apply to every client).
+#[derive(Clone)]
+struct Rate {
+    control: Arc<Mutex<RateControl>>,
+    acked: Arc<Notify>,
+    gate: bool,
+}
+
+impl Rate {
+    fn with<T>(&self, f: impl FnOnce(&mut RateControl) -> T) -> Option<T> {
+        self.control.lock().ok().map(|mut r| f(&mut r))
+    }
+
+    /// Waits until the window has room. Re-checks every 50 ms, since a lost ack sends no
+    /// wake-up and expiry opens the window by time.
+    async fn room(&self) {
+        while self.gate && self.with(|r| r.may_render(Instant::now())) == Some(false) {
+            let _ = tokio::time::timeout(Duration::from_millis(50), self.acked.notified()).await;
+        }
+    }
+}
+
 #[derive(Clone, Copy)]
 struct Limits {
     max_viewport: u32,
@@ -385,14 +427,24 @@ struct Limits {
     body: Duration,
 }
 
+/// What a session's reader, render stage and sender share.
+#[derive(Clone)]
+struct Shared {
+    current: Arc<Mutex<Current>>,
+    /// Requests received since the render stage last took one (for the merge count).
+    pending: Arc<AtomicU64>,
+    stats: Arc<ServerStats>,
+    rate: Rate,
+}
+
 async fn read_loop(
     mut rd: Reader,
     limits: Limits,
     catalog: Arc<dyn Catalog>,
-    current: Arc<Mutex<Current>>,
     req_tx: watch::Sender<Option<RenderRequest>>,
-    pending: Arc<AtomicU64>,
+    sh: Shared,
 ) -> Result<(), String> {
+    let Shared { current, pending, stats, rate } = sh;
     loop {
         let m = match wire::read_message_timed(&mut rd, wire::MAX_CLIENT_MESSAGE, limits.idle, limits.body).await {
             Ok(m) => m,
@@ -428,6 +480,13 @@ async fn read_loop(
                     Err(e) => tracing::info!("refused scene change: {e}"),
                 }
             }
+            Kind::Ack => {
+                let ack: Ack = m.decode().map_err(|e| e.to_string())?;
+                if rate.with(|r| r.on_ack(ack.timestamp_ns, Instant::now())) == Some(true) {
+                    stats.pairs_acked.fetch_add(1, Ordering::Relaxed);
+                    rate.acked.notify_one();
+                }
+            }
             Kind::Bye => return Ok(()),
             other => return Err(format!("unexpected {other:?} from a client")),
         }
@@ -436,17 +495,18 @@ async fn read_loop(
 
 async fn render_loop(
     mut req_rx: watch::Receiver<Option<RenderRequest>>,
-    current: Arc<Mutex<Current>>,
     out_tx: mpsc::Sender<Rendered>,
-    pending: Arc<AtomicU64>,
-    stats: Arc<ServerStats>,
     turns: Arc<Semaphore>,
     slowdown: f64,
+    sh: Shared,
 ) {
+    let Shared { current, pending, stats, rate } = sh;
     while req_rx.changed().await.is_ok() {
-        // Wait for this session's turn first, so the request rendered is the newest one when
-        // the turn comes.
+        // Wait for room on the link, then for this session's turn, so the request rendered is
+        // the newest one when both come.
+        rate.room().await;
         let Ok(turn) = turns.clone().acquire_owned().await else { return };
+        let scale = rate.with(|r| r.level().scale).unwrap_or(1.0);
         let Some(req) = req_rx.borrow_and_update().clone() else { continue };
         let merged = pending.swap(0, Ordering::Relaxed).saturating_sub(1);
         stats.requests_merged.fetch_add(merged, Ordering::Relaxed);
@@ -458,7 +518,7 @@ async fn render_loop(
                 .iter()
                 .map(|e| {
                     let t = Instant::now();
-                    let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport };
+                    let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport.scaled(scale) };
                     let mut f = source.render_frame(&cam, r.heuristic, r.lighting)?;
                     f.eye = e.eye;
                     f.timestamp_ns = r.timestamp_ns;
@@ -493,19 +553,37 @@ async fn send_loop(
     mut wr: Writer,
     mut out_rx: mpsc::Receiver<Rendered>,
     cfg: ServerConfig,
-    stats: Arc<ServerStats>,
+    sh: Shared,
 ) -> Result<(), String> {
+    let Shared { stats, rate, .. } = sh;
     while let Some(r) = out_rx.recv().await {
         let start = Instant::now();
-        let (cc, dc) = (cfg.color_codec, cfg.depth_codec);
+        let cc = match (cfg.color_codec, rate.with(|r| r.level().quality).flatten()) {
+            (ColorCodec::Jpeg(_), Some(q)) => ColorCodec::Jpeg(q),
+            (c, _) => c,
+        };
+        let dc = cfg.depth_codec;
         let msg = tokio::task::spawn_blocking(move || encode_pair(r, cc, dc)).await.map_err(|e| e.to_string())?;
         let ts = r_timestamp(&msg);
+        let bytes = msg.header.len() + msg.blobs.len();
+        let wait = rate.with(|r| r.pace(bytes, Instant::now())).unwrap_or_default();
+        if !wait.is_zero() {
+            tokio::time::sleep(wait).await;
+        }
         match tokio::time::timeout(cfg.write_timeout, wire::write_message(&mut wr, &msg)).await {
             Err(_) => return Err(format!("slow reader: a frame pair took over {:?} to send", cfg.write_timeout)),
             Ok(Err(e)) => return Err(e.to_string()),
             Ok(Ok(())) => {}
         }
-        stats.span(Span { stage: Stage::Send, timestamp_ns: ts, start, end: Instant::now() });
+        let now = Instant::now();
+        let snap = rate.with(|r| {
+            r.on_sent(ts, bytes, now);
+            r.snapshot(now)
+        });
+        if let Ok(mut s) = stats.rate.lock() {
+            *s = snap;
+        }
+        stats.span(Span { stage: Stage::Send, timestamp_ns: ts, start, end: now });
         stats.frames_sent.fetch_add(1, Ordering::Relaxed);
     }
     Ok(())

@@ -39,6 +39,8 @@ pub enum Kind {
     Assigned = 13,
     /// Manager → client: your server went away; send Assign again for another.
     Lost = 14,
+    /// Client → server: this frame pair arrived (rate control, [`crate::rate`]).
+    Ack = 15,
 }
 
 impl Kind {
@@ -59,6 +61,7 @@ impl Kind {
             Queued,
             Assigned,
             Lost,
+            Ack,
         ]
         .into_iter()
         .find(|k| *k as u8 == b)
@@ -71,6 +74,16 @@ pub struct Hello {
     pub client: String,
     #[serde(default)]
     pub token: Option<String>,
+    /// The client acknowledges each frame pair; without acks the server cannot tell what the
+    /// link delivers and renders whatever is asked.
+    #[serde(default)]
+    pub acks: bool,
+}
+
+/// A frame pair arrived at the client: the pair's timestamp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ack {
+    pub timestamp_ns: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -23,6 +23,17 @@ impl Viewport {
         self.w as u32
     }
 
+    /// The same view through `s` times fewer pixels per side (at least one): what a server
+    /// renders when the link can't carry full resolution. Offsets scale with the sides, so the
+    /// mapping to normalized device coordinates stays the same.
+    pub fn scaled(&self, s: f64) -> Self {
+        if s >= 1.0 || !s.is_finite() || s <= 0.0 {
+            return *self;
+        }
+        let (w, h) = ((self.w * s).round().max(1.0), (self.h * s).round().max(1.0));
+        Self { l: self.l * w / self.w, b: self.b * h / self.h, w, h }
+    }
+
     pub fn height(&self) -> u32 {
         self.h as u32
     }

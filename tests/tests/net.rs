@@ -60,7 +60,7 @@ async fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
 
 async fn hello(addr: std::net::SocketAddr, version: u32) -> TcpStream {
     let mut s = TcpStream::connect(addr).await.unwrap();
-    let h = Hello { version, client: "raw".into(), token: None };
+    let h = Hello { version, client: "raw".into(), token: None, acks: false };
     wire::write_message(&mut s, &Message::new(Kind::Hello, &h, vec![])).await.unwrap();
     s
 }
@@ -502,7 +502,7 @@ async fn tls_is_required_off_loopback_and_clients_verify_the_server() {
 fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
     use net::codec;
     use net::wire::DepthCodec;
-    use reprojection::{Catalog, FrameSource, Lighting};
+    use reprojection::{Catalog, Lighting};
     let c = catalog();
     let src = c.open("builtin:sphere:32", "iso").unwrap();
     let vp = Viewport::new(320, 200);
@@ -552,7 +552,7 @@ fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
 #[test]
 fn a_rectangle_outside_its_frame_is_refused_with_a_reason() {
     use net::wire::DepthCodec;
-    use reprojection::{Catalog, FrameSource};
+    use reprojection::Catalog;
     let src = catalog().open("builtin:sphere:32", "iso").unwrap();
     let cam = Camera::orbit(0.87, 0.0, 0.0, 0.0, 2.5, 45.0, Viewport::new(64, 64));
     let f = src.render_frame(&cam, DepthHeuristic::Entry, Default::default()).unwrap();
@@ -587,7 +587,7 @@ fn a_rectangle_outside_its_frame_is_refused_with_a_reason() {
 #[test]
 fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
     use net::wire::DepthCodec;
-    use reprojection::{Catalog, FrameSource, Lighting};
+    use reprojection::{Catalog, Lighting};
     let c = catalog();
     let src = c.open("builtin:marschner-lobb:32", "ramp").unwrap();
     let cam = Camera::orbit(0.87, 30.0, 15.0, 0.0, 0.7, 45.0, Viewport::new(320, 200));
@@ -633,4 +633,64 @@ fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
     );
     let e = wrong.unwrap_err().to_string();
     assert!(e.contains("corrupt JPEG"), "{e}");
+}
+
+/// Rate control on the link simulator (issue 19): a 20 Mbit/s link that carries fewer pairs than
+/// the client asks for (lossless 384² stereo at 90 Hz, each way 20 ms). With acks the server's
+/// rendered and delivered rates converge: over 5 s after a 2 s settle, received/rendered ≥ 0.95,
+/// and the pairs shown are young (measured 260 ms). Without acks the server renders ahead until
+/// the link's queue is full, and TCP's backpressure then evens the rates too, but a full queue
+/// late: the pairs shown are over 3 s old. Quality trading is off here (target 0 pairs/s), so the
+/// window alone does this.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rate_control_renders_what_a_20_mbit_link_carries() {
+    let rate = net::rate::RateConfig { max_mbit: None, target_fps: 0.0 };
+    let srv = server(ServerConfig { rate, ..ServerConfig::default() }).await;
+    let link = LinkParams { latency_ms: 20.0, jitter: 0.0, bandwidth_mbit: Some(20.0) };
+    let mut results = Vec::new();
+    for acks in [true, false] {
+        let c =
+            Client::spawn(ClientConfig { uplink: link, downlink: link, acks, ..ClientConfig::new(srv.local_addr()) });
+        let (settle, measure) = (Duration::from_secs(2), Duration::from_secs(5));
+        let t0 = Instant::now();
+        let mut start = None;
+        let (mut ages, mut last) = (Vec::new(), 0);
+        let mut k = 0;
+        while t0.elapsed() < settle + measure {
+            k += 1;
+            c.request(stereo_at(c.now_ns(), 384, 0.7 + 0.001 * (k % 50) as f64));
+            if start.is_none() && t0.elapsed() >= settle {
+                start = Some((
+                    srv.stats().frames_rendered.load(Ordering::Relaxed),
+                    c.stats().pairs_received.load(Ordering::Relaxed),
+                ));
+            }
+            if let Some(p) = c.slot().latest().filter(|p| start.is_some() && p.timestamp_ns != last) {
+                last = p.timestamp_ns;
+                ages.push(p.received_ns.saturating_sub(p.timestamp_ns) as f64 / 1e6);
+            }
+            tokio::time::sleep(Duration::from_millis(11)).await;
+        }
+        let (r0, c0) = start.unwrap();
+        let rendered = srv.stats().frames_rendered.load(Ordering::Relaxed) - r0;
+        let received = c.stats().pairs_received.load(Ordering::Relaxed) - c0;
+        ages.sort_by(f64::total_cmp);
+        let age = ages[ages.len() / 2];
+        let ratio = received as f64 / rendered.max(1) as f64;
+        println!(
+            "acks {acks}: rendered {rendered}, received {received} ({ratio:.2}), age p50 {age:.0} ms, {:?}",
+            srv.stats().rate.lock().unwrap()
+        );
+        results.push((ratio, age, received));
+        drop(c);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    let ((on, age_on, got_on), (_, age_off, _)) = (results[0], results[1]);
+    assert!(got_on >= 60, "too few pairs to judge: {got_on}");
+    assert!(on >= 0.95, "with acks, rendered and delivered differ: received/rendered {on:.2}");
+    assert!(
+        age_on * 3.0 < age_off,
+        "with acks pairs are {age_on:.0} ms old, without {age_off:.0} ms: the link's queue isn't what ages them"
+    );
+    srv.shutdown().await;
 }

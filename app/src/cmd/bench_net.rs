@@ -224,8 +224,17 @@ pub struct LinkArgs {
     #[arg(long, default_value = "0,50,100,200")]
     pub latencies: String,
     /// Bandwidth caps in Mbit/s, comma-separated; 0 means unlimited.
-    #[arg(long, default_value = "0,1000,100")]
+    #[arg(long, default_value = "0,1000,100,20")]
     pub bandwidths: String,
+    /// Rate control (the client acknowledges pairs, the server renders what the link delivers
+    /// and trades quality for --target-fps): on, off, or both, comma-separated.
+    #[arg(long, default_value = "on,off")]
+    pub rate_control: String,
+    /// Colour on the wire (see `serve --color-codec`).
+    #[arg(long, default_value = "jpeg", value_parser = super::common::parse_color_codec)]
+    pub color_codec: ColorCodec,
+    #[command(flatten)]
+    pub rate: super::common::RateArgs,
     /// Jitter as a fraction of the latency.
     #[arg(long, default_value_t = 0.1)]
     pub jitter: f64,
@@ -236,10 +245,45 @@ pub struct LinkArgs {
     #[arg(long, default_value = "640x360")]
     pub size: String,
     /// Pose updates per second the client sends.
-    #[arg(long, default_value_t = 90.0)]
-    pub rate: f64,
+    #[arg(long = "rate", default_value_t = 90.0)]
+    pub pose_rate: f64,
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+/// One row of `bench link --json` `runs`.
+#[derive(serde::Serialize)]
+struct LinkRun {
+    latency_ms: f64,
+    bandwidth_mbit: Option<f64>,
+    jitter: f64,
+    rate_control: bool,
+    frames_rendered_per_s: f64,
+    frames_received_per_s: f64,
+    /// Received pairs per second (the same as `frames_received_per_s`).
+    pairs_per_s: f64,
+    received_per_rendered: f64,
+    /// What the link delivered, Mbit/s.
+    mbit_used: f64,
+    /// Decoded colour of the last pair against a lossless full-resolution render of its pose.
+    psnr_db: f64,
+    /// Pose to arrival of the pairs shown, ms (p50).
+    age_ms_p50: f64,
+    /// The server's rate controller at the end (quality, scale, window).
+    rate: Option<net::rate::RateSnapshot>,
+}
+
+#[derive(serde::Serialize)]
+struct LinkReport {
+    runs: Vec<LinkRun>,
+    volume: String,
+    width: u32,
+    height: u32,
+    color_codec: String,
+    max_mbit: Option<f64>,
+    target_fps: f64,
+    machine: machine::Machine,
+    version: &'static str,
 }
 
 pub fn stereo_request(ts: u64, radius: f64, yaw: f64, vp: Viewport) -> RenderRequest {
@@ -256,6 +300,31 @@ pub fn stereo_request(ts: u64, radius: f64, yaw: f64, vp: Viewport) -> RenderReq
     }
 }
 
+/// PSNR of a received pair's colour (upsampled, nearest, where the server scaled it down)
+/// against a lossless render of the same eyes at the requested size.
+fn decoded_psnr(pair: &net::slot::FramePair, reference: &Renderer, vp: Viewport) -> Result<f64> {
+    let mut sum_sq = 0.0f64;
+    let mut n = 0usize;
+    for f in &pair.eyes {
+        let truth = reference.render(&Camera { view: f.view, proj: f.proj, viewport: vp })?.frame;
+        let (w, h) = (truth.width as usize, truth.height as usize);
+        let (fw, fh) = (f.width as usize, f.height as usize);
+        for y in 0..h {
+            let sy = (y * fh / h).min(fh - 1);
+            for x in 0..w {
+                let sx = (x * fw / w).min(fw - 1);
+                for c in 0..4 {
+                    let d = truth.color[(y * w + x) * 4 + c] as f64 - f.color[(sy * fw + sx) * 4 + c] as f64;
+                    sum_sq += d * d;
+                }
+                n += 4;
+            }
+        }
+    }
+    let mse = sum_sq / n.max(1) as f64;
+    Ok(if mse == 0.0 { f64::INFINITY } else { 10.0 * (255.0f64 * 255.0 / mse).log10() })
+}
+
 pub fn link(a: LinkArgs) -> Result<()> {
     let (w, h) = super::common::parse_size(&a.size)?;
     let vp = Viewport::new(w, h);
@@ -263,12 +332,23 @@ pub fn link(a: LinkArgs) -> Result<()> {
         split_list(&a.latencies).iter().map(|x| x.parse().context("--latencies")).collect::<Result<_>>()?;
     let bw: Vec<f64> =
         split_list(&a.bandwidths).iter().map(|x| x.parse().context("--bandwidths")).collect::<Result<_>>()?;
+    let control: Vec<bool> = split_list(&a.rate_control)
+        .iter()
+        .map(|x| match x.as_str() {
+            "on" => Ok(true),
+            "off" => Ok(false),
+            _ => anyhow::bail!("--rate-control: '{x}' is not on or off"),
+        })
+        .collect::<Result<_>>()?;
     anyhow::ensure!(
-        a.seconds > 0.0 && a.rate > 0.0 && a.rate <= 1000.0,
+        a.seconds > 0.0 && a.pose_rate > 0.0 && a.pose_rate <= 1000.0,
         "--seconds and --rate must be positive (rate ≤ 1000)"
     );
-    let (vol, _) = a.scene.load()?;
+    let rate = a.rate.config()?;
+    let (vol, tf) = a.scene.load()?;
+    let vol = Arc::new(vol);
     let radius = vol.bounding_radius();
+    let reference = Renderer::new(vol.clone(), &tf, RenderSettings::default(), BackendKind::Cpu(CpuConfig::default()))?;
     let catalog = Arc::new(VolumeCatalog::new(
         vec![a.scene.volume.clone()],
         None,
@@ -280,61 +360,135 @@ pub fn link(a: LinkArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     rt.block_on(async {
-        let server =
-            Server::start(ServerConfig { bind: "127.0.0.1:0".parse()?, ..ServerConfig::default() }, catalog).await?;
+        let cfg =
+            ServerConfig { bind: "127.0.0.1:0".parse()?, color_codec: a.color_codec, rate, ..ServerConfig::default() };
+        let server = Server::start(cfg, catalog).await?;
         for &l in &lat {
             for &b in &bw {
-                let params = LinkParams { latency_ms: l, jitter: a.jitter, bandwidth_mbit: (b > 0.0).then_some(b) };
-                let client = Client::spawn(ClientConfig {
-                    uplink: params,
-                    downlink: params,
-                    ..ClientConfig::new(server.local_addr())
-                });
-                let tick = Duration::from_secs_f64(1.0 / a.rate);
-                // Warm up until frames flow, then measure.
-                let warm = Instant::now();
-                let mut k = 0u64;
-                while client.stats().pairs_received.load(Ordering::Relaxed) < 2
-                    && warm.elapsed() < Duration::from_secs(20)
-                {
-                    k += 1;
-                    client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
-                    tokio::time::sleep(tick).await;
+                for &acks in &control {
+                    let params = LinkParams { latency_ms: l, jitter: a.jitter, bandwidth_mbit: (b > 0.0).then_some(b) };
+                    let client = Client::spawn(ClientConfig {
+                        uplink: params,
+                        downlink: params,
+                        acks,
+                        ..ClientConfig::new(server.local_addr())
+                    });
+                    let tick = Duration::from_secs_f64(1.0 / a.pose_rate);
+                    // Warm up until frames flow and the controller settles, then measure.
+                    let warm = Instant::now();
+                    let mut k = 0u64;
+                    while (client.stats().pairs_received.load(Ordering::Relaxed) < 2
+                        || warm.elapsed().as_secs_f64() < 2.0)
+                        && warm.elapsed() < Duration::from_secs(20)
+                    {
+                        k += 1;
+                        client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
+                        tokio::time::sleep(tick).await;
+                    }
+                    let counters = || {
+                        (
+                            server.stats().frames_rendered.load(Ordering::Relaxed),
+                            client.stats().pairs_received.load(Ordering::Relaxed),
+                            client.stats().bytes_arrived.load(Ordering::Relaxed),
+                        )
+                    };
+                    let ((r0, c0, b0), t0) = (counters(), Instant::now());
+                    let mut ages = Vec::new();
+                    let mut last_seen = 0u64;
+                    while t0.elapsed().as_secs_f64() < a.seconds {
+                        k += 1;
+                        client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
+                        if let Some(p) = client.slot().latest().filter(|p| p.timestamp_ns != last_seen) {
+                            last_seen = p.timestamp_ns;
+                            ages.push(p.received_ns.saturating_sub(p.timestamp_ns) as f64 / 1e6);
+                        }
+                        tokio::time::sleep(tick).await;
+                    }
+                    let secs = t0.elapsed().as_secs_f64();
+                    let (r1, c1, b1) = counters();
+                    let rendered = (r1 - r0) as f64 / secs;
+                    let received = (c1 - c0) as f64 / secs;
+                    let mbit_used = (b1 - b0) as f64 * 8.0 / secs / 1e6;
+                    let psnr = match client.slot().latest() {
+                        Some(p) => {
+                            let reference = &reference;
+                            tokio::task::block_in_place(|| decoded_psnr(&p, reference, vp))?
+                        }
+                        None => f64::NAN,
+                    };
+                    let snap = server.stats().rate.lock().ok().and_then(|s| *s);
+                    let age = if ages.is_empty() { f64::NAN } else { median_p99(&mut ages).0 };
+                    let level = snap.map_or("-".into(), |s| {
+                        format!("{} × {:.2}", s.quality.map_or("lossless".into(), |q| format!("q{q}")), s.scale)
+                    });
+                    rows.push(vec![
+                        format!("{l}"),
+                        if b > 0.0 { format!("{b}") } else { "unlimited".into() },
+                        if acks { "on" } else { "off" }.into(),
+                        format!("{rendered:.1}"),
+                        format!("{received:.1}"),
+                        format!("{:.2}", received / rendered.max(1e-9)),
+                        format!("{mbit_used:.1}"),
+                        format!("{psnr:.1}"),
+                        format!("{age:.0}"),
+                        level,
+                    ]);
+                    runs.push(LinkRun {
+                        latency_ms: l,
+                        bandwidth_mbit: (b > 0.0).then_some(b),
+                        jitter: a.jitter,
+                        rate_control: acks,
+                        frames_rendered_per_s: rendered,
+                        frames_received_per_s: received,
+                        pairs_per_s: received,
+                        received_per_rendered: received / rendered.max(1e-9),
+                        mbit_used,
+                        psnr_db: psnr,
+                        age_ms_p50: age,
+                        rate: snap,
+                    });
+                    drop(client);
+                    tokio::time::sleep(Duration::from_millis(300)).await;
                 }
-                let (r0, c0, t0) = (
-                    server.stats().frames_rendered.load(Ordering::Relaxed),
-                    client.stats().pairs_received.load(Ordering::Relaxed),
-                    Instant::now(),
-                );
-                while t0.elapsed().as_secs_f64() < a.seconds {
-                    k += 1;
-                    client.request(stereo_request(client.now_ns(), radius, k as f64 * 0.2, vp));
-                    tokio::time::sleep(tick).await;
-                }
-                let secs = t0.elapsed().as_secs_f64();
-                let rendered = (server.stats().frames_rendered.load(Ordering::Relaxed) - r0) as f64 / secs;
-                let received = (client.stats().pairs_received.load(Ordering::Relaxed) - c0) as f64 / secs;
-                let bw_s = if b > 0.0 { format!("{b}") } else { "unlimited".into() };
-                rows.push(vec![format!("{l}"), bw_s, format!("{rendered:.1}"), format!("{received:.1}")]);
-                runs.push(json!({"latency_ms": l, "bandwidth_mbit": (b > 0.0).then_some(b), "jitter": a.jitter,
-                    "frames_rendered_per_s": rendered, "frames_received_per_s": received}));
-                drop(client);
-                tokio::time::sleep(Duration::from_millis(200)).await;
             }
         }
         server.shutdown().await;
         anyhow::Ok(())
     })?;
-    println!("## Link: frames rendered against received ({}, stereo {w}x{h}, {} Hz poses)\n", vol.name, a.rate);
     println!(
-        "{}",
-        markdown_table(&["latency ms (each way)", "bandwidth Mbit/s", "rendered pairs/s", "received pairs/s"], &rows)
+        "## Link: frames rendered against received ({}, stereo {w}x{h}, {} Hz poses, colour {:?}, target {} pairs/s{})\n",
+        vol.name,
+        a.pose_rate,
+        a.color_codec,
+        rate.target_fps,
+        rate.max_mbit.map_or(String::new(), |m| format!(", --max-mbit {m}"))
     );
+    let header = [
+        "latency ms (each way)",
+        "bandwidth Mbit/s",
+        "rate control",
+        "rendered pairs/s",
+        "received pairs/s",
+        "received/rendered",
+        "Mbit/s used",
+        "PSNR dB",
+        "age ms p50",
+        "level at end",
+    ];
+    println!("{}", markdown_table(&header, &rows));
     if let Some(p) = &a.json {
-        write_json(
-            p,
-            &json!({"runs": runs, "volume": vol.name, "width": w, "height": h, "machine": machine::machine(), "version": machine::VERSION}),
-        )?;
+        let report = LinkReport {
+            runs,
+            volume: vol.name.clone(),
+            width: w,
+            height: h,
+            color_codec: format!("{:?}", a.color_codec),
+            max_mbit: rate.max_mbit,
+            target_fps: rate.target_fps,
+            machine: machine::machine(),
+            version: machine::VERSION,
+        };
+        crate::output::write_serialized(p, &report)?;
     }
     Ok(())
 }

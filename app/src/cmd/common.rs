@@ -225,3 +225,30 @@ pub fn parse_color_codec(s: &str) -> Result<net::wire::ColorCodec, String> {
         _ => Err(format!("unknown color codec '{s}': expected snap, raw or jpeg[:Q]")),
     }
 }
+
+/// Rate control on the server (`net::rate`): a bit budget, and the pair rate quality is traded
+/// for. The server always renders only what the link delivers to a client that acknowledges.
+#[derive(Args, Clone, Debug)]
+pub struct RateArgs {
+    /// Cap on the bits each session sends, Mbit/s: pairs are paced to it, and JPEG quality, then
+    /// the render scale, step down until --target-fps pairs fit.
+    #[arg(long)]
+    pub max_mbit: Option<f64>,
+    /// The pair rate quality is traded for (under --max-mbit, or when the link is the limit).
+    #[arg(long, default_value_t = 30.0)]
+    pub target_fps: f64,
+}
+
+impl RateArgs {
+    pub fn config(&self) -> Result<net::rate::RateConfig> {
+        if let Some(m) = self.max_mbit {
+            anyhow::ensure!(m.is_finite() && (0.1..=100_000.0).contains(&m), "--max-mbit {m} must be in [0.1, 100000]");
+        }
+        anyhow::ensure!(
+            self.target_fps.is_finite() && (0.0..=1000.0).contains(&self.target_fps),
+            "--target-fps {} must be in [0, 1000] (0: never trade quality)",
+            self.target_fps
+        );
+        Ok(net::rate::RateConfig { max_mbit: self.max_mbit, target_fps: self.target_fps })
+    }
+}

@@ -448,6 +448,8 @@ pub struct DemoArgs {
     /// Colour on the wire: snap, raw or jpeg[:Q] (see `serve --color-codec`).
     #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
     pub color_codec: net::wire::ColorCodec,
+    #[command(flatten)]
+    pub rate: super::common::RateArgs,
     /// Render servers: 1 (2 = one per eye comes with stereo).
     #[arg(long, default_value_t = 1)]
     pub servers: u32,
@@ -507,13 +509,15 @@ impl Local {
         slowdown_right: f64,
         low: bool,
         color_codec: net::wire::ColorCodec,
+        rate: net::rate::RateConfig,
     ) -> Result<Self> {
         let server_rt = crate::priority::server_runtime(low)?;
         let client_rt = if low { crate::priority::client_runtime()? } else { tokio::runtime::Runtime::new()? };
         let mut servers = Vec::new();
         for k in 0..n {
             let slowdown = if k == 1 { slowdown_right } else { 0.0 };
-            let cfg = ServerConfig { bind: "127.0.0.1:0".parse()?, slowdown, color_codec, ..ServerConfig::default() };
+            let cfg =
+                ServerConfig { bind: "127.0.0.1:0".parse()?, slowdown, color_codec, rate, ..ServerConfig::default() };
             servers.push(server_rt.block_on(Server::start(cfg, catalog.clone()))?);
         }
         let clients = {
@@ -596,7 +600,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
-    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low, a.color_codec)?;
+    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low, a.color_codec, a.rate.config()?)?;
     println!(
         "voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip",
         a.servers, a.display.latency

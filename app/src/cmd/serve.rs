@@ -59,6 +59,8 @@ pub struct Args {
     pub backend: BackendArgs,
     #[command(flatten)]
     pub ray: RayArgs,
+    #[command(flatten)]
+    pub rate: super::common::RateArgs,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -90,6 +92,7 @@ pub fn run(a: Args) -> Result<()> {
             max_clients: a.max_clients,
             color_codec: a.color_codec,
             backend: backend.into(),
+            rate: a.rate.config()?,
             ..ServerConfig::default()
         };
         let server = Server::start(cfg, catalog).await?;

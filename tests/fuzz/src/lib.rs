@@ -31,6 +31,7 @@ pub fn wire(data: &[u8]) {
             Kind::Queued => m.decode::<wire::Queued>().map(drop),
             Kind::Assigned => m.decode::<wire::Assigned>().map(drop),
             Kind::Lost => m.decode::<wire::Lost>().map(drop),
+            Kind::Ack => m.decode::<wire::Ack>().map(drop),
         };
     }
 }
@@ -196,7 +197,7 @@ mod seeds {
         put("codecs", "jpeg8x8", &jpeg);
         // Messages: a handshake, a request, and a real frame pair (color, depth, normals).
         use net::wire::{Hello, Kind, Message};
-        let hello = Message::new(Kind::Hello, &Hello { version: 1, client: "c".into(), token: Some("t".into()) }, vec![]);
+        let hello = Message::new(Kind::Hello, &Hello { version: 1, client: "c".into(), token: Some("t".into()), acks: true }, vec![]);
         put("wire", "hello", &hello.to_bytes());
         let cam = reprojection::Camera::orbit(0.87, 10.0, 10.0, 0.0, 1.0, 45.0, reprojection::Viewport::new(8, 8));
         let eye = net::wire::EyeView { eye: reprojection::Eye::Mono, view: cam.view, proj: cam.proj, viewport: cam.viewport };
