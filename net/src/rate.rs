@@ -39,7 +39,7 @@ const UP_SHARE: f64 = 0.45;
 /// What each pair is rendered and encoded at.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Level {
-    /// JPEG quality, where the colour is JPEG.
+    /// JPEG quality, where the colour is JPEG; `None` is lossless.
     pub quality: Option<u8>,
     /// Render resolution as a fraction of the requested viewport, per side.
     pub scale: f64,
@@ -67,6 +67,9 @@ pub struct RateConfig {
     pub max_mbit: Option<f64>,
     /// The pair rate that quality is traded for.
     pub target_fps: f64,
+    /// `--color-codec auto`: lossless colour (snap) while the budget allows, JPEG below it.
+    #[serde(default)]
+    pub auto_color: bool,
 }
 
 /// What the controller knows now, for stats and reports.
@@ -108,9 +111,13 @@ pub struct RateControl {
 
 impl RateControl {
     pub fn new(cfg: RateConfig, quality: Option<u8>, now: Instant) -> Self {
+        let mut ladder = ladder(quality);
+        if cfg.auto_color && quality.is_some() {
+            ladder.insert(0, Level { quality: None, scale: 1.0 });
+        }
         Self {
             cfg,
-            ladder: ladder(quality),
+            ladder,
             level: 0,
             changed_at: now,
             in_flight: VecDeque::new(),
@@ -268,6 +275,11 @@ mod tests {
         assert!(l.windows(2).all(|w| w[1].scale <= w[0].scale));
         assert!(ladder(None).iter().all(|l| l.quality.is_none()));
         assert_eq!(ladder(Some(30))[0].quality, Some(30), "a low start quality is not raised");
+        // auto: lossless first, then the JPEG ladder.
+        let cfg = RateConfig { max_mbit: None, target_fps: 30.0, auto_color: true };
+        let rc = RateControl::new(cfg, Some(85), Instant::now());
+        assert_eq!(rc.ladder[0], Level { quality: None, scale: 1.0 });
+        assert_eq!(rc.ladder[1], Level { quality: Some(85), scale: 1.0 });
     }
 
     /// A simulated link of fixed rate and delay, driven in virtual time: the window converges on
@@ -275,7 +287,7 @@ mod tests {
     #[test]
     fn the_window_tracks_the_bandwidth_delay_product() {
         let t0 = Instant::now();
-        let mut rc = RateControl::new(RateConfig { max_mbit: None, target_fps: 0.0 }, None, t0);
+        let mut rc = RateControl::new(RateConfig { max_mbit: None, target_fps: 0.0, auto_color: false }, None, t0);
         let (delay, tx) = (Duration::from_millis(100), Duration::from_millis(20)); // 50 pairs/s
         let mut link_free = t0;
         let mut arrivals: VecDeque<(Instant, u64)> = VecDeque::new();
@@ -309,7 +321,7 @@ mod tests {
     #[test]
     fn quality_steps_down_over_budget_and_back_up_under_it() {
         let t0 = Instant::now();
-        let cfg = RateConfig { max_mbit: Some(20.0), target_fps: 30.0 };
+        let cfg = RateConfig { max_mbit: Some(20.0), target_fps: 30.0, auto_color: false };
         let mut rc = RateControl::new(cfg, Some(85), t0);
         let mut now = t0;
         // 200 kB pairs at 30/s want 48 Mbit/s: over 20, so it steps down, one level per hold.
@@ -334,7 +346,8 @@ mod tests {
     fn a_queueing_link_lowers_quality_and_a_slow_renderer_does_not() {
         let run = |tx_ms: u64, render_ms: u64| {
             let t0 = Instant::now();
-            let mut rc = RateControl::new(RateConfig { max_mbit: None, target_fps: 30.0 }, Some(85), t0);
+            let mut rc =
+                RateControl::new(RateConfig { max_mbit: None, target_fps: 30.0, auto_color: false }, Some(85), t0);
             let (mut now, mut link_free, mut next_render) = (t0, t0, t0);
             let mut arrivals: VecDeque<(Instant, u64)> = VecDeque::new();
             let mut ts = 0;
@@ -366,7 +379,7 @@ mod tests {
     #[test]
     fn pacing_keeps_the_rate_under_the_cap_and_stray_acks_are_ignored() {
         let t0 = Instant::now();
-        let mut rc = RateControl::new(RateConfig { max_mbit: Some(8.0), target_fps: 0.0 }, None, t0);
+        let mut rc = RateControl::new(RateConfig { max_mbit: Some(8.0), target_fps: 0.0, auto_color: false }, None, t0);
         // 100 kB at 8 Mbit/s: 100 ms each; the third waits for the first two.
         assert_eq!(rc.pace(100_000, t0), Duration::ZERO);
         assert_eq!(rc.pace(100_000, t0), Duration::from_millis(100));

@@ -80,7 +80,7 @@ impl Default for ServerConfig {
             max_clients: 16,
             render_turns: std::thread::available_parallelism().map_or(2, |n| n.get()),
             backend: "cpu".into(),
-            rate: RateConfig { max_mbit: None, target_fps: 30.0 },
+            rate: RateConfig { max_mbit: None, target_fps: 30.0, auto_color: false },
         }
     }
 }
@@ -558,8 +558,10 @@ async fn send_loop(
     let Shared { stats, rate, .. } = sh;
     while let Some(r) = out_rx.recv().await {
         let start = Instant::now();
-        let cc = match (cfg.color_codec, rate.with(|r| r.level().quality).flatten()) {
-            (ColorCodec::Jpeg(_), Some(q)) => ColorCodec::Jpeg(q),
+        let cc = match (cfg.color_codec, rate.with(|r| r.level().quality)) {
+            (ColorCodec::Jpeg(_), Some(Some(q))) => ColorCodec::Jpeg(q),
+            // Only `auto`'s ladder has a lossless level above its JPEG ones.
+            (ColorCodec::Jpeg(_), Some(None)) => ColorCodec::Snappy,
             (c, _) => c,
         };
         let dc = cfg.depth_codec;

@@ -644,7 +644,7 @@ fn jpeg_colour_stays_within_its_bound_and_corrupt_streams_are_refused() {
 /// window alone does this.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rate_control_renders_what_a_20_mbit_link_carries() {
-    let rate = net::rate::RateConfig { max_mbit: None, target_fps: 0.0 };
+    let rate = net::rate::RateConfig { max_mbit: None, target_fps: 0.0, auto_color: false };
     let srv = server(ServerConfig { rate, ..ServerConfig::default() }).await;
     let link = LinkParams { latency_ms: 20.0, jitter: 0.0, bandwidth_mbit: Some(20.0) };
     let mut results = Vec::new();

@@ -232,7 +232,7 @@ pub struct LinkArgs {
     pub rate_control: String,
     /// Colour on the wire (see `serve --color-codec`).
     #[arg(long, default_value = "jpeg", value_parser = super::common::parse_color_codec)]
-    pub color_codec: ColorCodec,
+    pub color_codec: super::common::ColorArg,
     #[command(flatten)]
     pub rate: super::common::RateArgs,
     /// Jitter as a fraction of the latency.
@@ -344,7 +344,7 @@ pub fn link(a: LinkArgs) -> Result<()> {
         a.seconds > 0.0 && a.pose_rate > 0.0 && a.pose_rate <= 1000.0,
         "--seconds and --rate must be positive (rate ≤ 1000)"
     );
-    let rate = a.rate.config()?;
+    let rate = a.rate.config(a.color_codec)?;
     let (vol, tf) = a.scene.load()?;
     let vol = Arc::new(vol);
     let radius = vol.bounding_radius();
@@ -360,8 +360,12 @@ pub fn link(a: LinkArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     rt.block_on(async {
-        let cfg =
-            ServerConfig { bind: "127.0.0.1:0".parse()?, color_codec: a.color_codec, rate, ..ServerConfig::default() };
+        let cfg = ServerConfig {
+            bind: "127.0.0.1:0".parse()?,
+            color_codec: a.color_codec.codec,
+            rate,
+            ..ServerConfig::default()
+        };
         let server = Server::start(cfg, catalog).await?;
         for &l in &lat {
             for &b in &bw {
@@ -459,7 +463,7 @@ pub fn link(a: LinkArgs) -> Result<()> {
         "## Link: frames rendered against received ({}, stereo {w}x{h}, {} Hz poses, colour {:?}, target {} pairs/s{})\n",
         vol.name,
         a.pose_rate,
-        a.color_codec,
+        a.color_codec.codec,
         rate.target_fps,
         rate.max_mbit.map_or(String::new(), |m| format!(", --max-mbit {m}"))
     );
@@ -482,7 +486,7 @@ pub fn link(a: LinkArgs) -> Result<()> {
             volume: vol.name.clone(),
             width: w,
             height: h,
-            color_codec: format!("{:?}", a.color_codec),
+            color_codec: if a.color_codec.auto { "auto".into() } else { format!("{:?}", a.color_codec.codec) },
             max_mbit: rate.max_mbit,
             target_fps: rate.target_fps,
             machine: machine::machine(),

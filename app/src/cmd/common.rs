@@ -210,19 +210,29 @@ pub fn wire_tf(spec: &str) -> Result<String> {
     }
 }
 
-/// `--color-codec`: `snap`, `raw`, or `jpeg[:Q]` (quality 1..=100, default 85).
-pub fn parse_color_codec(s: &str) -> Result<net::wire::ColorCodec, String> {
+/// `--color-codec`: a fixed codec, or `auto` (lossless while the link or `--max-mbit` allows,
+/// JPEG from quality 85 down when not).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ColorArg {
+    pub codec: net::wire::ColorCodec,
+    pub auto: bool,
+}
+
+/// `snap`, `raw`, `jpeg[:Q]` (quality 1..=100, default 85) or `auto`.
+pub fn parse_color_codec(s: &str) -> Result<ColorArg, String> {
     use net::wire::ColorCodec;
+    let fixed = |codec| Ok(ColorArg { codec, auto: false });
     match s.split_once(':') {
-        None if s == "snap" => Ok(ColorCodec::Snappy),
-        None if s == "raw" => Ok(ColorCodec::Raw),
-        None if s == "jpeg" => Ok(ColorCodec::Jpeg(85)),
+        None if s == "snap" => fixed(ColorCodec::Snappy),
+        None if s == "raw" => fixed(ColorCodec::Raw),
+        None if s == "jpeg" => fixed(ColorCodec::Jpeg(85)),
+        None if s == "auto" => Ok(ColorArg { codec: ColorCodec::Jpeg(85), auto: true }),
         Some(("jpeg", q)) => match q.parse::<u8>() {
-            Ok(q) if (1..=100).contains(&q) => Ok(ColorCodec::Jpeg(q)),
+            Ok(q) if (1..=100).contains(&q) => fixed(ColorCodec::Jpeg(q)),
             _ => Err(format!("jpeg quality '{q}' must be 1 to 100")),
         },
-        _ if s == "h264" || s == "auto" => Err(format!("'{s}' is not built yet: use snap, raw or jpeg[:Q]")),
-        _ => Err(format!("unknown color codec '{s}': expected snap, raw or jpeg[:Q]")),
+        _ if s == "h264" => Err("'h264' is not built yet: use snap, raw, jpeg[:Q] or auto".into()),
+        _ => Err(format!("unknown color codec '{s}': expected snap, raw, jpeg[:Q] or auto")),
     }
 }
 
@@ -240,7 +250,7 @@ pub struct RateArgs {
 }
 
 impl RateArgs {
-    pub fn config(&self) -> Result<net::rate::RateConfig> {
+    pub fn config(&self, color: ColorArg) -> Result<net::rate::RateConfig> {
         if let Some(m) = self.max_mbit {
             anyhow::ensure!(m.is_finite() && (0.1..=100_000.0).contains(&m), "--max-mbit {m} must be in [0.1, 100000]");
         }
@@ -249,6 +259,6 @@ impl RateArgs {
             "--target-fps {} must be in [0, 1000] (0: never trade quality)",
             self.target_fps
         );
-        Ok(net::rate::RateConfig { max_mbit: self.max_mbit, target_fps: self.target_fps })
+        Ok(net::rate::RateConfig { max_mbit: self.max_mbit, target_fps: self.target_fps, auto_color: color.auto })
     }
 }

@@ -447,7 +447,7 @@ pub struct DemoArgs {
     pub preintegrated: bool,
     /// Colour on the wire: snap, raw or jpeg[:Q] (see `serve --color-codec`).
     #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
-    pub color_codec: net::wire::ColorCodec,
+    pub color_codec: super::common::ColorArg,
     #[command(flatten)]
     pub rate: super::common::RateArgs,
     /// Render servers: 1 (2 = one per eye comes with stereo).
@@ -600,7 +600,8 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
-    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low, a.color_codec, a.rate.config()?)?;
+    let rate = a.rate.config(a.color_codec)?;
+    let local = Local::start(a.servers, catalog, &a.display, a.slowdown_right, low, a.color_codec.codec, rate)?;
     println!(
         "voxwarp demo: {volume}, {} in-process server(s), simulated {} ms round trip",
         a.servers, a.display.latency

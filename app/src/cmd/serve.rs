@@ -42,7 +42,7 @@ pub struct Args {
     /// Colour on the wire: snap (lossless), raw, or jpeg[:Q] (lossy, quality 1..=100, default
     /// 85; the alpha plane, depth and normals stay lossless).
     #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
-    pub color_codec: net::wire::ColorCodec,
+    pub color_codec: super::common::ColorArg,
     /// Sessions served at once; one more is refused with a message (a manager queues them).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub max_clients: u32,
@@ -90,9 +90,9 @@ pub fn run(a: Args) -> Result<()> {
             },
             name: a.name.clone().unwrap_or_default(),
             max_clients: a.max_clients,
-            color_codec: a.color_codec,
+            color_codec: a.color_codec.codec,
             backend: backend.into(),
-            rate: a.rate.config()?,
+            rate: a.rate.config(a.color_codec)?,
             ..ServerConfig::default()
         };
         let server = Server::start(cfg, catalog).await?;
