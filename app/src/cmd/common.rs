@@ -262,3 +262,21 @@ impl RateArgs {
         Ok(net::rate::RateConfig { max_mbit: self.max_mbit, target_fps: self.target_fps, auto_color: color.auto })
     }
 }
+
+/// One orbit view of the volume, and how the evaluation runs.
+#[derive(Args, Clone, Debug)]
+pub struct OrbitArgs {
+    /// View: yaw and pitch in degrees.
+    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
+    pub yaw: f64,
+    #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
+    pub pitch: f64,
+    /// Camera distance as a multiple of the view-all distance.
+    #[arg(long, default_value_t = 0.8)]
+    pub distance: f64,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value_t = 4096)]
+    pub max_volume_mb: u64,
+}

@@ -94,19 +94,9 @@ pub struct ReprojectArgs {
     /// Pre-integrated transfer functions, for the source frames and the ground truth alike.
     #[arg(long)]
     pub preintegrated: bool,
-    /// Start view: yaw and pitch in degrees.
-    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
-    pub yaw: f64,
-    #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
-    pub pitch: f64,
-    /// Camera distance as a multiple of the view-all distance.
-    #[arg(long, default_value_t = 0.8)]
-    pub distance: f64,
-    /// Worker threads (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
-    #[arg(long, default_value_t = 4096)]
-    pub max_volume_mb: u64,
+    /// The start view (eval reproject turns from it).
+    #[command(flatten)]
+    pub view: super::common::OrbitArgs,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// PSNR-against-angle plot.
@@ -117,7 +107,7 @@ pub struct ReprojectArgs {
 pub fn run(e: Eval) -> Result<()> {
     match e {
         Eval::Reproject(a) => {
-            let threads = a.threads;
+            let threads = a.view.threads;
             with_threads(threads, || reproject(a))?
         }
         Eval::Latency(a) => super::eval_latency::run(a),
@@ -163,9 +153,10 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     let mut rp = Reprojector::new();
     for volume in split_list(&a.volume) {
         for tf_spec in split_list(&a.tf) {
-            let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.max_volume_mb };
+            let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.view.max_volume_mb };
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
-            let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.pitch, 0.0, a.distance, 45.0, vp);
+            let cam =
+                |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
             let render = |h: DepthHeuristic, yaw: f64| -> Frame25D {
                 let settings = RenderSettings {
                     heuristic: h,
@@ -177,9 +168,10 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                 Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame
             };
             // Ground-truth color and coverage do not depend on the heuristic.
-            let truths: Vec<Frame25D> = angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.yaw + ang)).collect();
+            let truths: Vec<Frame25D> =
+                angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.view.yaw + ang)).collect();
             for &h in &heuristics {
-                let src = render(h, a.yaw);
+                let src = render(h, a.view.yaw);
                 for &method in &methods {
                     for (ang, truth) in angles.iter().zip(&truths) {
                         let target = truth.camera();

@@ -43,18 +43,9 @@ pub struct RenderEvalArgs {
     pub width: u32,
     #[arg(long, default_value_t = 270)]
     pub height: u32,
-    /// View: yaw and pitch in degrees, distance as a multiple of the view-all distance.
-    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
-    pub yaw: f64,
-    #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
-    pub pitch: f64,
-    #[arg(long, default_value_t = 0.8)]
-    pub distance: f64,
-    /// Worker threads (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
-    #[arg(long, default_value_t = 4096)]
-    pub max_volume_mb: u64,
+    /// The start view (eval reproject turns from it).
+    #[command(flatten)]
+    pub view: super::common::OrbitArgs,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// PSNR against ms per frame, one line per volume, TF and sampling.
@@ -100,7 +91,7 @@ struct ReferenceStability {
 }
 
 pub fn run(a: RenderEvalArgs) -> Result<()> {
-    let threads = a.threads;
+    let threads = a.view.threads;
     with_threads(threads, || evaluate(a))?
 }
 
@@ -174,11 +165,12 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
     let mut rp = Reprojector::new();
     for volume in split_list(&a.volume) {
         for tf_spec in split_list(&a.tf) {
-            let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.max_volume_mb };
+            let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.view.max_volume_mb };
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
             let vol = Arc::new(vol);
-            let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.pitch, 0.0, a.distance, 45.0, vp);
-            let views = Views { at: cam(a.yaw), turned: cam(a.yaw + STABILITY_DEG) };
+            let cam =
+                |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
+            let views = Views { at: cam(a.view.yaw), turned: cam(a.view.yaw + STABILITY_DEG) };
             let settings = |step: f32, preintegrated: bool| RenderSettings {
                 step_voxels: step,
                 preintegrated,

@@ -247,23 +247,22 @@ impl<S: Simd> Bilerp<S> {
     }
 }
 
+/// One piece on lanes `m`: its midpoint `t`, where its table entry is read, its opacity `a` for
+/// its length, and the position `p` it is shaded at, on rays of direction `d`.
+struct Piece<'b, S: Simd> {
+    m: S::M,
+    t: S::F,
+    at: &'b Bilerp<S>,
+    a: S::F,
+    p: [S::F; 3],
+    d: [S::F; 3],
+}
+
 /// What the pre-integrated march hands each piece to: the first pass composites, the second
 /// accumulates opacity until it reaches its target.
 trait PieceSink<S: Simd> {
-    /// A piece on lanes `m`: its midpoint `t`, where its table entry is read, its opacity `a` for
-    /// its length, and the position `p` it is shaded at. Returns the lanes that stop.
-    #[allow(clippy::too_many_arguments)]
-    fn piece(
-        &mut self,
-        sc: &Scene,
-        s: S,
-        m: S::M,
-        t: S::F,
-        at: &Bilerp<S>,
-        a: S::F,
-        p: [S::F; 3],
-        d: [S::F; 3],
-    ) -> S::M;
+    /// Returns the lanes that stop.
+    fn piece(&mut self, sc: &Scene, s: S, pc: Piece<S>) -> S::M;
     /// The first of a run of transparent pieces a jump passes, at its midpoint `t`.
     fn skipped(&mut self, s: S, m: S::M, t: S::F);
 }
@@ -279,17 +278,8 @@ struct Composite<S: Simd> {
 
 impl<S: Simd> PieceSink<S> for Composite<S> {
     #[inline(always)]
-    fn piece(
-        &mut self,
-        sc: &Scene,
-        s: S,
-        m: S::M,
-        t: S::F,
-        at: &Bilerp<S>,
-        a: S::F,
-        p: [S::F; 3],
-        d: [S::F; 3],
-    ) -> S::M {
+    fn piece(&mut self, sc: &Scene, s: S, pc: Piece<S>) -> S::M {
+        let Piece { m, t, at, a, p, d } = pc;
         let Some(pairs) = &sc.lut.pairs else { return m };
         let lit = s.and(m, s.gt(a, s.splat(0.0)));
         if s.any(lit) {
@@ -332,7 +322,8 @@ struct Reach<S: Simd> {
 
 impl<S: Simd> PieceSink<S> for Reach<S> {
     #[inline(always)]
-    fn piece(&mut self, _: &Scene, s: S, m: S::M, t: S::F, _: &Bilerp<S>, a: S::F, _: [S::F; 3], _: [S::F; 3]) -> S::M {
+    fn piece(&mut self, _: &Scene, s: S, pc: Piece<S>) -> S::M {
+        let Piece { m, t, a, .. } = pc;
         self.a_acc = s.select(m, s.add(self.a_acc, s.mul(s.sub(s.splat(1.0), self.a_acc), a)), self.a_acc);
         let hit = s.and(m, s.ge(self.a_acc, self.target));
         self.found_t = s.select(hit, t, self.found_t);
@@ -653,7 +644,7 @@ impl Scene<'_> {
             // The half step before the first sample: 1 − √(1 − α), as `piece_alpha` computes it.
             let a = s.select(first, s.sub(one, s.sqrt(s.sub(one, at.a))), at.a);
             let mid = s.mul(s.add(s.select(first, r.t0, t_prev), t), half);
-            let stop = sink.piece(self, s, m, mid, &at, a, p, r.d);
+            let stop = sink.piece(self, s, Piece { m, t: mid, at: &at, a, p, d: r.d });
             let go = s.andnot(m, stop);
             active = s.andnot(active, stop);
             // A jump passes pieces inside one empty cell: transparent, but the first still counts.
@@ -679,7 +670,8 @@ impl Scene<'_> {
                 *o = crate::tf::piece_alpha(a[k], ratio[k]);
             }
             let mid = s.mul(s.add(last_t, r.t1), half);
-            sink.piece(self, s, rest, mid, &at, s.load(&out), self.position(s, r, last_t), r.d);
+            let p = self.position(s, r, last_t);
+            sink.piece(self, s, Piece { m: rest, t: mid, at: &at, a: s.load(&out), p, d: r.d });
         }
         samples
     }

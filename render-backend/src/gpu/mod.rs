@@ -209,27 +209,22 @@ impl GpuRenderer {
             min_filter: wgpu::FilterMode::Linear,
             ..Default::default()
         });
-        let lut = device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("transfer function"),
-            size: wgpu::Extent3d { width: settings.lut_size.max(2) as u32, height: 2, depth_or_array_layers: 1 },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-            view_formats: &[],
-        });
+        // Tables read with textureLoad: RGBA f32, no filtering.
+        let table = |label, width, height| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            })
+        };
+        let lut = table("transfer function", settings.lut_size.max(2) as u32, 2);
         let pair_size = if settings.uses_pairs() { crate::tf::PAIR_TABLE_SIZE as u32 } else { 1 };
-        let pairs = device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("pre-integrated transfer function"),
-            size: wgpu::Extent3d { width: pair_size, height: pair_size, depth_or_array_layers: 1 },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-            view_formats: &[],
-        });
+        let pairs = table("pre-integrated transfer function", pair_size, pair_size);
         let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
         let empty = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("empty macro cells"),
