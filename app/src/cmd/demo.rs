@@ -60,6 +60,10 @@ pub struct DisplayArgs {
     /// Bandwidth cap of the simulated link in Mbit/s (0: none).
     #[arg(long, default_value_t = 0.0)]
     pub bandwidth: f64,
+    /// Rate control: the client acknowledges each pair, so the server renders only what the
+    /// link delivers (off: for comparison).
+    #[arg(long, value_enum, default_value = "on")]
+    pub rate_control: OnOff,
     /// Seconds to run (headless).
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
@@ -199,7 +203,7 @@ impl DisplayArgs {
 
     fn client_config(&self, endpoint: net::client::Endpoint) -> ClientConfig {
         let link = self.link();
-        ClientConfig { uplink: link, downlink: link, ..ClientConfig::to(endpoint) }
+        ClientConfig { uplink: link, downlink: link, acks: self.rate_control == OnOff::On, ..ClientConfig::to(endpoint) }
     }
 
     fn display_threads(&self) -> usize {
