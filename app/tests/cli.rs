@@ -105,7 +105,7 @@ fn bad_flags_and_files_get_clear_errors() {
         (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
         (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
         (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),
-        (&["render", "--depth-bits", "12", "--out", out], "--depth-bits 12"),
+        (&["render", "--depth-bits", "12", "--out", out], "invalid value '12' for '--depth-bits"),
         (&["render", "--step", "0", "--out", out], "--step 0"),
         (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
         (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),

@@ -60,6 +60,19 @@ impl Renderer {
     /// Renders with other settings of the same transfer function and step (another heuristic,
     /// depth precision or compositing). Only the GPU backend can fail (a lost device).
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
+        if !settings.fits_depth() {
+            return self.render_raw(camera, settings);
+        }
+        // Fitted after rendering, the same way for every backend: render at 16 bits over the
+        // box, then re-quantize over the content.
+        let wide = RenderSettings { depth_precision: reprojection::DepthPrecision::Bits16, ..settings.clone() };
+        let mut out = self.render_raw(camera, &wide)?;
+        let precision = (!settings.depth_bits_auto).then_some(settings.depth_precision);
+        out.depth_choice = Some(out.frame.fit_depth_range(precision, settings.step(&self.vol) as f64));
+        Ok(out)
+    }
+
+    fn render_raw(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
             Inner::Cpu(c) => c.render_with(camera, settings),

@@ -28,6 +28,13 @@ pub enum DepthPrecision {
 }
 
 impl DepthPrecision {
+    pub fn bits(self) -> u8 {
+        match self {
+            DepthPrecision::Bits8 => 8,
+            DepthPrecision::Bits16 => 16,
+        }
+    }
+
     /// The largest stored code; codes 1..=max carry depth, 0 is a hole.
     pub fn max_code(self) -> u32 {
         match self {
@@ -234,6 +241,22 @@ impl FromStr for DepthHeuristic {
     }
 }
 
+/// How a frame's depth range and bits were chosen (`--depth-range content`, `--depth-bits
+/// auto`): reported with the frame, so a user sees what `auto` did and why.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DepthChoice {
+    /// Window-z spans of the volume's box and of the depths the frame holds.
+    pub box_span: f64,
+    pub content_span: f64,
+    pub bits: u8,
+    /// The largest eye-space distance between neighbouring 8-bit codes over the content (on the
+    /// view axis, at its far end), in object units.
+    pub step8: f64,
+    /// What it was compared with: the ray caster's step, in object units.
+    pub max_step: f64,
+    pub why: String,
+}
+
 /// A 2.5D frame: what the render server sends and the display client warps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Frame25D {
@@ -257,6 +280,76 @@ pub struct Frame25D {
 }
 
 impl Frame25D {
+    /// Re-quantizes a frame rendered with 16-bit codes over its box's depth range into the range
+    /// its depths span. With `precision` `None` (auto) it keeps 8 bits when neighbouring 8-bit
+    /// codes lie no further apart in eye space than `max_step` (the ray caster's step: its depth
+    /// is known to a step, so finer codes add nothing), else 16. Holes stay holes; a frame of
+    /// holes only keeps its range.
+    pub fn fit_depth_range(&mut self, precision: Option<DepthPrecision>, max_step: f64) -> DepthChoice {
+        let old = self.depth_range;
+        let codes = (0..self.pixel_count()).map(|i| self.depth.code(i)).filter(|&c| c != 0);
+        let (lo, hi) = codes.fold((u16::MAX, 0u16), |(lo, hi), c| (lo.min(c), hi.max(c)));
+        let src = self.depth.precision();
+        let box_span = old.far - old.near;
+        if hi == 0 {
+            let bits = precision.unwrap_or(DepthPrecision::Bits8);
+            self.requantize(old, bits);
+            return DepthChoice {
+                box_span,
+                content_span: 0.0,
+                bits: bits.bits(),
+                step8: 0.0,
+                max_step,
+                why: "no depth in this frame".into(),
+            };
+        }
+        let z = |c: u16| old.window_z(src.dequantize(c).unwrap_or(0.0));
+        // Half a source code of slack each side, so the extremes survive the rounding.
+        let half = box_span / src.steps() / 2.0;
+        let range = DepthRange { near: (z(lo) - half).max(old.near), far: (z(hi) + half).min(old.far) };
+        let step8 = self.eye_step(&range, DepthPrecision::Bits8);
+        let (bits, why) = match precision {
+            Some(p) => (p, format!("{} bits as asked", p.bits())),
+            None if step8 <= max_step => (
+                DepthPrecision::Bits8,
+                format!("8 bits: neighbouring codes are {step8:.2e} apart at most, within the ray step {max_step:.2e}"),
+            ),
+            None => (
+                DepthPrecision::Bits16,
+                format!("16 bits: 8-bit codes would be {step8:.2e} apart, more than the ray step {max_step:.2e}"),
+            ),
+        };
+        let content_span = range.far - range.near;
+        self.requantize(range, bits);
+        DepthChoice { box_span, content_span, bits: bits.bits(), step8, max_step, why }
+    }
+
+    fn requantize(&mut self, range: DepthRange, to: DepthPrecision) {
+        let (old, src) = (self.depth_range, self.depth.precision());
+        let mut out = DepthBuffer::new(to, self.pixel_count());
+        for i in 0..self.pixel_count() {
+            if let Some(d) = src.dequantize(self.depth.code(i)) {
+                out.set_code(i, to.quantize(range.normalize(old.window_z(d))));
+            }
+        }
+        self.depth = out;
+        self.depth_range = range;
+    }
+
+    /// The eye-space distance between the last two codes of `range` at `precision`, on the view
+    /// axis: where window z is coarsest in depth.
+    fn eye_step(&self, range: &DepthRange, precision: DepthPrecision) -> f64 {
+        let inv = self.proj.inverse();
+        let eye_z = |z: f64| {
+            let p = inv * glam::DVec4::new(0.0, 0.0, z, 1.0);
+            (p.z / p.w).abs()
+        };
+        let dz = (range.far - range.near) / precision.steps();
+        // Eye space is the model-view's: measure in object units through its scale.
+        let scale = self.view.x_axis.truncate().length().max(1e-12);
+        (eye_z(range.far) - eye_z(range.far - dz)).abs() / scale
+    }
+
     /// An empty frame (all holes, transparent black) for a camera.
     pub fn empty(camera: &Camera, precision: DepthPrecision, depth_range: DepthRange) -> Self {
         let (w, h) = (camera.viewport.width(), camera.viewport.height());
@@ -350,6 +443,70 @@ impl Frame25D {
 
 #[cfg(test)]
 mod tests {
+
+    /// A frame whose depths fill a fifth of its box's window-z span, at 16 bits.
+    fn narrow_frame() -> (Frame25D, Vec<Option<f64>>) {
+        let cam = Camera::orbit(1.0, 20.0, 10.0, 0.0, 1.0, 45.0, Viewport::new(64, 8));
+        let range = DepthRange { near: 0.2, far: 0.9 };
+        let mut f = Frame25D::empty(&cam, DepthPrecision::Bits16, range);
+        let mut truth = Vec::new();
+        for i in 0..f.pixel_count() {
+            // Every 7th pixel a hole; the rest spread over window z 0.5 to 0.64.
+            let z = (i % 7 != 0).then(|| 0.5 + 0.14 * (i as f64 * 0.618).fract());
+            if let Some(z) = z {
+                f.depth.set_code(i, DepthPrecision::Bits16.quantize(range.normalize(z)));
+            }
+            truth.push(z);
+        }
+        (f, truth)
+    }
+
+    fn worst_error(f: &Frame25D, truth: &[Option<f64>]) -> f64 {
+        truth.iter().enumerate().map(|(i, z)| z.map_or(0.0, |z| (f.window_z(i).unwrap() - z).abs())).fold(0.0, f64::max)
+    }
+
+    /// Fitted to its content, 8 bits go further: the worst window-z error is half an 8-bit step
+    /// of the content's span (plus the 16-bit source's half step), five times finer than over
+    /// the box. Holes stay holes.
+    #[test]
+    fn a_content_range_makes_8_bits_finer_and_keeps_holes() {
+        let (f, truth) = narrow_frame();
+        let mut boxed = f.clone();
+        boxed.requantize(boxed.depth_range, DepthPrecision::Bits8);
+        let mut fitted = f.clone();
+        let c = fitted.fit_depth_range(Some(DepthPrecision::Bits8), 1.0);
+        assert_eq!(c.bits, 8);
+        assert!((c.content_span - 0.14).abs() < 1e-3 && (c.box_span - 0.7).abs() < 1e-12, "{c:?}");
+        let src_half = 0.7 / 65534.0 / 2.0;
+        let bound = c.content_span / 254.0 / 2.0 + 2.0 * src_half;
+        let (e_fit, e_box) = (worst_error(&fitted, &truth), worst_error(&boxed, &truth));
+        assert!(e_fit <= bound, "fitted error {e_fit:e} over its bound {bound:e}");
+        assert!(e_fit * 4.0 < e_box, "fitted {e_fit:e} against box {e_box:e}");
+        for (i, z) in truth.iter().enumerate() {
+            assert_eq!(fitted.depth.is_hole(i), z.is_none(), "pixel {i}");
+        }
+    }
+
+    /// `auto` keeps 8 bits when neighbouring codes are within the ray step, and takes 16 when
+    /// they are not; a frame of holes only keeps its range.
+    #[test]
+    fn auto_depth_bits_follow_the_step() {
+        let (f, _) = narrow_frame();
+        let mut coarse = f.clone();
+        let c = coarse.fit_depth_range(None, 1.0);
+        assert_eq!((c.bits, coarse.depth.precision()), (8, DepthPrecision::Bits8), "{c:?}");
+        let mut fine = f.clone();
+        let c = fine.fit_depth_range(None, c.step8 / 2.0);
+        assert_eq!((c.bits, fine.depth.precision()), (16, DepthPrecision::Bits16), "{c:?}");
+        assert!(c.why.starts_with("16 bits"));
+        let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(4, 4));
+        let range = DepthRange { near: 0.3, far: 0.6 };
+        let mut empty = Frame25D::empty(&cam, DepthPrecision::Bits16, range);
+        let c = empty.fit_depth_range(None, 1.0);
+        assert_eq!((empty.depth_range, c.content_span), (range, 0.0));
+        assert!((0..16).all(|i| empty.depth.is_hole(i)));
+    }
+
     use super::*;
 
     #[test]

@@ -54,6 +54,52 @@ pub enum InterpArg {
     Trilinear,
 }
 
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthBitsArg {
+    #[value(name = "8")]
+    B8,
+    #[value(name = "16")]
+    B16,
+    Auto,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthRangeArg {
+    Box,
+    Content,
+}
+
+/// How depth is quantized.
+#[derive(Args, Clone, Debug)]
+pub struct DepthArgs {
+    /// Bits per depth sample: 8, 16, or auto (per frame: 8 where neighbouring codes lie within
+    /// a ray step of each other over the visible depth range, else 16; implies
+    /// --depth-range content).
+    #[arg(long, value_enum, default_value = "8")]
+    pub depth_bits: DepthBitsArg,
+    /// The depth range codes are spread over: the volume's box, or the depths the frame holds.
+    #[arg(long, value_enum, default_value = "box")]
+    pub depth_range: DepthRangeArg,
+}
+
+impl DepthArgs {
+    pub fn apply(&self, s: RenderSettings) -> RenderSettings {
+        RenderSettings {
+            depth_precision: if self.depth_bits == DepthBitsArg::B16 {
+                DepthPrecision::Bits16
+            } else {
+                DepthPrecision::Bits8
+            },
+            depth_bits_auto: self.depth_bits == DepthBitsArg::Auto,
+            depth_range: match self.depth_range {
+                DepthRangeArg::Box => render_backend::DepthRangeMode::Box,
+                DepthRangeArg::Content => render_backend::DepthRangeMode::Content,
+            },
+            ..s
+        }
+    }
+}
+
 /// How rays are cast.
 #[derive(Args, Clone, Debug)]
 pub struct RayArgs {
@@ -72,9 +118,8 @@ pub struct RayArgs {
     /// Blinn–Phong shading from central-difference gradients.
     #[arg(long)]
     pub shading: bool,
-    /// Bits per depth sample.
-    #[arg(long, default_value_t = 8)]
-    pub depth_bits: u8,
+    #[command(flatten)]
+    pub depth: DepthArgs,
     /// Accumulated opacity at which a ray stops (front-to-back).
     #[arg(long, default_value_t = 0.99)]
     pub early_termination: f32,
@@ -96,7 +141,6 @@ impl RayArgs {
             "--early-termination {} must be in (0, 1]",
             self.early_termination
         );
-        anyhow::ensure!(matches!(self.depth_bits, 8 | 16), "--depth-bits {} must be 8 or 16", self.depth_bits);
         let heuristic: DepthHeuristic = self.heuristic.parse().context("--heuristic")?;
         Ok(RenderSettings {
             interp: match self.interp {
@@ -112,9 +156,8 @@ impl RayArgs {
             step_voxels: self.step,
             heuristic,
             early_termination: self.early_termination,
-            depth_precision: if self.depth_bits == 16 { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
             preintegrated: self.preintegrated,
-            ..RenderSettings::default()
+            ..self.depth.apply(RenderSettings::default())
         })
     }
 }

@@ -203,7 +203,12 @@ impl DisplayArgs {
 
     fn client_config(&self, endpoint: net::client::Endpoint) -> ClientConfig {
         let link = self.link();
-        ClientConfig { uplink: link, downlink: link, acks: self.rate_control == OnOff::On, ..ClientConfig::to(endpoint) }
+        ClientConfig {
+            uplink: link,
+            downlink: link,
+            acks: self.rate_control == OnOff::On,
+            ..ClientConfig::to(endpoint)
+        }
     }
 
     fn display_threads(&self) -> usize {
@@ -449,6 +454,9 @@ pub struct DemoArgs {
     /// --preintegrated`): a longer step without the wood-grain rings that move with the view.
     #[arg(long)]
     pub preintegrated: bool,
+    /// Depth on the servers (see `render --depth-bits`).
+    #[command(flatten)]
+    pub depth: super::common::DepthArgs,
     /// Colour on the wire: snap, raw or jpeg[:Q] (see `serve --color-codec`).
     #[arg(long, default_value = "snap", value_parser = super::common::parse_color_codec)]
     pub color_codec: super::common::ColorArg,
@@ -597,7 +605,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         shading: Some(Default::default()),
         step_voxels: a.step,
         preintegrated: a.preintegrated,
-        ..RenderSettings::default()
+        ..a.depth.apply(RenderSettings::default())
     };
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
     let truth =

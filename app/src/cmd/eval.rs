@@ -8,8 +8,7 @@ use crate::output::{markdown_table, median_p99, split_list, write_json};
 use crate::{machine, plot};
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use render_backend::raycast::Reference;
-use render_backend::RenderSettings;
+use render_backend::{BackendKind, RenderSettings, Renderer};
 use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
 use reprojection::reproject::{Method, Reprojector};
 use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
@@ -94,6 +93,9 @@ pub struct ReprojectArgs {
     /// Pre-integrated transfer functions, for the source frames and the ground truth alike.
     #[arg(long)]
     pub preintegrated: bool,
+    /// Depth of the source frames and the ground truth (see `render --depth-bits`).
+    #[command(flatten)]
+    pub depth: super::common::DepthArgs,
     /// The start view (eval reproject turns from it).
     #[command(flatten)]
     pub view: super::common::OrbitArgs,
@@ -155,23 +157,24 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         for tf_spec in split_list(&a.tf) {
             let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.view.max_volume_mb };
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
-            let cam =
-                |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
-            let render = |h: DepthHeuristic, yaw: f64| -> Frame25D {
-                let settings = RenderSettings {
-                    heuristic: h,
-                    step_voxels: a.step,
-                    preintegrated: a.preintegrated,
-                    ..RenderSettings::default()
-                };
-                let lut = settings.lut(&tf);
-                Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame
+            let radius = vol.bounding_radius();
+            let cam = |yaw: f64| Camera::orbit(radius, yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
+            let base = RenderSettings {
+                step_voxels: a.step,
+                preintegrated: a.preintegrated,
+                ..a.depth.apply(RenderSettings::default())
+            };
+            let vol = std::sync::Arc::new(vol);
+            let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
+            let render = |h: DepthHeuristic, yaw: f64| -> Result<Frame25D> {
+                let settings = RenderSettings { heuristic: h, ..base.clone() };
+                Ok(reference.render_with(&cam(yaw), &settings)?.frame)
             };
             // Ground-truth color and coverage do not depend on the heuristic.
             let truths: Vec<Frame25D> =
-                angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.view.yaw + ang)).collect();
+                angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.view.yaw + ang)).collect::<Result<_>>()?;
             for &h in &heuristics {
-                let src = render(h, a.view.yaw);
+                let src = render(h, a.view.yaw)?;
                 for &method in &methods {
                     for (ang, truth) in angles.iter().zip(&truths) {
                         let target = truth.camera();

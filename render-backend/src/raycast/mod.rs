@@ -85,6 +85,21 @@ pub struct RenderSettings {
     /// (see the module notes).
     #[serde(default)]
     pub preintegrated: bool,
+    /// Quantize depth over the box's depth range, or over the depths the frame holds
+    /// ([`Frame25D::fit_depth_range`]), so 8 bits go further.
+    #[serde(default)]
+    pub depth_range: DepthRangeMode,
+    /// Choose 8 or 16 bits per frame from the content's depth range and the step (implies the
+    /// content range); `depth_precision` is then ignored.
+    #[serde(default)]
+    pub depth_bits_auto: bool,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DepthRangeMode {
+    #[default]
+    Box,
+    Content,
 }
 
 impl Default for RenderSettings {
@@ -102,6 +117,8 @@ impl Default for RenderSettings {
             depth_precision: DepthPrecision::Bits8,
             lut_size: 4096,
             preintegrated: false,
+            depth_range: DepthRangeMode::Box,
+            depth_bits_auto: false,
         }
     }
 }
@@ -124,6 +141,11 @@ impl RenderSettings {
             lut.pairs = Some(crate::tf::PairTable::build(&lut, crate::tf::PAIR_TABLE_SIZE));
         }
         lut
+    }
+
+    /// Whether depth is fitted to the frame's content after rendering (at 16 bits first).
+    pub fn fits_depth(&self) -> bool {
+        self.depth_bits_auto || self.depth_range == DepthRangeMode::Content
     }
 
     /// Whether rays composite pre-integrated pieces (MIP has no segments).
@@ -173,6 +195,8 @@ impl RenderStats {
 pub struct RenderOutput {
     pub frame: Frame25D,
     pub stats: RenderStats,
+    /// How the depth range and bits were chosen, where they were fitted to the content.
+    pub depth_choice: Option<reprojection::DepthChoice>,
 }
 
 /// Slab test, robust to rays parallel to a face (no division by zero) and to origins on a face.
@@ -294,5 +318,5 @@ pub fn render_rays(
         frame.depth.set_code(i, q);
     }
     frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-    RenderOutput { frame, stats }
+    RenderOutput { frame, stats, depth_choice: None }
 }
