@@ -182,6 +182,7 @@ fn mono(ts: u64) -> RenderRequest {
         eyes: vec![EyeView { eye: Eye::Left, view: c.view, proj: c.proj, viewport: vp }],
         heuristic: DepthHeuristic::Entry,
         lighting: Default::default(),
+        acked: Vec::new(),
     }
 }
 

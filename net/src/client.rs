@@ -381,6 +381,42 @@ async fn managed(
     r
 }
 
+/// How long an ack may wait for a request to carry it before it goes alone.
+const ACK_DELAY: Duration = Duration::from_millis(50);
+
+/// Pairs arrived and not yet acknowledged, oldest first (at most `wire::MAX_ACKS`: older ones
+/// count as lost on the server, which is what they are to its window by then).
+#[derive(Default)]
+struct Acks(std::sync::Mutex<(Vec<u64>, Option<Instant>)>);
+
+impl Acks {
+    fn push(&self, ts: u64) {
+        if let Ok(mut a) = self.0.lock() {
+            if a.0.len() == wire::MAX_ACKS {
+                a.0.remove(0);
+            }
+            a.0.push(ts);
+            a.1.get_or_insert_with(Instant::now);
+        }
+    }
+
+    fn take(&self) -> Vec<u64> {
+        self.0
+            .lock()
+            .map(|mut a| {
+                a.1 = None;
+                std::mem::take(&mut a.0)
+            })
+            .unwrap_or_default()
+    }
+
+    /// The acks, when the oldest has waited `ACK_DELAY`.
+    fn take_stale(&self) -> Option<Vec<u64>> {
+        let stale = self.0.lock().ok()?.1.is_some_and(|t| t.elapsed() >= ACK_DELAY);
+        stale.then(|| self.take())
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn session(
     addr: SocketAddr,
@@ -437,14 +473,22 @@ async fn session(
     let (down_tx, mut down_rx) = link::link_shared::<Message>(links.down.clone(), 32, cfg.link_seed.wrapping_add(1));
     // No frame pair may be larger than the largest this session asked for could encode to.
     let pair_cap = AtomicU64::new(0);
+    let acks = Acks::default();
     let sender = async {
+        let mut ack_tick = tokio::time::interval(ACK_DELAY);
         loop {
             let m = tokio::select! {
                 r = pose.changed() => {
                     if r.is_err() { break }
-                    let Some(req) = pose.borrow_and_update().clone() else { continue };
+                    let Some(mut req) = pose.borrow_and_update().clone() else { continue };
                     pair_cap.fetch_max(largest_pair(&req) as u64, Ordering::Relaxed);
+                    req.acked = acks.take();
                     Message::new(Kind::RenderRequest, &req, Vec::new())
+                }
+                // Acks no request took for a while go alone (a display that stopped asking).
+                _ = ack_tick.tick() => {
+                    let Some(acked) = acks.take_stale() else { continue };
+                    Message::new(Kind::Ack, &wire::Ack { acked }, Vec::new())
                 }
                 r = tf.changed() => {
                     if r.is_err() { break }
@@ -486,17 +530,12 @@ async fn session(
             }
         }
     };
-    let ack_tx = up_tx.clone();
     let decoder = async {
         while let Some(m) = down_rx.recv().await {
             stats.bytes_arrived.fetch_add((m.header.len() + m.blobs.len()) as u64, Ordering::Relaxed);
-            // Arrived: say so before decoding, so the server's round trip is the link's.
+            // Arrived: noted before decoding, so the server's round trip is the link's.
             if let Some(h) = m.decode::<wire::FramePairHeader>().ok().filter(|_| cfg.acks) {
-                let ack = Message::new(Kind::Ack, &wire::Ack { timestamp_ns: h.timestamp_ns }, Vec::new());
-                let n = ack.header.len();
-                if ack_tx.send(ack, n).await.is_err() {
-                    return Ok(());
-                }
+                acks.push(h.timestamp_ns);
             }
             let newest = slot.latest().map(|p| p.timestamp_ns);
             let decoded = tokio::task::spawn_blocking(move || {

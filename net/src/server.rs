@@ -420,6 +420,19 @@ impl Rate {
     }
 }
 
+fn take_acks(acked: &[u64], rate: &Rate, stats: &ServerStats) -> Result<(), String> {
+    if acked.len() > wire::MAX_ACKS {
+        return Err(format!("{} acks in one message, more than {}", acked.len(), wire::MAX_ACKS));
+    }
+    let now = Instant::now();
+    let known = acked.iter().filter(|&&ts| rate.with(|r| r.on_ack(ts, now)) == Some(true)).count();
+    if known > 0 {
+        stats.pairs_acked.fetch_add(known as u64, Ordering::Relaxed);
+        rate.acked.notify_one();
+    }
+    Ok(())
+}
+
 #[derive(Clone, Copy)]
 struct Limits {
     max_viewport: u32,
@@ -455,6 +468,7 @@ async fn read_loop(
             Kind::RenderRequest => {
                 let req: RenderRequest = m.decode().map_err(|e| e.to_string())?;
                 validate(&req, limits.max_viewport)?;
+                take_acks(&req.acked, &rate, &stats)?;
                 // The merging of thesis Fig. 6.7: a newer request replaces one not yet taken.
                 pending.fetch_add(1, Ordering::Relaxed);
                 req_tx.send_replace(Some(req));
@@ -482,10 +496,7 @@ async fn read_loop(
             }
             Kind::Ack => {
                 let ack: Ack = m.decode().map_err(|e| e.to_string())?;
-                if rate.with(|r| r.on_ack(ack.timestamp_ns, Instant::now())) == Some(true) {
-                    stats.pairs_acked.fetch_add(1, Ordering::Relaxed);
-                    rate.acked.notify_one();
-                }
+                take_acks(&ack.acked, &rate, &stats)?;
             }
             Kind::Bye => return Ok(()),
             other => return Err(format!("unexpected {other:?} from a client")),

@@ -80,10 +80,11 @@ pub struct Hello {
     pub acks: bool,
 }
 
-/// A frame pair arrived at the client: the pair's timestamp.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// Pairs arrived at the client (their timestamps, at most [`MAX_ACKS`]), sent alone only when
+/// no request has carried them for a while ([`RenderRequest::acked`] usually does).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Ack {
-    pub timestamp_ns: u64,
+    pub acked: Vec<u64>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -171,7 +172,15 @@ pub struct RenderRequest {
     /// Lit color, or unlit color and normals for the display to light (deferred shading).
     #[serde(default)]
     pub lighting: reprojection::Lighting,
+    /// Rate control ([`crate::rate`]): timestamps of the pairs that arrived since the last
+    /// request, at most [`MAX_ACKS`]. Acks ride on requests, which go out every vsync anyway,
+    /// so they add no messages to the uplink.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub acked: Vec<u64>,
 }
+
+/// Acks one request may carry.
+pub const MAX_ACKS: usize = 64;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ColorCodec {

@@ -47,6 +47,7 @@ fn stereo_at(ts: u64, size: u32, dist: f64) -> RenderRequest {
         eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
         heuristic: DepthHeuristic::Entry,
         lighting: Default::default(),
+        acked: Vec::new(),
     }
 }
 

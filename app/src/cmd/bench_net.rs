@@ -297,6 +297,7 @@ pub fn stereo_request(ts: u64, radius: f64, yaw: f64, vp: Viewport) -> RenderReq
         eyes: vec![eye(-1.0, Eye::Left), eye(1.0, Eye::Right)],
         heuristic: DepthHeuristic::RelativeThreshold,
         lighting: Default::default(),
+        acked: Vec::new(),
     }
 }
 

@@ -207,6 +207,7 @@ mod seeds {
             eyes: vec![eye],
             heuristic: reprojection::DepthHeuristic::Entry,
             lighting: reprojection::Lighting::Display,
+            acked: Vec::new(),
         };
         put("wire", "request", &Message::new(Kind::RenderRequest, &req, vec![]).to_bytes());
         let r = render_backend::Renderer::new(

@@ -147,6 +147,7 @@ impl<'c> Session<'c> {
             eyes,
             heuristic: self.heuristic,
             lighting: self.lighting,
+            acked: Vec::new(),
         };
         match (self.clients.as_slice(), cams) {
             ([one], [c]) => one.request(req(vec![view(Eye::Mono, c)])),
