@@ -13,7 +13,7 @@
 //! u8  kind     1 Hello, 2 Welcome, 3 SelectScene, 4 SetTransferFunction, 5 RenderRequest,
 //!              6 FramePair, 7 Error, 8 Bye, 9 Status, 10 StatusReply,
 //!              11 Assign, 12 Queued, 13 Assigned, 14 Lost (these four: the manager),
-//!              15 Ack (rate control)
+//!              15 Ack (rate control: acks usually ride on RenderRequest.acked)
 //! u32 hlen     length of the JSON header
 //! [hlen]       the header: the serde JSON of the message's struct in [`wire`]
 //! [..]         binary blobs the header describes (FramePair only: per eye, color then depth,

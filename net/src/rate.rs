@@ -1,7 +1,8 @@
 //! Rate control: the server renders only what the link delivers, and shrinks pairs to fit a bit
 //! budget.
 //!
-//! The client acknowledges each pair when it arrives (`Kind::Ack`). From the acks the server
+//! The client acknowledges each pair when it arrives, on its next request
+//! (`RenderRequest::acked`), or alone (`Kind::Ack`) when no request comes for a while. From the acks the server
 //! knows how many pairs are in flight, the rate they are delivered at, and the round trip of an
 //! unqueued pair (the smallest seen recently). It renders a new pair only while fewer than
 //! `window` are in flight:
