@@ -2,9 +2,9 @@
 //! budget.
 //!
 //! The client acknowledges each pair when it arrives, on its next request
-//! (`RenderRequest::acked`), or alone (`Kind::Ack`) when no request comes for a while. From the acks the server
-//! knows how many pairs are in flight, the rate they are delivered at, and the round trip of an
-//! unqueued pair (the smallest seen recently). It renders a new pair only while fewer than
+//! (`RenderRequest::acked`), or alone (`Kind::Ack`) when no request comes for a while. From the
+//! acks the server knows how many pairs are in flight, the rate they are delivered at, and the
+//! round trip of an unqueued pair (the smallest seen recently). It renders a new pair only while fewer than
 //! `window` are in flight:
 //!
 //! window = ⌈delivered pairs/s × min round trip × 1.25⌉ + 1, capped at [`MAX_WINDOW`],
@@ -114,6 +114,9 @@ pub struct RateControl {
     srtt: Option<Duration>,
     /// Until the link first queues.
     startup: bool,
+    /// When the window last held a render back, and when the last ack came.
+    blocked_at: Option<Instant>,
+    last_ack: Option<Instant>,
     /// The pacer: when the link (at `max_mbit`) is free for the next pair.
     free_at: Instant,
 }
@@ -135,6 +138,8 @@ impl RateControl {
             pair_bytes: None,
             srtt: None,
             startup: true,
+            blocked_at: None,
+            last_ack: None,
             free_at: now,
         }
     }
@@ -174,17 +179,25 @@ impl RateControl {
     /// Whether another pair may be rendered now.
     pub fn may_render(&mut self, now: Instant) -> bool {
         self.expire(now);
-        self.in_flight.len() < self.window(now)
+        let ok = self.in_flight.len() < self.window(now);
+        if !ok {
+            self.blocked_at = Some(now);
+        }
+        ok
     }
 
-    /// Whether the link is the limit: pairs queue on it, so recent round trips run over the
-    /// unqueued one (by 20 % and 5 ms, well above jitter-free noise). A renderer slower than the
-    /// link leaves no queue.
+    /// Whether the link is the limit: the window held a render back within the last second,
+    /// and pairs queue on the link, so recent round trips run over the unqueued one (by 20 % and
+    /// 5 ms). Either alone misleads: a full window at the bandwidth-delay product is normal, and
+    /// round trips also grow when the client, sharing cores with an in-process server, is slow
+    /// to read (a renderer slower than the link never fills the window).
     pub fn link_limited(&self) -> bool {
-        match (self.srtt, self.min_rtt()) {
+        let held = self.blocked_at.is_some_and(|t| self.last_ack.is_some_and(|a| a.duration_since(t) < RATE_SPAN));
+        let queued = match (self.srtt, self.min_rtt()) {
             (Some(s), Some(m)) => s > m.mul_f64(1.2) + Duration::from_millis(5),
             _ => false,
-        }
+        };
+        held && queued
     }
 
     /// How long to wait before sending `bytes` so the rate stays within `max_mbit`.
@@ -214,6 +227,7 @@ impl RateControl {
         self.srtt = Some(self.srtt.map_or(rtt, |m| m.mul_f64(0.8) + rtt.mul_f64(0.2)));
         self.rtts.push_back((now, rtt));
         self.acked.push_back((now, s.bytes));
+        self.last_ack = Some(now);
         self.expire(now);
         self.startup &= !self.link_limited();
         true
