@@ -194,7 +194,9 @@ async fn malformed_clients_are_cut_off_alone() {
     let _ = wire::read_message(&mut t).await.unwrap();
     t.write_all(&[0xe8, 0x03, 0, 0, 5, 1, 2, 3, 4, 5]).await.unwrap();
     drop(t);
-    wait_until("the truncated client to be dropped", 5, || {
+    // A hang guard, not a time limit: under CI load (the rate-control test renders beside it)
+    // 5 s was once not enough for the session to be reaped.
+    wait_until("the truncated client to be dropped", 20, || {
         srv.stats().clients_dropped.load(Ordering::Relaxed) > dropped
     })
     .await;
