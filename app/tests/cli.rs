@@ -326,6 +326,17 @@ fn bench_codec_and_link_print_tables_and_json() {
     assert!(runs.iter().any(|r| r["rate_control"] == true && r["rate"]["window"].as_u64().is_some()));
 }
 
+/// `bench manager` prints the hand-over figures the resources tests no longer time: one per
+/// round, as markdown and JSON.
+#[test]
+fn bench_manager_prints_hand_over_figures() {
+    let dir = scratch("bench-manager");
+    let v = voxwarp_json(&["bench", "manager", "--servers", "1", "--rounds", "2"], &dir.join("m.json"));
+    assert_eq!(v["handover_ms"].as_array().unwrap().len(), 2, "{v}");
+    assert_eq!(v["first_served_ms"].as_array().unwrap().len(), 1, "{v}");
+    assert!(v["handover_ms_p50"].as_f64().unwrap() > 0.0, "{v}");
+}
+
 /// Under a capped link and `--max-mbit`, the display keeps its vsync clock: the 135 vsyncs of
 /// 1.5 s at 90 Hz all come, most of them displayed, while the server trades quality for rate.
 #[test]

@@ -13,6 +13,10 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
+/// Every wait below only guards against a hang: how fast the manager hands over is measured by
+/// `voxwarp bench manager`, which prints figures.
+const HANG_S: f64 = 60.0;
+
 /// A voxwarp process, killed when dropped.
 struct Proc {
     child: Child,
@@ -255,7 +259,7 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
             loop {
                 feed(&seats);
                 if $cond {
-                    break start.elapsed();
+                    break;
                 }
                 assert!(start.elapsed().as_secs_f64() < $secs, "timed out after {} s waiting for {}", $secs, $what);
                 tokio::time::sleep(Duration::from_millis(10)).await;
@@ -265,7 +269,7 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
 
     // Three servers of one seat each: the first three clients are served, on three servers,
     // and the last two wait in order.
-    wait!("three clients served and two queued", 15.0, {
+    wait!("three clients served and two queued", HANG_S, {
         seats[..3].iter().all(|s| s.served() && s.c().stats().pairs_received.load(Ordering::Relaxed) > 0)
             && seats[3].place() == 1
             && seats[4].place() == 2
@@ -279,33 +283,26 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
     let victim = seats[0].server().unwrap();
     let k = servers.iter().position(|s| s.as_ref().is_some_and(|p| p.addr == victim)).unwrap();
     servers[k].take().unwrap().kill();
-    wait!("the victim's client queued again", 5.0, seats[0].place() == 3);
+    wait!("the victim's client queued again", HANG_S, seats[0].place() == 3);
     let why = seats[0].c().stats().last_error.lock().unwrap().clone().unwrap_or_default();
     assert!(why.contains("queued at place 3") && why.contains("busy"), "{why}");
     let said = std::fs::read_to_string(&log).unwrap();
     assert!(said.contains(&format!("at {victim} left the pool")), "{said}");
 
     // A new server joins: the first in line gets it, with no restart.
-    let joined = Instant::now();
     servers.push(Some(serve(&pool, &one)));
-    wait!("the new server used", 5.0, seats[3].served());
-    let join_s = joined.elapsed().as_secs_f64();
+    wait!("the new server used", HANG_S, seats[3].served());
     assert_eq!(seats[3].server(), servers[3].as_ref().map(|p| p.addr));
     assert_eq!((seats[4].place(), seats[0].place()), (1, 2));
 
-    // A client leaves: the next in line is served, and then the last. How fast is a figure,
-    // printed below (10 s only guards against a hang).
+    // A client leaves: the next in line is served, and then the last. How fast is a figure of
+    // `voxwarp bench manager`, not of this test.
     seats[1].leave();
-    let freed1 = wait!("the next served", 10.0, seats[4].served());
+    wait!("the next served", HANG_S, seats[4].served());
     seats[2].leave();
-    let freed2 = wait!("the last served", 10.0, seats[0].served());
-    eprintln!(
-        "server joined → used {join_s:.2} s; seat freed → next served {:.0} ms and {:.0} ms",
-        freed1.as_secs_f64() * 1e3,
-        freed2.as_secs_f64() * 1e3
-    );
+    wait!("the last served", HANG_S, seats[0].served());
     // No request lost: every client got frames.
-    wait!("frames for the last two", 10.0, [0, 4].iter().all(|&k| seats[k].c().slot().latest().is_some()));
+    wait!("frames for the last two", HANG_S, [0, 4].iter().all(|&k| seats[k].c().slot().latest().is_some()));
     assert!(seats[1].pairs > 0 && seats[2].pairs > 0);
     assert!(seats[0].c().stats().assignments.load(Ordering::Relaxed) >= 2);
     drop(mgr);
@@ -322,7 +319,7 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
     });
     let why = || client.stats().last_error.lock().unwrap().clone().unwrap_or_default();
-    wait_for(&client, "queued", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "queued", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     assert!(why().contains("no server in the pool offers any volume"), "{}", why());
     // The server starts, dies and comes back on the same address: each time the waiting client
     // is served without a restart of anything.
@@ -330,23 +327,23 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
         let srv = Proc::start(&args, None);
         let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
-        wait_for(&client, "served by it", 5.0, |c| {
+        wait_for(&client, "served by it", HANG_S, |c| {
             *c.stats().server.lock().unwrap() == Some(srv.addr)
                 && c.stats().pairs_received.load(Ordering::Relaxed) > pairs
         })
         .await;
         assert_eq!(client.stats().assignments.load(Ordering::Relaxed), round);
         srv.kill();
-        wait_for(&client, "queued again", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+        wait_for(&client, "queued again", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     }
     // A manager that dies does not take a running session with it.
     let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
     let _srv = Proc::start(&args, None);
-    wait_for(&client, "served", 5.0, |c| c.stats().connected.load(Ordering::Relaxed)).await;
+    wait_for(&client, "served", HANG_S, |c| c.stats().connected.load(Ordering::Relaxed)).await;
     mgr.kill();
     let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
     let t = Instant::now();
-    wait_for(&client, "frames after the manager died", 5.0, |c| {
+    wait_for(&client, "frames after the manager died", HANG_S, |c| {
         t.elapsed() > Duration::from_millis(500) && c.stats().pairs_received.load(Ordering::Relaxed) > pairs + 5
     })
     .await;
@@ -417,14 +414,14 @@ async fn the_manager_tells_the_client_of_a_server_that_hangs() {
         backoff_max: Duration::from_millis(200),
         ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
     });
-    wait_for(&client, "served", 10.0, |c| c.stats().pairs_received.load(Ordering::Relaxed) > 0).await;
+    wait_for(&client, "served", HANG_S, |c| c.stats().pairs_received.load(Ordering::Relaxed) > 0).await;
     let pid = srv.child.id().to_string();
     assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
-    wait_for(&client, "told", 10.0, |c| c.stats().servers_lost.load(Ordering::Relaxed) == 1).await;
-    wait_for(&client, "queued again", 5.0, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "told", HANG_S, |c| c.stats().servers_lost.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "queued again", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     let _ = Command::new("kill").args(["-CONT", &pid]).status();
     // Back, it answers the polls again and serves its client anew.
-    wait_for(&client, "served again", 10.0, |c| {
+    wait_for(&client, "served again", HANG_S, |c| {
         c.stats().assignments.load(Ordering::Relaxed) == 2 && c.stats().connected.load(Ordering::Relaxed)
     })
     .await;

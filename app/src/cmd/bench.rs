@@ -25,6 +25,8 @@ pub enum Bench {
     Link(super::bench_net::LinkArgs),
     /// Reprojection time per eye and frame size.
     Reproject(ReprojectArgs),
+    /// How fast the resource manager hands a freed seat to the next client in line.
+    Manager(super::bench_net::ManagerArgs),
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -68,6 +70,7 @@ pub fn run(b: Bench) -> Result<()> {
         Bench::Render(a) => super::bench_render::run(a),
         Bench::Codec(a) => super::bench_net::codec(a),
         Bench::Link(a) => super::bench_net::link(a),
+        Bench::Manager(a) => super::bench_net::manager(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

@@ -497,3 +497,133 @@ pub fn link(a: LinkArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct ManagerArgs {
+    /// In-process servers, one seat each.
+    #[arg(long, default_value_t = 2)]
+    pub servers: usize,
+    /// Seat hand-overs measured: a served client leaves, a queued one takes its seat.
+    #[arg(long, default_value_t = 8)]
+    pub rounds: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(serde::Serialize)]
+struct ManagerReport {
+    servers: usize,
+    /// Manager connect → first frame pair, per first client (ms).
+    first_served_ms: Vec<f64>,
+    /// A served client leaves → the next in line has its first pair (ms).
+    handover_ms: Vec<f64>,
+    handover_ms_p50: f64,
+    handover_ms_max: f64,
+    machine: machine::Machine,
+    version: &'static str,
+}
+
+/// `voxwarp bench manager`: how fast the resource manager hands out seats. Servers and the
+/// manager run in this process on loopback (no mDNS); the manager polls at its default 250 ms.
+pub fn manager(a: ManagerArgs) -> Result<()> {
+    anyhow::ensure!(
+        (1..=16).contains(&a.servers) && (1..=100).contains(&a.rounds),
+        "--servers 1..=16, --rounds 1..=100"
+    );
+    let vp = Viewport::new(64, 64);
+    let catalog = Arc::new(VolumeCatalog::new(
+        vec!["builtin:sphere:24".into()],
+        None,
+        "iso".into(),
+        RenderSettings::default(),
+        BackendKind::Cpu(CpuConfig::default()),
+    ));
+    let rt = tokio::runtime::Runtime::new()?;
+    let report = rt.block_on(async {
+        let mut servers = Vec::new();
+        for _ in 0..a.servers {
+            let cfg = ServerConfig { bind: "127.0.0.1:0".parse()?, max_clients: 1, ..ServerConfig::default() };
+            servers.push(Server::start(cfg, catalog.clone()).await?);
+        }
+        let mgr = net::manager::Manager::start(net::manager::ManagerConfig {
+            bind: "127.0.0.1:0".parse()?,
+            servers: servers.iter().map(|s| s.local_addr()).collect(),
+            pool: None,
+            ..Default::default()
+        })
+        .await?;
+        let endpoint = net::client::Endpoint::Manager { addr: mgr.local_addr(), backend: None };
+        let spawn = || Client::spawn(ClientConfig::to(endpoint.clone()));
+        let served = |c: &Client| c.stats().pairs_received.load(Ordering::Relaxed) > 0;
+        let ask = |cs: &[Client], k: &mut u64| {
+            for c in cs {
+                *k += 1;
+                c.request(stereo_request(c.now_ns(), 0.87, *k as f64, vp));
+            }
+        };
+        // Waits until `done`, asking every 2 ms (the figures' resolution); 60 s guards a hang.
+        async fn until(
+            cs: &[Client],
+            k: &mut u64,
+            ask: &dyn Fn(&[Client], &mut u64),
+            done: &dyn Fn(&[Client]) -> bool,
+        ) -> Result<f64> {
+            let t = Instant::now();
+            while !done(cs) {
+                anyhow::ensure!(t.elapsed() < Duration::from_secs(60), "no hand-over within 60 s");
+                ask(cs, k);
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        }
+        let mut k = 0u64;
+        let mut first_served_ms = Vec::new();
+        let mut clients: Vec<Client> = Vec::new();
+        for _ in 0..a.servers {
+            clients.push(spawn());
+            let n = clients.len();
+            first_served_ms.push(until(&clients, &mut k, &ask, &|cs: &[Client]| served(&cs[n - 1])).await?);
+        }
+        let mut handover_ms = Vec::new();
+        for _ in 0..a.rounds {
+            // One waits in line, then the oldest served client leaves.
+            clients.push(spawn());
+            let n = clients.len();
+            until(&clients, &mut k, &ask, &|cs: &[Client]| {
+                cs[n - 1].stats().queue_position.load(Ordering::Relaxed) == 1
+            })
+            .await?;
+            drop(clients.remove(0));
+            handover_ms.push(until(&clients, &mut k, &ask, &|cs: &[Client]| served(&cs[cs.len() - 1])).await?);
+        }
+        drop(clients);
+        for s in servers {
+            s.shutdown().await;
+        }
+        let mut sorted = handover_ms.clone();
+        anyhow::Ok(ManagerReport {
+            servers: a.servers,
+            first_served_ms,
+            handover_ms_p50: median_p99(&mut sorted).0,
+            handover_ms_max: handover_ms.iter().copied().fold(0.0, f64::max),
+            handover_ms,
+            machine: machine::machine(),
+            version: machine::VERSION,
+        })
+    })?;
+    println!("## Resource manager: seat hand-over ({} one-seat servers, loopback)\n", report.servers);
+    let fmt = |v: &[f64]| v.iter().map(|x| format!("{x:.0}")).collect::<Vec<_>>().join(", ");
+    let rows = vec![
+        vec!["connect → first pair (ms), per server".into(), fmt(&report.first_served_ms)],
+        vec!["seat freed → next in line served (ms)".into(), fmt(&report.handover_ms)],
+        vec![
+            "hand-over p50 / max (ms)".into(),
+            format!("{:.0} / {:.0}", report.handover_ms_p50, report.handover_ms_max),
+        ],
+    ];
+    println!("{}", markdown_table(&["", "figures"], &rows));
+    if let Some(p) = &a.json {
+        crate::output::write_serialized(p, &report)?;
+    }
+    Ok(())
+}
