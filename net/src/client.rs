@@ -165,6 +165,8 @@ pub enum SessionError {
     Normals(usize),
     #[error("eye {eye}: the rectangle {rect:?} is outside its {width}x{height} frame")]
     Crop { eye: usize, rect: crate::crop::Rect, width: u32, height: u32 },
+    #[error("eye {eye}: {error}")]
+    Layers { eye: usize, error: reprojection::LayerError },
 }
 
 /// Why a client has no session, in terms a user can act on.
@@ -579,10 +581,11 @@ async fn session(
 const PAIR_SLACK: usize = 1 << 20;
 
 /// The largest FramePair that answers `req`: per pixel at most 4 bytes of color, 2 of depth and
-/// 4 of normals, each grown by snap's worst case (n + n/6 + 32), under `PAIR_SLACK` for the rest.
+/// 4 of normals, and per layer 4 of color and 2 + 2 of depth, each grown by snap's worst case
+/// (n + n/6 + 32), under `PAIR_SLACK` for the rest.
 fn largest_pair(req: &RenderRequest) -> usize {
     let px: f64 = req.eyes.iter().map(|e| e.viewport.w.max(0.0) * e.viewport.h.max(0.0)).sum();
-    (px.min(1e9) as usize) * 12 + PAIR_SLACK
+    (px.min(1e9) as usize) * (12 + 10 * reprojection::MAX_LAYERS) + PAIR_SLACK
 }
 
 /// Decodes a FramePair message into frames.
@@ -619,8 +622,21 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
                 return Err(SessionError::Crop { eye: k, rect: r, width: e.width, height: e.height });
             }
         }
+        // Before any layer is decoded: a forged count allocates nothing.
+        if e.layers.len() > reprojection::MAX_LAYERS {
+            return Err(SessionError::Layers { eye: k, error: reprojection::LayerError::TooMany(e.layers.len()) });
+        }
     }
-    let want: usize = h.eyes.iter().map(|e| e.color_len as usize + e.depth_len as usize + e.normal_len as usize).sum();
+    let want: usize = h
+        .eyes
+        .iter()
+        .map(|e| {
+            e.color_len as usize
+                + e.depth_len as usize
+                + e.normal_len as usize
+                + e.layers.iter().map(|l| l.len()).sum::<usize>()
+        })
+        .sum();
     if want != m.blobs.len() {
         return Err(SessionError::BlobSize { want, got: m.blobs.len() });
     }
@@ -633,6 +649,15 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         at += e.depth_len as usize;
         let normals = &m.blobs[at..at + e.normal_len as usize];
         at += e.normal_len as usize;
+        let mut layer_blobs = Vec::new();
+        for l in &e.layers {
+            let mut take = |n: u32| {
+                let b = &m.blobs[at..at + n as usize];
+                at += n as usize;
+                b
+            };
+            layer_blobs.push((take(l.color_len), take(l.front_len), take(l.back_len)));
+        }
         // The blobs hold the rectangle sent: the whole frame, or the crop.
         let r = e.crop.unwrap_or(crate::crop::Rect { x: 0, y: 0, w: e.width, h: e.height });
         let (bw, bh) = (r.w.max(1), r.h.max(1));
@@ -650,7 +675,24 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             Some(r) => crate::crop::place(e.width, e.height, r, &color, &depth, oct.as_deref()),
         };
         let normals = e.shading.zip(oct).map(|(shading, oct)| reprojection::Normals { shading, oct });
-        eyes.push(Frame25D {
+        let mut layers = Vec::new();
+        for (c, front, back) in layer_blobs {
+            let l = if r.area() == 0 {
+                reprojection::Layer::new(e.precision, 0)
+            } else {
+                reprojection::Layer {
+                    color: codec::decode_color(c, bw, bh, e.color_codec)?,
+                    front: codec::decode_depth(front, bw, bh, e.precision, e.depth_codec)?,
+                    back: codec::decode_depth(back, bw, bh, e.precision, e.depth_codec)?,
+                }
+            };
+            layers.push(match e.crop {
+                None => l,
+                Some(r) => crate::crop::place_layer(e.width, e.height, r, &l),
+            });
+        }
+        let eye_index = eyes.len();
+        let frame = Frame25D {
             width: e.width,
             height: e.height,
             color,
@@ -662,7 +704,10 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             eye: e.eye,
             timestamp_ns: h.timestamp_ns,
             normals,
-        });
+            layers,
+        };
+        frame.check_layers().map_err(|error| SessionError::Layers { eye: eye_index, error })?;
+        eyes.push(frame);
         render_ms.push(e.render_ms);
         compress_ms.push(e.compress_ms);
     }

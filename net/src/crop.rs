@@ -34,7 +34,10 @@ pub const CROP_BELOW: f64 = 0.9;
 pub fn covered(f: &Frame25D) -> Rect {
     let (w, h) = (f.width as usize, f.height as usize);
     let used = |i: usize| {
-        f.depth.code(i) != 0 || f.color[4 * i..4 * i + 4] != [0; 4] || f.normals.as_ref().is_some_and(|n| n.oct[i] != 0)
+        f.depth.code(i) != 0
+            || f.color[4 * i..4 * i + 4] != [0; 4]
+            || f.normals.as_ref().is_some_and(|n| n.oct[i] != 0)
+            || f.layers.iter().any(|l| l.front.code(i) != 0)
     };
     let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
     for y in 0..h {
@@ -105,4 +108,37 @@ pub fn place(
         }
     }
     (c, d, o)
+}
+
+/// One layer's buffers inside `r` (color, front, back), rows of `r.w`.
+pub fn cut_layer(l: &reprojection::Layer, width: u32, r: Rect) -> (Vec<u8>, DepthBuffer, DepthBuffer) {
+    let (fw, rw) = (width as usize, r.w as usize);
+    let mut color = Vec::with_capacity(rw * r.h as usize * 4);
+    let mut front = DepthBuffer::new(l.front.precision(), rw * r.h as usize);
+    let mut back = DepthBuffer::new(l.back.precision(), rw * r.h as usize);
+    let mut k = 0;
+    for y in r.y as usize..(r.y + r.h) as usize {
+        let s = y * fw + r.x as usize..y * fw + r.x as usize + rw;
+        color.extend_from_slice(&l.color[4 * s.start..4 * s.end]);
+        for i in s {
+            front.set_code(k, l.front.code(i));
+            back.set_code(k, l.back.code(i));
+            k += 1;
+        }
+    }
+    (color, front, back)
+}
+
+/// A layer sent as the rectangle `r`, put back into a `width` × `height` frame.
+pub fn place_layer(width: u32, height: u32, r: Rect, l: &reprojection::Layer) -> reprojection::Layer {
+    let (color, front, _) = place(width, height, r, &l.color, &l.front, None);
+    let (fw, rw) = (width as usize, r.w as usize);
+    let mut back = DepthBuffer::new(l.back.precision(), fw * height as usize);
+    for row in 0..r.h as usize {
+        let at = (r.y as usize + row) * fw + r.x as usize;
+        for k in 0..rw {
+            back.set_code(at + k, l.back.code(row * rw + k));
+        }
+    }
+    reprojection::Layer { color, front, back }
 }

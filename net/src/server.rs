@@ -624,6 +624,28 @@ pub fn encode_frame_pair(
     for (f, render_ms) in frames {
         let t = Instant::now();
         let crop = crate::crop::choose(f);
+        let mut layer_blobs = Vec::new();
+        let mut layer_bytes = Vec::new();
+        for l in &f.layers {
+            let (c, front, back, w, h) = match crop {
+                None => (std::borrow::Cow::Borrowed(&l.color[..]), l.front.clone(), l.back.clone(), f.width, f.height),
+                Some(r) => {
+                    let (c, front, back) = crate::crop::cut_layer(l, f.width, r);
+                    (std::borrow::Cow::Owned(c), front, back, r.w, r.h)
+                }
+            };
+            let (c, front, back) = (
+                codec::encode_color(&c, w, h, cc),
+                codec::encode_depth(&front, w.max(1), dc),
+                codec::encode_depth(&back, w.max(1), dc),
+            );
+            layer_blobs.push(crate::wire::LayerBlobs {
+                color_len: c.len() as u32,
+                front_len: front.len() as u32,
+                back_len: back.len() as u32,
+            });
+            layer_bytes.extend([c, front, back].concat());
+        }
         let (color, depth, normals) = match crop {
             None => (
                 codec::encode_color(&f.color, f.width, f.height, cc),
@@ -655,12 +677,14 @@ pub fn encode_frame_pair(
             normal_len: normals.len() as u32,
             shading: f.normals.as_ref().map(|n| n.shading),
             crop,
+            layers: layer_blobs,
             render_ms: *render_ms,
             compress_ms: t.elapsed().as_secs_f64() * 1e3,
         });
         blobs.extend_from_slice(&color);
         blobs.extend_from_slice(&depth);
         blobs.extend_from_slice(&normals);
+        blobs.extend_from_slice(&layer_bytes);
     }
     Message::new(
         Kind::FramePair,

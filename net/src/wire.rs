@@ -224,8 +224,30 @@ pub struct EyeFrameHeader {
     /// transparent black). `None`: the whole frame.
     #[serde(default)]
     pub crop: Option<crate::crop::Rect>,
+    /// A multi-layer frame's layers, whose blobs follow the normals in order (color, front
+    /// depth, back depth each), through the same codecs and crop. Absent for one layer.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub layers: Vec<LayerBlobs>,
     pub render_ms: f64,
     pub compress_ms: f64,
+}
+
+/// The blob lengths of one layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LayerBlobs {
+    pub color_len: u32,
+    pub front_len: u32,
+    pub back_len: u32,
+}
+
+impl LayerBlobs {
+    pub fn len(&self) -> usize {
+        self.color_len as usize + self.front_len as usize + self.back_len as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -2,7 +2,7 @@
 
 use crate::cpu::{CpuConfig, CpuError, CpuRenderer};
 use crate::gpu::{GpuConfig, GpuRenderError, GpuRenderer};
-use crate::raycast::{Reference, RenderOutput, RenderSettings};
+use crate::raycast::{LayerCount, Reference, RenderOutput, RenderSettings};
 use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
 use reprojection::gpu::GpuContext;
@@ -28,7 +28,9 @@ pub enum BackendError {
 
 pub struct Renderer {
     vol: Arc<Volume>,
-    tf_name: String,
+    tf: TransferFunction,
+    /// The reference tracer's table, for layered frames on any backend (built when first used).
+    layer_lut: std::sync::OnceLock<Lut>,
     inner: Inner,
 }
 
@@ -50,7 +52,7 @@ impl Renderer {
             BackendKind::Cpu(cfg) => Inner::Cpu(CpuRenderer::new(vol.clone(), tf, settings, cfg)?),
             BackendKind::Gpu(ctx, cfg) => Inner::Gpu(Box::new(GpuRenderer::new(&ctx, vol.clone(), tf, settings, cfg)?)),
         };
-        Ok(Self { vol, tf_name: tf.name.clone(), inner })
+        Ok(Self { vol, tf: tf.clone(), layer_lut: Default::default(), inner })
     }
 
     pub fn render(&self, camera: &Camera) -> Result<RenderOutput, BackendError> {
@@ -60,19 +62,34 @@ impl Renderer {
     /// Renders with other settings of the same transfer function and step (another heuristic,
     /// depth precision or compositing). Only the GPU backend can fail (a lost device).
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
-        if !settings.fits_depth() {
-            return self.render_raw(camera, settings);
+        let mut out = if settings.fits_depth() {
+            // Fitted after rendering, the same way for every backend: render at 16 bits over
+            // the box, then re-quantize over the content.
+            let wide = RenderSettings { depth_precision: reprojection::DepthPrecision::Bits16, ..settings.clone() };
+            self.render_raw(camera, &wide)?
+        } else {
+            self.render_raw(camera, settings)?
+        };
+        if settings.layers == LayerCount::Auto {
+            out.layer_choice = Some(out.frame.choose_layers());
         }
-        // Fitted after rendering, the same way for every backend: render at 16 bits over the
-        // box, then re-quantize over the content.
-        let wide = RenderSettings { depth_precision: reprojection::DepthPrecision::Bits16, ..settings.clone() };
-        let mut out = self.render_raw(camera, &wide)?;
-        let precision = (!settings.depth_bits_auto).then_some(settings.depth_precision);
-        out.depth_choice = Some(out.frame.fit_depth_range(precision, settings.step(&self.vol) as f64));
+        if settings.fits_depth() {
+            let precision = (!settings.depth_bits_auto).then_some(settings.depth_precision);
+            out.depth_choice = Some(out.frame.fit_depth_range(precision, settings.step(&self.vol) as f64));
+        }
         Ok(out)
     }
 
     fn render_raw(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
+        if settings.layers.max() > 1 {
+            // Layered frames come from the scalar tracer on every backend (rows over the rayon
+            // pool): the SIMD and GPU kernels do not segment rays yet.
+            let lut = match &self.inner {
+                Inner::Reference { lut, .. } => lut,
+                _ => self.layer_lut.get_or_init(|| self.settings().lut(&self.tf)),
+            };
+            return Ok(Reference::new(&self.vol, lut, settings).render(camera));
+        }
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
             Inner::Cpu(c) => c.render_with(camera, settings),
@@ -81,7 +98,8 @@ impl Renderer {
     }
 
     pub fn set_transfer_function(&mut self, tf: &TransferFunction) {
-        self.tf_name = tf.name.clone();
+        self.tf = tf.clone();
+        self.layer_lut = Default::default();
         match &mut self.inner {
             Inner::Reference { lut, settings } => *lut = settings.lut(tf),
             Inner::Cpu(c) => c.set_transfer_function(tf),
@@ -140,6 +158,6 @@ impl FrameSource for Renderer {
     }
 
     fn describe(&self) -> String {
-        format!("{} / {} ({} {})", self.vol.name, self.tf_name, self.backend_name(), self.simd_name())
+        format!("{} / {} ({} {})", self.vol.name, self.tf.name, self.backend_name(), self.simd_name())
     }
 }

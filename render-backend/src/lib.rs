@@ -23,6 +23,8 @@ pub mod tf;
 pub mod volume;
 
 pub use backend::{BackendError, BackendKind, Renderer};
-pub use raycast::{Compositing, DepthRangeMode, Interp, Lighting, RenderOutput, RenderSettings, RenderStats, Shading};
+pub use raycast::{
+    Compositing, DepthRangeMode, Interp, LayerCount, Lighting, RenderOutput, RenderSettings, RenderStats, Shading,
+};
 pub use tf::{Lut, TransferFunction};
 pub use volume::{Volume, VolumeError, VoxelData};

@@ -277,7 +277,122 @@ pub struct Frame25D {
     /// with these normals. `None`: the color is lit.
     #[serde(default)]
     pub normals: Option<Normals>,
+    /// A multi-layer frame's layers, front to back ([`Layer`]); empty for a one-layer frame,
+    /// which then costs nothing more. `color` stays the whole ray's composite and `depth` its
+    /// heuristic's depth, so a display that warps one layer still shows the full image.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub layers: Vec<Layer>,
 }
+
+/// Layers a frame may carry.
+pub const MAX_LAYERS: usize = 4;
+
+/// One layer of a multi-layer 2.5D frame (after Frey, Sadlo and Ertl 2013, volumetric depth
+/// images): per pixel, the premultiplied color that one segment of the ray composites on its
+/// own (not dimmed by the segments in front), and the window z where the segment starts and
+/// ends, coded as the frame's depth. Code 0 in `front`: the ray has no such segment.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Layer {
+    pub color: Vec<u8>,
+    pub front: DepthBuffer,
+    pub back: DepthBuffer,
+}
+
+impl Layer {
+    pub fn new(precision: DepthPrecision, len: usize) -> Self {
+        Self {
+            color: vec![0; len * 4],
+            front: DepthBuffer::new(precision, len),
+            back: DepthBuffer::new(precision, len),
+        }
+    }
+}
+
+/// Where the warp places a segment: at the midpoint of its two ends along the ray, in eye space
+/// (not the mean of their window z, which under perspective lies nearer than the middle, by
+/// 4 % of the segment for one 2 to 3 units from the eye).
+#[derive(Clone, Copy, Debug)]
+pub struct SegmentMid {
+    /// Window z = −p22 − p23 / z_eye for a perspective projection (clip w = −z_eye).
+    p22: f64,
+    p23: f64,
+    perspective: bool,
+    range: DepthRange,
+    steps: f64,
+}
+
+impl SegmentMid {
+    pub fn of(frame: &Frame25D) -> Self {
+        let p = frame.proj;
+        Self {
+            p22: p.z_axis.z,
+            p23: p.w_axis.z,
+            perspective: p.w_axis.w == 0.0 && p.z_axis.w == -1.0,
+            range: frame.depth_range,
+            steps: frame.depth.precision().steps(),
+        }
+    }
+
+    /// Normalized depth of the middle of the segment between codes `front` and `back` (both
+    /// non-zero).
+    #[inline]
+    pub fn d(&self, front: u16, back: u16) -> f32 {
+        let z = |q: u16| self.range.window_z((q as f64 - 1.0) / self.steps);
+        let (zf, zb) = (z(front), z(back.max(front)));
+        let zm = if self.perspective {
+            let eye = |z: f64| -self.p23 / (z + self.p22);
+            let e = 0.5 * (eye(zf) + eye(zb));
+            -self.p22 - self.p23 / e
+        } else {
+            0.5 * (zf + zb)
+        };
+        let d = self.range.normalize(zm);
+        if d.is_finite() {
+            d.clamp(0.0, 1.0) as f32
+        } else {
+            self.range.normalize(zf) as f32
+        }
+    }
+}
+
+/// A layered frame that breaks its own rules: refused by the wire, and by the reprojectors'
+/// callers, with the first problem found.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LayerError {
+    #[error("{0} layers, more than the cap of {MAX_LAYERS}")]
+    TooMany(usize),
+    #[error("layer {layer}: {what} holds {got} values where the frame has {want}")]
+    Size { layer: usize, what: &'static str, got: usize, want: usize },
+    #[error("layer {layer}: its depth precision differs from the frame's")]
+    Precision { layer: usize },
+    #[error("layer {layer}, pixel {pixel}: the segment ends (code {back}) before it starts (code {front})")]
+    BackBeforeFront { layer: usize, pixel: usize, front: u16, back: u16 },
+    #[error("layer {layer}, pixel {pixel}: the segment starts (code {front}) before the previous one ends (code {prev_back})")]
+    Overlap { layer: usize, pixel: usize, front: u16, prev_back: u16 },
+    #[error("layer {layer}, pixel {pixel}: color without a segment")]
+    ColorInHole { layer: usize, pixel: usize },
+}
+
+/// How many layers a frame carries, and why (`--layers auto`): reported with the frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerChoice {
+    pub layers: u8,
+    /// Per layer index from the second: the share of covered pixels whose segment there adds
+    /// at least [`SIGNIFICANT_LAYER`] of opacity to the composite.
+    pub significant_share: Vec<f64>,
+    pub why: String,
+}
+
+/// The opacity a segment must add to its pixel's composite to count for `--layers auto`.
+pub const SIGNIFICANT_LAYER: f64 = 0.05;
+/// The share of covered pixels on which the k-th segment must matter for `auto` to keep k.
+/// Measured on the builtins and brainsmall: iso TFs 0 to 13 % (second crossings at
+/// silhouettes), translucent 17 % (occluder) to 93 %.
+pub const LAYER_SHARE: f64 = 0.15;
+/// How far (normalized depth) a segment's middle must lie behind the previous one's to count
+/// for `auto`: the reprojector's default mesh discontinuity, below which two depths warp as one
+/// surface.
+pub const DISTINCT_DEPTH: f64 = 0.04;
 
 impl Frame25D {
     /// Re-quantizes a frame rendered with 16-bit codes over its box's depth range into the range
@@ -287,7 +402,9 @@ impl Frame25D {
     /// holes only keeps its range.
     pub fn fit_depth_range(&mut self, precision: Option<DepthPrecision>, max_step: f64) -> DepthChoice {
         let old = self.depth_range;
-        let codes = (0..self.pixel_count()).map(|i| self.depth.code(i)).filter(|&c| c != 0);
+        let layer_codes =
+            self.layers.iter().flat_map(|l| (0..l.front.len()).flat_map(|i| [l.front.code(i), l.back.code(i)]));
+        let codes = (0..self.pixel_count()).map(|i| self.depth.code(i)).chain(layer_codes).filter(|&c| c != 0);
         let (lo, hi) = codes.fold((u16::MAX, 0u16), |(lo, hi), c| (lo.min(c), hi.max(c)));
         let src = self.depth.precision();
         let box_span = old.far - old.near;
@@ -333,6 +450,18 @@ impl Frame25D {
             }
         }
         self.depth = out;
+        let recode = |b: &DepthBuffer| {
+            let mut o = DepthBuffer::new(to, b.len());
+            for i in 0..b.len() {
+                if let Some(d) = src.dequantize(b.code(i)) {
+                    o.set_code(i, to.quantize(range.normalize(old.window_z(d))));
+                }
+            }
+            o
+        };
+        for l in &mut self.layers {
+            (l.front, l.back) = (recode(&l.front), recode(&l.back));
+        }
         self.depth_range = range;
     }
 
@@ -366,7 +495,134 @@ impl Frame25D {
             eye: Eye::Mono,
             timestamp_ns: 0,
             normals: None,
+            layers: Vec::new(),
         }
+    }
+
+    /// Checks a layered frame's invariants: at most [`MAX_LAYERS`], every buffer the frame's
+    /// size and precision, each segment's back not before its front, segments of a pixel in
+    /// order and packed to the front (no segment after a missing one), no color in a hole.
+    pub fn check_layers(&self) -> Result<(), LayerError> {
+        if self.layers.len() > MAX_LAYERS {
+            return Err(LayerError::TooMany(self.layers.len()));
+        }
+        let n = self.pixel_count();
+        for (k, l) in self.layers.iter().enumerate() {
+            for (what, got, want) in
+                [("color", l.color.len(), 4 * n), ("front", l.front.len(), n), ("back", l.back.len(), n)]
+            {
+                if got != want {
+                    return Err(LayerError::Size { layer: k, what, got, want });
+                }
+            }
+            if l.front.precision() != self.depth.precision() || l.back.precision() != self.depth.precision() {
+                return Err(LayerError::Precision { layer: k });
+            }
+        }
+        for i in 0..n {
+            let mut prev_back = Some(0u16);
+            for (k, l) in self.layers.iter().enumerate() {
+                let (front, back) = (l.front.code(i), l.back.code(i));
+                if front == 0 {
+                    if l.color[4 * i..4 * i + 4] != [0; 4] {
+                        return Err(LayerError::ColorInHole { layer: k, pixel: i });
+                    }
+                    prev_back = None;
+                    continue;
+                }
+                if back < front {
+                    return Err(LayerError::BackBeforeFront { layer: k, pixel: i, front, back });
+                }
+                match prev_back {
+                    Some(pb) if front >= pb => prev_back = Some(back),
+                    // A segment after a missing one counts as out of order too.
+                    _ => {
+                        return Err(LayerError::Overlap {
+                            layer: k,
+                            pixel: i,
+                            front,
+                            prev_back: prev_back.unwrap_or(0),
+                        })
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Merges the layers from `k` on into layer `k − 1` (front to back, premultiplied "over"),
+    /// so the frame keeps `k`; `k` ≤ 1 drops the layers (the composite is the color already).
+    pub fn merge_layers(&mut self, k: usize) {
+        if k <= 1 {
+            self.layers.clear();
+            return;
+        }
+        let n = self.pixel_count();
+        while self.layers.len() > k {
+            let back = self.layers.pop().expect("more than k");
+            let front = self.layers.last_mut().expect("k ≥ 2");
+            for i in 0..n {
+                if back.front.code(i) == 0 {
+                    continue;
+                }
+                if front.front.code(i) == 0 {
+                    // Cannot happen in a checked frame (segments pack to the front).
+                    continue;
+                }
+                let (f, b) = (&mut front.color[4 * i..4 * i + 4], &back.color[4 * i..4 * i + 4]);
+                let t = 255 - f[3] as u32;
+                for c in 0..4 {
+                    f[c] = (f[c] as u32 + (t * b[c] as u32 + 127) / 255).min(255) as u8;
+                }
+                front.back.set_code(i, back.back.code(i));
+            }
+        }
+    }
+
+    /// `--layers auto`: keeps the layers up to the last one that matters on at least
+    /// [`LAYER_SHARE`] of the covered pixels, and merges the rest into it (1: no layers). A
+    /// segment matters when it adds at least [`SIGNIFICANT_LAYER`] of opacity to the composite
+    /// and its middle lies at least [`DISTINCT_DEPTH`] behind the previous one's: nearer, the
+    /// two warp as one surface anyway. An opaque TF stops its rays in a thin shell, so its
+    /// segments lie within a voxel or two; translucent material spreads them out.
+    pub fn choose_layers(&mut self) -> LayerChoice {
+        let n = self.pixel_count();
+        let mid = SegmentMid::of(self);
+        let first = self.layers.first();
+        let covered = (0..n).filter(|&i| first.is_some_and(|l| l.front.code(i) != 0)).count();
+        let mut significant = vec![0usize; self.layers.len().saturating_sub(1)];
+        for i in 0..n {
+            let (mut transmit, mut prev_d) = (1.0, None);
+            for (k, l) in self.layers.iter().enumerate() {
+                if l.front.code(i) == 0 {
+                    break;
+                }
+                let a = l.color[4 * i + 3] as f64 / 255.0;
+                let d = mid.d(l.front.code(i), l.back.code(i)) as f64;
+                let apart = prev_d.is_some_and(|p: f64| d - p >= DISTINCT_DEPTH);
+                if k > 0 && transmit * a >= SIGNIFICANT_LAYER && apart {
+                    significant[k - 1] += 1;
+                }
+                transmit *= 1.0 - a;
+                prev_d = Some(d);
+            }
+        }
+        let share: Vec<f64> = significant.iter().map(|&c| c as f64 / covered.max(1) as f64).collect();
+        let keep = 1 + share.iter().rposition(|&s| s >= LAYER_SHARE).map_or(0, |k| k + 1);
+        let why = match keep {
+            1 => format!(
+                "1 layer: a later segment matters on {:.1} % of covered pixels at most, under {:.0} %",
+                100.0 * share.iter().cloned().fold(0.0, f64::max),
+                100.0 * LAYER_SHARE
+            ),
+            k => format!(
+                "{k} layers: segment {k} matters on {:.1} % of covered pixels, at least {:.0} %",
+                100.0 * share[k - 2],
+                100.0 * LAYER_SHARE
+            ),
+        };
+        self.merge_layers(keep);
+        LayerChoice { layers: keep as u8, significant_share: share, why }
     }
 
     pub fn camera(&self) -> Camera {
@@ -405,22 +661,31 @@ impl Frame25D {
             h: self.viewport.h / s as f64,
         };
         let (w, h) = ((self.width / s).max(1), (self.height / s).max(1));
-        let mut depth = DepthBuffer::new(self.depth.precision(), w as usize * h as usize);
-        let mut color = vec![0u8; w as usize * h as usize * 4];
-        let mut normals = self.normals.as_ref().map(|n| Normals { shading: n.shading, oct: vec![0; (w * h) as usize] });
-        for j in 0..h {
-            let sy = (j * s + s / 2).min(self.height - 1) as usize;
-            for i in 0..w {
-                let sx = (i * s + s / 2).min(self.width - 1) as usize;
-                let (src, dst) = (sy * self.width as usize + sx, (j * w + i) as usize);
-                color[dst * 4..dst * 4 + 4].copy_from_slice(&self.color[src * 4..src * 4 + 4]);
-                depth.set_code(dst, self.depth.code(src));
-                if let (Some(out), Some(n)) = (normals.as_mut(), &self.normals) {
-                    out.oct[dst] = n.oct[src];
-                }
+        // The source pixel of each small pixel, in order.
+        let src: Vec<usize> = (0..h)
+            .flat_map(|j| {
+                let sy = (j * s + s / 2).min(self.height - 1) as usize;
+                (0..w).map(move |i| sy * self.width as usize + (i * s + s / 2).min(self.width - 1) as usize)
+            })
+            .collect();
+        let color_of =
+            |c: &[u8]| src.iter().flat_map(|&i| [c[4 * i], c[4 * i + 1], c[4 * i + 2], c[4 * i + 3]]).collect();
+        let depth_of = |b: &DepthBuffer| {
+            let mut o = DepthBuffer::new(b.precision(), src.len());
+            for (k, &i) in src.iter().enumerate() {
+                o.set_code(k, b.code(i));
             }
-        }
-        Frame25D { width: w, height: h, color, depth, viewport: vp, normals, ..self.clone_header() }
+            o
+        };
+        let normals =
+            self.normals.as_ref().map(|n| Normals { shading: n.shading, oct: src.iter().map(|&i| n.oct[i]).collect() });
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| Layer { color: color_of(&l.color), front: depth_of(&l.front), back: depth_of(&l.back) })
+            .collect();
+        let (color, depth) = (color_of(&self.color), depth_of(&self.depth));
+        Frame25D { width: w, height: h, color, depth, viewport: vp, normals, layers, ..self.clone_header() }
     }
 
     /// Everything but the pixel buffers.
@@ -437,6 +702,7 @@ impl Frame25D {
             eye: self.eye,
             timestamp_ns: self.timestamp_ns,
             normals: None,
+            layers: Vec::new(),
         }
     }
 }
@@ -508,6 +774,45 @@ mod tests {
     }
 
     use super::*;
+
+    /// Merging composites the back layer under the front one in 8 bits and takes its back
+    /// depth; merging to one drops the layers (the frame's color is their composite already).
+    /// A segment after a missing one is refused.
+    #[test]
+    fn merging_layers_composites_them_and_checks_refuse_gaps() {
+        let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(2, 1));
+        let mut f = Frame25D::empty(&cam, DepthPrecision::Bits8, DepthRange { near: 0.2, far: 0.8 });
+        let layer = |rgba: [u8; 4], front: u8, back: u8| {
+            let mut l = Layer::new(DepthPrecision::Bits8, 2);
+            l.color[..4].copy_from_slice(&rgba);
+            (l.front, l.back) = (DepthBuffer::U8(vec![front, 0]), DepthBuffer::U8(vec![back, 0]));
+            l
+        };
+        f.layers =
+            vec![layer([100, 50, 0, 128], 10, 20), layer([0, 100, 200, 200], 30, 40), layer([50, 0, 0, 100], 50, 60)];
+        f.check_layers().unwrap();
+        let mut two = f.clone();
+        two.merge_layers(2);
+        let t = 255 - 200u32;
+        let want: Vec<u8> = [0u32, 100, 200, 200]
+            .iter()
+            .zip([50u32, 0, 0, 100])
+            .map(|(&a, b)| (a + (t * b + 127) / 255) as u8)
+            .collect();
+        assert_eq!(two.layers.len(), 2);
+        assert_eq!(&two.layers[1].color[..4], &want[..]);
+        assert_eq!((two.layers[1].front.code(0), two.layers[1].back.code(0)), (30, 60));
+        assert_eq!(two.layers[0], f.layers[0]);
+        let mut one = f.clone();
+        one.merge_layers(1);
+        assert!(one.layers.is_empty());
+        let mut gap = f.clone();
+        gap.layers[1] = Layer::new(DepthPrecision::Bits8, 2);
+        assert!(matches!(gap.check_layers(), Err(LayerError::Overlap { layer: 2, .. })), "{:?}", gap.check_layers());
+        let mut colored_hole = f.clone();
+        colored_hole.layers[2].color[4] = 9;
+        assert!(matches!(colored_hole.check_layers(), Err(LayerError::ColorInHole { layer: 2, pixel: 1 })));
+    }
 
     #[test]
     fn quantization_round_trips_codes_and_reserves_zero() {

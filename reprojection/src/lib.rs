@@ -23,6 +23,9 @@ pub mod source;
 pub mod warp;
 
 pub use camera::{Camera, Fov, Viewport};
-pub use frame::{DepthBuffer, DepthChoice, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D};
+pub use frame::{
+    DepthBuffer, DepthChoice, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D, Layer, LayerChoice,
+    LayerError, SegmentMid, MAX_LAYERS,
+};
 pub use shading::{Lighting, Normals, Shading};
 pub use source::{Catalog, FrameSource};

@@ -9,7 +9,7 @@
 //! scratch rows that live as long as the reprojector: no allocation per frame in steady state.
 
 use crate::camera::Camera;
-use crate::frame::{DepthBuffer, DepthRange, Frame25D};
+use crate::frame::{DepthBuffer, DepthRange, Frame25D, Layer};
 use crate::shading::{decode_normal, Shading};
 use crate::warp::{unwarp, WarpChain};
 use glam::{DMat4, Vec4};
@@ -111,6 +111,8 @@ pub struct Reprojector {
     pub discontinuity: f32,
     zbuf: Vec<AtomicU64>,
     scratch: Vec<Vec<Vert>>,
+    /// A layered frame's per-layer z-buffers, drained from `zbuf` (and the fill frames' last).
+    layer_keys: Vec<Vec<u64>>,
     out: Image,
 }
 
@@ -122,7 +124,14 @@ impl Default for Reprojector {
 
 impl Reprojector {
     pub fn new() -> Self {
-        Self { background: [0; 4], discontinuity: 0.04, zbuf: Vec::new(), scratch: Vec::new(), out: Image::default() }
+        Self {
+            background: [0; 4],
+            discontinuity: 0.04,
+            zbuf: Vec::new(),
+            scratch: Vec::new(),
+            layer_keys: Vec::new(),
+            out: Image::default(),
+        }
     }
 
     /// Warps `frame` into `target` and returns the image, valid until the next call. A frame
@@ -147,22 +156,78 @@ impl Reprojector {
             self.out =
                 Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
         }
+        if let Some(newest) = frames.first().filter(|f| !f.layers.is_empty()) {
+            self.reproject_layered(newest, &frames[1..], target, method);
+            return &self.out;
+        }
         for (k, frame) in frames.iter().enumerate() {
-            self.warp_frame(frame, target, method, k > 0);
+            self.warp_frame(frame, target, method, k > 0, None);
         }
         self.resolve();
         &self.out
     }
 
-    /// Warps one frame into the z-buffer; a `fill` frame as [`Self::reproject_all`] says.
-    fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool) {
+    /// A layered frame: each layer is warped on its own (at its segments' middles, see
+    /// [`crate::frame::SegmentMid`]) with its own depth test, as one translucent sheet that
+    /// hides only itself, and each target pixel then composites what the layers left there
+    /// front to back by target depth. So visibility is resolved per layer, and across layers by
+    /// sorting; one z-test over all layers would drop every translucent segment behind another.
+    /// Fill frames (one layer) fill only pixels no layer reached.
+    fn reproject_layered(&mut self, frame: &Frame25D, fills: &[&Frame25D], target: &Camera, method: Method) {
+        let k = frame.layers.len().min(crate::frame::MAX_LAYERS);
+        let planes = k + usize::from(!fills.is_empty());
+        self.layer_keys.resize_with(planes, Vec::new);
+        for (l, layer) in frame.layers.iter().take(k).enumerate() {
+            self.warp_frame(frame, target, method, false, Some(layer));
+            drain(&self.zbuf, &mut self.layer_keys[l]);
+        }
+        if !fills.is_empty() {
+            for f in fills {
+                self.warp_frame(f, target, method, true, None);
+            }
+            drain(&self.zbuf, &mut self.layer_keys[k]);
+        }
+        let bg = u32::from_le_bytes(self.background);
+        let keys = &self.layer_keys[..planes];
+        let Image { color, depth, hole, .. } = &mut self.out;
+        const CHUNK: usize = 4096;
+        (color.par_chunks_mut(CHUNK * 4), depth.par_chunks_mut(CHUNK), hole.par_chunks_mut(CHUNK))
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(c, (color, depth, hole))| {
+                for j in 0..hole.len() {
+                    let i = c * CHUNK + j;
+                    let mut frags = [EMPTY; crate::frame::MAX_LAYERS];
+                    for (f, plane) in frags.iter_mut().zip(&keys[..k]) {
+                        *f = plane[i];
+                    }
+                    let frags = &mut frags[..k];
+                    frags.sort_unstable();
+                    let (rgba, z) = if frags[0] != EMPTY {
+                        (composite(frags), f32::from_bits((frags[0] >> 32) as u32))
+                    } else if let Some(&f) = keys.get(k).map(|p| &p[i]).filter(|&&f| f != EMPTY) {
+                        (f as u32, f32::from_bits((f >> 32) as u32))
+                    } else {
+                        (bg, f32::INFINITY)
+                    };
+                    color[j * 4..j * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
+                    depth[j] = z;
+                    hole[j] = z == f32::INFINITY;
+                }
+            });
+    }
+
+    /// Warps one frame (or one of its layers) into the z-buffer; a `fill` frame as
+    /// [`Self::reproject_all`] says.
+    fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool, layer: Option<&Layer>) {
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let bands = sh.div_ceil(BAND);
         if self.scratch.len() < bands || self.scratch.first().is_some_and(|s| s.len() < 2 * sw) {
             let w = self.scratch.first().map_or(0, |s| s.len() / 2).max(sw);
             self.scratch = (0..bands.max(self.scratch.len())).map(|_| vec![Vert::NONE; 2 * w]).collect();
         }
-        let ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
+        let mut ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
+        ctx.layer = layer;
         let mesh = method == Method::Mesh;
         self.scratch[..bands].par_iter_mut().enumerate().for_each(|(band, rows)| {
             let (mut prev, rest) = rows.split_at_mut(sw);
@@ -214,6 +279,32 @@ impl Reprojector {
     }
 }
 
+/// Moves the z-buffer into `out` (raw keys) and resets it.
+fn drain(zbuf: &[AtomicU64], out: &mut Vec<u64>) {
+    out.resize(zbuf.len(), EMPTY);
+    out.par_chunks_mut(4096).zip(zbuf.par_chunks(4096)).for_each(|(o, z)| {
+        for (o, z) in o.iter_mut().zip(z) {
+            // No writer runs now: a plain load and store.
+            *o = z.load(Ordering::Relaxed);
+            z.store(EMPTY, Ordering::Relaxed);
+        }
+    });
+}
+
+/// Premultiplied "over", front to back, of z-sorted fragments (`EMPTY` ones last), in 8 bits
+/// as the layers are stored.
+fn composite(frags: &[u64]) -> u32 {
+    let mut acc = [0u32; 4];
+    for &f in frags.iter().take_while(|&&f| f != EMPTY) {
+        let c = (f as u32).to_le_bytes();
+        let t = 255 - acc[3];
+        for k in 0..4 {
+            acc[k] = (acc[k] + (t * c[k] as u32 + 127) / 255).min(255);
+        }
+    }
+    u32::from_le_bytes(acc.map(|v| v as u8))
+}
+
 /// How much farther a fill frame's points count in the depth test: 10 % of its depth range (in
 /// window z). The two frames' depths of one surface differ by the depth heuristic's
 /// view-dependence (a relative threshold lies inside the surface, deeper at grazing angles),
@@ -260,6 +351,9 @@ struct Ctx<'a> {
     /// Points below this alpha are skipped (fill frames: [`FILL_MIN_ALPHA`]).
     min_alpha: u32,
     light: Option<Light<'a>>,
+    /// Warp this layer of the frame (its color, at its segments' mid depths) instead of the
+    /// frame's own color and depth.
+    layer: Option<&'a Layer>,
 }
 
 /// Deferred shading at the display: what lighting a source pixel for the target eye needs.
@@ -303,6 +397,7 @@ impl<'a> Ctx<'a> {
             z_bias: if fill { fill_bias(&frame.depth_range) } else { 0.0 },
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
+            layer: None,
         }
     }
 
@@ -311,10 +406,23 @@ impl<'a> Ctx<'a> {
         let w = self.frame.width as usize;
         let y = self.src_top - row as f32 - 0.5;
         let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
-        let color = &self.frame.color[row * w * 4..(row + 1) * w * 4];
-        match &self.frame.depth {
-            DepthBuffer::U8(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
-            DepthBuffer::U16(d) => self.warp_codes(base, &d[row * w..(row + 1) * w], color, out),
+        let cols = row * w..(row + 1) * w;
+        if let Some(l) = self.layer {
+            let mid = crate::frame::SegmentMid::of(self.frame);
+            let mut p0 = base;
+            for ((i, c), v) in
+                cols.clone().zip(l.color[cols.start * 4..cols.end * 4].chunks_exact(4)).zip(out.iter_mut())
+            {
+                let f = l.front.code(i);
+                *v = if f == 0 { Vert::NONE } else { self.vert(p0, mid.d(f, l.back.code(i)), c) };
+                p0 += self.c0;
+            }
+        } else {
+            let color = &self.frame.color[cols.start * 4..cols.end * 4];
+            match &self.frame.depth {
+                DepthBuffer::U8(d) => self.warp_codes(base, &d[cols], color, out),
+                DepthBuffer::U16(d) => self.warp_codes(base, &d[cols], color, out),
+            }
         }
         if let Some(l) = &self.light {
             self.light_row(l, row, y, out);
@@ -346,19 +454,24 @@ impl<'a> Ctx<'a> {
     fn warp_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8], out: &mut [Vert]) {
         for ((q, c), v) in codes.iter().zip(color.chunks_exact(4)).zip(out.iter_mut()) {
             let q: u32 = (*q).into();
-            let d = (q as f32 - 1.0) * self.inv_steps;
-            let p = p0 + self.c2 * d;
+            *v = if q == 0 { Vert::NONE } else { self.vert(p0, (q as f32 - 1.0) * self.inv_steps, c) };
             p0 += self.c0;
-            // Clip z in [0, w] is the view volume's depth: a point behind the near plane (or
-            // the eye) is dropped here, before its window x, y can blow up, and so is every
-            // mesh triangle it belongs to. The GPU reprojector applies the same rule.
-            *v = if q == 0 || !(p.w > 0.0 && p.z >= 0.0 && p.z <= p.w) {
-                Vert::NONE
-            } else {
-                let inv = 1.0 / p.w;
-                Vert { x: p.x * inv, y: p.y * inv, z: p.z * inv, d, rgba: u32::from_le_bytes([c[0], c[1], c[2], c[3]]) }
-            };
         }
+    }
+
+    /// The source point at normalized depth `d` on the ray whose target clip position at d = 0
+    /// is `p0`.
+    #[inline(always)]
+    fn vert(&self, p0: Vec4, d: f32, c: &[u8]) -> Vert {
+        let p = p0 + self.c2 * d;
+        // Clip z in [0, w] is the view volume's depth: a point behind the near plane (or the
+        // eye) is dropped here, before its window x, y can blow up, and so is every mesh
+        // triangle it belongs to. The GPU reprojector applies the same rule.
+        if !(p.w > 0.0 && p.z >= 0.0 && p.z <= p.w) {
+            return Vert::NONE;
+        }
+        let inv = 1.0 / p.w;
+        Vert { x: p.x * inv, y: p.y * inv, z: p.z * inv, d, rgba: u32::from_le_bytes([c[0], c[1], c[2], c[3]]) }
     }
 
     #[inline(always)]

@@ -80,6 +80,11 @@ pub struct DepthArgs {
     /// The depth range codes are spread over: the volume's box, or the depths the frame holds.
     #[arg(long, value_enum, default_value = "box")]
     pub depth_range: DepthRangeArg,
+    /// Layers per frame (1 to 4, or auto): each a segment of the ray's color with its front
+    /// and back depth, warped and composited per layer at the display. auto keeps, per frame,
+    /// the layers that carry material (1 for opaque transfer functions).
+    #[arg(long, default_value = "1")]
+    pub layers: render_backend::LayerCount,
 }
 
 impl DepthArgs {
@@ -95,6 +100,7 @@ impl DepthArgs {
                 DepthRangeArg::Box => render_backend::DepthRangeMode::Box,
                 DepthRangeArg::Content => render_backend::DepthRangeMode::Content,
             },
+            layers: self.layers,
             ..s
         }
     }

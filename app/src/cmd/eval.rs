@@ -8,7 +8,7 @@ use crate::output::{markdown_table, median_p99, split_list, write_json};
 use crate::{machine, plot};
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use render_backend::{BackendKind, RenderSettings, Renderer};
+use render_backend::{BackendKind, LayerCount, RenderSettings, Renderer};
 use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
 use reprojection::reproject::{Method, Reprojector};
 use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
@@ -122,6 +122,9 @@ struct Run {
     tf: String,
     heuristic: DepthHeuristic,
     method: Method,
+    /// Layers asked for (`1`, `k` or `auto`) and the source frame's count.
+    layers: LayerCount,
+    frame_layers: usize,
     angle: f64,
     psnr: f64,
     ssim: f64,
@@ -166,15 +169,22 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             };
             let vol = std::sync::Arc::new(vol);
             let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
-            let render = |h: DepthHeuristic, yaw: f64| -> Result<Frame25D> {
-                let settings = RenderSettings { heuristic: h, ..base.clone() };
+            let render = |h: DepthHeuristic, layers: LayerCount, yaw: f64| -> Result<Frame25D> {
+                let settings = RenderSettings { heuristic: h, layers, ..base.clone() };
                 Ok(reference.render_with(&cam(yaw), &settings)?.frame)
             };
-            // Ground-truth color and coverage do not depend on the heuristic.
-            let truths: Vec<Frame25D> =
-                angles.iter().map(|&ang| render(DepthHeuristic::Entry, a.view.yaw + ang)).collect::<Result<_>>()?;
-            for &h in &heuristics {
-                let src = render(h, a.view.yaw)?;
+            // Ground-truth color and coverage do not depend on the heuristic or the layers.
+            let truths: Vec<Frame25D> = angles
+                .iter()
+                .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, a.view.yaw + ang))
+                .collect::<Result<_>>()?;
+            // One layer always, as the baseline; the layers asked for beside it.
+            let mut layer_modes = vec![LayerCount::One];
+            if a.depth.layers != LayerCount::One {
+                layer_modes.push(a.depth.layers);
+            }
+            for (&h, &layers) in heuristics.iter().flat_map(|h| layer_modes.iter().map(move |l| (h, l))) {
+                let src = render(h, layers, a.view.yaw)?;
                 for &method in &methods {
                     for (ang, truth) in angles.iter().zip(&truths) {
                         let target = truth.camera();
@@ -190,6 +200,8 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                             tf: tf.name.clone(),
                             heuristic: h,
                             method,
+                            layers,
+                            frame_layers: src.layers.len().max(1),
                             angle: *ang,
                             psnr: rectified_psnr(&img.color, &img.hole, &truth.color),
                             ssim: ssim(&img.color, &truth.color, a.width as usize, a.height as usize),
@@ -214,6 +226,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 r.tf.clone(),
                 r.heuristic.to_string(),
                 r.method.to_string(),
+                format!("{} ({})", r.layers, r.frame_layers),
                 format!("{}", r.angle),
                 format!("{:.2}", r.psnr),
                 format!("{:.3}", r.ssim),
@@ -225,7 +238,10 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
     println!("## Reprojection: speed against error ({}x{})\n", a.width, a.height);
     println!(
         "{}",
-        markdown_table(&["volume", "tf", "heuristic", "method", "angle °", "PSNR dB", "SSIM", "holes %", "ms"], &rows)
+        markdown_table(
+            &["volume", "tf", "heuristic", "method", "layers (sent)", "angle °", "PSNR dB", "SSIM", "holes %", "ms"],
+            &rows
+        )
     );
 
     // Best configuration against the thesis method (points + relative-threshold), per setup and angle.
@@ -239,8 +255,11 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
     for (vol, tf) in &setups {
         for &ang in angles {
             let here: Vec<&Run> = runs.iter().filter(|r| &r.volume == vol && &r.tf == tf && r.angle == ang).collect();
-            let thesis =
-                here.iter().find(|r| r.method == Method::Points && r.heuristic == DepthHeuristic::RelativeThreshold);
+            let thesis = here.iter().find(|r| {
+                r.method == Method::Points
+                    && r.heuristic == DepthHeuristic::RelativeThreshold
+                    && r.layers == LayerCount::One
+            });
             let Some(best) = here.iter().max_by(|x, y| x.psnr.total_cmp(&y.psnr)) else { continue };
             let (tp, th) = thesis.map_or((f64::NAN, f64::NAN), |t| (t.psnr, t.holes));
             summary.push(vec![
@@ -248,7 +267,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 tf.clone(),
                 format!("{ang}"),
                 format!("{tp:.2} / {:.1}%", th * 100.0),
-                format!("{} + {}", best.method, best.heuristic),
+                format!("{} + {} + {} layers", best.method, best.heuristic, best.layers),
                 format!("{:.2} / {:.1}%", best.psnr, best.holes * 100.0),
                 format!("{:+.2}", best.psnr - tp),
                 format!("{:.2}", best.holes / th),
@@ -257,6 +276,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 "volume": vol, "tf": tf, "angle_deg": ang,
                 "thesis_psnr_db": tp, "thesis_holes_fraction": th,
                 "best_method": best.method.name(), "best_heuristic": best.heuristic.name(),
+                "best_layers": best.layers.to_string(), "best_frame_layers": best.frame_layers,
                 "best_psnr_db": best.psnr, "best_holes_fraction": best.holes,
             }));
         }
@@ -309,6 +329,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
             .map(|r| {
                 json!({
                     "volume": r.volume, "tf": r.tf, "heuristic": r.heuristic.name(), "method": r.method.name(),
+                    "layers": r.layers.to_string(), "frame_layers": r.frame_layers,
                     "angle_deg": r.angle, "psnr_db": r.psnr, "ssim": r.ssim, "holes_fraction": r.holes, "ms": r.ms,
                 })
             })

@@ -156,7 +156,7 @@ impl CpuRenderer {
             samples: totals[2].load(Ordering::Relaxed),
         };
         frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-        RenderOutput { frame, stats, depth_choice: None }
+        RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
     }
 }
 

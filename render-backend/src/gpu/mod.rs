@@ -391,7 +391,7 @@ impl GpuRenderer {
             samples: st[2] as u64 | (st[3] as u64) << 32,
         };
         let timing = GpuTiming { gpu_ms, wall_ms: start.elapsed().as_secs_f64() * 1e3 };
-        Ok((RenderOutput { frame, stats, depth_choice: None }, timing))
+        Ok((RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, timing))
     }
 
     fn params(&self, camera: &Camera, range: &reprojection::DepthRange, s: &RenderSettings, w: u32, h: u32) -> Params {

@@ -18,9 +18,11 @@
 //! same as without skipping.
 
 mod heuristics;
+pub mod layers;
 mod reference;
 
 pub use heuristics::DepthTracker;
+pub use layers::{LayerCount, Segments};
 pub use reference::Reference;
 
 use crate::tf::{Lut, TransferFunction};
@@ -93,6 +95,9 @@ pub struct RenderSettings {
     /// content range); `depth_precision` is then ignored.
     #[serde(default)]
     pub depth_bits_auto: bool,
+    /// Multi-layer frames ([`layers`]): one layer, k, or chosen per frame.
+    #[serde(default)]
+    pub layers: LayerCount,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -119,6 +124,7 @@ impl Default for RenderSettings {
             preintegrated: false,
             depth_range: DepthRangeMode::Box,
             depth_bits_auto: false,
+            layers: LayerCount::One,
         }
     }
 }
@@ -166,10 +172,22 @@ pub struct RayResult {
     pub samples: u32,
     /// Deferred shading: the opacity-weighted normal (zero where no sample had one).
     pub normal: [f32; 3],
+    /// Multi-layer frames: the ray's segments (none when not asked for).
+    pub segments: Segments,
 }
 
 impl RayResult {
-    pub const MISS: Self = Self { rgba: [0.0; 4], hit: false, depth_t: None, samples: 0, normal: [0.0; 3] };
+    pub const MISS: Self = Self {
+        rgba: [0.0; 4],
+        hit: false,
+        depth_t: None,
+        samples: 0,
+        normal: [0.0; 3],
+        segments: Segments {
+            n: 0,
+            seg: [layers::Segment { rgba: [0.0; 4], front_t: 0.0, back_t: 0.0 }; layers::MAX_LAYERS],
+        },
+    };
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -197,6 +215,8 @@ pub struct RenderOutput {
     pub stats: RenderStats,
     /// How the depth range and bits were chosen, where they were fitted to the content.
     pub depth_choice: Option<reprojection::DepthChoice>,
+    /// How many layers `--layers auto` kept, and why.
+    pub layer_choice: Option<reprojection::LayerChoice>,
 }
 
 /// Slab test, robust to rays parallel to a face (no division by zero) and to origins on a face.
@@ -265,6 +285,7 @@ pub fn render_rays(
     camera: &Camera,
     precision: DepthPrecision,
     deferred: Option<Shading>,
+    layers: usize,
     trace: impl Fn(DVec3, DVec3) -> RayResult + Sync,
 ) -> RenderOutput {
     let vp = camera.view_proj();
@@ -275,7 +296,11 @@ pub fn render_rays(
     let mut codes = vec![0u16; frame.pixel_count()];
     // Written only when deferred; the reference is the oracle, not a fast path.
     let mut oct = vec![0u32; frame.pixel_count()];
-    let stats = frame
+    let code = |o: DVec3, d: DVec3, t: f32| {
+        let clip = vp * (o + d * t as f64).extend(1.0);
+        precision.quantize(range.normalize(clip.z / clip.w))
+    };
+    let rows: Vec<(RenderStats, Vec<reprojection::Layer>)> = frame
         .color
         .par_chunks_mut(w * 4)
         .zip(codes.par_chunks_mut(w))
@@ -283,6 +308,8 @@ pub fn render_rays(
         .enumerate()
         .map(|(row, ((color, codes), oct))| {
             let mut st = RenderStats::default();
+            let mut row_layers: Vec<reprojection::Layer> =
+                (0..if layers > 1 { layers } else { 0 }).map(|_| reprojection::Layer::new(precision, w)).collect();
             for col in 0..w {
                 let win = camera.viewport.pixel_center(col as u32, row as u32);
                 let (o, d) = camera.ray_through(&inv, win);
@@ -300,23 +327,41 @@ pub fn render_rays(
                     oct[col] = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
                 }
                 match r.depth_t {
-                    Some(t) => {
-                        let clip = vp * (o + d * t as f64).extend(1.0);
-                        codes[col] = precision.quantize(range.normalize(clip.z / clip.w));
-                    }
+                    Some(t) => codes[col] = code(o, d, t),
                     None => st.hole_pixels += 1,
                 }
+                // Segments too faint for 8 bits are left out, and the rest packed to the front.
+                let kept = r.segments.as_slice().iter().filter(|s| to_u8(s.rgba[3]) > 0);
+                for (l, s) in row_layers.iter_mut().zip(kept) {
+                    for k in 0..4 {
+                        l.color[col * 4 + k] = to_u8(s.rgba[k]);
+                    }
+                    l.front.set_code(col, code(o, d, s.front_t));
+                    l.back.set_code(col, code(o, d, s.back_t));
+                }
             }
-            st
+            (st, row_layers)
         })
-        .reduce(RenderStats::default, |a, b| RenderStats {
-            covered_pixels: a.covered_pixels + b.covered_pixels,
-            hole_pixels: a.hole_pixels + b.hole_pixels,
-            samples: a.samples + b.samples,
-        });
+        .collect();
+    let mut stats = RenderStats::default();
+    if layers > 1 {
+        frame.layers = (0..layers).map(|_| reprojection::Layer::new(precision, frame.pixel_count())).collect();
+    }
+    for (row, (st, row_layers)) in rows.into_iter().enumerate() {
+        stats.covered_pixels += st.covered_pixels;
+        stats.hole_pixels += st.hole_pixels;
+        stats.samples += st.samples;
+        for (l, r) in frame.layers.iter_mut().zip(row_layers) {
+            l.color[row * w * 4..(row + 1) * w * 4].copy_from_slice(&r.color);
+            for col in 0..w {
+                l.front.set_code(row * w + col, r.front.code(col));
+                l.back.set_code(row * w + col, r.back.code(col));
+            }
+        }
+    }
     for (i, q) in codes.into_iter().enumerate() {
         frame.depth.set_code(i, q);
     }
     frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-    RenderOutput { frame, stats, depth_choice: None }
+    RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
 }

@@ -33,7 +33,7 @@ impl<'a> Reference<'a> {
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
         let deferred = self.s.shading.filter(|_| self.s.deferred());
-        render_rays(self.vol, camera, self.s.depth_precision, deferred, |o, d| self.trace(o, d))
+        render_rays(self.vol, camera, self.s.depth_precision, deferred, self.s.layers.max(), |o, d| self.trace(o, d))
     }
 
     fn sample(&self, p: Vec3) -> f32 {
@@ -150,10 +150,15 @@ impl<'a> Reference<'a> {
         let mut acc = [0f32; 4];
         let mut normal = Vec3::ZERO;
         let mut tracker = DepthTracker::new(s.threshold);
+        let layered = s.layers.max() > 1;
+        let mut segmenter = super::layers::Segmenter::default();
         let mut samples = self.composite_march(o, d, t0, t1, |t, c, p| {
             let (c, n) = self.classify(c, p, d);
             let a = c[3];
             let w = (1.0 - acc[3]) * a;
+            if layered {
+                segmenter.push(t, [c[0], c[1], c[2]], w);
+            }
             for k in 0..3 {
                 acc[k] += w * c[k];
             }
@@ -186,7 +191,14 @@ impl<'a> Reference<'a> {
             tracker.one_pass(s.heuristic)
         };
         let normal = if s.deferred() { normal.to_array() } else { [0.0; 3] };
-        RayResult { rgba: acc, hit: true, depth_t, samples, normal }
+        RayResult {
+            rgba: acc,
+            hit: true,
+            depth_t,
+            samples,
+            normal,
+            segments: segmenter.finish(s.layers.max(), super::layers::MIN_APART_VOXELS * self.vol.unit_step() as f32),
+        }
     }
 
     fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {
@@ -200,12 +212,12 @@ impl<'a> Reference<'a> {
             ControlFlow::Continue(())
         });
         if samples == 0 {
-            return RayResult { rgba: [0.0; 4], hit: true, depth_t: None, samples, normal: [0.0; 3] };
+            return RayResult { hit: true, samples, ..RayResult::MISS };
         }
         let i = self.lut.index(best);
         let a = self.lut.alpha_raw[i];
         let [r, g, b, _] = self.lut.rgba[i];
         let rgba = [r * a, g * a, b * a, a];
-        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples, normal: [0.0; 3] }
+        RayResult { rgba, hit: true, depth_t: (a >= HOLE_ALPHA).then_some(best_t), samples, ..RayResult::MISS }
     }
 }
