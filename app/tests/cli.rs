@@ -1116,3 +1116,63 @@ fn serve_and_view_over_tls_with_certificates_made_in_the_test() {
     assert_eq!(report(&dir.join("untrusted"))["failure"], "tls");
     assert!(!plain.status.success(), "a plain client got frames from a TLS server");
 }
+
+/// `--layers`: frames carry the layers asked for through the in-process server to the display
+/// (counted in report.json), `render --json` says what auto chose and why, and a count over the
+/// cap is refused by name.
+#[test]
+fn layered_frames_reach_the_display_and_auto_explains_itself() {
+    let out = scratch("cli-layers");
+    let o = voxwarp(&[
+        "demo",
+        "--headless",
+        "--seconds",
+        "1.5",
+        "--size",
+        "96x64",
+        "--volume",
+        "builtin:nested-spheres:32",
+        "--tf",
+        "translucent",
+        "--layers",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let sampled = r["sampled_frames"].as_u64().unwrap();
+    assert!(sampled > 0, "{r}");
+    assert_eq!(r["frames_by_layers"], serde_json::json!({ "2": sampled }), "{r}");
+    let json = out.join("render.json");
+    for (tf, want) in [("iso", 1), ("translucent", 4)] {
+        let o = voxwarp(&[
+            "render",
+            "--volume",
+            "builtin:sphere:48",
+            "--tf",
+            tf,
+            "--layers",
+            "auto",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--out",
+            out.join("r.png").to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        assert_eq!(v["layers"], want, "{tf}: {v}");
+        assert!(v["choices"]["layers"]["why"].as_str().unwrap().starts_with(&format!("{want} layer")), "{v}");
+    }
+    let o = voxwarp(&["render", "--layers", "5", "--out", out.join("r.png").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("expected 1 to 4, or auto"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

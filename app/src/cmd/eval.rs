@@ -125,6 +125,8 @@ struct Run {
     /// Layers asked for (`1`, `k` or `auto`) and the source frame's count.
     layers: LayerCount,
     frame_layers: usize,
+    /// The source frame on the wire (snap color, the depth codec, crop), bytes.
+    bytes: usize,
     angle: f64,
     psnr: f64,
     ssim: f64,
@@ -185,6 +187,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             }
             for (&h, &layers) in heuristics.iter().flat_map(|h| layer_modes.iter().map(move |l| (h, l))) {
                 let src = render(h, layers, a.view.yaw)?;
+                let bytes = wire_bytes(&src);
                 for &method in &methods {
                     for (ang, truth) in angles.iter().zip(&truths) {
                         let target = truth.camera();
@@ -202,6 +205,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                             method,
                             layers,
                             frame_layers: src.layers.len().max(1),
+                            bytes,
                             angle: *ang,
                             psnr: rectified_psnr(&img.color, &img.hole, &truth.color),
                             ssim: ssim(&img.color, &truth.color, a.width as usize, a.height as usize),
@@ -215,6 +219,21 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         }
     }
     report(&a, &angles, &methods, &runs)
+}
+
+/// What `f` costs on the wire with the default codecs (snap color, the depth codec, crop).
+fn wire_bytes(f: &Frame25D) -> usize {
+    use net::wire::{ColorCodec, DepthCodec, EyeView, RenderRequest};
+    let req = RenderRequest {
+        timestamp_ns: 0,
+        request: 0,
+        eyes: vec![EyeView { eye: f.eye, view: f.view, proj: f.proj, viewport: f.viewport }],
+        heuristic: DepthHeuristic::RelativeThreshold,
+        lighting: Default::default(),
+        acked: Vec::new(),
+    };
+    let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 0.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+    m.to_bytes().len()
 }
 
 fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -> Result<()> {
@@ -232,6 +251,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 format!("{:.3}", r.ssim),
                 format!("{:.1}", r.holes * 100.0),
                 format!("{:.2}", r.ms),
+                format!("{:.0}", r.bytes as f64 / 1024.0),
             ]
         })
         .collect();
@@ -239,7 +259,19 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
     println!(
         "{}",
         markdown_table(
-            &["volume", "tf", "heuristic", "method", "layers (sent)", "angle °", "PSNR dB", "SSIM", "holes %", "ms"],
+            &[
+                "volume",
+                "tf",
+                "heuristic",
+                "method",
+                "layers (sent)",
+                "angle °",
+                "PSNR dB",
+                "SSIM",
+                "holes %",
+                "ms",
+                "KiB"
+            ],
             &rows
         )
     );
@@ -329,7 +361,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
             .map(|r| {
                 json!({
                     "volume": r.volume, "tf": r.tf, "heuristic": r.heuristic.name(), "method": r.method.name(),
-                    "layers": r.layers.to_string(), "frame_layers": r.frame_layers,
+                    "layers": r.layers.to_string(), "frame_layers": r.frame_layers, "bytes": r.bytes,
                     "angle_deg": r.angle, "psnr_db": r.psnr, "ssim": r.ssim, "holes_fraction": r.holes, "ms": r.ms,
                 })
             })

@@ -136,6 +136,10 @@ pub struct Report {
     /// pair received (what a guard band or a normal buffer costs).
     pub render_ms_per_eye: f64,
     pub bytes_per_pair: f64,
+    /// What the sampled frames carried, as the server chose it (`--layers`, `--depth-bits`):
+    /// sampled frames per layer count and per depth bits.
+    pub frames_by_layers: std::collections::BTreeMap<usize, usize>,
+    pub frames_by_depth_bits: std::collections::BTreeMap<u8, usize>,
     /// Where the error comes from (each against real renders, never the frames judged).
     pub error_split: ErrorSplit,
     pub sampled_frames: usize,
@@ -383,6 +387,14 @@ pub fn run<E: EyeReprojector>(
             let pairs: u64 = cs.iter().map(|c| c.stats().pairs_received.load(Relaxed)).sum();
             bytes as f64 / pairs.max(1) as f64
         },
+        frames_by_layers: samples.iter().fold(Default::default(), |mut m, s| {
+            *m.entry(s.src.frame().layers.len().max(1)).or_default() += 1;
+            m
+        }),
+        frames_by_depth_bits: samples.iter().fold(Default::default(), |mut m, s| {
+            *m.entry(s.src.frame().depth.precision().bits()).or_default() += 1;
+            m
+        }),
         sampled_frames: samples.len(),
         width: o.viewport.width(),
         height: o.viewport.height(),
