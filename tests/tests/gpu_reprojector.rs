@@ -159,3 +159,43 @@ fn gpu_two_frame_fill_and_deferred_shading_match_the_cpu() {
         assert!(two < one, "{lighting:?}: holes {one} with one frame, {two} with two");
     }
 }
+
+/// A layered frame on the GPU: each layer into its own plane, then the per-pixel composite by
+/// depth, against the CPU's layered warp under the same tolerances (hole masks on ≥ 99 %, color
+/// within 2/255 on ≥ 98 % of pixels both drew). The GPU composites in float, the CPU in 8 bits:
+/// at most one step per layer apart, inside the 2/255 for 2 layers. A one-layer upload after a
+/// layered one draws one layer again.
+#[test]
+fn gpu_reprojector_warps_layered_frames_as_the_cpu_does() {
+    let Some(ctx) = gpu() else { return };
+    let vp = Viewport::new(160, 120);
+    let vol = std::sync::Arc::new(builtin::marschner_lobb(48));
+    let tf = TransferFunction::from_spec("translucent").unwrap();
+    let settings = RenderSettings { layers: render_backend::LayerCount::Fixed(2), ..RenderSettings::default() };
+    let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 20.0, 0.0, 0.8, 45.0, vp);
+    let r = render_backend::Renderer::new(vol.clone(), &tf, settings, render_backend::BackendKind::Reference).unwrap();
+    let src = r.render(&cam(0.0)).unwrap().frame;
+    assert_eq!(src.layers.len(), 2);
+    let mut gpu_rp = GpuReprojector::new(&ctx);
+    let mut cpu_rp = Reprojector::new();
+    gpu_rp.upload(&src);
+    for yaw in [0.0, 5.0, -12.0] {
+        for method in Method::ALL {
+            let want = cpu_rp.reproject(&src, &cam(yaw), method).clone();
+            let got = gpu_rp.reproject(&cam(yaw), method).unwrap();
+            let (holes, close) = agreement(&want, &got);
+            assert!(holes >= 0.99 && close >= 0.98, "{method} {yaw}°: holes agree {holes:.4}, colors {close:.4}");
+        }
+    }
+    // And the composite differs from warping the composite as one layer: the planes were used.
+    let mut one = src.clone();
+    one.layers.clear();
+    gpu_rp.upload(&one);
+    let flat = gpu_rp.reproject(&cam(-12.0), Method::Mesh).unwrap();
+    let want_flat = cpu_rp.reproject(&one, &cam(-12.0), Method::Mesh).clone();
+    let (_, close_flat) = agreement(&want_flat, &flat);
+    assert!(close_flat >= 0.98, "one layer again: colors agree on {close_flat:.4}");
+    let layered = cpu_rp.reproject(&src, &cam(-12.0), Method::Mesh).clone();
+    let (_, same) = agreement(&layered, &flat);
+    assert!(same < 0.98, "the layered and one-layer warps should differ, agree on {same:.4}");
+}

@@ -36,6 +36,17 @@ struct Params {
     size: [u32; 4],
 }
 
+/// Keep in sync with `CompositeParams` in composite.wgsl, field by field.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CompositeParams {
+    background: [f32; 4],
+    /// Layers drawn, and 1 when the fill plane holds fill frames.
+    count: u32,
+    fill: u32,
+    pad: [u32; 2],
+}
+
 struct Source {
     color: wgpu::Texture,
     depth: wgpu::Texture,
@@ -55,6 +66,12 @@ struct Target {
     depth: wgpu::Texture,
     params: Vec<wgpu::Buffer>,
     bind: Vec<Option<wgpu::BindGroup>>,
+    /// A layered frame's planes (color, depth): one per layer, then the fill plane.
+    planes: Vec<(wgpu::Texture, wgpu::Texture)>,
+    layer_params: Vec<wgpu::Buffer>,
+    layer_bind: Vec<Option<wgpu::BindGroup>>,
+    composite_params: Option<wgpu::Buffer>,
+    composite_bind: Option<wgpu::BindGroup>,
 }
 
 /// Time of one [`GpuReprojector::reproject_timed`] call.
@@ -76,7 +93,16 @@ pub struct GpuReprojector {
     layout: wgpu::BindGroupLayout,
     points: wgpu::RenderPipeline,
     mesh: wgpu::RenderPipeline,
+    /// The same into a layered frame's planes (`Rgba8Unorm`, as the CPU stores layers).
+    plane_points: wgpu::RenderPipeline,
+    plane_mesh: wgpu::RenderPipeline,
+    composite_layout: wgpu::BindGroupLayout,
+    composite: wgpu::RenderPipeline,
     sources: Vec<Option<Source>>,
+    /// Slot 0's layers as sources of their own (color, and each segment's middle as a 16-bit
+    /// depth code); the first `layered` are drawn, none for a one-layer frame.
+    layers: Vec<Option<Source>>,
+    layered: usize,
     /// Slots drawn: the first `active` of `sources`.
     active: usize,
     targets: Vec<Target>,
@@ -130,7 +156,7 @@ impl GpuReprojector {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let pipeline = |entry: &str, topology| {
+        let pipeline = |entry: &str, topology, format: wgpu::TextureFormat| {
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                 label: Some(entry),
                 layout: Some(&pl),
@@ -159,15 +185,22 @@ impl GpuReprojector {
                 cache: None,
             })
         };
+        let composite_layout = composite_layout(device);
         Self {
             ctx: ctx.clone(),
             format,
             background: [0; 4],
             discontinuity: 0.04,
-            points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList),
-            mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList),
+            points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, format),
+            mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList, format),
+            plane_points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, TARGET_FORMAT),
+            plane_mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList, TARGET_FORMAT),
+            composite: composite_pipeline(device, &composite_layout, format),
+            composite_layout,
             layout,
             sources: Vec::new(),
+            layers: Vec::new(),
+            layered: 0,
             active: 1,
             targets: Vec::new(),
             timer: PassTimer::new(ctx),
@@ -186,77 +219,64 @@ impl GpuReprojector {
     }
 
     /// Uploads a frame into source slot `slot` with `queue.write_texture`; textures are made
-    /// again only when the frame's size, depth precision or normals change.
+    /// again only when the frame's size, depth precision or normals change. A layered frame in
+    /// slot 0 uploads each layer as a source of its own too.
     pub fn upload_slot(&mut self, slot: usize, frame: &Frame25D) {
-        let (w, h) = (frame.width, frame.height);
-        let precision = frame.depth.precision();
-        let lit = frame.normals.is_some();
         while self.sources.len() <= slot {
             self.sources.push(None);
         }
-        let fits = self.sources[slot]
-            .as_ref()
-            .is_some_and(|s| s.width == w && s.height == h && s.precision == precision && s.shading.is_some() == lit);
-        if !fits {
-            let make = |label, size, format| {
-                let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST;
-                self.ctx.texture_2d(label, size, format, usage)
-            };
-            let depth_format = match precision {
-                DepthPrecision::Bits8 => wgpu::TextureFormat::R8Uint,
-                DepthPrecision::Bits16 => wgpu::TextureFormat::R16Uint,
-            };
-            self.sources[slot] = Some(Source {
-                color: make("source color", (w, h), wgpu::TextureFormat::Rgba8Unorm),
-                depth: make("source depth", (w, h), depth_format),
-                normals: make("source normals", if lit { (w, h) } else { (1, 1) }, wgpu::TextureFormat::R32Uint),
-                shading: None,
-                precision,
-                camera: frame.camera(),
-                range: frame.depth_range,
-                width: w,
-                height: h,
-            });
+        let normals = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count());
+        if put(&self.ctx, &mut self.sources[slot], frame, &frame.color, &frame.depth, normals) {
             for t in &mut self.targets {
                 if let Some(b) = t.bind.get_mut(slot) {
                     *b = None;
                 }
             }
         }
-        let src = self.sources[slot].as_mut().expect("made above");
-        src.camera = frame.camera();
-        src.range = frame.depth_range;
-        src.shading = frame.normals.as_ref().map(|n| n.shading);
-        let write = |tex: &wgpu::Texture, data: &[u8], bpp: u32| {
-            self.ctx.queue.write_texture(
-                tex.as_image_copy(),
-                data,
-                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(w * bpp), rows_per_image: Some(h) },
-                tex.size(),
-            )
-        };
-        write(&src.color, &frame.color, 4);
-        match &frame.depth {
-            DepthBuffer::U8(d) => write(&src.depth, d, 1),
-            DepthBuffer::U16(d) => write(&src.depth, bytemuck::cast_slice(d), 2),
+        if slot != 0 {
+            return;
         }
-        if let Some(n) = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()) {
-            write(&src.normals, bytemuck::cast_slice(&n.oct), 4);
+        self.layered = frame.layers.len().min(crate::frame::MAX_LAYERS);
+        let mid = crate::frame::SegmentMid::of(frame);
+        let p16 = DepthPrecision::Bits16;
+        for (l, layer) in frame.layers.iter().take(self.layered).enumerate() {
+            let mut codes = DepthBuffer::new(p16, frame.pixel_count());
+            for i in 0..frame.pixel_count() {
+                let f = layer.front.code(i);
+                if f != 0 {
+                    codes.set_code(i, p16.quantize(mid.d(f, layer.back.code(i)) as f64));
+                }
+            }
+            while self.layers.len() <= l {
+                self.layers.push(None);
+            }
+            if put(&self.ctx, &mut self.layers[l], frame, &layer.color, &codes, normals) {
+                for t in &mut self.targets {
+                    if let Some(b) = t.layer_bind.get_mut(l) {
+                        *b = None;
+                    }
+                }
+            }
         }
     }
 
     fn target(&mut self, eye: usize, w: u32, h: u32) -> &mut Target {
         while self.targets.len() <= eye {
             let (color, depth) = self.attachments(1, 1);
-            self.targets.push(Target { color, depth, params: Vec::new(), bind: Vec::new() });
+            self.targets.push(Target {
+                color,
+                depth,
+                params: Vec::new(),
+                bind: Vec::new(),
+                planes: Vec::new(),
+                layer_params: Vec::new(),
+                layer_bind: Vec::new(),
+                composite_params: None,
+                composite_bind: None,
+            });
         }
         while self.targets[eye].params.len() < self.sources.len().max(1) {
-            let params = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("reproject params"),
-                size: std::mem::size_of::<Params>() as u64,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
+            let params = self.params_buffer();
             let t = &mut self.targets[eye];
             t.params.push(params);
             t.bind.push(None);
@@ -265,8 +285,74 @@ impl GpuReprojector {
             let (color, depth) = self.attachments(w, h);
             let t = &mut self.targets[eye];
             (t.color, t.depth) = (color, depth);
+            (t.planes, t.composite_bind) = (Vec::new(), None);
         }
         &mut self.targets[eye]
+    }
+
+    /// A layered frame's planes for eye slot `eye`, `w` × `h`: one per layer and the fill plane.
+    fn planes(&mut self, eye: usize, w: u32, h: u32) {
+        let n = crate::frame::MAX_LAYERS + 1;
+        if self.targets[eye].planes.len() < n {
+            let u = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING;
+            let planes = (0..n)
+                .map(|_| {
+                    (
+                        self.ctx.texture_2d("layer plane color", (w, h), TARGET_FORMAT, u),
+                        self.ctx.texture_2d("layer plane depth", (w, h), DEPTH_FORMAT, u),
+                    )
+                })
+                .collect();
+            let t = &mut self.targets[eye];
+            (t.planes, t.composite_bind) = (planes, None);
+        }
+        while self.targets[eye].layer_params.len() < crate::frame::MAX_LAYERS {
+            let b = self.params_buffer();
+            let t = &mut self.targets[eye];
+            t.layer_params.push(b);
+            t.layer_bind.push(None);
+        }
+        if self.targets[eye].composite_params.is_none() {
+            let b = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("composite params"),
+                size: std::mem::size_of::<CompositeParams>() as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            self.targets[eye].composite_params = Some(b);
+        }
+        if self.targets[eye].composite_bind.is_none() {
+            let t = &self.targets[eye];
+            let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
+            let views: Vec<wgpu::TextureView> = (0..crate::frame::MAX_LAYERS)
+                .map(|l| view(&t.planes[l].0))
+                .chain((0..crate::frame::MAX_LAYERS).map(|l| view(&t.planes[l].1)))
+                .chain([view(&t.planes[n - 1].0), view(&t.planes[n - 1].1)])
+                .collect();
+            let params = t.composite_params.as_ref().expect("made above");
+            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
+            for (k, v) in views.iter().enumerate() {
+                entries.push(wgpu::BindGroupEntry {
+                    binding: k as u32 + 1,
+                    resource: wgpu::BindingResource::TextureView(v),
+                });
+            }
+            let bind = self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("composite"),
+                layout: &self.composite_layout,
+                entries: &entries,
+            });
+            self.targets[eye].composite_bind = Some(bind);
+        }
+    }
+
+    fn params_buffer(&self) -> wgpu::Buffer {
+        self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("reproject params"),
+            size: std::mem::size_of::<Params>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
     }
 
     fn attachments(&self, w: u32, h: u32) -> (wgpu::Texture, wgpu::Texture) {
@@ -300,92 +386,144 @@ impl GpuReprojector {
         method: Method,
         timed: bool,
     ) {
-        let (w, h) = (target.viewport.width(), target.viewport.height());
-        let t = self.target(eye, w.max(1), h.max(1));
-        let own_depth;
-        let depth = match depth {
-            Some(d) => d,
-            None => {
-                own_depth = t.depth.create_view(&Default::default());
-                &own_depth
-            }
-        };
+        let (w, h) = (target.viewport.width().max(1), target.viewport.height().max(1));
+        let own_depth = self.target(eye, w, h).depth.create_view(&Default::default());
+        let depth = depth.unwrap_or(&own_depth);
+        self.prepare_slots(eye, target);
+        if self.layered > 0 {
+            return self.draw_layered(enc, eye, color, depth, target, method, timed);
+        }
+        let timer = self.timer.as_ref().filter(|_| timed);
         // Without a frame the pass still clears the target: holes everywhere.
-        for (slot, src) in self.sources.iter().enumerate().take(self.active) {
-            let Some(src) = src else { continue };
-            let chain = WarpChain::between(&src.camera, &src.range, target);
-            let to_eye = DMat4::from_translation(-target.eye_position())
-                * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
-            let sh = src.shading.unwrap_or_default();
-            // Slots after the first fill holes, as the CPU reprojector's fill frames.
-            let bias = if slot == 0 { 0.0 } else { crate::reproject::fill_bias(&src.range) };
-            let min_alpha = if slot == 0 { 0 } else { crate::reproject::FILL_MIN_ALPHA as u32 };
-            let p = Params {
-                to_clip: chain.clip_matrix().0.to_cols_array_2d(),
-                to_eye: to_eye.as_mat4().to_cols_array_2d(),
-                src: [
-                    src.camera.viewport.l as f32,
-                    (src.camera.viewport.b + src.camera.viewport.h) as f32,
-                    (1.0 / src.precision.steps()) as f32,
-                    self.discontinuity,
-                ],
-                tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias],
-                light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
-                size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
+        let mut pass = begin(enc, color, depth, self.background, timer.map(|t| t.render_writes()));
+        for slot in 0..self.active {
+            let (Some(Some(src)), Some(Some(bind))) = (self.sources.get(slot), self.targets[eye].bind.get(slot)) else {
+                continue;
             };
-            let t = &mut self.targets[eye];
+            // A fill slot with the mesh draws triangles only, as the CPU reprojector does.
+            draw_source(&mut pass, (&self.points, &self.mesh), src, bind, method, slot == 0);
+        }
+    }
+
+    /// Writes each drawn slot's uniforms for `target`, and makes its bind group where missing.
+    fn prepare_slots(&mut self, eye: usize, target: &Camera) {
+        for slot in 0..self.active.min(self.sources.len()) {
+            let Some(src) = &self.sources[slot] else { continue };
+            let p = self.params(src, target, slot > 0);
+            let t = &self.targets[eye];
             self.ctx.queue.write_buffer(&t.params[slot], 0, bytemuck::bytes_of(&p));
             if t.bind[slot].is_none() {
-                let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
-                let (c, d, n) = (view(&src.color), view(&src.depth), view(&src.normals));
-                t.bind[slot] = Some(self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("reproject"),
-                    layout: &self.layout,
-                    entries: &[
-                        wgpu::BindGroupEntry { binding: 0, resource: t.params[slot].as_entire_binding() },
-                        wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&c) },
-                        wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&d) },
-                        wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&n) },
-                    ],
-                }));
+                let bind = self.bind(&t.params[slot], src);
+                self.targets[eye].bind[slot] = Some(bind);
             }
         }
-        let [r, g, b, a] = self.background.map(|c| c as f64 / 255.0);
+    }
+
+    /// A layered frame: each layer into its own plane with its own depth test, older frames into
+    /// the fill plane, then one full-screen pass composites the planes per pixel by depth (as
+    /// `Reprojector::reproject_layered`).
+    #[allow(clippy::too_many_arguments)]
+    fn draw_layered(
+        &mut self,
+        enc: &mut wgpu::CommandEncoder,
+        eye: usize,
+        color: &wgpu::TextureView,
+        depth: &wgpu::TextureView,
+        target: &Camera,
+        method: Method,
+        timed: bool,
+    ) {
+        let (w, h) = (target.viewport.width().max(1), target.viewport.height().max(1));
+        self.planes(eye, w, h);
+        for l in 0..self.layered {
+            let Some(src) = &self.layers[l] else { continue };
+            let p = self.params(src, target, false);
+            let t = &self.targets[eye];
+            self.ctx.queue.write_buffer(&t.layer_params[l], 0, bytemuck::bytes_of(&p));
+            if t.layer_bind[l].is_none() {
+                let bind = self.bind(&t.layer_params[l], src);
+                self.targets[eye].layer_bind[l] = Some(bind);
+            }
+        }
         let timer = self.timer.as_ref().filter(|_| timed);
-        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-            label: Some("reproject"),
-            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                view: color,
-                depth_slice: None,
-                resolve_target: None,
-                ops: wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
-                    store: wgpu::StoreOp::Store,
-                },
-            })],
-            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                view: depth,
-                depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
-                stencil_ops: None,
-            }),
-            timestamp_writes: timer.map(|t| t.render_writes()),
-            occlusion_query_set: None,
-            multiview_mask: None,
-        });
-        for (slot, src) in self.sources.iter().enumerate().take(self.active) {
-            let (Some(src), Some(Some(bind))) = (src, self.targets[eye].bind.get(slot)) else { continue };
-            pass.set_bind_group(0, bind, &[]);
-            let mesh = method == Method::Mesh && src.width > 1 && src.height > 1;
-            // A fill slot with the mesh draws triangles only, as the CPU reprojector does.
-            if slot == 0 || !mesh {
-                pass.set_pipeline(&self.points);
-                pass.draw(0..src.width * src.height, 0..1);
-            }
-            if mesh {
-                pass.set_pipeline(&self.mesh);
-                pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
+        let t = &self.targets[eye];
+        let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
+        let pipelines = (&self.plane_points, &self.plane_mesh);
+        for l in 0..self.layered {
+            let (c, d) = (view(&t.planes[l].0), view(&t.planes[l].1));
+            // The GPU time spans every pass: it starts with the first layer's.
+            let writes = timer
+                .filter(|_| l == 0)
+                .map(|t| wgpu::RenderPassTimestampWrites { end_of_pass_write_index: None, ..t.render_writes() });
+            let mut pass = begin(enc, &c, &d, [0; 4], writes);
+            if let (Some(src), Some(Some(bind))) = (&self.layers[l], t.layer_bind.get(l)) {
+                draw_source(&mut pass, pipelines, src, bind, method, true);
             }
         }
+        let fill = self.active > 1;
+        if fill {
+            let n = crate::frame::MAX_LAYERS;
+            let (c, d) = (view(&t.planes[n].0), view(&t.planes[n].1));
+            let mut pass = begin(enc, &c, &d, [0; 4], None);
+            for slot in 1..self.active {
+                let (Some(src), Some(Some(bind))) = (&self.sources[slot], t.bind.get(slot)) else { continue };
+                draw_source(&mut pass, pipelines, src, bind, method, false);
+            }
+        }
+        let cp = CompositeParams {
+            background: self.background.map(|c| c as f32 / 255.0),
+            count: self.layered as u32,
+            fill: fill as u32,
+            pad: [0; 2],
+        };
+        let params = t.composite_params.as_ref().expect("made by planes()");
+        self.ctx.queue.write_buffer(params, 0, bytemuck::bytes_of(&cp));
+        let writes =
+            timer.map(|t| wgpu::RenderPassTimestampWrites { beginning_of_pass_write_index: None, ..t.render_writes() });
+        let mut pass = begin(enc, color, depth, self.background, writes);
+        pass.set_pipeline(&self.composite);
+        pass.set_bind_group(0, t.composite_bind.as_ref().expect("made by planes()"), &[]);
+        pass.draw(0..3, 0..1);
+    }
+
+    /// A source's uniforms for `target`; a `fill` source yields ties to slot 0.
+    fn params(&self, src: &Source, target: &Camera, fill: bool) -> Params {
+        let (w, h) = (target.viewport.width().max(1), target.viewport.height().max(1));
+        let chain = WarpChain::between(&src.camera, &src.range, target);
+        let to_eye = DMat4::from_translation(-target.eye_position())
+            * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
+        let sh = src.shading.unwrap_or_default();
+        // Slots after the first fill holes, as the CPU reprojector's fill frames.
+        let bias = if fill { crate::reproject::fill_bias(&src.range) } else { 0.0 };
+        let min_alpha = if fill { crate::reproject::FILL_MIN_ALPHA as u32 } else { 0 };
+        Params {
+            to_clip: chain.clip_matrix().0.to_cols_array_2d(),
+            to_eye: to_eye.as_mat4().to_cols_array_2d(),
+            src: [
+                src.camera.viewport.l as f32,
+                (src.camera.viewport.b + src.camera.viewport.h) as f32,
+                (1.0 / src.precision.steps()) as f32,
+                self.discontinuity,
+            ],
+            tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias],
+            light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
+            size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
+        }
+    }
+
+    fn bind(&self, params: &wgpu::Buffer, src: &Source) -> wgpu::BindGroup {
+        let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
+        let (c, d, n) = (view(&src.color), view(&src.depth), view(&src.normals));
+        self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("reproject"),
+            layout: &self.layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&c) },
+                wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&d) },
+                wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&n) },
+            ],
+        })
     }
 
     pub const TARGET_FORMAT: wgpu::TextureFormat = TARGET_FORMAT;
@@ -432,4 +570,188 @@ impl GpuReprojector {
         let depth = depth.iter().zip(&hole).map(|(&z, &h)| if h { f32::INFINITY } else { z }).collect();
         Ok(Image { width: t.color.width(), height: t.color.height(), color, depth, hole })
     }
+}
+
+/// A render pass into `color` and `depth`, both cleared (depth to 1: nothing drawn).
+fn begin<'e>(
+    enc: &'e mut wgpu::CommandEncoder,
+    color: &wgpu::TextureView,
+    depth: &wgpu::TextureView,
+    clear: [u8; 4],
+    timestamp_writes: Option<wgpu::RenderPassTimestampWrites<'_>>,
+) -> wgpu::RenderPass<'e> {
+    let [r, g, b, a] = clear.map(|c| c as f64 / 255.0);
+    enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+        label: Some("reproject"),
+        color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+            view: color,
+            depth_slice: None,
+            resolve_target: None,
+            ops: wgpu::Operations {
+                load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
+                store: wgpu::StoreOp::Store,
+            },
+        })],
+        depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+            view: depth,
+            depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
+            stencil_ops: None,
+        }),
+        timestamp_writes,
+        occlusion_query_set: None,
+        multiview_mask: None,
+    })
+}
+
+/// Draws one source: points (unless a fill source under the mesh) and the mesh.
+fn draw_source(
+    pass: &mut wgpu::RenderPass<'_>,
+    (points, mesh): (&wgpu::RenderPipeline, &wgpu::RenderPipeline),
+    src: &Source,
+    bind: &wgpu::BindGroup,
+    method: Method,
+    first: bool,
+) {
+    pass.set_bind_group(0, bind, &[]);
+    let with_mesh = method == Method::Mesh && src.width > 1 && src.height > 1;
+    if first || !with_mesh {
+        pass.set_pipeline(points);
+        pass.draw(0..src.width * src.height, 0..1);
+    }
+    if with_mesh {
+        pass.set_pipeline(mesh);
+        pass.draw(0..6 * (src.width - 1) * (src.height - 1), 0..1);
+    }
+}
+
+/// Uploads color, depth codes and normals into a source slot, made again when the size, the
+/// precision or the normals change; returns whether it was (its bind groups are stale then).
+fn put(
+    ctx: &GpuContext,
+    slot: &mut Option<Source>,
+    frame: &Frame25D,
+    color: &[u8],
+    depth: &DepthBuffer,
+    normals: Option<&crate::Normals>,
+) -> bool {
+    let (w, h) = (frame.width, frame.height);
+    let precision = depth.precision();
+    let lit = frame.normals.is_some();
+    let fits = slot
+        .as_ref()
+        .is_some_and(|s| s.width == w && s.height == h && s.precision == precision && s.shading.is_some() == lit);
+    if !fits {
+        let make = |label, size, format| {
+            let usage = wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST;
+            ctx.texture_2d(label, size, format, usage)
+        };
+        let depth_format = match precision {
+            DepthPrecision::Bits8 => wgpu::TextureFormat::R8Uint,
+            DepthPrecision::Bits16 => wgpu::TextureFormat::R16Uint,
+        };
+        *slot = Some(Source {
+            color: make("source color", (w, h), wgpu::TextureFormat::Rgba8Unorm),
+            depth: make("source depth", (w, h), depth_format),
+            normals: make("source normals", if lit { (w, h) } else { (1, 1) }, wgpu::TextureFormat::R32Uint),
+            shading: None,
+            precision,
+            camera: frame.camera(),
+            range: frame.depth_range,
+            width: w,
+            height: h,
+        });
+    }
+    let src = slot.as_mut().expect("made above");
+    src.camera = frame.camera();
+    src.range = frame.depth_range;
+    src.shading = frame.normals.as_ref().map(|n| n.shading);
+    let write = |tex: &wgpu::Texture, data: &[u8], bpp: u32| {
+        ctx.queue.write_texture(
+            tex.as_image_copy(),
+            data,
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(w * bpp), rows_per_image: Some(h) },
+            tex.size(),
+        )
+    };
+    write(&src.color, color, 4);
+    match depth {
+        DepthBuffer::U8(d) => write(&src.depth, d, 1),
+        DepthBuffer::U16(d) => write(&src.depth, bytemuck::cast_slice(d), 2),
+    }
+    if let Some(n) = normals {
+        write(&src.normals, bytemuck::cast_slice(&n.oct), 4);
+    }
+    !fits
+}
+
+fn composite_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
+    let tex = |binding, sample_type| wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::FRAGMENT,
+        ty: wgpu::BindingType::Texture {
+            sample_type,
+            view_dimension: wgpu::TextureViewDimension::D2,
+            multisampled: false,
+        },
+        count: None,
+    };
+    let n = crate::frame::MAX_LAYERS as u32;
+    let mut entries = vec![wgpu::BindGroupLayoutEntry {
+        binding: 0,
+        visibility: wgpu::ShaderStages::FRAGMENT,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Uniform,
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }];
+    entries.extend((1..=n).map(|b| tex(b, wgpu::TextureSampleType::Float { filterable: false })));
+    entries.extend((n + 1..=2 * n).map(|b| tex(b, wgpu::TextureSampleType::Depth)));
+    entries.push(tex(2 * n + 1, wgpu::TextureSampleType::Float { filterable: false }));
+    entries.push(tex(2 * n + 2, wgpu::TextureSampleType::Depth));
+    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some("composite"), entries: &entries })
+}
+
+fn composite_pipeline(
+    device: &wgpu::Device,
+    layout: &wgpu::BindGroupLayout,
+    format: wgpu::TextureFormat,
+) -> wgpu::RenderPipeline {
+    let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some("composite.wgsl"),
+        source: wgpu::ShaderSource::Wgsl(include_str!("composite.wgsl").into()),
+    });
+    let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some("composite"),
+        bind_group_layouts: &[Some(layout)],
+        immediate_size: 0,
+    });
+    device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+        label: Some("composite"),
+        layout: Some(&pl),
+        vertex: wgpu::VertexState {
+            module: &shader,
+            entry_point: Some("vs_full"),
+            compilation_options: Default::default(),
+            buffers: &[],
+        },
+        primitive: Default::default(),
+        depth_stencil: Some(wgpu::DepthStencilState {
+            format: DEPTH_FORMAT,
+            depth_write_enabled: Some(true),
+            depth_compare: Some(wgpu::CompareFunction::Always),
+            stencil: Default::default(),
+            bias: Default::default(),
+        }),
+        multisample: Default::default(),
+        fragment: Some(wgpu::FragmentState {
+            module: &shader,
+            entry_point: Some("fs_composite"),
+            compilation_options: Default::default(),
+            targets: &[Some(format.into())],
+        }),
+        multiview_mask: None,
+        cache: None,
+    })
 }
