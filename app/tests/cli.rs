@@ -1136,6 +1136,8 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
         "translucent",
         "--layers",
         "2",
+        "--heuristic",
+        "auto",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -1168,6 +1170,34 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
         assert_eq!(v["layers"], want, "{tf}: {v}");
         assert!(v["choices"]["layers"]["why"].as_str().unwrap().starts_with(&format!("{want} layer")), "{v}");
     }
+    // --heuristic auto: from the transfer function, said in the JSON and in the headless report.
+    for (tf, want) in [("iso", "relative-threshold"), ("translucent", "midpoint")] {
+        let o = voxwarp(&[
+            "render",
+            "--volume",
+            "builtin:sphere:16",
+            "--tf",
+            tf,
+            "--heuristic",
+            "auto",
+            "--width",
+            "16",
+            "--height",
+            "16",
+            "--out",
+            out.join("r.png").to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        assert_eq!(v["heuristic"], want, "{tf}: {v}");
+        assert!(v["choices"]["heuristic"].as_str().unwrap().starts_with(want), "{v}");
+    }
+    assert_eq!(r["heuristic"], "midpoint", "auto for translucent: {r}");
+    let o = voxwarp(&["render", "--heuristic", "nearest", "--out", out.join("r.png").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("or auto"), "{}", String::from_utf8_lossy(&o.stderr));
     let o = voxwarp(&["render", "--layers", "5", "--out", out.join("r.png").to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(

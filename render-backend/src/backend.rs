@@ -7,6 +7,7 @@ use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
 use reprojection::gpu::GpuContext;
 use reprojection::{Camera, DepthHeuristic, Frame25D, FrameSource, Lighting};
+
 use std::sync::Arc;
 
 #[derive(Clone, Debug)]
@@ -88,7 +89,7 @@ impl Renderer {
                 Inner::Reference { lut, .. } => lut,
                 _ => self.layer_lut.get_or_init(|| self.settings().lut(&self.tf)),
             };
-            return Ok(Reference::new(&self.vol, lut, settings).render(camera));
+            return Ok(render_layered(&self.vol, lut, settings, camera));
         }
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
@@ -149,6 +150,39 @@ impl Renderer {
             _ => None,
         }
     }
+}
+
+/// Pixels of the probe that places a frame's slabs, per pixel of the frame (one in 16).
+const PROBE_SCALE: f64 = 0.25;
+/// Bins of the probe's opacity histogram over the box's eye depths.
+const PROBE_BINS: usize = 256;
+
+/// A layered frame: a probe at a quarter of the resolution histograms where along the view axis
+/// the frame's opacity lies, [`Slabs::from_histogram`] cuts that at the same depths for every
+/// ray, and the frame is rendered with those slabs. Per-ray cuts tore where neighbouring rays
+/// cut differently (a shell starting, a chord growing past the split distance); slabs move a
+/// layer's content smoothly across the image (`raycast::layers`).
+fn render_layered(vol: &Volume, lut: &Lut, settings: &RenderSettings, camera: &Camera) -> RenderOutput {
+    use crate::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
+    let axis = DepthAxis::of(camera);
+    let (lo, hi) = (0..8).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), i| {
+        let (a, b) = (vol.box_min(), vol.box_max());
+        let c = [
+            if i & 1 == 0 { a.x } else { b.x },
+            if i & 2 == 0 { a.y } else { b.y },
+            if i & 4 == 0 { a.z } else { b.z },
+        ];
+        let z = axis.depth(c.map(|v| v as f32));
+        (lo.min(z), hi.max(z))
+    });
+    let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
+    let probe = Camera { viewport: camera.viewport.scaled(PROBE_SCALE), ..*camera };
+    let quiet = RenderSettings { shading: None, ..settings.clone() };
+    Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi.max(lo + 1e-6), &hist)).render(&probe);
+    let hist = hist.into_inner().unwrap_or_else(|p| p.into_inner());
+    let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
+    let slabs = Slabs::from_histogram(&hist, lo, hi.max(lo + 1e-6), settings.layers.max(), min_apart);
+    Reference::new(vol, lut, settings).with_cut(Cut::Slabs(axis, &slabs)).render(camera)
 }
 
 impl FrameSource for Renderer {

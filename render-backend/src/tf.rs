@@ -46,6 +46,9 @@ pub fn opacity_correction(alpha: f32, ratio: f32) -> f32 {
     }
 }
 
+/// Opacity per voxel from which `--heuristic auto` treats a transfer function as opaque.
+pub const OPAQUE_ALPHA: f32 = 0.5;
+
 impl TransferFunction {
     pub fn new(name: impl Into<String>, mut points: Vec<ControlPoint>) -> Result<Self, TfError> {
         let name = name.into();
@@ -61,6 +64,26 @@ impl TransferFunction {
     }
 
     /// `ramp`, `gray`, `iso[:LEVEL]`, `translucent`, or a JSON file of control points.
+    /// The depth heuristic for this transfer function (`--heuristic auto`), and why. Opaque
+    /// TFs (some value reaches [`OPAQUE_ALPHA`] per voxel) stop rays in a thin shell, where the
+    /// heuristics lie within a voxel of each other and the thesis's relative threshold is as
+    /// good as any. Translucent ones spread a ray's color over its depth, and the midpoint of
+    /// its non-transparent run warps best. Measured (`eval reproject`, mesh, 5° and 20°, on
+    /// marschner-lobb, nested-spheres, sphere and brainsmall), against relative-threshold:
+    /// midpoint gains 2.4 dB on average on `translucent` (−0.6 to +9.8) and loses 0.4 on `iso`;
+    /// no heuristic gains more than 0.15 on `iso`, and on `ramp` (opaque here) midpoint's +0.4
+    /// on average swings from −0.6 to +2.0.
+    pub fn suggested_heuristic(&self) -> (reprojection::DepthHeuristic, String) {
+        let a_max = self.points.iter().map(|p| p.rgba[3]).fold(0.0, f32::max);
+        if a_max >= OPAQUE_ALPHA {
+            let why = format!("relative-threshold: opaque, opacity reaches {a_max:.2} per voxel");
+            (reprojection::DepthHeuristic::RelativeThreshold, why)
+        } else {
+            let why = format!("midpoint: translucent, opacity at most {a_max:.2} per voxel");
+            (reprojection::DepthHeuristic::Midpoint, why)
+        }
+    }
+
     pub fn from_spec(spec: &str) -> Result<Self, TfError> {
         if spec.ends_with(".json") {
             return Self::load(Path::new(spec));
@@ -327,6 +350,14 @@ mod tests {
     #[test]
     fn presets_parse_and_bad_specs_fail() {
         for s in ["ramp", "gray", "iso", "iso:0.3", "translucent"] {
+            let (h, why) = TransferFunction::from_spec(s).unwrap().suggested_heuristic();
+            let want = if s == "translucent" {
+                reprojection::DepthHeuristic::Midpoint
+            } else {
+                reprojection::DepthHeuristic::RelativeThreshold
+            };
+            assert_eq!(h, want, "{s}: {why}");
+            assert!(why.starts_with(h.name()), "{why}");
             let tf = TransferFunction::from_spec(s).unwrap();
             assert!(tf.lut(256, 1.0).rgba.iter().any(|e| e[3] > 0.0), "{s}");
         }

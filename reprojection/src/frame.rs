@@ -500,8 +500,8 @@ impl Frame25D {
     }
 
     /// Checks a layered frame's invariants: at most [`MAX_LAYERS`], every buffer the frame's
-    /// size and precision, each segment's back not before its front, segments of a pixel in
-    /// order and packed to the front (no segment after a missing one), no color in a hole.
+    /// size and precision, each segment's back not before its front, a pixel's segments in
+    /// depth order (a layer may miss a pixel: layers are slabs of depth), no color in a hole.
     pub fn check_layers(&self) -> Result<(), LayerError> {
         if self.layers.len() > MAX_LAYERS {
             return Err(LayerError::TooMany(self.layers.len()));
@@ -520,31 +520,22 @@ impl Frame25D {
             }
         }
         for i in 0..n {
-            let mut prev_back = Some(0u16);
+            let mut prev_back = 0u16;
             for (k, l) in self.layers.iter().enumerate() {
                 let (front, back) = (l.front.code(i), l.back.code(i));
                 if front == 0 {
                     if l.color[4 * i..4 * i + 4] != [0; 4] {
                         return Err(LayerError::ColorInHole { layer: k, pixel: i });
                     }
-                    prev_back = None;
                     continue;
                 }
                 if back < front {
                     return Err(LayerError::BackBeforeFront { layer: k, pixel: i, front, back });
                 }
-                match prev_back {
-                    Some(pb) if front >= pb => prev_back = Some(back),
-                    // A segment after a missing one counts as out of order too.
-                    _ => {
-                        return Err(LayerError::Overlap {
-                            layer: k,
-                            pixel: i,
-                            front,
-                            prev_back: prev_back.unwrap_or(0),
-                        })
-                    }
+                if front < prev_back {
+                    return Err(LayerError::Overlap { layer: k, pixel: i, front, prev_back });
                 }
+                prev_back = back;
             }
         }
         Ok(())
@@ -566,7 +557,9 @@ impl Frame25D {
                     continue;
                 }
                 if front.front.code(i) == 0 {
-                    // Cannot happen in a checked frame (segments pack to the front).
+                    front.color[4 * i..4 * i + 4].copy_from_slice(&back.color[4 * i..4 * i + 4]);
+                    front.front.set_code(i, back.front.code(i));
+                    front.back.set_code(i, back.back.code(i));
                     continue;
                 }
                 let (f, b) = (&mut front.color[4 * i..4 * i + 4], &back.color[4 * i..4 * i + 4]);
@@ -588,14 +581,13 @@ impl Frame25D {
     pub fn choose_layers(&mut self) -> LayerChoice {
         let n = self.pixel_count();
         let mid = SegmentMid::of(self);
-        let first = self.layers.first();
-        let covered = (0..n).filter(|&i| first.is_some_and(|l| l.front.code(i) != 0)).count();
+        let covered = (0..n).filter(|&i| self.layers.iter().any(|l| l.front.code(i) != 0)).count();
         let mut significant = vec![0usize; self.layers.len().saturating_sub(1)];
         for i in 0..n {
             let (mut transmit, mut prev_d) = (1.0, None);
             for (k, l) in self.layers.iter().enumerate() {
                 if l.front.code(i) == 0 {
-                    break;
+                    continue;
                 }
                 let a = l.color[4 * i + 3] as f64 / 255.0;
                 let d = mid.d(l.front.code(i), l.back.code(i)) as f64;
@@ -776,8 +768,9 @@ mod tests {
     use super::*;
 
     /// Merging composites the back layer under the front one in 8 bits and takes its back
-    /// depth; merging to one drops the layers (the frame's color is their composite already).
-    /// A segment after a missing one is refused.
+    /// depth, or moves into it where the front layer misses the pixel; merging to one drops the
+    /// layers (the frame's color is their composite already). Segments out of depth order are
+    /// refused.
     #[test]
     fn merging_layers_composites_them_and_checks_refuse_gaps() {
         let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 1.0, 45.0, Viewport::new(2, 1));
@@ -808,7 +801,12 @@ mod tests {
         assert!(one.layers.is_empty());
         let mut gap = f.clone();
         gap.layers[1] = Layer::new(DepthPrecision::Bits8, 2);
-        assert!(matches!(gap.check_layers(), Err(LayerError::Overlap { layer: 2, .. })), "{:?}", gap.check_layers());
+        gap.check_layers().unwrap();
+        gap.merge_layers(2);
+        assert_eq!((gap.layers[1].front.code(0), &gap.layers[1].color[..4]), (50, &[50u8, 0, 0, 100][..]));
+        let mut overlap = f.clone();
+        overlap.layers[2].front.set_code(0, 35);
+        assert!(matches!(overlap.check_layers(), Err(LayerError::Overlap { layer: 2, .. })));
         let mut colored_hole = f.clone();
         colored_hole.layers[2].color[4] = 9;
         assert!(matches!(colored_hole.check_layers(), Err(LayerError::ColorInHole { layer: 2, pixel: 1 })));

@@ -46,7 +46,7 @@ fn camera(vol: &Volume, yaw: f64) -> Camera {
 /// A layered frame of two slabs warped 8° reprojects to within 32 dB of the ground truth
 /// (mesh, rectified PSNR), while the best of all eight depth heuristics with one layer stays
 /// under 31: one depth per pixel can put each wave at only one of the two depths. Measured:
-/// 34.0 and 29.8 dB; the bounds split the gap.
+/// 34.1 and 29.8 dB; the bounds split the gap.
 #[test]
 fn two_translucent_slabs_need_two_layers() {
     let vol = Arc::new(two_slabs());
@@ -186,7 +186,9 @@ fn malformed_layered_frames_are_refused_with_a_reason() {
     let e = net::client::decode_pair(&Message::new(Kind::FramePair, &h, m.blobs.clone())).unwrap_err().to_string();
     assert!(e.contains("5 layers, more than the cap of 4"), "{e}");
 
-    let i = (0..f.pixel_count()).find(|&i| f.layers[1].front.code(i) > 2).expect("a second segment");
+    let i = (0..f.pixel_count())
+        .find(|&i| f.layers[0].back.code(i) > 2 && f.layers[1].front.code(i) > 2)
+        .expect("a pixel with two segments");
     let mut bad = f.clone();
     let front = bad.layers[1].front.code(i);
     bad.layers[1].back.set_code(i, front - 1);

@@ -106,6 +106,45 @@ impl DepthArgs {
     }
 }
 
+/// `--heuristic NAME|auto`: auto takes the transfer function's
+/// ([`render_backend::TransferFunction::suggested_heuristic`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeuristicArg {
+    Auto,
+    Fixed(DepthHeuristic),
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{0}, or auto (from the transfer function)")]
+pub struct BadHeuristic(reprojection::frame::UnknownHeuristic);
+
+impl std::str::FromStr for HeuristicArg {
+    type Err = BadHeuristic;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "auto" {
+            return Ok(HeuristicArg::Auto);
+        }
+        s.parse().map(HeuristicArg::Fixed).map_err(BadHeuristic)
+    }
+}
+
+impl HeuristicArg {
+    /// The heuristic for the transfer function `tf_spec`, and why when auto chose it. A spec
+    /// that does not load (a client's file the server reads) falls back to the thesis's.
+    pub fn resolve(self, tf_spec: &str) -> (DepthHeuristic, Option<String>) {
+        match self {
+            HeuristicArg::Fixed(h) => (h, None),
+            HeuristicArg::Auto => match render_backend::TransferFunction::from_spec(tf_spec) {
+                Ok(tf) => {
+                    let (h, why) = tf.suggested_heuristic();
+                    (h, Some(why))
+                }
+                Err(e) => (DepthHeuristic::RelativeThreshold, Some(format!("relative-threshold: {e}"))),
+            },
+        }
+    }
+}
+
 /// How rays are cast.
 #[derive(Args, Clone, Debug)]
 pub struct RayArgs {
@@ -115,9 +154,11 @@ pub struct RayArgs {
     /// Step width in voxels (of the shortest voxel edge); opacities are corrected for it.
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
-    /// Depth heuristic: entry, exit, midpoint, peak, threshold, gradient, relative-threshold, entry-exit-mean.
+    /// Depth heuristic: entry, exit, midpoint, peak, threshold, gradient, relative-threshold,
+    /// entry-exit-mean, or auto (from the transfer function: relative-threshold where it is
+    /// opaque, midpoint where translucent).
     #[arg(long, default_value = "relative-threshold")]
-    pub heuristic: String,
+    pub heuristic: HeuristicArg,
     /// Maximum intensity projection instead of front-to-back compositing.
     #[arg(long)]
     pub mip: bool,
@@ -147,7 +188,11 @@ impl RayArgs {
             "--early-termination {} must be in (0, 1]",
             self.early_termination
         );
-        let heuristic: DepthHeuristic = self.heuristic.parse().context("--heuristic")?;
+        let heuristic = match self.heuristic {
+            HeuristicArg::Fixed(h) => h,
+            // Resolved against the scene's transfer function by the command.
+            HeuristicArg::Auto => DepthHeuristic::RelativeThreshold,
+        };
         Ok(RenderSettings {
             interp: match self.interp {
                 InterpArg::Nearest => Interp::Nearest,

@@ -112,8 +112,12 @@ pub struct DisplayArgs {
     /// Reprojection method: points (the thesis) or mesh.
     #[arg(long, default_value = "mesh")]
     pub method: Method,
-    /// Depth heuristic the frames carry.
-    #[arg(long, default_value = "relative-threshold")]
+    /// Depth heuristic the frames carry: a name (see `render --help`), or auto (from the
+    /// transfer function: relative-threshold where it is opaque, midpoint where translucent).
+    #[arg(long = "heuristic", default_value = "relative-threshold")]
+    pub heuristic_arg: super::common::HeuristicArg,
+    /// What --heuristic came to for this scene ([`DisplayArgs::resolve_heuristic`]).
+    #[arg(skip = DepthHeuristic::RelativeThreshold)]
     pub heuristic: DepthHeuristic,
     /// Show the newest frame as it arrived, without hiding latency, for comparison.
     #[arg(long)]
@@ -225,6 +229,15 @@ impl DisplayArgs {
             eprintln!("voxwarp: no display found (DISPLAY and WAYLAND_DISPLAY are unset): falling back to headless");
         }
         ok
+    }
+
+    /// Fixes `heuristic` for the transfer function `tf`, and says what auto chose.
+    pub fn resolve_heuristic(&mut self, tf: &str) {
+        let (h, why) = self.heuristic_arg.resolve(tf);
+        if let Some(why) = why {
+            tracing::info!("--heuristic auto for {tf}: {why}");
+        }
+        self.heuristic = h;
     }
 
     fn xr_options(&self) -> viewer::xr::XrOptions {
@@ -556,7 +569,9 @@ impl Local {
     }
 }
 
-pub fn demo(a: DemoArgs) -> Result<()> {
+pub fn demo(mut a: DemoArgs) -> Result<()> {
+    let tf = a.tf.clone();
+    a.display.resolve_heuristic(&tf);
     // Before anything touches the global pool: the servers render there, below the display.
     if a.server_priority == ServerPriority::Low {
         crate::priority::lower_global_render_pool();
@@ -565,7 +580,10 @@ pub fn demo(a: DemoArgs) -> Result<()> {
 }
 
 /// One headless run of the demo, as `eval latency` makes them: mono or the wall's stereo.
-pub fn headless_report(a: &DemoArgs) -> Result<Report> {
+pub fn headless_report(a: &mut DemoArgs) -> Result<Report> {
+    let tf = a.tf.clone();
+    a.display.resolve_heuristic(&tf);
+    let a = &*a;
     with_local(a, |clients, scene| {
         let stereo = if a.display.mode == Mode::Powerwall { Some(a.display.powerwall()?) } else { None };
         headless(&a.display, clients, &scene, stereo.as_ref().map(|(w, h)| (w, h)))
@@ -669,6 +687,8 @@ pub struct ViewArgs {
 }
 
 pub fn view(mut a: ViewArgs) -> Result<()> {
+    let tf = a.tf.clone();
+    a.display.resolve_heuristic(&tf);
     a.display.connect_timeout.get_or_insert(5.0);
     a.display.headless_options()?;
     anyhow::ensure!(

@@ -11,7 +11,7 @@ use clap::Subcommand;
 use render_backend::{BackendKind, LayerCount, RenderSettings, Renderer};
 use reprojection::metrics::{hole_fraction, rectified_psnr, ssim};
 use reprojection::reproject::{Method, Reprojector};
-use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
+use reprojection::{Camera, DepthHeuristic, DepthPrecision, Frame25D, Viewport};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -90,12 +90,20 @@ pub struct ReprojectArgs {
     /// Ray-casting step in voxels, for the source frames and the ground truth alike.
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
-    /// Pre-integrated transfer functions, for the source frames and the ground truth alike.
-    #[arg(long)]
-    pub preintegrated: bool,
-    /// Depth of the source frames and the ground truth (see `render --depth-bits`).
-    #[command(flatten)]
-    pub depth: super::common::DepthArgs,
+    /// Pre-integrated transfer functions, for the source frames and the ground truth alike:
+    /// off, on, or both (off,on); a bare --preintegrated is on.
+    #[arg(long, default_value = "off", num_args = 0..=1, default_missing_value = "on")]
+    pub preintegrated: String,
+    /// Bits per depth sample of the source frames, comma-separated: 8, 16, auto (see `render
+    /// --depth-bits`).
+    #[arg(long, default_value = "8")]
+    pub depth_bits: String,
+    /// The depth range codes are spread over: box, or content.
+    #[arg(long, value_enum, default_value = "box")]
+    pub depth_range: super::common::DepthRangeArg,
+    /// Layers per source frame, comma-separated: 1 to 4, auto (see `render --layers`).
+    #[arg(long, default_value = "1")]
+    pub layers: String,
     /// The start view (eval reproject turns from it).
     #[command(flatten)]
     pub view: super::common::OrbitArgs,
@@ -125,6 +133,10 @@ struct Run {
     /// Layers asked for (`1`, `k` or `auto`) and the source frame's count.
     layers: LayerCount,
     frame_layers: usize,
+    depth_bits: u8,
+    /// What the source frame asked for: 8, 16 or auto.
+    depth_bits_asked: String,
+    preintegrated: bool,
     /// The source frame on the wire (snap color, the depth codec, crop), bytes.
     bytes: usize,
     angle: f64,
@@ -157,6 +169,23 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     let methods: Vec<Method> = parse_list(&a.methods, "methods")?;
     let vp = Viewport::new(a.width, a.height);
     let mut runs = Vec::new();
+    let layer_modes: Vec<LayerCount> = parse_list(&a.layers, "layers")?;
+    let bits: Vec<String> = split_list(&a.depth_bits);
+    for b in &bits {
+        anyhow::ensure!(["8", "16", "auto"].contains(&b.as_str()), "--depth-bits {b}: expected 8, 16 or auto");
+    }
+    let preint: Vec<bool> = split_list(&a.preintegrated)
+        .iter()
+        .map(|x| match x.as_str() {
+            "off" => Ok(false),
+            "on" => Ok(true),
+            _ => anyhow::bail!("--preintegrated {x}: expected off, on, or off,on"),
+        })
+        .collect::<Result<_>>()?;
+    anyhow::ensure!(
+        !layer_modes.is_empty() && !bits.is_empty() && !preint.is_empty(),
+        "empty --layers, --depth-bits or --preintegrated"
+    );
     let mut rp = Reprojector::new();
     for volume in split_list(&a.volume) {
         for tf_spec in split_list(&a.tf) {
@@ -164,54 +193,68 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
             let radius = vol.bounding_radius();
             let cam = |yaw: f64| Camera::orbit(radius, yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
-            let base = RenderSettings {
-                step_voxels: a.step,
-                preintegrated: a.preintegrated,
-                ..a.depth.apply(RenderSettings::default())
-            };
             let vol = std::sync::Arc::new(vol);
-            let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
-            let render = |h: DepthHeuristic, layers: LayerCount, yaw: f64| -> Result<Frame25D> {
-                let settings = RenderSettings { heuristic: h, layers, ..base.clone() };
-                Ok(reference.render_with(&cam(yaw), &settings)?.frame)
-            };
-            // Ground-truth color and coverage do not depend on the heuristic or the layers.
-            let truths: Vec<Frame25D> = angles
-                .iter()
-                .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, a.view.yaw + ang))
-                .collect::<Result<_>>()?;
-            // One layer always, as the baseline; the layers asked for beside it.
-            let mut layer_modes = vec![LayerCount::One];
-            if a.depth.layers != LayerCount::One {
-                layer_modes.push(a.depth.layers);
-            }
-            for (&h, &layers) in heuristics.iter().flat_map(|h| layer_modes.iter().map(move |l| (h, l))) {
-                let src = render(h, layers, a.view.yaw)?;
-                let bytes = wire_bytes(&src);
-                for &method in &methods {
-                    for (ang, truth) in angles.iter().zip(&truths) {
-                        let target = truth.camera();
-                        let mut times = Vec::with_capacity(3);
-                        for _ in 0..3 {
-                            let t = Instant::now();
-                            rp.reproject(&src, &target, method);
-                            times.push(t.elapsed().as_secs_f64() * 1e3);
+            for &pre in &preint {
+                let base = RenderSettings {
+                    step_voxels: a.step,
+                    preintegrated: pre,
+                    depth_range: match a.depth_range {
+                        super::common::DepthRangeArg::Box => render_backend::DepthRangeMode::Box,
+                        super::common::DepthRangeArg::Content => render_backend::DepthRangeMode::Content,
+                    },
+                    ..RenderSettings::default()
+                };
+                let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
+                let render = |h: DepthHeuristic, layers: LayerCount, bits: &str, yaw: f64| -> Result<Frame25D> {
+                    let settings = RenderSettings {
+                        heuristic: h,
+                        layers,
+                        depth_precision: if bits == "16" { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
+                        depth_bits_auto: bits == "auto",
+                        ..base.clone()
+                    };
+                    Ok(reference.render_with(&cam(yaw), &settings)?.frame)
+                };
+                // Ground-truth color and coverage depend on none of the frame's choices.
+                let truths: Vec<Frame25D> = angles
+                    .iter()
+                    .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, "16", a.view.yaw + ang))
+                    .collect::<Result<_>>()?;
+                for &h in &heuristics {
+                    for b in &bits {
+                        for &layers in &layer_modes {
+                            let src = render(h, layers, b, a.view.yaw)?;
+                            let bytes = wire_bytes(&src);
+                            for &method in &methods {
+                                for (ang, truth) in angles.iter().zip(&truths) {
+                                    let target = truth.camera();
+                                    let mut times = Vec::with_capacity(3);
+                                    for _ in 0..3 {
+                                        let t = Instant::now();
+                                        rp.reproject(&src, &target, method);
+                                        times.push(t.elapsed().as_secs_f64() * 1e3);
+                                    }
+                                    let img = rp.reproject(&src, &target, method);
+                                    runs.push(Run {
+                                        volume: vol.name.clone(),
+                                        tf: tf.name.clone(),
+                                        heuristic: h,
+                                        method,
+                                        layers,
+                                        frame_layers: src.layers.len().max(1),
+                                        depth_bits: src.depth.precision().bits(),
+                                        depth_bits_asked: b.clone(),
+                                        preintegrated: pre,
+                                        bytes,
+                                        angle: *ang,
+                                        psnr: rectified_psnr(&img.color, &img.hole, &truth.color),
+                                        ssim: ssim(&img.color, &truth.color, a.width as usize, a.height as usize),
+                                        holes: hole_fraction(&img.hole, |i| !truth.depth.is_hole(i)),
+                                        ms: median_p99(&mut times).0,
+                                    });
+                                }
+                            }
                         }
-                        let img = rp.reproject(&src, &target, method);
-                        runs.push(Run {
-                            volume: vol.name.clone(),
-                            tf: tf.name.clone(),
-                            heuristic: h,
-                            method,
-                            layers,
-                            frame_layers: src.layers.len().max(1),
-                            bytes,
-                            angle: *ang,
-                            psnr: rectified_psnr(&img.color, &img.hole, &truth.color),
-                            ssim: ssim(&img.color, &truth.color, a.width as usize, a.height as usize),
-                            holes: hole_fraction(&img.hole, |i| !truth.depth.is_hole(i)),
-                            ms: median_p99(&mut times).0,
-                        });
                     }
                 }
             }
@@ -219,6 +262,10 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         }
     }
     report(&a, &angles, &methods, &runs)
+}
+
+fn preint_list(a: &ReprojectArgs) -> Vec<bool> {
+    split_list(&a.preintegrated).iter().map(|x| x == "on").collect()
 }
 
 /// What `f` costs on the wire with the default codecs (snap color, the depth codec, crop).
@@ -246,6 +293,8 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 r.heuristic.to_string(),
                 r.method.to_string(),
                 format!("{} ({})", r.layers, r.frame_layers),
+                format!("{} ({})", r.depth_bits_asked, r.depth_bits),
+                if r.preintegrated { "on" } else { "off" }.into(),
                 format!("{}", r.angle),
                 format!("{:.2}", r.psnr),
                 format!("{:.3}", r.ssim),
@@ -362,6 +411,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 json!({
                     "volume": r.volume, "tf": r.tf, "heuristic": r.heuristic.name(), "method": r.method.name(),
                     "layers": r.layers.to_string(), "frame_layers": r.frame_layers, "bytes": r.bytes,
+                    "depth_bits": r.depth_bits, "depth_bits_asked": r.depth_bits_asked, "preintegrated": r.preintegrated,
                     "angle_deg": r.angle, "psnr_db": r.psnr, "ssim": r.ssim, "holes_fraction": r.holes, "ms": r.ms,
                 })
             })
@@ -369,7 +419,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
         write_json(
             p,
             &json!({
-                "width": a.width, "height": a.height, "step": a.step, "preintegrated": a.preintegrated,
+                "width": a.width, "height": a.height, "step": a.step, "preintegrated": preint_list(a),
                 "runs": runs_json, "summary": summary_json,
                 "machine": machine::machine(), "version": machine::VERSION,
             }),

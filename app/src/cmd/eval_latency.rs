@@ -167,9 +167,9 @@ pub fn run(a: LatencyArgs) -> Result<()> {
     );
     for c in CONFIGS.iter().filter(|c| a.only.as_ref().is_none_or(|o| c.name.contains(o.as_str()))) {
         let dir = a.out.join(c.name.replace([' ', '+', '−'], "").replace("--", "-"));
-        let cli = DemoCli::try_parse_from(args(&a, c, &dir)).context("eval latency: the demo's flags")?;
+        let mut cli = DemoCli::try_parse_from(args(&a, c, &dir)).context("eval latency: the demo's flags")?;
         eprintln!("eval latency: {}", c.name);
-        let r = headless_report(&cli.demo).with_context(|| format!("run '{}'", c.name))?;
+        let r = headless_report(&mut cli.demo).with_context(|| format!("run '{}'", c.name))?;
         series.push((c.name.to_string(), r.psnr_over_time.iter().map(|p| (p[0] * 1e-3, p[1])).collect()));
         runs.push(row(c, &r));
     }

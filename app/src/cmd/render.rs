@@ -55,8 +55,10 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--distance must be positive and --fovy in (1, 179) degrees");
     }
     let kind = a.backend.kind()?;
-    let settings = a.ray.settings()?;
+    let mut settings = a.ray.settings()?;
     let (vol, tf) = a.scene.load()?;
+    let (heuristic, heuristic_why) = a.ray.heuristic.resolve(&a.scene.tf);
+    settings.heuristic = heuristic;
     let vol = std::sync::Arc::new(vol);
     let camera = Camera::orbit(
         vol.bounding_radius(),
@@ -91,6 +93,7 @@ pub fn run(a: Args) -> Result<()> {
             "preintegrated": settings.preintegrated,
             "layers_asked": settings.layers.to_string(),
             "layers": out.layer_choice,
+            "heuristic": heuristic_why,
         },
         "heuristic": settings.heuristic.name(),
         "holes_fraction": out.stats.holes_fraction(),

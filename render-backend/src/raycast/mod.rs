@@ -330,9 +330,8 @@ pub fn render_rays(
                     Some(t) => codes[col] = code(o, d, t),
                     None => st.hole_pixels += 1,
                 }
-                // Segments too faint for 8 bits are left out, and the rest packed to the front.
-                let kept = r.segments.as_slice().iter().filter(|s| to_u8(s.rgba[3]) > 0);
-                for (l, s) in row_layers.iter_mut().zip(kept) {
+                // Segment k goes to layer k (slabs keep their index), unless too faint for 8 bits.
+                for (l, s) in row_layers.iter_mut().zip(r.segments.as_slice()).filter(|(_, s)| to_u8(s.rgba[3]) > 0) {
                     for k in 0..4 {
                         l.color[col * 4 + k] = to_u8(s.rgba[k]);
                     }

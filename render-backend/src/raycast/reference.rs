@@ -1,6 +1,7 @@
 //! The scalar reference ray caster: one ray at a time, written for clarity. It is the oracle
 //! every faster backend is tested against.
 
+use super::layers::{Cut, MIN_APART_VOXELS};
 use super::{
     intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput, RenderSettings, HOLE_ALPHA,
 };
@@ -11,6 +12,7 @@ use reprojection::Camera;
 use std::ops::ControlFlow;
 
 pub struct Reference<'a> {
+    cut: super::layers::Cut<'a>,
     vol: &'a Volume,
     lut: &'a Lut,
     s: &'a RenderSettings,
@@ -28,7 +30,13 @@ impl<'a> Reference<'a> {
             (e.y / vol.dims[1] as f64) as f32,
             (e.z / vol.dims[2] as f64) as f32,
         );
-        Self { vol, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
+        let cut = super::layers::Cut::PerRay;
+        Self { cut, vol, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
+    }
+
+    /// Cuts layered frames' rays this way (per ray by default).
+    pub fn with_cut(self, cut: super::layers::Cut<'a>) -> Self {
+        Self { cut, ..self }
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
@@ -191,14 +199,22 @@ impl<'a> Reference<'a> {
             tracker.one_pass(s.heuristic)
         };
         let normal = if s.deferred() { normal.to_array() } else { [0.0; 3] };
-        RayResult {
-            rgba: acc,
-            hit: true,
-            depth_t,
-            samples,
-            normal,
-            segments: segmenter.finish(s.layers.max(), super::layers::MIN_APART_VOXELS * self.vol.unit_step() as f32),
-        }
+        let segments = if !layered {
+            Default::default()
+        } else {
+            let at = |t: f32| (o + d * t).to_array();
+            match &self.cut {
+                Cut::PerRay => segmenter.finish(s.layers.max(), MIN_APART_VOXELS * self.vol.unit_step() as f32),
+                Cut::Slabs(axis, slabs) => segmenter.finish_slabs(slabs, |t| axis.depth(at(t))),
+                Cut::Histogram(axis, lo, hi, hist) => {
+                    if let Ok(mut h) = hist.lock() {
+                        segmenter.add_to(&mut h, *lo, *hi, |t| axis.depth(at(t)));
+                    }
+                    Default::default()
+                }
+            }
+        };
+        RayResult { rgba: acc, hit: true, depth_t, samples, normal, segments }
     }
 
     fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {

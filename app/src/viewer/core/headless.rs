@@ -116,6 +116,8 @@ pub struct PMax {
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub mode: &'static str,
+    /// The depth heuristic the frames carried (what `--heuristic auto` chose, where asked).
+    pub heuristic: &'static str,
     pub vsync_hz: f64,
     pub server_fps: f64,
     pub display_fps: f64,
@@ -367,6 +369,7 @@ pub fn run<E: EyeReprojector>(
     let display = core.stats();
     let report = Report {
         mode: if core.layout.stereo() { "powerwall" } else { "headless" },
+        heuristic: core.session.heuristic.name(),
         vsync_hz: o.vsync_hz,
         server_fps,
         display_fps: display.displayed_frames as f64 / elapsed,
