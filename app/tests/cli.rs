@@ -1146,51 +1146,21 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
     let sampled = r["sampled_frames"].as_u64().unwrap();
     assert!(sampled > 0, "{r}");
     assert_eq!(r["frames_by_layers"], serde_json::json!({ "2": sampled }), "{r}");
-    let json = out.join("render.json");
-    for (tf, want) in [("iso", 1), ("translucent", 4)] {
-        let o = voxwarp(&[
-            "render",
-            "--volume",
-            "builtin:sphere:48",
-            "--tf",
-            tf,
-            "--layers",
-            "auto",
-            "--width",
-            "96",
-            "--height",
-            "64",
-            "--out",
-            out.join("r.png").to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-        assert_eq!(v["layers"], want, "{tf}: {v}");
-        assert!(v["choices"]["layers"]["why"].as_str().unwrap().starts_with(&format!("{want} layer")), "{v}");
+    let (json, png) = (out.join("render.json"), out.join("r.png"));
+    let render = |tf: &str, flag: &str| {
+        let args =
+            ["render", "--volume", "builtin:sphere:48", "--tf", tf, flag, "auto", "--width", "96", "--height", "64"];
+        voxwarp_json(&[&args[..], &["--out", png.to_str().unwrap()]].concat(), &json)
+    };
+    for (tf, many) in [("iso", false), ("translucent", true)] {
+        let v = render(tf, "--layers");
+        let layers = v["layers"].as_u64().unwrap();
+        assert_eq!(layers > 1, many, "{tf}: {v}");
+        assert!(v["choices"]["layers"]["why"].as_str().unwrap().starts_with(&format!("{layers} layer")), "{v}");
     }
     // --heuristic auto: from the transfer function, said in the JSON and in the headless report.
     for (tf, want) in [("iso", "relative-threshold"), ("translucent", "midpoint")] {
-        let o = voxwarp(&[
-            "render",
-            "--volume",
-            "builtin:sphere:16",
-            "--tf",
-            tf,
-            "--heuristic",
-            "auto",
-            "--width",
-            "16",
-            "--height",
-            "16",
-            "--out",
-            out.join("r.png").to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        let v = render(tf, "--heuristic");
         assert_eq!(v["heuristic"], want, "{tf}: {v}");
         assert!(v["choices"]["heuristic"].as_str().unwrap().starts_with(want), "{v}");
     }
@@ -1198,10 +1168,10 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
     let o = voxwarp(&["render", "--heuristic", "nearest", "--out", out.join("r.png").to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("or auto"), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = voxwarp(&["render", "--layers", "5", "--out", out.join("r.png").to_str().unwrap()]);
+    let o = voxwarp(&["render", "--layers", "9", "--out", out.join("r.png").to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(
-        String::from_utf8_lossy(&o.stderr).contains("expected 1 to 4, or auto"),
+        String::from_utf8_lossy(&o.stderr).contains("expected 1 to 8, or auto"),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );

@@ -285,7 +285,7 @@ pub struct Frame25D {
 }
 
 /// Layers a frame may carry.
-pub const MAX_LAYERS: usize = 4;
+pub const MAX_LAYERS: usize = 8;
 
 /// One layer of a multi-layer 2.5D frame (after Frey, Sadlo and Ertl 2013, volumetric depth
 /// images): per pixel, the premultiplied color that one segment of the ray composites on its

@@ -182,9 +182,9 @@ fn malformed_layered_frames_are_refused_with_a_reason() {
     );
     let mut h: FramePairHeader = m.decode().unwrap();
     let l = h.eyes[0].layers[0];
-    h.eyes[0].layers = vec![l; 5];
+    h.eyes[0].layers = vec![l; 9];
     let e = net::client::decode_pair(&Message::new(Kind::FramePair, &h, m.blobs.clone())).unwrap_err().to_string();
-    assert!(e.contains("5 layers, more than the cap of 4"), "{e}");
+    assert!(e.contains("9 layers, more than the cap of 8"), "{e}");
 
     let i = (0..f.pixel_count())
         .find(|&i| f.layers[0].back.code(i) > 2 && f.layers[1].front.code(i) > 2)

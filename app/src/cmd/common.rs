@@ -80,9 +80,9 @@ pub struct DepthArgs {
     /// The depth range codes are spread over: the volume's box, or the depths the frame holds.
     #[arg(long, value_enum, default_value = "box")]
     pub depth_range: DepthRangeArg,
-    /// Layers per frame (1 to 4, or auto): each a segment of the ray's color with its front
-    /// and back depth, warped and composited per layer at the display. auto keeps, per frame,
-    /// the layers that carry material (1 for opaque transfer functions).
+    /// Layers per frame (1 to 8, or auto): each a slab of depth holding, per pixel, the ray's
+    /// color in it with its front and back depth, warped and composited per layer at the
+    /// display. auto keeps, per frame, the layers that carry material (1 for opaque TFs).
     #[arg(long, default_value = "1")]
     pub layers: render_backend::LayerCount,
 }

@@ -101,7 +101,7 @@ pub struct ReprojectArgs {
     /// The depth range codes are spread over: box, or content.
     #[arg(long, value_enum, default_value = "box")]
     pub depth_range: super::common::DepthRangeArg,
-    /// Layers per source frame, comma-separated: 1 to 4, auto (see `render --layers`).
+    /// Layers per source frame, comma-separated: 1 to 8, auto (see `render --layers`).
     #[arg(long, default_value = "1")]
     pub layers: String,
     /// The start view (eval reproject turns from it).

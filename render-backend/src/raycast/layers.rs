@@ -329,9 +329,9 @@ mod tests {
         assert_eq!("1".parse::<LayerCount>().unwrap(), LayerCount::One);
         assert_eq!("3".parse::<LayerCount>().unwrap(), LayerCount::Fixed(3));
         assert_eq!("auto".parse::<LayerCount>().unwrap(), LayerCount::Auto);
-        for bad in ["0", "5", "two", ""] {
+        for bad in ["0", "9", "two", ""] {
             let e = bad.parse::<LayerCount>().unwrap_err().to_string();
-            assert!(e.contains("expected 1 to 4, or auto"), "{e}");
+            assert!(e.contains("expected 1 to 8, or auto"), "{e}");
         }
     }
 }

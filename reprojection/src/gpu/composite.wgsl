@@ -1,28 +1,24 @@
 // A layered frame's resolve (`Reprojector::reproject_layered` on the CPU): each layer has been
-// warped into its own color and depth plane; here every target pixel sorts the layers'
+// warped into its own layer of the plane arrays; here every target pixel sorts the layers'
 // fragments by depth and composites them front to back. Where no layer landed, the fill plane
-// (older frames) shows, else the background.
+// (older frames, the arrays' last layer) shows, else the background.
 
 // Keep in sync with `CompositeParams` in reproject.rs, field by field.
 struct CompositeParams {
     background: vec4f,
-    // Layers drawn (1..=4), 1 when the fill plane holds fill frames.
+    // Layers drawn (1..=MAX), 1 when the fill plane holds fill frames, the fill plane's index.
     count: u32,
     fill: u32,
-    pad: vec2u,
+    fill_layer: u32,
+    pad: u32,
 };
 
+// Keep in sync with `reprojection::frame::MAX_LAYERS`.
+const MAX: u32 = 8u;
+
 @group(0) @binding(0) var<uniform> C: CompositeParams;
-@group(0) @binding(1) var c0: texture_2d<f32>;
-@group(0) @binding(2) var c1: texture_2d<f32>;
-@group(0) @binding(3) var c2: texture_2d<f32>;
-@group(0) @binding(4) var c3: texture_2d<f32>;
-@group(0) @binding(5) var d0: texture_depth_2d;
-@group(0) @binding(6) var d1: texture_depth_2d;
-@group(0) @binding(7) var d2: texture_depth_2d;
-@group(0) @binding(8) var d3: texture_depth_2d;
-@group(0) @binding(9) var cf: texture_2d<f32>;
-@group(0) @binding(10) var df: texture_depth_2d;
+@group(0) @binding(1) var colors: texture_2d_array<f32>;
+@group(0) @binding(2) var depths: texture_depth_2d_array;
 
 @vertex
 fn vs_full(@builtin(vertex_index) i: u32) -> @builtin(position) vec4f {
@@ -38,32 +34,35 @@ struct Resolved {
 @fragment
 fn fs_composite(@builtin(position) pos: vec4f) -> Resolved {
     let p = vec2i(pos.xy);
-    var z = array<f32, 4>(1.0, 1.0, 1.0, 1.0);
-    var c: array<vec4f, 4>;
-    z[0] = textureLoad(d0, p, 0);
-    c[0] = textureLoad(c0, p, 0);
-    if C.count > 1u { z[1] = textureLoad(d1, p, 0); c[1] = textureLoad(c1, p, 0); }
-    if C.count > 2u { z[2] = textureLoad(d2, p, 0); c[2] = textureLoad(c2, p, 0); }
-    if C.count > 3u { z[3] = textureLoad(d3, p, 0); c[3] = textureLoad(c3, p, 0); }
-    // Insertion sort of four, nearest first; a plane nothing reached keeps the cleared 1.0.
-    for (var i = 1; i < 4; i++) {
+    var z: array<f32, MAX>;
+    var c: array<vec4f, MAX>;
+    let n = min(C.count, MAX);
+    for (var k = 0u; k < n; k++) {
+        z[k] = textureLoad(depths, p, k, 0);
+        c[k] = textureLoad(colors, p, k, 0);
+    }
+    // Insertion sort, nearest first; a plane nothing reached keeps the cleared 1.0.
+    for (var i = 1u; i < n; i++) {
         var j = i;
         loop {
-            if j == 0 || z[j - 1] <= z[j] { break; }
-            let tz = z[j]; z[j] = z[j - 1]; z[j - 1] = tz;
-            let tc = c[j]; c[j] = c[j - 1]; c[j - 1] = tc;
+            if j == 0u || z[j - 1u] <= z[j] { break; }
+            let tz = z[j]; z[j] = z[j - 1u]; z[j - 1u] = tz;
+            let tc = c[j]; c[j] = c[j - 1u]; c[j - 1u] = tc;
             j--;
         }
     }
     var o: Resolved;
     o.color = vec4f(0.0);
-    o.depth = z[0];
-    for (var i = 0; i < 4; i++) {
-        if z[i] < 1.0 { o.color += (1.0 - o.color.a) * c[i]; }
+    o.depth = 1.0;
+    for (var k = 0u; k < n; k++) {
+        if z[k] < 1.0 {
+            o.color += (1.0 - o.color.a) * c[k];
+            o.depth = min(o.depth, z[k]);
+        }
     }
-    if z[0] >= 1.0 && C.fill == 1u {
-        let zf = textureLoad(df, p, 0);
-        if zf < 1.0 { o.color = textureLoad(cf, p, 0); o.depth = zf; }
+    if o.depth >= 1.0 && C.fill == 1u {
+        let zf = textureLoad(depths, p, C.fill_layer, 0);
+        if zf < 1.0 { o.color = textureLoad(colors, p, C.fill_layer, 0); o.depth = zf; }
     }
     if o.depth >= 1.0 { o.color = C.background; }
     return o;

@@ -41,10 +41,11 @@ struct Params {
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct CompositeParams {
     background: [f32; 4],
-    /// Layers drawn, and 1 when the fill plane holds fill frames.
+    /// Layers drawn, 1 when the fill plane holds fill frames, and the fill plane's index.
     count: u32,
     fill: u32,
-    pad: [u32; 2],
+    fill_layer: u32,
+    pad: u32,
 }
 
 struct Source {
@@ -66,8 +67,9 @@ struct Target {
     depth: wgpu::Texture,
     params: Vec<wgpu::Buffer>,
     bind: Vec<Option<wgpu::BindGroup>>,
-    /// A layered frame's planes (color, depth): one per layer, then the fill plane.
-    planes: Vec<(wgpu::Texture, wgpu::Texture)>,
+    /// A layered frame's planes as two array textures (color, depth): one layer per frame
+    /// layer, then the fill plane.
+    planes: Option<(wgpu::Texture, wgpu::Texture)>,
     layer_params: Vec<wgpu::Buffer>,
     layer_bind: Vec<Option<wgpu::BindGroup>>,
     composite_params: Option<wgpu::Buffer>,
@@ -268,7 +270,7 @@ impl GpuReprojector {
                 depth,
                 params: Vec::new(),
                 bind: Vec::new(),
-                planes: Vec::new(),
+                planes: None,
                 layer_params: Vec::new(),
                 layer_bind: Vec::new(),
                 composite_params: None,
@@ -285,26 +287,30 @@ impl GpuReprojector {
             let (color, depth) = self.attachments(w, h);
             let t = &mut self.targets[eye];
             (t.color, t.depth) = (color, depth);
-            (t.planes, t.composite_bind) = (Vec::new(), None);
+            (t.planes, t.composite_bind) = (None, None);
         }
         &mut self.targets[eye]
     }
 
     /// A layered frame's planes for eye slot `eye`, `w` × `h`: one per layer and the fill plane.
     fn planes(&mut self, eye: usize, w: u32, h: u32) {
-        let n = crate::frame::MAX_LAYERS + 1;
-        if self.targets[eye].planes.len() < n {
-            let u = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING;
-            let planes = (0..n)
-                .map(|_| {
-                    (
-                        self.ctx.texture_2d("layer plane color", (w, h), TARGET_FORMAT, u),
-                        self.ctx.texture_2d("layer plane depth", (w, h), DEPTH_FORMAT, u),
-                    )
+        let n = (crate::frame::MAX_LAYERS + 1) as u32;
+        if self.targets[eye].planes.is_none() {
+            let make = |label, format| {
+                self.ctx.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some(label),
+                    size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: n },
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format,
+                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+                    view_formats: &[],
                 })
-                .collect();
+            };
+            let planes = (make("layer planes color", TARGET_FORMAT), make("layer planes depth", DEPTH_FORMAT));
             let t = &mut self.targets[eye];
-            (t.planes, t.composite_bind) = (planes, None);
+            (t.planes, t.composite_bind) = (Some(planes), None);
         }
         while self.targets[eye].layer_params.len() < crate::frame::MAX_LAYERS {
             let b = self.params_buffer();
@@ -323,24 +329,23 @@ impl GpuReprojector {
         }
         if self.targets[eye].composite_bind.is_none() {
             let t = &self.targets[eye];
-            let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
-            let views: Vec<wgpu::TextureView> = (0..crate::frame::MAX_LAYERS)
-                .map(|l| view(&t.planes[l].0))
-                .chain((0..crate::frame::MAX_LAYERS).map(|l| view(&t.planes[l].1)))
-                .chain([view(&t.planes[n - 1].0), view(&t.planes[n - 1].1)])
-                .collect();
+            let (color, depth) = t.planes.as_ref().expect("made above");
+            let array = |tex: &wgpu::Texture| {
+                tex.create_view(&wgpu::TextureViewDescriptor {
+                    dimension: Some(wgpu::TextureViewDimension::D2Array),
+                    ..Default::default()
+                })
+            };
+            let (c, d) = (array(color), array(depth));
             let params = t.composite_params.as_ref().expect("made above");
-            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
-            for (k, v) in views.iter().enumerate() {
-                entries.push(wgpu::BindGroupEntry {
-                    binding: k as u32 + 1,
-                    resource: wgpu::BindingResource::TextureView(v),
-                });
-            }
             let bind = self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("composite"),
                 layout: &self.composite_layout,
-                entries: &entries,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&c) },
+                    wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&d) },
+                ],
             });
             self.targets[eye].composite_bind = Some(bind);
         }
@@ -447,10 +452,19 @@ impl GpuReprojector {
         }
         let timer = self.timer.as_ref().filter(|_| timed);
         let t = &self.targets[eye];
-        let view = |tex: &wgpu::Texture| tex.create_view(&Default::default());
+        let (colors, depths) = t.planes.as_ref().expect("made by planes()");
+        // One layer of each plane array, as an attachment.
+        let view = |tex: &wgpu::Texture, layer: usize| {
+            tex.create_view(&wgpu::TextureViewDescriptor {
+                dimension: Some(wgpu::TextureViewDimension::D2),
+                base_array_layer: layer as u32,
+                array_layer_count: Some(1),
+                ..Default::default()
+            })
+        };
         let pipelines = (&self.plane_points, &self.plane_mesh);
         for l in 0..self.layered {
-            let (c, d) = (view(&t.planes[l].0), view(&t.planes[l].1));
+            let (c, d) = (view(colors, l), view(depths, l));
             // The GPU time spans every pass: it starts with the first layer's.
             let writes = timer
                 .filter(|_| l == 0)
@@ -463,7 +477,7 @@ impl GpuReprojector {
         let fill = self.active > 1;
         if fill {
             let n = crate::frame::MAX_LAYERS;
-            let (c, d) = (view(&t.planes[n].0), view(&t.planes[n].1));
+            let (c, d) = (view(colors, n), view(depths, n));
             let mut pass = begin(enc, &c, &d, [0; 4], None);
             for slot in 1..self.active {
                 let (Some(src), Some(Some(bind))) = (&self.sources[slot], t.bind.get(slot)) else { continue };
@@ -474,7 +488,8 @@ impl GpuReprojector {
             background: self.background.map(|c| c as f32 / 255.0),
             count: self.layered as u32,
             fill: fill as u32,
-            pad: [0; 2],
+            fill_layer: crate::frame::MAX_LAYERS as u32,
+            pad: 0,
         };
         let params = t.composite_params.as_ref().expect("made by planes()");
         self.ctx.queue.write_buffer(params, 0, bytemuck::bytes_of(&cp));
@@ -685,32 +700,33 @@ fn put(
 }
 
 fn composite_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
-    let tex = |binding, sample_type| wgpu::BindGroupLayoutEntry {
+    let array = |binding, sample_type| wgpu::BindGroupLayoutEntry {
         binding,
         visibility: wgpu::ShaderStages::FRAGMENT,
         ty: wgpu::BindingType::Texture {
             sample_type,
-            view_dimension: wgpu::TextureViewDimension::D2,
+            view_dimension: wgpu::TextureViewDimension::D2Array,
             multisampled: false,
         },
         count: None,
     };
-    let n = crate::frame::MAX_LAYERS as u32;
-    let mut entries = vec![wgpu::BindGroupLayoutEntry {
-        binding: 0,
-        visibility: wgpu::ShaderStages::FRAGMENT,
-        ty: wgpu::BindingType::Buffer {
-            ty: wgpu::BufferBindingType::Uniform,
-            has_dynamic_offset: false,
-            min_binding_size: None,
-        },
-        count: None,
-    }];
-    entries.extend((1..=n).map(|b| tex(b, wgpu::TextureSampleType::Float { filterable: false })));
-    entries.extend((n + 1..=2 * n).map(|b| tex(b, wgpu::TextureSampleType::Depth)));
-    entries.push(tex(2 * n + 1, wgpu::TextureSampleType::Float { filterable: false }));
-    entries.push(tex(2 * n + 2, wgpu::TextureSampleType::Depth));
-    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some("composite"), entries: &entries })
+    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("composite"),
+        entries: &[
+            wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::FRAGMENT,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            },
+            array(1, wgpu::TextureSampleType::Float { filterable: false }),
+            array(2, wgpu::TextureSampleType::Depth),
+        ],
+    })
 }
 
 fn composite_pipeline(
@@ -754,4 +770,14 @@ fn composite_pipeline(
         multiview_mask: None,
         cache: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// composite.wgsl sizes its arrays by its own constant: it must be the frame's cap.
+    #[test]
+    fn the_composite_shader_knows_the_layer_cap() {
+        let want = format!("const MAX: u32 = {}u;", crate::frame::MAX_LAYERS);
+        assert!(include_str!("composite.wgsl").contains(&want), "composite.wgsl lacks {want}");
+    }
 }
