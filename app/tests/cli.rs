@@ -1165,6 +1165,32 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
         assert!(v["choices"]["heuristic"].as_str().unwrap().starts_with(want), "{v}");
     }
     assert_eq!(r["heuristic"], "midpoint", "auto for translucent: {r}");
+    assert!(r["heuristic_why"].as_str().unwrap().starts_with("midpoint: translucent"), "{r}");
+    // --layers 2 is asked for, not chosen: no frame choices. With auto they arrive, with why.
+    assert!(r["frame_choices"].is_null(), "{r}");
+    let o = voxwarp(&[
+        "demo",
+        "--headless",
+        "--seconds",
+        "1",
+        "--size",
+        "64x48",
+        "--volume",
+        "builtin:nested-spheres:32",
+        "--tf",
+        "translucent",
+        "--layers",
+        "auto",
+        "--depth-bits",
+        "auto",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let c = &r["frame_choices"];
+    assert!(c["layers"]["why"].as_str().unwrap().contains("layers:"), "{r}");
+    assert!(c["depth"]["why"].as_str().unwrap().contains("bits"), "{r}");
     let o = voxwarp(&["render", "--heuristic", "nearest", "--out", out.join("r.png").to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("or auto"), "{}", String::from_utf8_lossy(&o.stderr));

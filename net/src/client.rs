@@ -705,6 +705,7 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
             timestamp_ns: h.timestamp_ns,
             normals,
             layers,
+            why: e.why.clone(),
         };
         frame.check_layers().map_err(|error| SessionError::Layers { eye: eye_index, error })?;
         eyes.push(frame);

@@ -678,6 +678,7 @@ pub fn encode_frame_pair(
             shading: f.normals.as_ref().map(|n| n.shading),
             crop,
             layers: layer_blobs,
+            why: f.why.clone(),
             render_ms: *render_ms,
             compress_ms: t.elapsed().as_secs_f64() * 1e3,
         });

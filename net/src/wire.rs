@@ -228,6 +228,9 @@ pub struct EyeFrameHeader {
     /// depth, back depth each), through the same codecs and crop. Absent for one layer.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub layers: Vec<LayerBlobs>,
+    /// What the server chose for this frame (`--layers auto`, `--depth-bits auto`), and why.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub why: Option<reprojection::FrameChoices>,
     pub render_ms: f64,
     pub compress_ms: f64,
 }

@@ -78,6 +78,12 @@ impl Renderer {
             let precision = (!settings.depth_bits_auto).then_some(settings.depth_precision);
             out.depth_choice = Some(out.frame.fit_depth_range(precision, settings.step(&self.vol) as f64));
         }
+        if out.layer_choice.is_some() || settings.depth_bits_auto {
+            out.frame.why = Some(reprojection::FrameChoices {
+                layers: out.layer_choice.clone(),
+                depth: out.depth_choice.clone().filter(|_| settings.depth_bits_auto),
+            });
+        }
         Ok(out)
     }
 

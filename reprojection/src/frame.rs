@@ -282,6 +282,18 @@ pub struct Frame25D {
     /// heuristic's depth, so a display that warps one layer still shows the full image.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub layers: Vec<Layer>,
+    /// What the server chose for this frame where it was asked to choose (`auto`), and why.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub why: Option<FrameChoices>,
+}
+
+/// A frame's automatic choices, reported with it (on the wire, and in the headless report).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FrameChoices {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layers: Option<LayerChoice>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<DepthChoice>,
 }
 
 /// Layers a frame may carry.
@@ -496,6 +508,7 @@ impl Frame25D {
             timestamp_ns: 0,
             normals: None,
             layers: Vec::new(),
+            why: None,
         }
     }
 
@@ -695,6 +708,7 @@ impl Frame25D {
             timestamp_ns: self.timestamp_ns,
             normals: None,
             layers: Vec::new(),
+            why: self.why.clone(),
         }
     }
 }

@@ -24,8 +24,8 @@ pub mod warp;
 
 pub use camera::{Camera, Fov, Viewport};
 pub use frame::{
-    DepthBuffer, DepthChoice, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D, Layer, LayerChoice,
-    LayerError, SegmentMid, MAX_LAYERS,
+    DepthBuffer, DepthChoice, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D, FrameChoices, Layer,
+    LayerChoice, LayerError, SegmentMid, MAX_LAYERS,
 };
 pub use shading::{Lighting, Normals, Shading};
 pub use source::{Catalog, FrameSource};

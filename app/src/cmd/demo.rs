@@ -116,9 +116,12 @@ pub struct DisplayArgs {
     /// transfer function: relative-threshold where it is opaque, midpoint where translucent).
     #[arg(long = "heuristic", default_value = "relative-threshold")]
     pub heuristic_arg: super::common::HeuristicArg,
-    /// What --heuristic came to for this scene ([`DisplayArgs::resolve_heuristic`]).
+    /// What --heuristic came to for this scene ([`DisplayArgs::resolve_heuristic`]), and why
+    /// where auto chose it.
     #[arg(skip = DepthHeuristic::RelativeThreshold)]
     pub heuristic: DepthHeuristic,
+    #[arg(skip)]
+    pub heuristic_why: Option<String>,
     /// Show the newest frame as it arrived, without hiding latency, for comparison.
     #[arg(long)]
     pub no_reprojection: bool,
@@ -182,6 +185,7 @@ impl DisplayArgs {
             latency_ms: self.latency,
             sample_every: ((self.seconds * vsync) as usize / 24).max(1),
             connect_timeout: std::time::Duration::from_secs_f64(connect_timeout),
+            heuristic_why: self.heuristic_why.clone(),
         })
     }
 
@@ -234,10 +238,10 @@ impl DisplayArgs {
     /// Fixes `heuristic` for the transfer function `tf`, and says what auto chose.
     pub fn resolve_heuristic(&mut self, tf: &str) {
         let (h, why) = self.heuristic_arg.resolve(tf);
-        if let Some(why) = why {
+        if let Some(why) = &why {
             tracing::info!("--heuristic auto for {tf}: {why}");
         }
-        self.heuristic = h;
+        (self.heuristic, self.heuristic_why) = (h, why);
     }
 
     fn xr_options(&self) -> viewer::xr::XrOptions {

@@ -33,6 +33,8 @@ pub struct HeadlessOptions {
     pub sample_every: usize,
     /// How long to wait for the first frame before giving up.
     pub connect_timeout: Duration,
+    /// Why `--heuristic auto` chose the heuristic, where it did.
+    pub heuristic_why: Option<String>,
 }
 
 /// No frame came within the connect timeout.
@@ -116,8 +118,12 @@ pub struct PMax {
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub mode: &'static str,
-    /// The depth heuristic the frames carried (what `--heuristic auto` chose, where asked).
+    /// The depth heuristic the frames carried, and why where `--heuristic auto` chose it.
     pub heuristic: &'static str,
+    pub heuristic_why: Option<String>,
+    /// What the server chose for the last sampled frame where asked to (`--layers auto`,
+    /// `--depth-bits auto`), and why.
+    pub frame_choices: Option<reprojection::FrameChoices>,
     pub vsync_hz: f64,
     pub server_fps: f64,
     pub display_fps: f64,
@@ -370,6 +376,8 @@ pub fn run<E: EyeReprojector>(
     let report = Report {
         mode: if core.layout.stereo() { "powerwall" } else { "headless" },
         heuristic: core.session.heuristic.name(),
+        heuristic_why: o.heuristic_why.clone(),
+        frame_choices: samples.iter().rev().find_map(|s| s.src.frame().why.clone()),
         vsync_hz: o.vsync_hz,
         server_fps,
         display_fps: display.displayed_frames as f64 / elapsed,
