@@ -11,11 +11,12 @@ use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-/// Every wait below only guards against a hang: how fast the manager hands over is measured by
+/// Every wait below polls a condition (every 10 ms) and gives up only after this many polls, a
+/// guard against a hang that times nothing: how fast the manager hands over is measured by
 /// `voxwarp bench manager`, which prints figures.
-const HANG_S: f64 = 60.0;
+const POLLS: u32 = 6000;
 
 /// A voxwarp process, killed when dropped.
 struct Proc {
@@ -254,14 +255,15 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
         }
     };
     macro_rules! wait {
-        ($what:expr, $secs:expr, $cond:expr) => {{
-            let start = Instant::now();
+        ($what:expr, $cond:expr) => {{
+            let mut polls = 0u32;
             loop {
                 feed(&seats);
                 if $cond {
                     break;
                 }
-                assert!(start.elapsed().as_secs_f64() < $secs, "timed out after {} s waiting for {}", $secs, $what);
+                polls += 1;
+                assert!(polls < POLLS, "{} never happened in {POLLS} polls", $what);
                 tokio::time::sleep(Duration::from_millis(10)).await;
             }
         }};
@@ -269,7 +271,7 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
 
     // Three servers of one seat each: the first three clients are served, on three servers,
     // and the last two wait in order.
-    wait!("three clients served and two queued", HANG_S, {
+    wait!("three clients served and two queued", {
         seats[..3].iter().all(|s| s.served() && s.c().stats().pairs_received.load(Ordering::Relaxed) > 0)
             && seats[3].place() == 1
             && seats[4].place() == 2
@@ -283,7 +285,7 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
     let victim = seats[0].server().unwrap();
     let k = servers.iter().position(|s| s.as_ref().is_some_and(|p| p.addr == victim)).unwrap();
     servers[k].take().unwrap().kill();
-    wait!("the victim's client queued again", HANG_S, seats[0].place() == 3);
+    wait!("the victim's client queued again", seats[0].place() == 3);
     let why = seats[0].c().stats().last_error.lock().unwrap().clone().unwrap_or_default();
     assert!(why.contains("queued at place 3") && why.contains("busy"), "{why}");
     let said = std::fs::read_to_string(&log).unwrap();
@@ -291,18 +293,18 @@ async fn the_manager_assigns_queues_reassigns_and_takes_in_new_servers() {
 
     // A new server joins: the first in line gets it, with no restart.
     servers.push(Some(serve(&pool, &one)));
-    wait!("the new server used", HANG_S, seats[3].served());
+    wait!("the new server used", seats[3].served());
     assert_eq!(seats[3].server(), servers[3].as_ref().map(|p| p.addr));
     assert_eq!((seats[4].place(), seats[0].place()), (1, 2));
 
     // A client leaves: the next in line is served, and then the last. How fast is a figure of
     // `voxwarp bench manager`, not of this test.
     seats[1].leave();
-    wait!("the next served", HANG_S, seats[4].served());
+    wait!("the next served", seats[4].served());
     seats[2].leave();
-    wait!("the last served", HANG_S, seats[0].served());
+    wait!("the last served", seats[0].served());
     // No request lost: every client got frames.
-    wait!("frames for the last two", HANG_S, [0, 4].iter().all(|&k| seats[k].c().slot().latest().is_some()));
+    wait!("frames for the last two", [0, 4].iter().all(|&k| seats[k].c().slot().latest().is_some()));
     assert!(seats[1].pairs > 0 && seats[2].pairs > 0);
     assert!(seats[0].c().stats().assignments.load(Ordering::Relaxed) >= 2);
     drop(mgr);
@@ -319,7 +321,7 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
     });
     let why = || client.stats().last_error.lock().unwrap().clone().unwrap_or_default();
-    wait_for(&client, "queued", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "queued", |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     assert!(why().contains("no server in the pool offers any volume"), "{}", why());
     // The server starts, dies and comes back on the same address: each time the waiting client
     // is served without a restart of anything.
@@ -327,34 +329,36 @@ async fn a_named_server_that_comes_back_serves_the_queue() {
         let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
         let srv = Proc::start(&args, None);
         let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
-        wait_for(&client, "served by it", HANG_S, |c| {
+        wait_for(&client, "served by it", |c| {
             *c.stats().server.lock().unwrap() == Some(srv.addr)
                 && c.stats().pairs_received.load(Ordering::Relaxed) > pairs
         })
         .await;
         assert_eq!(client.stats().assignments.load(Ordering::Relaxed), round);
         srv.kill();
-        wait_for(&client, "queued again", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+        wait_for(&client, "queued again", |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     }
     // A manager that dies does not take a running session with it.
     let args = ["serve", "--bind", &at, "--volume", "builtin:sphere:24", "--tf", "iso", "--no-announce"];
     let _srv = Proc::start(&args, None);
-    wait_for(&client, "served", HANG_S, |c| c.stats().connected.load(Ordering::Relaxed)).await;
+    wait_for(&client, "served", |c| c.stats().connected.load(Ordering::Relaxed)).await;
     mgr.kill();
+    // Let the session notice the manager is gone, then count frames that came after.
+    tokio::time::sleep(Duration::from_millis(500)).await;
     let pairs = client.stats().pairs_received.load(Ordering::Relaxed);
-    let t = Instant::now();
-    wait_for(&client, "frames after the manager died", HANG_S, |c| {
-        t.elapsed() > Duration::from_millis(500) && c.stats().pairs_received.load(Ordering::Relaxed) > pairs + 5
+    wait_for(&client, "frames after the manager died", |c| {
+        c.stats().pairs_received.load(Ordering::Relaxed) > pairs + 5
     })
     .await;
     assert_eq!(client.stats().connects.load(Ordering::Relaxed), 3, "the session never dropped");
 }
 
 /// Keeps `c` asking for frames until `f` holds.
-async fn wait_for(c: &Client, what: &str, secs: f64, f: impl Fn(&Client) -> bool) {
-    let end = Instant::now() + Duration::from_secs_f64(secs);
+async fn wait_for(c: &Client, what: &str, f: impl Fn(&Client) -> bool) {
+    let mut polls = 0u32;
     while !f(c) {
-        assert!(Instant::now() < end, "timed out after {secs} s waiting for {what}");
+        polls += 1;
+        assert!(polls < POLLS, "{what} never happened in {POLLS} polls");
         // The client's clock: timestamps keep rising across sessions, as a display's do.
         c.request(mono(c.now_ns()));
         tokio::time::sleep(Duration::from_millis(10)).await;
@@ -414,14 +418,14 @@ async fn the_manager_tells_the_client_of_a_server_that_hangs() {
         backoff_max: Duration::from_millis(200),
         ..ClientConfig::to(Endpoint::Manager { addr: mgr.addr, backend: None })
     });
-    wait_for(&client, "served", HANG_S, |c| c.stats().pairs_received.load(Ordering::Relaxed) > 0).await;
+    wait_for(&client, "served", |c| c.stats().pairs_received.load(Ordering::Relaxed) > 0).await;
     let pid = srv.child.id().to_string();
     assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
-    wait_for(&client, "told", HANG_S, |c| c.stats().servers_lost.load(Ordering::Relaxed) == 1).await;
-    wait_for(&client, "queued again", HANG_S, |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "told", |c| c.stats().servers_lost.load(Ordering::Relaxed) == 1).await;
+    wait_for(&client, "queued again", |c| c.stats().queue_position.load(Ordering::Relaxed) == 1).await;
     let _ = Command::new("kill").args(["-CONT", &pid]).status();
     // Back, it answers the polls again and serves its client anew.
-    wait_for(&client, "served again", HANG_S, |c| {
+    wait_for(&client, "served again", |c| {
         c.stats().assignments.load(Ordering::Relaxed) == 2 && c.stats().connected.load(Ordering::Relaxed)
     })
     .await;
