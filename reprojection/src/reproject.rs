@@ -354,6 +354,8 @@ struct Ctx<'a> {
     /// Warp this layer of the frame (its color, at its segments' mid depths) instead of the
     /// frame's own color and depth.
     layer: Option<&'a Layer>,
+    /// Where a layer's segments are placed.
+    mid: crate::frame::SegmentMid,
 }
 
 /// Deferred shading at the display: what lighting a source pixel for the target eye needs.
@@ -398,6 +400,7 @@ impl<'a> Ctx<'a> {
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
             layer: None,
+            mid: crate::frame::SegmentMid::of(frame),
         }
     }
 
@@ -408,7 +411,7 @@ impl<'a> Ctx<'a> {
         let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
         let cols = row * w..(row + 1) * w;
         if let Some(l) = self.layer {
-            let mid = crate::frame::SegmentMid::of(self.frame);
+            let mid = &self.mid;
             let mut p0 = base;
             for ((i, c), v) in
                 cols.clone().zip(l.color[cols.start * 4..cols.end * 4].chunks_exact(4)).zip(out.iter_mut())
