@@ -183,6 +183,25 @@ impl Plan {
         let s = self.level.scale;
         Camera { viewport: Viewport::new((c.viewport.width() / s).max(1), (c.viewport.height() / s).max(1)), ..c }
     }
+
+    /// The method eye `e` is warped with. Points cover the target only with a source pixel per
+    /// target pixel: a frame coarser than the target (the server lowered its resolution) drawn
+    /// as points is a sparse grid of dots, so it is drawn as a mesh, which covers.
+    pub fn method(&self, e: usize) -> Method {
+        coverable(self.level.method, self.frames[e].frame().viewport, self.warp_camera(e).viewport)
+    }
+}
+
+/// `method`, or a mesh where points from `source` would leave gaps in `target`: more than a
+/// quarter coarser along either axis (a point covers one target pixel, rounding included).
+fn coverable(method: Method, source: Viewport, target: Viewport) -> Method {
+    let coarse = |s: u32, t: u32| 4 * u64::from(s) < 3 * u64::from(t);
+    match method {
+        Method::Points if coarse(source.width(), target.width()) || coarse(source.height(), target.height()) => {
+            Method::Mesh
+        }
+        m => m,
+    }
 }
 
 pub struct DisplayCore<'c, E> {
@@ -455,7 +474,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             let cam = f.camera();
             return self.pool.install(move || eye.warp(&cam, Method::Points, 1));
         }
-        let (cam, method, scale) = (plan.warp_camera(e), plan.level.method, plan.level.scale);
+        let (cam, method, scale) = (plan.warp_camera(e), plan.method(e), plan.level.scale);
         let eye = &mut self.eyes[e];
         self.pool.install(move || eye.warp(&cam, method, scale))
     }
@@ -632,6 +651,32 @@ mod tests {
         let (deg, f) = choose_fill(&left, kept.iter().chain([&right])).unwrap();
         assert_eq!((f.source().request, f.index), (20, 1), "the other eye");
         assert!((deg - 3.0).abs() < 1e-6);
+    }
+
+    /// A half-resolution frame (the server's rate control lowered it) warped as points onto a
+    /// full-size target is a grid of dots with three quarters holes; the plan draws it as a
+    /// mesh, which covers. A frame at the target's size keeps points.
+    #[test]
+    fn a_frame_coarser_than_the_target_is_not_drawn_as_points() {
+        let at = |n| Camera::orbit(2.0, 0.0, 0.0, 0.0, 1.0, 30.0, Viewport::new(n, n));
+        let (small, full) = (at(32), at(64));
+        let mut f = Frame25D::empty(&small, DepthPrecision::Bits16, DepthRange { near: 0.1, far: 0.9 });
+        for i in 0..(32 * 32) {
+            f.color[4 * i..4 * i + 4].copy_from_slice(&[200, 100, 50, 255]);
+            f.depth.set_code(i, 30_000);
+        }
+        let holes = |m: Method| {
+            let mut rp = reprojection::reproject::Reprojector::new();
+            let img = rp.reproject(&f, &full, m);
+            img.hole_count() as f64 / img.hole.len() as f64
+        };
+        let (points, mesh) = (holes(Method::Points), holes(Method::Mesh));
+        assert!(points > 0.6, "points from a half-size frame: {points:.3} holes");
+        assert!(mesh < 0.1, "a mesh covers: {mesh:.3} holes");
+        assert_eq!(coverable(Method::Points, small.viewport, full.viewport), Method::Mesh);
+        assert_eq!(coverable(Method::Points, full.viewport, full.viewport), Method::Points);
+        assert_eq!(coverable(Method::Points, Viewport::new(60, 64), full.viewport), Method::Points);
+        assert_eq!(coverable(Method::Mesh, small.viewport, full.viewport), Method::Mesh);
     }
 }
 

@@ -468,8 +468,8 @@ impl XrApp {
         cams: &[reprojection::Camera; 2],
     ) -> Result<(), XrError> {
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
-        let method = plan.map_or(Method::Points, |p| p.level.method);
         for (e, chain) in self.chains.iter_mut().enumerate() {
+            let method = plan.map_or(Method::Points, |p| p.method(e));
             let i = chain.swapchain.acquire_image()?;
             chain.swapchain.wait_image(xr::Duration::INFINITE)?;
             let color = chain.images[i as usize].create_view(&Default::default());
