@@ -34,6 +34,21 @@ if ! ip link show lo | grep -q MULTICAST; then
   $sudo ip link set lo multicast on || echo "scripts/test.sh: could not turn on multicast on lo; the mDNS tests need it"
 fi
 
+# Real DICOM samples for the loader tests (tests/tests/dicom.rs): pydicom's and pydicom-data's
+# test files, from their PyPI wheels, unpacked once into a cache.
+export VOXWARP_DICOM_DATA="${VOXWARP_DICOM_DATA:-$HOME/.cache/voxwarp/dicom}"
+if [ ! -f "$VOXWARP_DICOM_DATA/.fetched" ]; then
+  if ! python3 -m pip --version >/dev/null 2>&1; then
+    sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    $sudo apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends python3-pip >/dev/null
+  fi
+  mkdir -p "$VOXWARP_DICOM_DATA/wheels"
+  python3 -m pip download --quiet --no-deps -d "$VOXWARP_DICOM_DATA/wheels" pydicom==3.0.2 pydicom-data==1.0.0
+  for w in "$VOXWARP_DICOM_DATA"/wheels/*.whl; do python3 -m zipfile -e "$w" "$VOXWARP_DICOM_DATA"; done
+  touch "$VOXWARP_DICOM_DATA/.fetched"
+fi
+
 # A private runtime folder quiets lavapipe's warning about a missing XDG_RUNTIME_DIR.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.

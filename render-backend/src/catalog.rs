@@ -132,8 +132,13 @@ impl Catalog for VolumeCatalog {
     }
 
     fn open(&self, scene: &str, tf: &str) -> Result<Arc<dyn FrameSource>, String> {
-        let tf = self.transfer_function(tf)?;
         let vol = self.volume(scene)?;
+        // `window` is the volume's own (DICOM Window Center/Width).
+        let tf = if tf == "window" {
+            TransferFunction::for_volume(tf, &vol).map_err(|e| e.to_string())?
+        } else {
+            self.transfer_function(tf)?
+        };
         let r = Renderer::new(vol, &tf, self.settings.clone(), self.backend.clone()).map_err(|e| e.to_string())?;
         Ok(Arc::new(r))
     }

@@ -20,12 +20,14 @@ pub struct TransferFunction {
 
 #[derive(Debug, thiserror::Error)]
 pub enum TfError {
-    #[error("unknown transfer function '{0}': expected ramp, gray, iso[:LEVEL], translucent, or a .json file")]
+    #[error("unknown transfer function '{0}': expected ramp, gray, iso[:LEVEL], translucent, window[:LO:HI], or a .json file")]
     Unknown(String),
     #[error("{path}: cannot read transfer function: {msg}")]
     File { path: String, msg: String },
     #[error("{0}: a transfer function needs at least one control point, with x and RGBA in [0, 1]")]
     Invalid(String),
+    #[error("--tf window: {0} suggests no display window (DICOM Window Center/Width); give window:LO:HI in normalized values")]
+    NoWindow(String),
     #[error("{name}: {count} control points, more than the {MAX_POINTS} allowed")]
     TooMany { name: String, count: usize },
 }
@@ -84,9 +86,27 @@ impl TransferFunction {
         }
     }
 
+    /// `spec` for the volume `vol`: `window` is the volume's own display window (DICOM Window
+    /// Center/Width) in `vol`'s normalized values; anything else as [`Self::from_spec`].
+    pub fn for_volume(spec: &str, vol: &crate::Volume) -> Result<Self, TfError> {
+        if spec != "window" {
+            return Self::from_spec(spec);
+        }
+        let [lo, hi] = vol.window.ok_or_else(|| TfError::NoWindow(vol.name.clone()))?;
+        let (scale, offset) = vol.normalization();
+        Self::from_spec(&window_spec(lo * scale + offset, hi * scale + offset))
+    }
+
     pub fn from_spec(spec: &str) -> Result<Self, TfError> {
         if spec.ends_with(".json") {
             return Self::load(Path::new(spec));
+        }
+        if let Some(rest) = spec.strip_prefix("window:") {
+            let w = rest.split_once(':').and_then(|(a, b)| Some((a.parse::<f32>().ok()?, b.parse::<f32>().ok()?)));
+            let (lo, hi) = w
+                .filter(|(lo, hi)| (0.0..1.0).contains(lo) && lo < hi && *hi <= 1.0)
+                .ok_or_else(|| TfError::Unknown(spec.into()))?;
+            return Self::new(spec, windowed(lo, hi));
         }
         let p = |x: f32, r: f32, g: f32, b: f32, a: f32| ControlPoint { x, rgba: [r, g, b, a] };
         let (name, level) = match spec.split_once(':') {
@@ -328,6 +348,28 @@ impl Lut {
         let bin = self.pairs.as_ref().map_or(0.0, |p| 1.0 / (p.size - 1) as f32);
         self.rgba[self.index(lo - bin)..=self.index(hi + bin)].iter().all(|e| e[3] == 0.0)
     }
+}
+
+/// A window spec clamped into [0, 1] (a window wider than the data keeps the data's range),
+/// with a minimal width so it stays a ramp.
+fn window_spec(lo: f32, hi: f32) -> String {
+    let lo = lo.clamp(0.0, 0.99);
+    let hi = hi.clamp(lo + 0.01, 1.0);
+    format!("window:{lo:.4}:{hi:.4}")
+}
+
+/// A radiologist's window as a transfer function: black and clear below `lo`, rising to white
+/// at half opacity per voxel at `hi`, and flat above.
+fn windowed(lo: f32, hi: f32) -> Vec<ControlPoint> {
+    let p = |x: f32, v: f32, a: f32| ControlPoint { x, rgba: [v, v, v, a] };
+    let mut points = vec![p(lo, 0.0, 0.0), p(hi, 1.0, 0.5)];
+    if lo > 0.0 {
+        points.insert(0, p(0.0, 0.0, 0.0));
+    }
+    if hi < 1.0 {
+        points.push(p(1.0, 1.0, 0.5));
+    }
+    points
 }
 
 #[cfg(test)]

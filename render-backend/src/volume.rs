@@ -5,6 +5,7 @@
 //! sampling clamps to the edge, as a GPU texture does.
 
 use glam::DVec3;
+use rayon::prelude::*;
 use std::path::PathBuf;
 
 /// Voxel data in its stored type.
@@ -45,7 +46,7 @@ impl VoxelData {
     }
 
     #[inline]
-    fn raw(&self, i: usize) -> f32 {
+    pub fn raw(&self, i: usize) -> f32 {
         match self {
             VoxelData::U8(v) => v[i] as f32,
             VoxelData::U16(v) => v[i] as f32,
@@ -81,7 +82,11 @@ pub enum VolumeError {
     Outside { path: PathBuf, root: PathBuf },
     #[error("{path}: unsupported: {msg}")]
     Unsupported { path: PathBuf, msg: String },
-    #[error("unknown volume '{0}': expected a file (.raw + .json, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME or brainsmall")]
+    #[error("{path}: not part of the series: {why}")]
+    MixedSeries { path: PathBuf, why: String },
+    #[error("{path}: the slices do not make a regular grid: {why}")]
+    Geometry { path: PathBuf, why: String },
+    #[error("unknown volume '{0}': expected a file (.raw + .json, .nrrd, .nhdr, .nii, .nii.gz, .den, .dcm), a DICOM folder, builtin:NAME or brainsmall")]
     UnknownSource(String),
     #[error(
         "unknown builtin '{0}' (expected marschner-lobb, nested-spheres, gradient, sphere or occluder, optionally with :SIZE)"
@@ -100,6 +105,9 @@ pub struct Volume {
     pub data: VoxelData,
     /// Raw values mapped to 0 and 1 on sampling.
     pub value_range: [f32; 2],
+    /// A display window in raw values, low to high, where the file suggests one (DICOM Window
+    /// Center/Width): `--tf window` draws it.
+    pub window: Option<[f32; 2]>,
     scale: f32,
     offset: f32,
 }
@@ -135,20 +143,44 @@ impl Volume {
         }
         let value_range = match &data {
             VoxelData::U8(_) => [0.0, 255.0],
+            // In chunks over the pool: a 512³ scan is a tenth of a second on one core.
             VoxelData::U16(v) => {
-                let (lo, hi) = v.iter().fold((u16::MAX, 0), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                let (lo, hi) = v
+                    .par_chunks(1 << 16)
+                    .map(|c| c.iter().fold((u16::MAX, 0), |(lo, hi), &x| (lo.min(x), hi.max(x))))
+                    .reduce(|| (u16::MAX, 0), |a, b| (a.0.min(b.0), a.1.max(b.1)));
                 [lo as f32, hi as f32]
             }
             VoxelData::F32(v) => {
-                if let Some((index, &value)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-                    return Err(VolumeError::NonFinite { path, index, value });
+                let range = |c: &[f32]| {
+                    c.iter().fold([f32::INFINITY, f32::NEG_INFINITY], |[lo, hi], &x| [lo.min(x), hi.max(x)])
+                };
+                let [lo, hi] = v
+                    .par_chunks(1 << 16)
+                    .map(range)
+                    .reduce(|| [f32::INFINITY, f32::NEG_INFINITY], |a, b| [a[0].min(b[0]), a[1].max(b[1])]);
+                // NaN escapes min/max, inf does not: look for the first bad voxel only when
+                // the range says there is one.
+                if !(lo.is_finite() && hi.is_finite()) || v.par_chunks(1 << 16).any(|c| c.iter().any(|x| x.is_nan())) {
+                    if let Some((index, &value)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+                        return Err(VolumeError::NonFinite { path, index, value });
+                    }
                 }
-                v.iter().fold([f32::INFINITY, f32::NEG_INFINITY], |[lo, hi], &x| [lo.min(x), hi.max(x)])
+                [lo, hi]
             }
         };
         let span = value_range[1] - value_range[0];
         let scale = if span > 0.0 { 1.0 / span } else { 0.0 };
-        Ok(Self { name: name.into(), dims, spacing, data, value_range, scale, offset: -value_range[0] * scale })
+        Ok(Self {
+            name: name.into(),
+            dims,
+            spacing,
+            data,
+            value_range,
+            window: None,
+            scale,
+            offset: -value_range[0] * scale,
+        })
     }
 
     pub fn voxel_count(&self) -> usize {

@@ -20,6 +20,23 @@ pub fn brainsmall() -> Option<PathBuf> {
     None
 }
 
+/// The real DICOM samples (pydicom's and pydicom-data's test files) that scripts/test.sh
+/// fetches from PyPI: `$VOXWARP_DICOM_DATA`, else `~/.cache/voxwarp/dicom`. Under CI missing
+/// files are a failure.
+pub fn dicom_samples() -> Option<PathBuf> {
+    let p = std::env::var_os("VOXWARP_DICOM_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/voxwarp/dicom"));
+    if p.join("pydicom/data/test_files/CT_small.dcm").exists() && p.join("data_store/data/emri_small.dcm").exists() {
+        return Some(p);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true but the DICOM samples are missing under {}: scripts/test.sh fetches them", p.display());
+    }
+    eprintln!("SKIP: DICOM samples missing under {} (scripts/test.sh fetches them)", p.display());
+    None
+}
+
 /// A transfer function with the same color and opacity everywhere.
 pub fn constant_tf(alpha: f32) -> TransferFunction {
     TransferFunction::new("constant", vec![ControlPoint { x: 0.0, rgba: [1.0, 1.0, 1.0, alpha] }]).unwrap()

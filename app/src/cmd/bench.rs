@@ -27,6 +27,8 @@ pub enum Bench {
     Reproject(ReprojectArgs),
     /// How fast the resource manager hands a freed seat to the next client in line.
     Manager(super::bench_net::ManagerArgs),
+    /// Load time of a generated DICOM series against the same voxels as one raw file.
+    Load(super::bench_load::Args),
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,6 +73,7 @@ pub fn run(b: Bench) -> Result<()> {
         Bench::Codec(a) => super::bench_net::codec(a),
         Bench::Link(a) => super::bench_net::link(a),
         Bench::Manager(a) => super::bench_net::manager(a),
+        Bench::Load(a) => super::bench_load::run(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

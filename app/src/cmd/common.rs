@@ -14,7 +14,7 @@ pub struct SceneArgs {
     /// (marschner-lobb, nested-spheres, gradient, sphere, occluder) or brainsmall.
     #[arg(long, default_value = "builtin:marschner-lobb")]
     pub volume: String,
-    /// Transfer function: ramp, gray, iso[:LEVEL], translucent, or a JSON file {"points": [[x, r, g, b, a], …]}.
+    /// Transfer function: ramp, gray, iso[:LEVEL], translucent, window (a DICOM volume's own window), window:LO:HI, or a JSON file {"points": [[x, r, g, b, a], …]}.
     #[arg(long, default_value = "ramp")]
     pub tf: String,
     /// Largest voxel payload a loader may allocate, in MiB.
@@ -26,7 +26,7 @@ impl SceneArgs {
     pub fn load(&self) -> Result<(Volume, TransferFunction)> {
         let opts = LoadOptions { max_bytes: self.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
         let vol = load_with_progress(&self.volume, &opts)?;
-        let tf = TransferFunction::from_spec(&self.tf)?;
+        let tf = TransferFunction::for_volume(&self.tf, &vol)?;
         Ok((vol, tf))
     }
 }
@@ -298,6 +298,9 @@ pub fn parse_size(s: &str) -> Result<(u32, u32)> {
 pub fn wire_tf(spec: &str) -> Result<String> {
     if spec.ends_with(".json") {
         Ok(TransferFunction::load(std::path::Path::new(spec)).with_context(|| format!("--tf {spec}"))?.to_json())
+    } else if spec == "window" {
+        // The server resolves it against the volume it renders.
+        Ok(spec.to_string())
     } else {
         TransferFunction::from_spec(spec).with_context(|| format!("--tf {spec}"))?;
         Ok(spec.to_string())

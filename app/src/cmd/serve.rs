@@ -68,8 +68,9 @@ pub fn run(a: Args) -> Result<()> {
     let settings = a.ray.settings()?;
     let load = render_backend::io::LoadOptions { max_bytes: a.max_volume_mb.saturating_mul(1 << 20), confine: None };
     // Fail early on a bad default scene rather than on the first client.
-    render_backend::io::load(&a.volume[0], &load).with_context(|| format!("--volume {}", a.volume[0]))?;
-    render_backend::TransferFunction::from_spec(&a.tf)?;
+    let first = render_backend::io::load(&a.volume[0], &load).with_context(|| format!("--volume {}", a.volume[0]))?;
+    render_backend::TransferFunction::for_volume(&a.tf, &first)?;
+    drop(first);
     let mut catalog = VolumeCatalog::new(a.volume.clone(), a.data_dir.clone(), a.tf.clone(), settings, kind);
     catalog.load = load;
     catalog.cache_bytes = a.cache_mb.saturating_mul(1 << 20);

@@ -5,11 +5,13 @@
 //! read through a bound of one byte more than expected, so a bomb cannot grow past the cap.
 
 mod den;
+mod dicom;
 mod nifti;
 mod nrrd;
 mod raw;
 
 pub use den::{load_den, save_den};
+pub use dicom::{is_dicom_file, load_dicom, save_dicom_series};
 pub use nifti::{load_nifti, save_nifti};
 pub use nrrd::{load_nrrd, save_nrrd, NrrdEncoding};
 pub use raw::{load_raw, save_raw};
@@ -83,6 +85,8 @@ pub fn load_file(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError>
         load_nifti(path, opts)
     } else if name.ends_with(".den") {
         load_den(path, opts)
+    } else if path.is_dir() || name.ends_with(".dcm") || is_dicom_file(path) {
+        load_dicom(path, opts)
     } else {
         Err(VolumeError::UnknownSource(path.display().to_string()))
     }

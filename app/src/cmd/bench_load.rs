@@ -1,0 +1,136 @@
+//! `voxwarp bench load`: how long a DICOM series takes to load against the same voxels as one
+//! raw file, from a warm page cache (each file is read once before timing).
+
+use crate::machine;
+use crate::output::{markdown_table, write_json};
+use anyhow::{Context, Result};
+use render_backend::io::{self, LoadOptions};
+use render_backend::{Volume, VoxelData};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Slices of the generated CT-like series (each --size × --size, 16 bits).
+    #[arg(long, default_value_t = 512)]
+    pub slices: usize,
+    #[arg(long, default_value_t = 512)]
+    pub size: usize,
+    /// Timed loads per format (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub reps: usize,
+    /// Where the generated files go (removed afterwards); default a folder under the temp dir.
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct Run {
+    format: &'static str,
+    dims: [usize; 3],
+    file_bytes: u64,
+    ms_median: f64,
+    ms_min: f64,
+    /// Against the raw file's median.
+    ratio_to_raw: f64,
+}
+
+#[derive(Serialize)]
+struct Report {
+    runs: Vec<Run>,
+    machine: machine::Machine,
+    version: &'static str,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    anyhow::ensure!(a.slices >= 2 && a.size >= 2 && a.reps >= 1, "--slices and --size need at least 2, --reps 1");
+    let dir = a
+        .dir
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("voxwarp-bench-load-{}", std::process::id())));
+    let vol = ct_like(a.size, a.slices)?;
+    let series = dir.join("series");
+    let raw = dir.join("ct.raw");
+    io::save_dicom_series(&vol, &series, -1024.0)?;
+    io::save_raw(&vol, &raw)?;
+    drop(vol);
+    let opts = LoadOptions { max_bytes: u64::MAX / 2, confine: None };
+    let mut runs = vec![];
+    for (format, path) in [("raw u16", raw.as_path()), ("dicom series", series.as_path())] {
+        let file_bytes = bytes_under(path)?;
+        // Warms the page cache (and checks the load works).
+        let v = io::load_file(path, &opts).with_context(|| path.display().to_string())?;
+        let dims = v.dims;
+        drop(v);
+        let mut ms: Vec<f64> = (0..a.reps)
+            .map(|_| {
+                let t = Instant::now();
+                let v = io::load_file(path, &opts);
+                let e = t.elapsed().as_secs_f64() * 1e3;
+                drop(std::hint::black_box(v));
+                e
+            })
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        runs.push(Run { format, dims, file_bytes, ms_median: ms[ms.len() / 2], ms_min: ms[0], ratio_to_raw: 0.0 });
+    }
+    let raw_ms = runs[0].ms_median;
+    for r in &mut runs {
+        r.ratio_to_raw = r.ms_median / raw_ms;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let rows: Vec<Vec<String>> = runs
+        .iter()
+        .map(|r| {
+            vec![
+                r.format.into(),
+                format!("{}×{}×{}", r.dims[0], r.dims[1], r.dims[2]),
+                format!("{}", r.file_bytes >> 20),
+                format!("{:.0}", r.ms_median),
+                format!("{:.0}", r.ms_min),
+                format!("{:.2}", r.ratio_to_raw),
+            ]
+        })
+        .collect();
+    print!("{}", markdown_table(&["format", "dims", "MiB on disk", "ms median", "ms min", "× raw"], &rows));
+    if let Some(p) = &a.json {
+        write_json(p, &serde_json::to_value(Report { runs, machine: machine::machine(), version: machine::VERSION })?)?;
+    }
+    Ok(())
+}
+
+/// A CT-like u16 volume: air around a cylinder of soft tissue with a bone ring and noise, in HU
+/// + 1024 (what a scanner stores with Rescale Intercept −1024).
+fn ct_like(n: usize, slices: usize) -> Result<Volume> {
+    let mut data = vec![0u16; n * n * slices];
+    let c = n as f64 / 2.0;
+    for (i, v) in data.iter_mut().enumerate() {
+        let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, i / (n * n));
+        let r = (x * x + y * y).sqrt() / c;
+        let hu = if r > 0.9 {
+            -1000.0
+        } else if r > 0.8 {
+            700.0 + 300.0 * ((z as f64) * 0.05).sin()
+        } else {
+            40.0 + 20.0 * ((x * 0.3).sin() * (y * 0.2).cos())
+        };
+        let noise = ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as f64;
+        *v = (hu + 1024.0 + noise).clamp(0.0, 4095.0) as u16;
+    }
+    Ok(Volume::new("ct-like", "ct-like", [n, n, slices], [0.7, 0.7, 1.0], VoxelData::U16(data))?)
+}
+
+fn bytes_under(p: &Path) -> Result<u64> {
+    if p.is_file() {
+        let side = p.with_extension("json");
+        return Ok(p.metadata()?.len() + side.metadata().map(|m| m.len()).unwrap_or(0));
+    }
+    let mut n = 0;
+    for e in std::fs::read_dir(p)? {
+        n += e?.metadata()?.len();
+    }
+    Ok(n)
+}

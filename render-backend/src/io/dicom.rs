@@ -1,0 +1,486 @@
+//! DICOM: a folder holding one series, or one file (a slice, or a multi-frame image such as an
+//! enhanced CT or MR). The dicom-rs crates parse and decode; this module puts the slices in
+//! space and checks that they make one regular grid.
+//!
+//! - Slices are sorted by Image Position (Patient) along the slice normal (the row and column
+//!   directions' cross product), never by file name. Their spacing comes from those positions,
+//!   which is how a gap (a missing slice) or uneven spacing shows; both are refused, naming the
+//!   two files either side, since a regular grid drawn over them would misplace every slice
+//!   beyond.
+//! - Values are the modality LUT's output (Rescale Slope/Intercept: Hounsfield units for CT),
+//!   as f32.
+//! - Window Center/Width, where present, is kept as [`Volume::window`]: `--tf window` draws it.
+//! - Decoded transfer syntaxes: implicit and explicit VR in either byte order, deflate, RLE,
+//!   JPEG (baseline and lossless) and JPEG 2000. JPEG-LS is refused by name: its decoder
+//!   (CharLS) is a C++ library this build leaves out.
+
+use super::{header_err, io_err, LoadOptions};
+use crate::volume::{Volume, VolumeError, VoxelData};
+use dicom_dictionary_std::tags;
+use dicom_object::{DefaultDicomObject, InMemDicomObject, OpenFileOptions};
+use dicom_pixeldata::PixelDecoder;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// How far a slice's spacing may stray from the series' (relative) before it is uneven.
+const SPACING_TOLERANCE: f64 = 0.01;
+/// Direction cosines and pixel spacings that differ by less than this are the same.
+const SAME: f64 = 1e-4;
+
+/// Whether `path` is a DICOM file: "DICM" after the 128-byte preamble.
+pub fn is_dicom_file(path: &Path) -> bool {
+    use std::io::Read;
+    let mut b = [0u8; 132];
+    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut b)).is_ok() && &b[128..] == b"DICM"
+}
+
+/// One image plane of the series: frame `frame` of file `file`.
+#[derive(Clone, Debug)]
+struct Plane {
+    file: usize,
+    frame: u32,
+    /// Image Position (Patient), mm.
+    position: Option<[f64; 3]>,
+}
+
+/// What one file says about its geometry.
+struct Header {
+    path: PathBuf,
+    obj: DefaultDicomObject,
+    rows: u32,
+    columns: u32,
+    frames: u32,
+    /// Row then column direction cosines.
+    orientation: Option<[f64; 6]>,
+    /// Row spacing (between rows), then column spacing, mm.
+    pixel_spacing: Option<[f64; 2]>,
+    slice_spacing: Option<f64>,
+    positions: Vec<Option<[f64; 3]>>,
+    window: Option<[f64; 2]>,
+    series: Option<String>,
+    instance: Option<i64>,
+}
+
+fn bad(path: &Path, msg: impl Into<String>) -> VolumeError {
+    header_err(path, msg)
+}
+
+/// Loads a DICOM series folder, or one DICOM file.
+pub fn load_dicom(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    let files = series_files(path, opts)?;
+    let headers: Vec<Header> = files.par_iter().map(|p| read_header(p)).collect::<Result<_, _>>()?;
+    check_same_grid(&headers)?;
+    let first = &headers[0];
+    let (rows, columns) = (first.rows as usize, first.columns as usize);
+    let planes = ordered_planes(path, &headers)?;
+    let dims = [columns, rows, planes.len()];
+    let bytes = super::payload_bytes(path, dims.map(|d| d as u64), super::Dtype::F32, opts)?;
+    let slice_spacing = slice_spacing(&headers, &planes)?;
+    let [dy, dx] = first.pixel_spacing.unwrap_or([1.0, 1.0]);
+
+    let mut data = vec![0f32; bytes as usize / 4];
+    let per_slice = rows * columns;
+    // Each file decodes once, into its planes' slots.
+    let mut slots: Vec<Vec<(u32, &mut [f32])>> = (0..headers.len()).map(|_| Vec::new()).collect();
+    for (plane, out) in planes.iter().zip(data.chunks_exact_mut(per_slice)) {
+        slots[plane.file].push((plane.frame, out));
+    }
+    headers.par_iter().zip(slots.into_par_iter()).try_for_each(|(h, slots)| decode_into(h, per_slice, slots))?;
+
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dicom".into());
+    let mut vol = Volume::new(path, name, dims, [dx, dy, slice_spacing], VoxelData::F32(data))?;
+    vol.window = first.window.map(|[c, w]| [(c - w / 2.0) as f32, (c + w / 2.0) as f32]);
+    Ok(vol)
+}
+
+/// The files of the series: `path` itself, or the DICOM files in folder `path` (by name, so
+/// errors name the same file each run; the geometry sorts them).
+fn series_files(path: &Path, opts: &LoadOptions) -> Result<Vec<PathBuf>, VolumeError> {
+    let path = opts.check(path)?;
+    if !path.is_dir() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut files = vec![];
+    let mut total = 0u64;
+    for e in std::fs::read_dir(path).map_err(io_err(path))? {
+        let p = e.map_err(io_err(path))?.path();
+        // DICOMDIR indexes a media folder; it holds no image.
+        if !p.is_file() || p.file_name().is_some_and(|n| n.eq_ignore_ascii_case("DICOMDIR")) || !is_dicom_file(&p) {
+            continue;
+        }
+        opts.check(&p)?;
+        total += p.metadata().map_err(io_err(&p))?.len();
+        files.push(p);
+    }
+    if files.is_empty() {
+        return Err(bad(path, "no DICOM files (\"DICM\" at byte 128) in this folder"));
+    }
+    // The files are read whole before decoding: bound them as the voxels are bound.
+    if total > opts.max_bytes {
+        return Err(VolumeError::TooLarge {
+            path: path.to_path_buf(),
+            dims: [files.len() as u64, 0, 0],
+            bytes: total,
+            cap: opts.max_bytes,
+        });
+    }
+    files.sort();
+    Ok(files)
+}
+
+fn read_header(path: &Path) -> Result<Header, VolumeError> {
+    let obj =
+        OpenFileOptions::new().open_file(path).map_err(|e| bad(path, format!("not a readable DICOM file: {e}")))?;
+    let int = |o: &InMemDicomObject, tag| o.get(tag).and_then(|e| e.to_int::<i64>().ok());
+    let floats = |o: &InMemDicomObject, tag| o.get(tag).and_then(|e| e.to_multi_float64().ok());
+    let rows = int(&obj, tags::ROWS).ok_or_else(|| bad(path, "no Rows (0028,0010): not an image"))?;
+    let columns = int(&obj, tags::COLUMNS).ok_or_else(|| bad(path, "no Columns (0028,0011): not an image"))?;
+    let frames = int(&obj, tags::NUMBER_OF_FRAMES).unwrap_or(1);
+    if rows <= 0 || columns <= 0 || frames <= 0 || rows > 65535 || columns > 65535 || frames > 1 << 20 {
+        return Err(bad(path, format!("{columns}×{rows} pixels, {frames} frames")));
+    }
+    let samples = int(&obj, tags::SAMPLES_PER_PIXEL).unwrap_or(1);
+    if samples != 1 {
+        return Err(VolumeError::Unsupported {
+            path: path.into(),
+            msg: format!("{samples} samples per pixel: only grayscale (one sample) images make a volume"),
+        });
+    }
+    if obj.get(tags::PIXEL_DATA).is_none() {
+        return Err(bad(path, "no Pixel Data (7FE0,0010)"));
+    }
+    // Enhanced (multi-frame) images keep geometry in functional groups: shared for all frames,
+    // or per frame; a classic image at the top level.
+    let group = |o: &InMemDicomObject, seq, tag| {
+        o.get(seq).and_then(|s| s.items()).and_then(|i| i.first()).and_then(|item| floats(item, tag))
+    };
+    let shared = obj.get(tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE).and_then(|s| s.items()).and_then(|i| i.first());
+    let per_frame: &[InMemDicomObject] =
+        obj.get(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE).and_then(|s| s.items()).unwrap_or(&[]);
+    let in_groups = |seq, tag| {
+        shared.and_then(|s| group(s, seq, tag)).or_else(|| per_frame.first().and_then(|f| group(f, seq, tag)))
+    };
+    let orientation = floats(&obj, tags::IMAGE_ORIENTATION_PATIENT)
+        .or_else(|| in_groups(tags::PLANE_ORIENTATION_SEQUENCE, tags::IMAGE_ORIENTATION_PATIENT))
+        .map(|v| vec6(path, &v))
+        .transpose()?;
+    let pixel_spacing = floats(&obj, tags::PIXEL_SPACING)
+        .or_else(|| in_groups(tags::PIXEL_MEASURES_SEQUENCE, tags::PIXEL_SPACING))
+        .map(|v| match v[..] {
+            [r, c] if r > 0.0 && c > 0.0 && r.is_finite() && c.is_finite() => Ok([r, c]),
+            _ => Err(bad(path, format!("Pixel Spacing {v:?}: two positive values expected"))),
+        })
+        .transpose()?;
+    let slice_spacing = floats(&obj, tags::SPACING_BETWEEN_SLICES)
+        .or_else(|| in_groups(tags::PIXEL_MEASURES_SEQUENCE, tags::SPACING_BETWEEN_SLICES))
+        .or_else(|| floats(&obj, tags::SLICE_THICKNESS))
+        .or_else(|| in_groups(tags::PIXEL_MEASURES_SEQUENCE, tags::SLICE_THICKNESS))
+        .and_then(|v| v.first().copied())
+        .filter(|s| *s > 0.0 && s.is_finite());
+    let position = |v: Option<Vec<f64>>| -> Result<Option<[f64; 3]>, VolumeError> {
+        match v.as_deref() {
+            None => Ok(None),
+            Some(&[x, y, z]) if [x, y, z].iter().all(|c| c.is_finite()) => Ok(Some([x, y, z])),
+            Some(v) => Err(bad(path, format!("Image Position (Patient) {v:?}: three finite values expected"))),
+        }
+    };
+    let positions = if frames == 1 {
+        vec![position(floats(&obj, tags::IMAGE_POSITION_PATIENT).or_else(|| {
+            per_frame.first().and_then(|f| group(f, tags::PLANE_POSITION_SEQUENCE, tags::IMAGE_POSITION_PATIENT))
+        }))?]
+    } else if per_frame.len() == frames as usize {
+        per_frame
+            .iter()
+            .map(|f| position(group(f, tags::PLANE_POSITION_SEQUENCE, tags::IMAGE_POSITION_PATIENT)))
+            .collect::<Result<_, _>>()?
+    } else {
+        vec![None; frames as usize]
+    };
+    let window = floats(&obj, tags::WINDOW_CENTER)
+        .zip(floats(&obj, tags::WINDOW_WIDTH))
+        .or_else(|| {
+            in_groups(tags::FRAME_VOILUT_SEQUENCE, tags::WINDOW_CENTER)
+                .zip(in_groups(tags::FRAME_VOILUT_SEQUENCE, tags::WINDOW_WIDTH))
+        })
+        .and_then(|(c, w)| Some([*c.first()?, *w.first()?]))
+        .filter(|[c, w]| c.is_finite() && w.is_finite() && *w >= 1.0);
+    let series = obj.get(tags::SERIES_INSTANCE_UID).and_then(|e| e.to_str().ok()).map(|s| s.trim().to_string());
+    let instance = int(&obj, tags::INSTANCE_NUMBER);
+    Ok(Header {
+        path: path.to_path_buf(),
+        rows: rows as u32,
+        columns: columns as u32,
+        frames: frames as u32,
+        orientation,
+        pixel_spacing,
+        slice_spacing,
+        positions,
+        window,
+        series,
+        instance,
+        obj,
+    })
+}
+
+fn vec6(path: &Path, v: &[f64]) -> Result<[f64; 6], VolumeError> {
+    let o: [f64; 6] =
+        v.try_into().map_err(|_| bad(path, format!("Image Orientation (Patient) has {} values, not 6", v.len())))?;
+    let (r, c) = (glam::DVec3::new(o[0], o[1], o[2]), glam::DVec3::new(o[3], o[4], o[5]));
+    if !(r.is_finite() && c.is_finite()) || (r.length() - 1.0).abs() > 0.01 || (c.length() - 1.0).abs() > 0.01 {
+        return Err(bad(path, format!("Image Orientation (Patient) {o:?}: two unit vectors expected")));
+    }
+    if r.dot(c).abs() > 0.01 {
+        return Err(bad(path, format!("Image Orientation (Patient) {o:?}: rows and columns are not perpendicular")));
+    }
+    Ok(o)
+}
+
+/// Every file must share the first's size, orientation, pixel spacing and series.
+fn check_same_grid(h: &[Header]) -> Result<(), VolumeError> {
+    let first = &h[0];
+    let near = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= SAME * x.abs().max(1.0));
+    for f in &h[1..] {
+        let why = if (f.rows, f.columns) != (first.rows, first.columns) {
+            format!("{}×{} pixels where {} has {}×{}", f.columns, f.rows, name(&first.path), first.columns, first.rows)
+        } else if !match (f.orientation, first.orientation) {
+            (Some(a), Some(b)) => near(&a, &b),
+            (a, b) => a.is_none() && b.is_none(),
+        } {
+            format!(
+                "Image Orientation (Patient) {:?} where {} has {:?}",
+                f.orientation,
+                name(&first.path),
+                first.orientation
+            )
+        } else if !match (f.pixel_spacing, first.pixel_spacing) {
+            (Some(a), Some(b)) => near(&a, &b),
+            (a, b) => a.is_none() && b.is_none(),
+        } {
+            format!("Pixel Spacing {:?} where {} has {:?}", f.pixel_spacing, name(&first.path), first.pixel_spacing)
+        } else if f.series != first.series {
+            format!("Series Instance UID {:?} where {} has {:?}", f.series, name(&first.path), first.series)
+        } else {
+            continue;
+        };
+        return Err(VolumeError::MixedSeries { path: f.path.clone(), why });
+    }
+    Ok(())
+}
+
+fn name(p: &Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// The series' planes in space order: along the slice normal where every plane has a position,
+/// else (one multi-frame file, or files without positions) by Instance Number and frame.
+fn ordered_planes(path: &Path, h: &[Header]) -> Result<Vec<Plane>, VolumeError> {
+    let mut planes: Vec<Plane> = h
+        .iter()
+        .enumerate()
+        .flat_map(|(file, f)| {
+            f.positions.iter().enumerate().map(move |(frame, &position)| Plane { file, frame: frame as u32, position })
+        })
+        .collect();
+    if let (Some(n), true) = (normal(&h[0]), planes.iter().all(|p| p.position.is_some())) {
+        let key = |p: &Plane| n.dot(glam::DVec3::from_array(p.position.expect("all have one")));
+        planes.sort_by(|a, b| key(a).total_cmp(&key(b)));
+    } else if h.len() > 1 {
+        if h.iter().any(|f| f.instance.is_none()) {
+            return Err(bad(path, "files without Image Position (Patient) or Instance Number: their order is unknown"));
+        }
+        planes.sort_by_key(|p| (h[p.file].instance, p.frame));
+    }
+    Ok(planes)
+}
+
+fn normal(h: &Header) -> Option<glam::DVec3> {
+    let o = h.orientation?;
+    Some(glam::DVec3::new(o[0], o[1], o[2]).cross(glam::DVec3::new(o[3], o[4], o[5])))
+}
+
+/// The spacing between sorted planes, from their positions: every step must be the median
+/// step, within [`SPACING_TOLERANCE`]. Without positions: the header's slice spacing, else 1.
+fn slice_spacing(h: &[Header], planes: &[Plane]) -> Result<f64, VolumeError> {
+    let n = normal(&h[0]);
+    let at = |p: &Plane| Some(n?.dot(glam::DVec3::from_array(p.position?)));
+    let Some(z) = planes.iter().map(at).collect::<Option<Vec<f64>>>() else {
+        return Ok(h[0].slice_spacing.unwrap_or(1.0));
+    };
+    if z.len() < 2 {
+        return Ok(h[0].slice_spacing.unwrap_or(1.0));
+    }
+    let steps: Vec<f64> = z.windows(2).map(|w| w[1] - w[0]).collect();
+    let mut sorted = steps.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let label = |p: &Plane| {
+        let f = &h[p.file];
+        if f.frames > 1 {
+            format!("{} frame {}", name(&f.path), p.frame + 1)
+        } else {
+            name(&f.path)
+        }
+    };
+    for (i, &s) in steps.iter().enumerate() {
+        let (a, b) = (&planes[i], &planes[i + 1]);
+        if s < 1e-3 {
+            return Err(VolumeError::Geometry {
+                path: h[b.file].path.clone(),
+                why: format!("{} and {} lie at the same position along the slice normal", label(a), label(b)),
+            });
+        }
+        if (s - median).abs() > SPACING_TOLERANCE * median {
+            let missing = (s / median).round() - 1.0;
+            let why = if missing >= 1.0 && (s - (missing + 1.0) * median).abs() <= SPACING_TOLERANCE * median {
+                format!(
+                    "a gap: {} slice(s) missing between {} and {} ({s:.3} mm apart, the series steps {median:.3} mm)",
+                    missing as u64,
+                    label(a),
+                    label(b)
+                )
+            } else {
+                format!(
+                    "uneven spacing: {} and {} are {s:.3} mm apart, the series steps {median:.3} mm",
+                    label(a),
+                    label(b)
+                )
+            };
+            return Err(VolumeError::Geometry { path: h[b.file].path.clone(), why });
+        }
+    }
+    Ok(median)
+}
+
+/// Decodes file `h` and copies each wanted frame (modality LUT applied) into its slot.
+fn decode_into(h: &Header, per_slice: usize, slots: Vec<(u32, &mut [f32])>) -> Result<(), VolumeError> {
+    let ts = h.obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
+    let decoded = h.obj.decode_pixel_data().map_err(|e| VolumeError::Unsupported {
+        path: h.path.clone(),
+        msg: format!("pixel data in transfer syntax {} ({ts}): {e}", syntax_name(&ts)),
+    })?;
+    let rescale = decoded.rescale().map_err(|e| bad(&h.path, format!("Rescale Slope/Intercept: {e}")))?.to_vec();
+    let signed = decoded.pixel_representation() == dicom_pixeldata::PixelRepresentation::Signed;
+    let stored = decoded.bits_stored();
+    for (frame, out) in slots {
+        let r =
+            rescale.get(frame as usize).or(rescale.first()).copied().unwrap_or(dicom_pixeldata::Rescale::new(1.0, 0.0));
+        if decoded.bits_allocated() == 16 && (1..=16).contains(&stored) {
+            let bytes = decoded.frame_data(frame).map_err(|e| bad(&h.path, format!("frame {}: {e}", frame + 1)))?;
+            if bytes.len() != 2 * per_slice {
+                return Err(too_short(h, per_slice, bytes.len() / 2));
+            }
+            convert16(bytes, stored, signed, r, out);
+            continue;
+        }
+        // Other depths (8, 32 bits): the crate's modality LUT.
+        let v: Vec<f32> = decoded
+            .to_vec_frame(frame)
+            .map_err(|e| bad(&h.path, format!("frame {}: cannot convert the pixels: {e}", frame + 1)))?;
+        if v.len() != per_slice {
+            return Err(too_short(h, per_slice, v.len()));
+        }
+        out.copy_from_slice(&v);
+    }
+    Ok(())
+}
+
+fn too_short(h: &Header, want: usize, found: usize) -> VolumeError {
+    VolumeError::SizeMismatch {
+        path: h.path.clone(),
+        dims: [h.columns as u64, h.rows as u64, 1],
+        expected: want as u64 * 4,
+        found: found as u64 * 4,
+    }
+}
+
+/// 16-bit samples (decoded to little-endian) through the modality LUT: the low `stored` bits,
+/// sign-extended when `signed` (the bits above may hold overlays), then slope and intercept in
+/// f64. The same values as the crate's LUT path, without a table per frame or a copy.
+fn convert16(bytes: &[u8], stored: u16, signed: bool, r: dicom_pixeldata::Rescale, out: &mut [f32]) {
+    let shift = 16 - stored as u32;
+    let mask = (u32::from(u16::MAX) >> shift) as u16;
+    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+        let u = u16::from_le_bytes([c[0], c[1]]);
+        let v = if signed { f64::from(((u << shift) as i16) >> shift) } else { f64::from(u & mask) };
+        *o = (v * r.slope + r.intercept) as f32;
+    }
+}
+
+fn syntax_name(uid: &str) -> &'static str {
+    match uid {
+        "1.2.840.10008.1.2" => "Implicit VR Little Endian",
+        "1.2.840.10008.1.2.1" => "Explicit VR Little Endian",
+        "1.2.840.10008.1.2.2" => "Explicit VR Big Endian",
+        "1.2.840.10008.1.2.1.99" => "Deflated Explicit VR Little Endian",
+        "1.2.840.10008.1.2.5" => "RLE Lossless",
+        "1.2.840.10008.1.2.4.80" => "JPEG-LS Lossless",
+        "1.2.840.10008.1.2.4.81" => "JPEG-LS Near-Lossless",
+        "1.2.840.10008.1.2.4.90" => "JPEG 2000 Lossless",
+        "1.2.840.10008.1.2.4.91" => "JPEG 2000",
+        "1.2.840.10008.1.2.4.50" => "JPEG Baseline",
+        "1.2.840.10008.1.2.4.57" | "1.2.840.10008.1.2.4.70" => "JPEG Lossless",
+        _ => "unknown",
+    }
+}
+
+/// Writes `vol` as a classic CT-like series, one file per slice (`slice_NNNN.dcm`), u16 with
+/// Rescale Slope 1 and Intercept `intercept` (values rounded), axial, at `origin` (mm). For
+/// tests and benchmarks: geometry known by construction.
+pub fn save_dicom_series(vol: &Volume, dir: &Path, intercept: f64) -> Result<Vec<PathBuf>, VolumeError> {
+    use dicom_core::{DataElement, PrimitiveValue, VR};
+    use dicom_object::meta::FileMetaTableBuilder;
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let [nx, ny, nz] = vol.dims;
+    let series = "1.2.826.0.1.3680043.10.1429.1.1";
+    let mut out = vec![];
+    for z in 0..nz {
+        let px: Vec<u16> = (0..ny * nx)
+            .map(|i| (vol.data.raw(vol.index(i % nx, i / nx, z)) as f64 - intercept).round().clamp(0.0, 65535.0) as u16)
+            .collect();
+        let mut obj = InMemDicomObject::new_empty();
+        let mut put = |tag, vr, v: PrimitiveValue| {
+            obj.put(DataElement::new(tag, vr, v));
+        };
+        let ds = |v: f64| format!("{v}");
+        let instance = format!("{series}.{}", z + 1);
+        put(tags::SOP_CLASS_UID, VR::UI, "1.2.840.10008.5.1.4.1.1.2".into());
+        put(tags::SOP_INSTANCE_UID, VR::UI, instance.as_str().into());
+        put(tags::MODALITY, VR::CS, "CT".into());
+        put(tags::SERIES_INSTANCE_UID, VR::UI, series.into());
+        put(tags::INSTANCE_NUMBER, VR::IS, format!("{}", z + 1).as_str().into());
+        let pos = [-(nx as f64) * vol.spacing[0] / 2.0, -(ny as f64) * vol.spacing[1] / 2.0, z as f64 * vol.spacing[2]];
+        put(tags::IMAGE_POSITION_PATIENT, VR::DS, PrimitiveValue::Strs(pos.iter().map(|&v| ds(v)).collect()));
+        put(
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            PrimitiveValue::Strs(["1", "0", "0", "0", "1", "0"].map(String::from).into_iter().collect()),
+        );
+        put(
+            tags::PIXEL_SPACING,
+            VR::DS,
+            PrimitiveValue::Strs([ds(vol.spacing[1]), ds(vol.spacing[0])].into_iter().collect()),
+        );
+        put(tags::SLICE_THICKNESS, VR::DS, ds(vol.spacing[2]).as_str().into());
+        put(tags::SAMPLES_PER_PIXEL, VR::US, PrimitiveValue::from(1u16));
+        put(tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2".into());
+        put(tags::ROWS, VR::US, PrimitiveValue::from(ny as u16));
+        put(tags::COLUMNS, VR::US, PrimitiveValue::from(nx as u16));
+        put(tags::BITS_ALLOCATED, VR::US, PrimitiveValue::from(16u16));
+        put(tags::BITS_STORED, VR::US, PrimitiveValue::from(16u16));
+        put(tags::HIGH_BIT, VR::US, PrimitiveValue::from(15u16));
+        put(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(0u16));
+        put(tags::RESCALE_INTERCEPT, VR::DS, ds(intercept).as_str().into());
+        put(tags::RESCALE_SLOPE, VR::DS, "1".into());
+        put(tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(px.into()));
+        let meta = FileMetaTableBuilder::new()
+            .transfer_syntax("1.2.840.10008.1.2.1")
+            .media_storage_sop_class_uid("1.2.840.10008.5.1.4.1.1.2")
+            .media_storage_sop_instance_uid(instance.as_str())
+            .build()
+            .map_err(|e| bad(dir, format!("file meta: {e}")))?;
+        let p = dir.join(format!("slice_{:04}.dcm", z + 1));
+        obj.with_exact_meta(meta).write_to_file(&p).map_err(|e| bad(&p, format!("cannot write: {e}")))?;
+        out.push(p);
+    }
+    Ok(out)
+}
