@@ -92,6 +92,16 @@ pub fn nifti(data: &[u8]) {
     }
 }
 
+/// One DICOM file, and the same file as a one-file series folder.
+pub fn dicom(data: &[u8]) {
+    let p = write("v.dcm", data);
+    load(&p);
+    let dir = scratch().join("series");
+    std::fs::create_dir_all(&dir).expect("a scratch folder");
+    std::fs::copy(&p, dir.join("a.dcm")).expect("a scratch file");
+    load(&dir);
+}
+
 pub fn den(data: &[u8]) {
     load(&write("v.den", data));
 }
@@ -128,13 +138,14 @@ mod replay {
     #[test]
     fn every_corpus_file_replays_cleanly() {
         let root = concat!(env!("CARGO_MANIFEST_DIR"), "/corpus");
-        let targets: [(&str, fn(&[u8])); 9] = [
+        let targets: [(&str, fn(&[u8])); 10] = [
             ("wire", super::wire),
             ("codecs", super::codecs),
             ("raw_sidecar", super::raw_sidecar),
             ("nrrd", super::nrrd),
             ("nifti", super::nifti),
             ("den", super::den),
+            ("dicom", super::dicom),
             ("tf_json", super::tf_json),
             ("dtrack", super::dtrack),
             ("wall_toml", super::wall_toml),
@@ -187,6 +198,8 @@ mod seeds {
         put("nifti", "sphere.nii.gz", &file("s.nii.gz"));
         io::save_den(&v, &tmp.join("s.den")).unwrap();
         put("den", "sphere.den", &file("s.den"));
+        let slices = io::save_dicom_series(&v, &tmp.join("series"), -1024.0).unwrap();
+        put("dicom", "sphere_slice.dcm", &std::fs::read(&slices[3]).unwrap());
         put("tf_json", "bone.json", &std::fs::read(assets.join("tf/bone.json")).unwrap());
         put("dtrack", "walk.trace", &std::fs::read(assets.join("traces/walk.trace")).unwrap());
         put("wall_toml", "wall.toml", &std::fs::read(assets.join("walls/wall.toml")).unwrap());
