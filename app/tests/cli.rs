@@ -1202,3 +1202,68 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// A 64-step 4D NRRD (step k: a ball of radius 4 + k/8 voxels) played at 10 steps/s on the
+/// powerwall, with one stereo server and with one server per eye. From `frames.jsonl`: both
+/// eyes of every vsync show one step; the step shown is the one asked for when its frame was
+/// requested (display time less the frame's age), within one step of rounding; playing
+/// advances. The report's ground truth is rendered at the step shown (a truth of step 0 would
+/// not match a ball three voxels larger).
+#[test]
+fn a_time_series_plays_with_one_step_in_both_eyes() {
+    use render_backend::{io, Volume, VoxelData};
+    let dir = scratch("series");
+    let n = 24;
+    let steps: Vec<Volume> = (0..64)
+        .map(|k| {
+            let r = 4.0 + k as f64 / 8.0;
+            let c = (n as f64 - 1.0) / 2.0;
+            let data = (0..n * n * n)
+                .map(|i| {
+                    let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
+                    if (x * x + y * y + z * z).sqrt() < r {
+                        200
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            Volume::new("t", "ball", [n; 3], [1.0; 3], VoxelData::U8(data)).unwrap()
+        })
+        .collect();
+    let path = dir.join("ball.nrrd");
+    io::save_nrrd_series(&steps, &path).unwrap();
+    let fps = 10.0;
+    for servers in ["1", "2"] {
+        let out = dir.join(servers);
+        let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+            .args(["demo", "--mode", "powerwall", "--headless", "--volume", path.to_str().unwrap(), "--tf", "iso"])
+            .args(["--size", "96x64", "--seconds", "3", "--latency", "40", "--fps", "10", "--servers", servers])
+            .arg("--out")
+            .arg(&out)
+            .env_remove("DISPLAY")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let log = frames_log(&out);
+        let shown: Vec<_> = log.iter().filter(|v| v["missed"] == false && !v["left"].is_null()).collect();
+        assert!(shown.len() > 100, "{} vsyncs shown", shown.len());
+        let mut seen = std::collections::BTreeSet::new();
+        for v in &shown {
+            let (l, r) = (&v["left"]["step"], &v["right"]["step"]);
+            assert!(l.is_u64() && l == r, "{servers} server(s): the eyes show steps {l} and {r}: {v}");
+            let step = l.as_u64().unwrap() as f64;
+            let asked_at = v["t_ms"].as_f64().unwrap() - v["age_ms"][0].as_f64().unwrap();
+            let asked = (fps * asked_at / 1e3).floor();
+            assert!((step - asked).abs() <= 1.0, "showed step {step}, asked for {asked} at {asked_at:.0} ms: {v}");
+            seen.insert(step as u64);
+        }
+        assert!(seen.len() >= 15, "{servers} server(s): steps shown {seen:?}");
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        let t = &r["time_steps"];
+        assert_eq!(t["mixed_vsyncs"], 0, "{t}");
+        assert!(t["steps_shown"].as_u64().unwrap() >= 15, "{t}");
+        // Measured 46–49 dB; a truth left at step 0 scores below 20 against balls up to 3 voxels larger.
+        assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 35.0, "the truth at the step shown: {}", r["psnr_db"]);
+    }
+}

@@ -712,5 +712,13 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         render_ms.push(e.render_ms);
         compress_ms.push(e.compress_ms);
     }
-    Ok(FramePair { timestamp_ns: h.timestamp_ns, request: h.request, eyes, render_ms, compress_ms, received_ns: 0 })
+    Ok(FramePair {
+        timestamp_ns: h.timestamp_ns,
+        request: h.request,
+        eyes,
+        render_ms,
+        compress_ms,
+        received_ns: 0,
+        step: h.step,
+    })
 }

@@ -277,6 +277,8 @@ struct Rendered {
     req: RenderRequest,
     frames: Vec<(Frame25D, f64)>,
     merged: u64,
+    /// The time step rendered, for a time-varying source.
+    step: Option<u32>,
 }
 
 async fn serve_client(
@@ -524,13 +526,16 @@ async fn render_loop(
         let Ok(source) = current.lock().map(|c| c.source.clone()) else { return };
         let start = Instant::now();
         let r = req.clone();
+        // Both eyes render one step: a time-varying source never mixes steps within a pair.
+        let steps = source.steps().max(1);
+        let step = (steps > 1).then(|| (req.step.unwrap_or(0) % u64::from(steps)) as u32);
         let frames = tokio::task::spawn_blocking(move || {
             r.eyes
                 .iter()
                 .map(|e| {
                     let t = Instant::now();
                     let cam = Camera { view: e.view, proj: e.proj, viewport: e.viewport.scaled(scale) };
-                    let mut f = source.render_frame(&cam, r.heuristic, r.lighting)?;
+                    let mut f = source.render_step(step.unwrap_or(0), &cam, r.heuristic, r.lighting)?;
                     f.eye = e.eye;
                     f.timestamp_ns = r.timestamp_ns;
                     Ok((f, t.elapsed().as_secs_f64() * 1e3))
@@ -553,7 +558,7 @@ async fn render_loop(
         }
         stats.span(Span { stage: Stage::Render, timestamp_ns: req.timestamp_ns, start, end: Instant::now() });
         stats.frames_rendered.fetch_add(1, Ordering::Relaxed);
-        if out_tx.send(Rendered { req, frames, merged }).await.is_err() {
+        if out_tx.send(Rendered { req, frames, merged, step }).await.is_err() {
             return;
         }
     }
@@ -607,7 +612,7 @@ fn r_timestamp(m: &Message) -> u64 {
 }
 
 fn encode_pair(r: Rendered, cc: ColorCodec, dc: DepthCodec) -> Message {
-    encode_frame_pair(&r.req, r.merged, &r.frames, cc, dc)
+    encode_frame_pair_at(&r.req, r.merged, &r.frames, cc, dc, r.step)
 }
 
 /// The FramePair message answering `req`: header, then per eye the color and depth blobs.
@@ -618,6 +623,18 @@ pub fn encode_frame_pair(
     frames: &[(Frame25D, f64)],
     cc: ColorCodec,
     dc: DepthCodec,
+) -> Message {
+    encode_frame_pair_at(req, merged, frames, cc, dc, None)
+}
+
+/// [`encode_frame_pair`] for time step `step` of a time-varying source.
+pub fn encode_frame_pair_at(
+    req: &RenderRequest,
+    merged: u64,
+    frames: &[(Frame25D, f64)],
+    cc: ColorCodec,
+    dc: DepthCodec,
+    step: Option<u32>,
 ) -> Message {
     let mut blobs = Vec::new();
     let mut eyes = Vec::new();
@@ -689,7 +706,7 @@ pub fn encode_frame_pair(
     }
     Message::new(
         Kind::FramePair,
-        &FramePairHeader { timestamp_ns: req.timestamp_ns, request: req.request, merged, eyes },
+        &FramePairHeader { timestamp_ns: req.timestamp_ns, request: req.request, merged, eyes, step },
         blobs,
     )
 }

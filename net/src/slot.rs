@@ -21,6 +21,8 @@ pub struct FramePair {
     pub compress_ms: Vec<f64>,
     /// When the client received it (client clock, ns).
     pub received_ns: u64,
+    /// The time step both eyes show (a time-varying volume), else `None`.
+    pub step: Option<u32>,
 }
 
 #[derive(Default)]
@@ -87,6 +89,7 @@ mod tests {
             render_ms: vec![],
             compress_ms: vec![],
             received_ns: 0,
+            step: None,
         }
     }
 

@@ -177,6 +177,10 @@ pub struct RenderRequest {
     /// so they add no messages to the uplink.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub acked: Vec<u64>,
+    /// The time step to render, for a time-varying volume (taken modulo its step count); both
+    /// eyes of the reply show it. `None`: step 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<u64>,
 }
 
 /// Acks one request may carry.
@@ -262,6 +266,9 @@ pub struct FramePairHeader {
     /// Render requests merged away (superseded) since the previous reply.
     pub merged: u64,
     pub eyes: Vec<EyeFrameHeader>,
+    /// The time step both eyes show; absent for a static volume.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<u32>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -89,6 +89,29 @@ impl VolumeCatalog {
         CacheStats { entries: sizes.len(), bytes: sizes.iter().sum() }
     }
 
+    /// The time series `scene` names (an offered spec, or a data-folder file), if it is one.
+    fn series(&self, scene: &str) -> Result<Option<crate::io::TimeSeries>, String> {
+        let (path, opts) = if self.volumes.iter().any(|v| v == scene) {
+            (PathBuf::from(scene), self.load.clone())
+        } else if let Some(dir) = &self.data_dir {
+            if scene.contains('%') {
+                return Err(format!(
+                    "'{scene}': numbered series are offered with --volume, not opened from the data folder"
+                ));
+            }
+            match resolve_in(dir, scene) {
+                Ok(p) => (p, LoadOptions { confine: Some(dir.clone()), ..self.load.clone() }),
+                Err(_) => return Ok(None),
+            }
+        } else {
+            return Ok(None);
+        };
+        if scene.starts_with("builtin:") || scene == "brainsmall" {
+            return Ok(None);
+        }
+        crate::io::TimeSeries::open(&path, &opts).map_err(|e| e.to_string())
+    }
+
     fn volume(&self, scene: &str) -> Result<Arc<Volume>, String> {
         // The key: an offered spec as given, a data-folder file by its canonical path.
         let (key, opts) = if self.volumes.iter().any(|v| v == scene) {
@@ -132,6 +155,17 @@ impl Catalog for VolumeCatalog {
     }
 
     fn open(&self, scene: &str, tf: &str) -> Result<Arc<dyn FrameSource>, String> {
+        if let Some(series) = self.series(scene)? {
+            let tf = self.transfer_function(tf)?;
+            let r = crate::series::SeriesRenderer::new(
+                series,
+                &tf,
+                self.settings.clone(),
+                self.backend.clone(),
+                self.load.clone(),
+            )?;
+            return Ok(Arc::new(r));
+        }
         let vol = self.volume(scene)?;
         // `window` is the volume's own (DICOM Window Center/Width).
         let tf = if tf == "window" {

@@ -19,6 +19,7 @@ pub mod grid;
 pub mod io;
 pub mod paths;
 pub mod raycast;
+pub mod series;
 pub mod tf;
 pub mod volume;
 

@@ -183,6 +183,15 @@ impl Volume {
         })
     }
 
+    /// Maps raw values `range` to [0, 1] instead of this volume's own range: the steps of a
+    /// time series share one mapping, so a value looks the same at every step.
+    pub fn set_value_range(&mut self, range: [f32; 2]) {
+        let span = range[1] - range[0];
+        self.scale = if span > 0.0 { 1.0 / span } else { 0.0 };
+        self.offset = -range[0] * self.scale;
+        self.value_range = range;
+    }
+
     pub fn voxel_count(&self) -> usize {
         self.data.len()
     }

@@ -12,6 +12,21 @@ pub trait FrameSource: Send + Sync {
     fn render_frame(&self, camera: &Camera, heuristic: DepthHeuristic, lighting: Lighting) -> Result<Frame25D, String>;
     /// What is being rendered, for logs and reports.
     fn describe(&self) -> String;
+    /// Time steps this source holds: 1 for a static volume.
+    fn steps(&self) -> u32 {
+        1
+    }
+    /// Renders time step `step` (below [`Self::steps`]); a static source has only step 0.
+    fn render_step(
+        &self,
+        step: u32,
+        camera: &Camera,
+        heuristic: DepthHeuristic,
+        lighting: Lighting,
+    ) -> Result<Frame25D, String> {
+        let _ = step;
+        self.render_frame(camera, heuristic, lighting)
+    }
 }
 
 /// Where a render server's scenes come from: it opens what a client selects. Implementations

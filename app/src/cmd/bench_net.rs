@@ -298,6 +298,7 @@ pub fn stereo_request(ts: u64, radius: f64, yaw: f64, vp: Viewport) -> RenderReq
         heuristic: DepthHeuristic::RelativeThreshold,
         lighting: Default::default(),
         acked: Vec::new(),
+        step: None,
     }
 }
 

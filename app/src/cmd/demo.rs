@@ -6,7 +6,7 @@ use super::common::{parse_size, BackendArgs};
 use crate::viewer::core::eye::CpuEye;
 use crate::viewer::core::headless::{self, Poses, Report};
 use crate::viewer::core::session::{LockstepDepth, Session};
-use crate::viewer::core::{DisplayCore, Fill, Layout, Levers};
+use crate::viewer::core::{DisplayCore, Fill, Layout, Levers, Playback};
 use crate::viewer::powerwall::{Head, Wall};
 use crate::viewer::{self, path::Walk, HeadlessOptions};
 use anyhow::{bail, Context, Result};
@@ -145,11 +145,31 @@ pub struct DisplayArgs {
     /// With --mode openxr: end the session (xrRequestExitSession) after this many frames.
     #[arg(long)]
     pub xr_frames: Option<usize>,
+    /// A time-varying volume: the time step shown first (default 0).
+    #[arg(long, value_parser = non_negative)]
+    pub time: Option<f64>,
+    /// A time-varying volume: time steps per second (0: paused; default 0).
+    #[arg(long, value_parser = non_negative)]
+    pub fps: Option<f64>,
+}
+
+fn non_negative(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 && v <= 1e6 => Ok(v),
+        _ => Err(format!("'{s}' is not a number from 0 to 1e6")),
+    }
 }
 
 impl DisplayArgs {
     pub fn levers(&self) -> Levers {
-        Levers { predict: self.predict, guard_band: self.guard_band, fill: self.fill, lighting: self.lighting }
+        Levers {
+            predict: self.predict,
+            guard_band: self.guard_band,
+            fill: self.fill,
+            lighting: self.lighting,
+            playback: (self.time.is_some() || self.fps.is_some())
+                .then(|| Playback { start: self.time.unwrap_or(0.0), fps: self.fps.unwrap_or(0.0) }),
+        }
     }
 
     fn size(&self, default: (u32, u32)) -> Result<(u32, u32)> {

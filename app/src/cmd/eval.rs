@@ -278,6 +278,7 @@ fn wire_bytes(f: &Frame25D) -> usize {
         heuristic: DepthHeuristic::RelativeThreshold,
         lighting: Default::default(),
         acked: Vec::new(),
+        step: None,
     };
     let m = net::server::encode_frame_pair(&req, 0, &[(f.clone(), 0.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
     m.to_bytes().len()

@@ -9,12 +9,14 @@ mod dicom;
 mod nifti;
 mod nrrd;
 mod raw;
+pub mod series;
 
 pub use den::{load_den, save_den};
 pub use dicom::{is_dicom_file, load_dicom, save_dicom_series};
 pub use nifti::{load_nifti, save_nifti};
 pub use nrrd::{load_nrrd, save_nrrd, NrrdEncoding};
 pub use raw::{load_raw, save_raw};
+pub use series::{save_nrrd_series, TimeSeries};
 
 use crate::volume::{Volume, VolumeError, VoxelData};
 use std::fs::File;
@@ -71,7 +73,14 @@ pub fn load(spec: &str, opts: &LoadOptions) -> Result<Volume, VolumeError> {
         v.name = "brainsmall".into();
         return Ok(v);
     }
-    load_file(Path::new(spec), opts)
+    let path = Path::new(spec);
+    // A numbered series as one volume: its first step.
+    if spec.contains('%') {
+        if let Some(s) = TimeSeries::open(path, opts)? {
+            return s.load_step(0, opts);
+        }
+    }
+    load_file(path, opts)
 }
 
 pub fn load_file(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {

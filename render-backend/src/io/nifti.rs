@@ -13,15 +13,19 @@ use std::path::Path;
 const HEADER: usize = 348;
 const MAX_VOX_OFFSET: u64 = 1 << 20;
 
-struct Header {
-    dtype: Dtype,
-    dims: [u64; 3],
-    spacing: [f64; 3],
-    little: bool,
-    vox_offset: u64,
+pub(crate) struct Header {
+    pub(crate) dtype: Dtype,
+    pub(crate) dims: [u64; 3],
+    /// dim[4] of a 4D file (time); 1 for 3D.
+    pub(crate) steps: u64,
+    pub(crate) spacing: [f64; 3],
+    pub(crate) little: bool,
+    pub(crate) vox_offset: u64,
 }
 
-fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
+pub(crate) const HEADER_BYTES: usize = HEADER;
+
+pub(crate) fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
     let little =
         match (i32::from_le_bytes(h[0..4].try_into().unwrap()), i32::from_be_bytes(h[0..4].try_into().unwrap())) {
             (348, _) => true,
@@ -48,11 +52,13 @@ fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
         }
     };
     let ndim = i16_at(40);
-    let extra: Vec<i16> = (4..=ndim.clamp(0, 7) as usize).map(|k| i16_at(40 + 2 * k)).collect();
-    if !(3..=7).contains(&ndim) || extra.iter().any(|&d| d > 1) {
+    // dim[4] is time; dims beyond it (vectors, tensors) must be 1.
+    let extra: Vec<i16> = (5..=ndim.clamp(0, 7) as usize).map(|k| i16_at(40 + 2 * k)).collect();
+    let steps = if ndim >= 4 { i16_at(48) } else { 1 };
+    if !(3..=7).contains(&ndim) || extra.iter().any(|&d| d > 1) || steps < 1 {
         return Err(VolumeError::Unsupported {
             path: path.into(),
-            msg: format!("dim[0] = {ndim}: only 3D scalar volumes"),
+            msg: format!("dim[0] = {ndim}, dim[4] = {steps}: only 3D scalar volumes, and 3D over time (dim[4] steps)"),
         });
     }
     let dims = [i16_at(42), i16_at(44), i16_at(46)];
@@ -89,7 +95,7 @@ fn parse(path: &Path, h: &[u8; HEADER]) -> Result<Header, VolumeError> {
     if !(off.is_finite() && off >= HEADER as f32 && (off as u64) <= MAX_VOX_OFFSET) {
         return Err(header_err(path, format!("vox_offset {off} is out of range")));
     }
-    Ok(Header { dtype, dims: dims.map(|d| d as u64), spacing, little, vox_offset: off as u64 })
+    Ok(Header { dtype, dims: dims.map(|d| d as u64), steps: steps as u64, spacing, little, vox_offset: off as u64 })
 }
 
 pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
@@ -101,6 +107,9 @@ pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
         let mut r = GzDecoder::new(file);
         r.read_exact(&mut head).map_err(gzip_err)?;
         let h = parse(path, &head)?;
+        if h.steps > 1 {
+            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0, opts);
+        }
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
         std::io::copy(&mut (&mut r).take(h.vox_offset - HEADER as u64), &mut std::io::sink()).map_err(gzip_err)?;
         let bytes = read_gzip_payload(path, r, expected, h.dims)?;
@@ -112,6 +121,9 @@ pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
             .read_exact(&mut head)
             .map_err(|_| header_err(path, format!("only {found} bytes, shorter than a NIfTI-1 header")))?;
         let h = parse(path, &head)?;
+        if h.steps > 1 {
+            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0, opts);
+        }
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
         let bytes = read_payload(path, h.vox_offset, expected, h.dims)?;
         (h, bytes)

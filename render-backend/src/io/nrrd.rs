@@ -19,18 +19,20 @@ pub enum NrrdEncoding {
     Gzip,
 }
 
-struct Header {
-    dtype: Dtype,
-    dims: [u64; 3],
-    spacing: [f64; 3],
-    encoding: NrrdEncoding,
-    little: bool,
+pub(crate) struct Header {
+    pub(crate) dtype: Dtype,
+    pub(crate) dims: [u64; 3],
+    /// The fourth axis (time) of a 4D file; 1 for 3D.
+    pub(crate) steps: u64,
+    pub(crate) spacing: [f64; 3],
+    pub(crate) encoding: NrrdEncoding,
+    pub(crate) little: bool,
     data_file: Option<String>,
     /// Byte offset of attached data.
     data_offset: u64,
 }
 
-fn parse_header(path: &Path) -> Result<Header, VolumeError> {
+pub(crate) fn parse_header(path: &Path) -> Result<Header, VolumeError> {
     let f = File::open(path).map_err(io_err(path))?;
     let mut head = Vec::new();
     f.take(MAX_HEADER).read_to_end(&mut head).map_err(io_err(path))?;
@@ -47,6 +49,7 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
     }
     let (mut dtype, mut dims, mut spacing, mut encoding, mut little, mut data_file) =
         (None, None, [1.0; 3], NrrdEncoding::Raw, true, None);
+    let (mut steps, mut four) = (1, false);
     let mut dimension = None;
     for line in lines {
         if line.starts_with('#') || line.is_empty() || line.contains(":=") {
@@ -70,12 +73,18 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
                 let v: Result<Vec<u64>, _> = value.split_whitespace().map(str::parse).collect();
                 match v.as_deref() {
                     Ok([x, y, z]) => dims = Some([*x, *y, *z]),
-                    _ => return Err(header_err(path, format!("sizes '{value}' must be three whole numbers"))),
+                    Ok([x, y, z, t]) => (dims, steps, four) = (Some([*x, *y, *z]), *t, true),
+                    _ => {
+                        return Err(header_err(
+                            path,
+                            format!("sizes '{value}' must be three (or, over time, four) whole numbers"),
+                        ))
+                    }
                 }
             }
             "spacings" => {
                 let v: Vec<f64> = value.split_whitespace().filter_map(|s| s.parse().ok()).collect();
-                if let [x, y, z] = v[..] {
+                if let [x, y, z, ..] = v[..] {
                     spacing = [x, y, z];
                 }
             }
@@ -84,7 +93,10 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
                 for vec in value.split_whitespace() {
                     let comps: Vec<f64> =
                         vec.trim_matches(|c| c == '(' || c == ')').split(',').filter_map(|s| s.parse().ok()).collect();
-                    norms.push(comps.iter().map(|c| c * c).sum::<f64>().sqrt());
+                    // A time axis has no direction ("none").
+                    if !comps.is_empty() {
+                        norms.push(comps.iter().map(|c| c * c).sum::<f64>().sqrt());
+                    }
                 }
                 if let [x, y, z] = norms[..] {
                     spacing = [x, y, z];
@@ -107,13 +119,20 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
             _ => {}
         }
     }
-    if dimension != Some(3) {
+    if dimension != Some(3) && !(dimension == Some(4) && dims.is_some()) {
         return Err(VolumeError::Unsupported {
             path: path.into(),
-            msg: "only 3D scalar volumes (dimension: 3)".into(),
+            msg: "only 3D scalar volumes (dimension: 3) and 3D over time (dimension: 4, time last)".into(),
         });
     }
+    if steps == 0 || (dimension == Some(3) && four) || (dimension == Some(4) && !four) {
+        return Err(header_err(
+            path,
+            format!("dimension {dimension:?} does not match the sizes, or a time axis of 0 steps"),
+        ));
+    }
     Ok(Header {
+        steps,
         dtype: dtype.ok_or_else(|| header_err(path, "no 'type' field"))?,
         dims: dims.ok_or_else(|| header_err(path, "no 'sizes' field"))?,
         spacing,
@@ -124,9 +143,12 @@ fn parse_header(path: &Path) -> Result<Header, VolumeError> {
     })
 }
 
-pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
-    let h = parse_header(path)?;
-    let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
+/// Where a header's voxels are: its own file after the header, or the data file it names.
+pub(crate) fn data_location(
+    path: &Path,
+    h: &Header,
+    opts: &LoadOptions,
+) -> Result<(std::path::PathBuf, u64), VolumeError> {
     let (data_path, offset) = match &h.data_file {
         Some(f) if f.starts_with("LIST") || f.contains('%') => {
             return Err(VolumeError::Unsupported { path: path.into(), msg: "multi-file data".into() })
@@ -135,6 +157,16 @@ pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError>
         None => (path.to_path_buf(), h.data_offset),
     };
     opts.check(&data_path)?;
+    Ok((data_path, offset))
+}
+
+pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    let h = parse_header(path)?;
+    if h.steps > 1 {
+        return super::series::TimeSeries::open(path, opts)?.expect("a 4D NRRD is a series").load_step(0, opts);
+    }
+    let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
+    let (data_path, offset) = data_location(path, &h, opts)?;
     let bytes = match h.encoding {
         NrrdEncoding::Raw => read_payload(&data_path, offset, expected, h.dims)?,
         NrrdEncoding::Gzip => {

@@ -29,26 +29,31 @@ fn sidecar_path(raw: &Path) -> PathBuf {
     raw.with_extension("json")
 }
 
-pub fn load_raw(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
-    let side = sidecar_path(path);
-    opts.check(&side)?;
-    let text = std::fs::read_to_string(&side).map_err(io_err(&side))?;
-    let meta: Sidecar = serde_json::from_str(&text).map_err(|e| header_err(&side, e.to_string()))?;
+/// A sidecar's dims, type, spacing and byte order (little-endian: true).
+pub(crate) fn read_sidecar(side: &Path, opts: &LoadOptions) -> Result<([u64; 3], Dtype, [f64; 3], bool), VolumeError> {
+    opts.check(side)?;
+    let text = std::fs::read_to_string(side).map_err(io_err(side))?;
+    let meta: Sidecar = serde_json::from_str(&text).map_err(|e| header_err(side, e.to_string()))?;
     let dtype = match meta.dtype.as_str() {
         "u8" => Dtype::U8,
         "u16" => Dtype::U16,
         "f32" => Dtype::F32,
-        other => return Err(VolumeError::UnknownDtype { path: side, dtype: other.into() }),
+        other => return Err(VolumeError::UnknownDtype { path: side.into(), dtype: other.into() }),
     };
     let little = match meta.endian.as_str() {
         "little" => true,
         "big" => false,
-        other => return Err(header_err(&side, format!("endian '{other}' must be little or big"))),
+        other => return Err(header_err(side, format!("endian '{other}' must be little or big"))),
     };
-    let bytes = payload_bytes(path, meta.dims, dtype, opts)?;
-    let buf = read_payload(path, 0, bytes, meta.dims)?;
-    let dims = meta.dims.map(|d| d as usize);
-    Volume::new(path, file_stem(path), dims, meta.spacing, super::decode(&buf, dtype, little))
+    Ok((meta.dims, dtype, meta.spacing, little))
+}
+
+pub fn load_raw(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    let side = sidecar_path(path);
+    let (dims, dtype, spacing, little) = read_sidecar(&side, opts)?;
+    let bytes = payload_bytes(path, dims, dtype, opts)?;
+    let buf = read_payload(path, 0, bytes, dims)?;
+    Volume::new(path, file_stem(path), dims.map(|d| d as usize), spacing, super::decode(&buf, dtype, little))
 }
 
 /// Writes `path` (.raw, little-endian) and its JSON sidecar.

@@ -327,8 +327,10 @@ pub fn run<E: EyeReprojector>(
         let stale_ok = s.stale.len() == s.shown.len();
         if let Some(truth) = truth {
             let heuristic = core.session.heuristic;
+            // At the time step shown (a time-varying volume).
+            let step = s.src.pair.step.unwrap_or(0);
             let render =
-                |cam: &Camera| truth.render_frame(cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
+                |cam: &Camera| truth.render_step(step, cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
             let gt = render(&s.cam)?;
             let f = s.src.frame();
             let own = render(&f.camera())?;

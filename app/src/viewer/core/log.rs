@@ -146,6 +146,35 @@ impl FrameLog {
         self.records.iter().filter(|r| r.missed).count()
     }
 
+    /// A time-varying volume's playback as shown (`None` for a static one).
+    pub fn time_steps(&self) -> Option<TimeStepReport> {
+        let shown: Vec<&FrameRecord> = self.records.iter().filter(|r| !r.missed && r.left.is_some()).collect();
+        if !shown.iter().any(|r| r.left.and_then(|s| s.step).is_some()) {
+            return None;
+        }
+        let step = |r: &FrameRecord| r.left.and_then(|s| s.step);
+        // Runs of one step: how many vsyncs showed each step before the next.
+        let mut runs = vec![];
+        let mut distinct = std::collections::BTreeSet::new();
+        for r in &shown {
+            distinct.insert(step(r));
+            match runs.last_mut() {
+                Some((s, n)) if *s == step(r) => *n += 1,
+                _ => runs.push((step(r), 1usize)),
+            }
+        }
+        let per_step: Vec<f64> = runs.iter().map(|&(_, n)| n as f64).collect();
+        Some(TimeStepReport {
+            steps_shown: distinct.len(),
+            step_changes: runs.len().saturating_sub(1),
+            vsyncs_per_step: P3::of(&per_step),
+            mixed_vsyncs: shown
+                .iter()
+                .filter(|r| r.right.is_some_and(|s| Some(s.step) != r.left.map(|l| l.step)))
+                .count(),
+        })
+    }
+
     pub fn warp_deg(&self) -> Vec<f64> {
         self.records.iter().filter(|r| !r.missed).filter_map(|r| r.warp_deg).collect()
     }
@@ -244,6 +273,19 @@ pub struct QualityReport {
     pub steps: Vec<super::governor::QualityStep>,
 }
 
+/// What a time-varying volume's playback showed.
+#[derive(Clone, Debug, Serialize)]
+pub struct TimeStepReport {
+    /// Distinct steps shown.
+    pub steps_shown: usize,
+    pub step_changes: usize,
+    /// Vsyncs each step stayed on screen (runs of one step).
+    pub vsyncs_per_step: P3,
+    /// Vsyncs whose eyes showed different steps: 0 by design (pairs and lockstep matches carry
+    /// one step, and fill frames are of the step shown).
+    pub mixed_vsyncs: usize,
+}
+
 /// What every display mode reports, from its frame log and its core; each mode's
 /// `report.json` flattens it next to its own fields.
 #[derive(Clone, Debug, Serialize)]
@@ -268,6 +310,9 @@ pub struct DisplayStats {
     pub levers: LeverReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stereo: Option<StereoReport>,
+    /// A time-varying volume's playback.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub time_steps: Option<TimeStepReport>,
     pub machine: crate::machine::Machine,
     pub version: &'static str,
 }

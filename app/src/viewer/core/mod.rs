@@ -117,12 +117,60 @@ pub struct Levers {
     pub fill: Fill,
     /// Lit at the server, or at the display from a normal buffer.
     pub lighting: Lighting,
+    /// The time step asked for, for a time-varying volume (`--time`, `--fps`).
+    pub playback: Option<Playback>,
 }
 
 impl Default for Levers {
     /// Every lever off: the display as it was before them.
     fn default() -> Self {
-        Self { predict: Horizon::Off, guard_band: GuardBand::Deg(0.0), fill: Fill::Off, lighting: Lighting::Server }
+        Self {
+            predict: Horizon::Off,
+            guard_band: GuardBand::Deg(0.0),
+            fill: Fill::Off,
+            lighting: Lighting::Server,
+            playback: None,
+        }
+    }
+}
+
+/// A time-varying volume's clock: step `start` at the display's start, `fps` steps per second
+/// after it (0: paused). The server takes the step modulo its count, so playing loops.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Playback {
+    pub start: f64,
+    pub fps: f64,
+}
+
+impl Playback {
+    /// The step to ask for at `t_ms` of display time.
+    pub fn step_at(&self, t_ms: f64) -> u64 {
+        let s = self.position(t_ms);
+        if s.is_finite() && s > 0.0 {
+            s.floor() as u64
+        } else {
+            0
+        }
+    }
+
+    fn position(&self, t_ms: f64) -> f64 {
+        self.start + self.fps * t_ms * 1e-3
+    }
+
+    /// Paused at `t_ms` where playing, else playing on from there at `fps` (at least 1).
+    pub fn toggled(self, t_ms: f64, fps: f64) -> Self {
+        let at = self.position(t_ms).max(0.0).floor();
+        if self.fps > 0.0 {
+            Self { start: at, fps: 0.0 }
+        } else {
+            let fps = if fps > 0.0 { fps } else { 1.0 };
+            Self { start: at - fps * t_ms * 1e-3, fps }
+        }
+    }
+
+    /// Paused, `by` steps from the step at `t_ms` (never before step 0).
+    pub fn stepped(self, t_ms: f64, by: f64) -> Self {
+        Self { start: (self.position(t_ms).max(0.0).floor() + by).max(0.0), fps: 0.0 }
     }
 }
 
@@ -343,7 +391,9 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             return None;
         }
         let other = m.eyes.get(1 - e.min(1)).filter(|_| m.eyes.len() == 2);
-        let (deg, best) = choose_fill(newest, h.iter().chain(other))?;
+        // A fill frame of another time step would mix steps within one image.
+        let same_step = h.iter().filter(|f| f.pair.step == newest.pair.step);
+        let (deg, best) = choose_fill(newest, same_step.chain(other))?;
         self.fill_deg.push(deg);
         Some(best.clone())
     }
@@ -408,6 +458,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.guard_deg.push(g);
         // Shown as it comes (a window can switch reprojection off), a frame must come lit.
         self.session.lighting = if self.reproject { self.levers.lighting } else { Lighting::Server };
+        self.session.step = self.levers.playback.map(|p| p.step_at(tick.t_ms));
         let request: Vec<Camera> = request.iter().map(|c| c.with_guard_band(g)).collect();
         let asked = !request.is_empty() && self.session.request(tick.due_ns, &request).is_some();
         if asked && horizon_ms > 0.0 && self.pending.len() < 4096 {
@@ -547,6 +598,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 lockstep_depth: self.session.lockstep_depth(),
                 requests_held: self.session.held,
             }),
+            time_steps: self.log.time_steps(),
             machine: crate::machine::machine(),
             version: crate::machine::VERSION,
         }
@@ -623,6 +675,7 @@ mod tests {
             render_ms: vec![0.0; yaws.len()],
             compress_ms: vec![0.0; yaws.len()],
             received_ns: 0,
+            step: None,
         })
     }
 
@@ -651,6 +704,22 @@ mod tests {
         let (deg, f) = choose_fill(&left, kept.iter().chain([&right])).unwrap();
         assert_eq!((f.source().request, f.index), (20, 1), "the other eye");
         assert!((deg - 3.0).abs() < 1e-6);
+    }
+
+    /// Playback: the step follows display time at `fps`; space pauses on the step shown and
+    /// resumes from it; `,` and `.` step from it, paused, never before 0.
+    #[test]
+    fn playback_pauses_resumes_and_steps_where_it_is() {
+        let p = Playback { start: 2.0, fps: 10.0 };
+        assert_eq!((p.step_at(0.0), p.step_at(450.0), p.step_at(1000.0)), (2, 6, 12));
+        let paused = p.toggled(450.0, 10.0);
+        assert_eq!((paused.step_at(450.0), paused.step_at(5000.0)), (6, 6));
+        let playing = paused.toggled(2000.0, 4.0);
+        assert_eq!((playing.step_at(2000.0), playing.step_at(3000.0)), (6, 10));
+        assert_eq!(playing.stepped(3000.0, 1.0).step_at(9000.0), 11);
+        assert_eq!(Playback { start: 0.0, fps: 0.0 }.stepped(0.0, -1.0).step_at(0.0), 0);
+        // Resuming with no rate asked for plays at one step a second.
+        assert_eq!(Playback { start: 3.0, fps: 0.0 }.toggled(0.0, 0.0).step_at(2000.0), 5);
     }
 
     /// A half-resolution frame (the server's rate control lowered it) warped as points onto a

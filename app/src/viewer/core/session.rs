@@ -53,6 +53,9 @@ pub struct EyeFrame {
 pub struct EyeSource {
     pub timestamp: u64,
     pub request: u64,
+    /// The time step shown (a time-varying volume).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub step: Option<u32>,
 }
 
 impl EyeFrame {
@@ -61,7 +64,7 @@ impl EyeFrame {
     }
 
     pub fn source(&self) -> EyeSource {
-        EyeSource { timestamp: self.pair.timestamp_ns, request: self.pair.request }
+        EyeSource { timestamp: self.pair.timestamp_ns, request: self.pair.request, step: self.pair.step }
     }
 }
 
@@ -80,6 +83,8 @@ pub struct Session<'c> {
     pub heuristic: DepthHeuristic,
     /// Lit frames, or unlit frames with normals (deferred shading).
     pub lighting: reprojection::Lighting,
+    /// The time step requests ask for (a time-varying volume).
+    pub step: Option<u64>,
     next_id: u64,
     depth: LockstepDepth,
     /// Ids sent and when (session clock), for the round trip.
@@ -110,6 +115,7 @@ impl<'c> Session<'c> {
             stereo,
             heuristic,
             lighting: reprojection::Lighting::Server,
+            step: None,
             next_id: 1,
             depth,
             sent: VecDeque::new(),
@@ -148,6 +154,7 @@ impl<'c> Session<'c> {
             heuristic: self.heuristic,
             lighting: self.lighting,
             acked: Vec::new(),
+            step: self.step,
         };
         match (self.clients.as_slice(), cams) {
             ([one], [c]) => one.request(req(vec![view(Eye::Mono, c)])),
@@ -271,7 +278,7 @@ impl<'c> Session<'c> {
 pub fn is_match(eyes: &[EyeFrame]) -> bool {
     match eyes {
         [_] => true,
-        [l, r] => Arc::ptr_eq(&l.pair, &r.pair) || same_instant(&l.pair, &r.pair),
+        [l, r] => Arc::ptr_eq(&l.pair, &r.pair) || (same_instant(&l.pair, &r.pair) && l.pair.step == r.pair.step),
         _ => false,
     }
 }
@@ -326,6 +333,7 @@ mod tests {
             render_ms: vec![],
             compress_ms: vec![],
             received_ns: 0,
+            step: None,
         })
     }
 
@@ -344,6 +352,10 @@ mod tests {
         assert!(!is_match(&[frame(&l), frame(&r)]));
         // Same request id but another timestamp (a server that renumbers): refused.
         assert!(!is_match(&[frame(&pair(8, 800)), frame(&pair(8, 801))]));
+        // Same instant, other time steps (a server that ignored the step asked for): refused.
+        let at = |step| Arc::new(FramePair { step: Some(step), ..(*pair(8, 800)).clone() });
+        assert!(is_match(&[frame(&at(3)), frame(&at(3))]));
+        assert!(!is_match(&[frame(&at(3)), frame(&at(4))]));
         // And the frame log counts such a vsync as a mismatch.
         let rec = |l: &Arc<FramePair>, r: &Arc<FramePair>| super::super::log::FrameRecord {
             vsync: 0,

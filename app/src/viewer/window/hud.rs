@@ -15,6 +15,8 @@ pub struct HudState {
     pub tf: String,
     pub stereo: Option<&'static str>,
     pub refused: u64,
+    /// A time-varying volume: the step shown and the steps per second (0: paused).
+    pub time: Option<(u32, f64)>,
 }
 
 /// Width of the open panel, in points.
@@ -50,12 +52,19 @@ pub fn show(ctx: &egui::Context, open: bool, s: &HudState) -> bool {
             if let Some(out) = s.stereo {
                 ui.label(format!("stereo {out}"));
             }
+            if let Some((step, fps)) = s.time {
+                let how = if fps > 0.0 { format!("playing {fps:.0}/s") } else { "paused".into() };
+                ui.label(format!("time step {step} ({how})"));
+            }
             if s.refused > 0 {
                 ui.colored_label(egui::Color32::YELLOW, format!("{} pairs refused", s.refused));
             }
             ui.separator();
             ui.small("drag: orbit · right drag: pan · wheel: zoom");
             ui.small("H heuristic · M method · T tf · L latency · R reprojection · Tab HUD");
+            if s.time.is_some() {
+                ui.small("Space play/pause · , . step back/on");
+            }
         });
     } else {
         egui::Area::new(egui::Id::unique("hud-button")).anchor(egui::Align2::RIGHT_TOP, [-8.0, 8.0]).show(ctx, |ui| {

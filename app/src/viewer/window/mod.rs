@@ -18,6 +18,7 @@ use super::core::log::DisplayStats;
 use super::core::session::{LockstepDepth, Session};
 use super::core::{DisplayCore, Layout, Tick};
 use super::powerwall::{Head, Wall};
+use crate::viewer::core::Playback;
 use anyhow::{anyhow, Result};
 use gfx::Gfx;
 use input::Orbit;
@@ -245,10 +246,32 @@ impl App<'_> {
                     self.opts.latency_ms = l;
                 }
                 "r" => self.reproject = !self.reproject,
+                // A time-varying volume: play/pause, and one step back or on (pausing).
+                k @ (" " | "," | ".") => self.playback_key(k),
                 _ => {}
             },
+            Key::Named(NamedKey::Space) => self.playback_key(" "),
             _ => {}
         }
+    }
+
+    /// Space plays or pauses a time-varying volume; `,` and `.` step back and on, paused.
+    fn playback_key(&mut self, key: &str) {
+        let t_ms = self.start.elapsed().as_secs_f64() * 1e3;
+        let fps = self.resume_fps();
+        if let Some(core) = &mut self.core {
+            let p = core.levers.playback.unwrap_or(Playback { start: 0.0, fps: 0.0 });
+            core.levers.playback = Some(match key {
+                " " => p.toggled(t_ms, fps),
+                "," => p.stepped(t_ms, -1.0),
+                _ => p.stepped(t_ms, 1.0),
+            });
+        }
+    }
+
+    /// Steps per second the space key resumes at: --fps, else 10.
+    fn resume_fps(&self) -> f64 {
+        self.opts.levers.playback.map(|p| p.fps).filter(|f| *f > 0.0).unwrap_or(10.0)
     }
 
     /// The Fifo clock: the vsync counter from the time since the start and the refresh rate,
@@ -321,6 +344,13 @@ impl App<'_> {
             tf: self.opts.tfs.get(self.tf_index).map(|t| t.0.clone()).unwrap_or_default(),
             stereo: self.stereo.as_ref().map(|s| s.wall.output.name()),
             refused: self.clients.iter().map(|c| c.stats().pairs_refused.load(Ordering::Relaxed)).sum(),
+            time: core
+                .log
+                .records
+                .iter()
+                .rev()
+                .find_map(|r| r.left?.step)
+                .map(|step| (step, core.levers.playback.map_or(0.0, |p| p.fps))),
         };
         // The core's work ends here: presenting waits for the vsync (Fifo), which is no cost.
         core.end(&tick);
