@@ -188,6 +188,7 @@ fn mono(ts: u64) -> RenderRequest {
         heuristic: DepthHeuristic::Entry,
         lighting: Default::default(),
         acked: Vec::new(),
+        step: None,
     }
 }
 

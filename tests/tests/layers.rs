@@ -126,6 +126,7 @@ fn request(f: &Frame25D) -> RenderRequest {
         heuristic: DepthHeuristic::RelativeThreshold,
         lighting: Default::default(),
         acked: Vec::new(),
+        step: None,
     }
 }
 

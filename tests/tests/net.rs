@@ -48,6 +48,7 @@ fn stereo_at(ts: u64, size: u32, dist: f64) -> RenderRequest {
         heuristic: DepthHeuristic::Entry,
         lighting: Default::default(),
         acked: Vec::new(),
+        step: None,
     }
 }
 

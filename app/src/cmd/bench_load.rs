@@ -20,6 +20,12 @@ pub struct Args {
     /// Timed loads per format (the median is reported).
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
+    /// Steps of the generated time series whose step switch is timed (0: none).
+    #[arg(long, default_value_t = 16)]
+    pub series_steps: usize,
+    /// Side of each step of that series (u8).
+    #[arg(long, default_value_t = 128)]
+    pub series_size: usize,
     /// Where the generated files go (removed afterwards); default a folder under the temp dir.
     #[arg(long)]
     pub dir: Option<PathBuf>,
@@ -38,9 +44,20 @@ struct Run {
     ratio_to_raw: f64,
 }
 
+/// A time series' step switch where nothing was prefetched: read the step, build its renderer
+/// (the empty-space grid included).
+#[derive(Serialize)]
+struct Switch {
+    steps: usize,
+    dims: [usize; 3],
+    switch_ms_median: f64,
+    switch_ms_max: f64,
+}
+
 #[derive(Serialize)]
 struct Report {
     runs: Vec<Run>,
+    series: Option<Switch>,
     machine: machine::Machine,
     version: &'static str,
 }
@@ -81,6 +98,7 @@ pub fn run(a: Args) -> Result<()> {
     for r in &mut runs {
         r.ratio_to_raw = r.ms_median / raw_ms;
     }
+    let series = (a.series_steps > 0).then(|| switch_cost(&dir, a.series_steps, a.series_size)).transpose()?;
     let _ = std::fs::remove_dir_all(&dir);
     let rows: Vec<Vec<String>> = runs
         .iter()
@@ -96,8 +114,15 @@ pub fn run(a: Args) -> Result<()> {
         })
         .collect();
     print!("{}", markdown_table(&["format", "dims", "MiB on disk", "ms median", "ms min", "× raw"], &rows));
+    if let Some(sw) = &series {
+        println!(
+            "\ntime series {}×{}×{}, {} steps: a step switch (read + renderer with its grid) {:.1} ms median, {:.1} max",
+            sw.dims[0], sw.dims[1], sw.dims[2], sw.steps, sw.switch_ms_median, sw.switch_ms_max
+        );
+    }
     if let Some(p) = &a.json {
-        write_json(p, &serde_json::to_value(Report { runs, machine: machine::machine(), version: machine::VERSION })?)?;
+        let r = Report { runs, series, machine: machine::machine(), version: machine::VERSION };
+        write_json(p, &serde_json::to_value(r)?)?;
     }
     Ok(())
 }
@@ -133,4 +158,39 @@ fn bytes_under(p: &Path) -> Result<u64> {
         n += e?.metadata()?.len();
     }
     Ok(n)
+}
+
+/// Times each step switch of a generated 4D NRRD (a ball growing over the steps), the CPU
+/// backend, nothing prefetched.
+fn switch_cost(dir: &Path, steps: usize, n: usize) -> Result<Switch> {
+    use render_backend::{BackendKind, Renderer, TransferFunction};
+    let c = n as f64 / 2.0;
+    let vols: Vec<Volume> = (0..steps)
+        .map(|k| {
+            let r = c * (0.3 + 0.6 * k as f64 / steps as f64);
+            let data = (0..n * n * n)
+                .map(|i| {
+                    let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
+                    if (x * x + y * y + z * z).sqrt() < r { 200 } else { 0 }
+                })
+                .collect();
+            Volume::new("ball", "ball", [n; 3], [1.0; 3], VoxelData::U8(data))
+        })
+        .collect::<Result<_, _>>()?;
+    let path = dir.join("ball.nrrd");
+    io::save_nrrd_series(&vols, &path)?;
+    drop(vols);
+    let opts = LoadOptions::default();
+    let series = io::TimeSeries::open(&path, &opts)?.context("a 4D NRRD")?;
+    let tf = TransferFunction::from_spec("iso")?;
+    let mut ms = vec![];
+    for k in 0..steps {
+        let t = Instant::now();
+        let v = series.load_step(k, &opts)?;
+        let r = Renderer::new(std::sync::Arc::new(v), &tf, Default::default(), BackendKind::Cpu(Default::default()))?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        drop(std::hint::black_box(r));
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(Switch { steps, dims: [n; 3], switch_ms_median: ms[ms.len() / 2], switch_ms_max: ms[ms.len() - 1] })
 }

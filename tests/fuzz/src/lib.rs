@@ -221,6 +221,7 @@ mod seeds {
             heuristic: reprojection::DepthHeuristic::Entry,
             lighting: reprojection::Lighting::Display,
             acked: Vec::new(),
+            step: None,
         };
         put("wire", "request", &Message::new(Kind::RenderRequest, &req, vec![]).to_bytes());
         let r = render_backend::Renderer::new(
