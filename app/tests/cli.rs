@@ -1267,3 +1267,64 @@ fn a_time_series_plays_with_one_step_in_both_eyes() {
         assert!(r["psnr_db"]["p50"].as_f64().unwrap() > 35.0, "the truth at the step shown: {}", r["psnr_db"]);
     }
 }
+
+/// A recorded DTrack trace with a Flystick: the head stands 2 m before the wall; the Flystick
+/// grips (button 0) from 0.5 s, turns 40° about the vertical until 1.5 s, lets go at 1.6 s, then clicks
+/// button 1 at 1.7 s. The report says one grab, a 40° turn and one transfer-function change;
+/// the display, judged against the truth at the displayed pose (the grab included), stays
+/// right through the turn, and the image at the end is turned against a run without the grab.
+#[test]
+fn a_flystick_grabs_and_turns_the_volume_at_the_wall() {
+    let dir = scratch("flystick");
+    let head = "[0 1.000][0.0 1650.0 2000.0 0 0 0][1 0 0 0 1 0 0 0 1]";
+    let mut trace = String::from("# head 6d body 0, Flystick 6df2 id 0\n");
+    for i in 0..=300 {
+        let t = i as f64 / 30.0;
+        let yaw = (40.0 * ((t - 0.5) / 1.0).clamp(0.0, 1.0)).to_radians();
+        let (c, s) = (yaw.cos(), yaw.sin());
+        let buttons = if (0.5..1.6).contains(&t) {
+            1
+        } else if (1.7..1.8).contains(&t) {
+            2
+        } else {
+            0
+        };
+        // Rotation about y, column by column.
+        let m = format!("{c:.6} 0 {:.6} 0 1 0 {s:.6} 0 {c:.6}", -s);
+        trace.push_str(&format!(
+            "{t:.4} 6d 1 {head}\n{t:.4} 6df2 1 1 [0 1.000 6 2][300.0 1200.0 200.0][{m}][{buttons} 0 0]\n"
+        ));
+    }
+    let path = dir.join("grab.trace");
+    std::fs::write(&path, trace).unwrap();
+    let run = |trace: &str, out: &std::path::Path| {
+        powerwall(&["--trace", trace, "--seconds", "2.5", "--latency", "40", "--servers", "1"], out)
+    };
+    let r = run(path.to_str().unwrap(), &dir.join("grab"));
+    let i = &r["interaction"];
+    assert_eq!(i["grabs"], 1, "{i}");
+    assert!((i["turn_deg"].as_f64().unwrap() - 40.0).abs() < 0.5, "{i}");
+    assert_eq!(i["tf_changes"], 1, "{i}");
+    // The trace's matrices carry 6 decimals: the grab inherits their error.
+    assert!((i["scale"].as_f64().unwrap() - 1.0).abs() < 1e-4, "{i}");
+    // Once the grab and the click are over (trace time ≥ 2 s, which display time lags), the
+    // frames shown are the server's at the turned pose and the new transfer function: measured
+    // 54–56 dB; a display or truth that missed the turn (the volume moves 0.46 m) or the
+    // transfer function scores below 25.
+    let after: Vec<f64> = r["psnr_over_time"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p[0].as_f64().unwrap() >= 2000.0)
+        .filter_map(|p| p[1].as_f64())
+        .collect();
+    assert!(!after.is_empty() && after.iter().all(|&p| p > 45.0), "after the grab: {after:?}");
+    // The same head without the Flystick: the last image differs (the volume stayed put).
+    let still: String =
+        std::fs::read_to_string(&path).unwrap().lines().filter(|l| !l.contains("6df2")).collect::<Vec<_>>().join("\n");
+    std::fs::write(dir.join("still.trace"), still).unwrap();
+    let r0 = run(dir.join("still.trace").to_str().unwrap(), &dir.join("still"));
+    assert!(r0.get("interaction").is_none_or(|v| v.is_null()), "no Flystick, no interaction: {r0}");
+    let (a, b) = (image::open(dir.join("grab/left.png")).unwrap(), image::open(dir.join("still/left.png")).unwrap());
+    assert_ne!(a.as_bytes(), b.as_bytes());
+}

@@ -156,11 +156,15 @@ fn bad_compressed_and_header_input_gets_its_own_error() {
     assert!(matches!(e, VolumeError::UnknownDtype { .. }) && e.to_string().contains("int16"), "{e}");
     std::fs::write(&p, &full[..100]).unwrap();
     assert!(matches!(io::load(p.to_str().unwrap(), &opts()), Err(VolumeError::Header { .. })));
-    // NRRD: unknown type, missing magic, 4D.
+    // NRRD: unknown type, missing magic, 5D, a dimension that the sizes contradict (4D over
+    // time is a series: tests/tests/series.rs).
     for (name, text) in [
         ("type.nrrd", "NRRD0004\ntype: double\ndimension: 3\nsizes: 1 1 1\n\n"),
         ("magic.nrrd", "NRRX\ntype: uint8\n\n"),
-        ("4d.nrrd", "NRRD0004\ntype: uint8\ndimension: 4\nsizes: 1 1 1 1\n\n"),
+        ("5d.nrrd", "NRRD0004\ntype: uint8\ndimension: 5\nsizes: 1 1 1 1 1\n\n"),
+        ("4d-3.nrrd", "NRRD0004\ntype: uint8\ndimension: 4\nsizes: 1 1 1\n\n"),
+        ("3d-4.nrrd", "NRRD0004\ntype: uint8\ndimension: 3\nsizes: 1 1 1 2\n\n"),
+        ("4d-0.nrrd", "NRRD0004\ntype: uint8\ndimension: 4\nsizes: 1 1 1 0\n\n"),
     ] {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();

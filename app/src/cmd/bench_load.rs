@@ -171,7 +171,11 @@ fn switch_cost(dir: &Path, steps: usize, n: usize) -> Result<Switch> {
             let data = (0..n * n * n)
                 .map(|i| {
                     let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
-                    if (x * x + y * y + z * z).sqrt() < r { 200 } else { 0 }
+                    if (x * x + y * y + z * z).sqrt() < r {
+                        200
+                    } else {
+                        0
+                    }
                 })
                 .collect();
             Volume::new("ball", "ball", [n; 3], [1.0; 3], VoxelData::U8(data))

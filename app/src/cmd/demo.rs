@@ -19,7 +19,7 @@ use render_backend::RenderSettings;
 use reprojection::camera::GuardBand;
 use reprojection::predict::Horizon;
 use reprojection::reproject::Method;
-use reprojection::{Catalog, DepthHeuristic, FrameSource, Lighting, Viewport};
+use reprojection::{DepthHeuristic, Lighting, Viewport};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -311,7 +311,7 @@ impl DisplayArgs {
 struct Scene<'a> {
     radius: f64,
     tf: String,
-    truth: Option<&'a dyn FrameSource>,
+    truth: Option<&'a headless::Truth>,
     server_frames: Box<dyn Fn() -> u64 + 'a>,
 }
 
@@ -386,6 +386,7 @@ fn headless(d: &DisplayArgs, clients: &[&Client], scene: &Scene<'_>, stereo: Opt
         DisplayCore::new(session, eyes, layout, d.method, o.vsync_hz, d.adapt == OnOff::On, d.display_threads())?;
     core.reproject = !d.no_reprojection;
     core.set_levers(d.levers());
+    core.hands = crate::viewer::core::grab::Hands::new(&scene.tf);
     match headless::run(&mut core, &poses, scene.truth, &scene.server_frames, &o) {
         Err(e) if e.is::<headless::NoFrame>() => {
             let nf = e.downcast::<headless::NoFrame>().expect("checked");
@@ -650,8 +651,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         ..a.depth.apply(RenderSettings::default())
     };
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));
-    let truth =
-        catalog.open(&volume, &a.tf).map_err(anyhow::Error::msg).with_context(|| format!("--volume {volume}"))?;
+    let truth = headless::Truth::open(catalog.clone(), &volume, &a.tf).with_context(|| format!("--volume {volume}"))?;
     let radius = super::common::load_with_progress(&volume, &Default::default())?.bounding_radius();
     anyhow::ensure!((0.0..=10.0).contains(&a.slowdown_right), "--slowdown-right must be in [0, 10]");
     let rate = a.rate.config(a.color_codec)?;
@@ -665,7 +665,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
     let scene = Scene {
         radius,
         tf: a.tf.clone(),
-        truth: Some(&*truth),
+        truth: Some(&truth),
         server_frames: Box::new(move || stats.iter().map(|s| s.frames_rendered.load(Ordering::Relaxed)).sum()),
     };
     let r = f(&refs, scene);
@@ -737,7 +737,7 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
                 RenderSettings::default(),
                 render_backend::BackendKind::Cpu(Default::default()),
             );
-            Some(c.open(v, &a.tf).map_err(anyhow::Error::msg)?)
+            Some(headless::Truth::open(Arc::new(c), v, &a.tf)?)
         }
         None => None,
     };
@@ -760,7 +760,7 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
     let scene = Scene {
         radius,
         tf: a.tf.clone(),
-        truth: truth.as_deref(),
+        truth: truth.as_ref(),
         server_frames: Box::new(move || stats.pairs_received.load(Ordering::Relaxed)),
     };
     display(&a.display, &[&client], scene)

@@ -21,7 +21,7 @@
 //! ```
 
 use super::core::Layout;
-use super::tracker::{Pose, UdpTracker};
+use super::tracker::{Flystick, Pose, UdpTracker};
 use anyhow::{bail, Context, Result};
 use glam::{DMat3, DVec3};
 use reprojection::camera::{eye_positions, Screen};
@@ -103,8 +103,8 @@ pub fn walk(t: f64) -> Pose {
 pub enum Head {
     Walk,
     Udp(UdpTracker),
-    /// A recorded trace: (seconds, pose), sorted by time.
-    Trace(Vec<(f64, Pose)>),
+    /// A recorded trace: (seconds, pose), sorted by time, and the Flystick states in it.
+    Trace(Vec<(f64, Pose)>, Vec<(f64, Flystick)>),
 }
 
 /// Reads a recorded DTrack trace: one `SECONDS 6d …` line per sample (other lines, blank lines
@@ -131,12 +131,35 @@ pub fn load_trace(path: &Path, body: u32) -> Result<Vec<(f64, Pose)>> {
     Ok(out)
 }
 
+/// The `SECONDS 6df2 …` samples of Flystick `id` in a trace, sorted by time (none is fine).
+pub fn load_flystick_trace(path: &Path, id: u32) -> Result<Vec<(f64, Flystick)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read trace {}", path.display()))?;
+    let mut out: Vec<(f64, Flystick)> = text
+        .lines()
+        .filter_map(|l| {
+            let (t, rest) = l.trim().split_once(char::is_whitespace)?;
+            let t = t.parse::<f64>().ok().filter(|t| t.is_finite())?;
+            Some((t, super::tracker::flystick_in_datagram(rest, id)?))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(out)
+}
+
+/// The newest sample at or before `t` of a trace replayed in a loop of `span` seconds from `t0`.
+fn replayed<T: Copy>(samples: &[(f64, T)], t0: f64, span: f64, t: f64) -> Option<T> {
+    let t = t0 + if span > 0.0 { t.rem_euclid(span) } else { 0.0 };
+    let i = samples.partition_point(|s| s.0 <= t).checked_sub(1)?;
+    Some(samples[i].1)
+}
+
 impl Head {
     pub fn from_source(src: &str, body: u32) -> Result<Self> {
         if let Some(file) =
             src.strip_prefix("file:").or_else(|| (src.ends_with(".trace") || src.ends_with(".txt")).then_some(src))
         {
-            return Ok(Head::Trace(load_trace(Path::new(file), body)?));
+            let path = Path::new(file);
+            return Ok(Head::Trace(load_trace(path, body)?, load_flystick_trace(path, 0)?));
         }
         match src.strip_prefix("udp:") {
             Some(addr) => {
@@ -157,11 +180,22 @@ impl Head {
                 u.pose().unwrap_or(Pose { position: DVec3::new(0.0, 1.65, 2.0), rotation: DMat3::IDENTITY })
             }
             // The newest sample at or before t, replayed in a loop.
-            Head::Trace(samples) => {
+            Head::Trace(samples, _) => {
                 let span = samples.last().map_or(0.0, |s| s.0) - samples[0].0;
-                let t = samples[0].0 + if span > 0.0 { t.rem_euclid(span) } else { 0.0 };
-                let i = samples.partition_point(|s| s.0 <= t).saturating_sub(1);
-                samples[i].1
+                replayed(samples, samples[0].0, span, t).unwrap_or(samples[0].1)
+            }
+        }
+    }
+
+    /// Flystick 0 at `t`: from the tracker, or the trace (on the head's loop); `None` where
+    /// there is none.
+    pub fn flystick(&self, t: f64) -> Option<Flystick> {
+        match self {
+            Head::Walk => None,
+            Head::Udp(u) => u.flystick(0),
+            Head::Trace(head, sticks) => {
+                let span = head.last().map_or(0.0, |s| s.0) - head[0].0;
+                replayed(sticks, head[0].0, span, t)
             }
         }
     }

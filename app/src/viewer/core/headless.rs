@@ -180,6 +180,8 @@ struct Sample {
     cam: Camera,
     shown: Shown,
     src: EyeFrame,
+    /// The transfer function shown, where a Flystick changed it.
+    tf: Option<String>,
 }
 
 /// A sample's image at the output size and its holes, and the source shown stale.
@@ -192,6 +194,7 @@ struct Judged {
     stale: Vec<u8>,
     stale_hole: Vec<bool>,
     src: EyeFrame,
+    tf: Option<String>,
 }
 
 /// The frame as it would look shown without reprojection: at its own pose, through the
@@ -212,7 +215,7 @@ fn judge(s: Sample, w: u32, h: u32, rp: &mut Reprojector) -> Judged {
         Shown::Warped(img) => upscale(img, w, h),
         Shown::Stale => (stale.clone(), stale_hole.clone()),
     };
-    Judged { vsync: s.vsync, eye: s.eye, cam: s.cam, shown, hole, stale, stale_hole, src: s.src }
+    Judged { vsync: s.vsync, eye: s.eye, cam: s.cam, shown, hole, stale, stale_hole, src: s.src, tf: s.tf }
 }
 
 fn rectified_psnr_of(img: &Image, truth: &[u8]) -> f64 {
@@ -230,11 +233,45 @@ fn pmin(xs: &[f64]) -> PMin {
     PMin { p50: percentile(&mut f.clone(), 0.5), p5: percentile(&mut f, 0.05), min }
 }
 
+/// The ground truth: the scene rendered here, with the transfer function shown when the
+/// sample was taken (a Flystick may change it), each opened once.
+pub struct Truth {
+    catalog: std::sync::Arc<dyn reprojection::Catalog>,
+    scene: String,
+    tf: String,
+    opened: std::sync::Mutex<Vec<(String, std::sync::Arc<dyn FrameSource>)>>,
+}
+
+impl Truth {
+    /// Opens `scene` with `tf` now, so a bad scene fails before the run.
+    pub fn open(catalog: std::sync::Arc<dyn reprojection::Catalog>, scene: &str, tf: &str) -> Result<Self> {
+        let first = catalog.open(scene, tf).map_err(anyhow::Error::msg)?;
+        Ok(Self {
+            catalog,
+            scene: scene.into(),
+            tf: tf.into(),
+            opened: std::sync::Mutex::new(vec![(tf.into(), first)]),
+        })
+    }
+
+    /// The truth for transfer function `tf` (`None`: the one it was opened with).
+    pub fn source(&self, tf: Option<&str>) -> Result<std::sync::Arc<dyn FrameSource>> {
+        let tf = tf.unwrap_or(&self.tf);
+        let mut o = self.opened.lock().map_err(|_| anyhow::anyhow!("truth poisoned"))?;
+        if let Some((_, s)) = o.iter().find(|(t, _)| t == tf) {
+            return Ok(s.clone());
+        }
+        let s = self.catalog.open(&self.scene, tf).map_err(anyhow::Error::msg)?;
+        o.push((tf.to_string(), s.clone()));
+        Ok(s)
+    }
+}
+
 /// Runs the display core headless; writes `report.json`, `frames.jsonl` and PNGs to `o.out`.
 pub fn run<E: EyeReprojector>(
     core: &mut DisplayCore<'_, E>,
     poses: &Poses<'_>,
-    truth: Option<&dyn FrameSource>,
+    truth: Option<&Truth>,
     server_frames: impl Fn() -> u64,
     o: &HeadlessOptions,
 ) -> Result<Report> {
@@ -274,7 +311,11 @@ pub fn run<E: EyeReprojector>(
             t_ms: clock.due(k).as_secs_f64() * 1e3,
             due_ns: start_ns + clock.due(k).as_nanos() as u64,
         };
-        let cams = poses.cameras(warm + k as f64 / o.vsync_hz, eye_vp);
+        let t = warm + k as f64 / o.vsync_hz;
+        let cams = poses.cameras(t, eye_vp);
+        if let Poses::Wall { head, wall } = poses {
+            core.hand_input(head.flystick(t), wall.model.inverse(), tick.t_ms);
+        }
         // Frame-sequential shows one eye per vsync: sample two in a row, so both eyes are judged.
         let every = o.sample_every.max(2) as u64;
         let sample = (k % every == 0 || (core.layout == Layout::FrameSequential && k % every == 1))
@@ -298,7 +339,8 @@ pub fn run<E: EyeReprojector>(
                     Warped::Frame(_) if sample => Shown::Stale,
                     _ => continue,
                 };
-                samples.push(Sample { vsync: k, eye: e, cam: plan.cams[e], shown, src: plan.frames[e].clone() });
+                let tf = (!core.hands.tfs.is_empty()).then(|| core.hands.tf().to_string());
+                samples.push(Sample { vsync: k, eye: e, cam: plan.cams[e], shown, src: plan.frames[e].clone(), tf });
             }
         }
         // Keeping a sample is the harness's work, not the display's: the governor does not
@@ -326,6 +368,7 @@ pub fn run<E: EyeReprojector>(
     for (n, s) in samples.iter().enumerate() {
         let stale_ok = s.stale.len() == s.shown.len();
         if let Some(truth) = truth {
+            let truth = truth.source(s.tf.as_deref())?;
             let heuristic = core.session.heuristic;
             // At the time step shown (a time-varying volume).
             let step = s.src.pair.step.unwrap_or(0);

@@ -313,6 +313,9 @@ pub struct DisplayStats {
     /// A time-varying volume's playback.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_steps: Option<TimeStepReport>,
+    /// What a wall's Flystick did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interaction: Option<super::grab::InteractionReport>,
     pub machine: crate::machine::Machine,
     pub version: &'static str,
 }

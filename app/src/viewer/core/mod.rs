@@ -13,6 +13,7 @@
 
 pub mod eye;
 pub mod governor;
+pub mod grab;
 pub mod headless;
 pub mod log;
 pub mod session;
@@ -264,6 +265,10 @@ pub struct DisplayCore<'c, E> {
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
+    /// The volume's pose in the world (a grab moves it): part of every model-view.
+    pub world_from_object: glam::DMat4,
+    /// A wall's Flystick (see [`Self::hand_input`]).
+    pub hands: grab::Hands,
     /// The latency-hiding levers; set with [`Self::set_levers`].
     pub levers: Levers,
     predictors: Vec<Predictor>,
@@ -325,6 +330,8 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             began: None,
             work_ms: Vec::new(),
             levers: Levers::default(),
+            world_from_object: glam::DMat4::IDENTITY,
+            hands: grab::Hands::default(),
             predictors: (0..2).map(|_| Predictor::default()).collect(),
             guard_deg: Vec::new(),
             history: vec![Default::default(); 2],
@@ -434,6 +441,11 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// `request` the eyes asked for (predicted `horizon_ms` ahead by the driver, or `cams`).
     /// `None` before the first frame arrived.
     pub fn begin_with(&mut self, tick: &Tick, cams: &[Camera], request: &[Camera], horizon_ms: f64) -> Option<Plan> {
+        // The volume's pose joins every model-view: what is asked for and what is shown.
+        let moved = |cs: &[Camera]| -> Vec<Camera> {
+            cs.iter().map(|c| Camera { view: c.view * self.world_from_object, ..*c }).collect()
+        };
+        let (cams, request) = (&moved(cams)[..], &moved(request)[..]);
         // A pose without a frustum is refused for this vsync: nothing is asked for it, and the
         // last good eyes are shown again, so the last good frame stays on screen.
         let refused;
@@ -530,6 +542,23 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.pool.install(move || eye.warp(&cam, method, scale))
     }
 
+    /// Takes a wall's Flystick state for this vsync (before [`Self::begin`]): a grab moves
+    /// the volume, button 1 sends the next transfer function, the joystick steps time (paused)
+    /// and the iso level.
+    pub fn hand_input(&mut self, f: Option<super::tracker::Flystick>, object_from_tracker: glam::DMat4, t_ms: f64) {
+        let (tf, steps) = self.hands.update(f, object_from_tracker);
+        self.world_from_object = self.hands.grab.world_from_object;
+        if let Some(tf) = tf {
+            for c in self.session.clients() {
+                c.set_transfer_function(&tf);
+            }
+        }
+        if steps != 0 {
+            let p = self.levers.playback.unwrap_or(Playback { start: 0.0, fps: 0.0 });
+            self.levers.playback = Some(p.stepped(t_ms, steps as f64));
+        }
+    }
+
     /// Ends the vsync's work (step 6): the governor sees what it cost.
     pub fn end(&mut self, tick: &Tick) {
         if let Some(t) = self.began.take() {
@@ -599,6 +628,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 requests_held: self.session.held,
             }),
             time_steps: self.log.time_steps(),
+            interaction: self.hands.seen.then(|| grab::InteractionReport::of(&self.hands.grab, &self.hands.actions)),
             machine: crate::machine::machine(),
             version: crate::machine::VERSION,
         }

@@ -296,6 +296,14 @@ impl App<'_> {
         core.reproject = self.reproject;
         let mut rects = Vec::new();
         let mut level = core.governor.level().name();
+        if let Some(st) = &self.stereo {
+            if core.hands.tfs.is_empty() {
+                core.hands = crate::viewer::core::grab::Hands::new(
+                    self.opts.tfs.get(self.tf_index).map_or("ramp", |t| t.1.as_str()),
+                );
+            }
+            core.hand_input(st.head.flystick(tick.t_ms * 1e-3), st.wall.model.inverse(), tick.t_ms);
+        }
         let plan = match &self.stereo {
             Some(st) => core.begin_remade(&tick, &cams, &|_, c, p| st.wall.predicted_camera(c, p)),
             None => core.begin(&tick, &cams),
