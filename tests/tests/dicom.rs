@@ -214,6 +214,16 @@ fn bad_folders_and_files_get_errors_that_name_them() {
     std::fs::write(&files[0], &bytes[..bytes.len() / 2]).unwrap();
     let m = load(&dir).unwrap_err().to_string();
     assert!(m.contains("img_0.dcm"), "{m}");
+    // An element claiming far more bytes than the file holds is refused before the parser
+    // allocates it (the parser sizes a value by its declared length: found by fuzzing, where
+    // an 800-byte file cost 1.2 GB).
+    let (dir, files) = shuffled_series("dicom-long");
+    let mut bytes = std::fs::read(&files[2]).unwrap();
+    let at = bytes.windows(8).position(|w| w == [0xE0, 0x7F, 0x10, 0x00, b'O', b'W', 0, 0]).expect("Pixel Data");
+    bytes[at + 8..at + 12].copy_from_slice(&0x4000_0000u32.to_le_bytes());
+    std::fs::write(&files[2], &bytes).unwrap();
+    let m = load(&dir).unwrap_err().to_string();
+    assert!(m.contains("img_1.dcm") && m.contains("claims 1073741824 bytes"), "{m}");
     // The files' bytes are bounded before any is read whole.
     let (dir, _) = shuffled_series("dicom-capped");
     let e = io::load_file(&dir, &LoadOptions { max_bytes: 1000, confine: None }).unwrap_err();

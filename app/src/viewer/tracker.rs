@@ -25,6 +25,14 @@ pub enum DtrackError {
     Malformed(String),
 }
 
+/// The numbers of each `[…]` group of a DTrack line's body list; `None` if one does not parse.
+fn bracket_groups(list: &str) -> Option<Vec<Vec<f64>>> {
+    list.split('[')
+        .skip(1)
+        .map(|g| g.trim_end().trim_end_matches(']').split_whitespace().map(|v| v.parse().ok()).collect())
+        .collect()
+}
+
 /// Bodies of one `6d` line: (id, quality, pose).
 pub fn parse_6d(line: &str) -> Result<Vec<(u32, f64, Pose)>, DtrackError> {
     let rest = line.trim().strip_prefix("6d").filter(|r| r.is_empty() || r.starts_with(char::is_whitespace));
@@ -35,14 +43,7 @@ pub fn parse_6d(line: &str) -> Result<Vec<(u32, f64, Pose)>, DtrackError> {
     if n > 64 {
         return Err(bad("more than 64 bodies"));
     }
-    let groups: Vec<Vec<f64>> = parts
-        .next()
-        .unwrap_or("")
-        .split('[')
-        .skip(1)
-        .map(|g| g.trim_end().trim_end_matches(']').split_whitespace().map(str::parse).collect::<Result<Vec<f64>, _>>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| bad("a number that does not parse"))?;
+    let groups = bracket_groups(parts.next().unwrap_or("")).ok_or_else(|| bad("a number that does not parse"))?;
     if groups.len() != 3 * n {
         return Err(bad(&format!("{} bracket groups for {n} bodies", groups.len())));
     }
@@ -107,14 +108,7 @@ pub fn parse_6df2(line: &str) -> Result<Vec<Flystick>, DtrackError> {
     if n > 16 {
         return Err(bad("more than 16 flysticks"));
     }
-    let groups: Vec<Vec<f64>> = head
-        .next()
-        .unwrap_or("")
-        .split('[')
-        .skip(1)
-        .map(|g| g.trim_end().trim_end_matches(']').split_whitespace().map(str::parse).collect::<Result<Vec<f64>, _>>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| bad("a number that does not parse"))?;
+    let groups = bracket_groups(head.next().unwrap_or("")).ok_or_else(|| bad("a number that does not parse"))?;
     if groups.len() != 4 * n || groups.iter().flatten().any(|v| !v.is_finite()) {
         return Err(bad(&format!("{} bracket groups for {n} flysticks (4 each)", groups.len())));
     }

@@ -128,9 +128,64 @@ fn series_files(path: &Path, opts: &LoadOptions) -> Result<Vec<PathBuf>, VolumeE
     Ok(files)
 }
 
+/// The parser allocates each value at its declared length before reading it, so an 800-byte
+/// file claiming a 1 GiB element costs 1 GiB (found by the fuzz target). Every declared length
+/// is checked first against the bytes the file holds, walking the meta group and the data set
+/// with the crate's lazy reader, which reads headers and skips values. A deflated data set is
+/// not walked (its inflated size is unknown here); its meta group is.
+fn check_lengths(path: &Path, bytes: &[u8]) -> Result<(), VolumeError> {
+    use dicom_encoding::TransferSyntaxIndex;
+    use dicom_parser::dataset::lazy_read::LazyDataSetReader;
+    use dicom_parser::dataset::LazyDataToken;
+    use dicom_parser::StatefulDecode;
+    let unreadable = |what: String| bad(path, format!("not a readable DICOM file: {what}"));
+    let walk = |region: &[u8], ts: &dicom_encoding::TransferSyntax, meta_only: bool| -> Result<(), VolumeError> {
+        let mut r =
+            LazyDataSetReader::new_with_ts(std::io::Cursor::new(region), ts).map_err(|e| unreadable(e.to_string()))?;
+        while let Some(token) = r.advance() {
+            let token = token.map_err(|e| unreadable(e.to_string()))?;
+            let (len, tag, pos) = match &token {
+                LazyDataToken::LazyValue { header, decoder } => {
+                    (header.len.get(), Some(header.tag), decoder.position())
+                }
+                LazyDataToken::LazyItemValue { len, decoder } => (Some(*len), None, decoder.position()),
+                _ => continue,
+            };
+            if meta_only && tag.is_some_and(|t| t.group() != 2) {
+                return Ok(());
+            }
+            let left = (region.len() as u64).saturating_sub(pos);
+            if let Some(len) = len.filter(|&l| u64::from(l) > left) {
+                let what = tag.map_or("an item".to_string(), |t| format!("element {t}"));
+                return Err(unreadable(format!("{what} claims {len} bytes where {left} are left")));
+            }
+            token.skip().map_err(|e| unreadable(e.to_string()))?;
+        }
+        Ok(())
+    };
+    let meta_bytes = bytes.get(132..).ok_or_else(|| unreadable("shorter than its preamble".into()))?;
+    let explicit = dicom_transfer_syntax_registry::entries::EXPLICIT_VR_LITTLE_ENDIAN.erased();
+    walk(meta_bytes, &explicit, true)?;
+    let meta = dicom_object::meta::FileMetaTable::from_reader(&bytes[128..]).map_err(|e| unreadable(e.to_string()))?;
+    let start = 132 + 12 + meta.information_group_length as usize;
+    let registry = dicom_transfer_syntax_registry::TransferSyntaxRegistry;
+    let (Some(ts), Some(rest)) = (registry.get(meta.transfer_syntax()), bytes.get(start..)) else {
+        return Ok(());
+    };
+    if matches!(ts.codec(), dicom_encoding::transfer_syntax::Codec::Dataset(_)) {
+        return Ok(());
+    }
+    walk(rest, ts, false)
+}
+
 fn read_header(path: &Path) -> Result<Header, VolumeError> {
-    let obj =
-        OpenFileOptions::new().open_file(path).map_err(|e| bad(path, format!("not a readable DICOM file: {e}")))?;
+    // The caller bounded the series' bytes: the file is read once, checked, then parsed.
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    check_lengths(path, &bytes)?;
+    let obj = OpenFileOptions::new()
+        .read_preamble(dicom_object::file::ReadPreamble::Always)
+        .from_reader(bytes.as_slice())
+        .map_err(|e| bad(path, format!("not a readable DICOM file: {e}")))?;
     let int = |o: &InMemDicomObject, tag| o.get(tag).and_then(|e| e.to_int::<i64>().ok());
     let floats = |o: &InMemDicomObject, tag| o.get(tag).and_then(|e| e.to_multi_float64().ok());
     let rows = int(&obj, tags::ROWS).ok_or_else(|| bad(path, "no Rows (0028,0010): not an image"))?;
