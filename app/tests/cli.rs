@@ -1211,26 +1211,9 @@ fn layered_frames_reach_the_display_and_auto_explains_itself() {
 /// not match a ball three voxels larger).
 #[test]
 fn a_time_series_plays_with_one_step_in_both_eyes() {
-    use render_backend::{io, Volume, VoxelData};
+    use render_backend::io;
     let dir = scratch("series");
-    let n = 24;
-    let steps: Vec<Volume> = (0..64)
-        .map(|k| {
-            let r = 4.0 + k as f64 / 8.0;
-            let c = (n as f64 - 1.0) / 2.0;
-            let data = (0..n * n * n)
-                .map(|i| {
-                    let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
-                    if (x * x + y * y + z * z).sqrt() < r {
-                        200
-                    } else {
-                        0
-                    }
-                })
-                .collect();
-            Volume::new("t", "ball", [n; 3], [1.0; 3], VoxelData::U8(data)).unwrap()
-        })
-        .collect();
+    let steps = render_backend::builtin::growing_ball(24, (0..64).map(|k| 4.0 + k as f64 / 8.0));
     let path = dir.join("ball.nrrd");
     io::save_nrrd_series(&steps, &path).unwrap();
     let fps = 10.0;

@@ -98,6 +98,28 @@ pub fn gradient(n: usize) -> Volume {
 
 /// A solid ball of radius [`SPHERE_RADIUS`]: the value falls linearly with distance across two
 /// voxels around the surface, so its 0.5 level set is the sphere, to within u8 rounding.
+/// A time series of `n`³ u8 balls, 200 inside, one step per radius (voxels), about the grid's
+/// centre: the steps differ in a known way.
+pub fn growing_ball(n: usize, radii: impl IntoIterator<Item = f64>) -> Vec<Volume> {
+    let c = (n as f64 - 1.0) / 2.0;
+    radii
+        .into_iter()
+        .map(|r| {
+            let data = (0..n * n * n)
+                .map(|i| {
+                    let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
+                    if (x * x + y * y + z * z).sqrt() < r {
+                        200
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            Volume::new("builtin", "ball", [n; 3], [1.0; 3], VoxelData::U8(data)).expect("n³ voxels")
+        })
+        .collect()
+}
+
 pub fn sphere(n: usize) -> Volume {
     let h = 2.0 / n as f64;
     generate("sphere", n, |x, y, z| 0.5 - ((x * x + y * y + z * z).sqrt() - SPHERE_RADIUS) / (2.0 * h))

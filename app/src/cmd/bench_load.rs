@@ -164,23 +164,8 @@ fn bytes_under(p: &Path) -> Result<u64> {
 /// backend, nothing prefetched.
 fn switch_cost(dir: &Path, steps: usize, n: usize) -> Result<Switch> {
     use render_backend::{BackendKind, Renderer, TransferFunction};
-    let c = n as f64 / 2.0;
-    let vols: Vec<Volume> = (0..steps)
-        .map(|k| {
-            let r = c * (0.3 + 0.6 * k as f64 / steps as f64);
-            let data = (0..n * n * n)
-                .map(|i| {
-                    let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, (i / (n * n)) as f64 - c);
-                    if (x * x + y * y + z * z).sqrt() < r {
-                        200
-                    } else {
-                        0
-                    }
-                })
-                .collect();
-            Volume::new("ball", "ball", [n; 3], [1.0; 3], VoxelData::U8(data))
-        })
-        .collect::<Result<_, _>>()?;
+    let vols =
+        render_backend::builtin::growing_ball(n, (0..steps).map(|k| n as f64 * (0.15 + 0.3 * k as f64 / steps as f64)));
     let path = dir.join("ball.nrrd");
     io::save_nrrd_series(&vols, &path)?;
     drop(vols);

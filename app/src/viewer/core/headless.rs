@@ -282,6 +282,8 @@ pub fn run<E: EyeReprojector>(
     // Outside the measured run: until the first (matched) frame arrives.
     let first = Instant::now();
     let mut warm = 0.0;
+    // The first frames are of the step playback starts at.
+    core.session.step = core.levers.playback.map(|p| p.step_at(0.0));
     loop {
         let cams = poses.cameras(warm, eye_vp);
         if cams.iter().all(super::usable) {
