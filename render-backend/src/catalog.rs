@@ -157,13 +157,7 @@ impl Catalog for VolumeCatalog {
     fn open(&self, scene: &str, tf: &str) -> Result<Arc<dyn FrameSource>, String> {
         if let Some(series) = self.series(scene)? {
             let tf = self.transfer_function(tf)?;
-            let r = crate::series::SeriesRenderer::new(
-                series,
-                &tf,
-                self.settings.clone(),
-                self.backend.clone(),
-                self.load.clone(),
-            )?;
+            let r = crate::series::SeriesRenderer::new(series, &tf, self.settings.clone(), self.backend.clone())?;
             return Ok(Arc::new(r));
         }
         let vol = self.volume(scene)?;

@@ -3,7 +3,7 @@
 //! for are prefetched on a background thread, so playing forward rarely waits for the disk.
 
 use crate::backend::{BackendKind, Renderer};
-use crate::io::{LoadOptions, TimeSeries};
+use crate::io::TimeSeries;
 use crate::raycast::RenderSettings;
 use crate::tf::TransferFunction;
 use reprojection::{Camera, DepthHeuristic, Frame25D, FrameSource, Lighting};
@@ -30,7 +30,6 @@ struct Inner {
     tf: TransferFunction,
     settings: RenderSettings,
     kind: BackendKind,
-    load: LoadOptions,
     /// Step 0's value range, shared by every step.
     value_range: [f32; 2],
     cache: Mutex<Cache>,
@@ -48,16 +47,14 @@ impl SeriesRenderer {
         tf: &TransferFunction,
         settings: RenderSettings,
         kind: BackendKind,
-        load: LoadOptions,
     ) -> Result<Self, String> {
-        let first = series.load_step(0, &load).map_err(|e| e.to_string())?;
+        let first = series.load_step(0).map_err(|e| e.to_string())?;
         let inner = Arc::new(Inner {
             value_range: first.value_range,
             series,
             tf: tf.clone(),
             settings,
             kind,
-            load,
             cache: Mutex::new(Cache {
                 built: VecDeque::new(),
                 building: HashSet::new(),
@@ -152,7 +149,7 @@ impl Inner {
     /// [`WINDOW`].
     fn build(&self, k: u32) {
         let t = Instant::now();
-        let made = self.series.load_step(k as usize, &self.load).map_err(|e| e.to_string()).and_then(|mut v| {
+        let made = self.series.load_step(k as usize).map_err(|e| e.to_string()).and_then(|mut v| {
             v.set_value_range(self.value_range);
             Renderer::new(Arc::new(v), &self.tf, self.settings.clone(), self.kind.clone()).map_err(|e| e.to_string())
         });

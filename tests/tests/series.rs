@@ -42,13 +42,13 @@ fn assert_steps(s: &TimeSeries, want: &[Volume], what: &str) {
     assert_eq!(s.dims, [N; 3], "{what}");
     assert_eq!(s.spacing, [1.0, 1.0, 2.0], "{what}");
     for (k, w) in want.iter().enumerate().rev() {
-        let v = s.load_step(k, &opts()).unwrap_or_else(|e| panic!("{what} step {k}: {e}"));
+        let v = s.load_step(k).unwrap_or_else(|e| panic!("{what} step {k}: {e}"));
         match (&v.data, &w.data) {
             (VoxelData::U16(a), VoxelData::U16(b)) => assert!(a == b, "{what}: step {k} differs"),
             _ => panic!("{what}: u16 expected"),
         }
     }
-    let e = s.load_step(want.len(), &opts()).unwrap_err().to_string();
+    let e = s.load_step(want.len()).unwrap_err().to_string();
     assert!(e.contains(&format!("time step {} of a series of {}", want.len(), want.len())), "{e}");
 }
 
@@ -165,7 +165,7 @@ fn the_series_renderer_renders_the_step_asked_for_and_prefetches_the_next() {
     io::save_nrrd_series(&want, &path).unwrap();
     let tf = TransferFunction::from_spec("iso:0.3").unwrap();
     let series = TimeSeries::open(&path, &opts()).unwrap().unwrap();
-    let r = SeriesRenderer::new(series, &tf, Default::default(), BackendKind::Reference, opts()).unwrap();
+    let r = SeriesRenderer::new(series, &tf, Default::default(), BackendKind::Reference).unwrap();
     assert_eq!(FrameSource::steps(&r), 9);
     let (h, l) = (DepthHeuristic::RelativeThreshold, Lighting::Server);
     // Every step shares step 0's value range, so a value looks the same at every step.

@@ -175,7 +175,7 @@ fn switch_cost(dir: &Path, steps: usize, n: usize) -> Result<Switch> {
     let mut ms = vec![];
     for k in 0..steps {
         let t = Instant::now();
-        let v = series.load_step(k, &opts)?;
+        let v = series.load_step(k)?;
         let r = Renderer::new(std::sync::Arc::new(v), &tf, Default::default(), BackendKind::Cpu(Default::default()))?;
         ms.push(t.elapsed().as_secs_f64() * 1e3);
         drop(std::hint::black_box(r));

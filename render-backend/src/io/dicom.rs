@@ -14,7 +14,7 @@
 //!   JPEG (baseline and lossless) and JPEG 2000. JPEG-LS is refused by name: its decoder
 //!   (CharLS) is a C++ library this build leaves out.
 
-use super::{header_err, io_err, LoadOptions};
+use super::{header_err as bad, io_err, LoadOptions};
 use crate::volume::{Volume, VolumeError, VoxelData};
 use dicom_dictionary_std::tags;
 use dicom_object::{DefaultDicomObject, InMemDicomObject, OpenFileOptions};
@@ -61,10 +61,6 @@ struct Header {
     instance: Option<i64>,
 }
 
-fn bad(path: &Path, msg: impl Into<String>) -> VolumeError {
-    header_err(path, msg)
-}
-
 /// Loads a DICOM series folder, or one DICOM file.
 pub fn load_dicom(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     let files = series_files(path, opts)?;
@@ -97,25 +93,29 @@ pub fn load_dicom(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
 /// errors name the same file each run; the geometry sorts them).
 fn series_files(path: &Path, opts: &LoadOptions) -> Result<Vec<PathBuf>, VolumeError> {
     let path = opts.check(path)?;
-    if !path.is_dir() {
-        return Ok(vec![path.to_path_buf()]);
-    }
     let mut files = vec![];
-    let mut total = 0u64;
-    for e in std::fs::read_dir(path).map_err(io_err(path))? {
-        let p = e.map_err(io_err(path))?.path();
-        // DICOMDIR indexes a media folder; it holds no image.
-        if !p.is_file() || p.file_name().is_some_and(|n| n.eq_ignore_ascii_case("DICOMDIR")) || !is_dicom_file(&p) {
-            continue;
+    if path.is_dir() {
+        for e in std::fs::read_dir(path).map_err(io_err(path))? {
+            let p = e.map_err(io_err(path))?.path();
+            // DICOMDIR indexes a media folder; it holds no image.
+            let index = p.file_name().is_some_and(|n| n.eq_ignore_ascii_case("DICOMDIR"));
+            if p.is_file() && !index && is_dicom_file(&p) {
+                opts.check(&p)?;
+                files.push(p);
+            }
         }
-        opts.check(&p)?;
-        total += p.metadata().map_err(io_err(&p))?.len();
-        files.push(p);
+        if files.is_empty() {
+            return Err(bad(path, "no DICOM files (\"DICM\" at byte 128) in this folder"));
+        }
+    } else {
+        files.push(path.to_path_buf());
     }
-    if files.is_empty() {
-        return Err(bad(path, "no DICOM files (\"DICM\" at byte 128) in this folder"));
+    let mut total = 0u64;
+    for p in &files {
+        total += p.metadata().map_err(io_err(p))?.len();
     }
-    // The files are read whole before decoding: bound them as the voxels are bound.
+    // The files are read whole before decoding (one file as a series): bound them as the voxels
+    // are bound.
     if total > opts.max_bytes {
         return Err(VolumeError::TooLarge {
             path: path.to_path_buf(),

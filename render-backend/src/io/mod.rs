@@ -77,7 +77,7 @@ pub fn load(spec: &str, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     // A numbered series as one volume: its first step.
     if spec.contains('%') {
         if let Some(s) = TimeSeries::open(path, opts)? {
-            return s.load_step(0, opts);
+            return s.load_step(0);
         }
     }
     load_file(path, opts)

@@ -108,7 +108,7 @@ pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
         r.read_exact(&mut head).map_err(gzip_err)?;
         let h = parse(path, &head)?;
         if h.steps > 1 {
-            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0, opts);
+            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0);
         }
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
         std::io::copy(&mut (&mut r).take(h.vox_offset - HEADER as u64), &mut std::io::sink()).map_err(gzip_err)?;
@@ -122,7 +122,7 @@ pub fn load_nifti(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
             .map_err(|_| header_err(path, format!("only {found} bytes, shorter than a NIfTI-1 header")))?;
         let h = parse(path, &head)?;
         if h.steps > 1 {
-            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0, opts);
+            return super::series::TimeSeries::open(path, opts)?.expect("a 4D NIfTI is a series").load_step(0);
         }
         let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
         let bytes = read_payload(path, h.vox_offset, expected, h.dims)?;

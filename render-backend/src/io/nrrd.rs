@@ -163,7 +163,7 @@ pub(crate) fn data_location(
 pub fn load_nrrd(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
     let h = parse_header(path)?;
     if h.steps > 1 {
-        return super::series::TimeSeries::open(path, opts)?.expect("a 4D NRRD is a series").load_step(0, opts);
+        return super::series::TimeSeries::open(path, opts)?.expect("a 4D NRRD is a series").load_step(0);
     }
     let expected = payload_bytes(path, h.dims, h.dtype, opts)?;
     let (data_path, offset) = data_location(path, &h, opts)?;

@@ -121,7 +121,7 @@ impl TimeSeries {
     }
 
     /// Reads step `k` (of `0..steps`) alone.
-    pub fn load_step(&self, k: usize, _opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    pub fn load_step(&self, k: usize) -> Result<Volume, VolumeError> {
         if k >= self.steps {
             return Err(VolumeError::Unsupported {
                 path: self.path().into(),

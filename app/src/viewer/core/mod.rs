@@ -265,9 +265,8 @@ pub struct DisplayCore<'c, E> {
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
-    /// The volume's pose in the world (a grab moves it): part of every model-view.
-    pub world_from_object: glam::DMat4,
-    /// A wall's Flystick (see [`Self::hand_input`]).
+    /// A wall's Flystick (see [`Self::hand_input`]); its grab is the volume's pose, part of
+    /// every model-view.
     pub hands: grab::Hands,
     /// The latency-hiding levers; set with [`Self::set_levers`].
     pub levers: Levers,
@@ -330,7 +329,6 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
             began: None,
             work_ms: Vec::new(),
             levers: Levers::default(),
-            world_from_object: glam::DMat4::IDENTITY,
             hands: grab::Hands::default(),
             predictors: (0..2).map(|_| Predictor::default()).collect(),
             guard_deg: Vec::new(),
@@ -441,9 +439,10 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// `request` the eyes asked for (predicted `horizon_ms` ahead by the driver, or `cams`).
     /// `None` before the first frame arrived.
     pub fn begin_with(&mut self, tick: &Tick, cams: &[Camera], request: &[Camera], horizon_ms: f64) -> Option<Plan> {
-        // The volume's pose joins every model-view: what is asked for and what is shown.
+        // The volume's pose (a grab) joins every model-view: what is asked for and what is shown.
+        let world_from_object = self.hands.grab.world_from_object;
         let moved = |cs: &[Camera]| -> Vec<Camera> {
-            cs.iter().map(|c| Camera { view: c.view * self.world_from_object, ..*c }).collect()
+            cs.iter().map(|c| Camera { view: c.view * world_from_object, ..*c }).collect()
         };
         let (cams, request) = (&moved(cams)[..], &moved(request)[..]);
         // A pose without a frustum is refused for this vsync: nothing is asked for it, and the
@@ -547,7 +546,6 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     /// and the iso level.
     pub fn hand_input(&mut self, f: Option<super::tracker::Flystick>, object_from_tracker: glam::DMat4, t_ms: f64) {
         let (tf, steps) = self.hands.update(f, object_from_tracker);
-        self.world_from_object = self.hands.grab.world_from_object;
         if let Some(tf) = tf {
             for c in self.session.clients() {
                 c.set_transfer_function(&tf);

@@ -297,11 +297,6 @@ impl App<'_> {
         let mut rects = Vec::new();
         let mut level = core.governor.level().name();
         if let Some(st) = &self.stereo {
-            if core.hands.tfs.is_empty() {
-                core.hands = crate::viewer::core::grab::Hands::new(
-                    self.opts.tfs.get(self.tf_index).map_or("ramp", |t| t.1.as_str()),
-                );
-            }
             core.hand_input(st.head.flystick(tick.t_ms * 1e-3), st.wall.model.inverse(), tick.t_ms);
         }
         let plan = match &self.stereo {
@@ -398,6 +393,8 @@ impl App<'_> {
             self.opts.display_threads,
         )?;
         core.set_levers(self.opts.levers);
+        core.hands =
+            crate::viewer::core::grab::Hands::new(self.opts.tfs.get(self.tf_index).map_or("ramp", |t| t.1.as_str()));
         self.core = Some(core);
         Ok(())
     }
