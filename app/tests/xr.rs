@@ -137,6 +137,9 @@ fn openxr_session_submits_the_volume_at_the_scripted_poses() {
     let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
     assert_eq!(ours["mode"], "openxr");
     assert!(ours["frames_with_pair"].as_u64().unwrap() > 0);
+    // No controller connected: bindings were offered, nothing was done with them.
+    assert!(ours["controller_profiles"].as_array().unwrap().len() >= 2, "{}", ours["controller_profiles"]);
+    assert!(ours["controller"].is_null() && ours["interaction"].is_null(), "{ours}");
     assert!(ours["depth_layer"].as_bool().unwrap());
     // Requests look ahead through the runtime: the views are located at the time their frame
     // will be seen, so the error left is the pose's change within the one vsync of scoring,
@@ -307,4 +310,93 @@ fn openxr_view_without_a_server_gives_up_with_the_reason() {
         serde_json::from_slice(&std::fs::read(dir.join("runtime-report.json")).unwrap()).unwrap();
     let states: Vec<&str> = r["states"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
     assert!(states.contains(&"EXITING"), "the session did not end cleanly: {states:?}");
+}
+
+/// Centroid columns of both eyes at frame `i` of the runtime's report.
+fn centroid(r: &serde_json::Value, i: usize) -> [f64; 2] {
+    let c = &r["centroid_x"][i];
+    [c[0].as_f64().unwrap(), c[1].as_f64().unwrap()]
+}
+
+/// Scripted Touch controllers, a still head (tests/xr-runtime/src/input.rs has the script): the
+/// right hand grabs, steps 6 cm to the right, turns 40° and lets go; the trigger, both hands
+/// spreading and the thumbstick follow. Checked in what the runtime was given and in what the
+/// display logged.
+#[test]
+fn openxr_controllers_grab_turn_scale_and_cycle() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("hands");
+    let env = [("VOXWARP_XR_HANDS", "touch"), ("VOXWARP_XR_HEAD", "still")];
+    // 700 frames last at least 7.7 s at 90 Hz; the script ends at 5.8 s.
+    let (out, report) = demo(&dir, &so, &env, &["--no-fallback", "--xr-frames", "700"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = report.expect("the runtime wrote its report");
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "runtime saw errors: {}", r["errors"]);
+    assert_eq!(r["controller_profile"], "/interaction_profiles/oculus/touch_controller");
+    assert!(r["actions_synced"].as_u64().unwrap() >= r["frames_ended"].as_u64().unwrap());
+    let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
+    assert_eq!(ours["controller"], "/interaction_profiles/oculus/touch_controller");
+    let i = &ours["interaction"];
+    assert_eq!(i["grabs"], 1, "{i}");
+    assert!((i["turn_deg"].as_f64().unwrap() - 40.0).abs() < 0.01, "{i}");
+    // The hands' span went 0.30 → 0.40 m (f32 poses).
+    assert!((i["scale"].as_f64().unwrap() - 4.0 / 3.0).abs() < 1e-4, "{i}");
+    assert_eq!((&i["tf_changes"], &i["iso_changes"], &i["steps"]), (&1.into(), &1.into(), &1.into()), "{i}");
+
+    // The step at 1.0 s shows in the first frame displayed at or after it: reprojection moves
+    // the volume before the server has a frame of it. Before, the held volume does not move.
+    let t: Vec<f64> = r["frame_time_s"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let k = t.iter().position(|&s| s >= 1.0).expect("frames past 1 s");
+    let (before, after) = (centroid(&r, k - 1), centroid(&r, k));
+    let steady = (0..k).filter(|&j| t[j] >= 0.6).map(|j| centroid(&r, j));
+    for c in steady {
+        assert!((c[0] - before[0]).abs() < 0.5 && (c[1] - before[1]).abs() < 0.5, "{c:?} vs {before:?}");
+    }
+    // 6 cm at 0.55 m is 6.2°: measured 7.6 px right in both eyes of a 160 px, 92° image.
+    for e in 0..2 {
+        assert!(after[e] - before[e] > 4.0, "eye {e}: the step moved the volume {:.1} px", after[e] - before[e]);
+    }
+
+    // The server's frames follow the grab: during the turn the shown frame lags the volume's
+    // pose (the warp covers it), and once the hand rests the warp left is nil, so the requests
+    // carried the turned model-view. A display whose requests ignored the grab would warp
+    // the full 40° from then on.
+    let log: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("out/frames.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let warp = |a: f64, b: f64| -> Vec<f64> {
+        log.iter()
+            .filter(|v| (a..b).contains(&(v["t_ms"].as_f64().unwrap() * 1e-3)))
+            .filter_map(|v| v["warp_deg"].as_f64())
+            .collect()
+    };
+    let turning = warp(1.2, 1.8);
+    assert!(turning.iter().cloned().fold(0.0, f64::max) > 3.0, "warp during the turn: {turning:?}");
+    let rested = warp(2.4, 2.9);
+    assert!(!rested.is_empty() && rested.iter().all(|&w| w < 0.5), "warp after the turn: {rested:?}");
+    // The volume stays in view, turned and moved.
+    let last = r["coverage"].as_array().unwrap().len() - 1;
+    assert!(r["coverage"][last][0].as_f64().unwrap() > 0.05);
+    assert!((centroid(&r, last)[0] - before[0]).abs() > 4.0);
+}
+
+/// The Khronos simple controller has no squeeze or stick: select grabs, menu cycles.
+#[test]
+fn openxr_simple_controller_grabs_with_select_and_cycles_with_menu() {
+    let Some(so) = runtime() else { return };
+    let dir = scratch("simple");
+    let env = [("VOXWARP_XR_HANDS", "simple"), ("VOXWARP_XR_HEAD", "still")];
+    // At least 5.5 s: the grab and the menu click end by 2.8 s, both hands by 4.2 s.
+    let (out, report) = demo(&dir, &so, &env, &["--no-fallback", "--xr-frames", "500"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = report.expect("the runtime wrote its report");
+    assert_eq!(r["errors"].as_array().unwrap().len(), 0, "runtime saw errors: {}", r["errors"]);
+    assert_eq!(r["controller_profile"], "/interaction_profiles/khr/simple_controller");
+    let ours: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("out/report.json")).unwrap()).unwrap();
+    let i = &ours["interaction"];
+    assert_eq!(i["grabs"], 1, "{i}");
+    assert!((i["turn_deg"].as_f64().unwrap() - 40.0).abs() < 0.01, "{i}");
+    assert_eq!((&i["tf_changes"], &i["iso_changes"]), (&1.into(), &0.into()), "{i}");
 }

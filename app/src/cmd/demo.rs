@@ -264,8 +264,9 @@ impl DisplayArgs {
         (self.heuristic, self.heuristic_why) = (h, why);
     }
 
-    fn xr_options(&self) -> viewer::xr::XrOptions {
+    fn xr_options(&self, tf: &str) -> viewer::xr::XrOptions {
         viewer::xr::XrOptions {
+            tf: tf.to_string(),
             frames: self.xr_frames,
             method: self.method,
             heuristic: self.heuristic,
@@ -320,7 +321,7 @@ fn display(d: &DisplayArgs, clients: &[&Client], scene: Scene<'_>) -> Result<()>
     let stereo = if d.mode == Mode::Powerwall { Some(d.powerwall()?) } else { None };
     if d.mode == Mode::Openxr {
         anyhow::ensure!(clients.len() == 1, "--mode openxr takes one stereo server");
-        match viewer::xr::run(clients[0], &d.xr_options()) {
+        match viewer::xr::run(clients[0], &d.xr_options(&scene.tf)) {
             Ok(r) => {
                 println!(
                     "openxr: {} frames ({} rendered, {} with a stereo pair) on {}, {}x{} per eye; frame age p50 {:.0} ms; {} mismatches",

@@ -10,8 +10,9 @@
 //! Environment: `VOXWARP_XR_SIZE=WxH` (default 160x144), `VOXWARP_XR_DEPTH=0` hides
 //! XR_KHR_composition_layer_depth, `VOXWARP_XR_VULKAN=0` refuses Vulkan, `VOXWARP_XR_LOSS_AFTER=N`
 //! loses the session (LOSS_PENDING) after N frames, `VOXWARP_XR_INVALID_VIEWS=A-B` locates views
-//! without the valid flags (and with NaN poses) for frames A to B, and `VOXWARP_XR_NO_EXITING=1`
-//! never sends EXITING after xrEndSession.
+//! without the valid flags (and with NaN poses) for frames A to B, `VOXWARP_XR_NO_EXITING=1`
+//! never sends EXITING after xrEndSession, `VOXWARP_XR_HEAD=still` holds the head at the
+//! origin, and `VOXWARP_XR_HANDS=simple|touch` connects scripted controllers (see [`input`]).
 
 #![allow(clippy::missing_safety_doc)]
 
@@ -22,6 +23,8 @@ use std::ffi::{c_char, CStr};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 use xr::Handle as _;
+
+mod input;
 
 const PERIOD_NS: i64 = 11_111_111;
 const IPD: f32 = 0.064;
@@ -36,6 +39,9 @@ fn fov(eye: usize) -> xr::Fovf {
 
 /// The scripted head: a slow sway and a turn, as functions of display time.
 fn head(t_ns: i64) -> ([f32; 4], [f32; 3]) {
+    if std::env::var("VOXWARP_XR_HEAD").is_ok_and(|v| v == "still") {
+        return ([0.0, 0.0, 0.0, 1.0], [0.0; 3]);
+    }
     let t = t_ns as f64 * 1e-9;
     let yaw = 8f64.to_radians() * (t * 2.0).sin();
     let (s, c) = ((yaw / 2.0).sin() as f32, (yaw / 2.0).cos() as f32);
@@ -85,6 +91,8 @@ struct Report {
     max_fov_error: f64,
     depth_infos: u64,
     coverage: Vec<[f64; 2]>,
+    /// Each ended frame's display time, seconds after the first frame's.
+    frame_time_s: Vec<f64>,
     /// Mean column of the volume's pixels per eye (−1 where none).
     centroid_x: Vec<[f64; 2]>,
     mean_rgb: Vec<[f64; 3]>,
@@ -114,6 +122,9 @@ struct State {
     next_frame_ns: i64,
     report: Report,
     size: (u32, u32),
+    input: input::Input,
+    /// The first frame's display time: the origin of the controllers' script.
+    origin_ns: Option<i64>,
 }
 
 static STATE: Mutex<Option<State>> = Mutex::new(None);
@@ -176,7 +187,7 @@ pub unsafe extern "system" fn xrNegotiateLoaderRuntimeInterface(
 }
 
 macro_rules! table {
-    ($name:expr, $out:expr; $($s:literal => $f:ident),* $(,)?) => {
+    ($name:expr, $out:expr; $($s:literal => $f:path),* $(,)?) => {
         match $name {
             $($s => { *$out = Some(std::mem::transmute::<*const (), xr::pfn::VoidFunction>($f as *const ())); xr::Result::SUCCESS })*
             // Bindings load every core function up front: the ones voxwarp never calls get a
@@ -238,6 +249,22 @@ unsafe extern "system" fn get_instance_proc_addr(
         "xrBeginFrame" => begin_frame,
         "xrEndFrame" => end_frame,
         "xrLocateViews" => locate_views,
+        "xrStringToPath" => input::string_to_path,
+        "xrPathToString" => input::path_to_string,
+        "xrCreateActionSet" => input::create_action_set,
+        "xrDestroyActionSet" => input::destroy_action_set,
+        "xrCreateAction" => input::create_action,
+        "xrDestroyAction" => input::destroy_action,
+        "xrSuggestInteractionProfileBindings" => input::suggest_bindings,
+        "xrAttachSessionActionSets" => input::attach_action_sets,
+        "xrSyncActions" => input::sync_actions,
+        "xrGetActionStateBoolean" => input::get_boolean,
+        "xrGetActionStateFloat" => input::get_float,
+        "xrGetActionStateVector2f" => input::get_vector2f,
+        "xrGetActionStatePose" => input::get_pose,
+        "xrCreateActionSpace" => input::create_action_space,
+        "xrLocateSpace" => input::locate_space,
+        "xrGetCurrentInteractionProfile" => input::current_interaction_profile,
     )
 }
 
@@ -331,6 +358,8 @@ unsafe extern "system" fn create_instance(info: *const xr::InstanceCreateInfo, o
         next_frame_ns: 0,
         report: Report::default(),
         size,
+        input: input::Input::default(),
+        origin_ns: None,
     });
     *out = xr::Instance::from_raw(1);
     xr::Result::SUCCESS
@@ -359,6 +388,9 @@ fn write_report(s: &State) {
         "depth_infos": r.depth_infos,
         "depth_extension": s.depth_ext,
         "coverage": r.coverage,
+        "frame_time_s": r.frame_time_s,
+        "actions_synced": s.input.synced,
+        "controller_profile": s.input.bound(),
         "centroid_x": r.centroid_x,
         "mean_rgb": r.mean_rgb,
         "states": r.states,
@@ -830,6 +862,7 @@ unsafe extern "system" fn wait_frame(
             s.push_state(xr::SessionState::LOSS_PENDING);
         }
         let st = &mut *state;
+        s.origin_ns.get_or_insert(now + PERIOD_NS);
         st.predicted_display_time = xr::Time::from_nanos(now + PERIOD_NS);
         st.predicted_display_period = xr::Duration::from_nanos(PERIOD_NS);
         st.should_render = xr::TRUE;
@@ -892,6 +925,8 @@ unsafe extern "system" fn end_frame(_session: xr::Session, info: *const xr::Fram
     let t = info.display_time.as_nanos();
     with(|s| {
         s.report.frames_ended += 1;
+        let origin = s.origin_ns.unwrap_or(t);
+        s.report.frame_time_s.push((t - origin) as f64 * 1e-9);
         for l in 0..info.layer_count as usize {
             let base = *info.layers.add(l);
             if (*base).ty != xr::CompositionLayerProjection::TYPE {

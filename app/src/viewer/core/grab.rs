@@ -86,35 +86,60 @@ impl Grab {
     }
 }
 
-/// What the wall's Flystick does besides grabbing (the trigger, button 0, grips).
+/// What a controller does besides grabbing.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Action {
-    /// Button 1: the next transfer function.
+    /// The trigger (a Flystick's button 1): the next transfer function.
     NextTransferFunction,
-    /// The joystick pushed left or right: one time step back or on.
+    /// The stick pushed left or right: one time step back or on.
     Step(i32),
-    /// The joystick pushed up or down: the iso level up or down.
+    /// The stick pushed up or down: the iso level up or down.
     Iso(i32),
 }
 
-/// Turns Flystick states into a hand and actions, on presses (edges), not while held.
-#[derive(Clone, Debug, Default)]
-pub struct FlystickInput {
-    last: Option<Flystick>,
+/// One hand-held controller at one vsync, whatever drives it: a wall's Flystick or an OpenXR
+/// controller's actions. Both map onto the same grab and actions.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Controller {
+    /// `None`: not tracked now (its buttons still count).
+    pub world_from_hand: Option<DMat4>,
+    pub grip: bool,
+    pub trigger: bool,
+    /// Thumbstick or joystick, each axis in [−1, 1].
+    pub stick: [f64; 2],
 }
 
-/// A joystick counts as pushed past this deflection.
+impl From<Flystick> for Controller {
+    /// DTrack's Flystick: button 0 (the trigger under the index finger) grips, button 1 is
+    /// the "trigger" action, the joystick is the stick.
+    fn from(f: Flystick) -> Self {
+        Self {
+            world_from_hand: f.pose.map(|p| DMat4::from_translation(p.position) * DMat4::from_mat3(p.rotation)),
+            grip: f.pressed(0),
+            trigger: f.pressed(1),
+            stick: f.joystick,
+        }
+    }
+}
+
+/// Turns one controller's states into a hand and actions, on presses (edges), not while held.
+#[derive(Clone, Debug, Default)]
+pub struct ControllerInput {
+    last: Option<Controller>,
+}
+
+/// A stick counts as pushed past this deflection.
 const PUSH: f64 = 0.7;
 
-impl FlystickInput {
-    pub fn update(&mut self, f: Option<Flystick>) -> (Option<Hand>, Vec<Action>) {
-        let Some(f) = f else {
+impl ControllerInput {
+    pub fn update(&mut self, c: Option<Controller>) -> (Option<Hand>, Vec<Action>) {
+        let Some(c) = c else {
             self.last = None;
             return (None, vec![]);
         };
-        let was = self.last.unwrap_or(Flystick { buttons: 0, joystick: [0.0; 2], ..f });
+        let was = self.last.unwrap_or(Controller { trigger: false, stick: [0.0; 2], ..c });
         let mut actions = vec![];
-        if f.pressed(1) && !was.pressed(1) {
+        if c.trigger && !was.trigger {
             actions.push(Action::NextTransferFunction);
         }
         let pushed = |v: f64| {
@@ -126,32 +151,29 @@ impl FlystickInput {
                 0
             }
         };
-        let (x, y) = (pushed(f.joystick[0]), pushed(f.joystick[1]));
-        if x != 0 && x != pushed(was.joystick[0]) {
+        let (x, y) = (pushed(c.stick[0]), pushed(c.stick[1]));
+        if x != 0 && x != pushed(was.stick[0]) {
             actions.push(Action::Step(x));
         }
-        if y != 0 && y != pushed(was.joystick[1]) {
+        if y != 0 && y != pushed(was.stick[1]) {
             actions.push(Action::Iso(y));
         }
-        self.last = Some(f);
-        let hand = f.pose.map(|p| Hand {
-            world_from_hand: DMat4::from_translation(p.position) * DMat4::from_mat3(p.rotation),
-            grip: f.pressed(0),
-        });
-        (hand, actions)
+        self.last = Some(c);
+        (c.world_from_hand.map(|m| Hand { world_from_hand: m, grip: c.grip }), actions)
     }
 }
 
-/// A wall's Flystick on the display: its grab, and its actions applied as they fire.
+/// The hands on the display (a wall's Flysticks, a headset's controllers): their grab, and
+/// their actions applied as they fire.
 #[derive(Clone, Debug, Default)]
 pub struct Hands {
-    input: FlystickInput,
+    inputs: Vec<ControllerInput>,
     pub grab: Grab,
     pub actions: Vec<Action>,
-    /// The transfer functions button 1 cycles through (the first is the one shown at start).
+    /// The transfer functions the trigger cycles through (the first is the one shown at start).
     pub tfs: Vec<String>,
     tf_index: usize,
-    /// Whether a Flystick was ever seen.
+    /// Whether a controller was ever seen.
     pub seen: bool,
 }
 
@@ -171,15 +193,22 @@ impl Hands {
         self.tfs.get(self.tf_index).map_or("", |s| s.as_str())
     }
 
-    /// Takes one vsync's Flystick state; returns the transfer function to send, where an
-    /// action changed it, and the time steps to move by.
-    /// `object_from_tracker`: the wall's model inverted, so the grab is made in the volume's
-    /// object space, where the model-views apply it.
-    pub fn update(&mut self, f: Option<Flystick>, object_from_tracker: DMat4) -> (Option<String>, i32) {
-        self.seen |= f.is_some();
-        let (hand, actions) = self.input.update(f);
-        let hand = hand.map(|h| Hand { world_from_hand: object_from_tracker * h.world_from_hand, ..h });
-        self.grab.update(&[hand]);
+    /// Takes one vsync's controller states, one per hand; returns the transfer function to
+    /// send, where an action changed it, and the time steps to move by.
+    /// `object_from_tracker`: the display's model inverted (the wall's, the headset's volume
+    /// placement), so the grab is made in the volume's object space, where the model-views
+    /// apply it.
+    pub fn update(&mut self, controllers: &[Option<Controller>], object_from_tracker: DMat4) -> (Option<String>, i32) {
+        self.seen |= controllers.iter().any(Option::is_some);
+        self.inputs.resize_with(controllers.len().max(self.inputs.len()), Default::default);
+        let mut hands = Vec::with_capacity(controllers.len());
+        let mut actions = vec![];
+        for (input, c) in self.inputs.iter_mut().zip(controllers) {
+            let (hand, a) = input.update(*c);
+            hands.push(hand.map(|h| Hand { world_from_hand: object_from_tracker * h.world_from_hand, ..h }));
+            actions.extend(a);
+        }
+        self.grab.update(&hands);
         let (mut tf, mut steps) = (None, 0);
         for a in &actions {
             match a {
@@ -297,14 +326,42 @@ mod tests {
                 joystick: [jx, jy],
             })
         };
-        let mut input = FlystickInput::default();
+        let mut input = ControllerInput::default();
         let mut all = vec![];
         for s in [f(0, 0.0, 0.0), f(2, 0.0, 0.0), f(2, 0.9, 0.0), f(3, 0.9, 0.0), f(1, 0.0, -0.8), f(0, -1.0, -0.8)] {
-            let (hand, a) = input.update(s);
+            let (hand, a) = input.update(s.map(Controller::from));
             all.extend(a);
             assert_eq!(hand.unwrap().grip, s.unwrap().pressed(0));
         }
         assert_eq!(all, vec![Action::NextTransferFunction, Action::Step(1), Action::Iso(-1), Action::Step(-1)]);
         assert!(input.update(None).0.is_none());
+    }
+
+    /// Two controllers (a headset's hands): both grips scale, a trigger on either hand cycles
+    /// the transfer function once per press, the stick's y moves the iso level of an iso TF.
+    #[test]
+    fn two_controllers_scale_and_either_trigger_cycles() {
+        let c = |x: f64, grip, trigger, sy| {
+            Some(Controller {
+                world_from_hand: Some(DMat4::from_translation(DVec3::new(x, 0.0, 0.0))),
+                grip,
+                trigger,
+                stick: [0.0, sy],
+            })
+        };
+        let mut h = Hands::new("ramp");
+        h.update(&[c(-0.1, true, false, 0.0), c(0.1, true, false, 0.0)], DMat4::IDENTITY);
+        h.update(&[c(-0.2, true, false, 0.0), c(0.2, true, false, 0.0)], DMat4::IDENTITY);
+        let (s, _, _) = h.grab.world_from_object.to_scale_rotation_translation();
+        assert!((s.x - 2.0).abs() < 1e-12, "{s}");
+        let (tf, _) = h.update(&[c(-0.2, false, false, 0.0), c(0.2, false, true, 0.0)], DMat4::IDENTITY);
+        assert_eq!(tf.as_deref(), Some("iso:0.3"));
+        let (tf, _) = h.update(&[c(-0.2, false, false, 0.0), c(0.2, false, true, 0.0)], DMat4::IDENTITY);
+        assert_eq!(tf, None, "held, not pressed again");
+        let (tf, _) = h.update(&[c(-0.2, false, false, 0.9), None], DMat4::IDENTITY);
+        assert_eq!(tf.as_deref(), Some("iso:0.35"));
+        assert!(h.seen);
+        let r = InteractionReport::of(&h.grab, &h.actions);
+        assert_eq!((r.tf_changes, r.iso_changes), (1, 1));
     }
 }

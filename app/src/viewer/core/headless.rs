@@ -316,7 +316,7 @@ pub fn run<E: EyeReprojector>(
         let t = warm + k as f64 / o.vsync_hz;
         let cams = poses.cameras(t, eye_vp);
         if let Poses::Wall { head, wall } = poses {
-            core.hand_input(head.flystick(t), wall.model.inverse(), tick.t_ms);
+            core.hand_input(&[head.flystick(t).map(Into::into)], wall.model.inverse(), tick.t_ms);
         }
         // Frame-sequential shows one eye per vsync: sample two in a row, so both eyes are judged.
         let every = o.sample_every.max(2) as u64;

@@ -265,7 +265,7 @@ pub struct DisplayCore<'c, E> {
     began: Option<Instant>,
     /// Each vsync's work (begin → end), ms.
     pub work_ms: Vec<f64>,
-    /// A wall's Flystick (see [`Self::hand_input`]); its grab is the volume's pose, part of
+    /// The hands (see [`Self::hand_input`]); their grab is the volume's pose, part of
     /// every model-view.
     pub hands: grab::Hands,
     /// The latency-hiding levers; set with [`Self::set_levers`].
@@ -541,11 +541,16 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.pool.install(move || eye.warp(&cam, method, scale))
     }
 
-    /// Takes a wall's Flystick state for this vsync (before [`Self::begin`]): a grab moves
-    /// the volume, button 1 sends the next transfer function, the joystick steps time (paused)
-    /// and the iso level.
-    pub fn hand_input(&mut self, f: Option<super::tracker::Flystick>, object_from_tracker: glam::DMat4, t_ms: f64) {
-        let (tf, steps) = self.hands.update(f, object_from_tracker);
+    /// Takes the controllers' states for this vsync (before [`Self::begin`]; a wall's
+    /// Flystick, a headset's hands): a grab moves the volume, the trigger sends the next
+    /// transfer function, the stick steps time (paused) and the iso level.
+    pub fn hand_input(
+        &mut self,
+        controllers: &[Option<grab::Controller>],
+        object_from_tracker: glam::DMat4,
+        t_ms: f64,
+    ) {
+        let (tf, steps) = self.hands.update(controllers, object_from_tracker);
         if let Some(tf) = tf {
             for c in self.session.clients() {
                 c.set_transfer_function(&tf);

@@ -297,7 +297,7 @@ impl App<'_> {
         let mut rects = Vec::new();
         let mut level = core.governor.level().name();
         if let Some(st) = &self.stereo {
-            core.hand_input(st.head.flystick(tick.t_ms * 1e-3), st.wall.model.inverse(), tick.t_ms);
+            core.hand_input(&[st.head.flystick(tick.t_ms * 1e-3).map(Into::into)], st.wall.model.inverse(), tick.t_ms);
         }
         let plan = match &self.stereo {
             Some(st) => core.begin_remade(&tick, &cams, &|_, c, p| st.wall.predicted_camera(c, p)),

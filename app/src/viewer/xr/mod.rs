@@ -5,10 +5,12 @@
 //!   swapchain images as wgpu textures, xrEndFrame with depth infos (all the `unsafe`);
 //! - this module: the display core's OpenXR driver, in named steps: [`XrApp::open`],
 //!   [`XrApp::poll_events`], `xrWaitFrame`, [`XrApp::locate`] (the predicted display time
-//!   locates the views and stamps the stereo request), the core's `begin` (request and match),
+//!   locates the views and stamps the stereo request), [`input`] (the hands at that time:
+//!   grab, trigger, thumbstick), the core's `begin` (request and match),
 //!   [`XrApp::draw_eyes`] (the GPU warp into each eye's swapchain image), and `end_frame`
 //!   (a projection layer, with depth where the runtime offers XR_KHR_composition_layer_depth).
 
+mod input;
 pub mod seam;
 mod vulkan;
 
@@ -33,6 +35,8 @@ const NEAR: f64 = 0.05;
 const FAR: f64 = 100.0;
 
 pub struct XrOptions {
+    /// The transfer function shown first; the trigger cycles from it.
+    pub tf: String,
     /// Stop (xrRequestExitSession) after this many frames; `None`: when the runtime ends it.
     pub frames: Option<usize>,
     pub method: Method,
@@ -136,6 +140,10 @@ pub struct XrReport {
     /// Frames whose located views were not valid: they submitted no layer.
     pub invalid_views: usize,
     pub depth_layer: bool,
+    /// The controller profiles the runtime took bindings for (empty: no hands).
+    pub controller_profiles: Vec<&'static str>,
+    /// The profile of the controller in the right hand at the end, as the runtime says.
+    pub controller: Option<String>,
     pub states: Vec<String>,
     pub display_fps: f64,
     /// Left after STOPPING without the runtime's EXITING (timed out).
@@ -149,6 +157,8 @@ const EXIT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// An open OpenXR session with its swapchains, ready for the frame loop.
 struct XrApp {
+    /// First: its spaces hold the session, which goes before `ctx`.
+    hands: Option<input::XrHands>,
     instance: xr::Instance,
     props: xr::InstanceProperties,
     session: xr::Session<xr::Vulkan>,
@@ -179,6 +189,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
     // 90 Hz until the runtime says its period.
     let mut core = DisplayCore::new(session, eyes, Layout::PerEye, o.method, 90.0, o.adapt, 1)?;
     core.set_levers(o.levers);
+    core.hands = crate::viewer::core::grab::Hands::new(&o.tf);
     let model = seam::volume_model(o.distance, o.size);
     let vp = Viewport::new(w, h);
     let (mut frames, mut rendered, mut with_pair) = (0usize, 0usize, 0usize);
@@ -230,6 +241,10 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
             t_ms: (display_time.as_nanos() - t0) as f64 * 1e-6,
             due_ns: seam::request_timestamp(display_time.as_nanos()),
         };
+        if let Some(hands) = &app.hands {
+            let controllers = hands.read(&app.session, &app.space, display_time)?;
+            core.hand_input(&controllers, model.inverse(), tick.t_ms);
+        }
         let cams = seam::eye_cameras(&xv, model, vp, NEAR, FAR);
         // The request's views: located at the time its frame will be seen.
         let horizon = core.horizon_ms();
@@ -265,6 +280,7 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         return Err(XrError::Failed(nf.into()));
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let controller = app.hands.as_ref().and_then(|h| h.profile_in_use(&app.instance, &app.session));
     let report = XrReport {
         mode: "openxr",
         runtime: format!("{} {}", app.props.runtime_name, app.props.runtime_version),
@@ -276,6 +292,8 @@ pub fn run(client: &Client, o: &XrOptions) -> Result<XrReport, XrError> {
         frames_with_pair: with_pair,
         invalid_views: app.invalid_views,
         depth_layer: app.depth_ok,
+        controller_profiles: app.hands.as_ref().map_or(vec![], |h| h.profiles.clone()),
+        controller,
         states: app.states.clone(),
         display_fps: frames as f64 / elapsed.max(1e-9),
         exit_timed_out: app.exit_timed_out,
@@ -374,6 +392,13 @@ impl XrApp {
             };
             chains.push(EyeChain { swapchain, images, depth });
         }
+        let hands = match input::XrHands::new(&instance, &session) {
+            Ok(h) => Some(h),
+            Err(e) => {
+                tracing::warn!("OpenXR: no hands ({e:?}); the volume stays where it is");
+                None
+            }
+        };
         tracing::info!(
             "OpenXR: {} {}, {w}x{h} per eye, {format:?}, depth layer {}, on {}",
             props.runtime_name,
@@ -382,6 +407,7 @@ impl XrApp {
             ctx.describe()
         );
         Ok(Self {
+            hands,
             session,
             instance,
             props,
@@ -469,7 +495,8 @@ impl XrApp {
     ) -> Result<(), XrError> {
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         for (e, chain) in self.chains.iter_mut().enumerate() {
-            let method = plan.map_or(Method::Points, |p| p.method(e));
+            // The plan's cameras carry the volume's pose (a grab), the located ones don't.
+            let (method, cam) = plan.map_or((Method::Points, cams[e]), |p| (p.method(e), p.cams[e]));
             let i = chain.swapchain.acquire_image()?;
             chain.swapchain.wait_image(xr::Duration::INFINITE)?;
             let color = chain.images[i as usize].create_view(&Default::default());
@@ -482,7 +509,7 @@ impl XrApp {
                 None => None,
             };
             // Before the first pair the pass still clears the image.
-            core.eyes[e].draw_into(&mut enc, &color, depth.as_ref(), &cams[e], method);
+            core.eyes[e].draw_into(&mut enc, &color, depth.as_ref(), &cam, method);
         }
         self.ctx.queue.submit([enc.finish()]);
         for chain in &mut self.chains {
