@@ -48,12 +48,45 @@ impl Renderer {
         settings: RenderSettings,
         kind: BackendKind,
     ) -> Result<Self, BackendError> {
+        Self::after(vol, tf, settings, kind, None)
+    }
+
+    /// A renderer of a later time step than `prev`'s: its empty-space grid is `prev`'s, rebuilt
+    /// where the voxels changed.
+    pub fn after(
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        kind: BackendKind,
+        prev: Option<&Renderer>,
+    ) -> Result<Self, BackendError> {
+        let seed = prev.and_then(|p| Some((p.grid()?, &*p.vol)));
         let inner = match kind {
             BackendKind::Reference => Inner::Reference { lut: settings.lut(tf), settings },
-            BackendKind::Cpu(cfg) => Inner::Cpu(CpuRenderer::new(vol.clone(), tf, settings, cfg)?),
-            BackendKind::Gpu(ctx, cfg) => Inner::Gpu(Box::new(GpuRenderer::new(&ctx, vol.clone(), tf, settings, cfg)?)),
+            BackendKind::Cpu(cfg) => Inner::Cpu(CpuRenderer::new_seeded(vol.clone(), tf, settings, cfg, seed)?),
+            BackendKind::Gpu(ctx, cfg) => {
+                Inner::Gpu(Box::new(GpuRenderer::new_seeded(&ctx, vol.clone(), tf, settings, cfg, seed)?))
+            }
         };
         Ok(Self { vol, tf: tf.clone(), layer_lut: Default::default(), inner })
+    }
+
+    /// The empty-space grid (none for the reference, or with skipping off).
+    pub fn grid(&self) -> Option<&crate::grid::MacroGrid> {
+        match &self.inner {
+            Inner::Reference { .. } => None,
+            Inner::Cpu(c) => c.grid(),
+            Inner::Gpu(g) => g.grid(),
+        }
+    }
+
+    /// Cells the grid computed when this renderer was made.
+    pub fn grid_cells_built(&self) -> usize {
+        match &self.inner {
+            Inner::Reference { .. } => 0,
+            Inner::Cpu(c) => c.grid_cells_built,
+            Inner::Gpu(g) => g.grid_cells_built,
+        }
     }
 
     pub fn render(&self, camera: &Camera) -> Result<RenderOutput, BackendError> {

@@ -11,6 +11,21 @@ use rayon::prelude::*;
 
 pub const CELL: usize = 8;
 
+/// A grid to start from: an earlier time step's, with the volume it was built for.
+pub type GridSeed<'a> = Option<(&'a MacroGrid, &'a Volume)>;
+
+/// Builds `vol`'s grid, from `seed` where one is given; returns it with the cells computed.
+pub fn build_seeded(vol: &Volume, seed: GridSeed<'_>) -> (MacroGrid, usize) {
+    match seed {
+        Some((g, prev)) => g.rebuild(prev, vol),
+        None => {
+            let g = MacroGrid::build(vol);
+            let n = g.cell_count();
+            (g, n)
+        }
+    }
+}
+
 pub struct MacroGrid {
     pub cell: usize,
     pub cells: [usize; 3],
@@ -19,31 +34,85 @@ pub struct MacroGrid {
     pub empty: Vec<f32>,
 }
 
+/// The voxels cell `ci` covers, per axis (one voxel of margin each side, see the module note).
+fn cell_ranges(d: [usize; 3], cells: [usize; 3], ci: usize) -> [std::ops::RangeInclusive<usize>; 3] {
+    let c = [ci % cells[0], ci / cells[0] % cells[1], ci / (cells[0] * cells[1])];
+    std::array::from_fn(|a| (c[a] * CELL).saturating_sub(1)..=((c[a] + 1) * CELL + 1).min(d[a] - 1))
+}
+
+fn cell_minmax(vol: &Volume, cells: [usize; 3], ci: usize) -> (f32, f32) {
+    let [xs, ys, zs] = cell_ranges(vol.dims, cells, ci);
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for z in zs {
+        for y in ys.clone() {
+            for x in xs.clone() {
+                let v = vol.voxel(x, y, z);
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+    }
+    (lo, hi)
+}
+
 impl MacroGrid {
     /// Min/max per cell, once per volume.
     pub fn build(vol: &Volume) -> Self {
-        let d = vol.dims;
-        let cells: [usize; 3] = std::array::from_fn(|a| d[a].div_ceil(CELL));
-        let minmax = (0..cells[0] * cells[1] * cells[2])
+        let cells = Self::cells_of(vol);
+        let minmax =
+            (0..cells[0] * cells[1] * cells[2]).into_par_iter().map(|ci| cell_minmax(vol, cells, ci)).collect();
+        Self::with(cells, minmax)
+    }
+
+    /// The grid of `vol`, a later time step of `prev_vol` whose grid is `self`: cells whose
+    /// voxels are byte for byte unchanged keep their min/max, the rest are computed again.
+    /// Returns the grid and how many cells were computed (all of them where the two volumes
+    /// differ in size, type or value mapping).
+    pub fn rebuild(&self, prev_vol: &Volume, vol: &Volume) -> (Self, usize) {
+        let cells = Self::cells_of(vol);
+        let same_mapping = prev_vol.dims == vol.dims
+            && prev_vol.data.dtype() == vol.data.dtype()
+            && prev_vol.scale == vol.scale
+            && prev_vol.offset == vol.offset
+            && cells == self.cells;
+        if !same_mapping {
+            let g = Self::build(vol);
+            let n = g.minmax.len();
+            return (g, n);
+        }
+        let made: Vec<((f32, f32), bool)> = (0..cells[0] * cells[1] * cells[2])
             .into_par_iter()
             .map(|ci| {
-                let c = [ci % cells[0], ci / cells[0] % cells[1], ci / (cells[0] * cells[1])];
-                let range = |a: usize| (c[a] * CELL).saturating_sub(1)..=((c[a] + 1) * CELL + 1).min(d[a] - 1);
-                let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-                for z in range(2) {
-                    for y in range(1) {
-                        for x in range(0) {
-                            let v = vol.voxel(x, y, z);
-                            lo = lo.min(v);
-                            hi = hi.max(v);
-                        }
-                    }
+                let [xs, ys, zs] = cell_ranges(vol.dims, cells, ci);
+                let (x0, len) = (*xs.start(), xs.end() - xs.start() + 1);
+                let same = zs.clone().all(|z| {
+                    ys.clone().all(|y| {
+                        let i = vol.index(x0, y, z);
+                        prev_vol.data.same_run(&vol.data, i, len)
+                    })
+                });
+                if same {
+                    (self.minmax[ci], false)
+                } else {
+                    (cell_minmax(vol, cells, ci), true)
                 }
-                (lo, hi)
             })
-            .collect::<Vec<_>>();
+            .collect();
+        let rebuilt = made.iter().filter(|m| m.1).count();
+        (Self::with(cells, made.into_iter().map(|m| m.0).collect()), rebuilt)
+    }
+
+    fn cells_of(vol: &Volume) -> [usize; 3] {
+        std::array::from_fn(|a| vol.dims[a].div_ceil(CELL))
+    }
+
+    fn with(cells: [usize; 3], minmax: Vec<(f32, f32)>) -> Self {
         let n = minmax.len();
         Self { cell: CELL, cells, minmax, empty: vec![0.0; n] }
+    }
+
+    pub fn cell_count(&self) -> usize {
+        self.minmax.len()
     }
 
     /// Re-derives the empty flags for a transfer function (its LUT at the render step).
@@ -62,5 +131,46 @@ impl MacroGrid {
 
     pub fn bytes(&self) -> usize {
         self.minmax.len() * std::mem::size_of::<(f32, f32)>() + self.empty.len() * 4
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::VoxelData;
+
+    fn vol(data: Vec<u16>, dims: [usize; 3]) -> Volume {
+        let mut v = Volume::new("t", "t", dims, [1.0; 3], VoxelData::U16(data)).unwrap();
+        v.set_value_range([0.0, 1000.0]);
+        v
+    }
+
+    /// A later step changed in one small block: the seeded grid equals a fresh build of it,
+    /// cell for cell, and computed only the cells whose voxels (margins included) changed.
+    #[test]
+    fn a_seeded_grid_is_a_fresh_build_computing_only_changed_cells() {
+        let dims = [37, 20, 29];
+        let n = dims[0] * dims[1] * dims[2];
+        let a: Vec<u16> = (0..n).map(|i| ((i * 7919) % 1000) as u16).collect();
+        let mut b = a.clone();
+        // Voxels x 10..=12, y 3, z 17. Cell c reads voxels 8c − 1 ..= 8c + 9.
+        for x in 10..=12 {
+            b[x + dims[0] * (3 + dims[1] * 17)] = 999;
+        }
+        let (va, vb) = (vol(a, dims), vol(b, dims));
+        let ga = MacroGrid::build(&va);
+        let (seeded, computed) = ga.rebuild(&va, &vb);
+        let fresh = MacroGrid::build(&vb);
+        assert_eq!(seeded.cells, fresh.cells);
+        assert!(seeded.minmax == fresh.minmax, "the seeded grid differs from a fresh build");
+        // x: cell 1 (7..=17) only; y: cell 0 (0..=9) only; z: cells 1 (7..=17) and 2 (15..=25).
+        assert_eq!(computed, 2, "of {}", fresh.cell_count());
+        // Unchanged: nothing computed. Another value mapping: everything.
+        assert_eq!(ga.rebuild(&va, &va).1, 0);
+        let mut vc = vb.clone();
+        vc.set_value_range([0.0, 500.0]);
+        let (g, all) = ga.rebuild(&va, &vc);
+        assert_eq!(all, g.cell_count());
+        assert!(g.minmax == MacroGrid::build(&vc).minmax);
     }
 }

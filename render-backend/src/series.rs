@@ -23,6 +23,8 @@ struct Cache {
     switch_ms: Vec<f64>,
     /// Steps whose build failed, and why (a waiter reports it; the next ask retries).
     failed: Vec<(u32, String)>,
+    /// Per step built: (step, grid cells computed, grid cells).
+    grid_cells: Vec<(u32, usize, usize)>,
 }
 
 struct Inner {
@@ -60,6 +62,7 @@ impl SeriesRenderer {
                 building: HashSet::new(),
                 switch_ms: vec![],
                 failed: vec![],
+                grid_cells: vec![],
             }),
             ready: Condvar::new(),
         });
@@ -68,6 +71,7 @@ impl SeriesRenderer {
             .map_err(|e| e.to_string())?;
         let mut c = inner.cache.lock().map_err(|_| "poisoned")?;
         c.switch_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        c.grid_cells.push((0, r.grid_cells_built(), r.grid().map_or(0, |g| g.cell_count())));
         c.built.push_back((0, Arc::new(r)));
         drop(c);
         Ok(Self { inner })
@@ -75,6 +79,11 @@ impl SeriesRenderer {
 
     pub fn step_count(&self) -> usize {
         self.inner.series.steps
+    }
+
+    /// Per step built, in order: (step, empty-space cells computed, cells in the grid).
+    pub fn grid_cells(&self) -> Vec<(u32, usize, usize)> {
+        self.inner.cache.lock().map(|c| c.grid_cells.clone()).unwrap_or_default()
     }
 
     /// Load and build time of each step built so far, ms.
@@ -149,9 +158,14 @@ impl Inner {
     /// [`WINDOW`].
     fn build(&self, k: u32) {
         let t = Instant::now();
+        // The step before, where built: its grid seeds this one's (only changed cells are
+        // computed again).
+        let before = (k + self.series.steps as u32 - 1) % self.series.steps.max(1) as u32;
+        let prev = self.cache.lock().ok().and_then(|c| c.built.iter().find(|b| b.0 == before).map(|b| b.1.clone()));
         let made = self.series.load_step(k as usize).map_err(|e| e.to_string()).and_then(|mut v| {
             v.set_value_range(self.value_range);
-            Renderer::new(Arc::new(v), &self.tf, self.settings.clone(), self.kind.clone()).map_err(|e| e.to_string())
+            Renderer::after(Arc::new(v), &self.tf, self.settings.clone(), self.kind.clone(), prev.as_deref())
+                .map_err(|e| e.to_string())
         });
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let Ok(mut c) = self.cache.lock() else { return };
@@ -159,6 +173,7 @@ impl Inner {
         match made {
             Ok(r) => {
                 c.switch_ms.push(ms);
+                c.grid_cells.push((k, r.grid_cells_built(), r.grid().map_or(0, |g| g.cell_count())));
                 c.built.push_back((k, Arc::new(r)));
                 while c.built.len() > WINDOW {
                     c.built.pop_front();

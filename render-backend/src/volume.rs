@@ -46,6 +46,19 @@ impl VoxelData {
     }
 
     #[inline]
+    /// Whether `len` voxels from index `i` are bit for bit the same in both (same type only).
+    pub fn same_run(&self, other: &VoxelData, i: usize, len: usize) -> bool {
+        let r = i..i + len;
+        match (self, other) {
+            (VoxelData::U8(a), VoxelData::U8(b)) => a[r.clone()] == b[r],
+            (VoxelData::U16(a), VoxelData::U16(b)) => a[r.clone()] == b[r],
+            (VoxelData::F32(a), VoxelData::F32(b)) => {
+                a[r.clone()].iter().zip(&b[r]).all(|(x, y)| x.to_bits() == y.to_bits())
+            }
+            _ => false,
+        }
+    }
+
     pub fn raw(&self, i: usize) -> f32 {
         match self {
             VoxelData::U8(v) => v[i] as f32,
@@ -108,8 +121,8 @@ pub struct Volume {
     /// A display window in raw values, low to high, where the file suggests one (DICOM Window
     /// Center/Width): `--tf window` draws it.
     pub window: Option<[f32; 2]>,
-    scale: f32,
-    offset: f32,
+    pub(crate) scale: f32,
+    pub(crate) offset: f32,
 }
 
 impl Volume {

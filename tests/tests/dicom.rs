@@ -263,3 +263,55 @@ fn set(path: &Path, tag: dicom_core::Tag, value: PrimitiveValue) {
     obj.put(DataElement::new(tag, VR::DS, value));
     obj.write_to_file(path).unwrap();
 }
+
+/// Four steps of the pattern, step k shifted by 100·k HU: one series over time.
+fn time_steps() -> Vec<Volume> {
+    let p = pattern();
+    let VoxelData::F32(d) = &p.data else { unreachable!() };
+    (0..4)
+        .map(|k| {
+            let data = d.iter().map(|v| v + 100.0 * k as f32).collect();
+            Volume::new("t", format!("step{k}"), p.dims, p.spacing, VoxelData::F32(data)).unwrap()
+        })
+        .collect()
+}
+
+/// A series whose slices repeat their positions, told apart by Temporal Position Identifier:
+/// file names sort by position (slice_0001_t0, slice_0001_t1, …), so only the tag orders time.
+/// Each step reads back exactly; the plain loader gives step 0.
+#[test]
+fn a_dicom_series_over_time_opens_step_by_step() {
+    let dir = scratch_dir("dicom-time");
+    let want = time_steps();
+    io::save_dicom_time_series(&want, &dir, -1024.0).unwrap();
+    let s = io::TimeSeries::open(&dir, &LoadOptions::default()).unwrap().expect("a series over time");
+    assert_eq!((s.steps, s.dims), (4, [20, 12, 9]));
+    for a in 0..3 {
+        assert!(near(s.spacing[a], want[0].spacing[a]), "axis {a}: {:?}", s.spacing);
+    }
+    for k in [3, 0, 2, 1] {
+        let v = s.load_step(k).unwrap();
+        assert!(voxels(&v) == voxels(&want[k]), "step {k}");
+    }
+    assert!(voxels(&load(&dir).unwrap()) == voxels(&want[0]), "a plain load is step 0");
+    // One volume is no series.
+    let (single, _) = shuffled_series("dicom-time-single");
+    assert!(io::TimeSeries::open(&single, &LoadOptions::default()).unwrap().is_none());
+}
+
+/// A step missing a slice is refused with its file named; repeated positions without a time
+/// tag are refused with the tags named.
+#[test]
+fn a_dicom_series_over_time_with_a_step_short_or_no_time_tag_is_refused() {
+    let dir = scratch_dir("dicom-time-short");
+    io::save_dicom_time_series(&time_steps(), &dir, -1024.0).unwrap();
+    std::fs::remove_file(dir.join("slice_0005_t2.dcm")).unwrap();
+    let e = io::TimeSeries::open(&dir, &LoadOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("time step 3") && e.contains("8 slices at 8 positions where the series has 9"), "{e}");
+    assert!(e.contains("_t2.dcm"), "{e}");
+
+    let (dir, files) = shuffled_series("dicom-time-untagged");
+    std::fs::copy(&files[3], dir.join("copy.dcm")).unwrap();
+    let e = load(&dir).unwrap_err().to_string();
+    assert!(e.contains("repeat positions") && e.contains("Temporal Position Identifier"), "{e}");
+}

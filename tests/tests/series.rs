@@ -195,3 +195,54 @@ fn the_series_renderer_renders_the_step_asked_for_and_prefetches_the_next() {
     // A step past the end wraps; the static renderer has one step.
     assert_eq!(r.render_step(9 + 4, &cam(), h, l).unwrap().color, r.render_step(4, &cam(), h, l).unwrap().color);
 }
+
+/// With the SIMD backend, each step's empty-space grid is seeded from the step before and
+/// computed again only where the voxels changed (a growing ball changes near its surface):
+/// the images are those of a renderer built from scratch for that step.
+#[test]
+fn each_steps_grid_is_rebuilt_only_where_the_data_changed() {
+    use render_backend::cpu::CpuConfig;
+    let dir = scratch_dir("series-grid");
+    // 40³ so the grid has 125 cells; steps 0..6 grow the ball from radius 6 to 11.
+    let n = 40;
+    let vols: Vec<Volume> = (0..6)
+        .map(|k| {
+            let r = 6.0 + k as f64;
+            let data = (0..n * n * n)
+                .map(|i| {
+                    let p = [i % n, (i / n) % n, i / (n * n)].map(|c| c as f64 - 19.5);
+                    if (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() < r {
+                        200
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            Volume::new("t", format!("b{k}"), [n; 3], [1.0; 3], VoxelData::U16(data)).unwrap()
+        })
+        .collect();
+    let path = dir.join("grow.nrrd");
+    io::save_nrrd_series(&vols, &path).unwrap();
+    let tf = TransferFunction::from_spec("iso:0.3").unwrap();
+    let kind = BackendKind::Cpu(CpuConfig::default());
+    let series = TimeSeries::open(&path, &opts()).unwrap().unwrap();
+    let r = SeriesRenderer::new(series, &tf, Default::default(), kind.clone()).unwrap();
+    let (h, l) = (DepthHeuristic::RelativeThreshold, Lighting::Server);
+    for k in 0..6u32 {
+        // Step by step, waiting for each, so the step before is built when a step is.
+        let got = r.render_step(k, &cam(), h, l).unwrap();
+        let mut v = vols[k as usize].clone();
+        v.set_value_range(vols[0].value_range);
+        let alone = Renderer::new(Arc::new(v), &tf, Default::default(), kind.clone()).unwrap();
+        let want = alone.render_frame(&cam(), h, l).unwrap();
+        assert!(got.color == want.color && got.depth == want.depth, "step {k}");
+    }
+    let cells = r.grid_cells();
+    assert_eq!(cells[0].1, cells[0].2, "step 0 computes every cell: {cells:?}");
+    // A step seeded from the one before computes only the cells the shell between radii r
+    // and r + 1 touches: measured 27–36 of 125. A step whose prefetch started before the
+    // step before was built computes all 125.
+    let seeded: Vec<_> = cells.iter().filter(|c| c.1 < c.2).collect();
+    assert!(!seeded.is_empty(), "no step was seeded: {cells:?}");
+    assert!(seeded.iter().all(|c| c.1 <= 50), "{cells:?}");
+}

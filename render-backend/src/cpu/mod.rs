@@ -64,6 +64,8 @@ pub struct CpuRenderer {
     cfg: CpuConfig,
     /// Time to build the min/max grid (once per volume).
     pub grid_build_ms: f64,
+    /// Cells the grid computed (fewer than all where a time step's grid was seeded).
+    pub grid_cells_built: usize,
     /// Time of the last transfer-function change (LUT and empty flags).
     pub classify_ms: f64,
 }
@@ -79,15 +81,29 @@ impl CpuRenderer {
         settings: RenderSettings,
         cfg: CpuConfig,
     ) -> Result<Self, CpuError> {
+        Self::new_seeded(vol, tf, settings, cfg, None)
+    }
+
+    /// As [`Self::new`], the grid rebuilt from `seed` only where the voxels changed.
+    pub fn new_seeded(
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: CpuConfig,
+        seed: crate::grid::GridSeed<'_>,
+    ) -> Result<Self, CpuError> {
         let bytes = vol.voxel_bytes();
         if !(4..=MAX_VOXEL_BYTES).contains(&bytes) {
             return Err(CpuError::VolumeSize(vol.name.clone(), bytes));
         }
         let t = Instant::now();
-        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
+        let (grid, grid_cells_built) = match cfg.empty_space_skipping.then(|| crate::grid::build_seeded(&vol, seed)) {
+            Some((g, n)) => (Some(g), n),
+            None => (None, 0),
+        };
         let grid_build_ms = t.elapsed().as_secs_f64() * 1e3;
-        let mut r =
-            Self { vol, settings, lut: LutSoa::new(&Default::default()), grid, cfg, grid_build_ms, classify_ms: 0.0 };
+        let lut = LutSoa::new(&Default::default());
+        let mut r = Self { vol, settings, lut, grid, cfg, grid_build_ms, grid_cells_built, classify_ms: 0.0 };
         r.set_transfer_function(tf);
         Ok(r)
     }
@@ -101,6 +117,10 @@ impl CpuRenderer {
         }
         self.lut = LutSoa::new(&lut);
         self.classify_ms = t.elapsed().as_secs_f64() * 1e3;
+    }
+
+    pub fn grid(&self) -> Option<&MacroGrid> {
+        self.grid.as_ref()
     }
 
     pub fn settings(&self) -> &RenderSettings {

@@ -90,6 +90,8 @@ pub struct GpuRenderer {
     settings: RenderSettings,
     cfg: GpuConfig,
     grid: Option<MacroGrid>,
+    /// Cells the grid computed (fewer than all where a time step's grid was seeded).
+    pub grid_cells_built: usize,
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
     volume: wgpu::Texture,
@@ -106,12 +108,28 @@ pub struct GpuRenderer {
 }
 
 impl GpuRenderer {
+    pub fn grid(&self) -> Option<&MacroGrid> {
+        self.grid.as_ref()
+    }
+
     pub fn new(
         ctx: &GpuContext,
         vol: Arc<Volume>,
         tf: &TransferFunction,
         settings: RenderSettings,
         cfg: GpuConfig,
+    ) -> Result<Self, GpuRenderError> {
+        Self::new_seeded(ctx, vol, tf, settings, cfg, None)
+    }
+
+    /// As [`Self::new`], the grid rebuilt from `seed` only where the voxels changed.
+    pub fn new_seeded(
+        ctx: &GpuContext,
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: GpuConfig,
+        seed: crate::grid::GridSeed<'_>,
     ) -> Result<Self, GpuRenderError> {
         let device = &ctx.device;
         let limits = device.limits();
@@ -225,7 +243,10 @@ impl GpuRenderer {
         let lut = table("transfer function", settings.lut_size.max(2) as u32, 2);
         let pair_size = if settings.uses_pairs() { crate::tf::PAIR_TABLE_SIZE as u32 } else { 1 };
         let pairs = table("pre-integrated transfer function", pair_size, pair_size);
-        let grid = cfg.empty_space_skipping.then(|| MacroGrid::build(&vol));
+        let (grid, grid_cells_built) = match cfg.empty_space_skipping.then(|| crate::grid::build_seeded(&vol, seed)) {
+            Some((g, n)) => (Some(g), n),
+            None => (None, 0),
+        };
         let empty = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("empty macro cells"),
             size: 4 * grid.as_ref().map_or(1, |g| g.empty.len()) as u64,
@@ -244,6 +265,7 @@ impl GpuRenderer {
             settings,
             cfg,
             grid,
+            grid_cells_built,
             pipeline,
             layout,
             volume,

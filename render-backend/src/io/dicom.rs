@@ -41,12 +41,14 @@ struct Plane {
     frame: u32,
     /// Image Position (Patient), mm.
     position: Option<[f64; 3]>,
+    time: Option<f64>,
 }
 
 /// What one file says about its geometry.
 struct Header {
     path: PathBuf,
-    obj: DefaultDicomObject,
+    /// `None` once only the geometry is needed (scanning a series over time).
+    obj: Option<DefaultDicomObject>,
     rows: u32,
     columns: u32,
     frames: u32,
@@ -59,19 +61,39 @@ struct Header {
     window: Option<[f64; 2]>,
     series: Option<String>,
     instance: Option<i64>,
+    /// Each frame's time: Temporal Position Identifier (0020,0100), else Trigger Time
+    /// (0018,1060); per frame, Frame Content's Temporal Position Index (0020,9128).
+    temporal: Vec<Option<f64>>,
 }
 
-/// Loads a DICOM series folder, or one DICOM file.
+/// Loads a DICOM series folder, or one DICOM file. A series over time gives its first step
+/// (see [`open_time`]).
 pub fn load_dicom(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError> {
-    let files = series_files(path, opts)?;
+    let files = series_files(path, opts, true)?;
     let headers: Vec<Header> = files.par_iter().map(|p| read_header(p)).collect::<Result<_, _>>()?;
     check_same_grid(&headers)?;
+    let planes = match time_steps(&headers)? {
+        Some(mut steps) => steps.swap_remove(0),
+        None => all_planes(&headers),
+    };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dicom".into());
+    assemble(path, name, &headers, planes, opts)
+}
+
+/// One volume from `planes` (of `headers`' files, which hold their objects).
+fn assemble(
+    path: &Path,
+    name: String,
+    headers: &[Header],
+    planes: Vec<Plane>,
+    opts: &LoadOptions,
+) -> Result<Volume, VolumeError> {
     let first = &headers[0];
     let (rows, columns) = (first.rows as usize, first.columns as usize);
-    let planes = ordered_planes(path, &headers)?;
+    let planes = ordered_planes(path, headers, planes)?;
     let dims = [columns, rows, planes.len()];
     let bytes = super::payload_bytes(path, dims.map(|d| d as u64), super::Dtype::F32, opts)?;
-    let slice_spacing = slice_spacing(&headers, &planes)?;
+    let slice_spacing = slice_spacing(headers, &planes)?;
     let [dy, dx] = first.pixel_spacing.unwrap_or([1.0, 1.0]);
 
     let mut data = vec![0f32; bytes as usize / 4];
@@ -81,17 +103,152 @@ pub fn load_dicom(path: &Path, opts: &LoadOptions) -> Result<Volume, VolumeError
     for (plane, out) in planes.iter().zip(data.chunks_exact_mut(per_slice)) {
         slots[plane.file].push((plane.frame, out));
     }
-    headers.par_iter().zip(slots.into_par_iter()).try_for_each(|(h, slots)| decode_into(h, per_slice, slots))?;
+    headers
+        .par_iter()
+        .zip(slots.into_par_iter())
+        .filter(|(_, s)| !s.is_empty())
+        .try_for_each(|(h, slots)| decode_into(h, per_slice, slots))?;
 
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dicom".into());
     let mut vol = Volume::new(path, name, dims, [dx, dy, slice_spacing], VoxelData::F32(data))?;
     vol.window = first.window.map(|[c, w]| [(c - w / 2.0) as f32, (c + w / 2.0) as f32]);
     Ok(vol)
 }
 
+/// A DICOM series over time: the planes of each step, as (file, frame), in time order.
+#[derive(Clone, Debug)]
+pub struct DicomSteps {
+    pub steps: Vec<Vec<(PathBuf, u32)>>,
+    pub dims: [usize; 3],
+    pub spacing: [f64; 3],
+}
+
+/// Opens folder or file `path` as a series over time without decoding it: `None` where every
+/// slice has its own position (one volume). Only the headers are kept while scanning, so a
+/// series larger than memory opens; each step must fit the cap.
+pub fn open_time(path: &Path, opts: &LoadOptions) -> Result<Option<DicomSteps>, VolumeError> {
+    let files = series_files(path, opts, false)?;
+    let headers: Vec<Header> =
+        files.par_iter().map(|p| read_header(p).map(|h| Header { obj: None, ..h })).collect::<Result<_, _>>()?;
+    check_same_grid(&headers)?;
+    let Some(steps) = time_steps(&headers)? else { return Ok(None) };
+    let first = &headers[0];
+    let planes = ordered_planes(path, &headers, steps[0].clone())?;
+    let dims = [first.columns as usize, first.rows as usize, planes.len()];
+    super::payload_bytes(path, dims.map(|d| d as u64), super::Dtype::F32, opts)?;
+    let [dy, dx] = first.pixel_spacing.unwrap_or([1.0, 1.0]);
+    let spacing = [dx, dy, slice_spacing(&headers, &planes)?];
+    let steps =
+        steps.into_iter().map(|s| s.into_iter().map(|p| (headers[p.file].path.clone(), p.frame)).collect()).collect();
+    Ok(Some(DicomSteps { steps, dims, spacing }))
+}
+
+/// Reads one step of a series [`open_time`] opened: only its files.
+pub fn load_time_step(name: String, planes: &[(PathBuf, u32)], opts: &LoadOptions) -> Result<Volume, VolumeError> {
+    let mut files: Vec<PathBuf> = planes.iter().map(|p| p.0.clone()).collect();
+    files.sort();
+    files.dedup();
+    let path = files.first().cloned().ok_or_else(|| bad(Path::new(&name), "a time step without slices"))?;
+    let headers: Vec<Header> = files.par_iter().map(|p| read_header(p)).collect::<Result<_, _>>()?;
+    check_same_grid(&headers)?;
+    let planes: Vec<Plane> = planes
+        .iter()
+        .map(|(p, frame)| {
+            let file = files.binary_search(p).expect("listed");
+            let h = &headers[file];
+            let f = *frame as usize;
+            Plane {
+                file,
+                frame: *frame,
+                position: h.positions.get(f).copied().flatten(),
+                time: h.temporal.get(f).copied().flatten(),
+            }
+        })
+        .collect();
+    assemble(&path, name, &headers, planes, opts)
+}
+
+fn all_planes(h: &[Header]) -> Vec<Plane> {
+    h.iter()
+        .enumerate()
+        .flat_map(|(file, f)| {
+            f.positions.iter().zip(&f.temporal).enumerate().map(move |(frame, (&position, &time))| Plane {
+                file,
+                frame: frame as u32,
+                position,
+                time,
+            })
+        })
+        .collect()
+}
+
+/// Splits the planes into time steps where positions repeat: by each plane's time, every step
+/// holding every position once. `None` where no position repeats (or positions are missing).
+fn time_steps(h: &[Header]) -> Result<Option<Vec<Vec<Plane>>>, VolumeError> {
+    let planes = all_planes(h);
+    let Some(n) = normal(&h[0]) else { return Ok(None) };
+    let Some(z) =
+        planes.iter().map(|p| Some(n.dot(glam::DVec3::from_array(p.position?)))).collect::<Option<Vec<f64>>>()
+    else {
+        return Ok(None);
+    };
+    // Positions as integers of a micrometre, so equal positions compare equal.
+    let key = |z: f64| (z * 1e3).round() as i64;
+    let mut distinct: Vec<i64> = z.iter().map(|&z| key(z)).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    if distinct.len() == planes.len() {
+        return Ok(None);
+    }
+    let label = |p: &Plane| name(&h[p.file].path);
+    if let Some(p) = planes.iter().find(|p| p.time.is_none()) {
+        return Err(VolumeError::Geometry {
+            path: h[p.file].path.clone(),
+            why: format!(
+                "slices repeat positions, and {} has no Temporal Position Identifier or Trigger Time to order them in time",
+                label(p)
+            ),
+        });
+    }
+    let mut times: Vec<f64> = planes.iter().map(|p| p.time.expect("checked")).collect();
+    times.sort_by(f64::total_cmp);
+    times.dedup();
+    if times.len() > super::series::MAX_STEPS {
+        return Err(bad(&h[0].path, format!("{} time steps, more than {}", times.len(), super::series::MAX_STEPS)));
+    }
+    let mut steps: Vec<Vec<Plane>> = vec![vec![]; times.len()];
+    for p in planes {
+        let k = times.binary_search_by(|t| t.total_cmp(&p.time.expect("checked"))).expect("listed");
+        steps[k].push(p);
+    }
+    for (k, s) in steps.iter().enumerate() {
+        let mut at: Vec<i64> =
+            s.iter().map(|p| key(n.dot(glam::DVec3::from_array(p.position.expect("all have one"))))).collect();
+        at.sort_unstable();
+        at.dedup();
+        if at.len() != s.len() || at != distinct {
+            let p = &s[0];
+            return Err(VolumeError::Geometry {
+                path: h[p.file].path.clone(),
+                why: format!(
+                    "time step {} (time {}, {}) has {} slices at {} positions where the series has {} positions",
+                    k + 1,
+                    times[k],
+                    label(p),
+                    s.len(),
+                    at.len(),
+                    distinct.len()
+                ),
+            });
+        }
+    }
+    Ok(Some(steps))
+}
+
 /// The files of the series: `path` itself, or the DICOM files in folder `path` (by name, so
 /// errors name the same file each run; the geometry sorts them).
-fn series_files(path: &Path, opts: &LoadOptions) -> Result<Vec<PathBuf>, VolumeError> {
+/// `cap_total`: bound the files' bytes together (one volume); a series over time is bounded
+/// per step instead.
+fn series_files(path: &Path, opts: &LoadOptions, cap_total: bool) -> Result<Vec<PathBuf>, VolumeError> {
     let path = opts.check(path)?;
     let mut files = vec![];
     if path.is_dir() {
@@ -116,7 +273,7 @@ fn series_files(path: &Path, opts: &LoadOptions) -> Result<Vec<PathBuf>, VolumeE
     }
     // The files are read whole before decoding (one file as a series): bound them as the voxels
     // are bound.
-    if total > opts.max_bytes {
+    if cap_total && total > opts.max_bytes {
         return Err(VolumeError::TooLarge {
             path: path.to_path_buf(),
             dims: [files.len() as u64, 0, 0],
@@ -261,6 +418,22 @@ fn read_header(path: &Path) -> Result<Header, VolumeError> {
         .filter(|[c, w]| c.is_finite() && w.is_finite() && *w >= 1.0);
     let series = obj.get(tags::SERIES_INSTANCE_UID).and_then(|e| e.to_str().ok()).map(|s| s.trim().to_string());
     let instance = int(&obj, tags::INSTANCE_NUMBER);
+    let first = |o: &InMemDicomObject, tag| floats(o, tag).and_then(|v| v.first().copied()).filter(|t| t.is_finite());
+    let classic = first(&obj, tags::TEMPORAL_POSITION_IDENTIFIER).or_else(|| first(&obj, tags::TRIGGER_TIME));
+    let temporal = if per_frame.len() == frames as usize {
+        per_frame
+            .iter()
+            .map(|f| {
+                f.get(tags::FRAME_CONTENT_SEQUENCE)
+                    .and_then(|s| s.items())
+                    .and_then(|i| i.first())
+                    .and_then(|item| first(item, tags::TEMPORAL_POSITION_INDEX))
+                    .or(classic)
+            })
+            .collect()
+    } else {
+        vec![classic; frames as usize]
+    };
     Ok(Header {
         path: path.to_path_buf(),
         rows: rows as u32,
@@ -273,7 +446,8 @@ fn read_header(path: &Path) -> Result<Header, VolumeError> {
         window,
         series,
         instance,
-        obj,
+        temporal,
+        obj: Some(obj),
     })
 }
 
@@ -328,14 +502,7 @@ fn name(p: &Path) -> String {
 
 /// The series' planes in space order: along the slice normal where every plane has a position,
 /// else (one multi-frame file, or files without positions) by Instance Number and frame.
-fn ordered_planes(path: &Path, h: &[Header]) -> Result<Vec<Plane>, VolumeError> {
-    let mut planes: Vec<Plane> = h
-        .iter()
-        .enumerate()
-        .flat_map(|(file, f)| {
-            f.positions.iter().enumerate().map(move |(frame, &position)| Plane { file, frame: frame as u32, position })
-        })
-        .collect();
+fn ordered_planes(path: &Path, h: &[Header], mut planes: Vec<Plane>) -> Result<Vec<Plane>, VolumeError> {
     if let (Some(n), true) = (normal(&h[0]), planes.iter().all(|p| p.position.is_some())) {
         let key = |p: &Plane| n.dot(glam::DVec3::from_array(p.position.expect("all have one")));
         planes.sort_by(|a, b| key(a).total_cmp(&key(b)));
@@ -408,8 +575,9 @@ fn slice_spacing(h: &[Header], planes: &[Plane]) -> Result<f64, VolumeError> {
 
 /// Decodes file `h` and copies each wanted frame (modality LUT applied) into its slot.
 fn decode_into(h: &Header, per_slice: usize, slots: Vec<(u32, &mut [f32])>) -> Result<(), VolumeError> {
-    let ts = h.obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
-    let decoded = h.obj.decode_pixel_data().map_err(|e| VolumeError::Unsupported {
+    let obj = h.obj.as_ref().ok_or_else(|| bad(&h.path, "read for its geometry only"))?;
+    let ts = obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
+    let decoded = obj.decode_pixel_data().map_err(|e| VolumeError::Unsupported {
         path: h.path.clone(),
         msg: format!("pixel data in transfer syntax {} ({ts}): {e}", syntax_name(&ts)),
     })?;
@@ -482,6 +650,25 @@ fn syntax_name(uid: &str) -> &'static str {
 /// Rescale Slope 1 and Intercept `intercept` (values rounded), axial, at `origin` (mm). For
 /// tests and benchmarks: geometry known by construction.
 pub fn save_dicom_series(vol: &Volume, dir: &Path, intercept: f64) -> Result<Vec<PathBuf>, VolumeError> {
+    write_slices(vol, dir, intercept, None)
+}
+
+/// Writes `steps` as one series over time: step k's slices carry Temporal Position Identifier
+/// k + 1, and are named `slice_ZZZZ_tK.dcm`, so names sort by position, not by time.
+pub fn save_dicom_time_series(steps: &[Volume], dir: &Path, intercept: f64) -> Result<Vec<PathBuf>, VolumeError> {
+    let mut out = vec![];
+    for (k, v) in steps.iter().enumerate() {
+        out.extend(write_slices(v, dir, intercept, Some((k, steps.len())))?);
+    }
+    Ok(out)
+}
+
+fn write_slices(
+    vol: &Volume,
+    dir: &Path,
+    intercept: f64,
+    time: Option<(usize, usize)>,
+) -> Result<Vec<PathBuf>, VolumeError> {
     use dicom_core::{DataElement, PrimitiveValue, VR};
     use dicom_object::meta::FileMetaTableBuilder;
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
@@ -497,7 +684,10 @@ pub fn save_dicom_series(vol: &Volume, dir: &Path, intercept: f64) -> Result<Vec
             obj.put(DataElement::new(tag, vr, v));
         };
         let ds = |v: f64| format!("{v}");
-        let instance = format!("{series}.{}", z + 1);
+        let instance = match time {
+            Some((k, _)) => format!("{series}.{}.{}", k + 1, z + 1),
+            None => format!("{series}.{}", z + 1),
+        };
         put(tags::SOP_CLASS_UID, VR::UI, "1.2.840.10008.5.1.4.1.1.2".into());
         put(tags::SOP_INSTANCE_UID, VR::UI, instance.as_str().into());
         put(tags::MODALITY, VR::CS, "CT".into());
@@ -526,6 +716,10 @@ pub fn save_dicom_series(vol: &Volume, dir: &Path, intercept: f64) -> Result<Vec
         put(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(0u16));
         put(tags::RESCALE_INTERCEPT, VR::DS, ds(intercept).as_str().into());
         put(tags::RESCALE_SLOPE, VR::DS, "1".into());
+        if let Some((k, n)) = time {
+            put(tags::TEMPORAL_POSITION_IDENTIFIER, VR::IS, format!("{}", k + 1).as_str().into());
+            put(tags::NUMBER_OF_TEMPORAL_POSITIONS, VR::IS, format!("{n}").as_str().into());
+        }
         put(tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(px.into()));
         let meta = FileMetaTableBuilder::new()
             .transfer_syntax("1.2.840.10008.1.2.1")
@@ -533,7 +727,10 @@ pub fn save_dicom_series(vol: &Volume, dir: &Path, intercept: f64) -> Result<Vec
             .media_storage_sop_instance_uid(instance.as_str())
             .build()
             .map_err(|e| bad(dir, format!("file meta: {e}")))?;
-        let p = dir.join(format!("slice_{:04}.dcm", z + 1));
+        let p = match time {
+            Some((k, _)) => dir.join(format!("slice_{:04}_t{k}.dcm", z + 1)),
+            None => dir.join(format!("slice_{:04}.dcm", z + 1)),
+        };
         obj.with_exact_meta(meta).write_to_file(&p).map_err(|e| bad(&p, format!("cannot write: {e}")))?;
         out.push(p);
     }

@@ -12,7 +12,7 @@ mod raw;
 pub mod series;
 
 pub use den::{load_den, save_den};
-pub use dicom::{is_dicom_file, load_dicom, save_dicom_series};
+pub use dicom::{is_dicom_file, load_dicom, save_dicom_series, save_dicom_time_series};
 pub use nifti::{load_nifti, save_nifti};
 pub use nrrd::{load_nrrd, save_nrrd, NrrdEncoding};
 pub use raw::{load_raw, save_raw};

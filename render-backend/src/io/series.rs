@@ -1,6 +1,7 @@
-//! Time-varying volumes: a 4D NRRD (`sizes: X Y Z T`, time last), a 4D NIfTI-1 (dim[4] = T), or
+//! Time-varying volumes: a 4D NRRD (`sizes: X Y Z T`, time last), a 4D NIfTI-1 (dim[4] = T),
 //! a numbered raw series (`name_%04d.raw`, numbered from 0 or 1 without gaps, with one sidecar
-//! `name.json`). A step is read on its own: only its bytes (a gzip stream is decompressed up to
+//! `name.json`), or a DICOM series whose slices repeat their positions over time (see
+//! [`super::dicom::open_time`]). A step is read on its own: only its bytes (a gzip stream is decompressed up to
 //! it), so a series far larger than memory plays through a bounded window of steps.
 
 use super::{decode, file_stem, header_err, io_err, payload_bytes, Dtype, LoadOptions};
@@ -19,6 +20,8 @@ enum Steps {
     Packed { path: PathBuf, offset: u64, gzip: bool, in_stream: bool },
     /// One raw file per step.
     Files(Vec<PathBuf>),
+    /// DICOM: each step's (file, frame) planes.
+    Dicom { steps: Vec<Vec<(PathBuf, u32)>>, opts: LoadOptions },
 }
 
 /// A volume over time, opened but not read.
@@ -40,6 +43,18 @@ impl TimeSeries {
         let lower = text.to_lowercase();
         if text.contains('%') && lower.ends_with(".raw") {
             return numbered_raw(spec, opts).map(Some);
+        }
+        if spec.is_dir() || lower.ends_with(".dcm") || super::is_dicom_file(spec) {
+            let Some(d) = super::dicom::open_time(spec, opts)? else { return Ok(None) };
+            return Ok(Some(Self {
+                name: file_stem(spec),
+                steps: d.steps.len(),
+                dims: d.dims,
+                spacing: d.spacing,
+                dtype: Dtype::F32,
+                little: true,
+                source: Steps::Dicom { steps: d.steps, opts: opts.clone() },
+            }));
         }
         if !spec.is_file() {
             return Ok(None);
@@ -131,6 +146,9 @@ impl TimeSeries {
         let n = self.step_bytes();
         let dims64 = self.dims.map(|d| d as u64);
         let (path, bytes) = match &self.source {
+            Steps::Dicom { steps, opts } => {
+                return super::dicom::load_time_step(format!("{}@{k}", self.name), &steps[k], opts);
+            }
             Steps::Files(files) => {
                 let p = &files[k];
                 (p.clone(), super::read_payload(p, 0, n, dims64)?)
@@ -176,6 +194,7 @@ impl TimeSeries {
         match &self.source {
             Steps::Packed { path, .. } => path,
             Steps::Files(f) => &f[0],
+            Steps::Dicom { steps, .. } => &steps[0][0].0,
         }
     }
 }
