@@ -64,6 +64,9 @@ impl Poses<'_> {
     }
 }
 
+/// How long before a vsync the clock stops sleeping and spins.
+const SPIN: Duration = Duration::from_micros(1500);
+
 /// The simulated vsync clock.
 pub struct VsyncClock {
     start: Instant,
@@ -80,10 +83,15 @@ impl VsyncClock {
         self.period.mul_f64(k as f64)
     }
 
-    /// Sleeps until the current tick is due.
+    /// Sleeps until the current tick is due: to a little before it, then spins, since a
+    /// sleeping thread on a busy machine wakes late by up to a few ms (a compositor's trick).
     pub fn wait(&self) {
-        if let Some(d) = (self.start + self.due(self.tick)).checked_duration_since(Instant::now()) {
+        let due = self.start + self.due(self.tick);
+        if let Some(d) = due.checked_duration_since(Instant::now()).and_then(|d| d.checked_sub(SPIN)) {
             std::thread::sleep(d);
+        }
+        while Instant::now() < due {
+            std::hint::spin_loop();
         }
     }
 
