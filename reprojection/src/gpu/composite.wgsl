@@ -16,7 +16,8 @@ struct CompositeParams {
 // Keep in sync with `reprojection::frame::MAX_LAYERS`.
 const MAX: u32 = 8u;
 
-@group(0) @binding(0) var<uniform> C: CompositeParams;
+// Storage, not uniform: see `P` in reproject.wgsl.
+@group(0) @binding(0) var<storage, read> C: CompositeParams;
 @group(0) @binding(1) var colors: texture_2d_array<f32>;
 @group(0) @binding(2) var depths: texture_depth_2d_array;
 

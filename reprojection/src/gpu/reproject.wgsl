@@ -18,7 +18,10 @@ struct Params {
     size: vec4u,
 };
 
-@group(0) @binding(0) var<uniform> P: Params;
+// A read-only storage buffer, not a uniform: lavapipe inlines uniform values that steer
+// branches into the shader and compiles a variant per distinct value, so a moving camera
+// compiled a shader every frame (80 % of the display's time in LLVM, 130 ms a frame).
+@group(0) @binding(0) var<storage, read> P: Params;
 @group(0) @binding(1) var src_color: texture_2d<f32>;
 @group(0) @binding(2) var src_depth: texture_2d<u32>;
 @group(0) @binding(3) var src_normals: texture_2d<u32>;
