@@ -372,10 +372,21 @@ fn openxr_controllers_grab_turn_scale_and_cycle() {
             .filter_map(|v| v["warp_deg"].as_f64())
             .collect()
     };
+    // The hand turns 66.7°/s; the frames shown are at least the simulated 20 ms old: ≥ 1.3°.
     let turning = warp(1.2, 1.8);
-    assert!(turning.iter().cloned().fold(0.0, f64::max) > 3.0, "warp during the turn: {turning:?}");
+    assert!(turning.iter().cloned().fold(0.0, f64::max) > 1.0, "warp during the turn: {turning:?}");
     let rested = warp(2.4, 2.9);
     assert!(!rested.is_empty() && rested.iter().all(|&w| w < 0.5), "warp after the turn: {rested:?}");
+    // Within one round trip of the turn's end (the age of the frame that shows it, plus up to
+    // four vsyncs for the request to go out and the frame to be matched), the frame shown is
+    // rendered at the turned pose. Measured: 50 ms after, the frame 45 ms old.
+    let follow = log
+        .iter()
+        .filter(|v| v["t_ms"].as_f64().unwrap() >= 1800.0)
+        .find(|v| v["warp_deg"].as_f64().is_some_and(|w| w < 0.05))
+        .expect("a frame at the turned pose");
+    let (at, age) = (follow["t_ms"].as_f64().unwrap(), follow["age_ms"][0].as_f64().unwrap());
+    assert!(at - 1800.0 <= age + 4.0 * 11.2, "followed {:.0} ms after the turn, its frame {age:.0} ms old", at - 1800.0);
     // The volume stays in view, turned and moved.
     let last = r["coverage"].as_array().unwrap().len() - 1;
     assert!(r["coverage"][last][0].as_f64().unwrap() > 0.05);

@@ -52,6 +52,11 @@ struct Switch {
     dims: [usize; 3],
     switch_ms_median: f64,
     switch_ms_max: f64,
+    /// The same switch with the grid seeded from the step before (as the series renderer
+    /// does when that step is built).
+    seeded_switch_ms_median: f64,
+    /// The share of grid cells a seeded step computed again, mean over steps.
+    seeded_cells_fraction: f64,
 }
 
 #[derive(Serialize)]
@@ -116,8 +121,16 @@ pub fn run(a: Args) -> Result<()> {
     print!("{}", markdown_table(&["format", "dims", "MiB on disk", "ms median", "ms min", "× raw"], &rows));
     if let Some(sw) = &series {
         println!(
-            "\ntime series {}×{}×{}, {} steps: a step switch (read + renderer with its grid) {:.1} ms median, {:.1} max",
-            sw.dims[0], sw.dims[1], sw.dims[2], sw.steps, sw.switch_ms_median, sw.switch_ms_max
+            "\ntime series {}×{}×{}, {} steps: a step switch (read + renderer with its grid) {:.1} ms median, {:.1} max; \
+             with the grid seeded from the step before {:.1} ms median, {:.0} % of the cells computed",
+            sw.dims[0],
+            sw.dims[1],
+            sw.dims[2],
+            sw.steps,
+            sw.switch_ms_median,
+            sw.switch_ms_max,
+            sw.seeded_switch_ms_median,
+            sw.seeded_cells_fraction * 100.0
         );
     }
     if let Some(p) = &a.json {
@@ -172,14 +185,34 @@ fn switch_cost(dir: &Path, steps: usize, n: usize) -> Result<Switch> {
     let opts = LoadOptions::default();
     let series = io::TimeSeries::open(&path, &opts)?.context("a 4D NRRD")?;
     let tf = TransferFunction::from_spec("iso")?;
-    let mut ms = vec![];
+    let kind = || BackendKind::Cpu(Default::default());
+    let (mut ms, mut seeded, mut cells) = (vec![], vec![], vec![]);
+    let mut prev: Option<Renderer> = None;
     for k in 0..steps {
         let t = Instant::now();
-        let v = series.load_step(k)?;
-        let r = Renderer::new(std::sync::Arc::new(v), &tf, Default::default(), BackendKind::Cpu(Default::default()))?;
+        let v = std::sync::Arc::new(series.load_step(k)?);
+        let r = Renderer::new(v.clone(), &tf, Default::default(), kind())?;
         ms.push(t.elapsed().as_secs_f64() * 1e3);
         drop(std::hint::black_box(r));
+        if let Some(p) = &prev {
+            let t = Instant::now();
+            let v = std::sync::Arc::new(series.load_step(k)?);
+            let r = Renderer::after(v, &tf, Default::default(), kind(), Some(p))?;
+            seeded.push(t.elapsed().as_secs_f64() * 1e3);
+            cells.push(r.grid_cells_built() as f64 / r.grid().map_or(1, |g| g.cell_count()) as f64);
+            prev = Some(r);
+        } else {
+            prev = Some(Renderer::new(v, &tf, Default::default(), kind())?);
+        }
     }
     ms.sort_by(f64::total_cmp);
-    Ok(Switch { steps, dims: [n; 3], switch_ms_median: ms[ms.len() / 2], switch_ms_max: ms[ms.len() - 1] })
+    seeded.sort_by(f64::total_cmp);
+    Ok(Switch {
+        steps,
+        dims: [n; 3],
+        switch_ms_median: ms[ms.len() / 2],
+        switch_ms_max: ms[ms.len() - 1],
+        seeded_switch_ms_median: seeded.get(seeded.len() / 2).copied().unwrap_or(f64::NAN),
+        seeded_cells_fraction: cells.iter().sum::<f64>() / cells.len().max(1) as f64,
+    })
 }
