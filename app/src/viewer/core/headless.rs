@@ -308,6 +308,7 @@ pub fn run<E: EyeReprojector>(
         std::thread::sleep(period);
         warm += period.as_secs_f64();
     }
+    core.warm_up(&poses.cameras(warm, eye_vp));
     let server0 = server_frames();
     let mut samples: Vec<Sample> = Vec::new();
     let max_samples = if core.layout.stereo() { 48 } else { 64 };

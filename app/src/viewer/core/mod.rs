@@ -562,6 +562,22 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         }
     }
 
+    /// Warps the newest frames once into `cams`, unlogged and untimed, before the first vsync,
+    /// so the first measured vsync does not pay for the targets' allocation and the pool's
+    /// first wake-up (it missed its vsync for that).
+    pub fn warm_up(&mut self, cams: &[Camera]) {
+        let Some(m) = self.session.newest() else { return };
+        let level = self.governor.level();
+        for (e, (f, cam)) in m.eyes.iter().zip(cams).enumerate() {
+            let Some(eye) = self.eyes.get_mut(e) else { break };
+            eye.set_source(f, None);
+            let cam = *cam;
+            self.pool.install(|| {
+                let _ = eye.warp(&cam, level.method, level.scale);
+            });
+        }
+    }
+
     /// Ends the vsync's work (step 6): the governor sees what it cost.
     pub fn end(&mut self, tick: &Tick) {
         if let Some(t) = self.began.take() {
