@@ -386,7 +386,11 @@ fn openxr_controllers_grab_turn_scale_and_cycle() {
         .find(|v| v["warp_deg"].as_f64().is_some_and(|w| w < 0.05))
         .expect("a frame at the turned pose");
     let (at, age) = (follow["t_ms"].as_f64().unwrap(), follow["age_ms"][0].as_f64().unwrap());
-    assert!(at - 1800.0 <= age + 4.0 * 11.2, "followed {:.0} ms after the turn, its frame {age:.0} ms old", at - 1800.0);
+    assert!(
+        at - 1800.0 <= age + 4.0 * 11.2,
+        "followed {:.0} ms after the turn, its frame {age:.0} ms old",
+        at - 1800.0
+    );
     // The volume stays in view, turned and moved.
     let last = r["coverage"].as_array().unwrap().len() - 1;
     assert!(r["coverage"][last][0].as_f64().unwrap() > 0.05);
