@@ -11,6 +11,7 @@
 //! - [`gpu`]: the wgpu compute ray caster.
 
 pub mod backend;
+pub mod bricks;
 pub mod builtin;
 pub mod catalog;
 pub mod cpu;

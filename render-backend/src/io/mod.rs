@@ -4,6 +4,7 @@
 //! under [`LoadOptions::max_bytes`], and must match the bytes the file holds. Gzip streams are
 //! read through a bound of one byte more than expected, so a bomb cannot grow past the cap.
 
+mod brick;
 mod den;
 mod dicom;
 mod nifti;
@@ -11,6 +12,7 @@ mod nrrd;
 mod raw;
 pub mod series;
 
+pub use brick::{read_brick, volume_dims};
 pub use den::{load_den, save_den};
 pub use dicom::{is_dicom_file, load_dicom, save_dicom_series, save_dicom_time_series};
 pub use nifti::{load_nifti, save_nifti};

@@ -25,7 +25,7 @@ fn little() -> String {
     "little".into()
 }
 
-fn sidecar_path(raw: &Path) -> PathBuf {
+pub(crate) fn sidecar_path(raw: &Path) -> PathBuf {
     raw.with_extension("json")
 }
 
