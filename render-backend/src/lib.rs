@@ -21,6 +21,7 @@ pub mod io;
 pub mod paths;
 pub mod raycast;
 pub mod series;
+pub mod sortlast;
 pub mod tf;
 pub mod volume;
 

@@ -23,6 +23,37 @@ impl DepthTracker {
         Self { threshold, entry: None, exit: None, peak: None, gradient: None, prev_alpha: 0.0, crossed: None }
     }
 
+    /// A tracker for the part of a ray after a sample of opacity `prev_alpha` (a brick's part:
+    /// its first gradient is against that sample, as on the whole ray).
+    pub fn after(threshold: f32, prev_alpha: f32) -> Self {
+        Self { prev_alpha, ..Self::new(threshold) }
+    }
+
+    /// The first non-transparent sample: (t, accumulated opacity after it).
+    pub fn entry(&self) -> Option<(f32, f32)> {
+        self.entry
+    }
+
+    /// The last non-transparent sample's t.
+    pub fn exit(&self) -> Option<f32> {
+        self.exit
+    }
+
+    /// The most opaque sample: (opacity, t), the first of equals.
+    pub fn peak(&self) -> Option<(f32, f32)> {
+        self.peak
+    }
+
+    /// The largest opacity change between neighbouring samples: (change, t), the first of equals.
+    pub fn gradient(&self) -> Option<(f32, f32)> {
+        self.gradient
+    }
+
+    /// Where the accumulated opacity first reached the threshold.
+    pub fn crossed(&self) -> Option<f32> {
+        self.crossed
+    }
+
     /// One sample at ray parameter `t`, of step-corrected opacity `alpha`, after which the ray's
     /// accumulated opacity is `acc`.
     #[inline]

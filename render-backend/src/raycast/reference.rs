@@ -13,7 +13,16 @@ use std::ops::ControlFlow;
 
 pub struct Reference<'a> {
     cut: super::layers::Cut<'a>,
+    /// The volume's geometry: its box, voxel transform and step (the whole volume's, also
+    /// when rendering a brick).
     vol: &'a Volume,
+    /// What samples read: `vol`, or a brick of it (see [`Self::brick`]).
+    data: &'a Volume,
+    /// A brick's held box starts at this voxel of the whole volume.
+    origin: [f32; 3],
+    /// A brick renders only the samples in its owned box: [lo − ½, hi − ½) per axis in the whole
+    /// volume's continuous voxel coordinates.
+    owned: Option<[[f32; 2]; 3]>,
     lut: &'a Lut,
     s: &'a RenderSettings,
     dt: f32,
@@ -31,7 +40,25 @@ impl<'a> Reference<'a> {
             (e.z / vol.dims[2] as f64) as f32,
         );
         let cut = super::layers::Cut::PerRay;
-        Self { cut, vol, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
+        let (data, origin, owned) = (vol, [0.0; 3], None);
+        Self { cut, vol, data, origin, owned, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
+    }
+
+    /// Renders brick `owned` of `geometry` for sort-last compositing ([`crate::sortlast`]):
+    /// `data` holds the voxels of `held` (the owned box and its ghost layer), with the whole
+    /// volume's value range. Samples stay on the whole volume's grid, so the bricks' samples
+    /// are exactly the whole ray's.
+    pub fn brick(
+        geometry: &'a Volume,
+        data: &'a Volume,
+        owned: &crate::bricks::Region,
+        held: &crate::bricks::Region,
+        lut: &'a Lut,
+        s: &'a RenderSettings,
+    ) -> Self {
+        let origin = std::array::from_fn(|a| held[a].start as f32);
+        let owned = std::array::from_fn(|a| [owned[a].start as f32 - 0.5, owned[a].end as f32 - 0.5]);
+        Self { data, origin, owned: Some(owned), ..Self::new(geometry, lut, s) }
     }
 
     /// Cuts layered frames' rays this way (per ray by default).
@@ -45,11 +72,19 @@ impl<'a> Reference<'a> {
     }
 
     fn sample(&self, p: Vec3) -> f32 {
-        let v = self.vol.to_voxel(p.to_array(), &self.to_voxel);
+        let g = self.vol.to_voxel(p.to_array(), &self.to_voxel);
+        let v = std::array::from_fn(|a| g[a] - self.origin[a]);
         match self.s.interp {
-            Interp::Nearest => self.vol.sample_nearest(v),
-            Interp::Trilinear => self.vol.sample_trilinear(v),
+            Interp::Nearest => self.data.sample_nearest(v),
+            Interp::Trilinear => self.data.sample_trilinear(v),
         }
+    }
+
+    /// Whether a brick owns the sample at `p` (always without a brick).
+    fn owns(&self, p: Vec3) -> bool {
+        let Some(b) = &self.owned else { return true };
+        let g = self.vol.to_voxel(p.to_array(), &self.to_voxel);
+        (0..3).all(|a| g[a] >= b[a][0] && g[a] < b[a][1])
     }
 
     /// The unit normal (minus the gradient, from central differences) turned toward the eye,
@@ -215,6 +250,75 @@ impl<'a> Reference<'a> {
             }
         };
         RayResult { rgba: acc, hit: true, depth_t, samples, normal, segments }
+    }
+
+    /// One ray's part in this brick ([`Self::brick`]), composited on from accumulated opacity
+    /// `a_in` (what the bricks in front gathered). `terminate`: stop where the accumulated
+    /// opacity reaches early termination, as the whole ray does; `target`: note where it
+    /// first reaches that opacity. Front to back, sampled (not pre-integrated), one layer.
+    pub fn trace_partial(
+        &self,
+        o: DVec3,
+        d: DVec3,
+        a_in: f32,
+        terminate: bool,
+        target: Option<f32>,
+    ) -> crate::sortlast::Partial {
+        use crate::sortlast::Partial;
+        let Some((t0, t1)) = intersect_box(o, d, self.vol.box_min(), self.vol.box_max()) else {
+            return Partial::default();
+        };
+        let (o, d, t0, t1) = (o.as_vec3(), d.as_vec3(), t0 as f32, t1 as f32);
+        let s = self.s;
+        let mut acc = [0f32, 0.0, 0.0, a_in];
+        let mut normal = Vec3::ZERO;
+        let mut tracker: Option<DepthTracker> = None;
+        let (mut k, mut samples, mut crossed, mut terminated) = (0u32, 0u32, None, false);
+        self.march(o, d, t0, t1, |t, p| {
+            k += 1;
+            if !self.owns(p) {
+                // The brick is convex: once left, never entered again.
+                return if tracker.is_some() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) };
+            }
+            let tr = tracker.get_or_insert_with(|| {
+                // The sample before (one step back, inside the ghost layer) on the whole ray's
+                // grid, computed as `march` computes it.
+                let prev = (k >= 2).then(|| t0 + ((k - 2) as f32 + 0.5) * self.dt);
+                let prev_alpha = prev.map_or(0.0, |tp| self.lut.lookup(self.sample(o + d * tp))[3]);
+                DepthTracker::after(s.threshold, prev_alpha)
+            });
+            samples += 1;
+            let (c, n) = self.classify(self.lut.lookup(self.sample(p)), p, d);
+            let a = c[3];
+            let w = (1.0 - acc[3]) * a;
+            for i in 0..3 {
+                acc[i] += w * c[i];
+            }
+            normal += w * n.unwrap_or(Vec3::ZERO);
+            acc[3] += w;
+            tr.push(t, a, acc[3]);
+            if crossed.is_none() && target.is_some_and(|g| acc[3] >= g) {
+                crossed = Some(t);
+            }
+            if terminate && acc[3] >= s.early_termination {
+                terminated = true;
+                return ControlFlow::Break(());
+            }
+            ControlFlow::Continue(())
+        });
+        let tr = tracker.unwrap_or_else(|| DepthTracker::new(s.threshold));
+        Partial {
+            hit: true,
+            rgba: acc,
+            normal: normal.to_array(),
+            entry: tr.entry(),
+            exit: tr.exit(),
+            peak: tr.peak(),
+            gradient: tr.gradient(),
+            crossed,
+            terminated,
+            samples,
+        }
     }
 
     fn trace_mip(&self, o: Vec3, d: Vec3, t0: f32, t1: f32) -> RayResult {

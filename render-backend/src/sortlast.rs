@@ -1,0 +1,180 @@
+//! Sort-last compositing (thesis 3.2.7, 5.2): each brick of a [`KdTree`] renders its part of
+//! every ray, and the parts are composited in visibility order into the frame one node would
+//! render. This module holds the compositing rules and an in-process renderer over bricks; the
+//! ranks of an MPI job exchange the same [`Partial`]s.
+//!
+//! The rules, per pixel, bricks front to back (A: the opacity gathered in front):
+//! - color and normal: `over`, each brick's part scaled by (1 − A);
+//! - early termination: the brick in which A reaches it is asked again, from its A, to stop
+//!   there; the bricks behind it are dropped;
+//! - entry: the first brick's entry, its opacity A + (1 − A)·a_entry;
+//! - exit: the last brick's exit;
+//! - midpoint: halfway between those two;
+//! - peak and gradient: the largest over the bricks, the front one of equals (a brick's first
+//!   gradient is against the sample before it, read from its ghost layer);
+//! - threshold, relative threshold and entry/exit mean: the target opacity comes from the
+//!   totals (the level, r · A_total, or the mean of the entry's and the total), the brick
+//!   whose part crosses it is asked for the crossing from its A, and exit stands in where
+//!   nothing crosses.
+//!
+//! So the samples composited are the whole ray's, in its order; only the order of float
+//! operations differs (products of brick opacities against one running sum).
+
+use crate::bricks::KdTree;
+use crate::raycast::{render_rays, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
+use glam::DVec3;
+use reprojection::{Camera, DepthHeuristic};
+
+/// One ray's part in one brick.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Partial {
+    /// The ray meets the volume's box.
+    pub hit: bool,
+    /// Premultiplied color added, and the opacity gathered after the brick (from the opacity
+    /// the brick was asked to start from).
+    pub rgba: [f32; 4],
+    pub normal: [f32; 3],
+    /// (t, opacity after) of the first non-transparent sample.
+    pub entry: Option<(f32, f32)>,
+    pub exit: Option<f32>,
+    /// (opacity, t).
+    pub peak: Option<(f32, f32)>,
+    /// (opacity change, t).
+    pub gradient: Option<(f32, f32)>,
+    /// Where the gathered opacity first reached the target asked for.
+    pub crossed: Option<f32>,
+    /// It stopped at early termination.
+    pub terminated: bool,
+    pub samples: u32,
+}
+
+/// Composites one ray's parts. `order`: brick indices front to back; `parts[i]`: brick i's
+/// part started from 0; `ask(i, a, target)`: brick i's part again, started from `a`, stopping
+/// at early termination, noting where `target` is reached.
+pub fn composite(
+    order: &[usize],
+    parts: &[Partial],
+    s: &RenderSettings,
+    ask: impl Fn(usize, f32, Option<f32>) -> Partial,
+) -> RayResult {
+    let hit = parts.iter().any(|p| p.hit);
+    if !hit {
+        return RayResult::MISS;
+    }
+    // (brick, opacity in front, its part in whole-ray terms)
+    let mut used: Vec<(usize, f32, Partial)> = Vec::with_capacity(order.len());
+    let mut a = 0f32;
+    let mut samples = 0;
+    for &i in order {
+        let p = parts[i];
+        samples += p.samples;
+        if p.samples == 0 {
+            continue;
+        }
+        if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+            let q = ask(i, a, None);
+            samples += q.samples;
+            used.push((i, a, q));
+            a = q.rgba[3];
+            break;
+        }
+        let scale = 1.0 - a;
+        let q = Partial {
+            rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
+            normal: p.normal.map(|n| n * scale),
+            entry: p.entry.map(|(t, e)| (t, a + scale * e)),
+            ..p
+        };
+        used.push((i, a, q));
+        a = q.rgba[3];
+    }
+    let mut rgba = [0f32, 0.0, 0.0, a];
+    let mut normal = [0f32; 3];
+    let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
+    for (_, _, q) in &used {
+        for k in 0..3 {
+            rgba[k] += q.rgba[k];
+            normal[k] += q.normal[k];
+        }
+        entry = entry.or(q.entry);
+        exit = q.exit.or(exit);
+        if let Some(p) = q.peak.filter(|p| peak.is_none_or(|b| p.0 > b.0)) {
+            peak = Some(p);
+        }
+        if let Some(g) = q.gradient.filter(|g| gradient.is_none_or(|b| g.0 > b.0)) {
+            gradient = Some(g);
+        }
+    }
+    let entry_t = entry.map(|e| e.0);
+    // The brick whose part reaches `target`, asked where.
+    let cross = |target: f32| -> Option<f32> {
+        let &(i, before, _) = used.iter().find(|(_, before, q)| *before < target && q.rgba[3] >= target)?;
+        ask(i, before, Some(target)).crossed
+    };
+    let depth_t = if a < HOLE_ALPHA {
+        None
+    } else {
+        match s.heuristic {
+            DepthHeuristic::Entry => entry_t,
+            DepthHeuristic::Exit => exit,
+            DepthHeuristic::Midpoint => entry_t.zip(exit).map(|(e, x)| (e + x) * 0.5),
+            DepthHeuristic::Peak => peak.map(|p| p.1),
+            DepthHeuristic::Gradient => gradient.map(|g| g.1),
+            DepthHeuristic::Threshold => cross(s.threshold).or(exit),
+            DepthHeuristic::RelativeThreshold => cross(s.relative_threshold * a).or(exit),
+            DepthHeuristic::EntryExitMean => cross((entry.map_or(0.0, |e| e.1) + a) * 0.5).or(exit),
+        }
+    };
+    RayResult { rgba, hit, depth_t, samples, normal, segments: Default::default() }
+}
+
+/// Why a frame cannot be rendered over bricks.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum SortLastError {
+    #[error("sort-last compositing takes front-to-back sampled rays: {0}")]
+    Settings(&'static str),
+}
+
+/// Checks that `s` composites over bricks: front to back, sampled (not pre-integrated), one
+/// layer, and a step of at most one voxel (the sample before a brick lies in its ghost layer).
+pub fn check_settings(s: &RenderSettings) -> Result<(), SortLastError> {
+    use crate::raycast::Compositing;
+    if s.compositing != Compositing::FrontToBack {
+        return Err(SortLastError::Settings("not MIP"));
+    }
+    if s.preintegrated {
+        return Err(SortLastError::Settings("not pre-integrated"));
+    }
+    if s.layers.max() > 1 {
+        return Err(SortLastError::Settings("one layer"));
+    }
+    if s.step_voxels > 1.0 {
+        return Err(SortLastError::Settings("a step of at most one voxel"));
+    }
+    Ok(())
+}
+
+/// Renders `camera`'s frame over `bricks` (one reference caster per brick, in `tree`'s brick
+/// order) and composites it, in process: the frame one node renders with the same settings.
+pub fn render(
+    geometry: &crate::volume::Volume,
+    tree: &KdTree,
+    bricks: &[Reference<'_>],
+    s: &RenderSettings,
+    camera: &Camera,
+) -> Result<RenderOutput, SortLastError> {
+    check_settings(s)?;
+    let order = tree.front_to_back(eye_voxel(geometry, camera));
+    let deferred = s.shading.filter(|_| s.deferred());
+    Ok(render_rays(geometry, camera, s.depth_precision, deferred, 1, |o, d| {
+        let parts: Vec<Partial> = bricks.iter().map(|b| b.trace_partial(o, d, 0.0, false, None)).collect();
+        composite(&order, &parts, s, |i, a, target| bricks[i].trace_partial(o, d, a, true, target))
+    }))
+}
+
+/// The eye in the volume's continuous voxel coordinates (where the k-d tree's planes are).
+pub fn eye_voxel(geometry: &crate::volume::Volume, camera: &Camera) -> [f64; 3] {
+    let eye = camera.view.inverse().transform_point3(DVec3::ZERO);
+    let (scale, offset) = geometry.voxel_transform();
+    std::array::from_fn(|a| eye[a] * scale[a] as f64 + offset[a] as f64)
+}

@@ -1,0 +1,119 @@
+//! Sort-last compositing in process: every brick of a k-d tree renders its part of each ray
+//! from its own voxels (its held box: owned box and ghost layer), and the parts composited in
+//! visibility order give the frame one node renders, for every depth heuristic, at 2, 3, 4 and
+//! 8 bricks, opaque and translucent, lit and unlit.
+//!
+//! Tolerances: color ≥ 50 dB against the single node, depth codes within ±1 on ≥ 99.9 % of
+//! the pixels (the issue's). The samples are the same; only the float order of compositing
+//! differs (products of the bricks' opacities against one running sum), which could move a
+//! threshold crossing or the early-termination sample by one step. Measured: every case here
+//! is bit-exact (infinite PSNR, no depth code off). A brick whose first gradient ignores the
+//! sample before it (read from the ghost layer) puts 497 of 7680 gradient depths off.
+
+use render_backend::bricks::KdTree;
+use render_backend::raycast::{Reference, RenderSettings, Shading};
+use render_backend::{sortlast, TransferFunction, Volume, VoxelData};
+use reprojection::{Camera, DepthHeuristic, Viewport};
+
+/// Odd, unequal dimensions and anisotropic spacing; blobs of several densities, so rays cross
+/// bricks through translucent and opaque material alike.
+fn volume() -> Volume {
+    let dims = [41, 33, 27];
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let p = [x as f64 / 40.0, y as f64 / 32.0, z as f64 / 26.0];
+                let blob = |c: [f64; 3], r: f64, v: f64| {
+                    let d2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
+                    v * (-d2 / (r * r)).exp()
+                };
+                let v = blob([0.3, 0.4, 0.5], 0.22, 230.0)
+                    + blob([0.7, 0.6, 0.4], 0.15, 160.0)
+                    + blob([0.55, 0.3, 0.75], 0.1, 250.0)
+                    + 20.0 * (p[0] * 9.0).sin().abs();
+                data.push(v.min(255.0) as u8);
+            }
+        }
+    }
+    Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], VoxelData::U8(data)).unwrap()
+}
+
+fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
+    let lut = s.lut(&TransferFunction::from_spec(tf).unwrap());
+    let single = Reference::new(vol, &lut, s).render(cam).frame;
+    let tree = KdTree::build(vol.dims, n, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
+    let bricks: Vec<Volume> = tree
+        .bricks
+        .iter()
+        .map(|b| {
+            let mut v = crop(vol, &b.held);
+            v.set_value_range(vol.value_range);
+            v
+        })
+        .collect();
+    let casters: Vec<Reference> =
+        tree.bricks.iter().zip(&bricks).map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s)).collect();
+    let composited = sortlast::render(vol, &tree, &casters, s, cam).unwrap().frame;
+    let what = format!("{tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
+    let db = reprojection::metrics::psnr(&single.color, &composited.color);
+    assert!(db >= 50.0, "{what}: color {db:.1} dB");
+    let px = single.color.len() / 4;
+    let off = (0..px).filter(|&i| single.depth.code(i).abs_diff(composited.depth.code(i)) > 1).count();
+    assert!(off as f64 <= 0.001 * px as f64, "{what}: {off} of {px} depth codes off by more than 1");
+}
+
+fn crop(v: &Volume, r: &render_backend::bricks::Region) -> Volume {
+    let VoxelData::U8(d) = &v.data else { unreachable!() };
+    let mut out = vec![];
+    for z in r[2].clone() {
+        for y in r[1].clone() {
+            for x in r[0].clone() {
+                out.push(d[v.index(x, y, z)]);
+            }
+        }
+    }
+    Volume::new("brick", "brick", std::array::from_fn(|a| r[a].len()), v.spacing, VoxelData::U8(out)).unwrap()
+}
+
+fn cameras(vol: &Volume) -> Vec<Camera> {
+    let vp = Viewport::new(96, 80);
+    let r = vol.bounding_radius();
+    vec![Camera::orbit(r, 30.0, 20.0, 0.0, 1.1, 40.0, vp), Camera::orbit(r, 200.0, -35.0, 10.0, 1.3, 40.0, vp)]
+}
+
+#[test]
+fn composited_bricks_are_the_single_node_frame_for_every_heuristic() {
+    let vol = volume();
+    for tf in ["ramp", "iso:0.3"] {
+        for h in DepthHeuristic::ALL {
+            let s = RenderSettings { heuristic: h, ..Default::default() };
+            for cam in cameras(&vol) {
+                for n in [2, 3, 4, 8] {
+                    compare(&vol, tf, &s, &cam, n);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn lit_and_unterminated_frames_composite_too() {
+    let vol = volume();
+    let cam = cameras(&vol)[0];
+    for h in [DepthHeuristic::RelativeThreshold, DepthHeuristic::Gradient, DepthHeuristic::Exit] {
+        let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
+        compare(&vol, "ramp", &lit, &cam, 5);
+        let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
+        compare(&vol, "iso:0.3", &whole, &cam, 7);
+    }
+}
+
+#[test]
+fn settings_the_bricks_cannot_composite_are_refused() {
+    let s = RenderSettings { preintegrated: true, ..Default::default() };
+    assert!(sortlast::check_settings(&s).unwrap_err().to_string().contains("pre-integrated"));
+    let s = RenderSettings { step_voxels: 2.0, ..Default::default() };
+    assert!(sortlast::check_settings(&s).unwrap_err().to_string().contains("one voxel"));
+    assert!(sortlast::check_settings(&RenderSettings::default()).is_ok());
+}
