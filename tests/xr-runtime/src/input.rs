@@ -30,52 +30,36 @@ const KNOWN: [&str; 5] = [
     "/interaction_profiles/microsoft/motion_controller",
 ];
 
-/// A profile's input and output paths below `/user/hand/{left,right}` (the components both
-/// hands have, plus each hand's own buttons).
-fn components(profile: &str, right: bool) -> &'static [&'static str] {
-    match (profile, right) {
-        (SIMPLE, _) => {
-            &["input/select/click", "input/menu/click", "input/grip/pose", "input/aim/pose", "output/haptic"]
+/// The Touch controller's components on both hands.
+const TOUCH_BOTH: &[&str] = &[
+    "input/squeeze/value",
+    "input/trigger/value",
+    "input/trigger/touch",
+    "input/thumbstick",
+    "input/thumbstick/x",
+    "input/thumbstick/y",
+    "input/thumbstick/click",
+    "input/thumbstick/touch",
+    "input/thumbrest/touch",
+    "input/grip/pose",
+    "input/aim/pose",
+    "output/haptic",
+];
+
+/// Whether `c` (below `/user/hand/{left,right}`) is a component of `profile` on that hand.
+fn has_component(profile: &str, right: bool, c: &str) -> bool {
+    match profile {
+        SIMPLE => ["input/select/click", "input/menu/click", "input/grip/pose", "input/aim/pose", "output/haptic"]
+            .contains(&c),
+        TOUCH => {
+            let own: &[&str] = if right {
+                &["input/a/click", "input/a/touch", "input/b/click", "input/b/touch", "input/system/click"]
+            } else {
+                &["input/x/click", "input/x/touch", "input/y/click", "input/y/touch", "input/menu/click"]
+            };
+            TOUCH_BOTH.contains(&c) || own.contains(&c)
         }
-        (TOUCH, false) => &[
-            "input/x/click",
-            "input/x/touch",
-            "input/y/click",
-            "input/y/touch",
-            "input/menu/click",
-            "input/squeeze/value",
-            "input/trigger/value",
-            "input/trigger/touch",
-            "input/thumbstick",
-            "input/thumbstick/x",
-            "input/thumbstick/y",
-            "input/thumbstick/click",
-            "input/thumbstick/touch",
-            "input/thumbrest/touch",
-            "input/grip/pose",
-            "input/aim/pose",
-            "output/haptic",
-        ],
-        (TOUCH, true) => &[
-            "input/a/click",
-            "input/a/touch",
-            "input/b/click",
-            "input/b/touch",
-            "input/system/click",
-            "input/squeeze/value",
-            "input/trigger/value",
-            "input/trigger/touch",
-            "input/thumbstick",
-            "input/thumbstick/x",
-            "input/thumbstick/y",
-            "input/thumbstick/click",
-            "input/thumbstick/touch",
-            "input/thumbrest/touch",
-            "input/grip/pose",
-            "input/aim/pose",
-            "output/haptic",
-        ],
-        _ => &[],
+        _ => false,
     }
 }
 
@@ -352,7 +336,7 @@ pub unsafe extern "system" fn suggest_bindings(
             let ok = HANDS.iter().enumerate().any(|(r, h)| {
                 path.strip_prefix(h)
                     .and_then(|c| c.strip_prefix('/'))
-                    .is_some_and(|c| !known || components(&profile, r == 1).contains(&c))
+                    .is_some_and(|c| !known || has_component(&profile, r == 1, c))
             });
             if !ok {
                 st.fail(format!("binding {path} is not a path of {profile}"));
@@ -430,24 +414,34 @@ fn state_of(
     Ok((cur, (f0, v0), now))
 }
 
-pub unsafe extern "system" fn get_boolean(
-    _s: xr::Session,
+/// Checks `info` against `ty`, then lets `write` fill the caller's state struct from the value
+/// at this sync and the last one.
+unsafe fn get_state<S>(
     info: *const xr::ActionStateGetInfo,
-    out: *mut xr::ActionStateBoolean,
+    ty: xr::ActionType,
+    out: *mut S,
+    write: impl FnOnce(&mut S, (f32, [f32; 2], bool), (f32, [f32; 2]), xr::Time),
 ) -> xr::Result {
-    with(|st| match state_of(st, &*info, xr::ActionType::BOOLEAN_INPUT) {
-        Ok(((f, _, active), (f0, _), t)) => {
-            let (b, b0) = (f > 0.5, f0 > 0.5);
-            let o = &mut *out;
-            o.current_state = b.into();
-            o.changed_since_last_sync = (b != b0).into();
-            o.last_change_time = xr::Time::from_nanos(t);
-            o.is_active = active.into();
+    with(|st| match state_of(st, &*info, ty) {
+        Ok((cur, prev, t)) => {
+            write(&mut *out, cur, prev, xr::Time::from_nanos(t));
             xr::Result::SUCCESS
         }
         Err(e) => e,
     })
     .unwrap_or(xr::Result::ERROR_HANDLE_INVALID)
+}
+
+pub unsafe extern "system" fn get_boolean(
+    _s: xr::Session,
+    info: *const xr::ActionStateGetInfo,
+    out: *mut xr::ActionStateBoolean,
+) -> xr::Result {
+    get_state(info, xr::ActionType::BOOLEAN_INPUT, out, |o, (f, _, active), (f0, _), t| {
+        let (b, b0) = (f > 0.5, f0 > 0.5);
+        (o.current_state, o.changed_since_last_sync) = (b.into(), (b != b0).into());
+        (o.last_change_time, o.is_active) = (t, active.into());
+    })
 }
 
 pub unsafe extern "system" fn get_float(
@@ -455,18 +449,10 @@ pub unsafe extern "system" fn get_float(
     info: *const xr::ActionStateGetInfo,
     out: *mut xr::ActionStateFloat,
 ) -> xr::Result {
-    with(|st| match state_of(st, &*info, xr::ActionType::FLOAT_INPUT) {
-        Ok(((f, _, active), (f0, _), t)) => {
-            let o = &mut *out;
-            o.current_state = f;
-            o.changed_since_last_sync = (f != f0).into();
-            o.last_change_time = xr::Time::from_nanos(t);
-            o.is_active = active.into();
-            xr::Result::SUCCESS
-        }
-        Err(e) => e,
+    get_state(info, xr::ActionType::FLOAT_INPUT, out, |o, (f, _, active), (f0, _), t| {
+        (o.current_state, o.changed_since_last_sync) = (f, (f != f0).into());
+        (o.last_change_time, o.is_active) = (t, active.into());
     })
-    .unwrap_or(xr::Result::ERROR_HANDLE_INVALID)
 }
 
 pub unsafe extern "system" fn get_vector2f(
@@ -474,18 +460,11 @@ pub unsafe extern "system" fn get_vector2f(
     info: *const xr::ActionStateGetInfo,
     out: *mut xr::ActionStateVector2f,
 ) -> xr::Result {
-    with(|st| match state_of(st, &*info, xr::ActionType::VECTOR2F_INPUT) {
-        Ok(((_, v, active), (_, v0), t)) => {
-            let o = &mut *out;
-            o.current_state = xr::Vector2f { x: v[0], y: v[1] };
-            o.changed_since_last_sync = (v != v0).into();
-            o.last_change_time = xr::Time::from_nanos(t);
-            o.is_active = active.into();
-            xr::Result::SUCCESS
-        }
-        Err(e) => e,
+    get_state(info, xr::ActionType::VECTOR2F_INPUT, out, |o, (_, v, active), (_, v0), t| {
+        o.current_state = xr::Vector2f { x: v[0], y: v[1] };
+        o.changed_since_last_sync = (v != v0).into();
+        (o.last_change_time, o.is_active) = (t, active.into());
     })
-    .unwrap_or(xr::Result::ERROR_HANDLE_INVALID)
 }
 
 pub unsafe extern "system" fn get_pose(
@@ -493,14 +472,7 @@ pub unsafe extern "system" fn get_pose(
     info: *const xr::ActionStateGetInfo,
     out: *mut xr::ActionStatePose,
 ) -> xr::Result {
-    with(|st| match state_of(st, &*info, xr::ActionType::POSE_INPUT) {
-        Ok(((_, _, active), ..)) => {
-            (*out).is_active = active.into();
-            xr::Result::SUCCESS
-        }
-        Err(e) => e,
-    })
-    .unwrap_or(xr::Result::ERROR_HANDLE_INVALID)
+    get_state(info, xr::ActionType::POSE_INPUT, out, |o, (_, _, active), _, _| o.is_active = active.into())
 }
 
 pub unsafe extern "system" fn create_action_space(
