@@ -21,7 +21,7 @@
 //! operations differs (products of brick opacities against one running sum).
 
 use crate::bricks::KdTree;
-use crate::raycast::{render_rays, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
+use crate::raycast::{render_pixels, render_rays, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
 use glam::DVec3;
 use reprojection::{Camera, DepthHeuristic};
 
@@ -177,4 +177,142 @@ pub fn eye_voxel(geometry: &crate::volume::Volume, camera: &Camera) -> [f64; 3] 
     let eye = camera.view.inverse().transform_point3(DVec3::ZERO);
     let (scale, offset) = geometry.voxel_transform();
     std::array::from_fn(|a| eye[a] * scale[a] as f64 + offset[a] as f64)
+}
+
+/// Floats per [`Partial`] on the wire.
+pub const PARTIAL_FLOATS: usize = 18;
+
+impl Partial {
+    /// Flat floats for an MPI buffer (NaN for an absent value).
+    pub fn encode(&self, out: &mut Vec<f32>) {
+        let o = |v: Option<f32>| v.unwrap_or(f32::NAN);
+        let (e, p, g) = (self.entry, self.peak, self.gradient);
+        out.extend_from_slice(&[
+            self.hit as u8 as f32,
+            self.rgba[0],
+            self.rgba[1],
+            self.rgba[2],
+            self.rgba[3],
+            self.normal[0],
+            self.normal[1],
+            self.normal[2],
+            o(e.map(|e| e.0)),
+            o(e.map(|e| e.1)),
+            o(self.exit),
+            o(p.map(|p| p.0)),
+            o(p.map(|p| p.1)),
+            o(g.map(|g| g.0)),
+            o(g.map(|g| g.1)),
+            o(self.crossed),
+            self.terminated as u8 as f32,
+            self.samples as f32,
+        ]);
+    }
+
+    pub fn decode(f: &[f32]) -> Self {
+        let o = |v: f32| (!v.is_nan()).then_some(v);
+        let two = |a: f32, b: f32| o(a).zip(o(b));
+        Self {
+            hit: f[0] > 0.5,
+            rgba: [f[1], f[2], f[3], f[4]],
+            normal: [f[5], f[6], f[7]],
+            entry: two(f[8], f[9]),
+            exit: o(f[10]),
+            peak: two(f[11], f[12]),
+            gradient: two(f[13], f[14]),
+            crossed: o(f[15]),
+            terminated: f[16] > 0.5,
+            samples: f[17] as u32,
+        }
+    }
+}
+
+/// A brick's part of every pixel's ray (row-major), started from nothing.
+pub fn partials(caster: &Reference<'_>, camera: &Camera) -> Vec<Partial> {
+    use rayon::prelude::*;
+    let ray = crate::raycast::pixel_rays(camera);
+    (0..(camera.viewport.width() * camera.viewport.height()) as usize)
+        .into_par_iter()
+        .map(|i| {
+            let (o, d) = ray(i);
+            caster.trace_partial(o, d, 0.0, false, None)
+        })
+        .collect()
+}
+
+/// A brick asked again: (pixel, opacity in front, target opacity or NaN).
+pub type Ask = (u32, f32, f32);
+
+/// Bricks' answers to asks, by brick and ask.
+#[derive(Default)]
+pub struct Answers(std::collections::HashMap<(usize, u32, u32, u32), Partial>);
+
+impl Answers {
+    fn key(b: usize, (i, a, t): Ask) -> (usize, u32, u32, u32) {
+        (b, i, a.to_bits(), t.to_bits())
+    }
+
+    /// Takes brick `b`'s answers to `asked`, in order.
+    pub fn insert(&mut self, b: usize, asked: &[Ask], answers: &[Partial]) {
+        for (q, a) in asked.iter().zip(answers) {
+            self.0.insert(Self::key(b, *q), *a);
+        }
+    }
+
+    fn get(&self, b: usize, q: Ask) -> Option<Partial> {
+        self.0.get(&Self::key(b, q)).copied()
+    }
+}
+
+/// The asks each brick must still answer before the frame whose parts are
+/// `parts[brick][pixel]` can be composited: empty when none. The asks for a threshold come
+/// once early termination's are answered, so a frame takes at most two rounds.
+pub fn missing(order: &[usize], parts: &[Vec<Partial>], s: &RenderSettings, answers: &Answers) -> Vec<Vec<Ask>> {
+    let mut asked = vec![Vec::new(); parts.len()];
+    let pixels = parts.first().map_or(0, |p| p.len());
+    for i in 0..pixels {
+        let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
+        let new = std::cell::RefCell::new(vec![]);
+        composite(order, &ray, s, |b, a, target| {
+            let q = (i as u32, a, target.unwrap_or(f32::NAN));
+            answers.get(b, q).unwrap_or_else(|| {
+                new.borrow_mut().push((b, q));
+                Partial::default()
+            })
+        });
+        for (b, q) in new.into_inner() {
+            asked[b].push(q);
+        }
+    }
+    asked
+}
+
+/// Answers `asked` for one brick.
+pub fn answer(caster: &Reference<'_>, camera: &Camera, asked: &[Ask]) -> Vec<Partial> {
+    let ray = crate::raycast::pixel_rays(camera);
+    asked
+        .iter()
+        .map(|&(i, a, t)| {
+            let (o, d) = ray(i as usize);
+            caster.trace_partial(o, d, a, true, (!t.is_nan()).then_some(t))
+        })
+        .collect()
+}
+
+/// The frame from every brick's parts, once [`missing`] asks nothing more of `answers`.
+pub fn composite_frame(
+    geometry: &crate::volume::Volume,
+    camera: &Camera,
+    s: &RenderSettings,
+    order: &[usize],
+    parts: &[Vec<Partial>],
+    answers: &Answers,
+) -> RenderOutput {
+    let deferred = s.shading.filter(|_| s.deferred());
+    render_pixels(geometry, camera, s.depth_precision, deferred, 1, |i, _, _| {
+        let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
+        composite(order, &ray, s, |b, a, target| {
+            answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default()
+        })
+    })
 }

@@ -126,6 +126,17 @@ pub struct Volume {
 }
 
 impl Volume {
+    /// A volume's geometry without its voxels (box, voxel transform, step), for a rank that
+    /// holds one brick ([`crate::raycast::Reference::brick`] samples the brick, never this).
+    /// Sampling it panics.
+    pub fn geometry_only(dims: [usize; 3], spacing: [f64; 3]) -> Result<Self, VolumeError> {
+        let one = Self::new("geometry", "geometry", [1, 1, 1], spacing, VoxelData::U8(vec![0]))?;
+        if dims.contains(&0) {
+            return Err(VolumeError::Header { path: "geometry".into(), msg: format!("dims {dims:?}") });
+        }
+        Ok(Self { dims, data: VoxelData::U8(vec![]), ..one })
+    }
+
     /// Makes a volume; `path` names the source in errors. Integer volumes map their full type
     /// range (u8) or their data range (u16) to [0, 1]; float volumes their data range, after
     /// rejecting NaN and inf.

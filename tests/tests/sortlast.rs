@@ -117,3 +117,61 @@ fn settings_the_bricks_cannot_composite_are_refused() {
     assert!(sortlast::check_settings(&s).unwrap_err().to_string().contains("one voxel"));
     assert!(sortlast::check_settings(&RenderSettings::default()).is_ok());
 }
+
+/// The protocol ranks follow, in one process: each brick renders its parts of the whole image
+/// (sent as floats), the root asks what compositing needs in at most two rounds, and composites
+/// over a geometry that holds no voxels. The frame is the single node's.
+#[test]
+fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
+    let vol = volume();
+    let cam = cameras(&vol)[1];
+    let geometry = Volume::geometry_only(vol.dims, vol.spacing).unwrap();
+    for h in [DepthHeuristic::EntryExitMean, DepthHeuristic::Threshold, DepthHeuristic::Midpoint] {
+        let s = RenderSettings { heuristic: h, ..Default::default() };
+        let lut = s.lut(&TransferFunction::from_spec("iso:0.3").unwrap());
+        let tree = KdTree::build(vol.dims, 3, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
+        let data: Vec<Volume> = tree
+            .bricks
+            .iter()
+            .map(|b| {
+                let mut v = crop(&vol, &b.held);
+                v.set_value_range(vol.value_range);
+                v
+            })
+            .collect();
+        let casters: Vec<Reference> = tree
+            .bricks
+            .iter()
+            .zip(&data)
+            .map(|(b, v)| Reference::brick(&geometry, v, &b.owned, &b.held, &lut, &s))
+            .collect();
+        let parts: Vec<Vec<sortlast::Partial>> = casters
+            .iter()
+            .map(|c| {
+                let mut wire = vec![];
+                sortlast::partials(c, &cam).iter().for_each(|p| p.encode(&mut wire));
+                wire.chunks_exact(sortlast::PARTIAL_FLOATS).map(sortlast::Partial::decode).collect()
+            })
+            .collect();
+        let order = tree.front_to_back(sortlast::eye_voxel(&geometry, &cam));
+        let mut answers = sortlast::Answers::default();
+        let mut rounds = 0;
+        loop {
+            let asked = sortlast::missing(&order, &parts, &s, &answers);
+            if asked.iter().all(|q| q.is_empty()) {
+                break;
+            }
+            rounds += 1;
+            assert!(rounds <= 2, "{h:?}: more than two rounds of asks");
+            for (b, q) in asked.iter().enumerate() {
+                answers.insert(b, q, &sortlast::answer(&casters[b], &cam, q));
+            }
+        }
+        assert!(rounds >= 1, "{h:?}: an opaque TF terminates rays early, so something is asked");
+        let got = sortlast::composite_frame(&geometry, &cam, &s, &order, &parts, &answers).frame;
+        let want = Reference::new(&vol, &lut, &s).render(&cam).frame;
+        assert!(got.color == want.color, "{h:?}: color");
+        let px = want.color.len() / 4;
+        assert!((0..px).all(|i| got.depth.code(i) == want.depth.code(i)), "{h:?}: depth");
+    }
+}

@@ -288,6 +288,26 @@ pub fn render_rays(
     layers: usize,
     trace: impl Fn(DVec3, DVec3) -> RayResult + Sync,
 ) -> RenderOutput {
+    render_pixels(vol, camera, precision, deferred, layers, |_, o, d| trace(o, d))
+}
+
+/// The ray through each pixel of `camera` (row-major, row 0 on top), as the frame driver
+/// casts it.
+pub fn pixel_rays(camera: &Camera) -> impl Fn(usize) -> (DVec3, DVec3) + Sync + '_ {
+    let inv = camera.view_proj().inverse();
+    let w = camera.viewport.width() as usize;
+    move |i| camera.ray_through(&inv, camera.viewport.pixel_center((i % w) as u32, (i / w) as u32))
+}
+
+/// As [`render_rays`], the per-ray function also given the pixel's index (row-major).
+pub fn render_pixels(
+    vol: &Volume,
+    camera: &Camera,
+    precision: DepthPrecision,
+    deferred: Option<Shading>,
+    layers: usize,
+    trace: impl Fn(usize, DVec3, DVec3) -> RayResult + Sync,
+) -> RenderOutput {
     let vp = camera.view_proj();
     let inv = vp.inverse();
     let range = frame_depth_range(vol, camera);
@@ -313,7 +333,7 @@ pub fn render_rays(
             for col in 0..w {
                 let win = camera.viewport.pixel_center(col as u32, row as u32);
                 let (o, d) = camera.ray_through(&inv, win);
-                let r = trace(o, d);
+                let r = trace(row * w + col, o, d);
                 st.samples += r.samples as u64;
                 if !r.hit {
                     continue;
