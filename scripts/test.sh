@@ -15,6 +15,8 @@ packages=(
   vulkan-validationlayers      # VK_LAYER_KHRONOS_validation, for the validation tests
   libxkbcommon-x11-0 libxcursor1 libxrandr2 libxi6  # what winit opens on X11
   iproute2            # ip: multicast on loopback for the mDNS tests
+  libopenmpi-dev openmpi-bin  # Open MPI, for the sort-last test under mpirun (app/tests/mpi.rs)
+  libclang-dev        # bindgen, for the mpi crate's bindings
 )
 missing=()
 for p in "${packages[@]}"; do
@@ -54,6 +56,10 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
 cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release "$@"
+# Sort-last over MPI is a feature (a plain build needs no MPI); its test runs mpirun.
+if (($# == 0)); then
+  cargo test --release -p app --features mpi --test mpi
+fi
 
 # The fuzz targets' corpora, replayed on stable (tests/fuzz is its own workspace, for cargo fuzz).
 if (($# == 0)); then

@@ -2,6 +2,8 @@
 
 mod cmd;
 mod machine;
+#[cfg(feature = "mpi")]
+mod mpi_render;
 mod output;
 mod plot;
 mod priority;

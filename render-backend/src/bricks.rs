@@ -202,9 +202,9 @@ mod tests {
                         }
                     }
                 }
-                for a in 0..3 {
+                for (a, &d) in dims.iter().enumerate() {
                     assert_eq!(b.held[a].start, b.owned[a].start.saturating_sub(GHOST), "{n}: {b:?}");
-                    assert_eq!(b.held[a].end, (b.owned[a].end + GHOST).min(dims[a]), "{n}: {b:?}");
+                    assert_eq!(b.held[a].end, (b.owned[a].end + GHOST).min(d), "{n}: {b:?}");
                 }
             }
             assert!(

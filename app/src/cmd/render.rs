@@ -45,6 +45,16 @@ pub struct Args {
     /// Stats JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Sort-last over MPI, under `mpirun -n N`: each rank renders one brick of a k-d tree with
+    /// the reference caster, rank 0 composites and writes the outputs (a build with
+    /// `--features mpi`).
+    #[arg(long)]
+    pub mpi: bool,
+}
+
+/// The frame's camera for these arguments.
+pub fn camera(a: &Args, radius: f64) -> Camera {
+    Camera::orbit(radius, a.yaw, a.pitch, a.roll, a.distance, a.fovy, Viewport::new(a.width, a.height))
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -54,21 +64,19 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.distance > 0.0 && a.distance.is_finite()) || !(a.fovy > 1.0 && a.fovy < 179.0) {
         bail!("--distance must be positive and --fovy in (1, 179) degrees");
     }
+    if a.mpi {
+        #[cfg(feature = "mpi")]
+        return crate::mpi_render::run(&a);
+        #[cfg(not(feature = "mpi"))]
+        bail!("--mpi: this voxwarp was built without MPI (cargo build --release -p app --features mpi)");
+    }
     let kind = a.backend.kind()?;
     let mut settings = a.ray.settings()?;
     let (vol, tf) = a.scene.load()?;
     let (heuristic, heuristic_why) = a.ray.heuristic.resolve(&a.scene.tf);
     settings.heuristic = heuristic;
     let vol = std::sync::Arc::new(vol);
-    let camera = Camera::orbit(
-        vol.bounding_radius(),
-        a.yaw,
-        a.pitch,
-        a.roll,
-        a.distance,
-        a.fovy,
-        Viewport::new(a.width, a.height),
-    );
+    let camera = camera(&a, vol.bounding_radius());
     let renderer = Renderer::new(vol.clone(), &tf, settings.clone(), kind)?;
     let start = Instant::now();
     let out = with_threads(a.backend.threads, || renderer.render(&camera))??;

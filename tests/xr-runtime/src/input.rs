@@ -386,12 +386,17 @@ pub unsafe extern "system" fn sync_actions(_s: xr::Session, _info: *const xr::Ac
     .unwrap_or(xr::Result::ERROR_HANDLE_INVALID)
 }
 
+/// An action's value: the float (a boolean as 0/1), the vector, and whether a binding is live.
+type Value = (f32, [f32; 2], bool);
+/// The value at the sync before: the float and the vector.
+type Prev = (f32, [f32; 2]);
+
 /// The value at this sync and the last one, after the checks every xrGetActionState* makes.
 fn state_of(
     st: &mut State,
     info: &xr::ActionStateGetInfo,
     ty: xr::ActionType,
-) -> Result<((f32, [f32; 2], bool), (f32, [f32; 2]), i64), xr::Result> {
+) -> Result<(Value, Prev, i64), xr::Result> {
     if !st.input.attached {
         return Err(xr::Result::ERROR_ACTIONSET_NOT_ATTACHED);
     }
@@ -420,7 +425,7 @@ unsafe fn get_state<S>(
     info: *const xr::ActionStateGetInfo,
     ty: xr::ActionType,
     out: *mut S,
-    write: impl FnOnce(&mut S, (f32, [f32; 2], bool), (f32, [f32; 2]), xr::Time),
+    write: impl FnOnce(&mut S, Value, Prev, xr::Time),
 ) -> xr::Result {
     with(|st| match state_of(st, &*info, ty) {
         Ok((cur, prev, t)) => {

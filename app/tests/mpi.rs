@@ -1,0 +1,138 @@
+//! Sort-last over real MPI (`--features mpi`): `mpirun --oversubscribe --allow-run-as-root -n N
+//! voxwarp render --mpi` against the single node's `voxwarp render --backend reference`, for
+//! every depth heuristic at 2, 3, 4 and 8 ranks, from a NRRD file each rank reads its brick of.
+//!
+//! Tolerances are the issue's: color ≥ 50 dB, depth within ±1 on ≥ 99.9 % of the pixels (the
+//! depth PNG holds the codes). Measured: bit-identical.
+#![cfg(feature = "mpi")]
+
+use image::GenericImageView;
+use render_backend::{Volume, VoxelData};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true")
+}
+
+fn mpirun() -> Option<&'static str> {
+    let found = Command::new("mpirun").arg("--version").output().is_ok_and(|o| o.status.success());
+    match found {
+        true => Some("mpirun"),
+        false if ci() => panic!("CI=true but mpirun is missing: scripts/test.sh installs openmpi-bin"),
+        false => {
+            eprintln!("SKIP: mpirun is missing (apt-get install openmpi-bin libopenmpi-dev)");
+            None
+        }
+    }
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("voxwarp-mpi-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// 41×33×27, anisotropic, blobs of several densities (as tests/tests/sortlast.rs).
+fn volume() -> Volume {
+    let dims = [41, 33, 27];
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let p = [x as f64 / 40.0, y as f64 / 32.0, z as f64 / 26.0];
+                let blob = |c: [f64; 3], r: f64, v: f64| {
+                    v * (-(0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>() / (r * r)).exp()
+                };
+                let v = blob([0.3, 0.4, 0.5], 0.22, 230.0) + blob([0.7, 0.6, 0.4], 0.15, 160.0) + 20.0;
+                data.push(v.min(255.0) as u8);
+            }
+        }
+    }
+    Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], VoxelData::U8(data)).unwrap()
+}
+
+fn render(dir: &Path, name: &str, mpi: Option<usize>, args: &[&str]) -> (PathBuf, PathBuf) {
+    let (color, depth) = (dir.join(format!("{name}.png")), dir.join(format!("{name}-depth.png")));
+    let bin = env!("CARGO_BIN_EXE_voxwarp");
+    let mut cmd = match mpi {
+        Some(n) => {
+            let mut c = Command::new("mpirun");
+            c.args(["--oversubscribe", "--allow-run-as-root", "-n", &n.to_string(), bin, "render", "--mpi"]);
+            c
+        }
+        None => {
+            let mut c = Command::new(bin);
+            c.args(["render", "--backend", "reference"]);
+            c
+        }
+    };
+    let out = cmd
+        .args(["--width", "96", "--height", "80", "--yaw", "35", "--pitch", "25"])
+        .args(args)
+        .arg("--out")
+        .arg(&color)
+        .arg("--depth-out")
+        .arg(&depth)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+    (color, depth)
+}
+
+fn same(a: &(PathBuf, PathBuf), b: &(PathBuf, PathBuf), what: &str) {
+    let (ca, cb) = (image::open(&a.0).unwrap().to_rgba8(), image::open(&b.0).unwrap().to_rgba8());
+    let db = reprojection::metrics::psnr(ca.as_raw(), cb.as_raw());
+    assert!(db >= 50.0, "{what}: color {db:.1} dB");
+    let (da, dd) = (image::open(&a.1).unwrap(), image::open(&b.1).unwrap());
+    assert_eq!(da.dimensions(), dd.dimensions());
+    let (da, dd) = (da.to_luma16(), dd.to_luma16());
+    let px = da.as_raw().len();
+    // 16-bit depth PNG values; an 8-bit code step is 257 of them.
+    let step = if image::open(&a.1).unwrap().color().bits_per_pixel() > 8 { 1 } else { 257 };
+    let off = da.as_raw().iter().zip(dd.as_raw()).filter(|(x, y)| x.abs_diff(**y) > step).count();
+    assert!(off as f64 <= 0.001 * px as f64, "{what}: {off} of {px} depth values off by more than a code");
+}
+
+#[test]
+fn mpi_bricks_composite_to_the_single_node_frame() {
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("render");
+    let file = dir.join("blobs.nrrd");
+    render_backend::io::save_nrrd(&volume(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let f = file.to_str().unwrap();
+    for tf in ["ramp", "iso:0.3"] {
+        for h in ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
+        {
+            let args = ["--volume", f, "--tf", tf, "--heuristic", h];
+            let single = render(&dir, &format!("single-{h}"), None, &args);
+            for n in [2, 3, 4, 8] {
+                let what = format!("{tf}, {h}, {n} ranks");
+                same(&single, &render(&dir, &format!("mpi-{n}-{h}"), Some(n), &args), &what);
+            }
+        }
+    }
+    // A builtin is made whole on each rank; its bricks balance the transfer function.
+    let args = ["--volume", "builtin:nested-spheres:40", "--tf", "iso:0.3"];
+    same(&render(&dir, "single-b", None, &args), &render(&dir, "mpi-b", Some(3), &args), "builtin, 3 ranks");
+}
+
+#[test]
+fn settings_bricks_cannot_composite_are_refused_by_name() {
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("refused");
+    let out = Command::new("mpirun")
+        .args(["--oversubscribe", "--allow-run-as-root", "-n", "2", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
+        .args(["--volume", "builtin:sphere:16", "--preintegrated", "--out"])
+        .arg(dir.join("x.png"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not pre-integrated"), "{err}");
+}
