@@ -8,8 +8,8 @@
 //! bricks balance the transfer function's visible cells; a file's bricks balance voxels (the
 //! tree would need the whole file's macro cells first).
 //!
-//! MPI's default error handler aborts the whole job when a rank fails, so a dead rank ends
-//! the run with mpirun's message rather than a hang.
+//! A rank that fails calls MPI_Abort with its reason, which ends the job: the others may be
+//! waiting on it, and MPI_Finalize would wait for them.
 
 use crate::cmd::render::Args;
 use anyhow::{bail, Context, Result};
@@ -27,6 +27,17 @@ const ROOT: i32 = 0;
 pub fn run(a: &Args) -> Result<()> {
     let universe = mpi::initialize().context("MPI is initialized already")?;
     let world = universe.world();
+    match frame(a, &world) {
+        Ok(()) => Ok(()),
+        // The others may wait on this rank: MPI_Abort ends the job (MPI_Finalize would wait).
+        Err(e) => {
+            eprintln!("error: rank {}: {e:#}", world.rank());
+            world.abort(2)
+        }
+    }
+}
+
+fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
     let (rank, n) = (world.rank() as usize, world.size() as usize);
     let mut settings = a.ray.settings()?;
     settings.heuristic = a.ray.heuristic.resolve(&a.scene.tf).0;

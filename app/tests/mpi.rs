@@ -136,3 +136,40 @@ fn settings_bricks_cannot_composite_are_refused_by_name() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not pre-integrated"), "{err}");
 }
+
+/// A rank that fails mid-run (its brick runs past the end of a file cut short; the root's
+/// brick reads fine and waits for it) ends the job through MPI_Abort with the rank and the
+/// cause named, instead of leaving rank 0 waiting.
+#[test]
+fn a_failing_rank_ends_the_job_with_its_reason() {
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("failing");
+    let file = dir.join("short.nrrd");
+    render_backend::io::save_nrrd(&volume(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let b = std::fs::read(&file).unwrap();
+    // Five voxels short: only the brick holding the last row's end misses them.
+    std::fs::write(&file, &b[..b.len() - 5]).unwrap();
+    let child = Command::new("mpirun")
+        .args(["--oversubscribe", "--allow-run-as-root", "-n", "2", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
+        .args(["--volume", file.to_str().unwrap(), "--width", "32", "--height", "24", "--out"])
+        .arg(dir.join("x.png"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let id = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || tx.send(child.wait_with_output()));
+    // Far beyond the half second it takes: only a hang reaches it.
+    let Ok(out) = rx.recv_timeout(std::time::Duration::from_secs(60)) else {
+        let _ = Command::new("kill").args(["-9", &id.to_string()]).status();
+        panic!("the job hung with a failed rank");
+    };
+    let out = out.unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("rank 1") && err.contains("truncated"), "{err}");
+    assert!(!dir.join("x.png").exists(), "rank 0 wrote a frame without rank 1's parts");
+}

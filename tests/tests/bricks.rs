@@ -74,13 +74,17 @@ fn a_brick_outside_the_volume_or_of_a_compressed_file_is_refused() {
     io::save_nrrd(&v, &gz, NrrdEncoding::Gzip).unwrap();
     let e = io::read_brick(&gz, &[0..4, 0..4, 0..4], &opts).unwrap_err();
     assert!(matches!(e, VolumeError::Unsupported { .. }) && e.to_string().contains("gzip"), "{e}");
-    // A file cut short: refused before reading, with the sizes.
+    // A file cut short by one voxel: a brick that ends at the last voxel is refused before
+    // reading, with the sizes; one that ends before it still reads (only its bytes are read).
     let raw = dir.join("b.raw");
     io::save_raw(&v, &raw).unwrap();
     let b = std::fs::read(&raw).unwrap();
-    std::fs::write(&raw, &b[..b.len() - 100]).unwrap();
-    let e = io::read_brick(&raw, &[0..4, 0..4, 0..4], &opts).unwrap_err();
+    std::fs::write(&raw, &b[..b.len() - 2]).unwrap();
+    let e = io::read_brick(&raw, &[30..37, 10..20, 20..29], &opts).unwrap_err();
     assert!(matches!(e, VolumeError::Truncated { .. }), "{e}");
+    let got = io::read_brick(&raw, &[0..36, 10..20, 20..29], &opts).unwrap();
+    let VoxelData::U16(d) = &got.data else { panic!("u16") };
+    assert!(*d == crop(&v, &[0..36, 10..20, 20..29]));
     // The cap applies to the brick.
     let capped = LoadOptions { max_bytes: 1000, confine: None };
     assert!(io::read_brick(&nrrd, &[0..10, 0..10, 0..4], &capped).is_ok(), "800 bytes fit");

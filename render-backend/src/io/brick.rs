@@ -76,7 +76,9 @@ pub fn read_brick(path: &Path, region: &Region, opts: &LoadOptions) -> Result<Vo
     let bdims: [usize; 3] = std::array::from_fn(|a| region[a].len());
     let bytes = payload_bytes(path, bdims.map(|d| d as u64), l.dtype, opts)? as usize;
     let bpv = l.dtype.size() as usize;
-    let need = l.offset + l.dims.iter().product::<u64>() * bpv as u64;
+    // Only this brick's bytes must be there: the file up to its last voxel.
+    let last = ((region[2].end - 1) * ny + region[1].end - 1) * nx + region[0].end;
+    let need = l.offset + (last * bpv) as u64;
     let len = l.data.metadata().map_err(io_err(&l.data))?.len();
     if len < need {
         return Err(VolumeError::Truncated { path: l.data.clone(), expected: need, found: len });
