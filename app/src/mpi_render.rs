@@ -18,7 +18,7 @@ use render_backend::bricks::{KdTree, Region};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::Reference;
 use render_backend::sortlast::{self, Answers, Ask, Partial, PARTIAL_FLOATS};
-use render_backend::{grid::MacroGrid, TransferFunction, Volume, VoxelData};
+use render_backend::{grid::MacroGrid, TransferFunction, Volume};
 use std::path::Path;
 use std::time::Instant;
 
@@ -57,7 +57,7 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
             let mut grid = MacroGrid::build(v);
             grid.classify(&settings.lut(&tf));
             let tree = KdTree::for_grid(v.dims, &grid, n)?;
-            let data = crop(v, &tree.bricks[rank].held)?;
+            let data = v.crop(&tree.bricks[rank].held)?;
             (tree, data)
         }
         (None, Some(dims)) => {
@@ -173,17 +173,4 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
         a.out.display()
     );
     Ok(())
-}
-
-/// The voxels of `r` of a volume held whole.
-fn crop(v: &Volume, r: &Region) -> Result<Volume> {
-    let dims: [usize; 3] = std::array::from_fn(|a| r[a].len());
-    let idx =
-        || r[2].clone().flat_map(move |z| r[1].clone().flat_map(move |y| r[0].clone().map(move |x| v.index(x, y, z))));
-    let data = match &v.data {
-        VoxelData::U8(d) => VoxelData::U8(idx().map(|i| d[i]).collect()),
-        VoxelData::U16(d) => VoxelData::U16(idx().map(|i| d[i]).collect()),
-        VoxelData::F32(d) => VoxelData::F32(idx().map(|i| d[i]).collect()),
-    };
-    Ok(Volume::new(v.name.as_str(), format!("{} brick", v.name), dims, v.spacing, data)?)
 }

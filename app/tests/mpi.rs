@@ -7,7 +7,6 @@
 #![cfg(feature = "mpi")]
 
 use image::GenericImageView;
-use render_backend::{Volume, VoxelData};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -32,25 +31,6 @@ fn scratch(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// 41×33×27, anisotropic, blobs of several densities (as tests/tests/sortlast.rs).
-fn volume() -> Volume {
-    let dims = [41, 33, 27];
-    let mut data = Vec::with_capacity(dims.iter().product());
-    for z in 0..dims[2] {
-        for y in 0..dims[1] {
-            for x in 0..dims[0] {
-                let p = [x as f64 / 40.0, y as f64 / 32.0, z as f64 / 26.0];
-                let blob = |c: [f64; 3], r: f64, v: f64| {
-                    v * (-(0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>() / (r * r)).exp()
-                };
-                let v = blob([0.3, 0.4, 0.5], 0.22, 230.0) + blob([0.7, 0.6, 0.4], 0.15, 160.0) + 20.0;
-                data.push(v.min(255.0) as u8);
-            }
-        }
-    }
-    Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], VoxelData::U8(data)).unwrap()
 }
 
 fn render(dir: &Path, name: &str, mpi: Option<usize>, args: &[&str]) -> (PathBuf, PathBuf) {
@@ -102,7 +82,7 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
     }
     let dir = scratch("render");
     let file = dir.join("blobs.nrrd");
-    render_backend::io::save_nrrd(&volume(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    render_backend::io::save_nrrd(&voxwarp_tests::blobs(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
     let f = file.to_str().unwrap();
     for tf in ["ramp", "iso:0.3"] {
         for h in ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
@@ -147,7 +127,7 @@ fn a_failing_rank_ends_the_job_with_its_reason() {
     }
     let dir = scratch("failing");
     let file = dir.join("short.nrrd");
-    render_backend::io::save_nrrd(&volume(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    render_backend::io::save_nrrd(&voxwarp_tests::blobs(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
     let b = std::fs::read(&file).unwrap();
     // Five voxels short: only the brick holding the last row's end misses them.
     std::fs::write(&file, &b[..b.len() - 5]).unwrap();

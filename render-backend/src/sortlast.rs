@@ -21,7 +21,7 @@
 //! operations differs (products of brick opacities against one running sum).
 
 use crate::bricks::KdTree;
-use crate::raycast::{render_pixels, render_rays, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
+use crate::raycast::{render_pixels, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
 use glam::DVec3;
 use reprojection::{Camera, DepthHeuristic};
 
@@ -155,7 +155,8 @@ pub fn check_settings(s: &RenderSettings) -> Result<(), SortLastError> {
 }
 
 /// Renders `camera`'s frame over `bricks` (one reference caster per brick, in `tree`'s brick
-/// order) and composites it, in process: the frame one node renders with the same settings.
+/// order) and composites it, in process, by the protocol MPI ranks follow: every brick's parts,
+/// then the asks until none is left. The frame one node renders with the same settings.
 pub fn render(
     geometry: &crate::volume::Volume,
     tree: &KdTree,
@@ -165,11 +166,18 @@ pub fn render(
 ) -> Result<RenderOutput, SortLastError> {
     check_settings(s)?;
     let order = tree.front_to_back(eye_voxel(geometry, camera));
-    let deferred = s.shading.filter(|_| s.deferred());
-    Ok(render_rays(geometry, camera, s.depth_precision, deferred, 1, |o, d| {
-        let parts: Vec<Partial> = bricks.iter().map(|b| b.trace_partial(o, d, 0.0, false, None)).collect();
-        composite(&order, &parts, s, |i, a, target| bricks[i].trace_partial(o, d, a, true, target))
-    }))
+    let parts: Vec<Vec<Partial>> = bricks.iter().map(|b| partials(b, camera)).collect();
+    let mut answers = Answers::default();
+    loop {
+        let asked = missing(&order, &parts, s, &answers);
+        if asked.iter().all(|q| q.is_empty()) {
+            break;
+        }
+        for (b, q) in asked.iter().enumerate() {
+            answers.insert(b, q, &answer(&bricks[b], camera, q));
+        }
+    }
+    Ok(composite_frame(geometry, camera, s, &order, &parts, &answers))
 }
 
 /// The eye in the volume's continuous voxel coordinates (where the k-d tree's planes are).
@@ -268,21 +276,26 @@ impl Answers {
 /// `parts[brick][pixel]` can be composited: empty when none. The asks for a threshold come
 /// once early termination's are answered, so a frame takes at most two rounds.
 pub fn missing(order: &[usize], parts: &[Vec<Partial>], s: &RenderSettings, answers: &Answers) -> Vec<Vec<Ask>> {
-    let mut asked = vec![Vec::new(); parts.len()];
+    use rayon::prelude::*;
     let pixels = parts.first().map_or(0, |p| p.len());
-    for i in 0..pixels {
-        let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
-        let new = std::cell::RefCell::new(vec![]);
-        composite(order, &ray, s, |b, a, target| {
-            let q = (i as u32, a, target.unwrap_or(f32::NAN));
-            answers.get(b, q).unwrap_or_else(|| {
-                new.borrow_mut().push((b, q));
-                Partial::default()
-            })
-        });
-        for (b, q) in new.into_inner() {
-            asked[b].push(q);
-        }
+    let new: Vec<(usize, Ask)> = (0..pixels)
+        .into_par_iter()
+        .flat_map_iter(|i| {
+            let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
+            let new = std::cell::RefCell::new(vec![]);
+            composite(order, &ray, s, |b, a, target| {
+                let q = (i as u32, a, target.unwrap_or(f32::NAN));
+                answers.get(b, q).unwrap_or_else(|| {
+                    new.borrow_mut().push((b, q));
+                    Partial::default()
+                })
+            });
+            new.into_inner()
+        })
+        .collect();
+    let mut asked = vec![Vec::new(); parts.len()];
+    for (b, q) in new {
+        asked[b].push(q);
     }
     asked
 }

@@ -126,6 +126,29 @@ pub struct Volume {
 }
 
 impl Volume {
+    /// The voxels of `region` as a volume of their own (raw values kept; the value range is
+    /// the region's, see [`Self::set_value_range`]).
+    pub fn crop(&self, region: &crate::bricks::Region) -> Result<Self, VolumeError> {
+        let dims: [usize; 3] = std::array::from_fn(|a| region[a].len());
+        if region.iter().zip(self.dims).any(|(r, d)| r.start >= r.end || r.end > d) {
+            return Err(VolumeError::Header {
+                path: self.name.as_str().into(),
+                msg: format!("region {region:?} is not inside {:?}", self.dims),
+            });
+        }
+        let idx = || {
+            region[2].clone().flat_map(move |z| {
+                region[1].clone().flat_map(move |y| region[0].clone().map(move |x| self.index(x, y, z)))
+            })
+        };
+        let data = match &self.data {
+            VoxelData::U8(d) => VoxelData::U8(idx().map(|i| d[i]).collect()),
+            VoxelData::U16(d) => VoxelData::U16(idx().map(|i| d[i]).collect()),
+            VoxelData::F32(d) => VoxelData::F32(idx().map(|i| d[i]).collect()),
+        };
+        Self::new(self.name.as_str(), format!("{} {region:?}", self.name), dims, self.spacing, data)
+    }
+
     /// A volume's geometry without its voxels (box, voxel transform, step), for a rank that
     /// holds one brick ([`crate::raycast::Reference::brick`] samples the brick, never this).
     /// Sampling it panics.

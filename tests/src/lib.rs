@@ -164,3 +164,27 @@ pub fn test_pki(dir: &std::path::Path, names: &[&str]) -> Pki {
     std::fs::write(&pki.key, key.serialize_pem()).unwrap();
     pki
 }
+
+/// A 41×33×27 volume at anisotropic spacing, with blobs of several densities: rays cross
+/// translucent and opaque material, and bricks of odd sizes (the sort-last tests).
+pub fn blobs() -> Volume {
+    let dims = [41, 33, 27];
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let p = [x as f64 / 40.0, y as f64 / 32.0, z as f64 / 26.0];
+                let blob = |c: [f64; 3], r: f64, v: f64| {
+                    let d2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
+                    v * (-d2 / (r * r)).exp()
+                };
+                let v = blob([0.3, 0.4, 0.5], 0.22, 230.0)
+                    + blob([0.7, 0.6, 0.4], 0.15, 160.0)
+                    + blob([0.55, 0.3, 0.75], 0.1, 250.0)
+                    + 20.0 * (p[0] * 9.0).sin().abs();
+                data.push(v.min(255.0) as u8);
+            }
+        }
+    }
+    Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], render_backend::VoxelData::U8(data)).unwrap()
+}

@@ -16,16 +16,10 @@ fn volume() -> Volume {
 }
 
 fn crop(v: &Volume, r: &Region) -> Vec<u16> {
-    let VoxelData::U16(d) = &v.data else { unreachable!() };
-    let mut out = vec![];
-    for z in r[2].clone() {
-        for y in r[1].clone() {
-            for x in r[0].clone() {
-                out.push(d[v.index(x, y, z)]);
-            }
-        }
+    match v.crop(r).unwrap().data {
+        VoxelData::U16(d) => d,
+        _ => unreachable!("u16"),
     }
-    out
 }
 
 #[test]

@@ -12,31 +12,11 @@
 
 use render_backend::bricks::KdTree;
 use render_backend::raycast::{Reference, RenderSettings, Shading};
-use render_backend::{sortlast, TransferFunction, Volume, VoxelData};
+use render_backend::{sortlast, TransferFunction, Volume};
 use reprojection::{Camera, DepthHeuristic, Viewport};
 
-/// Odd, unequal dimensions and anisotropic spacing; blobs of several densities, so rays cross
-/// bricks through translucent and opaque material alike.
 fn volume() -> Volume {
-    let dims = [41, 33, 27];
-    let mut data = Vec::with_capacity(dims.iter().product());
-    for z in 0..dims[2] {
-        for y in 0..dims[1] {
-            for x in 0..dims[0] {
-                let p = [x as f64 / 40.0, y as f64 / 32.0, z as f64 / 26.0];
-                let blob = |c: [f64; 3], r: f64, v: f64| {
-                    let d2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
-                    v * (-d2 / (r * r)).exp()
-                };
-                let v = blob([0.3, 0.4, 0.5], 0.22, 230.0)
-                    + blob([0.7, 0.6, 0.4], 0.15, 160.0)
-                    + blob([0.55, 0.3, 0.75], 0.1, 250.0)
-                    + 20.0 * (p[0] * 9.0).sin().abs();
-                data.push(v.min(255.0) as u8);
-            }
-        }
-    }
-    Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], VoxelData::U8(data)).unwrap()
+    voxwarp_tests::blobs()
 }
 
 fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
@@ -64,16 +44,7 @@ fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
 }
 
 fn crop(v: &Volume, r: &render_backend::bricks::Region) -> Volume {
-    let VoxelData::U8(d) = &v.data else { unreachable!() };
-    let mut out = vec![];
-    for z in r[2].clone() {
-        for y in r[1].clone() {
-            for x in r[0].clone() {
-                out.push(d[v.index(x, y, z)]);
-            }
-        }
-    }
-    Volume::new("brick", "brick", std::array::from_fn(|a| r[a].len()), v.spacing, VoxelData::U8(out)).unwrap()
+    v.crop(r).unwrap()
 }
 
 fn cameras(vol: &Volume) -> Vec<Camera> {

@@ -77,27 +77,15 @@ impl DepthTracker {
         }
     }
 
-    fn peak_t(&self) -> Option<f32> {
-        self.peak.map(|(_, t)| t)
-    }
-
-    fn entry_t(&self) -> Option<f32> {
-        self.entry.map(|(t, _)| t)
-    }
-
-    fn exit_t(&self) -> Option<f32> {
-        self.exit
-    }
-
     /// The depth point of a one-pass heuristic; `threshold` falls back to exit when the ray never
     /// reaches it.
     pub fn one_pass(&self, h: DepthHeuristic) -> Option<f32> {
         match h {
-            DepthHeuristic::Entry => self.entry_t(),
-            DepthHeuristic::Exit => self.exit_t(),
-            DepthHeuristic::Midpoint => Some((self.entry_t()? + self.exit_t()?) * 0.5),
-            DepthHeuristic::Peak => self.peak_t(),
-            DepthHeuristic::Threshold => self.crossed.or(self.exit_t()),
+            DepthHeuristic::Entry => self.entry.map(|e| e.0),
+            DepthHeuristic::Exit => self.exit,
+            DepthHeuristic::Midpoint => Some((self.entry?.0 + self.exit?) * 0.5),
+            DepthHeuristic::Peak => self.peak.map(|p| p.1),
+            DepthHeuristic::Threshold => self.crossed.or(self.exit),
             DepthHeuristic::Gradient => self.gradient.map(|(_, t)| t),
             DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => None,
         }

@@ -23,6 +23,8 @@ pub struct Reference<'a> {
     /// A brick renders only the samples in its owned box: [lo − ½, hi − ½) per axis in the whole
     /// volume's continuous voxel coordinates.
     owned: Option<[[f32; 2]; 3]>,
+    /// The same box in object space, where rays are cut to it.
+    owned_box: Option<(DVec3, DVec3)>,
     lut: &'a Lut,
     s: &'a RenderSettings,
     dt: f32,
@@ -40,8 +42,9 @@ impl<'a> Reference<'a> {
             (e.z / vol.dims[2] as f64) as f32,
         );
         let cut = super::layers::Cut::PerRay;
-        let (data, origin, owned) = (vol, [0.0; 3], None);
-        Self { cut, vol, data, origin, owned, lut, s, dt: s.step(vol), voxel, to_voxel: vol.voxel_transform() }
+        let (data, origin, owned, owned_box) = (vol, [0.0; 3], None, None);
+        let to_voxel = vol.voxel_transform();
+        Self { cut, vol, data, origin, owned, owned_box, lut, s, dt: s.step(vol), voxel, to_voxel }
     }
 
     /// Renders brick `owned` of `geometry` for sort-last compositing ([`crate::sortlast`]):
@@ -57,8 +60,13 @@ impl<'a> Reference<'a> {
         s: &'a RenderSettings,
     ) -> Self {
         let origin = std::array::from_fn(|a| held[a].start as f32);
-        let owned = std::array::from_fn(|a| [owned[a].start as f32 - 0.5, owned[a].end as f32 - 0.5]);
-        Self { data, origin, owned: Some(owned), ..Self::new(geometry, lut, s) }
+        let owned: [[f32; 2]; 3] = std::array::from_fn(|a| [owned[a].start as f32 - 0.5, owned[a].end as f32 - 0.5]);
+        let (scale, offset) = geometry.voxel_transform();
+        let to_object = |k: usize| {
+            DVec3::from_array(std::array::from_fn(|a| (owned[a][k] as f64 - offset[a] as f64) / scale[a] as f64))
+        };
+        let owned_box = Some((to_object(0), to_object(1)));
+        Self { data, origin, owned: Some(owned), owned_box, ..Self::new(geometry, lut, s) }
     }
 
     /// Cuts layered frames' rays this way (per ray by default).
@@ -111,8 +119,21 @@ impl<'a> Reference<'a> {
     }
 
     /// Visits the samples of a ray in order with (t, position); stops when `f` breaks.
-    fn march(&self, o: Vec3, d: Vec3, t0: f32, t1: f32, mut f: impl FnMut(f32, Vec3) -> ControlFlow<()>) -> u32 {
-        let mut k = 0u32;
+    fn march(&self, o: Vec3, d: Vec3, t0: f32, t1: f32, f: impl FnMut(f32, Vec3) -> ControlFlow<()>) -> u32 {
+        self.march_from(o, d, t0, t1, 0, f)
+    }
+
+    /// As [`Self::march`], from sample `k0` of the ray's grid; returns the index after the last.
+    fn march_from(
+        &self,
+        o: Vec3,
+        d: Vec3,
+        t0: f32,
+        t1: f32,
+        k0: u32,
+        mut f: impl FnMut(f32, Vec3) -> ControlFlow<()>,
+    ) -> u32 {
+        let mut k = k0;
         loop {
             let t = t0 + (k as f32 + 0.5) * self.dt;
             if t >= t1 {
@@ -268,13 +289,20 @@ impl<'a> Reference<'a> {
         let Some((t0, t1)) = intersect_box(o, d, self.vol.box_min(), self.vol.box_max()) else {
             return Partial::default();
         };
+        // Only the samples near the brick are visited: from one before the first whose t lies
+        // in the brick's box (its float grid is the whole ray's, so `owns` decides exactly).
+        let k0 = match self.owned_box.map(|(lo, hi)| intersect_box(o, d, lo, hi)) {
+            None => 0,
+            Some(None) => return Partial { hit: true, ..Default::default() },
+            Some(Some((b0, _))) => (((b0 - t0) / self.dt as f64 - 0.5).floor() - 1.0).max(0.0) as u32,
+        };
         let (o, d, t0, t1) = (o.as_vec3(), d.as_vec3(), t0 as f32, t1 as f32);
         let s = self.s;
         let mut acc = [0f32, 0.0, 0.0, a_in];
         let mut normal = Vec3::ZERO;
         let mut tracker: Option<DepthTracker> = None;
-        let (mut k, mut samples, mut crossed, mut terminated) = (0u32, 0u32, None, false);
-        self.march(o, d, t0, t1, |t, p| {
+        let (mut k, mut samples, mut crossed, mut terminated) = (k0, 0u32, None, false);
+        self.march_from(o, d, t0, t1, k0, |t, p| {
             k += 1;
             if !self.owns(p) {
                 // The brick is convex: once left, never entered again.

@@ -81,25 +81,16 @@ impl XrHands {
         let pose = set.create_action::<xr::Posef>("hand", "Hand pose", &hands)?;
         let mut profiles = Vec::new();
         for p in PROFILES {
-            let mut paths = Vec::new();
+            let mut bindings = Vec::new();
             for h in HANDS {
                 let at = |c: &str| instance.string_to_path(&format!("{h}/{c}"));
-                paths.push((0, at(p.grab)?));
-                paths.push((1, at(p.trigger)?));
-                paths.push((3, at("input/grip/pose")?));
+                bindings.push(xr::Binding::new(&grab, at(p.grab)?));
+                bindings.push(xr::Binding::new(&trigger, at(p.trigger)?));
+                bindings.push(xr::Binding::new(&pose, at("input/grip/pose")?));
                 if let Some(s) = p.stick {
-                    paths.push((2, at(s)?));
+                    bindings.push(xr::Binding::new(&stick, at(s)?));
                 }
             }
-            let bindings: Vec<xr::Binding> = paths
-                .iter()
-                .map(|&(a, path)| match a {
-                    0 => xr::Binding::new(&grab, path),
-                    1 => xr::Binding::new(&trigger, path),
-                    2 => xr::Binding::new(&stick, path),
-                    _ => xr::Binding::new(&pose, path),
-                })
-                .collect();
             // A runtime refuses profiles it does not know (ERROR_PATH_UNSUPPORTED): skip those.
             match instance.suggest_interaction_profile_bindings(instance.string_to_path(p.path)?, &bindings) {
                 Ok(()) => profiles.push(p.path),
