@@ -100,7 +100,9 @@ fn bad_flags_and_files_get_clear_errors() {
     let dir = scratch("bad");
     let out_png = dir.join("x.png");
     let out = out_png.to_str().unwrap();
-    let cases: [(&[&str], &str); 9] = [
+    let peer = dir.join("peer");
+    let peer = peer.to_str().unwrap();
+    let cases: [(&[&str], &str); 10] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
         (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
@@ -110,6 +112,10 @@ fn bad_flags_and_files_get_clear_errors() {
         (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
         (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),
         (&["demo", "--color-codec", "gif"], "unknown color codec 'gif'"),
+        (
+            &["bench", "peer", "--volume", "builtin:sphere:16", "--python", "/nonexistent/python3", "--out", peer],
+            "cannot run /nonexistent/python3 (--python)",
+        ),
     ];
     for (args, needle) in cases {
         let o = voxwarp(args);
@@ -449,6 +455,51 @@ fn bench_render_follows_the_protocol_keys() {
         assert!(r["samples_per_second"].as_f64().unwrap() > 0.0);
     }
     assert!(v["resident_bytes"].as_u64().unwrap() > 0);
+}
+
+/// A SIMD path this CPU lacks is left out by name, never timed as scalar under its name.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn bench_render_leaves_out_simd_paths_this_cpu_lacks() {
+    let lacks: Vec<&str> = [("avx512", "avx512bw"), ("avx2", "avx2")]
+        .into_iter()
+        .filter(|(_, feature)| match *feature {
+            "avx512bw" => !std::arch::is_x86_feature_detected!("avx512bw"),
+            _ => !std::arch::is_x86_feature_detected!("avx2"),
+        })
+        .map(|(p, _)| p)
+        .collect();
+    let Some(&path) = lacks.first() else {
+        println!("SKIP: this CPU runs every vector path");
+        return;
+    };
+    let o = voxwarp(&[
+        "bench",
+        "render",
+        "--volume",
+        "builtin:sphere:16",
+        "--width",
+        "32",
+        "--height",
+        "32",
+        "--frames",
+        "1",
+        "--no-reference",
+        "--interp",
+        "nearest",
+        "--threads",
+        "1",
+        "--simd",
+        &format!("{path},scalar"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(err.contains(&format!("skipping SIMD path {path}: this CPU lacks it")), "{err}");
+    assert!(!out.contains(&format!("| {path} |")), "{path} was timed:\n{out}");
+    assert!(out.contains("| scalar |"), "{out}");
+    let o = voxwarp(&["bench", "render", "--volume", "builtin:sphere:16", "--frames", "1", "--simd", path]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("supports none of these paths"));
 }
 
 #[test]

@@ -348,9 +348,12 @@ fn openxr_controllers_grab_turn_scale_and_cycle() {
     let t: Vec<f64> = r["frame_time_s"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     let k = t.iter().position(|&s| s >= 1.0).expect("frames past 1 s");
     let (before, after) = (centroid(&r, k - 1), centroid(&r, k));
+    // Held still, the centroid moves only when a new server frame replaces the shown one: under
+    // load, rate control renders at half scale, whose silhouette sits within half of one of its
+    // pixels, 1 target px (a CI run saw 0.50 px). The step below moves it 7.6 px.
     let steady = (0..k).filter(|&j| t[j] >= 0.6).map(|j| centroid(&r, j));
     for c in steady {
-        assert!((c[0] - before[0]).abs() < 0.5 && (c[1] - before[1]).abs() < 0.5, "{c:?} vs {before:?}");
+        assert!((c[0] - before[0]).abs() < 1.0 && (c[1] - before[1]).abs() < 1.0, "{c:?} vs {before:?}");
     }
     // 6 cm at 0.55 m is 6.2°: measured 7.6 px right in both eyes of a 160 px, 92° image.
     for e in 0..2 {

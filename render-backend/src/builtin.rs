@@ -11,7 +11,7 @@ pub const NESTED_SHELLS: [(f64, f64); 3] = [(0.3, 1.0), (0.55, 0.7), (0.8, 0.45)
 /// Half thickness of each nested shell.
 pub const SHELL_HALF_WIDTH: f64 = 0.06;
 
-pub const NAMES: [&str; 5] = ["marschner-lobb", "nested-spheres", "gradient", "sphere", "occluder"];
+pub const NAMES: [&str; 6] = ["marschner-lobb", "nested-spheres", "gradient", "sphere", "occluder", "ct"];
 
 pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
     let (name, size) = match spec.split_once(':') {
@@ -31,8 +31,34 @@ pub fn from_spec(spec: &str) -> Result<Volume, VolumeError> {
         "gradient" => Ok(gradient(size.unwrap_or(32))),
         "sphere" => Ok(sphere(size.unwrap_or(64))),
         "occluder" => Ok(occluder(size.unwrap_or(64))),
+        "ct" => {
+            let n = size.unwrap_or(128);
+            Ok(ct_like(n, n))
+        }
         _ => Err(VolumeError::UnknownBuiltin(spec.to_string())),
     }
+}
+
+/// A CT-like u16 volume, `n`² × `slices`: air around a cylinder of soft tissue with a bone
+/// ring and noise, in HU + 1024 (what a scanner stores with Rescale Intercept −1024), at
+/// 0.7 × 0.7 × 1 mm. The 16-bit case of the benchmarks: noisy air, as a scan has.
+pub fn ct_like(n: usize, slices: usize) -> Volume {
+    let mut data = vec![0u16; n * n * slices];
+    let c = n as f64 / 2.0;
+    for (i, v) in data.iter_mut().enumerate() {
+        let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, i / (n * n));
+        let r = (x * x + y * y).sqrt() / c;
+        let hu = if r > 0.9 {
+            -1000.0
+        } else if r > 0.8 {
+            700.0 + 300.0 * ((z as f64) * 0.05).sin()
+        } else {
+            40.0 + 20.0 * ((x * 0.3).sin() * (y * 0.2).cos())
+        };
+        let noise = ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as f64;
+        *v = (hu + 1024.0 + noise).clamp(0.0, 4095.0) as u16;
+    }
+    Volume::new("builtin:ct", "ct", [n, n, slices], [0.7, 0.7, 1.0], VoxelData::U16(data)).expect("dims match the data")
 }
 
 /// Density of the occluder's block, and of the wall behind it.

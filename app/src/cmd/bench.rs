@@ -29,6 +29,8 @@ pub enum Bench {
     Manager(super::bench_net::ManagerArgs),
     /// Load time of a generated DICOM series against the same voxels as one raw file.
     Load(super::bench_load::Args),
+    /// voxwarp's CPU ray caster against VTK's fixed-point CPU mapper, same scene, one run.
+    Peer(super::bench_peer::Args),
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -74,6 +76,7 @@ pub fn run(b: Bench) -> Result<()> {
         Bench::Link(a) => super::bench_net::link(a),
         Bench::Manager(a) => super::bench_net::manager(a),
         Bench::Load(a) => super::bench_load::run(a),
+        Bench::Peer(a) => super::bench_peer::run(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

@@ -5,7 +5,6 @@ use crate::machine;
 use crate::output::{markdown_table, write_json};
 use anyhow::{Context, Result};
 use render_backend::io::{self, LoadOptions};
-use render_backend::{Volume, VoxelData};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -73,7 +72,7 @@ pub fn run(a: Args) -> Result<()> {
         .dir
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("voxwarp-bench-load-{}", std::process::id())));
-    let vol = ct_like(a.size, a.slices)?;
+    let vol = render_backend::builtin::ct_like(a.size, a.slices);
     let series = dir.join("series");
     let raw = dir.join("ct.raw");
     io::save_dicom_series(&vol, &series, -1024.0)?;
@@ -138,27 +137,6 @@ pub fn run(a: Args) -> Result<()> {
         write_json(p, &serde_json::to_value(r)?)?;
     }
     Ok(())
-}
-
-/// A CT-like u16 volume: air around a cylinder of soft tissue with a bone ring and noise, in HU
-/// + 1024 (what a scanner stores with Rescale Intercept −1024).
-fn ct_like(n: usize, slices: usize) -> Result<Volume> {
-    let mut data = vec![0u16; n * n * slices];
-    let c = n as f64 / 2.0;
-    for (i, v) in data.iter_mut().enumerate() {
-        let (x, y, z) = ((i % n) as f64 - c, ((i / n) % n) as f64 - c, i / (n * n));
-        let r = (x * x + y * y).sqrt() / c;
-        let hu = if r > 0.9 {
-            -1000.0
-        } else if r > 0.8 {
-            700.0 + 300.0 * ((z as f64) * 0.05).sin()
-        } else {
-            40.0 + 20.0 * ((x * 0.3).sin() * (y * 0.2).cos())
-        };
-        let noise = ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as f64;
-        *v = (hu + 1024.0 + noise).clamp(0.0, 4095.0) as u16;
-    }
-    Ok(Volume::new("ct-like", "ct-like", [n, n, slices], [0.7, 0.7, 1.0], VoxelData::U16(data))?)
 }
 
 fn bytes_under(p: &Path) -> Result<u64> {

@@ -70,7 +70,7 @@ pub struct Args {
 }
 
 /// The protocol's views: (axis, angle) with a seeded ±0.5° deviation, axes x, y, z in turn.
-fn views(n: usize) -> Vec<DMat4> {
+pub(crate) fn views(n: usize) -> Vec<DMat4> {
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
     let mut jitter = || {
         // splitmix64: a deterministic deviation, the same on every run.
@@ -126,9 +126,12 @@ pub fn run(a: Args) -> Result<()> {
             .map(|p| p.parse::<SimdPath>().map_err(|e| anyhow::anyhow!(e)))
             .collect::<Result<_>>()?
     };
-    for p in SimdPath::ALL.iter().filter(|p| !p.supported()) {
+    // A path this CPU lacks would fall back to scalar under the wrong name: leave it out.
+    for p in paths.iter().filter(|p| !p.supported()) {
         eprintln!("skipping SIMD path {}: this CPU lacks it", p.name());
     }
+    let paths: Vec<SimdPath> = paths.into_iter().filter(|p| p.supported()).collect();
+    anyhow::ensure!(!paths.is_empty(), "--simd {}: this CPU supports none of these paths", a.simd);
     let interps: Vec<Interp> = split_list(&a.interp)
         .iter()
         .map(|i| i.parse().map_err(|e: String| anyhow::anyhow!(e)))

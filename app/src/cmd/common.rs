@@ -11,7 +11,7 @@ use reprojection::{DepthHeuristic, DepthPrecision};
 #[derive(Args, Clone, Debug)]
 pub struct SceneArgs {
     /// Volume: a file (.raw + .json sidecar, .nrrd, .nhdr, .nii, .nii.gz, .den), builtin:NAME[:SIZE]
-    /// (marschner-lobb, nested-spheres, gradient, sphere, occluder) or brainsmall.
+    /// (marschner-lobb, nested-spheres, gradient, sphere, occluder, ct: CT-like u16) or brainsmall.
     #[arg(long, default_value = "builtin:marschner-lobb")]
     pub volume: String,
     /// Transfer function: ramp, gray, iso[:LEVEL], translucent, window (a DICOM volume's own window), window:LO:HI, or a JSON file {"points": [[x, r, g, b, a], …]}.

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_load;
 pub mod bench_net;
+pub mod bench_peer;
 pub mod bench_render;
 pub mod common;
 pub mod demo;

@@ -11,10 +11,11 @@ use reprojection::DepthHeuristic;
 
 /// The transfer function, structure of arrays, for gathers.
 pub(crate) struct LutSoa {
+    /// The same entries as rows, for [`Simd::gather4`].
+    pub rgba: Vec<[f32; 4]>,
     pub r: Vec<f32>,
     pub g: Vec<f32>,
     pub b: Vec<f32>,
-    pub a: Vec<f32>,
     pub a_raw: Vec<f32>,
     pub pairs: Option<PairSoa>,
 }
@@ -35,11 +36,11 @@ impl LutSoa {
             let ch = |k: usize| p.rgba.iter().map(|e| e[k]).collect();
             PairSoa { size: p.size, r: ch(0), g: ch(1), b: ch(2), a: ch(3) }
         });
-        Self { r: ch(0), g: ch(1), b: ch(2), a: ch(3), a_raw: lut.alpha_raw.clone(), pairs }
+        Self { rgba: lut.rgba.clone(), r: ch(0), g: ch(1), b: ch(2), a_raw: lut.alpha_raw.clone(), pairs }
     }
 
     pub fn bytes(&self) -> usize {
-        self.r.len() * 5 * 4 + self.pairs.as_ref().map_or(0, |p| p.a.len() * 4 * 4)
+        self.r.len() * 8 * 4 + self.pairs.as_ref().map_or(0, |p| p.a.len() * 4 * 4)
     }
 }
 
@@ -67,21 +68,30 @@ impl<'a> Voxels<'a> {
     fn pair<S: Simd>(self, s: S, idx: S::I, m: S::M) -> (S::F, S::F) {
         match self {
             Voxels::U8(bytes) => {
+                let byte = s.splat_i(0xff);
+                if !s.any(s.and(m, s.igt(idx, s.splat_i(bytes.len() as i32 - 4)))) {
+                    // Away from the last three voxels, both neighbours are the low two bytes.
+                    let g = s.gather_u32(bytes, idx, m);
+                    return (s.to_f(s.iand(g, byte)), s.to_f(s.iand(s.shr(g, s.splat_i(8)), byte)));
+                }
                 // One 32-bit gather fetches both neighbours: read at base ≤ idx, shift down.
                 let base = s.imin(idx, s.splat_i(bytes.len() as i32 - 4));
                 let shift = s.imul(s.iadd(idx, s.imul(base, s.splat_i(-1))), s.splat_i(8));
                 let g = s.gather_u32(bytes, base, m);
-                let byte = s.splat_i(0xff);
                 let v0 = s.iand(s.shr(g, shift), byte);
                 let v1 = s.iand(s.shr(g, s.iadd(shift, s.splat_i(8))), byte);
                 (s.to_f(v0), s.to_f(v1))
             }
             Voxels::U16(bytes) => {
                 let n = (bytes.len() / 2) as i32;
+                let half = s.splat_i(0xffff);
+                if !s.any(s.and(m, s.igt(idx, s.splat_i(n - 2)))) {
+                    let g = s.gather_u32(bytes, s.iadd(idx, idx), m);
+                    return (s.to_f(s.iand(g, half)), s.to_f(s.shr(g, s.splat_i(16))));
+                }
                 let base = s.imin(idx, s.splat_i(n - 2));
                 let shift = s.imul(s.iadd(idx, s.imul(base, s.splat_i(-1))), s.splat_i(16));
                 let g = s.gather_u32(bytes, s.imul(base, s.splat_i(2)), m);
-                let half = s.splat_i(0xffff);
                 let v0 = s.iand(s.shr(g, shift), half);
                 let v1 = s.iand(s.shr(g, s.iadd(shift, s.splat_i(16))), half);
                 (s.to_f(v0), s.to_f(v1))
@@ -177,12 +187,38 @@ struct Tracker<S: Simd> {
     prev_a: S::F,
     crossed: S::M,
     crossed_t: S::F,
+    need: Needs,
+}
+
+/// The parts of [`Tracker`]'s state a heuristic reads: the rest is not kept, which saves a
+/// dozen lane operations a sample. The state kept is the same as when all is kept.
+#[derive(Clone, Copy)]
+struct Needs {
+    entry: bool,
+    exit: bool,
+    peak: bool,
+    grad: bool,
+    cross: bool,
+}
+
+impl Needs {
+    fn of(h: DepthHeuristic) -> Self {
+        use DepthHeuristic::*;
+        Needs {
+            entry: matches!(h, Entry | Midpoint | EntryExitMean),
+            exit: matches!(h, Exit | Midpoint | Threshold | RelativeThreshold | EntryExitMean),
+            peak: h == Peak,
+            grad: h == Gradient,
+            cross: h == Threshold,
+        }
+    }
 }
 
 impl<S: Simd> Tracker<S> {
-    fn new(s: S) -> Self {
+    fn new(s: S, h: DepthHeuristic) -> Self {
         let (z, f) = (s.splat(0.0), s.from_bits(0));
         Self {
+            need: Needs::of(h),
             has_entry: f,
             entry_t: z,
             entry_acc: z,
@@ -202,24 +238,65 @@ impl<S: Simd> Tracker<S> {
     fn push(&mut self, s: S, m: S::M, t: S::F, alpha: S::F, acc: S::F, threshold: S::F) {
         let zero = s.splat(0.0);
         let vis = s.and(m, s.gt(alpha, zero));
-        let first = s.andnot(vis, self.has_entry);
-        self.entry_t = s.select(first, t, self.entry_t);
-        self.entry_acc = s.select(first, acc, self.entry_acc);
+        let need = self.need;
+        if need.entry {
+            let first = s.andnot(vis, self.has_entry);
+            self.entry_t = s.select(first, t, self.entry_t);
+            self.entry_acc = s.select(first, acc, self.entry_acc);
+        }
         self.has_entry = s.or(self.has_entry, vis);
-        self.exit_t = s.select(vis, t, self.exit_t);
-        let peak = s.and(vis, s.gt(alpha, self.peak_a));
-        self.peak_a = s.select(peak, alpha, self.peak_a);
-        self.peak_t = s.select(peak, t, self.peak_t);
-        let d = s.sub(alpha, self.prev_a);
-        let g = s.max(d, s.sub(zero, d));
-        let grad = s.and(m, s.gt(g, self.grad_v));
-        self.grad_v = s.select(grad, g, self.grad_v);
-        self.grad_t = s.select(grad, t, self.grad_t);
-        self.has_grad = s.or(self.has_grad, grad);
-        self.prev_a = s.select(m, alpha, self.prev_a);
-        let cross = s.andnot(s.and(m, s.ge(acc, threshold)), self.crossed);
-        self.crossed_t = s.select(cross, t, self.crossed_t);
-        self.crossed = s.or(self.crossed, cross);
+        if need.exit {
+            self.exit_t = s.select(vis, t, self.exit_t);
+        }
+        if need.peak {
+            let peak = s.and(vis, s.gt(alpha, self.peak_a));
+            self.peak_a = s.select(peak, alpha, self.peak_a);
+            self.peak_t = s.select(peak, t, self.peak_t);
+        }
+        if need.grad {
+            let d = s.sub(alpha, self.prev_a);
+            let g = s.max(d, s.sub(zero, d));
+            let grad = s.and(m, s.gt(g, self.grad_v));
+            self.grad_v = s.select(grad, g, self.grad_v);
+            self.grad_t = s.select(grad, t, self.grad_t);
+            self.has_grad = s.or(self.has_grad, grad);
+            self.prev_a = s.select(m, alpha, self.prev_a);
+        }
+        if need.cross {
+            let cross = s.andnot(s.and(m, s.ge(acc, threshold)), self.crossed);
+            self.crossed_t = s.select(cross, t, self.crossed_t);
+            self.crossed = s.or(self.crossed, cross);
+        }
+    }
+}
+
+/// The first pass's (t, accumulated opacity) after every step that sampled, lanes as stored.
+/// The two-pass heuristics want the first sample where the opacity reaches a share of the
+/// ray's total; marching the ray again recomputes the same sums in the same order
+/// (a + (1 − a)·α is the first pass's a + w), so reading them back is exact and needs no
+/// samples. Opacity changes only at sampled steps, so the first record at or above the target
+/// is the sample the second march would stop at.
+#[derive(Default)]
+pub(crate) struct OpacityRecord {
+    steps: Vec<[[f32; 16]; 2]>,
+}
+
+impl OpacityRecord {
+    /// (t, found) of the first recorded step at which lanes `lanes` reach `target`, and the
+    /// samples this took (none).
+    #[inline(always)]
+    fn reach<S: Simd>(&self, s: S, target: S::F, lanes: S::M) -> (S::F, S::M, u32) {
+        let (mut found_t, mut found) = (s.splat(0.0), s.from_bits(0));
+        let all = s.bits(lanes);
+        for [t, acc] in &self.steps {
+            let hit = s.andnot(s.and(lanes, s.ge(s.load(acc), target)), found);
+            found_t = s.select(hit, s.load(t), found_t);
+            found = s.or(found, hit);
+            if s.bits(found) == all {
+                break;
+            }
+        }
+        (found_t, found, 0)
     }
 }
 
@@ -378,10 +455,10 @@ impl Scene<'_> {
         s.add(s.mul(raw, s.splat(self.norm.0)), s.splat(self.norm.1))
     }
 
-    /// Voxels (x0, y, z) and (x0 + 1, y, z), normalized and blended by `fx`.
+    /// Voxels `idx` and its x neighbour, normalized and blended by `fx`.
     #[inline(always)]
-    fn lerp_x<S: Simd>(&self, s: S, x0: S::I, y: S::I, z: S::I, fx: S::F, m: S::M) -> S::F {
-        let (a, b) = self.voxels.pair(s, self.index(s, x0, y, z), m);
+    fn lerp_x<S: Simd>(&self, s: S, idx: S::I, fx: S::F, m: S::M) -> S::F {
+        let (a, b) = self.voxels.pair(s, idx, m);
         lerp(s, self.norm(s, a), self.norm(s, b), fx)
     }
 
@@ -409,10 +486,14 @@ impl Scene<'_> {
                     i1[a] = s.imin(s.iadd(i0[a], s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
                     f[a] = s.sub(c, fl);
                 }
-                let c00 = self.lerp_x(s, i0[0], i0[1], i0[2], f[0], m);
-                let c10 = self.lerp_x(s, i0[0], i1[1], i0[2], f[0], m);
-                let c01 = self.lerp_x(s, i0[0], i0[1], i1[2], f[0], m);
-                let c11 = self.lerp_x(s, i0[0], i1[1], i1[2], f[0], m);
+                // i1 − i0 is 0 or 1, so the neighbours' offsets are masks, not products.
+                let i00 = self.index(s, i0[0], i0[1], i0[2]);
+                let oy = s.iand(s.isub(i0[1], i1[1]), s.splat_i(self.stride[1]));
+                let oz = s.iand(s.isub(i0[2], i1[2]), s.splat_i(self.stride[2]));
+                let c00 = self.lerp_x(s, i00, f[0], m);
+                let c10 = self.lerp_x(s, s.iadd(i00, oy), f[0], m);
+                let c01 = self.lerp_x(s, s.iadd(i00, oz), f[0], m);
+                let c11 = self.lerp_x(s, s.iadd(s.iadd(i00, oy), oz), f[0], m);
                 lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
             }
         }
@@ -425,7 +506,7 @@ impl Scene<'_> {
 
     #[inline(always)]
     fn lut_index<S: Simd>(&self, s: S, v: S::F) -> S::I {
-        self.entry(s, self.lut.a.len() as i32, v)
+        self.entry(s, self.lut.rgba.len() as i32, v)
     }
 
     /// Blinn–Phong with a headlight from central differences, as the reference shades. When
@@ -482,7 +563,26 @@ impl Scene<'_> {
     /// point is only worked out when some lane is in an empty cell.
     #[inline(always)]
     fn skip<S: Simd>(&self, s: S, r: &Packet<S>, p: [S::F; 3], t: S::F, k: S::F, m: S::M) -> (S::M, S::F) {
-        let Some(grid) = self.grid else { return (s.from_bits(0), k) };
+        let (empty, next, _) = self.cell(s, r, p, t, k, m, false);
+        (empty, next)
+    }
+
+    /// [`Self::skip`], and where the ray leaves the cell of `p` (worked out for every lane when
+    /// `always`, else only when some lane is in an empty cell; +∞ where not).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn cell<S: Simd>(
+        &self,
+        s: S,
+        r: &Packet<S>,
+        p: [S::F; 3],
+        t: S::F,
+        k: S::F,
+        m: S::M,
+        always: bool,
+    ) -> (S::M, S::F, S::F) {
+        let inf = s.splat(f32::INFINITY);
+        let Some(grid) = self.grid else { return (s.from_bits(0), k, inf) };
         let inv_cell = s.splat(1.0 / grid.cell as f32);
         let mut v = [s.splat(0.0); 3];
         let mut cf = v;
@@ -499,8 +599,8 @@ impl Scene<'_> {
             ),
         );
         let empty = s.and(m, s.gt(s.gather(&grid.empty, ci, m), s.splat(0.5)));
-        if !s.any(empty) {
-            return (empty, k);
+        if !always && !s.any(empty) {
+            return (empty, k, inf);
         }
         let cell = s.splat(grid.cell as f32);
         let mut t_exit = s.splat(f32::INFINITY);
@@ -516,29 +616,48 @@ impl Scene<'_> {
         // First k with t0 + (k + ½)·Δs ≥ t_exit, and always past the current one.
         let kk = s.sub(s.div(s.sub(t_exit, r.t0), s.splat(self.dt)), s.splat(0.5));
         let next = s.max(neg(s, s.floor(neg(s, kk))), s.add(k, s.splat(1.0)));
-        (empty, next)
+        (empty, next, t_exit)
     }
 
-    /// Front-to-back compositing with early termination and the depth heuristic.
+    /// Front-to-back compositing with early termination and the depth heuristic. `record` is
+    /// scratch for [`OpacityRecord`], reused from packet to packet.
     #[inline(always)]
-    pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
+    pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>, record: &mut OpacityRecord) -> PacketResult<S> {
         match self.settings.compositing {
-            Compositing::FrontToBack => self.front_to_back(s, r),
+            Compositing::FrontToBack => self.front_to_back(s, r, record),
             Compositing::Mip => self.mip(s, r),
         }
     }
 
+    /// Whether the heuristic's second pass reads the first pass's record instead of marching
+    /// again: the two-pass heuristics on the plain march.
+    fn records(&self) -> bool {
+        self.lut.pairs.is_none()
+            && matches!(self.settings.heuristic, DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean)
+    }
+
     /// The head of every march step: drops lanes past their exit, then gives this step's t and
     /// position, the lanes that skip an empty cell (and where to), and the lanes that sample.
+    ///
+    /// The grid is read only by lanes whose `check` (where they leave the cell they last
+    /// looked up) has passed: neighbouring rays cross cell walls at nearly the same steps, so
+    /// most steps of a packet read no grid at all. A sample that rounding puts just inside an
+    /// empty cell before its lane looks again is sampled, and is transparent, as the skip
+    /// would have made it: the cell's own voxels and margins classify to zero opacity.
     #[inline(always)]
-    fn step<S: Simd>(&self, s: S, r: &Packet<S>, k: S::F, active: &mut S::M) -> Option<Step<S>> {
+    fn step<S: Simd>(&self, s: S, r: &Packet<S>, k: S::F, active: &mut S::M, check: &mut S::F) -> Option<Step<S>> {
         let t = self.t_of(s, r, k);
         *active = s.and(*active, s.lt(t, r.t1));
         if !s.any(*active) {
             return None;
         }
         let p = self.position(s, r, t);
-        let (empty, k_skip) = self.skip(s, r, p, t, k, *active);
+        let due = s.and(*active, s.ge(t, *check));
+        if self.grid.is_none() || !s.any(due) {
+            return Some(Step { t, p, empty: s.from_bits(0), k_skip: k, m: *active });
+        }
+        let (empty, k_skip, t_exit) = self.cell(s, r, p, t, k, due, true);
+        *check = s.select(due, t_exit, *check);
         Some(Step { t, p, empty, k_skip, m: s.andnot(*active, empty) })
     }
 
@@ -548,49 +667,56 @@ impl Scene<'_> {
     }
 
     #[inline(always)]
-    fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>) -> PacketResult<S> {
+    fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>, record: &mut OpacityRecord) -> PacketResult<S> {
         let st = self.settings;
         let zero = s.splat(0.0);
         let mut sink = Composite {
             acc: [zero; 4],
             nacc: [zero; 3],
-            tr: Tracker::new(s),
+            tr: Tracker::new(s, st.heuristic),
             et: s.splat(st.early_termination),
             thr: s.splat(st.threshold),
         };
-        let mut samples =
-            if self.lut.pairs.is_some() { self.pieces(s, r, r.hit, &mut sink) } else { self.samples(s, r, &mut sink) };
+        let mut samples = if self.lut.pairs.is_some() {
+            self.pieces(s, r, r.hit, &mut sink)
+        } else {
+            self.samples(s, r, &mut sink, record)
+        };
         let Composite { acc, nacc, tr, .. } = sink;
-        self.finish(s, r, acc, nacc, tr, &mut samples)
+        self.finish(s, r, acc, nacc, tr, &mut samples, record)
     }
 
     /// The plain march: every sample composited on its own.
     #[inline(always)]
-    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<S>) -> u32 {
+    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<S>, record: &mut OpacityRecord) -> u32 {
         let st = self.settings;
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
         let (et, thr) = (sink.et, sink.thr);
         let Composite { acc, nacc, tr, .. } = sink;
         let deferred = st.deferred();
+        let mut recording = self.records();
+        // A relative threshold's target, rel · total, is at most rel (the total is at most 1):
+        // once every lane's opacity is past rel, its step is recorded.
+        let done_at = s.splat(if st.heuristic == DepthHeuristic::RelativeThreshold {
+            st.relative_threshold
+        } else {
+            f32::INFINITY
+        });
+        record.steps.clear();
         let mut k = zero;
         let mut active = r.hit;
+        let mut check = s.splat(f32::NEG_INFINITY);
         let mut samples = 0u32;
-        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active) {
+        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active, &mut check) {
             // A skipped cell is a run of zero-opacity samples: its first one still counts.
             tr.push(s, empty, t, zero, acc[3], thr);
             if s.any(m) {
                 samples += s.bits(m).count_ones();
                 let v = self.sample(s, p, m);
-                let li = self.lut_index(s, v);
-                let a = s.gather(&self.lut.a, li, m);
+                let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
                 let lit = s.and(m, s.gt(a, zero));
                 if s.any(lit) {
-                    let rgb = [
-                        s.gather(&self.lut.r, li, lit),
-                        s.gather(&self.lut.g, li, lit),
-                        s.gather(&self.lut.b, li, lit),
-                    ];
-                    let (rgb, n) = self.shade(s, p, r.d, rgb, lit);
+                    let (rgb, n) = self.shade(s, p, r.d, [cr, cg, cb], lit);
                     let w = s.mul(s.sub(one, acc[3]), a);
                     for c in 0..3 {
                         acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
@@ -601,6 +727,11 @@ impl Scene<'_> {
                         }
                     }
                     acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
+                    // Opacity changed only here, on lit lanes: the other steps need no record.
+                    if recording {
+                        record.steps.push([s.to_array(t), s.to_array(acc[3])]);
+                        recording = s.any(s.andnot(active, s.ge(acc[3], done_at)));
+                    }
                 }
                 tr.push(s, m, t, a, acc[3], thr);
                 active = s.andnot(active, s.and(m, s.ge(acc[3], et)));
@@ -703,8 +834,9 @@ impl Scene<'_> {
         s.imin(s.imax(i, s.splat_i(0)), s.splat_i(n - 1))
     }
 
-    /// The depth point from the first pass's state, with the second pass where the heuristic
-    /// needs one.
+    /// The depth point from the first pass's state, with the second pass (or its record) where
+    /// the heuristic needs one.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn finish<S: Simd>(
         &self,
@@ -714,6 +846,7 @@ impl Scene<'_> {
         nacc: [S::F; 3],
         tr: Tracker<S>,
         samples: &mut u32,
+        record: &OpacityRecord,
     ) -> PacketResult<S> {
         let st = self.settings;
         let zero = s.splat(0.0);
@@ -739,36 +872,13 @@ impl Scene<'_> {
                     let n = self.pieces(s, r, has, &mut sink);
                     (sink.found_t, sink.found, n)
                 } else {
-                    self.second_pass(s, r, target, has)
+                    record.reach(s, target, has)
                 };
                 *samples += n2;
                 (s.select(f2, t2, tr.exit_t), s.or(f2, tr.has_entry))
             }
         };
         PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples: *samples, normal: nacc }
-    }
-
-    /// The second pass of the two-pass heuristics: the first sample where accumulated opacity
-    /// reaches `target`.
-    #[inline(always)]
-    fn second_pass<S: Simd>(&self, s: S, r: &Packet<S>, target: S::F, lanes: S::M) -> (S::F, S::M, u32) {
-        let (zero, one) = (s.splat(0.0), s.splat(1.0));
-        let (mut a_acc, mut k, mut found_t) = (zero, zero, zero);
-        let (mut active, mut found) = (lanes, s.from_bits(0));
-        let mut samples = 0;
-        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active) {
-            if s.any(m) {
-                samples += s.bits(m).count_ones();
-                let a = s.gather(&self.lut.a, self.lut_index(s, self.sample(s, p, m)), m);
-                a_acc = s.select(m, s.add(a_acc, s.mul(s.sub(one, a_acc), a)), a_acc);
-                let hit = s.and(m, s.ge(a_acc, target));
-                found_t = s.select(hit, t, found_t);
-                found = s.or(found, hit);
-                active = s.andnot(active, hit);
-            }
-            k = s.select(empty, k_skip, s.add(k, one));
-        }
-        (found_t, found, samples)
     }
 
     /// Maximum intensity projection (no empty-space skipping: the maximum may sit in a cell the

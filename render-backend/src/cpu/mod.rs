@@ -204,6 +204,7 @@ impl WithSimd for TileJob<'_, '_> {
     #[inline(always)]
     fn run<S: Simd>(self, s: S) -> RenderStats {
         let mut st = RenderStats::default();
+        let mut record = kernel::OpacityRecord::default();
         while let Some(mut tw) = self.target.next_tile() {
             // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
             // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
@@ -212,7 +213,7 @@ impl WithSimd for TileJob<'_, '_> {
             let t = tw.tile;
             for y in (t.y0..t.y1).step_by(ph) {
                 for x in (t.x0..t.x1).step_by(pw) {
-                    self.packet(s, x, y, pw, &mut tw, &mut st);
+                    self.packet(s, x, y, pw, &mut tw, &mut st, &mut record);
                 }
             }
         }
@@ -224,7 +225,17 @@ impl TileJob<'_, '_> {
     /// Ray setup (thesis Algorithm 2) for `n` pixels of row `y` from column `x`, traversal, and
     /// the pixels written out.
     #[inline(always)]
-    fn packet<S: Simd>(&self, s: S, x: usize, y: usize, pw: usize, tw: &mut tiles::TileWriter, st: &mut RenderStats) {
+    #[allow(clippy::too_many_arguments)]
+    fn packet<S: Simd>(
+        &self,
+        s: S,
+        x: usize,
+        y: usize,
+        pw: usize,
+        tw: &mut tiles::TileWriter,
+        st: &mut RenderStats,
+        record: &mut kernel::OpacityRecord,
+    ) {
         let f = self.setup;
         let sc = self.scene;
         let [l, b, vw, vh] = f.vp;
@@ -278,7 +289,7 @@ impl TileJob<'_, '_> {
         if bits == 0 {
             return;
         }
-        let r = sc.trace(s, &Packet { o, d, t0, t1, hit });
+        let r = sc.trace(s, &Packet { o, d, t0, t1, hit }, record);
         st.samples += r.samples as u64;
         st.covered_pixels += bits.count_ones() as usize;
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;

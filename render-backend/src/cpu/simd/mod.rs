@@ -7,10 +7,12 @@
 //! `is_x86_feature_detected!`. Gathers clamp their indices into the slice they read, so no
 //! lane ever reads out of bounds, whatever the caller passes.
 
+mod pair;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+pub use pair::Pair;
 pub use scalar::Scalar;
 #[cfg(target_arch = "x86_64")]
 pub use x86::{Avx2, Avx512, Sse41};
@@ -45,7 +47,10 @@ pub trait Simd: Copy + Send + Sync + 'static {
     fn to_f(self, a: Self::I) -> Self::F;
 
     fn iadd(self, a: Self::I, b: Self::I) -> Self::I;
+    fn isub(self, a: Self::I, b: Self::I) -> Self::I;
     fn imul(self, a: Self::I, b: Self::I) -> Self::I;
+    /// Signed a > b, lane-wise.
+    fn igt(self, a: Self::I, b: Self::I) -> Self::M;
     fn imin(self, a: Self::I, b: Self::I) -> Self::I;
     fn imax(self, a: Self::I, b: Self::I) -> Self::I;
     fn iand(self, a: Self::I, b: Self::I) -> Self::I;
@@ -71,6 +76,20 @@ pub trait Simd: Copy + Send + Sync + 'static {
 
     /// `table[idx]` on active lanes (idx clamped into the table), 0 elsewhere.
     fn gather(self, table: &[f32], idx: Self::I, m: Self::M) -> Self::F;
+    /// `table[idx]`'s four channels on active lanes (idx clamped into the table), 0 elsewhere:
+    /// one row per lane, so a transfer function's RGBA is one lookup, not four gathers.
+    #[inline(always)]
+    fn gather4(self, table: &[[f32; 4]], idx: Self::I, m: Self::M) -> [Self::F; 4] {
+        let base = self
+            .imul(self.imin(self.imax(idx, self.splat_i(0)), self.splat_i(table.len() as i32 - 1)), self.splat_i(4));
+        let flat = table.as_flattened();
+        [
+            self.gather(flat, base, m),
+            self.gather(flat, self.iadd(base, self.splat_i(1)), m),
+            self.gather(flat, self.iadd(base, self.splat_i(2)), m),
+            self.gather(flat, self.iadd(base, self.splat_i(3)), m),
+        ]
+    }
     /// Four little-endian bytes at `clamp(idx, 0, len − 4)` on active lanes, 0 elsewhere.
     /// `bytes` must hold at least 4 bytes.
     fn gather_u32(self, bytes: &[u8], idx: Self::I, m: Self::M) -> Self::I;
@@ -100,7 +119,7 @@ impl SimdPath {
     pub fn lanes(self) -> usize {
         match self {
             SimdPath::Avx512 => 16,
-            SimdPath::Avx2 => 8,
+            SimdPath::Avx2 => 16, // two vectors of 8 (simd::Pair)
             SimdPath::Sse41 => 4,
             SimdPath::Scalar => 1,
         }

@@ -102,6 +102,14 @@ impl Simd for Scalar {
         a.wrapping_mul(b)
     }
     #[inline(always)]
+    fn isub(self, a: i32, b: i32) -> i32 {
+        a.wrapping_sub(b)
+    }
+    #[inline(always)]
+    fn igt(self, a: i32, b: i32) -> bool {
+        a > b
+    }
+    #[inline(always)]
     fn imin(self, a: i32, b: i32) -> i32 {
         a.min(b)
     }

@@ -114,6 +114,14 @@ impl Simd for Avx512 {
         unsafe { _mm512_mullo_epi32(a, b) }
     }
     #[inline(always)]
+    fn isub(self, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_sub_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn igt(self, a: __m512i, b: __m512i) -> __mmask16 {
+        unsafe { _mm512_cmpgt_epi32_mask(a, b) }
+    }
+    #[inline(always)]
     fn imin(self, a: __m512i, b: __m512i) -> __m512i {
         unsafe { _mm512_min_epi32(a, b) }
     }
@@ -191,6 +199,23 @@ impl Simd for Avx512 {
         let idx = clamp_idx(self, idx, bytes.len() as i32 - 4);
         unsafe { _mm512_mask_i32gather_epi32::<1>(_mm512_setzero_si512(), m, idx, bytes.as_ptr() as _) }
     }
+}
+
+/// Lane indices clamped into `table` for [`Simd::gather4`]'s row loads; `None` for an empty one.
+#[inline(always)]
+fn row_indices<S: Simd>(s: S, table: &[[f32; 4]], idx: S::I) -> Option<[i32; 16]> {
+    if table.is_empty() {
+        return None;
+    }
+    Some(s.to_array_i(clamp_idx(s, idx, table.len() as i32 - 1)))
+}
+
+/// One 16-byte row of `table` at lane `k` of the clamped indices `i`. A macro, not a closure: a
+/// closure would compile without the path's target features, and the load would not inline.
+macro_rules! load_row {
+    ($table:expr, $i:expr, $k:expr) => {
+        _mm_loadu_ps($table.as_ptr().add($i[$k] as usize) as *const f32)
+    };
 }
 
 /// Indices clamped to [0, max]: the bound that keeps gathers inside their slice.
@@ -286,6 +311,14 @@ impl Simd for Avx2 {
         unsafe { _mm256_mullo_epi32(a, b) }
     }
     #[inline(always)]
+    fn isub(self, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_sub_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn igt(self, a: __m256i, b: __m256i) -> __m256 {
+        unsafe { _mm256_castsi256_ps(_mm256_cmpgt_epi32(a, b)) }
+    }
+    #[inline(always)]
     fn imin(self, a: __m256i, b: __m256i) -> __m256i {
         unsafe { _mm256_min_epi32(a, b) }
     }
@@ -361,6 +394,26 @@ impl Simd for Avx2 {
     fn gather(self, table: &[f32], idx: __m256i, m: __m256) -> __m256 {
         let idx = clamp_idx(self, idx, table.len() as i32 - 1);
         unsafe { _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), table.as_ptr() as _, idx, m) }
+    }
+    /// Eight row loads and a transpose: on Zen 3 this beats four 8-lane gathers.
+    #[inline(always)]
+    fn gather4(self, table: &[[f32; 4]], idx: __m256i, m: __m256) -> [__m256; 4] {
+        let Some(i) = row_indices(self, table, idx) else { return [self.splat(0.0); 4] };
+        // SAFETY: `row_indices` clamps every index into 0..table.len(), and a row is 16 bytes.
+        unsafe {
+            let a0 = _mm256_set_m128(load_row!(table, i, 4), load_row!(table, i, 0));
+            let a1 = _mm256_set_m128(load_row!(table, i, 5), load_row!(table, i, 1));
+            let a2 = _mm256_set_m128(load_row!(table, i, 6), load_row!(table, i, 2));
+            let a3 = _mm256_set_m128(load_row!(table, i, 7), load_row!(table, i, 3));
+            let (t0, t1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
+            let (t2, t3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
+            [
+                _mm256_and_ps(_mm256_shuffle_ps::<0x44>(t0, t2), m),
+                _mm256_and_ps(_mm256_shuffle_ps::<0xEE>(t0, t2), m),
+                _mm256_and_ps(_mm256_shuffle_ps::<0x44>(t1, t3), m),
+                _mm256_and_ps(_mm256_shuffle_ps::<0xEE>(t1, t3), m),
+            ]
+        }
     }
     #[inline(always)]
     fn gather_u32(self, bytes: &[u8], idx: __m256i, m: __m256) -> __m256i {
@@ -458,6 +511,14 @@ impl Simd for Sse41 {
         unsafe { _mm_mullo_epi32(a, b) }
     }
     #[inline(always)]
+    fn isub(self, a: __m128i, b: __m128i) -> __m128i {
+        unsafe { _mm_sub_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn igt(self, a: __m128i, b: __m128i) -> __m128 {
+        unsafe { _mm_castsi128_ps(_mm_cmpgt_epi32(a, b)) }
+    }
+    #[inline(always)]
     fn imin(self, a: __m128i, b: __m128i) -> __m128i {
         unsafe { _mm_min_epi32(a, b) }
     }
@@ -539,6 +600,23 @@ impl Simd for Sse41 {
         unsafe { _mm_setr_ps(g(0), g(1), g(2), g(3)) }
     }
     #[inline(always)]
+    fn gather4(self, table: &[[f32; 4]], idx: __m128i, m: __m128) -> [__m128; 4] {
+        let Some(i) = row_indices(self, table, idx) else { return [self.splat(0.0); 4] };
+        // SAFETY: `row_indices` clamps every index into 0..table.len(), and a row is 16 bytes.
+        unsafe {
+            let (a0, a1, a2, a3) =
+                (load_row!(table, i, 0), load_row!(table, i, 1), load_row!(table, i, 2), load_row!(table, i, 3));
+            let (t0, t1) = (_mm_unpacklo_ps(a0, a1), _mm_unpackhi_ps(a0, a1));
+            let (t2, t3) = (_mm_unpacklo_ps(a2, a3), _mm_unpackhi_ps(a2, a3));
+            [
+                _mm_and_ps(_mm_movelh_ps(t0, t2), m),
+                _mm_and_ps(_mm_movehl_ps(t2, t0), m),
+                _mm_and_ps(_mm_movelh_ps(t1, t3), m),
+                _mm_and_ps(_mm_movehl_ps(t3, t1), m),
+            ]
+        }
+    }
+    #[inline(always)]
     fn gather_u32(self, bytes: &[u8], idx: __m128i, m: __m128) -> __m128i {
         let (i, on) = (self.to_array_i(idx), self.bits(m));
         let g = |k: usize| {
@@ -561,8 +639,10 @@ unsafe fn avx512_entry<W: super::WithSimd>(s: Avx512, w: W) -> W::Output {
 }
 
 #[target_feature(enable = "avx2,fma")]
+/// AVX2 runs as pairs of 8-lane vectors: 16 rays a packet, two independent gather chains
+/// (23 % faster on Zen 3 than one; see the README's profile).
 unsafe fn avx2_entry<W: super::WithSimd>(s: Avx2, w: W) -> W::Output {
-    w.run(s)
+    w.run(super::Pair(s))
 }
 
 #[target_feature(enable = "sse4.1")]
