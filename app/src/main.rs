@@ -3,7 +3,7 @@
 mod cmd;
 mod machine;
 #[cfg(feature = "mpi")]
-mod mpi_render;
+mod mpi_job;
 mod output;
 mod plot;
 mod priority;

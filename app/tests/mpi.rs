@@ -153,3 +153,188 @@ fn a_failing_rank_ends_the_job_with_its_reason() {
     assert!(err.contains("rank 1") && err.contains("truncated"), "{err}");
     assert!(!dir.join("x.png").exists(), "rank 0 wrote a frame without rank 1's parts");
 }
+
+/// `voxwarp serve --mpi` under mpirun, its address and its ranks' pids from what it prints.
+struct Job {
+    child: std::process::Child,
+    addr: std::net::SocketAddr,
+    pids: Vec<u32>,
+    _lines: std::thread::JoinHandle<()>,
+}
+
+impl Job {
+    fn start(ranks: usize, mpirun_args: &[&str], args: &[&str]) -> Job {
+        use std::io::BufRead;
+        let mut child = Command::new("mpirun")
+            .args(["--oversubscribe", "--allow-run-as-root"])
+            .args(mpirun_args)
+            .args(["-n", &ranks.to_string(), env!("CARGO_BIN_EXE_voxwarp"), "serve", "--mpi"])
+            .args(["--bind", "127.0.0.1:0", "--no-announce"])
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let out = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let lines = std::thread::spawn(move || {
+            for l in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+                eprintln!("job: {l}");
+                let _ = tx.send(l);
+            }
+        });
+        let (mut addr, mut pids) = (None, vec![0; ranks]);
+        let end = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        while addr.is_none() || pids.contains(&0) {
+            let left = end.saturating_duration_since(std::time::Instant::now());
+            let l = rx.recv_timeout(left).expect("serve --mpi did not start");
+            if let Some(a) = l.split("listening on ").nth(1) {
+                addr = a.split_whitespace().next().and_then(|a| a.parse().ok());
+            }
+            // "rank R of N (pid P) holds …"
+            if let Some((r, rest)) = l.split("rank ").nth(1).and_then(|s| s.split_once(" of ")) {
+                let pid = rest.split("(pid ").nth(1).and_then(|p| p.split(')').next()?.parse().ok());
+                if let (Ok(r), Some(pid)) = (r.parse::<usize>(), pid) {
+                    pids[r] = pid;
+                }
+            }
+        }
+        Job { child, addr: addr.unwrap(), pids, _lines: lines }
+    }
+}
+
+impl Drop for Job {
+    fn drop(&mut self) {
+        // mpirun passes SIGTERM on to the ranks; SIGKILL only if that did not end it.
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        for _ in 0..100 {
+            if self.child.try_wait().ok().flatten().is_some() {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn request(ts: u64, camera: &reprojection::Camera) -> net::wire::RenderRequest {
+    let eye = |eye| net::wire::EyeView { eye, view: camera.view, proj: camera.proj, viewport: camera.viewport };
+    net::wire::RenderRequest {
+        timestamp_ns: ts,
+        request: ts,
+        eyes: vec![eye(reprojection::Eye::Left), eye(reprojection::Eye::Right)],
+        heuristic: reprojection::DepthHeuristic::Entry,
+        lighting: reprojection::Lighting::Server,
+        acked: Vec::new(),
+        step: None,
+    }
+}
+
+/// Request timestamps: they must grow for the client to take a pair.
+static TS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+fn now_ts() -> u64 {
+    TS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Waits up to `secs` for `f`, asking for a new pair every 50 ms as a display does.
+fn until(client: &net::client::Client, camera: &reprojection::Camera, secs: u64, f: impl Fn() -> bool) -> bool {
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+    while std::time::Instant::now() < end {
+        if f() {
+            return true;
+        }
+        let ts = TS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        client.request(request(ts, camera));
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    f()
+}
+
+fn last_error(c: &net::client::Client) -> String {
+    c.stats().last_error.lock().unwrap().clone().unwrap_or_default()
+}
+
+/// Through `serve --mpi` on 3 ranks, a client's pair is the single node's frame (the same
+/// reference caster composited from three bricks): color ≥ 50 dB and depth codes within one
+/// on 99.9 % of the pixels, the bounds (measured: identical). A client's own transfer
+/// function is built on every rank, and its frames match too.
+#[test]
+fn serve_mpi_pairs_are_the_single_node_frames() {
+    if mpirun().is_none() {
+        return;
+    }
+    use render_backend::{BackendKind, RenderSettings, Renderer, TransferFunction};
+    use reprojection::{Camera, DepthHeuristic, FrameSource, Lighting, Viewport};
+    let dir = scratch("serve");
+    let file = dir.join("blobs.nrrd");
+    let vol = std::sync::Arc::new(voxwarp_tests::blobs());
+    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let job = Job::start(3, &[], &["--volume", file.to_str().unwrap(), "--tf", "ramp", "--shading"]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let _guard = rt.enter();
+    let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
+    let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(96, 80));
+    let settings = RenderSettings { shading: Some(Default::default()), ..Default::default() };
+    for tf in ["ramp", "iso:0.3"] {
+        if tf != "ramp" {
+            client.set_transfer_function(tf);
+        }
+        // A pair asked for well after the switch comes from this transfer function.
+        let after = now_ts() + 5;
+        let got = until(&client, &camera, 60, || client.slot().latest().is_some_and(|p| p.timestamp_ns > after));
+        assert!(got, "{tf}: no pair through serve --mpi ({})", last_error(&client));
+        let pair = client.slot().latest().unwrap();
+        let single = Renderer::new(vol.clone(), &TransferFunction::from_spec(tf).unwrap(), settings.clone(), BackendKind::Reference)
+            .unwrap()
+            .render_frame(&camera, DepthHeuristic::Entry, Lighting::Server)
+            .unwrap();
+        for f in &pair.eyes {
+            assert_eq!((f.width, f.height), (single.width, single.height));
+            let db = reprojection::metrics::psnr(&f.color, &single.color);
+            assert!(db >= 50.0, "{tf}: color {db:.1} dB against the single node");
+            let px = f.color.len() / 4;
+            let off = (0..px).filter(|&i| f.depth.code(i).abs_diff(single.depth.code(i)) > 1).count();
+            assert!(off as f64 <= 0.001 * px as f64, "{tf}: {off} depth codes off by more than one");
+        }
+        assert!(pair.eyes[0].depth_coverage() > 0.05, "{tf}: the blobs should be in view");
+    }
+}
+
+/// A rank killed mid-session. Under mpirun's defaults the job ends, and rank 0 tells its
+/// client why before it goes. Under `mpirun --enable-recovery` rank 0 stays up: the frame
+/// waiting on the dead rank fails after `--rank-timeout`, the client is told which rank fell
+/// silent, and a new client is refused with the same reason. The display keeps its last pair,
+/// and nothing hangs.
+#[test]
+fn a_lost_rank_is_reported_to_the_client() {
+    if mpirun().is_none() {
+        return;
+    }
+    use reprojection::{Camera, Viewport};
+    let dir = scratch("lost");
+    let file = dir.join("blobs.nrrd");
+    let vol = voxwarp_tests::blobs();
+    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(64, 48));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let _guard = rt.enter();
+    for (mpirun_args, says) in [
+        (&[][..], "the MPI job is ending"),
+        (&["--enable-recovery"][..], "rank 1 took nothing and sent nothing for"),
+    ] {
+        let job = Job::start(2, mpirun_args, &["--volume", file.to_str().unwrap(), "--rank-timeout", "2"]);
+        let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
+        assert!(until(&client, &camera, 60, || client.slot().latest().is_some()), "no first pair");
+        let _ = Command::new("kill").args(["-9", &job.pids[1].to_string()]).status();
+        let told = until(&client, &camera, 30, || last_error(&client).contains(says));
+        assert!(told, "{mpirun_args:?}: the client was not told '{says}': '{}'", last_error(&client));
+        assert!(client.slot().latest().is_some(), "the last pair stays on screen");
+        if !mpirun_args.is_empty() {
+            let late = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
+            let refused = until(&late, &camera, 20, || last_error(&late).contains("rank 1"));
+            assert!(refused, "a new client was not told of the lost rank: '{}'", last_error(&late));
+            assert!(late.slot().latest().is_none());
+        }
+    }
+}

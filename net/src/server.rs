@@ -150,7 +150,9 @@ pub struct Server {
     addr: SocketAddr,
     name: String,
     stats: Arc<ServerStats>,
-    stop: watch::Sender<bool>,
+    /// `Some(reason)` once stopping: an empty reason ends sessions quietly, any other is sent to
+    /// every client as an error first.
+    stop: watch::Sender<Option<String>>,
     task: tokio::task::JoinHandle<()>,
 }
 
@@ -166,7 +168,7 @@ impl Server {
         let listener = TcpListener::bind(cfg.bind).await.map_err(|e| ServerError::Bind(cfg.bind, e))?;
         let addr = listener.local_addr().map_err(|e| ServerError::Bind(cfg.bind, e))?;
         let stats = Arc::new(ServerStats::default());
-        let (stop, stop_rx) = watch::channel(false);
+        let (stop, stop_rx) = watch::channel(None);
         let turns = Arc::new(Semaphore::new(cfg.render_turns.max(1)));
         let mut cfg = cfg;
         if cfg.name.is_empty() {
@@ -221,8 +223,19 @@ impl Server {
 
     /// Stops accepting and ends every session.
     pub async fn shutdown(self) {
-        let _ = self.stop.send(true);
+        let _ = self.stop.send(Some(String::new()));
         let _ = self.task.await;
+    }
+
+    /// Stops accepting, and tells every client why before its session ends (an MPI job being
+    /// stopped). Waits up to a second for the sessions to say it.
+    pub async fn shutdown_because(self, reason: &str) {
+        let _ = self.stop.send(Some(reason.to_string()));
+        let _ = self.task.await;
+        let end = Instant::now() + Duration::from_secs(1);
+        while self.stats.clients.load(Ordering::Acquire) > 0 && Instant::now() < end {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
     }
 }
 
@@ -287,7 +300,7 @@ async fn serve_client(
     catalog: Arc<dyn Catalog>,
     stats: &Arc<ServerStats>,
     turns: Arc<Semaphore>,
-    mut stop: watch::Receiver<bool>,
+    stop: watch::Receiver<Option<String>>,
 ) -> Result<(), String> {
     let (mut rd, mut wr) = match &cfg.tls {
         None => crate::tls::plain(sock),
@@ -340,7 +353,15 @@ async fn serve_client(
     let (scene, tf) = catalog.default_scene();
     let source = {
         let (c, s, t) = (catalog.clone(), scene.clone(), tf.clone());
-        tokio::task::spawn_blocking(move || c.open(&s, &t)).await.map_err(|e| e.to_string())??
+        match tokio::task::spawn_blocking(move || c.open(&s, &t)).await.map_err(|e| e.to_string())? {
+            Ok(source) => source,
+            // The client is told, or it would only see the connection close.
+            Err(e) => {
+                let msg = format!("cannot open scene {scene}: {e}");
+                send_error(&mut wr, ErrorCode::Renderer, &msg).await;
+                return Err(msg);
+            }
+        }
     };
     let welcome = Welcome { version: wire::VERSION, server: cfg.name.clone(), scenes: catalog.scenes() };
     wire::write_message(&mut wr, &Message::new(Kind::Welcome, &welcome, Vec::new()))
@@ -360,17 +381,17 @@ async fn serve_client(
         gate: hello.acks,
     };
     let (req_tx, req_rx) = watch::channel::<Option<RenderRequest>>(None);
-    let (out_tx, out_rx) = mpsc::channel::<Rendered>(1);
+    let (out_tx, out_rx) = mpsc::channel::<Result<Rendered, String>>(1);
 
     let limits = Limits { max_viewport: cfg.max_viewport, idle: cfg.idle_timeout, body: cfg.read_timeout };
     let shared = Shared { current, pending, stats: stats.clone(), rate };
     let reader = tokio::spawn(read_loop(rd, limits, catalog, req_tx, shared.clone()));
     let render = tokio::spawn(render_loop(req_rx, out_tx, turns, cfg.slowdown, shared.clone()));
-    let sender = tokio::spawn(send_loop(wr, out_rx, cfg.clone(), shared));
+    let sender = tokio::spawn(send_loop(wr, out_rx, stop, cfg.clone(), shared));
     let (reader_abort, render_abort, sender_abort) =
         (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
+    // A stop reaches the sender, which says goodbye (or why) and ends.
     let result = tokio::select! {
-        _ = stop.changed() => Ok(()),
         r = reader => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
         r = sender => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
     };
@@ -508,7 +529,7 @@ async fn read_loop(
 
 async fn render_loop(
     mut req_rx: watch::Receiver<Option<RenderRequest>>,
-    out_tx: mpsc::Sender<Rendered>,
+    out_tx: mpsc::Sender<Result<Rendered, String>>,
     turns: Arc<Semaphore>,
     slowdown: f64,
     sh: Shared,
@@ -546,9 +567,15 @@ async fn render_loop(
         drop(turn);
         let frames = match frames {
             Ok(Ok(f)) => f,
-            // The request is dropped, the client keeps its last pair and asks again.
+            // The request is dropped, the client keeps its last pair and asks again; unless the
+            // source can render nothing more, when the session ends with its reason.
             Ok(Err(e)) => {
                 tracing::error!("rendering timestamp {} failed: {e}", req.timestamp_ns);
+                let Ok(source) = current.lock().map(|c| c.source.clone()) else { return };
+                if let Some(why) = source.failed() {
+                    let _ = out_tx.send(Err(why)).await;
+                    return;
+                }
                 continue;
             }
             Err(_) => return,
@@ -558,7 +585,7 @@ async fn render_loop(
         }
         stats.span(Span { stage: Stage::Render, timestamp_ns: req.timestamp_ns, start, end: Instant::now() });
         stats.frames_rendered.fetch_add(1, Ordering::Relaxed);
-        if out_tx.send(Rendered { req, frames, merged, step }).await.is_err() {
+        if out_tx.send(Ok(Rendered { req, frames, merged, step })).await.is_err() {
             return;
         }
     }
@@ -567,12 +594,31 @@ async fn render_loop(
 /// Compresses and sends; the render stage meanwhile renders the next pair.
 async fn send_loop(
     mut wr: Writer,
-    mut out_rx: mpsc::Receiver<Rendered>,
+    mut out_rx: mpsc::Receiver<Result<Rendered, String>>,
+    mut stop: watch::Receiver<Option<String>>,
     cfg: ServerConfig,
     sh: Shared,
 ) -> Result<(), String> {
     let Shared { stats, rate, .. } = sh;
-    while let Some(r) = out_rx.recv().await {
+    loop {
+        let r = tokio::select! {
+            r = out_rx.recv() => match r {
+                None => return Ok(()),
+                Some(Ok(r)) => r,
+                Some(Err(why)) => {
+                    let msg = format!("the renderer failed: {why}");
+                    send_error(&mut wr, ErrorCode::Renderer, &msg).await;
+                    return Err(msg);
+                }
+            },
+            _ = stop.changed() => {
+                let why = stop.borrow().clone().unwrap_or_default();
+                if !why.is_empty() {
+                    send_error(&mut wr, ErrorCode::Renderer, &why).await;
+                }
+                return Ok(());
+            }
+        };
         let start = Instant::now();
         let cc = match (cfg.color_codec, rate.with(|r| r.level().quality)) {
             (ColorCodec::Jpeg(_), Some(Some(q))) => ColorCodec::Jpeg(q),
@@ -604,7 +650,6 @@ async fn send_loop(
         stats.span(Span { stage: Stage::Send, timestamp_ns: ts, start, end: now });
         stats.frames_sent.fetch_add(1, Ordering::Relaxed);
     }
-    Ok(())
 }
 
 fn r_timestamp(m: &Message) -> u64 {

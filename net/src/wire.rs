@@ -288,6 +288,8 @@ pub enum ErrorCode {
     Version,
     Token,
     Full,
+    /// The server's renderer failed for good (an MPI rank lost), or could not open the scene.
+    Renderer,
 }
 
 impl ErrorMsg {

@@ -66,21 +66,7 @@ impl VolumeCatalog {
         if spec == self.default_tf {
             return self.default.get_or_init(|| TransferFunction::from_spec(spec).map_err(|e| e.to_string())).clone();
         }
-        if spec.trim_start().starts_with('{') {
-            if spec.len() > MAX_INLINE_TF {
-                return Err(format!(
-                    "an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed",
-                    spec.len()
-                ));
-            }
-            return TransferFunction::from_json("inline", spec).map_err(|e| e.to_string());
-        }
-        if spec.ends_with(".json") {
-            return Err(format!(
-                "transfer function '{spec}': clients may name presets or send inline control points, not files"
-            ));
-        }
-        TransferFunction::from_spec(spec).map_err(|e| e.to_string())
+        client_transfer_function(spec)
     }
 
     pub fn cache_stats(&self) -> CacheStats {
@@ -170,4 +156,19 @@ impl Catalog for VolumeCatalog {
         let r = Renderer::new(vol, &tf, self.settings.clone(), self.backend.clone()).map_err(|e| e.to_string())?;
         Ok(Arc::new(r))
     }
+}
+
+/// A transfer function a client asked for: a preset, or inline control points up to
+/// [`MAX_INLINE_TF`] bytes; never a file on the server.
+pub fn client_transfer_function(spec: &str) -> Result<TransferFunction, String> {
+    if spec.trim_start().starts_with('{') {
+        if spec.len() > MAX_INLINE_TF {
+            return Err(format!("an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed", spec.len()));
+        }
+        return TransferFunction::from_json("inline", spec).map_err(|e| e.to_string());
+    }
+    if spec.ends_with(".json") {
+        return Err(format!("transfer function '{spec}': clients may name presets or send inline control points, not files"));
+    }
+    TransferFunction::from_spec(spec).map_err(|e| e.to_string())
 }

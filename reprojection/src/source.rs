@@ -27,6 +27,12 @@ pub trait FrameSource: Send + Sync {
         let _ = step;
         self.render_frame(camera, heuristic, lighting)
     }
+    /// Why this source can render no frame any more (a lost MPI rank), or `None` while it can.
+    /// A server ends the sessions of a failed source with this reason, rather than letting
+    /// its clients ask again forever.
+    fn failed(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Where a render server's scenes come from: it opens what a client selects. Implementations

@@ -377,3 +377,11 @@ pub struct OrbitArgs {
     #[arg(long, default_value_t = 4096)]
     pub max_volume_mb: u64,
 }
+
+/// Seconds above 0 and at most a day.
+pub fn positive_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 86400.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a number of seconds above 0 and at most 86400")),
+    }
+}

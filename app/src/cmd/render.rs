@@ -66,7 +66,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     if a.mpi {
         #[cfg(feature = "mpi")]
-        return crate::mpi_render::run(&a);
+        return crate::mpi_job::render::run(&a);
         #[cfg(not(feature = "mpi"))]
         bail!("--mpi: this voxwarp was built without MPI (cargo build --release -p app --features mpi)");
     }

@@ -55,6 +55,14 @@ pub struct Args {
     /// Do not announce this server on mDNS.
     #[arg(long)]
     pub no_announce: bool,
+    /// Sort-last over MPI, under `mpirun -n N`: rank 0 serves, every rank renders its brick of
+    /// each frame (a build with `--features mpi`). One volume; a file's bricks are read alone.
+    #[arg(long)]
+    pub mpi: bool,
+    /// With --mpi: how long rank 0 waits on another rank's part of a frame before it reports
+    /// that rank lost and refuses further frames, in seconds.
+    #[arg(long, default_value_t = 30.0, value_parser = super::common::positive_seconds)]
+    pub rank_timeout: f64,
     #[command(flatten)]
     pub backend: BackendArgs,
     #[command(flatten)]
@@ -64,6 +72,12 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if a.mpi {
+        #[cfg(feature = "mpi")]
+        return crate::mpi_job::serve::run(a);
+        #[cfg(not(feature = "mpi"))]
+        anyhow::bail!("--mpi: this voxwarp was built without MPI (cargo build --release -p app --features mpi)");
+    }
     let kind = a.backend.kind()?;
     let settings = a.ray.settings()?;
     let load = render_backend::io::LoadOptions { max_bytes: a.max_volume_mb.saturating_mul(1 << 20), confine: None };
@@ -74,13 +88,27 @@ pub fn run(a: Args) -> Result<()> {
     let mut catalog = VolumeCatalog::new(a.volume.clone(), a.data_dir.clone(), a.tf.clone(), settings, kind);
     catalog.load = load;
     catalog.cache_bytes = a.cache_mb.saturating_mul(1 << 20);
-    let catalog = Arc::new(catalog);
+    let backend = match a.backend.backend {
+        BackendArg::Gpu => "gpu",
+        BackendArg::Cpu | BackendArg::Reference => "cpu",
+    };
+    serve(&a, Arc::new(catalog), Offer { backend, ranks: None, farewell: None })
+}
+
+/// What a server offers beyond its scenes, and what it tells clients when a signal stops it.
+pub struct Offer {
+    pub backend: &'static str,
+    /// MPI ranks, for `mpi`.
+    pub ranks: Option<u32>,
+    /// Said to every client on SIGTERM or Ctrl-C; `None` ends sessions quietly.
+    pub farewell: Option<String>,
+}
+
+/// Listens, announces, and serves `catalog` until SIGTERM or Ctrl-C.
+pub fn serve(a: &Args, catalog: Arc<dyn net::server::Catalog>, offer: Offer) -> Result<()> {
+    let Offer { backend, ranks, farewell } = offer;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
-        let backend = match a.backend.backend {
-            BackendArg::Gpu => "gpu",
-            BackendArg::Cpu | BackendArg::Reference => "cpu",
-        };
         let scenes = net::server::Catalog::scenes(catalog.as_ref());
         let cfg = ServerConfig {
             bind: a.bind,
@@ -105,7 +133,7 @@ pub fn run(a: Args) -> Result<()> {
             addr: addr.ip(),
             port: addr.port(),
             backend: backend.into(),
-            ranks: None,
+            ranks,
             volumes: scenes,
             more_volumes: 0,
             token: a.token.is_some(),
@@ -123,7 +151,10 @@ pub fn run(a: Args) -> Result<()> {
         };
         shutdown_signal().await?;
         println!("shutting down");
-        server.shutdown().await;
+        match &farewell {
+            Some(why) => server.shutdown_because(why).await,
+            None => server.shutdown().await,
+        }
         Ok(())
     })
 }
