@@ -285,10 +285,15 @@ fn serve_mpi_pairs_are_the_single_node_frames() {
         let got = until(&client, &camera, 60, || client.slot().latest().is_some_and(|p| p.timestamp_ns > after));
         assert!(got, "{tf}: no pair through serve --mpi ({})", last_error(&client));
         let pair = client.slot().latest().unwrap();
-        let single = Renderer::new(vol.clone(), &TransferFunction::from_spec(tf).unwrap(), settings.clone(), BackendKind::Reference)
-            .unwrap()
-            .render_frame(&camera, DepthHeuristic::Entry, Lighting::Server)
-            .unwrap();
+        let single = Renderer::new(
+            vol.clone(),
+            &TransferFunction::from_spec(tf).unwrap(),
+            settings.clone(),
+            BackendKind::Reference,
+        )
+        .unwrap()
+        .render_frame(&camera, DepthHeuristic::Entry, Lighting::Server)
+        .unwrap();
         for f in &pair.eyes {
             assert_eq!((f.width, f.height), (single.width, single.height));
             let db = reprojection::metrics::psnr(&f.color, &single.color);
@@ -319,10 +324,9 @@ fn a_lost_rank_is_reported_to_the_client() {
     let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(64, 48));
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
-    for (mpirun_args, says) in [
-        (&[][..], "the MPI job is ending"),
-        (&["--enable-recovery"][..], "rank 1 took nothing and sent nothing for"),
-    ] {
+    for (mpirun_args, says) in
+        [(&[][..], "the MPI job is ending"), (&["--enable-recovery"][..], "rank 1 took nothing and sent nothing for")]
+    {
         let job = Job::start(2, mpirun_args, &["--volume", file.to_str().unwrap(), "--rank-timeout", "2"]);
         let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
         assert!(until(&client, &camera, 60, || client.slot().latest().is_some()), "no first pair");
@@ -336,5 +340,51 @@ fn a_lost_rank_is_reported_to_the_client() {
             assert!(refused, "a new client was not told of the lost rank: '{}'", last_error(&late));
             assert!(late.slot().latest().is_none());
         }
+    }
+}
+
+/// `bench composite` on 2 ranks: a table on stdout, and runs with the interface's keys. Rank 1
+/// sends its parts of every pixel (18 floats each) and its answers to asks, at most one per
+/// pixel in each of two rounds, so its bytes per frame lie between one and three times the parts.
+#[test]
+fn bench_composite_reports_per_rank_figures() {
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("bench");
+    let json = dir.join("composite.json");
+    let out = Command::new("mpirun")
+        .args([
+            "--oversubscribe",
+            "--allow-run-as-root",
+            "-n",
+            "2",
+            env!("CARGO_BIN_EXE_voxwarp"),
+            "bench",
+            "composite",
+        ])
+        .args(["--volume", "builtin:nested-spheres:40", "--sizes", "64x48,96x80", "--frames", "2", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("| ranks | size | render ms | composite ms |") && table.contains("| 2 | 96x80 |"),
+        "{table}"
+    );
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = r["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for (run, (w, h)) in runs.iter().zip([(64, 48), (96, 80)]) {
+        assert_eq!((run["ranks"].as_u64(), run["method"].as_str()), (Some(2), Some("direct-send")), "{run}");
+        assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
+        assert!(run["render_ms"].as_f64().unwrap() > 0.0 && run["composite_ms"].as_f64().unwrap() > 0.0, "{run}");
+        let parts = (w * h * 18 * 4) as f64;
+        let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
+        assert!(sent >= parts && sent <= 3.0 * parts, "{sent} bytes against {parts} of parts: {run}");
+        let peaks = run["peak_rss_bytes_by_rank"].as_array().unwrap();
+        assert_eq!(peaks.len(), 2);
+        assert!(peaks.iter().all(|p| p.as_u64().unwrap() > 1 << 20), "{run}");
     }
 }

@@ -163,12 +163,17 @@ impl Catalog for VolumeCatalog {
 pub fn client_transfer_function(spec: &str) -> Result<TransferFunction, String> {
     if spec.trim_start().starts_with('{') {
         if spec.len() > MAX_INLINE_TF {
-            return Err(format!("an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed", spec.len()));
+            return Err(format!(
+                "an inline transfer function of {} bytes is over the {MAX_INLINE_TF} allowed",
+                spec.len()
+            ));
         }
         return TransferFunction::from_json("inline", spec).map_err(|e| e.to_string());
     }
     if spec.ends_with(".json") {
-        return Err(format!("transfer function '{spec}': clients may name presets or send inline control points, not files"));
+        return Err(format!(
+            "transfer function '{spec}': clients may name presets or send inline control points, not files"
+        ));
     }
     TransferFunction::from_spec(spec).map_err(|e| e.to_string())
 }

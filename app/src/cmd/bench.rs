@@ -31,6 +31,9 @@ pub enum Bench {
     Load(super::bench_load::Args),
     /// voxwarp's CPU ray caster against VTK's fixed-point CPU mapper, same scene, one run.
     Peer(super::bench_peer::Args),
+    /// Sort-last render and composite time, bytes and peak memory per rank, under `mpirun -n N`
+    /// (a build with --features mpi).
+    Composite(super::bench_composite::Args),
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -77,6 +80,7 @@ pub fn run(b: Bench) -> Result<()> {
         Bench::Manager(a) => super::bench_net::manager(a),
         Bench::Load(a) => super::bench_load::run(a),
         Bench::Peer(a) => super::bench_peer::run(a),
+        Bench::Composite(a) => super::bench_composite::run(a),
         Bench::Reproject(a) => {
             let threads = a.threads;
             with_threads(threads, || reproject(a))?

@@ -1,6 +1,7 @@
 //! One module per subcommand, plus the arguments they share.
 
 pub mod bench;
+pub mod bench_composite;
 pub mod bench_load;
 pub mod bench_net;
 pub mod bench_peer;

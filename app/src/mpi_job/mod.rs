@@ -16,6 +16,7 @@
 //! the others running, and rank 0 then reports the silent rank. No rank can be replaced inside
 //! a running job without ULFM, which Debian's Open MPI 4.1 lacks.
 
+pub mod bench;
 pub mod render;
 pub mod serve;
 
@@ -197,17 +198,20 @@ pub fn root_frame(
     Ok(Composited { out, render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, rounds, bytes_received: bytes })
 }
 
-/// Another rank's side of one frame: its parts, then answers until rank 0 says done.
-pub fn worker_frame(world: &SimpleCommunicator, caster: &Reference<'_>, camera: &Camera) {
+/// Another rank's side of one frame: its parts, then answers until rank 0 says done. Returns
+/// how long its parts took, in ms.
+pub fn worker_frame(world: &SimpleCommunicator, caster: &Reference<'_>, camera: &Camera) -> f64 {
     let root = world.process_at_rank(ROOT);
+    let t = Instant::now();
     let parts = sortlast::partials(caster, camera);
+    let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let mut wire = Vec::with_capacity(parts.len() * PARTIAL_FLOATS);
     parts.iter().for_each(|p| p.encode(&mut wire));
     root.send_with_tag(&wire[..], TAG_DATA);
     loop {
         let (flag, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
         if flag.first().is_none_or(|f| *f > 0.5) {
-            return;
+            return render_ms;
         }
         let (q, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
         let asked: Vec<Ask> = q.chunks_exact(3).map(|c| (c[0].to_bits(), c[1], c[2])).collect();

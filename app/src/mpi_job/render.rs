@@ -36,7 +36,7 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
     let caster = b.caster(&lut, &settings);
     let camera = crate::cmd::render::camera(a, b.geometry.bounding_radius());
     if rank != ROOT as usize {
-        super::worker_frame(world, &caster, &camera);
+        let _ = super::worker_frame(world, &caster, &camera);
         world.barrier();
         return Ok(());
     }

@@ -27,9 +27,19 @@ use std::time::Duration;
 #[derive(serde::Serialize, serde::Deserialize)]
 enum Command {
     /// Build transfer function `id` from a client's text (a preset or inline points).
-    Tf { id: u64, spec: String },
-    Frame { tf: u64, camera: Camera, heuristic: DepthHeuristic, lighting: Lighting },
-    Forget { id: u64 },
+    Tf {
+        id: u64,
+        spec: String,
+    },
+    Frame {
+        tf: u64,
+        camera: Camera,
+        heuristic: DepthHeuristic,
+        lighting: Lighting,
+    },
+    Forget {
+        id: u64,
+    },
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -108,7 +118,9 @@ fn work(
             Command::Frame { tf, camera, heuristic, lighting } => {
                 let s = RenderSettings { heuristic, lighting, ..settings.clone() };
                 match luts.get(&tf) {
-                    Some(Ok(lut)) => worker_frame(world, &b.caster(lut, &s), &camera),
+                    Some(Ok(lut)) => {
+                        worker_frame(world, &b.caster(lut, &s), &camera);
+                    }
                     Some(Err(e)) => worker_refuse(world, &format!("transfer function: {e}")),
                     None => worker_refuse(world, &format!("no transfer function {tf} here")),
                 }
@@ -143,7 +155,13 @@ impl Root {
         Ok(())
     }
 
-    fn frame(&mut self, id: u64, camera: &Camera, heuristic: DepthHeuristic, lighting: Lighting) -> Result<Frame25D, String> {
+    fn frame(
+        &mut self,
+        id: u64,
+        camera: &Camera,
+        heuristic: DepthHeuristic,
+        lighting: Lighting,
+    ) -> Result<Frame25D, String> {
         if let Some(f) = &self.failed {
             return Err(f.clone());
         }

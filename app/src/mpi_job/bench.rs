@@ -1,0 +1,161 @@
+//! `voxwarp bench composite` under `mpirun -n N`: each size renders one untimed frame, then
+//! `--frames` timed ones, by the frame protocol `render --mpi` and `serve --mpi` use.
+//! Render time is the slowest rank's (the composite waits for it); composite time is rank 0's,
+//! from its own parts done to the frame composited (receiving, asks, compositing).
+
+use super::{root_frame, worker_frame, Bricked, ROOT};
+use crate::cmd::bench_composite::Args;
+use crate::cmd::common::parse_size;
+use crate::output::{markdown_table, split_list, write_json};
+use anyhow::{Context, Result};
+use mpi::collective::SystemOperation;
+use mpi::topology::SimpleCommunicator;
+use mpi::traits::*;
+use render_backend::io::LoadOptions;
+use render_backend::{sortlast, RenderSettings, TransferFunction};
+use reprojection::{Camera, Viewport};
+use std::time::Duration;
+
+/// One size's figures, as `interfaces.md` names them.
+#[derive(serde::Serialize)]
+struct Run {
+    ranks: u32,
+    /// How the parts reach rank 0: direct send is the one built.
+    method: &'static str,
+    width: u32,
+    height: u32,
+    /// Median over the timed frames.
+    render_ms: f64,
+    composite_ms: f64,
+    /// Mean over the ranks that send (0 with one rank), per frame.
+    bytes_sent_per_rank: f64,
+    /// The largest peak resident set (VmHWM) of any rank, at the end of the size.
+    peak_rss_bytes_per_rank: u64,
+    /// Every rank's peak, rank 0 first.
+    peak_rss_bytes_by_rank: Vec<u64>,
+    ask_rounds: u32,
+}
+
+#[derive(serde::Serialize)]
+struct Report {
+    volume: String,
+    tf: String,
+    dims: [usize; 3],
+    runs: Vec<Run>,
+    machine: crate::machine::Machine,
+    version: &'static str,
+}
+
+pub fn run(a: &Args) -> Result<()> {
+    let universe = mpi::initialize().context("MPI is initialized already")?;
+    let world = universe.world();
+    match bench(a, &world) {
+        Ok(()) => Ok(()),
+        Err(e) => {
+            eprintln!("error: rank {}: {e:#}", world.rank());
+            world.abort(2)
+        }
+    }
+}
+
+fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
+    let (rank, n) = (world.rank() as usize, world.size() as usize);
+    let settings = RenderSettings { heuristic: a.heuristic.resolve(&a.scene.tf).0, ..Default::default() };
+    sortlast::check_settings(&settings)?;
+    let opts = LoadOptions { max_bytes: a.scene.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
+    let b = Bricked::open(world, &a.scene.volume, &a.scene.tf, &settings, &opts)?;
+    let tf = TransferFunction::for_volume(&a.scene.tf, &b.data)?;
+    let lut = settings.lut(&tf);
+    let caster = b.caster(&lut, &settings);
+    let sizes = split_list(&a.sizes).iter().map(|s| parse_size(s)).collect::<Result<Vec<_>>>()?;
+    let mut runs = vec![];
+    for (w, h) in sizes {
+        let camera = Camera::orbit(b.geometry.bounding_radius(), 30.0, 20.0, 0.0, 1.0, 45.0, Viewport::new(w, h));
+        let (mut render, mut composite, mut bytes, mut rounds) = (vec![], vec![], 0u64, 0);
+        for i in 0..=a.frames {
+            world.barrier();
+            let (mine, c) = if rank == ROOT as usize {
+                let c = root_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
+                (c.render_ms, Some(c))
+            } else {
+                (worker_frame(world, &caster, &camera), None)
+            };
+            // A rank's render time is its parts, without the asks it answered later; the
+            // slowest rank sets the pace.
+            let mut slowest = 0f64;
+            world.all_reduce_into(&mine, &mut slowest, SystemOperation::max());
+            if let (Some(c), true) = (c, i > 0) {
+                render.push(slowest);
+                composite.push(c.composite_ms);
+                bytes += c.bytes_received.iter().sum::<u64>();
+                rounds = rounds.max(c.rounds);
+            }
+        }
+        let peak = peak_rss();
+        let mut peaks = vec![0u64; n];
+        let root = world.process_at_rank(ROOT);
+        if rank == ROOT as usize {
+            root.gather_into_root(&peak, &mut peaks[..]);
+            let senders = (n - 1).max(1) as f64;
+            runs.push(Run {
+                ranks: a.ranks_label.unwrap_or(n as u32),
+                method: "direct-send",
+                width: w,
+                height: h,
+                render_ms: median(&mut render),
+                composite_ms: median(&mut composite),
+                bytes_sent_per_rank: bytes as f64 / a.frames as f64 / senders,
+                peak_rss_bytes_per_rank: peaks.iter().copied().max().unwrap_or(0),
+                peak_rss_bytes_by_rank: peaks,
+                ask_rounds: rounds,
+            });
+        } else {
+            root.gather_into(&peak);
+        }
+    }
+    if rank != ROOT as usize {
+        return Ok(());
+    }
+    let rows: Vec<Vec<String>> = runs
+        .iter()
+        .map(|r| {
+            vec![
+                r.ranks.to_string(),
+                format!("{}x{}", r.width, r.height),
+                format!("{:.1}", r.render_ms),
+                format!("{:.1}", r.composite_ms),
+                format!("{:.2}", r.bytes_sent_per_rank / 1e6),
+                format!("{:.0}", r.peak_rss_bytes_per_rank as f64 / (1 << 20) as f64),
+            ]
+        })
+        .collect();
+    let header = ["ranks", "size", "render ms", "composite ms", "MB sent/rank", "peak RSS MiB/rank"];
+    print!("{}", markdown_table(&header, &rows));
+    let report = Report {
+        volume: a.scene.volume.clone(),
+        tf: tf.name.clone(),
+        dims: b.tree.dims,
+        runs,
+        machine: crate::machine::machine(),
+        version: crate::machine::VERSION,
+    };
+    if let Some(p) = &a.json {
+        write_json(p, &serde_json::to_value(&report)?)?;
+    }
+    Ok(())
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// This process's peak resident set (VmHWM), in bytes; 0 where /proc has none.
+fn peak_rss() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kb = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+    kb.unwrap_or(0) * 1024
+}
