@@ -55,9 +55,13 @@ fi
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
 cargo build --release -p voxwarp-xr-test-runtime
-# Sort-last over MPI is a feature (a plain build needs no MPI); the tests build the app once,
-# with it, so app/tests/mpi.rs runs mpirun with the rest.
-cargo test --workspace --release --features app/mpi "$@"
+cargo test --workspace --release "$@"
+# Sort-last over MPI is a feature (a plain build needs no MPI); its tests run mpirun. Not one
+# build for all: with libmpi linked, two OpenXR tests (app/tests/xr.rs) saw no server frames in
+# time when run side by side (they pass alone, and always without the feature).
+if (($# == 0)); then
+  cargo test --release -p app --features mpi --test mpi
+fi
 
 # The fuzz targets' corpora, replayed on stable (tests/fuzz is its own workspace, for cargo fuzz).
 if (($# == 0)); then
@@ -71,7 +75,7 @@ fi
 if (($# == 0)); then
   log="$(mktemp)"
   XDG_CACHE_HOME="$(mktemp -d)" VK_INSTANCE_LAYERS=VK_LAYER_KHRONOS_validation VK_LOADER_DEBUG=layer \
-    cargo test --workspace --release --features app/mpi --test gpu_backend --test gpu_reprojector --test near_plane >"$log" 2>&1 \
+    cargo test --release -p voxwarp-tests --test gpu_backend --test gpu_reprojector --test near_plane >"$log" 2>&1 \
     || { cat "$log"; exit 1; }
   grep -q 'Inserted device layer "VK_LAYER_KHRONOS_validation"' "$log" || { echo "validation layer not loaded"; exit 1; }
   if grep "Validation Error" "$log"; then
