@@ -124,8 +124,10 @@ fn openxr_session_passes_core_and_vulkan_validation() {
     std::fs::write(&manifest, serde_json::to_vec(&json).unwrap()).unwrap();
     let xr_log = dir.join("xr-validation.txt");
     let out = dir.join("out");
+    // 300 frames (3.3 s): the in-process server's first pair came after more than 60 frames
+    // (0.7 s) under the validation layers on a 2-core machine, and the session does not wait.
     let text = validated(
-        &["demo", "--mode", "openxr", "--no-fallback", "--xr-frames", "60", "--volume", "builtin:marschner-lobb:48"]
+        &["demo", "--mode", "openxr", "--no-fallback", "--xr-frames", "300", "--volume", "builtin:marschner-lobb:48"]
             .into_iter()
             .chain(["--tf", "ramp", "--latency", "20", "--out", out.to_str().unwrap()])
             .collect::<Vec<_>>(),

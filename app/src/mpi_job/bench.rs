@@ -7,7 +7,7 @@ use super::{root_frame, worker_frame, Bricked, ROOT};
 use crate::cmd::bench_composite::Args;
 use crate::cmd::common::parse_size;
 use crate::output::{markdown_table, split_list, write_json};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
@@ -47,15 +47,7 @@ struct Report {
 }
 
 pub fn run(a: &Args) -> Result<()> {
-    let universe = mpi::initialize().context("MPI is initialized already")?;
-    let world = universe.world();
-    match bench(a, &world) {
-        Ok(()) => Ok(()),
-        Err(e) => {
-            eprintln!("error: rank {}: {e:#}", world.rank());
-            world.abort(2)
-        }
-    }
+    super::run_or_abort(|world| bench(a, world))
 }
 
 fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {

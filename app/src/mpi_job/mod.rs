@@ -35,6 +35,21 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 pub const ROOT: i32 = 0;
+
+/// Initializes MPI and runs `job` on this rank. A rank whose job fails says why and calls
+/// MPI_Abort, which ends the whole job: the others may be waiting on it, and MPI_Finalize
+/// would wait for them.
+pub fn run_or_abort(job: impl FnOnce(&SimpleCommunicator) -> Result<()>) -> Result<()> {
+    let universe = mpi::initialize().context("MPI is initialized already")?;
+    let world = universe.world();
+    match job(&world) {
+        Ok(()) => Ok(()),
+        Err(e) => {
+            eprintln!("error: rank {}: {e:#}", world.rank());
+            world.abort(2)
+        }
+    }
+}
 /// Parts, asks, answers and commands.
 pub(crate) const TAG_DATA: mpi::Tag = 0;
 /// A rank's reason for sending no parts (UTF-8).

@@ -1,27 +1,17 @@
 //! `voxwarp render --mpi` under `mpirun -n N`: one frame, sort-last (see the module above).
 //!
-//! A rank that fails calls MPI_Abort with its reason, which ends the job: the others may be
-//! waiting on it, and MPI_Finalize would wait for them.
+//! A rank that fails ends the job with its reason ([`super::run_or_abort`]).
 
 use super::{Bricked, ROOT};
 use crate::cmd::render::Args;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use mpi::traits::*;
 use render_backend::io::LoadOptions;
 use render_backend::sortlast;
 use render_backend::TransferFunction;
 
 pub fn run(a: &Args) -> Result<()> {
-    let universe = mpi::initialize().context("MPI is initialized already")?;
-    let world = universe.world();
-    match frame(a, &world) {
-        Ok(()) => Ok(()),
-        // The others may wait on this rank: MPI_Abort ends the job (MPI_Finalize would wait).
-        Err(e) => {
-            eprintln!("error: rank {}: {e:#}", world.rank());
-            world.abort(2)
-        }
-    }
+    super::run_or_abort(|world| frame(a, world))
 }
 
 fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {

@@ -51,14 +51,24 @@ pub struct GpuTiming {
     pub wall_ms: f64,
 }
 
+/// The camera's constants, which change every frame; keep in sync with `View` in raycast.wgsl.
+/// A read-only storage buffer, not a uniform: lavapipe compiles a shader variant for every new
+/// set of uniform values that steer branches, which cost seconds a frame on a moving head. The
+/// volume's constants ([`Params`]) stay uniform, where their inlining pays.
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
+struct View {
     inv: [[f32; 4]; 4],
     clip_z: [f32; 4],
     clip_w: [f32; 4],
     viewport: [f32; 4],
     depth: [f32; 4],
+}
+
+/// The volume's and the settings' constants; keep in sync with `Params` in raycast.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
     lo: [f32; 4],
     hi: [f32; 4],
     vscale: [f32; 4],
@@ -101,6 +111,7 @@ pub struct GpuRenderer {
     pairs: wgpu::Texture,
     empty: wgpu::Buffer,
     params: wgpu::Buffer,
+    view: wgpu::Buffer,
     frame: Mutex<Option<FrameBuffers>>,
     timer: Option<PassTimer>,
     /// Volume upload time (once per volume).
@@ -206,6 +217,7 @@ impl GpuRenderer {
                         multisampled: false,
                     },
                 ),
+                entry(10, storage(true)),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -259,6 +271,12 @@ impl GpuRenderer {
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        let view = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("raycast view"),
+            size: std::mem::size_of::<View>() as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
         let mut r = Self {
             ctx: ctx.clone(),
             vol,
@@ -274,6 +292,7 @@ impl GpuRenderer {
             pairs,
             empty,
             params,
+            view,
             frame: Mutex::new(None),
             timer: PassTimer::new(ctx),
             upload_ms,
@@ -357,11 +376,12 @@ impl GpuRenderer {
         if pixels * 4 > limit {
             return Err(GpuRenderError::FrameTooLarge { w, h, bytes: pixels * 4, limit });
         }
-        let params = self.params(camera, &range, settings, w, h);
+        let (params, view) = self.params(camera, &range, settings, w, h);
         // One frame at a time: the lock covers the shared uniform buffer, from its write to the
         // read-back, so concurrent callers never see each other's constants.
         let mut slot = self.frame.lock().unwrap_or_else(|p| p.into_inner());
         self.ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        self.ctx.queue.write_buffer(&self.view, 0, bytemuck::bytes_of(&view));
         if slot.as_ref().is_none_or(|f| f.pixels != pixels) {
             *slot = Some(self.frame_buffers(pixels));
         }
@@ -416,7 +436,14 @@ impl GpuRenderer {
         Ok((RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, timing))
     }
 
-    fn params(&self, camera: &Camera, range: &reprojection::DepthRange, s: &RenderSettings, w: u32, h: u32) -> Params {
+    fn params(
+        &self,
+        camera: &Camera,
+        range: &reprojection::DepthRange,
+        s: &RenderSettings,
+        w: u32,
+        h: u32,
+    ) -> (Params, View) {
         let vol = &*self.vol;
         let f = FrameSetup::new(camera, range, s.depth_precision.steps() as f32);
         let (vscale, voff) = vol.voxel_transform();
@@ -431,12 +458,14 @@ impl GpuRenderer {
             | ((s.uses_pairs() && self.pairs.width() > 1) as u32) << 5;
         let sh = s.shading.unwrap_or_default();
         let cells = self.grid.as_ref().map_or([1, 1, 1], |g| g.cells.map(|c| c as u32));
-        Params {
+        let view = View {
             inv: f.inv.map(|c| c.to_array()),
             clip_z: f.clip_z.to_array(),
             clip_w: f.clip_w.to_array(),
             viewport: f.vp,
             depth: [f.range.0, f.range.1, f.steps, s.step(vol)],
+        };
+        let params = Params {
             lo: v4(vol.box_min().as_vec3().to_array(), 0.0),
             hi: v4(vol.box_max().as_vec3().to_array(), 0.0),
             vscale: v4(vscale, 0.0),
@@ -448,7 +477,8 @@ impl GpuRenderer {
             cfg: [w, h, heuristic, flags],
             grid: [cells[0], cells[1], cells[2], crate::grid::CELL as u32],
             extra: [sh.shininess, self.pairs.width(), 0, 0],
-        }
+        };
+        (params, view)
     }
 
     fn frame_buffers(&self, pixels: u64) -> FrameBuffers {
@@ -481,6 +511,7 @@ impl GpuRenderer {
                 wgpu::BindGroupEntry { binding: 7, resource: stats.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 8, resource: normals.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 9, resource: wgpu::BindingResource::TextureView(&pairs_view) },
+                wgpu::BindGroupEntry { binding: 10, resource: self.view.as_entire_binding() },
             ],
         });
         FrameBuffers { pixels, bind, color, depth, stats, normals, staging }

@@ -3,12 +3,17 @@
 // empty-space skipping), with the volume read through the texture unit: hardware trilinear
 // filtering, or texel loads for nearest.
 
-struct Params {
+// The camera's constants, which change every frame. Keep in sync with `View` in mod.rs.
+struct View {
     inv: array<vec4f, 4>,   // columns of (P·MV)^-1, f32
     clip_z: vec4f,          // rows 2 and 3 of P·MV
     clip_w: vec4f,
     viewport: vec4f,        // l, b, w, h
     depth: vec4f,           // a_near, a_far, quantization steps, Δs
+};
+
+// The volume's and the settings' constants. Keep in sync with `Params` in mod.rs.
+struct Params {
     lo: vec4f,              // volume box
     hi: vec4f,
     vscale: vec4f,          // object -> continuous voxel coordinates
@@ -56,6 +61,9 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 @group(0) @binding(8) var<storage, read_write> out_normal: array<u32>;
 // The pre-integrated table, premultiplied: texel (back, front). 1×1 when unused.
 @group(0) @binding(9) var pairs: texture_2d<f32>;
+// Read-only storage, not uniform: lavapipe compiles a shader variant for every new set of
+// uniform values that steer branches, and the camera's change every frame.
+@group(0) @binding(10) var<storage, read> V: View;
 
 var<workgroup> wg_covered: atomic<u32>;
 var<workgroup> wg_holes: atomic<u32>;
@@ -145,7 +153,7 @@ struct Ray {
 };
 
 fn t_of(r: Ray, k: f32) -> f32 {
-    return r.t0 + (k + 0.5) * P.depth.w;
+    return r.t0 + (k + 0.5) * V.depth.w;
 }
 
 // For a sample in a transparent macro cell: the next sample index past the cell; else -1.
@@ -165,7 +173,7 @@ fn skip_to(r: Ray, p: vec3f, t: f32, k: f32) -> f32 {
             t_exit = min(t_exit, t + (bound - v[a]) / dv);
         }
     }
-    let kk = (t_exit - r.t0) / P.depth.w - 0.5;
+    let kk = (t_exit - r.t0) / V.depth.w - 0.5;
     return max(ceil(kk), k + 1.0);
 }
 
@@ -350,7 +358,7 @@ fn pieces(r: Ray, reach: bool, goal: f32, tr: ptr<function, Tracker>) -> Pieces 
     if rest {
         // The rest of the ray past the last sample, at its value.
         let c = pair(last_v, last_v);
-        let a = piece_alpha(c.a, (r.t1 - last_t) / P.depth.w);
+        let a = piece_alpha(c.a, (r.t1 - last_t) / V.depth.w);
         let _stop = piece(&st, tr, reach, goal, (last_t + r.t1) * 0.5, c, a, r.o + r.d * last_t, r.d);
     }
     return st;
@@ -474,10 +482,10 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
     var r: Ray;
     if inside {
         // Ray setup (thesis Algorithm 2) exactly as the SIMD packets do it, in f32.
-        let u = 2.0 * ((P.viewport.x + f32(gid.x) + 0.5) - P.viewport.x) / P.viewport.z - 1.0;
-        let v = 2.0 * ((P.viewport.y + P.viewport.w - f32(gid.y) - 0.5) - P.viewport.y) / P.viewport.w - 1.0;
-        let near = u * P.inv[0] + v * P.inv[1] + P.inv[3];
-        let far = near + P.inv[2];
+        let u = 2.0 * ((V.viewport.x + f32(gid.x) + 0.5) - V.viewport.x) / V.viewport.z - 1.0;
+        let v = 2.0 * ((V.viewport.y + V.viewport.w - f32(gid.y) - 0.5) - V.viewport.y) / V.viewport.w - 1.0;
+        let near = u * V.inv[0] + v * V.inv[1] + V.inv[3];
+        let far = near + V.inv[2];
         let o = near.xyz / near.w;
         let d = normalize(far.xyz / far.w - o);
         // Slab test, robust to rays parallel to a face.
@@ -509,10 +517,10 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
                 | (to_u8(res.rgba.a) << 24u);
             if res.has_depth {
                 let p = r.o + r.d * res.depth_t;
-                let z = clip_row(p, P.clip_z) / clip_row(p, P.clip_w);
-                let span = P.depth.y - P.depth.x;
-                let dn = clamp(select(0.0, (z - P.depth.x) / span, span > 0.0), 0.0, 1.0);
-                code = u32(floor(dn * P.depth.z + 1.5));
+                let z = clip_row(p, V.clip_z) / clip_row(p, V.clip_w);
+                let span = V.depth.y - V.depth.x;
+                let dn = clamp(select(0.0, (z - V.depth.x) / span, span > 0.0), 0.0, 1.0);
+                code = u32(floor(dn * V.depth.z + 1.5));
             }
         }
         out_color[i] = color;
