@@ -56,9 +56,7 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
 cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release "$@"
-# Sort-last over MPI is a feature (a plain build needs no MPI); its tests run mpirun. Not one
-# build for all: with libmpi linked, two OpenXR tests (app/tests/xr.rs) saw no server frames in
-# time when run side by side (they pass alone, and always without the feature).
+# Sort-last over MPI is a feature (a plain build needs no MPI); its tests run mpirun.
 if (($# == 0)); then
   cargo test --release -p app --features mpi --test mpi
 fi
