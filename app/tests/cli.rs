@@ -1288,7 +1288,8 @@ fn a_time_series_plays_with_one_step_in_both_eyes() {
             assert!(l.is_u64() && l == r, "{servers} server(s): the eyes show steps {l} and {r}: {v}");
             let step = l.as_u64().unwrap() as f64;
             let asked_at = v["t_ms"].as_f64().unwrap() - v["age_ms"][0].as_f64().unwrap();
-            let asked = (fps * asked_at / 1e3).floor();
+            // The first pair is asked for before the first vsync (t = 0), when playback is at 0.
+            let asked = (fps * asked_at / 1e3).floor().max(0.0);
             assert!((step - asked).abs() <= 1.0, "showed step {step}, asked for {asked} at {asked_at:.0} ms: {v}");
             seen.insert(step as u64);
         }
