@@ -388,3 +388,43 @@ fn bench_composite_reports_per_rank_figures() {
         assert!(peaks.iter().all(|p| p.as_u64().unwrap() > 1 << 20), "{run}");
     }
 }
+
+/// Peak resident bytes of every rank of `bench composite` on `n` ranks over `volume`.
+fn peak_rss_by_rank(dir: &Path, n: usize, volume: &str) -> Vec<u64> {
+    let json = dir.join(format!("peak-{n}.json"));
+    let out = Command::new("mpirun")
+        .args(["--oversubscribe", "--allow-run-as-root", "-n", &n.to_string(), env!("CARGO_BIN_EXE_voxwarp")])
+        .args(["bench", "composite", "--volume", volume, "--sizes", "64x48", "--frames", "1", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{volume}: {}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    r["runs"][0]["peak_rss_bytes_by_rank"].as_array().unwrap().iter().map(|p| p.as_u64().unwrap()).collect()
+}
+
+/// A builtin too large to make whole on every rank (640³ u8, 262 MB) is generated brick by
+/// brick: the frame is still the single node's, and no rank's peak memory exceeds the issue's
+/// bound, 1.1 × (voxel bytes / N) + a rank's fixed overhead. The overhead is measured, as the
+/// largest peak of the same job over a 16³ volume.
+#[test]
+fn a_large_builtin_is_generated_brick_by_brick() {
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("large");
+    let args = ["--volume", "builtin:sphere:640", "--tf", "iso:0.5"];
+    same(&render(&dir, "single-l", None, &args), &render(&dir, "mpi-l", Some(4), &args), "640³ builtin, 4 ranks");
+    let overhead = *peak_rss_by_rank(&dir, 4, "builtin:sphere:16").iter().max().unwrap();
+    let voxels = 640u64.pow(3);
+    for (rank, peak) in peak_rss_by_rank(&dir, 4, "builtin:sphere:640").into_iter().enumerate() {
+        let bound = 1.1 * voxels as f64 / 4.0 + overhead as f64;
+        assert!(
+            (peak as f64) <= bound,
+            "rank {rank}: peak {:.0} MB over the bound {:.0} MB (overhead {:.0} MB)",
+            peak as f64 / 1e6,
+            bound / 1e6,
+            overhead as f64 / 1e6
+        );
+    }
+}

@@ -91,6 +91,8 @@ pub enum VolumeError {
     NonFinite { path: PathBuf, index: usize, value: f32 },
     #[error("{path}: bad header: {msg}")]
     Header { path: PathBuf, msg: String },
+    #[error("{volume}: region {region:?} is not inside its {dims:?} voxels, or empty")]
+    Region { volume: String, region: crate::bricks::Region, dims: [usize; 3] },
     #[error("{path}: resolves outside the data folder {root}; only files inside it may be opened")]
     Outside { path: PathBuf, root: PathBuf },
     #[error("{path}: unsupported: {msg}")]
@@ -131,10 +133,7 @@ impl Volume {
     pub fn crop(&self, region: &crate::bricks::Region) -> Result<Self, VolumeError> {
         let dims: [usize; 3] = std::array::from_fn(|a| region[a].len());
         if region.iter().zip(self.dims).any(|(r, d)| r.start >= r.end || r.end > d) {
-            return Err(VolumeError::Header {
-                path: self.name.as_str().into(),
-                msg: format!("region {region:?} is not inside {:?}", self.dims),
-            });
+            return Err(VolumeError::Region { volume: self.name.clone(), region: region.clone(), dims: self.dims });
         }
         let idx = || {
             region[2].clone().flat_map(move |z| {

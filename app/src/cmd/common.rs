@@ -213,10 +213,31 @@ impl RayArgs {
     }
 }
 
-/// Runs `f` on a rayon pool of `threads` workers (0: one per core).
+/// Runs `f` on a rayon pool of `threads` workers (0: one per core), and joins the workers
+/// before returning. A dropped rayon pool lets its threads exit on their own; one still tearing
+/// down its thread-locals (lavapipe's among them, when `f` used the GPU) while `main` returns
+/// and the libraries' destructors run corrupted the heap at exit, about once in a hundred runs.
 pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("cannot start worker threads")?;
-    Ok(pool.install(f))
+    let mut workers = Vec::new();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .spawn_handler(|thread| {
+            let mut b = std::thread::Builder::new();
+            if let Some(name) = thread.name() {
+                b = b.name(name.to_owned());
+            }
+            workers.push(b.spawn(|| thread.run())?);
+            Ok(())
+        })
+        .build()
+        .context("cannot start worker threads")?;
+    let out = pool.install(f);
+    drop(pool);
+    for w in workers {
+        // A worker's panic already reached `install`'s caller; this only waits for the exit.
+        let _ = w.join();
+    }
+    Ok(out)
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]

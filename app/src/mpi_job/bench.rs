@@ -11,8 +11,7 @@ use anyhow::Result;
 use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
-use render_backend::io::LoadOptions;
-use render_backend::{sortlast, RenderSettings, TransferFunction};
+use render_backend::{sortlast, RenderSettings};
 use reprojection::{Camera, Viewport};
 use std::time::Duration;
 
@@ -54,9 +53,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     let (rank, n) = (world.rank() as usize, world.size() as usize);
     let settings = RenderSettings { heuristic: a.heuristic.resolve(&a.scene.tf).0, ..Default::default() };
     sortlast::check_settings(&settings)?;
-    let opts = LoadOptions { max_bytes: a.scene.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
-    let b = Bricked::open(world, &a.scene.volume, &a.scene.tf, &settings, &opts)?;
-    let tf = TransferFunction::for_volume(&a.scene.tf, &b.data)?;
+    let (b, tf) = Bricked::open_scene(world, &a.scene.volume, &a.scene.tf, a.scene.max_volume_mb, &settings)?;
     let lut = settings.lut(&tf);
     let caster = b.caster(&lut, &settings);
     let sizes = split_list(&a.sizes).iter().map(|s| parse_size(s)).collect::<Result<Vec<_>>>()?;

@@ -5,9 +5,10 @@
 //! layer) from the file, and renders its part of every pixel's ray with the reference caster.
 //! The parts go to rank 0 by direct send; rank 0 asks the bricks what compositing still needs
 //! (early termination, threshold crossings: at most two rounds) and composites in visibility
-//! order. A generated builtin is made whole on every rank and cropped (it has no file), and its
-//! bricks balance the transfer function's visible cells; a file's bricks balance voxels (the
-//! tree would need the whole file's macro cells first).
+//! order. A generated builtin of up to 64 MiB is made whole on every rank and cropped, and its
+//! bricks balance the transfer function's visible cells; a larger one is generated brick by
+//! brick. Those, and a file's bricks, balance voxels (the tree would need the whole volume's
+//! macro cells first).
 //!
 //! Rank 0 never blocks on another rank: it polls for each message up to a deadline, so a rank
 //! that died or hangs becomes an error that names it ([`RankError::Silent`]) instead of a
@@ -29,7 +30,7 @@ use render_backend::bricks::{Brick, KdTree, Region};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::{Reference, RenderOutput};
 use render_backend::sortlast::{self, Answers, Ask, Partial, PARTIAL_FLOATS};
-use render_backend::{grid::MacroGrid, RenderSettings, TransferFunction, Volume};
+use render_backend::{builtin, grid::MacroGrid, RenderSettings, TransferFunction, Volume};
 use reprojection::Camera;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -99,10 +100,16 @@ impl Bricked {
         let (rank, n) = (world.rank() as usize, world.size() as usize);
         let path = Path::new(volume);
         let t0 = Instant::now();
-        let (tree, mut data, geometry) = match io::volume_dims(path, opts).ok() {
+        let large = volume.strip_prefix("builtin:").map(large_builtin).transpose()?.flatten();
+        let dims = large.or_else(|| io::volume_dims(path, opts).ok());
+        let (tree, mut data, geometry) = match dims {
             Some(dims) => {
                 let tree = KdTree::build(dims, n, &|r: &Region| r.iter().map(|x| x.len() as u64).product())?;
-                let data = io::read_brick(path, &tree.bricks[rank].held, opts)?;
+                let held = &tree.bricks[rank].held;
+                let data = match large {
+                    Some(_) => builtin::from_spec_region(&volume["builtin:".len()..], Some(held))?,
+                    None => io::read_brick(path, held, opts)?,
+                };
                 let geometry = Volume::geometry_only(tree.dims, data.spacing)?;
                 (tree, data, geometry)
             }
@@ -126,6 +133,21 @@ impl Bricked {
         Ok(Bricked { tree, rank, data, geometry, read_ms: t0.elapsed().as_secs_f64() * 1e3 })
     }
 
+    /// [`Bricked::open`] with a command's scene flags (`--max-volume-mb`), and the transfer
+    /// function `tf` names, mapped over the whole volume's value range.
+    pub fn open_scene(
+        world: &SimpleCommunicator,
+        volume: &str,
+        tf: &str,
+        max_volume_mb: u64,
+        settings: &RenderSettings,
+    ) -> Result<(Self, TransferFunction)> {
+        let opts = LoadOptions { max_bytes: max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
+        let b = Self::open(world, volume, tf, settings, &opts)?;
+        let tf = TransferFunction::for_volume(tf, &b.data)?;
+        Ok((b, tf))
+    }
+
     pub fn brick(&self) -> &Brick {
         &self.tree.bricks[self.rank]
     }
@@ -134,6 +156,18 @@ impl Bricked {
         let b = self.brick();
         Reference::brick(&self.geometry, &self.data, &b.owned, &b.held, lut, s)
     }
+}
+
+/// A generated builtin up to this size is made whole on every rank, so that its bricks can
+/// balance the transfer function's visible cells; a larger one is generated brick by brick
+/// (its memory per rank falls as 1/N) and balanced by voxels, as a file is.
+const WHOLE_BUILTIN_BYTES: usize = 64 << 20;
+
+/// The dims of a builtin (`spec` after `builtin:`) too large to make whole on every rank.
+fn large_builtin(spec: &str) -> Result<Option<[usize; 3]>> {
+    let (name, n) = builtin::parse_spec(spec)?;
+    let voxel_bytes = if name == "ct" { 2 } else { 1 };
+    Ok((n * n * n * voxel_bytes > WHOLE_BUILTIN_BYTES).then_some([n; 3]))
 }
 
 /// What rank 0 measured compositing one frame.

@@ -6,9 +6,7 @@ use super::{Bricked, ROOT};
 use crate::cmd::render::Args;
 use anyhow::Result;
 use mpi::traits::*;
-use render_backend::io::LoadOptions;
 use render_backend::sortlast;
-use render_backend::TransferFunction;
 
 pub fn run(a: &Args) -> Result<()> {
     super::run_or_abort(|world| frame(a, world))
@@ -19,9 +17,7 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
     let mut settings = a.ray.settings()?;
     settings.heuristic = a.ray.heuristic.resolve(&a.scene.tf).0;
     sortlast::check_settings(&settings)?;
-    let opts = LoadOptions { max_bytes: a.scene.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
-    let b = Bricked::open(world, &a.scene.volume, &a.scene.tf, &settings, &opts)?;
-    let tf = TransferFunction::for_volume(&a.scene.tf, &b.data)?;
+    let (b, tf) = Bricked::open_scene(world, &a.scene.volume, &a.scene.tf, a.scene.max_volume_mb, &settings)?;
     let lut = settings.lut(&tf);
     let caster = b.caster(&lut, &settings);
     let camera = crate::cmd::render::camera(a, b.geometry.bounding_radius());

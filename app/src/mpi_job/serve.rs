@@ -15,9 +15,8 @@ use mpi::environment::Threading;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::catalog::client_transfer_function;
-use render_backend::io::LoadOptions;
 use render_backend::tf::Lut;
-use render_backend::{sortlast, RenderSettings, TransferFunction};
+use render_backend::{sortlast, RenderSettings};
 use reprojection::{Camera, Catalog, DepthHeuristic, Frame25D, FrameSource, Lighting};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -67,9 +66,7 @@ fn start(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     if a.volume.len() != 1 || a.data_dir.is_some() {
         bail!("--mpi serves one --volume (its bricks are spread over the ranks), and no --data-dir");
     }
-    let opts = LoadOptions { max_bytes: a.max_volume_mb.saturating_mul(1 << 20), ..Default::default() };
-    let b = Bricked::open(world, &a.volume[0], &a.tf, &settings, &opts)?;
-    let tf = TransferFunction::for_volume(&a.tf, &b.data)?;
+    let (b, tf) = Bricked::open_scene(world, &a.volume[0], &a.tf, a.max_volume_mb, &settings)?;
     println!(
         "voxwarp serve --mpi: rank {rank} of {n} (pid {}) holds voxels {:?} of {:?}, read in {:.0} ms",
         std::process::id(),
