@@ -95,9 +95,46 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
             }
         }
     }
-    // A builtin is made whole on each rank; its bricks balance the transfer function.
+    // A builtin, generated brick alone on each rank.
     let args = ["--volume", "builtin:nested-spheres:40", "--tf", "iso:0.3"];
     same(&render(&dir, "single-b", None, &args), &render(&dir, "mpi-b", Some(3), &args), "builtin, 3 ranks");
+}
+
+/// A file's bricks balance the transfer function's visible cells, though no rank reads the
+/// whole file: the ranks build the grid from one slab each, and the tree is the one built in
+/// process from the whole volume's grid (and not the one balancing voxels).
+#[test]
+fn a_files_bricks_balance_the_visible_cells() {
+    use render_backend::bricks::{KdTree, Region};
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = scratch("balance");
+    let file = dir.join("blobs.nrrd");
+    let vol = voxwarp_tests::blobs();
+    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let json = dir.join("stats.json");
+    let out = Command::new("mpirun")
+        .args(["--oversubscribe", "--allow-run-as-root", "-n", "3", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
+        .args(["--volume", file.to_str().unwrap(), "--tf", "iso:0.6", "--width", "32", "--height", "24", "--out"])
+        .arg(dir.join("x.png"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let bricks: Vec<Region> = serde_json::from_value(stats["mpi"]["bricks"].clone()).unwrap();
+    let mut grid = render_backend::grid::MacroGrid::build(&vol);
+    let tf = render_backend::TransferFunction::from_spec("iso:0.6").unwrap();
+    grid.classify(&render_backend::RenderSettings::default().lut(&tf));
+    assert!(grid.empty_fraction() > 0.3, "a scene whose balance by cells differs from by voxels");
+    let owned = |t: KdTree| t.bricks.into_iter().map(|b| b.owned).collect::<Vec<_>>();
+    let by_cells = owned(KdTree::for_grid(vol.dims, &grid, 3).unwrap());
+    let by_voxels =
+        owned(KdTree::build(vol.dims, 3, &|r: &Region| r.iter().map(|a| a.len() as u64).product()).unwrap());
+    assert_ne!(by_cells, by_voxels);
+    assert_eq!(bricks, by_cells);
 }
 
 #[test]
@@ -117,8 +154,8 @@ fn settings_bricks_cannot_composite_are_refused_by_name() {
     assert!(err.contains("not pre-integrated"), "{err}");
 }
 
-/// A rank that fails mid-run (its brick runs past the end of a file cut short; the root's
-/// brick reads fine and waits for it) ends the job through MPI_Abort with the rank and the
+/// A rank that fails mid-run (its slab of the grid runs past the end of a file cut short; the
+/// root's reads fine and waits for it) ends the job through MPI_Abort with the rank and the
 /// cause named, instead of leaving rank 0 waiting.
 #[test]
 fn a_failing_rank_ends_the_job_with_its_reason() {
@@ -129,7 +166,7 @@ fn a_failing_rank_ends_the_job_with_its_reason() {
     let file = dir.join("short.nrrd");
     render_backend::io::save_nrrd(&voxwarp_tests::blobs(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
     let b = std::fs::read(&file).unwrap();
-    // Five voxels short: only the brick holding the last row's end misses them.
+    // Five voxels short: only the slab and the brick holding the last row's end miss them.
     std::fs::write(&file, &b[..b.len() - 5]).unwrap();
     let child = Command::new("mpirun")
         .args(["--oversubscribe", "--allow-run-as-root", "-n", "2", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])

@@ -91,14 +91,25 @@ impl KdTree {
     /// Bricks balanced by the voxels of non-empty macro cells (`grid` classified for the
     /// transfer function shown).
     pub fn for_grid(dims: [usize; 3], grid: &MacroGrid, n: usize) -> Result<Self, BrickError> {
-        let c = grid.cell;
+        Self::for_cells(dims, grid.cell, grid.cells, &|ci| grid.empty[ci] > 0.5, n)
+    }
+
+    /// [`KdTree::for_grid`] from the cells' empty flags alone (`empty(ci)`, cells of edge
+    /// `c` voxels, `cells` per axis): what ranks that never hold the whole grid balance by.
+    pub fn for_cells(
+        dims: [usize; 3],
+        c: usize,
+        cells_per_axis: [usize; 3],
+        empty: &dyn Fn(usize) -> bool,
+        n: usize,
+    ) -> Result<Self, BrickError> {
         let w = |r: &Region| -> u64 {
             let cells: [Range<usize>; 3] = std::array::from_fn(|a| r[a].start / c..r[a].end.div_ceil(c));
             let mut sum = 0;
             for z in cells[2].clone() {
                 for y in cells[1].clone() {
                     for x in cells[0].clone() {
-                        if grid.empty[x + grid.cells[0] * (y + grid.cells[1] * z)] > 0.5 {
+                        if empty(x + cells_per_axis[0] * (y + cells_per_axis[1] * z)) {
                             continue;
                         }
                         let overlap = |a: usize, k: usize| {

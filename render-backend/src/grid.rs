@@ -41,18 +41,69 @@ fn cell_ranges(d: [usize; 3], cells: [usize; 3], ci: usize) -> [std::ops::RangeI
 }
 
 fn cell_minmax(vol: &Volume, cells: [usize; 3], ci: usize) -> (f32, f32) {
-    let [xs, ys, zs] = cell_ranges(vol.dims, cells, ci);
+    cell_minmax_of(vol.dims, cells, ci, |x, y, z| vol.voxel(x, y, z))
+}
+
+/// Min/max over cell `ci` of a volume of `dims`, its voxels read by `value`.
+#[inline]
+fn cell_minmax_of(
+    dims: [usize; 3],
+    cells: [usize; 3],
+    ci: usize,
+    value: impl Fn(usize, usize, usize) -> f32,
+) -> (f32, f32) {
+    let [xs, ys, zs] = cell_ranges(dims, cells, ci);
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
     for z in zs {
         for y in ys.clone() {
             for x in xs.clone() {
-                let v = vol.voxel(x, y, z);
+                let v = value(x, y, z);
                 lo = lo.min(v);
                 hi = hi.max(v);
             }
         }
     }
     (lo, hi)
+}
+
+/// Whether a cell of values in [lo, hi] shows nothing under `lut`.
+fn invisible(lut: &Lut, lo: f32, hi: f32) -> bool {
+    // A little slack: interpolation may round a hair outside [min, max].
+    const SLACK: f32 = 1e-5;
+    lut.is_transparent(lo - SLACK, hi + SLACK)
+}
+
+/// The empty flags [`MacroGrid::classify`] gives the cells whose raw min/max are `raw`
+/// ([`layer_minmax_raw`]), values mapped by `normalization` (the volume's
+/// [`Volume::normalization`]). The same flags as the whole volume's grid: the map is
+/// monotonic, so the mapped extremes are the extremes of the mapped values, bit for bit.
+pub fn empty_cells(raw: &[(f32, f32)], normalization: (f32, f32), lut: &Lut) -> Vec<bool> {
+    let (scale, offset) = normalization;
+    raw.par_iter().map(|&(lo, hi)| invisible(lut, lo * scale + offset, hi * scale + offset)).collect()
+}
+
+/// Cells per axis of a volume of `dims`.
+pub fn cells_for(dims: [usize; 3]) -> [usize; 3] {
+    std::array::from_fn(|a| dims[a].div_ceil(CELL))
+}
+
+/// The z slices that layer `k` of cells (all cells with z index `k`) reads, margins included,
+/// in a volume of `dims`.
+pub fn layer_slices(dims: [usize; 3], k: usize) -> std::ops::Range<usize> {
+    (k * CELL).saturating_sub(1)..((k + 1) * CELL + 2).min(dims[2])
+}
+
+/// The raw min/max (before any value mapping) of the cells of layer `k` of a volume of
+/// `dims`, in cell order, from `slab`: that volume's whole rows and slices from z = `z0`, which
+/// hold [`layer_slices`]. A volume too large for one process is classified so, one layer at
+/// a time ([`empty_cells`]).
+pub fn layer_minmax_raw(slab: &Volume, dims: [usize; 3], z0: usize, k: usize) -> Vec<(f32, f32)> {
+    let cells = cells_for(dims);
+    let per_layer = cells[0] * cells[1];
+    (k * per_layer..(k + 1) * per_layer)
+        .into_par_iter()
+        .map(|ci| cell_minmax_of(dims, cells, ci, |x, y, z| slab.data.raw(slab.index(x, y, z - z0))))
+        .collect()
 }
 
 impl MacroGrid {
@@ -103,7 +154,7 @@ impl MacroGrid {
     }
 
     fn cells_of(vol: &Volume) -> [usize; 3] {
-        std::array::from_fn(|a| vol.dims[a].div_ceil(CELL))
+        cells_for(vol.dims)
     }
 
     fn with(cells: [usize; 3], minmax: Vec<(f32, f32)>) -> Self {
@@ -117,12 +168,10 @@ impl MacroGrid {
 
     /// Re-derives the empty flags for a transfer function (its LUT at the render step).
     pub fn classify(&mut self, lut: &Lut) {
-        // A little slack: interpolation may round a hair outside [min, max].
-        const SLACK: f32 = 1e-5;
         self.empty
             .par_iter_mut()
             .zip(&self.minmax)
-            .for_each(|(e, &(lo, hi))| *e = if lut.is_transparent(lo - SLACK, hi + SLACK) { 1.0 } else { 0.0 });
+            .for_each(|(e, &(lo, hi))| *e = if invisible(lut, lo, hi) { 1.0 } else { 0.0 });
     }
 
     pub fn empty_fraction(&self) -> f64 {
@@ -143,6 +192,36 @@ mod tests {
         let mut v = Volume::new("t", "t", dims, [1.0; 3], VoxelData::U16(data)).unwrap();
         v.set_value_range([0.0, 1000.0]);
         v
+    }
+
+    /// Cells classified a layer at a time, each layer from a slab holding only its slices (as
+    /// MPI ranks do), get the whole volume's flags, for transfer functions that empty different
+    /// cells: odd dims, a last layer of one slice, and a value mapping that is not the identity.
+    #[test]
+    fn cells_classified_from_slabs_are_the_whole_volumes() {
+        let dims = [37, 20, 25];
+        let n = dims[0] * dims[1] * dims[2];
+        // A ramp in z with noise: a cell layer spans 0.4 of the range, so each level
+        // empties a different number of layers (one at 0.45, two at 0.8).
+        let level = |i: usize| (i / (dims[0] * dims[1]) * 40 + i % 7) as u16;
+        let v = vol((0..n).map(level).collect(), dims);
+        let mut raw = vec![];
+        for k in 0..cells_for(dims)[2] {
+            let zs = layer_slices(dims, k);
+            let z0 = zs.start;
+            let slab = v.crop(&[0..dims[0], 0..dims[1], zs]).unwrap();
+            raw.extend(layer_minmax_raw(&slab, dims, z0, k));
+        }
+        let mut whole = MacroGrid::build(&v);
+        assert_eq!((whole.cells, raw.len()), ([5, 3, 4], 5 * 3 * 4));
+        for (level, layers) in [("iso:0.45", 1), ("iso:0.8", 2)] {
+            let lut = crate::RenderSettings::default().lut(&crate::TransferFunction::from_spec(level).unwrap());
+            whole.classify(&lut);
+            let flags = empty_cells(&raw, v.normalization(), &lut);
+            let want: Vec<bool> = whole.empty.iter().map(|&e| e > 0.5).collect();
+            assert_eq!(want.iter().filter(|&&e| e).count(), layers * 5 * 3, "{level}");
+            assert_eq!(flags, want, "{level}");
+        }
     }
 
     /// A later step changed in one small block: the seeded grid equals a fresh build of it,

@@ -5,10 +5,8 @@
 //! layer) from the file, and renders its part of every pixel's ray with the reference caster.
 //! The parts go to rank 0 by direct send; rank 0 asks the bricks what compositing still needs
 //! (early termination, threshold crossings: at most two rounds) and composites in visibility
-//! order. A generated builtin of up to 64 MiB is made whole on every rank and cropped, and its
-//! bricks balance the transfer function's visible cells; a larger one is generated brick by
-//! brick. Those, and a file's bricks, balance voxels (the tree would need the whole volume's
-//! macro cells first).
+//! order. A builtin is generated brick alone. The bricks balance the transfer function's
+//! visible macro cells; the ranks build the whole volume's grid from one slab each first.
 //!
 //! Rank 0 never blocks on another rank: it polls for each message up to a deadline, so a rank
 //! that died or hangs becomes an error that names it ([`RankError::Silent`]) instead of a
@@ -22,15 +20,17 @@ pub mod render;
 pub mod serve;
 
 use anyhow::{Context, Result};
+use mpi::datatype::PartitionMut;
 use mpi::point_to_point::MatchedReceiveVec;
 use mpi::request::StaticScope;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::bricks::{Brick, KdTree, Region};
+use render_backend::grid::{self, MacroGrid};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::{Reference, RenderOutput};
 use render_backend::sortlast::{self, Answers, Ask, Partial, PARTIAL_FLOATS};
-use render_backend::{builtin, grid::MacroGrid, RenderSettings, TransferFunction, Volume};
+use render_backend::{builtin, RenderSettings, TransferFunction, Volume};
 use reprojection::Camera;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -88,8 +88,10 @@ pub struct Bricked {
 }
 
 impl Bricked {
-    /// Reads this rank's brick of `volume` (a file by strided reads; anything else loaded whole
-    /// and cropped, its bricks balanced by `tf`'s visible cells). Collective: every rank calls it.
+    /// Reads this rank's brick of `volume`: a file by strided reads, a builtin generated brick
+    /// alone, anything else loaded whole and cropped. The bricks balance `tf`'s visible cells,
+    /// from the whole volume's grid ([`slab_tree`] where no rank holds the whole). Collective:
+    /// every rank calls it.
     pub fn open(
         world: &SimpleCommunicator,
         volume: &str,
@@ -100,16 +102,24 @@ impl Bricked {
         let (rank, n) = (world.rank() as usize, world.size() as usize);
         let path = Path::new(volume);
         let t0 = Instant::now();
-        let large = volume.strip_prefix("builtin:").map(large_builtin).transpose()?.flatten();
-        let dims = large.or_else(|| io::volume_dims(path, opts).ok());
+        let builtin = volume.strip_prefix("builtin:");
+        let dims = match builtin {
+            Some(spec) => {
+                let (_, edge) = builtin::parse_spec(spec)?;
+                Some([edge; 3])
+            }
+            None => io::volume_dims(path, opts).ok(),
+        };
+        let read = |r: &Region| -> Result<Volume> {
+            Ok(match builtin {
+                Some(spec) => builtin::from_spec_region(spec, Some(r))?,
+                None => io::read_brick(path, r, opts)?,
+            })
+        };
         let (tree, mut data, geometry) = match dims {
             Some(dims) => {
-                let tree = KdTree::build(dims, n, &|r: &Region| r.iter().map(|x| x.len() as u64).product())?;
-                let held = &tree.bricks[rank].held;
-                let data = match large {
-                    Some(_) => builtin::from_spec_region(&volume["builtin:".len()..], Some(held))?,
-                    None => io::read_brick(path, held, opts)?,
-                };
+                let tree = slab_tree(world, dims, &read, tf, settings)?;
+                let data = read(&tree.bricks[rank].held)?;
                 let geometry = Volume::geometry_only(tree.dims, data.spacing)?;
                 (tree, data, geometry)
             }
@@ -125,11 +135,7 @@ impl Bricked {
         };
         // The whole volume's value range, as one node maps it (u8 keeps 0..255; other types
         // span their values): the held boxes cover the volume.
-        let [lo, hi] = data.value_range;
-        let (mut glo, mut ghi) = (0f32, 0f32);
-        world.all_reduce_into(&lo, &mut glo, mpi::collective::SystemOperation::min());
-        world.all_reduce_into(&hi, &mut ghi, mpi::collective::SystemOperation::max());
-        data.set_value_range([glo, ghi]);
+        data.set_value_range(all_range(world, data.value_range));
         Ok(Bricked { tree, rank, data, geometry, read_ms: t0.elapsed().as_secs_f64() * 1e3 })
     }
 
@@ -158,16 +164,51 @@ impl Bricked {
     }
 }
 
-/// A generated builtin up to this size is made whole on every rank, so that its bricks can
-/// balance the transfer function's visible cells; a larger one is generated brick by brick
-/// (its memory per rank falls as 1/N) and balanced by voxels, as a file is.
-const WHOLE_BUILTIN_BYTES: usize = 64 << 20;
+/// The union of every rank's value range. Collective.
+fn all_range(world: &SimpleCommunicator, [lo, hi]: [f32; 2]) -> [f32; 2] {
+    let (mut glo, mut ghi) = (0f32, 0f32);
+    world.all_reduce_into(&lo, &mut glo, mpi::collective::SystemOperation::min());
+    world.all_reduce_into(&hi, &mut ghi, mpi::collective::SystemOperation::max());
+    [glo, ghi]
+}
 
-/// The dims of a builtin (`spec` after `builtin:`) too large to make whole on every rank.
-fn large_builtin(spec: &str) -> Result<Option<[usize; 3]>> {
-    let (name, n) = builtin::parse_spec(spec)?;
-    let voxel_bytes = if name == "ct" { 2 } else { 1 };
-    Ok((n * n * n * voxel_bytes > WHOLE_BUILTIN_BYTES).then_some([n; 3]))
+/// The k-d tree of a volume of `dims`, balanced by `tf`'s visible macro cells, without any
+/// rank holding the whole volume or its grid: each classifies one slab of cell layers, a layer
+/// (one cell's slices and their margins) at a time, and the ranks gather one flag per cell.
+/// The flags are the ones a single node's grid has, so the tree is its tree. Costs each rank
+/// a second read of about 1/N of the voxels (10 slices per 8), one layer's slices at a time,
+/// and a byte per cell (2 MiB at 1024³). Collective.
+fn slab_tree(
+    world: &SimpleCommunicator,
+    dims: [usize; 3],
+    read: &dyn Fn(&Region) -> Result<Volume>,
+    tf: &str,
+    settings: &RenderSettings,
+) -> Result<KdTree> {
+    let (rank, n) = (world.rank() as usize, world.size() as usize);
+    let cells = grid::cells_for(dims);
+    let per_layer = cells[0] * cells[1];
+    let layers = |r: usize| r * cells[2] / n..(r + 1) * cells[2] / n;
+    let mut raw = Vec::with_capacity(layers(rank).len() * per_layer);
+    let mut range = [f32::INFINITY, f32::NEG_INFINITY];
+    for k in layers(rank) {
+        let zs = grid::layer_slices(dims, k);
+        let z0 = zs.start;
+        let slab = read(&[0..dims[0], 0..dims[1], zs])?;
+        range = [range[0].min(slab.value_range[0]), range[1].max(slab.value_range[1])];
+        raw.extend(grid::layer_minmax_raw(&slab, dims, z0, k));
+    }
+    // What the transfer function is made for: one voxel's metadata (a DICOM window), mapped
+    // over the whole range, as the single node's volume is.
+    let mut meta = read(&[0..1, 0..1, 0..1])?;
+    meta.set_value_range(all_range(world, range));
+    let lut = settings.lut(&TransferFunction::for_volume(tf, &meta)?);
+    let mine: Vec<u8> = grid::empty_cells(&raw, meta.normalization(), &lut).into_iter().map(u8::from).collect();
+    let counts: Vec<mpi::Count> = (0..n).map(|r| (layers(r).len() * per_layer) as mpi::Count).collect();
+    let displs: Vec<mpi::Count> = counts.iter().scan(0, |at, &c| Some(std::mem::replace(at, *at + c))).collect();
+    let mut empty = vec![0u8; cells.iter().product()];
+    world.all_gather_varcount_into(&mine[..], &mut PartitionMut::new(&mut empty[..], &counts[..], &displs[..]));
+    Ok(KdTree::for_cells(dims, grid::CELL, cells, &|ci| empty[ci] != 0, n)?)
 }
 
 /// What rank 0 measured compositing one frame.
