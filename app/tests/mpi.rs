@@ -33,6 +33,13 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
+/// The blobs test volume, and a raw NRRD of it in `dir` (a file every rank reads its brick of).
+fn blobs_nrrd(dir: &Path) -> (render_backend::Volume, PathBuf) {
+    let (vol, file) = (voxwarp_tests::blobs(), dir.join("blobs.nrrd"));
+    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    (vol, file)
+}
+
 fn render(dir: &Path, name: &str, mpi: Option<usize>, args: &[&str]) -> (PathBuf, PathBuf) {
     let (color, depth) = (dir.join(format!("{name}.png")), dir.join(format!("{name}-depth.png")));
     let bin = env!("CARGO_BIN_EXE_voxwarp");
@@ -81,8 +88,7 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
         return;
     }
     let dir = scratch("render");
-    let file = dir.join("blobs.nrrd");
-    render_backend::io::save_nrrd(&voxwarp_tests::blobs(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let (_, file) = blobs_nrrd(&dir);
     let f = file.to_str().unwrap();
     for tf in ["ramp", "iso:0.3"] {
         for h in ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
@@ -110,9 +116,7 @@ fn a_files_bricks_balance_the_visible_cells() {
         return;
     }
     let dir = scratch("balance");
-    let file = dir.join("blobs.nrrd");
-    let vol = voxwarp_tests::blobs();
-    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let (vol, file) = blobs_nrrd(&dir);
     let json = dir.join("stats.json");
     let out = Command::new("mpirun")
         .args(["--oversubscribe", "--allow-run-as-root", "-n", "3", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
@@ -163,8 +167,7 @@ fn a_failing_rank_ends_the_job_with_its_reason() {
         return;
     }
     let dir = scratch("failing");
-    let file = dir.join("short.nrrd");
-    render_backend::io::save_nrrd(&voxwarp_tests::blobs(), &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let (_, file) = blobs_nrrd(&dir);
     let b = std::fs::read(&file).unwrap();
     // Five voxels short: only the slab and the brick holding the last row's end miss them.
     std::fs::write(&file, &b[..b.len() - 5]).unwrap();
@@ -304,9 +307,8 @@ fn serve_mpi_pairs_are_the_single_node_frames() {
     use render_backend::{BackendKind, RenderSettings, Renderer, TransferFunction};
     use reprojection::{Camera, DepthHeuristic, FrameSource, Lighting, Viewport};
     let dir = scratch("serve");
-    let file = dir.join("blobs.nrrd");
-    let vol = std::sync::Arc::new(voxwarp_tests::blobs());
-    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let (vol, file) = blobs_nrrd(&dir);
+    let vol = std::sync::Arc::new(vol);
     let job = Job::start(3, &[], &["--volume", file.to_str().unwrap(), "--tf", "ramp", "--shading"]);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
@@ -355,9 +357,7 @@ fn a_lost_rank_is_reported_to_the_client() {
     }
     use reprojection::{Camera, Viewport};
     let dir = scratch("lost");
-    let file = dir.join("blobs.nrrd");
-    let vol = voxwarp_tests::blobs();
-    render_backend::io::save_nrrd(&vol, &file, render_backend::io::NrrdEncoding::Raw).unwrap();
+    let (vol, file) = blobs_nrrd(&dir);
     let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(64, 48));
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
