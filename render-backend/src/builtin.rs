@@ -61,34 +61,60 @@ pub fn ct_like(n: usize, slices: usize) -> Volume {
 
 /// `region` of [`ct_like`] (the whole when `None`).
 fn ct_region(n: usize, slices: usize, region: Option<&Region>) -> Result<Volume, VolumeError> {
-    let dims = [n, n, slices];
-    let whole = [0..n, 0..n, 0..slices];
-    let r = region.unwrap_or(&whole);
-    if r.iter().zip(dims).any(|(a, d)| a.start >= a.end || a.end > d) {
-        return Err(VolumeError::Region { volume: format!("builtin:ct:{n}"), region: r.clone(), dims });
-    }
     let c = n as f64 / 2.0;
-    let mut data = Vec::with_capacity(r.iter().map(|a| a.len()).product());
-    for z in r[2].clone() {
-        for y in r[1].clone() {
-            for xi in r[0].clone() {
-                let i = xi + n * (y + n * z);
-                let (x, y) = (xi as f64 - c, y as f64 - c);
-                let rr = (x * x + y * y).sqrt() / c;
-                let hu = if rr > 0.9 {
-                    -1000.0
-                } else if rr > 0.8 {
-                    700.0 + 300.0 * ((z as f64) * 0.05).sin()
-                } else {
-                    40.0 + 20.0 * ((x * 0.3).sin() * (y * 0.2).cos())
-                };
-                let noise = ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as f64;
-                data.push((hu + 1024.0 + noise).clamp(0.0, 4095.0) as u16);
-            }
-        }
+    let (r, data) = fill("ct", [n, n, slices], region, |xi, y, z| {
+        let i = xi + n * (y + n * z);
+        let (x, y) = (xi as f64 - c, y as f64 - c);
+        let rr = (x * x + y * y).sqrt() / c;
+        let hu = if rr > 0.9 {
+            -1000.0
+        } else if rr > 0.8 {
+            700.0 + 300.0 * ((z as f64) * 0.05).sin()
+        } else {
+            40.0 + 20.0 * ((x * 0.3).sin() * (y * 0.2).cos())
+        };
+        let noise = ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as f64;
+        (hu + 1024.0 + noise).clamp(0.0, 4095.0) as u16
+    })?;
+    Volume::new("builtin:ct", label("ct", region, &r), dims_of(&r), [0.7, 0.7, 1.0], VoxelData::U16(data))
+}
+
+/// The voxels of `region` (the whole when `None`) of a volume of `dims`, from their indices,
+/// slices in parallel; with the region.
+fn fill<T: Send + Copy + Default>(
+    name: &str,
+    dims: [usize; 3],
+    region: Option<&Region>,
+    voxel: impl Fn(usize, usize, usize) -> T + Sync,
+) -> Result<(Region, Vec<T>), VolumeError> {
+    use rayon::prelude::*;
+    let r = region.cloned().unwrap_or([0..dims[0], 0..dims[1], 0..dims[2]]);
+    if r.iter().zip(dims).any(|(a, d)| a.start >= a.end || a.end > d) {
+        return Err(VolumeError::Region { volume: format!("builtin:{name}:{}", dims[0]), region: r, dims });
     }
-    let label = if region.is_some() { format!("ct {r:?}") } else { "ct".to_string() };
-    Volume::new("builtin:ct", label, std::array::from_fn(|a| r[a].len()), [0.7, 0.7, 1.0], VoxelData::U16(data))
+    // Filled in place, a slice per task: collecting an iterator of slices would hold the
+    // volume twice for a moment, and a rank's memory bound counts that peak.
+    let [xs, ys, zs] = r.clone();
+    let mut data = vec![T::default(); dims_of(&r).iter().product()];
+    data.par_chunks_mut(xs.len() * ys.len()).zip(zs).for_each(|(slice, z)| {
+        let voxels = ys.clone().flat_map(|y| xs.clone().map(move |x| (x, y)));
+        for (v, (x, y)) in slice.iter_mut().zip(voxels) {
+            *v = voxel(x, y, z);
+        }
+    });
+    Ok((r, data))
+}
+
+fn dims_of(r: &Region) -> [usize; 3] {
+    std::array::from_fn(|a| r[a].len())
+}
+
+/// A builtin's name, with the region where it is a part.
+fn label(name: &str, region: Option<&Region>, r: &Region) -> String {
+    match region {
+        Some(_) => format!("{name} {r:?}"),
+        None => name.to_string(),
+    }
 }
 
 /// Density of the occluder's block, and of the wall behind it.
@@ -106,27 +132,13 @@ pub fn occluder(n: usize) -> Volume {
 /// voxel centres.
 fn generate(name: &str, n: usize, region: Option<&Region>) -> Result<Volume, VolumeError> {
     let f = field(name, n).ok_or_else(|| VolumeError::UnknownBuiltin(name.to_string()))?;
-    let whole = [0..n, 0..n, 0..n];
-    let r = region.unwrap_or(&whole);
-    if r.iter().any(|a| a.start >= a.end || a.end > n) {
-        return Err(VolumeError::Region { volume: format!("builtin:{name}:{n}"), region: r.clone(), dims: [n; 3] });
-    }
     let c = |i: usize| (i as f64 + 0.5) / n as f64 * 2.0 - 1.0;
-    let mut data = Vec::with_capacity(r.iter().map(|a| a.len()).product());
-    for z in r[2].clone() {
-        for y in r[1].clone() {
-            for x in r[0].clone() {
-                data.push((f(c(x), c(y), c(z)).clamp(0.0, 1.0) * 255.0).round() as u8);
-            }
-        }
-    }
-    let path = format!("builtin:{name}");
-    let label = if region.is_some() { format!("{name} {r:?}") } else { name.to_string() };
-    Volume::new(path, label, std::array::from_fn(|a| r[a].len()), [1.0; 3], VoxelData::U8(data))
+    let (r, data) = fill(name, [n; 3], region, |x, y, z| (f(c(x), c(y), c(z)).clamp(0.0, 1.0) * 255.0).round() as u8)?;
+    Volume::new(format!("builtin:{name}"), label(name, region, &r), dims_of(&r), [1.0; 3], VoxelData::U8(data))
 }
 
 /// The density of the generated builtins, at a voxel centre in [−1, 1]³, in [0, 1].
-fn field(name: &str, n: usize) -> Option<Box<dyn Fn(f64, f64, f64) -> f64>> {
+fn field(name: &str, n: usize) -> Option<Box<dyn Fn(f64, f64, f64) -> f64 + Send + Sync>> {
     use std::f64::consts::PI;
     Some(match name {
         // Marschner & Lobb 1994: f_M = 6, α = 0.25.

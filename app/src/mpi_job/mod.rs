@@ -198,8 +198,8 @@ fn slab_tree(
         range = [range[0].min(slab.value_range[0]), range[1].max(slab.value_range[1])];
         raw.extend(grid::layer_minmax_raw(&slab, dims, z0, k));
     }
-    // What the transfer function is made for: one voxel's metadata (a DICOM window), mapped
-    // over the whole range, as the single node's volume is.
+    // What the transfer function is made for: one voxel's metadata (a window the header
+    // names), mapped over the whole range, as the single node's volume is.
     let mut meta = read(&[0..1, 0..1, 0..1])?;
     meta.set_value_range(all_range(world, range));
     let lut = settings.lut(&TransferFunction::for_volume(tf, &meta)?);
