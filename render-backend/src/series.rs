@@ -25,6 +25,8 @@ struct Cache {
     failed: Vec<(u32, String)>,
     /// Per step built: (step, grid cells computed, grid cells).
     grid_cells: Vec<(u32, usize, usize)>,
+    /// The step asked for last: it and the [`AHEAD`] after it are evicted last.
+    current: u32,
 }
 
 struct Inner {
@@ -63,6 +65,7 @@ impl SeriesRenderer {
                 switch_ms: vec![],
                 failed: vec![],
                 grid_cells: vec![],
+                current: 0,
             }),
             ready: Condvar::new(),
         });
@@ -99,8 +102,11 @@ impl SeriesRenderer {
     /// Step `k`'s renderer: built, being built (waited for), or built now; then the steps after
     /// it are prefetched.
     pub fn renderer(&self, k: u32) -> Result<Arc<Renderer>, String> {
-        let r = self.inner.get(k)?;
         let n = self.inner.series.steps as u32;
+        if let Ok(mut c) = self.inner.cache.lock() {
+            c.current = k % n.max(1);
+        }
+        let r = self.inner.get(k)?;
         for a in 1..=AHEAD as u32 {
             let next = (k + a) % n;
             if self.inner.claim(next) {
@@ -154,8 +160,10 @@ impl Inner {
         }
     }
 
-    /// Builds step `k` (claimed by the caller), then evicts the least recently used beyond
-    /// [`WINDOW`].
+    /// Builds step `k` (claimed by the caller), then evicts beyond [`WINDOW`]: the least
+    /// recently used of the steps that are neither the current one nor the [`AHEAD`] after it.
+    /// Plain LRU let one prefetch evict its sibling (the step after next pushed out the next),
+    /// so playback found the next step missing.
     fn build(&self, k: u32) {
         let t = Instant::now();
         // The step before, where built: its grid seeds this one's (only changed cells are
@@ -175,8 +183,12 @@ impl Inner {
                 c.switch_ms.push(ms);
                 c.grid_cells.push((k, r.grid_cells_built(), r.grid().map_or(0, |g| g.cell_count())));
                 c.built.push_back((k, Arc::new(r)));
+                let n = self.series.steps.max(1) as u32;
+                let current = c.current;
+                let wanted = |s: u32| (s + n - current) % n <= AHEAD as u32;
                 while c.built.len() > WINDOW {
-                    c.built.pop_front();
+                    let i = c.built.iter().position(|(s, _)| !wanted(*s)).unwrap_or(0);
+                    c.built.remove(i);
                 }
             }
             Err(e) => {
