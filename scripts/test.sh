@@ -61,10 +61,9 @@ if (($# == 0)); then
   cargo test --release -p app --features mpi --test mpi
 fi
 
-# The fuzz targets' corpora, replayed on stable (tests/fuzz is its own workspace, for cargo fuzz).
-if (($# == 0)); then
-  cargo test --release --manifest-path tests/fuzz/Cargo.toml --lib
-fi
+# The fuzz targets' corpora are replayed above, by tests/tests/fuzz_replay.rs: it compiles the
+# fuzz bodies inside the workspace (tests/fuzz is its own workspace, for cargo fuzz, and a
+# separate build of it took 8 of CI's 34 minutes).
 
 # The GPU tests once more under the Vulkan validation layer (app/tests/validation.rs covers the
 # binary's GPU and OpenXR paths). The layer reports on stdout from C, past the test harness's

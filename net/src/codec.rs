@@ -7,7 +7,9 @@
 //! smooth surfaces and in holes, large only at silhouettes. For 8-bit depth the residuals are
 //! then written as 2-bit symbols (0, +1, −1, escape) with escaped bytes in a second stream, and
 //! both streams go through snap, which collapses the runs of zero symbols. 16-bit residuals go
-//! through snap as they are. Lossless, one pass each way.
+//! through snap as they are. Lossless, one pass each way. MED reads only source codes, so the
+//! 8-bit encoder computes a row in vector lanes; the decoder needs each decoded neighbour and
+//! runs a pixel at a time.
 //!
 //! Decoders check the decompressed size against the frame's dimensions before allocating.
 
@@ -239,8 +241,108 @@ fn hole_run(cur: &[u8], up: Option<&[u8]>, col: usize, w: usize) -> bool {
 }
 
 /// 8-bit depth: [u32 symbol-stream length][snap(2-bit symbols)][snap(escaped residuals)].
-/// Symbols are row-major, each row padded to whole bytes.
+/// Symbols are row-major, each row padded to whole bytes. Every prediction reads the source
+/// codes, so a row's residuals are independent: they are computed a row at a time in wide
+/// lanes (i16, so MED's clamp form needs no branch), packed four to a byte, and only bytes
+/// holding an escape are looked at one symbol at a time. The stream is
+/// [`encode_depth8_reference`]'s, byte for byte.
 fn encode_depth8(codes: &[u8], w: usize) -> Vec<u8> {
+    let row_bytes = w.div_ceil(4);
+    let h = codes.len() / w;
+    let mut sym = vec![0u8; row_bytes * h];
+    let mut esc = Vec::new();
+    let (mut res, mut syms) = (vec![0u8; row_bytes * 4], vec![0u8; row_bytes * 4]);
+    for row in 0..h {
+        let src = &codes[row * w..(row + 1) * w];
+        let up = &codes[row.saturating_sub(1) * w..row.max(1) * w];
+        if all_zero(src) && all_zero(up) {
+            continue; // holes under holes: every residual and symbol is 0
+        }
+        match row {
+            0 => left_residuals(src, &mut res[..w]),
+            _ => med_residuals(src, up, &mut res[..w]),
+        }
+        let out = &mut sym[row * row_bytes..(row + 1) * row_bytes];
+        pack_symbols(&res, &mut syms, out);
+        push_escapes(&res, out, &mut esc);
+    }
+    let (s, e) = (snap_encode(&sym), snap_encode(&esc));
+    let mut out = Vec::with_capacity(4 + s.len() + e.len());
+    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    out.extend_from_slice(&s);
+    out.extend_from_slice(&e);
+    out
+}
+
+/// Whether every code is 0, OR-ed in blocks (a loop that stops early does not vectorize).
+fn all_zero(codes: &[u8]) -> bool {
+    codes.chunks(64).all(|c| c.iter().fold(0, |acc, &x| acc | x) == 0)
+}
+
+/// The first row's residuals: against the left neighbour (0 before the first).
+fn left_residuals(src: &[u8], res: &mut [u8]) {
+    res[0] = src[0];
+    for ((r, &x), &left) in res[1..].iter_mut().zip(&src[1..]).zip(src) {
+        *r = x.wrapping_sub(left);
+    }
+}
+
+/// A later row's residuals against MED, written as clamp(a + b − c, min(a, b), max(a, b)),
+/// which is [`med8`] without branches: past max(a, b), c ≥ max means a + b − c ≤ min, and so
+/// on. The first column is predicted from the code above it.
+fn med_residuals(src: &[u8], up: &[u8], res: &mut [u8]) {
+    res[0] = src[0].wrapping_sub(up[0]);
+    let lanes = res[1..].iter_mut().zip(&src[1..]).zip(src).zip(&up[1..]).zip(up);
+    for ((((r, &x), &a), &b), &c) in lanes {
+        let (a, b, c) = (a as i16, b as i16, c as i16);
+        let pred = a.wrapping_add(b).wrapping_sub(c).clamp(a.min(b), a.max(b));
+        *r = x.wrapping_sub(pred as u8);
+    }
+}
+
+/// Four residuals' symbols to a byte, the first in the low bits (padding residuals are 0).
+/// Symbols are found a byte per lane, then each u32 of four is folded into its low byte by
+/// two shifts (s1 from bit 8 to 2, then s2 and s3 from 16 and 18 to 4 and 6), so both loops
+/// run in vector lanes.
+fn pack_symbols(res: &[u8], syms: &mut [u8], out: &mut [u8]) {
+    for (s, &r) in syms.iter_mut().zip(res) {
+        *s = if r == 0 {
+            0
+        } else if r == 1 {
+            1
+        } else if r == 255 {
+            2
+        } else {
+            3
+        };
+    }
+    for (o, s) in out.iter_mut().zip(syms.chunks_exact(4)) {
+        let v = u32::from_le_bytes([s[0], s[1], s[2], s[3]]);
+        let t = v | v >> 6;
+        *o = (t | t >> 12) as u8;
+    }
+}
+
+/// Appends the residuals whose symbol is an escape, in order. Eight symbol bytes are tested
+/// at once: a pair of bits is 0b11 where `x & x >> 1` has its low bit set.
+fn push_escapes(res: &[u8], syms: &[u8], esc: &mut Vec<u8>) {
+    const LOW: u64 = 0x5555_5555_5555_5555;
+    for (k, chunk) in syms.chunks(8).enumerate() {
+        let mut word = [0u8; 8];
+        word[..chunk.len()].copy_from_slice(chunk);
+        let x = u64::from_le_bytes(word);
+        let mut escapes = x & (x >> 1) & LOW;
+        while escapes != 0 {
+            let pair = escapes.trailing_zeros() as usize / 2;
+            esc.push(res[k * 32 + pair]);
+            escapes &= escapes - 1;
+        }
+    }
+}
+
+/// [`encode_depth8`] one pixel at a time, as first written: the reference its lanes are
+/// tested against, and `bench codec`'s `med+snappy-scalar` row.
+pub fn encode_depth8_reference(codes: &[u8], w: usize) -> Vec<u8> {
     let row_bytes = w.div_ceil(4);
     let h = codes.len() / w;
     let mut sym = vec![0u8; row_bytes * h];
@@ -387,6 +489,26 @@ mod tests {
                 let enc = encode_depth(&depth, w, codec);
                 prop_assert_eq!(&decode_depth(&enc, w, h, p, codec).unwrap(), &depth);
             }
+        }
+
+        /// The lane encoder against the one-pixel-at-a-time one, byte for byte, on depth with
+        /// holes, runs, smooth ramps, silhouettes and noise, at widths around the 4-symbol
+        /// byte and the 8-byte escape word.
+        #[test]
+        fn the_lane_depth_encoder_writes_the_reference_stream(w in 1usize..80, h in 1usize..12, seed in any::<u64>(), kind in 0u8..4) {
+            let codes: Vec<u8> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as u64, (i / w) as u64);
+                    let noise = seed.wrapping_mul(i as u64 * 2 + 1).rotate_left(23);
+                    match kind {
+                        0 => (noise % 256) as u8,
+                        1 => if (x + y * 3 + seed % 7) % 11 < 4 { 0 } else { (100 + x + y) as u8 },
+                        2 => (x * 2 + y + noise % 3) as u8,
+                        _ => [0u8, 1, 2, 255, 254, 128][(noise % 6) as usize],
+                    }
+                })
+                .collect();
+            prop_assert_eq!(encode_depth8(&codes, w), encode_depth8_reference(&codes, w));
         }
 
         #[test]

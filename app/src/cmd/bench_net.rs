@@ -112,7 +112,7 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 }),
             ),
         ];
-        let depth_codecs: Vec<Codec> = vec![
+        let mut depth_codecs: Vec<Codec> = vec![
             (
                 "raw",
                 Box::new(|| codec::encode_depth(&f.depth, w, DepthCodec::Raw)),
@@ -149,6 +149,15 @@ pub fn codec(a: CodecArgs) -> Result<()> {
                 Box::new(|d| codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy).is_ok_and(|x| x == f.depth)),
             ),
         ];
+        // The 8-bit encoder one pixel at a time, as it was before its lanes: the same stream.
+        if let reprojection::DepthBuffer::U8(codes) = &f.depth {
+            depth_codecs.push((
+                "med+snappy-scalar",
+                Box::new(move || codec::encode_depth8_reference(codes, w as usize)),
+                Box::new(|d| drop(codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy))),
+                Box::new(|d| codec::decode_depth(d, w, h, p, DepthCodec::PredictSnappy).is_ok_and(|x| x == f.depth)),
+            ));
+        }
         for (buffer, raw_len, codecs) in
             [("color", f.color.len(), color_codecs), ("depth", depth_raw.len(), depth_codecs)]
         {

@@ -1,12 +1,25 @@
 //! The bodies of the fuzz targets: each takes any bytes and must return, never panic, hang or
 //! allocate without bound. `cargo fuzz run TARGET --fuzz-dir tests/fuzz` runs one; the replay
-//! test below runs every committed corpus file through its target on stable, in CI.
+//! test below runs every committed corpus file through its target on stable, in CI. CI compiles
+//! this file inside the main workspace (`tests/tests/fuzz_replay.rs` includes it), so the
+//! replay shares the workspace's build instead of building every dependency again.
 
 pub mod viewer;
 
 use net::wire::{self, Kind};
 use std::io::Write;
 use std::path::PathBuf;
+
+/// `tests/fuzz`, from whichever crate compiles this file: the fuzz crate itself (whose manifest
+/// is there) or the workspace's `tests` crate (one folder up).
+pub fn fuzz_dir() -> PathBuf {
+    let here = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    if here.join("corpus").is_dir() {
+        here.to_path_buf()
+    } else {
+        here.join("fuzz")
+    }
+}
 
 /// A framed message, then its header as the struct its kind names; frame pairs are decoded
 /// whole, as the client does.
@@ -137,7 +150,7 @@ mod replay {
     /// Every committed corpus and crash file, through its target.
     #[test]
     fn every_corpus_file_replays_cleanly() {
-        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/corpus");
+        let root = super::fuzz_dir().join("corpus");
         let targets: [(&str, fn(&[u8])); 10] = [
             ("wire", super::wire),
             ("codecs", super::codecs),
@@ -151,7 +164,7 @@ mod replay {
             ("wall_toml", super::wall_toml),
         ];
         for (name, f) in targets {
-            let dir = std::path::Path::new(root).join(name);
+            let dir = root.join(name);
             let files: Vec<_> = std::fs::read_dir(&dir)
                 .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
                 .map(|e| e.unwrap().path())
@@ -167,10 +180,9 @@ mod replay {
 
 #[cfg(test)]
 mod seeds {
-    use std::path::Path;
 
     fn put(target: &str, name: &str, bytes: &[u8]) {
-        let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("corpus").join(target);
+        let d = super::fuzz_dir().join("corpus").join(target);
         std::fs::create_dir_all(&d).unwrap();
         std::fs::write(d.join(name), bytes).unwrap();
     }
@@ -180,7 +192,7 @@ mod seeds {
     #[ignore]
     fn write_seed_corpora() {
         use render_backend::io::{self, NrrdEncoding};
-        let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets");
+        let assets = super::fuzz_dir().join("../../assets");
         let v = render_backend::builtin::from_spec("sphere:8").unwrap();
         let tmp = std::env::temp_dir().join("voxwarp-fuzz-seeds");
         std::fs::create_dir_all(&tmp).unwrap();
@@ -191,7 +203,11 @@ mod seeds {
         put("nrrd", "attached.nrrd", &file("s.nrrd"));
         io::save_nrrd(&v, &tmp.join("g.nrrd"), NrrdEncoding::Gzip).unwrap();
         put("nrrd", "gzip.nrrd", &file("g.nrrd"));
-        put("nrrd", "detached.nhdr", b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 16 16 16\nencoding: raw\ndata file: d.raw\n\n");
+        put(
+            "nrrd",
+            "detached.nhdr",
+            b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 16 16 16\nencoding: raw\ndata file: d.raw\n\n",
+        );
         io::save_nifti(&v, &tmp.join("s.nii")).unwrap();
         put("nifti", "sphere.nii", &file("s.nii"));
         io::save_nifti(&v, &tmp.join("s.nii.gz")).unwrap();
@@ -210,10 +226,15 @@ mod seeds {
         put("codecs", "jpeg8x8", &jpeg);
         // Messages: a handshake, a request, and a real frame pair (color, depth, normals).
         use net::wire::{Hello, Kind, Message};
-        let hello = Message::new(Kind::Hello, &Hello { version: 1, client: "c".into(), token: Some("t".into()), acks: true }, vec![]);
+        let hello = Message::new(
+            Kind::Hello,
+            &Hello { version: 1, client: "c".into(), token: Some("t".into()), acks: true },
+            vec![],
+        );
         put("wire", "hello", &hello.to_bytes());
         let cam = reprojection::Camera::orbit(0.87, 10.0, 10.0, 0.0, 1.0, 45.0, reprojection::Viewport::new(8, 8));
-        let eye = net::wire::EyeView { eye: reprojection::Eye::Mono, view: cam.view, proj: cam.proj, viewport: cam.viewport };
+        let eye =
+            net::wire::EyeView { eye: reprojection::Eye::Mono, view: cam.view, proj: cam.proj, viewport: cam.viewport };
         let req = net::wire::RenderRequest {
             timestamp_ns: 1,
             request: 1,
