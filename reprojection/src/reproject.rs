@@ -109,6 +109,10 @@ pub struct Reprojector {
     pub background: [u8; 4],
     /// Largest normalized source-depth difference a mesh quad may span (of the depth range).
     pub discontinuity: f32,
+    /// Resolve color and the hole mask only, leaving [`Image::depth`] empty (but for layered
+    /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p eye, read and reset by
+    /// every resolve), and depth would add 8 MB of writes.
+    pub color_only: bool,
     zbuf: Vec<AtomicU64>,
     scratch: Vec<Vec<Vert>>,
     /// A layered frame's per-layer z-buffers, drained from `zbuf` (and the fill frames' last).
@@ -127,6 +131,7 @@ impl Reprojector {
         Self {
             background: [0; 4],
             discontinuity: 0.04,
+            color_only: false,
             zbuf: Vec::new(),
             scratch: Vec::new(),
             layer_keys: Vec::new(),
@@ -151,10 +156,18 @@ impl Reprojector {
     pub fn reproject_all(&mut self, frames: &[&Frame25D], target: &Camera, method: Method) -> &Image {
         let (tw, th) = (target.viewport.width(), target.viewport.height());
         let n = tw as usize * th as usize;
-        if self.zbuf.len() != n {
+        // A layered frame's resolve writes depth either way (it sorts fragments by it).
+        let layered = frames.first().is_some_and(|f| !f.layers.is_empty());
+        let depth_len = if self.color_only && !layered { 0 } else { n };
+        if self.zbuf.len() != n || self.out.depth.len() != depth_len {
             self.zbuf = (0..n).map(|_| AtomicU64::new(EMPTY)).collect();
-            self.out =
-                Image { width: tw, height: th, color: vec![0; n * 4], depth: vec![0.0; n], hole: vec![false; n] };
+            self.out = Image {
+                width: tw,
+                height: th,
+                color: vec![0; n * 4],
+                depth: vec![0.0; depth_len],
+                hole: vec![false; n],
+            };
         }
         if let Some(newest) = frames.first().filter(|f| !f.layers.is_empty()) {
             self.reproject_layered(newest, &frames[1..], target, method);
@@ -257,6 +270,20 @@ impl Reprojector {
         let bg = u32::from_le_bytes(self.background);
         let Image { color, depth, hole, .. } = &mut self.out;
         const CHUNK: usize = 4096;
+        if depth.is_empty() {
+            (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK))
+                .into_par_iter()
+                .for_each(|(z, c, h)| {
+                    for i in 0..z.len() {
+                        let v = z[i].load(Ordering::Relaxed);
+                        z[i].store(EMPTY, Ordering::Relaxed);
+                        let rgba = if v == EMPTY { bg } else { v as u32 };
+                        c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
+                        h[i] = v == EMPTY;
+                    }
+                });
+            return;
+        }
         (
             self.zbuf.par_chunks(CHUNK),
             color.par_chunks_mut(CHUNK * 4),
@@ -648,6 +675,34 @@ mod tests {
             f.color[i * 4..i * 4 + 4].copy_from_slice(&[200, 100, 50, 255]);
         }
         f
+    }
+
+    /// The display's color-only resolve shows what the full one does, pixel for pixel, holes
+    /// included, for both methods and a turned eye; it leaves depth out, and the reprojector
+    /// switches back to a full resolve when asked.
+    #[test]
+    fn a_color_only_resolve_shows_the_full_resolves_color_and_holes() {
+        let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 60.0, crate::Viewport::new(96, 64));
+        let mut frame = wall(&cam);
+        for (i, px) in frame.color.chunks_exact_mut(4).enumerate() {
+            px.copy_from_slice(&[(i % 251) as u8, (i / 96 * 3) as u8, 7, 255]);
+            if i % 13 == 0 {
+                frame.depth.set_code(i, 0); // holes in the source, so the target has some
+            }
+        }
+        let turned = Camera { view: glam::DMat4::from_rotation_y(3f64.to_radians()) * cam.view, ..cam };
+        for method in Method::ALL {
+            let full = Reprojector::new().reproject(&frame, &turned, method).clone();
+            let mut r = Reprojector::new();
+            r.color_only = true;
+            let shown = r.reproject(&frame, &turned, method).clone();
+            assert!(full.hole_count() > 0 && full.hole_count() < full.hole.len() / 2, "{method}: a test with holes");
+            assert_eq!(shown.color, full.color, "{method}");
+            assert_eq!(shown.hole, full.hole, "{method}");
+            assert!(shown.depth.is_empty() && full.depth.len() == full.hole.len());
+            r.color_only = false;
+            assert_eq!(r.reproject(&frame, &turned, method).depth, full.depth, "{method}: full again");
+        }
     }
 
     /// A guard band of `g` degrees covers any turn of the eye of less than `g` (yaw, pitch or

@@ -62,6 +62,10 @@ pub struct ReprojectArgs {
     /// lit by the reprojector).
     #[arg(long, default_value = "server")]
     pub lighting: String,
+    /// What the CPU reprojector resolves, comma-separated: full (color, depth and holes, as
+    /// evaluations read), color (color and holes, as the display does).
+    #[arg(long, default_value = "full")]
+    pub resolve: String,
     /// Timed frames per method and size (each frame reprojects both eyes).
     #[arg(long, default_value_t = 100)]
     pub frames: usize,
@@ -105,6 +109,14 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     let lightings: Vec<Lighting> =
         split_list(&a.lighting).iter().map(|l| l.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?;
+    let color_only: Vec<bool> = split_list(&a.resolve)
+        .iter()
+        .map(|r| match r.as_str() {
+            "full" => Ok(false),
+            "color" => Ok(true),
+            other => Err(anyhow::anyhow!("--resolve: unknown '{other}' (expected full or color)")),
+        })
+        .collect::<Result<_>>()?;
     let gpu = match a.backend {
         ReprojectBackend::Gpu => {
             let ctx = GpuContext::new()?;
@@ -126,10 +138,13 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let mut combos = Vec::new();
         for &m in &methods {
             for &f in &fills {
-                combos.extend(lightings.iter().map(|&l| (m, f, l)));
+                for &l in &lightings {
+                    combos.extend(color_only.iter().map(|&c| (m, f, l, c)));
+                }
             }
         }
-        for (m, fill, lighting) in combos {
+        for (m, fill, lighting, color_only) in combos {
+            rp.color_only = color_only;
             let settings = RenderSettings { shading: Some(Default::default()), lighting, ..RenderSettings::default() };
             let lut = settings.lut(&tf);
             let render = |yaw: f64| Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame;
@@ -187,6 +202,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     m.to_string(),
                     fill.name().into(),
                     lighting.name().into(),
+                    if color_only { "color" } else { "full" }.into(),
                     format!("{w}x{h}"),
                     format!("{med:.2}"),
                     format!("{p99:.2}"),
@@ -196,6 +212,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                 ]);
                 runs.push(json!({
                     "backend": backend, "method": m.name(), "fill": fill.name(), "lighting": lighting.name(),
+                    "resolve": if color_only { "color" } else { "full" },
                     "width": w, "height": h,
                     "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
                     "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),
@@ -217,6 +234,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                 "method",
                 "fill",
                 "lighting",
+                "resolve",
                 "size",
                 "ms/eye median",
                 "ms/eye p99",

@@ -49,6 +49,7 @@ impl Default for CpuEye {
     fn default() -> Self {
         let mut rp = Reprojector::new();
         rp.discontinuity = DISPLAY_DISCONTINUITY;
+        rp.color_only = true; // the display shows color; only holes are counted
         Self { rp, src: None, fill: None, small: [None, None] }
     }
 }
