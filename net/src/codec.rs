@@ -266,17 +266,22 @@ fn encode_depth8(codes: &[u8], w: usize) -> Vec<u8> {
         pack_symbols(&res, &mut syms, out);
         push_escapes(&res, out, &mut esc);
     }
-    let (s, e) = (snap_encode(&sym), snap_encode(&esc));
-    let mut out = Vec::with_capacity(4 + s.len() + e.len());
-    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
-    out.extend_from_slice(&s);
-    out.extend_from_slice(&e);
-    out
+    depth8_stream(&sym, &esc)
 }
 
 /// Whether every code is 0, OR-ed in blocks (a loop that stops early does not vectorize).
 fn all_zero(codes: &[u8]) -> bool {
     codes.chunks(64).all(|c| c.iter().fold(0, |acc, &x| acc | x) == 0)
+}
+
+/// The 8-bit stream: the snapped symbol stream's length, it, then the snapped escapes.
+fn depth8_stream(sym: &[u8], esc: &[u8]) -> Vec<u8> {
+    let (s, e) = (snap_encode(sym), snap_encode(esc));
+    let mut out = Vec::with_capacity(4 + s.len() + e.len());
+    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    out.extend_from_slice(&s);
+    out.extend_from_slice(&e);
+    out
 }
 
 /// The first row's residuals: against the left neighbour (0 before the first).
@@ -374,12 +379,7 @@ pub fn encode_depth8_reference(codes: &[u8], w: usize) -> Vec<u8> {
             col += 1;
         }
     }
-    let (s, e) = (snap_encode(&sym), snap_encode(&esc));
-    let mut out = Vec::with_capacity(4 + s.len() + e.len());
-    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
-    out.extend_from_slice(&s);
-    out.extend_from_slice(&e);
-    out
+    depth8_stream(&sym, &esc)
 }
 
 fn decode_depth8(data: &[u8], n: usize, w: usize) -> Result<Vec<u8>, CodecError> {
