@@ -286,7 +286,15 @@ fn bench_codec_and_link_print_tables_and_json() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&codec_json).unwrap()).unwrap();
     let runs = v["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 3 * (4 + 4), "views × (color + depth codecs)");
+    // 8-bit depth has a fifth depth row: the scalar encoder, timed beside the lane one.
+    assert_eq!(runs.len(), 3 * (4 + 5), "views × (color + depth codecs)");
+    for view in ["far", "default", "near"] {
+        let bytes = |codec: &str| {
+            let r = runs.iter().find(|r| r["view"] == view && r["codec"] == codec).unwrap();
+            r["compressed_bytes"].as_u64().unwrap()
+        };
+        assert_eq!(bytes("med+snappy"), bytes("med+snappy-scalar"), "{view}: one stream, two encoders");
+    }
     // Lossy JPEG reports its PSNR against the lossless colour; the others are exact.
     for r in runs.iter().filter(|r| r["codec"] == "jpeg:85") {
         assert!(r["psnr_db"].as_f64().unwrap() > 25.0, "{r}");

@@ -126,6 +126,13 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         ReprojectBackend::Cpu => None,
     };
     let backend = if gpu.is_some() { "gpu" } else { "cpu" };
+    // The GPU reprojector renders into a texture: there is no resolve to choose.
+    let color_only = if gpu.is_some() { vec![false] } else { color_only };
+    let resolve = |color_only: bool| match (gpu.is_some(), color_only) {
+        (true, _) => "-",
+        (false, true) => "color",
+        (false, false) => "full",
+    };
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     for size in split_list(&a.sizes) {
@@ -202,7 +209,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     m.to_string(),
                     fill.name().into(),
                     lighting.name().into(),
-                    if color_only { "color" } else { "full" }.into(),
+                    resolve(color_only).into(),
                     format!("{w}x{h}"),
                     format!("{med:.2}"),
                     format!("{p99:.2}"),
@@ -212,7 +219,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                 ]);
                 runs.push(json!({
                     "backend": backend, "method": m.name(), "fill": fill.name(), "lighting": lighting.name(),
-                    "resolve": if color_only { "color" } else { "full" },
+                    "resolve": resolve(color_only),
                     "width": w, "height": h,
                     "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
                     "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),
