@@ -110,8 +110,8 @@ pub struct Reprojector {
     /// Largest normalized source-depth difference a mesh quad may span (of the depth range).
     pub discontinuity: f32,
     /// Resolve color and the hole mask only, leaving [`Image::depth`] empty (but for layered
-    /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p eye, read and reset by
-    /// every resolve), and depth would add 8 MB of writes.
+    /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p
+    /// eye, read and reset by every resolve), and depth would add 8 MB of writes.
     pub color_only: bool,
     zbuf: Vec<AtomicU64>,
     scratch: Vec<Vec<Vert>>,
@@ -265,44 +265,32 @@ impl Reprojector {
         });
     }
 
-    /// Copies the z-buffer into the image and resets it for the next frame.
+    /// Copies the z-buffer into the image and resets it for the next frame; depth only where
+    /// the image has a depth plane (not [`Self::color_only`]).
     fn resolve(&mut self) {
         let bg = u32::from_le_bytes(self.background);
         let Image { color, depth, hole, .. } = &mut self.out;
         const CHUNK: usize = 4096;
-        if depth.is_empty() {
-            (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK))
-                .into_par_iter()
-                .for_each(|(z, c, h)| {
-                    for i in 0..z.len() {
-                        let v = z[i].load(Ordering::Relaxed);
-                        z[i].store(EMPTY, Ordering::Relaxed);
-                        let rgba = if v == EMPTY { bg } else { v as u32 };
-                        c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
-                        h[i] = v == EMPTY;
-                    }
-                });
-            return;
-        }
-        (
-            self.zbuf.par_chunks(CHUNK),
-            color.par_chunks_mut(CHUNK * 4),
-            depth.par_chunks_mut(CHUNK),
-            hole.par_chunks_mut(CHUNK),
-        )
-            .into_par_iter()
-            .for_each(|(z, c, d, h)| {
-                for i in 0..z.len() {
-                    // No writer runs now: a plain load and store, not a locked swap.
-                    let v = z[i].load(Ordering::Relaxed);
-                    z[i].store(EMPTY, Ordering::Relaxed);
-                    let empty = v == EMPTY;
-                    let rgba = if empty { bg } else { v as u32 };
-                    c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
+        let chunk = |z: &[AtomicU64], c: &mut [u8], h: &mut [bool], mut d: Option<&mut [f32]>| {
+            for i in 0..z.len() {
+                // No writer runs now: a plain load and store, not a locked swap.
+                let v = z[i].load(Ordering::Relaxed);
+                z[i].store(EMPTY, Ordering::Relaxed);
+                let empty = v == EMPTY;
+                let rgba = if empty { bg } else { v as u32 };
+                c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
+                h[i] = empty;
+                if let Some(d) = d.as_deref_mut() {
                     d[i] = if empty { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
-                    h[i] = empty;
                 }
-            });
+            }
+        };
+        let (z, c, h) = (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK));
+        if depth.is_empty() {
+            (z, c, h).into_par_iter().for_each(|(z, c, h)| chunk(z, c, h, None));
+        } else {
+            (z, c, h, depth.par_chunks_mut(CHUNK)).into_par_iter().for_each(|(z, c, h, d)| chunk(z, c, h, Some(d)));
+        }
     }
 }
 
