@@ -247,6 +247,8 @@ fn bench_reproject_prints_per_eye_timings() {
         "builtin:sphere:32",
         "--sizes",
         "64x48,96x64",
+        "--resolve",
+        "full,color",
         "--frames",
         "3",
         "--json",
@@ -256,7 +258,12 @@ fn bench_reproject_prints_per_eye_timings() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("ms/eye median"));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let runs = v["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 4);
+    assert_eq!(runs.len(), 8, "2 sizes × 2 methods × 2 resolves");
+    let resolves: std::collections::BTreeSet<&str> = runs.iter().map(|r| r["resolve"].as_str().unwrap()).collect();
+    assert_eq!(resolves, ["color", "full"].into());
+    // A list flag names the value it refuses.
+    let bad = voxwarp(&["bench", "reproject", "--resolve", "full,colour"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("'colour' for '--resolve"));
     for r in runs {
         for key in ["backend", "method", "width", "height", "ms_per_eye_median", "ms_per_eye_p99"] {
             assert!(r.get(key).is_some(), "key {key} missing");

@@ -192,13 +192,13 @@ impl Reprojector {
         self.layer_keys.resize_with(planes, Vec::new);
         for (l, layer) in frame.layers.iter().take(k).enumerate() {
             self.warp_frame(frame, target, method, false, Some(layer));
-            drain(&self.zbuf, &mut self.layer_keys[l]);
+            drain(&mut self.zbuf, &mut self.layer_keys[l]);
         }
         if !fills.is_empty() {
             for f in fills {
                 self.warp_frame(f, target, method, true, None);
             }
-            drain(&self.zbuf, &mut self.layer_keys[k]);
+            drain(&mut self.zbuf, &mut self.layer_keys[k]);
         }
         let bg = u32::from_le_bytes(self.background);
         let keys = &self.layer_keys[..planes];
@@ -271,21 +271,23 @@ impl Reprojector {
         let bg = u32::from_le_bytes(self.background);
         let Image { color, depth, hole, .. } = &mut self.out;
         const CHUNK: usize = 4096;
-        let chunk = |z: &[AtomicU64], c: &mut [u8], h: &mut [bool], mut d: Option<&mut [f32]>| {
-            for i in 0..z.len() {
-                // No writer runs now: a plain load and store, not a locked swap.
-                let v = z[i].load(Ordering::Relaxed);
-                z[i].store(EMPTY, Ordering::Relaxed);
-                let empty = v == EMPTY;
-                let rgba = if empty { bg } else { v as u32 };
-                c[i * 4..i * 4 + 4].copy_from_slice(&rgba.to_le_bytes());
-                h[i] = empty;
-                if let Some(d) = d.as_deref_mut() {
-                    d[i] = if empty { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
+        // Through `get_mut` (no writer runs now) the loops are plain loads and stores, which
+        // the compiler can put in vector lanes; atomic ones it cannot.
+        let chunk = |z: &mut [AtomicU64], c: &mut [u8], h: &mut [bool], d: Option<&mut [f32]>| {
+            if let Some(d) = d {
+                for (d, z) in d.iter_mut().zip(z.iter_mut()) {
+                    let v = *z.get_mut();
+                    *d = if v == EMPTY { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
                 }
             }
+            for ((z, c), h) in z.iter_mut().zip(c.chunks_exact_mut(4)).zip(h.iter_mut()) {
+                let v = std::mem::replace(z.get_mut(), EMPTY);
+                let empty = v == EMPTY;
+                c.copy_from_slice(&(if empty { bg } else { v as u32 }).to_le_bytes());
+                *h = empty;
+            }
         };
-        let (z, c, h) = (self.zbuf.par_chunks(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK));
+        let (z, c, h) = (self.zbuf.par_chunks_mut(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK));
         if depth.is_empty() {
             (z, c, h).into_par_iter().for_each(|(z, c, h)| chunk(z, c, h, None));
         } else {
@@ -295,13 +297,12 @@ impl Reprojector {
 }
 
 /// Moves the z-buffer into `out` (raw keys) and resets it.
-fn drain(zbuf: &[AtomicU64], out: &mut Vec<u64>) {
+fn drain(zbuf: &mut [AtomicU64], out: &mut Vec<u64>) {
     out.resize(zbuf.len(), EMPTY);
-    out.par_chunks_mut(4096).zip(zbuf.par_chunks(4096)).for_each(|(o, z)| {
+    out.par_chunks_mut(4096).zip(zbuf.par_chunks_mut(4096)).for_each(|(o, z)| {
         for (o, z) in o.iter_mut().zip(z) {
-            // No writer runs now: a plain load and store.
-            *o = z.load(Ordering::Relaxed);
-            z.store(EMPTY, Ordering::Relaxed);
+            // No writer runs now: a plain load and store (see `resolve`).
+            *o = std::mem::replace(z.get_mut(), EMPTY);
         }
     });
 }

@@ -42,6 +42,15 @@ pub enum ReprojectBackend {
     Gpu,
 }
 
+/// What the CPU reprojector writes out.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Resolve {
+    /// Color, depth and holes, as evaluations read.
+    Full,
+    /// Color and holes, as the display does.
+    Color,
+}
+
 #[derive(clap::Args)]
 pub struct ReprojectArgs {
     #[command(flatten)]
@@ -49,23 +58,22 @@ pub struct ReprojectArgs {
     #[arg(long, value_enum, default_value = "cpu")]
     pub backend: ReprojectBackend,
     /// Methods, comma-separated: points, mesh.
-    #[arg(long, default_value = "points,mesh")]
-    pub methods: String,
+    #[arg(long, value_delimiter = ',', default_value = "points,mesh")]
+    pub methods: Vec<Method>,
     /// Frame sizes WxH, comma-separated.
     #[arg(long, default_value = "1920x1080")]
     pub sizes: String,
     /// Hole filling, comma-separated: off, two-frame (a second, older frame 4° away warped
     /// into the same depth test).
-    #[arg(long, default_value = "off")]
-    pub fill: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
+    pub fill: Vec<Fill>,
     /// Lighting, comma-separated: server (lit frames), display (unlit frames with normals,
     /// lit by the reprojector).
-    #[arg(long, default_value = "server")]
-    pub lighting: String,
-    /// What the CPU reprojector resolves, comma-separated: full (color, depth and holes, as
-    /// evaluations read), color (color and holes, as the display does).
-    #[arg(long, default_value = "full")]
-    pub resolve: String,
+    #[arg(long, value_delimiter = ',', default_value = "server")]
+    pub lighting: Vec<Lighting>,
+    /// What the CPU reprojector resolves, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "full")]
+    pub resolve: Vec<Resolve>,
     /// Timed frames per method and size (each frame reprojects both eyes).
     #[arg(long, default_value_t = 100)]
     pub frames: usize,
@@ -101,22 +109,8 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
 
 fn reproject(a: ReprojectArgs) -> Result<()> {
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
-    let methods: Vec<Method> = split_list(&a.methods).iter().map(|m| m.parse()).collect::<Result<_, _>>()?;
     let (vol, tf) = a.scene.load()?;
-    let fills: Vec<Fill> = split_list(&a.fill)
-        .iter()
-        .map(|f| Fill::from_str(f, true).map_err(|e| anyhow::anyhow!("--fill: {e}")))
-        .collect::<Result<_>>()?;
-    let lightings: Vec<Lighting> =
-        split_list(&a.lighting).iter().map(|l| l.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?;
-    let color_only: Vec<bool> = split_list(&a.resolve)
-        .iter()
-        .map(|r| match r.as_str() {
-            "full" => Ok(false),
-            "color" => Ok(true),
-            other => Err(anyhow::anyhow!("--resolve: unknown '{other}' (expected full or color)")),
-        })
-        .collect::<Result<_>>()?;
+    let color_only: Vec<bool> = a.resolve.iter().map(|&r| r == Resolve::Color).collect();
     let gpu = match a.backend {
         ReprojectBackend::Gpu => {
             let ctx = GpuContext::new()?;
@@ -143,9 +137,9 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let mut rp = Reprojector::new();
         let mut grp = gpu.as_ref().map(GpuReprojector::new);
         let mut combos = Vec::new();
-        for &m in &methods {
-            for &f in &fills {
-                for &l in &lightings {
+        for &m in &a.methods {
+            for &f in &a.fill {
+                for &l in &a.lighting {
                     combos.extend(color_only.iter().map(|&c| (m, f, l, c)));
                 }
             }
