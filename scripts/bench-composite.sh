@@ -9,16 +9,8 @@
 # app with --features mpi.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-need=()
-for p in libopenmpi-dev openmpi-bin libclang-dev; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
-done
-if ((${#need[@]})); then
-  echo "scripts/bench-composite.sh: installing ${need[*]}"
-  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
-  $sudo apt-get update -qq >/dev/null
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
-fi
+. scripts/lib/apt.sh
+apt_install_missing scripts/bench-composite.sh libopenmpi-dev openmpi-bin libclang-dev
 cargo build --release -p app --features mpi
 mkdir -p out
 for n in ${RANKS:-1 2 4 8}; do

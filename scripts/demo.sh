@@ -3,10 +3,6 @@
 # runs `voxwarp demo`, which falls back to headless without a display. Arguments go to demo.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! dpkg-query -W -f='${Status}' libvolpack1-dev 2>/dev/null | grep -q "install ok installed"; then
-  echo "scripts/demo.sh: installing libvolpack1-dev (brainsmall.den)"
-  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
-  $sudo apt-get update -qq >/dev/null
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends libvolpack1-dev >/dev/null
-fi
+. scripts/lib/apt.sh
+apt_install_missing scripts/demo.sh libvolpack1-dev # brainsmall.den, the MRI the demo shows
 cargo run --release -- demo "$@"

@@ -11,16 +11,8 @@
 # generated 16-bit CT-like builtin:ct:256; JSON reports in out/peer-*.json.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-need=()
-for p in libvolpack1-dev python3-venv libegl1 libegl-mesa0 libgl1-mesa-dri; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
-done
-if ((${#need[@]})); then
-  echo "scripts/peer-bench.sh: installing ${need[*]}"
-  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
-  $sudo apt-get update -qq >/dev/null
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
-fi
+. scripts/lib/apt.sh
+apt_install_missing scripts/peer-bench.sh libvolpack1-dev python3-venv libegl1 libegl-mesa0 libgl1-mesa-dri
 venv=out/peer-venv
 if ! "$venv/bin/python" -c "import vtk, numpy" 2>/dev/null; then
   python3 -m venv "$venv"

@@ -18,16 +18,8 @@ packages=(
   libopenmpi-dev openmpi-bin  # Open MPI, for the sort-last test under mpirun (app/tests/mpi.rs)
   libclang-dev        # bindgen, for the mpi crate's bindings
 )
-missing=()
-for p in "${packages[@]}"; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
-done
-if ((${#missing[@]})); then
-  echo "scripts/test.sh: installing ${missing[*]}"
-  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
-  $sudo apt-get update -qq >/dev/null
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
-fi
+. scripts/lib/apt.sh
+apt_install_missing scripts/test.sh "${packages[@]}"
 
 # The discovery tests (app/tests/resources.rs) run real mDNS on this machine. Loopback carries
 # no multicast unless told to; a machine with another multicast interface would do as well.
@@ -40,11 +32,7 @@ fi
 # test files, from their PyPI wheels, unpacked once into a cache.
 export VOXWARP_DICOM_DATA="${VOXWARP_DICOM_DATA:-$HOME/.cache/voxwarp/dicom}"
 if [ ! -f "$VOXWARP_DICOM_DATA/.fetched" ]; then
-  if ! python3 -m pip --version >/dev/null 2>&1; then
-    sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
-    $sudo apt-get update -qq >/dev/null
-    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends python3-pip >/dev/null
-  fi
+  python3 -m pip --version >/dev/null 2>&1 || apt_install_missing scripts/test.sh python3-pip
   mkdir -p "$VOXWARP_DICOM_DATA/wheels"
   python3 -m pip download --quiet --no-deps -d "$VOXWARP_DICOM_DATA/wheels" pydicom==3.0.2 pydicom-data==1.0.0
   for w in "$VOXWARP_DICOM_DATA"/wheels/*.whl; do python3 -m zipfile -e "$w" "$VOXWARP_DICOM_DATA"; done
