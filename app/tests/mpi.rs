@@ -96,14 +96,20 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
             let args = ["--volume", f, "--tf", tf, "--heuristic", h];
             let single = render(&dir, &format!("single-{h}"), None, &args);
             for n in [2, 3, 4, 8] {
-                let what = format!("{tf}, {h}, {n} ranks");
-                same(&single, &render(&dir, &format!("mpi-{n}-{h}"), Some(n), &args), &what);
+                for how in ["direct-send", "binary-swap"] {
+                    let what = format!("{tf}, {h}, {n} ranks, {how}");
+                    let args = [&args[..], &["--compositing", how]].concat();
+                    same(&single, &render(&dir, &format!("mpi-{n}-{h}-{how}"), Some(n), &args), &what);
+                }
             }
         }
     }
     // A builtin, generated brick alone on each rank.
     let args = ["--volume", "builtin:nested-spheres:40", "--tf", "iso:0.3"];
-    same(&render(&dir, "single-b", None, &args), &render(&dir, "mpi-b", Some(3), &args), "builtin, 3 ranks");
+    let single = render(&dir, "single-b", None, &args);
+    same(&single, &render(&dir, "mpi-b", Some(3), &args), "builtin, 3 ranks");
+    let swap = [&args[..], &["--compositing", "binary-swap"]].concat();
+    same(&single, &render(&dir, "mpi-b-swap", Some(5), &swap), "builtin, 5 ranks, binary swap");
 }
 
 /// A file's bricks balance the transfer function's visible cells, though no rank reads the
@@ -295,21 +301,29 @@ fn last_error(c: &net::client::Client) -> String {
     c.stats().last_error.lock().unwrap().clone().unwrap_or_default()
 }
 
-/// Through `serve --mpi` on 3 ranks, a client's pair is the single node's frame (the same
-/// reference caster composited from three bricks): color ≥ 50 dB and depth codes within one
-/// on 99.9 % of the pixels, the bounds (measured: identical). A client's own transfer
-/// function is built on every rank, and its frames match too.
+/// Through `serve --mpi` on 3 ranks by direct send and on 4 by binary swap, a client's pair
+/// is the single node's frame (the same reference caster composited from the bricks): color ≥
+/// 50 dB and depth codes within one on 99.9 % of the pixels, the bounds (measured:
+/// identical). A client's own transfer function is built on every rank, and its frames match
+/// too.
 #[test]
 fn serve_mpi_pairs_are_the_single_node_frames() {
     if mpirun().is_none() {
         return;
     }
-    use render_backend::{BackendKind, RenderSettings, Renderer, TransferFunction};
-    use reprojection::{Camera, DepthHeuristic, FrameSource, Lighting, Viewport};
     let dir = scratch("serve");
     let (vol, file) = blobs_nrrd(&dir);
     let vol = std::sync::Arc::new(vol);
-    let job = Job::start(3, &[], &["--volume", file.to_str().unwrap(), "--tf", "ramp", "--shading"]);
+    for (ranks, how) in [(3, "direct-send"), (4, "binary-swap")] {
+        serve_pairs(&vol, &file, ranks, how);
+    }
+}
+
+fn serve_pairs(vol: &std::sync::Arc<render_backend::Volume>, file: &Path, ranks: usize, how: &str) {
+    use render_backend::{BackendKind, RenderSettings, Renderer, TransferFunction};
+    use reprojection::{Camera, DepthHeuristic, FrameSource, Lighting, Viewport};
+    let args = ["--volume", file.to_str().unwrap(), "--tf", "ramp", "--shading", "--compositing", how];
+    let job = Job::start(ranks, &[], &args);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
     let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
@@ -322,7 +336,7 @@ fn serve_mpi_pairs_are_the_single_node_frames() {
         // A pair asked for well after the switch comes from this transfer function.
         let after = now_ts() + 5;
         let got = until(&client, &camera, 60, || client.slot().latest().is_some_and(|p| p.timestamp_ns > after));
-        assert!(got, "{tf}: no pair through serve --mpi ({})", last_error(&client));
+        assert!(got, "{how}, {tf}: no pair through serve --mpi ({})", last_error(&client));
         let pair = client.slot().latest().unwrap();
         let single = Renderer::new(
             vol.clone(),
@@ -336,10 +350,10 @@ fn serve_mpi_pairs_are_the_single_node_frames() {
         for f in &pair.eyes {
             assert_eq!((f.width, f.height), (single.width, single.height));
             let db = reprojection::metrics::psnr(&f.color, &single.color);
-            assert!(db >= 50.0, "{tf}: color {db:.1} dB against the single node");
+            assert!(db >= 50.0, "{how}, {tf}: color {db:.1} dB against the single node");
             let px = f.color.len() / 4;
             let off = (0..px).filter(|&i| f.depth.code(i).abs_diff(single.depth.code(i)) > 1).count();
-            assert!(off as f64 <= 0.001 * px as f64, "{tf}: {off} depth codes off by more than one");
+            assert!(off as f64 <= 0.001 * px as f64, "{how}, {tf}: {off} depth codes off by more than one");
         }
         assert!(pair.eyes[0].depth_coverage() > 0.05, "{tf}: the blobs should be in view");
     }
@@ -380,9 +394,10 @@ fn a_lost_rank_is_reported_to_the_client() {
     }
 }
 
-/// `bench composite` on 2 ranks: a table on stdout, and runs with the interface's keys. Rank 1
-/// sends its parts of every pixel (18 floats each) and its answers to asks, at most one per
-/// pixel in each of two rounds, so its bytes per frame lie between one and three times the parts.
+/// `bench composite` on 2 ranks, both methods: a table on stdout, and runs with the interface's
+/// keys. Under direct send rank 1 sends its parts of every pixel (18 floats each) and its
+/// answers to asks, at most one per pixel in each of two rounds, so its bytes per frame lie
+/// between one and three times the parts.
 #[test]
 fn bench_composite_reports_per_rank_figures() {
     if mpirun().is_none() {
@@ -407,19 +422,28 @@ fn bench_composite_reports_per_rank_figures() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
-        table.contains("| ranks | size | render ms | composite ms |") && table.contains("| 2 | 96x80 |"),
+        table.contains("| ranks | method | size | render ms | composite ms |")
+            && table.contains("| 2 | direct-send | 96x80 |")
+            && table.contains("| 2 | binary-swap | 96x80 |"),
         "{table}"
     );
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let runs = r["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 2);
-    for (run, (w, h)) in runs.iter().zip([(64, 48), (96, 80)]) {
-        assert_eq!((run["ranks"].as_u64(), run["method"].as_str()), (Some(2), Some("direct-send")), "{run}");
+    assert_eq!(runs.len(), 4);
+    let cases = [(64, 48, "direct-send"), (64, 48, "binary-swap"), (96, 80, "direct-send"), (96, 80, "binary-swap")];
+    for (run, (w, h, method)) in runs.iter().zip(cases) {
+        assert_eq!((run["ranks"].as_u64(), run["method"].as_str()), (Some(2), Some(method)), "{run}");
         assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
         assert!(run["render_ms"].as_f64().unwrap() > 0.0 && run["composite_ms"].as_f64().unwrap() > 0.0, "{run}");
-        let parts = (w * h * 18 * 4) as f64;
         let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
-        assert!(sent >= parts && sent <= 3.0 * parts, "{sent} bytes against {parts} of parts: {run}");
+        // Binary swap over 2 ranks: each sends half its pieces (21 floats a pixel); the chain
+        // (1 float a pixel) and rank 1's finished half (10 floats) come on top.
+        let (lo, hi) = match method {
+            "direct-send" => (18.0, 3.0 * 18.0),
+            _ => (21.0 / 2.0, 21.0 / 2.0 + 1.0 + 10.0 / 2.0),
+        };
+        let px = (w * h * 4) as f64;
+        assert!(sent >= lo * px && sent <= hi * px, "{method}: {sent} bytes against {lo}..{hi} floats a pixel: {run}");
         let peaks = run["peak_rss_bytes_by_rank"].as_array().unwrap();
         assert_eq!(peaks.len(), 2);
         assert!(peaks.iter().all(|p| p.as_u64().unwrap() > 1 << 20), "{run}");

@@ -329,3 +329,472 @@ pub fn composite_frame(
         })
     })
 }
+
+// Binary swap (Ma et al. 1994; IceT's default). The image is split among the ranks, not
+// gathered at one: each round, partners exchange halves of what they hold and fold the half
+// they keep. Folding must not depend on the order partners meet, so each brick first finishes
+// its part in whole-ray terms, and the part carries its place in visibility order:
+// 1. a chain in visibility order passes each brick the opacity in front of it ([`next_front`]);
+//    where early termination falls in a brick, it asks itself again from there, and the chain
+//    tells the bricks behind that the ray is done;
+// 2. for relative threshold and entry/exit mean, the totals (the ray's opacity, the first
+//    entry's) are reduced over the ranks ([`Totals`]), and the brick a target falls in asks
+//    itself where;
+// 3. the [`Piece`]s fold in any order ([`fold`]): color and normal add, opacity is the largest
+//    (it only grows along the ray), entry is the front brick's, exit the back one's, peak and
+//    gradient the largest (the front one of equals).
+// The samples are the single node's; only the sums of color run in another order.
+
+/// The chain's mark for "the ray terminated in front of this brick".
+pub const DONE: f32 = -1.0;
+
+/// One brick's finished part of one ray, in whole-ray terms.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Piece {
+    pub hit: bool,
+    /// Premultiplied color added by the brick.
+    pub color: [f32; 3],
+    /// The opacity after the brick (0 where it added nothing).
+    pub alpha: f32,
+    pub normal: [f32; 3],
+    /// (brick's place in visibility order, t, opacity after).
+    pub entry: Option<(u32, f32, f32)>,
+    /// (place, t).
+    pub exit: Option<(u32, f32)>,
+    /// (place, opacity, t).
+    pub peak: Option<(u32, f32, f32)>,
+    /// (place, opacity change, t).
+    pub gradient: Option<(u32, f32, f32)>,
+    /// Where the target opacity (thresholds) is reached; one brick per ray reaches it.
+    pub crossed: Option<f32>,
+    pub samples: u32,
+}
+
+/// Floats per [`Piece`] on the wire.
+pub const PIECE_FLOATS: usize = 21;
+
+impl Piece {
+    /// Flat floats for an MPI buffer (NaN for an absent value; places are small integers,
+    /// exact in f32).
+    pub fn encode(&self, out: &mut Vec<f32>) {
+        let n = f32::NAN;
+        let (e, x, p, g) = (self.entry, self.exit, self.peak, self.gradient);
+        let three = |v: Option<(u32, f32, f32)>| v.map_or([n; 3], |(k, a, b)| [k as f32, a, b]);
+        let [c0, c1, c2] = self.color;
+        let [n0, n1, n2] = self.normal;
+        let ([e0, e1, e2], [p0, p1, p2], [g0, g1, g2]) = (three(e), three(p), three(g));
+        let (x0, x1) = x.map_or((n, n), |(k, t)| (k as f32, t));
+        out.extend_from_slice(&[
+            self.hit as u8 as f32,
+            c0,
+            c1,
+            c2,
+            self.alpha,
+            n0,
+            n1,
+            n2,
+            e0,
+            e1,
+            e2,
+            x0,
+            x1,
+            p0,
+            p1,
+            p2,
+            g0,
+            g1,
+            g2,
+            self.crossed.unwrap_or(n),
+            self.samples as f32,
+        ]);
+    }
+
+    pub fn decode(f: &[f32]) -> Self {
+        let place = |v: f32| (!v.is_nan()).then_some(v as u32);
+        let three = |k: f32, a: f32, b: f32| place(k).map(|k| (k, a, b));
+        Self {
+            hit: f[0] > 0.5,
+            color: [f[1], f[2], f[3]],
+            alpha: f[4],
+            normal: [f[5], f[6], f[7]],
+            entry: three(f[8], f[9], f[10]),
+            exit: place(f[11]).map(|k| (k, f[12])),
+            peak: three(f[13], f[14], f[15]),
+            gradient: three(f[16], f[17], f[18]),
+            crossed: (!f[19].is_nan()).then_some(f[19]),
+            samples: f[20] as u32,
+        }
+    }
+}
+
+/// The chain's step: the opacity in front of the next brick, per pixel, from the opacity in
+/// front of this one (`front`, [`DONE`] where the ray ended) and this brick's parts from 0.
+/// The same float operations as [`composite`]'s loop.
+pub fn next_front(parts: &[Partial], front: &[f32], s: &RenderSettings) -> Vec<f32> {
+    parts
+        .iter()
+        .zip(front)
+        .map(|(p, &a)| {
+            if a == DONE || p.samples == 0 {
+                a
+            } else if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+                DONE
+            } else {
+                a + (1.0 - a) * p.rgba[3]
+            }
+        })
+        .collect()
+}
+
+/// This brick's pieces, from its parts and the opacity in front of it: where early
+/// termination falls in the brick, its part again from that opacity, stopped there. `place`:
+/// the brick's place in visibility order.
+pub fn pieces(
+    caster: &Reference<'_>,
+    camera: &Camera,
+    place: u32,
+    parts: &[Partial],
+    front: &[f32],
+    s: &RenderSettings,
+) -> Vec<Piece> {
+    use rayon::prelude::*;
+    let ray = crate::raycast::pixel_rays(camera);
+    parts
+        .par_iter()
+        .zip(front)
+        .enumerate()
+        .map(|(i, (p, &a))| {
+            if a == DONE || p.samples == 0 {
+                return Piece { hit: p.hit, ..Default::default() };
+            }
+            let q = if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+                let (o, d) = ray(i);
+                let q = caster.trace_partial(o, d, a, true, None);
+                Partial { samples: p.samples + q.samples, ..q }
+            } else {
+                let scale = 1.0 - a;
+                Partial {
+                    rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
+                    normal: p.normal.map(|n| n * scale),
+                    entry: p.entry.map(|(t, e)| (t, a + scale * e)),
+                    ..*p
+                }
+            };
+            Piece {
+                hit: p.hit,
+                color: [q.rgba[0], q.rgba[1], q.rgba[2]],
+                alpha: q.rgba[3],
+                normal: q.normal,
+                entry: q.entry.map(|(t, e)| (place, t, e)),
+                exit: q.exit.map(|t| (place, t)),
+                peak: q.peak.map(|(o, t)| (place, o, t)),
+                gradient: q.gradient.map(|(g, t)| (place, g, t)),
+                crossed: None,
+                samples: q.samples,
+            }
+        })
+        .collect()
+}
+
+/// What the threshold heuristics' targets need from every brick, reduced over the bricks per
+/// pixel: the ray's opacity (the largest piece's), and the first entry's opacity, keyed
+/// `2 · place + opacity` so that the smallest key is the front brick's (exact in f64).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Totals {
+    pub alpha: Vec<f32>,
+    pub entry_key: Vec<f64>,
+}
+
+impl Totals {
+    /// Whether `s.heuristic`'s target needs the totals (threshold's level is fixed).
+    pub fn needed(s: &RenderSettings) -> bool {
+        matches!(s.heuristic, DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean)
+    }
+
+    /// One brick's share: reduce `alpha` by max and `entry_key` by min over the bricks.
+    pub fn of(pieces: &[Piece]) -> Self {
+        Self {
+            alpha: pieces.iter().map(|p| p.alpha).collect(),
+            entry_key: pieces
+                .iter()
+                .map(|p| p.entry.map_or(f64::INFINITY, |(k, _, o)| 2.0 * k as f64 + o as f64))
+                .collect(),
+        }
+    }
+
+    /// Pixel `i`'s target opacity, as [`composite`] picks it.
+    fn target(&self, s: &RenderSettings, i: usize) -> f32 {
+        let a = self.alpha[i];
+        match s.heuristic {
+            DepthHeuristic::RelativeThreshold => s.relative_threshold * a,
+            DepthHeuristic::EntryExitMean => {
+                let k = self.entry_key[i];
+                let e = if k.is_finite() { (k - 2.0 * (k / 2.0).floor()) as f32 } else { 0.0 };
+                (e + a) * 0.5
+            }
+            _ => s.threshold,
+        }
+    }
+}
+
+/// Where a threshold heuristic's target falls in this brick, asked of the brick from the
+/// opacity in front of it. `totals`: reduced over the bricks, where [`Totals::needed`].
+pub fn cross(
+    caster: &Reference<'_>,
+    camera: &Camera,
+    pieces: &mut [Piece],
+    front: &[f32],
+    s: &RenderSettings,
+    totals: Option<&Totals>,
+) {
+    use rayon::prelude::*;
+    if !matches!(
+        s.heuristic,
+        DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean
+    ) {
+        return;
+    }
+    let ray = crate::raycast::pixel_rays(camera);
+    pieces.par_iter_mut().zip(front).enumerate().for_each(|(i, (p, &before))| {
+        let target = totals.map_or(s.threshold, |t| t.target(s, i));
+        if before != DONE && p.samples > 0 && before < target && p.alpha >= target {
+            let (o, d) = ray(i);
+            p.crossed = caster.trace_partial(o, d, before, true, Some(target)).crossed;
+        }
+    });
+}
+
+/// Folds two bricks' pieces of one ray, in either order.
+pub fn fold(a: &Piece, b: &Piece) -> Piece {
+    let front = |x: Option<(u32, f32, f32)>, y: Option<(u32, f32, f32)>| match (x, y) {
+        (Some(p), Some(q)) => Some(if q.0 < p.0 { q } else { p }),
+        (p, q) => p.or(q),
+    };
+    // The largest, the front one of equals.
+    let largest = |x: Option<(u32, f32, f32)>, y: Option<(u32, f32, f32)>| match (x, y) {
+        (Some(p), Some(q)) => Some(if q.1 > p.1 || (q.1 == p.1 && q.0 < p.0) { q } else { p }),
+        (p, q) => p.or(q),
+    };
+    Piece {
+        hit: a.hit || b.hit,
+        color: std::array::from_fn(|k| a.color[k] + b.color[k]),
+        alpha: a.alpha.max(b.alpha),
+        normal: std::array::from_fn(|k| a.normal[k] + b.normal[k]),
+        entry: front(a.entry, b.entry),
+        exit: match (a.exit, b.exit) {
+            (Some(p), Some(q)) => Some(if q.0 > p.0 { q } else { p }),
+            (p, q) => p.or(q),
+        },
+        peak: largest(a.peak, b.peak),
+        gradient: largest(a.gradient, b.gradient),
+        crossed: a.crossed.or(b.crossed),
+        samples: a.samples + b.samples,
+    }
+}
+
+/// The ray's result from every brick's pieces folded: what [`composite`] returns.
+pub fn finish(p: &Piece, s: &RenderSettings) -> RayResult {
+    if !p.hit {
+        return RayResult::MISS;
+    }
+    let a = p.alpha;
+    let entry_t = p.entry.map(|e| e.1);
+    let exit = p.exit.map(|x| x.1);
+    let depth_t = if a < HOLE_ALPHA {
+        None
+    } else {
+        match s.heuristic {
+            DepthHeuristic::Entry => entry_t,
+            DepthHeuristic::Exit => exit,
+            DepthHeuristic::Midpoint => entry_t.zip(exit).map(|(e, x)| (e + x) * 0.5),
+            DepthHeuristic::Peak => p.peak.map(|p| p.2),
+            DepthHeuristic::Gradient => p.gradient.map(|g| g.2),
+            DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => {
+                p.crossed.or(exit)
+            }
+        }
+    };
+    let [r, g, b] = p.color;
+    RayResult {
+        rgba: [r, g, b, a],
+        hit: true,
+        depth_t,
+        samples: p.samples,
+        normal: p.normal,
+        segments: Default::default(),
+    }
+}
+
+/// The pixel rows (as a range of pixel indices) rank `r` of `n` holds after binary swap over
+/// `pixels`, and the schedule that gets it there: see [`swap_plan`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SwapStep {
+    pub partner: usize,
+    /// The pixels this rank keeps and folds (the partner's part of them comes in).
+    pub keep: std::ops::Range<usize>,
+    /// The pixels it sends to the partner (and then no longer holds).
+    pub give: std::ops::Range<usize>,
+}
+
+/// The ranks that hold pixels after binary swap over `n`: the largest power of two up to `n`.
+pub fn swap_ranks(n: usize) -> usize {
+    if n == 0 {
+        0
+    } else {
+        1 << (usize::BITS - 1 - n.leading_zeros())
+    }
+}
+
+/// Binary swap's schedule for rank `r` of `n` over `pixels`. With `n` not a power of two, the
+/// ranks past the largest power `p` below it first give all their pixels to rank `r − p` (and
+/// hold none after); the first `p` then halve what they hold with partner `r xor 2^k` in
+/// round k. Returns the steps and the range `r` holds at the end (empty for the extras).
+pub fn swap_plan(r: usize, n: usize, pixels: usize) -> (Vec<SwapStep>, std::ops::Range<usize>) {
+    let p = swap_ranks(n);
+    let mut steps = Vec::new();
+    if r >= p {
+        steps.push(SwapStep { partner: r - p, keep: 0..0, give: 0..pixels });
+        return (steps, 0..0);
+    }
+    if r + p < n {
+        steps.push(SwapStep { partner: r + p, keep: 0..pixels, give: 0..0 });
+    }
+    let mut held = 0..pixels;
+    let mut bit = 1;
+    while bit < p {
+        let mid = held.start + (held.end - held.start) / 2;
+        let (lower, upper) = (held.start..mid, mid..held.end);
+        let partner = r ^ bit;
+        let (keep, give) = if r & bit == 0 { (lower, upper) } else { (upper, lower) };
+        steps.push(SwapStep { partner, keep: keep.clone(), give });
+        held = keep;
+        bit <<= 1;
+    }
+    (steps, held)
+}
+
+/// [`render`] by binary swap, in process: the chain, the totals, the crossings, then every
+/// rank's [`swap_plan`] folded round by round (brick `r` is rank `r`), as MPI ranks do it.
+pub fn render_binary_swap(
+    geometry: &crate::volume::Volume,
+    tree: &KdTree,
+    bricks: &[Reference<'_>],
+    s: &RenderSettings,
+    camera: &Camera,
+) -> Result<RenderOutput, SortLastError> {
+    check_settings(s)?;
+    let n = bricks.len();
+    let order = tree.front_to_back(eye_voxel(geometry, camera));
+    let parts: Vec<Vec<Partial>> = bricks.iter().map(|b| partials(b, camera)).collect();
+    let px = parts.first().map_or(0, |p| p.len());
+    let mut fronts = vec![Vec::new(); n];
+    let mut front = vec![0f32; px];
+    for &b in &order {
+        let next = next_front(&parts[b], &front, s);
+        fronts[b] = std::mem::replace(&mut front, next);
+    }
+    let place = |b: usize| order.iter().position(|&o| o == b).unwrap() as u32;
+    let mut held: Vec<Vec<Piece>> =
+        (0..n).map(|b| pieces(&bricks[b], camera, place(b), &parts[b], &fronts[b], s)).collect();
+    let totals = Totals::needed(s).then(|| {
+        let mut t = Totals::of(&held[0]);
+        for h in &held[1..] {
+            let u = Totals::of(h);
+            t.alpha.iter_mut().zip(&u.alpha).for_each(|(a, b)| *a = a.max(*b));
+            t.entry_key.iter_mut().zip(&u.entry_key).for_each(|(a, b)| *a = a.min(*b));
+        }
+        t
+    });
+    for b in 0..n {
+        cross(&bricks[b], camera, &mut held[b], &fronts[b], s, totals.as_ref());
+    }
+    let plans: Vec<_> = (0..n).map(|r| swap_plan(r, n, px)).collect();
+    let p = swap_ranks(n);
+    for r in p..n {
+        for i in 0..px {
+            held[r - p][i] = fold(&held[r - p][i], &held[r][i]);
+        }
+    }
+    let rounds = p.trailing_zeros() as usize;
+    for k in 0..rounds {
+        let before = held.clone();
+        for (r, h) in held.iter_mut().enumerate().take(p) {
+            let steps: Vec<&SwapStep> = plans[r].0.iter().filter(|st| st.partner < p).collect();
+            let st = steps[k];
+            for i in st.keep.clone() {
+                h[i] = fold(&before[r][i], &before[st.partner][i]);
+            }
+        }
+    }
+    let mut result = vec![RayResult::MISS; px];
+    for r in 0..p {
+        for i in plans[r].1.clone() {
+            result[i] = finish(&held[r][i], s);
+        }
+    }
+    let deferred = s.shading.filter(|_| s.deferred());
+    Ok(render_pixels(geometry, camera, s.depth_precision, deferred, 1, |i, _, _| result[i]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// After binary swap the held ranges partition the image, for any rank count and size, and
+    /// every exchange is met by the partner's: what one gives, the other keeps, in the same
+    /// round.
+    #[test]
+    fn binary_swap_plans_partition_the_image_and_pair_up() {
+        for n in 1..=13 {
+            for px in [0, 1, 7, 1000, 1920 * 1080] {
+                let plans: Vec<_> = (0..n).map(|r| swap_plan(r, n, px)).collect();
+                let mut covered = vec![0u8; px];
+                for (_, held) in &plans {
+                    held.clone().for_each(|i| covered[i] += 1);
+                }
+                assert!(covered.iter().all(|&c| c == 1), "{n} ranks, {px} pixels");
+                let p = swap_ranks(n);
+                assert!(p <= n && 2 * p > n);
+                // A rank's rounds: its steps after taking in an extra rank's pixels.
+                let rounds =
+                    |r: usize| -> Vec<&SwapStep> { plans[r].0.iter().filter(|st| r < p && st.partner < p).collect() };
+                for (r, (steps, held)) in plans.iter().enumerate() {
+                    assert!(r < p || held.is_empty(), "{n}: extra rank {r} holds pixels");
+                    assert!(r >= p || px < p || !held.is_empty(), "{n}: rank {r} holds none");
+                    for st in steps {
+                        let back = plans[st.partner].0.iter().find(|b| b.partner == r);
+                        let back =
+                            back.unwrap_or_else(|| panic!("{n}: rank {r}'s partner {} has no step back", st.partner));
+                        assert_eq!((&back.keep, &back.give), (&st.give, &st.keep), "{n}: rank {r}");
+                    }
+                    for (k, st) in rounds(r).iter().enumerate() {
+                        assert_eq!(rounds(st.partner)[k].partner, r, "{n}: rank {r} round {k}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// A piece survives the wire, absent values and places included.
+    #[test]
+    fn pieces_round_trip_through_floats() {
+        let p = Piece {
+            hit: true,
+            color: [0.1, 0.2, 0.3],
+            alpha: 0.9,
+            normal: [0.0, -1.0, 0.5],
+            entry: Some((3, 1.5, 0.25)),
+            exit: None,
+            peak: Some((0, 0.5, 2.0)),
+            gradient: None,
+            crossed: Some(1.75),
+            samples: 77,
+        };
+        let mut wire = vec![];
+        p.encode(&mut wire);
+        Piece::default().encode(&mut wire);
+        assert_eq!(wire.len(), 2 * PIECE_FLOATS);
+        assert_eq!(Piece::decode(&wire[..PIECE_FLOATS]), p);
+        assert_eq!(Piece::decode(&wire[PIECE_FLOATS..]), Piece::default());
+    }
+}

@@ -19,7 +19,20 @@ fn volume() -> Volume {
     voxwarp_tests::blobs()
 }
 
+/// How the bricks' parts reach one image.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Compositing {
+    /// Every part to one place, which asks the bricks what it still needs.
+    Gather,
+    /// Binary swap: finished pieces folded pairwise, the image split over the ranks.
+    BinarySwap,
+}
+
 fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
+    compare_by(Compositing::Gather, vol, tf, s, cam, n);
+}
+
+fn compare_by(how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
     let lut = s.lut(&TransferFunction::from_spec(tf).unwrap());
     let single = Reference::new(vol, &lut, s).render(cam).frame;
     let tree = KdTree::build(vol.dims, n, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
@@ -34,8 +47,13 @@ fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
         .collect();
     let casters: Vec<Reference> =
         tree.bricks.iter().zip(&bricks).map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s)).collect();
-    let composited = sortlast::render(vol, &tree, &casters, s, cam).unwrap().frame;
-    let what = format!("{tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
+    let composited = match how {
+        Compositing::Gather => sortlast::render(vol, &tree, &casters, s, cam),
+        Compositing::BinarySwap => sortlast::render_binary_swap(vol, &tree, &casters, s, cam),
+    }
+    .unwrap()
+    .frame;
+    let what = format!("{how:?}: {tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
     let db = reprojection::metrics::psnr(&single.color, &composited.color);
     assert!(db >= 50.0, "{what}: color {db:.1} dB");
     let px = single.color.len() / 4;
@@ -65,6 +83,31 @@ fn composited_bricks_are_the_single_node_frame_for_every_heuristic() {
                 }
             }
         }
+    }
+}
+
+/// Binary swap folds finished pieces in the order partners meet, so only the float sums of
+/// color differ from the single node's (the same tolerances hold; the samples, early
+/// termination and threshold crossings are the single node's).
+#[test]
+fn binary_swap_gives_the_single_node_frame_for_every_heuristic() {
+    let vol = volume();
+    for tf in ["ramp", "iso:0.3"] {
+        for h in DepthHeuristic::ALL {
+            let s = RenderSettings { heuristic: h, ..Default::default() };
+            for cam in cameras(&vol) {
+                for n in [2, 3, 4, 8] {
+                    compare_by(Compositing::BinarySwap, &vol, tf, &s, &cam, n);
+                }
+            }
+        }
+    }
+    let cam = cameras(&vol)[0];
+    for h in [DepthHeuristic::RelativeThreshold, DepthHeuristic::EntryExitMean, DepthHeuristic::Gradient] {
+        let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
+        compare_by(Compositing::BinarySwap, &vol, "ramp", &lit, &cam, 5);
+        let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
+        compare_by(Compositing::BinarySwap, &vol, "iso:0.3", &whole, &cam, 7);
     }
 }
 

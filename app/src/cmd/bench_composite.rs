@@ -18,6 +18,9 @@ pub struct Args {
     /// The rank count the runs are labelled with (default: the job's size).
     #[arg(long)]
     pub ranks_label: Option<u32>,
+    /// Compositing methods, comma-separated: direct-send, binary-swap.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "direct-send,binary-swap")]
+    pub compositing: Vec<super::common::Compositing>,
     /// Depth heuristic of the frames.
     #[arg(long, default_value = "entry")]
     pub heuristic: super::common::HeuristicArg,

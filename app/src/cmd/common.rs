@@ -240,6 +240,30 @@ pub fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Re
     Ok(out)
 }
 
+/// How the ranks of a sort-last job (`--mpi`) composite their bricks' parts.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum Compositing {
+    /// Every rank sends its parts of every pixel to rank 0, which asks the bricks what it
+    /// still needs (early termination, threshold crossings) and composites alone.
+    #[default]
+    DirectSend,
+    /// Binary swap: each brick finishes its parts first (a chain in visibility order brings it
+    /// the opacity in front), then the ranks halve the image pairwise, each folding the half it
+    /// keeps, and send their shares to rank 0.
+    BinarySwap,
+}
+
+impl Compositing {
+    // Read by the MPI job only.
+    #[cfg_attr(not(feature = "mpi"), allow(dead_code))]
+    pub fn name(self) -> &'static str {
+        match self {
+            Compositing::DirectSend => "direct-send",
+            Compositing::BinarySwap => "binary-swap",
+        }
+    }
+}
+
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackendArg {
     /// The scalar reference ray caster: one ray at a time, the oracle.

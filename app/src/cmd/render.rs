@@ -50,6 +50,10 @@ pub struct Args {
     /// `--features mpi`).
     #[arg(long)]
     pub mpi: bool,
+    /// How the ranks composite (with --mpi). Binary swap by default: it composited faster than
+    /// direct send at 4 and 8 ranks (README, "Sort-last compositing").
+    #[arg(long, value_enum, default_value = "binary-swap")]
+    pub compositing: super::common::Compositing,
 }
 
 /// The frame's camera for these arguments.

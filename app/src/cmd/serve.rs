@@ -63,6 +63,11 @@ pub struct Args {
     /// that rank lost and refuses further frames, in seconds.
     #[arg(long, default_value_t = 30.0, value_parser = super::common::positive_seconds)]
     pub rank_timeout: f64,
+    /// With --mpi: how the ranks composite each eye. Direct send by default: rank 0 hears from
+    /// every rank itself, so a rank that dies is the one named to the clients (under binary
+    /// swap rank 0 waits on its partners, which may be waiting on the dead one).
+    #[arg(long, value_enum, default_value_t)]
+    pub compositing: super::common::Compositing,
     #[command(flatten)]
     pub backend: BackendArgs,
     #[command(flatten)]

@@ -3,9 +3,11 @@
 //! Render time is the slowest rank's (the composite waits for it); composite time is rank 0's,
 //! from its own parts done to the frame composited (receiving, asks, compositing).
 
+use super::swap::swap_frame;
 use super::{root_frame, worker_frame, Bricked, ROOT};
 use crate::cmd::bench_composite::Args;
 use crate::cmd::common::parse_size;
+use crate::cmd::common::Compositing;
 use crate::output::{markdown_table, split_list, write_json};
 use anyhow::Result;
 use mpi::collective::SystemOperation;
@@ -19,7 +21,7 @@ use std::time::Duration;
 #[derive(serde::Serialize)]
 struct Run {
     ranks: u32,
-    /// How the parts reach rank 0: direct send is the one built.
+    /// How the ranks composite: direct-send or binary-swap.
     method: &'static str,
     width: u32,
     height: u32,
@@ -58,26 +60,35 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     let caster = b.caster(&lut, &settings);
     let sizes = split_list(&a.sizes).iter().map(|s| parse_size(s)).collect::<Result<Vec<_>>>()?;
     let mut runs = vec![];
-    for (w, h) in sizes {
+    for ((w, h), &method) in sizes.iter().flat_map(|s| a.compositing.iter().map(move |m| (*s, m))) {
         let camera = Camera::orbit(b.geometry.bounding_radius(), 30.0, 20.0, 0.0, 1.0, 45.0, Viewport::new(w, h));
         let (mut render, mut composite, mut bytes, mut rounds) = (vec![], vec![], 0u64, 0);
         for i in 0..=a.frames {
             world.barrier();
-            let (mine, c) = if rank == ROOT as usize {
-                let c = root_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
-                (c.render_ms, Some(c))
-            } else {
-                (worker_frame(world, &caster, &camera), None)
+            // (this rank's parts ms, bytes it sent (direct send: rank 0's received), rank 0's
+            // composite ms and ask rounds)
+            let (mine, sent, root) = match method {
+                Compositing::DirectSend if rank == ROOT as usize => {
+                    let c = root_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
+                    // What rank 0 received is what the others sent (parts and answers).
+                    (c.render_ms, c.bytes_received.iter().sum(), Some((c.composite_ms, c.rounds)))
+                }
+                Compositing::DirectSend => (worker_frame(world, &caster, &camera), 0, None),
+                Compositing::BinarySwap => {
+                    let sw = swap_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
+                    (sw.render_ms, sw.bytes_sent, sw.out.map(|_| (sw.composite_ms, 0)))
+                }
             };
             // A rank's render time is its parts, without the asks it answered later; the
             // slowest rank sets the pace.
-            let mut slowest = 0f64;
+            let (mut slowest, mut all_sent) = (0f64, 0u64);
             world.all_reduce_into(&mine, &mut slowest, SystemOperation::max());
-            if let (Some(c), true) = (c, i > 0) {
+            world.all_reduce_into(&sent, &mut all_sent, SystemOperation::sum());
+            if let (Some((ms, r)), true) = (root, i > 0) {
                 render.push(slowest);
-                composite.push(c.composite_ms);
-                bytes += c.bytes_received.iter().sum::<u64>();
-                rounds = rounds.max(c.rounds);
+                composite.push(ms);
+                bytes += all_sent;
+                rounds = rounds.max(r);
             }
         }
         let peak = peak_rss();
@@ -85,10 +96,11 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
         let root = world.process_at_rank(ROOT);
         if rank == ROOT as usize {
             root.gather_into_root(&peak, &mut peaks[..]);
-            let senders = (n - 1).max(1) as f64;
+            // Under binary swap every rank sends (rank 0 its chain and halves too).
+            let senders = if method == Compositing::BinarySwap { n } else { (n - 1).max(1) } as f64;
             runs.push(Run {
                 ranks: a.ranks_label.unwrap_or(n as u32),
-                method: "direct-send",
+                method: method.name(),
                 width: w,
                 height: h,
                 render_ms: median(&mut render),
@@ -110,6 +122,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
         .map(|r| {
             vec![
                 r.ranks.to_string(),
+                r.method.to_string(),
                 format!("{}x{}", r.width, r.height),
                 format!("{:.1}", r.render_ms),
                 format!("{:.1}", r.composite_ms),
@@ -118,7 +131,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
             ]
         })
         .collect();
-    let header = ["ranks", "size", "render ms", "composite ms", "MB sent/rank", "peak RSS MiB/rank"];
+    let header = ["ranks", "method", "size", "render ms", "composite ms", "MB sent/rank", "peak RSS MiB/rank"];
     print!("{}", markdown_table(&header, &rows));
     let report = Report {
         volume: a.scene.volume.clone(),

@@ -18,6 +18,7 @@
 pub mod bench;
 pub mod render;
 pub mod serve;
+pub mod swap;
 
 use anyhow::{Context, Result};
 use mpi::datatype::PartitionMut;
@@ -325,31 +326,50 @@ pub fn send<T: mpi::datatype::Equivalence + 'static>(
     data: Vec<T>,
     wait: Duration,
 ) -> Result<(), RankError> {
-    // MPI reads the buffer until the send completes, which for a dead rank is never, so it is
-    // handed over as 'static and taken back only once MPI is done with it.
-    let ptr: *mut [T] = Box::into_raw(data.into_boxed_slice());
-    // SAFETY: `ptr` comes from `Box::into_raw` just above and is freed only below, after the
-    // send completed; until then nothing else reads or writes it.
-    let buf: &'static [T] = unsafe { &*ptr };
-    let mut req = world.process_at_rank(r as i32).immediate_send_with_tag(StaticScope, buf, TAG_DATA);
-    let start = Instant::now();
-    loop {
-        match req.test() {
-            Ok(_) => {
-                // SAFETY: the send completed, so MPI holds no reference to the buffer; `buf`
-                // is not used again, and `ptr` is freed once.
-                drop(unsafe { Box::from_raw(ptr) });
-                return Ok(());
+    Sending::start(world, r, data).finish(wait)
+}
+
+/// An immediate send under way: its buffer stays allocated until MPI is done with it.
+pub(crate) struct Sending<T: 'static> {
+    req: mpi::request::Request<'static, [T], StaticScope>,
+    ptr: *mut [T],
+    rank: usize,
+}
+
+impl<T: mpi::datatype::Equivalence + 'static> Sending<T> {
+    pub(crate) fn start(world: &SimpleCommunicator, r: usize, data: Vec<T>) -> Self {
+        // MPI reads the buffer until the send completes, which for a dead rank is never, so it
+        // is handed over as 'static and taken back only once MPI is done with it.
+        let ptr: *mut [T] = Box::into_raw(data.into_boxed_slice());
+        // SAFETY: `ptr` comes from `Box::into_raw` just above and is freed only in `finish`,
+        // after the send completed; until then nothing else reads or writes it.
+        let buf: &'static [T] = unsafe { &*ptr };
+        let req = world.process_at_rank(r as i32).immediate_send_with_tag(StaticScope, buf, TAG_DATA);
+        Self { req, ptr, rank: r }
+    }
+
+    /// Waits at most `wait` for the send to complete.
+    pub(crate) fn finish(self, wait: Duration) -> Result<(), RankError> {
+        let Self { mut req, ptr, rank } = self;
+        let start = Instant::now();
+        loop {
+            match req.test() {
+                Ok(_) => {
+                    // SAFETY: the send completed, so MPI holds no reference to the buffer; it
+                    // is not used again, and `ptr` is freed once.
+                    drop(unsafe { Box::from_raw(ptr) });
+                    return Ok(());
+                }
+                Err(pending) => req = pending,
             }
-            Err(pending) => req = pending,
+            let waited = start.elapsed();
+            if waited > wait {
+                // Never completed: MPI may still read the buffer, so it stays allocated.
+                std::mem::forget(req);
+                return Err(RankError::Silent { rank, waited });
+            }
+            std::thread::sleep(poll_pause(waited));
         }
-        let waited = start.elapsed();
-        if waited > wait {
-            // Never completed: MPI may still read the buffer, so it stays allocated.
-            std::mem::forget(req);
-            return Err(RankError::Silent { rank: r, waited });
-        }
-        std::thread::sleep(poll_pause(waited));
     }
 }
 
@@ -360,7 +380,7 @@ fn poll_pause(waited: Duration) -> Duration {
 
 /// The next message from rank `r`: its floats, or its refusal. Polls, so a rank that sent
 /// nothing within `wait` is an error rather than a hang.
-fn receive(world: &SimpleCommunicator, r: usize, wait: Duration) -> Result<Vec<f32>, RankError> {
+pub(crate) fn receive(world: &SimpleCommunicator, r: usize, wait: Duration) -> Result<Vec<f32>, RankError> {
     let p = world.process_at_rank(r as i32);
     let start = Instant::now();
     loop {

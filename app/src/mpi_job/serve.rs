@@ -8,7 +8,9 @@
 //! stays up to say so. When mpirun stops the job (a rank died under its defaults, or Ctrl-C),
 //! rank 0 tells its clients before it goes.
 
+use super::swap::swap_frame;
 use super::{root_frame, send, worker_frame, worker_refuse, Bricked, ROOT, TAG_DATA};
+use crate::cmd::common::Compositing;
 use crate::cmd::serve::{serve, Args, Offer};
 use anyhow::{bail, Context, Result};
 use mpi::environment::Threading;
@@ -35,6 +37,7 @@ enum Command {
         camera: Camera,
         heuristic: DepthHeuristic,
         lighting: Lighting,
+        compositing: Compositing,
     },
     Forget {
         id: u64,
@@ -75,11 +78,13 @@ fn start(a: &Args, world: &SimpleCommunicator) -> Result<()> {
         b.read_ms
     );
     let luts = HashMap::from([(0, Ok(settings.lut(&tf)))]);
+    let wait = Duration::from_secs_f64(a.rank_timeout);
     if rank != ROOT as usize {
-        work(world, &b, &settings, luts)
+        work(world, &b, &settings, luts, wait)
     } else {
         let luts = luts.into_iter().map(|(k, v)| (k, v.expect("built above"))).collect();
-        let root = Root { b, settings, luts, next: 1, wait: Duration::from_secs_f64(a.rank_timeout), failed: None };
+        let compositing = a.compositing;
+        let root = Root { b, settings, luts, next: 1, wait, failed: None, compositing };
         let catalog = MpiCatalog {
             root: Arc::new(Mutex::new(root)),
             volume: a.volume[0].clone(),
@@ -100,6 +105,7 @@ fn work(
     b: &Bricked,
     settings: &RenderSettings,
     mut luts: HashMap<u64, Result<Lut, String>>,
+    wait: Duration,
 ) -> Result<()> {
     let root = world.process_at_rank(ROOT);
     loop {
@@ -112,9 +118,16 @@ fn work(
             Command::Forget { id } => {
                 luts.remove(&id);
             }
-            Command::Frame { tf, camera, heuristic, lighting } => {
+            Command::Frame { tf, camera, heuristic, lighting, compositing } => {
                 let s = RenderSettings { heuristic, lighting, ..settings.clone() };
                 match luts.get(&tf) {
+                    Some(Ok(lut)) if compositing == Compositing::BinarySwap => {
+                        // A partner that falls silent fails this frame here as on rank 0,
+                        // which then refuses every later frame: the job is not trusted again.
+                        if let Err(e) = swap_frame(world, b, &b.caster(lut, &s), &camera, &s, wait) {
+                            tracing::error!("{e}");
+                        }
+                    }
                     Some(Ok(lut)) => {
                         worker_frame(world, &b.caster(lut, &s), &camera);
                     }
@@ -135,6 +148,7 @@ struct Root {
     wait: Duration,
     /// Set once a rank fell silent: the job renders nothing more.
     failed: Option<String>,
+    compositing: Compositing,
 }
 
 impl Root {
@@ -165,12 +179,18 @@ impl Root {
         if !self.luts.contains_key(&id) {
             return Err(format!("transfer function {id} was forgotten"));
         }
-        self.tell(&Command::Frame { tf: id, camera: *camera, heuristic, lighting })?;
+        let compositing = self.compositing;
+        self.tell(&Command::Frame { tf: id, camera: *camera, heuristic, lighting, compositing })?;
         let s = RenderSettings { heuristic, lighting, ..self.settings.clone() };
         let world = SimpleCommunicator::world();
-        let r = root_frame(&world, &self.b, &self.b.caster(&self.luts[&id], &s), camera, &s, self.wait);
+        let caster = self.b.caster(&self.luts[&id], &s);
+        let r = match compositing {
+            Compositing::DirectSend => root_frame(&world, &self.b, &caster, camera, &s, self.wait).map(|c| c.out),
+            Compositing::BinarySwap => swap_frame(&world, &self.b, &caster, camera, &s, self.wait)
+                .map(|sw| sw.out.expect("rank 0 assembles the frame")),
+        };
         match r {
-            Ok(c) => Ok(c.out.frame),
+            Ok(out) => Ok(out.frame),
             Err(e) => {
                 if e.is_fatal() {
                     tracing::error!("{e}");
