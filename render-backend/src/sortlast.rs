@@ -105,27 +105,55 @@ pub fn composite(
             gradient = Some(g);
         }
     }
-    let entry_t = entry.map(|e| e.0);
     // The brick whose part reaches `target`, asked where.
     let cross = |target: f32| -> Option<f32> {
         let &(i, before, _) = used.iter().find(|(_, before, q)| *before < target && q.rgba[3] >= target)?;
         ask(i, before, Some(target)).crossed
     };
-    let depth_t = if a < HOLE_ALPHA {
-        None
-    } else {
+    let ray = Composited { alpha: a, entry, exit, peak_t: peak.map(|p| p.1), gradient_t: gradient.map(|g| g.1) };
+    let depth_t = ray.depth_t(s, cross);
+    RayResult { rgba, hit, depth_t, samples, normal, segments: Default::default() }
+}
+
+/// What a depth heuristic picks from, of a ray composited over every brick.
+struct Composited {
+    alpha: f32,
+    /// (t, opacity after).
+    entry: Option<(f32, f32)>,
+    exit: Option<f32>,
+    peak_t: Option<f32>,
+    gradient_t: Option<f32>,
+}
+
+impl Composited {
+    /// A threshold heuristic's target opacity: the level, r · the ray's opacity, or the mean
+    /// of the first entry's and the ray's.
+    fn target(&self, s: &RenderSettings) -> f32 {
+        match s.heuristic {
+            DepthHeuristic::RelativeThreshold => s.relative_threshold * self.alpha,
+            DepthHeuristic::EntryExitMean => (self.entry.map_or(0.0, |e| e.1) + self.alpha) * 0.5,
+            _ => s.threshold,
+        }
+    }
+
+    /// The heuristic's depth point; `cross(target)`: where the opacity reaches `target`. None
+    /// where the ray is a hole.
+    fn depth_t(&self, s: &RenderSettings, cross: impl FnOnce(f32) -> Option<f32>) -> Option<f32> {
+        if self.alpha < HOLE_ALPHA {
+            return None;
+        }
+        let entry_t = self.entry.map(|e| e.0);
         match s.heuristic {
             DepthHeuristic::Entry => entry_t,
-            DepthHeuristic::Exit => exit,
-            DepthHeuristic::Midpoint => entry_t.zip(exit).map(|(e, x)| (e + x) * 0.5),
-            DepthHeuristic::Peak => peak.map(|p| p.1),
-            DepthHeuristic::Gradient => gradient.map(|g| g.1),
-            DepthHeuristic::Threshold => cross(s.threshold).or(exit),
-            DepthHeuristic::RelativeThreshold => cross(s.relative_threshold * a).or(exit),
-            DepthHeuristic::EntryExitMean => cross((entry.map_or(0.0, |e| e.1) + a) * 0.5).or(exit),
+            DepthHeuristic::Exit => self.exit,
+            DepthHeuristic::Midpoint => entry_t.zip(self.exit).map(|(e, x)| (e + x) * 0.5),
+            DepthHeuristic::Peak => self.peak_t,
+            DepthHeuristic::Gradient => self.gradient_t,
+            DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => {
+                cross(self.target(s)).or(self.exit)
+            }
         }
-    };
-    RayResult { rgba, hit, depth_t, samples, normal, segments: Default::default() }
+    }
 }
 
 /// Why a frame cannot be rendered over bricks.
@@ -164,9 +192,7 @@ pub fn render(
     s: &RenderSettings,
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {
-    check_settings(s)?;
-    let order = tree.front_to_back(eye_voxel(geometry, camera));
-    let parts: Vec<Vec<Partial>> = bricks.iter().map(|b| partials(b, camera)).collect();
+    let (order, parts) = order_and_parts(geometry, tree, bricks, s, camera)?;
     let mut answers = Answers::default();
     loop {
         let asked = missing(&order, &parts, s, &answers);
@@ -178,6 +204,19 @@ pub fn render(
         }
     }
     Ok(composite_frame(geometry, camera, s, &order, &parts, &answers))
+}
+
+/// What both in-process renderers start from: the visibility order and every brick's parts.
+fn order_and_parts(
+    geometry: &crate::volume::Volume,
+    tree: &KdTree,
+    bricks: &[Reference<'_>],
+    s: &RenderSettings,
+    camera: &Camera,
+) -> Result<(Vec<usize>, Vec<Vec<Partial>>), SortLastError> {
+    check_settings(s)?;
+    let order = tree.front_to_back(eye_voxel(geometry, camera));
+    Ok((order, bricks.iter().map(|b| partials(b, camera)).collect()))
 }
 
 /// The eye in the volume's continuous voxel coordinates (where the k-d tree's planes are).
@@ -524,16 +563,10 @@ impl Totals {
 
     /// Pixel `i`'s target opacity, as [`composite`] picks it.
     fn target(&self, s: &RenderSettings, i: usize) -> f32 {
-        let a = self.alpha[i];
-        match s.heuristic {
-            DepthHeuristic::RelativeThreshold => s.relative_threshold * a,
-            DepthHeuristic::EntryExitMean => {
-                let k = self.entry_key[i];
-                let e = if k.is_finite() { (k - 2.0 * (k / 2.0).floor()) as f32 } else { 0.0 };
-                (e + a) * 0.5
-            }
-            _ => s.threshold,
-        }
+        let k = self.entry_key[i];
+        // Only the entry's opacity counts for the target (its t stays unknown here).
+        let entry = k.is_finite().then(|| (f32::NAN, (k - 2.0 * (k / 2.0).floor()) as f32));
+        Composited { alpha: self.alpha[i], entry, exit: None, peak_t: None, gradient_t: None }.target(s)
     }
 }
 
@@ -597,23 +630,15 @@ pub fn finish(p: &Piece, s: &RenderSettings) -> RayResult {
     if !p.hit {
         return RayResult::MISS;
     }
-    let a = p.alpha;
-    let entry_t = p.entry.map(|e| e.1);
-    let exit = p.exit.map(|x| x.1);
-    let depth_t = if a < HOLE_ALPHA {
-        None
-    } else {
-        match s.heuristic {
-            DepthHeuristic::Entry => entry_t,
-            DepthHeuristic::Exit => exit,
-            DepthHeuristic::Midpoint => entry_t.zip(exit).map(|(e, x)| (e + x) * 0.5),
-            DepthHeuristic::Peak => p.peak.map(|p| p.2),
-            DepthHeuristic::Gradient => p.gradient.map(|g| g.2),
-            DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => {
-                p.crossed.or(exit)
-            }
-        }
+    let ray = Composited {
+        alpha: p.alpha,
+        entry: p.entry.map(|e| (e.1, e.2)),
+        exit: p.exit.map(|x| x.1),
+        peak_t: p.peak.map(|p| p.2),
+        gradient_t: p.gradient.map(|g| g.2),
     };
+    let depth_t = ray.depth_t(s, |_| p.crossed);
+    let a = p.alpha;
     let [r, g, b] = p.color;
     RayResult {
         rgba: [r, g, b, a],
@@ -682,10 +707,8 @@ pub fn render_binary_swap(
     s: &RenderSettings,
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {
-    check_settings(s)?;
     let n = bricks.len();
-    let order = tree.front_to_back(eye_voxel(geometry, camera));
-    let parts: Vec<Vec<Partial>> = bricks.iter().map(|b| partials(b, camera)).collect();
+    let (order, parts) = order_and_parts(geometry, tree, bricks, s, camera)?;
     let px = parts.first().map_or(0, |p| p.len());
     let mut fronts = vec![Vec::new(); n];
     let mut front = vec![0f32; px];

@@ -28,10 +28,6 @@ enum Compositing {
     BinarySwap,
 }
 
-fn compare(vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
-    compare_by(Compositing::Gather, vol, tf, s, cam, n);
-}
-
 fn compare_by(how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
     let lut = s.lut(&TransferFunction::from_spec(tf).unwrap());
     let single = Reference::new(vol, &lut, s).render(cam).frame;
@@ -71,43 +67,23 @@ fn cameras(vol: &Volume) -> Vec<Camera> {
     vec![Camera::orbit(r, 30.0, 20.0, 0.0, 1.1, 40.0, vp), Camera::orbit(r, 200.0, -35.0, 10.0, 1.3, 40.0, vp)]
 }
 
+/// Both methods. Binary swap folds finished pieces in the order partners meet, so only the
+/// float sums of color differ from the single node's (the same tolerances hold; the samples,
+/// early termination and threshold crossings are the single node's).
 #[test]
 fn composited_bricks_are_the_single_node_frame_for_every_heuristic() {
     let vol = volume();
-    for tf in ["ramp", "iso:0.3"] {
-        for h in DepthHeuristic::ALL {
-            let s = RenderSettings { heuristic: h, ..Default::default() };
-            for cam in cameras(&vol) {
-                for n in [2, 3, 4, 8] {
-                    compare(&vol, tf, &s, &cam, n);
+    for how in [Compositing::Gather, Compositing::BinarySwap] {
+        for tf in ["ramp", "iso:0.3"] {
+            for h in DepthHeuristic::ALL {
+                let s = RenderSettings { heuristic: h, ..Default::default() };
+                for cam in cameras(&vol) {
+                    for n in [2, 3, 4, 8] {
+                        compare_by(how, &vol, tf, &s, &cam, n);
+                    }
                 }
             }
         }
-    }
-}
-
-/// Binary swap folds finished pieces in the order partners meet, so only the float sums of
-/// color differ from the single node's (the same tolerances hold; the samples, early
-/// termination and threshold crossings are the single node's).
-#[test]
-fn binary_swap_gives_the_single_node_frame_for_every_heuristic() {
-    let vol = volume();
-    for tf in ["ramp", "iso:0.3"] {
-        for h in DepthHeuristic::ALL {
-            let s = RenderSettings { heuristic: h, ..Default::default() };
-            for cam in cameras(&vol) {
-                for n in [2, 3, 4, 8] {
-                    compare_by(Compositing::BinarySwap, &vol, tf, &s, &cam, n);
-                }
-            }
-        }
-    }
-    let cam = cameras(&vol)[0];
-    for h in [DepthHeuristic::RelativeThreshold, DepthHeuristic::EntryExitMean, DepthHeuristic::Gradient] {
-        let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
-        compare_by(Compositing::BinarySwap, &vol, "ramp", &lit, &cam, 5);
-        let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
-        compare_by(Compositing::BinarySwap, &vol, "iso:0.3", &whole, &cam, 7);
     }
 }
 
@@ -115,11 +91,14 @@ fn binary_swap_gives_the_single_node_frame_for_every_heuristic() {
 fn lit_and_unterminated_frames_composite_too() {
     let vol = volume();
     let cam = cameras(&vol)[0];
-    for h in [DepthHeuristic::RelativeThreshold, DepthHeuristic::Gradient, DepthHeuristic::Exit] {
-        let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
-        compare(&vol, "ramp", &lit, &cam, 5);
-        let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
-        compare(&vol, "iso:0.3", &whole, &cam, 7);
+    use DepthHeuristic::{EntryExitMean, Exit, Gradient, RelativeThreshold};
+    for how in [Compositing::Gather, Compositing::BinarySwap] {
+        for h in [RelativeThreshold, EntryExitMean, Gradient, Exit] {
+            let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
+            compare_by(how, &vol, "ramp", &lit, &cam, 5);
+            let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
+            compare_by(how, &vol, "iso:0.3", &whole, &cam, 7);
+        }
     }
 }
 
