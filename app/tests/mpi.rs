@@ -363,7 +363,7 @@ fn serve_pairs(vol: &std::sync::Arc<render_backend::Volume>, file: &Path, ranks:
 /// client why before it goes. Under `mpirun --enable-recovery` rank 0 stays up: the frame
 /// waiting on the dead rank fails after `--rank-timeout`, the client is told which rank fell
 /// silent, and a new client is refused with the same reason. The display keeps its last pair,
-/// and nothing hangs.
+/// and nothing hangs, by direct send and by binary swap.
 #[test]
 fn a_lost_rank_is_reported_to_the_client() {
     if mpirun().is_none() {
@@ -375,20 +375,25 @@ fn a_lost_rank_is_reported_to_the_client() {
     let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(64, 48));
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
-    for (mpirun_args, says) in
-        [(&[][..], "the MPI job is ending"), (&["--enable-recovery"][..], "rank 1 took nothing and sent nothing for")]
-    {
-        let job = Job::start(2, mpirun_args, &["--volume", file.to_str().unwrap(), "--rank-timeout", "2"]);
+    let silent = "rank 1 took nothing and sent nothing for";
+    for (mpirun_args, says, how) in [
+        (&[][..], "the MPI job is ending", "direct-send"),
+        (&["--enable-recovery"][..], silent, "direct-send"),
+        // Over two ranks rank 1 is rank 0's only partner, so binary swap names it too.
+        (&["--enable-recovery"][..], silent, "binary-swap"),
+    ] {
+        let args = ["--volume", file.to_str().unwrap(), "--rank-timeout", "2", "--compositing", how];
+        let job = Job::start(2, mpirun_args, &args);
         let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
         assert!(until(&client, &camera, 60, || client.slot().latest().is_some()), "no first pair");
         let _ = Command::new("kill").args(["-9", &job.pids[1].to_string()]).status();
         let told = until(&client, &camera, 30, || last_error(&client).contains(says));
-        assert!(told, "{mpirun_args:?}: the client was not told '{says}': '{}'", last_error(&client));
+        assert!(told, "{mpirun_args:?} {how}: the client was not told '{says}': '{}'", last_error(&client));
         assert!(client.slot().latest().is_some(), "the last pair stays on screen");
         if !mpirun_args.is_empty() {
             let late = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
             let refused = until(&late, &camera, 20, || last_error(&late).contains("rank 1"));
-            assert!(refused, "a new client was not told of the lost rank: '{}'", last_error(&late));
+            assert!(refused, "{how}: a new client was not told of the lost rank: '{}'", last_error(&late));
             assert!(late.slot().latest().is_none());
         }
     }
