@@ -385,15 +385,22 @@ async fn serve_client(
 
     let limits = Limits { max_viewport: cfg.max_viewport, idle: cfg.idle_timeout, body: cfg.read_timeout };
     let shared = Shared { current, pending, stats: stats.clone(), rate };
-    let reader = tokio::spawn(read_loop(rd, limits, catalog, req_tx, shared.clone()));
+    let mut reader = tokio::spawn(read_loop(rd, limits, catalog, req_tx, shared.clone()));
     let render = tokio::spawn(render_loop(req_rx, out_tx, turns, cfg.slowdown, shared.clone()));
-    let sender = tokio::spawn(send_loop(wr, out_rx, stop, cfg.clone(), shared));
+    let mut sender = tokio::spawn(send_loop(wr, out_rx, stop, cfg.clone(), shared));
     let (reader_abort, render_abort, sender_abort) =
         (reader.abort_handle(), render.abort_handle(), sender.abort_handle());
-    // A stop reaches the sender, which says goodbye (or why) and ends.
+    let flat = |r: Result<Result<(), String>, tokio::task::JoinError>| r.map_err(|e| e.to_string()).and_then(|r| r);
+    // A stop reaches the sender, which says goodbye (or why) and ends. The sender also ends,
+    // cleanly, when the reader does (the render stage ends with it): then the reader's result
+    // says why, and a client cut off for what it sent is not counted as one that left.
     let result = tokio::select! {
-        r = reader => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
-        r = sender => match r { Ok(Ok(())) => Ok(()), Ok(Err(e)) => Err(e), Err(e) => Err(e.to_string()) },
+        biased;
+        r = &mut reader => flat(r),
+        r = &mut sender => match flat(r) {
+            Ok(()) if reader.is_finished() => flat((&mut reader).await),
+            other => other,
+        },
     };
     reader_abort.abort();
     render_abort.abort();
