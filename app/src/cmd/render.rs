@@ -46,8 +46,8 @@ pub struct Args {
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Sort-last over MPI, under `mpirun -n N`: each rank renders one brick of a k-d tree with
-    /// the reference caster, rank 0 composites and writes the outputs (a build with
-    /// `--features mpi`).
+    /// the reference caster, the ranks composite (--compositing) and rank 0 writes the outputs
+    /// (a build with `--features mpi`).
     #[arg(long)]
     pub mpi: bool,
     /// How the ranks composite (with --mpi). Binary swap by default: it composited faster than

@@ -3,9 +3,9 @@
 //!
 //! Every rank builds the same k-d tree, reads only its brick (held box: owned box and ghost
 //! layer) from the file, and renders its part of every pixel's ray with the reference caster.
-//! The parts go to rank 0 by direct send; rank 0 asks the bricks what compositing still needs
+//! By direct send the parts go to rank 0, which asks the bricks what compositing still needs
 //! (early termination, threshold crossings: at most two rounds) and composites in visibility
-//! order. A builtin is generated brick alone. The bricks balance the transfer function's
+//! order; by binary swap ([`swap`]) the ranks composite a share of the image each. A builtin is generated brick alone. The bricks balance the transfer function's
 //! visible macro cells; the ranks build the whole volume's grid from one slab each first.
 //!
 //! Rank 0 never blocks on another rank: it polls for each message up to a deadline, so a rank
