@@ -1,7 +1,8 @@
 //! `voxwarp bench composite` under `mpirun -n N`: each size renders one untimed frame, then
-//! `--frames` timed ones, by the frame protocol `render --mpi` and `serve --mpi` use.
+//! `--frames` timed ones, by each `--compositing` method `render --mpi` and `serve --mpi` use.
 //! Render time is the slowest rank's (the composite waits for it); composite time is rank 0's,
-//! from its own parts done to the frame composited (receiving, asks, compositing).
+//! from its own parts done to the frame composited (direct send: receiving, asks, compositing;
+//! binary swap: the chain, the rounds and gathering the shares).
 
 use super::swap::swap_frame;
 use super::{root_frame, worker_frame, Bricked, ROOT};
