@@ -1,6 +1,7 @@
 //! Sort-last over real MPI (`--features mpi`): `mpirun --oversubscribe --allow-run-as-root -n N
-//! voxwarp render --mpi` against the single node's `voxwarp render --backend reference`, for
-//! every depth heuristic at 2, 3, 4 and 8 ranks, from a NRRD file each rank reads its brick of.
+//! voxwarp render --mpi` against the single node's `voxwarp render` on the same backend (the
+//! SIMD cpu caster by default, and the reference one), for every depth heuristic at 2, 3, 4
+//! and 8 ranks, from a NRRD file each rank reads its brick of.
 //!
 //! Tolerances are the issue's: color ≥ 50 dB, depth within ±1 on ≥ 99.9 % of the pixels (the
 //! depth PNG holds the codes). Measured: bit-identical.
@@ -51,7 +52,7 @@ fn render(dir: &Path, name: &str, mpi: Option<usize>, args: &[&str]) -> (PathBuf
         }
         None => {
             let mut c = Command::new(bin);
-            c.args(["render", "--backend", "reference"]);
+            c.arg("render");
             c
         }
     };
@@ -90,16 +91,23 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
     let dir = scratch("render");
     let (_, file) = blobs_nrrd(&dir);
     let f = file.to_str().unwrap();
-    for tf in ["ramp", "iso:0.3"] {
-        for h in ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
-        {
-            let args = ["--volume", f, "--tf", tf, "--heuristic", h];
-            let single = render(&dir, &format!("single-{h}"), None, &args);
-            for n in [2, 3, 4, 8] {
-                for how in ["direct-send", "binary-swap"] {
-                    let what = format!("{tf}, {h}, {n} ranks, {how}");
-                    let args = [&args[..], &["--compositing", how]].concat();
-                    same(&single, &render(&dir, &format!("mpi-{n}-{h}-{how}"), Some(n), &args), &what);
+    // The cpu bricks (the default) at every rank count; the reference ones at 3 ranks (the
+    // in-process tests run them at every count).
+    for (backend, tfs, ranks) in
+        [("cpu", &["ramp", "iso:0.3"][..], &[2, 3, 4, 8][..]), ("reference", &["iso:0.3"], &[3])]
+    {
+        for &tf in tfs {
+            for h in
+                ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
+            {
+                let args = ["--volume", f, "--tf", tf, "--heuristic", h, "--backend", backend];
+                let single = render(&dir, &format!("single-{backend}-{h}"), None, &args);
+                for &n in ranks {
+                    for how in ["direct-send", "binary-swap"] {
+                        let what = format!("{backend}: {tf}, {h}, {n} ranks, {how}");
+                        let args = [&args[..], &["--compositing", how]].concat();
+                        same(&single, &render(&dir, &format!("mpi-{backend}-{n}-{h}-{how}"), Some(n), &args), &what);
+                    }
                 }
             }
         }
@@ -153,15 +161,31 @@ fn settings_bricks_cannot_composite_are_refused_by_name() {
         return;
     }
     let dir = scratch("refused");
-    let out = Command::new("mpirun")
-        .args(["--oversubscribe", "--allow-run-as-root", "-n", "2", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
-        .args(["--volume", "builtin:sphere:16", "--preintegrated", "--out"])
-        .arg(dir.join("x.png"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not pre-integrated"), "{err}");
+    for (flags, why) in [
+        (&["--preintegrated"][..], "not pre-integrated"),
+        (&["--backend", "gpu"], "--backend cpu or reference, not gpu"),
+        (&["--tile", "8x8"], "not to --mpi"),
+    ] {
+        let out = Command::new("mpirun")
+            .args([
+                "--oversubscribe",
+                "--allow-run-as-root",
+                "-n",
+                "2",
+                env!("CARGO_BIN_EXE_voxwarp"),
+                "render",
+                "--mpi",
+            ])
+            .args(["--volume", "builtin:sphere:16"])
+            .args(flags)
+            .arg("--out")
+            .arg(dir.join("x.png"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{flags:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(why), "{flags:?}: {err}");
+    }
 }
 
 /// A rank that fails mid-run (its slab of the grid runs past the end of a file cut short; the
@@ -302,7 +326,7 @@ fn last_error(c: &net::client::Client) -> String {
 }
 
 /// Through `serve --mpi` on 3 ranks by direct send and on 4 by binary swap, a client's pair
-/// is the single node's frame (the same reference caster composited from the bricks): color ≥
+/// is the single node's frame (the same cpu caster composited from the bricks): color ≥
 /// 50 dB and depth codes within one on 99.9 % of the pixels, the bounds (measured:
 /// identical). A client's own transfer function is built on every rank, and its frames match
 /// too.
@@ -342,7 +366,7 @@ fn serve_pairs(vol: &std::sync::Arc<render_backend::Volume>, file: &Path, ranks:
             vol.clone(),
             &TransferFunction::from_spec(tf).unwrap(),
             settings.clone(),
-            BackendKind::Reference,
+            BackendKind::Cpu(Default::default()),
         )
         .unwrap()
         .render_frame(&camera, DepthHeuristic::Entry, Lighting::Server)

@@ -174,6 +174,12 @@ impl MacroGrid {
             .for_each(|(e, &(lo, hi))| *e = if invisible(lut, lo, hi) { 1.0 } else { 0.0 });
     }
 
+    /// A copy for `lut` that only skips: its empty flags, not the min/max they came from.
+    pub fn classified(&self, lut: &Lut) -> MacroGrid {
+        let empty = self.minmax.par_iter().map(|&(lo, hi)| if invisible(lut, lo, hi) { 1.0 } else { 0.0 }).collect();
+        MacroGrid { cell: self.cell, cells: self.cells, minmax: Vec::new(), empty }
+    }
+
     pub fn empty_fraction(&self) -> f64 {
         self.empty.iter().filter(|&&e| e > 0.5).count() as f64 / self.empty.len().max(1) as f64
     }

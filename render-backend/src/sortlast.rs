@@ -49,8 +49,9 @@ pub struct Partial {
 }
 
 /// Composites one ray's parts. `order`: brick indices front to back; `parts[i]`: brick i's
-/// part started from 0; `ask(i, a, target)`: brick i's part again, started from `a`, stopping
-/// at early termination, noting where `target` is reached.
+/// part started from 0 (stopped at early termination only if it is the front brick);
+/// `ask(i, a, target)`: brick i's part again, started from `a`, stopping at early
+/// termination, noting where `target` is reached.
 pub fn composite(
     order: &[usize],
     parts: &[Partial],
@@ -72,7 +73,8 @@ pub fn composite(
             continue;
         }
         if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
-            let q = ask(i, a, None);
+            // A part from nothing in front that stopped is already the answer.
+            let q = if a == 0.0 && p.terminated { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
             used.push((i, a, q));
             a = q.rgba[3];
@@ -182,13 +184,13 @@ pub fn check_settings(s: &RenderSettings) -> Result<(), SortLastError> {
     Ok(())
 }
 
-/// Renders `camera`'s frame over `bricks` (one reference caster per brick, in `tree`'s brick
+/// Renders `camera`'s frame over `bricks` (one caster per brick, in `tree`'s brick
 /// order) and composites it, in process, by the protocol MPI ranks follow: every brick's parts,
 /// then the asks until none is left. The frame one node renders with the same settings.
 pub fn render(
     geometry: &crate::volume::Volume,
     tree: &KdTree,
-    bricks: &[Reference<'_>],
+    bricks: &[impl BrickCaster],
     s: &RenderSettings,
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {
@@ -200,7 +202,7 @@ pub fn render(
             break;
         }
         for (b, q) in asked.iter().enumerate() {
-            answers.insert(b, q, &answer(&bricks[b], camera, q));
+            answers.insert(b, q, &bricks[b].answer(camera, q));
         }
     }
     Ok(composite_frame(geometry, camera, s, &order, &parts, &answers))
@@ -210,13 +212,13 @@ pub fn render(
 fn order_and_parts(
     geometry: &crate::volume::Volume,
     tree: &KdTree,
-    bricks: &[Reference<'_>],
+    bricks: &[impl BrickCaster],
     s: &RenderSettings,
     camera: &Camera,
 ) -> Result<(Vec<usize>, Vec<Vec<Partial>>), SortLastError> {
     check_settings(s)?;
     let order = tree.front_to_back(eye_voxel(geometry, camera));
-    Ok((order, bricks.iter().map(|b| partials(b, camera)).collect()))
+    Ok((order.clone(), bricks.iter().enumerate().map(|(b, c)| c.partials(camera, order[0] == b)).collect()))
 }
 
 /// The eye in the volume's continuous voxel coordinates (where the k-d tree's planes are).
@@ -274,21 +276,46 @@ impl Partial {
     }
 }
 
-/// A brick's part of every pixel's ray (row-major), started from nothing.
-pub fn partials(caster: &Reference<'_>, camera: &Camera) -> Vec<Partial> {
-    use rayon::prelude::*;
-    let ray = crate::raycast::pixel_rays(camera);
-    (0..(camera.viewport.width() * camera.viewport.height()) as usize)
-        .into_par_iter()
-        .map(|i| {
-            let (o, d) = ray(i);
-            caster.trace_partial(o, d, 0.0, false, None)
-        })
-        .collect()
-}
-
 /// A brick asked again: (pixel, opacity in front, target opacity or NaN).
 pub type Ask = (u32, f32, f32);
+
+/// What traces one brick's parts: [`Reference::brick`], the oracle, or the SIMD caster
+/// ([`crate::cpu::brick::CpuBrick`]).
+pub trait BrickCaster: Sync {
+    /// The brick's part of every pixel's ray (row-major), from opacity 0. Stopped at early
+    /// termination when `front` (nothing lies in front of the brick, so its opacity is the
+    /// ray's); otherwise the brick cannot know where the ray ends.
+    fn partials(&self, camera: &Camera, front: bool) -> Vec<Partial>;
+    /// The asked parts, in order: each from its opacity in front, stopped at early
+    /// termination, noting where its target (unless NaN) is reached.
+    fn answer(&self, camera: &Camera, asked: &[Ask]) -> Vec<Partial>;
+}
+
+impl BrickCaster for Reference<'_> {
+    fn partials(&self, camera: &Camera, front: bool) -> Vec<Partial> {
+        use rayon::prelude::*;
+        let ray = crate::raycast::pixel_rays(camera);
+        (0..(camera.viewport.width() * camera.viewport.height()) as usize)
+            .into_par_iter()
+            .map(|i| {
+                let (o, d) = ray(i);
+                self.trace_partial(o, d, 0.0, front, None)
+            })
+            .collect()
+    }
+
+    fn answer(&self, camera: &Camera, asked: &[Ask]) -> Vec<Partial> {
+        use rayon::prelude::*;
+        let ray = crate::raycast::pixel_rays(camera);
+        asked
+            .par_iter()
+            .map(|&(i, a, t)| {
+                let (o, d) = ray(i as usize);
+                self.trace_partial(o, d, a, true, (!t.is_nan()).then_some(t))
+            })
+            .collect()
+    }
+}
 
 /// Bricks' answers to asks, by brick and ask.
 #[derive(Default)]
@@ -337,18 +364,6 @@ pub fn missing(order: &[usize], parts: &[Vec<Partial>], s: &RenderSettings, answ
         asked[b].push(q);
     }
     asked
-}
-
-/// Answers `asked` for one brick.
-pub fn answer(caster: &Reference<'_>, camera: &Camera, asked: &[Ask]) -> Vec<Partial> {
-    let ray = crate::raycast::pixel_rays(camera);
-    asked
-        .iter()
-        .map(|&(i, a, t)| {
-            let (o, d) = ray(i as usize);
-            caster.trace_partial(o, d, a, true, (!t.is_nan()).then_some(t))
-        })
-        .collect()
 }
 
 /// The frame from every brick's parts, once [`missing`] asks nothing more of `answers`.
@@ -489,7 +504,7 @@ pub fn next_front(parts: &[Partial], front: &[f32], s: &RenderSettings) -> Vec<f
 /// termination falls in the brick, its part again from that opacity, stopped there. `place`:
 /// the brick's place in visibility order.
 pub fn pieces(
-    caster: &Reference<'_>,
+    caster: &dyn BrickCaster,
     camera: &Camera,
     place: u32,
     parts: &[Partial],
@@ -497,7 +512,18 @@ pub fn pieces(
     s: &RenderSettings,
 ) -> Vec<Piece> {
     use rayon::prelude::*;
-    let ray = crate::raycast::pixel_rays(camera);
+    let ends_here =
+        |p: &Partial, a: f32| a != DONE && p.samples > 0 && a + (1.0 - a) * p.rgba[3] >= s.early_termination;
+    // A part from nothing in front that stopped is already the answer.
+    let stopped = |p: &Partial, a: f32| a == 0.0 && p.terminated;
+    let asked: Vec<Ask> = parts
+        .iter()
+        .zip(front)
+        .enumerate()
+        .filter(|(_, (p, &a))| ends_here(p, a) && !stopped(p, a))
+        .map(|(i, (_, &a))| (i as u32, a, f32::NAN))
+        .collect();
+    let again = caster.answer(camera, &asked);
     parts
         .par_iter()
         .zip(front)
@@ -506,17 +532,18 @@ pub fn pieces(
             if a == DONE || p.samples == 0 {
                 return Piece { hit: p.hit, ..Default::default() };
             }
-            let q = if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
-                let (o, d) = ray(i);
-                let q = caster.trace_partial(o, d, a, true, None);
-                Partial { samples: p.samples + q.samples, ..q }
-            } else {
-                let scale = 1.0 - a;
-                Partial {
-                    rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
-                    normal: p.normal.map(|n| n * scale),
-                    entry: p.entry.map(|(t, e)| (t, a + scale * e)),
-                    ..*p
+            // The asks are in pixel order.
+            let q = match ends_here(p, a).then(|| asked.binary_search_by_key(&(i as u32), |q| q.0)) {
+                Some(Ok(k)) => Partial { samples: p.samples + again[k].samples, ..again[k] },
+                Some(Err(_)) => *p,
+                None => {
+                    let scale = 1.0 - a;
+                    Partial {
+                        rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
+                        normal: p.normal.map(|n| n * scale),
+                        entry: p.entry.map(|(t, e)| (t, a + scale * e)),
+                        ..*p
+                    }
                 }
             };
             Piece {
@@ -573,28 +600,32 @@ impl Totals {
 /// Where a threshold heuristic's target falls in this brick, asked of the brick from the
 /// opacity in front of it. `totals`: reduced over the bricks, where [`Totals::needed`].
 pub fn cross(
-    caster: &Reference<'_>,
+    caster: &dyn BrickCaster,
     camera: &Camera,
     pieces: &mut [Piece],
     front: &[f32],
     s: &RenderSettings,
     totals: Option<&Totals>,
 ) {
-    use rayon::prelude::*;
     if !matches!(
         s.heuristic,
         DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean
     ) {
         return;
     }
-    let ray = crate::raycast::pixel_rays(camera);
-    pieces.par_iter_mut().zip(front).enumerate().for_each(|(i, (p, &before))| {
-        let target = totals.map_or(s.threshold, |t| t.target(s, i));
-        if before != DONE && p.samples > 0 && before < target && p.alpha >= target {
-            let (o, d) = ray(i);
-            p.crossed = caster.trace_partial(o, d, before, true, Some(target)).crossed;
-        }
-    });
+    let asked: Vec<Ask> = pieces
+        .iter()
+        .zip(front)
+        .enumerate()
+        .filter_map(|(i, (p, &before))| {
+            let target = totals.map_or(s.threshold, |t| t.target(s, i));
+            (before != DONE && p.samples > 0 && before < target && p.alpha >= target)
+                .then_some((i as u32, before, target))
+        })
+        .collect();
+    for (&(i, _, _), q) in asked.iter().zip(caster.answer(camera, &asked)) {
+        pieces[i as usize].crossed = q.crossed;
+    }
 }
 
 /// Folds two bricks' pieces of one ray, in either order.
@@ -703,7 +734,7 @@ pub fn swap_plan(r: usize, n: usize, pixels: usize) -> (Vec<SwapStep>, std::ops:
 pub fn render_binary_swap(
     geometry: &crate::volume::Volume,
     tree: &KdTree,
-    bricks: &[Reference<'_>],
+    bricks: &[impl BrickCaster],
     s: &RenderSettings,
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {

@@ -11,9 +11,13 @@
 //! sample before it (read from the ghost layer) puts 497 of 7680 gradient depths off.
 
 use render_backend::bricks::KdTree;
+use render_backend::cpu::brick::CpuBrick;
+use render_backend::cpu::{CpuConfig, CpuRenderer, SimdPath};
+use render_backend::grid::MacroGrid;
 use render_backend::raycast::{Reference, RenderSettings, Shading};
+use render_backend::sortlast::BrickCaster;
 use render_backend::{sortlast, TransferFunction, Volume};
-use reprojection::{Camera, DepthHeuristic, Viewport};
+use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
 
 fn volume() -> Volume {
     voxwarp_tests::blobs()
@@ -28,9 +32,37 @@ enum Compositing {
     BinarySwap,
 }
 
-fn compare_by(how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
-    let lut = s.lut(&TransferFunction::from_spec(tf).unwrap());
-    let single = Reference::new(vol, &lut, s).render(cam).frame;
+/// Which caster renders the bricks, and the single node they are held to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Caster {
+    Reference,
+    /// SIMD packets ([`CpuBrick`]) on a path, against the single-node cpu backend on it.
+    Cpu(SimdPath),
+}
+
+fn casters() -> [Caster; 2] {
+    [Caster::Reference, Caster::Cpu(SimdPath::best())]
+}
+
+fn composite<C: BrickCaster>(
+    how: Compositing,
+    vol: &Volume,
+    tree: &KdTree,
+    casters: &[C],
+    s: &RenderSettings,
+    cam: &Camera,
+) -> Frame25D {
+    match how {
+        Compositing::Gather => sortlast::render(vol, tree, casters, s, cam),
+        Compositing::BinarySwap => sortlast::render_binary_swap(vol, tree, casters, s, cam),
+    }
+    .unwrap()
+    .frame
+}
+
+fn compare_by(by: Caster, how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
+    let tf_ = TransferFunction::from_spec(tf).unwrap();
+    let lut = s.lut(&tf_);
     let tree = KdTree::build(vol.dims, n, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
     let bricks: Vec<Volume> = tree
         .bricks
@@ -41,19 +73,38 @@ fn compare_by(how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam:
             v
         })
         .collect();
-    let casters: Vec<Reference> =
-        tree.bricks.iter().zip(&bricks).map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s)).collect();
-    let composited = match how {
-        Compositing::Gather => sortlast::render(vol, &tree, &casters, s, cam),
-        Compositing::BinarySwap => sortlast::render_binary_swap(vol, &tree, &casters, s, cam),
-    }
-    .unwrap()
-    .frame;
-    let what = format!("{how:?}: {tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
+    let (single, composited) = match by {
+        Caster::Reference => {
+            let casters: Vec<Reference> = tree
+                .bricks
+                .iter()
+                .zip(&bricks)
+                .map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s))
+                .collect();
+            (Reference::new(vol, &lut, s).render(cam).frame, composite(how, vol, &tree, &casters, s, cam))
+        }
+        Caster::Cpu(simd) => {
+            let cfg = CpuConfig { simd, ..Default::default() };
+            let single = CpuRenderer::new(std::sync::Arc::new(vol.clone()), &tf_, s.clone(), cfg).unwrap();
+            let casters: Vec<CpuBrick> = tree
+                .bricks
+                .iter()
+                .zip(&bricks)
+                .map(|(b, v)| CpuBrick::new(vol, v, b, &lut, s, Some(&MacroGrid::build(v)), cfg.simd))
+                .collect();
+            (single.render(cam).frame, composite(how, vol, &tree, &casters, s, cam))
+        }
+    };
+    let what = format!("{by:?} {how:?}: {tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
     let db = reprojection::metrics::psnr(&single.color, &composited.color);
-    assert!(db >= 50.0, "{what}: color {db:.1} dB");
     let px = single.color.len() / 4;
     let off = (0..px).filter(|&i| single.depth.code(i).abs_diff(composited.depth.code(i)) > 1).count();
+    if std::env::var_os("VOXWARP_PRINT").is_some() {
+        let moved = (0..px).filter(|&i| single.depth.code(i) != composited.depth.code(i)).count();
+        let colors = single.color.iter().zip(&composited.color).filter(|(a, b)| a != b).count();
+        eprintln!("{what}: {db:.1} dB, {colors} color bytes differ, {moved} depth codes moved, {off} by more than 1");
+    }
+    assert!(db >= 50.0, "{what}: color {db:.1} dB");
     assert!(off as f64 <= 0.001 * px as f64, "{what}: {off} of {px} depth codes off by more than 1");
 }
 
@@ -73,13 +124,15 @@ fn cameras(vol: &Volume) -> Vec<Camera> {
 #[test]
 fn composited_bricks_are_the_single_node_frame_for_every_heuristic() {
     let vol = volume();
-    for how in [Compositing::Gather, Compositing::BinarySwap] {
-        for tf in ["ramp", "iso:0.3"] {
-            for h in DepthHeuristic::ALL {
-                let s = RenderSettings { heuristic: h, ..Default::default() };
-                for cam in cameras(&vol) {
-                    for n in [2, 3, 4, 8] {
-                        compare_by(how, &vol, tf, &s, &cam, n);
+    for by in casters() {
+        for how in [Compositing::Gather, Compositing::BinarySwap] {
+            for tf in ["ramp", "iso:0.3"] {
+                for h in DepthHeuristic::ALL {
+                    let s = RenderSettings { heuristic: h, ..Default::default() };
+                    for cam in cameras(&vol) {
+                        for n in [2, 3, 4, 8] {
+                            compare_by(by, how, &vol, tf, &s, &cam, n);
+                        }
                     }
                 }
             }
@@ -92,12 +145,37 @@ fn lit_and_unterminated_frames_composite_too() {
     let vol = volume();
     let cam = cameras(&vol)[0];
     use DepthHeuristic::{EntryExitMean, Exit, Gradient, RelativeThreshold};
-    for how in [Compositing::Gather, Compositing::BinarySwap] {
-        for h in [RelativeThreshold, EntryExitMean, Gradient, Exit] {
-            let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
-            compare_by(how, &vol, "ramp", &lit, &cam, 5);
-            let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
-            compare_by(how, &vol, "iso:0.3", &whole, &cam, 7);
+    for by in casters() {
+        for how in [Compositing::Gather, Compositing::BinarySwap] {
+            for h in [RelativeThreshold, EntryExitMean, Gradient, Exit] {
+                let lit = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
+                compare_by(by, how, &vol, "ramp", &lit, &cam, 5);
+                let whole = RenderSettings { heuristic: h, early_termination: 1.0, ..Default::default() };
+                compare_by(by, how, &vol, "iso:0.3", &whole, &cam, 7);
+            }
+        }
+    }
+}
+
+/// The SIMD bricks on every path this CPU has (packets of 16, 8, 4 and 1 rays), over u8, u16
+/// and f32 voxels: the gathers of each type read a brick's own voxels.
+#[test]
+fn every_simd_path_and_voxel_type_composites_bricks() {
+    use render_backend::VoxelData;
+    let u8s = volume();
+    let VoxelData::U8(raw) = &u8s.data else { panic!("blobs is u8") };
+    let typed = |data: VoxelData| Volume::new("typed", "typed", u8s.dims, u8s.spacing, data).unwrap();
+    let u16s = typed(VoxelData::U16(raw.iter().map(|&v| v as u16 * 256 + (v as u16 & 0xff)).collect()));
+    let f32s = typed(VoxelData::F32(raw.iter().map(|&v| (v as f32 / 255.0).powf(1.5) * 3.0 - 1.0).collect()));
+    let cam = cameras(&u8s)[1];
+    for simd in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+        for vol in [&u8s, &u16s, &f32s] {
+            for h in [DepthHeuristic::Gradient, DepthHeuristic::RelativeThreshold, DepthHeuristic::Threshold] {
+                let s = RenderSettings { heuristic: h, shading: Some(Shading::default()), ..Default::default() };
+                for how in [Compositing::Gather, Compositing::BinarySwap] {
+                    compare_by(Caster::Cpu(simd), how, vol, "ramp", &s, &cam, 3);
+                }
+            }
         }
     }
 }
@@ -138,15 +216,17 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             .zip(&data)
             .map(|(b, v)| Reference::brick(&geometry, v, &b.owned, &b.held, &lut, &s))
             .collect();
+        let order = tree.front_to_back(sortlast::eye_voxel(&geometry, &cam));
+        // The front brick's parts stop at early termination; the others' cannot.
         let parts: Vec<Vec<sortlast::Partial>> = casters
             .iter()
-            .map(|c| {
+            .enumerate()
+            .map(|(b, c)| {
                 let mut wire = vec![];
-                sortlast::partials(c, &cam).iter().for_each(|p| p.encode(&mut wire));
+                c.partials(&cam, order[0] == b).iter().for_each(|p| p.encode(&mut wire));
                 wire.chunks_exact(sortlast::PARTIAL_FLOATS).map(sortlast::Partial::decode).collect()
             })
             .collect();
-        let order = tree.front_to_back(sortlast::eye_voxel(&geometry, &cam));
         let mut answers = sortlast::Answers::default();
         let mut rounds = 0;
         loop {
@@ -156,11 +236,15 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             }
             rounds += 1;
             assert!(rounds <= 2, "{h:?}: more than two rounds of asks");
+            let front_stops = asked[order[0]].iter().filter(|q| q.2.is_nan()).count();
+            assert_eq!(front_stops, 0, "{h:?}: the front brick's parts stopped already, yet it was asked to stop");
             for (b, q) in asked.iter().enumerate() {
-                answers.insert(b, q, &sortlast::answer(&casters[b], &cam, q));
+                answers.insert(b, q, &casters[b].answer(&cam, q));
             }
         }
         assert!(rounds >= 1, "{h:?}: an opaque TF terminates rays early, so something is asked");
+        let stopped = parts[order[0]].iter().filter(|p| p.terminated).count();
+        assert!(stopped > 0, "{h:?}: no ray ended in the front brick, so its own stop went untested");
         let got = sortlast::composite_frame(&geometry, &cam, &s, &order, &parts, &answers).frame;
         let want = Reference::new(&vol, &lut, &s).render(&cam).frame;
         assert!(got.color == want.color, "{h:?}: color");

@@ -26,6 +26,9 @@ pub struct Args {
     pub heuristic: super::common::HeuristicArg,
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// What renders each rank's brick: cpu (SIMD packets, --simd, --no-skip) or reference.
+    #[command(flatten)]
+    pub backend: super::common::BackendArgs,
 }
 
 pub fn run(a: Args) -> Result<()> {

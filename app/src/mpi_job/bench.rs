@@ -56,7 +56,9 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     let (rank, n) = (world.rank() as usize, world.size() as usize);
     let settings = RenderSettings { heuristic: a.heuristic.resolve(&a.scene.tf).0, ..Default::default() };
     sortlast::check_settings(&settings)?;
+    let backend = super::BrickBackend::from_args(&a.backend)?;
     let (b, tf) = Bricked::open_scene(world, &a.scene.volume, &a.scene.tf, a.scene.max_volume_mb, &settings)?;
+    let b = b.with_backend(backend);
     let lut = settings.lut(&tf);
     let caster = b.caster(&lut, &settings);
     let sizes = split_list(&a.sizes).iter().map(|s| parse_size(s)).collect::<Result<Vec<_>>>()?;
@@ -70,13 +72,13 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
             // composite ms and ask rounds)
             let (mine, sent, root) = match method {
                 Compositing::DirectSend if rank == ROOT as usize => {
-                    let c = root_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
+                    let c = root_frame(world, &b, &*caster, &camera, &settings, Duration::MAX)?;
                     // What rank 0 received is what the others sent (parts and answers).
                     (c.render_ms, c.bytes_received.iter().sum(), Some((c.composite_ms, c.rounds)))
                 }
-                Compositing::DirectSend => (worker_frame(world, &caster, &camera), 0, None),
+                Compositing::DirectSend => (worker_frame(world, &b, &*caster, &camera), 0, None),
                 Compositing::BinarySwap => {
-                    let sw = swap_frame(world, &b, &caster, &camera, &settings, Duration::MAX)?;
+                    let sw = swap_frame(world, &b, &*caster, &camera, &settings, Duration::MAX)?;
                     (sw.render_ms, sw.bytes_sent, sw.out.map(|_| (sw.composite_ms, 0)))
                 }
             };

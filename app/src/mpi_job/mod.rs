@@ -2,7 +2,8 @@
 //! `serve --mpi` makes rank 0 a render server whose every frame all ranks render.
 //!
 //! Every rank builds the same k-d tree, reads only its brick (held box: owned box and ghost
-//! layer) from the file, and renders its part of every pixel's ray with the reference caster.
+//! layer) from the file, and renders its part of every pixel's ray ([`BrickBackend`]: SIMD
+//! packets by default, or the reference caster).
 //! By direct send the parts go to rank 0, which asks the bricks what compositing still needs
 //! (early termination, threshold crossings: at most two rounds) and composites in visibility
 //! order; by binary swap ([`swap`]) the ranks composite a share of the image each. A builtin is generated brick alone. The bricks balance the transfer function's
@@ -27,10 +28,12 @@ use mpi::request::StaticScope;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::bricks::{Brick, KdTree, Region};
+use render_backend::cpu::brick::CpuBrick;
+use render_backend::cpu::SimdPath;
 use render_backend::grid::{self, MacroGrid};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::{Reference, RenderOutput};
-use render_backend::sortlast::{self, Answers, Ask, Partial, PARTIAL_FLOATS};
+use render_backend::sortlast::{self, Answers, Ask, BrickCaster, Partial, PARTIAL_FLOATS};
 use render_backend::{builtin, RenderSettings, TransferFunction, Volume};
 use reprojection::Camera;
 use std::path::Path;
@@ -66,6 +69,11 @@ pub enum RankError {
         .waited.as_secs_f64()
     )]
     Silent { rank: usize, waited: Duration },
+    #[error(
+        "a rank took no part in a collective for {:.1} s: one died or hangs, and this MPI job can render no more frames",
+        .waited.as_secs_f64()
+    )]
+    SilentCollective { waited: Duration },
     #[error("rank {rank} sent {got} floats, not parts of this {pixels}-pixel image")]
     Size { rank: usize, got: usize, pixels: usize },
 }
@@ -74,6 +82,43 @@ impl RankError {
     /// A rank that sent nothing may be gone: the job cannot be trusted with another frame.
     pub fn is_fatal(&self) -> bool {
         !matches!(self, RankError::Failed { .. })
+    }
+}
+
+/// What renders each rank's brick (`--backend` with `--mpi`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BrickBackend {
+    /// SIMD packets on a path, skipping empty cells of the brick's own grid unless `skip` is
+    /// off: the single-node cpu frame, bit for bit (tests/tests/sortlast.rs).
+    Cpu { simd: SimdPath, skip: bool },
+    /// One ray at a time: the single-node reference frame, bit for bit.
+    Reference,
+}
+
+impl BrickBackend {
+    pub fn from_args(a: &crate::cmd::common::BackendArgs) -> Result<Self> {
+        use crate::cmd::common::BackendArg;
+        // Each rank's caster spreads over every core it has; mpirun places the ranks.
+        anyhow::ensure!(
+            a.threads == 0 && a.tile == "16x16" && a.scheduler == "rayon",
+            "--threads, --tile and --scheduler apply to one node's cpu backend, not to --mpi"
+        );
+        match a.backend {
+            BackendArg::Reference => Ok(Self::Reference),
+            BackendArg::Cpu => {
+                let simd: SimdPath = a.simd.parse().map_err(|e: String| anyhow::anyhow!("--simd: {e}"))?;
+                anyhow::ensure!(simd.supported(), "--simd {}: this CPU does not support it", simd.name());
+                Ok(Self::Cpu { simd, skip: !a.no_skip })
+            }
+            BackendArg::Gpu => anyhow::bail!("--mpi renders bricks with --backend cpu or reference, not gpu"),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Cpu { .. } => "cpu",
+            Self::Reference => "reference",
+        }
     }
 }
 
@@ -86,6 +131,9 @@ pub struct Bricked {
     /// The whole volume's geometry, without voxels: rays and depths are the single node's.
     pub geometry: Volume,
     pub read_ms: f64,
+    pub backend: BrickBackend,
+    /// The min/max grid of `data`, for the cpu caster's empty-space skipping (built once).
+    grid: Option<MacroGrid>,
 }
 
 impl Bricked {
@@ -137,7 +185,14 @@ impl Bricked {
         // The whole volume's value range, as one node maps it (u8 keeps 0..255; other types
         // span their values): the held boxes cover the volume.
         data.set_value_range(all_range(world, data.value_range));
-        Ok(Bricked { tree, rank, data, geometry, read_ms: t0.elapsed().as_secs_f64() * 1e3 })
+        let read_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(Bricked { tree, rank, data, geometry, read_ms, backend: BrickBackend::Reference, grid: None })
+    }
+
+    /// Renders with `backend` (the reference caster unless this is called).
+    pub fn with_backend(self, backend: BrickBackend) -> Self {
+        let grid = matches!(backend, BrickBackend::Cpu { skip: true, .. }).then(|| MacroGrid::build(&self.data));
+        Self { backend, grid, ..self }
     }
 
     /// [`Bricked::open`] with a command's scene flags (`--max-volume-mb`), and the transfer
@@ -155,13 +210,28 @@ impl Bricked {
         Ok((b, tf))
     }
 
+    /// Whether this rank's brick is the front one from `camera`'s eye: its parts may stop at
+    /// early termination.
+    pub fn is_front(&self, camera: &Camera) -> bool {
+        self.tree.front_to_back(sortlast::eye_voxel(&self.geometry, camera)).first() == Some(&self.rank)
+    }
+
     pub fn brick(&self) -> &Brick {
         &self.tree.bricks[self.rank]
     }
 
-    pub fn caster<'a>(&'a self, lut: &'a render_backend::tf::Lut, s: &'a RenderSettings) -> Reference<'a> {
+    /// This rank's caster for one transfer function's `lut` (the cpu caster makes its own
+    /// empty flags from the grid).
+    pub fn caster<'a>(&'a self, lut: &'a render_backend::tf::Lut, s: &'a RenderSettings) -> Box<dyn BrickCaster + 'a> {
         let b = self.brick();
-        Reference::brick(&self.geometry, &self.data, &b.owned, &b.held, lut, s)
+        match self.backend {
+            BrickBackend::Reference => {
+                Box::new(Reference::brick(&self.geometry, &self.data, &b.owned, &b.held, lut, s))
+            }
+            BrickBackend::Cpu { simd, .. } => {
+                Box::new(CpuBrick::new(&self.geometry, &self.data, b, lut, s, self.grid.as_ref(), simd))
+            }
+        }
     }
 }
 
@@ -226,14 +296,14 @@ pub struct Composited {
 pub fn root_frame(
     world: &SimpleCommunicator,
     b: &Bricked,
-    caster: &Reference<'_>,
+    caster: &dyn BrickCaster,
     camera: &Camera,
     settings: &RenderSettings,
     wait: Duration,
 ) -> Result<Composited, RankError> {
     let n = world.size() as usize;
     let t = Instant::now();
-    let parts = sortlast::partials(caster, camera);
+    let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let pixels = parts.len();
@@ -274,7 +344,7 @@ pub fn root_frame(
             let flat: Vec<f32> = q.iter().flat_map(|&(i, a, t)| [f32::from_bits(i), a, t]).collect();
             send(world, r, flat, wait)?;
         }
-        answers.insert(0, &asked[0], &sortlast::answer(caster, camera, &asked[0]));
+        answers.insert(0, &asked[0], &caster.answer(camera, &asked[0]));
         for (r, q) in asked.iter().enumerate().skip(1) {
             let wire = receive(world, r, wait)?;
             if wire.len() != q.len() * PARTIAL_FLOATS {
@@ -291,10 +361,10 @@ pub fn root_frame(
 
 /// Another rank's side of one frame: its parts, then answers until rank 0 says done. Returns
 /// how long its parts took, in ms.
-pub fn worker_frame(world: &SimpleCommunicator, caster: &Reference<'_>, camera: &Camera) -> f64 {
+pub fn worker_frame(world: &SimpleCommunicator, b: &Bricked, caster: &dyn BrickCaster, camera: &Camera) -> f64 {
     let root = world.process_at_rank(ROOT);
     let t = Instant::now();
-    let parts = sortlast::partials(caster, camera);
+    let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let mut wire = Vec::with_capacity(parts.len() * PARTIAL_FLOATS);
     parts.iter().for_each(|p| p.encode(&mut wire));
@@ -307,7 +377,7 @@ pub fn worker_frame(world: &SimpleCommunicator, caster: &Reference<'_>, camera: 
         let (q, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
         let asked: Vec<Ask> = q.chunks_exact(3).map(|c| (c[0].to_bits(), c[1], c[2])).collect();
         let mut wire = vec![];
-        sortlast::answer(caster, camera, &asked).iter().for_each(|p| p.encode(&mut wire));
+        caster.answer(camera, &asked).iter().for_each(|p| p.encode(&mut wire));
         root.send_with_tag(&wire[..], TAG_DATA);
     }
 }
@@ -329,9 +399,12 @@ pub fn send<T: mpi::datatype::Equivalence + 'static>(
     Sending::start(world, r, data).finish(wait)
 }
 
-/// An immediate send under way: its buffer stays allocated until MPI is done with it.
+/// An immediate send under way: its buffer stays allocated until MPI is done with it. One
+/// dropped unfinished (a frame that failed on another rank's account) is abandoned: its
+/// request and buffer are leaked, since MPI may still read the buffer.
 pub(crate) struct Sending<T: 'static> {
-    req: mpi::request::Request<'static, [T], StaticScope>,
+    /// `None` once finished.
+    req: Option<mpi::request::Request<'static, [T], StaticScope>>,
     ptr: *mut [T],
     rank: usize,
 }
@@ -345,19 +418,19 @@ impl<T: mpi::datatype::Equivalence + 'static> Sending<T> {
         // after the send completed; until then nothing else reads or writes it.
         let buf: &'static [T] = unsafe { &*ptr };
         let req = world.process_at_rank(r as i32).immediate_send_with_tag(StaticScope, buf, TAG_DATA);
-        Self { req, ptr, rank: r }
+        Self { req: Some(req), ptr, rank: r }
     }
 
     /// Waits at most `wait` for the send to complete.
-    pub(crate) fn finish(self, wait: Duration) -> Result<(), RankError> {
-        let Self { mut req, ptr, rank } = self;
+    pub(crate) fn finish(mut self, wait: Duration) -> Result<(), RankError> {
+        let Some(mut req) = self.req.take() else { return Ok(()) };
         let start = Instant::now();
         loop {
             match req.test() {
                 Ok(_) => {
                     // SAFETY: the send completed, so MPI holds no reference to the buffer; it
-                    // is not used again, and `ptr` is freed once.
-                    drop(unsafe { Box::from_raw(ptr) });
+                    // is not used again (`req` is gone, so drop leaves it), and is freed once.
+                    drop(unsafe { Box::from_raw(self.ptr) });
                     return Ok(());
                 }
                 Err(pending) => req = pending,
@@ -366,10 +439,61 @@ impl<T: mpi::datatype::Equivalence + 'static> Sending<T> {
             if waited > wait {
                 // Never completed: MPI may still read the buffer, so it stays allocated.
                 std::mem::forget(req);
-                return Err(RankError::Silent { rank, waited });
+                return Err(RankError::Silent { rank: self.rank, waited });
             }
             std::thread::sleep(poll_pause(waited));
         }
+    }
+}
+
+impl<T: 'static> Drop for Sending<T> {
+    fn drop(&mut self) {
+        // rsmpi panics on a request dropped incomplete; MPI may still read the buffer.
+        if let Some(req) = self.req.take() {
+            std::mem::forget(req);
+        }
+    }
+}
+
+/// `MPI_Allreduce` of `mine` by `op`, immediate and polled up to `wait`: a collective with a
+/// dead rank never completes, and rank 0 must not block on one. With two ranks the other is
+/// the one named.
+pub(crate) fn all_reduce<T: mpi::datatype::Equivalence + Clone + 'static>(
+    world: &SimpleCommunicator,
+    mine: Vec<T>,
+    op: mpi::collective::SystemOperation,
+    wait: Duration,
+) -> Result<Vec<T>, RankError> {
+    // As in `Sending`: MPI holds both buffers until the reduction completes, which with a
+    // dead rank is never, so they are 'static and freed only after completion.
+    let out: *mut [T] = Box::into_raw(mine.clone().into_boxed_slice());
+    let send: *mut [T] = Box::into_raw(mine.into_boxed_slice());
+    // SAFETY: both pointers come from `Box::into_raw` just above, are distinct allocations,
+    // and are freed only below, after MPI completed the reduction; until then only MPI touches
+    // them.
+    let (sendbuf, recvbuf): (&'static [T], &'static mut [T]) = unsafe { (&*send, &mut *out) };
+    let mut req = world.immediate_all_reduce_into(StaticScope, sendbuf, recvbuf, op);
+    let start = Instant::now();
+    loop {
+        match req.test() {
+            Ok(_) => {
+                // SAFETY: the reduction completed, so MPI holds no reference to either buffer;
+                // each is reclaimed once.
+                drop(unsafe { Box::from_raw(send) });
+                return Ok(unsafe { Box::from_raw(out) }.into_vec());
+            }
+            Err(pending) => req = pending,
+        }
+        let waited = start.elapsed();
+        if waited > wait {
+            // Never completed: MPI may still use the buffers, so they stay allocated.
+            std::mem::forget(req);
+            return Err(match world.size() {
+                2 => RankError::Silent { rank: 1 - world.rank() as usize, waited },
+                _ => RankError::SilentCollective { waited },
+            });
+        }
+        std::thread::sleep(poll_pause(waited));
     }
 }
 

@@ -18,13 +18,15 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
     let mut settings = a.ray.settings()?;
     settings.heuristic = a.ray.heuristic.resolve(&a.scene.tf).0;
     sortlast::check_settings(&settings)?;
+    let backend = super::BrickBackend::from_args(&a.backend)?;
     let (b, tf) = Bricked::open_scene(world, &a.scene.volume, &a.scene.tf, a.scene.max_volume_mb, &settings)?;
+    let b = b.with_backend(backend);
     let lut = settings.lut(&tf);
     let caster = b.caster(&lut, &settings);
     let camera = crate::cmd::render::camera(a, b.geometry.bounding_radius());
     if a.compositing == Compositing::BinarySwap {
         // A rank that fails aborts the job, so every rank may wait as long as the frame takes.
-        let sw = super::swap::swap_frame(world, &b, &caster, &camera, &settings, std::time::Duration::MAX)?;
+        let sw = super::swap::swap_frame(world, &b, &*caster, &camera, &settings, std::time::Duration::MAX)?;
         let mut sent = vec![0u64; n];
         let root = world.process_at_rank(ROOT);
         let Some(out) = sw.out else {
@@ -42,12 +44,12 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
         return write(a, &b, &c, &settings, &tf.name, serde_json::json!({ "bytes_sent_per_rank": sent }));
     }
     if rank != ROOT as usize {
-        let _ = super::worker_frame(world, &caster, &camera);
+        let _ = super::worker_frame(world, &b, &*caster, &camera);
         world.barrier();
         return Ok(());
     }
     // A rank that fails aborts the job, so rank 0 may wait as long as the frame takes.
-    let c = super::root_frame(world, &b, &caster, &camera, &settings, std::time::Duration::MAX)?;
+    let c = super::root_frame(world, &b, &*caster, &camera, &settings, std::time::Duration::MAX)?;
     world.barrier();
     let received = serde_json::json!({ "ask_rounds": c.rounds, "bytes_received_per_rank": c.bytes_received });
     write(a, &b, &c, &settings, &tf.name, received)
@@ -77,7 +79,7 @@ fn write(
     let stats = serde_json::json!({
         "width": frame.width,
         "height": frame.height,
-        "backend": "reference",
+        "backend": b.backend.name(),
         "mpi": mpi,
         "covered_fraction": c.out.stats.covered_fraction(frame.pixel_count()),
         "heuristic": settings.heuristic.name(),

@@ -69,7 +69,9 @@ fn start(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     if a.volume.len() != 1 || a.data_dir.is_some() {
         bail!("--mpi serves one --volume (its bricks are spread over the ranks), and no --data-dir");
     }
+    let backend = super::BrickBackend::from_args(&a.backend)?;
     let (b, tf) = Bricked::open_scene(world, &a.volume[0], &a.tf, a.max_volume_mb, &settings)?;
+    let b = b.with_backend(backend);
     println!(
         "voxwarp serve --mpi: rank {rank} of {n} (pid {}) holds voxels {:?} of {:?}, read in {:.0} ms",
         std::process::id(),
@@ -124,12 +126,12 @@ fn work(
                     Some(Ok(lut)) if compositing == Compositing::BinarySwap => {
                         // A partner that falls silent fails this frame here as on rank 0,
                         // which then refuses every later frame: the job is not trusted again.
-                        if let Err(e) = swap_frame(world, b, &b.caster(lut, &s), &camera, &s, wait) {
+                        if let Err(e) = swap_frame(world, b, &*b.caster(lut, &s), &camera, &s, wait) {
                             tracing::error!("{e}");
                         }
                     }
                     Some(Ok(lut)) => {
-                        worker_frame(world, &b.caster(lut, &s), &camera);
+                        worker_frame(world, b, &*b.caster(lut, &s), &camera);
                     }
                     Some(Err(e)) => worker_refuse(world, &format!("transfer function: {e}")),
                     None => worker_refuse(world, &format!("no transfer function {tf} here")),
@@ -185,8 +187,8 @@ impl Root {
         let world = SimpleCommunicator::world();
         let caster = self.b.caster(&self.luts[&id], &s);
         let r = match compositing {
-            Compositing::DirectSend => root_frame(&world, &self.b, &caster, camera, &s, self.wait).map(|c| c.out),
-            Compositing::BinarySwap => swap_frame(&world, &self.b, &caster, camera, &s, self.wait)
+            Compositing::DirectSend => root_frame(&world, &self.b, &*caster, camera, &s, self.wait).map(|c| c.out),
+            Compositing::BinarySwap => swap_frame(&world, &self.b, &*caster, camera, &s, self.wait)
                 .map(|sw| sw.out.expect("rank 0 assembles the frame")),
         };
         match r {

@@ -1,16 +1,16 @@
 //! Binary swap over MPI (`--compositing binary-swap`): every rank composites a share of the
 //! image, where direct send has rank 0 composite all of it. The rules are
 //! `render_backend::sortlast`'s (chain, totals, crossings, fold); this file moves their
-//! buffers. Every message is point to point, immediate and polled up to `wait`, but for the
-//! totals of the relative-threshold and entry/exit-mean heuristics, which are one
-//! `MPI_Allreduce` each (max of the opacity, min of the first entry's key).
+//! buffers. Every message is immediate and polled up to `wait`: point to point, and for the
+//! totals of the relative-threshold and entry/exit-mean heuristics one `MPI_Iallreduce` each
+//! (max of the opacity, min of the first entry's key).
 
-use super::{receive, Bricked, RankError, Sending, ROOT};
+use super::{all_reduce, receive, Bricked, RankError, Sending, ROOT};
 use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
-use render_backend::raycast::{render_pixels, RayResult, Reference, RenderOutput};
-use render_backend::sortlast::{self, Piece, Totals, PIECE_FLOATS};
+use render_backend::raycast::{render_pixels, RayResult, RenderOutput};
+use render_backend::sortlast::{self, BrickCaster, Piece, Totals, PIECE_FLOATS};
 use render_backend::RenderSettings;
 use reprojection::Camera;
 use std::time::{Duration, Instant};
@@ -35,14 +35,14 @@ pub struct Swapped {
 pub fn swap_frame(
     world: &SimpleCommunicator,
     b: &Bricked,
-    caster: &Reference<'_>,
+    caster: &dyn BrickCaster,
     camera: &Camera,
     s: &RenderSettings,
     wait: Duration,
 ) -> Result<Swapped, RankError> {
     let (rank, n) = (b.rank, world.size() as usize);
     let t = Instant::now();
-    let parts = sortlast::partials(caster, camera);
+    let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let px = parts.len();
@@ -65,13 +65,16 @@ pub fn swap_frame(
     drop(parts);
 
     // 2. The totals, then the crossings.
-    let totals = Totals::needed(s).then(|| {
-        let mine = Totals::of(&pieces);
-        let mut all = Totals { alpha: vec![0.0; px], entry_key: vec![0.0; px] };
-        world.all_reduce_into(&mine.alpha[..], &mut all.alpha[..], SystemOperation::max());
-        world.all_reduce_into(&mine.entry_key[..], &mut all.entry_key[..], SystemOperation::min());
-        all
-    });
+    let totals = match Totals::needed(s) {
+        true => {
+            let mine = Totals::of(&pieces);
+            Some(Totals {
+                alpha: all_reduce(world, mine.alpha, SystemOperation::max(), wait)?,
+                entry_key: all_reduce(world, mine.entry_key, SystemOperation::min(), wait)?,
+            })
+        }
+        false => None,
+    };
     sortlast::cross(caster, camera, &mut pieces, &front, s, totals.as_ref());
     drop(front);
 

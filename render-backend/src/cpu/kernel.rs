@@ -120,28 +120,47 @@ pub(crate) struct Scene<'a> {
     pub voxel: [f32; 3],
     pub lo: [f32; 3],
     pub hi: [f32; 3],
+    /// A brick's voxels start here in the whole volume's voxel coordinates (integers): a
+    /// sample's coordinate is the whole volume's minus this, which is exact, so bricks sample
+    /// exactly where one node does and agree on which brick owns a sample.
+    pub origin: Option<[f32; 3]>,
 }
 
 impl<'a> Scene<'a> {
     pub fn new(vol: &'a Volume, lut: &'a LutSoa, grid: Option<&'a MacroGrid>, settings: &'a RenderSettings) -> Self {
-        let (vscale, voff) = vol.voxel_transform();
-        let e = vol.extent();
-        let d = vol.dims;
+        Self::brick(vol, vol, None, lut, grid, settings)
+    }
+
+    /// Rays and steps of `geometry` (the whole volume), voxels (and `grid`) of `data`, which
+    /// starts at `origin` in `geometry`'s voxels.
+    pub fn brick(
+        geometry: &Volume,
+        data: &'a Volume,
+        origin: Option<[f32; 3]>,
+        lut: &'a LutSoa,
+        grid: Option<&'a MacroGrid>,
+        settings: &'a RenderSettings,
+    ) -> Self {
+        let (vscale, voff) = geometry.voxel_transform();
+        let e = geometry.extent();
+        let g = geometry.dims;
+        let d = data.dims;
         Self {
-            voxels: Voxels::of(vol),
+            voxels: Voxels::of(data),
             lut,
             grid,
             settings,
-            dt: settings.step(vol),
+            dt: settings.step(geometry),
             vscale,
             voff,
             dim_max: std::array::from_fn(|a| (d[a] - 1) as f32),
             dim_max_i: std::array::from_fn(|a| d[a] as i32 - 1),
             stride: [1, d[0] as i32, (d[0] * d[1]) as i32],
-            norm: vol.normalization(),
-            voxel: std::array::from_fn(|a| (e[a] / d[a] as f64) as f32),
-            lo: vol.box_min().as_vec3().to_array(),
-            hi: vol.box_max().as_vec3().to_array(),
+            norm: data.normalization(),
+            voxel: std::array::from_fn(|a| (e[a] / g[a] as f64) as f32),
+            lo: geometry.box_min().as_vec3().to_array(),
+            hi: geometry.box_max().as_vec3().to_array(),
+            origin,
         }
     }
 }
@@ -154,6 +173,61 @@ pub(crate) struct Packet<S: Simd> {
     pub t0: S::F,
     pub t1: S::F,
     pub hit: S::M,
+}
+
+/// What a brick is asked of a packet's rays ([`Scene::trace_partial`]).
+pub(crate) struct PartialAsk<S: Simd> {
+    /// The first sample index, per lane.
+    pub k0: S::F,
+    /// The opacity in front of the brick.
+    pub a_in: S::F,
+    /// The opacity whose crossing is noted (NaN: none).
+    pub target: S::F,
+    pub terminate: bool,
+    /// The brick's owned box in the data's voxel coordinates, half open.
+    pub owned: [[f32; 2]; 3],
+}
+
+/// A packet's parts of its rays in one brick, lanes as traced.
+pub(crate) struct PartialLanes<S: Simd> {
+    rgba: [S::F; 4],
+    normal: [S::F; 3],
+    tr: Tracker<S>,
+    terminated: S::M,
+    samples: S::F,
+}
+
+impl<S: Simd> PartialLanes<S> {
+    /// The parts of lanes `hit` (whose ray meets the volume's box) and `reached` (that meet
+    /// the brick's box too; the others hit and have nothing, as the reference reports them).
+    pub fn unpack(&self, s: S, hit: u32, reached: u32) -> [crate::sortlast::Partial; 16] {
+        let a = |v: S::F| s.to_array(v);
+        let (rgba, normal) = (self.rgba.map(a), self.normal.map(a));
+        let tr = &self.tr;
+        let (entry_t, entry_acc, exit_t) = (a(tr.entry_t), a(tr.entry_acc), a(tr.exit_t));
+        let (peak_a, peak_t, grad_v, grad_t) = (a(tr.peak_a), a(tr.peak_t), a(tr.grad_v), a(tr.grad_t));
+        let (crossed_t, samples) = (a(tr.crossed_t), a(self.samples));
+        let (entry, grad, crossed, terminated) =
+            (s.bits(tr.has_entry), s.bits(tr.has_grad), s.bits(tr.crossed), s.bits(self.terminated));
+        std::array::from_fn(|k| {
+            let on = |bits: u32| bits & (1 << k) != 0;
+            if !on(hit) || !on(reached) {
+                return crate::sortlast::Partial { hit: on(hit), ..Default::default() };
+            }
+            crate::sortlast::Partial {
+                hit: true,
+                rgba: [rgba[0][k], rgba[1][k], rgba[2][k], rgba[3][k]],
+                normal: [normal[0][k], normal[1][k], normal[2][k]],
+                entry: on(entry).then_some((entry_t[k], entry_acc[k])),
+                exit: on(entry).then_some(exit_t[k]),
+                peak: on(entry).then_some((peak_a[k], peak_t[k])),
+                gradient: on(grad).then_some((grad_v[k], grad_t[k])),
+                crossed: on(crossed).then_some(crossed_t[k]),
+                terminated: on(terminated),
+                samples: samples[k] as u32,
+            }
+        })
+    }
 }
 
 pub(crate) struct PacketResult<S: Simd> {
@@ -231,6 +305,20 @@ impl<S: Simd> Tracker<S> {
             prev_a: z,
             crossed: f,
             crossed_t: z,
+        }
+    }
+
+    /// Keeps everything: a brick's part reports every heuristic's state.
+    fn all(s: S) -> Self {
+        let need = Needs { entry: true, exit: true, peak: true, grad: true, cross: true };
+        Self { need, ..Self::new(s, DepthHeuristic::Entry) }
+    }
+
+    /// A sample before a brick, on lanes `m`: only the next gradient reads it.
+    #[inline(always)]
+    fn before(&mut self, s: S, m: S::M, alpha: S::F) {
+        if self.need.grad {
+            self.prev_a = s.select(m, alpha, self.prev_a);
         }
     }
 
@@ -447,7 +535,22 @@ fn powi<S: Simd>(s: S, x: S::F, mut n: u32) -> S::F {
 impl Scene<'_> {
     #[inline(always)]
     fn voxel_coord<S: Simd>(&self, s: S, p: S::F, a: usize) -> S::F {
-        s.add(s.mul(p, s.splat(self.vscale[a])), s.splat(self.voff[a]))
+        let g = s.add(s.mul(p, s.splat(self.vscale[a])), s.splat(self.voff[a]));
+        match self.origin {
+            None => g,
+            Some(o) => s.sub(g, s.splat(o[a])),
+        }
+    }
+
+    /// Lanes whose sample at `p` lies in `owned` (voxel coordinates of the data, half open).
+    #[inline(always)]
+    fn owns<S: Simd>(&self, s: S, p: [S::F; 3], owned: &[[f32; 2]; 3]) -> S::M {
+        let mut m = s.from_bits(u32::MAX);
+        for a in 0..3 {
+            let v = self.voxel_coord(s, p[a], a);
+            m = s.and(m, s.and(s.ge(v, s.splat(owned[a][0])), s.lt(v, s.splat(owned[a][1]))));
+        }
+        m
     }
 
     #[inline(always)]
@@ -684,6 +787,63 @@ impl Scene<'_> {
         };
         let Composite { acc, nacc, tr, .. } = sink;
         self.finish(s, r, acc, nacc, tr, &mut samples, record)
+    }
+
+    /// A brick's part of each lane's ray ([`crate::sortlast::Partial`]), as
+    /// [`crate::raycast::Reference::trace_partial`] computes it: the samples the brick owns,
+    /// composited from the opacity `q.a_in`, each heuristic's state, and where `q.target` is
+    /// reached. The march starts at `q.k0` (before the brick, so the gradient sees the sample
+    /// in front of it) and `r.t1` is where it may stop (just past the brick).
+    #[inline(always)]
+    pub fn trace_partial<S: Simd>(&self, s: S, r: &Packet<S>, q: &PartialAsk<S>) -> PartialLanes<S> {
+        let st = self.settings;
+        let (zero, one) = (s.splat(0.0), s.splat(1.0));
+        let mut acc = [zero, zero, zero, q.a_in];
+        let mut nacc = [zero; 3];
+        let mut tr = Tracker::all(s);
+        let et = s.splat(st.early_termination);
+        let deferred = st.deferred();
+        let (mut terminated, mut samples) = (s.from_bits(0), zero);
+        let mut k = q.k0;
+        let mut active = r.hit;
+        let mut check = s.splat(f32::NEG_INFINITY);
+        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active, &mut check) {
+            if s.any(empty) {
+                // A skipped cell is transparent: its first sample counts, in the brick or before.
+                let own = s.and(empty, self.owns(s, p, &q.owned));
+                tr.push(s, own, t, zero, acc[3], q.target);
+                tr.before(s, s.andnot(empty, own), zero);
+            }
+            if s.any(m) {
+                let own = s.and(m, self.owns(s, p, &q.owned));
+                let v = self.sample(s, p, m);
+                let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
+                tr.before(s, s.andnot(m, own), a);
+                samples = s.add(samples, s.select(own, one, zero));
+                let lit = s.and(own, s.gt(a, zero));
+                if s.any(lit) {
+                    let (rgb, n) = self.shade(s, p, r.d, [cr, cg, cb], lit);
+                    let w = s.mul(s.sub(one, acc[3]), a);
+                    for c in 0..3 {
+                        acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
+                    }
+                    if deferred {
+                        for c in 0..3 {
+                            nacc[c] = s.select(lit, s.add(nacc[c], s.mul(w, n[c])), nacc[c]);
+                        }
+                    }
+                    acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
+                }
+                tr.push(s, own, t, a, acc[3], q.target);
+                if q.terminate {
+                    let stop = s.and(own, s.ge(acc[3], et));
+                    terminated = s.or(terminated, stop);
+                    active = s.andnot(active, stop);
+                }
+            }
+            k = s.select(empty, k_skip, s.add(k, one));
+        }
+        PartialLanes { rgba: acc, normal: nacc, tr, terminated, samples }
     }
 
     /// The plain march: every sample composited on its own.

@@ -8,6 +8,7 @@
 //! The volume is read in its stored type through gathers; the backend's own memory is the LUT
 //! and the grid (see [`CpuRenderer::resident_bytes`]).
 
+pub mod brick;
 mod kernel;
 pub mod simd;
 pub mod tiles;
@@ -192,6 +193,59 @@ fn to_u8<S: Simd>(s: S, c: S::F) -> S::I {
     s.to_i(s.floor(s.add(s.mul(c, s.splat(255.0)), s.splat(0.5))))
 }
 
+/// Ray setup (thesis Algorithm 2) through the normalized device coordinates `u`, `v` of
+/// lanes `valid_bits`, clipped to the volume's box.
+#[inline(always)]
+fn rays<S: Simd>(s: S, f: &FrameSetup, sc: &Scene, u: &[f32; 16], v: &[f32; 16], valid_bits: u32) -> Packet<S> {
+    let (u, v) = (s.load(u), s.load(v));
+    // Homogeneous near (z = 0) and far (z = 1) points: inv · (u, v, z, 1).
+    let zero = s.splat(0.0);
+    let (mut near, mut far) = ([zero; 4], [zero; 4]);
+    for r in 0..4 {
+        near[r] = s.mul_add(u, s.splat(f.inv[0][r]), s.mul_add(v, s.splat(f.inv[1][r]), s.splat(f.inv[3][r])));
+        far[r] = s.add(near[r], s.splat(f.inv[2][r]));
+    }
+    let (mut o, mut dir) = ([zero; 3], [zero; 3]);
+    for r in 0..3 {
+        o[r] = s.div(near[r], near[3]);
+        dir[r] = s.sub(s.div(far[r], far[3]), o[r]);
+    }
+    let len = s.sqrt(kernel::dot3(s, dir, dir));
+    let mut d = dir;
+    for r in 0..3 {
+        d[r] = s.div(dir[r], len);
+    }
+    let (t0, t1) = slab(s, o, d, sc.lo, sc.hi);
+    Packet { o, d, t0, t1, hit: s.and(s.from_bits(valid_bits), s.gt(t1, t0)) }
+}
+
+/// Where rays `o + t·d` (t ≥ 0) cross the box `lo`..`hi`: empty where t1 ≤ t0. Robust to rays
+/// parallel to a face.
+#[inline(always)]
+fn slab<S: Simd>(s: S, o: [S::F; 3], d: [S::F; 3], lo: [f32; 3], hi: [f32; 3]) -> (S::F, S::F) {
+    let (zero, inf, neg_inf) = (s.splat(0.0), s.splat(f32::INFINITY), s.splat(f32::NEG_INFINITY));
+    let (mut t0, mut t1) = (zero, inf);
+    for a in 0..3 {
+        let (lo, hi) = (s.splat(lo[a]), s.splat(hi[a]));
+        let inv = s.div(s.splat(1.0), d[a]);
+        let (ta, tb) = (s.mul(s.sub(lo, o[a]), inv), s.mul(s.sub(hi, o[a]), inv));
+        let parallel = s.eq(d[a], zero);
+        let inside = s.and(s.ge(o[a], lo), s.le(o[a], hi));
+        let tmin = s.select(parallel, s.select(inside, neg_inf, inf), s.min(ta, tb));
+        let tmax = s.select(parallel, s.select(inside, inf, neg_inf), s.max(ta, tb));
+        t0 = s.max(t0, tmin);
+        t1 = s.min(t1, tmax);
+    }
+    (t0, t1)
+}
+
+/// The normalized device coordinates of pixel (`px`, `py`)'s center, as every cpu ray is set up.
+#[inline(always)]
+fn ndc(f: &FrameSetup, px: usize, py: usize) -> (f32, f32) {
+    let [l, b, vw, vh] = f.vp;
+    (2.0 * ((l + px as f32 + 0.5) - l) / vw - 1.0, 2.0 * ((b + vh - py as f32 - 0.5) - b) / vh - 1.0)
+}
+
 struct TileJob<'s, 'a> {
     scene: &'s Scene<'a>,
     setup: &'s FrameSetup,
@@ -238,58 +292,23 @@ impl TileJob<'_, '_> {
     ) {
         let f = self.setup;
         let sc = self.scene;
-        let [l, b, vw, vh] = f.vp;
         let t = tw.tile;
         let (mut u, mut v, mut valid_bits) = ([0f32; 16], [0f32; 16], 0u32);
         let lane_pixel = |k: usize| (x + k % pw, y + k / pw);
         for k in 0..S::LANES {
             let (px, py) = lane_pixel(k);
-            u[k] = 2.0 * ((l + px as f32 + 0.5) - l) / vw - 1.0;
-            v[k] = 2.0 * ((b + vh - py as f32 - 0.5) - b) / vh - 1.0;
+            (u[k], v[k]) = ndc(f, px, py);
             if px < t.x1 && py < t.y1 {
                 valid_bits |= 1 << k;
             }
         }
-        let (u, v) = (s.load(&u), s.load(&v));
-        let valid = s.from_bits(valid_bits);
-        // Homogeneous near (z = 0) and far (z = 1) points: inv · (u, v, z, 1).
-        let zero = s.splat(0.0);
-        let (mut near, mut far) = ([zero; 4], [zero; 4]);
-        for r in 0..4 {
-            near[r] = s.mul_add(u, s.splat(f.inv[0][r]), s.mul_add(v, s.splat(f.inv[1][r]), s.splat(f.inv[3][r])));
-            far[r] = s.add(near[r], s.splat(f.inv[2][r]));
-        }
-        let (mut o, mut dir) = ([zero; 3], [zero; 3]);
-        for r in 0..3 {
-            o[r] = s.div(near[r], near[3]);
-            dir[r] = s.sub(s.div(far[r], far[3]), o[r]);
-        }
-        let len = s.sqrt(kernel::dot3(s, dir, dir));
-        let mut d = dir;
-        for r in 0..3 {
-            d[r] = s.div(dir[r], len);
-        }
-        // Slab test, robust to rays parallel to a face.
-        let inf = s.splat(f32::INFINITY);
-        let (mut t0, mut t1) = (zero, inf);
-        for a in 0..3 {
-            let (lo, hi) = (s.splat(sc.lo[a]), s.splat(sc.hi[a]));
-            let inv = s.div(s.splat(1.0), d[a]);
-            let (ta, tb) = (s.mul(s.sub(lo, o[a]), inv), s.mul(s.sub(hi, o[a]), inv));
-            let parallel = s.eq(d[a], zero);
-            let inside = s.and(s.ge(o[a], lo), s.le(o[a], hi));
-            let neg_inf = s.splat(f32::NEG_INFINITY);
-            let tmin = s.select(parallel, s.select(inside, neg_inf, inf), s.min(ta, tb));
-            let tmax = s.select(parallel, s.select(inside, inf, neg_inf), s.max(ta, tb));
-            t0 = s.max(t0, tmin);
-            t1 = s.min(t1, tmax);
-        }
-        let hit = s.and(valid, s.gt(t1, t0));
-        let bits = s.bits(hit);
+        let rays = rays(s, f, sc, &u, &v, valid_bits);
+        let (o, d) = (rays.o, rays.d);
+        let bits = s.bits(rays.hit);
         if bits == 0 {
             return;
         }
-        let r = sc.trace(s, &Packet { o, d, t0, t1, hit }, record);
+        let r = sc.trace(s, &rays, record);
         st.samples += r.samples as u64;
         st.covered_pixels += bits.count_ones() as usize;
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
@@ -299,6 +318,7 @@ impl TileJob<'_, '_> {
             p[a] = s.add(o[a], s.mul(d[a], r.depth_t));
         }
         let z = s.div(clip_row(s, p, f.clip_z), clip_row(s, p, f.clip_w));
+        let zero = s.splat(0.0);
         let span = f.range.1 - f.range.0;
         let dn = if span > 0.0 { s.div(s.sub(z, s.splat(f.range.0)), s.splat(span)) } else { zero };
         let dn = s.min(s.max(dn, zero), s.splat(1.0));
