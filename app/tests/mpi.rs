@@ -27,6 +27,13 @@ fn mpirun() -> Option<&'static str> {
     }
 }
 
+/// `mpirun … -n N voxwarp ARGS…`.
+fn mpirun_voxwarp(n: usize, args: &[&str]) -> Command {
+    let mut c = Command::new("mpirun");
+    c.args(["--oversubscribe", "--allow-run-as-root", "-n", &n.to_string(), env!("CARGO_BIN_EXE_voxwarp")]).args(args);
+    c
+}
+
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("voxwarp-mpi-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -45,11 +52,7 @@ fn render(dir: &Path, name: &str, mpi: Option<usize>, args: &[&str]) -> (PathBuf
     let (color, depth) = (dir.join(format!("{name}.png")), dir.join(format!("{name}-depth.png")));
     let bin = env!("CARGO_BIN_EXE_voxwarp");
     let mut cmd = match mpi {
-        Some(n) => {
-            let mut c = Command::new("mpirun");
-            c.args(["--oversubscribe", "--allow-run-as-root", "-n", &n.to_string(), bin, "render", "--mpi"]);
-            c
-        }
+        Some(n) => mpirun_voxwarp(n, &["render", "--mpi"]),
         None => {
             let mut c = Command::new(bin);
             c.arg("render");
@@ -132,8 +135,7 @@ fn a_files_bricks_balance_the_visible_cells() {
     let dir = scratch("balance");
     let (vol, file) = blobs_nrrd(&dir);
     let json = dir.join("stats.json");
-    let out = Command::new("mpirun")
-        .args(["--oversubscribe", "--allow-run-as-root", "-n", "3", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
+    let out = mpirun_voxwarp(3, &["render", "--mpi"])
         .args(["--volume", file.to_str().unwrap(), "--tf", "iso:0.6", "--width", "32", "--height", "24", "--out"])
         .arg(dir.join("x.png"))
         .arg("--json")
@@ -166,16 +168,7 @@ fn settings_bricks_cannot_composite_are_refused_by_name() {
         (&["--backend", "gpu"], "--backend cpu or reference, not gpu"),
         (&["--tile", "8x8"], "not to --mpi"),
     ] {
-        let out = Command::new("mpirun")
-            .args([
-                "--oversubscribe",
-                "--allow-run-as-root",
-                "-n",
-                "2",
-                env!("CARGO_BIN_EXE_voxwarp"),
-                "render",
-                "--mpi",
-            ])
+        let out = mpirun_voxwarp(2, &["render", "--mpi"])
             .args(["--volume", "builtin:sphere:16"])
             .args(flags)
             .arg("--out")
@@ -201,8 +194,7 @@ fn a_failing_rank_ends_the_job_with_its_reason() {
     let b = std::fs::read(&file).unwrap();
     // Five voxels short: only the slab and the brick holding the last row's end miss them.
     std::fs::write(&file, &b[..b.len() - 5]).unwrap();
-    let child = Command::new("mpirun")
-        .args(["--oversubscribe", "--allow-run-as-root", "-n", "2", env!("CARGO_BIN_EXE_voxwarp"), "render", "--mpi"])
+    let child = mpirun_voxwarp(2, &["render", "--mpi"])
         .args(["--volume", file.to_str().unwrap(), "--width", "32", "--height", "24", "--out"])
         .arg(dir.join("x.png"))
         .stdout(std::process::Stdio::piped())
@@ -434,16 +426,7 @@ fn bench_composite_reports_per_rank_figures() {
     }
     let dir = scratch("bench");
     let json = dir.join("composite.json");
-    let out = Command::new("mpirun")
-        .args([
-            "--oversubscribe",
-            "--allow-run-as-root",
-            "-n",
-            "2",
-            env!("CARGO_BIN_EXE_voxwarp"),
-            "bench",
-            "composite",
-        ])
+    let out = mpirun_voxwarp(2, &["bench", "composite"])
         .args(["--volume", "builtin:nested-spheres:40", "--sizes", "64x48,96x80", "--frames", "2", "--json"])
         .arg(&json)
         .output()

@@ -3,12 +3,16 @@
 //! visibility order give the frame one node renders, for every depth heuristic, at 2, 3, 4 and
 //! 8 bricks, opaque and translucent, lit and unlit.
 //!
+//! One body per caster: the reference bricks against the single-node reference frame, the
+//! SIMD bricks ([`CpuBrick`]) against the single-node cpu frame on the same SIMD path.
+//!
 //! Tolerances: color ≥ 50 dB against the single node, depth codes within ±1 on ≥ 99.9 % of
-//! the pixels (the issue's). The samples are the same; only the float order of compositing
-//! differs (products of the bricks' opacities against one running sum), which could move a
-//! threshold crossing or the early-termination sample by one step. Measured: every case here
-//! is bit-exact (infinite PSNR, no depth code off). A brick whose first gradient ignores the
-//! sample before it (read from the ghost layer) puts 497 of 7680 gradient depths off.
+//! the pixels (the issue's), for both casters. The samples are the same; only the float order
+//! of compositing differs (products of the bricks' opacities against one running sum), which
+//! could move a threshold crossing or the early-termination sample by one step. Measured:
+//! every case here is bit-exact for both casters (infinite PSNR, no depth code off). A brick
+//! whose first gradient ignores the sample before it (read from the ghost layer) puts 497 of
+//! 7680 gradient depths off.
 
 use render_backend::bricks::KdTree;
 use render_backend::cpu::brick::CpuBrick;

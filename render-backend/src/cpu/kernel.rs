@@ -822,17 +822,7 @@ impl Scene<'_> {
                 samples = s.add(samples, s.select(own, one, zero));
                 let lit = s.and(own, s.gt(a, zero));
                 if s.any(lit) {
-                    let (rgb, n) = self.shade(s, p, r.d, [cr, cg, cb], lit);
-                    let w = s.mul(s.sub(one, acc[3]), a);
-                    for c in 0..3 {
-                        acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
-                    }
-                    if deferred {
-                        for c in 0..3 {
-                            nacc[c] = s.select(lit, s.add(nacc[c], s.mul(w, n[c])), nacc[c]);
-                        }
-                    }
-                    acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
+                    self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, &mut acc, &mut nacc);
                 }
                 tr.push(s, own, t, a, acc[3], q.target);
                 if q.terminate {
@@ -844,6 +834,34 @@ impl Scene<'_> {
             k = s.select(empty, k_skip, s.add(k, one));
         }
         PartialLanes { rgba: acc, normal: nacc, tr, terminated, samples }
+    }
+
+    /// Sample `rgba` (straight color, step-corrected opacity) at `p`, shaded and composited
+    /// under `acc` on lanes `lit`; its normal weighted into `nacc` when `deferred`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn over<S: Simd>(
+        &self,
+        s: S,
+        p: [S::F; 3],
+        d: [S::F; 3],
+        [cr, cg, cb, a]: [S::F; 4],
+        lit: S::M,
+        deferred: bool,
+        acc: &mut [S::F; 4],
+        nacc: &mut [S::F; 3],
+    ) {
+        let (rgb, n) = self.shade(s, p, d, [cr, cg, cb], lit);
+        let w = s.mul(s.sub(s.splat(1.0), acc[3]), a);
+        for c in 0..3 {
+            acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
+        }
+        if deferred {
+            for c in 0..3 {
+                nacc[c] = s.select(lit, s.add(nacc[c], s.mul(w, n[c])), nacc[c]);
+            }
+        }
+        acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
     }
 
     /// The plain march: every sample composited on its own.
@@ -876,17 +894,7 @@ impl Scene<'_> {
                 let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
                 let lit = s.and(m, s.gt(a, zero));
                 if s.any(lit) {
-                    let (rgb, n) = self.shade(s, p, r.d, [cr, cg, cb], lit);
-                    let w = s.mul(s.sub(one, acc[3]), a);
-                    for c in 0..3 {
-                        acc[c] = s.select(lit, s.add(acc[c], s.mul(w, rgb[c])), acc[c]);
-                    }
-                    if deferred {
-                        for c in 0..3 {
-                            nacc[c] = s.select(lit, s.add(nacc[c], s.mul(w, n[c])), nacc[c]);
-                        }
-                    }
-                    acc[3] = s.select(lit, s.add(acc[3], w), acc[3]);
+                    self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, acc, nacc);
                     // Opacity changed only here, on lit lanes: the other steps need no record.
                     if recording {
                         record.steps.push([s.to_array(t), s.to_array(acc[3])]);
