@@ -48,52 +48,48 @@ pub struct Partial {
     pub samples: u32,
 }
 
-/// Composites one ray's parts. `order`: brick indices front to back; `parts[i]`: brick i's
+/// Composites one ray's parts. `order`: brick indices front to back; `part(i)`: brick i's
 /// part started from 0 (stopped at early termination only if it is the front brick);
 /// `ask(i, a, target)`: brick i's part again, started from `a`, stopping at early
-/// termination, noting where `target` is reached.
+/// termination, noting where `target` is reached. Allocates nothing: it runs per pixel.
 pub fn composite(
     order: &[usize],
-    parts: &[Partial],
+    part: impl Fn(usize) -> Partial,
     s: &RenderSettings,
     ask: impl Fn(usize, f32, Option<f32>) -> Partial,
 ) -> RayResult {
-    let hit = parts.iter().any(|p| p.hit);
+    let hit = order.iter().any(|&i| part(i).hit);
     if !hit {
         return RayResult::MISS;
     }
-    // (brick, opacity in front, its part in whole-ray terms)
-    let mut used: Vec<(usize, f32, Partial)> = Vec::with_capacity(order.len());
     let mut a = 0f32;
     let mut samples = 0;
+    let mut rgba = [0f32; 4];
+    let mut normal = [0f32; 3];
+    let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
+    // The brick early termination falls in, and its part asked again.
+    let mut stop: Option<(usize, Partial)> = None;
     for &i in order {
-        let p = parts[i];
+        let p = part(i);
         samples += p.samples;
         if p.samples == 0 {
             continue;
         }
-        if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+        let q = if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
             // A part from nothing in front that stopped is already the answer.
             let q = if a == 0.0 && p.terminated { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
-            used.push((i, a, q));
-            a = q.rgba[3];
-            break;
-        }
-        let scale = 1.0 - a;
-        let q = Partial {
-            rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
-            normal: p.normal.map(|n| n * scale),
-            entry: p.entry.map(|(t, e)| (t, a + scale * e)),
-            ..p
+            stop = Some((i, q));
+            q
+        } else {
+            let scale = 1.0 - a;
+            Partial {
+                rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
+                normal: p.normal.map(|n| n * scale),
+                entry: p.entry.map(|(t, e)| (t, a + scale * e)),
+                ..p
+            }
         };
-        used.push((i, a, q));
-        a = q.rgba[3];
-    }
-    let mut rgba = [0f32, 0.0, 0.0, a];
-    let mut normal = [0f32; 3];
-    let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
-    for (_, _, q) in &used {
         for k in 0..3 {
             rgba[k] += q.rgba[k];
             normal[k] += q.normal[k];
@@ -106,11 +102,32 @@ pub fn composite(
         if let Some(g) = q.gradient.filter(|g| gradient.is_none_or(|b| g.0 > b.0)) {
             gradient = Some(g);
         }
+        a = q.rgba[3];
+        if stop.is_some() {
+            break;
+        }
     }
-    // The brick whose part reaches `target`, asked where.
+    rgba[3] = a;
+    // The brick whose part reaches `target`, asked where: the walk above again (the same
+    // float operations give the same opacities in front).
     let cross = |target: f32| -> Option<f32> {
-        let &(i, before, _) = used.iter().find(|(_, before, q)| *before < target && q.rgba[3] >= target)?;
-        ask(i, before, Some(target)).crossed
+        let mut before = 0f32;
+        for &i in order {
+            let p = part(i);
+            if p.samples == 0 {
+                continue;
+            }
+            let last = stop.filter(|(j, _)| *j == i);
+            let after = last.map_or(before + (1.0 - before) * p.rgba[3], |(_, q)| q.rgba[3]);
+            if before < target && after >= target {
+                return ask(i, before, Some(target)).crossed;
+            }
+            if last.is_some() {
+                return None;
+            }
+            before = after;
+        }
+        None
     };
     let ray = Composited { alpha: a, entry, exit, peak_t: peak.map(|p| p.1), gradient_t: gradient.map(|g| g.1) };
     let depth_t = ray.depth_t(s, cross);
@@ -347,15 +364,19 @@ pub fn missing(order: &[usize], parts: &[Vec<Partial>], s: &RenderSettings, answ
     let new: Vec<(usize, Ask)> = (0..pixels)
         .into_par_iter()
         .flat_map_iter(|i| {
-            let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
             let new = std::cell::RefCell::new(vec![]);
-            composite(order, &ray, s, |b, a, target| {
-                let q = (i as u32, a, target.unwrap_or(f32::NAN));
-                answers.get(b, q).unwrap_or_else(|| {
-                    new.borrow_mut().push((b, q));
-                    Partial::default()
-                })
-            });
+            composite(
+                order,
+                |b| parts[b][i],
+                s,
+                |b, a, target| {
+                    let q = (i as u32, a, target.unwrap_or(f32::NAN));
+                    answers.get(b, q).unwrap_or_else(|| {
+                        new.borrow_mut().push((b, q));
+                        Partial::default()
+                    })
+                },
+            );
             new.into_inner()
         })
         .collect();
@@ -377,10 +398,12 @@ pub fn composite_frame(
 ) -> RenderOutput {
     let deferred = s.shading.filter(|_| s.deferred());
     render_pixels(geometry, camera, s.depth_precision, deferred, 1, |i, _, _| {
-        let ray: Vec<Partial> = parts.iter().map(|p| p[i]).collect();
-        composite(order, &ray, s, |b, a, target| {
-            answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default()
-        })
+        composite(
+            order,
+            |b| parts[b][i],
+            s,
+            |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
+        )
     })
 }
 
