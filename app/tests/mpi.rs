@@ -416,9 +416,10 @@ fn a_lost_rank_is_reported_to_the_client() {
 }
 
 /// `bench composite` on 2 ranks, both methods: a table on stdout, and runs with the interface's
-/// keys. Under direct send rank 1 sends its parts of every pixel (18 floats each) and its
-/// answers to asks, at most one per pixel in each of two rounds, so its bytes per frame lie
-/// between one and three times the parts.
+/// keys. Records travel sparse (a 2-bit state a pixel, then 18 floats for each part that holds
+/// something). Under direct send rank 1 sends its parts and its answers to asks, at most one per
+/// pixel in each of two rounds: between the states alone and three times the dense parts, and
+/// fewer than the dense parts, since its brick covers part of the view.
 #[test]
 fn bench_composite_reports_per_rank_figures() {
     if mpirun().is_none() {
@@ -448,14 +449,19 @@ fn bench_composite_reports_per_rank_figures() {
         assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
         assert!(run["render_ms"].as_f64().unwrap() > 0.0 && run["composite_ms"].as_f64().unwrap() > 0.0, "{run}");
         let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
-        // Binary swap over 2 ranks: each sends half its pieces (21 floats a pixel); the chain
-        // (1 float a pixel) and rank 1's finished half (10 floats) come on top.
+        // Binary swap over 2 ranks, the mean of both: each sends half its pieces (sparse, up
+        // to 21 floats a pixel) and the front one the chain (1 float a pixel); rank 1 also its
+        // finished half (10 floats a pixel, dense).
+        let states = 1.0 / 16.0;
         let (lo, hi) = match method {
-            "direct-send" => (18.0, 3.0 * 18.0),
-            _ => (21.0 / 2.0, 21.0 / 2.0 + 1.0 + 10.0 / 2.0),
+            "direct-send" => (states, states + 3.0 * 18.0),
+            _ => ((10.0 / 2.0 + states) / 2.0, 1.0 + (states + 21.0) / 2.0 + 10.0 / 2.0),
         };
         let px = (w * h * 4) as f64;
         assert!(sent >= lo * px && sent <= hi * px, "{method}: {sent} bytes against {lo}..{hi} floats a pixel: {run}");
+        if method == "direct-send" {
+            assert!(sent < 18.0 * px, "sparse parts of a brick that covers part of the view: {run}");
+        }
         let peaks = run["peak_rss_bytes_by_rank"].as_array().unwrap();
         assert_eq!(peaks.len(), 2);
         assert!(peaks.iter().all(|p| p.as_u64().unwrap() > 1 << 20), "{run}");

@@ -422,6 +422,100 @@ pub fn composite_frame(
 //    gradient the largest (the front one of equals).
 // The samples are the single node's; only the sums of color run in another order.
 
+/// A per-pixel record that travels between ranks as floats.
+pub trait WireRecord: Copy + Default + PartialEq {
+    /// Floats per record.
+    const FLOATS: usize;
+    fn encode(&self, out: &mut Vec<f32>);
+    fn decode(f: &[f32]) -> Self;
+    fn hit(&self) -> bool;
+    /// The record of a ray that met the box and nothing else here.
+    fn hit_only() -> Self;
+}
+
+impl WireRecord for Partial {
+    const FLOATS: usize = PARTIAL_FLOATS;
+    fn encode(&self, out: &mut Vec<f32>) {
+        Partial::encode(self, out)
+    }
+    fn decode(f: &[f32]) -> Self {
+        Partial::decode(f)
+    }
+    fn hit(&self) -> bool {
+        self.hit
+    }
+    fn hit_only() -> Self {
+        Partial { hit: true, ..Default::default() }
+    }
+}
+
+impl WireRecord for Piece {
+    const FLOATS: usize = PIECE_FLOATS;
+    fn encode(&self, out: &mut Vec<f32>) {
+        Piece::encode(self, out)
+    }
+    fn decode(f: &[f32]) -> Self {
+        Piece::decode(f)
+    }
+    fn hit(&self) -> bool {
+        self.hit
+    }
+    fn hit_only() -> Self {
+        Piece { hit: true, ..Default::default() }
+    }
+}
+
+/// Records as floats, sparse: a 2-bit state per pixel (0 miss, 1 hit and nothing else, 2 the
+/// record follows), 16 to a word (its bits carried in an f32), then the full records. Most of
+/// a brick's pixels hold nothing (the brick covers a part of the image), so this sends a
+/// fraction of the dense 18 or 21 floats a pixel. Lossless: a record is sent whole unless it
+/// equals one of the two empty ones exactly.
+pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
+    let words = records.len().div_ceil(16);
+    let mut out = vec![0f32; words];
+    for (w, chunk) in records.chunks(16).enumerate() {
+        let mut bits = 0u32;
+        for (k, r) in chunk.iter().enumerate() {
+            let state = if *r == T::default() {
+                0
+            } else if *r == T::hit_only() {
+                1
+            } else {
+                2
+            };
+            bits |= state << (2 * k);
+        }
+        out[w] = f32::from_bits(bits);
+    }
+    for r in records {
+        if *r != T::default() && *r != T::hit_only() {
+            r.encode(&mut out);
+        }
+    }
+    out
+}
+
+/// The `n` records [`encode_sparse`] made, or `None` when `f` is not such an encoding of `n`.
+pub fn decode_sparse<T: WireRecord>(f: &[f32], n: usize) -> Option<Vec<T>> {
+    let words = n.div_ceil(16);
+    let (states, mut rest) = (f.get(..words)?, f.get(words..)?);
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let state = (states[i / 16].to_bits() >> (2 * (i % 16))) & 3;
+        out.push(match state {
+            0 => T::default(),
+            1 => T::hit_only(),
+            2 => {
+                let (head, tail) = (rest.get(..T::FLOATS)?, rest.get(T::FLOATS..)?);
+                rest = tail;
+                T::decode(head)
+            }
+            _ => return None,
+        });
+    }
+    rest.is_empty().then_some(out)
+}
+
 /// The chain's mark for "the ray terminated in front of this brick".
 pub const DONE: f32 = -1.0;
 
@@ -850,6 +944,39 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Sparse records survive the wire, empty, hit-only and full, at lengths off the 16-pixel
+    /// words; a message of the wrong length or with a bad state is refused.
+    #[test]
+    fn sparse_records_round_trip_and_refuse_bad_messages() {
+        let full = Partial {
+            hit: true,
+            rgba: [0.1, 0.2, 0.3, 0.4],
+            samples: 9,
+            entry: Some((1.5, 0.2)),
+            ..Default::default()
+        };
+        // Equal to neither empty record: it travels whole.
+        let odd = Partial { hit: false, samples: 1, ..Default::default() };
+        for n in [0, 1, 15, 16, 17, 100] {
+            let v: Vec<Partial> = (0..n).map(|i| [Partial::default(), Partial::hit_only(), full, odd][i % 4]).collect();
+            let wire = encode_sparse(&v);
+            let fulls = v.iter().filter(|p| **p == full || **p == odd).count();
+            assert_eq!(wire.len(), n.div_ceil(16) + fulls * PARTIAL_FLOATS, "{n}");
+            assert_eq!(decode_sparse::<Partial>(&wire, n).as_deref(), Some(&v[..]), "{n}");
+            if fulls > 0 {
+                assert!(decode_sparse::<Partial>(&wire[..wire.len() - 1], n).is_none(), "{n}: short");
+            }
+            let mut long = wire.clone();
+            long.push(0.0);
+            assert!(decode_sparse::<Partial>(&long, n).is_none(), "{n}: long");
+        }
+        let bad = [f32::from_bits(3)];
+        assert!(decode_sparse::<Partial>(&bad, 1).is_none(), "state 3");
+        let p = Piece { hit: true, alpha: 0.5, samples: 3, ..Default::default() };
+        let v = vec![p, Piece::default(), Piece::hit_only()];
+        assert_eq!(decode_sparse::<Piece>(&encode_sparse(&v), 3), Some(v));
     }
 
     /// A piece survives the wire, absent values and places included.

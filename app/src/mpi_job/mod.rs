@@ -74,7 +74,7 @@ pub enum RankError {
         .waited.as_secs_f64()
     )]
     SilentCollective { waited: Duration },
-    #[error("rank {rank} sent {got} floats, not parts of this {pixels}-pixel image")]
+    #[error("rank {rank} sent {got} floats, not records of this {pixels}-pixel image")]
     Size { rank: usize, got: usize, pixels: usize },
 }
 
@@ -313,11 +313,11 @@ pub fn root_frame(
     let mut first_error = None;
     for (r, sent) in bytes.iter_mut().enumerate().skip(1) {
         match receive(world, r, wait) {
-            Ok(wire) if wire.len() == pixels * PARTIAL_FLOATS => {
+            Ok(wire) => {
                 *sent += wire.len() as u64 * 4;
-                all.push(wire.chunks_exact(PARTIAL_FLOATS).map(Partial::decode).collect());
+                let parts = sortlast::decode_sparse::<Partial>(&wire, pixels);
+                all.push(parts.ok_or(RankError::Size { rank: r, got: wire.len(), pixels })?);
             }
-            Ok(wire) => return Err(RankError::Size { rank: r, got: wire.len(), pixels }),
             Err(e @ RankError::Failed { .. }) => {
                 first_error.get_or_insert(e);
             }
@@ -366,9 +366,8 @@ pub fn worker_frame(world: &SimpleCommunicator, b: &Bricked, caster: &dyn BrickC
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
-    let mut wire = Vec::with_capacity(parts.len() * PARTIAL_FLOATS);
-    parts.iter().for_each(|p| p.encode(&mut wire));
-    root.send_with_tag(&wire[..], TAG_DATA);
+    root.send_with_tag(&sortlast::encode_sparse(&parts)[..], TAG_DATA);
+    drop(parts);
     loop {
         let (flag, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
         if flag.first().is_none_or(|f| *f > 0.5) {

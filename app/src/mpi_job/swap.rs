@@ -10,7 +10,7 @@ use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::raycast::{render_pixels, RayResult, RenderOutput};
-use render_backend::sortlast::{self, BrickCaster, Piece, Totals, PIECE_FLOATS};
+use render_backend::sortlast::{self, BrickCaster, Piece, Totals};
 use render_backend::RenderSettings;
 use reprojection::Camera;
 use std::time::{Duration, Instant};
@@ -81,16 +81,20 @@ pub fn swap_frame(
     // 3. The swap rounds.
     let (steps, held) = sortlast::swap_plan(rank, n, px);
     for st in &steps {
-        let mut wire = Vec::with_capacity(st.give.len() * PIECE_FLOATS);
-        pieces[st.give.clone()].iter().for_each(|p| p.encode(&mut wire));
         let sending = (!st.give.is_empty()).then(|| {
+            let wire = sortlast::encode_sparse(&pieces[st.give.clone()]);
             bytes_sent += floats(&wire);
             Sending::start(world, st.partner, wire)
         });
         if !st.keep.is_empty() {
-            let theirs = expect_len(receive(world, st.partner, wait)?, st.keep.len() * PIECE_FLOATS, st.partner)?;
-            for (p, q) in pieces[st.keep.clone()].iter_mut().zip(theirs.chunks_exact(PIECE_FLOATS)) {
-                *p = sortlast::fold(p, &Piece::decode(q));
+            let wire = receive(world, st.partner, wait)?;
+            let theirs = sortlast::decode_sparse::<Piece>(&wire, st.keep.len()).ok_or(RankError::Size {
+                rank: st.partner,
+                got: wire.len(),
+                pixels: st.keep.len(),
+            })?;
+            for (p, q) in pieces[st.keep.clone()].iter_mut().zip(&theirs) {
+                *p = sortlast::fold(p, q);
             }
         }
         if let Some(sending) = sending {
