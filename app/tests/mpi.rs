@@ -449,13 +449,13 @@ fn bench_composite_reports_per_rank_figures() {
         assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
         assert!(run["render_ms"].as_f64().unwrap() > 0.0 && run["composite_ms"].as_f64().unwrap() > 0.0, "{run}");
         let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
-        // Binary swap over 2 ranks, the mean of both: each sends half its pieces (sparse, up
-        // to 21 floats a pixel) and the front one the chain (1 float a pixel); rank 1 also its
-        // finished half (10 floats a pixel, dense).
+        // Binary swap over 2 ranks, the mean of both, all sparse: each sends half its pieces
+        // (up to 21 floats a pixel), the front one the chain (up to 1 float a pixel), and rank
+        // 1 its finished half (up to 10 floats a pixel).
         let states = 1.0 / 16.0;
         let (lo, hi) = match method {
             "direct-send" => (states, states + 3.0 * 18.0),
-            _ => ((10.0 / 2.0 + states) / 2.0, 1.0 + (states + 21.0) / 2.0 + 10.0 / 2.0),
+            _ => (states / 2.0, (states + 1.0) + (states + 21.0) / 2.0 + (states + 10.0) / 2.0),
         };
         let px = (w * h * 4) as f64;
         assert!(sent >= lo * px && sent <= hi * px, "{method}: {sent} bytes against {lo}..{hi} floats a pixel: {run}");

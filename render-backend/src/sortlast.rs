@@ -422,15 +422,15 @@ pub fn composite_frame(
 //    gradient the largest (the front one of equals).
 // The samples are the single node's; only the sums of color run in another order.
 
-/// A per-pixel record that travels between ranks as floats.
+/// A per-pixel record that travels between ranks as floats ([`encode_sparse`]).
 pub trait WireRecord: Copy + Default + PartialEq {
     /// Floats per record.
     const FLOATS: usize;
     fn encode(&self, out: &mut Vec<f32>);
     fn decode(f: &[f32]) -> Self;
-    fn hit(&self) -> bool;
-    /// The record of a ray that met the box and nothing else here.
-    fn hit_only() -> Self;
+    /// Besides the default, the record most pixels hold (for parts and pieces: a ray that met
+    /// the box and nothing else here), sent as its state alone.
+    fn common() -> Self;
 }
 
 impl WireRecord for Partial {
@@ -441,10 +441,7 @@ impl WireRecord for Partial {
     fn decode(f: &[f32]) -> Self {
         Partial::decode(f)
     }
-    fn hit(&self) -> bool {
-        self.hit
-    }
-    fn hit_only() -> Self {
+    fn common() -> Self {
         Partial { hit: true, ..Default::default() }
     }
 }
@@ -457,19 +454,16 @@ impl WireRecord for Piece {
     fn decode(f: &[f32]) -> Self {
         Piece::decode(f)
     }
-    fn hit(&self) -> bool {
-        self.hit
-    }
-    fn hit_only() -> Self {
+    fn common() -> Self {
         Piece { hit: true, ..Default::default() }
     }
 }
 
-/// Records as floats, sparse: a 2-bit state per pixel (0 miss, 1 hit and nothing else, 2 the
-/// record follows), 16 to a word (its bits carried in an f32), then the full records. Most of
-/// a brick's pixels hold nothing (the brick covers a part of the image), so this sends a
-/// fraction of the dense 18 or 21 floats a pixel. Lossless: a record is sent whole unless it
-/// equals one of the two empty ones exactly.
+/// Records as floats, sparse: a 2-bit state per pixel (0 the default record, 1 the common
+/// one, 2 the record follows), 16 to a word (its bits carried in an f32), then the full
+/// records. Most of a brick's pixels hold nothing (the brick covers a part of the image), so
+/// this sends a fraction of the dense 18 or 21 floats a pixel. Lossless: a record is sent
+/// whole unless it equals one of the two exactly.
 pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
     let words = records.len().div_ceil(16);
     let mut out = vec![0f32; words];
@@ -478,7 +472,7 @@ pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
         for (k, r) in chunk.iter().enumerate() {
             let state = if *r == T::default() {
                 0
-            } else if *r == T::hit_only() {
+            } else if *r == T::common() {
                 1
             } else {
                 2
@@ -488,7 +482,7 @@ pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
         out[w] = f32::from_bits(bits);
     }
     for r in records {
-        if *r != T::default() && *r != T::hit_only() {
+        if *r != T::default() && *r != T::common() {
             r.encode(&mut out);
         }
     }
@@ -504,7 +498,7 @@ pub fn decode_sparse<T: WireRecord>(f: &[f32], n: usize) -> Option<Vec<T>> {
         let state = (states[i / 16].to_bits() >> (2 * (i % 16))) & 3;
         out.push(match state {
             0 => T::default(),
-            1 => T::hit_only(),
+            1 => T::common(),
             2 => {
                 let (head, tail) = (rest.get(..T::FLOATS)?, rest.get(T::FLOATS..)?);
                 rest = tail;
@@ -960,7 +954,7 @@ mod tests {
         // Equal to neither empty record: it travels whole.
         let odd = Partial { hit: false, samples: 1, ..Default::default() };
         for n in [0, 1, 15, 16, 17, 100] {
-            let v: Vec<Partial> = (0..n).map(|i| [Partial::default(), Partial::hit_only(), full, odd][i % 4]).collect();
+            let v: Vec<Partial> = (0..n).map(|i| [Partial::default(), Partial::common(), full, odd][i % 4]).collect();
             let wire = encode_sparse(&v);
             let fulls = v.iter().filter(|p| **p == full || **p == odd).count();
             assert_eq!(wire.len(), n.div_ceil(16) + fulls * PARTIAL_FLOATS, "{n}");
@@ -975,7 +969,7 @@ mod tests {
         let bad = [f32::from_bits(3)];
         assert!(decode_sparse::<Partial>(&bad, 1).is_none(), "state 3");
         let p = Piece { hit: true, alpha: 0.5, samples: 3, ..Default::default() };
-        let v = vec![p, Piece::default(), Piece::hit_only()];
+        let v = vec![p, Piece::default(), Piece::common()];
         assert_eq!(decode_sparse::<Piece>(&encode_sparse(&v), 3), Some(v));
     }
 

@@ -1,7 +1,8 @@
 //! Binary swap over MPI (`--compositing binary-swap`): every rank composites a share of the
 //! image, where direct send has rank 0 composite all of it. The rules are
 //! `render_backend::sortlast`'s (chain, totals, crossings, fold); this file moves their
-//! buffers. Every message is immediate and polled up to `wait`: point to point, and for the
+//! buffers, sparse ([`sortlast::encode_sparse`]: chain opacities, pieces and finished rays).
+//! Every message is immediate and polled up to `wait`: point to point, and for the
 //! totals of the relative-threshold and entry/exit-mean heuristics one `MPI_Iallreduce` each
 //! (max of the opacity, min of the first entry's key).
 
@@ -10,7 +11,7 @@ use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::raycast::{render_pixels, RayResult, RenderOutput};
-use render_backend::sortlast::{self, BrickCaster, Piece, Totals};
+use render_backend::sortlast::{self, BrickCaster, Piece, Totals, WireRecord};
 use render_backend::RenderSettings;
 use reprojection::Camera;
 use std::time::{Duration, Instant};
@@ -54,12 +55,18 @@ pub fn swap_frame(
     let place = order.iter().position(|&o| o == rank).expect("every rank's brick is in the order");
     let front = match place {
         0 => vec![0f32; px],
-        _ => expect_len(receive(world, order[place - 1], wait)?, px, order[place - 1])?,
+        _ => {
+            let from = order[place - 1];
+            let wire = receive(world, from, wait)?;
+            let front = sortlast::decode_sparse::<Front>(&wire, px);
+            front.ok_or(RankError::Size { rank: from, got: wire.len(), pixels: px })?.into_iter().map(|f| f.0).collect()
+        }
     };
     if let Some(&next) = order.get(place + 1) {
-        let v = sortlast::next_front(&parts, &front, s);
-        bytes_sent += floats(&v);
-        Sending::start(world, next, v).finish(wait)?;
+        let v: Vec<Front> = sortlast::next_front(&parts, &front, s).into_iter().map(Front).collect();
+        let wire = sortlast::encode_sparse(&v);
+        bytes_sent += floats(&wire);
+        Sending::start(world, next, wire).finish(wait)?;
     }
     let mut pieces = sortlast::pieces(caster, camera, place as u32, &parts, &front, s);
     drop(parts);
@@ -106,8 +113,8 @@ pub fn swap_frame(
     let finished = |i: usize| sortlast::finish(&pieces[i], s);
     if rank != ROOT as usize {
         if !held.is_empty() {
-            let mut wire = Vec::with_capacity(held.len() * RESULT_FLOATS);
-            held.clone().for_each(|i| encode_result(&finished(i), &mut wire));
+            let share: Vec<Finished> = held.clone().map(|i| Finished::of(&finished(i))).collect();
+            let wire = sortlast::encode_sparse(&share);
             bytes_sent += floats(&wire);
             Sending::start(world, ROOT as usize, wire).finish(wait)?;
         }
@@ -116,7 +123,7 @@ pub fn swap_frame(
     // Results as their floats: a `RayResult` carries room for layers, several times the size.
     let mut results = vec![0f32; px * RESULT_FLOATS];
     let mut mine = Vec::with_capacity(held.len() * RESULT_FLOATS);
-    held.clone().for_each(|i| encode_result(&finished(i), &mut mine));
+    held.clone().for_each(|i| mine.extend_from_slice(&encode_result(&finished(i))));
     results[held.start * RESULT_FLOATS..held.end * RESULT_FLOATS].copy_from_slice(&mine);
     drop((pieces, mine));
     for r in 1..n {
@@ -124,8 +131,14 @@ pub fn swap_frame(
         if theirs.is_empty() {
             continue;
         }
-        let wire = expect_len(receive(world, r, wait)?, theirs.len() * RESULT_FLOATS, r)?;
-        results[theirs.start * RESULT_FLOATS..theirs.end * RESULT_FLOATS].copy_from_slice(&wire);
+        let wire = receive(world, r, wait)?;
+        let share = sortlast::decode_sparse::<Finished>(&wire, theirs.len()).ok_or(RankError::Size {
+            rank: r,
+            got: wire.len(),
+            pixels: theirs.len(),
+        })?;
+        let at = &mut results[theirs.start * RESULT_FLOATS..theirs.end * RESULT_FLOATS];
+        at.chunks_exact_mut(RESULT_FLOATS).zip(&share).for_each(|(at, f)| at.copy_from_slice(&f.0));
     }
     let deferred = s.shading.filter(|_| s.deferred());
     let out = render_pixels(&b.geometry, camera, s.depth_precision, deferred, 1, |i, _, _| {
@@ -134,19 +147,78 @@ pub fn swap_frame(
     Ok(Swapped { out: Some(out), render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, bytes_sent })
 }
 
-fn expect_len(v: Vec<f32>, want: usize, rank: usize) -> Result<Vec<f32>, RankError> {
-    if v.len() == want {
-        Ok(v)
-    } else {
-        Err(RankError::Size { rank, got: v.len(), pixels: want })
+/// A chain opacity on the wire: most are 0 (nothing in front) or [`sortlast::DONE`].
+#[derive(Clone, Copy, Debug)]
+struct Front(f32);
+
+impl Default for Front {
+    fn default() -> Self {
+        Front(0.0)
     }
 }
 
-fn encode_result(r: &RayResult, out: &mut Vec<f32>) {
+/// Bit for bit, so that a value travels exactly.
+impl PartialEq for Front {
+    fn eq(&self, o: &Self) -> bool {
+        self.0.to_bits() == o.0.to_bits()
+    }
+}
+
+impl WireRecord for Front {
+    const FLOATS: usize = 1;
+    fn encode(&self, out: &mut Vec<f32>) {
+        out.push(self.0)
+    }
+    fn decode(f: &[f32]) -> Self {
+        Front(f[0])
+    }
+    fn common() -> Self {
+        Front(sortlast::DONE)
+    }
+}
+
+/// A finished ray on its way to rank 0 (`encode_result`'s floats): most are misses, or hit
+/// nothing.
+#[derive(Clone, Copy, Debug)]
+struct Finished([f32; RESULT_FLOATS]);
+
+impl Finished {
+    fn of(r: &RayResult) -> Self {
+        Finished(encode_result(r))
+    }
+}
+
+impl Default for Finished {
+    fn default() -> Self {
+        Finished::of(&RayResult::MISS)
+    }
+}
+
+/// Bit for bit (an absent depth is NaN).
+impl PartialEq for Finished {
+    fn eq(&self, o: &Self) -> bool {
+        self.0.iter().zip(&o.0).all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+}
+
+impl WireRecord for Finished {
+    const FLOATS: usize = RESULT_FLOATS;
+    fn encode(&self, out: &mut Vec<f32>) {
+        out.extend_from_slice(&self.0)
+    }
+    fn decode(f: &[f32]) -> Self {
+        Finished(f.try_into().expect("decode_sparse hands FLOATS floats"))
+    }
+    fn common() -> Self {
+        Finished::of(&RayResult { hit: true, ..RayResult::MISS })
+    }
+}
+
+fn encode_result(r: &RayResult) -> [f32; RESULT_FLOATS] {
     let [c0, c1, c2, a] = r.rgba;
     let [n0, n1, n2] = r.normal;
     let d = r.depth_t.unwrap_or(f32::NAN);
-    out.extend_from_slice(&[c0, c1, c2, a, d, n0, n1, n2, r.samples as f32, r.hit as u8 as f32]);
+    [c0, c1, c2, a, d, n0, n1, n2, r.samples as f32, r.hit as u8 as f32]
 }
 
 fn decode_result(f: &[f32]) -> RayResult {
