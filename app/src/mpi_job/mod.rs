@@ -23,7 +23,6 @@ pub mod swap;
 
 use anyhow::{Context, Result};
 use mpi::datatype::PartitionMut;
-use mpi::point_to_point::MatchedReceiveVec;
 use mpi::request::StaticScope;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
@@ -496,6 +495,41 @@ pub(crate) fn all_reduce<T: mpi::datatype::Equivalence + Clone + 'static>(
     }
 }
 
+/// A probed message's data, received immediately and polled until `wait` has passed since
+/// `start`. A blocking receive never returns when the sender dies mid-transfer: Open MPI's
+/// shared-memory single copy reads the sender's memory ("Read -1, expected 12288, errno = 3"
+/// in the lost-rank test), and the receive waits on.
+fn receive_matched<T: mpi::datatype::Equivalence + Default + Clone + 'static>(
+    msg: mpi::point_to_point::Message,
+    status: &mpi::point_to_point::Status,
+    r: usize,
+    start: Instant,
+    wait: Duration,
+) -> Result<Vec<T>, RankError> {
+    let count = status.count(T::equivalent_datatype()).max(0) as usize;
+    // As in `Sending`: MPI writes the buffer until the receive completes, so it is 'static and
+    // taken back only then.
+    let ptr: *mut [T] = Box::into_raw(vec![T::default(); count].into_boxed_slice());
+    // SAFETY: `ptr` comes from `Box::into_raw` just above and is reclaimed only below, after
+    // the receive completed; until then only MPI touches it.
+    let buf: &'static mut [T] = unsafe { &mut *ptr };
+    let mut req = msg.immediate_matched_receive_into(StaticScope, buf);
+    loop {
+        match req.test() {
+            // SAFETY: the receive completed, so MPI holds no reference to the buffer.
+            Ok(_) => return Ok(unsafe { Box::from_raw(ptr) }.into_vec()),
+            Err(pending) => req = pending,
+        }
+        let waited = start.elapsed();
+        if waited > wait {
+            // Never completed: MPI may still write the buffer, so it stays allocated.
+            std::mem::forget(req);
+            return Err(RankError::Silent { rank: r, waited });
+        }
+        std::thread::sleep(poll_pause(waited));
+    }
+}
+
 /// Frames take milliseconds: a short sleep costs little latency and frees the core.
 fn poll_pause(waited: Duration) -> Duration {
     Duration::from_micros(if waited < Duration::from_millis(2) { 20 } else { 200 })
@@ -509,10 +543,10 @@ pub(crate) fn receive(world: &SimpleCommunicator, r: usize, wait: Duration) -> R
     loop {
         if let Some((msg, status)) = p.immediate_matched_probe() {
             if status.tag() == TAG_ERROR {
-                let (text, _) = (msg, status).matched_receive_vec::<u8>();
+                let text = receive_matched::<u8>(msg, &status, r, start, wait)?;
                 return Err(RankError::Failed { rank: r, reason: String::from_utf8_lossy(&text).into_owned() });
             }
-            return Ok((msg, status).matched_receive_vec::<f32>().0);
+            return receive_matched::<f32>(msg, &status, r, start, wait);
         }
         let waited = start.elapsed();
         if waited > wait {
