@@ -48,6 +48,14 @@ pub struct Partial {
     pub samples: u32,
 }
 
+impl Partial {
+    /// Whether this part, asked again from opacity `a` in front, would be itself: it started
+    /// from nothing in front (the front brick's) and stopped at early termination already.
+    pub fn stopped_from(&self, a: f32) -> bool {
+        a == 0.0 && self.terminated
+    }
+}
+
 /// Composites one ray's parts. `order`: brick indices front to back; `part(i)`: brick i's
 /// part started from 0 (stopped at early termination only if it is the front brick);
 /// `ask(i, a, target)`: brick i's part again, started from `a`, stopping at early
@@ -76,8 +84,7 @@ pub fn composite(
             continue;
         }
         let q = if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
-            // A part from nothing in front that stopped is already the answer.
-            let q = if a == 0.0 && p.terminated { Partial { samples: 0, ..p } } else { ask(i, a, None) };
+            let q = if p.stopped_from(a) { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
             stop = Some((i, q));
             q
@@ -235,7 +242,8 @@ fn order_and_parts(
 ) -> Result<(Vec<usize>, Vec<Vec<Partial>>), SortLastError> {
     check_settings(s)?;
     let order = tree.front_to_back(eye_voxel(geometry, camera));
-    Ok((order.clone(), bricks.iter().enumerate().map(|(b, c)| c.partials(camera, order[0] == b)).collect()))
+    let parts = bricks.iter().enumerate().map(|(b, c)| c.partials(camera, order[0] == b)).collect();
+    Ok((order, parts))
 }
 
 /// The eye in the volume's continuous voxel coordinates (where the k-d tree's planes are).
@@ -625,13 +633,11 @@ pub fn pieces(
     use rayon::prelude::*;
     let ends_here =
         |p: &Partial, a: f32| a != DONE && p.samples > 0 && a + (1.0 - a) * p.rgba[3] >= s.early_termination;
-    // A part from nothing in front that stopped is already the answer.
-    let stopped = |p: &Partial, a: f32| a == 0.0 && p.terminated;
     let asked: Vec<Ask> = parts
         .iter()
         .zip(front)
         .enumerate()
-        .filter(|(_, (p, &a))| ends_here(p, a) && !stopped(p, a))
+        .filter(|(_, (p, &a))| ends_here(p, a) && !p.stopped_from(a))
         .map(|(i, (_, &a))| (i as u32, a, f32::NAN))
         .collect();
     let again = caster.answer(camera, &asked);

@@ -45,9 +45,9 @@ pub struct Args {
     /// Stats JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Sort-last over MPI, under `mpirun -n N`: each rank renders one brick of a k-d tree with
-    /// the reference caster, the ranks composite (--compositing) and rank 0 writes the outputs
-    /// (a build with `--features mpi`).
+    /// Sort-last over MPI, under `mpirun -n N`: each rank renders one brick of a k-d tree
+    /// (--backend cpu or reference), the ranks composite (--compositing) and rank 0 writes the
+    /// outputs (a build with `--features mpi`).
     #[arg(long)]
     pub mpi: bool,
     /// How the ranks composite (with --mpi). Binary swap by default: it composited faster than
