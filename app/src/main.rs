@@ -45,6 +45,7 @@ enum Command {
 }
 
 fn main() {
+    keep_frame_memory();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
@@ -62,5 +63,20 @@ fn main() {
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// Frames are allocated per render and dropped once sent, tens of MB each at 1080p (a layered
+/// frame's planes: 12 MB a layer). glibc serves blocks over its adaptive mmap threshold with
+/// fresh mappings and trims freed ones from the heap top, so each such frame faulted its pages
+/// in again: 25 000 page faults a 4-layer frame, 40 % of its time (`perf stat`). Blocks up to
+/// 32 MB (glibc's largest threshold) now come from the heap and are reused; a larger block (a
+/// volume) is still mapped.
+fn keep_frame_memory() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
     }
 }

@@ -122,13 +122,18 @@ impl Renderer {
 
     fn render_raw(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
         if settings.layers.max() > 1 {
-            // Layered frames come from the scalar tracer on every backend (rows over the rayon
-            // pool): the SIMD and GPU kernels do not segment rays yet.
-            let lut = match &self.inner {
-                Inner::Reference { lut, .. } => lut,
-                _ => self.layer_lut.get_or_init(|| self.settings().lut(&self.tf)),
-            };
-            return Ok(render_layered(&self.vol, lut, settings, camera));
+            // The GPU kernel does not segment rays: its layered frames come from the scalar
+            // tracer (rows over the rayon pool).
+            return Ok(match &self.inner {
+                Inner::Cpu(c) => render_layered(&self.vol, settings, camera, LayeredCaster::Cpu(c)),
+                Inner::Reference { lut, .. } => {
+                    render_layered(&self.vol, settings, camera, LayeredCaster::Reference(lut))
+                }
+                Inner::Gpu(_) => {
+                    let lut = self.layer_lut.get_or_init(|| self.settings().lut(&self.tf));
+                    render_layered(&self.vol, settings, camera, LayeredCaster::Reference(lut))
+                }
+            });
         }
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
@@ -196,12 +201,18 @@ const PROBE_SCALE: f64 = 0.25;
 /// Bins of the probe's opacity histogram over the box's eye depths.
 const PROBE_BINS: usize = 256;
 
+/// What cuts a layered frame's rays: the SIMD packets, or the scalar tracer.
+enum LayeredCaster<'a> {
+    Cpu(&'a CpuRenderer),
+    Reference(&'a Lut),
+}
+
 /// A layered frame: a probe at a quarter of the resolution histograms where along the view axis
 /// the frame's opacity lies, [`Slabs::from_histogram`] cuts that at the same depths for every
 /// ray, and the frame is rendered with those slabs. Per-ray cuts tore where neighbouring rays
 /// cut differently (a shell starting, a chord growing past the split distance); slabs move a
 /// layer's content smoothly across the image (`raycast::layers`).
-fn render_layered(vol: &Volume, lut: &Lut, settings: &RenderSettings, camera: &Camera) -> RenderOutput {
+fn render_layered(vol: &Volume, settings: &RenderSettings, camera: &Camera, caster: LayeredCaster) -> RenderOutput {
     use crate::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
     let axis = DepthAxis::of(camera);
     let (lo, hi) = (0..8).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), i| {
@@ -214,14 +225,25 @@ fn render_layered(vol: &Volume, lut: &Lut, settings: &RenderSettings, camera: &C
         let z = axis.depth(c.map(|v| v as f32));
         (lo.min(z), hi.max(z))
     });
-    let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
+    let hi = hi.max(lo + 1e-6);
     let probe = Camera { viewport: camera.viewport.scaled(PROBE_SCALE), ..*camera };
     let quiet = RenderSettings { shading: None, ..settings.clone() };
-    Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi.max(lo + 1e-6), &hist)).render(&probe);
-    let hist = hist.into_inner().unwrap_or_else(|p| p.into_inner());
+    let hist = match caster {
+        LayeredCaster::Cpu(c) => c.probe(&probe, &quiet, axis, lo, hi, PROBE_BINS),
+        LayeredCaster::Reference(lut) => {
+            let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
+            Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&probe);
+            hist.into_inner().unwrap_or_else(|p| p.into_inner())
+        }
+    };
     let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
-    let slabs = Slabs::from_histogram(&hist, lo, hi.max(lo + 1e-6), settings.layers.max(), min_apart);
-    Reference::new(vol, lut, settings).with_cut(Cut::Slabs(axis, &slabs)).render(camera)
+    let slabs = Slabs::from_histogram(&hist, lo, hi, settings.layers.max(), min_apart);
+    match caster {
+        LayeredCaster::Cpu(c) => c.render_slabs(camera, settings, axis, &slabs),
+        LayeredCaster::Reference(lut) => {
+            Reference::new(vol, lut, settings).with_cut(Cut::Slabs(axis, &slabs)).render(camera)
+        }
+    }
 }
 
 impl FrameSource for Renderer {

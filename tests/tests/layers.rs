@@ -96,19 +96,20 @@ fn a_layered_frame_warped_to_its_own_pose_is_its_composite() {
 }
 
 /// `--layers auto` keeps one layer for an opaque iso TF and more for a translucent one, on each
-/// builtin that has both kinds of material, and says why.
+/// builtin that has both kinds of material, and says why, on the scalar tracer and on the SIMD
+/// packets.
 #[test]
 fn auto_layers_follow_the_transfer_function() {
     for spec in ["marschner-lobb", "nested-spheres", "sphere"] {
         let vol = Arc::new(builtin::from_spec(spec).unwrap());
         let cam = Camera::orbit(vol.bounding_radius(), 30.0, 15.0, 0.0, 0.8, 45.0, Viewport::new(96, 64));
         let settings = RenderSettings { layers: LayerCount::Auto, ..RenderSettings::default() };
-        for (tf, want_many) in [("iso", false), ("translucent", true)] {
+        for ((tf, want_many), backend) in [("iso", false), ("translucent", true)]
+            .into_iter()
+            .flat_map(|c| [(c, BackendKind::Reference), (c, BackendKind::Cpu(Default::default()))])
+        {
             let tf = TransferFunction::from_spec(tf).unwrap();
-            let out = Renderer::new(vol.clone(), &tf, settings.clone(), BackendKind::Reference)
-                .unwrap()
-                .render(&cam)
-                .unwrap();
+            let out = Renderer::new(vol.clone(), &tf, settings.clone(), backend).unwrap().render(&cam).unwrap();
             let c = out.layer_choice.expect("auto reports its choice");
             assert_eq!(c.layers as usize, out.frame.layers.len().max(1), "{spec} {}", tf.name);
             assert_eq!(c.layers > 1, want_many, "{spec} {}: {}", tf.name, c.why);
@@ -204,3 +205,127 @@ fn malformed_layered_frames_are_refused_with_a_reason() {
     bad.layers[1].front.set_code(i, prev_back - 1);
     assert!(matches!(bad.check_layers(), Err(LayerError::Overlap { layer: 1, .. })), "{:?}", bad.check_layers());
 }
+
+/// The SIMD packets cut layers as the scalar tracer does, on every SIMD path (one body per
+/// path, as `cpu_backend.rs` runs the one-layer frames). Both cut at the same slabs (the
+/// reference probe's), so what is compared is the cut itself. Tolerances: the one-layer
+/// frame's (`cpu_backend.rs`: PSNR ≥ 50 dB, codes within ±1 on ≥ 99.9 % of the pixels), per
+/// layer. A pixel agrees where both frames have the segment with its ends within ±1, or
+/// neither has it: a contribution whose eye depth lies within rounding of a slab bound moves
+/// to the next slab, and moves both slabs' ends.
+/// The probes' histograms agree ([`PROBE_TOLERANCE`]), and place the same slabs.
+/// The probes' cumulative histograms may differ by this share of their mass: a contribution
+/// within rounding of a bin edge lands in the next bin (measured: at most 4.5e-6 on these
+/// scenes; a probe that bins one step off moves whole bins' mass).
+const PROBE_TOLERANCE: f64 = 1e-4;
+
+fn simd_layers_match_the_reference(path: render_backend::cpu::SimdPath) {
+    use render_backend::cpu::{CpuConfig, CpuRenderer};
+    use render_backend::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
+    use render_backend::raycast::{Reference, Shading};
+    if !path.supported() {
+        println!("SKIP {}: this CPU lacks it", path.name());
+        return;
+    }
+    let scenes: Vec<(Volume, TransferFunction)> = vec![
+        (builtin::nested_spheres(48), TransferFunction::from_spec("translucent").unwrap()),
+        (builtin::from_spec("marschner-lobb:48").unwrap(), TransferFunction::from_spec("translucent").unwrap()),
+        (two_slabs(), white_tf()),
+    ];
+    let cases = [
+        ("plain", RenderSettings::default()),
+        (
+            "shaded 16-bit",
+            RenderSettings {
+                shading: Some(Shading::default()),
+                depth_precision: reprojection::DepthPrecision::Bits16,
+                ..Default::default()
+            },
+        ),
+        ("preintegrated", RenderSettings { preintegrated: true, step_voxels: 1.3, ..Default::default() }),
+    ];
+    let (mut frames, mut worst_psnr, mut worst_agree) = (0, f64::INFINITY, 1f64);
+    for (vol, tf) in &scenes {
+        let vol = Arc::new(vol.clone());
+        for (label, base) in &cases {
+            for (k, yaw, pitch) in [(4u8, 30.0, 15.0), (8, 200.0, -40.0)] {
+                let settings = RenderSettings { layers: LayerCount::Fixed(k), ..base.clone() };
+                let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, 0.8, 45.0, Viewport::new(121, 93));
+                let lut = settings.lut(tf);
+                let axis = DepthAxis::of(&cam);
+                let (lo, hi) = (0.0f32, 2.0 * vol.bounding_radius() as f32 + cam.eye_position().length() as f32);
+                let hist = std::sync::Mutex::new(vec![0f64; 256]);
+                Reference::new(&vol, &lut, &settings).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&cam);
+                let want_hist = hist.into_inner().unwrap();
+                let cpu =
+                    CpuRenderer::new(vol.clone(), tf, settings.clone(), CpuConfig { simd: path, ..Default::default() })
+                        .unwrap();
+                let got_hist = cpu.probe(&cam, &settings, axis, lo, hi, 256);
+                let what = format!("{} {} {label} {k} layers yaw {yaw}", path.name(), vol.name);
+                // Cumulative: a contribution within rounding of a bin edge moves to the next bin,
+                // which moves the cumulative sum at that edge only.
+                let mass: f64 = want_hist.iter().sum();
+                let (mut ca, mut cb, mut off) = (0f64, 0f64, 0f64);
+                for (a, b) in want_hist.iter().zip(&got_hist) {
+                    (ca, cb) = (ca + a, cb + b);
+                    off = off.max((ca - cb).abs());
+                }
+                assert!(mass > 1.0 && off <= PROBE_TOLERANCE * mass, "{what}: probe off by {off} of {mass}");
+                let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
+                let slabs = Slabs::from_histogram(&want_hist, lo, hi, k as usize, min_apart);
+                assert_eq!(slabs, Slabs::from_histogram(&got_hist, lo, hi, k as usize, min_apart), "{what}: slabs");
+                assert!(!slabs.bounds.is_empty(), "{what}: the scene has one slab only");
+                let want = Reference::new(&vol, &lut, &settings).with_cut(Cut::Slabs(axis, &slabs)).render(&cam).frame;
+                let got = cpu.render_slabs(&cam, &settings, axis, &slabs).frame;
+                assert_eq!(got.layers.len(), want.layers.len(), "{what}");
+                got.check_layers().unwrap_or_else(|e| panic!("{what}: {e}"));
+                let n = want.pixel_count();
+                let mut layered = 0;
+                for (l, (a, b)) in want.layers.iter().zip(&got.layers).enumerate() {
+                    let psnr = reprojection::metrics::psnr_masked(&a.color, &b.color, |_| true);
+                    let psnr = if psnr.is_nan() { f64::INFINITY } else { psnr };
+                    let present = |x: &reprojection::Layer, i: usize| x.front.code(i) != 0;
+                    let close = |p: &reprojection::DepthBuffer, q: &reprojection::DepthBuffer, i: usize| {
+                        p.code(i).abs_diff(q.code(i)) <= 1
+                    };
+                    // A pixel agrees where both have the segment, its ends within ±1, or neither.
+                    let agree = (0..n)
+                        .filter(|&i| match (present(a, i), present(b, i)) {
+                            (true, true) => close(&a.front, &b.front, i) && close(&a.back, &b.back, i),
+                            (p, q) => p == q,
+                        })
+                        .count() as f64
+                        / n as f64;
+                    if l > 0 {
+                        layered += (0..n).filter(|&i| present(a, i)).count();
+                    }
+                    (worst_psnr, worst_agree) = (worst_psnr.min(psnr), worst_agree.min(agree));
+                    assert!(psnr >= 50.0, "{what}: layer {l} PSNR {psnr:.1} dB");
+                    assert!(agree >= 0.999, "{what}: layer {l} agrees on {agree:.4} of the pixels");
+                }
+                assert!(layered > n / 10, "{what}: only {layered} segments behind the first in {n} pixels");
+                let main = reprojection::metrics::psnr_masked(&want.color, &got.color, |_| true);
+                assert!(main.is_nan() || main >= 50.0, "{what}: composite PSNR {main:.1} dB");
+                frames += 1;
+            }
+        }
+    }
+    println!(
+        "{}: {frames} layered frames; worst layer PSNR {worst_psnr:.1} dB, pixels agreeing {worst_agree:.5}",
+        path.name()
+    );
+}
+
+macro_rules! simd_layer_paths {
+    ($($name:ident => $path:expr),*) => {$(
+        #[test]
+        fn $name() {
+            simd_layers_match_the_reference($path);
+        }
+    )*};
+}
+
+simd_layer_paths!(avx512_layers_match_the_reference => render_backend::cpu::SimdPath::Avx512,
+                  avx2_layers_match_the_reference => render_backend::cpu::SimdPath::Avx2,
+                  sse41_layers_match_the_reference => render_backend::cpu::SimdPath::Sse41,
+                  scalar_packets_layers_match_the_reference => render_backend::cpu::SimdPath::Scalar);

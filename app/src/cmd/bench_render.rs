@@ -65,6 +65,10 @@ pub struct Args {
     /// the classify time.
     #[arg(long)]
     pub preintegrated: bool,
+    /// Multi-layer frames (see `render --layers`): 1..8 or auto; each frame's time includes the
+    /// probe that places its slabs.
+    #[arg(long, default_value = "1")]
+    pub layers: render_backend::LayerCount,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -208,6 +212,7 @@ pub fn run(a: Args) -> Result<()> {
             step_voxels: a.step as f32,
             early_termination: a.termination as f32,
             preintegrated: a.preintegrated,
+            layers: a.layers,
             ..RenderSettings::default()
         };
         let n = if matches!(kind, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames };
@@ -306,7 +311,8 @@ fn report(
             ]
         })
         .collect();
-    println!("## Render timing: {volume}, {}x{}\n", a.width, a.height);
+    let layers = if a.layers.max() > 1 { format!(", {} layers", a.layers) } else { String::new() };
+    println!("## Render timing: {volume}, {}x{}{layers}\n", a.width, a.height);
     println!(
         "{}",
         markdown_table(
@@ -349,6 +355,7 @@ fn report(
                     "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,
                     "parallel_efficiency": efficiency(r), "speedup_vs_reference": reference(r),
                     "gpu_pass_ms_median": r.gpu_median, "step": a.step, "termination": a.termination,
+                    "layers": a.layers.to_string(),
                 })
             })
             .collect();

@@ -2,6 +2,7 @@
 //! reference ray caster operation by operation — same sample grid, same lerp order, same LUT
 //! indexing, same heuristic state machine — so that the two agree to rounding.
 
+use super::cut::{LaneCut, LayerScratch, Layering};
 use super::simd::Simd;
 use crate::grid::MacroGrid;
 use crate::raycast::{Compositing, Interp, RenderSettings, HOLE_ALPHA};
@@ -124,6 +125,8 @@ pub(crate) struct Scene<'a> {
     /// sample's coordinate is the whole volume's minus this, which is exact, so bricks sample
     /// exactly where one node does and agree on which brick owns a sample.
     pub origin: Option<[f32; 3]>,
+    /// Multi-layer frames: where rays are cut (none: one layer).
+    pub cut: Option<LaneCut<'a>>,
 }
 
 impl<'a> Scene<'a> {
@@ -161,8 +164,21 @@ impl<'a> Scene<'a> {
             lo: geometry.box_min().as_vec3().to_array(),
             hi: geometry.box_max().as_vec3().to_array(),
             origin,
+            cut: None,
         }
     }
+
+    /// Cuts every ray's contributions this way (multi-layer frames and their probe).
+    pub fn with_cut(self, cut: LaneCut<'a>) -> Self {
+        Self { cut: Some(cut), ..self }
+    }
+}
+
+/// What a worker reuses from packet to packet.
+#[derive(Default)]
+pub(crate) struct Scratch {
+    pub record: OpacityRecord,
+    pub layers: LayerScratch,
 }
 
 /// A packet of rays in SoA layout: origins, directions and their box interval.
@@ -432,16 +448,18 @@ trait PieceSink<S: Simd> {
     fn skipped(&mut self, s: S, m: S::M, t: S::F);
 }
 
-/// The first pass: front-to-back compositing with the depth heuristic's state.
-struct Composite<S: Simd> {
+/// The first pass: front-to-back compositing with the depth heuristic's state, and the layer
+/// cut where the frame has layers.
+struct Composite<'x, S: Simd> {
     acc: [S::F; 4],
     nacc: [S::F; 3],
     tr: Tracker<S>,
     et: S::F,
     thr: S::F,
+    layers: Option<Layering<'x, S>>,
 }
 
-impl<S: Simd> PieceSink<S> for Composite<S> {
+impl<S: Simd> PieceSink<S> for Composite<'_, S> {
     #[inline(always)]
     fn piece(&mut self, sc: &Scene, s: S, pc: Piece<S>) -> S::M {
         let Piece { m, t, at, a, p, d } = pc;
@@ -456,6 +474,7 @@ impl<S: Simd> PieceSink<S> for Composite<S> {
                 s.mul(at.read(s, &pairs.b, lit), inv),
             ];
             let (rgb, n) = sc.shade(s, p, d, rgb, lit);
+            let before = self.acc;
             let w = s.mul(s.sub(s.splat(1.0), self.acc[3]), a);
             for c in 0..3 {
                 self.acc[c] = s.select(lit, s.add(self.acc[c], s.mul(w, rgb[c])), self.acc[c]);
@@ -466,6 +485,9 @@ impl<S: Simd> PieceSink<S> for Composite<S> {
                 }
             }
             self.acc[3] = s.select(lit, s.add(self.acc[3], w), self.acc[3]);
+            if let Some(l) = &mut self.layers {
+                l.add(s, lit, t, &before, &self.acc);
+            }
         }
         self.tr.push(s, m, t, a, self.acc[3], self.thr);
         s.and(m, s.ge(self.acc[3], self.et))
@@ -725,9 +747,9 @@ impl Scene<'_> {
     /// Front-to-back compositing with early termination and the depth heuristic. `record` is
     /// scratch for [`OpacityRecord`], reused from packet to packet.
     #[inline(always)]
-    pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>, record: &mut OpacityRecord) -> PacketResult<S> {
+    pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>, scratch: &mut Scratch) -> PacketResult<S> {
         match self.settings.compositing {
-            Compositing::FrontToBack => self.front_to_back(s, r, record),
+            Compositing::FrontToBack => self.front_to_back(s, r, scratch),
             Compositing::Mip => self.mip(s, r),
         }
     }
@@ -770,22 +792,31 @@ impl Scene<'_> {
     }
 
     #[inline(always)]
-    fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>, record: &mut OpacityRecord) -> PacketResult<S> {
+    fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>, scratch: &mut Scratch) -> PacketResult<S> {
         let st = self.settings;
         let zero = s.splat(0.0);
+        let Scratch { record, layers } = scratch;
         let mut sink = Composite {
             acc: [zero; 4],
             nacc: [zero; 3],
             tr: Tracker::new(s, st.heuristic),
             et: s.splat(st.early_termination),
             thr: s.splat(st.threshold),
+            layers: None,
         };
+        // Not `Option::map`: a closure would be compiled without the path's target features.
+        if let Some(cut) = self.cut {
+            sink.layers = Some(Layering::new(s, cut, layers, r.o, r.d));
+        }
         let mut samples = if self.lut.pairs.is_some() {
             self.pieces(s, r, r.hit, &mut sink)
         } else {
             self.samples(s, r, &mut sink, record)
         };
-        let Composite { acc, nacc, tr, .. } = sink;
+        let Composite { acc, nacc, tr, layers, .. } = sink;
+        if let Some(l) = layers {
+            l.finish(s);
+        }
         self.finish(s, r, acc, nacc, tr, &mut samples, record)
     }
 
@@ -866,11 +897,11 @@ impl Scene<'_> {
 
     /// The plain march: every sample composited on its own.
     #[inline(always)]
-    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<S>, record: &mut OpacityRecord) -> u32 {
+    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<'_, S>, record: &mut OpacityRecord) -> u32 {
         let st = self.settings;
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
         let (et, thr) = (sink.et, sink.thr);
-        let Composite { acc, nacc, tr, .. } = sink;
+        let Composite { acc, nacc, tr, layers, .. } = sink;
         let deferred = st.deferred();
         let mut recording = self.records();
         // A relative threshold's target, rel · total, is at most rel (the total is at most 1):
@@ -894,7 +925,11 @@ impl Scene<'_> {
                 let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
                 let lit = s.and(m, s.gt(a, zero));
                 if s.any(lit) {
+                    let before = *acc;
                     self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, acc, nacc);
+                    if let Some(l) = layers {
+                        l.add(s, lit, t, &before, acc);
+                    }
                     // Opacity changed only here, on lit lanes: the other steps need no record.
                     if recording {
                         record.steps.push([s.to_array(t), s.to_array(acc[3])]);

@@ -9,6 +9,7 @@
 //! and the grid (see [`CpuRenderer::resident_bytes`]).
 
 pub mod brick;
+mod cut;
 mod kernel;
 pub mod simd;
 pub mod tiles;
@@ -17,12 +18,14 @@ pub use simd::SimdPath;
 pub use tiles::{Scheduler, TileSize};
 
 use crate::grid::MacroGrid;
+use crate::raycast::layers::{DepthAxis, LayerCount, Slabs};
 use crate::raycast::{FrameSetup, RenderOutput, RenderSettings, RenderStats};
 use crate::tf::TransferFunction;
 use crate::volume::Volume;
+use cut::LaneCut;
 use glam::Vec4;
 use kernel::{LutSoa, Packet, Scene};
-use reprojection::{Camera, DepthBuffer, Frame25D};
+use reprojection::{Camera, DepthBuffer, Frame25D, Layer, MAX_LAYERS};
 use simd::{Simd, WithSimd};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -149,10 +152,53 @@ impl CpuRenderer {
     /// Renders with other settings of the same transfer function and step (e.g. another depth
     /// heuristic); `settings.lut_size` and `step_voxels` must match the ones baked in.
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> RenderOutput {
+        self.render_cut(camera, settings, None, 0).0
+    }
+
+    /// A multi-layer frame cut at `slabs` (`settings.layers.max()` layers, segment k in layer
+    /// k), as the reference cuts one with `Cut::Slabs`.
+    pub fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> RenderOutput {
+        let cut = LaneCut::Slabs { axis: axis.0, bounds: &slabs.bounds[..slabs.bounds.len().min(MAX_LAYERS - 1)] };
+        self.render_cut(camera, settings, Some(cut), 0).0
+    }
+
+    /// The probe that places a layered frame's slabs: every contribution's opacity, in `bins`
+    /// bins of eye depth over `[lo, hi)` (`raycast::layers::Segmenter::add_to`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn probe(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        lo: f32,
+        hi: f32,
+        bins: usize,
+    ) -> Vec<f64> {
+        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
+        self.render_cut(camera, &one, Some(LaneCut::Histogram { axis: axis.0, lo, hi }), bins.max(1)).1
+    }
+
+    fn render_cut(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        cut: Option<LaneCut>,
+        bins: usize,
+    ) -> (RenderOutput, Vec<f64>) {
         let vol = &*self.vol;
         let range = crate::raycast::frame_depth_range(vol, camera);
         let mut frame = Frame25D::empty(camera, settings.depth_precision, range);
         let (w, h) = (frame.width as usize, frame.height as usize);
+        let slabs = matches!(cut, Some(LaneCut::Slabs { .. }));
+        if slabs && settings.layers.max() > 1 {
+            frame.layers = (0..settings.layers.max()).map(|_| Layer::new(settings.depth_precision, w * h)).collect();
+        }
         let depth = match &mut frame.depth {
             DepthBuffer::U8(d) => DepthOut::U8(d),
             DepthBuffer::U16(d) => DepthOut::U16(d),
@@ -160,13 +206,25 @@ impl CpuRenderer {
         let deferred = settings.shading.filter(|_| settings.deferred());
         let mut oct = vec![0u32; if deferred.is_some() { w * h } else { 0 }];
         let normals = deferred.is_some().then_some(&mut oct[..]);
-        let target = TileTarget::new(&mut frame.color, depth, normals, w, h, self.cfg.tile);
-        let scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
+        let target =
+            TileTarget::new(&mut frame.color, depth, normals, w, h, self.cfg.tile).with_layers(&mut frame.layers);
+        let mut scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
+        if let Some(cut) = cut {
+            scene = scene.with_cut(cut);
+        }
+        let hist = std::sync::Mutex::new(vec![0f64; bins]);
         let setup = FrameSetup::new(camera, &range, settings.depth_precision.steps() as f32);
         let totals = [AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)];
         let threads = if self.cfg.threads == 0 { rayon::current_num_threads() } else { self.cfg.threads };
         tiles::run_workers(threads, self.cfg.scheduler, || {
-            let st = simd::dispatch(self.cfg.simd, TileJob { scene: &scene, setup: &setup, target: &target });
+            let (st, h) =
+                simd::dispatch(self.cfg.simd, TileJob { scene: &scene, setup: &setup, target: &target, bins });
+            if bins > 0 {
+                let mut all = hist.lock().unwrap_or_else(|p| p.into_inner());
+                for (a, b) in all.iter_mut().zip(h) {
+                    *a += b;
+                }
+            }
             totals[0].fetch_add(st.covered_pixels as u64, Ordering::Relaxed);
             totals[1].fetch_add(st.hole_pixels as u64, Ordering::Relaxed);
             totals[2].fetch_add(st.samples, Ordering::Relaxed);
@@ -177,7 +235,8 @@ impl CpuRenderer {
             samples: totals[2].load(Ordering::Relaxed),
         };
         frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-        RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
+        let hist = hist.into_inner().unwrap_or_else(|p| p.into_inner());
+        (RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, hist)
     }
 }
 
@@ -250,15 +309,19 @@ struct TileJob<'s, 'a> {
     scene: &'s Scene<'a>,
     setup: &'s FrameSetup,
     target: &'s TileTarget<'s>,
+    /// The probe's histogram bins (0: no probe).
+    bins: usize,
 }
 
 impl WithSimd for TileJob<'_, '_> {
-    type Output = RenderStats;
+    /// The worker's statistics and its share of the probe's histogram.
+    type Output = (RenderStats, Vec<f64>);
 
     #[inline(always)]
-    fn run<S: Simd>(self, s: S) -> RenderStats {
+    fn run<S: Simd>(self, s: S) -> (RenderStats, Vec<f64>) {
         let mut st = RenderStats::default();
-        let mut record = kernel::OpacityRecord::default();
+        let mut record = kernel::Scratch::default();
+        record.layers.hist = vec![0.0; self.bins];
         while let Some(mut tw) = self.target.next_tile() {
             // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
             // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
@@ -271,7 +334,7 @@ impl WithSimd for TileJob<'_, '_> {
                 }
             }
         }
-        st
+        (st, record.layers.hist)
     }
 }
 
@@ -288,7 +351,7 @@ impl TileJob<'_, '_> {
         pw: usize,
         tw: &mut tiles::TileWriter,
         st: &mut RenderStats,
-        record: &mut kernel::OpacityRecord,
+        record: &mut kernel::Scratch,
     ) {
         let f = self.setup;
         let sc = self.scene;
@@ -312,25 +375,13 @@ impl TileJob<'_, '_> {
         st.samples += r.samples as u64;
         st.covered_pixels += bits.count_ones() as usize;
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
-        // Depth: window z of the depth point, normalized to the depth range and quantized.
-        let mut p = o;
-        for a in 0..3 {
-            p[a] = s.add(o[a], s.mul(d[a], r.depth_t));
-        }
-        let z = s.div(clip_row(s, p, f.clip_z), clip_row(s, p, f.clip_w));
-        let zero = s.splat(0.0);
-        let span = f.range.1 - f.range.0;
-        let dn = if span > 0.0 { s.div(s.sub(z, s.splat(f.range.0)), s.splat(span)) } else { zero };
-        let dn = s.min(s.max(dn, zero), s.splat(1.0));
-        let code = s.to_i(s.floor(s.add(s.mul(dn, s.splat(f.steps)), s.splat(1.5))));
-        let code = s.select_i(r.has_depth, code, s.splat_i(0));
+        let code = depth_code(s, f, o, d, r.depth_t, r.has_depth);
         let (cr, cg, cb, ca) = (
             s.to_array_i(to_u8(s, r.rgba[0])),
             s.to_array_i(to_u8(s, r.rgba[1])),
             s.to_array_i(to_u8(s, r.rgba[2])),
             s.to_array_i(to_u8(s, r.rgba[3])),
         );
-        let code = s.to_array_i(code);
         let mut oct = [0u32; 16];
         if sc.settings.deferred() {
             let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
@@ -346,5 +397,44 @@ impl TileJob<'_, '_> {
                 tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct[k]);
             }
         }
+        let seg = &record.layers;
+        for l in 0..tw.layer_count().min(MAX_LAYERS) {
+            let has = seg.has[l] & bits;
+            if has == 0 {
+                continue;
+            }
+            let [r, g, b, a, front, back] = &seg.seg[l];
+            let m = s.from_bits(has);
+            let (front, back) = (depth_code(s, f, o, d, s.load(front), m), depth_code(s, f, o, d, s.load(back), m));
+            let (cr, cg, cb, ca) = (
+                s.to_array_i(to_u8(s, s.load(r))),
+                s.to_array_i(to_u8(s, s.load(g))),
+                s.to_array_i(to_u8(s, s.load(b))),
+                s.to_array_i(to_u8(s, s.load(a))),
+            );
+            // Unless too faint for 8 bits, as the reference writes layers.
+            for k in (0..S::LANES).filter(|&k| has & (1 << k) != 0 && ca[k] > 0) {
+                let (px, py) = lane_pixel(k);
+                let rgba = [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8];
+                tw.put_layer(px, py, l, rgba, front[k] as u16, back[k] as u16);
+            }
+        }
     }
+}
+
+/// Depth codes of the points at `t` on lanes `m` (0 elsewhere): window z, normalized to the
+/// depth range and quantized.
+#[inline(always)]
+fn depth_code<S: Simd>(s: S, f: &FrameSetup, o: [S::F; 3], d: [S::F; 3], t: S::F, m: S::M) -> [i32; 16] {
+    let mut p = o;
+    for a in 0..3 {
+        p[a] = s.add(o[a], s.mul(d[a], t));
+    }
+    let z = s.div(clip_row(s, p, f.clip_z), clip_row(s, p, f.clip_w));
+    let zero = s.splat(0.0);
+    let span = f.range.1 - f.range.0;
+    let dn = if span > 0.0 { s.div(s.sub(z, s.splat(f.range.0)), s.splat(span)) } else { zero };
+    let dn = s.min(s.max(dn, zero), s.splat(1.0));
+    let code = s.to_i(s.floor(s.add(s.mul(dn, s.splat(f.steps)), s.splat(1.5))));
+    s.to_array_i(s.select_i(m, code, s.splat_i(0)))
 }

@@ -46,13 +46,51 @@ impl Default for TileSize {
     }
 }
 
+/// A plane of depth codes, 8 or 16 bits.
+#[derive(Clone, Copy)]
+enum DepthPtr {
+    U8(*mut u8),
+    U16(*mut u16),
+}
+
+impl DepthPtr {
+    fn of(d: DepthOut<'_>, len: usize) -> Self {
+        match d {
+            DepthOut::U8(d) => {
+                assert_eq!(d.len(), len);
+                DepthPtr::U8(d.as_mut_ptr())
+            }
+            DepthOut::U16(d) => {
+                assert_eq!(d.len(), len);
+                DepthPtr::U16(d.as_mut_ptr())
+            }
+        }
+    }
+
+    /// SAFETY: `i` lies inside the plane, and no other writer owns pixel `i`.
+    #[inline]
+    unsafe fn write(self, i: usize, code: u16) {
+        match self {
+            DepthPtr::U8(p) => *p.add(i) = code as u8,
+            DepthPtr::U16(p) => *p.add(i) = code,
+        }
+    }
+}
+
+/// One layer of a multi-layer frame: its color and its segments' front and back codes.
+struct LayerPtr {
+    color: *mut u8,
+    front: DepthPtr,
+    back: DepthPtr,
+}
+
 /// Frame buffers that tiles write into concurrently.
 pub struct TileTarget<'a> {
     color: *mut u8,
-    depth8: *mut u8,
-    depth16: *mut u16,
+    depth: DepthPtr,
     /// Deferred shading's normal codes, or null.
     normals: *mut u32,
+    layers: Vec<LayerPtr>,
     width: usize,
     height: usize,
     tile: TileSize,
@@ -88,24 +126,15 @@ impl<'a> TileTarget<'a> {
             }
             None => std::ptr::null_mut(),
         };
-        let (depth8, depth16) = match depth {
-            DepthOut::U8(d) => {
-                assert_eq!(d.len(), width * height);
-                (d.as_mut_ptr(), std::ptr::null_mut())
-            }
-            DepthOut::U16(d) => {
-                assert_eq!(d.len(), width * height);
-                (std::ptr::null_mut(), d.as_mut_ptr())
-            }
-        };
+        let depth = DepthPtr::of(depth, width * height);
         let tile = TileSize { w: tile.w.max(1), h: tile.h.max(1) };
         let count = width.div_ceil(tile.w) * height.div_ceil(tile.h);
         let color = color.as_mut_ptr();
         Self {
             color,
-            depth8,
-            depth16,
+            depth,
             normals,
+            layers: Vec::new(),
             width,
             height,
             tile,
@@ -113,6 +142,28 @@ impl<'a> TileTarget<'a> {
             count,
             _borrow: Default::default(),
         }
+    }
+
+    /// Writes multi-layer frames' layers too (each of `width · height` pixels).
+    pub fn with_layers(mut self, layers: &'a mut [reprojection::Layer]) -> Self {
+        let n = self.width * self.height;
+        let plane = |d: &'a mut reprojection::DepthBuffer| match d {
+            reprojection::DepthBuffer::U8(v) => DepthPtr::of(DepthOut::U8(v), n),
+            reprojection::DepthBuffer::U16(v) => DepthPtr::of(DepthOut::U16(v), n),
+        };
+        self.layers = layers
+            .iter_mut()
+            .map(|l| {
+                assert_eq!(l.color.len(), n * 4);
+                LayerPtr { color: l.color.as_mut_ptr(), front: plane(&mut l.front), back: plane(&mut l.back) }
+            })
+            .collect();
+        self
+    }
+
+    /// The layers it writes.
+    pub fn layer_count(&self) -> usize {
+        self.layers.len()
     }
 
     /// The next unclaimed tile; every tile is returned exactly once across all threads.
@@ -151,14 +202,30 @@ impl TileWriter<'_> {
         // no other writer owns this tile's pixels.
         unsafe {
             std::ptr::copy_nonoverlapping(rgba.as_ptr(), self.target.color.add(i * 4), 4);
-            if self.target.depth8.is_null() {
-                *self.target.depth16.add(i) = depth_code;
-            } else {
-                *self.target.depth8.add(i) = depth_code as u8;
-            }
+            self.target.depth.write(i, depth_code);
             if !self.target.normals.is_null() {
                 *self.target.normals.add(i) = normal;
             }
+        }
+    }
+
+    /// The layers the frame has.
+    pub fn layer_count(&self) -> usize {
+        self.target.layers.len()
+    }
+
+    /// Writes pixel (x, y) of layer `l` (checked: in this tile, and a layer the target has).
+    #[inline]
+    pub fn put_layer(&mut self, x: usize, y: usize, l: usize, rgba: [u8; 4], front: u16, back: u16) {
+        let t = self.tile;
+        assert!(x >= t.x0 && x < t.x1 && y >= t.y0 && y < t.y1, "pixel outside its tile");
+        let layer = &self.target.layers[l];
+        let i = y * self.target.width + x;
+        // SAFETY: as in `put`; every layer plane has width·height pixels (`with_layers`).
+        unsafe {
+            std::ptr::copy_nonoverlapping(rgba.as_ptr(), layer.color.add(i * 4), 4);
+            layer.front.write(i, front);
+            layer.back.write(i, back);
         }
     }
 }
