@@ -744,8 +744,8 @@ impl Scene<'_> {
         (empty, next, t_exit)
     }
 
-    /// Front-to-back compositing with early termination and the depth heuristic. `record` is
-    /// scratch for [`OpacityRecord`], reused from packet to packet.
+    /// Front-to-back compositing with early termination and the depth heuristic, and the layer
+    /// cut where the scene has one. `scratch` is reused from packet to packet.
     #[inline(always)]
     pub fn trace<S: Simd>(&self, s: S, r: &Packet<S>, scratch: &mut Scratch) -> PacketResult<S> {
         match self.settings.compositing {
