@@ -45,12 +45,23 @@ enum Command {
 }
 
 fn main() {
-    keep_frame_memory();
+    let cli = Cli::parse();
+    // A sort-last rank's memory is bounded by the bricks it holds (issue 16), and heap kept
+    // for reuse counts against it: MPI jobs keep glibc's defaults.
+    let mpi_job = match &cli.command {
+        Command::Render(a) => a.mpi,
+        Command::Serve(a) => a.mpi,
+        Command::Bench(b) => matches!(b, cmd::bench::Bench::Composite(_)),
+        _ => false,
+    };
+    if !mpi_job {
+        keep_frame_memory();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    let result = match Cli::parse().command {
+    let result = match cli.command {
         Command::Demo(a) => cmd::demo::demo(a),
         Command::View(a) => cmd::demo::view(a),
         Command::Render(a) => cmd::render::run(a),
@@ -74,7 +85,7 @@ fn main() {
 /// volume) is still mapped.
 fn keep_frame_memory() {
     #[cfg(target_env = "gnu")]
-    // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
+    // SAFETY: mallopt only sets allocator parameters; called before any thread is started.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
