@@ -320,8 +320,8 @@ impl WithSimd for TileJob<'_, '_> {
     #[inline(always)]
     fn run<S: Simd>(self, s: S) -> (RenderStats, Vec<f64>) {
         let mut st = RenderStats::default();
-        let mut record = kernel::Scratch::default();
-        record.layers.hist = vec![0.0; self.bins];
+        let mut scratch = kernel::Scratch::default();
+        scratch.layers.hist = vec![0.0; self.bins];
         while let Some(mut tw) = self.target.next_tile() {
             // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
             // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
@@ -330,11 +330,11 @@ impl WithSimd for TileJob<'_, '_> {
             let t = tw.tile;
             for y in (t.y0..t.y1).step_by(ph) {
                 for x in (t.x0..t.x1).step_by(pw) {
-                    self.packet(s, x, y, pw, &mut tw, &mut st, &mut record);
+                    self.packet(s, x, y, pw, &mut tw, &mut st, &mut scratch);
                 }
             }
         }
-        (st, record.layers.hist)
+        (st, scratch.layers.hist)
     }
 }
 
@@ -351,7 +351,7 @@ impl TileJob<'_, '_> {
         pw: usize,
         tw: &mut tiles::TileWriter,
         st: &mut RenderStats,
-        record: &mut kernel::Scratch,
+        scratch: &mut kernel::Scratch,
     ) {
         let f = self.setup;
         let sc = self.scene;
@@ -371,17 +371,12 @@ impl TileJob<'_, '_> {
         if bits == 0 {
             return;
         }
-        let r = sc.trace(s, &rays, record);
+        let r = sc.trace(s, &rays, scratch);
         st.samples += r.samples as u64;
         st.covered_pixels += bits.count_ones() as usize;
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
         let code = depth_code(s, f, o, d, r.depth_t, r.has_depth);
-        let (cr, cg, cb, ca) = (
-            s.to_array_i(to_u8(s, r.rgba[0])),
-            s.to_array_i(to_u8(s, r.rgba[1])),
-            s.to_array_i(to_u8(s, r.rgba[2])),
-            s.to_array_i(to_u8(s, r.rgba[3])),
-        );
+        let [cr, cg, cb, ca] = rgba_u8(s, r.rgba);
         let mut oct = [0u32; 16];
         if sc.settings.deferred() {
             let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
@@ -397,7 +392,7 @@ impl TileJob<'_, '_> {
                 tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct[k]);
             }
         }
-        let seg = &record.layers;
+        let seg = &scratch.layers;
         for l in 0..tw.layer_count().min(MAX_LAYERS) {
             let has = seg.has[l] & bits;
             if has == 0 {
@@ -406,12 +401,7 @@ impl TileJob<'_, '_> {
             let [r, g, b, a, front, back] = &seg.seg[l];
             let m = s.from_bits(has);
             let (front, back) = (depth_code(s, f, o, d, s.load(front), m), depth_code(s, f, o, d, s.load(back), m));
-            let (cr, cg, cb, ca) = (
-                s.to_array_i(to_u8(s, s.load(r))),
-                s.to_array_i(to_u8(s, s.load(g))),
-                s.to_array_i(to_u8(s, s.load(b))),
-                s.to_array_i(to_u8(s, s.load(a))),
-            );
+            let [cr, cg, cb, ca] = rgba_u8(s, [s.load(r), s.load(g), s.load(b), s.load(a)]);
             // Unless too faint for 8 bits, as the reference writes layers.
             for k in (0..S::LANES).filter(|&k| has & (1 << k) != 0 && ca[k] > 0) {
                 let (px, py) = lane_pixel(k);
@@ -420,6 +410,17 @@ impl TileJob<'_, '_> {
             }
         }
     }
+}
+
+/// Each channel's lanes as the reference writes color ([`to_u8`]).
+#[inline(always)]
+fn rgba_u8<S: Simd>(s: S, c: [S::F; 4]) -> [[i32; 16]; 4] {
+    [
+        s.to_array_i(to_u8(s, c[0])),
+        s.to_array_i(to_u8(s, c[1])),
+        s.to_array_i(to_u8(s, c[2])),
+        s.to_array_i(to_u8(s, c[3])),
+    ]
 }
 
 /// Depth codes of the points at `t` on lanes `m` (0 elsewhere): window z, normalized to the
