@@ -279,6 +279,37 @@ impl Drop for Job {
     }
 }
 
+/// CPU time (user + system) a process has used, in seconds.
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the command's closing parenthesis: state is field 3, utime 14, stime 15.
+    let f: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+    let out = Command::new("getconf").arg("CLK_TCK").output().unwrap();
+    ticks / String::from_utf8_lossy(&out.stdout).trim().parse::<f64>().unwrap()
+}
+
+/// The ranks of an idle `serve --mpi` wait for rank 0 without spinning: Open MPI's blocking
+/// receive polls on its core (it only yields when oversubscribed), which took the cores of a
+/// display on the same machine. Polled with sleeps, an idle worker used 1.6 % of a core here;
+/// a spinning one, alone on a core, would use close to 100 %, and with every core shared by
+/// the test's other jobs still well over the bound of 25 %.
+#[test]
+fn idle_ranks_do_not_spin() {
+    if mpirun().is_none() {
+        return;
+    }
+    let job = Job::start(3, &[], &["--volume", "builtin:sphere:32"]);
+    let before: Vec<f64> = job.pids[1..].iter().map(|&p| cpu_seconds(p)).collect();
+    let t = std::time::Instant::now();
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let secs = t.elapsed().as_secs_f64();
+    for (&pid, before) in job.pids[1..].iter().zip(before) {
+        let used = (cpu_seconds(pid) - before) / secs;
+        assert!(used < 0.25, "an idle rank (pid {pid}) used {:.0} % of a core", used * 100.0);
+    }
+}
+
 fn request(ts: u64, camera: &reprojection::Camera) -> net::wire::RenderRequest {
     let eye = |eye| net::wire::EyeView { eye, view: camera.view, proj: camera.proj, viewport: camera.viewport };
     net::wire::RenderRequest {
@@ -435,7 +466,7 @@ fn bench_composite_reports_per_rank_figures() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
-        table.contains("| ranks | method | size | render ms | composite ms |")
+        table.contains("| ranks | method | size | render ms | composite ms | frame ms |")
             && table.contains("| 2 | direct-send | 96x80 |")
             && table.contains("| 2 | binary-swap | 96x80 |"),
         "{table}"
@@ -447,7 +478,11 @@ fn bench_composite_reports_per_rank_figures() {
     for (run, (w, h, method)) in runs.iter().zip(cases) {
         assert_eq!((run["ranks"].as_u64(), run["method"].as_str()), (Some(2), Some(method)), "{run}");
         assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
-        assert!(run["render_ms"].as_f64().unwrap() > 0.0 && run["composite_ms"].as_f64().unwrap() > 0.0, "{run}");
+        let ms = |k: &str| run[k].as_f64().unwrap();
+        assert!(ms("render_ms") > 0.0 && ms("composite_ms") > 0.0, "{run}");
+        // Rank 0's frame holds its composite, and the barrier after the slowest parts (up to
+        // the ranks' skew leaving the barrier before the frame, well under a millisecond).
+        assert!(ms("frame_ms") >= ms("composite_ms") && ms("frame_ms") + 1.0 >= ms("render_ms"), "{run}");
         let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
         // Binary swap over 2 ranks, the mean of both, all sparse: each sends half its pieces
         // (up to 21 floats a pixel), the front one the chain (up to 1 float a pixel), and rank

@@ -21,7 +21,7 @@
 //! operations differs (products of brick opacities against one running sum).
 
 use crate::bricks::KdTree;
-use crate::raycast::{render_pixels, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
+use crate::raycast::{render_results, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
 use glam::DVec3;
 use reprojection::{Camera, DepthHeuristic};
 
@@ -219,17 +219,18 @@ pub fn render(
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {
     let (order, parts) = order_and_parts(geometry, tree, bricks, s, camera)?;
-    let mut answers = Answers::default();
+    let parts: Vec<Parts> = parts.into_iter().map(Parts::dense).collect();
+    let mut asks = Asks::default();
     loop {
-        let asked = missing(&order, &parts, s, &answers);
+        let asked = asks.next(&order, &parts, s);
         if asked.iter().all(|q| q.is_empty()) {
             break;
         }
         for (b, q) in asked.iter().enumerate() {
-            answers.insert(b, q, &bricks[b].answer(camera, q));
+            asks.insert(b, q, &bricks[b].answer(camera, q));
         }
     }
-    Ok(composite_frame(geometry, camera, s, &order, &parts, &answers))
+    Ok(composite_frame(geometry, camera, s, &order, &parts, &asks.answers))
 }
 
 /// What both in-process renderers start from: the visibility order and every brick's parts.
@@ -363,56 +364,101 @@ impl Answers {
     }
 }
 
-/// The asks each brick must still answer before the frame whose parts are
-/// `parts[brick][pixel]` can be composited: empty when none. The asks for a threshold come
-/// once early termination's are answered, so a frame takes at most two rounds.
-pub fn missing(order: &[usize], parts: &[Vec<Partial>], s: &RenderSettings, answers: &Answers) -> Vec<Vec<Ask>> {
-    use rayon::prelude::*;
-    let pixels = parts.first().map_or(0, |p| p.len());
-    let new: Vec<(usize, Ask)> = (0..pixels)
-        .into_par_iter()
-        .flat_map_iter(|i| {
-            let new = std::cell::RefCell::new(vec![]);
-            composite(
-                order,
-                |b| parts[b][i],
-                s,
-                |b, a, target| {
-                    let q = (i as u32, a, target.unwrap_or(f32::NAN));
-                    answers.get(b, q).unwrap_or_else(|| {
-                        new.borrow_mut().push((b, q));
-                        Partial::default()
-                    })
-                },
-            );
-            new.into_inner()
-        })
-        .collect();
-    let mut asked = vec![Vec::new(); parts.len()];
-    for (b, q) in new {
-        asked[b].push(q);
-    }
-    asked
+/// The rounds of asks that finish a frame ([`Asks::next`] until it asks nothing). A pixel
+/// that asked nothing in a round is final, since answers only grow, so each round after the
+/// first walks only the pixels that asked in the round before.
+#[derive(Default)]
+pub struct Asks {
+    pub answers: Answers,
+    /// The pixels that asked last round; `None` before the first.
+    among: Option<Vec<u32>>,
 }
 
-/// The frame from every brick's parts, once [`missing`] asks nothing more of `answers`.
+impl Asks {
+    /// What each brick must still answer before the frame whose parts are `parts[brick]` can
+    /// be composited: empty when nothing. The asks for a threshold come once early
+    /// termination's are answered, so a frame takes at most two rounds.
+    pub fn next(&mut self, order: &[usize], parts: &[Parts], s: &RenderSettings) -> Vec<Vec<Ask>> {
+        use rayon::prelude::*;
+        let pixels = parts.first().map_or(0, |p| p.len());
+        let asks_of = |i: usize| {
+            let new = std::cell::RefCell::new(vec![]);
+            if plain(order, parts, i) {
+                return vec![];
+            }
+            composite_pixel(order, parts, i, s, |b, a, target| {
+                let q = (i as u32, a, target.unwrap_or(f32::NAN));
+                self.answers.get(b, q).unwrap_or_else(|| {
+                    new.borrow_mut().push((b, q));
+                    Partial::default()
+                })
+            });
+            new.into_inner()
+        };
+        let new: Vec<(usize, Ask)> = match &self.among {
+            None => (0..pixels).into_par_iter().flat_map_iter(asks_of).collect(),
+            Some(among) => among.par_iter().flat_map_iter(|&i| asks_of(i as usize)).collect(),
+        };
+        // In pixel order, as the walk went: each pixel's asks are together.
+        let mut among: Vec<u32> = new.iter().map(|(_, q)| q.0).collect();
+        among.dedup();
+        self.among = Some(among);
+        let mut asked = vec![Vec::new(); parts.len()];
+        for (b, q) in new {
+            asked[b].push(q);
+        }
+        asked
+    }
+
+    /// Takes brick `b`'s answers to `asked`, in order.
+    pub fn insert(&mut self, b: usize, asked: &[Ask], answers: &[Partial]) {
+        self.answers.insert(b, asked, answers)
+    }
+}
+
+/// The frame from every brick's parts, once [`Asks::next`] asks nothing more of `answers`.
 pub fn composite_frame(
     geometry: &crate::volume::Volume,
     camera: &Camera,
     s: &RenderSettings,
     order: &[usize],
-    parts: &[Vec<Partial>],
+    parts: &[Parts],
     answers: &Answers,
 ) -> RenderOutput {
     let deferred = s.shading.filter(|_| s.deferred());
-    render_pixels(geometry, camera, s.depth_precision, deferred, 1, |i, _, _| {
-        composite(
-            order,
-            |b| parts[b][i],
-            s,
-            |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
-        )
+    // What a plain pixel that meets the box composites to (a miss is `RayResult::MISS`).
+    let met_nothing = composite(order, |_| Partial::common(), s, |_, _, _| Partial::default());
+    render_results(geometry, camera, s.depth_precision, deferred, |i| {
+        if plain(order, parts, i) {
+            return match order.iter().any(|&b| parts[b].get(i).hit) {
+                true => met_nothing,
+                false => RayResult::MISS,
+            };
+        }
+        composite_pixel(order, parts, i, s, |b, a, target| {
+            answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default()
+        })
     })
+}
+
+/// [`composite`] of pixel `i`, its parts read where they lie: a part is read up to three
+/// times (its hit, its sums, the crossing's walk), but inlined, each read decodes only the
+/// fields it uses, and reading every part once onto the stack instead was 2.7× slower.
+fn composite_pixel(
+    order: &[usize],
+    parts: &[Parts],
+    i: usize,
+    s: &RenderSettings,
+    ask: impl Fn(usize, f32, Option<f32>) -> Partial,
+) -> RayResult {
+    composite(order, |b| parts[b].get(i), s, ask)
+}
+
+/// Whether every part of pixel `i` is the default or the common one. Such a pixel asks
+/// nothing, and composites to a miss or, where a part meets the box, to the all-common
+/// pixel's result: [`composite`] skips every part without samples, so only `hit` is read.
+fn plain(order: &[usize], parts: &[Parts], i: usize) -> bool {
+    order.iter().all(|&b| parts[b].is_plain(i))
 }
 
 // Binary swap (Ma et al. 1994; IceT's default). The image is split among the ranks, not
@@ -499,23 +545,105 @@ pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
 
 /// The `n` records [`encode_sparse`] made, or `None` when `f` is not such an encoding of `n`.
 pub fn decode_sparse<T: WireRecord>(f: &[f32], n: usize) -> Option<Vec<T>> {
-    let words = n.div_ceil(16);
-    let (states, mut rest) = (f.get(..words)?, f.get(words..)?);
-    let mut out = Vec::with_capacity(n);
-    for i in 0..n {
-        let state = (states[i / 16].to_bits() >> (2 * (i % 16))) & 3;
-        out.push(match state {
+    Sparse::from_wire(f.to_vec(), n).map(|v| v.iter().collect())
+}
+
+/// Records as [`encode_sparse`] sends them, read in place: a 2-bit state per pixel, and only
+/// the records that are neither the default nor the common one, decoded when read. At 1080p a
+/// brick's dense parts are 180 MB: decoding three of them into fresh memory (page faults,
+/// mostly) was most of rank 0's direct-send composite.
+pub struct Sparse<T> {
+    /// 16 states to a word; a state's high bit is set when its record follows.
+    states: Vec<u32>,
+    /// Per word, the index of its first record that follows.
+    starts: Vec<u32>,
+    records: Records<T>,
+    len: usize,
+}
+
+enum Records<T> {
+    Decoded(Vec<T>),
+    /// The message itself, its records from `at` on.
+    Wire {
+        floats: Vec<f32>,
+        at: usize,
+    },
+}
+
+/// One brick's parts of every pixel.
+pub type Parts = Sparse<Partial>;
+
+/// Of each 2-bit state, the high bit: set for state 2 (the record follows).
+const FOLLOWS: u32 = 0xAAAA_AAAA;
+
+impl<T: WireRecord> Sparse<T> {
+    /// Records kept as they are, every one "follows".
+    pub fn dense(records: Vec<T>) -> Self {
+        let words = records.len().div_ceil(16);
+        let starts = (0..words).map(|w| (16 * w) as u32).collect();
+        Self { states: vec![FOLLOWS; words], starts, len: records.len(), records: Records::Decoded(records) }
+    }
+
+    /// The `n` records of [`encode_sparse`]'s `f`, or `None` when `f` is not such an encoding.
+    pub fn from_wire(f: Vec<f32>, n: usize) -> Option<Self> {
+        let words = n.div_ceil(16);
+        let states: Vec<u32> = f.get(..words)?.iter().map(|w| w.to_bits()).collect();
+        let mut starts = Vec::with_capacity(words);
+        let mut follow = 0usize;
+        for (w, &bits) in states.iter().enumerate() {
+            // States past the n-th pixel are not read: the last word keeps only its own.
+            let used = n - 16 * w;
+            let mask = if used >= 16 { u32::MAX } else { (1u32 << (2 * used)) - 1 };
+            let bits = bits & mask;
+            // State 3: both bits of a pair set.
+            if bits & (bits >> 1) & (FOLLOWS >> 1) != 0 {
+                return None;
+            }
+            starts.push(follow as u32);
+            follow += (bits & FOLLOWS).count_ones() as usize;
+        }
+        if f.len() - words != follow * T::FLOATS {
+            return None;
+        }
+        Some(Self { states, starts, records: Records::Wire { floats: f, at: words }, len: n })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Whether pixel `i`'s record is the default or the common one.
+    #[inline]
+    pub fn is_plain(&self, i: usize) -> bool {
+        (self.states[i / 16] >> (2 * (i % 16))) & 2 == 0
+    }
+
+    /// Pixel `i`'s record.
+    #[inline]
+    pub fn get(&self, i: usize) -> T {
+        let (w, k) = (i / 16, i % 16);
+        let bits = self.states[w];
+        match (bits >> (2 * k)) & 3 {
             0 => T::default(),
             1 => T::common(),
-            2 => {
-                let (head, tail) = (rest.get(..T::FLOATS)?, rest.get(T::FLOATS..)?);
-                rest = tail;
-                T::decode(head)
+            _ => {
+                let before = bits & FOLLOWS & ((1u32 << (2 * k)) - 1);
+                let r = self.starts[w] as usize + before.count_ones() as usize;
+                match &self.records {
+                    Records::Decoded(v) => v[r],
+                    Records::Wire { floats, at } => T::decode(&floats[at + r * T::FLOATS..][..T::FLOATS]),
+                }
             }
-            _ => return None,
-        });
+        }
     }
-    rest.is_empty().then_some(out)
+
+    pub fn iter(&self) -> impl Iterator<Item = T> + '_ {
+        (0..self.len).map(|i| self.get(i))
+    }
 }
 
 /// The chain's mark for "the ray terminated in front of this brick".
@@ -904,7 +1032,7 @@ pub fn render_binary_swap(
         }
     }
     let deferred = s.shading.filter(|_| s.deferred());
-    Ok(render_pixels(geometry, camera, s.depth_precision, deferred, 1, |i, _, _| result[i]))
+    Ok(render_results(geometry, camera, s.depth_precision, deferred, |i| result[i]))
 }
 
 #[cfg(test)]
@@ -974,6 +1102,19 @@ mod tests {
         }
         let bad = [f32::from_bits(3)];
         assert!(decode_sparse::<Partial>(&bad, 1).is_none(), "state 3");
+        // A state past the last pixel is not read, as decoding never reads it.
+        assert_eq!(decode_sparse::<Partial>(&[f32::from_bits(3 << 2)], 1), Some(vec![Partial::default()]));
+        // Read in place, and kept dense: the records and which are plain.
+        let v: Vec<Partial> =
+            (0..37).map(|i| [full, Partial::default(), odd, Partial::common(), full][i % 5]).collect();
+        let sparse = Sparse::from_wire(encode_sparse(&v), v.len()).unwrap();
+        let dense = Sparse::dense(v.clone());
+        for (i, p) in v.iter().enumerate() {
+            assert_eq!((sparse.get(i), dense.get(i)), (*p, *p), "{i}");
+            let plain = *p == Partial::default() || *p == Partial::common();
+            assert_eq!((sparse.is_plain(i), dense.is_plain(i)), (plain, false), "{i}");
+        }
+        assert_eq!(sparse.len(), 37);
         let p = Piece { hit: true, alpha: 0.5, samples: 3, ..Default::default() };
         let v = vec![p, Piece::default(), Piece::common()];
         assert_eq!(decode_sparse::<Piece>(&encode_sparse(&v), 3), Some(v));

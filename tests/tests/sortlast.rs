@@ -231,10 +231,11 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
                 wire.chunks_exact(sortlast::PARTIAL_FLOATS).map(sortlast::Partial::decode).collect()
             })
             .collect();
-        let mut answers = sortlast::Answers::default();
+        let parts: Vec<sortlast::Parts> = parts.into_iter().map(sortlast::Parts::dense).collect();
+        let mut asks = sortlast::Asks::default();
         let mut rounds = 0;
         loop {
-            let asked = sortlast::missing(&order, &parts, &s, &answers);
+            let asked = asks.next(&order, &parts, &s);
             if asked.iter().all(|q| q.is_empty()) {
                 break;
             }
@@ -243,13 +244,13 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             let front_stops = asked[order[0]].iter().filter(|q| q.2.is_nan()).count();
             assert_eq!(front_stops, 0, "{h:?}: the front brick's parts stopped already, yet it was asked to stop");
             for (b, q) in asked.iter().enumerate() {
-                answers.insert(b, q, &casters[b].answer(&cam, q));
+                asks.insert(b, q, &casters[b].answer(&cam, q));
             }
         }
         assert!(rounds >= 1, "{h:?}: an opaque TF terminates rays early, so something is asked");
         let stopped = parts[order[0]].iter().filter(|p| p.terminated).count();
         assert!(stopped > 0, "{h:?}: no ray ended in the front brick, so its own stop went untested");
-        let got = sortlast::composite_frame(&geometry, &cam, &s, &order, &parts, &answers).frame;
+        let got = sortlast::composite_frame(&geometry, &cam, &s, &order, &parts, &asks.answers).frame;
         let want = Reference::new(&vol, &lut, &s).render(&cam).frame;
         assert!(got.color == want.color, "{h:?}: color");
         let px = want.color.len() / 4;

@@ -1,11 +1,13 @@
 //! `voxwarp bench composite` under `mpirun -n N`: each size renders one untimed frame, then
 //! `--frames` timed ones, by each `--compositing` method `render --mpi` and `serve --mpi` use.
-//! Render time is the slowest rank's (the composite waits for it); composite time is rank 0's,
-//! from its own parts done to the frame composited (direct send: receiving, asks, compositing;
-//! binary swap: the chain, the rounds and gathering the shares).
+//! The ranks meet at a barrier between their parts and the compositing ([`Phases::Separate`]),
+//! so the two are timed apart: render time is the slowest rank's parts; composite time is
+//! rank 0's from the barrier to the frame composited (direct send: receiving, asks,
+//! compositing; binary swap: the chain, the rounds and gathering the shares); frame time is
+//! rank 0's whole frame, both and the barrier.
 
 use super::swap::swap_frame;
-use super::{root_frame, worker_frame, Bricked, ROOT};
+use super::{root_frame, worker_frame, Bricked, Phases, ROOT};
 use crate::cmd::bench_composite::Args;
 use crate::cmd::common::parse_size;
 use crate::cmd::common::Compositing;
@@ -29,6 +31,8 @@ struct Run {
     /// Median over the timed frames.
     render_ms: f64,
     composite_ms: f64,
+    /// Rank 0's whole frame: the slowest parts, the barrier and the composite.
+    frame_ms: f64,
     /// Mean over the ranks that send (0 with one rank), per frame.
     bytes_sent_per_rank: f64,
     /// The largest peak resident set (VmHWM) of any rank, at the end of the size.
@@ -65,23 +69,25 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     let mut runs = vec![];
     for ((w, h), &method) in sizes.iter().flat_map(|s| a.compositing.iter().map(move |m| (*s, m))) {
         let camera = Camera::orbit(b.geometry.bounding_radius(), 30.0, 20.0, 0.0, 1.0, 45.0, Viewport::new(w, h));
-        let (mut render, mut composite, mut bytes, mut rounds) = (vec![], vec![], 0u64, 0);
+        let (mut render, mut composite, mut frame, mut bytes, mut rounds) = (vec![], vec![], vec![], 0u64, 0);
         for i in 0..=a.frames {
             world.barrier();
+            let start = std::time::Instant::now();
             // (this rank's parts ms, bytes it sent (direct send: rank 0's received), rank 0's
             // composite ms and ask rounds)
             let (mine, sent, root) = match method {
                 Compositing::DirectSend if rank == ROOT as usize => {
-                    let c = root_frame(world, &b, &*caster, &camera, &settings, Duration::MAX)?;
+                    let c = root_frame(world, &b, &*caster, &camera, &settings, Duration::MAX, Phases::Separate)?;
                     // What rank 0 received is what the others sent (parts and answers).
                     (c.render_ms, c.bytes_received.iter().sum(), Some((c.composite_ms, c.rounds)))
                 }
-                Compositing::DirectSend => (worker_frame(world, &b, &*caster, &camera), 0, None),
+                Compositing::DirectSend => (worker_frame(world, &b, &*caster, &camera, Phases::Separate)?, 0, None),
                 Compositing::BinarySwap => {
-                    let sw = swap_frame(world, &b, &*caster, &camera, &settings, Duration::MAX)?;
+                    let sw = swap_frame(world, &b, &*caster, &camera, &settings, Duration::MAX, Phases::Separate)?;
                     (sw.render_ms, sw.bytes_sent, sw.out.map(|_| (sw.composite_ms, 0)))
                 }
             };
+            let whole = start.elapsed().as_secs_f64() * 1e3;
             // A rank's render time is its parts, without the asks it answered later; the
             // slowest rank sets the pace.
             let (mut slowest, mut all_sent) = (0f64, 0u64);
@@ -90,6 +96,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
             if let (Some((ms, r)), true) = (root, i > 0) {
                 render.push(slowest);
                 composite.push(ms);
+                frame.push(whole);
                 bytes += all_sent;
                 rounds = rounds.max(r);
             }
@@ -108,6 +115,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
                 height: h,
                 render_ms: median(&mut render),
                 composite_ms: median(&mut composite),
+                frame_ms: median(&mut frame),
                 bytes_sent_per_rank: bytes as f64 / a.frames as f64 / senders,
                 peak_rss_bytes_per_rank: peaks.iter().copied().max().unwrap_or(0),
                 peak_rss_bytes_by_rank: peaks,
@@ -129,12 +137,14 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
                 format!("{}x{}", r.width, r.height),
                 format!("{:.1}", r.render_ms),
                 format!("{:.1}", r.composite_ms),
+                format!("{:.1}", r.frame_ms),
                 format!("{:.2}", r.bytes_sent_per_rank / 1e6),
                 format!("{:.0}", r.peak_rss_bytes_per_rank as f64 / (1 << 20) as f64),
             ]
         })
         .collect();
-    let header = ["ranks", "method", "size", "render ms", "composite ms", "MB sent/rank", "peak RSS MiB/rank"];
+    let header =
+        ["ranks", "method", "size", "render ms", "composite ms", "frame ms", "MB sent/rank", "peak RSS MiB/rank"];
     print!("{}", markdown_table(&header, &rows));
     let report = Report {
         volume: a.scene.volume.clone(),

@@ -32,7 +32,7 @@ use render_backend::cpu::SimdPath;
 use render_backend::grid::{self, MacroGrid};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::{Reference, RenderOutput};
-use render_backend::sortlast::{self, Answers, Ask, BrickCaster, Partial, PARTIAL_FLOATS};
+use render_backend::sortlast::{self, Ask, Asks, BrickCaster, Partial, Parts, PARTIAL_FLOATS};
 use render_backend::{builtin, RenderSettings, TransferFunction, Volume};
 use reprojection::Camera;
 use std::path::Path;
@@ -299,14 +299,16 @@ pub fn root_frame(
     camera: &Camera,
     settings: &RenderSettings,
     wait: Duration,
+    phases: Phases,
 ) -> Result<Composited, RankError> {
     let n = world.size() as usize;
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
+    phases.parts_done(world)?;
     let t = Instant::now();
     let pixels = parts.len();
-    let mut all = vec![parts];
+    let mut all = vec![Parts::dense(parts)];
     let mut bytes = vec![0u64; n];
     // Every rank is heard, even after one failed, so none is left mid-protocol.
     let mut first_error = None;
@@ -314,8 +316,8 @@ pub fn root_frame(
         match receive(world, r, wait) {
             Ok(wire) => {
                 *sent += wire.len() as u64 * 4;
-                let parts = sortlast::decode_sparse::<Partial>(&wire, pixels);
-                all.push(parts.ok_or(RankError::Size { rank: r, got: wire.len(), pixels })?);
+                let got = wire.len();
+                all.push(Parts::from_wire(wire, pixels).ok_or(RankError::Size { rank: r, got, pixels })?);
             }
             Err(e @ RankError::Failed { .. }) => {
                 first_error.get_or_insert(e);
@@ -327,10 +329,10 @@ pub fn root_frame(
         return Err(e);
     }
     let order = b.tree.front_to_back(sortlast::eye_voxel(&b.geometry, camera));
-    let mut answers = Answers::default();
+    let mut asks = Asks::default();
     let mut rounds = 0;
     loop {
-        let asked = sortlast::missing(&order, &all, settings, &answers);
+        let asked = asks.next(&order, &all, settings);
         let done = asked.iter().all(|q| q.is_empty()) || rounds >= 4;
         for r in 1..n {
             send(world, r, vec![done as u8 as f32], wait)?;
@@ -343,7 +345,7 @@ pub fn root_frame(
             let flat: Vec<f32> = q.iter().flat_map(|&(i, a, t)| [f32::from_bits(i), a, t]).collect();
             send(world, r, flat, wait)?;
         }
-        answers.insert(0, &asked[0], &caster.answer(camera, &asked[0]));
+        asks.insert(0, &asked[0], &caster.answer(camera, &asked[0]));
         for (r, q) in asked.iter().enumerate().skip(1) {
             let wire = receive(world, r, wait)?;
             if wire.len() != q.len() * PARTIAL_FLOATS {
@@ -351,33 +353,80 @@ pub fn root_frame(
             }
             bytes[r] += wire.len() as u64 * 4;
             let got: Vec<Partial> = wire.chunks_exact(PARTIAL_FLOATS).map(Partial::decode).collect();
-            answers.insert(r, q, &got);
+            asks.insert(r, q, &got);
         }
     }
-    let out = sortlast::composite_frame(&b.geometry, camera, settings, &order, &all, &answers);
+    let out = sortlast::composite_frame(&b.geometry, camera, settings, &order, &all, &asks.answers);
     Ok(Composited { out, render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, rounds, bytes_received: bytes })
 }
 
 /// Another rank's side of one frame: its parts, then answers until rank 0 says done. Returns
-/// how long its parts took, in ms.
-pub fn worker_frame(world: &SimpleCommunicator, b: &Bricked, caster: &dyn BrickCaster, camera: &Camera) -> f64 {
-    let root = world.process_at_rank(ROOT);
+/// how long its parts took, in ms. Its sends and receives are polled ([`from_root`]).
+pub fn worker_frame(
+    world: &SimpleCommunicator,
+    b: &Bricked,
+    caster: &dyn BrickCaster,
+    camera: &Camera,
+    phases: Phases,
+) -> Result<f64, RankError> {
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
-    root.send_with_tag(&sortlast::encode_sparse(&parts)[..], TAG_DATA);
+    let wire = sortlast::encode_sparse(&parts);
     drop(parts);
+    phases.parts_done(world)?;
+    send(world, ROOT as usize, wire, Duration::MAX)?;
     loop {
-        let (flag, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
+        let flag = from_root::<f32>(world);
         if flag.first().is_none_or(|f| *f > 0.5) {
-            return render_ms;
+            return Ok(render_ms);
         }
-        let (q, _) = root.receive_vec_with_tag::<f32>(TAG_DATA);
+        let q = from_root::<f32>(world);
         let asked: Vec<Ask> = q.chunks_exact(3).map(|c| (c[0].to_bits(), c[1], c[2])).collect();
         let mut wire = vec![];
         caster.answer(camera, &asked).iter().for_each(|p| p.encode(&mut wire));
-        root.send_with_tag(&wire[..], TAG_DATA);
+        send(world, ROOT as usize, wire, Duration::MAX)?;
     }
+}
+
+/// Whether the ranks meet between their parts and the compositing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phases {
+    /// Each rank sends as soon as its parts are done (serving, rendering): the frame is ready
+    /// soonest.
+    Overlapped,
+    /// A barrier after the parts (`bench composite`), so rank 0's composite ms is the cost of
+    /// compositing alone, not also its wait for the slowest rank's parts (which render ms has).
+    Separate,
+}
+
+impl Phases {
+    /// The barrier, when separate: immediate and polled, as every wait here.
+    pub(crate) fn parts_done(self, world: &SimpleCommunicator) -> Result<(), RankError> {
+        if self == Phases::Overlapped {
+            return Ok(());
+        }
+        let mut req = world.immediate_barrier();
+        let start = Instant::now();
+        loop {
+            match req.test() {
+                Ok(_) => return Ok(()),
+                Err(pending) => req = pending,
+            }
+            std::thread::sleep(poll_pause(start.elapsed()));
+        }
+    }
+}
+
+/// The next message from rank 0, for a rank that waits on it (between frames, and for asks
+/// while rank 0 composites). Open MPI's blocking receive spins on its core (it only yields
+/// when oversubscribed, and a yield is no sleep), so three waiting ranks on a two-core machine
+/// took the cores rank 0 composites on, and an idle `serve --mpi` took them from the display.
+/// Rank 0 does not die silently here: mpirun ends the job when it does.
+pub(crate) fn from_root<T: mpi::datatype::Equivalence + Default + Clone + 'static>(
+    world: &SimpleCommunicator,
+) -> Vec<T> {
+    receive_typed::<T>(world, ROOT as usize, Duration::MAX).unwrap_or_default()
 }
 
 /// Instead of its parts: why this rank has none (rank 0 reports it, and the job goes on).
@@ -530,14 +579,28 @@ fn receive_matched<T: mpi::datatype::Equivalence + Default + Clone + 'static>(
     }
 }
 
-/// Frames take milliseconds: a short sleep costs little latency and frees the core.
+/// Frames take milliseconds: a short sleep costs little latency and frees the core. A rank
+/// idle for longer (a server between frames) wakes a thousand times a second.
 fn poll_pause(waited: Duration) -> Duration {
-    Duration::from_micros(if waited < Duration::from_millis(2) { 20 } else { 200 })
+    Duration::from_micros(match waited.as_millis() {
+        0..2 => 20,
+        2..100 => 200,
+        _ => 1000,
+    })
 }
 
 /// The next message from rank `r`: its floats, or its refusal. Polls, so a rank that sent
 /// nothing within `wait` is an error rather than a hang.
 pub(crate) fn receive(world: &SimpleCommunicator, r: usize, wait: Duration) -> Result<Vec<f32>, RankError> {
+    receive_typed::<f32>(world, r, wait)
+}
+
+/// [`receive`], of any element type.
+fn receive_typed<T: mpi::datatype::Equivalence + Default + Clone + 'static>(
+    world: &SimpleCommunicator,
+    r: usize,
+    wait: Duration,
+) -> Result<Vec<T>, RankError> {
     let p = world.process_at_rank(r as i32);
     let start = Instant::now();
     loop {
@@ -546,7 +609,7 @@ pub(crate) fn receive(world: &SimpleCommunicator, r: usize, wait: Duration) -> R
                 let text = receive_matched::<u8>(msg, &status, r, start, wait)?;
                 return Err(RankError::Failed { rank: r, reason: String::from_utf8_lossy(&text).into_owned() });
             }
-            return receive_matched::<f32>(msg, &status, r, start, wait);
+            return receive_matched::<T>(msg, &status, r, start, wait);
         }
         let waited = start.elapsed();
         if waited > wait {

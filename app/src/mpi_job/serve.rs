@@ -9,7 +9,7 @@
 //! rank 0 tells its clients before it goes.
 
 use super::swap::swap_frame;
-use super::{root_frame, send, worker_frame, worker_refuse, Bricked, ROOT, TAG_DATA};
+use super::{from_root, root_frame, send, worker_frame, worker_refuse, Bricked, Phases, ROOT};
 use crate::cmd::common::Compositing;
 use crate::cmd::serve::{serve, Args, Offer};
 use anyhow::{bail, Context, Result};
@@ -109,9 +109,8 @@ fn work(
     mut luts: HashMap<u64, Result<Lut, String>>,
     wait: Duration,
 ) -> Result<()> {
-    let root = world.process_at_rank(ROOT);
     loop {
-        let (bytes, _) = root.receive_vec_with_tag::<u8>(TAG_DATA);
+        let bytes = from_root::<u8>(world);
         match serde_json::from_slice::<Command>(&bytes).context("a command from rank 0")? {
             Command::Tf { id, spec } => {
                 let lut = client_transfer_function(&spec).map(|tf| settings.lut(&tf));
@@ -126,12 +125,14 @@ fn work(
                     Some(Ok(lut)) if compositing == Compositing::BinarySwap => {
                         // A partner that falls silent fails this frame here as on rank 0,
                         // which then refuses every later frame: the job is not trusted again.
-                        if let Err(e) = swap_frame(world, b, &*b.caster(lut, &s), &camera, &s, wait) {
+                        if let Err(e) = swap_frame(world, b, &*b.caster(lut, &s), &camera, &s, wait, Phases::Overlapped)
+                        {
                             tracing::error!("{e}");
                         }
                     }
                     Some(Ok(lut)) => {
-                        worker_frame(world, b, &*b.caster(lut, &s), &camera);
+                        // Never fails: it waits on rank 0 without a deadline.
+                        let _ = worker_frame(world, b, &*b.caster(lut, &s), &camera, Phases::Overlapped);
                     }
                     Some(Err(e)) => worker_refuse(world, &format!("transfer function: {e}")),
                     None => worker_refuse(world, &format!("no transfer function {tf} here")),
@@ -187,8 +188,10 @@ impl Root {
         let world = SimpleCommunicator::world();
         let caster = self.b.caster(&self.luts[&id], &s);
         let r = match compositing {
-            Compositing::DirectSend => root_frame(&world, &self.b, &*caster, camera, &s, self.wait).map(|c| c.out),
-            Compositing::BinarySwap => swap_frame(&world, &self.b, &*caster, camera, &s, self.wait)
+            Compositing::DirectSend => {
+                root_frame(&world, &self.b, &*caster, camera, &s, self.wait, Phases::Overlapped).map(|c| c.out)
+            }
+            Compositing::BinarySwap => swap_frame(&world, &self.b, &*caster, camera, &s, self.wait, Phases::Overlapped)
                 .map(|sw| sw.out.expect("rank 0 assembles the frame")),
         };
         match r {

@@ -6,11 +6,11 @@
 //! totals of the relative-threshold and entry/exit-mean heuristics one `MPI_Iallreduce` each
 //! (max of the opacity, min of the first entry's key).
 
-use super::{all_reduce, receive, Bricked, RankError, Sending, ROOT};
+use super::{all_reduce, receive, Bricked, Phases, RankError, Sending, ROOT};
 use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
-use render_backend::raycast::{render_pixels, RayResult, RenderOutput};
+use render_backend::raycast::{render_results, RayResult, RenderOutput};
 use render_backend::sortlast::{self, BrickCaster, Piece, Totals, WireRecord};
 use render_backend::RenderSettings;
 use reprojection::Camera;
@@ -40,11 +40,13 @@ pub fn swap_frame(
     camera: &Camera,
     s: &RenderSettings,
     wait: Duration,
+    phases: Phases,
 ) -> Result<Swapped, RankError> {
     let (rank, n) = (b.rank, world.size() as usize);
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
+    phases.parts_done(world)?;
     let t = Instant::now();
     let px = parts.len();
     let mut bytes_sent = 0u64;
@@ -141,7 +143,7 @@ pub fn swap_frame(
         at.chunks_exact_mut(RESULT_FLOATS).zip(&share).for_each(|(at, f)| at.copy_from_slice(&f.0));
     }
     let deferred = s.shading.filter(|_| s.deferred());
-    let out = render_pixels(&b.geometry, camera, s.depth_precision, deferred, 1, |i, _, _| {
+    let out = render_results(&b.geometry, camera, s.depth_precision, deferred, |i| {
         decode_result(&results[i * RESULT_FLOATS..(i + 1) * RESULT_FLOATS])
     });
     Ok(Swapped { out: Some(out), render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, bytes_sent })

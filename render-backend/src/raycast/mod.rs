@@ -308,6 +308,34 @@ pub fn render_pixels(
     layers: usize,
     trace: impl Fn(usize, DVec3, DVec3) -> RayResult + Sync,
 ) -> RenderOutput {
+    fill_pixels(vol, camera, precision, deferred, layers, |i, ray| {
+        let (o, d) = ray();
+        trace(i, o, d)
+    })
+}
+
+/// The frame of rays finished elsewhere (sort-last compositing), by pixel index. A pixel's ray
+/// is built only to encode a depth, so the pixels the volume does not cover cost nothing.
+pub fn render_results(
+    vol: &Volume,
+    camera: &Camera,
+    precision: DepthPrecision,
+    deferred: Option<Shading>,
+    result: impl Fn(usize) -> RayResult + Sync,
+) -> RenderOutput {
+    fill_pixels(vol, camera, precision, deferred, 1, |i, _| result(i))
+}
+
+/// [`render_pixels`] with the ray given lazily: `trace(i, ray)`, where `ray()` builds pixel
+/// i's ray (once, whoever asks first).
+fn fill_pixels(
+    vol: &Volume,
+    camera: &Camera,
+    precision: DepthPrecision,
+    deferred: Option<Shading>,
+    layers: usize,
+    trace: impl Fn(usize, &dyn Fn() -> (DVec3, DVec3)) -> RayResult + Sync,
+) -> RenderOutput {
     let vp = camera.view_proj();
     let inv = vp.inverse();
     let range = frame_depth_range(vol, camera);
@@ -316,7 +344,8 @@ pub fn render_pixels(
     let mut codes = vec![0u16; frame.pixel_count()];
     // Written only when deferred; the reference is the oracle, not a fast path.
     let mut oct = vec![0u32; frame.pixel_count()];
-    let code = |o: DVec3, d: DVec3, t: f32| {
+    let code = |ray: &dyn Fn() -> (DVec3, DVec3), t: f32| {
+        let (o, d) = ray();
         let clip = vp * (o + d * t as f64).extend(1.0);
         precision.quantize(range.normalize(clip.z / clip.w))
     };
@@ -332,8 +361,9 @@ pub fn render_pixels(
                 (0..if layers > 1 { layers } else { 0 }).map(|_| reprojection::Layer::new(precision, w)).collect();
             for col in 0..w {
                 let win = camera.viewport.pixel_center(col as u32, row as u32);
-                let (o, d) = camera.ray_through(&inv, win);
-                let r = trace(row * w + col, o, d);
+                let ray = std::cell::OnceCell::new();
+                let ray = || *ray.get_or_init(|| camera.ray_through(&inv, win));
+                let r = trace(row * w + col, &ray);
                 st.samples += r.samples as u64;
                 if !r.hit {
                     continue;
@@ -347,7 +377,7 @@ pub fn render_pixels(
                     oct[col] = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
                 }
                 match r.depth_t {
-                    Some(t) => codes[col] = code(o, d, t),
+                    Some(t) => codes[col] = code(&ray, t),
                     None => st.hole_pixels += 1,
                 }
                 // Segment k goes to layer k (slabs keep their index), unless too faint for 8 bits.
@@ -355,8 +385,8 @@ pub fn render_pixels(
                     for k in 0..4 {
                         l.color[col * 4 + k] = to_u8(s.rgba[k]);
                     }
-                    l.front.set_code(col, code(o, d, s.front_t));
-                    l.back.set_code(col, code(o, d, s.back_t));
+                    l.front.set_code(col, code(&ray, s.front_t));
+                    l.back.set_code(col, code(&ray, s.back_t));
                 }
             }
             (st, row_layers)
