@@ -441,9 +441,9 @@ pub fn composite_frame(
     })
 }
 
-/// [`composite`] of pixel `i`, its parts read where they lie: a part is read up to three
-/// times (its hit, its sums, the crossing's walk), but inlined, each read decodes only the
-/// fields it uses, and reading every part once onto the stack instead was 2.7× slower.
+/// [`composite`] of pixel `i`, its parts read where they lie, a part up to three times (its
+/// hit, its sums, the crossing's walk). Reading every part once onto the stack instead
+/// (a fixed array of 8) was 2.7× slower at 4 ranks; why was not profiled.
 fn composite_pixel(
     order: &[usize],
     parts: &[Parts],
