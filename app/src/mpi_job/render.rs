@@ -2,12 +2,13 @@
 //!
 //! A rank that fails ends the job with its reason ([`super::run_or_abort`]).
 
-use super::{Bricked, ROOT};
+use super::{Bricked, Phases, ROOT};
 use crate::cmd::common::Compositing;
 use crate::cmd::render::Args;
 use anyhow::Result;
 use mpi::traits::*;
 use render_backend::sortlast;
+use std::time::Duration;
 
 pub fn run(a: &Args) -> Result<()> {
     super::run_or_abort(|world| frame(a, world))
@@ -26,15 +27,7 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
     let camera = crate::cmd::render::camera(a, b.geometry.bounding_radius());
     if a.compositing == Compositing::BinarySwap {
         // A rank that fails aborts the job, so every rank may wait as long as the frame takes.
-        let sw = super::swap::swap_frame(
-            world,
-            &b,
-            &*caster,
-            &camera,
-            &settings,
-            std::time::Duration::MAX,
-            super::Phases::Overlapped,
-        )?;
+        let sw = super::swap::swap_frame(world, &b, &*caster, &camera, &settings, Duration::MAX, Phases::Overlapped)?;
         let mut sent = vec![0u64; n];
         let root = world.process_at_rank(ROOT);
         let Some(out) = sw.out else {
@@ -52,20 +45,12 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
         return write(a, &b, &c, &settings, &tf.name, serde_json::json!({ "bytes_sent_per_rank": sent }));
     }
     if rank != ROOT as usize {
-        let _ = super::worker_frame(world, &b, &*caster, &camera, super::Phases::Overlapped);
+        let _ = super::worker_frame(world, &b, &*caster, &camera, Phases::Overlapped);
         world.barrier();
         return Ok(());
     }
     // A rank that fails aborts the job, so rank 0 may wait as long as the frame takes.
-    let c = super::root_frame(
-        world,
-        &b,
-        &*caster,
-        &camera,
-        &settings,
-        std::time::Duration::MAX,
-        super::Phases::Overlapped,
-    )?;
+    let c = super::root_frame(world, &b, &*caster, &camera, &settings, Duration::MAX, Phases::Overlapped)?;
     world.barrier();
     let received = serde_json::json!({ "ask_rounds": c.rounds, "bytes_received_per_rank": c.bytes_received });
     write(a, &b, &c, &settings, &tf.name, received)

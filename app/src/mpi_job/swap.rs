@@ -11,7 +11,7 @@ use mpi::collective::SystemOperation;
 use mpi::topology::SimpleCommunicator;
 use mpi::traits::*;
 use render_backend::raycast::{render_results, RayResult, RenderOutput};
-use render_backend::sortlast::{self, BrickCaster, Piece, Totals, WireRecord};
+use render_backend::sortlast::{self, BrickCaster, Piece, Sparse, Totals, WireRecord};
 use render_backend::RenderSettings;
 use reprojection::Camera;
 use std::time::{Duration, Instant};
@@ -97,13 +97,15 @@ pub fn swap_frame(
         });
         if !st.keep.is_empty() {
             let wire = receive(world, st.partner, wait)?;
-            let theirs = sortlast::decode_sparse::<Piece>(&wire, st.keep.len()).ok_or(RankError::Size {
+            let got = wire.len();
+            // Read where they lie, as direct send's parts are: no second copy of half the pieces.
+            let theirs = Sparse::<Piece>::from_wire(wire, st.keep.len()).ok_or(RankError::Size {
                 rank: st.partner,
-                got: wire.len(),
+                got,
                 pixels: st.keep.len(),
             })?;
-            for (p, q) in pieces[st.keep.clone()].iter_mut().zip(&theirs) {
-                *p = sortlast::fold(p, q);
+            for (k, p) in pieces[st.keep.clone()].iter_mut().enumerate() {
+                *p = sortlast::fold(p, &theirs.get(k));
             }
         }
         if let Some(sending) = sending {
@@ -134,13 +136,14 @@ pub fn swap_frame(
             continue;
         }
         let wire = receive(world, r, wait)?;
-        let share = sortlast::decode_sparse::<Finished>(&wire, theirs.len()).ok_or(RankError::Size {
+        let got = wire.len();
+        let share = Sparse::<Finished>::from_wire(wire, theirs.len()).ok_or(RankError::Size {
             rank: r,
-            got: wire.len(),
+            got,
             pixels: theirs.len(),
         })?;
         let at = &mut results[theirs.start * RESULT_FLOATS..theirs.end * RESULT_FLOATS];
-        at.chunks_exact_mut(RESULT_FLOATS).zip(&share).for_each(|(at, f)| at.copy_from_slice(&f.0));
+        at.chunks_exact_mut(RESULT_FLOATS).enumerate().for_each(|(k, at)| at.copy_from_slice(&share.get(k).0));
     }
     let deferred = s.shading.filter(|_| s.deferred());
     let out = render_results(&b.geometry, camera, s.depth_precision, deferred, |i| {
