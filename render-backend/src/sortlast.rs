@@ -383,16 +383,18 @@ impl Asks {
         let pixels = parts.first().map_or(0, |p| p.len());
         let asks_of = |i: usize| {
             let new = std::cell::RefCell::new(vec![]);
-            if plain(order, parts, i) {
-                return vec![];
-            }
-            composite_pixel(order, parts, i, s, |b, a, target| {
-                let q = (i as u32, a, target.unwrap_or(f32::NAN));
-                self.answers.get(b, q).unwrap_or_else(|| {
-                    new.borrow_mut().push((b, q));
-                    Partial::default()
-                })
-            });
+            composite(
+                order,
+                |b| parts[b].get(i),
+                s,
+                |b, a, target| {
+                    let q = (i as u32, a, target.unwrap_or(f32::NAN));
+                    self.answers.get(b, q).unwrap_or_else(|| {
+                        new.borrow_mut().push((b, q));
+                        Partial::default()
+                    })
+                },
+            );
             new.into_inner()
         };
         let new: Vec<(usize, Ask)> = match &self.among {
@@ -426,39 +428,14 @@ pub fn composite_frame(
     answers: &Answers,
 ) -> RenderOutput {
     let deferred = s.shading.filter(|_| s.deferred());
-    // What a plain pixel that meets the box composites to (a miss is `RayResult::MISS`).
-    let met_nothing = composite(order, |_| Partial::common(), s, |_, _, _| Partial::default());
     render_results(geometry, camera, s.depth_precision, deferred, |i| {
-        if plain(order, parts, i) {
-            return match order.iter().any(|&b| parts[b].get(i).hit) {
-                true => met_nothing,
-                false => RayResult::MISS,
-            };
-        }
-        composite_pixel(order, parts, i, s, |b, a, target| {
-            answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default()
-        })
+        composite(
+            order,
+            |b| parts[b].get(i),
+            s,
+            |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
+        )
     })
-}
-
-/// [`composite`] of pixel `i`, its parts read where they lie, a part up to three times (its
-/// hit, its sums, the crossing's walk). Reading every part once onto the stack instead
-/// (a fixed array of 8) was 2.7× slower at 4 ranks; why was not profiled.
-fn composite_pixel(
-    order: &[usize],
-    parts: &[Parts],
-    i: usize,
-    s: &RenderSettings,
-    ask: impl Fn(usize, f32, Option<f32>) -> Partial,
-) -> RayResult {
-    composite(order, |b| parts[b].get(i), s, ask)
-}
-
-/// Whether every part of pixel `i` is the default or the common one. Such a pixel asks
-/// nothing, and composites to a miss or, where a part meets the box, to the all-common
-/// pixel's result: [`composite`] skips every part without samples, so only `hit` is read.
-fn plain(order: &[usize], parts: &[Parts], i: usize) -> bool {
-    order.iter().all(|&b| parts[b].is_plain(i))
 }
 
 // Binary swap (Ma et al. 1994; IceT's default). The image is split among the ranks, not
@@ -543,15 +520,12 @@ pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
     out
 }
 
-/// The `n` records [`encode_sparse`] made, or `None` when `f` is not such an encoding of `n`.
-pub fn decode_sparse<T: WireRecord>(f: &[f32], n: usize) -> Option<Vec<T>> {
-    Sparse::from_wire(f.to_vec(), n).map(|v| v.iter().collect())
-}
-
 /// Records as [`encode_sparse`] sends them, read in place: a 2-bit state per pixel, and only
 /// the records that are neither the default nor the common one, decoded when read. At 1080p a
 /// brick's dense parts are 180 MB: decoding three of them into fresh memory (page faults,
-/// mostly) was most of rank 0's direct-send composite.
+/// mostly) was most of rank 0's direct-send composite. `composite` reads a part up to three
+/// times (its hit, its sums, the crossing's walk); decoding every part of a pixel once onto the
+/// stack instead (a fixed array of 8) was 2.7× slower at 4 ranks (not profiled).
 pub struct Sparse<T> {
     /// 16 states to a word; a state's high bit is set when its record follows.
     states: Vec<u32>,
@@ -614,12 +588,6 @@ impl<T: WireRecord> Sparse<T> {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
-    }
-
-    /// Whether pixel `i`'s record is the default or the common one.
-    #[inline]
-    pub fn is_plain(&self, i: usize) -> bool {
-        (self.states[i / 16] >> (2 * (i % 16))) & 2 == 0
     }
 
     /// Pixel `i`'s record.
@@ -1074,6 +1042,11 @@ mod tests {
         }
     }
 
+    /// The `n` records [`encode_sparse`] made, or `None` when `f` is not such an encoding.
+    fn decode_sparse<T: WireRecord>(f: &[f32], n: usize) -> Option<Vec<T>> {
+        Sparse::from_wire(f.to_vec(), n).map(|v| v.iter().collect())
+    }
+
     /// Sparse records survive the wire, empty, hit-only and full, at lengths off the 16-pixel
     /// words; a message of the wrong length or with a bad state is refused.
     #[test]
@@ -1104,15 +1077,13 @@ mod tests {
         assert!(decode_sparse::<Partial>(&bad, 1).is_none(), "state 3");
         // A state past the last pixel is not read, as decoding never reads it.
         assert_eq!(decode_sparse::<Partial>(&[f32::from_bits(3 << 2)], 1), Some(vec![Partial::default()]));
-        // Read in place, and kept dense: the records and which are plain.
+        // Read in place, and kept dense.
         let v: Vec<Partial> =
             (0..37).map(|i| [full, Partial::default(), odd, Partial::common(), full][i % 5]).collect();
         let sparse = Sparse::from_wire(encode_sparse(&v), v.len()).unwrap();
         let dense = Sparse::dense(v.clone());
         for (i, p) in v.iter().enumerate() {
             assert_eq!((sparse.get(i), dense.get(i)), (*p, *p), "{i}");
-            let plain = *p == Partial::default() || *p == Partial::common();
-            assert_eq!((sparse.is_plain(i), dense.is_plain(i)), (plain, false), "{i}");
         }
         assert_eq!(sparse.len(), 37);
         let p = Piece { hit: true, alpha: 0.5, samples: 3, ..Default::default() };

@@ -305,7 +305,7 @@ pub fn root_frame(
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
-    phases.parts_done(world)?;
+    phases.parts_done(world);
     let t = Instant::now();
     let pixels = parts.len();
     let mut all = vec![Parts::dense(parts)];
@@ -374,7 +374,7 @@ pub fn worker_frame(
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let wire = sortlast::encode_sparse(&parts);
     drop(parts);
-    phases.parts_done(world)?;
+    phases.parts_done(world);
     send(world, ROOT as usize, wire, Duration::MAX)?;
     loop {
         let flag = from_root::<f32>(world);
@@ -401,16 +401,17 @@ pub enum Phases {
 }
 
 impl Phases {
-    /// The barrier, when separate: immediate and polled, as every wait here.
-    pub(crate) fn parts_done(self, world: &SimpleCommunicator) -> Result<(), RankError> {
+    /// The barrier, when separate: immediate and polled (no spinning), without a deadline:
+    /// only the bench meets here, and a rank that fails aborts its job.
+    pub(crate) fn parts_done(self, world: &SimpleCommunicator) {
         if self == Phases::Overlapped {
-            return Ok(());
+            return;
         }
         let mut req = world.immediate_barrier();
         let start = Instant::now();
         loop {
             match req.test() {
-                Ok(_) => return Ok(()),
+                Ok(_) => return,
                 Err(pending) => req = pending,
             }
             std::thread::sleep(poll_pause(start.elapsed()));

@@ -46,7 +46,7 @@ pub fn swap_frame(
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
-    phases.parts_done(world)?;
+    phases.parts_done(world);
     let t = Instant::now();
     let px = parts.len();
     let mut bytes_sent = 0u64;
@@ -60,8 +60,9 @@ pub fn swap_frame(
         _ => {
             let from = order[place - 1];
             let wire = receive(world, from, wait)?;
-            let front = sortlast::decode_sparse::<Front>(&wire, px);
-            front.ok_or(RankError::Size { rank: from, got: wire.len(), pixels: px })?.into_iter().map(|f| f.0).collect()
+            let got = wire.len();
+            let front = Sparse::<Front>::from_wire(wire, px).ok_or(RankError::Size { rank: from, got, pixels: px })?;
+            front.iter().map(|f| f.0).collect()
         }
     };
     if let Some(&next) = order.get(place + 1) {
@@ -212,7 +213,7 @@ impl WireRecord for Finished {
         out.extend_from_slice(&self.0)
     }
     fn decode(f: &[f32]) -> Self {
-        Finished(f.try_into().expect("decode_sparse hands FLOATS floats"))
+        Finished(f.try_into().expect("sparse records hand FLOATS floats"))
     }
     fn common() -> Self {
         Finished::of(&RayResult { hit: true, ..RayResult::MISS })
