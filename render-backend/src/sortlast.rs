@@ -21,7 +21,7 @@
 //! operations differs (products of brick opacities against one running sum).
 
 use crate::bricks::KdTree;
-use crate::raycast::{render_results, RayResult, Reference, RenderOutput, RenderSettings, HOLE_ALPHA};
+use crate::raycast::{render_results, RayResult, Reference, RenderOutput, RenderSettings, ResultFrame, HOLE_ALPHA};
 use glam::DVec3;
 use reprojection::{Camera, DepthHeuristic};
 
@@ -59,34 +59,35 @@ impl Partial {
 /// Composites one ray's parts. `order`: brick indices front to back; `part(i)`: brick i's
 /// part started from 0 (stopped at early termination only if it is the front brick);
 /// `ask(i, a, target)`: brick i's part again, started from `a`, stopping at early
-/// termination, noting where `target` is reached. Allocates nothing: it runs per pixel.
+/// termination, noting where `target` is reached. Reads each part once, and allocates nothing
+/// up to 16 bricks: it runs per pixel.
 pub fn composite(
     order: &[usize],
     part: impl Fn(usize) -> Partial,
     s: &RenderSettings,
     ask: impl Fn(usize, f32, Option<f32>) -> Partial,
 ) -> RayResult {
-    let hit = order.iter().any(|&i| part(i).hit);
-    if !hit {
-        return RayResult::MISS;
-    }
+    let mut hit = false;
     let mut a = 0f32;
     let mut samples = 0;
     let mut rgba = [0f32; 4];
     let mut normal = [0f32; 3];
     let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
-    // The brick early termination falls in, and its part asked again.
-    let mut stop: Option<(usize, Partial)> = None;
+    // (brick, opacity after it) of each brick that sampled, in order: where a target opacity
+    // is reached, without reading the parts again. The last is the brick early termination
+    // falls in, if it does.
+    let mut steps: smallvec::SmallVec<[(usize, f32); 16]> = smallvec::SmallVec::new();
     for &i in order {
         let p = part(i);
+        hit |= p.hit;
         samples += p.samples;
         if p.samples == 0 {
             continue;
         }
-        let q = if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+        let stop = a + (1.0 - a) * p.rgba[3] >= s.early_termination;
+        let q = if stop {
             let q = if p.stopped_from(a) { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
-            stop = Some((i, q));
             q
         } else {
             let scale = 1.0 - a;
@@ -110,27 +111,21 @@ pub fn composite(
             gradient = Some(g);
         }
         a = q.rgba[3];
-        if stop.is_some() {
+        steps.push((i, a));
+        if stop {
             break;
         }
     }
+    if !hit {
+        return RayResult::MISS;
+    }
     rgba[3] = a;
-    // The brick whose part reaches `target`, asked where: the walk above again (the same
-    // float operations give the same opacities in front).
+    // The brick whose part reaches `target`, asked where, from the opacity in front of it.
     let cross = |target: f32| -> Option<f32> {
         let mut before = 0f32;
-        for &i in order {
-            let p = part(i);
-            if p.samples == 0 {
-                continue;
-            }
-            let last = stop.filter(|(j, _)| *j == i);
-            let after = last.map_or(before + (1.0 - before) * p.rgba[3], |(_, q)| q.rgba[3]);
+        for &(i, after) in &steps {
             if before < target && after >= target {
                 return ask(i, before, Some(target)).crossed;
-            }
-            if last.is_some() {
-                return None;
             }
             before = after;
         }
@@ -219,18 +214,17 @@ pub fn render(
     camera: &Camera,
 ) -> Result<RenderOutput, SortLastError> {
     let (order, parts) = order_and_parts(geometry, tree, bricks, s, camera)?;
-    let parts: Vec<Parts> = parts.into_iter().map(Parts::dense).collect();
-    let mut asks = Asks::default();
+    let mut c = Compositor::new(geometry, camera, s, order, parts.into_iter().map(Parts::dense).collect());
     loop {
-        let asked = asks.next(&order, &parts, s);
+        let asked = c.next();
         if asked.iter().all(|q| q.is_empty()) {
             break;
         }
         for (b, q) in asked.iter().enumerate() {
-            asks.insert(b, q, &bricks[b].answer(camera, q));
+            c.insert(b, q, &bricks[b].answer(camera, q));
         }
     }
-    Ok(composite_frame(geometry, camera, s, &order, &parts, &asks.answers))
+    Ok(c.finish())
 }
 
 /// What both in-process renderers start from: the visibility order and every brick's parts.
@@ -343,68 +337,93 @@ impl BrickCaster for Reference<'_> {
     }
 }
 
-/// Bricks' answers to asks, by brick and ask.
+/// Bricks' answers to asks: per brick, each round's asks in pixel order with their answers.
+/// Looked up by binary search. A hash map of them was half of the last round's walk (its
+/// 78 000 entries at 1080p miss the cache) and a tenth of the round of asks (inserting).
 #[derive(Default)]
-pub struct Answers(std::collections::HashMap<(usize, u32, u32, u32), Partial>);
+struct Answers(Vec<Vec<(Vec<Ask>, Vec<Partial>)>>);
 
 impl Answers {
-    fn key(b: usize, (i, a, t): Ask) -> (usize, u32, u32, u32) {
-        (b, i, a.to_bits(), t.to_bits())
-    }
-
     /// Takes brick `b`'s answers to `asked`, in order.
-    pub fn insert(&mut self, b: usize, asked: &[Ask], answers: &[Partial]) {
-        for (q, a) in asked.iter().zip(answers) {
-            self.0.insert(Self::key(b, *q), *a);
+    fn insert(&mut self, b: usize, asked: &[Ask], answers: &[Partial]) {
+        if self.0.len() <= b {
+            self.0.resize_with(b + 1, Vec::new);
         }
+        let mut round: Vec<(Ask, Partial)> = asked.iter().copied().zip(answers.iter().copied()).collect();
+        // Compositor::next asks in pixel order; anyone else's order is made so.
+        if !round.is_sorted_by_key(|(q, _)| q.0) {
+            round.sort_by_key(|(q, _)| q.0);
+        }
+        self.0[b].push(round.into_iter().unzip());
     }
 
-    fn get(&self, b: usize, q: Ask) -> Option<Partial> {
-        self.0.get(&Self::key(b, q)).copied()
+    fn get(&self, b: usize, (i, a, t): Ask) -> Option<Partial> {
+        let same = |x: f32, y: f32| x.to_bits() == y.to_bits();
+        self.0.get(b)?.iter().find_map(|(asked, answers)| {
+            let from = asked.partition_point(|q| q.0 < i);
+            let k = asked[from..].iter().take_while(|q| q.0 == i).position(|q| same(q.1, a) && same(q.2, t))?;
+            Some(answers[from + k])
+        })
     }
 }
 
-/// The rounds of asks that finish a frame ([`Asks::next`] until it asks nothing). A pixel
-/// that asked nothing in a round is final, since answers only grow, so each round after the
-/// first walks only the pixels that asked in the round before.
-#[derive(Default)]
-pub struct Asks {
-    pub answers: Answers,
+/// Rank 0's side of direct send: composites a frame from every brick's parts in rounds of
+/// asks ([`Compositor::next`] until it asks nothing). Each round writes every pixel it can
+/// finish into the frame and asks for the rest; a pixel that asked nothing is final (answers
+/// only grow), so each round after the first walks only the pixels that asked in the round
+/// before, and no walk over the whole frame follows the last.
+pub struct Compositor<'a> {
+    s: &'a RenderSettings,
+    order: Vec<usize>,
+    parts: Vec<Parts>,
+    answers: Answers,
     /// The pixels that asked last round; `None` before the first.
     among: Option<Vec<u32>>,
+    frame: ResultFrame<'a>,
 }
 
-impl Asks {
-    /// What each brick must still answer before the frame whose parts are `parts[brick]` can
-    /// be composited: empty when nothing. The asks for a threshold come once early
+impl<'a> Compositor<'a> {
+    /// `order`: the bricks front to back; `parts[brick]`: its parts.
+    pub fn new(
+        geometry: &crate::volume::Volume,
+        camera: &'a Camera,
+        s: &'a RenderSettings,
+        order: Vec<usize>,
+        parts: Vec<Parts>,
+    ) -> Self {
+        let deferred = s.shading.filter(|_| s.deferred());
+        let frame = ResultFrame::new(geometry, camera, s.depth_precision, deferred);
+        Self { s, order, parts, answers: Answers::default(), among: None, frame }
+    }
+
+    pub fn parts(&self) -> &[Parts] {
+        &self.parts
+    }
+
+    /// Writes the pixels that need nothing more, and returns what each brick must still
+    /// answer for the others: empty when nothing. The asks for a threshold come once early
     /// termination's are answered, so a frame takes at most two rounds.
-    pub fn next(&mut self, order: &[usize], parts: &[Parts], s: &RenderSettings) -> Vec<Vec<Ask>> {
-        use rayon::prelude::*;
-        let pixels = parts.first().map_or(0, |p| p.len());
-        let asks_of = |i: usize| {
-            let new = std::cell::RefCell::new(vec![]);
+    pub fn next(&mut self) -> Vec<Vec<Ask>> {
+        let Self { s, order, parts, answers, among, frame } = self;
+        let new: Vec<(usize, Ask)> = frame.write(among.as_deref(), |i, new| {
+            let new = std::cell::RefCell::new(new);
             composite(
                 order,
                 |b| parts[b].get(i),
                 s,
                 |b, a, target| {
                     let q = (i as u32, a, target.unwrap_or(f32::NAN));
-                    self.answers.get(b, q).unwrap_or_else(|| {
+                    answers.get(b, q).unwrap_or_else(|| {
                         new.borrow_mut().push((b, q));
                         Partial::default()
                     })
                 },
-            );
-            new.into_inner()
-        };
-        let new: Vec<(usize, Ask)> = match &self.among {
-            None => (0..pixels).into_par_iter().flat_map_iter(asks_of).collect(),
-            Some(among) => among.par_iter().flat_map_iter(|&i| asks_of(i as usize)).collect(),
-        };
+            )
+        });
         // In pixel order, as the walk went: each pixel's asks are together.
-        let mut among: Vec<u32> = new.iter().map(|(_, q)| q.0).collect();
-        among.dedup();
-        self.among = Some(among);
+        let mut asked_by: Vec<u32> = new.iter().map(|(_, q)| q.0).collect();
+        asked_by.dedup();
+        *among = Some(asked_by);
         let mut asked = vec![Vec::new(); parts.len()];
         for (b, q) in new {
             asked[b].push(q);
@@ -416,26 +435,23 @@ impl Asks {
     pub fn insert(&mut self, b: usize, asked: &[Ask], answers: &[Partial]) {
         self.answers.insert(b, asked, answers)
     }
-}
 
-/// The frame from every brick's parts, once [`Asks::next`] asks nothing more of `answers`.
-pub fn composite_frame(
-    geometry: &crate::volume::Volume,
-    camera: &Camera,
-    s: &RenderSettings,
-    order: &[usize],
-    parts: &[Parts],
-    answers: &Answers,
-) -> RenderOutput {
-    let deferred = s.shading.filter(|_| s.deferred());
-    render_results(geometry, camera, s.depth_precision, deferred, |i| {
-        composite(
-            order,
-            |b| parts[b].get(i),
-            s,
-            |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
-        )
-    })
+    /// The frame. Pixels still waiting (when the caller stopped asking early) are composited
+    /// with a part that adds nothing in place of each missing answer.
+    pub fn finish(mut self) -> RenderOutput {
+        let Self { s, order, parts, answers, among, frame } = &mut self;
+        if let Some(among) = among.as_deref().filter(|a| !a.is_empty()) {
+            frame.write::<()>(Some(among), |i, _| {
+                composite(
+                    order,
+                    |b| parts[b].get(i),
+                    s,
+                    |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
+                )
+            });
+        }
+        self.frame.finish()
+    }
 }
 
 // Binary swap (Ma et al. 1994; IceT's default). The image is split among the ranks, not
@@ -523,9 +539,7 @@ pub fn encode_sparse<T: WireRecord>(records: &[T]) -> Vec<f32> {
 /// Records as [`encode_sparse`] sends them, read in place: a 2-bit state per pixel, and only
 /// the records that are neither the default nor the common one, decoded when read. At 1080p a
 /// brick's dense parts are 180 MB: decoding three of them into fresh memory (page faults,
-/// mostly) was most of rank 0's direct-send composite. `composite` reads a part up to three
-/// times (its hit, its sums, the crossing's walk); decoding every part of a pixel once onto the
-/// stack instead (a fixed array of 8) was 2.7× slower at 4 ranks (not profiled).
+/// mostly) was most of rank 0's direct-send composite. `composite` reads each part once.
 pub struct Sparse<T> {
     /// 16 states to a word; a state's high bit is set when its record follows.
     states: Vec<u32>,
@@ -1006,6 +1020,26 @@ pub fn render_binary_swap(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An answer is found by brick, pixel, opacity and target, bit for bit, in any round, and
+    /// whatever order the asks came in; one never asked is missing.
+    #[test]
+    fn answers_are_found_by_their_ask() {
+        let part = |r: f32| Partial { hit: true, rgba: [r, 0.0, 0.0, r], samples: 1, ..Default::default() };
+        let mut answers = Answers::default();
+        // Out of pixel order, and pixel 7 asked twice (stop and crossing).
+        let asked = [(9, 0.5, f32::NAN), (7, 0.25, 0.4), (2, 0.0, f32::NAN), (7, 0.25, f32::NAN)];
+        answers.insert(2, &asked, &[part(0.1), part(0.2), part(0.3), part(0.4)]);
+        answers.insert(2, &[(7, 0.75, 0.8)], &[part(0.5)]);
+        assert_eq!(answers.get(2, (7, 0.25, f32::NAN)), Some(part(0.4)));
+        assert_eq!(answers.get(2, (7, 0.25, 0.4)), Some(part(0.2)));
+        assert_eq!(answers.get(2, (9, 0.5, f32::NAN)), Some(part(0.1)));
+        assert_eq!(answers.get(2, (7, 0.75, 0.8)), Some(part(0.5)), "a later round");
+        assert_eq!(answers.get(2, (7, 0.75, f32::NAN)), None, "another target");
+        assert_eq!(answers.get(1, (7, 0.25, 0.4)), None, "another brick");
+        assert_eq!(answers.get(5, (2, 0.0, f32::NAN)), None, "a brick never answered");
+        assert_eq!(answers.get(2, (8, 0.25, 0.4)), None, "another pixel");
+    }
 
     /// After binary swap the held ranges partition the image, for any rank count and size, and
     /// every exchange is met by the partner's: what one gives, the other keeps, in the same

@@ -232,10 +232,12 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             })
             .collect();
         let parts: Vec<sortlast::Parts> = parts.into_iter().map(sortlast::Parts::dense).collect();
-        let mut asks = sortlast::Asks::default();
+        let stopped = parts[order[0]].iter().filter(|p| p.terminated).count();
+        assert!(stopped > 0, "{h:?}: no ray ended in the front brick, so its own stop went untested");
+        let mut c = sortlast::Compositor::new(&geometry, &cam, &s, order.clone(), parts);
         let mut rounds = 0;
         loop {
-            let asked = asks.next(&order, &parts, &s);
+            let asked = c.next();
             if asked.iter().all(|q| q.is_empty()) {
                 break;
             }
@@ -244,13 +246,11 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             let front_stops = asked[order[0]].iter().filter(|q| q.2.is_nan()).count();
             assert_eq!(front_stops, 0, "{h:?}: the front brick's parts stopped already, yet it was asked to stop");
             for (b, q) in asked.iter().enumerate() {
-                asks.insert(b, q, &casters[b].answer(&cam, q));
+                c.insert(b, q, &casters[b].answer(&cam, q));
             }
         }
         assert!(rounds >= 1, "{h:?}: an opaque TF terminates rays early, so something is asked");
-        let stopped = parts[order[0]].iter().filter(|p| p.terminated).count();
-        assert!(stopped > 0, "{h:?}: no ray ended in the front brick, so its own stop went untested");
-        let got = sortlast::composite_frame(&geometry, &cam, &s, &order, &parts, &asks.answers).frame;
+        let got = c.finish().frame;
         let want = Reference::new(&vol, &lut, &s).render(&cam).frame;
         assert!(got.color == want.color, "{h:?}: color");
         let px = want.color.len() / 4;

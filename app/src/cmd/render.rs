@@ -50,9 +50,10 @@ pub struct Args {
     /// outputs (a build with `--features mpi`).
     #[arg(long)]
     pub mpi: bool,
-    /// How the ranks composite (with --mpi). Binary swap by default: it composited faster than
-    /// direct send at 4 and 8 ranks (README, "Sort-last compositing").
-    #[arg(long, value_enum, default_value = "binary-swap")]
+    /// How the ranks composite (with --mpi). Direct send by default: on the 2-core VM it
+    /// composited 1080p over 4 ranks in about a fifth of binary swap's time, at about the same
+    /// peak memory a rank (README, "Sort-last compositing").
+    #[arg(long, value_enum, default_value_t)]
     pub compositing: super::common::Compositing,
 }
 

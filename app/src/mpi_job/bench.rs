@@ -7,7 +7,7 @@
 //! rank 0's whole frame, both and the barrier.
 
 use super::swap::swap_frame;
-use super::{root_frame, worker_frame, Bricked, Phases, ROOT};
+use super::{polled_barrier, root_frame, worker_frame, Bricked, Phases, ROOT};
 use crate::cmd::bench_composite::Args;
 use crate::cmd::common::parse_size;
 use crate::cmd::common::Compositing;
@@ -71,7 +71,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
         let camera = Camera::orbit(b.geometry.bounding_radius(), 30.0, 20.0, 0.0, 1.0, 45.0, Viewport::new(w, h));
         let (mut render, mut composite, mut frame, mut bytes, mut rounds) = (vec![], vec![], vec![], 0u64, 0);
         for i in 0..=a.frames {
-            world.barrier();
+            polled_barrier(world);
             let start = std::time::Instant::now();
             // (this rank's parts ms, bytes it sent (direct send: rank 0's received), rank 0's
             // composite ms and ask rounds)
@@ -88,6 +88,9 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
                 }
             };
             let whole = start.elapsed().as_secs_f64() * 1e3;
+            // The ranks done first wait here, not spinning in the reductions while rank 0
+            // composites.
+            polled_barrier(world);
             // A rank's render time is its parts, without the asks it answered later; the
             // slowest rank sets the pace.
             let (mut slowest, mut all_sent) = (0f64, 0u64);

@@ -32,7 +32,7 @@ use render_backend::cpu::SimdPath;
 use render_backend::grid::{self, MacroGrid};
 use render_backend::io::{self, LoadOptions};
 use render_backend::raycast::{Reference, RenderOutput};
-use render_backend::sortlast::{self, Ask, Asks, BrickCaster, Partial, Parts, PARTIAL_FLOATS};
+use render_backend::sortlast::{self, Ask, BrickCaster, Compositor, Partial, Parts, PARTIAL_FLOATS};
 use render_backend::{builtin, RenderSettings, TransferFunction, Volume};
 use reprojection::Camera;
 use std::path::Path;
@@ -305,10 +305,16 @@ pub fn root_frame(
     let t = Instant::now();
     let parts = caster.partials(camera, b.is_front(camera));
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
+    let pixels = parts.len();
+    // Sparse, as the other ranks send theirs: the walks then read a few MB, not 180 MB of
+    // dense parts at 1080p.
+    let wire = sortlast::encode_sparse(&parts);
+    let got = wire.len();
+    let own = Parts::from_wire(wire, pixels).ok_or(RankError::Size { rank: 0, got, pixels })?;
+    drop(parts);
     phases.parts_done(world);
     let t = Instant::now();
-    let pixels = parts.len();
-    let mut all = vec![Parts::dense(parts)];
+    let mut all = vec![own];
     let mut bytes = vec![0u64; n];
     // Every rank is heard, even after one failed, so none is left mid-protocol.
     let mut first_error = None;
@@ -329,10 +335,10 @@ pub fn root_frame(
         return Err(e);
     }
     let order = b.tree.front_to_back(sortlast::eye_voxel(&b.geometry, camera));
-    let mut asks = Asks::default();
+    let mut c = Compositor::new(&b.geometry, camera, settings, order, all);
     let mut rounds = 0;
     loop {
-        let asked = asks.next(&order, &all, settings);
+        let asked = c.next();
         let done = asked.iter().all(|q| q.is_empty()) || rounds >= 4;
         for r in 1..n {
             send(world, r, vec![done as u8 as f32], wait)?;
@@ -345,7 +351,7 @@ pub fn root_frame(
             let flat: Vec<f32> = q.iter().flat_map(|&(i, a, t)| [f32::from_bits(i), a, t]).collect();
             send(world, r, flat, wait)?;
         }
-        asks.insert(0, &asked[0], &caster.answer(camera, &asked[0]));
+        c.insert(0, &asked[0], &caster.answer(camera, &asked[0]));
         for (r, q) in asked.iter().enumerate().skip(1) {
             let wire = receive(world, r, wait)?;
             if wire.len() != q.len() * PARTIAL_FLOATS {
@@ -353,10 +359,10 @@ pub fn root_frame(
             }
             bytes[r] += wire.len() as u64 * 4;
             let got: Vec<Partial> = wire.chunks_exact(PARTIAL_FLOATS).map(Partial::decode).collect();
-            asks.insert(r, q, &got);
+            c.insert(r, q, &got);
         }
     }
-    let out = sortlast::composite_frame(&b.geometry, camera, settings, &order, &all, &asks.answers);
+    let out = c.finish();
     Ok(Composited { out, render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, rounds, bytes_received: bytes })
 }
 
@@ -401,21 +407,26 @@ pub enum Phases {
 }
 
 impl Phases {
-    /// The barrier, when separate: immediate and polled (no spinning), without a deadline:
-    /// only the bench meets here, and a rank that fails aborts its job.
+    /// The barrier, when separate ([`polled_barrier`]).
     pub(crate) fn parts_done(self, world: &SimpleCommunicator) {
-        if self == Phases::Overlapped {
-            return;
+        if self == Phases::Separate {
+            polled_barrier(world);
         }
-        let mut req = world.immediate_barrier();
-        let start = Instant::now();
-        loop {
-            match req.test() {
-                Ok(_) => return,
-                Err(pending) => req = pending,
-            }
-            std::thread::sleep(poll_pause(start.elapsed()));
+    }
+}
+
+/// A barrier that waits without spinning (as [`from_root`]), without a deadline: only the
+/// bench meets at one, and a rank that fails aborts its job. Open MPI's blocking barrier spins,
+/// so ranks that finished first would take the cores rank 0 still composites on.
+pub(crate) fn polled_barrier(world: &SimpleCommunicator) {
+    let mut req = world.immediate_barrier();
+    let start = Instant::now();
+    loop {
+        match req.test() {
+            Ok(_) => return,
+            Err(pending) => req = pending,
         }
+        std::thread::sleep(poll_pause(start.elapsed()));
     }
 }
 

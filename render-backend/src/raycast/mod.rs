@@ -200,6 +200,12 @@ pub struct RenderStats {
 }
 
 impl RenderStats {
+    pub fn add(&mut self, o: &RenderStats) {
+        self.covered_pixels += o.covered_pixels;
+        self.hole_pixels += o.hole_pixels;
+        self.samples += o.samples;
+    }
+
     pub fn covered_fraction(&self, pixels: usize) -> f64 {
         self.covered_pixels as f64 / pixels.max(1) as f64
     }
@@ -314,8 +320,7 @@ pub fn render_pixels(
     })
 }
 
-/// The frame of rays finished elsewhere (sort-last compositing), by pixel index. A pixel's ray
-/// is built only to encode a depth, so the pixels the volume does not cover cost nothing.
+/// The frame of rays finished elsewhere (sort-last compositing), by pixel index.
 pub fn render_results(
     vol: &Volume,
     camera: &Camera,
@@ -323,7 +328,186 @@ pub fn render_results(
     deferred: Option<Shading>,
     result: impl Fn(usize) -> RayResult + Sync,
 ) -> RenderOutput {
-    fill_pixels(vol, camera, precision, deferred, 1, |i, _| result(i))
+    let mut frame = ResultFrame::new(vol, camera, precision, deferred);
+    frame.write::<()>(None, |i, _| result(i));
+    frame.finish()
+}
+
+/// Writes finished rays into a frame's pixels: color, depth code, normal and statistics. A
+/// pixel's ray is built only to encode a depth, so the pixels the volume does not cover cost
+/// nothing there.
+struct PixelEncoder<'a> {
+    camera: &'a Camera,
+    view_proj: glam::DMat4,
+    proj_view_inverse: glam::DMat4,
+    range: DepthRange,
+    precision: DepthPrecision,
+    deferred: bool,
+}
+
+impl<'a> PixelEncoder<'a> {
+    fn new(vol: &Volume, camera: &'a Camera, precision: DepthPrecision, deferred: bool) -> Self {
+        let view_proj = camera.view_proj();
+        let range = frame_depth_range(vol, camera);
+        Self { camera, view_proj, proj_view_inverse: view_proj.inverse(), range, precision, deferred }
+    }
+
+    /// Pixel (col, row)'s ray, built once, whoever asks first.
+    fn ray(&self, col: usize, row: usize) -> impl Fn() -> (DVec3, DVec3) + '_ {
+        let win = self.camera.viewport.pixel_center(col as u32, row as u32);
+        let ray = std::cell::OnceCell::new();
+        move || *ray.get_or_init(|| self.camera.ray_through(&self.proj_view_inverse, win))
+    }
+
+    fn code(&self, ray: &dyn Fn() -> (DVec3, DVec3), t: f32) -> u16 {
+        let (o, d) = ray();
+        let clip = self.view_proj * (o + d * t as f64).extend(1.0);
+        self.precision.quantize(self.range.normalize(clip.z / clip.w))
+    }
+
+    /// Writes `r` into one pixel: `color` its 4 bytes, `oct` its normal (deferred only).
+    fn write(
+        &self,
+        r: &RayResult,
+        ray: &dyn Fn() -> (DVec3, DVec3),
+        color: &mut [u8],
+        code: &mut u16,
+        oct: Option<&mut u32>,
+        st: &mut RenderStats,
+    ) {
+        st.samples += r.samples as u64;
+        if !r.hit {
+            return;
+        }
+        st.covered_pixels += 1;
+        for k in 0..4 {
+            color[k] = to_u8(r.rgba[k]);
+        }
+        if let (true, Some(oct)) = (self.deferred, oct) {
+            // The mean normal: the weighted sum over the ray's opacity.
+            *oct = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
+        }
+        match r.depth_t {
+            Some(t) => *code = self.code(ray, t),
+            None => st.hole_pixels += 1,
+        }
+    }
+}
+
+/// A one-layer frame written from finished rays in passes over any pixels (sort-last
+/// compositing writes every pixel it can finish, then only those that waited on answers).
+pub struct ResultFrame<'a> {
+    enc: PixelEncoder<'a>,
+    frame: Frame25D,
+    codes: Vec<u16>,
+    /// Empty unless deferred.
+    oct: Vec<u32>,
+    deferred: Option<Shading>,
+    stats: RenderStats,
+}
+
+impl<'a> ResultFrame<'a> {
+    pub fn new(vol: &Volume, camera: &'a Camera, precision: DepthPrecision, deferred: Option<Shading>) -> Self {
+        let enc = PixelEncoder::new(vol, camera, precision, deferred.is_some());
+        let frame = Frame25D::empty(camera, precision, enc.range);
+        let n = frame.pixel_count();
+        let oct = if deferred.is_some() { vec![0; n] } else { Vec::new() };
+        Self { enc, frame, codes: vec![0; n], oct, deferred, stats: RenderStats::default() }
+    }
+
+    /// Writes each pixel of `pixels` (every pixel, by rows in parallel, when `None`) as
+    /// `result(i, pending)` gives it, except a pixel whose call pushed onto `pending`: that one
+    /// is left for a later pass, written and counted nowhere. Returns what was pushed, in the
+    /// order of `pixels`.
+    pub fn write<A: Send>(
+        &mut self,
+        pixels: Option<&[u32]>,
+        result: impl Fn(usize, &mut Vec<A>) -> RayResult + Sync,
+    ) -> Vec<A> {
+        let w = self.frame.width as usize;
+        let enc = &self.enc;
+        let Some(pixels) = pixels else {
+            let mut oct_rows: Vec<&mut [u32]> =
+                if self.oct.is_empty() { vec![] } else { self.oct.chunks_mut(w).collect() };
+            oct_rows.resize_with(self.codes.len() / w, || &mut []);
+            let rows: Vec<(RenderStats, Vec<A>)> = self
+                .frame
+                .color
+                .par_chunks_mut(w * 4)
+                .zip(self.codes.par_chunks_mut(w))
+                .zip(oct_rows.into_par_iter())
+                .enumerate()
+                .map(|(row, ((color, codes), oct))| {
+                    let (mut st, mut pending) = (RenderStats::default(), vec![]);
+                    for col in 0..w {
+                        let before = pending.len();
+                        let r = result(row * w + col, &mut pending);
+                        if pending.len() == before {
+                            let ray = enc.ray(col, row);
+                            enc.write(
+                                &r,
+                                &ray,
+                                &mut color[col * 4..col * 4 + 4],
+                                &mut codes[col],
+                                oct.get_mut(col),
+                                &mut st,
+                            );
+                        }
+                    }
+                    (st, pending)
+                })
+                .collect();
+            let mut pending = vec![];
+            for (st, p) in rows {
+                self.stats.add(&st);
+                pending.extend(p);
+            }
+            return pending;
+        };
+        // Few pixels (those that waited): composited in parallel, written in one pass.
+        type Written = (u32, [u8; 4], u16, u32);
+        let chunks: Vec<(RenderStats, Vec<Written>, Vec<A>)> = pixels
+            .par_chunks(1024)
+            .map(|chunk| {
+                let (mut st, mut written, mut pending) = (RenderStats::default(), vec![], vec![]);
+                for &i in chunk {
+                    let before = pending.len();
+                    let r = result(i as usize, &mut pending);
+                    if pending.len() == before {
+                        let (mut color, mut code, mut oct) = ([0u8; 4], 0u16, 0u32);
+                        let ray = enc.ray(i as usize % w, i as usize / w);
+                        enc.write(&r, &ray, &mut color, &mut code, Some(&mut oct), &mut st);
+                        written.push((i, color, code, oct));
+                    }
+                }
+                (st, written, pending)
+            })
+            .collect();
+        let mut pending = vec![];
+        for (st, written, p) in chunks {
+            self.stats.add(&st);
+            for (i, color, code, oct) in written {
+                let i = i as usize;
+                self.frame.color[i * 4..i * 4 + 4].copy_from_slice(&color);
+                self.codes[i] = code;
+                if let Some(o) = self.oct.get_mut(i) {
+                    *o = oct;
+                }
+            }
+            pending.extend(p);
+        }
+        pending
+    }
+
+    pub fn finish(self) -> RenderOutput {
+        let Self { mut frame, codes, oct, deferred, stats, .. } = self;
+        frame.depth = match frame.depth.precision() {
+            DepthPrecision::Bits16 => reprojection::DepthBuffer::U16(codes),
+            DepthPrecision::Bits8 => reprojection::DepthBuffer::U8(codes.into_iter().map(|q| q as u8).collect()),
+        };
+        frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
+        RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
+    }
 }
 
 /// [`render_pixels`] with the ray given lazily: `trace(i, ray)`, where `ray()` builds pixel
@@ -336,19 +520,12 @@ fn fill_pixels(
     layers: usize,
     trace: impl Fn(usize, &dyn Fn() -> (DVec3, DVec3)) -> RayResult + Sync,
 ) -> RenderOutput {
-    let vp = camera.view_proj();
-    let inv = vp.inverse();
-    let range = frame_depth_range(vol, camera);
-    let mut frame = Frame25D::empty(camera, precision, range);
+    let enc = PixelEncoder::new(vol, camera, precision, deferred.is_some());
+    let mut frame = Frame25D::empty(camera, precision, enc.range);
     let w = frame.width as usize;
     let mut codes = vec![0u16; frame.pixel_count()];
     // Written only when deferred; the reference is the oracle, not a fast path.
     let mut oct = vec![0u32; frame.pixel_count()];
-    let code = |ray: &dyn Fn() -> (DVec3, DVec3), t: f32| {
-        let (o, d) = ray();
-        let clip = vp * (o + d * t as f64).extend(1.0);
-        precision.quantize(range.normalize(clip.z / clip.w))
-    };
     let rows: Vec<(RenderStats, Vec<reprojection::Layer>)> = frame
         .color
         .par_chunks_mut(w * 4)
@@ -360,33 +537,19 @@ fn fill_pixels(
             let mut row_layers: Vec<reprojection::Layer> =
                 (0..if layers > 1 { layers } else { 0 }).map(|_| reprojection::Layer::new(precision, w)).collect();
             for col in 0..w {
-                let win = camera.viewport.pixel_center(col as u32, row as u32);
-                let ray = std::cell::OnceCell::new();
-                let ray = || *ray.get_or_init(|| camera.ray_through(&inv, win));
+                let ray = enc.ray(col, row);
                 let r = trace(row * w + col, &ray);
-                st.samples += r.samples as u64;
+                enc.write(&r, &ray, &mut color[col * 4..col * 4 + 4], &mut codes[col], Some(&mut oct[col]), &mut st);
                 if !r.hit {
                     continue;
-                }
-                st.covered_pixels += 1;
-                for k in 0..4 {
-                    color[col * 4 + k] = to_u8(r.rgba[k]);
-                }
-                if deferred.is_some() {
-                    // The mean normal: the weighted sum over the ray's opacity.
-                    oct[col] = reprojection::shading::encode_normal(glam::Vec3::from(r.normal) / r.rgba[3].max(1e-6));
-                }
-                match r.depth_t {
-                    Some(t) => codes[col] = code(&ray, t),
-                    None => st.hole_pixels += 1,
                 }
                 // Segment k goes to layer k (slabs keep their index), unless too faint for 8 bits.
                 for (l, s) in row_layers.iter_mut().zip(r.segments.as_slice()).filter(|(_, s)| to_u8(s.rgba[3]) > 0) {
                     for k in 0..4 {
                         l.color[col * 4 + k] = to_u8(s.rgba[k]);
                     }
-                    l.front.set_code(col, code(&ray, s.front_t));
-                    l.back.set_code(col, code(&ray, s.back_t));
+                    l.front.set_code(col, enc.code(&ray, s.front_t));
+                    l.back.set_code(col, enc.code(&ray, s.back_t));
                 }
             }
             (st, row_layers)
@@ -397,9 +560,7 @@ fn fill_pixels(
         frame.layers = (0..layers).map(|_| reprojection::Layer::new(precision, frame.pixel_count())).collect();
     }
     for (row, (st, row_layers)) in rows.into_iter().enumerate() {
-        stats.covered_pixels += st.covered_pixels;
-        stats.hole_pixels += st.hole_pixels;
-        stats.samples += st.samples;
+        stats.add(&st);
         for (l, r) in frame.layers.iter_mut().zip(row_layers) {
             l.color[row * w * 4..(row + 1) * w * 4].copy_from_slice(&r.color);
             for col in 0..w {
