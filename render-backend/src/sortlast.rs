@@ -338,8 +338,8 @@ impl BrickCaster for Reference<'_> {
 }
 
 /// Bricks' answers to asks: per brick, each round's asks in pixel order with their answers.
-/// Looked up by binary search. A hash map of them was half of the last round's walk (its
-/// 78 000 entries at 1080p miss the cache) and a tenth of the round of asks (inserting).
+/// Looked up by binary search: a hash map of them was half of the last round's walk (its
+/// 78 000 entries at 1080p miss the cache).
 #[derive(Default)]
 struct Answers(Vec<Vec<(Vec<Ask>, Vec<Partial>)>>);
 
@@ -394,10 +394,6 @@ impl<'a> Compositor<'a> {
         let deferred = s.shading.filter(|_| s.deferred());
         let frame = ResultFrame::new(geometry, camera, s.depth_precision, deferred);
         Self { s, order, parts, answers: Answers::default(), among: None, frame }
-    }
-
-    pub fn parts(&self) -> &[Parts] {
-        &self.parts
     }
 
     /// Writes the pixels that need nothing more, and returns what each brick must still
