@@ -400,27 +400,12 @@ impl<'a> Compositor<'a> {
     /// answer for the others: empty when nothing. The asks for a threshold come once early
     /// termination's are answered, so a frame takes at most two rounds.
     pub fn next(&mut self) -> Vec<Vec<Ask>> {
-        let Self { s, order, parts, answers, among, frame } = self;
-        let new: Vec<(usize, Ask)> = frame.write(among.as_deref(), |i, new| {
-            let new = std::cell::RefCell::new(new);
-            composite(
-                order,
-                |b| parts[b].get(i),
-                s,
-                |b, a, target| {
-                    let q = (i as u32, a, target.unwrap_or(f32::NAN));
-                    answers.get(b, q).unwrap_or_else(|| {
-                        new.borrow_mut().push((b, q));
-                        Partial::default()
-                    })
-                },
-            )
-        });
+        let new = self.walk(true);
         // In pixel order, as the walk went: each pixel's asks are together.
         let mut asked_by: Vec<u32> = new.iter().map(|(_, q)| q.0).collect();
         asked_by.dedup();
-        *among = Some(asked_by);
-        let mut asked = vec![Vec::new(); parts.len()];
+        self.among = Some(asked_by);
+        let mut asked = vec![Vec::new(); self.parts.len()];
         for (b, q) in new {
             asked[b].push(q);
         }
@@ -435,18 +420,34 @@ impl<'a> Compositor<'a> {
     /// The frame. Pixels still waiting (when the caller stopped asking early) are composited
     /// with a part that adds nothing in place of each missing answer.
     pub fn finish(mut self) -> RenderOutput {
-        let Self { s, order, parts, answers, among, frame } = &mut self;
-        if let Some(among) = among.as_deref().filter(|a| !a.is_empty()) {
-            frame.write::<()>(Some(among), |i, _| {
-                composite(
-                    order,
-                    |b| parts[b].get(i),
-                    s,
-                    |b, a, target| answers.get(b, (i as u32, a, target.unwrap_or(f32::NAN))).unwrap_or_default(),
-                )
-            });
+        if self.among.as_ref().is_some_and(|a| !a.is_empty()) {
+            self.walk(false);
         }
         self.frame.finish()
+    }
+
+    /// Composites the pixels that asked last round (all, before the first) and writes each
+    /// one whose answers are all here. `ask`: a missing answer is asked for, and its pixel
+    /// waits; otherwise a part that adds nothing stands in, and every pixel is written.
+    fn walk(&mut self, ask: bool) -> Vec<(usize, Ask)> {
+        let Self { s, order, parts, answers, among, frame } = self;
+        frame.write(among.as_deref(), |i, new| {
+            let new = std::cell::RefCell::new(new);
+            composite(
+                order,
+                |b| parts[b].get(i),
+                s,
+                |b, a, target| {
+                    let q = (i as u32, a, target.unwrap_or(f32::NAN));
+                    answers.get(b, q).unwrap_or_else(|| {
+                        if ask {
+                            new.borrow_mut().push((b, q));
+                        }
+                        Partial::default()
+                    })
+                },
+            )
+        })
     }
 }
 

@@ -314,10 +314,59 @@ pub fn render_pixels(
     layers: usize,
     trace: impl Fn(usize, DVec3, DVec3) -> RayResult + Sync,
 ) -> RenderOutput {
-    fill_pixels(vol, camera, precision, deferred, layers, |i, ray| {
-        let (o, d) = ray();
-        trace(i, o, d)
-    })
+    let enc = PixelEncoder::new(vol, camera, precision, deferred.is_some());
+    let mut frame = Frame25D::empty(camera, precision, enc.range);
+    let w = frame.width as usize;
+    let mut codes = vec![0u16; frame.pixel_count()];
+    // Written only when deferred; the reference is the oracle, not a fast path.
+    let mut oct = vec![0u32; frame.pixel_count()];
+    let rows: Vec<(RenderStats, Vec<reprojection::Layer>)> = frame
+        .color
+        .par_chunks_mut(w * 4)
+        .zip(codes.par_chunks_mut(w))
+        .zip(oct.par_chunks_mut(w))
+        .enumerate()
+        .map(|(row, ((color, codes), oct))| {
+            let mut st = RenderStats::default();
+            let mut row_layers: Vec<reprojection::Layer> =
+                (0..if layers > 1 { layers } else { 0 }).map(|_| reprojection::Layer::new(precision, w)).collect();
+            for col in 0..w {
+                let ray = enc.ray(col, row);
+                let (o, d) = ray();
+                let r = trace(row * w + col, o, d);
+                enc.write(&r, &ray, &mut color[col * 4..col * 4 + 4], &mut codes[col], Some(&mut oct[col]), &mut st);
+                if !r.hit {
+                    continue;
+                }
+                // Segment k goes to layer k (slabs keep their index), unless too faint for 8 bits.
+                for (l, s) in row_layers.iter_mut().zip(r.segments.as_slice()).filter(|(_, s)| to_u8(s.rgba[3]) > 0) {
+                    for k in 0..4 {
+                        l.color[col * 4 + k] = to_u8(s.rgba[k]);
+                    }
+                    l.front.set_code(col, enc.code(&ray, s.front_t));
+                    l.back.set_code(col, enc.code(&ray, s.back_t));
+                }
+            }
+            (st, row_layers)
+        })
+        .collect();
+    let mut stats = RenderStats::default();
+    if layers > 1 {
+        frame.layers = (0..layers).map(|_| reprojection::Layer::new(precision, frame.pixel_count())).collect();
+    }
+    for (row, (st, row_layers)) in rows.into_iter().enumerate() {
+        stats.add(&st);
+        for (l, r) in frame.layers.iter_mut().zip(row_layers) {
+            l.color[row * w * 4..(row + 1) * w * 4].copy_from_slice(&r.color);
+            for col in 0..w {
+                l.front.set_code(row * w + col, r.front.code(col));
+                l.back.set_code(row * w + col, r.back.code(col));
+            }
+        }
+    }
+    frame.depth = depth_of_codes(precision, codes);
+    frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
+    RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
 }
 
 /// The frame of rays finished elsewhere (sort-last compositing), by pixel index.
@@ -331,6 +380,14 @@ pub fn render_results(
     let mut frame = ResultFrame::new(vol, camera, precision, deferred);
     frame.write::<()>(None, |i, _| result(i));
     frame.finish()
+}
+
+/// A depth buffer of these codes.
+fn depth_of_codes(precision: DepthPrecision, codes: Vec<u16>) -> reprojection::DepthBuffer {
+    match precision {
+        DepthPrecision::Bits16 => reprojection::DepthBuffer::U16(codes),
+        DepthPrecision::Bits8 => reprojection::DepthBuffer::U8(codes.into_iter().map(|q| q as u8).collect()),
+    }
 }
 
 /// Writes finished rays into a frame's pixels: color, depth code, normal and statistics. A
@@ -501,77 +558,8 @@ impl<'a> ResultFrame<'a> {
 
     pub fn finish(self) -> RenderOutput {
         let Self { mut frame, codes, oct, deferred, stats, .. } = self;
-        frame.depth = match frame.depth.precision() {
-            DepthPrecision::Bits16 => reprojection::DepthBuffer::U16(codes),
-            DepthPrecision::Bits8 => reprojection::DepthBuffer::U8(codes.into_iter().map(|q| q as u8).collect()),
-        };
+        frame.depth = depth_of_codes(frame.depth.precision(), codes);
         frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
         RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
     }
-}
-
-/// [`render_pixels`] with the ray given lazily: `trace(i, ray)`, where `ray()` builds pixel
-/// i's ray (once, whoever asks first).
-fn fill_pixels(
-    vol: &Volume,
-    camera: &Camera,
-    precision: DepthPrecision,
-    deferred: Option<Shading>,
-    layers: usize,
-    trace: impl Fn(usize, &dyn Fn() -> (DVec3, DVec3)) -> RayResult + Sync,
-) -> RenderOutput {
-    let enc = PixelEncoder::new(vol, camera, precision, deferred.is_some());
-    let mut frame = Frame25D::empty(camera, precision, enc.range);
-    let w = frame.width as usize;
-    let mut codes = vec![0u16; frame.pixel_count()];
-    // Written only when deferred; the reference is the oracle, not a fast path.
-    let mut oct = vec![0u32; frame.pixel_count()];
-    let rows: Vec<(RenderStats, Vec<reprojection::Layer>)> = frame
-        .color
-        .par_chunks_mut(w * 4)
-        .zip(codes.par_chunks_mut(w))
-        .zip(oct.par_chunks_mut(w))
-        .enumerate()
-        .map(|(row, ((color, codes), oct))| {
-            let mut st = RenderStats::default();
-            let mut row_layers: Vec<reprojection::Layer> =
-                (0..if layers > 1 { layers } else { 0 }).map(|_| reprojection::Layer::new(precision, w)).collect();
-            for col in 0..w {
-                let ray = enc.ray(col, row);
-                let r = trace(row * w + col, &ray);
-                enc.write(&r, &ray, &mut color[col * 4..col * 4 + 4], &mut codes[col], Some(&mut oct[col]), &mut st);
-                if !r.hit {
-                    continue;
-                }
-                // Segment k goes to layer k (slabs keep their index), unless too faint for 8 bits.
-                for (l, s) in row_layers.iter_mut().zip(r.segments.as_slice()).filter(|(_, s)| to_u8(s.rgba[3]) > 0) {
-                    for k in 0..4 {
-                        l.color[col * 4 + k] = to_u8(s.rgba[k]);
-                    }
-                    l.front.set_code(col, enc.code(&ray, s.front_t));
-                    l.back.set_code(col, enc.code(&ray, s.back_t));
-                }
-            }
-            (st, row_layers)
-        })
-        .collect();
-    let mut stats = RenderStats::default();
-    if layers > 1 {
-        frame.layers = (0..layers).map(|_| reprojection::Layer::new(precision, frame.pixel_count())).collect();
-    }
-    for (row, (st, row_layers)) in rows.into_iter().enumerate() {
-        stats.add(&st);
-        for (l, r) in frame.layers.iter_mut().zip(row_layers) {
-            l.color[row * w * 4..(row + 1) * w * 4].copy_from_slice(&r.color);
-            for col in 0..w {
-                l.front.set_code(row * w + col, r.front.code(col));
-                l.back.set_code(row * w + col, r.back.code(col));
-            }
-        }
-    }
-    for (i, q) in codes.into_iter().enumerate() {
-        frame.depth.set_code(i, q);
-    }
-    frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-    RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
 }
