@@ -21,6 +21,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 const EMPTY: u64 = u64::MAX;
 const BAND: usize = 16;
+/// Target rows one resolve task writes.
+const BLOCK: usize = 16;
 /// A mesh quad whose target bounding box holds more pixel centres than this is a stretched
 /// discontinuity the depth test missed, not surface.
 const MAX_QUAD_PIXELS: i32 = 64;
@@ -252,6 +254,9 @@ impl Reprojector {
                 ctx.warp_row(r0 - 1, prev);
             }
             for row in r0..(r0 + BAND).min(sh) {
+                if !mesh && ctx.plot_row(row) {
+                    continue;
+                }
                 ctx.warp_row(row, cur);
                 if !(mesh && fill) {
                     ctx.plot_points(cur);
@@ -266,32 +271,56 @@ impl Reprojector {
     }
 
     /// Copies the z-buffer into the image and resets it for the next frame; depth only where
-    /// the image has a depth plane (not [`Self::color_only`]).
+    /// the image has a depth plane (not [`Self::color_only`]). One task per [`BLOCK`] target
+    /// rows, each pixel's key read once (4096-pixel tasks with a depth pass of their own took
+    /// 0.8–1.1 ms more a 1080p eye, medians of five interleaved runs).
     fn resolve(&mut self) {
         let bg = u32::from_le_bytes(self.background);
+        let n = (BLOCK * self.out.width as usize).max(1);
         let Image { color, depth, hole, .. } = &mut self.out;
-        const CHUNK: usize = 4096;
         // Through `get_mut` (no writer runs now) the loops are plain loads and stores, which
         // the compiler can put in vector lanes; atomic ones it cannot.
-        let chunk = |z: &mut [AtomicU64], c: &mut [u8], h: &mut [bool], d: Option<&mut [f32]>| {
-            if let Some(d) = d {
-                for (d, z) in d.iter_mut().zip(z.iter_mut()) {
-                    let v = *z.get_mut();
-                    *d = if v == EMPTY { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
-                }
-            }
-            for ((z, c), h) in z.iter_mut().zip(c.chunks_exact_mut(4)).zip(h.iter_mut()) {
-                let v = std::mem::replace(z.get_mut(), EMPTY);
+        let (z, c, h) = (self.zbuf.par_chunks_mut(n), color.par_chunks_mut(4 * n), hole.par_chunks_mut(n));
+        if depth.is_empty() {
+            (z, c, h)
+                .into_par_iter()
+                .for_each(|(z, color, hole)| BlockRows { color, hole, depth: &mut [] }.write(z, bg));
+        } else {
+            (z, c, h, depth.par_chunks_mut(n))
+                .into_par_iter()
+                .for_each(|(z, color, hole, depth)| BlockRows { color, hole, depth }.write(z, bg));
+        }
+    }
+}
+
+/// One block of target rows of the image.
+struct BlockRows<'a> {
+    color: &'a mut [u8],
+    hole: &'a mut [bool],
+    /// Empty when only color is resolved.
+    depth: &'a mut [f32],
+}
+
+impl BlockRows<'_> {
+    /// Writes the block's keys (each read once, in order) as color, holes and depth, and
+    /// resets them.
+    #[inline(always)]
+    fn write(&mut self, zbuf: &mut [AtomicU64], bg: u32) {
+        let keys = zbuf.iter_mut().map(|z| std::mem::replace(z.get_mut(), EMPTY));
+        let pixels = self.color.chunks_exact_mut(4).zip(self.hole.iter_mut());
+        if self.depth.is_empty() {
+            for (v, (c, h)) in keys.zip(pixels) {
                 let empty = v == EMPTY;
                 c.copy_from_slice(&(if empty { bg } else { v as u32 }).to_le_bytes());
                 *h = empty;
             }
-        };
-        let (z, c, h) = (self.zbuf.par_chunks_mut(CHUNK), color.par_chunks_mut(CHUNK * 4), hole.par_chunks_mut(CHUNK));
-        if depth.is_empty() {
-            (z, c, h).into_par_iter().for_each(|(z, c, h)| chunk(z, c, h, None));
         } else {
-            (z, c, h, depth.par_chunks_mut(CHUNK)).into_par_iter().for_each(|(z, c, h, d)| chunk(z, c, h, Some(d)));
+            for ((v, (c, h)), d) in keys.zip(pixels).zip(self.depth.iter_mut()) {
+                let empty = v == EMPTY;
+                c.copy_from_slice(&(if empty { bg } else { v as u32 }).to_le_bytes());
+                *h = empty;
+                *d = if empty { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
+            }
         }
     }
 }
@@ -445,6 +474,40 @@ impl<'a> Ctx<'a> {
         }
         if let Some(l) = &self.light {
             self.light_row(l, row, y, out);
+        }
+    }
+
+    /// Warps and plots one source row's points with no scratch row between, where nothing
+    /// else needs the warped row (points, lit at the server, no layer); false otherwise.
+    fn plot_row(&self, row: usize) -> bool {
+        if self.light.is_some() || self.layer.is_some() {
+            return false;
+        }
+        let w = self.frame.width as usize;
+        let y = self.src_top - row as f32 - 0.5;
+        let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
+        let cols = row * w..(row + 1) * w;
+        let color = &self.frame.color[cols.start * 4..cols.end * 4];
+        match &self.frame.depth {
+            DepthBuffer::U8(d) => self.plot_codes(base, &d[cols], color),
+            DepthBuffer::U16(d) => self.plot_codes(base, &d[cols], color),
+        }
+        true
+    }
+
+    #[inline(always)]
+    fn plot_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8]) {
+        let top = self.tb + self.th as f32;
+        for (q, c) in codes.iter().zip(color.chunks_exact(4)) {
+            let q: u32 = (*q).into();
+            if q != 0 && c[3] as u32 >= self.min_alpha {
+                let v = self.vert(p0, (q as f32 - 1.0) * self.inv_steps, c);
+                let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
+                if v.valid() && cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
+                    self.plot(cx, ry, v.z, v.rgba);
+                }
+            }
+            p0 += self.c0;
         }
     }
 
@@ -691,6 +754,57 @@ mod tests {
             assert!(shown.depth.is_empty() && full.depth.len() == full.hole.len());
             r.color_only = false;
             assert_eq!(r.reproject(&frame, &turned, method).depth, full.depth, "{method}: full again");
+        }
+    }
+
+    /// Points lit at the server take the fused row (warp and plot, no scratch row). It writes
+    /// the z-buffer the scratch-row path writes, key for key: 8- and 16-bit codes, source
+    /// holes, a fill frame's alpha floor and bias, and a turn that puts the frame behind the eye.
+    #[test]
+    fn the_fused_point_row_plots_what_the_scratch_row_does() {
+        let (w, h) = (96usize, 64usize);
+        let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 60.0, crate::Viewport::new(w as u32, h as u32));
+        for precision in [crate::DepthPrecision::Bits8, crate::DepthPrecision::Bits16] {
+            let mut f = Frame25D::empty(&cam, precision, crate::DepthRange { near: 0.2, far: 0.8 });
+            for i in 0..f.pixel_count() {
+                let code = if i % 13 == 0 { 0 } else { precision.quantize(((i * 7919) % 1000) as f64 / 1000.0) };
+                f.depth.set_code(i, code);
+                f.color[i * 4..i * 4 + 4].copy_from_slice(&[
+                    (i % 251) as u8,
+                    (i / w * 3) as u8,
+                    7,
+                    (200 + i % 56) as u8,
+                ]);
+            }
+            for (yaw, pitch) in [(3.0f64, 0.0f64), (25.0, -10.0), (180.0, 0.0)] {
+                let turn =
+                    glam::DMat4::from_rotation_x(pitch.to_radians()) * glam::DMat4::from_rotation_y(yaw.to_radians());
+                let turned = Camera { view: turn * cam.view, ..cam };
+                for fill in [false, true] {
+                    let keys = |fused: bool| {
+                        let zbuf: Vec<AtomicU64> = (0..w * h).map(|_| AtomicU64::new(EMPTY)).collect();
+                        let ctx = Ctx::new(&f, &turned, &zbuf, 0.04, fill);
+                        let mut row = vec![Vert::NONE; w];
+                        for r in 0..h {
+                            if fused {
+                                assert!(ctx.plot_row(r));
+                            } else {
+                                ctx.warp_row(r, &mut row);
+                                ctx.plot_points(&row);
+                            }
+                        }
+                        zbuf.into_iter().map(|z| z.into_inner()).collect::<Vec<u64>>()
+                    };
+                    let (fused, scratch) = (keys(true), keys(false));
+                    let plotted = scratch.iter().filter(|&&k| k != EMPTY).count();
+                    assert_eq!(
+                        plotted > if fill { 100 } else { w * h / 4 },
+                        yaw < 90.0,
+                        "{precision:?} yaw {yaw} fill {fill}: {plotted} plotted"
+                    );
+                    assert!(fused == scratch, "{precision:?} yaw {yaw} pitch {pitch} fill {fill}");
+                }
+            }
         }
     }
 

@@ -133,8 +133,8 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         let (w, h) = parse_size(&size)?;
         let vp = Viewport::new(w, h);
         let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 0.8, 45.0, vp);
-        // One reprojector per size, as a display keeps one.
-        let mut rp = Reprojector::new();
+        // One CPU reprojector per eye, as the display keeps them (two z-buffers in turn).
+        let mut rps = [Reprojector::new(), Reprojector::new()];
         let mut grp = gpu.as_ref().map(GpuReprojector::new);
         let mut combos = Vec::new();
         for &m in &a.methods {
@@ -145,7 +145,9 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             }
         }
         for (m, fill, lighting, color_only) in combos {
-            rp.color_only = color_only;
+            for rp in &mut rps {
+                rp.color_only = color_only;
+            }
             let settings = RenderSettings { shading: Some(Default::default()), lighting, ..RenderSettings::default() };
             let lut = settings.lut(&tf);
             let render = |yaw: f64| Reference::new(&vol, &lut, &settings).render(&cam(yaw)).frame;
@@ -165,7 +167,9 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                         g.reproject_timed(&cam(31.0), m)?;
                     }
                     None => {
-                        rp.reproject_all(&frames, &cam(31.0), m);
+                        for rp in &mut rps {
+                            rp.reproject_all(&frames, &cam(31.0), m);
+                        }
                     }
                 }
                 for k in 0..a.frames {
@@ -178,7 +182,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     }
                     // Two eyes 6.4 cm apart (of a ~2 m head-sized volume), drifting like a head.
                     let yaw = 30.0 + (k as f64 * 0.1).sin() * 3.0;
-                    for eye_yaw in [yaw - 0.9, yaw + 0.9] {
+                    for (eye, eye_yaw) in [yaw - 0.9, yaw + 0.9].into_iter().enumerate() {
                         match &mut grp {
                             Some(g) => {
                                 let t = g.reproject_timed(&cam(eye_yaw), m)?;
@@ -187,7 +191,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                             }
                             None => {
                                 let t = Instant::now();
-                                let img = rp.reproject_all(&frames, &cam(eye_yaw), m);
+                                let img = rps[eye].reproject_all(&frames, &cam(eye_yaw), m);
                                 std::hint::black_box(img.color.first());
                                 per_eye.push(t.elapsed().as_secs_f64() * 1e3);
                             }
