@@ -244,6 +244,7 @@ impl Reprojector {
         let mut ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
         ctx.layer = layer;
         let mesh = method == Method::Mesh;
+        let fused = !mesh && ctx.fuses();
         self.scratch[..bands].par_iter_mut().enumerate().for_each(|(band, rows)| {
             let (mut prev, rest) = rows.split_at_mut(sw);
             let mut cur = &mut rest[..sw];
@@ -254,7 +255,8 @@ impl Reprojector {
                 ctx.warp_row(r0 - 1, prev);
             }
             for row in r0..(r0 + BAND).min(sh) {
-                if !mesh && ctx.plot_row(row) {
+                if fused {
+                    ctx.plot_row(row);
                     continue;
                 }
                 ctx.warp_row(row, cur);
@@ -452,8 +454,7 @@ impl<'a> Ctx<'a> {
     /// Warps one source row into `out`: one matrix column add per pixel along the row.
     fn warp_row(&self, row: usize, out: &mut [Vert]) {
         let w = self.frame.width as usize;
-        let y = self.src_top - row as f32 - 0.5;
-        let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
+        let (y, base) = self.row_start(row);
         let cols = row * w..(row + 1) * w;
         if let Some(l) = self.layer {
             let mid = &self.mid;
@@ -466,48 +467,47 @@ impl<'a> Ctx<'a> {
                 p0 += self.c0;
             }
         } else {
-            let color = &self.frame.color[cols.start * 4..cols.end * 4];
-            match &self.frame.depth {
-                DepthBuffer::U8(d) => self.warp_codes(base, &d[cols], color, out),
-                DepthBuffer::U16(d) => self.warp_codes(base, &d[cols], color, out),
-            }
+            let mut out = out.iter_mut();
+            self.frame_row(row, base, |v| {
+                if let Some(o) = out.next() {
+                    *o = v;
+                }
+            });
         }
         if let Some(l) = &self.light {
             self.light_row(l, row, y, out);
         }
     }
 
-    /// Warps and plots one source row's points with no scratch row between, where nothing
-    /// else needs the warped row (points, lit at the server, no layer); false otherwise.
-    fn plot_row(&self, row: usize) -> bool {
-        if self.light.is_some() || self.layer.is_some() {
-            return false;
-        }
-        let w = self.frame.width as usize;
+    /// Whether a point warp may plot each row as it warps it ([`Self::plot_row`]): nothing
+    /// else reads the warped row when the frame is lit at the server and has no layer.
+    fn fuses(&self) -> bool {
+        self.light.is_none() && self.layer.is_none()
+    }
+
+    /// Warps and plots one source row's points with no scratch row between (see
+    /// [`Self::fuses`]).
+    fn plot_row(&self, row: usize) {
+        let top = self.tb + self.th as f32;
+        self.frame_row(row, self.row_start(row).1, |v| self.plot_point(&v, top));
+    }
+
+    /// A source row's window y, and the target clip position of its first pixel at depth 0.
+    #[inline(always)]
+    fn row_start(&self, row: usize) -> (f32, Vec4) {
         let y = self.src_top - row as f32 - 0.5;
-        let base = self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5);
+        (y, self.c3 + self.c1 * y + self.c0 * (self.src_left + 0.5))
+    }
+
+    /// A row of the frame's own color and depth codes, warped, to `each` in order.
+    #[inline(always)]
+    fn frame_row(&self, row: usize, base: Vec4, mut each: impl FnMut(Vert)) {
+        let w = self.frame.width as usize;
         let cols = row * w..(row + 1) * w;
         let color = &self.frame.color[cols.start * 4..cols.end * 4];
         match &self.frame.depth {
-            DepthBuffer::U8(d) => self.plot_codes(base, &d[cols], color),
-            DepthBuffer::U16(d) => self.plot_codes(base, &d[cols], color),
-        }
-        true
-    }
-
-    #[inline(always)]
-    fn plot_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8]) {
-        let top = self.tb + self.th as f32;
-        for (q, c) in codes.iter().zip(color.chunks_exact(4)) {
-            let q: u32 = (*q).into();
-            if q != 0 && c[3] as u32 >= self.min_alpha {
-                let v = self.vert(p0, (q as f32 - 1.0) * self.inv_steps, c);
-                let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
-                if v.valid() && cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
-                    self.plot(cx, ry, v.z, v.rgba);
-                }
-            }
-            p0 += self.c0;
+            DepthBuffer::U8(d) => self.warp_codes(base, &d[cols], color, &mut each),
+            DepthBuffer::U16(d) => self.warp_codes(base, &d[cols], color, &mut each),
         }
     }
 
@@ -533,10 +533,10 @@ impl<'a> Ctx<'a> {
     }
 
     #[inline(always)]
-    fn warp_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8], out: &mut [Vert]) {
-        for ((q, c), v) in codes.iter().zip(color.chunks_exact(4)).zip(out.iter_mut()) {
+    fn warp_codes<Q: Copy + Into<u32>>(&self, mut p0: Vec4, codes: &[Q], color: &[u8], mut each: impl FnMut(Vert)) {
+        for (q, c) in codes.iter().zip(color.chunks_exact(4)) {
             let q: u32 = (*q).into();
-            *v = if q == 0 { Vert::NONE } else { self.vert(p0, (q as f32 - 1.0) * self.inv_steps, c) };
+            each(if q == 0 { Vert::NONE } else { self.vert(p0, (q as f32 - 1.0) * self.inv_steps, c) });
             p0 += self.c0;
         }
     }
@@ -572,7 +572,15 @@ impl<'a> Ctx<'a> {
 
     fn plot_points(&self, verts: &[Vert]) {
         let top = self.tb + self.th as f32;
-        for v in verts.iter().filter(|v| v.valid() && v.rgba >> 24 >= self.min_alpha) {
+        for v in verts {
+            self.plot_point(v, top);
+        }
+    }
+
+    /// Plots a warped point into the pixel it falls in; `top`: the target's top edge.
+    #[inline(always)]
+    fn plot_point(&self, v: &Vert, top: f32) {
+        if v.valid() && v.rgba >> 24 >= self.min_alpha {
             let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
             if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
                 self.plot(cx, ry, v.z, v.rgba);
@@ -787,7 +795,8 @@ mod tests {
                         let mut row = vec![Vert::NONE; w];
                         for r in 0..h {
                             if fused {
-                                assert!(ctx.plot_row(r));
+                                assert!(ctx.fuses());
+                                ctx.plot_row(r);
                             } else {
                                 ctx.warp_row(r, &mut row);
                                 ctx.plot_points(&row);
