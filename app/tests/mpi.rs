@@ -361,21 +361,24 @@ fn serve_mpi_pairs_are_the_single_node_frames() {
     let dir = scratch("serve");
     let (vol, file) = blobs_nrrd(&dir);
     let vol = std::sync::Arc::new(vol);
-    for (ranks, how) in [(3, "direct-send"), (4, "binary-swap")] {
-        serve_pairs(&vol, &file, ranks, how);
+    // Depth over the content (the default) and over the box, each fitted as the single node's.
+    for (ranks, how, range) in [(3, "direct-send", "content"), (4, "binary-swap", "box")] {
+        serve_pairs(&vol, &file, ranks, how, range);
     }
 }
 
-fn serve_pairs(vol: &std::sync::Arc<render_backend::Volume>, file: &Path, ranks: usize, how: &str) {
-    use render_backend::{BackendKind, RenderSettings, Renderer, TransferFunction};
+fn serve_pairs(vol: &std::sync::Arc<render_backend::Volume>, file: &Path, ranks: usize, how: &str, range: &str) {
+    use render_backend::{BackendKind, DepthRangeMode, RenderSettings, Renderer, TransferFunction};
     use reprojection::{Camera, DepthHeuristic, FrameSource, Lighting, Viewport};
-    let args = ["--volume", file.to_str().unwrap(), "--tf", "ramp", "--shading", "--compositing", how];
+    let file = file.to_str().unwrap();
+    let args = ["--volume", file, "--tf", "ramp", "--shading", "--compositing", how, "--depth-range", range];
     let job = Job::start(ranks, &[], &args);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let _guard = rt.enter();
     let client = net::client::Client::spawn(net::client::ClientConfig::new(job.addr));
     let camera = Camera::orbit(vol.bounding_radius(), 35.0, 25.0, 0.0, 1.0, 45.0, Viewport::new(96, 80));
-    let settings = RenderSettings { shading: Some(Default::default()), ..Default::default() };
+    let depth_range = if range == "box" { DepthRangeMode::Box } else { DepthRangeMode::Content };
+    let settings = RenderSettings { shading: Some(Default::default()), depth_range, ..Default::default() };
     for tf in ["ramp", "iso:0.3"] {
         if tf != "ramp" {
             client.set_transfer_function(tf);

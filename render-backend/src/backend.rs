@@ -2,7 +2,7 @@
 
 use crate::cpu::{CpuConfig, CpuError, CpuRenderer};
 use crate::gpu::{GpuConfig, GpuRenderError, GpuRenderer};
-use crate::raycast::{LayerCount, Reference, RenderOutput, RenderSettings};
+use crate::raycast::{Reference, RenderOutput, RenderSettings};
 use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
 use reprojection::gpu::GpuContext;
@@ -96,27 +96,11 @@ impl Renderer {
     /// Renders with other settings of the same transfer function and step (another heuristic,
     /// depth precision or compositing). Only the GPU backend can fail (a lost device).
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
-        let mut out = if settings.fits_depth() {
-            // Fitted after rendering, the same way for every backend: render at 16 bits over
-            // the box, then re-quantize over the content.
-            let wide = RenderSettings { depth_precision: reprojection::DepthPrecision::Bits16, ..settings.clone() };
-            self.render_raw(camera, &wide)?
-        } else {
-            self.render_raw(camera, settings)?
-        };
-        if settings.layers == LayerCount::Auto {
-            out.layer_choice = Some(out.frame.choose_layers());
-        }
-        if settings.fits_depth() {
-            let precision = (!settings.depth_bits_auto).then_some(settings.depth_precision);
-            out.depth_choice = Some(out.frame.fit_depth_range(precision, settings.step(&self.vol) as f64));
-        }
-        if out.layer_choice.is_some() || settings.depth_bits_auto {
-            out.frame.why = Some(reprojection::FrameChoices {
-                layers: out.layer_choice.clone(),
-                depth: out.depth_choice.clone().filter(|_| settings.depth_bits_auto),
-            });
-        }
+        // Fitted after rendering, the same way for every backend (and sort-last's frames):
+        // render at 16 bits over the box, then re-quantize over the content.
+        let raw = RenderSettings { depth_precision: settings.raw_precision(), ..settings.clone() };
+        let mut out = self.render_raw(camera, &raw)?;
+        out.settle(settings, settings.step(&self.vol) as f64);
         Ok(out)
     }
 

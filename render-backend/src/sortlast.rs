@@ -391,8 +391,7 @@ impl<'a> Compositor<'a> {
         order: Vec<usize>,
         parts: Vec<Parts>,
     ) -> Self {
-        let deferred = s.shading.filter(|_| s.deferred());
-        let frame = ResultFrame::new(geometry, camera, s.depth_precision, deferred);
+        let frame = ResultFrame::new(geometry, camera, s);
         Self { s, order, parts, answers: Answers::default(), among: None, frame }
     }
 
@@ -1010,8 +1009,7 @@ pub fn render_binary_swap(
             result[i] = finish(&held[r][i], s);
         }
     }
-    let deferred = s.shading.filter(|_| s.deferred());
-    Ok(render_results(geometry, camera, s.depth_precision, deferred, |i| result[i]))
+    Ok(render_results(geometry, camera, s, |i| result[i]))
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@
 use crate::camera::Camera;
 use crate::frame::{DepthBuffer, DepthRange, Frame25D, Layer};
 use crate::shading::{decode_normal, Shading};
-use crate::warp::{unwarp, WarpChain};
+use crate::warp::{unwarp, DiscontinuityTest, FartherBy, WarpChain};
 use glam::{DMat4, Vec4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -109,7 +109,9 @@ impl Vert {
 pub struct Reprojector {
     /// Background color written into holes (premultiplied RGBA8).
     pub background: [u8; 4],
-    /// Largest normalized source-depth difference a mesh quad may span (of the depth range).
+    /// Largest relative jump in source eye distance a mesh quad may span (0.04: its farthest
+    /// corner 4 % farther than its nearest), whatever depth range the frame's codes use
+    /// ([`DiscontinuityTest`]).
     pub discontinuity: f32,
     /// Resolve color and the hole mask only, leaving [`Image::depth`] empty (but for layered
     /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p
@@ -149,7 +151,7 @@ impl Reprojector {
 
     /// Warps several frames of one scene into `target` with one depth test (post-rendering 3D
     /// warping, Mark et al. 1997): each fills the others' disocclusions. `frames[0]` (the
-    /// newest) wins ties: the others' points count [`fill_bias`] farther, so they
+    /// newest) wins ties: the others' points count [`FILL_FARTHER`] farther from the eye, so they
     /// show only where they are clearly nearer or where the first left a hole, and their
     /// older shading does not speckle a surface both frames cover. With the mesh, the others
     /// are drawn as triangles only: their points at silhouettes (kept by the newest so its
@@ -352,15 +354,15 @@ fn composite(frags: &[u64]) -> u32 {
     u32::from_le_bytes(acc.map(|v| v as u8))
 }
 
-/// How much farther a fill frame's points count in the depth test: 10 % of its depth range (in
-/// window z). The two frames' depths of one surface differ by the depth heuristic's
-/// view-dependence (a relative threshold lies inside the surface, deeper at grazing angles),
-/// which on a sphere reaches several percent of the range: a smaller bias let the older frame
-/// win on ~6 % of the surface and cost 10 dB (a 1 % bias, measured). A surface the newest missed
-/// that lies more than 10 % of the range in front still shows.
-pub fn fill_bias(range: &DepthRange) -> f32 {
-    (0.1 * (range.far - range.near)) as f32
-}
+/// How much farther from the eye a fill frame's points count in the depth test
+/// ([`FartherBy`]): 10 %. The two frames' depths of one surface differ by the depth
+/// heuristic's view-dependence (a relative threshold lies inside the surface, deeper at grazing
+/// angles), which on a sphere reaches several percent of its depth: a smaller bias let the
+/// older frame win on ~6 % of the surface and cost 10 dB (1 % of the depth range, measured). A
+/// surface the newest missed that lies more than 10 % nearer still shows. Relative, so it is
+/// the same over the box's depth range and over the content's (10 % of the box's range, as it
+/// was, is about 10 % of the distance at brainsmall's depth in the demo's views).
+pub const FILL_FARTHER: f32 = 0.1;
 
 /// A fill frame's pixels count only when nearly opaque: a partly transparent pixel is a
 /// silhouette (or a translucent composite) whose color and depth belong to its own view, and
@@ -393,8 +395,9 @@ struct Ctx<'a> {
     tb: f32,
     tw: i32,
     th: i32,
-    disc: f32,
-    z_bias: f32,
+    disc: DiscontinuityTest,
+    /// Where a fill frame's points count in the target's depth ([`FILL_FARTHER`]).
+    farther: FartherBy,
     /// Points below this alpha are skipped (fill frames: [`FILL_MIN_ALPHA`]).
     min_alpha: u32,
     light: Option<Light<'a>>,
@@ -442,8 +445,8 @@ impl<'a> Ctx<'a> {
             tb: vp.b as f32,
             tw: vp.width() as i32,
             th: vp.height() as i32,
-            disc,
-            z_bias: if fill { fill_bias(&frame.depth_range) } else { 0.0 },
+            disc: DiscontinuityTest::new(&frame.camera(), &frame.depth_range, disc),
+            farther: if fill { FartherBy::new(target, FILL_FARTHER) } else { FartherBy::NONE },
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
             layer: None,
@@ -560,7 +563,7 @@ impl<'a> Ctx<'a> {
     fn plot(&self, col: i32, row: i32, z: f32, rgba: u32) {
         if (0.0..=1.0).contains(&z) {
             // Biased past 1 still sorts behind every unbiased point, as IEEE bits order.
-            let z = z + self.z_bias;
+            let z = self.farther.apply(z);
             let key = ((z.to_bits() as u64) << 32) | rgba as u64;
             let cell = &self.zbuf[(row * self.tw + col) as usize];
             // Most pixels are hit once: skip the locked CAS when the point is not nearer.
@@ -621,7 +624,7 @@ impl<'a> Ctx<'a> {
 
     fn continuous(&self, ds: &[f32]) -> bool {
         let (lo, hi) = ds.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &d| (l.min(d), h.max(d)));
-        hi - lo <= self.disc
+        self.disc.continuous(lo, hi)
     }
 
     #[inline(always)]
@@ -723,6 +726,139 @@ mod tests {
         let ctx = Ctx::new(&frame, &frame.camera(), &zbuf, 0.04, false);
         if let Some((c0, c1, r0, r1)) = ctx.bounds([-1e12, -1e12, 3e9, f32::INFINITY], [1.0, 2.0, 1.0, 2.0]) {
             assert!(c0 >= 0 && c1 < 4 && r0 >= 0 && r1 < 4, "{c0}..{c1} × {r0}..{r1}");
+        }
+    }
+
+    /// An orbit (the volume 2 radii away) and an off-axis powerwall frustum (near 2, far 6).
+    fn orbit_and_wall() -> (Camera, Camera) {
+        let orbit = Camera::orbit(1.0, 20.0, 10.0, 0.0, 2.0, 60.0, crate::Viewport::new(96, 64));
+        let (view, proj) = crate::camera::off_axis_from_screen(
+            glam::DVec3::new(-1.5, -1.0, 0.0),
+            glam::DVec3::new(1.5, -1.0, 0.0),
+            glam::DVec3::new(-1.5, 1.0, 0.0),
+            glam::DVec3::new(0.4, 0.2, 3.0),
+            2.0,
+            6.0,
+        );
+        (orbit, Camera { view, proj, viewport: crate::Viewport::new(120, 80) })
+    }
+
+    /// Window z of a point `z` ahead of `cam`'s eye on its axis.
+    fn window_z_at(cam: &Camera, z: f64) -> f64 {
+        let c = cam.proj * glam::DVec4::new(0.0, 0.0, -z, 1.0);
+        c.z / c.w
+    }
+
+    /// The discontinuity test is a relative jump in eye distance, checked in f64 against
+    /// z_hi ≤ (1 + τ)·z_lo, over the box's depth range and a tighter content range, on an
+    /// orbit and an off-axis (powerwall) frustum. Pairs within 1e-4 of the bound are skipped:
+    /// d is f32 there. A projection without the affine inverse depth keeps the difference test.
+    #[test]
+    fn the_discontinuity_test_is_a_relative_jump_in_eye_distance() {
+        let (orbit, wall) = orbit_and_wall();
+        let mut checked = [0usize; 2];
+        for (cam, (z0, z1)) in [(orbit, (3.0, 5.0)), (wall, (2.2, 5.5))] {
+            for (near, far) in [(z0, z1), (z0 + 0.4, z0 + 1.0)] {
+                let range = DepthRange { near: window_z_at(&cam, near), far: window_z_at(&cam, far) };
+                let d = |z: f64| ((window_z_at(&cam, z) - range.near) / (range.far - range.near)) as f32;
+                for tau in [0.02f32, 0.04, 0.16] {
+                    let test = DiscontinuityTest::new(&cam, &range, tau);
+                    assert!(test.k1 > 1.0, "the relative form under a perspective projection");
+                    for i in 0..200 {
+                        let lo = near + (far - near) * i as f64 / 200.0;
+                        for k in 0..40 {
+                            let hi = lo * (1.0 + 0.3 * k as f64 / 40.0);
+                            if hi > far || (hi / lo - 1.0 - tau as f64).abs() < 1e-4 {
+                                continue;
+                            }
+                            let want = hi <= (1.0 + tau as f64) * lo;
+                            assert_eq!(test.continuous(d(lo), d(hi)), want, "τ {tau}: {lo} → {hi}");
+                            checked[want as usize] += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked.iter().all(|&n| n > 5000), "both answers covered: {checked:?}");
+        let ortho =
+            Camera { proj: glam::dcamera::rh::proj::directx::orthographic(-1.0, 1.0, -1.0, 1.0, 1.0, 5.0), ..orbit };
+        let test = DiscontinuityTest::new(&ortho, &DepthRange { near: 0.2, far: 0.8 }, 0.04);
+        assert_eq!((test.k0, test.k1), (0.04, 1.0));
+    }
+
+    /// A fill frame's points count as if 10 % farther from the target eye: checked in f64
+    /// against the window z of the point at 1.1× its distance, on an orbit and an off-axis
+    /// frustum, within 2e-6 (a few f32 ulps of window z ≤ 1). Orthographic: a plain offset.
+    #[test]
+    fn a_fill_point_counts_farther_by_a_fraction_of_its_distance() {
+        let (orbit, wall) = orbit_and_wall();
+        for (cam, (z0, z1)) in [(orbit, (3.0, 5.0)), (wall, (2.2, 5.4))] {
+            let farther = FartherBy::new(&cam, FILL_FARTHER);
+            let mut worst = 0.0f64;
+            for i in 0..=100 {
+                let z = z0 + (z1 - z0) * i as f64 / 100.0;
+                let got = farther.apply(window_z_at(&cam, z) as f32) as f64;
+                worst = worst.max((got - window_z_at(&cam, z * (1.0 + FILL_FARTHER as f64))).abs());
+            }
+            assert!(worst <= 2e-6, "worst window-z error {worst:e}");
+            assert_eq!(FartherBy::NONE.apply(0.37), 0.37);
+        }
+        let ortho =
+            Camera { proj: glam::dcamera::rh::proj::directx::orthographic(-1.0, 1.0, -1.0, 1.0, 1.0, 5.0), ..orbit };
+        assert_eq!(FartherBy::new(&ortho, 0.1), FartherBy { scale: 1.0, offset: 0.1 });
+    }
+
+    /// The mesh cuts the same triangles whether the codes span the box's depth range or the
+    /// content's (1.7–2× tighter here, in window z), so fitting the range to the content opens no holes. The
+    /// scene: a wall of vertical bands that step back and forth by `step` (under τ: folds of one
+    /// surface), with a block 25 % nearer in front of it (far over τ: an occluder), seen from an
+    /// eye moved sideways. The block's edge disoccludes the wall behind it in both frames. A test
+    /// on the fraction of the range (`hi − lo ≤ τ`) would cut the content frame's folds as well
+    /// (checked: 444 of the 13 440 inner pixels more become holes, at τ 0.04 and at 0.16).
+    #[test]
+    fn the_mesh_cuts_the_same_triangles_over_the_box_and_over_the_content() {
+        let (w, h) = (160usize, 120usize);
+        let cam = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 60.0, crate::Viewport::new(w as u32, h as u32));
+        // Eye distance of each pixel.
+        let dist = |col: usize, row: usize, step: f64| {
+            let x = (col as f64 + 0.5) / w as f64 * 2.0 - 1.0;
+            let y = (row as f64 + 0.5) / h as f64 * 2.0 - 1.0;
+            if x.abs() < 0.3 && y.abs() < 0.3 {
+                2.9
+            } else {
+                3.8 * (1.0 + step * ((col / 16) % 2) as f64)
+            }
+        };
+        let frame_over = |near: f64, far: f64, step: f64| {
+            let range = DepthRange { near: window_z_at(&cam, near), far: window_z_at(&cam, far) };
+            let mut f = Frame25D::empty(&cam, crate::DepthPrecision::Bits16, range);
+            for i in 0..f.pixel_count() {
+                let wz = window_z_at(&cam, dist(i % w, i / w, step));
+                f.depth
+                    .set_code(i, crate::DepthPrecision::Bits16.quantize((wz - range.near) / (range.far - range.near)));
+                f.color[i * 4..i * 4 + 4].copy_from_slice(&[(i % 200) as u8, 90, 40, 255]);
+            }
+            f
+        };
+        let moved = Camera { view: glam::DMat4::from_translation(glam::DVec3::new(-0.5, 0.0, 0.0)) * cam.view, ..cam };
+        for (tau, step) in [(0.04, 0.02), (0.16, 0.09)] {
+            let (boxed, content) = (frame_over(2.7, 5.1, step), frame_over(2.89, 3.8 * (1.0 + step) + 0.01, step));
+            let span = |f: &Frame25D| f.depth_range.far - f.depth_range.near;
+            assert!(span(&boxed) > 1.6 * span(&content), "{} against {}", span(&boxed), span(&content));
+            let mut rp = Reprojector::new();
+            rp.discontinuity = tau;
+            // Inside the border the moved eye sees past the frame's edge.
+            let inner = |img: &Image| -> Vec<bool> {
+                img.hole.iter().enumerate().filter(|(i, _)| (24..w - 24).contains(&(i % w))).map(|(_, &x)| x).collect()
+            };
+            let a = inner(rp.reproject(&boxed, &moved, Method::Mesh));
+            let b = inner(rp.reproject(&content, &moved, Method::Mesh));
+            let holes = a.iter().filter(|&&x| x).count();
+            let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+            eprintln!("τ {tau}: {holes} holes over the box, {differ} pixels differ");
+            // The disocclusion behind the block's edge (about 5 columns of its 36 rows).
+            assert!(holes > 100, "τ {tau}: the block's edge opens holes ({holes})");
+            assert!(differ * 1000 <= w * h, "τ {tau}: {differ} pixels differ ({holes} holes over the box)");
         }
     }
 

@@ -63,6 +63,88 @@ pub fn unwarp(view: &DMat4, proj: &DMat4, viewport: &Viewport, range: &DepthRang
     inverse_model_view(view) * inverse_projection(proj) * inverse_depth_range(range) * inverse_viewport(viewport)
 }
 
+/// The mesh's discontinuity test for one source view, in its normalized depth `d`: a quad (or
+/// triangle) whose corners span `lo..=hi` is one surface when `k1 · hi − lo ≤ k0`, that is, when
+/// its farthest corner is at most `1 + tau` times as far from the source eye (along its axis) as
+/// its nearest. A relative jump in eye distance, not a fraction of the depth range, so the test
+/// cuts the same triangles whatever range the codes were quantized over (the box's, or the
+/// content's, which is 2–3× tighter), and at any scale of the scene.
+///
+/// Under a perspective projection the inverse eye distance is affine in `d`:
+/// `1/z(d) = a − β·d` with `β > 0`. Then `z(hi) ≤ (1 + tau)·z(lo)` is
+/// `(1 + tau)·hi − lo ≤ tau·a/β`: one multiply-add per quad, as the old difference test was.
+/// A projection without that form (orthographic) keeps the difference test `hi − lo ≤ tau`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DiscontinuityTest {
+    pub k0: f32,
+    pub k1: f32,
+}
+
+impl DiscontinuityTest {
+    pub fn new(source: &Camera, range: &DepthRange, tau: f32) -> Self {
+        let eye_from_window =
+            inverse_projection(&source.proj) * inverse_depth_range(range) * inverse_viewport(&source.viewport);
+        let (x, y) = (source.viewport.l + source.viewport.w / 2.0, source.viewport.b + source.viewport.h / 2.0);
+        let tau = tau.max(0.0) as f64;
+        match inverse_distance(&eye_from_window, x, y) {
+            Some((a, b)) => Self { k0: (tau * a / b) as f32, k1: (1.0 + tau) as f32 },
+            None => Self { k0: tau as f32, k1: 1.0 },
+        }
+    }
+
+    /// Whether depths spanning `lo..=hi` (normalized) are one surface.
+    #[inline(always)]
+    pub fn continuous(&self, lo: f32, hi: f32) -> bool {
+        self.k1 * hi - lo <= self.k0
+    }
+}
+
+/// The inverse distance along the eye's axis of the point `eye_from · (x, y, t, 1)`, as
+/// `a − β·t` with `a > 0`, `β > 0` (a perspective projection: depth grows with t); `None` where
+/// it is not affine in `t` (orthographic) or not of that sign.
+fn inverse_distance(eye_from: &DMat4, x: f64, y: f64) -> Option<(f64, f64)> {
+    let q = |t: f64| {
+        let e = *eye_from * DVec4::new(x, y, t, 1.0);
+        -e.w / e.z
+    };
+    let (a, b, mid) = (q(0.0), q(0.0) - q(1.0), q(0.5));
+    let affine = (mid - (a - b / 2.0)).abs() <= 1e-9 * a.abs().max(1e-300);
+    (a.is_finite() && b.is_finite() && a > 0.0 && b > 0.0 && affine).then_some((a, b))
+}
+
+/// How a fill frame's points count in the target's depth test (two-frame filling): as if
+/// `1 + tau` times as far from the target eye, so the newest frame wins where both hold one
+/// surface (their depths differ by the heuristic's view-dependence), and a fill point wins only
+/// where it is clearly nearer. A relative distance, like [`DiscontinuityTest`], so it does not
+/// depend on the range either frame's codes were quantized over.
+///
+/// With `1/z = a − β·z_win` in the target's window z (0 at the near plane, 1 at the far),
+/// `z_win' = z_win / (1 + tau) + (a/β) · tau / (1 + tau)`. Orthographic: `z_win + tau`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FartherBy {
+    pub scale: f32,
+    pub offset: f32,
+}
+
+impl FartherBy {
+    /// The newest frame's points: unchanged.
+    pub const NONE: Self = Self { scale: 1.0, offset: 0.0 };
+
+    pub fn new(target: &Camera, tau: f32) -> Self {
+        let tau = tau.max(0.0) as f64;
+        match inverse_distance(&inverse_projection(&target.proj), 0.0, 0.0) {
+            Some((a, b)) => Self { scale: (1.0 / (1.0 + tau)) as f32, offset: (a / b * tau / (1.0 + tau)) as f32 },
+            None => Self { scale: 1.0, offset: tau as f32 },
+        }
+    }
+
+    /// The window z a point at window z `z` counts as.
+    #[inline(always)]
+    pub fn apply(self, z: f32) -> f32 {
+        z * self.scale + self.offset
+    }
+}
+
 /// The whole chain for one frame and one target eye, in f64.
 #[derive(Clone, Copy, Debug)]
 pub struct WarpChain {

@@ -18,7 +18,7 @@ use render_backend::bricks::KdTree;
 use render_backend::cpu::brick::CpuBrick;
 use render_backend::cpu::{CpuConfig, CpuRenderer, SimdPath};
 use render_backend::grid::MacroGrid;
-use render_backend::raycast::{Reference, RenderSettings, Shading};
+use render_backend::raycast::{DepthRangeMode, Reference, RenderOutput, RenderSettings, Shading};
 use render_backend::sortlast::BrickCaster;
 use render_backend::{sortlast, TransferFunction, Volume};
 use reprojection::{Camera, DepthHeuristic, Frame25D, Viewport};
@@ -67,16 +67,9 @@ fn composite<C: BrickCaster>(
 fn compare_by(by: Caster, how: Compositing, vol: &Volume, tf: &str, s: &RenderSettings, cam: &Camera, n: usize) {
     let tf_ = TransferFunction::from_spec(tf).unwrap();
     let lut = s.lut(&tf_);
-    let tree = KdTree::build(vol.dims, n, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
-    let bricks: Vec<Volume> = tree
-        .bricks
-        .iter()
-        .map(|b| {
-            let mut v = crop(vol, &b.held);
-            v.set_value_range(vol.value_range);
-            v
-        })
-        .collect();
+    let (tree, bricks) = bricks(vol, n);
+    // The single node as `Backend` runs it: cast at the raw precision, then settled.
+    let raw = RenderSettings { depth_precision: s.raw_precision(), ..s.clone() };
     let (single, composited) = match by {
         Caster::Reference => {
             let casters: Vec<Reference> = tree
@@ -85,18 +78,18 @@ fn compare_by(by: Caster, how: Compositing, vol: &Volume, tf: &str, s: &RenderSe
                 .zip(&bricks)
                 .map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s))
                 .collect();
-            (Reference::new(vol, &lut, s).render(cam).frame, composite(how, vol, &tree, &casters, s, cam))
+            (settled(Reference::new(vol, &lut, &raw).render(cam), vol, s), composite(how, vol, &tree, &casters, s, cam))
         }
         Caster::Cpu(simd) => {
             let cfg = CpuConfig { simd, ..Default::default() };
-            let single = CpuRenderer::new(std::sync::Arc::new(vol.clone()), &tf_, s.clone(), cfg).unwrap();
+            let single = CpuRenderer::new(std::sync::Arc::new(vol.clone()), &tf_, raw.clone(), cfg).unwrap();
             let casters: Vec<CpuBrick> = tree
                 .bricks
                 .iter()
                 .zip(&bricks)
                 .map(|(b, v)| CpuBrick::new(vol, v, b, &lut, s, Some(&MacroGrid::build(v)), cfg.simd))
                 .collect();
-            (single.render(cam).frame, composite(how, vol, &tree, &casters, s, cam))
+            (settled(single.render(cam), vol, s), composite(how, vol, &tree, &casters, s, cam))
         }
     };
     let what = format!("{by:?} {how:?}: {tf}, {:?}, {n} bricks, shading {}", s.heuristic, s.shading.is_some());
@@ -110,6 +103,26 @@ fn compare_by(by: Caster, how: Compositing, vol: &Volume, tf: &str, s: &RenderSe
     }
     assert!(db >= 50.0, "{what}: color {db:.1} dB");
     assert!(off as f64 <= 0.001 * px as f64, "{what}: {off} of {px} depth codes off by more than 1");
+}
+
+/// A k-d tree of `n` bricks, and each brick's held voxels (the whole volume's value range).
+fn bricks(vol: &Volume, n: usize) -> (KdTree, Vec<Volume>) {
+    let tree = KdTree::build(vol.dims, n, &|r| r.iter().map(|a| a.len() as u64).product()).unwrap();
+    let bricks = tree
+        .bricks
+        .iter()
+        .map(|b| {
+            let mut v = crop(vol, &b.held);
+            v.set_value_range(vol.value_range);
+            v
+        })
+        .collect();
+    (tree, bricks)
+}
+
+fn settled(mut out: RenderOutput, vol: &Volume, s: &RenderSettings) -> Frame25D {
+    out.settle(s, s.step(vol) as f64);
+    out.frame
 }
 
 fn crop(v: &Volume, r: &render_backend::bricks::Region) -> Volume {
@@ -159,6 +172,42 @@ fn lit_and_unterminated_frames_composite_too() {
             }
         }
     }
+}
+
+/// Depth fitted to the content (`--depth-range content`, `--depth-bits auto`): the composited
+/// frame is fitted as the single node's is, over the same (tighter than the box's) range.
+#[test]
+fn depth_fitted_to_the_content_composites_too() {
+    let vol = volume();
+    let cam = cameras(&vol)[1];
+    let boxed = composite_frame(&vol, &cam, &RenderSettings::default());
+    for auto in [false, true] {
+        let s = RenderSettings { depth_range: DepthRangeMode::Content, depth_bits_auto: auto, ..Default::default() };
+        for by in casters() {
+            for how in [Compositing::Gather, Compositing::BinarySwap] {
+                compare_by(by, how, &vol, "iso:0.3", &s, &cam, 4);
+            }
+        }
+        let fitted = composite_frame(&vol, &cam, &s);
+        let span = |f: &Frame25D| f.depth_range.far - f.depth_range.near;
+        assert!(
+            span(&fitted) < 0.8 * span(&boxed),
+            "auto {auto}: the composited frame's range {:?} is not fitted (the box's {:?})",
+            fitted.depth_range,
+            boxed.depth_range
+        );
+        let holes = |f: &Frame25D| (0..f.pixel_count()).filter(|&i| f.depth.is_hole(i)).count();
+        assert_eq!(holes(&fitted), holes(&boxed), "auto {auto}: fitting moved coverage");
+    }
+}
+
+/// Four reference bricks, gathered.
+fn composite_frame(vol: &Volume, cam: &Camera, s: &RenderSettings) -> Frame25D {
+    let lut = s.lut(&TransferFunction::from_spec("iso:0.3").unwrap());
+    let (tree, bricks) = bricks(vol, 4);
+    let casters: Vec<Reference> =
+        tree.bricks.iter().zip(&bricks).map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s)).collect();
+    composite(Compositing::Gather, vol, &tree, &casters, s, cam)
 }
 
 /// The SIMD bricks on every path this CPU has (packets of 16, 8, 4 and 1 rays), over u8, u16

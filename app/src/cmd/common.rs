@@ -63,10 +63,25 @@ pub enum DepthBitsArg {
     Auto,
 }
 
+/// `--depth-range`'s default in every command that takes it: the content's range, since the
+/// mesh's and the two-frame fill's depth tests are relative distances that do not depend on it
+/// (README, "Depth from the content").
+pub const DEFAULT_DEPTH_RANGE: &str = "content";
+
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DepthRangeArg {
     Box,
     Content,
+}
+
+impl DepthRangeArg {
+    /// The flag's value, as typed.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Box => "box",
+            Self::Content => "content",
+        }
+    }
 }
 
 /// How depth is quantized.
@@ -78,7 +93,7 @@ pub struct DepthArgs {
     #[arg(long, value_enum, default_value = "8")]
     pub depth_bits: DepthBitsArg,
     /// The depth range codes are spread over: the volume's box, or the depths the frame holds.
-    #[arg(long, value_enum, default_value = "box")]
+    #[arg(long, value_enum, default_value = DEFAULT_DEPTH_RANGE)]
     pub depth_range: DepthRangeArg,
     /// Layers per frame (1 to 8, or auto): each a slab of depth holding, per pixel, the ray's
     /// color in it with its front and back depth, warped and composited per layer at the

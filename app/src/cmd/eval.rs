@@ -52,6 +52,9 @@ pub struct LatencyArgs {
     pub only: Option<String>,
     #[arg(long, default_value = "640x360")]
     pub size: String,
+    /// The depth range the servers' codes are spread over, in every run (see `demo`).
+    #[arg(long, value_enum, default_value = super::common::DEFAULT_DEPTH_RANGE)]
+    pub depth_range: super::common::DepthRangeArg,
     /// The quality governor: off (the default) judges every lever at the full mesh level, with
     /// its cost in ms/eye and missed vsyncs; on lets each run step down as the demo does.
     #[arg(long, value_enum, default_value = "off")]
@@ -99,7 +102,7 @@ pub struct ReprojectArgs {
     #[arg(long, default_value = "8")]
     pub depth_bits: String,
     /// The depth range codes are spread over: box, or content.
-    #[arg(long, value_enum, default_value = "box")]
+    #[arg(long, value_enum, default_value = super::common::DEFAULT_DEPTH_RANGE)]
     pub depth_range: super::common::DepthRangeArg,
     /// Layers per source frame, comma-separated: 1 to 8, auto (see `render --layers`).
     #[arg(long, default_value = "1")]
@@ -344,15 +347,17 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
             });
             let Some(best) = here.iter().max_by(|x, y| x.psnr.total_cmp(&y.psnr)) else { continue };
             let (tp, th) = thesis.map_or((f64::NAN, f64::NAN), |t| (t.psnr, t.holes));
+            // Without the thesis method among the runs, its cells say so ("–"), not NaN.
+            let or_dash = |cell: String| if thesis.is_some() { cell } else { "–".into() };
             summary.push(vec![
                 vol.clone(),
                 tf.clone(),
                 format!("{ang}"),
-                format!("{tp:.2} / {:.1}%", th * 100.0),
+                or_dash(format!("{tp:.2} / {:.1}%", th * 100.0)),
                 format!("{} + {} + {} layers", best.method, best.heuristic, best.layers),
                 format!("{:.2} / {:.1}%", best.psnr, best.holes * 100.0),
-                format!("{:+.2}", best.psnr - tp),
-                format!("{:.2}", best.holes / th),
+                or_dash(format!("{:+.2}", best.psnr - tp)),
+                or_dash(format!("{:.2}", best.holes / th)),
             ]);
             summary_json.push(json!({
                 "volume": vol, "tf": tf, "angle_deg": ang,

@@ -88,6 +88,7 @@ struct Output {
     latency_ms: f64,
     seconds: f64,
     size: String,
+    depth_range: String,
     runs: Vec<Run>,
     machine: machine::Machine,
 }
@@ -107,6 +108,7 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
         ("--lighting", on(c.deferred, "display", "server")),
         ("--adapt", on(a.adapt == super::demo::OnOff::On, "on", "off")),
         ("--step", a.step.to_string()),
+        ("--depth-range", a.depth_range.name().to_string()),
     ] {
         v.extend([k.to_string(), val]);
     }
@@ -231,6 +233,7 @@ pub fn run(a: LatencyArgs) -> Result<()> {
             latency_ms: a.latency,
             seconds: a.seconds,
             size: a.size.clone(),
+            depth_range: a.depth_range.name().into(),
             runs,
             machine: machine::machine(),
         };

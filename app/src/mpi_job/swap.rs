@@ -146,10 +146,8 @@ pub fn swap_frame(
         let at = &mut results[theirs.start * RESULT_FLOATS..theirs.end * RESULT_FLOATS];
         at.chunks_exact_mut(RESULT_FLOATS).enumerate().for_each(|(k, at)| at.copy_from_slice(&share.get(k).0));
     }
-    let deferred = s.shading.filter(|_| s.deferred());
-    let out = render_results(&b.geometry, camera, s.depth_precision, deferred, |i| {
-        decode_result(&results[i * RESULT_FLOATS..(i + 1) * RESULT_FLOATS])
-    });
+    let out =
+        render_results(&b.geometry, camera, s, |i| decode_result(&results[i * RESULT_FLOATS..(i + 1) * RESULT_FLOATS]));
     Ok(Swapped { out: Some(out), render_ms, composite_ms: t.elapsed().as_secs_f64() * 1e3, bytes_sent })
 }
 

@@ -154,6 +154,16 @@ impl RenderSettings {
         self.depth_bits_auto || self.depth_range == DepthRangeMode::Content
     }
 
+    /// The precision rays are quantized at over the box: 16 bits where depth is fitted to the
+    /// content afterwards ([`RenderOutput::settle`]), so the fit starts from fine codes.
+    pub fn raw_precision(&self) -> DepthPrecision {
+        if self.fits_depth() {
+            DepthPrecision::Bits16
+        } else {
+            self.depth_precision
+        }
+    }
+
     /// Whether rays composite pre-integrated pieces (MIP has no segments).
     pub fn uses_pairs(&self) -> bool {
         self.preintegrated && self.compositing == Compositing::FrontToBack
@@ -223,6 +233,27 @@ pub struct RenderOutput {
     pub depth_choice: Option<reprojection::DepthChoice>,
     /// How many layers `--layers auto` kept, and why.
     pub layer_choice: Option<reprojection::LayerChoice>,
+}
+
+impl RenderOutput {
+    /// What every backend does after casting with [`RenderSettings::raw_precision`]: keeps the
+    /// layers `--layers auto` chooses, fits depth to the content where `s` asks, and says why.
+    /// `step`: the ray step in object units (the finest depth 8-bit codes need resolve).
+    pub fn settle(&mut self, s: &RenderSettings, step: f64) {
+        if s.layers == LayerCount::Auto {
+            self.layer_choice = Some(self.frame.choose_layers());
+        }
+        if s.fits_depth() {
+            let precision = (!s.depth_bits_auto).then_some(s.depth_precision);
+            self.depth_choice = Some(self.frame.fit_depth_range(precision, step));
+        }
+        if self.layer_choice.is_some() || s.depth_bits_auto {
+            self.frame.why = Some(reprojection::FrameChoices {
+                layers: self.layer_choice.clone(),
+                depth: self.depth_choice.clone().filter(|_| s.depth_bits_auto),
+            });
+        }
+    }
 }
 
 /// Slab test, robust to rays parallel to a face (no division by zero) and to origins on a face.
@@ -373,11 +404,10 @@ pub fn render_pixels(
 pub fn render_results(
     vol: &Volume,
     camera: &Camera,
-    precision: DepthPrecision,
-    deferred: Option<Shading>,
+    s: &RenderSettings,
     result: impl Fn(usize) -> RayResult + Sync,
 ) -> RenderOutput {
-    let mut frame = ResultFrame::new(vol, camera, precision, deferred);
+    let mut frame = ResultFrame::new(vol, camera, s);
     frame.write::<()>(None, |i, _| result(i));
     frame.finish()
 }
@@ -461,15 +491,21 @@ pub struct ResultFrame<'a> {
     oct: Vec<u32>,
     deferred: Option<Shading>,
     stats: RenderStats,
+    /// What [`RenderOutput::settle`] needs on finishing: the settings and the step.
+    settle: (RenderSettings, f64),
 }
 
 impl<'a> ResultFrame<'a> {
-    pub fn new(vol: &Volume, camera: &'a Camera, precision: DepthPrecision, deferred: Option<Shading>) -> Self {
+    /// A frame as `s` asks for it: lit or deferred, its depth fitted to the content or not.
+    pub fn new(vol: &Volume, camera: &'a Camera, s: &RenderSettings) -> Self {
+        let deferred = s.shading.filter(|_| s.deferred());
+        let precision = s.raw_precision();
         let enc = PixelEncoder::new(vol, camera, precision, deferred.is_some());
         let frame = Frame25D::empty(camera, precision, enc.range);
         let n = frame.pixel_count();
         let oct = if deferred.is_some() { vec![0; n] } else { Vec::new() };
-        Self { enc, frame, codes: vec![0; n], oct, deferred, stats: RenderStats::default() }
+        let settle = (s.clone(), s.step(vol) as f64);
+        Self { enc, frame, codes: vec![0; n], oct, deferred, stats: RenderStats::default(), settle }
     }
 
     /// Writes each pixel of `pixels` (every pixel, by rows in parallel, when `None`) as
@@ -557,9 +593,11 @@ impl<'a> ResultFrame<'a> {
     }
 
     pub fn finish(self) -> RenderOutput {
-        let Self { mut frame, codes, oct, deferred, stats, .. } = self;
+        let Self { mut frame, codes, oct, deferred, stats, settle, .. } = self;
         frame.depth = depth_of_codes(frame.depth.precision(), codes);
         frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
-        RenderOutput { frame, stats, depth_choice: None, layer_choice: None }
+        let mut out = RenderOutput { frame, stats, depth_choice: None, layer_choice: None };
+        out.settle(&settle.0, settle.1);
+        out
     }
 }

@@ -11,7 +11,7 @@ use super::{GpuContext, GpuError, PassTimer};
 use crate::camera::Camera;
 use crate::frame::{DepthBuffer, DepthPrecision, DepthRange, Frame25D};
 use crate::reproject::{Image, Method};
-use crate::warp::{unwarp, WarpChain};
+use crate::warp::{unwarp, DiscontinuityTest, FartherBy, WarpChain};
 use glam::DMat4;
 use std::time::Instant;
 
@@ -34,6 +34,9 @@ struct Params {
     light: [f32; 4],
     /// Source width, height, 1 when deferred, the least alpha (of 255) a point needs.
     size: [u32; 4],
+    /// The depth tests: the mesh's discontinuity test (k0, k1), a fill frame's z scale (its
+    /// offset is `tgt[3]`), unused.
+    depth: [f32; 4],
 }
 
 /// Keep in sync with `CompositeParams` in composite.wgsl, field by field.
@@ -90,7 +93,8 @@ pub struct GpuReprojector {
     format: wgpu::TextureFormat,
     /// Background color of holes (premultiplied RGBA8).
     pub background: [u8; 4],
-    /// Largest normalized source-depth difference a mesh triangle may span.
+    /// Largest relative jump in source eye distance a mesh triangle may span, as the CPU
+    /// reprojector's ([`DiscontinuityTest`]).
     pub discontinuity: f32,
     layout: wgpu::BindGroupLayout,
     points: wgpu::RenderPipeline,
@@ -509,8 +513,9 @@ impl GpuReprojector {
             * unwarp(&src.camera.view, &src.camera.proj, &src.camera.viewport, &src.range);
         let sh = src.shading.unwrap_or_default();
         // Slots after the first fill holes, as the CPU reprojector's fill frames.
-        let bias = if fill { crate::reproject::fill_bias(&src.range) } else { 0.0 };
+        let farther = if fill { FartherBy::new(target, crate::reproject::FILL_FARTHER) } else { FartherBy::NONE };
         let min_alpha = if fill { crate::reproject::FILL_MIN_ALPHA as u32 } else { 0 };
+        let disc = DiscontinuityTest::new(&src.camera, &src.range, self.discontinuity);
         Params {
             to_clip: chain.clip_matrix().0.to_cols_array_2d(),
             to_eye: to_eye.as_mat4().to_cols_array_2d(),
@@ -518,11 +523,12 @@ impl GpuReprojector {
                 src.camera.viewport.l as f32,
                 (src.camera.viewport.b + src.camera.viewport.h) as f32,
                 (1.0 / src.precision.steps()) as f32,
-                self.discontinuity,
+                0.0,
             ],
-            tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, bias],
+            tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, farther.offset],
             light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
             size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
+            depth: [disc.k0, disc.k1, farther.scale, 0.0],
         }
     }
 

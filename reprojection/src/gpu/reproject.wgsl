@@ -7,15 +7,19 @@ struct Params {
     to_clip: mat4x4f,
     // Source (x_win, y_win, d, 1) -> object space relative to the target eye (deferred shading).
     to_eye: mat4x4f,
-    // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, discontinuity.
+    // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, unused.
     src: vec4f,
-    // Target width, height (pixels), largest quad in pixel centres, z bias of this source.
+    // Target width, height (pixels), largest quad in pixel centres, this source's z offset
+    // (`FartherBy`: a fill frame's points count farther).
     tgt: vec4f,
     // Ambient, diffuse, specular, shininess.
     light: vec4f,
     // Source width, height, 1 when the color is unlit and normals come with it, the least alpha
     // (of 255) a point needs (fill frames: `FILL_MIN_ALPHA`).
     size: vec4u,
+    // The depth tests: the mesh's (`DiscontinuityTest`: one surface when k1 * hi - lo <= k0),
+    // k0, k1; this source's z scale (`FartherBy`); unused.
+    depth: vec4f,
 };
 
 // A read-only storage buffer, not a uniform: lavapipe inlines uniform values that steer
@@ -48,8 +52,8 @@ fn warp(col: u32, row: u32) -> Warped {
     let c = P.to_clip * vec4f(win, d, 1.0);
     // In front of the near plane and before the far one (clip z in [0, w]), as the CPU rule.
     let ok = q != 0u && c.w > 0.0 && c.z >= 0.0 && c.z <= c.w;
-    // A later source yields ties to the first: its window z counts `bias` farther.
-    let biased = vec4f(c.xy, min(c.z + P.tgt.w * c.w, c.w), c.w);
+    // A later source yields ties to the first: its points count farther (`FartherBy`).
+    let biased = vec4f(c.xy, min(c.z * P.depth.z + P.tgt.w * c.w, c.w), c.w);
     return Warped(biased, d, ok);
 }
 
@@ -127,7 +131,7 @@ fn small(a: vec2f, b: vec2f, c: vec2f, e: vec2f) -> bool {
 }
 
 fn continuous(lo: f32, hi: f32) -> bool {
-    return hi - lo <= P.src.w;
+    return P.depth.y * hi - lo <= P.depth.x;
 }
 
 // The hole-reducing mesh: each 2x2 block of source pixels is two triangles (a b / c e), dropped at

@@ -29,12 +29,15 @@ pub trait EyeReprojector: Send {
     fn on(&self) -> &'static str;
 }
 
-/// The mesh's discontinuity threshold on the display (of the depth range; the reprojectors'
-/// default is 0.04). Measured on brainsmall `iso:0.25` shaded, 640×360, a 1° warp: holes among
-/// the truth's covered pixels 2.3 % at 0.04, 1.8 % at 0.08, 1.3 % at 0.16, with rectified PSNR
-/// unchanged (21.4 dB) and shown PSNR up 1.2 dB — most holes at 0.04 are cracks in the brain's
-/// folds, where neighbouring pixels lie a few percent of the range apart on one surface. Real
-/// occlusion edges (a block before a wall, tested) stay far beyond 0.16.
+/// The mesh's discontinuity threshold on the display: the largest relative jump in source eye
+/// distance a triangle may span ([`reprojection::warp::DiscontinuityTest`]; the reprojectors'
+/// default is 0.04). Chosen when the test was a fraction of the box's depth range, on
+/// brainsmall `iso:0.25` shaded, 640×360, a 1° warp: holes among the truth's covered pixels
+/// 2.3 % at 0.04, 1.8 % at 0.08, 1.3 % at 0.16, with rectified PSNR unchanged (21.4 dB) and
+/// shown PSNR up 1.2 dB — most holes at 0.04 are cracks in the brain's folds, a few percent
+/// apart on one surface. As a relative jump, 0.16 cuts fewer of those cracks still (`eval
+/// latency`, all levers: holes p50 0.90–0.98 % → 0.72–0.74 %). Real occlusion edges (a block
+/// 25 % nearer than the wall behind it, tested in `reprojection`) stay beyond it.
 pub const DISPLAY_DISCONTINUITY: f32 = 0.16;
 
 pub struct CpuEye {
