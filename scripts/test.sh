@@ -43,11 +43,10 @@ fi
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
 cargo build --release -p voxwarp-xr-test-runtime
-cargo test --workspace --release "$@"
-# Sort-last over MPI is a feature (a plain build needs no MPI); its tests run mpirun.
-if (($# == 0)); then
-  cargo test --release -p app --features mpi --test mpi
-fi
+# Sort-last over MPI is a feature (a plain build needs no MPI). On in this one build, its tests
+# (app/tests/mpi.rs, under mpirun) run with the rest, and the app is built once: a second
+# build with the feature took 6 of CI's 30 minutes.
+cargo test --workspace --release --features app/mpi "$@"
 
 # The fuzz targets' corpora are replayed above, by tests/tests/fuzz_replay.rs: it compiles the
 # fuzz bodies inside the workspace (tests/fuzz is its own workspace, for cargo fuzz, and a
