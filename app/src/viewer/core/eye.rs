@@ -35,9 +35,12 @@ pub trait EyeReprojector: Send {
 /// brainsmall `iso:0.25` shaded, 640×360, a 1° warp: holes among the truth's covered pixels
 /// 2.3 % at 0.04, 1.8 % at 0.08, 1.3 % at 0.16, with rectified PSNR unchanged (21.4 dB) and
 /// shown PSNR up 1.2 dB — most holes at 0.04 are cracks in the brain's folds, a few percent
-/// apart on one surface. As a relative jump, 0.16 cuts fewer of those cracks still (`eval
-/// latency`, all levers: holes p50 0.90–0.98 % → 0.72–0.74 %). Real occlusion edges (a block
-/// 25 % nearer than the wall behind it, tested in `reprojection`) stay beyond it.
+/// apart on one surface. Swept again as a relative jump (`eval latency --only "all levers"
+/// --seconds 10`, three interleaved runs each; holes p50, shown PSNR p50): 0.04: 1.6–1.8 %,
+/// 18.8–19.0 dB; 0.08: 1.1–1.2 %, 19.2–19.3 dB; 0.16: 0.66–0.72 %, 19.6–20.2 dB; 0.32:
+/// 0.49–0.51 %, 19.9–20.2 dB (rectified PSNR 0.2 dB lower). 0.32 would stretch triangles over
+/// occlusion edges up to a 32 % jump (an object 24 % nearer than what is behind it), hiding
+/// what a fill frame holds there; 0.16 cuts them from a 16 % jump, so it stays.
 pub const DISPLAY_DISCONTINUITY: f32 = 0.16;
 
 pub struct CpuEye {
