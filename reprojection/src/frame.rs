@@ -753,9 +753,6 @@ mod tests {
         truth.iter().enumerate().map(|(i, z)| z.map_or(0.0, |z| (f.window_z(i).unwrap() - z).abs())).fold(0.0, f64::max)
     }
 
-    /// Fitted to its content, 8 bits go further: the worst window-z error is half an 8-bit step
-    /// of the content's span (plus the 16-bit source's half step), five times finer than over
-    /// the box. Holes stay holes.
     /// The table `fit_depth_range` re-quantizes through gives each pixel the code the f64 chain
     /// (dequantize, window z over the old range, normalize over the new, quantize) gives it, bit
     /// for bit, from 16 and 8 bits to 16 and 8, holes included.
@@ -785,6 +782,9 @@ mod tests {
         }
     }
 
+    /// Fitted to its content, 8 bits go further: the worst window-z error is half an 8-bit step
+    /// of the content's span (plus the 16-bit source's half step), five times finer than over
+    /// the box. Holes stay holes.
     #[test]
     fn a_content_range_makes_8_bits_finer_and_keeps_holes() {
         let (f, truth) = narrow_frame();
