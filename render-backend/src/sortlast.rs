@@ -15,12 +15,16 @@
 //! - threshold, relative threshold and entry/exit mean: the target opacity comes from the
 //!   totals (the level, r · A_total, or the mean of the entry's and the total), the brick
 //!   whose part crosses it is asked for the crossing from its A, and exit stands in where
-//!   nothing crosses.
+//!   nothing crosses. Each part brings the steps of its opacity from where it reaches the
+//!   target its own totals give ([`Partial::own`]), from the opacity it started at: where the
+//!   opacity in front is that one and the ray's target falls in those steps, they answer, and
+//!   nothing is asked.
 //!
 //! So the samples composited are the whole ray's, in its order; only the order of float
 //! operations differs (products of brick opacities against one running sum).
 
 use crate::bricks::KdTree;
+use crate::raycast::heuristics::target_opacity;
 use crate::raycast::{render_results, RayResult, Reference, RenderOutput, RenderSettings, ResultFrame, HOLE_ALPHA};
 use glam::DVec3;
 use reprojection::{Camera, DepthHeuristic};
@@ -43,21 +47,90 @@ pub struct Partial {
     pub gradient: Option<(f32, f32)>,
     /// Where the gathered opacity first reached the target asked for.
     pub crossed: Option<f32>,
+    /// The steps at which this part's opacity rose, from the first that reaches the target a
+    /// threshold heuristic would take if this part ended the ray (the level; r · its opacity;
+    /// the mean of its entry's opacity and its own). A ray's target is never below that one
+    /// when nothing lies in front, so these answer the asks of every ray only this brick
+    /// sampled, and of most whose crossing falls in their first brick.
+    pub own: Option<OwnSteps>,
     /// It stopped at early termination.
     pub terminated: bool,
     pub samples: u32,
 }
 
 impl Partial {
-    /// Whether this part, asked again from opacity `a` in front, would be itself: it started
-    /// from nothing in front (the front brick's) and stopped at early termination already.
+    /// Whether this part, asked again from opacity `a` in front, would be itself: nothing lay
+    /// in front of it, and it stopped at early termination already.
     pub fn stopped_from(&self, a: f32) -> bool {
         a == 0.0 && self.terminated
+    }
+
+    /// Whether the ray ends in this brick, `a` in front of it: where the part reached early
+    /// termination from 0 it reaches it from any `a` (1 − (1 − a)·Π(1 − α) only grows with
+    /// `a`), whatever the rounding of one product says.
+    pub fn ends_from(&self, a: f32, s: &RenderSettings) -> bool {
+        self.samples > 0 && (self.terminated || a + (1.0 - a) * self.rgba[3] >= s.early_termination)
+    }
+}
+
+/// Opacity steps a part brings ([`Partial::own`]).
+pub const OWN_STEPS: usize = 3;
+
+/// A run of the steps at which a part's opacity rose, in order, with the opacity before the
+/// first. The first sample at which the opacity reaches a target is the one step whose opacity
+/// before lies below the target and after at or above it, so a target inside the run is
+/// answered exactly, in the float operations of the trace that recorded it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OwnSteps {
+    /// The opacity before the first step.
+    pub from: f32,
+    /// (t, opacity after) of each step; NaN past the last.
+    pub steps: [(f32, f32); OWN_STEPS],
+}
+
+impl OwnSteps {
+    /// Where the opacity first reaches `target`, if this run holds it.
+    pub fn crossing(&self, target: f32) -> Option<f32> {
+        // Below the target, NaN being neither.
+        if self.from.partial_cmp(&target) != Some(std::cmp::Ordering::Less) {
+            return None;
+        }
+        self.steps.iter().take_while(|s| !s.0.is_nan()).find(|s| s.1 >= target).map(|s| s.0)
+    }
+
+    /// The run from a part's (t, opacity after) at each sample in order, started from
+    /// `a_in`: its first [`OWN_STEPS`] rises from the first that reaches `target`. None where
+    /// nothing reaches it, or `a_in` already does (the ask then answers the first sample).
+    pub fn record(a_in: f32, target: f32, samples: impl IntoIterator<Item = (f32, f32)>) -> Option<Self> {
+        if a_in.partial_cmp(&target) != Some(std::cmp::Ordering::Less) {
+            return None;
+        }
+        let mut run = Self { from: a_in, steps: [(f32::NAN, f32::NAN); OWN_STEPS] };
+        let (mut before, mut n) = (a_in, 0);
+        for (t, after) in samples {
+            if after <= before {
+                continue;
+            }
+            if n == 0 && after < target {
+                before = after;
+                continue;
+            }
+            if n == 0 {
+                run.from = before;
+            }
+            run.steps[n] = (t, after);
+            n += 1;
+            before = after;
+            if n == OWN_STEPS {
+                break;
+            }
+        }
+        (n > 0).then_some(run)
     }
 }
 
 /// Composites one ray's parts. `order`: brick indices front to back; `part(i)`: brick i's
-/// part started from 0 (stopped at early termination only if it is the front brick);
+/// part started from 0, stopped at early termination;
 /// `ask(i, a, target)`: brick i's part again, started from `a`, stopping at early
 /// termination, noting where `target` is reached. Reads each part once, and allocates nothing
 /// up to 16 bricks: it runs per pixel.
@@ -73,10 +146,10 @@ pub fn composite(
     let mut rgba = [0f32; 4];
     let mut normal = [0f32; 3];
     let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
-    // (brick, opacity after it) of each brick that sampled, in order: where a target opacity
-    // is reached, without reading the parts again. The last is the brick early termination
-    // falls in, if it does.
-    let mut steps: smallvec::SmallVec<[(usize, f32); 16]> = smallvec::SmallVec::new();
+    // (brick, opacity after it, its own crossing if it started from the opacity in front) of
+    // each brick that sampled, in order: where a target opacity is reached, without reading
+    // the parts again. The last is the brick early termination falls in, if it does.
+    let mut steps: smallvec::SmallVec<[(usize, f32, Option<OwnSteps>); 16]> = smallvec::SmallVec::new();
     for &i in order {
         let p = part(i);
         hit |= p.hit;
@@ -84,7 +157,9 @@ pub fn composite(
         if p.samples == 0 {
             continue;
         }
-        let stop = a + (1.0 - a) * p.rgba[3] >= s.early_termination;
+        let stop = p.ends_from(a, s);
+        // A part started from 0, an answer from `a`.
+        let own = if stop || a == 0.0 { p.own } else { None };
         let q = if stop {
             let q = if p.stopped_from(a) { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
@@ -110,8 +185,9 @@ pub fn composite(
         if let Some(g) = q.gradient.filter(|g| gradient.is_none_or(|b| g.0 > b.0)) {
             gradient = Some(g);
         }
+        let own = if stop { q.own } else { own };
         a = q.rgba[3];
-        steps.push((i, a));
+        steps.push((i, a, own));
         if stop {
             break;
         }
@@ -123,8 +199,11 @@ pub fn composite(
     // The brick whose part reaches `target`, asked where, from the opacity in front of it.
     let cross = |target: f32| -> Option<f32> {
         let mut before = 0f32;
-        for &(i, after) in &steps {
+        for &(i, after, own) in &steps {
             if before < target && after >= target {
+                if let Some(t) = own.and_then(|o| o.crossing(target)) {
+                    return Some(t);
+                }
                 return ask(i, before, Some(target)).crossed;
             }
             before = after;
@@ -150,11 +229,8 @@ impl Composited {
     /// A threshold heuristic's target opacity: the level, r · the ray's opacity, or the mean
     /// of the first entry's and the ray's.
     fn target(&self, s: &RenderSettings) -> f32 {
-        match s.heuristic {
-            DepthHeuristic::RelativeThreshold => s.relative_threshold * self.alpha,
-            DepthHeuristic::EntryExitMean => (self.entry.map_or(0.0, |e| e.1) + self.alpha) * 0.5,
-            _ => s.threshold,
-        }
+        let entry = self.entry.map(|e| e.1);
+        target_opacity(s.heuristic, s.threshold, s.relative_threshold, entry, self.alpha).unwrap_or(s.threshold)
     }
 
     /// The heuristic's depth point; `cross(target)`: where the opacity reaches `target`. None
@@ -237,7 +313,7 @@ fn order_and_parts(
 ) -> Result<(Vec<usize>, Vec<Vec<Partial>>), SortLastError> {
     check_settings(s)?;
     let order = tree.front_to_back(eye_voxel(geometry, camera));
-    let parts = bricks.iter().enumerate().map(|(b, c)| c.partials(camera, order[0] == b)).collect();
+    let parts = bricks.iter().map(|c| c.partials(camera)).collect();
     Ok((order, parts))
 }
 
@@ -249,7 +325,7 @@ pub fn eye_voxel(geometry: &crate::volume::Volume, camera: &Camera) -> [f64; 3] 
 }
 
 /// Floats per [`Partial`] on the wire.
-pub const PARTIAL_FLOATS: usize = 18;
+pub const PARTIAL_FLOATS: usize = 19 + 2 * OWN_STEPS;
 
 impl Partial {
     /// Flat floats for an MPI buffer (NaN for an absent value).
@@ -276,6 +352,11 @@ impl Partial {
             self.terminated as u8 as f32,
             self.samples as f32,
         ]);
+        let own = self.own.unwrap_or(OwnSteps { from: f32::NAN, steps: [(f32::NAN, f32::NAN); OWN_STEPS] });
+        out.push(own.from);
+        for (t, a) in own.steps {
+            out.extend_from_slice(&[t, a]);
+        }
     }
 
     pub fn decode(f: &[f32]) -> Self {
@@ -292,6 +373,7 @@ impl Partial {
             crossed: o(f[15]),
             terminated: f[16] > 0.5,
             samples: f[17] as u32,
+            own: o(f[18]).map(|from| OwnSteps { from, steps: std::array::from_fn(|k| (f[19 + 2 * k], f[20 + 2 * k])) }),
         }
     }
 }
@@ -302,24 +384,25 @@ pub type Ask = (u32, f32, f32);
 /// What traces one brick's parts: [`Reference::brick`], the oracle, or the SIMD caster
 /// ([`crate::cpu::brick::CpuBrick`]).
 pub trait BrickCaster: Sync {
-    /// The brick's part of every pixel's ray (row-major), from opacity 0. Stopped at early
-    /// termination when `front` (nothing lies in front of the brick, so its opacity is the
-    /// ray's); otherwise the brick cannot know where the ray ends.
-    fn partials(&self, camera: &Camera, front: bool) -> Vec<Partial>;
+    /// The brick's part of every pixel's ray (row-major), from opacity 0, stopped at early
+    /// termination: a ray that reaches it here from 0 ends here from any opacity in front, so
+    /// nothing past that point is ever composited, and where nothing lies in front the part
+    /// is the whole answer.
+    fn partials(&self, camera: &Camera) -> Vec<Partial>;
     /// The asked parts, in order: each from its opacity in front, stopped at early
     /// termination, noting where its target (unless NaN) is reached.
     fn answer(&self, camera: &Camera, asked: &[Ask]) -> Vec<Partial>;
 }
 
 impl BrickCaster for Reference<'_> {
-    fn partials(&self, camera: &Camera, front: bool) -> Vec<Partial> {
+    fn partials(&self, camera: &Camera) -> Vec<Partial> {
         use rayon::prelude::*;
         let ray = crate::raycast::pixel_rays(camera);
         (0..(camera.viewport.width() * camera.viewport.height()) as usize)
             .into_par_iter()
             .map(|i| {
                 let (o, d) = ray(i);
-                self.trace_partial(o, d, 0.0, front, None)
+                self.trace_partial(o, d, 0.0, None)
             })
             .collect()
     }
@@ -331,7 +414,7 @@ impl BrickCaster for Reference<'_> {
             .par_iter()
             .map(|&(i, a, t)| {
                 let (o, d) = ray(i as usize);
-                self.trace_partial(o, d, a, true, (!t.is_nan()).then_some(t))
+                self.trace_partial(o, d, a, (!t.is_nan()).then_some(t))
             })
             .collect()
     }
@@ -716,7 +799,7 @@ pub fn next_front(parts: &[Partial], front: &[f32], s: &RenderSettings) -> Vec<f
         .map(|(p, &a)| {
             if a == DONE || p.samples == 0 {
                 a
-            } else if a + (1.0 - a) * p.rgba[3] >= s.early_termination {
+            } else if p.ends_from(a, s) {
                 DONE
             } else {
                 a + (1.0 - a) * p.rgba[3]
@@ -725,9 +808,13 @@ pub fn next_front(parts: &[Partial], front: &[f32], s: &RenderSettings) -> Vec<f
         .collect()
 }
 
+/// A piece's own opacity steps ([`Partial::own`]) from the opacity in front of it, where known.
+pub type Own = Option<OwnSteps>;
+
 /// This brick's pieces, from its parts and the opacity in front of it: where early
 /// termination falls in the brick, its part again from that opacity, stopped there. `place`:
-/// the brick's place in visibility order.
+/// the brick's place in visibility order. With each, the part's own crossing where the part
+/// used started from the opacity in front (for [`cross`]).
 pub fn pieces(
     caster: &dyn BrickCaster,
     camera: &Camera,
@@ -735,10 +822,9 @@ pub fn pieces(
     parts: &[Partial],
     front: &[f32],
     s: &RenderSettings,
-) -> Vec<Piece> {
+) -> (Vec<Piece>, Vec<Own>) {
     use rayon::prelude::*;
-    let ends_here =
-        |p: &Partial, a: f32| a != DONE && p.samples > 0 && a + (1.0 - a) * p.rgba[3] >= s.early_termination;
+    let ends_here = |p: &Partial, a: f32| a != DONE && p.ends_from(a, s);
     let asked: Vec<Ask> = parts
         .iter()
         .zip(front)
@@ -753,7 +839,7 @@ pub fn pieces(
         .enumerate()
         .map(|(i, (p, &a))| {
             if a == DONE || p.samples == 0 {
-                return Piece { hit: p.hit, ..Default::default() };
+                return (Piece { hit: p.hit, ..Default::default() }, None);
             }
             // The asks are in pixel order.
             let q = match ends_here(p, a).then(|| asked.binary_search_by_key(&(i as u32), |q| q.0)) {
@@ -765,11 +851,12 @@ pub fn pieces(
                         rgba: [p.rgba[0] * scale, p.rgba[1] * scale, p.rgba[2] * scale, a + scale * p.rgba[3]],
                         normal: p.normal.map(|n| n * scale),
                         entry: p.entry.map(|(t, e)| (t, a + scale * e)),
+                        own: p.own.filter(|_| a == 0.0),
                         ..*p
                     }
                 }
             };
-            Piece {
+            let piece = Piece {
                 hit: p.hit,
                 color: [q.rgba[0], q.rgba[1], q.rgba[2]],
                 alpha: q.rgba[3],
@@ -780,9 +867,10 @@ pub fn pieces(
                 gradient: q.gradient.map(|(g, t)| (place, g, t)),
                 crossed: None,
                 samples: q.samples,
-            }
+            };
+            (piece, q.own)
         })
-        .collect()
+        .unzip()
 }
 
 /// What the threshold heuristics' targets need from every brick, reduced over the bricks per
@@ -820,12 +908,14 @@ impl Totals {
     }
 }
 
-/// Where a threshold heuristic's target falls in this brick, asked of the brick from the
-/// opacity in front of it. `totals`: reduced over the bricks, where [`Totals::needed`].
+/// Where a threshold heuristic's target falls in this brick: the piece's own crossing where
+/// its target is the ray's, else asked of the brick from the opacity in front of it.
+/// `totals`: reduced over the bricks, where [`Totals::needed`].
 pub fn cross(
     caster: &dyn BrickCaster,
     camera: &Camera,
     pieces: &mut [Piece],
+    own: &[Own],
     front: &[f32],
     s: &RenderSettings,
     totals: Option<&Totals>,
@@ -837,13 +927,22 @@ pub fn cross(
         return;
     }
     let asked: Vec<Ask> = pieces
-        .iter()
+        .iter_mut()
         .zip(front)
+        .zip(own)
         .enumerate()
-        .filter_map(|(i, (p, &before))| {
+        .filter_map(|(i, ((p, &before), own))| {
             let target = totals.map_or(s.threshold, |t| t.target(s, i));
-            (before != DONE && p.samples > 0 && before < target && p.alpha >= target)
-                .then_some((i as u32, before, target))
+            if !(before != DONE && p.samples > 0 && before < target && p.alpha >= target) {
+                return None;
+            }
+            match own.and_then(|o| o.crossing(target)) {
+                Some(t) => {
+                    p.crossed = Some(t);
+                    None
+                }
+                None => Some((i as u32, before, target)),
+            }
         })
         .collect();
     for (&(i, _, _), q) in asked.iter().zip(caster.answer(camera, &asked)) {
@@ -971,8 +1070,8 @@ pub fn render_binary_swap(
         fronts[b] = std::mem::replace(&mut front, next);
     }
     let place = |b: usize| order.iter().position(|&o| o == b).unwrap() as u32;
-    let mut held: Vec<Vec<Piece>> =
-        (0..n).map(|b| pieces(&bricks[b], camera, place(b), &parts[b], &fronts[b], s)).collect();
+    let (mut held, owns): (Vec<Vec<Piece>>, Vec<Vec<Own>>) =
+        (0..n).map(|b| pieces(&bricks[b], camera, place(b), &parts[b], &fronts[b], s)).unzip();
     let totals = Totals::needed(s).then(|| {
         let mut t = Totals::of(&held[0]);
         for h in &held[1..] {
@@ -983,7 +1082,7 @@ pub fn render_binary_swap(
         t
     });
     for b in 0..n {
-        cross(&bricks[b], camera, &mut held[b], &fronts[b], s, totals.as_ref());
+        cross(&bricks[b], camera, &mut held[b], &owns[b], &fronts[b], s, totals.as_ref());
     }
     let plans: Vec<_> = (0..n).map(|r| swap_plan(r, n, px)).collect();
     let p = swap_ranks(n);
@@ -1015,6 +1114,39 @@ pub fn render_binary_swap(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run of opacity steps starts at the first rise that reaches the target, skips samples
+    /// where the opacity stood still, and answers exactly the targets above its opacity before
+    /// and at most its last step's: the first sample at or above them.
+    #[test]
+    fn own_steps_answer_only_targets_inside_their_run() {
+        let samples = [(1.0, 0.1), (2.0, 0.1), (3.0, 0.3), (4.0, 0.3), (5.0, 0.6), (6.0, 0.7), (7.0, 0.9)];
+        let run = OwnSteps::record(0.0, 0.25, samples).unwrap();
+        assert_eq!(run.from, 0.1);
+        assert_eq!(run.steps, [(3.0, 0.3), (5.0, 0.6), (6.0, 0.7)]);
+        // The first sample at or above each target, as a march from 0 finds it.
+        let first = |g: f32| samples.iter().find(|s| s.1 >= g).map(|s| s.0);
+        for g in [0.11, 0.25, 0.3, 0.31, 0.6, 0.65, 0.7] {
+            assert_eq!(run.crossing(g), first(g), "target {g}");
+        }
+        // At or below the opacity before the run, or past its last step: not known here.
+        for g in [0.05, 0.1, 0.71, 0.9] {
+            assert_eq!(run.crossing(g), None, "target {g}");
+        }
+        // Started at or above the target, or never reaching it: no run.
+        assert_eq!(OwnSteps::record(0.3, 0.25, samples), None);
+        assert_eq!(OwnSteps::record(0.0, 0.95, samples), None);
+        // Fewer rises than a run holds: the rest is NaN, and answers nothing.
+        let short = OwnSteps::record(0.0, 0.8, samples).unwrap();
+        assert_eq!((short.from, short.steps[0]), (0.7, (7.0, 0.9)));
+        assert!(short.steps[1].0.is_nan() && short.crossing(0.95).is_none());
+        // On the wire and back.
+        let p = Partial { hit: true, samples: 7, own: Some(run), ..Default::default() };
+        let mut wire = vec![];
+        p.encode(&mut wire);
+        assert_eq!(wire.len(), PARTIAL_FLOATS);
+        assert_eq!(Partial::decode(&wire), p);
+    }
 
     /// An answer is found by brick, pixel, opacity and target, bit for bit, in any round, and
     /// whatever order the asks came in; one never asked is missing.

@@ -9,7 +9,7 @@
 //! scratch rows that live as long as the reprojector: no allocation per frame in steady state.
 
 use crate::camera::Camera;
-use crate::frame::{DepthBuffer, DepthRange, Frame25D, Layer};
+use crate::frame::{DepthBuffer, Frame25D, Layer};
 use crate::shading::{decode_normal, Shading};
 use crate::warp::{unwarp, DiscontinuityTest, FartherBy, WarpChain};
 use glam::{DMat4, Vec4};
@@ -700,6 +700,7 @@ impl Tri {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::DepthRange;
 
     /// A point a hair in front of the eye plane has a window x of any size, even infinite.
     /// Before the clamp, `floor_i32` of one below −2³¹ subtracted one from `i32::MIN`: a panic

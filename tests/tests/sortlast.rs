@@ -72,12 +72,7 @@ fn compare_by(by: Caster, how: Compositing, vol: &Volume, tf: &str, s: &RenderSe
     let raw = RenderSettings { depth_precision: s.raw_precision(), ..s.clone() };
     let (single, composited) = match by {
         Caster::Reference => {
-            let casters: Vec<Reference> = tree
-                .bricks
-                .iter()
-                .zip(&bricks)
-                .map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s))
-                .collect();
+            let casters = reference_casters(vol, &tree, &bricks, &lut, s);
             (settled(Reference::new(vol, &lut, &raw).render(cam), vol, s), composite(how, vol, &tree, &casters, s, cam))
         }
         Caster::Cpu(simd) => {
@@ -118,6 +113,17 @@ fn bricks(vol: &Volume, n: usize) -> (KdTree, Vec<Volume>) {
         })
         .collect();
     (tree, bricks)
+}
+
+/// A reference caster per brick of `tree`, over `geometry`, from each brick's held voxels.
+fn reference_casters<'a>(
+    geometry: &'a Volume,
+    tree: &KdTree,
+    data: &'a [Volume],
+    lut: &'a render_backend::Lut,
+    s: &'a RenderSettings,
+) -> Vec<Reference<'a>> {
+    tree.bricks.iter().zip(data).map(|(b, v)| Reference::brick(geometry, v, &b.owned, &b.held, lut, s)).collect()
 }
 
 fn settled(mut out: RenderOutput, vol: &Volume, s: &RenderSettings) -> Frame25D {
@@ -205,8 +211,7 @@ fn depth_fitted_to_the_content_composites_too() {
 fn composite_frame(vol: &Volume, cam: &Camera, s: &RenderSettings) -> Frame25D {
     let lut = s.lut(&TransferFunction::from_spec("iso:0.3").unwrap());
     let (tree, bricks) = bricks(vol, 4);
-    let casters: Vec<Reference> =
-        tree.bricks.iter().zip(&bricks).map(|(b, v)| Reference::brick(vol, v, &b.owned, &b.held, &lut, s)).collect();
+    let casters = reference_casters(vol, &tree, &bricks, &lut, s);
     composite(Compositing::Gather, vol, &tree, &casters, s, cam)
 }
 
@@ -228,6 +233,72 @@ fn every_simd_path_and_voxel_type_composites_bricks() {
                 for how in [Compositing::Gather, Compositing::BinarySwap] {
                     compare_by(Caster::Cpu(simd), how, vol, "ramp", &s, &cam, 3);
                 }
+            }
+        }
+    }
+}
+
+/// A part's own opacity steps ([`sortlast::Partial::own`]) answer as the brick does when
+/// asked from 0 for a target at each step's opacity and between it and the one before, on
+/// both casters, for the three threshold heuristics; and they are there wherever the part's
+/// opacity reaches its target.
+#[test]
+fn a_parts_own_crossing_is_the_answer_to_its_ask() {
+    let vol = volume();
+    let cam = cameras(&vol)[0];
+    for h in [DepthHeuristic::Threshold, DepthHeuristic::RelativeThreshold, DepthHeuristic::EntryExitMean] {
+        let s = RenderSettings { heuristic: h, ..Default::default() };
+        let lut = s.lut(&TransferFunction::from_spec("ramp").unwrap());
+        let (tree, data) = bricks(&vol, 3);
+        let reference = reference_casters(&vol, &tree, &data, &lut, &s);
+        let cpu: Vec<CpuBrick> = tree
+            .bricks
+            .iter()
+            .zip(&data)
+            .map(|(b, v)| CpuBrick::new(&vol, v, b, &lut, &s, Some(&MacroGrid::build(v)), SimdPath::best()))
+            .collect();
+        let casters: [Vec<&dyn BrickCaster>; 2] =
+            [reference.iter().map(|c| c as &dyn BrickCaster).collect(), cpu.iter().map(|c| c as _).collect()];
+        for (by, casters) in ["reference", "cpu"].iter().zip(&casters) {
+            for (b, c) in casters.iter().enumerate() {
+                let parts = c.partials(&cam);
+                // Per step: a target at its opacity, and one halfway up from the opacity before.
+                let mut asked: Vec<sortlast::Ask> = vec![];
+                let (mut runs, mut longer) = (0, 0);
+                for (i, p) in parts.iter().enumerate() {
+                    let Some(own) = p.own else { continue };
+                    runs += 1;
+                    let mut before = own.from;
+                    for &(t, after) in own.steps.iter().take_while(|s| !s.0.is_nan()) {
+                        for target in [after, before + (after - before) * 0.5] {
+                            if target > before {
+                                asked.push((i as u32, 0.0, target));
+                                assert_eq!(own.crossing(target), Some(t));
+                            }
+                        }
+                        before = after;
+                    }
+                    longer += !own.steps[1].0.is_nan() as usize;
+                }
+                assert!(runs > 100, "{by} {h:?} brick {b}: only {runs} parts bring their steps");
+                assert!(longer > 10, "{by} {h:?} brick {b}: only {longer} runs hold a second step");
+                let answers = c.answer(&cam, &asked);
+                for (q, a) in asked.iter().zip(&answers) {
+                    let own = parts[q.0 as usize].own.and_then(|o| o.crossing(q.2));
+                    assert_eq!(
+                        own, a.crossed,
+                        "{by} {h:?} brick {b} pixel {} target {}: own steps against the ask",
+                        q.0, q.2
+                    );
+                }
+                // Every part whose opacity reaches its target brings the crossing: the level,
+                // or (a share of its own opacity) any opacity at all.
+                let reaches = |p: &sortlast::Partial| match h {
+                    DepthHeuristic::Threshold => p.rgba[3] >= s.threshold,
+                    _ => p.rgba[3] > 0.0,
+                };
+                let missing = parts.iter().filter(|p| p.own.is_none() && reaches(p)).count();
+                assert_eq!(missing, 0, "{by} {h:?} brick {b}: parts that reach their target without its crossing");
             }
         }
     }
@@ -263,26 +334,31 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
                 v
             })
             .collect();
-        let casters: Vec<Reference> = tree
-            .bricks
-            .iter()
-            .zip(&data)
-            .map(|(b, v)| Reference::brick(&geometry, v, &b.owned, &b.held, &lut, &s))
-            .collect();
+        let casters = reference_casters(&geometry, &tree, &data, &lut, &s);
         let order = tree.front_to_back(sortlast::eye_voxel(&geometry, &cam));
-        // The front brick's parts stop at early termination; the others' cannot.
+        // Every brick's parts stop at early termination.
         let parts: Vec<Vec<sortlast::Partial>> = casters
             .iter()
-            .enumerate()
-            .map(|(b, c)| {
+            .map(|c| {
                 let mut wire = vec![];
-                c.partials(&cam, order[0] == b).iter().for_each(|p| p.encode(&mut wire));
+                c.partials(&cam).iter().for_each(|p| p.encode(&mut wire));
                 wire.chunks_exact(sortlast::PARTIAL_FLOATS).map(sortlast::Partial::decode).collect()
             })
             .collect();
+        // A ray that ends in a brick behind others, which add nothing to it: its part is the
+        // answer, and it is not asked again.
+        let behind_alone = (0..parts[0].len())
+            .filter(|&i| {
+                let first = order.iter().position(|&b| parts[b][i].rgba[3] > 0.0);
+                first.is_some_and(|k| k > 0 && parts[order[k]][i].terminated)
+            })
+            .count();
+        assert!(behind_alone > 0, "{h:?}: no ray ended in a brick behind, so those stops went untested");
+        let own = parts.iter().flatten().filter(|p| p.own.is_some()).count();
+        let thresholds = matches!(h, DepthHeuristic::EntryExitMean | DepthHeuristic::Threshold);
+        assert_eq!(own > 0, thresholds, "{h:?}: {own} parts bring their own crossing");
+        let sent = parts.clone();
         let parts: Vec<sortlast::Parts> = parts.into_iter().map(sortlast::Parts::dense).collect();
-        let stopped = parts[order[0]].iter().filter(|p| p.terminated).count();
-        assert!(stopped > 0, "{h:?}: no ray ended in the front brick, so its own stop went untested");
         let mut c = sortlast::Compositor::new(&geometry, &cam, &s, order.clone(), parts);
         let mut rounds = 0;
         loop {
@@ -292,8 +368,15 @@ fn the_image_protocol_over_encoded_parts_gives_the_single_node_frame() {
             }
             rounds += 1;
             assert!(rounds <= 2, "{h:?}: more than two rounds of asks");
-            let front_stops = asked[order[0]].iter().filter(|q| q.2.is_nan()).count();
-            assert_eq!(front_stops, 0, "{h:?}: the front brick's parts stopped already, yet it was asked to stop");
+            for (b, q) in asked.iter().enumerate() {
+                let from_zero = q.iter().filter(|q| q.2.is_nan() && q.1 == 0.0).count();
+                assert_eq!(from_zero, 0, "{h:?}: brick {b}'s parts stopped from 0 already, yet it was asked to");
+                let answered = |&&(i, a, t): &&sortlast::Ask| {
+                    a == 0.0 && sent[b][i as usize].own.is_some_and(|o| o.crossing(t).is_some())
+                };
+                let known = q.iter().filter(answered).count();
+                assert_eq!(known, 0, "{h:?}: brick {b} asked for {known} crossings its parts brought");
+            }
             for (b, q) in asked.iter().enumerate() {
                 c.insert(b, q, &casters[b].answer(&cam, q));
             }

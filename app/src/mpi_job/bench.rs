@@ -81,7 +81,7 @@ fn bench(a: &Args, world: &SimpleCommunicator) -> Result<()> {
                     // What rank 0 received is what the others sent (parts and answers).
                     (c.render_ms, c.bytes_received.iter().sum(), Some((c.composite_ms, c.rounds)))
                 }
-                Compositing::DirectSend => (worker_frame(world, &b, &*caster, &camera, Phases::Separate)?, 0, None),
+                Compositing::DirectSend => (worker_frame(world, &*caster, &camera, Phases::Separate)?, 0, None),
                 Compositing::BinarySwap => {
                     let sw = swap_frame(world, &b, &*caster, &camera, &settings, Duration::MAX, Phases::Separate)?;
                     (sw.render_ms, sw.bytes_sent, sw.out.map(|_| (sw.composite_ms, 0)))

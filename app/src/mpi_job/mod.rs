@@ -209,12 +209,6 @@ impl Bricked {
         Ok((b, tf))
     }
 
-    /// Whether this rank's brick is the front one from `camera`'s eye: its parts may stop at
-    /// early termination.
-    pub fn is_front(&self, camera: &Camera) -> bool {
-        self.tree.front_to_back(sortlast::eye_voxel(&self.geometry, camera)).first() == Some(&self.rank)
-    }
-
     pub fn brick(&self) -> &Brick {
         &self.tree.bricks[self.rank]
     }
@@ -303,7 +297,7 @@ pub fn root_frame(
 ) -> Result<Composited, RankError> {
     let n = world.size() as usize;
     let t = Instant::now();
-    let parts = caster.partials(camera, b.is_front(camera));
+    let parts = caster.partials(camera);
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let pixels = parts.len();
     // Sparse, as the other ranks send theirs: the walks then read a few MB, not 180 MB of
@@ -370,13 +364,12 @@ pub fn root_frame(
 /// how long its parts took, in ms. Its sends and receives are polled ([`from_root`]).
 pub fn worker_frame(
     world: &SimpleCommunicator,
-    b: &Bricked,
     caster: &dyn BrickCaster,
     camera: &Camera,
     phases: Phases,
 ) -> Result<f64, RankError> {
     let t = Instant::now();
-    let parts = caster.partials(camera, b.is_front(camera));
+    let parts = caster.partials(camera);
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     let wire = sortlast::encode_sparse(&parts);
     drop(parts);

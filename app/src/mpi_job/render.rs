@@ -45,7 +45,7 @@ fn frame(a: &Args, world: &mpi::topology::SimpleCommunicator) -> Result<()> {
         return write(a, &b, &c, &settings, &tf.name, serde_json::json!({ "bytes_sent_per_rank": sent }));
     }
     if rank != ROOT as usize {
-        let _ = super::worker_frame(world, &b, &*caster, &camera, Phases::Overlapped);
+        let _ = super::worker_frame(world, &*caster, &camera, Phases::Overlapped);
         world.barrier();
         return Ok(());
     }

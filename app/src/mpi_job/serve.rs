@@ -132,7 +132,7 @@ fn work(
                     }
                     Some(Ok(lut)) => {
                         // Never fails: it waits on rank 0 without a deadline.
-                        let _ = worker_frame(world, b, &*b.caster(lut, &s), &camera, Phases::Overlapped);
+                        let _ = worker_frame(world, &*b.caster(lut, &s), &camera, Phases::Overlapped);
                     }
                     Some(Err(e)) => worker_refuse(world, &format!("transfer function: {e}")),
                     None => worker_refuse(world, &format!("no transfer function {tf} here")),

@@ -44,7 +44,7 @@ pub fn swap_frame(
 ) -> Result<Swapped, RankError> {
     let (rank, n) = (b.rank, world.size() as usize);
     let t = Instant::now();
-    let parts = caster.partials(camera, b.is_front(camera));
+    let parts = caster.partials(camera);
     let render_ms = t.elapsed().as_secs_f64() * 1e3;
     phases.parts_done(world);
     let t = Instant::now();
@@ -71,7 +71,7 @@ pub fn swap_frame(
         bytes_sent += floats(&wire);
         Sending::start(world, next, wire).finish(wait)?;
     }
-    let mut pieces = sortlast::pieces(caster, camera, place as u32, &parts, &front, s);
+    let (mut pieces, own) = sortlast::pieces(caster, camera, place as u32, &parts, &front, s);
     drop(parts);
 
     // 2. The totals, then the crossings.
@@ -85,8 +85,8 @@ pub fn swap_frame(
         }
         false => None,
     };
-    sortlast::cross(caster, camera, &mut pieces, &front, s, totals.as_ref());
-    drop(front);
+    sortlast::cross(caster, camera, &mut pieces, &own, &front, s, totals.as_ref());
+    drop((front, own));
 
     // 3. The swap rounds.
     let (steps, held) = sortlast::swap_plan(rank, n, px);

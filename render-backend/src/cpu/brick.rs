@@ -7,7 +7,7 @@
 //! samples exactly where the single-node cpu render does, and two bricks agree on which one
 //! owns a sample. Empty-space skipping reads a macro grid over the brick's own voxels.
 
-use super::kernel::{LutSoa, PartialAsk, Scene};
+use super::kernel::{LutSoa, OpacityRecord, PartialAsk, Scene};
 use super::simd::{self, Simd, SimdPath, WithSimd};
 use super::{ndc, rays, slab};
 use crate::bricks::Brick;
@@ -68,8 +68,8 @@ impl<'a> CpuBrick<'a> {
         }
     }
 
-    /// Traces `asked` in packets of consecutive asks; `terminate`: stop at early termination.
-    fn trace(&self, camera: &Camera, asked: &[Ask], terminate: bool) -> Vec<Partial> {
+    /// Traces `asked` in packets of consecutive asks, each stopped at early termination.
+    fn trace(&self, camera: &Camera, asked: &[Ask]) -> Vec<Partial> {
         use rayon::prelude::*;
         let range = crate::raycast::frame_depth_range(self.geometry, camera);
         let setup = FrameSetup::new(camera, &range, 1.0);
@@ -79,7 +79,7 @@ impl<'a> CpuBrick<'a> {
         let mut out = vec![Partial::default(); asked.len()];
         out.par_chunks_mut(PACKETS_PER_TASK * 16).zip(asked.par_chunks(PACKETS_PER_TASK * 16)).for_each(
             |(out, asked)| {
-                let job = Packets { brick: self, scene: &scene, setup: &setup, width, asked, terminate, out };
+                let job = Packets { brick: self, scene: &scene, setup: &setup, width, asked, out };
                 simd::dispatch(self.simd, job);
             },
         );
@@ -91,7 +91,7 @@ impl<'a> CpuBrick<'a> {
 const PACKETS_PER_TASK: usize = 32;
 
 impl BrickCaster for CpuBrick<'_> {
-    fn partials(&self, camera: &Camera, front: bool) -> Vec<Partial> {
+    fn partials(&self, camera: &Camera) -> Vec<Partial> {
         // Rays in 4×4 blocks, as the single-node tiles trace them: neighbours share a packet.
         let (w, h) = (camera.viewport.width(), camera.viewport.height());
         let mut order = Vec::with_capacity((w * h) as usize);
@@ -104,7 +104,7 @@ impl BrickCaster for CpuBrick<'_> {
                 }
             }
         }
-        let traced = self.trace(camera, &order, front);
+        let traced = self.trace(camera, &order);
         let mut out = vec![Partial::default(); traced.len()];
         for (&(i, _, _), p) in order.iter().zip(traced) {
             out[i as usize] = p;
@@ -113,7 +113,7 @@ impl BrickCaster for CpuBrick<'_> {
     }
 
     fn answer(&self, camera: &Camera, asked: &[Ask]) -> Vec<Partial> {
-        self.trace(camera, asked, true)
+        self.trace(camera, asked)
     }
 }
 
@@ -124,7 +124,6 @@ struct Packets<'s, 'a> {
     setup: &'s FrameSetup,
     width: usize,
     asked: &'s [Ask],
-    terminate: bool,
     out: &'s mut [Partial],
 }
 
@@ -134,6 +133,7 @@ impl WithSimd for Packets<'_, '_> {
     #[inline(always)]
     fn run<S: Simd>(self, s: S) {
         let (sc, b) = (self.scene, self.brick);
+        let mut record = OpacityRecord::default();
         for (asked, out) in self.asked.chunks(S::LANES).zip(self.out.chunks_mut(S::LANES)) {
             let (mut u, mut v) = ([0f32; 16], [0f32; 16]);
             let (mut a_in, mut target) = ([0f32; 16], [f32::NAN; 16]);
@@ -157,14 +157,8 @@ impl WithSimd for Packets<'_, '_> {
             let k0 = s.max(k0, s.splat(0.0));
             r.t1 = s.min(r.t1, s.add(b1, dt));
             r.hit = inside;
-            let q = PartialAsk {
-                k0,
-                a_in: s.load(&a_in),
-                target: s.load(&target),
-                terminate: self.terminate,
-                owned: b.owned,
-            };
-            let lanes = sc.trace_partial(s, &r, &q).unpack(s, hit, s.bits(inside));
+            let q = PartialAsk { k0, a_in: s.load(&a_in), target: s.load(&target), owned: b.owned };
+            let lanes = sc.trace_partial(s, &r, &q, &mut record).unpack(s, hit, s.bits(inside));
             out.copy_from_slice(&lanes[..out.len()]);
         }
     }

@@ -199,7 +199,6 @@ pub(crate) struct PartialAsk<S: Simd> {
     pub a_in: S::F,
     /// The opacity whose crossing is noted (NaN: none).
     pub target: S::F,
-    pub terminate: bool,
     /// The brick's owned box in the data's voxel coordinates, half open.
     pub owned: [[f32; 2]; 3],
 }
@@ -211,6 +210,8 @@ pub(crate) struct PartialLanes<S: Simd> {
     tr: Tracker<S>,
     terminated: S::M,
     samples: S::F,
+    /// Each lane's opacity steps from its own target ([`crate::sortlast::Partial::own`]).
+    own: [Option<crate::sortlast::OwnSteps>; 16],
 }
 
 impl<S: Simd> PartialLanes<S> {
@@ -241,6 +242,7 @@ impl<S: Simd> PartialLanes<S> {
                 crossed: on(crossed).then_some(crossed_t[k]),
                 terminated: on(terminated),
                 samples: samples[k] as u32,
+                own: self.own[k],
             }
         })
     }
@@ -824,10 +826,22 @@ impl Scene<'_> {
     /// [`crate::raycast::Reference::trace_partial`] computes it: the samples the brick owns,
     /// composited from the opacity `q.a_in`, each heuristic's state, and where `q.target` is
     /// reached. The march starts at `q.k0` (before the brick, so the gradient sees the sample
-    /// in front of it) and `r.t1` is where it may stop (just past the brick).
+    /// in front of it) and `r.t1` is where it may stop (just past the brick). Stops at early
+    /// termination. `record`: scratch for the opacities the part's own target
+    /// ([`crate::sortlast::Partial::own`]) is looked up in.
     #[inline(always)]
-    pub fn trace_partial<S: Simd>(&self, s: S, r: &Packet<S>, q: &PartialAsk<S>) -> PartialLanes<S> {
+    pub fn trace_partial<S: Simd>(
+        &self,
+        s: S,
+        r: &Packet<S>,
+        q: &PartialAsk<S>,
+        record: &mut OpacityRecord,
+    ) -> PartialLanes<S> {
         let st = self.settings;
+        let h = st.heuristic;
+        let needs_own =
+            matches!(h, DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean);
+        record.steps.clear();
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
         let mut acc = [zero, zero, zero, q.a_in];
         let mut nacc = [zero; 3];
@@ -854,17 +868,39 @@ impl Scene<'_> {
                 let lit = s.and(own, s.gt(a, zero));
                 if s.any(lit) {
                     self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, &mut acc, &mut nacc);
+                    // Opacity changes only on lit lanes, so the first step a lane reaches a
+                    // target at is among these (when it started below it).
+                    if needs_own {
+                        record.steps.push([s.to_array(t), s.to_array(acc[3])]);
+                    }
                 }
                 tr.push(s, own, t, a, acc[3], q.target);
-                if q.terminate {
-                    let stop = s.and(own, s.ge(acc[3], et));
-                    terminated = s.or(terminated, stop);
-                    active = s.andnot(active, stop);
-                }
+                let stop = s.and(own, s.ge(acc[3], et));
+                terminated = s.or(terminated, stop);
+                active = s.andnot(active, stop);
             }
             k = s.select(empty, k_skip, s.add(k, one));
         }
-        PartialLanes { rgba: acc, normal: nacc, tr, terminated, samples }
+        // The target as `heuristics::target_opacity` computes it, in the same float operations.
+        let own = if needs_own {
+            let target = match h {
+                DepthHeuristic::Threshold => s.splat(st.threshold),
+                DepthHeuristic::RelativeThreshold => s.mul(s.splat(st.relative_threshold), acc[3]),
+                _ => s.mul(s.add(s.select(tr.has_entry, tr.entry_acc, zero), acc[3]), s.splat(0.5)),
+            };
+            let (target, a_in, hit) = (s.to_array(target), s.to_array(q.a_in), s.bits(r.hit));
+            let mut own = [None; 16];
+            for (k, own) in own.iter_mut().enumerate().take(S::LANES) {
+                if hit & (1 << k) != 0 {
+                    let lane = record.steps.iter().map(|[t, acc]| (t[k], acc[k]));
+                    *own = crate::sortlast::OwnSteps::record(a_in[k], target[k], lane);
+                }
+            }
+            own
+        } else {
+            [None; 16]
+        };
+        PartialLanes { rgba: acc, normal: nacc, tr, terminated, samples, own }
     }
 
     /// Sample `rgba` (straight color, step-corrected opacity) at `p`, shaded and composited

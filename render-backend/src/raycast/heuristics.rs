@@ -93,9 +93,25 @@ impl DepthTracker {
 
     /// The accumulated opacity the second pass looks for, given the ray's total.
     pub fn second_pass_target(&self, h: DepthHeuristic, total: f32, relative: f32) -> f32 {
-        match h {
-            DepthHeuristic::EntryExitMean => (self.entry.map_or(0.0, |(_, acc)| acc) + total) * 0.5,
-            _ => relative * total,
-        }
+        let h = if h == DepthHeuristic::EntryExitMean { h } else { DepthHeuristic::RelativeThreshold };
+        target_opacity(h, f32::NAN, relative, self.entry.map(|e| e.1), total).unwrap_or(relative * total)
+    }
+}
+
+/// The opacity a threshold heuristic's depth point is where the ray first reaches: the level
+/// `threshold`, `relative` · the ray's opacity `total`, or the mean of the entry's opacity and
+/// `total`; None for the other heuristics. The SIMD kernel computes the same float operations.
+pub fn target_opacity(
+    h: DepthHeuristic,
+    threshold: f32,
+    relative: f32,
+    entry_acc: Option<f32>,
+    total: f32,
+) -> Option<f32> {
+    match h {
+        DepthHeuristic::Threshold => Some(threshold),
+        DepthHeuristic::RelativeThreshold => Some(relative * total),
+        DepthHeuristic::EntryExitMean => Some((entry_acc.unwrap_or(0.0) + total) * 0.5),
+        _ => None,
     }
 }

@@ -17,7 +17,7 @@
 //! ([`crate::tf::Lut::is_transparent`] widens the cell's range for this), so the image is the
 //! same as without skipping.
 
-mod heuristics;
+pub(crate) mod heuristics;
 pub mod layers;
 mod reference;
 

@@ -1,6 +1,7 @@
 //! The scalar reference ray caster: one ray at a time, written for clarity. It is the oracle
 //! every faster backend is tested against.
 
+use super::heuristics::target_opacity;
 use super::layers::{Cut, MIN_APART_VOXELS};
 use super::{
     intersect_box, render_rays, Compositing, DepthTracker, Interp, RayResult, RenderOutput, RenderSettings, HOLE_ALPHA,
@@ -274,17 +275,10 @@ impl<'a> Reference<'a> {
     }
 
     /// One ray's part in this brick ([`Self::brick`]), composited on from accumulated opacity
-    /// `a_in` (what the bricks in front gathered). `terminate`: stop where the accumulated
-    /// opacity reaches early termination, as the whole ray does; `target`: note where it
-    /// first reaches that opacity. Front to back, sampled (not pre-integrated), one layer.
-    pub fn trace_partial(
-        &self,
-        o: DVec3,
-        d: DVec3,
-        a_in: f32,
-        terminate: bool,
-        target: Option<f32>,
-    ) -> crate::sortlast::Partial {
+    /// `a_in` (what the bricks in front gathered), stopped where the accumulated opacity
+    /// reaches early termination, as the whole ray is; `target`: note where it first reaches
+    /// that opacity. Front to back, sampled (not pre-integrated), one layer.
+    pub fn trace_partial(&self, o: DVec3, d: DVec3, a_in: f32, target: Option<f32>) -> crate::sortlast::Partial {
         use crate::sortlast::Partial;
         let Some((t0, t1)) = intersect_box(o, d, self.vol.box_min(), self.vol.box_max()) else {
             return Partial::default();
@@ -302,6 +296,10 @@ impl<'a> Reference<'a> {
         let mut normal = Vec3::ZERO;
         let mut tracker: Option<DepthTracker> = None;
         let (mut k, mut samples, mut crossed, mut terminated) = (k0, 0u32, None, false);
+        // (t, opacity after) of every owned sample, where a threshold heuristic needs the
+        // crossing of the part's own target ([`Partial::own`]).
+        let needs_own = target_opacity(s.heuristic, 0.0, 0.0, None, 0.0).is_some();
+        let mut record: Vec<(f32, f32)> = Vec::new();
         self.march_from(o, d, t0, t1, k0, |t, p| {
             k += 1;
             if !self.owns(p) {
@@ -325,16 +323,23 @@ impl<'a> Reference<'a> {
             normal += w * n.unwrap_or(Vec3::ZERO);
             acc[3] += w;
             tr.push(t, a, acc[3]);
+            if needs_own {
+                record.push((t, acc[3]));
+            }
             if crossed.is_none() && target.is_some_and(|g| acc[3] >= g) {
                 crossed = Some(t);
             }
-            if terminate && acc[3] >= s.early_termination {
+            if acc[3] >= s.early_termination {
                 terminated = true;
                 return ControlFlow::Break(());
             }
             ControlFlow::Continue(())
         });
         let tr = tracker.unwrap_or_else(|| DepthTracker::new(s.threshold));
+        // Not reached where it was reached before the part began: the ask it answers comes
+        // only from below the target.
+        let own = target_opacity(s.heuristic, s.threshold, s.relative_threshold, tr.entry().map(|e| e.1), acc[3])
+            .and_then(|g| crate::sortlast::OwnSteps::record(a_in, g, record));
         Partial {
             hit: true,
             rgba: acc,
@@ -346,6 +351,7 @@ impl<'a> Reference<'a> {
             crossed,
             terminated,
             samples,
+            own,
         }
     }
 
