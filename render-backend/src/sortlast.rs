@@ -146,8 +146,8 @@ pub fn composite(
     let mut rgba = [0f32; 4];
     let mut normal = [0f32; 3];
     let (mut entry, mut exit, mut peak, mut gradient) = (None, None, None::<(f32, f32)>, None::<(f32, f32)>);
-    // (brick, opacity after it, its own crossing if it started from the opacity in front) of
-    // each brick that sampled, in order: where a target opacity is reached, without reading
+    // (brick, opacity after it, its opacity steps if they started from the opacity in front)
+    // of each brick that sampled, in order: where a target opacity is reached, without reading
     // the parts again. The last is the brick early termination falls in, if it does.
     let mut steps: smallvec::SmallVec<[(usize, f32, Option<OwnSteps>); 16]> = smallvec::SmallVec::new();
     for &i in order {
@@ -158,8 +158,6 @@ pub fn composite(
             continue;
         }
         let stop = p.ends_from(a, s);
-        // A part started from 0, an answer from `a`.
-        let own = if stop || a == 0.0 { p.own } else { None };
         let q = if stop {
             let q = if p.stopped_from(a) { Partial { samples: 0, ..p } } else { ask(i, a, None) };
             samples += q.samples;
@@ -185,7 +183,8 @@ pub fn composite(
         if let Some(g) = q.gradient.filter(|g| gradient.is_none_or(|b| g.0 > b.0)) {
             gradient = Some(g);
         }
-        let own = if stop { q.own } else { own };
+        // A stop's answer started from `a`, a part from 0.
+        let own = if stop || a == 0.0 { q.own } else { None };
         a = q.rgba[3];
         steps.push((i, a, own));
         if stop {

@@ -868,8 +868,8 @@ impl Scene<'_> {
                 let lit = s.and(own, s.gt(a, zero));
                 if s.any(lit) {
                     self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, &mut acc, &mut nacc);
-                    // Opacity changes only on lit lanes, so the first step a lane reaches a
-                    // target at is among these (when it started below it).
+                    // Opacity changes only on lit lanes: these steps hold every rise
+                    // ([`crate::sortlast::OwnSteps`] skips a lane's flat ones).
                     if needs_own {
                         record.steps.push([s.to_array(t), s.to_array(acc[3])]);
                     }
@@ -890,10 +890,10 @@ impl Scene<'_> {
             };
             let (target, a_in, hit) = (s.to_array(target), s.to_array(q.a_in), s.bits(r.hit));
             let mut own = [None; 16];
-            for (k, own) in own.iter_mut().enumerate().take(S::LANES) {
+            for (k, slot) in own.iter_mut().enumerate().take(S::LANES) {
                 if hit & (1 << k) != 0 {
                     let lane = record.steps.iter().map(|[t, acc]| (t[k], acc[k]));
-                    *own = crate::sortlast::OwnSteps::record(a_in[k], target[k], lane);
+                    *slot = crate::sortlast::OwnSteps::record(a_in[k], target[k], lane);
                 }
             }
             own
