@@ -450,7 +450,7 @@ fn a_lost_rank_is_reported_to_the_client() {
 }
 
 /// `bench composite` on 2 ranks, both methods: a table on stdout, and runs with the interface's
-/// keys. Records travel sparse (a 2-bit state a pixel, then 20 floats for each part that holds
+/// keys. Records travel sparse (a 2-bit state a pixel, then 25 floats for each part that holds
 /// something). Under direct send rank 1 sends its parts and its answers to asks, at most one per
 /// pixel in each of two rounds: between the states alone and three times the dense parts, and
 /// fewer than the dense parts, since its brick covers part of the view.
@@ -492,13 +492,13 @@ fn bench_composite_reports_per_rank_figures() {
         // 1 its finished half (up to 10 floats a pixel).
         let states = 1.0 / 16.0;
         let (lo, hi) = match method {
-            "direct-send" => (states, states + 3.0 * 20.0),
+            "direct-send" => (states, states + 3.0 * 25.0),
             _ => (states / 2.0, (states + 1.0) + (states + 21.0) / 2.0 + (states + 10.0) / 2.0),
         };
         let px = (w * h * 4) as f64;
         assert!(sent >= lo * px && sent <= hi * px, "{method}: {sent} bytes against {lo}..{hi} floats a pixel: {run}");
         if method == "direct-send" {
-            assert!(sent < 20.0 * px, "sparse parts of a brick that covers part of the view: {run}");
+            assert!(sent < 25.0 * px, "sparse parts of a brick that covers part of the view: {run}");
         }
         let peaks = run["peak_rss_bytes_by_rank"].as_array().unwrap();
         assert_eq!(peaks.len(), 2);

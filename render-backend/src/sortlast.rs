@@ -919,10 +919,7 @@ pub fn cross(
     s: &RenderSettings,
     totals: Option<&Totals>,
 ) {
-    if !matches!(
-        s.heuristic,
-        DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean
-    ) {
+    if !s.heuristic.crosses() {
         return;
     }
     let asked: Vec<Ask> = pieces

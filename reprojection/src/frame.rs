@@ -245,6 +245,12 @@ impl DepthHeuristic {
         }
     }
 
+    /// Whether its depth point is where the opacity reaches a target (a level, or one made
+    /// from the ray's totals).
+    pub fn crosses(self) -> bool {
+        matches!(self, DepthHeuristic::Threshold) || self.is_two_pass()
+    }
+
     /// Whether it needs the ray's total opacity first (a second pass).
     pub fn is_two_pass(self) -> bool {
         matches!(self, DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean)

@@ -839,8 +839,7 @@ impl Scene<'_> {
     ) -> PartialLanes<S> {
         let st = self.settings;
         let h = st.heuristic;
-        let needs_own =
-            matches!(h, DepthHeuristic::Threshold | DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean);
+        let needs_own = h.crosses();
         record.steps.clear();
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
         let mut acc = [zero, zero, zero, q.a_in];
@@ -881,13 +880,8 @@ impl Scene<'_> {
             }
             k = s.select(empty, k_skip, s.add(k, one));
         }
-        // The target as `heuristics::target_opacity` computes it, in the same float operations.
         let own = if needs_own {
-            let target = match h {
-                DepthHeuristic::Threshold => s.splat(st.threshold),
-                DepthHeuristic::RelativeThreshold => s.mul(s.splat(st.relative_threshold), acc[3]),
-                _ => s.mul(s.add(s.select(tr.has_entry, tr.entry_acc, zero), acc[3]), s.splat(0.5)),
-            };
+            let target = self.target(s, &tr, acc[3]);
             let (target, a_in, hit) = (s.to_array(target), s.to_array(q.a_in), s.bits(r.hit));
             let mut own = [None; 16];
             for (k, slot) in own.iter_mut().enumerate().take(S::LANES) {
@@ -1101,11 +1095,7 @@ impl Scene<'_> {
             }
             DepthHeuristic::Gradient => (tr.grad_t, tr.has_grad),
             DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => {
-                let target = if h == DepthHeuristic::EntryExitMean {
-                    s.mul(s.add(s.select(tr.has_entry, tr.entry_acc, zero), acc[3]), s.splat(0.5))
-                } else {
-                    s.mul(s.splat(st.relative_threshold), acc[3])
-                };
+                let target = self.target(s, &tr, acc[3]);
                 let (t2, f2, n2) = if self.lut.pairs.is_some() {
                     let mut sink = Reach { a_acc: zero, target, found_t: zero, found: s.from_bits(0) };
                     let n = self.pieces(s, r, has, &mut sink);
@@ -1118,6 +1108,21 @@ impl Scene<'_> {
             }
         };
         PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples: *samples, normal: nacc }
+    }
+
+    /// A threshold heuristic's target opacity, lane-wise, in the float operations of
+    /// [`crate::raycast::heuristics::target_opacity`]: the level, r · `total`, or the mean of
+    /// the entry's opacity and `total`. Keep in sync.
+    #[inline(always)]
+    fn target<S: Simd>(&self, s: S, tr: &Tracker<S>, total: S::F) -> S::F {
+        let st = self.settings;
+        match st.heuristic {
+            DepthHeuristic::RelativeThreshold => s.mul(s.splat(st.relative_threshold), total),
+            DepthHeuristic::EntryExitMean => {
+                s.mul(s.add(s.select(tr.has_entry, tr.entry_acc, s.splat(0.0)), total), s.splat(0.5))
+            }
+            _ => s.splat(st.threshold),
+        }
     }
 
     /// Maximum intensity projection (no empty-space skipping: the maximum may sit in a cell the

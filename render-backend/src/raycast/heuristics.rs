@@ -90,17 +90,11 @@ impl DepthTracker {
             DepthHeuristic::RelativeThreshold | DepthHeuristic::EntryExitMean => None,
         }
     }
-
-    /// The accumulated opacity the second pass looks for, given the ray's total.
-    pub fn second_pass_target(&self, h: DepthHeuristic, total: f32, relative: f32) -> f32 {
-        let h = if h == DepthHeuristic::EntryExitMean { h } else { DepthHeuristic::RelativeThreshold };
-        target_opacity(h, f32::NAN, relative, self.entry.map(|e| e.1), total).unwrap_or(relative * total)
-    }
 }
 
 /// The opacity a threshold heuristic's depth point is where the ray first reaches: the level
 /// `threshold`, `relative` · the ray's opacity `total`, or the mean of the entry's opacity and
-/// `total`; None for the other heuristics. The SIMD kernel computes the same float operations.
+/// `total`; None for the other heuristics. The SIMD kernel's `Scene::target` computes the same float operations: keep in sync.
 pub fn target_opacity(
     h: DepthHeuristic,
     threshold: f32,

@@ -239,7 +239,10 @@ impl<'a> Reference<'a> {
         let depth_t = if acc[3] < HOLE_ALPHA {
             None
         } else if s.heuristic.is_two_pass() {
-            let target = tracker.second_pass_target(s.heuristic, acc[3], s.relative_threshold);
+            let entry = tracker.entry().map(|e| e.1);
+            // Some for both two-pass heuristics.
+            let target =
+                target_opacity(s.heuristic, s.threshold, s.relative_threshold, entry, acc[3]).unwrap_or(acc[3]);
             let (mut a_acc, mut found) = (0f32, None);
             samples += self.composite_march(o, d, t0, t1, |t, c, _| {
                 let a = c[3];
@@ -298,7 +301,7 @@ impl<'a> Reference<'a> {
         let (mut k, mut samples, mut crossed, mut terminated) = (k0, 0u32, None, false);
         // (t, opacity after) of every owned sample, where a threshold heuristic needs the
         // crossing of the part's own target ([`Partial::own`]).
-        let needs_own = target_opacity(s.heuristic, 0.0, 0.0, None, 0.0).is_some();
+        let needs_own = s.heuristic.crosses();
         let mut record: Vec<(f32, f32)> = Vec::new();
         self.march_from(o, d, t0, t1, k0, |t, p| {
             k += 1;
