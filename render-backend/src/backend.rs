@@ -30,8 +30,6 @@ pub enum BackendError {
 pub struct Renderer {
     vol: Arc<Volume>,
     tf: TransferFunction,
-    /// The reference tracer's table, for layered frames on any backend (built when first used).
-    layer_lut: std::sync::OnceLock<Lut>,
     inner: Inner,
 }
 
@@ -68,7 +66,7 @@ impl Renderer {
                 Inner::Gpu(Box::new(GpuRenderer::new_seeded(&ctx, vol.clone(), tf, settings, cfg, seed)?))
             }
         };
-        Ok(Self { vol, tf: tf.clone(), layer_lut: Default::default(), inner })
+        Ok(Self { vol, tf: tf.clone(), inner })
     }
 
     /// The empty-space grid (none for the reference, or with skipping off).
@@ -106,18 +104,12 @@ impl Renderer {
 
     fn render_raw(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
         if settings.layers.max() > 1 {
-            // The GPU kernel does not segment rays: its layered frames come from the scalar
-            // tracer (rows over the rayon pool).
-            return Ok(match &self.inner {
-                Inner::Cpu(c) => render_layered(&self.vol, settings, camera, LayeredCaster::Cpu(c)),
-                Inner::Reference { lut, .. } => {
-                    render_layered(&self.vol, settings, camera, LayeredCaster::Reference(lut))
-                }
-                Inner::Gpu(_) => {
-                    let lut = self.layer_lut.get_or_init(|| self.settings().lut(&self.tf));
-                    render_layered(&self.vol, settings, camera, LayeredCaster::Reference(lut))
-                }
-            });
+            let caster = match &self.inner {
+                Inner::Cpu(c) => LayeredCaster::Cpu(c),
+                Inner::Reference { lut, .. } => LayeredCaster::Reference(lut),
+                Inner::Gpu(g) => LayeredCaster::Gpu(g.as_ref()),
+            };
+            return render_layered(&self.vol, settings, camera, caster);
         }
         Ok(match &self.inner {
             Inner::Reference { lut, .. } => Reference::new(&self.vol, lut, settings).render(camera),
@@ -128,7 +120,6 @@ impl Renderer {
 
     pub fn set_transfer_function(&mut self, tf: &TransferFunction) {
         self.tf = tf.clone();
-        self.layer_lut = Default::default();
         match &mut self.inner {
             Inner::Reference { lut, settings } => *lut = settings.lut(tf),
             Inner::Cpu(c) => c.set_transfer_function(tf),
@@ -185,9 +176,10 @@ const PROBE_SCALE: f64 = 0.25;
 /// Bins of the probe's opacity histogram over the box's eye depths.
 const PROBE_BINS: usize = 256;
 
-/// What cuts a layered frame's rays: the SIMD packets, or the scalar tracer.
+/// What cuts a layered frame's rays: the SIMD packets, the GPU kernel, or the scalar tracer.
 enum LayeredCaster<'a> {
     Cpu(&'a CpuRenderer),
+    Gpu(&'a GpuRenderer),
     Reference(&'a Lut),
 }
 
@@ -196,7 +188,12 @@ enum LayeredCaster<'a> {
 /// ray, and the frame is rendered with those slabs. Per-ray cuts tore where neighbouring rays
 /// cut differently (a shell starting, a chord growing past the split distance); slabs move a
 /// layer's content smoothly across the image (`raycast::layers`).
-fn render_layered(vol: &Volume, settings: &RenderSettings, camera: &Camera, caster: LayeredCaster) -> RenderOutput {
+fn render_layered(
+    vol: &Volume,
+    settings: &RenderSettings,
+    camera: &Camera,
+    caster: LayeredCaster,
+) -> Result<RenderOutput, BackendError> {
     use crate::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
     let axis = DepthAxis::of(camera);
     let (lo, hi) = (0..8).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), i| {
@@ -214,6 +211,7 @@ fn render_layered(vol: &Volume, settings: &RenderSettings, camera: &Camera, cast
     let quiet = RenderSettings { shading: None, ..settings.clone() };
     let hist = match caster {
         LayeredCaster::Cpu(c) => c.probe(&probe, &quiet, axis, lo, hi, PROBE_BINS),
+        LayeredCaster::Gpu(g) => g.probe(&probe, &quiet, axis, lo, hi, PROBE_BINS)?,
         LayeredCaster::Reference(lut) => {
             let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
             Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&probe);
@@ -222,12 +220,13 @@ fn render_layered(vol: &Volume, settings: &RenderSettings, camera: &Camera, cast
     };
     let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
     let slabs = Slabs::from_histogram(&hist, lo, hi, settings.layers.max(), min_apart);
-    match caster {
+    Ok(match caster {
         LayeredCaster::Cpu(c) => c.render_slabs(camera, settings, axis, &slabs),
+        LayeredCaster::Gpu(g) => g.render_slabs(camera, settings, axis, &slabs)?,
         LayeredCaster::Reference(lut) => {
             Reference::new(vol, lut, settings).with_cut(Cut::Slabs(axis, &slabs)).render(camera)
         }
-    }
+    })
 }
 
 impl FrameSource for Renderer {

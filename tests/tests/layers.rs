@@ -206,33 +206,106 @@ fn malformed_layered_frames_are_refused_with_a_reason() {
     assert!(matches!(bad.check_layers(), Err(LayerError::Overlap { layer: 1, .. })), "{:?}", bad.check_layers());
 }
 
-/// The SIMD packets cut layers as the scalar tracer does, on every SIMD path (one body per
-/// path, as `cpu_backend.rs` runs the one-layer frames). Both cut at the same slabs (the
-/// reference probe's), so what is compared is the cut itself. Tolerances: the one-layer
-/// frame's (`cpu_backend.rs`: PSNR ≥ 50 dB, codes within ±1 on ≥ 99.9 % of the pixels), per
-/// layer. A pixel agrees where both frames have the segment with its ends within ±1, or
-/// neither has it: a contribution whose eye depth lies within rounding of a slab bound moves
-/// to the next slab, and moves both slabs' ends.
-/// The probes' histograms agree ([`PROBE_TOLERANCE`]), and place the same slabs.
-/// The probes' cumulative histograms may differ by this share of their mass: a contribution
-/// within rounding of a bin edge lands in the next bin (measured: at most 4.5e-6 on these
-/// scenes; a probe that bins one step off moves whole bins' mass).
-const PROBE_TOLERANCE: f64 = 1e-4;
+/// The SIMD packets and the GPU kernel cut layers as the scalar tracer does (vello-style: one
+/// body, one test per SIMD path and one for the GPU, each with its tolerances). Both cut at the
+/// same slabs (the reference probe's), so what is compared is the cut itself. A pixel agrees
+/// where both frames have the segment with its ends within ±1, or neither has it: a
+/// contribution whose eye depth lies within rounding of a slab bound moves to the next slab, and
+/// moves both slabs' ends. The probes' cumulative histograms agree within a share of their mass:
+/// a contribution within rounding of a bin edge lands in the next bin.
+struct LayerBounds {
+    /// Cumulative probe histograms' largest difference, as a share of the mass.
+    probe: f64,
+    /// Per layer, and for the composite.
+    min_psnr: f64,
+    /// Pixels that agree on whether a layer has a segment there.
+    min_present: f64,
+    /// Pixels where the segment's ends agree, or not both have one.
+    min_ends: f64,
+    /// Ends agree within ±1 code (false), or within one sample step plus one code in object
+    /// space (true).
+    ends_within_step: bool,
+    /// Whether the two probes must place the same slabs.
+    same_slabs: bool,
+}
 
-fn simd_layers_match_the_reference(path: render_backend::cpu::SimdPath) {
+/// The one-layer frame's bounds (`cpu_backend.rs`: PSNR ≥ 50 dB, codes within ±1 on ≥ 99.9 % of
+/// the pixels), per layer; the probes within 1e-4 of the mass (measured: at most 4.5e-6 on these
+/// scenes; a probe that bins one step off moves whole bins' mass). The GPU's nearest reads texels
+/// (`gpu_backend.rs`: only f32 rounding differs), and its probe sums in fixed point (2^-25 per
+/// contribution), so the same bounds hold.
+const EXACT: LayerBounds = LayerBounds {
+    probe: 1e-4,
+    min_psnr: 50.0,
+    min_present: 0.999,
+    min_ends: 0.999,
+    ends_within_step: false,
+    same_slabs: true,
+};
+/// The GPU's trilinear goes through the texture unit's fixed-point weights, and gets the
+/// one-layer GPU frame's bounds (`gpu_backend.rs`): PSNR ≥ 40 dB, hole masks (here: presence)
+/// agree on ≥ 99.5 %, depth points within a sample step plus a code on ≥ 90 % of the pixels. A segment's ends
+/// are its first and last samples with α > 0, arg-mins and arg-maxes as the entry and exit
+/// heuristics are, which a weight rounded to 0 moves along a faint stretch. The probes' mass moves
+/// with those samples (bound 1e-3), which can move a bound by a bin: the slabs may differ, and both
+/// frames are cut at the reference's. The nearest cases check the cut itself exactly.
+const GPU_TRILINEAR: LayerBounds = LayerBounds {
+    probe: 1e-3,
+    min_psnr: 40.0,
+    min_present: 0.995,
+    min_ends: 0.90,
+    ends_within_step: true,
+    same_slabs: false,
+};
+
+/// Whether two layers' segment ends at pixel `i` agree: within ±1 code, or (`step`: Some) their
+/// points within a sample step plus one code in object space. `fa`, `fb`: frames whose depth
+/// planes are the two ends (`fa` is changed and restored).
+fn ends_agree(fa: &mut Frame25D, fb: &Frame25D, i: usize, step: Option<f64>) -> bool {
+    use reprojection::warp::unproject_pixel;
+    let q = fa.depth.code(i);
+    let Some(step) = step else { return q.abs_diff(fb.depth.code(i)) <= 1 };
+    let (col, row) = ((i % fa.width as usize) as u32, (i / fa.width as usize) as u32);
+    let (Some(pa), Some(pb)) = (unproject_pixel(fa, col, row), unproject_pixel(fb, col, row)) else { return false };
+    fa.depth.set_code(i, if q < fa.depth.precision().max_code() as u16 { q + 1 } else { q - 1 });
+    let code = unproject_pixel(fa, col, row).map_or(f64::INFINITY, |p| p.distance(pa));
+    fa.depth.set_code(i, q);
+    pa.distance(pb) <= step + code + 1e-9
+}
+
+/// What cuts the layered frames under test.
+#[derive(Clone, Copy)]
+enum LayerCaster {
+    Simd(render_backend::cpu::SimdPath),
+    Gpu,
+}
+
+fn layers_match_the_reference(caster: LayerCaster) {
     use render_backend::cpu::{CpuConfig, CpuRenderer};
+    use render_backend::gpu::{GpuConfig, GpuRenderer};
     use render_backend::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
-    use render_backend::raycast::{Reference, Shading};
-    if !path.supported() {
-        println!("SKIP {}: this CPU lacks it", path.name());
-        return;
-    }
+    use render_backend::raycast::{Interp, Reference, Shading};
+    let ctx = match caster {
+        LayerCaster::Simd(path) if !path.supported() => {
+            println!("SKIP {}: this CPU lacks it", path.name());
+            return;
+        }
+        LayerCaster::Simd(_) => None,
+        LayerCaster::Gpu => match voxwarp_tests::gpu() {
+            Some(ctx) => Some(ctx),
+            None => return,
+        },
+    };
+    let name = match caster {
+        LayerCaster::Simd(path) => path.name().to_string(),
+        LayerCaster::Gpu => "gpu".into(),
+    };
     let scenes: Vec<(Volume, TransferFunction)> = vec![
         (builtin::nested_spheres(48), TransferFunction::from_spec("translucent").unwrap()),
         (builtin::from_spec("marschner-lobb:48").unwrap(), TransferFunction::from_spec("translucent").unwrap()),
         (two_slabs(), white_tf()),
     ];
-    let cases = [
+    let mut cases = vec![
         ("plain", RenderSettings::default()),
         (
             "shaded 16-bit",
@@ -244,10 +317,21 @@ fn simd_layers_match_the_reference(path: render_backend::cpu::SimdPath) {
         ),
         ("preintegrated", RenderSettings { preintegrated: true, step_voxels: 1.3, ..Default::default() }),
     ];
-    let (mut frames, mut worst_psnr, mut worst_agree) = (0, f64::INFINITY, 1f64);
+    if ctx.is_some() {
+        // The GPU's exact comparison: the same cases with texel loads.
+        let nearest: Vec<_> =
+            cases.iter().map(|(l, s)| (*l, RenderSettings { interp: Interp::Nearest, ..s.clone() })).collect();
+        cases.extend(nearest);
+    }
+    let (mut frames, mut worst, mut worst_probe) = (0, (f64::INFINITY, 1f64, 1f64), 0f64);
+    let mut failures = Vec::new();
     for (vol, tf) in &scenes {
         let vol = Arc::new(vol.clone());
         for (label, base) in &cases {
+            let bounds = match (caster, base.interp) {
+                (LayerCaster::Gpu, Interp::Trilinear) => &GPU_TRILINEAR,
+                _ => &EXACT,
+            };
             for (k, yaw, pitch) in [(4u8, 30.0, 15.0), (8, 200.0, -40.0)] {
                 let settings = RenderSettings { layers: LayerCount::Fixed(k), ..base.clone() };
                 let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, 0.8, 45.0, Viewport::new(121, 93));
@@ -257,11 +341,23 @@ fn simd_layers_match_the_reference(path: render_backend::cpu::SimdPath) {
                 let hist = std::sync::Mutex::new(vec![0f64; 256]);
                 Reference::new(&vol, &lut, &settings).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&cam);
                 let want_hist = hist.into_inner().unwrap();
-                let cpu =
-                    CpuRenderer::new(vol.clone(), tf, settings.clone(), CpuConfig { simd: path, ..Default::default() })
-                        .unwrap();
-                let got_hist = cpu.probe(&cam, &settings, axis, lo, hi, 256);
-                let what = format!("{} {} {label} {k} layers yaw {yaw}", path.name(), vol.name);
+                let what = format!("{name} {} {label} {:?} {k} layers yaw {yaw}", vol.name, settings.interp);
+                let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
+                let slabs = Slabs::from_histogram(&want_hist, lo, hi, k as usize, min_apart);
+                let (got_hist, got) = match (caster, &ctx) {
+                    (LayerCaster::Simd(path), _) => {
+                        let cfg = CpuConfig { simd: path, ..Default::default() };
+                        let cpu = CpuRenderer::new(vol.clone(), tf, settings.clone(), cfg).unwrap();
+                        (cpu.probe(&cam, &settings, axis, lo, hi, 256), cpu.render_slabs(&cam, &settings, axis, &slabs))
+                    }
+                    (LayerCaster::Gpu, Some(ctx)) => {
+                        let gpu =
+                            GpuRenderer::new(ctx, vol.clone(), tf, settings.clone(), GpuConfig::default()).unwrap();
+                        let h = gpu.probe(&cam, &settings, axis, lo, hi, 256).unwrap();
+                        (h, gpu.render_slabs(&cam, &settings, axis, &slabs).unwrap())
+                    }
+                    (LayerCaster::Gpu, None) => unreachable!("returned above"),
+                };
                 // Cumulative: a contribution within rounding of a bin edge moves to the next bin,
                 // which moves the cumulative sum at that edge only.
                 let mass: f64 = want_hist.iter().sum();
@@ -270,62 +366,73 @@ fn simd_layers_match_the_reference(path: render_backend::cpu::SimdPath) {
                     (ca, cb) = (ca + a, cb + b);
                     off = off.max((ca - cb).abs());
                 }
-                assert!(mass > 1.0 && off <= PROBE_TOLERANCE * mass, "{what}: probe off by {off} of {mass}");
-                let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
-                let slabs = Slabs::from_histogram(&want_hist, lo, hi, k as usize, min_apart);
-                assert_eq!(slabs, Slabs::from_histogram(&got_hist, lo, hi, k as usize, min_apart), "{what}: slabs");
+                worst_probe = worst_probe.max(off / mass);
+                assert!(mass > 1.0 && off <= bounds.probe * mass, "{what}: probe off by {off} of {mass}");
+                if bounds.same_slabs {
+                    let theirs = Slabs::from_histogram(&got_hist, lo, hi, k as usize, min_apart);
+                    assert_eq!(slabs, theirs, "{what}: slabs");
+                }
                 assert!(!slabs.bounds.is_empty(), "{what}: the scene has one slab only");
                 let want = Reference::new(&vol, &lut, &settings).with_cut(Cut::Slabs(axis, &slabs)).render(&cam).frame;
-                let got = cpu.render_slabs(&cam, &settings, axis, &slabs).frame;
+                let got = got.frame;
                 assert_eq!(got.layers.len(), want.layers.len(), "{what}");
                 got.check_layers().unwrap_or_else(|e| panic!("{what}: {e}"));
                 let n = want.pixel_count();
+                let base_frame = Frame25D { layers: Vec::new(), normals: None, ..want.clone() };
                 let mut layered = 0;
                 for (l, (a, b)) in want.layers.iter().zip(&got.layers).enumerate() {
                     let psnr = reprojection::metrics::psnr_masked(&a.color, &b.color, |_| true);
                     let psnr = if psnr.is_nan() { f64::INFINITY } else { psnr };
                     let present = |x: &reprojection::Layer, i: usize| x.front.code(i) != 0;
-                    let close = |p: &reprojection::DepthBuffer, q: &reprojection::DepthBuffer, i: usize| {
-                        p.code(i).abs_diff(q.code(i)) <= 1
-                    };
-                    // A pixel agrees where both have the segment, its ends within ±1, or neither.
-                    let agree = (0..n)
-                        .filter(|&i| match (present(a, i), present(b, i)) {
-                            (true, true) => close(&a.front, &b.front, i) && close(&a.back, &b.back, i),
-                            (p, q) => p == q,
-                        })
-                        .count() as f64
-                        / n as f64;
+                    let both: Vec<usize> = (0..n).filter(|&i| present(a, i) && present(b, i)).collect();
+                    let same = (0..n).filter(|&i| present(a, i) == present(b, i)).count() as f64 / n as f64;
+                    let step = bounds.ends_within_step.then(|| settings.step(&vol) as f64);
+                    let plane = |d: &reprojection::DepthBuffer| Frame25D { depth: d.clone(), ..base_frame.clone() };
+                    let (mut af, bf, mut ab, bb) = (plane(&a.front), plane(&b.front), plane(&a.back), plane(&b.back));
+                    let off = both
+                        .iter()
+                        .filter(|&&i| !(ends_agree(&mut af, &bf, i, step) && ends_agree(&mut ab, &bb, i, step)))
+                        .count();
+                    let ends = 1.0 - off as f64 / n as f64;
                     if l > 0 {
                         layered += (0..n).filter(|&i| present(a, i)).count();
                     }
-                    (worst_psnr, worst_agree) = (worst_psnr.min(psnr), worst_agree.min(agree));
-                    assert!(psnr >= 50.0, "{what}: layer {l} PSNR {psnr:.1} dB");
-                    assert!(agree >= 0.999, "{what}: layer {l} agrees on {agree:.4} of the pixels");
+                    worst = (worst.0.min(psnr), worst.1.min(same), worst.2.min(ends));
+                    if std::env::var("VOXWARP_PRINT").is_ok() {
+                        println!("{what}: layer {l} PSNR {psnr:.1} dB, presence {same:.4}, ends {ends:.4}");
+                    }
+                    if psnr < bounds.min_psnr || same < bounds.min_present || ends < bounds.min_ends {
+                        failures.push(format!(
+                            "{what}: layer {l} PSNR {psnr:.1} dB, presence agrees on {same:.4}, ends on {ends:.4}"
+                        ));
+                    }
                 }
                 assert!(layered > n / 10, "{what}: only {layered} segments behind the first in {n} pixels");
                 let main = reprojection::metrics::psnr_masked(&want.color, &got.color, |_| true);
-                assert!(main.is_nan() || main >= 50.0, "{what}: composite PSNR {main:.1} dB");
+                assert!(main.is_nan() || main >= bounds.min_psnr, "{what}: composite PSNR {main:.1} dB");
                 frames += 1;
             }
         }
     }
     println!(
-        "{}: {frames} layered frames; worst layer PSNR {worst_psnr:.1} dB, pixels agreeing {worst_agree:.5}",
-        path.name()
+        "{name}: {frames} layered frames; worst layer PSNR {:.1} dB, presence agreeing {:.5}, ends {:.5}, probe off \
+         by {worst_probe:.2e} of its mass",
+        worst.0, worst.1, worst.2
     );
+    assert!(failures.is_empty(), "{} layers out of tolerance:\n{}", failures.len(), failures.join("\n"));
 }
 
-macro_rules! simd_layer_paths {
-    ($($name:ident => $path:expr),*) => {$(
+macro_rules! layer_casters {
+    ($($name:ident => $caster:expr),*) => {$(
         #[test]
         fn $name() {
-            simd_layers_match_the_reference($path);
+            layers_match_the_reference($caster);
         }
     )*};
 }
 
-simd_layer_paths!(avx512_layers_match_the_reference => render_backend::cpu::SimdPath::Avx512,
-                  avx2_layers_match_the_reference => render_backend::cpu::SimdPath::Avx2,
-                  sse41_layers_match_the_reference => render_backend::cpu::SimdPath::Sse41,
-                  scalar_packets_layers_match_the_reference => render_backend::cpu::SimdPath::Scalar);
+layer_casters!(avx512_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Avx512),
+               avx2_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Avx2),
+               sse41_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Sse41),
+               scalar_packets_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Scalar),
+               gpu_layers_match_the_reference => LayerCaster::Gpu);

@@ -318,6 +318,8 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
                 "heuristic",
                 "method",
                 "layers (sent)",
+                "depth bits (sent)",
+                "pre-integrated",
                 "angle °",
                 "PSNR dB",
                 "SSIM",

@@ -1,19 +1,22 @@
 //! The `gpu` backend: a WGSL compute ray caster, one invocation per pixel, over the volume in a 3D
 //! texture with hardware trilinear filtering and the transfer function in a texture. It computes
 //! what the reference computes (same sample grid, compositing, early termination, empty-space
-//! skipping and depth heuristics) and returns the same [`Frame25D`].
+//! skipping and depth heuristics) and returns the same [`Frame25D`], multi-layer frames and
+//! their probe included (`raycast.wgsl`'s `cut_*`, as `cpu::cut` cuts the SIMD lanes).
 //!
 //! Texture formats: u8 volumes are `R8Unorm` (exact: it is how the CPU normalizes them); u16 and
 //! f32 volumes are normalized and stored as `R32Float` where the adapter can filter it
 //! (`FLOAT32_FILTERABLE`), else `R16Float` (11 significant bits).
 
 use crate::grid::MacroGrid;
+use crate::raycast::layers::{DepthAxis, LayerCount, Slabs, MAX_LAYERS};
 use crate::raycast::HOLE_ALPHA;
 use crate::raycast::{frame_depth_range, Compositing, FrameSetup, Interp, RenderOutput, RenderSettings, RenderStats};
 use crate::tf::TransferFunction;
 use crate::volume::{Volume, VoxelData};
+use bytemuck::Zeroable;
 use reprojection::gpu::{GpuContext, GpuError, PassTimer};
-use reprojection::{Camera, DepthBuffer, DepthHeuristic, Frame25D};
+use reprojection::{Camera, DepthBuffer, DepthHeuristic, Frame25D, Layer};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -63,7 +66,55 @@ struct View {
     clip_w: [f32; 4],
     viewport: [f32; 4],
     depth: [f32; 4],
+    /// Multi-layer frames: cut mode ([`Cut`]), bounds, probe bins, layers.
+    cut: [u32; 4],
+    /// Eye depth of an object-space point: one row of the model-view (`DepthAxis`).
+    axis: [f32; 4],
+    /// The slabs' bounds, ascending (at most `MAX_LAYERS − 1`).
+    bounds: [[f32; 4]; 2],
+    /// The probe's eye-depth range: lo, hi.
+    hist: [f32; 4],
 }
+
+/// How a frame's rays are cut, as `cpu::cut::LaneCut` cuts the SIMD packets'.
+#[derive(Clone, Copy, Debug)]
+enum Cut<'a> {
+    None,
+    /// Every ray at these eye depths, into `layers` layers.
+    Slabs {
+        axis: DepthAxis,
+        bounds: &'a [f32],
+        layers: usize,
+    },
+    /// The probe: every contribution's opacity into `bins` bins of eye depth over `[lo, hi)`.
+    Histogram {
+        axis: DepthAxis,
+        lo: f32,
+        hi: f32,
+        bins: usize,
+    },
+}
+
+impl Cut<'_> {
+    fn layers(&self) -> usize {
+        match *self {
+            Cut::Slabs { layers, .. } => layers,
+            _ => 0,
+        }
+    }
+
+    fn bins(&self) -> usize {
+        match *self {
+            Cut::Histogram { bins, .. } => bins,
+            _ => 0,
+        }
+    }
+}
+
+/// The probe's histogram is summed in fixed point (WGSL has no float atomics): 2^-24 of opacity
+/// per unit, 64 bits a bin. A contribution is off by at most 2^-25, and a bin holds 2^40 rays'
+/// worth. Keep in sync with `HIST_SCALE` in raycast.wgsl.
+const HIST_SCALE: f64 = 16_777_216.0;
 
 /// The volume's and the settings' constants; keep in sync with `Params` in raycast.wgsl.
 #[repr(C)]
@@ -82,16 +133,29 @@ struct Params {
     extra: [u32; 4],
 }
 
-/// Output buffers for one frame size, kept until the size changes.
+/// Output buffers, kept while a frame fits them (a layered frame's probe and the frame itself
+/// share them).
 struct FrameBuffers {
     pixels: u64,
+    layers: u64,
+    bins: u64,
     bind: wgpu::BindGroup,
     color: wgpu::Buffer,
     depth: wgpu::Buffer,
+    /// Covered, holes, samples (low, high), then the probe's bins (low, high).
     stats: wgpu::Buffer,
     /// Deferred shading's normal codes (written only when deferred).
     normals: wgpu::Buffer,
+    /// Per layer, a plane of colors, and one of front | back << 16 codes.
+    layer_color: wgpu::Buffer,
+    layer_depth: wgpu::Buffer,
     staging: wgpu::Buffer,
+}
+
+impl FrameBuffers {
+    fn fits(&self, pixels: u64, layers: u64, bins: u64) -> bool {
+        pixels <= self.pixels && layers <= self.layers && bins <= self.bins
+    }
 }
 
 pub struct GpuRenderer {
@@ -218,6 +282,9 @@ impl GpuRenderer {
                     },
                 ),
                 entry(10, storage(true)),
+                // Eight storage buffers in all: WebGPU's minimum per stage.
+                entry(11, storage(false)),
+                entry(12, storage(false)),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -366,28 +433,75 @@ impl GpuRenderer {
         camera: &Camera,
         settings: &RenderSettings,
     ) -> Result<(RenderOutput, GpuTiming), GpuRenderError> {
+        self.dispatch(camera, settings, Cut::None).map(|(out, timing, _)| (out, timing))
+    }
+
+    /// A layered frame cut at `slabs` (`raycast::layers`), as the SIMD packets cut it
+    /// (`CpuRenderer::render_slabs`).
+    pub fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> Result<RenderOutput, GpuRenderError> {
+        let bounds = &slabs.bounds[..slabs.bounds.len().min(MAX_LAYERS - 1)];
+        let cut = Cut::Slabs { axis, bounds, layers: settings.layers.max() };
+        self.dispatch(camera, settings, cut).map(|(out, ..)| out)
+    }
+
+    /// The probe that places a layered frame's slabs: every contribution's opacity, in `bins`
+    /// bins of eye depth over `[lo, hi)` (`raycast::layers::Segmenter::add_to`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn probe(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        lo: f32,
+        hi: f32,
+        bins: usize,
+    ) -> Result<Vec<f64>, GpuRenderError> {
+        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
+        self.dispatch(camera, &one, Cut::Histogram { axis, lo, hi, bins: bins.max(1) }).map(|(.., hist)| hist)
+    }
+
+    fn dispatch(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        cut: Cut,
+    ) -> Result<(RenderOutput, GpuTiming, Vec<f64>), GpuRenderError> {
         let start = Instant::now();
         let vol = &*self.vol;
         let range = frame_depth_range(vol, camera);
         let mut frame = Frame25D::empty(camera, settings.depth_precision, range);
         let (w, h) = (frame.width, frame.height);
         let pixels = w as u64 * h as u64;
+        let (layers, bins) = (cut.layers() as u64, cut.bins() as u64);
         let limit = self.ctx.device.limits().max_storage_buffer_binding_size;
-        if pixels * 4 > limit {
-            return Err(GpuRenderError::FrameTooLarge { w, h, bytes: pixels * 4, limit });
+        let largest = pixels * 4 * layers.max(1);
+        if largest > limit {
+            return Err(GpuRenderError::FrameTooLarge { w, h, bytes: largest, limit });
         }
-        let (params, view) = self.params(camera, &range, settings, w, h);
+        let (params, view) = self.params(camera, &range, settings, cut, w, h);
         // One frame at a time: the lock covers the shared uniform buffer, from its write to the
         // read-back, so concurrent callers never see each other's constants.
         let mut slot = self.frame.lock().unwrap_or_else(|p| p.into_inner());
         self.ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
         self.ctx.queue.write_buffer(&self.view, 0, bytemuck::bytes_of(&view));
-        if slot.as_ref().is_none_or(|f| f.pixels != pixels) {
-            *slot = Some(self.frame_buffers(pixels));
+        if !slot.as_ref().is_some_and(|f| f.fits(pixels, layers, bins)) {
+            let (p, l, b) = slot.as_ref().map_or((0, 0, 0), |f| (f.pixels, f.layers, f.bins));
+            *slot = Some(self.frame_buffers(pixels.max(p), layers.max(l), bins.max(b)));
         }
         let fb = slot.as_ref().expect("made above");
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
-        enc.clear_buffer(&fb.stats, 0, None);
+        enc.clear_buffer(&fb.stats, 0, Some(16 + 8 * bins));
+        if layers > 0 {
+            // A layer misses the pixels whose ray has nothing in its slab.
+            enc.clear_buffer(&fb.layer_color, 0, Some(pixels * 4 * layers));
+            enc.clear_buffer(&fb.layer_depth, 0, Some(pixels * 4 * layers));
+        }
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("raycast"),
@@ -400,40 +514,60 @@ impl GpuRenderer {
         if let Some(t) = &self.timer {
             t.resolve(&mut enc);
         }
+        // Read back: color, depth, stats and bins, normals (deferred), the layers' planes.
         let n = pixels * 4;
-        enc.copy_buffer_to_buffer(&fb.color, 0, &fb.staging, 0, n);
-        enc.copy_buffer_to_buffer(&fb.depth, 0, &fb.staging, n, n);
-        enc.copy_buffer_to_buffer(&fb.stats, 0, &fb.staging, 2 * n, 16);
         let deferred = settings.deferred();
-        if deferred {
-            enc.copy_buffer_to_buffer(&fb.normals, 0, &fb.staging, 2 * n + 16, n);
-        }
+        let stats_len = 16 + 8 * bins;
+        let mut at = 0;
+        let mut copy = |src: &wgpu::Buffer, len: u64| {
+            enc.copy_buffer_to_buffer(src, 0, &fb.staging, at, len);
+            at += len;
+            at - len
+        };
+        let color_at = copy(&fb.color, n);
+        let depth_at = copy(&fb.depth, n);
+        let stats_at = copy(&fb.stats, stats_len);
+        let normals_at = if deferred { copy(&fb.normals, n) } else { 0 };
+        let layers_at =
+            if layers > 0 { (copy(&fb.layer_color, n * layers), copy(&fb.layer_depth, n * layers)) } else { (0, 0) };
         self.ctx.queue.submit([enc.finish()]);
-        let raw = self.ctx.read_buffer(&fb.staging, 2 * n + 16 + if deferred { n } else { 0 })?;
+        let raw = self.ctx.read_buffer(&fb.staging, at)?;
         let gpu_ms = match &self.timer {
             Some(t) => Some(t.read_ms(&self.ctx)?),
             None => None,
         };
         drop(slot);
-        frame.color.copy_from_slice(&raw[..n as usize]);
-        let codes: &[u32] = bytemuck::cast_slice(&raw[n as usize..2 * n as usize]);
+        let part = |from: u64, len: u64| &raw[from as usize..(from + len) as usize];
+        frame.color.copy_from_slice(part(color_at, n));
+        let codes: &[u32] = bytemuck::cast_slice(part(depth_at, n));
         match &mut frame.depth {
             DepthBuffer::U8(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u8),
             DepthBuffer::U16(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u16),
         }
-        let st: [u32; 4] = bytemuck::pod_read_unaligned(&raw[2 * n as usize..2 * n as usize + 16]);
+        let st: &[u32] = bytemuck::cast_slice(part(stats_at, stats_len));
         if deferred {
-            let oct: &[u32] = bytemuck::cast_slice(&raw[2 * n as usize + 16..]);
+            let oct: &[u32] = bytemuck::cast_slice(part(normals_at, n));
             let shading = settings.shading.unwrap_or_default();
             frame.normals = Some(reprojection::Normals { shading, oct: oct.to_vec() });
         }
+        for l in 0..layers {
+            let mut layer = Layer::new(settings.depth_precision, pixels as usize);
+            layer.color.copy_from_slice(part(layers_at.0 + l * n, n));
+            let codes: &[u32] = bytemuck::cast_slice(part(layers_at.1 + l * n, n));
+            for (i, &c) in codes.iter().enumerate() {
+                layer.front.set_code(i, (c & 0xffff) as u16);
+                layer.back.set_code(i, (c >> 16) as u16);
+            }
+            frame.layers.push(layer);
+        }
+        let hist = st[4..].chunks_exact(2).map(|b| (b[0] as u64 | (b[1] as u64) << 32) as f64 / HIST_SCALE).collect();
         let stats = RenderStats {
             covered_pixels: st[0] as usize,
             hole_pixels: st[1] as usize,
             samples: st[2] as u64 | (st[3] as u64) << 32,
         };
         let timing = GpuTiming { gpu_ms, wall_ms: start.elapsed().as_secs_f64() * 1e3 };
-        Ok((RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, timing))
+        Ok((RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, timing, hist))
     }
 
     fn params(
@@ -441,6 +575,7 @@ impl GpuRenderer {
         camera: &Camera,
         range: &reprojection::DepthRange,
         s: &RenderSettings,
+        cut: Cut,
         w: u32,
         h: u32,
     ) -> (Params, View) {
@@ -464,6 +599,23 @@ impl GpuRenderer {
             clip_w: f.clip_w.to_array(),
             viewport: f.vp,
             depth: [f.range.0, f.range.1, f.steps, s.step(vol)],
+            ..View::zeroed()
+        };
+        let view = match cut {
+            Cut::None => view,
+            Cut::Slabs { axis, bounds, layers } => {
+                let mut b = [0f32; 8];
+                b[..bounds.len()].copy_from_slice(bounds);
+                View {
+                    cut: [1, bounds.len() as u32, 0, layers as u32],
+                    axis: axis.0,
+                    bounds: [[b[0], b[1], b[2], b[3]], [b[4], b[5], b[6], b[7]]],
+                    ..view
+                }
+            }
+            Cut::Histogram { axis, lo, hi, bins } => {
+                View { cut: [2, 0, bins as u32, 0], axis: axis.0, hist: [lo, hi, 0.0, 0.0], ..view }
+            }
         };
         let params = Params {
             lo: v4(vol.box_min().as_vec3().to_array(), 0.0),
@@ -481,7 +633,7 @@ impl GpuRenderer {
         (params, view)
     }
 
-    fn frame_buffers(&self, pixels: u64) -> FrameBuffers {
+    fn frame_buffers(&self, pixels: u64, layers: u64, bins: u64) -> FrameBuffers {
         let device = &self.ctx.device;
         let buf = |label, size, usage| {
             device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
@@ -489,11 +641,17 @@ impl GpuRenderer {
         let out = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
         let color = buf("frame color", pixels * 4, out);
         let depth = buf("frame depth codes", pixels * 4, out);
-        let stats = buf("frame stats", 16, out);
+        let stats = buf("frame stats", 16 + 8 * bins, out);
         let normals = buf("frame normals", pixels * 4, out);
-        // Color, depth, stats, then (when deferred) normals.
-        let staging =
-            buf("frame read-back", pixels * 12 + 16, wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ);
+        // Bound even without layers: one word.
+        let plane = (pixels * 4 * layers).max(4);
+        let layer_color = buf("frame layer colors", plane, out);
+        let layer_depth = buf("frame layer codes", plane, out);
+        let staging = buf(
+            "frame read-back",
+            pixels * 12 + 16 + 8 * bins + 2 * pixels * 4 * layers,
+            wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+        );
         let volume_view = self.volume.create_view(&Default::default());
         let lut_view = self.lut.create_view(&Default::default());
         let pairs_view = self.pairs.create_view(&Default::default());
@@ -512,9 +670,11 @@ impl GpuRenderer {
                 wgpu::BindGroupEntry { binding: 8, resource: normals.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 9, resource: wgpu::BindingResource::TextureView(&pairs_view) },
                 wgpu::BindGroupEntry { binding: 10, resource: self.view.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 11, resource: layer_color.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 12, resource: layer_depth.as_entire_binding() },
             ],
         });
-        FrameBuffers { pixels, bind, color, depth, stats, normals, staging }
+        FrameBuffers { pixels, layers, bins, bind, color, depth, stats, normals, layer_color, layer_depth, staging }
     }
 }
 

@@ -10,6 +10,10 @@ struct View {
     clip_w: vec4f,
     viewport: vec4f,        // l, b, w, h
     depth: vec4f,           // a_near, a_far, quantization steps, Δs
+    cut: vec4u,             // cut mode, bounds, probe bins, layers
+    axis: vec4f,            // eye depth of an object-space point (a model-view row)
+    bounds: array<vec4f, 2>,// the slabs' bounds, ascending
+    hist: vec4f,            // the probe's eye-depth range: lo, hi
 };
 
 // The volume's and the settings' constants. Keep in sync with `Params` in mod.rs.
@@ -55,8 +59,8 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 @group(0) @binding(4) var<storage, read> empty_cells: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out_color: array<u32>;
 @group(0) @binding(6) var<storage, read_write> out_depth: array<u32>;
-// covered, holes, samples (low, high).
-@group(0) @binding(7) var<storage, read_write> stats: array<atomic<u32>, 4>;
+// covered, holes, samples (low, high), then the probe's bins (low, high each).
+@group(0) @binding(7) var<storage, read_write> stats: array<atomic<u32>>;
 // Octahedral mean normals (deferred shading only; one u32 per pixel).
 @group(0) @binding(8) var<storage, read_write> out_normal: array<u32>;
 // The pre-integrated table, premultiplied: texel (back, front). 1×1 when unused.
@@ -64,6 +68,9 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 // Read-only storage, not uniform: lavapipe compiles a shader variant for every new set of
 // uniform values that steer branches, and the camera's change every frame.
 @group(0) @binding(10) var<storage, read> V: View;
+// Multi-layer frames, per layer a plane: colors, and front | back << 16 depth codes.
+@group(0) @binding(11) var<storage, read_write> layer_color: array<u32>;
+@group(0) @binding(12) var<storage, read_write> layer_depth: array<u32>;
 
 var<workgroup> wg_covered: atomic<u32>;
 var<workgroup> wg_holes: atomic<u32>;
@@ -175,6 +182,110 @@ fn skip_to(r: Ray, p: vec3f, t: f32, k: f32) -> f32 {
     }
     let kk = (t_exit - r.t0) / V.depth.w - 0.5;
     return max(ceil(kk), k + 1.0);
+}
+
+// Multi-layer frames: each contribution cut at the frame's slabs of eye depth, as
+// `cpu::cut::Layering` cuts a SIMD lane and `raycast::layers::Segmenter::finish_slabs` a
+// reference ray. Keep the rules in sync. Eye depth grows along a ray, so the open segment's slab
+// only grows: one compare with its end per contribution.
+const CUT_SLABS: u32 = 1u;
+// The probe: every contribution's opacity into bins of eye depth.
+const CUT_HISTOGRAM: u32 = 2u;
+// Fixed point of the probe's sums. Keep in sync with `HIST_SCALE` in mod.rs.
+const HIST_SCALE: f32 = 16777216.0;
+
+struct CutState {
+    open: bool,
+    slab: u32,
+    // Where the open slab ends (eye depth).
+    next: f32,
+    // The open segment's sums of w·rgb and w, and its first and last t.
+    sum: vec4f,
+    front: f32,
+    back: f32,
+    // The ray's opacity in front of the open segment, and so far.
+    before: f32,
+    acc: f32,
+    // The probe: the bin being summed on this ray, and its sum.
+    bin: i32,
+    bin_w: f32,
+};
+
+var<private> cut: CutState;
+var<private> cut_ray: Ray;
+var<private> cut_pixel: u32;
+
+fn cut_begin(r: Ray, pixel: u32) {
+    cut = CutState(false, 0u, 0.0, vec4f(0.0), 0.0, 0.0, 0.0, 0.0, -1, 0.0);
+    cut_ray = r;
+    cut_pixel = pixel;
+}
+
+fn eye_depth(t: f32) -> f32 {
+    return dot(V.axis.xyz, cut_ray.o + cut_ray.d * t) + V.axis.w;
+}
+
+// A contribution at `t` of weight `w` (transmittance × opacity) and color `wc` (= w · rgb).
+fn cut_add(t: f32, wc: vec3f, w: f32) {
+    if V.cut.x == 0u || !(w > 0.0) { return; }
+    let e = eye_depth(t);
+    if V.cut.x == CUT_HISTOGRAM {
+        let n = f32(V.cut.z);
+        let b = i32(clamp(floor((e - V.hist.x) / (V.hist.y - V.hist.x) * n), 0.0, n - 1.0));
+        if b != cut.bin {
+            hist_flush();
+            cut.bin = b;
+        }
+        cut.bin_w += w;
+        return;
+    }
+    if cut.open && e >= cut.next { cut_flush(); }
+    if !cut.open {
+        // Bounds ascend: the slab is the count of bounds at or before e, its end the first past.
+        var slab = 0u;
+        var next = 3.4e38;
+        for (var i = 0u; i < V.cut.y; i++) {
+            let b = V.bounds[i / 4u][i % 4u];
+            if e >= b { slab++; } else { next = min(next, b); }
+        }
+        cut.open = true;
+        cut.slab = slab;
+        cut.next = next;
+        cut.sum = vec4f(0.0);
+        cut.front = t;
+        cut.before = cut.acc;
+    }
+    cut.sum += vec4f(wc, w);
+    cut.back = t;
+    cut.acc += w;
+}
+
+// The open segment into its layer, over the transmittance in front of it (`layers::local`),
+// unless too faint for 8 bits, as the reference writes layers.
+fn cut_flush() {
+    cut.open = false;
+    let c = min(cut.sum / max(1.0 - cut.before, 1e-6), vec4f(1.0));
+    let a = to_u8(c.a);
+    if a == 0u { return; }
+    let i = cut.slab * P.cfg.x * P.cfg.y + cut_pixel;
+    layer_color[i] = to_u8(c.r) | (to_u8(c.g) << 8u) | (to_u8(c.b) << 16u) | (a << 24u);
+    layer_depth[i] = depth_code(cut_ray, cut.front) | (depth_code(cut_ray, cut.back) << 16u);
+}
+
+fn hist_flush() {
+    if cut.bin >= 0 && cut.bin_w > 0.0 {
+        let q = u32(round(cut.bin_w * HIST_SCALE));
+        let b = 4u + 2u * u32(cut.bin);
+        let old = atomicAdd(&stats[b], q);
+        if old > 0xffffffffu - q { atomicAdd(&stats[b + 1u], 1u); }
+    }
+    cut.bin_w = 0.0;
+}
+
+// The ray has ended: its open segment, or its probe sum, is handed on.
+fn cut_end() {
+    if V.cut.x == CUT_HISTOGRAM { hist_flush(); }
+    if cut.open { cut_flush(); }
 }
 
 struct Tracker {
@@ -307,6 +418,7 @@ fn piece(st: ptr<function, Pieces>, tr: ptr<function, Tracker>, reach: bool, goa
             if flag(DEFERRED) { (*st).nacc += w * nrm; } else { rgb = shade(nrm, d, rgb); }
         }
         (*st).acc = vec4f((*st).acc.rgb + w * rgb, (*st).acc.a + w);
+        cut_add(t, w * rgb, w);
     }
     push(tr, t, a, (*st).acc.a);
     return (*st).acc.a >= P.thr.z;
@@ -398,6 +510,7 @@ fn front_to_back(r: Ray) -> RayOut {
                 if flag(DEFERRED) { nacc += w * nrm; } else { rgb = shade(nrm, r.d, rgb); }
             }
             acc = vec4f(acc.rgb + w * rgb, acc.a + w);
+            cut_add(t, w * rgb, w);
         }
         push(&tr, t, c.a, acc.a);
         if acc.a >= P.thr.z { break; }
@@ -472,6 +585,15 @@ fn clip_row(p: vec3f, row: vec4f) -> f32 {
     return dot(p, row.xyz) + row.w;
 }
 
+// The depth code of the point at `t`: window z, normalized to the depth range and quantized.
+fn depth_code(r: Ray, t: f32) -> u32 {
+    let p = r.o + r.d * t;
+    let z = clip_row(p, V.clip_z) / clip_row(p, V.clip_w);
+    let span = V.depth.y - V.depth.x;
+    let dn = clamp(select(0.0, (z - V.depth.x) / span, span > 0.0), 0.0, 1.0);
+    return u32(floor(dn * V.depth.z + 1.5));
+}
+
 @compute @workgroup_size(8, 8)
 fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_index) li: u32) {
     let w = P.cfg.x;
@@ -505,7 +627,13 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
         hit = t1 > t0;
         r = Ray(o, d, t0, t1);
         if hit {
-            if flag(MIP) { res = mip(r); } else { res = front_to_back(r); }
+            if flag(MIP) {
+                res = mip(r);
+            } else {
+                cut_begin(r, gid.y * w + gid.x);
+                res = front_to_back(r);
+                cut_end();
+            }
         }
     }
     if inside {
@@ -516,11 +644,7 @@ fn main(@builtin(global_invocation_id) gid: vec3u, @builtin(local_invocation_ind
             color = to_u8(res.rgba.r) | (to_u8(res.rgba.g) << 8u) | (to_u8(res.rgba.b) << 16u)
                 | (to_u8(res.rgba.a) << 24u);
             if res.has_depth {
-                let p = r.o + r.d * res.depth_t;
-                let z = clip_row(p, V.clip_z) / clip_row(p, V.clip_w);
-                let span = V.depth.y - V.depth.x;
-                let dn = clamp(select(0.0, (z - V.depth.x) / span, span > 0.0), 0.0, 1.0);
-                code = u32(floor(dn * V.depth.z + 1.5));
+                code = depth_code(r, res.depth_t);
             }
         }
         out_color[i] = color;
