@@ -10,6 +10,12 @@ use crate::volume::Volume;
 use rayon::prelude::*;
 
 pub const CELL: usize = 8;
+/// Macro cells per coarse cell, per axis: the second level of the min/max tree. A coarse cell's
+/// min/max is its macro cells' (margins included, so it covers the voxels its samples read, as a
+/// macro cell does), and it is empty when the transfer function hides that whole range. So a
+/// ray crosses a large empty region in one jump, not one per macro cell, and the image is
+/// unchanged: sampled or pre-integrated, every value a skipped piece could take lies in the range.
+pub const COARSE: usize = 4;
 
 /// A grid to start from: an earlier time step's, with the volume it was built for.
 pub type GridSeed<'a> = Option<(&'a MacroGrid, &'a Volume)>;
@@ -30,8 +36,60 @@ pub struct MacroGrid {
     pub cell: usize,
     pub cells: [usize; 3],
     minmax: Vec<(f32, f32)>,
-    /// 1.0 where the cell is invisible under the current transfer function (f32 for gathers).
+    /// 1.0 where the cell is invisible under the current transfer function, 2.0 where its
+    /// coarse cell is too (f32 for gathers: one gather answers both levels).
     pub empty: Vec<f32>,
+    /// The coarse level ([`COARSE`]): cells per axis, and their min/max.
+    pub coarse_cells: [usize; 3],
+    coarse_minmax: Vec<(f32, f32)>,
+}
+
+/// The value of [`MacroGrid::empty`] for a macro cell whose coarse cell is empty.
+pub const COARSE_EMPTY: f32 = 2.0;
+
+/// The coarse level's min/max from the macro cells': each coarse cell's children's extremes.
+fn coarse_minmax(cells: [usize; 3], minmax: &[(f32, f32)]) -> ([usize; 3], Vec<(f32, f32)>) {
+    let coarse: [usize; 3] = std::array::from_fn(|a| cells[a].div_ceil(COARSE));
+    let mut out = vec![(f32::INFINITY, f32::NEG_INFINITY); coarse[0] * coarse[1] * coarse[2]];
+    if minmax.is_empty() {
+        return (coarse, out);
+    }
+    for z in 0..cells[2] {
+        for y in 0..cells[1] {
+            for x in 0..cells[0] {
+                let (lo, hi) = minmax[x + cells[0] * (y + cells[1] * z)];
+                let o = &mut out[x / COARSE + coarse[0] * (y / COARSE + coarse[1] * (z / COARSE))];
+                *o = (o.0.min(lo), o.1.max(hi));
+            }
+        }
+    }
+    (coarse, out)
+}
+
+/// Both levels' flags, in the macro cells' (see [`MacroGrid::empty`]).
+fn flags(
+    lut: &Lut,
+    cells: [usize; 3],
+    minmax: &[(f32, f32)],
+    coarse: [usize; 3],
+    coarse_minmax: &[(f32, f32)],
+) -> Vec<f32> {
+    let coarse_empty: Vec<bool> = coarse_minmax.par_iter().map(|&(lo, hi)| invisible(lut, lo, hi)).collect();
+    minmax
+        .par_iter()
+        .enumerate()
+        .map(|(ci, &(lo, hi))| {
+            let c = [ci % cells[0] / COARSE, ci / cells[0] % cells[1] / COARSE, ci / (cells[0] * cells[1]) / COARSE];
+            // The coarse range holds the cell's, so an empty coarse cell has only empty cells.
+            if coarse_empty.get(c[0] + coarse[0] * (c[1] + coarse[1] * c[2])) == Some(&true) {
+                COARSE_EMPTY
+            } else if invisible(lut, lo, hi) {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect()
 }
 
 /// The voxels cell `ci` covers, per axis (one voxel of margin each side, see the module note).
@@ -159,7 +217,8 @@ impl MacroGrid {
 
     fn with(cells: [usize; 3], minmax: Vec<(f32, f32)>) -> Self {
         let n = minmax.len();
-        Self { cell: CELL, cells, minmax, empty: vec![0.0; n] }
+        let (coarse_cells, coarse_minmax) = coarse_minmax(cells, &minmax);
+        Self { cell: CELL, cells, minmax, empty: vec![0.0; n], coarse_cells, coarse_minmax }
     }
 
     pub fn cell_count(&self) -> usize {
@@ -168,16 +227,24 @@ impl MacroGrid {
 
     /// Re-derives the empty flags for a transfer function (its LUT at the render step).
     pub fn classify(&mut self, lut: &Lut) {
-        self.empty
-            .par_iter_mut()
-            .zip(&self.minmax)
-            .for_each(|(e, &(lo, hi))| *e = if invisible(lut, lo, hi) { 1.0 } else { 0.0 });
+        self.empty = flags(lut, self.cells, &self.minmax, self.coarse_cells, &self.coarse_minmax);
     }
 
     /// A copy for `lut` that only skips: its empty flags, not the min/max they came from.
     pub fn classified(&self, lut: &Lut) -> MacroGrid {
-        let empty = self.minmax.par_iter().map(|&(lo, hi)| if invisible(lut, lo, hi) { 1.0 } else { 0.0 }).collect();
-        MacroGrid { cell: self.cell, cells: self.cells, minmax: Vec::new(), empty }
+        MacroGrid {
+            cell: self.cell,
+            cells: self.cells,
+            minmax: Vec::new(),
+            empty: flags(lut, self.cells, &self.minmax, self.coarse_cells, &self.coarse_minmax),
+            coarse_cells: self.coarse_cells,
+            coarse_minmax: Vec::new(),
+        }
+    }
+
+    /// Share of macro cells in an empty coarse cell.
+    pub fn coarse_empty_fraction(&self) -> f64 {
+        self.empty.iter().filter(|&&e| e == COARSE_EMPTY).count() as f64 / self.empty.len().max(1) as f64
     }
 
     pub fn empty_fraction(&self) -> f64 {
@@ -185,7 +252,7 @@ impl MacroGrid {
     }
 
     pub fn bytes(&self) -> usize {
-        self.minmax.len() * std::mem::size_of::<(f32, f32)>() + self.empty.len() * 4
+        (self.minmax.len() + self.coarse_minmax.len()) * std::mem::size_of::<(f32, f32)>() + self.empty.len() * 4
     }
 }
 

@@ -188,3 +188,27 @@ pub fn blobs() -> Volume {
     }
     Volume::new("blobs", "blobs", dims, [1.0, 1.3, 1.7], render_backend::VoxelData::U8(data)).unwrap()
 }
+
+/// A volume for empty-space skipping: large empty regions on both sides of a visible band (value
+/// 0 on one side, 1 on the other, and a transfer function that shows only the values between), so
+/// a piece that jumped from one side to the other would integrate the band. A ball and a slab
+/// along one face; about half the coarse cells of the skip tree are empty.
+pub fn band_volume() -> (render_backend::Volume, render_backend::TransferFunction) {
+    use render_backend::tf::ControlPoint;
+    use render_backend::{TransferFunction, Volume, VoxelData};
+    let n = 96;
+    let mut v = vec![0u8; n * n * n];
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let d = ((x as f64 - 48.0).powi(2) + (y as f64 - 40.0).powi(2) + (z as f64 - 52.0).powi(2)).sqrt();
+                v[(z * n + y) * n + x] = if d < 14.0 || x >= 84 { 255 } else { 0 };
+            }
+        }
+    }
+    let vol = Volume::new("band", "band", [n; 3], [1.0; 3], VoxelData::U8(v)).expect("a valid volume");
+    let p = |x: f32, a: f32| ControlPoint { x, rgba: [0.9, 0.6, 0.3, a] };
+    let tf = TransferFunction::new("band", vec![p(0.0, 0.0), p(0.3, 0.0), p(0.5, 0.6), p(0.7, 0.0), p(1.0, 0.0)])
+        .expect("a valid transfer function");
+    (vol, tf)
+}

@@ -202,3 +202,62 @@ fn resident_memory_stays_under_a_quarter_of_the_voxels() {
     println!("voxels {voxels} B, backend {extra} B ({:.1} %)", 100.0 * extra as f64 / voxels as f64);
     assert!(extra * 4 <= voxels, "backend memory {extra} vs voxels {voxels}");
 }
+
+/// The min/max tree's coarse level jumps whole coarse cells of empty space, and changes nothing
+/// but the work: the frame is bit for bit the one that jumps a macro cell at a time (and the one
+/// without skipping), sampled and pre-integrated, for every heuristic, on
+/// [`voxwarp_tests::band_volume`]. Every SIMD path this CPU has.
+#[test]
+fn the_skip_tree_changes_nothing_but_the_work() {
+    let (vol, tf) = voxwarp_tests::band_volume();
+    let pre = |h| RenderSettings { preintegrated: true, heuristic: h, step_voxels: 1.3, ..Default::default() };
+    let mut cases: Vec<(&str, RenderSettings)> =
+        DepthHeuristic::ALL.map(|h| ("sampled", RenderSettings { heuristic: h, ..Default::default() })).to_vec();
+    cases.extend(DepthHeuristic::ALL.map(|h| ("preintegrated", pre(h))));
+    let vol = Arc::new(vol);
+    let mut checked = 0;
+    for path in
+        [SimdPath::Avx512, SimdPath::Avx2, SimdPath::Sse41, SimdPath::Scalar].into_iter().filter(|p| p.supported())
+    {
+        for (yaw, pitch) in [(20.0, 10.0), (110.0, -35.0)] {
+            let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, 0.9, 45.0, Viewport::new(80, 64));
+            for (label, settings) in &cases {
+                let render = |skip: bool, tree: bool| {
+                    let cfg =
+                        CpuConfig { simd: path, empty_space_skipping: skip, skip_tree: tree, ..Default::default() };
+                    CpuRenderer::new(vol.clone(), &tf, settings.clone(), cfg).unwrap().render(&cam)
+                };
+                let (none, cells, tree) = (render(false, false), render(true, false), render(true, true));
+                let what = format!("{} yaw {yaw} {label} {}", path.name(), settings.heuristic);
+                for (name, other) in [("cells", &cells), ("no skipping", &none)] {
+                    assert!(tree.frame.color == other.frame.color, "{what}: the tree's image differs from {name}'s");
+                    assert!(tree.frame.depth == other.frame.depth, "{what}: the tree's depth differs from {name}'s");
+                }
+                assert!(tree.stats.covered_pixels > 1000, "{what}: {} pixels covered", tree.stats.covered_pixels);
+                // Sampled, no empty sample is taken either way; pre-integrated, each jump costs a
+                // sample or two, and the tree jumps less often.
+                if settings.preintegrated {
+                    assert!(
+                        tree.stats.samples < cells.stats.samples,
+                        "{what}: {} vs {}",
+                        tree.stats.samples,
+                        cells.stats.samples
+                    );
+                } else {
+                    assert!(
+                        tree.stats.samples <= cells.stats.samples,
+                        "{what}: {} vs {}",
+                        tree.stats.samples,
+                        cells.stats.samples
+                    );
+                }
+                checked += 1;
+            }
+        }
+    }
+    let r = CpuRenderer::new(vol.clone(), &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
+    let g = r.grid().expect("skipping is on");
+    let coarse = g.coarse_empty_fraction();
+    println!("{checked} frames; {coarse:.3} of the macro cells in empty coarse cells");
+    assert!(coarse > 0.25, "only {coarse:.3} of the macro cells in empty coarse cells");
+}

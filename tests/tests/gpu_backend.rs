@@ -196,15 +196,24 @@ fn gpu_skipping_changes_nothing_but_the_sample_count() {
         heuristic: reprojection::DepthHeuristic::RelativeThreshold,
         ..RenderSettings::default()
     };
-    for (settings, num, den) in [(RenderSettings::default(), 2, 1), (pre, 4, 3)] {
+    // And the band volume, whose empty coarse cells the skip tree jumps whole.
+    let (band, band_tf) = voxwarp_tests::band_volume();
+    let band = Arc::new(band);
+    let band_cam = Camera::orbit(band.bounding_radius(), 20.0, 10.0, 0.0, 0.9, 45.0, Viewport::new(80, 64));
+    let cases = [
+        ("plain", &vol, &tf, &cam, RenderSettings::default(), 2, 1),
+        ("preintegrated", &vol, &tf, &cam, pre.clone(), 4, 3),
+        ("band plain", &band, &band_tf, &band_cam, RenderSettings::default(), 2, 1),
+        ("band preintegrated", &band, &band_tf, &band_cam, pre, 4, 3),
+    ];
+    for (what, vol, tf, cam, settings, num, den) in cases {
         let render = |skip: bool| {
             let cfg = GpuConfig { empty_space_skipping: skip };
-            GpuRenderer::new(&ctx, vol.clone(), &tf, settings.clone(), cfg).unwrap().render(&cam).unwrap()
+            GpuRenderer::new(&ctx, vol.clone(), tf, settings.clone(), cfg).unwrap().render(cam).unwrap()
         };
         let (base, skip) = (render(false), render(true));
-        let what = if settings.preintegrated { "preintegrated" } else { "plain" };
-        assert_eq!(base.frame.color, skip.frame.color, "{what}: skipping changed the image");
-        assert_eq!(base.frame.depth, skip.frame.depth, "{what}");
+        assert!(base.frame.color == skip.frame.color, "{what}: skipping changed the image");
+        assert!(base.frame.depth == skip.frame.depth, "{what}: skipping changed the depth");
         assert_eq!(base.stats.covered_pixels, skip.stats.covered_pixels);
         assert!(
             skip.stats.samples * num < base.stats.samples * den,

@@ -48,6 +48,10 @@ pub struct Args {
     /// Turn off empty-space skipping.
     #[arg(long)]
     pub no_skip: bool,
+    /// Skip empty space one macro cell at a time only, without the min/max tree's coarse
+    /// level (cpu backend; to measure what the tree buys).
+    #[arg(long)]
+    pub no_skip_tree: bool,
     /// Skip the reference ray caster.
     #[arg(long)]
     pub no_reference: bool,
@@ -183,6 +187,7 @@ pub fn run(a: Args) -> Result<()> {
                         tile: TileSize { w: tw as usize, h: th as usize },
                         scheduler: sched,
                         empty_space_skipping: !a.no_skip,
+                        skip_tree: !a.no_skip_tree,
                     };
                     configs.push((
                         BackendKind::Cpu(cfg),
@@ -218,7 +223,12 @@ pub fn run(a: Args) -> Result<()> {
         let n = if matches!(kind, BackendKind::Reference) { a.reference_frames.min(a.frames) } else { a.frames };
         let renderer = Renderer::new(vol.clone(), &tf, settings, kind)?;
         if let Some(c) = renderer.cpu() {
-            classify_ms.get_or_insert((c.grid_build_ms, c.classify_ms, c.empty_fraction()));
+            classify_ms.get_or_insert((
+                c.grid_build_ms,
+                c.classify_ms,
+                c.empty_fraction(),
+                c.grid().map_or(0.0, |g| g.coarse_empty_fraction()),
+            ));
             resident.get_or_insert(c.resident_bytes());
         }
         let cams: Vec<Camera> = all_views.iter().take(n).map(|r| Camera { view: base.view * *r, ..base }).collect();
@@ -269,7 +279,7 @@ fn report(
     a: &Args,
     volume: &str,
     rows: &[Row],
-    classify: Option<(f64, f64, f64)>,
+    classify: Option<(f64, f64, f64, f64)>,
     resident: Option<usize>,
     voxel_bytes: usize,
 ) -> Result<()> {
@@ -335,8 +345,13 @@ fn report(
             &table
         )
     );
-    if let Some((build, cls, empty)) = classify {
-        println!("empty-space grid: built in {build:.1} ms; rebuilt for a transfer function in {cls:.2} ms; {:.1}% of cells empty", empty * 100.0);
+    if let Some((build, cls, empty, coarse)) = classify {
+        println!(
+            "empty-space grid: built in {build:.1} ms; rebuilt for a transfer function in {cls:.2} ms; {:.1}% of cells \
+             empty, {:.1}% in empty coarse cells",
+            empty * 100.0,
+            coarse * 100.0
+        );
     }
     if let Some(b) = resident {
         println!(
@@ -365,6 +380,7 @@ fn report(
                 "runs": runs,
                 "grid_build_ms": classify.map(|c| c.0), "grid_classify_ms": classify.map(|c| c.1),
                 "grid_empty_fraction": classify.map(|c| c.2),
+                "grid_coarse_empty_fraction": classify.map(|c| c.3),
                 "resident_bytes": resident, "voxel_bytes": voxel_bytes,
                 "machine": machine::machine(), "version": machine::VERSION,
             }),

@@ -309,6 +309,10 @@ pub struct BackendArgs {
     /// Turn off empty-space skipping.
     #[arg(long)]
     pub no_skip: bool,
+    /// Skip empty space one macro cell at a time only, without the min/max tree's coarse
+    /// level (cpu backend; to measure what the tree buys).
+    #[arg(long)]
+    pub no_skip_tree: bool,
 }
 
 impl BackendArgs {
@@ -339,6 +343,7 @@ impl BackendArgs {
                     tile: TileSize { w: w as usize, h: h as usize },
                     scheduler: self.scheduler.parse().map_err(|e: String| anyhow::anyhow!("--scheduler: {e}"))?,
                     empty_space_skipping: !self.no_skip,
+                    skip_tree: !self.no_skip_tree,
                 }))
             }
         }

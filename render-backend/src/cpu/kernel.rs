@@ -4,7 +4,7 @@
 
 use super::cut::{LaneCut, LayerScratch, Layering};
 use super::simd::Simd;
-use crate::grid::MacroGrid;
+use crate::grid::{MacroGrid, COARSE};
 use crate::raycast::{Compositing, Interp, RenderSettings, HOLE_ALPHA};
 use crate::tf::Lut;
 use crate::volume::{Volume, VoxelData};
@@ -127,6 +127,9 @@ pub(crate) struct Scene<'a> {
     pub origin: Option<[f32; 3]>,
     /// Multi-layer frames: where rays are cut (none: one layer).
     pub cut: Option<LaneCut<'a>>,
+    /// Whether empty space is skipped a coarse cell at a time where one is empty
+    /// ([`crate::grid::COARSE`]), or only a macro cell at a time.
+    pub coarse: bool,
 }
 
 impl<'a> Scene<'a> {
@@ -165,6 +168,7 @@ impl<'a> Scene<'a> {
             hi: geometry.box_max().as_vec3().to_array(),
             origin,
             cut: None,
+            coarse: true,
         }
     }
 
@@ -717,19 +721,22 @@ impl Scene<'_> {
             v[a] = self.voxel_coord(s, p[a], a);
             cf[a] = s.floor(s.mul(s.min(s.max(v[a], s.splat(0.0)), s.splat(self.dim_max[a])), inv_cell));
         }
-        let (c0, c1, c2) = (s.to_i(cf[0]), s.to_i(cf[1]), s.to_i(cf[2]));
-        let ci = s.iadd(
-            c0,
-            s.iadd(
-                s.imul(c1, s.splat_i(grid.cells[0] as i32)),
-                s.imul(c2, s.splat_i((grid.cells[0] * grid.cells[1]) as i32)),
-            ),
-        );
-        let empty = s.and(m, s.gt(s.gather(&grid.empty, ci, m), s.splat(0.5)));
+        let flag = s.gather(&grid.empty, cell_index(s, cf, grid.cells), m);
+        let empty = s.and(m, s.gt(flag, s.splat(0.5)));
+        // The tree's coarse level, in the same flag: a lane in an empty coarse cell jumps past
+        // all of it. The index is exact: cf holds integers, and the division is by a power of two.
+        let coarse = s.and(empty, s.gt(flag, s.splat(1.5)));
+        let cell = if self.coarse && s.any(coarse) {
+            for a in 0..3 {
+                cf[a] = s.select(coarse, s.floor(s.mul(cf[a], s.splat(1.0 / COARSE as f32))), cf[a]);
+            }
+            s.select(coarse, s.splat((grid.cell * COARSE) as f32), s.splat(grid.cell as f32))
+        } else {
+            s.splat(grid.cell as f32)
+        };
         if !always && !s.any(empty) {
             return (empty, k, inf);
         }
-        let cell = s.splat(grid.cell as f32);
         let mut t_exit = s.splat(f32::INFINITY);
         for a in 0..3 {
             // Where this axis leaves the cell, in ray parameter.
@@ -1160,4 +1167,16 @@ impl Scene<'_> {
         let normal = [s.splat(0.0); 3];
         PacketResult { rgba, depth_t: best_t, has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))), samples, normal }
     }
+}
+
+/// The flat index of cells `c` (integer floats) in a grid of `cells` per axis.
+#[inline(always)]
+fn cell_index<S: Simd>(s: S, c: [S::F; 3], cells: [usize; 3]) -> S::I {
+    s.iadd(
+        s.to_i(c[0]),
+        s.iadd(
+            s.imul(s.to_i(c[1]), s.splat_i(cells[0] as i32)),
+            s.imul(s.to_i(c[2]), s.splat_i((cells[0] * cells[1]) as i32)),
+        ),
+    )
 }

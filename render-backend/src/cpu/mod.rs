@@ -40,6 +40,9 @@ pub struct CpuConfig {
     pub tile: TileSize,
     pub scheduler: Scheduler,
     pub empty_space_skipping: bool,
+    /// Skipping jumps whole coarse cells where they are empty (`grid::COARSE`), not only macro
+    /// cells. Off only to measure it (`bench render --no-skip-tree`).
+    pub skip_tree: bool,
 }
 
 impl Default for CpuConfig {
@@ -50,6 +53,7 @@ impl Default for CpuConfig {
             tile: TileSize::default(),
             scheduler: Scheduler::Rayon,
             empty_space_skipping: true,
+            skip_tree: true,
         }
     }
 }
@@ -209,6 +213,7 @@ impl CpuRenderer {
         let target =
             TileTarget::new(&mut frame.color, depth, normals, w, h, self.cfg.tile).with_layers(&mut frame.layers);
         let mut scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
+        scene.coarse = self.cfg.skip_tree;
         if let Some(cut) = cut {
             scene = scene.with_cut(cut);
         }

@@ -391,7 +391,8 @@ impl GpuRenderer {
         }
         if let Some(g) = &mut self.grid {
             g.classify(&lut);
-            let flags: Vec<u32> = g.empty.iter().map(|&e| (e > 0.5) as u32).collect();
+            // 0, 1 (empty), or 2 (its coarse cell empty too), as `MacroGrid::empty` says.
+            let flags: Vec<u32> = g.empty.iter().map(|&e| e as u32).collect();
             self.ctx.queue.write_buffer(&self.empty, 0, bytemuck::cast_slice(&flags));
         }
     }
@@ -628,7 +629,7 @@ impl GpuRenderer {
             thr: [s.threshold, s.relative_threshold, s.early_termination, HOLE_ALPHA],
             cfg: [w, h, heuristic, flags],
             grid: [cells[0], cells[1], cells[2], crate::grid::CELL as u32],
-            extra: [sh.shininess, self.pairs.width(), 0, 0],
+            extra: [sh.shininess, self.pairs.width(), crate::grid::COARSE as u32, 0],
         };
         (params, view)
     }

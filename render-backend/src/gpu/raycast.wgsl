@@ -28,7 +28,7 @@ struct Params {
     thr: vec4f,             // threshold, relative threshold, early termination, hole alpha
     cfg: vec4u,             // width, height, heuristic, flags
     grid: vec4u,            // macro cells per axis, cell edge in voxels
-    extra: vec4u,           // shininess, pair-table entries per side
+    extra: vec4u,           // shininess, pair-table entries per side, macro cells per coarse cell
 };
 
 const TRILINEAR: u32 = 1u;
@@ -55,7 +55,7 @@ const H_ENTRY_EXIT_MEAN: u32 = 7u;
 @group(0) @binding(2) var trilinear: sampler;
 // Row 0: straight RGB and step-corrected alpha; row 1: uncorrected alpha (for MIP) in r.
 @group(0) @binding(3) var lut: texture_2d<f32>;
-// 1 where a macro cell is invisible under the transfer function.
+// 1 where a macro cell is invisible under the transfer function, 2 where its coarse cell is too.
 @group(0) @binding(4) var<storage, read> empty_cells: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out_color: array<u32>;
 @group(0) @binding(6) var<storage, read_write> out_depth: array<u32>;
@@ -166,12 +166,18 @@ fn t_of(r: Ray, k: f32) -> f32 {
 // For a sample in a transparent macro cell: the next sample index past the cell; else -1.
 fn skip_to(r: Ray, p: vec3f, t: f32, k: f32) -> f32 {
     if !flag(SKIP) { return -1.0; }
-    let cell = f32(P.grid.w);
+    var cell = f32(P.grid.w);
     let v = voxel_coord(p);
-    let cf = floor(clamp(v, vec3f(0.0), P.dims.xyz - 1.0) * (1.0 / cell));
+    var cf = floor(clamp(v, vec3f(0.0), P.dims.xyz - 1.0) * (1.0 / cell));
     let c = vec3u(cf);
     let ci = c.x + c.y * P.grid.x + c.z * P.grid.x * P.grid.y;
-    if empty_cells[ci] == 0u { return -1.0; }
+    let e = empty_cells[ci];
+    if e == 0u { return -1.0; }
+    if e == 2u {
+        // The min/max tree's coarse level (`grid::COARSE`): jump past the whole coarse cell.
+        cell *= f32(P.extra.z);
+        cf = floor(cf / f32(P.extra.z));
+    }
     var t_exit = 3.4e38;
     for (var a = 0; a < 3; a++) {
         let dv = r.d[a] * P.vscale[a];
