@@ -3,8 +3,11 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+/// Runs voxwarp; whatever it printed, its markdown tables must be rectangular.
 fn voxwarp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxwarp")).args(args).output().expect("voxwarp runs")
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp")).args(args).output().expect("voxwarp runs");
+    tables_are_rectangular(&String::from_utf8_lossy(&o.stdout));
+    o
 }
 
 /// Runs a command that writes `--json PATH` (appended here), asserts it succeeded, and returns
@@ -133,6 +136,23 @@ fn every_subcommand_has_help() {
         let o = voxwarp(args);
         assert!(o.status.success());
         assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"));
+    }
+}
+
+/// Every markdown table in `out` has as many cells in each row as in its header (a column added
+/// to the rows but not the header shifts every value under the wrong name).
+fn tables_are_rectangular(out: &str) {
+    let mut header: Option<(usize, &str)> = None;
+    for line in out.lines() {
+        if !line.starts_with('|') {
+            header = None;
+            continue;
+        }
+        let cells = line.trim_end().trim_end_matches('|').matches('|').count();
+        match header {
+            None => header = Some((cells, line)),
+            Some((n, h)) => assert_eq!(cells, n, "a row of {cells} cells under a header of {n}:\n{h}\n{line}"),
+        }
     }
 }
 
