@@ -194,7 +194,7 @@ fn render_layered(
     camera: &Camera,
     caster: LayeredCaster,
 ) -> Result<RenderOutput, BackendError> {
-    use crate::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
+    use crate::raycast::layers::{Cut, DepthAxis, ProbeBins, Slabs, MIN_APART_VOXELS};
     let axis = DepthAxis::of(camera);
     let (lo, hi) = (0..8).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), i| {
         let (a, b) = (vol.box_min(), vol.box_max());
@@ -210,8 +210,8 @@ fn render_layered(
     let probe = Camera { viewport: camera.viewport.scaled(PROBE_SCALE), ..*camera };
     let quiet = RenderSettings { shading: None, ..settings.clone() };
     let hist = match caster {
-        LayeredCaster::Cpu(c) => c.probe(&probe, &quiet, axis, lo, hi, PROBE_BINS),
-        LayeredCaster::Gpu(g) => g.probe(&probe, &quiet, axis, lo, hi, PROBE_BINS)?,
+        LayeredCaster::Cpu(c) => c.probe(&probe, &quiet, ProbeBins { axis, lo, hi, bins: PROBE_BINS }),
+        LayeredCaster::Gpu(g) => g.probe(&probe, &quiet, ProbeBins { axis, lo, hi, bins: PROBE_BINS })?,
         LayeredCaster::Reference(lut) => {
             let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
             Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&probe);

@@ -283,7 +283,7 @@ enum LayerCaster {
 fn layers_match_the_reference(caster: LayerCaster) {
     use render_backend::cpu::{CpuConfig, CpuRenderer};
     use render_backend::gpu::{GpuConfig, GpuRenderer};
-    use render_backend::raycast::layers::{Cut, DepthAxis, Slabs, MIN_APART_VOXELS};
+    use render_backend::raycast::layers::{Cut, DepthAxis, ProbeBins, Slabs, MIN_APART_VOXELS};
     use render_backend::raycast::{Interp, Reference, Shading};
     let ctx = match caster {
         LayerCaster::Simd(path) if !path.supported() => {
@@ -344,16 +344,17 @@ fn layers_match_the_reference(caster: LayerCaster) {
                 let what = format!("{name} {} {label} {:?} {k} layers yaw {yaw}", vol.name, settings.interp);
                 let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
                 let slabs = Slabs::from_histogram(&want_hist, lo, hi, k as usize, min_apart);
+                let bins = ProbeBins { axis, lo, hi, bins: 256 };
                 let (got_hist, got) = match (caster, &ctx) {
                     (LayerCaster::Simd(path), _) => {
                         let cfg = CpuConfig { simd: path, ..Default::default() };
                         let cpu = CpuRenderer::new(vol.clone(), tf, settings.clone(), cfg).unwrap();
-                        (cpu.probe(&cam, &settings, axis, lo, hi, 256), cpu.render_slabs(&cam, &settings, axis, &slabs))
+                        (cpu.probe(&cam, &settings, bins), cpu.render_slabs(&cam, &settings, axis, &slabs))
                     }
                     (LayerCaster::Gpu, Some(ctx)) => {
                         let gpu =
                             GpuRenderer::new(ctx, vol.clone(), tf, settings.clone(), GpuConfig::default()).unwrap();
-                        let h = gpu.probe(&cam, &settings, axis, lo, hi, 256).unwrap();
+                        let h = gpu.probe(&cam, &settings, bins).unwrap();
                         (h, gpu.render_slabs(&cam, &settings, axis, &slabs).unwrap())
                     }
                     (LayerCaster::Gpu, None) => unreachable!("returned above"),

@@ -18,7 +18,7 @@ pub use simd::SimdPath;
 pub use tiles::{Scheduler, TileSize};
 
 use crate::grid::MacroGrid;
-use crate::raycast::layers::{DepthAxis, LayerCount, Slabs};
+use crate::raycast::layers::{DepthAxis, LayerCount, ProbeBins, Slabs};
 use crate::raycast::{FrameSetup, RenderOutput, RenderSettings, RenderStats};
 use crate::tf::TransferFunction;
 use crate::volume::Volume;
@@ -168,24 +168,16 @@ impl CpuRenderer {
         axis: DepthAxis,
         slabs: &Slabs,
     ) -> RenderOutput {
-        let cut = LaneCut::Slabs { axis: axis.0, bounds: &slabs.bounds[..slabs.bounds.len().min(MAX_LAYERS - 1)] };
+        let cut = LaneCut::Slabs { axis: axis.0, bounds: slabs.cut_bounds() };
         self.render_cut(camera, settings, Some(cut), 0).0
     }
 
-    /// The probe that places a layered frame's slabs: every contribution's opacity, in `bins`
-    /// bins of eye depth over `[lo, hi)` (`raycast::layers::Segmenter::add_to`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn probe(
-        &self,
-        camera: &Camera,
-        settings: &RenderSettings,
-        axis: DepthAxis,
-        lo: f32,
-        hi: f32,
-        bins: usize,
-    ) -> Vec<f64> {
+    /// The probe that places a layered frame's slabs: every contribution's opacity, binned by
+    /// eye depth (`raycast::layers::Segmenter::add_to`).
+    pub fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Vec<f64> {
         let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
-        self.render_cut(camera, &one, Some(LaneCut::Histogram { axis: axis.0, lo, hi }), bins.max(1)).1
+        let cut = LaneCut::Histogram { axis: p.axis.0, lo: p.lo, hi: p.hi };
+        self.render_cut(camera, &one, Some(cut), p.bins.max(1)).1
     }
 
     fn render_cut(

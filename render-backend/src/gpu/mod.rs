@@ -9,7 +9,7 @@
 //! (`FLOAT32_FILTERABLE`), else `R16Float` (11 significant bits).
 
 use crate::grid::MacroGrid;
-use crate::raycast::layers::{DepthAxis, LayerCount, Slabs, MAX_LAYERS};
+use crate::raycast::layers::{DepthAxis, LayerCount, ProbeBins, Slabs};
 use crate::raycast::HOLE_ALPHA;
 use crate::raycast::{frame_depth_range, Compositing, FrameSetup, Interp, RenderOutput, RenderSettings, RenderStats};
 use crate::tf::TransferFunction;
@@ -446,25 +446,16 @@ impl GpuRenderer {
         axis: DepthAxis,
         slabs: &Slabs,
     ) -> Result<RenderOutput, GpuRenderError> {
-        let bounds = &slabs.bounds[..slabs.bounds.len().min(MAX_LAYERS - 1)];
-        let cut = Cut::Slabs { axis, bounds, layers: settings.layers.max() };
+        let cut = Cut::Slabs { axis, bounds: slabs.cut_bounds(), layers: settings.layers.max() };
         self.dispatch(camera, settings, cut).map(|(out, ..)| out)
     }
 
-    /// The probe that places a layered frame's slabs: every contribution's opacity, in `bins`
-    /// bins of eye depth over `[lo, hi)` (`raycast::layers::Segmenter::add_to`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn probe(
-        &self,
-        camera: &Camera,
-        settings: &RenderSettings,
-        axis: DepthAxis,
-        lo: f32,
-        hi: f32,
-        bins: usize,
-    ) -> Result<Vec<f64>, GpuRenderError> {
+    /// The probe that places a layered frame's slabs: every contribution's opacity, binned by
+    /// eye depth (`raycast::layers::Segmenter::add_to`).
+    pub fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, GpuRenderError> {
         let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
-        self.dispatch(camera, &one, Cut::Histogram { axis, lo, hi, bins: bins.max(1) }).map(|(.., hist)| hist)
+        let cut = Cut::Histogram { axis: p.axis, lo: p.lo, hi: p.hi, bins: p.bins.max(1) };
+        self.dispatch(camera, &one, cut).map(|(.., hist)| hist)
     }
 
     fn dispatch(

@@ -193,6 +193,16 @@ pub struct Slabs {
     pub bounds: Vec<f32>,
 }
 
+/// Where a layered frame's probe bins the frame's opacity: `bins` bins of eye depth (along
+/// `axis`) over `[lo, hi)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProbeBins {
+    pub axis: DepthAxis,
+    pub lo: f32,
+    pub hi: f32,
+    pub bins: usize,
+}
+
 /// Eye depth (distance along the view axis) of object-space points: one row of the model-view.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DepthAxis(pub [f32; 4]);
@@ -220,6 +230,11 @@ pub enum Cut<'a> {
 }
 
 impl Slabs {
+    /// The bounds a caster cuts at: at most [`MAX_LAYERS`] − 1 of them.
+    pub fn cut_bounds(&self) -> &[f32] {
+        &self.bounds[..self.bounds.len().min(MAX_LAYERS - 1)]
+    }
+
     /// From a histogram of opacity over eye depth (bins over `[lo, hi)`): the cuts of
     /// [`greedy_split`] over the bins' centres, at bin edges.
     pub fn from_histogram(hist: &[f64], lo: f32, hi: f32, max: usize, min_apart: f32) -> Self {
