@@ -51,9 +51,6 @@ pub const COARSE_EMPTY: f32 = 2.0;
 fn coarse_minmax(cells: [usize; 3], minmax: &[(f32, f32)]) -> ([usize; 3], Vec<(f32, f32)>) {
     let coarse: [usize; 3] = std::array::from_fn(|a| cells[a].div_ceil(COARSE));
     let mut out = vec![(f32::INFINITY, f32::NEG_INFINITY); coarse[0] * coarse[1] * coarse[2]];
-    if minmax.is_empty() {
-        return (coarse, out);
-    }
     for z in 0..cells[2] {
         for y in 0..cells[1] {
             for x in 0..cells[0] {

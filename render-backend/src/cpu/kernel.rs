@@ -698,8 +698,9 @@ impl Scene<'_> {
         (empty, next)
     }
 
-    /// [`Self::skip`], and where the ray leaves the cell of `p` (worked out for every lane when
-    /// `always`, else only when some lane is in an empty cell; +∞ where not).
+    /// [`Self::skip`], and where the ray leaves the cell of `p`, or its coarse cell where that is
+    /// empty (worked out for every lane when `always`, else only when some lane is in an empty
+    /// cell; +∞ where not).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn cell<S: Simd>(
@@ -723,6 +724,9 @@ impl Scene<'_> {
         }
         let flag = s.gather(&grid.empty, cell_index(s, cf, grid.cells), m);
         let empty = s.and(m, s.gt(flag, s.splat(0.5)));
+        if !always && !s.any(empty) {
+            return (empty, k, inf);
+        }
         // The tree's coarse level, in the same flag: a lane in an empty coarse cell jumps past
         // all of it. The index is exact: cf holds integers, and the division is by a power of two.
         let coarse = s.and(empty, s.gt(flag, s.splat(1.5)));
@@ -734,9 +738,6 @@ impl Scene<'_> {
         } else {
             s.splat(grid.cell as f32)
         };
-        if !always && !s.any(empty) {
-            return (empty, k, inf);
-        }
         let mut t_exit = s.splat(f32::INFINITY);
         for a in 0..3 {
             // Where this axis leaves the cell, in ray parameter.

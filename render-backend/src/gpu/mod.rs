@@ -86,13 +86,8 @@ enum Cut<'a> {
         bounds: &'a [f32],
         layers: usize,
     },
-    /// The probe: every contribution's opacity into `bins` bins of eye depth over `[lo, hi)`.
-    Histogram {
-        axis: DepthAxis,
-        lo: f32,
-        hi: f32,
-        bins: usize,
-    },
+    /// The probe: every contribution's opacity, binned by eye depth.
+    Histogram(ProbeBins),
 }
 
 impl Cut<'_> {
@@ -105,7 +100,7 @@ impl Cut<'_> {
 
     fn bins(&self) -> usize {
         match *self {
-            Cut::Histogram { bins, .. } => bins,
+            Cut::Histogram(p) => p.bins,
             _ => 0,
         }
     }
@@ -454,7 +449,7 @@ impl GpuRenderer {
     /// eye depth (`raycast::layers::Segmenter::add_to`).
     pub fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, GpuRenderError> {
         let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
-        let cut = Cut::Histogram { axis: p.axis, lo: p.lo, hi: p.hi, bins: p.bins.max(1) };
+        let cut = Cut::Histogram(ProbeBins { bins: p.bins.max(1), ..p });
         self.dispatch(camera, &one, cut).map(|(.., hist)| hist)
     }
 
@@ -471,10 +466,12 @@ impl GpuRenderer {
         let (w, h) = (frame.width, frame.height);
         let pixels = w as u64 * h as u64;
         let (layers, bins) = (cut.layers() as u64, cut.bins() as u64);
-        let limit = self.ctx.device.limits().max_storage_buffer_binding_size;
-        let largest = pixels * 4 * layers.max(1);
-        if largest > limit {
-            return Err(GpuRenderError::FrameTooLarge { w, h, bytes: largest, limit });
+        let limits = self.ctx.device.limits();
+        let (plane, staging) = (pixels * 4 * layers.max(1), staging_bytes(pixels, layers, bins));
+        for (bytes, limit) in [(plane, limits.max_storage_buffer_binding_size), (staging, limits.max_buffer_size)] {
+            if bytes > limit {
+                return Err(GpuRenderError::FrameTooLarge { w, h, bytes, limit });
+            }
         }
         let (params, view) = self.params(camera, &range, settings, cut, w, h);
         // One frame at a time: the lock covers the shared uniform buffer, from its write to the
@@ -506,7 +503,7 @@ impl GpuRenderer {
         if let Some(t) = &self.timer {
             t.resolve(&mut enc);
         }
-        // Read back: color, depth, stats and bins, normals (deferred), the layers' planes.
+        // Read back: stats and bins, color, depth, normals (deferred), the layers' planes.
         let n = pixels * 4;
         let deferred = settings.deferred();
         let stats_len = 16 + 8 * bins;
@@ -516,10 +513,12 @@ impl GpuRenderer {
             at += len;
             at - len
         };
-        let color_at = copy(&fb.color, n);
-        let depth_at = copy(&fb.depth, n);
         let stats_at = copy(&fb.stats, stats_len);
-        let normals_at = if deferred { copy(&fb.normals, n) } else { 0 };
+        // The probe's frame is never looked at: only its bins come back.
+        let image = !matches!(cut, Cut::Histogram(_));
+        let color_at = image.then(|| copy(&fb.color, n));
+        let depth_at = image.then(|| copy(&fb.depth, n));
+        let normals_at = (image && deferred).then(|| copy(&fb.normals, n));
         let layers_at =
             if layers > 0 { (copy(&fb.layer_color, n * layers), copy(&fb.layer_depth, n * layers)) } else { (0, 0) };
         self.ctx.queue.submit([enc.finish()]);
@@ -530,15 +529,19 @@ impl GpuRenderer {
         };
         drop(slot);
         let part = |from: u64, len: u64| &raw[from as usize..(from + len) as usize];
-        frame.color.copy_from_slice(part(color_at, n));
-        let codes: &[u32] = bytemuck::cast_slice(part(depth_at, n));
-        match &mut frame.depth {
-            DepthBuffer::U8(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u8),
-            DepthBuffer::U16(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u16),
+        if let Some(at) = color_at {
+            frame.color.copy_from_slice(part(at, n));
+        }
+        if let Some(at) = depth_at {
+            let codes: &[u32] = bytemuck::cast_slice(part(at, n));
+            match &mut frame.depth {
+                DepthBuffer::U8(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u8),
+                DepthBuffer::U16(d) => d.iter_mut().zip(codes).for_each(|(d, &c)| *d = c as u16),
+            }
         }
         let st: &[u32] = bytemuck::cast_slice(part(stats_at, stats_len));
-        if deferred {
-            let oct: &[u32] = bytemuck::cast_slice(part(normals_at, n));
+        if let Some(at) = normals_at {
+            let oct: &[u32] = bytemuck::cast_slice(part(at, n));
             let shading = settings.shading.unwrap_or_default();
             frame.normals = Some(reprojection::Normals { shading, oct: oct.to_vec() });
         }
@@ -605,8 +608,8 @@ impl GpuRenderer {
                     ..view
                 }
             }
-            Cut::Histogram { axis, lo, hi, bins } => {
-                View { cut: [2, 0, bins as u32, 0], axis: axis.0, hist: [lo, hi, 0.0, 0.0], ..view }
+            Cut::Histogram(p) => {
+                View { cut: [2, 0, p.bins as u32, 0], axis: p.axis.0, hist: [p.lo, p.hi, 0.0, 0.0], ..view }
             }
         };
         let params = Params {
@@ -641,7 +644,7 @@ impl GpuRenderer {
         let layer_depth = buf("frame layer codes", plane, out);
         let staging = buf(
             "frame read-back",
-            pixels * 12 + 16 + 8 * bins + 2 * pixels * 4 * layers,
+            staging_bytes(pixels, layers, bins),
             wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
         );
         let volume_view = self.volume.create_view(&Default::default());
@@ -668,6 +671,11 @@ impl GpuRenderer {
         });
         FrameBuffers { pixels, layers, bins, bind, color, depth, stats, normals, layer_color, layer_depth, staging }
     }
+}
+
+/// The read-back buffer's size: color, depth and normals, stats and bins, the layers' planes.
+fn staging_bytes(pixels: u64, layers: u64, bins: u64) -> u64 {
+    pixels * 12 + 16 + 8 * bins + 2 * pixels * 4 * layers
 }
 
 /// The volume as a 3D texture in the most precise format the adapter can filter.
