@@ -987,9 +987,11 @@ fn eval_latency_ablates_each_lever_against_ground_truth() {
     // Prediction shortens the warp (measured to ~0.6×: the walk's motion over the round trip
     // against a constant-velocity fit's error at its turns).
     assert!(num("+ predict", "warp_deg_p50") < 0.8 * num("levers off", "warp_deg_p50"));
-    // A guard band widens the frames (its empty border is cropped away on the wire, so it
-    // costs few bytes); deferred lighting adds the normal buffer.
-    assert!(num("+ guard band", "guard_band_deg") >= 1.0);
+    // The walk keeps the volume inside the view, so the auto guard band sees no content past
+    // the display's edge and renders no wider (it was 1–2° before it looked at the content);
+    // deferred lighting adds the normal buffer.
+    assert_eq!(run("+ guard band")["guard_band"], "auto");
+    assert_eq!(num("+ guard band", "guard_band_deg"), 0.0, "the volume stays inside the view");
     assert!(num("+ display lighting", "bytes_per_frame") > 1.2 * num("levers off", "bytes_per_frame"));
     assert_eq!(run("+ display lighting")["lighting"], "display");
     // A deferred frame lit at its own pose is close to the truth there.

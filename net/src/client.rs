@@ -10,6 +10,7 @@ use crate::wire::{
     self, AssignRequest, Assigned, ErrorMsg, FramePairHeader, Hello, Kind, Lost, Message, Queued, RenderRequest,
     SelectScene, SetTransferFunction, Welcome,
 };
+use reprojection::camera::ContentRect;
 use reprojection::Frame25D;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -641,7 +642,7 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         return Err(SessionError::BlobSize { want, got: m.blobs.len() });
     }
     let mut at = 0;
-    let (mut eyes, mut render_ms, mut compress_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut eyes, mut render_ms, mut compress_ms, mut content) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for e in &h.eyes {
         let color = &m.blobs[at..at + e.color_len as usize];
         at += e.color_len as usize;
@@ -709,6 +710,7 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         };
         frame.check_layers().map_err(|error| SessionError::Layers { eye: eye_index, error })?;
         eyes.push(frame);
+        content.push(e.crop.map(|r| ContentRect { x0: r.x, x1: r.x + r.w, y0: r.y, y1: r.y + r.h }));
         render_ms.push(e.render_ms);
         compress_ms.push(e.compress_ms);
     }
@@ -720,5 +722,6 @@ pub fn decode_pair(m: &Message) -> Result<FramePair, SessionError> {
         compress_ms,
         received_ns: 0,
         step: h.step,
+        content,
     })
 }

@@ -23,6 +23,9 @@ pub struct FramePair {
     pub received_ns: u64,
     /// The time step both eyes show (a time-varying volume), else `None`.
     pub step: Option<u32>,
+    /// Per eye, the pixels that hold content where the server sent only those (the crop);
+    /// `None` for a whole frame. The display sizes its guard band from it.
+    pub content: Vec<Option<reprojection::camera::ContentRect>>,
 }
 
 #[derive(Default)]
@@ -90,6 +93,7 @@ mod tests {
             compress_ms: vec![],
             received_ns: 0,
             step: None,
+            content: vec![],
         }
     }
 

@@ -244,25 +244,72 @@ impl Camera {
     }
 }
 
+/// The pixels of a frame that hold content: columns `x0..x1`, rows `y0..y1` (row 0 on top),
+/// as the wire's crop sends them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ContentRect {
+    pub x0: u32,
+    pub x1: u32,
+    pub y0: u32,
+    pub y1: u32,
+}
+
+impl Camera {
+    /// How far, in degrees, the content `rect` of a frame rendered with this camera reaches
+    /// beyond `display`'s frustum on its worst side: negative when it stays that far inside
+    /// every edge. Each frustum in its own eye space: the turn between the two poses is the
+    /// caller's to add. `None` where the frame cannot tell: no content, or content touching the
+    /// frame's own border (it may go on beyond what was rendered).
+    pub fn content_overhang_deg(&self, rect: ContentRect, display: &Camera) -> Option<f64> {
+        let (w, h) = (self.viewport.w, self.viewport.h);
+        let ContentRect { x0, x1, y0, y1 } = rect;
+        let touches = x0 == 0 || y0 == 0 || x1 as f64 >= w || y1 as f64 >= h;
+        if x0 >= x1 || y0 >= y1 || touches {
+            return None;
+        }
+        let ([l, r, b, t], _, _) = self.frustum();
+        let column = |x: u32| (l + (r - l) * x as f64 / w).atan();
+        let row = |y: u32| (t - (t - b) * y as f64 / h).atan();
+        let ([dl, dr, db, dt], _, _) = display.frustum();
+        let sides = [dl.atan() - column(x0), column(x1) - dr.atan(), db.atan() - row(y1), row(y0) - dt.atan()];
+        Some(sides.into_iter().fold(f64::NEG_INFINITY, f64::max).to_degrees())
+    }
+}
+
 /// How much wider than the display a request's field of view is.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum GuardBand {
     /// A fixed margin, degrees on every side (0 = none).
     Deg(f64),
-    /// The measured angular speed × latency, rounded up to whole degrees and capped at
-    /// [`GuardBand::AUTO_CAP_DEG`] (whole degrees, so the frame size changes seldom: each
-    /// change makes the display's source buffers again).
+    /// The measured angular speed × latency, but only as far as content reaches past the
+    /// display's edge; rounded up to whole degrees and capped at [`GuardBand::AUTO_CAP_DEG`]
+    /// (whole degrees, so the frame size changes seldom: each change makes the display's source
+    /// buffers again).
     Auto,
 }
 
 impl GuardBand {
     pub const AUTO_CAP_DEG: f64 = 10.0;
 
-    /// The margin for a pose turning at `speed_deg_s` over `latency_ms`.
-    pub fn margin_deg(self, speed_deg_s: f64, latency_ms: f64) -> f64 {
+    /// The margin for a pose turning at `speed_deg_s` over `latency_ms`, where the newest
+    /// frame's content reaches `overhang_deg` past the display's edge
+    /// ([`Camera::content_overhang_deg`]; `None`: unknown).
+    ///
+    /// A band only helps where there is content beyond the display's edge: a frame whose
+    /// frustum holds the whole volume already has everything any turn can show, bar
+    /// disocclusions. Until the next request the head turns by up to speed × latency (the
+    /// newest frame's pose is about a latency old), so content `o` degrees past the edge now
+    /// may be `o + speed × latency` past it then, and the band never needs to exceed the turn
+    /// itself: auto is `clamp(o + speed × latency, 0, speed × latency)`. Unknown content gets
+    /// the whole turn.
+    pub fn margin_deg(self, speed_deg_s: f64, latency_ms: f64, overhang_deg: Option<f64>) -> f64 {
         match self {
             GuardBand::Deg(d) => d,
-            GuardBand::Auto => (speed_deg_s * latency_ms * 1e-3).ceil().clamp(0.0, Self::AUTO_CAP_DEG),
+            GuardBand::Auto => {
+                let turn = (speed_deg_s * latency_ms * 1e-3).max(0.0);
+                let needed = overhang_deg.map_or(turn, |o| (o + turn).clamp(0.0, turn));
+                needed.ceil().clamp(0.0, Self::AUTO_CAP_DEG)
+            }
         }
     }
 }
@@ -366,5 +413,56 @@ mod tests {
         assert!(((pr - pl).length() - sep).abs() < 1e-12);
         let rot = |m: DMat4| DMat3::from_mat4(m);
         assert!(rot(cl.view).abs_diff_eq(rot(cr.view), 1e-12));
+    }
+
+    /// A display 90° high and 2:1 (tangents ±2 across, ±1 up), 200 × 100 pixels.
+    fn display() -> Camera {
+        Camera {
+            view: DMat4::IDENTITY,
+            proj: perspective(90f64.to_radians(), 2.0, 0.1, 10.0),
+            viewport: Viewport::new(200, 100),
+        }
+    }
+
+    /// By hand: columns 50..150 of the display's 200 span tangents ±1 (45°) against its edges at
+    /// atan 2 = 63.43°, rows 25..75 span ±0.5 (26.57°) against 45°: 18.43° inside at worst. The
+    /// same content seen through a frame 5° wider (the guard band's whole pixels) gives the same
+    /// answer, and content in the band reaches past the edge by the band's angle.
+    #[test]
+    fn content_overhang_is_the_angle_past_the_displays_worst_edge() {
+        let d = display();
+        let inside = d.content_overhang_deg(ContentRect { x0: 50, x1: 150, y0: 25, y1: 75 }, &d).unwrap();
+        let by_hand = (45f64 - 2f64.atan().to_degrees()).max(26.565051177077986 - 45.0);
+        assert!((inside - by_hand).abs() < 1e-9, "{inside} against {by_hand}");
+        let wide = d.with_guard_band(5.0);
+        let (kx, ky) = ((wide.viewport.w - 200.0) as u32 / 2, (wide.viewport.h - 100.0) as u32 / 2);
+        let same = ContentRect { x0: 50 + kx, x1: 150 + kx, y0: 25 + ky, y1: 75 + ky };
+        let o = wide.content_overhang_deg(same, &d).unwrap();
+        assert!((o - by_hand).abs() < 1e-9, "{o} against {by_hand}");
+        // Content from the band's first row down: past the top edge by the band, which is at
+        // least 5° and less than 5° plus a pixel's angle there (0.29°).
+        let past = ContentRect { x0: 50 + kx, x1: 150 + kx, y0: 1, y1: 75 + ky };
+        let top = wide.content_overhang_deg(past, &d).unwrap();
+        let pixel = (1.0f64 + 0.02).atan().to_degrees() - 45.0;
+        assert!(top >= 5.0 - 0.3 && top < 5.0 + pixel, "{top}");
+        // Content on the frame's border, or none: the frame cannot tell.
+        for r in [ContentRect { x0: 0, x1: 150, y0: 25, y1: 75 }, ContentRect { x0: 50, x1: 150, y0: 25, y1: 100 }] {
+            assert_eq!(d.content_overhang_deg(r, &d), None, "{r:?}");
+        }
+        assert_eq!(d.content_overhang_deg(ContentRect { x0: 60, x1: 60, y0: 25, y1: 75 }, &d), None);
+    }
+
+    /// Auto is the turn (speed × latency) only as far as content can reach past the edge by
+    /// then, in whole degrees, capped; fixed margins ignore both.
+    #[test]
+    fn the_auto_guard_band_covers_the_turn_only_where_content_reaches() {
+        let auto = |o| GuardBand::Auto.margin_deg(30.0, 150.0, o); // a 4.5° turn
+        assert_eq!(auto(None), 5.0);
+        assert_eq!(auto(Some(-18.4)), 0.0, "content 18° inside stays inside a 4.5° turn");
+        assert_eq!(auto(Some(-2.0)), 3.0, "2° inside: 2.5° of the turn can show what is past the edge");
+        assert_eq!(auto(Some(1.0)), 5.0, "past the edge already: the whole turn");
+        assert_eq!(GuardBand::Auto.margin_deg(300.0, 150.0, Some(3.0)), GuardBand::AUTO_CAP_DEG);
+        assert_eq!(GuardBand::Auto.margin_deg(0.0, 150.0, None), 0.0, "a still head needs none");
+        assert_eq!(GuardBand::Deg(7.0).margin_deg(30.0, 150.0, Some(-18.4)), 7.0);
     }
 }

@@ -549,8 +549,56 @@ fn a_cropped_frame_arrives_exactly_as_rendered_and_costs_less() {
         };
         let px = if area < net::crop::CROP_BELOW { r.area() as usize } else { 320 * 200 };
         assert_eq!((h.eyes[0].color_len as usize, h.eyes[0].depth_len as usize), (4 * px, depth_bytes * px), "{view}");
+        // The display learns which pixels hold content where the crop says so.
+        let content = (area < net::crop::CROP_BELOW).then_some(reprojection::camera::ContentRect {
+            x0: r.x,
+            x1: r.x + r.w,
+            y0: r.y,
+            y1: r.y + r.h,
+        });
+        assert_eq!(back.content, vec![content], "{view}");
     }
     eprintln!("{}", figures.join("\n"));
+}
+
+/// The auto guard band follows the content the frames carry: a sphere inside the view needs
+/// no band for a turn that keeps it inside (its overhang, measured through the wire's crop, is
+/// the angle from its projected rim to the nearest edge, checked against the bounding
+/// sphere's), while a close-up that fills the frame gets the whole turn.
+#[test]
+fn the_auto_guard_band_is_sized_by_the_content_the_frames_carry() {
+    use net::wire::DepthCodec;
+    use reprojection::camera::GuardBand;
+    use reprojection::Catalog;
+    let src = catalog().open("builtin:sphere:32", "iso").unwrap();
+    let vp = Viewport::new(320, 200);
+    let overhang = |dist: f64| {
+        let cam = Camera::orbit(0.87, 30.0, 15.0, 0.0, dist, 45.0, vp);
+        let f = src.render_frame(&cam, DepthHeuristic::Entry, Default::default()).unwrap();
+        let mut req = stereo(3, 320);
+        req.eyes.truncate(1);
+        let m = net::server::encode_frame_pair(&req, 0, &[(f, 1.0)], ColorCodec::Snappy, DepthCodec::PredictSnappy);
+        let back = net::client::decode_pair(&m).unwrap();
+        back.content[0].and_then(|r| back.eyes[0].camera().content_overhang_deg(r, &cam))
+    };
+    // Far: 45° high at 16:10, so the edges are 22.5° up and down; the sphere's content lies
+    // within its bounding sphere's angular radius of the centre.
+    let far = overhang(2.5).expect("a far sphere is cropped, inside the frame");
+    let view_all = 0.87 / (22.5f64).to_radians().sin();
+    let bound = (0.87 / (2.5 * view_all)).asin().to_degrees();
+    assert!(far < bound - 22.5 + 0.5, "far: {far:.2}° (the bounding sphere: {:.2}°)", bound - 22.5);
+    assert!(far > -22.5, "far: {far:.2}°");
+    let turn = |o| GuardBand::Auto.margin_deg(30.0, 150.0, o);
+    assert_eq!(turn(Some(far)), 0.0, "far: {far:.2}° inside");
+    // Nearer, a few degrees inside: a fast turn (9°) gets the part of it that can reach past.
+    let near = overhang(0.55).expect("inside the frame at 0.55");
+    assert!((-10.0..0.0).contains(&near), "near: {near:.2}°");
+    assert_eq!(turn(Some(near)), 0.0, "near: {near:.2}° inside a 4.5° turn");
+    assert_eq!(GuardBand::Auto.margin_deg(60.0, 150.0, Some(near)), (9.0 + near).ceil());
+    // A close-up: the sphere fills the frame (sent whole, or touching the border): unknown.
+    let close = overhang(0.3);
+    assert_eq!(close, None, "close: {close:?}");
+    assert_eq!(turn(close), 5.0);
 }
 
 #[test]

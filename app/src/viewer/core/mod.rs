@@ -367,19 +367,33 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         }
     }
 
-    /// The guard band now, degrees: none without reprojection (the frame is shown as is). An
-    /// auto margin holds its largest value of the last second, so a head that slows between
-    /// turns keeps the band it will need again.
-    pub fn guard_band_deg(&self) -> f64 {
+    /// The guard band now for the eyes asked for (`cams`), degrees: none without reprojection (the
+    /// frame is shown as is). An auto margin holds its largest value of the last second, so a
+    /// head that slows between turns keeps the band it will need again.
+    pub fn guard_band_deg(&self, cams: &[Camera]) -> f64 {
         if !self.reproject {
             return 0.0;
         }
-        let now = self.levers.guard_band.margin_deg(self.predictors[0].angular_speed_deg_s(), self.latency_ms());
+        let speed = self.predictors[0].angular_speed_deg_s();
+        let now = self.levers.guard_band.margin_deg(speed, self.latency_ms(), self.content_overhang_deg(cams));
         if self.levers.guard_band != GuardBand::Auto {
             return now;
         }
         let hold = (1e3 / self.period_ms) as usize;
         self.guard_deg.iter().rev().take(hold).copied().fold(now, f64::max)
+    }
+
+    /// How far the newest frames' content reaches past the edges of the display's `cams`, on
+    /// the worst eye ([`Camera::content_overhang_deg`]); `None` when any eye cannot tell.
+    fn content_overhang_deg(&self, cams: &[Camera]) -> Option<f64> {
+        let m = self.session.last()?;
+        if m.eyes.len() != cams.len() {
+            return None;
+        }
+        m.eyes.iter().zip(cams).try_fold(f64::NEG_INFINITY, |worst, (e, cam)| {
+            let rect = e.pair.content.get(e.index).copied().flatten()?;
+            Some(worst.max(e.frame().camera().content_overhang_deg(rect, cam)?))
+        })
     }
 
     /// Keeps eye `e`'s newest frame as a future fill candidate, and picks this vsync's fill.
@@ -465,7 +479,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         self.began = Some(Instant::now());
         self.log_missed(tick);
         self.score_predictions(tick, cams);
-        let g = self.guard_band_deg();
+        let g = self.guard_band_deg(request);
         self.guard_deg.push(g);
         // Shown as it comes (a window can switch reprojection off), a frame must come lit.
         self.session.lighting = if self.reproject { self.levers.lighting } else { Lighting::Server };
@@ -725,6 +739,7 @@ mod tests {
             compress_ms: vec![0.0; yaws.len()],
             received_ns: 0,
             step: None,
+            content: vec![],
         })
     }
 

@@ -236,6 +236,11 @@ impl<'c> Session<'c> {
     /// The newest frames to show: never waits, never mixes instants. When nothing newer
     /// matches, the last matched frames again (counted in `fallbacks`); `None` only before
     /// the first match.
+    /// The frames [`Self::newest`] last returned.
+    pub fn last(&self) -> Option<&Matched> {
+        self.last.as_ref()
+    }
+
     pub fn newest(&mut self) -> Option<Matched> {
         self.observe();
         let found = match (self.clients.as_slice(), self.stereo) {
@@ -334,6 +339,7 @@ mod tests {
             compress_ms: vec![],
             received_ns: 0,
             step: None,
+            content: vec![],
         })
     }
 
