@@ -2,6 +2,7 @@
 
 use crate::cpu::{CpuConfig, CpuError, CpuRenderer};
 use crate::gpu::{GpuConfig, GpuRenderError, GpuRenderer};
+use crate::raycast::layers::{Cut, DepthAxis, ProbeBins, Slabs, MIN_APART_VOXELS};
 use crate::raycast::{Reference, RenderOutput, RenderSettings};
 use crate::tf::{Lut, TransferFunction};
 use crate::volume::Volume;
@@ -104,10 +105,10 @@ impl Renderer {
 
     fn render_raw(&self, camera: &Camera, settings: &RenderSettings) -> Result<RenderOutput, BackendError> {
         if settings.layers.max() > 1 {
-            let caster = match &self.inner {
-                Inner::Cpu(c) => LayeredCaster::Cpu(c),
-                Inner::Reference { lut, .. } => LayeredCaster::Reference(lut),
-                Inner::Gpu(g) => LayeredCaster::Gpu(g.as_ref()),
+            let caster: &dyn LayerCaster = match &self.inner {
+                Inner::Cpu(c) => c,
+                Inner::Reference { lut, .. } => &ReferenceLayers { vol: &self.vol, lut },
+                Inner::Gpu(g) => g.as_ref(),
             };
             return render_layered(&self.vol, settings, camera, caster);
         }
@@ -176,11 +177,48 @@ const PROBE_SCALE: f64 = 0.25;
 /// Bins of the probe's opacity histogram over the box's eye depths.
 const PROBE_BINS: usize = 256;
 
-/// What cuts a layered frame's rays: the SIMD packets, the GPU kernel, or the scalar tracer.
-enum LayeredCaster<'a> {
-    Cpu(&'a CpuRenderer),
-    Gpu(&'a GpuRenderer),
-    Reference(&'a Lut),
+/// A ray caster that cuts multi-layer frames (`raycast::layers`): the probe that places the
+/// slabs, and the frame cut at them. The SIMD packets ([`CpuRenderer`]), the GPU kernel
+/// ([`GpuRenderer`]) and the scalar tracer ([`ReferenceLayers`]) each cut by the same rule, and
+/// [`render_layered`] drives any of them.
+pub trait LayerCaster {
+    /// Every contribution's opacity, binned by eye depth (`raycast::layers::Segmenter::add_to`),
+    /// at `camera`'s resolution (shading is the caller's to turn off).
+    fn probe(&self, camera: &Camera, settings: &RenderSettings, bins: ProbeBins) -> Result<Vec<f64>, BackendError>;
+
+    /// A frame cut at `slabs`: `settings.layers.max()` layers, segment k in layer k.
+    fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> Result<RenderOutput, BackendError>;
+}
+
+/// The scalar tracer as a [`LayerCaster`]: one ray at a time, the others' reference.
+pub struct ReferenceLayers<'a> {
+    pub vol: &'a Volume,
+    pub lut: &'a Lut,
+}
+
+impl LayerCaster for ReferenceLayers<'_> {
+    fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, BackendError> {
+        // The tracer segments only when asked for layers, so the probe keeps `settings`'s.
+        let hist = std::sync::Mutex::new(vec![0f64; p.bins.max(1)]);
+        Reference::new(self.vol, self.lut, settings).with_cut(Cut::Histogram(p.axis, p.lo, p.hi, &hist)).render(camera);
+        Ok(hist.into_inner().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> Result<RenderOutput, BackendError> {
+        Ok(Reference::new(self.vol, self.lut, settings).with_cut(Cut::Slabs(axis, slabs)).render(camera))
+    }
 }
 
 /// A layered frame: a probe at a quarter of the resolution histograms where along the view axis
@@ -192,9 +230,8 @@ fn render_layered(
     vol: &Volume,
     settings: &RenderSettings,
     camera: &Camera,
-    caster: LayeredCaster,
+    caster: &dyn LayerCaster,
 ) -> Result<RenderOutput, BackendError> {
-    use crate::raycast::layers::{Cut, DepthAxis, ProbeBins, Slabs, MIN_APART_VOXELS};
     let axis = DepthAxis::of(camera);
     let (lo, hi) = (0..8).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), i| {
         let (a, b) = (vol.box_min(), vol.box_max());
@@ -209,24 +246,10 @@ fn render_layered(
     let hi = hi.max(lo + 1e-6);
     let probe = Camera { viewport: camera.viewport.scaled(PROBE_SCALE), ..*camera };
     let quiet = RenderSettings { shading: None, ..settings.clone() };
-    let hist = match caster {
-        LayeredCaster::Cpu(c) => c.probe(&probe, &quiet, ProbeBins { axis, lo, hi, bins: PROBE_BINS }),
-        LayeredCaster::Gpu(g) => g.probe(&probe, &quiet, ProbeBins { axis, lo, hi, bins: PROBE_BINS })?,
-        LayeredCaster::Reference(lut) => {
-            let hist = std::sync::Mutex::new(vec![0f64; PROBE_BINS]);
-            Reference::new(vol, lut, &quiet).with_cut(Cut::Histogram(axis, lo, hi, &hist)).render(&probe);
-            hist.into_inner().unwrap_or_else(|p| p.into_inner())
-        }
-    };
+    let hist = caster.probe(&probe, &quiet, ProbeBins { axis, lo, hi, bins: PROBE_BINS })?;
     let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
     let slabs = Slabs::from_histogram(&hist, lo, hi, settings.layers.max(), min_apart);
-    Ok(match caster {
-        LayeredCaster::Cpu(c) => c.render_slabs(camera, settings, axis, &slabs),
-        LayeredCaster::Gpu(g) => g.render_slabs(camera, settings, axis, &slabs)?,
-        LayeredCaster::Reference(lut) => {
-            Reference::new(vol, lut, settings).with_cut(Cut::Slabs(axis, &slabs)).render(camera)
-        }
-    })
+    caster.render_slabs(camera, settings, axis, &slabs)
 }
 
 impl FrameSource for Renderer {

@@ -25,7 +25,7 @@ pub mod sortlast;
 pub mod tf;
 pub mod volume;
 
-pub use backend::{BackendError, BackendKind, Renderer};
+pub use backend::{BackendError, BackendKind, LayerCaster, ReferenceLayers, Renderer};
 pub use raycast::{
     Compositing, DepthRangeMode, Interp, LayerCount, Lighting, RenderOutput, RenderSettings, RenderStats, Shading,
 };

@@ -275,30 +275,30 @@ fn ends_agree(fa: &mut Frame25D, fb: &Frame25D, i: usize, step: Option<f64>) -> 
 
 /// What cuts the layered frames under test.
 #[derive(Clone, Copy)]
-enum LayerCaster {
+enum Caster {
     Simd(render_backend::cpu::SimdPath),
     Gpu,
 }
 
-fn layers_match_the_reference(caster: LayerCaster) {
+fn layers_match_the_reference(caster: Caster) {
     use render_backend::cpu::{CpuConfig, CpuRenderer};
     use render_backend::gpu::{GpuConfig, GpuRenderer};
     use render_backend::raycast::layers::{Cut, DepthAxis, ProbeBins, Slabs, MIN_APART_VOXELS};
     use render_backend::raycast::{Interp, Reference, Shading};
     let ctx = match caster {
-        LayerCaster::Simd(path) if !path.supported() => {
+        Caster::Simd(path) if !path.supported() => {
             println!("SKIP {}: this CPU lacks it", path.name());
             return;
         }
-        LayerCaster::Simd(_) => None,
-        LayerCaster::Gpu => match voxwarp_tests::gpu() {
+        Caster::Simd(_) => None,
+        Caster::Gpu => match voxwarp_tests::gpu() {
             Some(ctx) => Some(ctx),
             None => return,
         },
     };
     let name = match caster {
-        LayerCaster::Simd(path) => path.name().to_string(),
-        LayerCaster::Gpu => "gpu".into(),
+        Caster::Simd(path) => path.name().to_string(),
+        Caster::Gpu => "gpu".into(),
     };
     let scenes: Vec<(Volume, TransferFunction)> = vec![
         (builtin::nested_spheres(48), TransferFunction::from_spec("translucent").unwrap()),
@@ -329,7 +329,7 @@ fn layers_match_the_reference(caster: LayerCaster) {
         let vol = Arc::new(vol.clone());
         for (label, base) in &cases {
             let bounds = match (caster, base.interp) {
-                (LayerCaster::Gpu, Interp::Trilinear) => &GPU_TRILINEAR,
+                (Caster::Gpu, Interp::Trilinear) => &GPU_TRILINEAR,
                 _ => &EXACT,
             };
             for (k, yaw, pitch) in [(4u8, 30.0, 15.0), (8, 200.0, -40.0)] {
@@ -345,20 +345,18 @@ fn layers_match_the_reference(caster: LayerCaster) {
                 let min_apart = MIN_APART_VOXELS * vol.unit_step() as f32;
                 let slabs = Slabs::from_histogram(&want_hist, lo, hi, k as usize, min_apart);
                 let bins = ProbeBins { axis, lo, hi, bins: 256 };
-                let (got_hist, got) = match (caster, &ctx) {
-                    (LayerCaster::Simd(path), _) => {
+                let cutter: Box<dyn render_backend::LayerCaster> = match (caster, &ctx) {
+                    (Caster::Simd(path), _) => {
                         let cfg = CpuConfig { simd: path, ..Default::default() };
-                        let cpu = CpuRenderer::new(vol.clone(), tf, settings.clone(), cfg).unwrap();
-                        (cpu.probe(&cam, &settings, bins), cpu.render_slabs(&cam, &settings, axis, &slabs))
+                        Box::new(CpuRenderer::new(vol.clone(), tf, settings.clone(), cfg).unwrap())
                     }
-                    (LayerCaster::Gpu, Some(ctx)) => {
-                        let gpu =
-                            GpuRenderer::new(ctx, vol.clone(), tf, settings.clone(), GpuConfig::default()).unwrap();
-                        let h = gpu.probe(&cam, &settings, bins).unwrap();
-                        (h, gpu.render_slabs(&cam, &settings, axis, &slabs).unwrap())
-                    }
-                    (LayerCaster::Gpu, None) => unreachable!("returned above"),
+                    (Caster::Gpu, Some(ctx)) => Box::new(
+                        GpuRenderer::new(ctx, vol.clone(), tf, settings.clone(), GpuConfig::default()).unwrap(),
+                    ),
+                    (Caster::Gpu, None) => unreachable!("returned above"),
                 };
+                let got_hist = cutter.probe(&cam, &settings, bins).unwrap();
+                let got = cutter.render_slabs(&cam, &settings, axis, &slabs).unwrap();
                 // Cumulative: a contribution within rounding of a bin edge moves to the next bin,
                 // which moves the cumulative sum at that edge only.
                 let mass: f64 = want_hist.iter().sum();
@@ -432,8 +430,8 @@ macro_rules! layer_casters {
     )*};
 }
 
-layer_casters!(avx512_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Avx512),
-               avx2_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Avx2),
-               sse41_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Sse41),
-               scalar_packets_layers_match_the_reference => LayerCaster::Simd(render_backend::cpu::SimdPath::Scalar),
-               gpu_layers_match_the_reference => LayerCaster::Gpu);
+layer_casters!(avx512_layers_match_the_reference => Caster::Simd(render_backend::cpu::SimdPath::Avx512),
+               avx2_layers_match_the_reference => Caster::Simd(render_backend::cpu::SimdPath::Avx2),
+               sse41_layers_match_the_reference => Caster::Simd(render_backend::cpu::SimdPath::Sse41),
+               scalar_packets_layers_match_the_reference => Caster::Simd(render_backend::cpu::SimdPath::Scalar),
+               gpu_layers_match_the_reference => Caster::Gpu);

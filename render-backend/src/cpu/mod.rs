@@ -17,6 +17,7 @@ pub mod tiles;
 pub use simd::SimdPath;
 pub use tiles::{Scheduler, TileSize};
 
+use crate::backend::BackendError;
 use crate::grid::MacroGrid;
 use crate::raycast::layers::{DepthAxis, LayerCount, ProbeBins, Slabs};
 use crate::raycast::{FrameSetup, RenderOutput, RenderSettings, RenderStats};
@@ -157,27 +158,6 @@ impl CpuRenderer {
     /// heuristic); `settings.lut_size` and `step_voxels` must match the ones baked in.
     pub fn render_with(&self, camera: &Camera, settings: &RenderSettings) -> RenderOutput {
         self.render_cut(camera, settings, None, 0).0
-    }
-
-    /// A multi-layer frame cut at `slabs` (`settings.layers.max()` layers, segment k in layer
-    /// k), as the reference cuts one with `Cut::Slabs`.
-    pub fn render_slabs(
-        &self,
-        camera: &Camera,
-        settings: &RenderSettings,
-        axis: DepthAxis,
-        slabs: &Slabs,
-    ) -> RenderOutput {
-        let cut = LaneCut::Slabs { axis: axis.0, bounds: slabs.cut_bounds() };
-        self.render_cut(camera, settings, Some(cut), 0).0
-    }
-
-    /// The probe that places a layered frame's slabs: every contribution's opacity, binned by
-    /// eye depth (`raycast::layers::Segmenter::add_to`).
-    pub fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Vec<f64> {
-        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
-        let cut = LaneCut::Histogram { axis: p.axis.0, lo: p.lo, hi: p.hi };
-        self.render_cut(camera, &one, Some(cut), p.bins.max(1)).1
     }
 
     fn render_cut(
@@ -435,4 +415,24 @@ fn depth_code<S: Simd>(s: S, f: &FrameSetup, o: [S::F; 3], d: [S::F; 3], t: S::F
     let dn = s.min(s.max(dn, zero), s.splat(1.0));
     let code = s.to_i(s.floor(s.add(s.mul(dn, s.splat(f.steps)), s.splat(1.5))));
     s.to_array_i(s.select_i(m, code, s.splat_i(0)))
+}
+
+/// The SIMD packets cut a layered frame as the reference does (`cpu::cut`).
+impl crate::backend::LayerCaster for CpuRenderer {
+    fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, BackendError> {
+        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
+        let cut = LaneCut::Histogram { axis: p.axis.0, lo: p.lo, hi: p.hi };
+        Ok(self.render_cut(camera, &one, Some(cut), p.bins.max(1)).1)
+    }
+
+    fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> Result<RenderOutput, BackendError> {
+        let cut = LaneCut::Slabs { axis: axis.0, bounds: slabs.cut_bounds() };
+        Ok(self.render_cut(camera, settings, Some(cut), 0).0)
+    }
 }

@@ -8,6 +8,7 @@
 //! f32 volumes are normalized and stored as `R32Float` where the adapter can filter it
 //! (`FLOAT32_FILTERABLE`), else `R16Float` (11 significant bits).
 
+use crate::backend::BackendError;
 use crate::grid::MacroGrid;
 use crate::raycast::layers::{DepthAxis, LayerCount, ProbeBins, Slabs};
 use crate::raycast::HOLE_ALPHA;
@@ -432,27 +433,6 @@ impl GpuRenderer {
         self.dispatch(camera, settings, Cut::None).map(|(out, timing, _)| (out, timing))
     }
 
-    /// A layered frame cut at `slabs` (`raycast::layers`), as the SIMD packets cut it
-    /// (`CpuRenderer::render_slabs`).
-    pub fn render_slabs(
-        &self,
-        camera: &Camera,
-        settings: &RenderSettings,
-        axis: DepthAxis,
-        slabs: &Slabs,
-    ) -> Result<RenderOutput, GpuRenderError> {
-        let cut = Cut::Slabs { axis, bounds: slabs.cut_bounds(), layers: settings.layers.max() };
-        self.dispatch(camera, settings, cut).map(|(out, ..)| out)
-    }
-
-    /// The probe that places a layered frame's slabs: every contribution's opacity, binned by
-    /// eye depth (`raycast::layers::Segmenter::add_to`).
-    pub fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, GpuRenderError> {
-        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
-        let cut = Cut::Histogram(ProbeBins { bins: p.bins.max(1), ..p });
-        self.dispatch(camera, &one, cut).map(|(.., hist)| hist)
-    }
-
     fn dispatch(
         &self,
         camera: &Camera,
@@ -716,4 +696,24 @@ fn upload_volume(ctx: &GpuContext, vol: &Volume) -> wgpu::Texture {
         tex.size(),
     );
     tex
+}
+
+/// The kernel cuts a layered frame as the SIMD packets do (`cut_*` in `raycast.wgsl`).
+impl crate::backend::LayerCaster for GpuRenderer {
+    fn probe(&self, camera: &Camera, settings: &RenderSettings, p: ProbeBins) -> Result<Vec<f64>, BackendError> {
+        let one = RenderSettings { layers: LayerCount::One, ..settings.clone() };
+        let cut = Cut::Histogram(ProbeBins { bins: p.bins.max(1), ..p });
+        self.dispatch(camera, &one, cut).map(|(.., hist)| hist).map_err(BackendError::from)
+    }
+
+    fn render_slabs(
+        &self,
+        camera: &Camera,
+        settings: &RenderSettings,
+        axis: DepthAxis,
+        slabs: &Slabs,
+    ) -> Result<RenderOutput, BackendError> {
+        let cut = Cut::Slabs { axis, bounds: slabs.cut_bounds(), layers: settings.layers.max() };
+        self.dispatch(camera, settings, cut).map(|(out, ..)| out).map_err(BackendError::from)
+    }
 }
