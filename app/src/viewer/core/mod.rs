@@ -237,7 +237,15 @@ impl Plan {
     /// target pixel: a frame coarser than the target (the server lowered its resolution) drawn
     /// as points is a sparse grid of dots, so it is drawn as a mesh, which covers.
     pub fn method(&self, e: usize) -> Method {
-        coverable(self.level.method, self.frames[e].frame().viewport, self.warp_camera(e).viewport)
+        self.method_onto(e, self.warp_camera(e).viewport)
+    }
+
+    /// [`Self::method`] for a presenter that warps onto `target` itself rather than at the
+    /// level's internal resolution (OpenXR draws into the full swapchain image): judged
+    /// against the scaled target, a half-size frame at `points/2` kept points and covered a
+    /// quarter of the headset's image.
+    pub fn method_onto(&self, e: usize, target: Viewport) -> Method {
+        coverable(self.level.method, self.frames[e].frame().viewport, target)
     }
 }
 
@@ -810,6 +818,18 @@ mod tests {
         assert_eq!(coverable(Method::Points, full.viewport, full.viewport), Method::Points);
         assert_eq!(coverable(Method::Points, Viewport::new(60, 64), full.viewport), Method::Points);
         assert_eq!(coverable(Method::Mesh, small.viewport, full.viewport), Method::Mesh);
+        // At points/2 the window warps at half size, where the half-size frame's points
+        // cover; a presenter that draws the full size itself must get the mesh.
+        let p = Arc::new(FramePair { eyes: vec![f.clone()], ..(*pair(1, &[0.0])).clone() });
+        let plan = Plan {
+            draw: &[0],
+            frames: vec![eye(&p, 0)],
+            cams: vec![full],
+            level: Level { method: Method::Points, scale: 2, fill: false },
+        };
+        assert_eq!(plan.warp_camera(0).viewport, small.viewport);
+        assert_eq!(plan.method(0), Method::Points);
+        assert_eq!(plan.method_onto(0, full.viewport), Method::Mesh);
     }
 }
 

@@ -496,7 +496,8 @@ impl XrApp {
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         for (e, chain) in self.chains.iter_mut().enumerate() {
             // The plan's cameras carry the volume's pose (a grab), the located ones don't.
-            let (method, cam) = plan.map_or((Method::Points, cams[e]), |p| (p.method(e), p.cams[e]));
+            let (method, cam) =
+                plan.map_or((Method::Points, cams[e]), |p| (p.method_onto(e, p.cams[e].viewport), p.cams[e]));
             let i = chain.swapchain.acquire_image()?;
             chain.swapchain.wait_image(xr::Duration::INFINITE)?;
             let color = chain.images[i as usize].create_view(&Default::default());
