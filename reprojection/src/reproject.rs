@@ -445,7 +445,7 @@ impl<'a> Ctx<'a> {
             tb: vp.b as f32,
             tw: vp.width() as i32,
             th: vp.height() as i32,
-            disc: DiscontinuityTest::new(&frame.camera(), &frame.depth_range, disc),
+            disc: DiscontinuityTest::for_target(&frame.camera(), &frame.depth_range, target, disc),
             farther: if fill { FartherBy::new(target, FILL_FARTHER) } else { FartherBy::NONE },
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             light,
@@ -748,6 +748,29 @@ mod tests {
     fn window_z_at(cam: &Camera, z: f64) -> f64 {
         let c = cam.proj * glam::DVec4::new(0.0, 0.0, -z, 1.0);
         c.z / c.w
+    }
+
+    /// Onto a target, τ widens by how much coarser than the target's a source pixel is, in angle:
+    /// 2× for a half-size frame of the same view, 4× at most; never narrower (a target coarser
+    /// than the source, or a guard-banded source at the target's pitch, keeps τ).
+    #[test]
+    fn the_discontinuity_test_widens_with_a_coarser_source() {
+        use crate::warp::DiscontinuityTest;
+        let (orbit, _) = orbit_and_wall();
+        let range = crate::DepthRange { near: 0.2, far: 0.8 };
+        let sized = |w: u32, h: u32| Camera { viewport: crate::Viewport::new(w, h), ..orbit };
+        let at = |src: &Camera, tau: f32| DiscontinuityTest::new(src, &range, tau);
+        let onto = |src: &Camera, tgt: &Camera| DiscontinuityTest::for_target(src, &range, tgt, 0.16);
+        let (full, half, tiny) = (sized(96, 64), sized(48, 32), sized(12, 8));
+        let close = |a: DiscontinuityTest, b: DiscontinuityTest| {
+            (a.k0 - b.k0).abs() <= 1e-6 * b.k0.abs() && (a.k1 - b.k1).abs() <= 1e-6
+        };
+        assert!(close(onto(&full, &full), at(&full, 0.16)));
+        assert!(close(onto(&half, &full), at(&half, 0.32)));
+        assert!(close(onto(&tiny, &full), at(&tiny, 0.64)), "8× coarser is capped at 4×");
+        assert!(close(onto(&full, &half), at(&full, 0.16)), "a coarser target keeps τ");
+        let banded = full.with_guard_band(5.0);
+        assert!(close(onto(&banded, &full), at(&banded, 0.16)), "a guard band keeps the pitch");
     }
 
     /// The discontinuity test is a relative jump in eye distance, checked in f64 against

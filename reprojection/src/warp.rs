@@ -63,6 +63,10 @@ pub fn unwarp(view: &DMat4, proj: &DMat4, viewport: &Viewport, range: &DepthRang
     inverse_model_view(view) * inverse_projection(proj) * inverse_depth_range(range) * inverse_viewport(viewport)
 }
 
+/// How far [`DiscontinuityTest::for_target`] widens τ for a source coarser than its target: the
+/// server's rate control goes down to a quarter of the resolution.
+pub const MAX_COARSE_SCALE: f64 = 4.0;
+
 /// The mesh's discontinuity test for one source view, in its normalized depth `d`: a quad (or
 /// triangle) whose corners span `lo..=hi` is one surface when `k1 · hi − lo ≤ k0`, that is, when
 /// its farthest corner is at most `1 + tau` times as far from the source eye (along its axis) as
@@ -90,6 +94,20 @@ impl DiscontinuityTest {
             Some((a, b)) => Self { k0: (tau * a / b) as f32, k1: (1.0 + tau) as f32 },
             None => Self { k0: tau as f32, k1: 1.0 },
         }
+    }
+
+    /// [`Self::new`] for warping `source` onto `target`. τ bounds the depth change across one
+    /// source pixel, and a source pixel `k` times the target's in angle (a frame the server's
+    /// rate control lowered in resolution) spans `k` times the change of one sloped surface: so
+    /// τ grows by `k`, at most [`MAX_COARSE_SCALE`]×, and a quarter-size frame keeps the slopes
+    /// a full-size one keeps (measured in `tests/tests/reprojection.rs`).
+    pub fn for_target(source: &Camera, range: &DepthRange, target: &Camera, tau: f32) -> Self {
+        let pitch = |c: &Camera| {
+            let ([l, r, b, t], _, _) = c.frustum();
+            ((r - l) / c.viewport.w).max((t - b) / c.viewport.h)
+        };
+        let k = (pitch(source) / pitch(target)).clamp(1.0, MAX_COARSE_SCALE);
+        Self::new(source, range, if k.is_finite() { tau * k as f32 } else { tau })
     }
 
     /// Whether depths spanning `lo..=hi` (normalized) are one surface.

@@ -76,3 +76,42 @@ fn holes_get_the_background_and_the_mask() {
         }
     }
 }
+
+/// A frame the server's rate control lowered to a half or a quarter of the display's
+/// resolution, warped by the mesh onto the full-size target at the display's τ (0.16): its
+/// source pixels span 2 or 4 target pixels, so a sloped surface changes 2 or 4 times as much
+/// across one, and the discontinuity test widens τ by that much
+/// (`DiscontinuityTest::for_target`). Measured (marschner-lobb `iso`, 320×240, 5°): holes
+/// 0.52 / 2.19 / 4.98 % at full, half and quarter size, against 6.58 % at a quarter with τ held
+/// at 0.16, so the quarter-size mesh tears on its slopes no more than its silhouettes explain
+/// (a coarse frame's mesh stops at its last pixel centres, up to half a source pixel short of
+/// each silhouette: 1.5–2 target pixels at a quarter; the bound allows 3 points a halving).
+#[test]
+fn a_coarse_frame_keeps_its_slopes_on_a_full_size_target() {
+    let full = Viewport::new(320, 240);
+    let truth = render(5.0, "iso", DepthHeuristic::Entry, full);
+    let mut rp = Reprojector::new();
+    rp.discontinuity = 0.16;
+    let mut holes = Vec::new();
+    for div in [1, 2, 4] {
+        let src = render(0.0, "iso", DepthHeuristic::Entry, Viewport::new(320 / div, 240 / div));
+        let img = rp.reproject(&src, &truth.camera(), Method::Mesh);
+        let h = hole_fraction(&img.hole, |i| !truth.depth.is_hole(i));
+        // The same warp with τ held at 0.16 for every source size (what the test was before).
+        let mut held = Reprojector::new();
+        held.discontinuity = 0.16 / div as f32;
+        let unscaled = {
+            let img = held.reproject(&src, &truth.camera(), Method::Mesh);
+            hole_fraction(&img.hole, |i| !truth.depth.is_hole(i))
+        };
+        eprintln!("1/{div}: holes {:.2} % (τ held at 0.16: {:.2} %)", 100.0 * h, 100.0 * unscaled);
+        holes.push((h, unscaled));
+    }
+    let (h1, _) = holes[0];
+    for (div, &(h, unscaled)) in [1, 2, 4].iter().zip(&holes) {
+        assert!(h <= h1 + 0.03 * (*div as f64 - 1.0), "1/{div}: {h:.4} against {h1:.4} at full size");
+        if *div == 4 {
+            assert!(unscaled > h + 0.01, "1/4: τ held tears only {unscaled:.4} against {h:.4}");
+        }
+    }
+}

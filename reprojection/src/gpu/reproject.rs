@@ -515,7 +515,7 @@ impl GpuReprojector {
         // Slots after the first fill holes, as the CPU reprojector's fill frames.
         let farther = if fill { FartherBy::new(target, crate::reproject::FILL_FARTHER) } else { FartherBy::NONE };
         let min_alpha = if fill { crate::reproject::FILL_MIN_ALPHA as u32 } else { 0 };
-        let disc = DiscontinuityTest::new(&src.camera, &src.range, self.discontinuity);
+        let disc = DiscontinuityTest::for_target(&src.camera, &src.range, target, self.discontinuity);
         Params {
             to_clip: chain.clip_matrix().0.to_cols_array_2d(),
             to_eye: to_eye.as_mat4().to_cols_array_2d(),
