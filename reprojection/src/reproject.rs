@@ -400,6 +400,8 @@ struct Ctx<'a> {
     farther: FartherBy,
     /// Points below this alpha are skipped (fill frames: [`FILL_MIN_ALPHA`]).
     min_alpha: u32,
+    /// The square, in target pixels, each point covers ([`crate::warp::point_footprint`]).
+    footprint: i32,
     light: Option<Light<'a>>,
     /// Warp this layer of the frame (its color, at its segments' mid depths) instead of the
     /// frame's own color and depth.
@@ -448,6 +450,7 @@ impl<'a> Ctx<'a> {
             disc: DiscontinuityTest::for_target(&frame.camera(), &frame.depth_range, target, disc),
             farther: if fill { FartherBy::new(target, FILL_FARTHER) } else { FartherBy::NONE },
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
+            footprint: crate::warp::point_footprint(&frame.camera(), target) as i32,
             light,
             layer: None,
             mid: crate::frame::SegmentMid::of(frame),
@@ -580,13 +583,33 @@ impl<'a> Ctx<'a> {
         }
     }
 
-    /// Plots a warped point into the pixel it falls in; `top`: the target's top edge.
+    /// Plots a warped point into the pixel it falls in, or a coarser source's point into the
+    /// square of its footprint centred on it; `top`: the target's top edge.
     #[inline(always)]
     fn plot_point(&self, v: &Vert, top: f32) {
         if v.valid() && v.rgba >> 24 >= self.min_alpha {
+            if self.footprint > 1 {
+                return self.plot_square(v, top);
+            }
             let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
             if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
                 self.plot(cx, ry, v.z, v.rgba);
+            }
+        }
+    }
+
+    /// The pixels whose centres lie within half the footprint of `v`, as the GPU's instanced
+    /// points offset by whole pixels from the point (`vs_points`).
+    #[cold]
+    fn plot_square(&self, v: &Vert, top: f32) {
+        let k = self.footprint;
+        let half = (k - 1) as f32 * 0.5;
+        for j in 0..k {
+            for i in 0..k {
+                let (cx, ry) = (floor_i32(v.x + i as f32 - half - self.tl), floor_i32(top - v.y + j as f32 - half));
+                if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
+                    self.plot(cx, ry, v.z, v.rgba);
+                }
             }
         }
     }

@@ -67,6 +67,28 @@ pub fn unwarp(view: &DMat4, proj: &DMat4, viewport: &Viewport, range: &DepthRang
 /// server's rate control goes down to a quarter of the resolution.
 pub const MAX_COARSE_SCALE: f64 = 4.0;
 
+/// How many times a pixel of `source` is wider than one of `target`, in angle (the larger of
+/// x and y), from 1 (the same pitch, or a coarser target) to [`MAX_COARSE_SCALE`].
+pub fn coarseness(source: &Camera, target: &Camera) -> f64 {
+    let pitch = |c: &Camera| {
+        let ([l, r, b, t], _, _) = c.frustum();
+        ((r - l) / c.viewport.w).max((t - b) / c.viewport.h)
+    };
+    let k = pitch(source) / pitch(target);
+    if k.is_finite() {
+        k.clamp(1.0, MAX_COARSE_SCALE)
+    } else {
+        1.0
+    }
+}
+
+/// The side, in target pixels, of the square a source point covers: its pixel's footprint,
+/// rounded (1 at the same pitch). So a frame the server lowered in resolution still covers
+/// out to its silhouettes, as a nearest-neighbour upscale of it would.
+pub fn point_footprint(source: &Camera, target: &Camera) -> u32 {
+    coarseness(source, target).round() as u32
+}
+
 /// The mesh's discontinuity test for one source view, in its normalized depth `d`: a quad (or
 /// triangle) whose corners span `lo..=hi` is one surface when `k1 · hi − lo ≤ k0`, that is, when
 /// its farthest corner is at most `1 + tau` times as far from the source eye (along its axis) as
@@ -102,12 +124,7 @@ impl DiscontinuityTest {
     /// τ grows by `k`, at most [`MAX_COARSE_SCALE`]×, and a quarter-size frame keeps the slopes
     /// a full-size one keeps (measured in `tests/tests/reprojection.rs`).
     pub fn for_target(source: &Camera, range: &DepthRange, target: &Camera, tau: f32) -> Self {
-        let pitch = |c: &Camera| {
-            let ([l, r, b, t], _, _) = c.frustum();
-            ((r - l) / c.viewport.w).max((t - b) / c.viewport.h)
-        };
-        let k = (pitch(source) / pitch(target)).clamp(1.0, MAX_COARSE_SCALE);
-        Self::new(source, range, if k.is_finite() { tau * k as f32 } else { tau })
+        Self::new(source, range, tau * coarseness(source, target) as f32)
     }
 
     /// Whether depths spanning `lo..=hi` (normalized) are one surface.

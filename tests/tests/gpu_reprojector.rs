@@ -58,14 +58,19 @@ fn gpu_identity_warp_reproduces_the_input() {
     }
 }
 
+/// Also from frames the server lowered to half and a quarter of the target's size: the GPU's
+/// points cover their source pixel's footprint (instanced, `vs_points`) as the CPU's do
+/// (`plot_square`), under the same bounds.
 #[test]
 fn gpu_reprojector_matches_the_cpu_reprojector() {
     let Some(ctx) = gpu() else { return };
     let vp = Viewport::new(192, 144);
     let mut gpu_rp = GpuReprojector::new(&ctx);
     let mut cpu_rp = Reprojector::new();
-    for (tf, precision) in [("iso", DepthPrecision::Bits8), ("ramp", DepthPrecision::Bits16)] {
-        let src = render(0.0, tf, precision, vp);
+    let cases =
+        [("iso", DepthPrecision::Bits8, 1), ("ramp", DepthPrecision::Bits16, 1), ("iso", DepthPrecision::Bits8, 2)];
+    for (tf, precision, div) in cases.into_iter().chain([("iso", DepthPrecision::Bits8, 4)]) {
+        let src = render(0.0, tf, precision, Viewport::new(192 / div, 144 / div));
         gpu_rp.upload(&src);
         for yaw in [3.0, 10.0, -25.0] {
             let truth = render(yaw, tf, precision, vp);
@@ -79,7 +84,7 @@ fn gpu_reprojector_matches_the_cpu_reprojector() {
                     rectified_psnr(&want.color, &want.hole, &truth.color),
                     rectified_psnr(&got.color, &got.hole, &truth.color),
                 );
-                let what = format!("{tf} {precision:?} yaw {yaw} {method}");
+                let what = format!("{tf} {precision:?} 1/{div} yaw {yaw} {method}");
                 println!(
                     "{what}: holes agree {holes:.4}, color close {close:.4}; holes cpu {hc:.4} gpu {hg:.4}; \
                      PSNR cpu {pc:.2} gpu {pg:.2} dB"
@@ -87,6 +92,11 @@ fn gpu_reprojector_matches_the_cpu_reprojector() {
                 assert!(holes >= 0.99, "{what}: hole masks agree on {holes}");
                 assert!(close >= 0.98, "{what}: colors agree on {close}");
                 assert!((pc - pg).abs() < 0.5, "{what}: PSNR {pc} vs {pg}");
+                // A coarse frame's points alone cover (1-pixel points left 1 − 1/div² holes:
+                // 75 and 94 %; measured 5.2–5.4 % at 3°, the rest gaps of the stretch).
+                if div > 1 && yaw == 3.0 {
+                    assert!(hc < 0.1 && hg < 0.1, "{what}: holes cpu {hc:.4} gpu {hg:.4}");
+                }
             }
         }
     }

@@ -78,16 +78,15 @@ fn holes_get_the_background_and_the_mask() {
 }
 
 /// A frame the server's rate control lowered to a half or a quarter of the display's
-/// resolution, warped by the mesh onto the full-size target at the display's τ (0.16): its
-/// source pixels span 2 or 4 target pixels, so a sloped surface changes 2 or 4 times as much
-/// across one, and the discontinuity test widens τ by that much
-/// (`DiscontinuityTest::for_target`). Measured (marschner-lobb `iso`, 320×240, 5°): holes
-/// 0.52 / 2.19 / 4.98 % at full, half and quarter size, against 6.58 % at a quarter with τ held
-/// at 0.16, so the quarter-size mesh tears on its slopes no more than its silhouettes explain
-/// (a coarse frame's mesh stops at its last pixel centres, up to half a source pixel short of
-/// each silhouette: 1.5–2 target pixels at a quarter; the bound allows 3 points a halving).
+/// resolution, warped by the mesh onto the full-size target at the display's τ (0.16). Each of
+/// its points covers its source pixel's footprint (2 or 4 target pixels square,
+/// `warp::point_footprint`), so the frame reaches out to its silhouettes, and the discontinuity
+/// test widens τ by the same factor (`DiscontinuityTest::for_target`). Measured (marschner-lobb
+/// `iso`, 320×240, 5°): holes 0.52 / 0.78 / 1.41 % at full, half and quarter size; with
+/// 1-pixel points they were 2.19 and 4.98 % at half and quarter (6.58 % at a quarter with τ held
+/// too). Bound: within one point of the full-size frame's.
 #[test]
-fn a_coarse_frame_keeps_its_slopes_on_a_full_size_target() {
+fn a_coarse_frame_covers_a_full_size_target() {
     let full = Viewport::new(320, 240);
     let truth = render(5.0, "iso", DepthHeuristic::Entry, full);
     let mut rp = Reprojector::new();
@@ -97,7 +96,7 @@ fn a_coarse_frame_keeps_its_slopes_on_a_full_size_target() {
         let src = render(0.0, "iso", DepthHeuristic::Entry, Viewport::new(320 / div, 240 / div));
         let img = rp.reproject(&src, &truth.camera(), Method::Mesh);
         let h = hole_fraction(&img.hole, |i| !truth.depth.is_hole(i));
-        // The same warp with τ held at 0.16 for every source size (what the test was before).
+        // The same warp with τ held at 0.16 for every source size.
         let mut held = Reprojector::new();
         held.discontinuity = 0.16 / div as f32;
         let unscaled = {
@@ -109,9 +108,7 @@ fn a_coarse_frame_keeps_its_slopes_on_a_full_size_target() {
     }
     let (h1, _) = holes[0];
     for (div, &(h, unscaled)) in [1, 2, 4].iter().zip(&holes) {
-        assert!(h <= h1 + 0.03 * (*div as f64 - 1.0), "1/{div}: {h:.4} against {h1:.4} at full size");
-        if *div == 4 {
-            assert!(unscaled > h + 0.01, "1/4: τ held tears only {unscaled:.4} against {h:.4}");
-        }
+        assert!(h <= h1 + 0.01, "1/{div}: {h:.4} against {h1:.4} at full size");
+        assert!(unscaled >= h, "1/{div}: the widened τ opened holes ({h:.4} against {unscaled:.4})");
     }
 }

@@ -410,7 +410,7 @@ impl GpuReprojector {
                 continue;
             };
             // A fill slot with the mesh draws triangles only, as the CPU reprojector does.
-            draw_source(&mut pass, (&self.points, &self.mesh), src, bind, method, slot == 0);
+            draw_source(&mut pass, (&self.points, &self.mesh), src, bind, target, method, slot == 0);
         }
     }
 
@@ -475,7 +475,7 @@ impl GpuReprojector {
                 .map(|t| wgpu::RenderPassTimestampWrites { end_of_pass_write_index: None, ..t.render_writes() });
             let mut pass = begin(enc, &c, &d, [0; 4], writes);
             if let (Some(src), Some(Some(bind))) = (&self.layers[l], t.layer_bind.get(l)) {
-                draw_source(&mut pass, pipelines, src, bind, method, true);
+                draw_source(&mut pass, pipelines, src, bind, target, method, true);
             }
         }
         let fill = self.active > 1;
@@ -485,7 +485,7 @@ impl GpuReprojector {
             let mut pass = begin(enc, &c, &d, [0; 4], None);
             for slot in 1..self.active {
                 let (Some(src), Some(Some(bind))) = (&self.sources[slot], t.bind.get(slot)) else { continue };
-                draw_source(&mut pass, pipelines, src, bind, method, false);
+                draw_source(&mut pass, pipelines, src, bind, target, method, false);
             }
         }
         let cp = CompositeParams {
@@ -523,7 +523,7 @@ impl GpuReprojector {
                 src.camera.viewport.l as f32,
                 (src.camera.viewport.b + src.camera.viewport.h) as f32,
                 (1.0 / src.precision.steps()) as f32,
-                0.0,
+                crate::warp::point_footprint(&src.camera, target) as f32,
             ],
             tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, farther.offset],
             light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
@@ -630,6 +630,7 @@ fn draw_source(
     (points, mesh): (&wgpu::RenderPipeline, &wgpu::RenderPipeline),
     src: &Source,
     bind: &wgpu::BindGroup,
+    target: &Camera,
     method: Method,
     first: bool,
 ) {
@@ -637,7 +638,9 @@ fn draw_source(
     let with_mesh = method == Method::Mesh && src.width > 1 && src.height > 1;
     if first || !with_mesh {
         pass.set_pipeline(points);
-        pass.draw(0..src.width * src.height, 0..1);
+        // One instance per pixel of a coarse source's footprint (`vs_points`).
+        let k = crate::warp::point_footprint(&src.camera, target);
+        pass.draw(0..src.width * src.height, 0..k * k);
     }
     if with_mesh {
         pass.set_pipeline(mesh);

@@ -7,7 +7,8 @@ struct Params {
     to_clip: mat4x4f,
     // Source (x_win, y_win, d, 1) -> object space relative to the target eye (deferred shading).
     to_eye: mat4x4f,
-    // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, unused.
+    // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, the side in
+    // target pixels of the square a point covers (`warp::point_footprint`: 1 at the same pitch).
     src: vec4f,
     // Target width, height (pixels), largest quad in pixel centres, this source's z offset
     // (`FartherBy`: a fill frame's points count farther).
@@ -101,15 +102,22 @@ fn color_at(col: u32, row: u32, d: f32) -> vec4f {
     return vec4f(min(c.rgb * k + c.a * spec, vec3f(c.a)), c.a);
 }
 
+// A coarse source's point is drawn once per pixel of its footprint (instance j of k * k moves
+// it by whole target pixels, (j % k, j / k) - (k - 1) / 2), as the CPU's `plot_square`.
 @vertex
-fn vs_points(@builtin(vertex_index) i: u32) -> VsOut {
+fn vs_points(@builtin(vertex_index) i: u32, @builtin(instance_index) j: u32) -> VsOut {
     let col = i % P.size.x;
     let row = i / P.size.x;
     let w = warp(col, row);
     var o: VsOut;
     o.color = color_at(col, row, w.d);
     let opaque = o.color.a * 255.0 + 0.5 >= f32(P.size.w);
-    o.pos = select(OFF, w.clip, w.ok && opaque);
+    let k = max(u32(P.src.w), 1u);
+    let half = f32(k - 1u) * 0.5;
+    let shift = vec2f(f32(j % k) - half, f32(j / k) - half);
+    // Pixels to clip space: x right, y up (rows grow down).
+    let moved = vec4f(w.clip.xy + vec2f(2.0, -2.0) * shift / P.tgt.xy * w.clip.w, w.clip.zw);
+    o.pos = select(OFF, moved, w.ok && opaque);
     return o;
 }
 

@@ -233,24 +233,24 @@ impl Plan {
         Camera { viewport: Viewport::new((c.viewport.width() / s).max(1), (c.viewport.height() / s).max(1)), ..c }
     }
 
-    /// The method eye `e` is warped with. Points cover the target only with a source pixel per
-    /// target pixel: a frame coarser than the target (the server lowered its resolution) drawn
-    /// as points is a sparse grid of dots, so it is drawn as a mesh, which covers.
+    /// The method eye `e` is warped with. A frame coarser than the target (the server lowered
+    /// its resolution) drawn as points is a mosaic of its pixels' footprints
+    /// (`warp::point_footprint`), so it is drawn as a mesh, which interpolates.
     pub fn method(&self, e: usize) -> Method {
         self.method_onto(e, self.warp_camera(e).viewport)
     }
 
     /// [`Self::method`] for a presenter that warps onto `target` itself rather than at the
     /// level's internal resolution (OpenXR draws into the full swapchain image): judged
-    /// against the scaled target, a half-size frame at `points/2` kept points and covered a
-    /// quarter of the headset's image.
+    /// against the scaled target, a half-size frame at `points/2` kept points (and, before
+    /// points covered their footprint, lit a quarter of the headset's image).
     pub fn method_onto(&self, e: usize, target: Viewport) -> Method {
         coverable(self.level.method, self.frames[e].frame().viewport, target)
     }
 }
 
-/// `method`, or a mesh where points from `source` would leave gaps in `target`: more than a
-/// quarter coarser along either axis (a point covers one target pixel, rounding included).
+/// `method`, or a mesh where `source` is more than a quarter coarser than `target` along either
+/// axis: its points would be blocks of its footprint there.
 fn coverable(method: Method, source: Viewport, target: Viewport) -> Method {
     let coarse = |s: u32, t: u32| 4 * u64::from(s) < 3 * u64::from(t);
     match method {
@@ -795,8 +795,9 @@ mod tests {
     }
 
     /// A half-resolution frame (the server's rate control lowered it) warped as points onto a
-    /// full-size target is a grid of dots with three quarters holes; the plan draws it as a
-    /// mesh, which covers. A frame at the target's size keeps points.
+    /// full-size target covers it with its pixels' 2×2 footprints (it was a grid of dots with
+    /// three quarters holes before points covered their footprint); the plan still draws it as
+    /// a mesh, which interpolates. A frame at the target's size keeps points.
     #[test]
     fn a_frame_coarser_than_the_target_is_not_drawn_as_points() {
         let at = |n| Camera::orbit(2.0, 0.0, 0.0, 0.0, 1.0, 30.0, Viewport::new(n, n));
@@ -812,7 +813,7 @@ mod tests {
             img.hole_count() as f64 / img.hole.len() as f64
         };
         let (points, mesh) = (holes(Method::Points), holes(Method::Mesh));
-        assert!(points > 0.6, "points from a half-size frame: {points:.3} holes");
+        assert!(points < 0.1, "points from a half-size frame: {points:.3} holes");
         assert!(mesh < 0.1, "a mesh covers: {mesh:.3} holes");
         assert_eq!(coverable(Method::Points, small.viewport, full.viewport), Method::Mesh);
         assert_eq!(coverable(Method::Points, full.viewport, full.viewport), Method::Points);
