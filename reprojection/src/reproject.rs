@@ -794,6 +794,12 @@ mod tests {
         assert!(close(onto(&full, &half), at(&full, 0.16)), "a coarser target keeps τ");
         let banded = full.with_guard_band(5.0);
         assert!(close(onto(&banded, &full), at(&banded, 0.16)), "a guard band keeps the pitch");
+        // A point's square: rate control's sizes, rounded up so the squares leave no gap.
+        let footprint = |w: u32, h: u32| crate::warp::point_footprint(&sized(w, h), &full);
+        assert_eq!([footprint(96, 64), footprint(72, 48), footprint(48, 32), footprint(34, 22)], [1, 2, 2, 3]);
+        assert_eq!([footprint(24, 16), footprint(12, 8)], [4, 4]);
+        assert_eq!(crate::warp::point_footprint(&banded, &full), 1);
+        assert_eq!(crate::warp::point_footprint(&full, &half), 1, "a coarser target: one pixel");
     }
 
     /// The discontinuity test is a relative jump in eye distance, checked in f64 against

@@ -83,10 +83,12 @@ pub fn coarseness(source: &Camera, target: &Camera) -> f64 {
 }
 
 /// The side, in target pixels, of the square a source point covers: its pixel's footprint,
-/// rounded (1 at the same pitch). So a frame the server lowered in resolution still covers
-/// out to its silhouettes, as a nearest-neighbour upscale of it would.
+/// rounded up (1 at the same pitch, within 1 %), so neighbouring squares leave no gap. So a
+/// frame the server lowered in resolution (rate control's 0.75, 0.5, 0.35, 0.25) still covers
+/// out to its silhouettes, as a nearest-neighbour upscale of it would: rounded to nearest, a
+/// 0.75-size frame's 1-pixel points left 44 % of the image as holes.
 pub fn point_footprint(source: &Camera, target: &Camera) -> u32 {
-    coarseness(source, target).round() as u32
+    (coarseness(source, target) - 0.01).ceil().max(1.0) as u32
 }
 
 /// The mesh's discontinuity test for one source view, in its normalized depth `d`: a quad (or

@@ -111,4 +111,10 @@ fn a_coarse_frame_covers_a_full_size_target() {
         assert!(h <= h1 + 0.01, "1/{div}: {h:.4} against {h1:.4} at full size");
         assert!(unscaled >= h, "1/{div}: the widened τ opened holes ({h:.4} against {unscaled:.4})");
     }
+    // Rate control's 0.75: points alone, 2×2 squares (1-pixel points left ~44 % of it empty).
+    let src = render(0.0, "iso", DepthHeuristic::Entry, Viewport::new(240, 180));
+    let img = rp.reproject(&src, &truth.camera(), Method::Points);
+    let h = hole_fraction(&img.hole, |i| !truth.depth.is_hole(i));
+    eprintln!("0.75 points: holes {:.2} %", 100.0 * h);
+    assert!(h < 0.1, "0.75-size points: {h:.4} holes");
 }
