@@ -124,7 +124,7 @@ impl DiscontinuityTest {
     /// source pixel, and a source pixel `k` times the target's in angle (a frame the server's
     /// rate control lowered in resolution) spans `k` times the change of one sloped surface: so
     /// τ grows by `k`, at most [`MAX_COARSE_SCALE`]×, and a quarter-size frame keeps the slopes
-    /// a full-size one keeps (measured in `tests/tests/reprojection.rs`).
+    /// a full-size one keeps (measured in `tests/tests/reprojector.rs`).
     pub fn for_target(source: &Camera, range: &DepthRange, target: &Camera, tau: f32) -> Self {
         Self::new(source, range, tau * coarseness(source, target) as f32)
     }

@@ -233,14 +233,14 @@ impl<'c> Session<'c> {
         }
     }
 
-    /// The newest frames to show: never waits, never mixes instants. When nothing newer
-    /// matches, the last matched frames again (counted in `fallbacks`); `None` only before
-    /// the first match.
     /// The frames [`Self::newest`] last returned.
     pub fn last(&self) -> Option<&Matched> {
         self.last.as_ref()
     }
 
+    /// The newest frames to show: never waits, never mixes instants. When nothing newer
+    /// matches, the last matched frames again (counted in `fallbacks`); `None` only before
+    /// the first match.
     pub fn newest(&mut self) -> Option<Matched> {
         self.observe();
         let found = match (self.clients.as_slice(), self.stereo) {
