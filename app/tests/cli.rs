@@ -537,6 +537,52 @@ fn bench_render_leaves_out_simd_paths_this_cpu_lacks() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("supports none of these paths"));
 }
 
+/// `bench render --lane-refill off,on` times both in one run and says, per row, whether lanes
+/// refill and how many of them marched; the reference row has neither.
+#[test]
+fn bench_render_times_whole_packets_against_lane_refill() {
+    let dir = scratch("refill");
+    let v = voxwarp_json(
+        &[
+            "bench",
+            "render",
+            "--volume",
+            "builtin:marschner-lobb:32",
+            "--frames",
+            "2",
+            "--reference-frames",
+            "1",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--threads",
+            "1",
+            "--simd",
+            "scalar",
+            "--interp",
+            "trilinear",
+            "--lane-refill",
+            "off,on",
+        ],
+        &dir.join("r.json"),
+    );
+    let runs = v["runs"].as_array().unwrap();
+    let cpu: Vec<_> = runs.iter().filter(|r| r["backend"] == "cpu").collect();
+    let refill: Vec<_> = cpu.iter().map(|r| r["lane_refill"].as_bool().unwrap()).collect();
+    assert_eq!(refill, [false, true], "{runs:?}");
+    for r in &cpu {
+        let busy = r["lane_occupancy"].as_f64().unwrap();
+        // One lane on the scalar path: it marches at every step it takes.
+        assert!((busy - 1.0).abs() < 1e-9, "{r}");
+    }
+    let reference = runs.iter().find(|r| r["backend"] == "reference").unwrap();
+    assert!(reference["lane_refill"].is_null() && reference["lane_occupancy"].is_null(), "{reference}");
+    let bad = voxwarp(&["bench", "render", "--lane-refill", "sometimes"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("invalid value 'sometimes' for '--lane-refill"));
+}
+
 #[test]
 fn demo_falls_back_to_headless_and_reports() {
     let dir = scratch("demo");

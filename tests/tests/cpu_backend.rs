@@ -185,7 +185,9 @@ fn skipping_keeps_samples_and_schedulers_agree() {
     ] {
         let other = render(CpuConfig { threads, scheduler: sched, tile, ..Default::default() });
         assert_eq!(other.frame.color, skip.frame.color, "{threads} threads {sched:?} {tile:?}");
-        assert_eq!(other.stats, skip.stats);
+        // Lane slots depend on the packets' shape, and so on the tile's; the work does not.
+        let work = |o: &render_backend::RenderOutput| (o.stats.covered_pixels, o.stats.hole_pixels, o.stats.samples);
+        assert_eq!(work(&other), work(&skip), "{threads} threads {sched:?} {tile:?}");
     }
     let r = CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
     assert!(r.empty_fraction() > 0.2 && r.empty_fraction() < 1.0, "empty fraction {}", r.empty_fraction());
@@ -260,4 +262,77 @@ fn the_skip_tree_changes_nothing_but_the_work() {
     let coarse = g.coarse_empty_fraction();
     println!("{checked} frames; {coarse:.3} of the macro cells in empty coarse cells");
     assert!(coarse > 0.25, "only {coarse:.3} of the macro cells in empty coarse cells");
+}
+
+/// Lanes that take a new pixel when their ray ends (`CpuConfig::lane_refill`) change only which
+/// lane marches which ray: every pixel's arithmetic is lane-wise, so the frame is bit for bit the
+/// whole packets' frame (color, depth, normals) and the samples are the same, on every SIMD path,
+/// voxel type and one-pass heuristic, with early termination, deferred shading and odd tiles.
+/// The two-pass heuristics read their shared opacity record from where each lane's ray began.
+/// The marches that keep whole packets (pre-integration, MIP) are checked to keep them. And the refill must do what it is for: across the frames, a larger
+/// share of the lanes marches.
+#[test]
+fn lane_refill_changes_nothing_but_which_lane_marches() {
+    use render_backend::{Lighting, Shading};
+    let mut cases: Vec<(&str, RenderSettings)> =
+        [DepthHeuristic::Entry, DepthHeuristic::Exit, DepthHeuristic::Peak, DepthHeuristic::Gradient]
+            .map(|h| ("heuristic", RenderSettings { heuristic: h, ..Default::default() }))
+            .to_vec();
+    cases.extend(voxwarp_tests::setting_cases());
+    cases.push(("opaque early", RenderSettings { early_termination: 0.6, ..Default::default() }));
+    cases.push((
+        "deferred",
+        RenderSettings { shading: Some(Shading::default()), lighting: Lighting::Display, ..Default::default() },
+    ));
+    let vp = Viewport::new(61, 47);
+    let (mut refilled, mut kept) = (0, 0);
+    let (mut busy, mut slots) = ([0u64; 2], [0u64; 2]);
+    for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+        for (vol, tf_name) in voxwarp_tests::reference_volumes() {
+            let (vol, tf) = (Arc::new(vol), TransferFunction::from_spec(tf_name).unwrap());
+            let cam = Camera::orbit(vol.bounding_radius(), 37.0, 21.0, 0.0, 0.8, 45.0, vp);
+            for (label, settings) in &cases {
+                for tile in [TileSize::default(), TileSize { w: 7, h: 5 }] {
+                    let render = |refill: bool| {
+                        let cfg = CpuConfig { simd: path, tile, lane_refill: refill, ..Default::default() };
+                        CpuRenderer::new(vol.clone(), &tf, settings.clone(), cfg).unwrap().render(&cam)
+                    };
+                    let (whole, refill) = (render(false), render(true));
+                    let what =
+                        format!("{} {} {tf_name} {label} {} {tile:?}", path.name(), vol.name, settings.heuristic);
+                    assert!(refill.frame.color == whole.frame.color, "{what}: the image differs");
+                    assert!(refill.frame.depth == whole.frame.depth, "{what}: the depth differs");
+                    assert!(refill.frame.normals == whole.frame.normals, "{what}: the normals differ");
+                    let work = |o: &render_backend::RenderOutput| {
+                        (o.stats.covered_pixels, o.stats.hole_pixels, o.stats.samples)
+                    };
+                    assert_eq!(work(&refill), work(&whole), "{what}: (covered, holes, samples)");
+                    if refill.stats.lane_slots == whole.stats.lane_slots
+                        && refill.stats.busy_lanes == whole.stats.busy_lanes
+                    {
+                        kept += 1;
+                    } else {
+                        refilled += 1;
+                        for (k, o) in [&whole, &refill].into_iter().enumerate() {
+                            busy[k] += o.stats.busy_lanes;
+                            slots[k] += o.stats.lane_slots;
+                        }
+                    }
+                    let whole_packets =
+                        settings.preintegrated || settings.compositing != render_backend::Compositing::FrontToBack;
+                    if whole_packets || path == SimdPath::Scalar {
+                        assert_eq!(refill.stats.lane_slots, whole.stats.lane_slots, "{what}: lanes refilled");
+                    }
+                }
+            }
+        }
+    }
+    let share = |k: usize| busy[k] as f64 / slots[k] as f64;
+    println!(
+        "{refilled} frames refilled, {kept} kept whole packets; lanes busy {:.3} whole, {:.3} refilled",
+        share(0),
+        share(1)
+    );
+    assert!(refilled > 100, "only {refilled} frames refilled");
+    assert!(share(1) > share(0), "refill kept {:.3} of the lanes busy, whole packets {:.3}", share(1), share(0));
 }

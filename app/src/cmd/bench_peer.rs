@@ -209,8 +209,7 @@ pub fn run(a: Args) -> Result<()> {
         threads: a.threads,
         tile: TileSize { w: 16, h: 16 },
         scheduler: Scheduler::Rayon,
-        empty_space_skipping: true,
-        skip_tree: true,
+        ..CpuConfig::default()
     };
     let renderer = Renderer::new(std::sync::Arc::new(vol.clone()), &tf, settings, BackendKind::Cpu(cfg))?;
     let (times, psnr) = with_threads(a.threads, || -> Result<_> {

@@ -5,6 +5,7 @@
 //! warm-up, then is timed. `--frames` takes fewer views, spread over the three axes.
 
 use super::common::{with_threads, SceneArgs};
+use super::demo::OnOff;
 use crate::machine;
 use crate::output::{markdown_table, median_p99, split_list, write_json};
 use anyhow::{Context, Result};
@@ -52,6 +53,10 @@ pub struct Args {
     /// level (cpu backend; to measure what the tree buys).
     #[arg(long)]
     pub no_skip_tree: bool,
+    /// Packet lanes that take the tile's next pixel when their ray ends (cpu backend; `on`,
+    /// `off`, or `off,on` to compare them in one run; see `render --lane-refill`).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
+    pub lane_refill: Vec<super::demo::OnOff>,
     /// Skip the reference ray caster.
     #[arg(long)]
     pub no_reference: bool,
@@ -103,6 +108,8 @@ struct Row {
     backend: &'static str,
     simd: String,
     scheduler: &'static str,
+    /// The cpu backend's lanes refill (None: not the cpu backend).
+    refill: Option<bool>,
     threads: usize,
     interp: &'static str,
     frames: usize,
@@ -110,6 +117,8 @@ struct Row {
     median: f64,
     samples_per_s: f64,
     covered: f64,
+    /// The cpu packets' lanes busy over their march ([`render_backend::RenderStats::lane_occupancy`]).
+    occupancy: Option<f64>,
     /// Median of the GPU pass alone (timestamp queries).
     gpu_median: Option<f64>,
 }
@@ -180,7 +189,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &simd in &paths {
             for &sched in &schedulers {
-                for &t in &threads {
+                for (&t, &refill) in threads.iter().flat_map(|t| a.lane_refill.iter().map(move |r| (t, r))) {
                     let cfg = CpuConfig {
                         simd,
                         threads: t,
@@ -188,6 +197,7 @@ pub fn run(a: Args) -> Result<()> {
                         scheduler: sched,
                         empty_space_skipping: !a.no_skip,
                         skip_tree: !a.no_skip_tree,
+                        lane_refill: refill == OnOff::On,
                     };
                     configs.push((
                         BackendKind::Cpu(cfg),
@@ -232,12 +242,14 @@ pub fn run(a: Args) -> Result<()> {
             resident.get_or_insert(c.resident_bytes());
         }
         let cams: Vec<Camera> = all_views.iter().take(n).map(|r| Camera { view: base.view * *r, ..base }).collect();
-        let (times, gpu_times, samples, covered) = with_threads(t, || -> Result<_> {
+        let refill = renderer.cpu().map(|c| c.config().lane_refill);
+        let (times, gpu_times, samples, covered, lanes) = with_threads(t, || -> Result<_> {
             for c in &cams {
                 std::hint::black_box(renderer.render(c)?);
                 bar.inc(1);
             }
             let (mut times, mut gpu_times, mut samples, mut covered) = (Vec::new(), Vec::new(), 0u64, 0.0);
+            let mut lanes = render_backend::RenderStats::default();
             for c in &cams {
                 let start = Instant::now();
                 let out = match renderer.gpu() {
@@ -251,9 +263,10 @@ pub fn run(a: Args) -> Result<()> {
                 times.push(start.elapsed().as_secs_f64() * 1e3);
                 samples += out.stats.samples;
                 covered += out.stats.covered_fraction(out.frame.pixel_count());
+                lanes.add(&out.stats);
                 bar.inc(1);
             }
-            Ok((times, gpu_times, samples, covered / cams.len() as f64))
+            Ok((times, gpu_times, samples, covered / cams.len() as f64, lanes))
         })??;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let median = median_p99(&mut times.clone()).0;
@@ -261,6 +274,7 @@ pub fn run(a: Args) -> Result<()> {
             backend: renderer.backend_name(),
             simd: renderer.simd_name(),
             scheduler: sched,
+            refill,
             threads: t,
             interp: if interp == Interp::Nearest { "nearest" } else { "trilinear" },
             frames: n,
@@ -268,6 +282,7 @@ pub fn run(a: Args) -> Result<()> {
             median,
             samples_per_s: samples as f64 / (mean * 1e-3 * n as f64),
             covered,
+            occupancy: lanes.lane_occupancy(),
             gpu_median: (!gpu_times.is_empty()).then(|| median_p99(&mut gpu_times.clone()).0),
         });
     }
@@ -294,6 +309,7 @@ fn report(
                     && o.backend == r.backend
                     && o.simd == r.simd
                     && o.scheduler == r.scheduler
+                    && o.refill == r.refill
                     && o.interp == r.interp
             })
             .map(|one| one.mean / (r.threads as f64 * r.mean))
@@ -307,6 +323,7 @@ fn report(
                 r.backend.into(),
                 r.simd.clone(),
                 r.scheduler.into(),
+                r.refill.map_or("-".into(), |on| if on { "refill" } else { "whole" }.to_string()),
                 r.threads.to_string(),
                 r.interp.into(),
                 r.frames.to_string(),
@@ -316,6 +333,7 @@ fn report(
                 format!("{:.1}", 1e3 / r.mean),
                 format!("{:.0}", r.samples_per_s / 1e6),
                 format!("{:.1}", r.covered * 100.0),
+                r.occupancy.map_or("-".into(), |o| format!("{:.1}", o * 100.0)),
                 efficiency(r).map_or("-".into(), |e| format!("{e:.2}")),
                 reference(r).map_or("-".into(), |x| format!("{x:.1}")),
             ]
@@ -330,6 +348,7 @@ fn report(
                 "backend",
                 "simd",
                 "scheduler",
+                "lanes",
                 "threads",
                 "interp",
                 "frames",
@@ -339,6 +358,7 @@ fn report(
                 "fps",
                 "Msamples/s",
                 "covered %",
+                "lanes busy %",
                 "parallel eff.",
                 "× reference"
             ],
@@ -365,6 +385,7 @@ fn report(
             .map(|r| {
                 json!({
                     "backend": r.backend, "simd": r.simd, "scheduler": r.scheduler, "threads": r.threads, "interp": r.interp,
+                    "lane_refill": r.refill, "lane_occupancy": r.occupancy,
                     "volume": volume, "width": a.width, "height": a.height, "frames": r.frames,
                     "ms_per_frame_mean": r.mean, "ms_per_frame_median": r.median,
                     "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,

@@ -313,6 +313,11 @@ pub struct BackendArgs {
     /// level (cpu backend; to measure what the tree buys).
     #[arg(long)]
     pub no_skip_tree: bool,
+    /// Packet lanes take the tile's next pixel when their ray ends or goes opaque, instead of
+    /// idling until the packet's slowest ray ends (cpu backend; the image is the same: the plain
+    /// march of one layer refills; pre-integration, layers and MIP keep whole packets).
+    #[arg(long)]
+    pub lane_refill: bool,
 }
 
 impl BackendArgs {
@@ -344,6 +349,7 @@ impl BackendArgs {
                     scheduler: self.scheduler.parse().map_err(|e: String| anyhow::anyhow!("--scheduler: {e}"))?,
                     empty_space_skipping: !self.no_skip,
                     skip_tree: !self.no_skip_tree,
+                    lane_refill: self.lane_refill,
                 }))
             }
         }

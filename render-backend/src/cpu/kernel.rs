@@ -259,6 +259,9 @@ pub(crate) struct PacketResult<S: Simd> {
     pub samples: u32,
     /// Deferred shading's opacity-weighted normal (zero when lit here).
     pub normal: [S::F; 3],
+    /// The plain march's steps and the lanes busy in them ([`March`]; 0 on the other marches).
+    pub steps: u64,
+    pub busy: u64,
 }
 
 struct Step<S: Simd> {
@@ -270,6 +273,7 @@ struct Step<S: Simd> {
 }
 
 /// The depth-heuristic state machine of [`crate::raycast::DepthTracker`], lane-wise.
+#[derive(Clone, Copy)]
 struct Tracker<S: Simd> {
     has_entry: S::M,
     entry_t: S::F,
@@ -336,6 +340,28 @@ impl<S: Simd> Tracker<S> {
         Self { need, ..Self::new(s, DepthHeuristic::Entry) }
     }
 
+    /// Lanes `lanes` start a new ray: their state as [`Self::new`] makes it.
+    #[inline(always)]
+    fn reset(&mut self, s: S, lanes: S::M) {
+        let z = s.splat(0.0);
+        for v in [
+            &mut self.entry_t,
+            &mut self.entry_acc,
+            &mut self.exit_t,
+            &mut self.peak_a,
+            &mut self.peak_t,
+            &mut self.grad_v,
+            &mut self.grad_t,
+            &mut self.prev_a,
+            &mut self.crossed_t,
+        ] {
+            *v = s.select(lanes, z, *v);
+        }
+        for m in [&mut self.has_entry, &mut self.has_grad, &mut self.crossed] {
+            *m = s.andnot(*m, lanes);
+        }
+    }
+
     /// A sample before a brick, on lanes `m`: only the next gradient reads it.
     #[inline(always)]
     fn before(&mut self, s: S, m: S::M, alpha: S::F) {
@@ -393,13 +419,29 @@ pub(crate) struct OpacityRecord {
 
 impl OpacityRecord {
     /// (t, found) of the first recorded step at which lanes `lanes` reach `target`, and the
-    /// samples this took (none).
+    /// samples this took (none). `from`: where each lane's ray begins in the record (a
+    /// [`Stream`]'s lanes start rays at different steps); None: all at the first.
     #[inline(always)]
-    fn reach<S: Simd>(&self, s: S, target: S::F, lanes: S::M) -> (S::F, S::M, u32) {
+    fn reach<S: Simd>(&self, s: S, target: S::F, lanes: S::M, from: Option<S::F>) -> (S::F, S::M, u32) {
         let (mut found_t, mut found) = (s.splat(0.0), s.from_bits(0));
         let all = s.bits(lanes);
-        for [t, acc] in &self.steps {
-            let hit = s.andnot(s.and(lanes, s.ge(s.load(acc), target)), found);
+        let mut first = 0;
+        if let Some(f) = from {
+            // No closure: it would be compiled without the path's target features.
+            let f = s.to_array(f);
+            first = usize::MAX;
+            for (k, &start) in f.iter().enumerate().take(S::LANES) {
+                if all & (1 << k) != 0 {
+                    first = first.min(start as usize);
+                }
+            }
+        }
+        for (i, [t, acc]) in self.steps.iter().enumerate().skip(first) {
+            let mine = match from {
+                None => lanes,
+                Some(f) => s.and(lanes, s.le(f, s.splat(i as f32))),
+            };
+            let hit = s.andnot(s.and(mine, s.ge(s.load(acc), target)), found);
             found_t = s.select(hit, s.load(t), found_t);
             found = s.or(found, hit);
             if s.bits(found) == all {
@@ -408,6 +450,55 @@ impl OpacityRecord {
         }
         (found_t, found, 0)
     }
+
+    /// Drops the steps before `keep`.
+    fn forget(&mut self, keep: usize) {
+        self.steps.drain(..keep.min(self.steps.len()));
+    }
+}
+
+/// Lanes' place in the plain march, and the work it did.
+#[derive(Clone, Copy)]
+pub(crate) struct March<S: Simd> {
+    /// The next sample index, per lane.
+    k: S::F,
+    /// Lanes still marching.
+    active: S::M,
+    /// Where each lane next reads the grid ([`Scene::step`]).
+    check: S::F,
+    pub samples: u32,
+    /// Steps taken, and the lanes that marched in them (summed): the lanes' occupancy.
+    pub steps: u64,
+    pub busy: u64,
+}
+
+impl<S: Simd> March<S> {
+    fn start(s: S, lanes: S::M) -> Self {
+        let (k, check) = (s.splat(0.0), s.splat(f32::NEG_INFINITY));
+        Self { k, active: lanes, check, samples: 0, steps: 0, busy: 0 }
+    }
+}
+
+/// Where the plain march records its opacities, while `on`, for the two-pass heuristics.
+struct Recorder<'r, S: Simd> {
+    record: &'r mut OpacityRecord,
+    on: bool,
+    /// Recording stops once every lane's opacity is past this.
+    done_at: S::F,
+}
+
+/// A packet whose lanes take a new pixel when their ray ends or goes opaque, so that it does
+/// not idle on its slowest ray: the plain march's state, lane by lane ([`Scene::refills`]).
+/// Every lane's arithmetic is the plain packet's, so each pixel comes out bit for bit the same.
+pub(crate) struct Stream<S: Simd> {
+    pub r: Packet<S>,
+    sink: Composite<'static, S>,
+    pub at: March<S>,
+    /// The two-pass heuristics: where each lane's ray begins in the opacity record, whether it
+    /// records, and past which opacity it may stop ([`Scene::samples`]).
+    start: S::F,
+    recording: bool,
+    done_at: S::F,
 }
 
 /// A bilinear read of the pair table: the lower-left entry, the other three beside it, and the
@@ -818,16 +909,115 @@ impl Scene<'_> {
         if let Some(cut) = self.cut {
             sink.layers = Some(Layering::new(s, cut, layers, r.o, r.d));
         }
-        let mut samples = if self.lut.pairs.is_some() {
-            self.pieces(s, r, r.hit, &mut sink)
+        let (mut samples, steps, busy) = if self.lut.pairs.is_some() {
+            (self.pieces(s, r, r.hit, &mut sink), 0, 0)
         } else {
-            self.samples(s, r, &mut sink, record)
+            let at = self.samples(s, r, &mut sink, record);
+            (at.samples, at.steps, at.busy)
         };
         let Composite { acc, nacc, tr, layers, .. } = sink;
         if let Some(l) = layers {
             l.finish(s);
         }
-        self.finish(s, r, acc, nacc, tr, &mut samples, record)
+        PacketResult { steps, busy, ..self.finish(s, r, acc, nacc, tr, &mut samples, record, None) }
+    }
+
+    /// Whether this scene's packets may take new pixels as rays end ([`Stream`]): the plain
+    /// march of one layer in one pass. A layer cut, pre-integration, the two-pass heuristics'
+    /// march of one layer. A layer cut, pre-integration (whose second pass marches again),
+    /// bricks and MIP keep whole packets. The two-pass heuristics' record is shared by the
+    /// lanes, so each lane reads it from where its ray began.
+    pub fn refills(&self) -> bool {
+        self.settings.compositing == Compositing::FrontToBack
+            && self.lut.pairs.is_none()
+            && self.cut.is_none()
+            && self.origin.is_none()
+    }
+
+    /// A stream whose lanes hold no ray yet.
+    #[inline(always)]
+    pub fn stream<S: Simd>(&self, s: S) -> Stream<S> {
+        let (z, none) = (s.splat(0.0), s.from_bits(0));
+        let st = self.settings;
+        let sink = Composite {
+            acc: [z; 4],
+            nacc: [z; 3],
+            tr: Tracker::new(s, st.heuristic),
+            et: s.splat(st.early_termination),
+            thr: s.splat(st.threshold),
+            layers: None,
+        };
+        Stream {
+            r: Packet { o: [z; 3], d: [z; 3], t0: z, t1: z, hit: none },
+            sink,
+            at: March::start(s, none),
+            start: z,
+            recording: false,
+            done_at: self.record_done_at(s),
+        }
+    }
+
+    /// Before new rays start: the opacity record keeps only what the rays of lanes `held` read.
+    #[inline(always)]
+    pub fn compact<S: Simd>(&self, s: S, q: &mut Stream<S>, held: u32, scratch: &mut Scratch) {
+        if !self.records() {
+            return;
+        }
+        let start = s.to_array(q.start);
+        let mut keep = scratch.record.steps.len();
+        for (k, &from) in start.iter().enumerate().take(S::LANES) {
+            if held & (1 << k) != 0 {
+                keep = keep.min(from as usize);
+            }
+        }
+        scratch.record.forget(keep);
+        q.start = s.max(s.sub(q.start, s.splat(keep as f32)), s.splat(0.0));
+    }
+
+    /// Lanes `lanes` of `q` start the rays of `fresh`'s lanes there, from the march's start.
+    #[inline(always)]
+    pub fn load<S: Simd>(&self, s: S, q: &mut Stream<S>, fresh: &Packet<S>, lanes: S::M, scratch: &Scratch) {
+        let z = s.splat(0.0);
+        q.start = s.select(lanes, s.splat(scratch.record.steps.len() as f32), q.start);
+        q.recording = self.records();
+        for a in 0..3 {
+            q.r.o[a] = s.select(lanes, fresh.o[a], q.r.o[a]);
+            q.r.d[a] = s.select(lanes, fresh.d[a], q.r.d[a]);
+            q.sink.nacc[a] = s.select(lanes, z, q.sink.nacc[a]);
+        }
+        q.r.t0 = s.select(lanes, fresh.t0, q.r.t0);
+        q.r.t1 = s.select(lanes, fresh.t1, q.r.t1);
+        let hit = s.and(lanes, fresh.hit);
+        q.r.hit = s.or(s.andnot(q.r.hit, lanes), hit);
+        for c in 0..4 {
+            q.sink.acc[c] = s.select(lanes, z, q.sink.acc[c]);
+        }
+        q.sink.tr.reset(s, lanes);
+        q.at.k = s.select(lanes, z, q.at.k);
+        q.at.check = s.select(lanes, s.splat(f32::NEG_INFINITY), q.at.check);
+        q.at.active = s.or(s.andnot(q.at.active, lanes), hit);
+    }
+
+    /// One step of `q`'s marching lanes; false when none marches.
+    #[inline(always)]
+    pub fn advance<S: Simd>(&self, s: S, q: &mut Stream<S>, scratch: &mut Scratch) -> bool {
+        let mut rec = Recorder { record: &mut scratch.record, on: q.recording, done_at: q.done_at };
+        let more = self.sample_step(s, &q.r, &mut q.sink, &mut q.at, &mut rec);
+        q.recording = rec.on;
+        more
+    }
+
+    /// The lanes still marching.
+    #[inline(always)]
+    pub fn marching<S: Simd>(&self, s: S, q: &Stream<S>) -> u32 {
+        s.bits(q.at.active)
+    }
+
+    /// Every lane's pixel as its march stands: final on the lanes that no longer march.
+    #[inline(always)]
+    pub fn result<S: Simd>(&self, s: S, q: &Stream<S>, scratch: &Scratch) -> PacketResult<S> {
+        let mut samples = 0;
+        self.finish(s, &q.r, q.sink.acc, q.sink.nacc, q.sink.tr, &mut samples, &scratch.record, Some(q.start))
     }
 
     /// A brick's part of each lane's ray ([`crate::sortlast::Partial`]), as
@@ -935,51 +1125,70 @@ impl Scene<'_> {
 
     /// The plain march: every sample composited on its own.
     #[inline(always)]
-    fn samples<S: Simd>(&self, s: S, r: &Packet<S>, sink: &mut Composite<'_, S>, record: &mut OpacityRecord) -> u32 {
+    fn samples<S: Simd>(
+        &self,
+        s: S,
+        r: &Packet<S>,
+        sink: &mut Composite<'_, S>,
+        record: &mut OpacityRecord,
+    ) -> March<S> {
+        record.steps.clear();
+        let mut rec = Recorder { record, on: self.records(), done_at: self.record_done_at(s) };
+        let mut at = March::start(s, r.hit);
+        while self.sample_step(s, r, sink, &mut at, &mut rec) {}
+        at
+    }
+
+    /// A relative threshold's target, rel · total, is at most rel (the total is at most 1): once
+    /// every lane's opacity is past rel, its step is recorded.
+    #[inline(always)]
+    fn record_done_at<S: Simd>(&self, s: S) -> S::F {
         let st = self.settings;
+        s.splat(if st.heuristic == DepthHeuristic::RelativeThreshold { st.relative_threshold } else { f32::INFINITY })
+    }
+
+    /// One step of the plain march on lanes `at.active`; false when none is left.
+    #[inline(always)]
+    fn sample_step<S: Simd>(
+        &self,
+        s: S,
+        r: &Packet<S>,
+        sink: &mut Composite<'_, S>,
+        at: &mut March<S>,
+        rec: &mut Recorder<'_, S>,
+    ) -> bool {
         let (zero, one) = (s.splat(0.0), s.splat(1.0));
+        let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, at.k, &mut at.active, &mut at.check) else {
+            return false;
+        };
+        at.steps += 1;
+        at.busy += s.bits(at.active).count_ones() as u64;
         let (et, thr) = (sink.et, sink.thr);
         let Composite { acc, nacc, tr, layers, .. } = sink;
-        let deferred = st.deferred();
-        let mut recording = self.records();
-        // A relative threshold's target, rel · total, is at most rel (the total is at most 1):
-        // once every lane's opacity is past rel, its step is recorded.
-        let done_at = s.splat(if st.heuristic == DepthHeuristic::RelativeThreshold {
-            st.relative_threshold
-        } else {
-            f32::INFINITY
-        });
-        record.steps.clear();
-        let mut k = zero;
-        let mut active = r.hit;
-        let mut check = s.splat(f32::NEG_INFINITY);
-        let mut samples = 0u32;
-        while let Some(Step { t, p, empty, k_skip, m }) = self.step(s, r, k, &mut active, &mut check) {
-            // A skipped cell is a run of zero-opacity samples: its first one still counts.
-            tr.push(s, empty, t, zero, acc[3], thr);
-            if s.any(m) {
-                samples += s.bits(m).count_ones();
-                let v = self.sample(s, p, m);
-                let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
-                let lit = s.and(m, s.gt(a, zero));
-                if s.any(lit) {
-                    let before = *acc;
-                    self.over(s, p, r.d, [cr, cg, cb, a], lit, deferred, acc, nacc);
-                    if let Some(l) = layers {
-                        l.add(s, lit, t, &before, acc);
-                    }
-                    // Opacity changed only here, on lit lanes: the other steps need no record.
-                    if recording {
-                        record.steps.push([s.to_array(t), s.to_array(acc[3])]);
-                        recording = s.any(s.andnot(active, s.ge(acc[3], done_at)));
-                    }
+        // A skipped cell is a run of zero-opacity samples: its first one still counts.
+        tr.push(s, empty, t, zero, acc[3], thr);
+        if s.any(m) {
+            at.samples += s.bits(m).count_ones();
+            let v = self.sample(s, p, m);
+            let [cr, cg, cb, a] = s.gather4(&self.lut.rgba, self.lut_index(s, v), m);
+            let lit = s.and(m, s.gt(a, zero));
+            if s.any(lit) {
+                let before = *acc;
+                self.over(s, p, r.d, [cr, cg, cb, a], lit, self.settings.deferred(), acc, nacc);
+                if let Some(l) = layers {
+                    l.add(s, lit, t, &before, acc);
                 }
-                tr.push(s, m, t, a, acc[3], thr);
-                active = s.andnot(active, s.and(m, s.ge(acc[3], et)));
+                // Opacity changed only here, on lit lanes: the other steps need no record.
+                if rec.on {
+                    rec.record.steps.push([s.to_array(t), s.to_array(acc[3])]);
+                    rec.on = s.any(s.andnot(at.active, s.ge(acc[3], rec.done_at)));
+                }
             }
-            k = s.select(empty, k_skip, s.add(k, one));
+            tr.push(s, m, t, a, acc[3], thr);
+            at.active = s.andnot(at.active, s.and(m, s.ge(acc[3], et)));
         }
-        samples
+        at.k = s.select(empty, k_skip, s.add(at.k, one));
+        true
     }
 
     /// The pre-integrated march (module notes of [`crate::raycast`]): pieces between samples,
@@ -1088,6 +1297,7 @@ impl Scene<'_> {
         tr: Tracker<S>,
         samples: &mut u32,
         record: &OpacityRecord,
+        from: Option<S::F>,
     ) -> PacketResult<S> {
         let st = self.settings;
         let zero = s.splat(0.0);
@@ -1109,13 +1319,21 @@ impl Scene<'_> {
                     let n = self.pieces(s, r, has, &mut sink);
                     (sink.found_t, sink.found, n)
                 } else {
-                    record.reach(s, target, has)
+                    record.reach(s, target, has, from)
                 };
                 *samples += n2;
                 (s.select(f2, t2, tr.exit_t), s.or(f2, tr.has_entry))
             }
         };
-        PacketResult { rgba: acc, depth_t, has_depth: s.and(has, found), samples: *samples, normal: nacc }
+        PacketResult {
+            rgba: acc,
+            depth_t,
+            has_depth: s.and(has, found),
+            samples: *samples,
+            normal: nacc,
+            steps: 0,
+            busy: 0,
+        }
     }
 
     /// A threshold heuristic's target opacity, lane-wise, in the float operations of
@@ -1166,7 +1384,15 @@ impl Scene<'_> {
             a,
         ];
         let normal = [s.splat(0.0); 3];
-        PacketResult { rgba, depth_t: best_t, has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))), samples, normal }
+        PacketResult {
+            rgba,
+            depth_t: best_t,
+            has_depth: s.and(m, s.ge(a, s.splat(HOLE_ALPHA))),
+            samples,
+            normal,
+            steps: 0,
+            busy: 0,
+        }
     }
 }
 

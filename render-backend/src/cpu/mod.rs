@@ -44,6 +44,12 @@ pub struct CpuConfig {
     /// Skipping jumps whole coarse cells where they are empty (`grid::COARSE`), not only macro
     /// cells. Off only to measure it (`bench render --no-skip-tree`).
     pub skip_tree: bool,
+    /// A packet's lane takes the tile's next pixel when its ray ends or goes opaque
+    /// ([`kernel::Stream`]), where the march allows it ([`kernel::Scene::refills`]); otherwise
+    /// a packet runs until its slowest ray ends. The pixels are the same either way. Off by
+    /// default: it is slower (lanes at different depths lose the packet's shared cell walls,
+    /// skips and cache lines), and whole packets keep 92–98 % of their lanes busy.
+    pub lane_refill: bool,
 }
 
 impl Default for CpuConfig {
@@ -55,6 +61,7 @@ impl Default for CpuConfig {
             scheduler: Scheduler::Rayon,
             empty_space_skipping: true,
             skip_tree: true,
+            lane_refill: false,
         }
     }
 }
@@ -191,11 +198,12 @@ impl CpuRenderer {
         }
         let hist = std::sync::Mutex::new(vec![0f64; bins]);
         let setup = FrameSetup::new(camera, &range, settings.depth_precision.steps() as f32);
-        let totals = [AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)];
+        let totals: [AtomicU64; 5] = Default::default();
+        let refill = self.cfg.lane_refill && scene.refills();
         let threads = if self.cfg.threads == 0 { rayon::current_num_threads() } else { self.cfg.threads };
         tiles::run_workers(threads, self.cfg.scheduler, || {
-            let (st, h) =
-                simd::dispatch(self.cfg.simd, TileJob { scene: &scene, setup: &setup, target: &target, bins });
+            let job = TileJob { scene: &scene, setup: &setup, target: &target, bins, refill };
+            let (st, h) = simd::dispatch(self.cfg.simd, job);
             if bins > 0 {
                 let mut all = hist.lock().unwrap_or_else(|p| p.into_inner());
                 for (a, b) in all.iter_mut().zip(h) {
@@ -205,11 +213,16 @@ impl CpuRenderer {
             totals[0].fetch_add(st.covered_pixels as u64, Ordering::Relaxed);
             totals[1].fetch_add(st.hole_pixels as u64, Ordering::Relaxed);
             totals[2].fetch_add(st.samples, Ordering::Relaxed);
+            totals[3].fetch_add(st.lane_slots, Ordering::Relaxed);
+            totals[4].fetch_add(st.busy_lanes, Ordering::Relaxed);
         });
+        let [covered, holes, samples, lane_slots, busy_lanes] = totals.map(|t| t.into_inner());
         let stats = RenderStats {
-            covered_pixels: totals[0].load(Ordering::Relaxed) as usize,
-            hole_pixels: totals[1].load(Ordering::Relaxed) as usize,
-            samples: totals[2].load(Ordering::Relaxed),
+            covered_pixels: covered as usize,
+            hole_pixels: holes as usize,
+            samples,
+            lane_slots,
+            busy_lanes,
         };
         frame.normals = deferred.map(|shading| reprojection::Normals { shading, oct });
         let hist = hist.into_inner().unwrap_or_else(|p| p.into_inner());
@@ -288,6 +301,8 @@ struct TileJob<'s, 'a> {
     target: &'s TileTarget<'s>,
     /// The probe's histogram bins (0: no probe).
     bins: usize,
+    /// Tiles go through a [`kernel::Stream`] instead of whole packets.
+    refill: bool,
 }
 
 impl WithSimd for TileJob<'_, '_> {
@@ -300,6 +315,10 @@ impl WithSimd for TileJob<'_, '_> {
         let mut scratch = kernel::Scratch::default();
         scratch.layers.hist = vec![0.0; self.bins];
         while let Some(mut tw) = self.target.next_tile() {
+            if self.refill {
+                self.stream(s, &mut tw, &mut st, &mut scratch);
+                continue;
+            }
             // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
             // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
             let pw = S::LANES.min(4);
@@ -349,26 +368,14 @@ impl TileJob<'_, '_> {
             return;
         }
         let r = sc.trace(s, &rays, scratch);
+        let mut pixels = [(0, 0); 16];
+        for (k, p) in pixels.iter_mut().enumerate().take(S::LANES) {
+            *p = lane_pixel(k);
+        }
+        self.write(s, &rays, &r, bits, &pixels, tw, st);
         st.samples += r.samples as u64;
-        st.covered_pixels += bits.count_ones() as usize;
-        st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
-        let code = depth_code(s, f, o, d, r.depth_t, r.has_depth);
-        let [cr, cg, cb, ca] = rgba_u8(s, r.rgba);
-        let mut oct = [0u32; 16];
-        if sc.settings.deferred() {
-            let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
-            for (k, o) in oct.iter_mut().enumerate().take(S::LANES) {
-                // The mean normal: the weighted sum over the ray's opacity.
-                let m = glam::Vec3::new(n[0][k], n[1][k], n[2][k]) / alpha[k].max(1e-6);
-                *o = reprojection::shading::encode_normal(m);
-            }
-        }
-        for k in 0..S::LANES {
-            if bits & (1 << k) != 0 {
-                let (px, py) = lane_pixel(k);
-                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct[k]);
-            }
-        }
+        st.lane_slots += r.steps * S::LANES as u64;
+        st.busy_lanes += r.busy;
         let seg = &scratch.layers;
         for l in 0..tw.layer_count().min(MAX_LAYERS) {
             let has = seg.has[l] & bits;
@@ -388,6 +395,109 @@ impl TileJob<'_, '_> {
         }
     }
 }
+
+impl TileJob<'_, '_> {
+    /// Lanes `bits` of `r` (the march of `rays`) written to their `pixels`, and counted.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn write<S: Simd>(
+        &self,
+        s: S,
+        rays: &Packet<S>,
+        r: &kernel::PacketResult<S>,
+        bits: u32,
+        pixels: &[(usize, usize); 16],
+        tw: &mut tiles::TileWriter,
+        st: &mut RenderStats,
+    ) {
+        let f = self.setup;
+        st.covered_pixels += bits.count_ones() as usize;
+        st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
+        let code = depth_code(s, f, rays.o, rays.d, r.depth_t, r.has_depth);
+        let [cr, cg, cb, ca] = rgba_u8(s, r.rgba);
+        let mut oct = [0u32; 16];
+        if self.scene.settings.deferred() {
+            let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
+            for (k, o) in oct.iter_mut().enumerate().take(S::LANES) {
+                // The mean normal: the weighted sum over the ray's opacity.
+                let m = glam::Vec3::new(n[0][k], n[1][k], n[2][k]) / alpha[k].max(1e-6);
+                *o = reprojection::shading::encode_normal(m);
+            }
+        }
+        for k in 0..S::LANES {
+            if bits & (1 << k) != 0 {
+                let (px, py) = pixels[k];
+                tw.put(px, py, [cr[k] as u8, cg[k] as u8, cb[k] as u8, ca[k] as u8], code[k] as u16, oct[k]);
+            }
+        }
+    }
+
+    /// The tile's pixels through one [`kernel::Stream`], in the plain packets' order (4×4
+    /// blocks, row by row): once a share of its lanes ([`REFILL_PARTS`]) have ended their rays, they are
+    /// written out and take the next pixels. The last rays of a tile drain as a packet does.
+    #[inline(always)]
+    fn stream<S: Simd>(&self, s: S, tw: &mut tiles::TileWriter, st: &mut RenderStats, scratch: &mut kernel::Scratch) {
+        let (f, sc, t) = (self.setup, self.scene, tw.tile);
+        let pw = S::LANES.min(4);
+        let ph = S::LANES / pw;
+        let blocks_x = (t.x1 - t.x0).div_ceil(pw);
+        let total = blocks_x * (t.y1 - t.y0).div_ceil(ph) * S::LANES;
+        let pixel_at = |i: usize| {
+            let (b, k) = (i / S::LANES, i % S::LANES);
+            (t.x0 + (b % blocks_x) * pw + k % pw, t.y0 + (b / blocks_x) * ph + k / pw)
+        };
+        let all = (1u32 << S::LANES) - 1;
+        let refill_at = (S::LANES / REFILL_PARTS).max(1);
+        let mut q = sc.stream(s);
+        let mut pixels = [(0, 0); 16];
+        // Lanes holding a pixel whose ray meets the volume's box, and the next pixel to take.
+        let (mut held, mut next) = (0u32, 0usize);
+        loop {
+            let ended = held & !sc.marching(s, &q);
+            if ended.count_ones() as usize >= refill_at || ended == held {
+                if ended != 0 {
+                    let r = sc.result(s, &q, scratch);
+                    self.write(s, &q.r, &r, ended, &pixels, tw, st);
+                    held &= !ended;
+                }
+                sc.compact(s, &mut q, held, scratch);
+                let (mut u, mut v, mut fresh, mut free) = ([0f32; 16], [0f32; 16], 0u32, all & !held);
+                while free != 0 && next < total {
+                    let (px, py) = pixel_at(next);
+                    next += 1;
+                    if px < t.x1 && py < t.y1 {
+                        let k = free.trailing_zeros() as usize;
+                        free &= free - 1;
+                        pixels[k] = (px, py);
+                        (u[k], v[k]) = ndc(f, px, py);
+                        fresh |= 1 << k;
+                    }
+                }
+                if fresh != 0 {
+                    let rays = rays(s, f, sc, &u, &v, fresh);
+                    sc.load(s, &mut q, &rays, s.from_bits(fresh), scratch);
+                    held |= s.bits(rays.hit);
+                }
+                if held == 0 {
+                    if next >= total {
+                        break;
+                    }
+                    continue;
+                }
+            }
+            sc.advance(s, &mut q, scratch);
+        }
+        st.samples += q.at.samples as u64;
+        st.lane_slots += q.at.steps * S::LANES as u64;
+        st.busy_lanes += q.at.busy;
+    }
+}
+
+/// A stream takes new pixels once `LANES / REFILL_PARTS` of its lanes have ended their rays:
+/// each refill sets up a whole vector of rays and writes a whole vector of pixels, so waiting
+/// for a few amortizes them. Measured (README, "Speed against VTK"): 1, 4, 8 and 12 of 16
+/// lanes are all 1.7–2.5× slower than whole packets; 4 was the least slow.
+const REFILL_PARTS: usize = 4;
 
 /// Each channel's lanes as the reference writes color ([`to_u8`]).
 #[inline(always)]

@@ -540,6 +540,7 @@ impl GpuRenderer {
             covered_pixels: st[0] as usize,
             hole_pixels: st[1] as usize,
             samples: st[2] as u64 | (st[3] as u64) << 32,
+            ..Default::default()
         };
         let timing = GpuTiming { gpu_ms, wall_ms: start.elapsed().as_secs_f64() * 1e3 };
         Ok((RenderOutput { frame, stats, depth_choice: None, layer_choice: None }, timing, hist))

@@ -207,6 +207,12 @@ pub struct RenderStats {
     /// Covered pixels whose ray gathered no opacity.
     pub hole_pixels: usize,
     pub samples: u64,
+    /// The cpu packets' lanes over the steps of their plain march, and those of them that
+    /// marched (0 on other backends and marches): [`Self::lane_occupancy`].
+    #[serde(default)]
+    pub lane_slots: u64,
+    #[serde(default)]
+    pub busy_lanes: u64,
 }
 
 impl RenderStats {
@@ -214,6 +220,14 @@ impl RenderStats {
         self.covered_pixels += o.covered_pixels;
         self.hole_pixels += o.hole_pixels;
         self.samples += o.samples;
+        self.lane_slots += o.lane_slots;
+        self.busy_lanes += o.busy_lanes;
+    }
+
+    /// The share of packet lanes that marched, over the steps of the plain march (None where
+    /// nothing was counted).
+    pub fn lane_occupancy(&self) -> Option<f64> {
+        (self.lane_slots > 0).then(|| self.busy_lanes as f64 / self.lane_slots as f64)
     }
 
     pub fn covered_fraction(&self, pixels: usize) -> f64 {
