@@ -556,6 +556,22 @@ struct Composite<'x, S: Simd> {
     layers: Option<Layering<'x, S>>,
 }
 
+impl<S: Simd> Composite<'_, S> {
+    /// Nothing composited yet, and no layer cut.
+    #[inline(always)]
+    fn new(s: S, st: &RenderSettings) -> Self {
+        let zero = s.splat(0.0);
+        Composite {
+            acc: [zero; 4],
+            nacc: [zero; 3],
+            tr: Tracker::new(s, st.heuristic),
+            et: s.splat(st.early_termination),
+            thr: s.splat(st.threshold),
+            layers: None,
+        }
+    }
+}
+
 impl<S: Simd> PieceSink<S> for Composite<'_, S> {
     #[inline(always)]
     fn piece(&mut self, sc: &Scene, s: S, pc: Piece<S>) -> S::M {
@@ -894,17 +910,8 @@ impl Scene<'_> {
 
     #[inline(always)]
     fn front_to_back<S: Simd>(&self, s: S, r: &Packet<S>, scratch: &mut Scratch) -> PacketResult<S> {
-        let st = self.settings;
-        let zero = s.splat(0.0);
         let Scratch { record, layers } = scratch;
-        let mut sink = Composite {
-            acc: [zero; 4],
-            nacc: [zero; 3],
-            tr: Tracker::new(s, st.heuristic),
-            et: s.splat(st.early_termination),
-            thr: s.splat(st.threshold),
-            layers: None,
-        };
+        let mut sink = Composite::new(s, self.settings);
         // Not `Option::map`: a closure would be compiled without the path's target features.
         if let Some(cut) = self.cut {
             sink.layers = Some(Layering::new(s, cut, layers, r.o, r.d));
@@ -923,7 +930,6 @@ impl Scene<'_> {
     }
 
     /// Whether this scene's packets may take new pixels as rays end ([`Stream`]): the plain
-    /// march of one layer in one pass. A layer cut, pre-integration, the two-pass heuristics'
     /// march of one layer. A layer cut, pre-integration (whose second pass marches again),
     /// bricks and MIP keep whole packets. The two-pass heuristics' record is shared by the
     /// lanes, so each lane reads it from where its ray began.
@@ -938,15 +944,7 @@ impl Scene<'_> {
     #[inline(always)]
     pub fn stream<S: Simd>(&self, s: S) -> Stream<S> {
         let (z, none) = (s.splat(0.0), s.from_bits(0));
-        let st = self.settings;
-        let sink = Composite {
-            acc: [z; 4],
-            nacc: [z; 3],
-            tr: Tracker::new(s, st.heuristic),
-            et: s.splat(st.early_termination),
-            thr: s.splat(st.threshold),
-            layers: None,
-        };
+        let sink = Composite::new(s, self.settings);
         Stream {
             r: Packet { o: [z; 3], d: [z; 3], t0: z, t1: z, hit: none },
             sink,
