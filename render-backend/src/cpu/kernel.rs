@@ -494,11 +494,10 @@ pub(crate) struct Stream<S: Simd> {
     pub r: Packet<S>,
     sink: Composite<'static, S>,
     pub at: March<S>,
-    /// The two-pass heuristics: where each lane's ray begins in the opacity record, whether it
-    /// records, and past which opacity it may stop ([`Scene::samples`]).
+    /// The two-pass heuristics: where each lane's ray begins in the opacity record (an index,
+    /// exact in f32: the record holds a tile's steps at most), and whether it records.
     start: S::F,
     recording: bool,
-    done_at: S::F,
 }
 
 /// A bilinear read of the pair table: the lower-left entry, the other three beside it, and the
@@ -951,7 +950,6 @@ impl Scene<'_> {
             at: March::start(s, none),
             start: z,
             recording: false,
-            done_at: self.record_done_at(s),
         }
     }
 
@@ -999,7 +997,7 @@ impl Scene<'_> {
     /// One step of `q`'s marching lanes; false when none marches.
     #[inline(always)]
     pub fn advance<S: Simd>(&self, s: S, q: &mut Stream<S>, scratch: &mut Scratch) -> bool {
-        let mut rec = Recorder { record: &mut scratch.record, on: q.recording, done_at: q.done_at };
+        let mut rec = Recorder { record: &mut scratch.record, on: q.recording, done_at: self.record_done_at(s) };
         let more = self.sample_step(s, &q.r, &mut q.sink, &mut q.at, &mut rec);
         q.recording = rec.on;
         more
@@ -1011,11 +1009,13 @@ impl Scene<'_> {
         s.bits(q.at.active)
     }
 
-    /// Every lane's pixel as its march stands: final on the lanes that no longer march.
+    /// The pixels of lanes `ended`, whose rays no longer march (the other lanes come out empty:
+    /// a two-pass heuristic looks up only these in the record).
     #[inline(always)]
-    pub fn result<S: Simd>(&self, s: S, q: &Stream<S>, scratch: &Scratch) -> PacketResult<S> {
+    pub fn result<S: Simd>(&self, s: S, q: &Stream<S>, ended: u32, scratch: &Scratch) -> PacketResult<S> {
+        let r = Packet { hit: s.and(q.r.hit, s.from_bits(ended)), ..q.r };
         let mut samples = 0;
-        self.finish(s, &q.r, q.sink.acc, q.sink.nacc, q.sink.tr, &mut samples, &scratch.record, Some(q.start))
+        self.finish(s, &r, q.sink.acc, q.sink.nacc, q.sink.tr, &mut samples, &scratch.record, Some(q.start))
     }
 
     /// A brick's part of each lane's ray ([`crate::sortlast::Partial`]), as

@@ -456,7 +456,7 @@ impl TileJob<'_, '_> {
             let ended = held & !sc.marching(s, &q);
             if ended.count_ones() as usize >= refill_at || ended == held {
                 if ended != 0 {
-                    let r = sc.result(s, &q, scratch);
+                    let r = sc.result(s, &q, ended, scratch);
                     self.write(s, &q.r, &r, ended, &pixels, tw, st);
                     held &= !ended;
                 }
