@@ -216,6 +216,13 @@ pub struct PairTable {
     pub size: usize,
     /// Row-major: entry `front · size + back`.
     pub rgba: Vec<[f32; 4]>,
+    /// Where in the step the segment's colour comes from, premultiplied: α times the
+    /// visibility-weighted mean position (0 at the front sample, 1 at the back; each sub-step's
+    /// part placed by [`mean_position`]). Shading reads
+    /// the normal there, so a sharp isosurface is lit where the value crosses it, wherever the
+    /// samples fall; at the back sample its normal moves with the sample grid, i.e. with the
+    /// view (wood-grain in the lighting).
+    pub at: Vec<f32>,
 }
 
 impl PairTable {
@@ -231,16 +238,18 @@ impl PairTable {
         let ln_t: Vec<f32> = lut.rgba.iter().map(|e| (1.0 - e[3]).ln()).collect();
         let value = |i: usize| i as f32 / (size - 1) as f32;
         let mut rgba = vec![[0f32; 4]; size * size];
-        rgba.par_chunks_mut(size).enumerate().for_each(|(f, row)| {
-            for (b, out) in row.iter_mut().enumerate() {
+        let mut at = vec![0f32; size * size];
+        rgba.par_chunks_mut(size).zip(at.par_chunks_mut(size)).enumerate().for_each(|(f, (row, at_row))| {
+            for (b, (out, at_out)) in row.iter_mut().zip(at_row.iter_mut()).enumerate() {
                 if f == b {
                     let [r, g, b, a] = lut.lookup(value(f));
                     *out = [r * a, g * a, b * a, a];
+                    *at_out = a * mean_position(a);
                     continue;
                 }
                 let m = 2 * f.abs_diff(b) + 1;
                 let (vf, vb) = (value(f), value(b));
-                let (mut c, mut trans) = ([0f32; 3], 1f32);
+                let (mut c, mut x, mut trans) = ([0f32; 3], 0f32, 1f32);
                 for k in 0..m {
                     let i = lut.index(vf + (vb - vf) * (k as f32 + 0.5) / m as f32);
                     let a = lut.rgba[i][3];
@@ -251,12 +260,14 @@ impl PairTable {
                     for (ch, acc) in c.iter_mut().enumerate() {
                         *acc += trans * a * lut.rgba[i][ch];
                     }
+                    x += trans * a * (k as f32 + mean_position(a)) / m as f32;
                     trans *= 1.0 - a;
                 }
                 *out = [c[0], c[1], c[2], 1.0 - trans];
+                *at_out = x;
             }
         });
-        Self { size, rgba }
+        Self { size, rgba, at }
     }
 
     /// The lower bin of a value and the weight of the upper one, clamped to the table.
@@ -286,9 +297,42 @@ impl PairTable {
         }
     }
 
-    pub fn bytes(&self) -> usize {
-        self.rgba.len() * 16
+    /// Where in the step the segment from `front` to `back` is shaded (0: the front sample,
+    /// 1: the back one), interpolated as [`Self::lookup`] interpolates; ½ where transparent.
+    #[inline]
+    pub fn lookup_at(&self, front: f32, back: f32) -> f32 {
+        let ((i, fx), (j, fy)) = (self.bin(front), self.bin(back));
+        let n = self.size;
+        let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+        let bilerp = |v: &dyn Fn(usize) -> f32| {
+            lerp(lerp(v(i * n + j), v(i * n + j + 1), fy), lerp(v((i + 1) * n + j), v((i + 1) * n + j + 1), fy), fx)
+        };
+        let a = bilerp(&|k| self.rgba[k][3]);
+        if a > 0.0 {
+            (bilerp(&|k| self.at[k]) / a).clamp(0.0, 1.0)
+        } else {
+            0.5
+        }
     }
+
+    pub fn bytes(&self) -> usize {
+        self.rgba.len() * 20
+    }
+}
+
+/// Where in a step of constant value and opacity `alpha` its colour comes from, as a fraction
+/// of the step: the mean of the visibility-weighted density σe^(−σx) over [0, 1], σ = −ln(1 − α),
+/// which is 1/σ − 1/(e^σ − 1). ½ as α → 0 (transparent: the middle), 0 at α = 1 (the front).
+/// The pair table sums its sub-steps with it, so a constant segment is exact.
+pub fn mean_position(alpha: f32) -> f32 {
+    if alpha >= 1.0 {
+        return 0.0;
+    }
+    let sigma = -(1.0 - alpha.max(0.0) as f64).ln();
+    if sigma < 1e-3 {
+        return (0.5 - sigma / 12.0) as f32;
+    }
+    (1.0 / sigma - 1.0 / sigma.exp_m1()) as f32
 }
 
 /// The opacity of a piece `ratio` times as long as the step a table entry holds: exact for a

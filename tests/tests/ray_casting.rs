@@ -112,6 +112,64 @@ fn a_long_preintegrated_step_does_not_miss_a_thin_surface() {
     assert!(p.lookup(0.9, 0.2)[0] > p.lookup(0.2, 0.9)[0]);
 }
 
+/// A segment's colour sits where its value crosses the isosurface, wherever the samples fall
+/// (`PairTable::at`). The iso TF ramps from 0.48 to 0.52: for a segment f → b the opacity comes
+/// from the fraction of it between those values' positions, give or take the table's bins (one
+/// entry of 256 each side, and one of the 2|b − f|·255 + 1 sub-steps).
+#[test]
+fn a_preintegrated_piece_sits_where_the_value_crosses_the_surface() {
+    let tf = TransferFunction::from_spec("iso:0.5").unwrap();
+    let settings = RenderSettings { step_voxels: 2.0, preintegrated: true, ..RenderSettings::default() };
+    let lut = settings.lut(&tf);
+    let pairs = lut.pairs.as_ref().unwrap();
+    for (f, b) in [(0.3, 0.7), (0.4, 0.7), (0.1, 0.55), (0.45, 0.9), (0.8, 0.3), (0.6, 0.2)] {
+        let w = pairs.lookup_at(f, b);
+        let at = |v: f32| (v - f) / (b - f);
+        let (lo, hi) = if b > f { (at(0.48), at(0.52)) } else { (0.0, 0.0) };
+        let slack = 2.0 / 255.0 / (b - f).abs() + 0.01;
+        println!("{f} → {b}: at {w:.3}, expected [{lo:.3}, {hi:.3}] ± {slack:.3}");
+        assert!(w >= lo - slack && w <= hi + slack, "{f} → {b}: at {w}, not in [{lo}, {hi}] ± {slack}");
+    }
+    // Transparent segments sit in the middle; constant opaque ones at the front (within one
+    // bin's blend with the segments beside the diagonal).
+    assert_eq!(pairs.lookup_at(0.1, 0.3), 0.5);
+    assert!(pairs.lookup_at(0.9, 0.9) < 0.02, "{}", pairs.lookup_at(0.9, 0.9));
+    // A constant translucent value: 1/σ − 1/(e^σ − 1) of the step, σ = −ln(1 − α).
+    let gray = RenderSettings { preintegrated: true, ..RenderSettings::default() }
+        .lut(&TransferFunction::from_spec("gray").unwrap());
+    let v = 128.0 / 255.0;
+    let sigma = -(1.0 - gray.pairs.as_ref().unwrap().lookup(v, v)[3] as f64).ln();
+    let want = 1.0 / sigma - 1.0 / sigma.exp_m1();
+    let got = gray.pairs.as_ref().unwrap().lookup_at(v, v) as f64;
+    assert!(sigma > 0.05 && (got - want).abs() < 1e-5, "σ {sigma}: at {got}, analytic {want}");
+}
+
+/// On the real MRI, shaded, at one voxel per step: pre-integrated pieces lit where their colour
+/// comes from are closer to a step-1/16 render than samples are. Measured at 240×135: +6.0 dB
+/// (sampled 31.7, pre-integrated 37.8). Lit at each piece's back sample instead, as before, the
+/// pieces were 2.9 dB *worse* than samples (at 480×270), so a 3 dB margin separates the two.
+#[test]
+fn preintegration_lights_brainsmall_closer_to_the_supersampled_render() {
+    let Some(_) = voxwarp_tests::brainsmall() else { return };
+    let vol = render_backend::io::load("brainsmall", &Default::default()).unwrap();
+    let tf = TransferFunction::for_volume("iso:0.25", &vol).unwrap();
+    let cam = Camera::orbit(vol.bounding_radius(), 30.0, 15.0, 0.0, 0.8, 45.0, Viewport::new(240, 135));
+    let render = |step_voxels: f32, preintegrated: bool| {
+        let s = RenderSettings {
+            step_voxels,
+            preintegrated,
+            shading: Some(Default::default()),
+            ..RenderSettings::default()
+        };
+        Reference::new(&vol, &s.lut(&tf), &s).render(&cam).frame.color
+    };
+    let truth = render(1.0 / 16.0, false);
+    let sampled = reprojection::metrics::psnr(&render(1.0, false), &truth);
+    let pre = reprojection::metrics::psnr(&render(1.0, true), &truth);
+    println!("against step 1/16: sampled {sampled:.2} dB, pre-integrated {pre:.2} dB");
+    assert!(pre >= sampled + 3.0, "pre-integrated {pre:.2} dB, sampled {sampled:.2} dB");
+}
+
 /// Depth points of `entry` and `threshold` on builtin:sphere reconstruct the analytic surface.
 /// Allowed radial error per pixel: half the world-space length of one depth quantization step
 /// there (measured by unprojecting the neighbouring code), plus one sampling step, plus 0.1 voxel

@@ -28,6 +28,8 @@ pub(crate) struct PairSoa {
     pub g: Vec<f32>,
     pub b: Vec<f32>,
     pub a: Vec<f32>,
+    /// [`crate::tf::PairTable::at`].
+    pub at: Vec<f32>,
 }
 
 impl LutSoa {
@@ -35,13 +37,13 @@ impl LutSoa {
         let ch = |k: usize| lut.rgba.iter().map(|e| e[k]).collect();
         let pairs = lut.pairs.as_ref().map(|p| {
             let ch = |k: usize| p.rgba.iter().map(|e| e[k]).collect();
-            PairSoa { size: p.size, r: ch(0), g: ch(1), b: ch(2), a: ch(3) }
+            PairSoa { size: p.size, r: ch(0), g: ch(1), b: ch(2), a: ch(3), at: p.at.clone() }
         });
         Self { rgba: lut.rgba.clone(), r: ch(0), g: ch(1), b: ch(2), a_raw: lut.alpha_raw.clone(), pairs }
     }
 
     pub fn bytes(&self) -> usize {
-        self.r.len() * 8 * 4 + self.pairs.as_ref().map_or(0, |p| p.a.len() * 4 * 4)
+        self.r.len() * 8 * 4 + self.pairs.as_ref().map_or(0, |p| p.a.len() * 4 * 5)
     }
 }
 
@@ -524,7 +526,7 @@ impl<S: Simd> Bilerp<S> {
     }
 }
 
-/// One piece on lanes `m`: its midpoint `t`, where its table entry is read, its opacity `a` for
+/// One piece on lanes `m`: where it sits, `t` ([`Scene::piece_at`]), where its table entry is read, its opacity `a` for
 /// its length, and the position `p` it is shaded at, on rays of direction `d`.
 struct Piece<'b, S: Simd> {
     m: S::M,
@@ -1222,8 +1224,8 @@ impl Scene<'_> {
             let at = self.pair_at(s, pairs, s.select(first, v, prev_v), v, m);
             // The half step before the first sample: 1 − √(1 − α), as `piece_alpha` computes it.
             let a = s.select(first, s.sub(one, s.sqrt(s.sub(one, at.a))), at.a);
-            let mid = s.mul(s.add(s.select(first, r.t0, t_prev), t), half);
-            let stop = sink.piece(self, s, Piece { m, t: mid, at: &at, a, p, d: r.d });
+            let tc = self.piece_at(s, pairs, &at, s.select(first, r.t0, t_prev), t, m);
+            let stop = sink.piece(self, s, Piece { m, t: tc, at: &at, a, p: self.position(s, r, tc), d: r.d });
             let go = s.andnot(m, stop);
             active = s.andnot(active, stop);
             // A jump passes pieces inside one empty cell: transparent, but the first still counts.
@@ -1248,11 +1250,26 @@ impl Scene<'_> {
             for (k, o) in out.iter_mut().enumerate().take(S::LANES) {
                 *o = crate::tf::piece_alpha(a[k], ratio[k]);
             }
-            let mid = s.mul(s.add(last_t, r.t1), half);
-            let p = self.position(s, r, last_t);
-            sink.piece(self, s, Piece { m: rest, t: mid, at: &at, a: s.load(&out), p, d: r.d });
+            let tc = self.piece_at(s, pairs, &at, last_t, r.t1, rest);
+            let p = self.position(s, r, tc);
+            sink.piece(self, s, Piece { m: rest, t: tc, at: &at, a: s.load(&out), p, d: r.d });
         }
         samples
+    }
+
+    /// Where between `front` and `back` a piece sits (its depth and where it is shaded), from
+    /// the table's [`crate::tf::PairTable::at`], as [`crate::tf::PairTable::lookup_at`] reads it.
+    #[inline(always)]
+    fn piece_at<S: Simd>(&self, s: S, pairs: &PairSoa, at: &Bilerp<S>, front: S::F, back: S::F, m: S::M) -> S::F {
+        let zero = s.splat(0.0);
+        let seen = s.and(m, s.gt(at.a, zero));
+        let w = if s.any(seen) {
+            let w = s.min(s.max(s.div(at.read(s, &pairs.at, seen), at.a), zero), s.splat(1.0));
+            s.select(seen, w, s.splat(0.5))
+        } else {
+            s.splat(0.5)
+        };
+        s.add(front, s.mul(s.sub(back, front), w))
     }
 
     /// Where a bilinear pair-table lookup reads, and its opacity, as [`crate::tf::PairTable::lookup`].

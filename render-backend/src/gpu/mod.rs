@@ -317,7 +317,8 @@ impl GpuRenderer {
         };
         let lut = table("transfer function", settings.lut_size.max(2) as u32, 2);
         let pair_size = if settings.uses_pairs() { crate::tf::PAIR_TABLE_SIZE as u32 } else { 1 };
-        let pairs = table("pre-integrated transfer function", pair_size, pair_size);
+        // Rows [0, n): premultiplied RGBA; rows [n, 2n): `PairTable::at` in x.
+        let pairs = table("pre-integrated transfer function", pair_size, 2 * pair_size);
         let (grid, grid_cells_built) = match cfg.empty_space_skipping.then(|| crate::grid::build_seeded(&vol, seed)) {
             Some((g, n)) => (Some(g), n),
             None => (None, 0),
@@ -378,10 +379,12 @@ impl GpuRenderer {
         );
         if let Some(p) = &lut.pairs {
             let n = p.size as u32;
+            let texels: Vec<[f32; 4]> =
+                p.rgba.iter().copied().chain(p.at.iter().map(|&w| [w, 0.0, 0.0, 0.0])).collect();
             self.ctx.queue.write_texture(
                 self.pairs.as_image_copy(),
-                bytemuck::cast_slice(&p.rgba),
-                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(n * 16), rows_per_image: Some(n) },
+                bytemuck::cast_slice(&texels),
+                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(n * 16), rows_per_image: Some(2 * n) },
                 self.pairs.size(),
             );
         }

@@ -365,24 +365,44 @@ fn second_pass(r: Ray, goal: f32) -> vec3f {
     return vec3f(0.0, 0.0, f32(n));
 }
 
-// `tf::PairTable::lookup` before the division: premultiplied RGB and α, bilinear along back then
-// front. Keep in sync.
-fn pair(front: f32, back: f32) -> vec4f {
+// Where a pair-table lookup reads: lower bins and the upper ones' weights (`PairTable::bin`).
+struct PairBins { i: i32, j: i32, fx: f32, fy: f32 };
+
+fn pair_bins(front: f32, back: f32) -> PairBins {
     let n = i32(P.extra.y);
     let top = f32(n - 1);
     let x = clamp(front * top, 0.0, top);
     let i = min(i32(floor(x)), n - 2);
-    let fx = x - f32(i);
     let y = clamp(back * top, 0.0, top);
     let j = min(i32(floor(y)), n - 2);
-    let fy = y - f32(j);
-    let e00 = textureLoad(pairs, vec2i(j, i), 0);
-    let e01 = textureLoad(pairs, vec2i(j + 1, i), 0);
-    let e10 = textureLoad(pairs, vec2i(j, i + 1), 0);
-    let e11 = textureLoad(pairs, vec2i(j + 1, i + 1), 0);
-    let lo = e00 + (e01 - e00) * fy;
-    let hi = e10 + (e11 - e10) * fy;
-    return lo + (hi - lo) * fx;
+    return PairBins(i, j, x - f32(i), y - f32(j));
+}
+
+// Bilinear along back then front, from table row `row0` on (0: RGBA; n: `at`).
+fn pair_bilerp(b: PairBins, row0: i32) -> vec4f {
+    let e00 = textureLoad(pairs, vec2i(b.j, row0 + b.i), 0);
+    let e01 = textureLoad(pairs, vec2i(b.j + 1, row0 + b.i), 0);
+    let e10 = textureLoad(pairs, vec2i(b.j, row0 + b.i + 1), 0);
+    let e11 = textureLoad(pairs, vec2i(b.j + 1, row0 + b.i + 1), 0);
+    let lo = e00 + (e01 - e00) * b.fy;
+    let hi = e10 + (e11 - e10) * b.fy;
+    return lo + (hi - lo) * b.fx;
+}
+
+// `tf::PairTable::lookup` before the division: premultiplied RGB and α. Keep in sync.
+fn pair(front: f32, back: f32) -> vec4f {
+    return pair_bilerp(pair_bins(front, back), 0);
+}
+
+// Where between `front_t` and `back_t` the piece of values `front`..`back` sits, with `a` its
+// table opacity: `tf::PairTable::lookup_at` (rows n..2n hold `at`), as the SIMD `piece_at`.
+// Keep in sync.
+fn piece_at(front: f32, back: f32, a: f32, front_t: f32, back_t: f32) -> f32 {
+    var w = 0.5;
+    if a > 0.0 {
+        w = clamp(pair_bilerp(pair_bins(front, back), i32(P.extra.y)).x / a, 0.0, 1.0);
+    }
+    return front_t + (back_t - front_t) * w;
 }
 
 // `tf::piece_alpha`. Keep in sync.
@@ -453,9 +473,11 @@ fn pieces(r: Ray, reach: bool, goal: f32, tr: ptr<function, Tracker>) -> Pieces 
             st.n++;
             prev_v = sample(r.o + r.d * t_prev);
         }
-        let c = pair(select(prev_v, v, first), v);
+        let front = select(prev_v, v, first);
+        let c = pair(front, v);
         let a = select(c.a, 1.0 - sqrt(1.0 - c.a), first);
-        if piece(&st, tr, reach, goal, (select(t_prev, r.t0, first) + t) * 0.5, c, a, p, r.d) {
+        let tc = piece_at(front, v, c.a, select(t_prev, r.t0, first), t);
+        if piece(&st, tr, reach, goal, tc, c, a, r.o + r.d * tc, r.d) {
             return st;
         }
         if next > k + 1.0 {
@@ -477,7 +499,8 @@ fn pieces(r: Ray, reach: bool, goal: f32, tr: ptr<function, Tracker>) -> Pieces 
         // The rest of the ray past the last sample, at its value.
         let c = pair(last_v, last_v);
         let a = piece_alpha(c.a, (r.t1 - last_t) / V.depth.w);
-        let _stop = piece(&st, tr, reach, goal, (last_t + r.t1) * 0.5, c, a, r.o + r.d * last_t, r.d);
+        let tc = piece_at(last_v, last_v, c.a, last_t, r.t1);
+        let _stop = piece(&st, tr, reach, goal, tc, c, a, r.o + r.d * tc, r.d);
     }
     return st;
 }

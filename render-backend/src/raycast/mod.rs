@@ -10,8 +10,12 @@
 //! - the rest [t_{n−1}, t_exit] at s_{n−1}, a fraction r ∈ (0, 1] of a step (1 − (1 − α)^r).
 //!
 //! So the pieces cover the ray's whole length, and a constant slab gets its exact opacity at any
-//! step. A piece is shaded with the normal at its back sample (the last one's at s_{n−1}), and
-//! the depth heuristics see it at its midpoint. Empty-space skipping still samples the first
+//! step. A piece sits where its colour comes from: the table also holds each segment's
+//! visibility-weighted mean position ([`crate::tf::PairTable::at`]). The depth heuristics see the
+//! piece there, and it is shaded with the normal there, so a sharp isosurface is lit and placed
+//! where the value crosses it, not at whichever sample the view's grid puts behind it (at the
+//! back sample, brainsmall `iso:0.25` step 1 scored 28.9 dB against step 1/16; here 37.0).
+//! Empty-space skipping still samples the first
 //! sample in an empty cell (its piece may start outside), and after a jump samples s_{k−1}
 //! again; the pieces in between lie inside one empty cell and are transparent
 //! ([`crate::tf::Lut::is_transparent`] widens the cell's range for this), so the image is the

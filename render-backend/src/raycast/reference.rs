@@ -172,27 +172,34 @@ impl<'a> Reference<'a> {
         let Some(pairs) = &self.lut.pairs else {
             return self.march(o, d, t0, t1, |t, p| f(t, self.lut.lookup(self.sample(p)), p));
         };
-        let mut prev: Option<(f32, f32, Vec3)> = None;
+        let mut prev: Option<(f32, f32)> = None;
         let mut stopped = false;
+        // A piece sits (its depth, and where it is shaded) where its colour comes from
+        // (`PairTable::at`), not at a sample: so an isosurface is lit where the value crosses it.
+        let at = |front: f32, back: f32, vf: f32, vb: f32| {
+            let t = front + (back - front) * pairs.lookup_at(vf, vb);
+            (t, o + d * t)
+        };
         let n = self.march(o, d, t0, t1, |t, p| {
             let v = self.sample(p);
-            let (c, mid) = match prev {
+            let (c, (tc, pc)) = match prev {
                 None => {
                     let mut c = pairs.lookup(v, v);
                     c[3] = piece_alpha(c[3], 0.5);
-                    (c, (t0 + t) * 0.5)
+                    (c, at(t0, t, v, v))
                 }
-                Some((tp, vp, _)) => (pairs.lookup(vp, v), (tp + t) * 0.5),
+                Some((tp, vp)) => (pairs.lookup(vp, v), at(tp, t, vp, v)),
             };
-            prev = Some((t, v, p));
-            let flow = f(mid, c, p);
+            prev = Some((t, v));
+            let flow = f(tc, c, pc);
             stopped = flow.is_break();
             flow
         });
-        if let (false, Some((tp, vp, pp))) = (stopped, prev) {
+        if let (false, Some((tp, vp))) = (stopped, prev) {
             let mut c = pairs.lookup(vp, vp);
             c[3] = piece_alpha(c[3], (t1 - tp) / self.dt);
-            let _ = f((tp + t1) * 0.5, c, pp);
+            let (tc, pc) = at(tp, t1, vp, vp);
+            let _ = f(tc, c, pc);
         }
         n
     }
