@@ -55,11 +55,14 @@ cargo test --workspace --release --features app/mpi "$@"
 # The GPU tests once more under the Vulkan validation layer (app/tests/validation.rs covers the
 # binary's GPU and OpenXR paths). The layer reports on stdout from C, past the test harness's
 # capture: the run fails on any report, or if the layer never loaded. A fresh cache, or shader
-# modules the layer checked in an earlier run would not be checked again.
+# modules the layer checked in an earlier run would not be checked again. The same packages and
+# features as the run above, so nothing is built again: `-p voxwarp-tests` alone resolves other
+# features, and rebuilt render-backend and the tests (about 10 of CI's 36 minutes).
 if (($# == 0)); then
   log="$(mktemp)"
   XDG_CACHE_HOME="$(mktemp -d)" VK_INSTANCE_LAYERS=VK_LAYER_KHRONOS_validation VK_LOADER_DEBUG=layer \
-    cargo test --release -p voxwarp-tests --test gpu_backend --test gpu_reprojector --test near_plane >"$log" 2>&1 \
+    cargo test --workspace --release --features app/mpi --test gpu_backend --test gpu_reprojector --test near_plane \
+    >"$log" 2>&1 \
     || { cat "$log"; exit 1; }
   grep -q 'Inserted device layer "VK_LAYER_KHRONOS_validation"' "$log" || { echo "validation layer not loaded"; exit 1; }
   if grep "Validation Error" "$log"; then

@@ -199,8 +199,8 @@ impl TransferFunction {
     }
 }
 
-/// Entries per side of the pre-integrated table: 256² entries, 1 MiB as f32 RGBA, so a TF change
-/// rebuilds it in tens of milliseconds and the SIMD gathers mostly hit L2.
+/// Entries per side of the pre-integrated table: 256² entries, 1.25 MiB as f32 RGBA and `at`, so
+/// a TF change rebuilds it in tens of milliseconds and the SIMD gathers mostly hit L2.
 pub const PAIR_TABLE_SIZE: usize = 256;
 
 /// A pre-integrated transfer function (Engel, Kraus and Ertl 2001). Entry (f, b) holds the colour

@@ -526,8 +526,9 @@ impl<S: Simd> Bilerp<S> {
     }
 }
 
-/// One piece on lanes `m`: where it sits, `t` ([`Scene::piece_at`]), where its table entry is read, its opacity `a` for
-/// its length, and the position `p` it is shaded at, on rays of direction `d`.
+/// One piece on lanes `m`: where it sits, `t` ([`Scene::piece_at`]), where its table entry is
+/// read, its opacity `a` for its length, and the position `p` (at `t`) it is shaded at, on rays
+/// of direction `d`.
 struct Piece<'b, S: Simd> {
     m: S::M,
     t: S::F,

@@ -14,7 +14,9 @@
 //! visibility-weighted mean position ([`crate::tf::PairTable::at`]). The depth heuristics see the
 //! piece there, and it is shaded with the normal there, so a sharp isosurface is lit and placed
 //! where the value crosses it, not at whichever sample the view's grid puts behind it (at the
-//! back sample, brainsmall `iso:0.25` step 1 scored 28.9 dB against step 1/16; here 37.0).
+//! back sample, brainsmall `iso:0.25` step 1 scored 28.9 dB against step 1/16; here 37.4). The
+//! entry and rest pieces, shorter than a step, take a full step's fraction at their constant
+//! value: exact for transparent (½) and opaque (0) values, close in between.
 //! Empty-space skipping still samples the first
 //! sample in an empty cell (its piece may start outside), and after a jump samples s_{k−1}
 //! again; the pieces in between lie inside one empty cell and are transparent
