@@ -218,10 +218,9 @@ pub struct PairTable {
     pub rgba: Vec<[f32; 4]>,
     /// Where in the step the segment's colour comes from, premultiplied: α times the
     /// visibility-weighted mean position (0 at the front sample, 1 at the back; each sub-step's
-    /// part placed by [`mean_position`]). Shading reads
-    /// the normal there, so a sharp isosurface is lit where the value crosses it, wherever the
-    /// samples fall; at the back sample its normal moves with the sample grid, i.e. with the
-    /// view (wood-grain in the lighting).
+    /// part placed by [`mean_position`]). Shading reads the normal there, so a sharp isosurface
+    /// is lit where the value crosses it, wherever the samples fall; at the back sample its
+    /// normal moves with the sample grid, i.e. with the view (wood-grain in the lighting).
     pub at: Vec<f32>,
 }
 
