@@ -113,6 +113,12 @@ pub struct Reprojector {
     /// corner 4 % farther than its nearest), whatever depth range the frame's codes use
     /// ([`DiscontinuityTest`]).
     pub discontinuity: f32,
+    /// Also keep a mesh quad whose depth jump its neighbours predict: every edge of it
+    /// continues the slope on both of its sides ([`slope_continues`]). A surface seen at a
+    /// grazing angle steps by more than τ per pixel, and without this opens cracks when the
+    /// warp magnifies it; an occlusion edge has a flat (or differently sloped) side, so it
+    /// stays cut.
+    pub slopes: bool,
     /// Resolve color and the hole mask only, leaving [`Image::depth`] empty (but for layered
     /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p
     /// eye, read and reset by every resolve), and depth would add 8 MB of writes.
@@ -135,6 +141,7 @@ impl Reprojector {
         Self {
             background: [0; 4],
             discontinuity: 0.04,
+            slopes: true,
             color_only: false,
             zbuf: Vec::new(),
             scratch: Vec::new(),
@@ -245,6 +252,7 @@ impl Reprojector {
         }
         let mut ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
         ctx.layer = layer;
+        ctx.slopes = self.slopes;
         let mesh = method == Method::Mesh;
         let fused = !mesh && ctx.fuses();
         self.scratch[..bands].par_iter_mut().enumerate().for_each(|(band, rows)| {
@@ -266,7 +274,7 @@ impl Reprojector {
                     ctx.plot_points(cur);
                 }
                 if has_prev {
-                    ctx.quads(prev, cur);
+                    ctx.quads(prev, cur, row);
                 }
                 std::mem::swap(&mut prev, &mut cur);
                 has_prev = mesh;
@@ -369,6 +377,24 @@ pub const FILL_FARTHER: f32 = 0.1;
 /// warped from another view it lands beside the truth's edge.
 pub const FILL_MIN_ALPHA: u8 = 250;
 
+/// Whether the edge between neighbouring source depths `p` and `q` is one surface: within τ
+/// ([`DiscontinuityTest`]), or, with `p_out` beyond `p` and `q_out` beyond `q` on the same
+/// line, each end where the other side's slope extrapolates it (`2p − p_out` within τ of `q`,
+/// and `2q − q_out` of `p`). Normalized depth is affine in window x, y over a plane (as the
+/// inverse eye distance is), so a plane passes at any slope, up to the codes' rounding. An
+/// occluder's edge does not: the far side's slope (flat, or its own) does not reach the near
+/// side. Both sides are asked for that reason: a steep side alone, extrapolated, may land on
+/// the other by chance.
+#[inline]
+pub fn slope_continues(test: &DiscontinuityTest, p_out: Option<f32>, p: f32, q: f32, q_out: Option<f32>) -> bool {
+    let one = |x: f32, y: f32| test.continuous(x.min(y), x.max(y));
+    one(p, q)
+        || match (p_out, q_out) {
+            (Some(po), Some(qo)) => one(2.0 * p - po, q) && one(2.0 * q - qo, p),
+            _ => false,
+        }
+}
+
 /// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`). Far-off coordinates
 /// clamp to ±2³⁰, off any target, so neither the cast nor the correction can overflow.
 #[inline(always)]
@@ -408,6 +434,8 @@ struct Ctx<'a> {
     layer: Option<&'a Layer>,
     /// Where a layer's segments are placed.
     mid: crate::frame::SegmentMid,
+    /// Keep quads whose jump continues their neighbours' slope ([`Reprojector::slopes`]).
+    slopes: bool,
 }
 
 /// Deferred shading at the display: what lighting a source pixel for the target eye needs.
@@ -454,6 +482,7 @@ impl<'a> Ctx<'a> {
             light,
             layer: None,
             mid: crate::frame::SegmentMid::of(frame),
+            slopes: false,
         }
     }
 
@@ -614,12 +643,12 @@ impl<'a> Ctx<'a> {
         }
     }
 
-    /// Quads between two warped rows: `a b` above `c e`.
-    fn quads(&self, upper: &[Vert], lower: &[Vert]) {
+    /// Quads between two warped rows: `a b` above `c e`, `lower` being source row `row`.
+    fn quads(&self, upper: &[Vert], lower: &[Vert], row: usize) {
         for k in 0..upper.len().saturating_sub(1) {
             let (a, b, c, e) = (upper[k], upper[k + 1], lower[k], lower[k + 1]);
             match (a.valid(), b.valid(), c.valid(), e.valid()) {
-                (true, true, true, true) => self.quad(a, b, c, e),
+                (true, true, true, true) => self.quad(a, b, c, e, k, row),
                 (true, true, true, false) => self.triangle(a, b, c),
                 (false, true, true, true) => self.triangle(b, e, c),
                 (true, false, true, true) => self.triangle(a, e, c),
@@ -650,9 +679,40 @@ impl<'a> Ctx<'a> {
         self.disc.continuous(lo, hi)
     }
 
+    /// The normalized depth of source pixel (`col`, `row`) as the mesh reads it (the frame's,
+    /// or the layer's segment middle); `None` off the frame or at a hole.
+    fn source_d(&self, col: usize, row: usize) -> Option<f32> {
+        let w = self.frame.width as usize;
+        if col >= w || row >= self.frame.height as usize {
+            return None;
+        }
+        let i = row * w + col;
+        if let Some(l) = self.layer {
+            let f = l.front.code(i);
+            return (f != 0).then(|| self.mid.d(f, l.back.code(i)));
+        }
+        let q = self.frame.depth.code(i);
+        (q != 0).then(|| (q as f32 - 1.0) * self.inv_steps)
+    }
+
+    /// Whether the quad with top-left corner (`k`, `row − 1`) and depths `a b / c e` is one
+    /// sloped surface: each of its four edges within τ, or continuing the slope on both sides
+    /// ([`slope_continues`]). Only asked of quads the plain test cut, so it costs little.
+    #[cold]
+    fn sloped(&self, k: usize, row: usize, [a, b, c, e]: [f32; 4]) -> bool {
+        // `wrapping_sub`: column or row −1 is off the frame, as `source_d` sees it.
+        let d = |col: usize, r: usize| self.source_d(col, r);
+        let (up, l, r) = (row - 1, k.wrapping_sub(1), k + 2);
+        let edge = |po, p, q, qo| slope_continues(&self.disc, po, p, q, qo);
+        edge(d(l, up), a, b, d(r, up))
+            && edge(d(l, row), c, e, d(r, row))
+            && edge(d(k, up.wrapping_sub(1)), a, c, d(k, row + 1))
+            && edge(d(k + 1, up.wrapping_sub(1)), b, e, d(k + 1, row + 1))
+    }
+
     #[inline(always)]
-    fn quad(&self, a: Vert, b: Vert, c: Vert, e: Vert) {
-        if !self.continuous(&[a.d, b.d, c.d, e.d]) {
+    fn quad(&self, a: Vert, b: Vert, c: Vert, e: Vert, k: usize, row: usize) {
+        if !self.continuous(&[a.d, b.d, c.d, e.d]) && !(self.slopes && self.sloped(k, row, [a.d, b.d, c.d, e.d])) {
             // A discontinuity through the quad may still leave one triangle on one surface.
             self.triangle(a, b, c);
             self.triangle(b, e, c);

@@ -212,3 +212,131 @@ pub fn band_volume() -> (render_backend::Volume, render_backend::TransferFunctio
         .expect("a valid transfer function");
     (vol, tf)
 }
+
+/// A floor seen at a grazing angle, with a wall standing on it: ray traced exactly (no volume),
+/// for the mesh's slope test. From the source eye (1 above the floor, looking along it) the
+/// floor's eye distance grows by more than τ per pixel row toward the horizon; the target eye
+/// (higher, nearer, looking down) magnifies those rows, and sees the floor behind the wall's top
+/// edge, which the source could not.
+pub struct SlopedFloor {
+    pub frame: reprojection::Frame25D,
+    pub target: reprojection::Camera,
+    /// Target pixels whose surface the source saw, away from the source's edges and the wall's
+    /// silhouette (2 source pixels): a warp should leave none of them a hole.
+    pub interior: Vec<bool>,
+    /// Target pixels showing floor the wall hid from the source: holes, or a fill frame's.
+    pub disoccluded: Vec<bool>,
+}
+
+impl SlopedFloor {
+    /// Eye distance from which the floor's rows step by more than the display's τ.
+    const FLOOR_END: f64 = 40.0;
+
+    /// The nearest surface along a ray: (distance, 0 floor | 1 wall, hit point).
+    fn hit(o: glam::DVec3, dir: glam::DVec3) -> Option<(f64, u8, glam::DVec3)> {
+        let mut best: Option<(f64, u8, glam::DVec3)> = None;
+        let mut take = |t: f64, what: u8| {
+            if t > 1e-9 && best.is_none_or(|b| t < b.0) {
+                best = Some((t, what, o + dir * t));
+            }
+        };
+        if dir.y < 0.0 {
+            let t = (-1.0 - o.y) / dir.y;
+            let p = o + dir * t;
+            if p.x.abs() <= 20.0 && (-Self::FLOOR_END..=-1.5).contains(&p.z) {
+                take(t, 0);
+            }
+        }
+        if dir.z != 0.0 {
+            let t = (-6.0 - o.z) / dir.z;
+            let p = o + dir * t;
+            if p.x.abs() <= 0.6 && (-1.0..=0.3).contains(&p.y) {
+                take(t, 1);
+            }
+        }
+        best
+    }
+
+    fn color(what: u8, p: glam::DVec3) -> [u8; 4] {
+        match what {
+            0 => [(100.0 + 60.0 * (p.x * 2.0).sin()) as u8, (120.0 + 80.0 * (p.z * 0.7).sin()) as u8, 60, 255],
+            _ => [220, 40, 30, 255],
+        }
+    }
+
+    pub fn new() -> Self {
+        use glam::DVec3;
+        use reprojection::{camera, Camera, DepthRange, Frame25D, Viewport};
+        let vp = Viewport::new(160, 120);
+        let src = Camera {
+            view: camera::look_at(DVec3::ZERO, DVec3::new(0.0, 0.0, -1.0), DVec3::Y),
+            proj: camera::perspective(60f64.to_radians(), vp.aspect(), 0.5, 60.0),
+            viewport: vp,
+        };
+        let target =
+            Camera { view: camera::look_at(DVec3::new(0.0, 1.2, -2.0), DVec3::new(0.0, -1.0, -16.0), DVec3::Y), ..src };
+        let wz = |cam: &Camera, p: DVec3| cam.project(p).map_or(f64::NAN, |w| w.z);
+        let range =
+            DepthRange { near: wz(&src, DVec3::new(0.0, 0.0, -1.0)), far: wz(&src, DVec3::new(0.0, 0.0, -45.0)) };
+        let mut frame = Frame25D::empty(&src, DepthPrecision::Bits16, range);
+        let cast = |cam: &Camera, col: u32, row: u32| {
+            let (o, dir) = cam.ray_through(&cam.view_proj().inverse(), cam.viewport.pixel_center(col, row));
+            Self::hit(o, dir)
+        };
+        let (w, h) = (vp.width(), vp.height());
+        let mut seen = vec![None; (w * h) as usize];
+        for row in 0..h {
+            for col in 0..w {
+                let i = (row * w + col) as usize;
+                if let Some((_, what, p)) = cast(&src, col, row) {
+                    let d = (wz(&src, p) - range.near) / (range.far - range.near);
+                    frame.depth.set_code(i, DepthPrecision::Bits16.quantize(d));
+                    frame.color[i * 4..i * 4 + 4].copy_from_slice(&Self::color(what, p));
+                    seen[i] = Some(what);
+                }
+            }
+        }
+        let n = (w * h) as usize;
+        let (mut interior, mut disoccluded) = (vec![false; n], vec![false; n]);
+        let src_eye = src.eye_position();
+        for row in 0..h {
+            for col in 0..w {
+                let i = (row * w + col) as usize;
+                let Some((_, what, p)) = cast(&target, col, row) else { continue };
+                let Some(win) = src.project(p) else { continue };
+                let (x, y) = (win.x, vp.h - win.y);
+                if !(2.0..vp.w - 2.0).contains(&x) || !(2.0..vp.h - 2.0).contains(&y) || p.z < -Self::FLOOR_END + 2.0 {
+                    continue;
+                }
+                let to_p = p - src_eye;
+                let hidden =
+                    Self::hit(src_eye, to_p.normalize()).is_some_and(|(t, _, _)| t < to_p.length() * (1.0 - 1e-6));
+                if hidden {
+                    disoccluded[i] = true;
+                    continue;
+                }
+                // Away from silhouettes: the source's 5×5 pixels around it see the same surface.
+                let (c, r) = (x.floor() as i64, y.floor() as i64);
+                let same =
+                    (-2..=2).all(|dr| (-2..=2).all(|dc| seen[((r + dr) * w as i64 + c + dc) as usize] == Some(what)));
+                interior[i] = same;
+            }
+        }
+        Self { frame, target, interior, disoccluded }
+    }
+
+    /// (holes among the interior pixels, holes among the disoccluded ones), as fractions.
+    pub fn holes(&self, hole: &[bool]) -> (f64, f64) {
+        let frac = |mask: &[bool]| {
+            let n = mask.iter().filter(|&&m| m).count();
+            mask.iter().zip(hole).filter(|(&m, &h)| m && h).count() as f64 / n.max(1) as f64
+        };
+        (frac(&self.interior), frac(&self.disoccluded))
+    }
+}
+
+impl Default for SlopedFloor {
+    fn default() -> Self {
+        Self::new()
+    }
+}

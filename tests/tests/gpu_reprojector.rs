@@ -209,3 +209,30 @@ fn gpu_reprojector_warps_layered_frames_as_the_cpu_does() {
     let (_, same) = agreement(&layered, &flat);
     assert!(same < 0.98, "the layered and one-layer warps should differ, agree on {same:.4}");
 }
+
+/// The slope test on the GPU (`vs_mesh`'s `sloped`) as on the CPU: on `SlopedFloor`, the GPU
+/// keeps the grazing floor whole and still cuts the wall's top edge, under the same bounds as
+/// `reprojector.rs`'s test, and its hole mask agrees with the CPU's (the tolerance above).
+#[test]
+fn gpu_mesh_keeps_sloped_surfaces_as_the_cpu_does() {
+    let Some(ctx) = gpu() else { return };
+    let scene = voxwarp_tests::SlopedFloor::new();
+    let mut gpu_rp = GpuReprojector::new(&ctx);
+    let mut cpu_rp = Reprojector::new();
+    gpu_rp.upload(&scene.frame);
+    for slopes in [false, true] {
+        (gpu_rp.slopes, cpu_rp.slopes) = (slopes, slopes);
+        let want = cpu_rp.reproject(&scene.frame, &scene.target, Method::Mesh).clone();
+        let got = gpu_rp.reproject(&scene.target, Method::Mesh).unwrap();
+        let (agree, _) = agreement(&want, &got);
+        let ((cpu, cpu_dis), (gpu, gpu_dis)) = (scene.holes(&want.hole), scene.holes(&got.hole));
+        println!("slopes {slopes}: hole masks agree {agree:.4}; interior holes cpu {cpu:.4} gpu {gpu:.4}; disoccluded cpu {cpu_dis:.4} gpu {gpu_dis:.4}");
+        assert!(agree >= 0.99, "slopes {slopes}: hole masks agree on {agree}");
+        if slopes {
+            assert!(gpu <= 0.001, "with slopes the floor is whole on the GPU ({gpu:.4})");
+            assert!(gpu_dis >= 0.95, "the wall's edge is still cut on the GPU ({gpu_dis:.4})");
+        } else {
+            assert!(gpu >= 0.3, "the plain test cracks the floor on the GPU ({gpu:.4})");
+        }
+    }
+}

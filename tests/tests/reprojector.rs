@@ -118,3 +118,36 @@ fn a_coarse_frame_covers_a_full_size_target() {
     eprintln!("0.75 points: holes {:.2} %", 100.0 * h);
     assert!(h < 0.1, "0.75-size points: {h:.4} holes");
 }
+
+/// The mesh's slope test (`Reprojector::slopes`) on a floor seen at a grazing angle, with a
+/// wall standing on it (`SlopedFloor`, ray traced exactly). The floor's eye distance steps by
+/// more than τ per row toward the horizon, so the plain test cuts it into points, which the
+/// target's higher, nearer eye pulls apart into cracks. With slopes each floor quad continues
+/// its neighbours' slope and is drawn; the wall's top edge, flat against the sloped floor
+/// behind it, is still cut, so the floor it hid stays a hole (a fill frame's to fill) instead of
+/// a sheet stretched from the wall to the floor. At the display's τ and the reprojector's own.
+#[test]
+fn the_mesh_keeps_sloped_surfaces_and_still_cuts_occluders() {
+    let scene = voxwarp_tests::SlopedFloor::new();
+    let n = |m: &[bool]| m.iter().filter(|&&x| x).count();
+    assert!(
+        n(&scene.interior) > 4000 && n(&scene.disoccluded) > 150,
+        "{} {}",
+        n(&scene.interior),
+        n(&scene.disoccluded)
+    );
+    for tau in [0.04, 0.16] {
+        let mut rp = Reprojector::new();
+        rp.discontinuity = tau;
+        let mut holes = [(0.0, 0.0); 2];
+        for (slopes, out) in [false, true].into_iter().zip(&mut holes) {
+            rp.slopes = slopes;
+            *out = scene.holes(&rp.reproject(&scene.frame, &scene.target, Method::Mesh).hole);
+        }
+        let [(off, off_dis), (on, on_dis)] = holes;
+        println!("τ {tau}: interior holes {off:.4} → {on:.4}; disoccluded holes {off_dis:.4} → {on_dis:.4}");
+        assert!(off >= 0.03, "τ {tau}: the plain test cracks the floor ({off:.4})");
+        assert!(on <= 0.001, "τ {tau}: with slopes the floor is whole ({on:.4})");
+        assert!(on_dis >= 0.95, "τ {tau}: the wall's edge is still cut ({on_dis:.4} of the disocclusion a hole)");
+    }
+}

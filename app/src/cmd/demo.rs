@@ -101,6 +101,11 @@ pub struct DisplayArgs {
     /// quarter internal resolution), and take it back when there is room.
     #[arg(long, value_enum, default_value = "on")]
     pub adapt: OnOff,
+    /// The mesh also keeps quads whose depth jump their neighbours' slope predicts (a surface
+    /// seen at a grazing angle), not only those within its discontinuity threshold; off: the
+    /// threshold alone.
+    #[arg(long, value_enum, default_value = "on")]
+    pub mesh_slopes: OnOff,
     /// Two servers: how many requests may be unanswered by the slower (auto, 1..=64, or off:
     /// both asked every vsync, as before the lockstep).
     #[arg(long, default_value = "auto")]
@@ -167,6 +172,7 @@ impl DisplayArgs {
             guard_band: self.guard_band,
             fill: self.fill,
             lighting: self.lighting,
+            mesh_slopes: self.mesh_slopes == OnOff::On,
             playback: (self.time.is_some() || self.fps.is_some())
                 .then(|| Playback { start: self.time.unwrap_or(0.0), fps: self.fps.unwrap_or(0.0) }),
         }

@@ -59,6 +59,9 @@ pub struct LatencyArgs {
     /// its cost in ms/eye and missed vsyncs; on lets each run step down as the demo does.
     #[arg(long, value_enum, default_value = "off")]
     pub adapt: super::demo::OnOff,
+    /// The mesh's slope test in every run (see `demo --mesh-slopes`): its on/off ablation.
+    #[arg(long, value_enum, default_value = "on")]
+    pub mesh_slopes: super::demo::OnOff,
     /// Where each run's report.json and PNGs go (one folder per run).
     #[arg(long, default_value = "out/eval-latency")]
     pub out: PathBuf,

@@ -89,6 +89,7 @@ struct Output {
     seconds: f64,
     size: String,
     depth_range: String,
+    mesh_slopes: bool,
     runs: Vec<Run>,
     machine: machine::Machine,
 }
@@ -107,6 +108,7 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
         ("--fill", on(c.fill, "two-frame", "off")),
         ("--lighting", on(c.deferred, "display", "server")),
         ("--adapt", on(a.adapt == super::demo::OnOff::On, "on", "off")),
+        ("--mesh-slopes", on(a.mesh_slopes == super::demo::OnOff::On, "on", "off")),
         ("--step", a.step.to_string()),
         ("--depth-range", a.depth_range.name().to_string()),
     ] {
@@ -234,6 +236,7 @@ pub fn run(a: LatencyArgs) -> Result<()> {
             seconds: a.seconds,
             size: a.size.clone(),
             depth_range: a.depth_range.name().into(),
+            mesh_slopes: a.mesh_slopes == super::demo::OnOff::On,
             runs,
             machine: machine::machine(),
         };

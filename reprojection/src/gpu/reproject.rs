@@ -35,7 +35,7 @@ struct Params {
     /// Source width, height, 1 when deferred, the least alpha (of 255) a point needs.
     size: [u32; 4],
     /// The depth tests: the mesh's discontinuity test (k0, k1), a fill frame's z scale (its
-    /// offset is `tgt[3]`), unused.
+    /// offset is `tgt[3]`), 1 when the mesh keeps sloped quads (`slopes`), else 0.
     depth: [f32; 4],
 }
 
@@ -96,6 +96,9 @@ pub struct GpuReprojector {
     /// Largest relative jump in source eye distance a mesh triangle may span, as the CPU
     /// reprojector's ([`DiscontinuityTest`]).
     pub discontinuity: f32,
+    /// Keep quads that continue their neighbours' slope, as the CPU reprojector's
+    /// [`crate::reproject::Reprojector::slopes`].
+    pub slopes: bool,
     layout: wgpu::BindGroupLayout,
     points: wgpu::RenderPipeline,
     mesh: wgpu::RenderPipeline,
@@ -197,6 +200,7 @@ impl GpuReprojector {
             format,
             background: [0; 4],
             discontinuity: 0.04,
+            slopes: true,
             points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, format),
             mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList, format),
             plane_points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, TARGET_FORMAT),
@@ -528,7 +532,7 @@ impl GpuReprojector {
             tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, farther.offset],
             light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],
             size: [src.width, src.height, src.shading.is_some() as u32, min_alpha],
-            depth: [disc.k0, disc.k1, farther.scale, 0.0],
+            depth: [disc.k0, disc.k1, farther.scale, self.slopes as u32 as f32],
         }
     }
 

@@ -19,7 +19,8 @@ struct Params {
     // (of 255) a point needs (fill frames: `FILL_MIN_ALPHA`).
     size: vec4u,
     // The depth tests: the mesh's (`DiscontinuityTest`: one surface when k1 * hi - lo <= k0),
-    // k0, k1; this source's z scale (`FartherBy`); unused.
+    // k0, k1; this source's z scale (`FartherBy`); 1 to keep quads that continue their
+    // neighbours' slope (`Reprojector::slopes`), else 0.
     depth: vec4f,
 };
 
@@ -142,6 +143,34 @@ fn continuous(lo: f32, hi: f32) -> bool {
     return P.depth.y * hi - lo <= P.depth.x;
 }
 
+// A source pixel's normalized depth (x), and 1 (y) where it holds a surface; off the frame, none.
+fn source_d(col: i32, row: i32) -> vec2f {
+    if col < 0 || row < 0 || col >= i32(P.size.x) || row >= i32(P.size.y) { return vec2f(0.0); }
+    let q = textureLoad(src_depth, vec2i(col, row), 0).r;
+    return vec2f((f32(q) - 1.0) * P.src.z, select(0.0, 1.0, q != 0u));
+}
+
+fn pair_continuous(x: f32, y: f32) -> bool {
+    return continuous(min(x, y), max(x, y));
+}
+
+// `reproject::slope_continues`: the edge p-q within the test, or each end where the slope on
+// the other side (po beyond p, qo beyond q) extrapolates it.
+fn slope_continues(po: vec2f, p: f32, q: f32, qo: vec2f) -> bool {
+    if pair_continuous(p, q) { return true; }
+    if po.y == 0.0 || qo.y == 0.0 { return false; }
+    return pair_continuous(2.0 * p - po.x, q) && pair_continuous(2.0 * q - qo.x, p);
+}
+
+// Whether the quad at (x, y) (its top-left corner), depths a b / c e, is one sloped surface:
+// `Ctx::sloped` on the CPU.
+fn sloped(x: i32, y: i32, a: f32, b: f32, c: f32, e: f32) -> bool {
+    return slope_continues(source_d(x - 1, y), a, b, source_d(x + 2, y))
+        && slope_continues(source_d(x - 1, y + 1), c, e, source_d(x + 2, y + 1))
+        && slope_continues(source_d(x, y - 1), a, c, source_d(x, y + 2))
+        && slope_continues(source_d(x + 1, y - 1), b, e, source_d(x + 1, y + 2));
+}
+
 // The hole-reducing mesh: each 2x2 block of source pixels is two triangles (a b / c e), dropped at
 // depth discontinuities; with one corner missing, the other three make one triangle.
 @vertex
@@ -179,8 +208,11 @@ fn vs_mesh(@builtin(vertex_index) i: u32) -> VsOut {
         let da = w[ids.x].d;
         let db = w[ids.y].d;
         let dc = w[ids.z].d;
-        let whole = n_ok == 4u && continuous(min(min(w[0].d, w[1].d), min(w[2].d, w[3].d)),
+        var whole = n_ok == 4u && continuous(min(min(w[0].d, w[1].d), min(w[2].d, w[3].d)),
                                              max(max(w[0].d, w[1].d), max(w[2].d, w[3].d)));
+        if n_ok == 4u && !whole && P.depth.w > 0.5 {
+            whole = sloped(i32(qx), i32(qy), w[0].d, w[1].d, w[2].d, w[3].d);
+        }
         if whole {
             // A continuous quad is judged by its whole box, as the CPU does.
             draw = small(screen(w[0].clip), screen(w[1].clip), screen(w[2].clip), screen(w[3].clip));

@@ -27,6 +27,9 @@ pub trait EyeReprojector: Send {
     fn warp(&mut self, cam: &Camera, method: Method, scale: u32) -> Warped<'_>;
     /// "cpu" or "gpu".
     fn on(&self) -> &'static str;
+    /// Whether the mesh keeps quads that continue their neighbours' slope
+    /// ([`reprojection::reproject::Reprojector::slopes`]).
+    fn set_mesh_slopes(&mut self, on: bool);
 }
 
 /// The mesh's discontinuity threshold on the display: the largest relative jump in source eye
@@ -86,6 +89,10 @@ impl EyeReprojector for CpuEye {
     fn on(&self) -> &'static str {
         "cpu"
     }
+
+    fn set_mesh_slopes(&mut self, on: bool) {
+        self.rp.slopes = on;
+    }
 }
 
 /// A GPU eye: its own reprojector (and target), on a device shared with the presenter.
@@ -141,6 +148,10 @@ impl EyeReprojector for GpuEye {
     fn on(&self) -> &'static str {
         "gpu"
     }
+
+    fn set_mesh_slopes(&mut self, on: bool) {
+        self.rp.slopes = on;
+    }
 }
 
 impl<E: EyeReprojector + ?Sized> EyeReprojector for Box<E> {
@@ -152,5 +163,8 @@ impl<E: EyeReprojector + ?Sized> EyeReprojector for Box<E> {
     }
     fn on(&self) -> &'static str {
         (**self).on()
+    }
+    fn set_mesh_slopes(&mut self, on: bool) {
+        (**self).set_mesh_slopes(on)
     }
 }

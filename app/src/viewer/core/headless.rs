@@ -373,6 +373,7 @@ pub fn run<E: EyeReprojector>(
     // Judged with the display's own mesh threshold.
     let mut rp = Reprojector::new();
     rp.discontinuity = super::eye::DISPLAY_DISCONTINUITY;
+    rp.slopes = core.levers.mesh_slopes;
     let samples: Vec<Judged> = samples.into_iter().map(|s| judge(s, w, h, &mut rp)).collect();
     let method = core.governor.level().method;
     let mid = samples.len() / 2;

@@ -108,6 +108,8 @@ pub struct LeverReport {
     pub fill_fraction: f64,
     pub fill_parallax_deg: P2,
     pub lighting: &'static str,
+    /// Whether the mesh kept quads that continue their neighbours' slope (`--mesh-slopes`).
+    pub mesh_slopes: bool,
 }
 
 /// Stereo facts, all from the records.

@@ -120,6 +120,9 @@ pub struct Levers {
     pub lighting: Lighting,
     /// The time step asked for, for a time-varying volume (`--time`, `--fps`).
     pub playback: Option<Playback>,
+    /// Not a latency lever but the warp's: the mesh keeps sloped quads
+    /// (`Reprojector::slopes`, `--mesh-slopes`); on by default.
+    pub mesh_slopes: bool,
 }
 
 impl Default for Levers {
@@ -131,6 +134,7 @@ impl Default for Levers {
             fill: Fill::Off,
             lighting: Lighting::Server,
             playback: None,
+            mesh_slopes: true,
         }
     }
 }
@@ -370,6 +374,9 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
     pub fn set_levers(&mut self, levers: Levers) {
         let lighting = if self.reproject { levers.lighting } else { Lighting::Server };
         self.levers = Levers { lighting, ..levers };
+        for eye in &mut self.eyes {
+            eye.set_mesh_slopes(levers.mesh_slopes);
+        }
         if self.reproject && levers.fill == Fill::TwoFrame {
             self.governor.offer_fill();
         }
@@ -659,6 +666,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 fill_fraction: self.fill_deg.len() as f64 / (self.log.displayed() * self.eyes.len()).max(1) as f64,
                 fill_parallax_deg: P2::of(&self.fill_deg),
                 lighting: self.levers.lighting.name(),
+                mesh_slopes: self.levers.mesh_slopes,
             },
             stereo: self.layout.stereo().then(|| StereoReport {
                 stats: self.log.stereo(self.layout == Layout::FrameSequential),
