@@ -1446,3 +1446,40 @@ fn a_flystick_grabs_and_turns_the_volume_at_the_wall() {
     let (a, b) = (image::open(dir.join("grab/left.png")).unwrap(), image::open(dir.join("still/left.png")).unwrap());
     assert_ne!(a.as_bytes(), b.as_bytes());
 }
+
+/// `--frame-scale S` asks the server for frames S times denser per side than the display (the
+/// report says so, and a pair costs about S² the bytes: over 2.5× at 2, where the crop and the
+/// codec keep it under 4×), and a scale outside 1..=2 is refused with a reason.
+#[test]
+fn a_denser_frame_is_asked_for_and_reported() {
+    let dir = scratch("frame-scale");
+    let run = |scale: &str| {
+        let out = dir.join(scale);
+        let o = voxwarp(&[
+            "demo",
+            "--headless",
+            "--volume",
+            "builtin:sphere:32",
+            "--tf",
+            "iso",
+            "--seconds",
+            "2",
+            "--size",
+            "96x64",
+            "--frame-scale",
+            scale,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        report(&out)
+    };
+    let (plain, dense) = (run("1"), run("2"));
+    assert_eq!(dense["levers"]["frame_scale"], 2.0, "{}", dense["levers"]);
+    assert_eq!(plain["levers"]["frame_scale"], 1.0);
+    let bytes = |r: &serde_json::Value| r["bytes_per_pair"].as_f64().unwrap();
+    assert!(bytes(&dense) > 2.5 * bytes(&plain), "bytes per pair {} at 2× against {}", bytes(&dense), bytes(&plain));
+    let o = voxwarp(&["demo", "--headless", "--frame-scale", "3", "--seconds", "0.1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("frame scale from 1 to 2"), "{err}");
+}

@@ -38,6 +38,17 @@ impl Viewport {
         self.h as u32
     }
 
+    /// The same view through `s` times more pixels per side (`s` from 1 to 4; anything else
+    /// keeps it): a frame rendered denser than the display shows it, so the warp resamples a
+    /// finer grid. Offsets scale with the sides, as in [`Self::scaled`].
+    pub fn denser(&self, s: f64) -> Self {
+        if !(1.0..=4.0).contains(&s) {
+            return *self;
+        }
+        let (w, h) = ((self.w * s).round(), (self.h * s).round());
+        Self { l: self.l * w / self.w, b: self.b * h / self.h, w, h }
+    }
+
     pub fn aspect(&self) -> f64 {
         self.w / self.h
     }

@@ -428,6 +428,9 @@ struct Ctx<'a> {
     min_alpha: u32,
     /// The square, in target pixels, each point covers ([`crate::warp::point_footprint`]).
     footprint: i32,
+    /// Under 1 for a finer source: the side of the square around a point whose target pixel
+    /// centres it marks ([`crate::warp::point_reach`]).
+    reach: f32,
     light: Option<Light<'a>>,
     /// Warp this layer of the frame (its color, at its segments' mid depths) instead of the
     /// frame's own color and depth.
@@ -479,6 +482,7 @@ impl<'a> Ctx<'a> {
             farther: if fill { FartherBy::new(target, FILL_FARTHER) } else { FartherBy::NONE },
             min_alpha: if fill { FILL_MIN_ALPHA as u32 } else { 0 },
             footprint: crate::warp::point_footprint(&frame.camera(), target) as i32,
+            reach: crate::warp::point_reach(&frame.camera(), target),
             light,
             layer: None,
             mid: crate::frame::SegmentMid::of(frame),
@@ -620,7 +624,14 @@ impl<'a> Ctx<'a> {
             if self.footprint > 1 {
                 return self.plot_square(v, top);
             }
-            let (cx, ry) = (floor_i32(v.x - self.tl), floor_i32(top - v.y));
+            let (x, y) = (v.x - self.tl, top - v.y);
+            let (cx, ry) = (floor_i32(x), floor_i32(y));
+            if self.reach < 1.0 {
+                let h = self.reach * 0.5;
+                if (x - cx as f32 - 0.5).abs() > h || (y - ry as f32 - 0.5).abs() > h {
+                    return;
+                }
+            }
             if cx >= 0 && ry >= 0 && cx < self.tw && ry < self.th {
                 self.plot(cx, ry, v.z, v.rgba);
             }
@@ -860,6 +871,12 @@ mod tests {
         assert_eq!([footprint(24, 16), footprint(12, 8)], [4, 4]);
         assert_eq!(crate::warp::point_footprint(&banded, &full), 1);
         assert_eq!(crate::warp::point_footprint(&full, &half), 1, "a coarser target: one pixel");
+        // A finer source's points mark only the centres within their square: ½ of a pixel
+        // for a frame twice as dense, ¼ at least; 1 at the same pitch or coarser.
+        let reach = |src: &Camera, tgt: &Camera| crate::warp::point_reach(src, tgt);
+        assert!((reach(&full, &half) - 0.5).abs() < 1e-6, "{}", reach(&full, &half));
+        assert_eq!(reach(&full, &tiny), 0.25, "8× as dense is capped at ¼");
+        assert_eq!([reach(&full, &full), reach(&half, &full), reach(&banded, &full)], [1.0; 3]);
     }
 
     /// The discontinuity test is a relative jump in eye distance, checked in f64 against

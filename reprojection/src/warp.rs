@@ -70,13 +70,32 @@ pub const MAX_COARSE_SCALE: f64 = 4.0;
 /// How many times a pixel of `source` is wider than one of `target`, in angle (the larger of
 /// x and y), from 1 (the same pitch, or a coarser target) to [`MAX_COARSE_SCALE`].
 pub fn coarseness(source: &Camera, target: &Camera) -> f64 {
+    let k = pitch_ratio(source, target);
+    if k.is_finite() {
+        k.clamp(1.0, MAX_COARSE_SCALE)
+    } else {
+        1.0
+    }
+}
+
+fn pitch_ratio(source: &Camera, target: &Camera) -> f64 {
     let pitch = |c: &Camera| {
         let ([l, r, b, t], _, _) = c.frustum();
         ((r - l) / c.viewport.w).max((t - b) / c.viewport.h)
     };
-    let k = pitch(source) / pitch(target);
-    if k.is_finite() {
-        k.clamp(1.0, MAX_COARSE_SCALE)
+    pitch(source) / pitch(target)
+}
+
+/// For a source finer than its target (a frame rendered denser than the display), the side, in
+/// target pixels, of the square a source point covers (¼ at least); 1 at the same pitch or
+/// coarser. A point marks a target pixel only when the pixel's centre lies in that square, as a
+/// ray through the centre would hit it: so points sample the silhouette at pixel centres, as
+/// the mesh does, instead of marking every pixel a point lands in (a denser frame's points
+/// drew 2.3× as many pixels past the true silhouette, on `tests/tests/reprojector.rs`'s sphere).
+pub fn point_reach(source: &Camera, target: &Camera) -> f32 {
+    let k = pitch_ratio(source, target);
+    if k.is_finite() && k < 1.0 {
+        k.max(0.25) as f32
     } else {
         1.0
     }

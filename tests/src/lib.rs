@@ -340,3 +340,70 @@ impl Default for SlopedFloor {
         Self::new()
     }
 }
+
+/// An opaque sphere against empty space, ray traced exactly (no volume): a frame of it, a
+/// target eye turned and moved from the frame's, and which target pixels the sphere covers
+/// there. The frame's outermost pixel centres lie inside the true limb, and the sliver between
+/// is sampled by none: warped, it is a ring of holes at the target's silhouette.
+pub struct Silhouette {
+    pub frame: reprojection::Frame25D,
+    pub target: reprojection::Camera,
+    /// Target pixels whose centre's ray hits the sphere.
+    pub covered: Vec<bool>,
+    /// Those of them on the half the frame's eye sees (the rest are disoccluded: no warp of
+    /// this frame can show them).
+    pub seen: Vec<bool>,
+}
+
+impl Silhouette {
+    /// `yaw_deg` turns the target eye about the sphere; `size` is the target's, and the frame
+    /// has `frame_scale` times as many pixels per side.
+    pub fn new(yaw_deg: f64, size: (u32, u32), frame_scale: f64) -> Self {
+        use glam::DVec3;
+        use reprojection::{Camera, DepthRange, Frame25D, Viewport};
+        let target_vp = Viewport::new(size.0, size.1);
+        let vp = target_vp.denser(frame_scale);
+        let src = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 45.0, vp);
+        let target = Camera::orbit(1.0, yaw_deg, 0.3 * yaw_deg, 0.0, 1.9, 45.0, target_vp);
+        let hit = |cam: &Camera, col: u32, row: u32| {
+            let (o, d) = cam.ray_through(&cam.view_proj().inverse(), cam.viewport.pixel_center(col, row));
+            // |o + t d| = 1, d unit.
+            let b = o.dot(d);
+            let disc = b * b - (o.length_squared() - 1.0);
+            (disc >= 0.0).then(|| o + d * (-b - disc.sqrt()))
+        };
+        let wz = |cam: &Camera, p: DVec3| cam.project(p).map_or(f64::NAN, |w| w.z);
+        let eye = src.eye_position();
+        let range = DepthRange {
+            near: wz(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() - 1.05)),
+            far: wz(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() + 0.05)),
+        };
+        let mut frame = Frame25D::empty(&src, DepthPrecision::Bits16, range);
+        let (w, h) = (vp.width(), vp.height());
+        for row in 0..h {
+            for col in 0..w {
+                if let Some(p) = hit(&src, col, row) {
+                    let i = (row * w + col) as usize;
+                    let d = (wz(&src, p) - range.near) / (range.far - range.near);
+                    frame.depth.set_code(i, DepthPrecision::Bits16.quantize(d));
+                    let shade = (120.0 + 100.0 * p.y) as u8;
+                    frame.color[i * 4..i * 4 + 4].copy_from_slice(&[shade, 150, 100, 255]);
+                }
+            }
+        }
+        let (tw, th) = (size.0, size.1);
+        let hits: Vec<_> =
+            (0..th).flat_map(|row| (0..tw).map(move |col| (col, row))).map(|(c, r)| hit(&target, c, r)).collect();
+        let covered = hits.iter().map(|p| p.is_some()).collect();
+        // The unit sphere's normal at p is p: seen from `eye` where it faces it.
+        let seen = hits.iter().map(|p| p.is_some_and(|p| p.dot(eye - p) > 0.0)).collect();
+        Self { frame, target, covered, seen }
+    }
+
+    /// (seen pixels the warp left holes, empty pixels it drew), as counts.
+    pub fn mismatch(&self, hole: &[bool]) -> (usize, usize) {
+        let missing = self.seen.iter().zip(hole).filter(|(&c, &h)| c && h).count();
+        let extra = self.covered.iter().zip(hole).filter(|(&c, &h)| !c && !h).count();
+        (missing, extra)
+    }
+}

@@ -236,3 +236,33 @@ fn gpu_mesh_keeps_sloped_surfaces_as_the_cpu_does() {
         }
     }
 }
+
+/// A frame denser than the target (`demo --frame-scale`) on the GPU as on the CPU: points mark
+/// only the target pixels whose centres lie in their square (`warp::point_reach`, `vs_points`),
+/// so on the ray-traced sphere warped 2° the hole masks agree (the tolerance above), and the
+/// GPU narrows the silhouette ring under `reprojector.rs`'s bounds.
+#[test]
+fn gpu_warps_a_denser_frame_as_the_cpu_does() {
+    let Some(ctx) = gpu() else { return };
+    let mut gpu_rp = GpuReprojector::new(&ctx);
+    let mut cpu_rp = Reprojector::new();
+    let mut plain = (0, 0);
+    for scale in [1.0, 1.5] {
+        let scene = voxwarp_tests::Silhouette::new(2.0, (160, 120), scale);
+        gpu_rp.upload(&scene.frame);
+        for method in Method::ALL {
+            let want = cpu_rp.reproject(&scene.frame, &scene.target, method).clone();
+            let got = gpu_rp.reproject(&scene.target, method).unwrap();
+            let (agree, close) = agreement(&want, &got);
+            let (cpu, gpu) = (scene.mismatch(&want.hole), scene.mismatch(&got.hole));
+            println!("scale {scale} {method}: masks agree {agree:.4}, colors {close:.4}; missed, outside: cpu {cpu:?} gpu {gpu:?}");
+            assert!(agree >= 0.99 && close >= 0.98, "scale {scale} {method}: masks {agree}, colors {close}");
+            if method == Method::Mesh && scale == 1.0 {
+                plain = gpu;
+            } else if method == Method::Mesh {
+                let ok = gpu.0 < plain.0 && 20 * (gpu.0 + gpu.1) <= 17 * (plain.0 + plain.1);
+                assert!(ok, "missed, outside: {gpu:?} at 1.5× against {plain:?} at 1×");
+            }
+        }
+    }
+}

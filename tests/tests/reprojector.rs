@@ -151,3 +151,50 @@ fn the_mesh_keeps_sloped_surfaces_and_still_cuts_occluders() {
         assert!(on_dis >= 0.95, "τ {tau}: the wall's edge is still cut ({on_dis:.4} of the disocclusion a hole)");
     }
 }
+
+/// Where the display's holes lie once slopes and fills are handled: at the silhouette. On an
+/// opaque sphere against empty space (`Silhouette`, ray traced exactly), warped 1°–4° and
+/// nearer, every hole the mesh leaves among the pixels the frame saw is within 2 pixels of the
+/// truth's silhouette, at the reprojector's threshold and with none at all: the frame's outermost pixel
+/// centres lie inside the limb, and no pixel samples the sliver between (drawing silhouette
+/// pixels as whole squares was tried: 41 → 38 holes at 1°). A frame 1.5× denser per side
+/// (`demo --frame-scale 1.5`) samples nearer the limb: fewer holes, and at least 15 % fewer
+/// pixels wrong at the silhouette (holes plus pixels drawn past it), with points sampling at
+/// pixel centres (`warp::point_reach`). Measured 62 → 43, 75 → 49 and 74 → 59 at 1°, 2°, 4°.
+#[test]
+fn the_mesh_leaves_holes_at_silhouettes_and_a_denser_frame_narrows_them() {
+    for yaw in [1.0, 2.0, 4.0] {
+        let count = |scale: f64, tau: f32| {
+            let scene = voxwarp_tests::Silhouette::new(yaw, (160, 120), scale);
+            let mut rp = Reprojector::new();
+            rp.discontinuity = tau;
+            let img = rp.reproject(&scene.frame, &scene.target, Method::Mesh);
+            // Within 2 pixels of a pixel the sphere does not cover.
+            let (w, h) = (160i64, 120i64);
+            let near_edge = |i: usize| {
+                let (c, r) = (i as i64 % w, i as i64 / w);
+                (-2..=2).any(|dr| {
+                    (-2..=2).any(|dc| {
+                        let (x, y) = (c + dc, r + dr);
+                        x < 0 || y < 0 || x >= w || y >= h || !scene.covered[(y * w + x) as usize]
+                    })
+                })
+            };
+            let ring = (0..img.hole.len()).filter(|&i| scene.seen[i] && img.hole[i] && near_edge(i)).count();
+            (scene.mismatch(&img.hole), ring, scene.seen.iter().filter(|&&s| s).count())
+        };
+        let ((missed, outside), ring, seen) = count(1.0, 0.04);
+        let ((missed_any, _), _, _) = count(1.0, 1e6);
+        let ((missed_dense, outside_dense), _, _) = count(1.5, 0.04);
+        println!(
+            "yaw {yaw}: of {seen} seen, missed {missed} ({ring} at the silhouette; {missed_any} with no threshold), \
+             drawn outside {outside}; 1.5× denser: missed {missed_dense}, outside {outside_dense}"
+        );
+        assert!(missed * 1000 >= 5 * seen, "yaw {yaw}: the mesh leaves a ring ({missed} of {seen})");
+        assert_eq!(ring, missed, "yaw {yaw}: every hole is at the silhouette");
+        assert_eq!(missed_any, missed, "yaw {yaw}: no threshold cuts them");
+        let (plain, dense) = (missed + outside, missed_dense + outside_dense);
+        assert!(missed_dense < missed, "yaw {yaw}: a denser frame narrows the ring ({missed} → {missed_dense})");
+        assert!(20 * dense <= 17 * plain, "yaw {yaw}: holes and overdraw {plain} → {dense}, not 15 % fewer");
+    }
+}

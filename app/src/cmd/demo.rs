@@ -106,6 +106,10 @@ pub struct DisplayArgs {
     /// threshold alone.
     #[arg(long, value_enum, default_value = "on")]
     pub mesh_slopes: OnOff,
+    /// Ask for frames this many times denser per side than the display (1 to 2): the warp
+    /// resamples a finer grid, for S² the render time and bytes. Reprojection only.
+    #[arg(long, default_value_t = 1.0, value_parser = frame_scale)]
+    pub frame_scale: f64,
     /// Two servers: how many requests may be unanswered by the slower (auto, 1..=64, or off:
     /// both asked every vsync, as before the lockstep).
     #[arg(long, default_value = "auto")]
@@ -158,6 +162,13 @@ pub struct DisplayArgs {
     pub fps: Option<f64>,
 }
 
+fn frame_scale(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (1.0..=2.0).contains(&v) => Ok(v),
+        _ => Err(format!("'{s}' is not a frame scale from 1 to 2")),
+    }
+}
+
 fn non_negative(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 && v <= 1e6 => Ok(v),
@@ -173,6 +184,7 @@ impl DisplayArgs {
             fill: self.fill,
             lighting: self.lighting,
             mesh_slopes: self.mesh_slopes == OnOff::On,
+            frame_scale: self.frame_scale,
             playback: (self.time.is_some() || self.fps.is_some())
                 .then(|| Playback { start: self.time.unwrap_or(0.0), fps: self.fps.unwrap_or(0.0) }),
         }

@@ -62,6 +62,9 @@ pub struct LatencyArgs {
     /// The mesh's slope test in every run (see `demo --mesh-slopes`): its on/off ablation.
     #[arg(long, value_enum, default_value = "on")]
     pub mesh_slopes: super::demo::OnOff,
+    /// Frames denser than the display in every run (see `demo --frame-scale`).
+    #[arg(long, default_value_t = 1.0)]
+    pub frame_scale: f64,
     /// Where each run's report.json and PNGs go (one folder per run).
     #[arg(long, default_value = "out/eval-latency")]
     pub out: PathBuf,

@@ -90,6 +90,7 @@ struct Output {
     size: String,
     depth_range: String,
     mesh_slopes: bool,
+    frame_scale: f64,
     runs: Vec<Run>,
     machine: machine::Machine,
 }
@@ -109,6 +110,7 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
         ("--lighting", on(c.deferred, "display", "server")),
         ("--adapt", on(a.adapt == super::demo::OnOff::On, "on", "off")),
         ("--mesh-slopes", on(a.mesh_slopes == super::demo::OnOff::On, "on", "off")),
+        ("--frame-scale", a.frame_scale.to_string()),
         ("--step", a.step.to_string()),
         ("--depth-range", a.depth_range.name().to_string()),
     ] {
@@ -237,6 +239,7 @@ pub fn run(a: LatencyArgs) -> Result<()> {
             size: a.size.clone(),
             depth_range: a.depth_range.name().into(),
             mesh_slopes: a.mesh_slopes == super::demo::OnOff::On,
+            frame_scale: a.frame_scale,
             runs,
             machine: machine::machine(),
         };

@@ -527,7 +527,11 @@ impl GpuReprojector {
                 src.camera.viewport.l as f32,
                 (src.camera.viewport.b + src.camera.viewport.h) as f32,
                 (1.0 / src.precision.steps()) as f32,
-                crate::warp::point_footprint(&src.camera, target) as f32,
+                // A finer source's point reach (under 1) in place of its footprint (then 1).
+                match crate::warp::point_reach(&src.camera, target) {
+                    r if r < 1.0 => r,
+                    _ => crate::warp::point_footprint(&src.camera, target) as f32,
+                },
             ],
             tgt: [w as f32, h as f32, MAX_QUAD_PIXELS, farther.offset],
             light: [sh.ambient, sh.diffuse, sh.specular, sh.shininess as f32],

@@ -8,7 +8,9 @@ struct Params {
     // Source (x_win, y_win, d, 1) -> object space relative to the target eye (deferred shading).
     to_eye: mat4x4f,
     // Source window of pixel (0, 0)'s left and top edge, 1 / quantization steps, the side in
-    // target pixels of the square a point covers (`warp::point_footprint`: 1 at the same pitch).
+    // target pixels of the square a point covers (`warp::point_footprint`: 1 at the same pitch;
+    // under 1 for a finer source, `warp::point_reach`: the point marks a pixel only when the
+    // pixel's centre lies in that square).
     src: vec4f,
     // Target width, height (pixels), largest quad in pixel centres, this source's z offset
     // (`FartherBy`: a fill frame's points count farther).
@@ -112,7 +114,12 @@ fn vs_points(@builtin(vertex_index) i: u32, @builtin(instance_index) j: u32) -> 
     let w = warp(col, row);
     var o: VsOut;
     o.color = color_at(col, row, w.d);
-    let opaque = o.color.a * 255.0 + 0.5 >= f32(P.size.w);
+    var opaque = o.color.a * 255.0 + 0.5 >= f32(P.size.w);
+    if P.src.w < 1.0 {
+        let off = screen(w.clip);
+        let f = abs(off - floor(off) - 0.5);
+        opaque = opaque && f.x <= P.src.w * 0.5 && f.y <= P.src.w * 0.5;
+    }
     let k = max(u32(P.src.w), 1u);
     let half = f32(k - 1u) * 0.5;
     let shift = vec2f(f32(j % k) - half, f32(j / k) - half);

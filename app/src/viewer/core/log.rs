@@ -110,6 +110,8 @@ pub struct LeverReport {
     pub lighting: &'static str,
     /// Whether the mesh kept quads that continue their neighbours' slope (`--mesh-slopes`).
     pub mesh_slopes: bool,
+    /// How many times denser per side than the display frames were asked for (`--frame-scale`).
+    pub frame_scale: f64,
 }
 
 /// Stereo facts, all from the records.

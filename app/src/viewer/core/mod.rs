@@ -123,6 +123,9 @@ pub struct Levers {
     /// Not a latency lever but the warp's: the mesh keeps sloped quads
     /// (`Reprojector::slopes`, `--mesh-slopes`); on by default.
     pub mesh_slopes: bool,
+    /// Frames are asked for this many times denser per side than the display (`--frame-scale`,
+    /// 1 to 2; 1 by default): the warp then resamples a finer grid.
+    pub frame_scale: f64,
 }
 
 impl Default for Levers {
@@ -135,6 +138,7 @@ impl Default for Levers {
             lighting: Lighting::Server,
             playback: None,
             mesh_slopes: true,
+            frame_scale: 1.0,
         }
     }
 }
@@ -499,7 +503,12 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
         // Shown as it comes (a window can switch reprojection off), a frame must come lit.
         self.session.lighting = if self.reproject { self.levers.lighting } else { Lighting::Server };
         self.session.step = self.levers.playback.map(|p| p.step_at(tick.t_ms));
-        let request: Vec<Camera> = request.iter().map(|c| c.with_guard_band(g)).collect();
+        let s = if self.reproject { self.levers.frame_scale } else { 1.0 };
+        let request: Vec<Camera> = request
+            .iter()
+            .map(|c| c.with_guard_band(g))
+            .map(|c| Camera { viewport: c.viewport.denser(s), ..c })
+            .collect();
         let asked = !request.is_empty() && self.session.request(tick.due_ns, &request).is_some();
         if asked && horizon_ms > 0.0 && self.pending.len() < 4096 {
             for (e, (r, c)) in request.iter().zip(cams).enumerate() {
@@ -667,6 +676,7 @@ impl<'c, E: EyeReprojector> DisplayCore<'c, E> {
                 fill_parallax_deg: P2::of(&self.fill_deg),
                 lighting: self.levers.lighting.name(),
                 mesh_slopes: self.levers.mesh_slopes,
+                frame_scale: self.levers.frame_scale,
             },
             stereo: self.layout.stereo().then(|| StereoReport {
                 stats: self.log.stereo(self.layout == Layout::FrameSequential),
