@@ -278,40 +278,37 @@ impl PairTable {
         (i, x - i as f32)
     }
 
-    /// Straight RGB and α of the segment from `front` to `back`, interpolated bilinearly (in the
-    /// order the SIMD and GPU paths use: along `back`, then `front`).
+    /// Straight RGB and α of the segment from `front` to `back`, and where in the step it is
+    /// shaded (0: the front sample, 1: the back one; ½ where transparent): one bilinear blend
+    /// of the entry's five channels, in the order the SIMD and GPU paths use (along `back`,
+    /// then `front`).
     #[inline]
-    pub fn lookup(&self, front: f32, back: f32) -> [f32; 4] {
+    pub fn segment(&self, front: f32, back: f32) -> ([f32; 4], f32) {
         let ((i, fx), (j, fy)) = (self.bin(front), self.bin(back));
         let n = self.size;
-        let e = |k: usize| self.rgba[k];
-        let (e00, e01, e10, e11) = (e(i * n + j), e(i * n + j + 1), e((i + 1) * n + j), e((i + 1) * n + j + 1));
+        let k = [i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1];
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-        let c: [f32; 4] = std::array::from_fn(|k| lerp(lerp(e00[k], e01[k], fy), lerp(e10[k], e11[k], fy), fx));
+        let blend = |v: [f32; 4]| lerp(lerp(v[0], v[1], fy), lerp(v[2], v[3], fy), fx);
+        let c: [f32; 4] = std::array::from_fn(|ch| blend(k.map(|e| self.rgba[e][ch])));
         let a = c[3];
         if a > 0.0 {
-            [c[0] / a, c[1] / a, c[2] / a, a]
+            let at = (blend(k.map(|e| self.at[e])) / a).clamp(0.0, 1.0);
+            ([c[0] / a, c[1] / a, c[2] / a, a], at)
         } else {
-            [0.0; 4]
+            ([0.0; 4], 0.5)
         }
     }
 
-    /// Where in the step the segment from `front` to `back` is shaded (0: the front sample,
-    /// 1: the back one), interpolated as [`Self::lookup`] interpolates; ½ where transparent.
+    /// The colour of [`Self::segment`].
+    #[inline]
+    pub fn lookup(&self, front: f32, back: f32) -> [f32; 4] {
+        self.segment(front, back).0
+    }
+
+    /// Where [`Self::segment`] is shaded.
     #[inline]
     pub fn lookup_at(&self, front: f32, back: f32) -> f32 {
-        let ((i, fx), (j, fy)) = (self.bin(front), self.bin(back));
-        let n = self.size;
-        let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-        let bilerp = |v: &dyn Fn(usize) -> f32| {
-            lerp(lerp(v(i * n + j), v(i * n + j + 1), fy), lerp(v((i + 1) * n + j), v((i + 1) * n + j + 1), fy), fx)
-        };
-        let a = bilerp(&|k| self.rgba[k][3]);
-        if a > 0.0 {
-            (bilerp(&|k| self.at[k]) / a).clamp(0.0, 1.0)
-        } else {
-            0.5
-        }
+        self.segment(front, back).1
     }
 
     pub fn bytes(&self) -> usize {

@@ -176,19 +176,20 @@ impl<'a> Reference<'a> {
         let mut stopped = false;
         // A piece sits (its depth, and where it is shaded) where its colour comes from
         // (`PairTable::at`), not at a sample: so an isosurface is lit where the value crosses it.
-        let at = |front: f32, back: f32, vf: f32, vb: f32| {
-            let t = front + (back - front) * pairs.lookup_at(vf, vb);
-            (t, o + d * t)
+        let piece = |front: f32, back: f32, vf: f32, vb: f32| {
+            let (c, at) = pairs.segment(vf, vb);
+            let t = front + (back - front) * at;
+            (c, (t, o + d * t))
         };
         let n = self.march(o, d, t0, t1, |t, p| {
             let v = self.sample(p);
             let (c, (tc, pc)) = match prev {
                 None => {
-                    let mut c = pairs.lookup(v, v);
+                    let (mut c, at) = piece(t0, t, v, v);
                     c[3] = piece_alpha(c[3], 0.5);
-                    (c, at(t0, t, v, v))
+                    (c, at)
                 }
-                Some((tp, vp)) => (pairs.lookup(vp, v), at(tp, t, vp, v)),
+                Some((tp, vp)) => piece(tp, t, vp, v),
             };
             prev = Some((t, v));
             let flow = f(tc, c, pc);
@@ -196,9 +197,8 @@ impl<'a> Reference<'a> {
             flow
         });
         if let (false, Some((tp, vp))) = (stopped, prev) {
-            let mut c = pairs.lookup(vp, vp);
+            let (mut c, (tc, pc)) = piece(tp, t1, vp, vp);
             c[3] = piece_alpha(c[3], (t1 - tp) / self.dt);
-            let (tc, pc) = at(tp, t1, vp, vp);
             let _ = f(tc, c, pc);
         }
         n
