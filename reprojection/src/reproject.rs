@@ -117,7 +117,8 @@ pub struct Reprojector {
     /// continues the slope on both of its sides ([`slope_continues`]). A surface seen at a
     /// grazing angle steps by more than τ per pixel, and without this opens cracks when the
     /// warp magnifies it; an occlusion edge has a flat (or differently sloped) side, so it
-    /// stays cut.
+    /// stays cut. Off here, as the thesis's mesh (and `eval reproject`'s figures) are; the
+    /// display turns it on (`--mesh-slopes`).
     pub slopes: bool,
     /// Resolve color and the hole mask only, leaving [`Image::depth`] empty (but for layered
     /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p
@@ -141,7 +142,7 @@ impl Reprojector {
         Self {
             background: [0; 4],
             discontinuity: 0.04,
-            slopes: true,
+            slopes: false,
             color_only: false,
             zbuf: Vec::new(),
             scratch: Vec::new(),

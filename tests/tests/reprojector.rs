@@ -168,6 +168,9 @@ fn the_mesh_leaves_holes_at_silhouettes_and_a_denser_frame_narrows_them() {
             let scene = voxwarp_tests::Silhouette::new(yaw, (160, 120), scale);
             let mut rp = Reprojector::new();
             rp.discontinuity = tau;
+            // The display's mesh: without the slope test the threshold cuts a quad or two on
+            // the limb's steep slope as well (42 holes at 1°, not 41).
+            rp.slopes = true;
             let img = rp.reproject(&scene.frame, &scene.target, Method::Mesh);
             // Within 2 pixels of a pixel the sphere does not cover.
             let (w, h) = (160i64, 120i64);

@@ -97,7 +97,7 @@ pub struct GpuReprojector {
     /// reprojector's ([`DiscontinuityTest`]).
     pub discontinuity: f32,
     /// Keep quads that continue their neighbours' slope, as the CPU reprojector's
-    /// [`crate::reproject::Reprojector::slopes`].
+    /// [`crate::reproject::Reprojector::slopes`] (off by default, as there).
     pub slopes: bool,
     layout: wgpu::BindGroupLayout,
     points: wgpu::RenderPipeline,
@@ -200,7 +200,7 @@ impl GpuReprojector {
             format,
             background: [0; 4],
             discontinuity: 0.04,
-            slopes: true,
+            slopes: false,
             points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, format),
             mesh: pipeline("vs_mesh", wgpu::PrimitiveTopology::TriangleList, format),
             plane_points: pipeline("vs_points", wgpu::PrimitiveTopology::PointList, TARGET_FORMAT),

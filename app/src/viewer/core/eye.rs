@@ -58,6 +58,7 @@ impl Default for CpuEye {
     fn default() -> Self {
         let mut rp = Reprojector::new();
         rp.discontinuity = DISPLAY_DISCONTINUITY;
+        rp.slopes = true; // the display's default; `set_mesh_slopes` follows --mesh-slopes
         rp.color_only = true; // the display shows color; only holes are counted
         Self { rp, src: None, fill: None, small: [None, None] }
     }
@@ -107,6 +108,7 @@ impl GpuEye {
     pub fn new(ctx: &GpuContext, format: wgpu::TextureFormat) -> Self {
         let mut rp = GpuReprojector::with_format(ctx, format);
         rp.discontinuity = DISPLAY_DISCONTINUITY;
+        rp.slopes = true;
         Self { rp, ctx: ctx.clone(), uploaded: [None, None] }
     }
 
