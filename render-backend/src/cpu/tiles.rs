@@ -230,29 +230,42 @@ impl TileWriter<'_> {
     }
 }
 
+/// An unoptimized build gives every local of the inlined SIMD kernel its own stack slot, and
+/// the kernel's frame outgrows a rayon worker's 2 MiB (`tests/tests/layers.rs` overflowed in a
+/// debug build; 16 MiB was enough). So debug builds run the workers on threads of their own
+/// with this much stack; optimized builds keep rayon's pool.
+const DEBUG_WORKER_STACK: usize = 64 << 20;
+
 /// Runs `work` on `threads` workers until the queue is empty.
 pub fn run_workers(threads: usize, scheduler: Scheduler, work: impl Fn() + Sync) {
     let threads = threads.max(1);
-    match scheduler {
-        Scheduler::Rayon => rayon::scope(|s| {
+    let pinned = scheduler == Scheduler::Pinned;
+    if !pinned && !cfg!(debug_assertions) {
+        return rayon::scope(|s| {
             for _ in 0..threads {
                 s.spawn(|_| work());
             }
-        }),
-        Scheduler::Pinned => {
-            let cores = core_affinity::get_core_ids().unwrap_or_default();
-            std::thread::scope(|s| {
-                for k in 0..threads {
-                    let core = (!cores.is_empty()).then(|| cores[k % cores.len()]);
-                    let work = &work;
-                    s.spawn(move || {
-                        if let Some(c) = core {
-                            core_affinity::set_for_current(c);
-                        }
-                        work()
-                    });
-                }
-            });
-        }
+        });
     }
+    let cores = if pinned { core_affinity::get_core_ids().unwrap_or_default() } else { Vec::new() };
+    std::thread::scope(|s| {
+        for k in 0..threads {
+            let core = (!cores.is_empty()).then(|| cores[k % cores.len()]);
+            let work = &work;
+            let mut b = std::thread::Builder::new().name("voxwarp-tiles".into());
+            if cfg!(debug_assertions) {
+                b = b.stack_size(DEBUG_WORKER_STACK);
+            }
+            let spawned = b.spawn_scoped(s, move || {
+                if let Some(c) = core {
+                    core_affinity::set_for_current(c);
+                }
+                work()
+            });
+            // Without this worker the others still drain the queue; with none, run it here.
+            if spawned.is_err() && k == 0 {
+                work();
+            }
+        }
+    });
 }
