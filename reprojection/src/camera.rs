@@ -30,6 +30,11 @@ impl Viewport {
         if s >= 1.0 || !s.is_finite() || s <= 0.0 {
             return *self;
         }
+        self.resized(s)
+    }
+
+    /// `s` times the pixels per side (at least one), offsets scaled with the sides.
+    fn resized(&self, s: f64) -> Self {
         let (w, h) = ((self.w * s).round().max(1.0), (self.h * s).round().max(1.0));
         Self { l: self.l * w / self.w, b: self.b * h / self.h, w, h }
     }
@@ -45,8 +50,7 @@ impl Viewport {
         if !(1.0..=4.0).contains(&s) {
             return *self;
         }
-        let (w, h) = ((self.w * s).round(), (self.h * s).round());
-        Self { l: self.l * w / self.w, b: self.b * h / self.h, w, h }
+        self.resized(s)
     }
 
     pub fn aspect(&self) -> f64 {

@@ -213,6 +213,38 @@ pub fn band_volume() -> (render_backend::Volume, render_backend::TransferFunctio
     (vol, tf)
 }
 
+/// The window z of an object-space point seen by `cam` (NaN behind its eye).
+fn window_z(cam: &reprojection::Camera, p: glam::DVec3) -> f64 {
+    cam.project(p).map_or(f64::NAN, |w| w.z)
+}
+
+/// A 16-bit frame of `cam` over `range`, ray traced exactly: `hit` gives the surface point, its
+/// colour and a tag for the ray through a pixel (origin, unit direction), or none (a hole).
+/// Returns the frame and each pixel's tag.
+fn traced_frame<T: Clone>(
+    cam: &reprojection::Camera,
+    range: reprojection::DepthRange,
+    hit: impl Fn(glam::DVec3, glam::DVec3) -> Option<(glam::DVec3, [u8; 4], T)>,
+) -> (reprojection::Frame25D, Vec<Option<T>>) {
+    let mut frame = reprojection::Frame25D::empty(cam, DepthPrecision::Bits16, range);
+    let inv = cam.view_proj().inverse();
+    let (w, h) = (cam.viewport.width(), cam.viewport.height());
+    let mut tags = vec![None; (w * h) as usize];
+    for row in 0..h {
+        for col in 0..w {
+            let (o, dir) = cam.ray_through(&inv, cam.viewport.pixel_center(col, row));
+            if let Some((p, rgba, tag)) = hit(o, dir) {
+                let i = (row * w + col) as usize;
+                let d = (window_z(cam, p) - range.near) / (range.far - range.near);
+                frame.depth.set_code(i, DepthPrecision::Bits16.quantize(d));
+                frame.color[i * 4..i * 4 + 4].copy_from_slice(&rgba);
+                tags[i] = Some(tag);
+            }
+        }
+    }
+    (frame, tags)
+}
+
 /// A floor seen at a grazing angle, with a wall standing on it: ray traced exactly (no volume),
 /// for the mesh's slope test. From the source eye (1 above the floor, looking along it) the
 /// floor's eye distance grows by more than τ per pixel row toward the horizon; the target eye
@@ -266,7 +298,7 @@ impl SlopedFloor {
 
     pub fn new() -> Self {
         use glam::DVec3;
-        use reprojection::{camera, Camera, DepthRange, Frame25D, Viewport};
+        use reprojection::{camera, Camera, DepthRange, Viewport};
         let vp = Viewport::new(160, 120);
         let src = Camera {
             view: camera::look_at(DVec3::ZERO, DVec3::new(0.0, 0.0, -1.0), DVec3::Y),
@@ -275,27 +307,17 @@ impl SlopedFloor {
         };
         let target =
             Camera { view: camera::look_at(DVec3::new(0.0, 1.2, -2.0), DVec3::new(0.0, -1.0, -16.0), DVec3::Y), ..src };
-        let wz = |cam: &Camera, p: DVec3| cam.project(p).map_or(f64::NAN, |w| w.z);
-        let range =
-            DepthRange { near: wz(&src, DVec3::new(0.0, 0.0, -1.0)), far: wz(&src, DVec3::new(0.0, 0.0, -45.0)) };
-        let mut frame = Frame25D::empty(&src, DepthPrecision::Bits16, range);
+        let range = DepthRange {
+            near: window_z(&src, DVec3::new(0.0, 0.0, -1.0)),
+            far: window_z(&src, DVec3::new(0.0, 0.0, -45.0)),
+        };
+        let (frame, seen) =
+            traced_frame(&src, range, |o, dir| Self::hit(o, dir).map(|(_, what, p)| (p, Self::color(what, p), what)));
         let cast = |cam: &Camera, col: u32, row: u32| {
             let (o, dir) = cam.ray_through(&cam.view_proj().inverse(), cam.viewport.pixel_center(col, row));
             Self::hit(o, dir)
         };
         let (w, h) = (vp.width(), vp.height());
-        let mut seen = vec![None; (w * h) as usize];
-        for row in 0..h {
-            for col in 0..w {
-                let i = (row * w + col) as usize;
-                if let Some((_, what, p)) = cast(&src, col, row) {
-                    let d = (wz(&src, p) - range.near) / (range.far - range.near);
-                    frame.depth.set_code(i, DepthPrecision::Bits16.quantize(d));
-                    frame.color[i * 4..i * 4 + 4].copy_from_slice(&Self::color(what, p));
-                    seen[i] = Some(what);
-                }
-            }
-        }
         let n = (w * h) as usize;
         let (mut interior, mut disoccluded) = (vec![false; n], vec![false; n]);
         let src_eye = src.eye_position();
@@ -360,37 +382,29 @@ impl Silhouette {
     /// has `frame_scale` times as many pixels per side.
     pub fn new(yaw_deg: f64, size: (u32, u32), frame_scale: f64) -> Self {
         use glam::DVec3;
-        use reprojection::{Camera, DepthRange, Frame25D, Viewport};
+        use reprojection::{Camera, DepthRange, Viewport};
         let target_vp = Viewport::new(size.0, size.1);
         let vp = target_vp.denser(frame_scale);
         let src = Camera::orbit(1.0, 0.0, 0.0, 0.0, 2.0, 45.0, vp);
         let target = Camera::orbit(1.0, yaw_deg, 0.3 * yaw_deg, 0.0, 1.9, 45.0, target_vp);
-        let hit = |cam: &Camera, col: u32, row: u32| {
-            let (o, d) = cam.ray_through(&cam.view_proj().inverse(), cam.viewport.pixel_center(col, row));
-            // |o + t d| = 1, d unit.
+        // |o + t d| = 1, d unit.
+        let sphere = |o: DVec3, d: DVec3| {
             let b = o.dot(d);
             let disc = b * b - (o.length_squared() - 1.0);
             (disc >= 0.0).then(|| o + d * (-b - disc.sqrt()))
         };
-        let wz = |cam: &Camera, p: DVec3| cam.project(p).map_or(f64::NAN, |w| w.z);
+        let hit = |cam: &Camera, col: u32, row: u32| {
+            let (o, d) = cam.ray_through(&cam.view_proj().inverse(), cam.viewport.pixel_center(col, row));
+            sphere(o, d)
+        };
         let eye = src.eye_position();
         let range = DepthRange {
-            near: wz(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() - 1.05)),
-            far: wz(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() + 0.05)),
+            near: window_z(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() - 1.05)),
+            far: window_z(&src, eye + (DVec3::ZERO - eye).normalize() * (eye.length() + 0.05)),
         };
-        let mut frame = Frame25D::empty(&src, DepthPrecision::Bits16, range);
-        let (w, h) = (vp.width(), vp.height());
-        for row in 0..h {
-            for col in 0..w {
-                if let Some(p) = hit(&src, col, row) {
-                    let i = (row * w + col) as usize;
-                    let d = (wz(&src, p) - range.near) / (range.far - range.near);
-                    frame.depth.set_code(i, DepthPrecision::Bits16.quantize(d));
-                    let shade = (120.0 + 100.0 * p.y) as u8;
-                    frame.color[i * 4..i * 4 + 4].copy_from_slice(&[shade, 150, 100, 255]);
-                }
-            }
-        }
+        let (frame, _) = traced_frame(&src, range, |o, d| {
+            sphere(o, d).map(|p| (p, [(120.0 + 100.0 * p.y) as u8, 150, 100, 255], ()))
+        });
         let (tw, th) = (size.0, size.1);
         let hits: Vec<_> =
             (0..th).flat_map(|row| (0..tw).map(move |col| (col, row))).map(|(c, r)| hit(&target, c, r)).collect();

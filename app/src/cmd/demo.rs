@@ -162,7 +162,7 @@ pub struct DisplayArgs {
     pub fps: Option<f64>,
 }
 
-fn frame_scale(s: &str) -> Result<f64, String> {
+pub(crate) fn frame_scale(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if (1.0..=2.0).contains(&v) => Ok(v),
         _ => Err(format!("'{s}' is not a frame scale from 1 to 2")),

@@ -63,7 +63,7 @@ pub struct LatencyArgs {
     #[arg(long, value_enum, default_value = "on")]
     pub mesh_slopes: super::demo::OnOff,
     /// Frames denser than the display in every run (see `demo --frame-scale`).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = super::demo::frame_scale)]
     pub frame_scale: f64,
     /// Where each run's report.json and PNGs go (one folder per run).
     #[arg(long, default_value = "out/eval-latency")]
