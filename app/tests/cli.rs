@@ -105,8 +105,10 @@ fn bad_flags_and_files_get_clear_errors() {
     let out = out_png.to_str().unwrap();
     let peer = dir.join("peer");
     let peer = peer.to_str().unwrap();
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 12] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
+        (&["render", "--shading", "--gradient", "sobel", "--out", out], "invalid value 'sobel' for '--gradient"),
+        (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "unknown gradient 'sobel'"),
         (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
         (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
         (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),
@@ -254,6 +256,63 @@ fn eval_render_shows_what_preintegration_buys() {
     assert!(get(4.0, false, "samples") < get(2.0, false, "samples"));
     assert!(v["reference_stability"][0]["stability_db"].as_f64().unwrap() > 40.0);
     assert!(image::open(&plot).is_ok());
+}
+
+/// Each normal estimator is judged against its own supersampled render, and says which it is.
+#[test]
+fn eval_render_judges_each_gradient_against_its_own_reference() {
+    let dir = scratch("eval-render-gradient");
+    let (json, plot) = (dir.join("r.json"), dir.join("r.png"));
+    let plot_arg = plot.to_str().unwrap();
+    let v = voxwarp_json(
+        &[
+            "eval",
+            "render",
+            "--volume",
+            "builtin:marschner-lobb:32",
+            "--tf",
+            "iso",
+            "--steps",
+            "1",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--preintegrated",
+            "off",
+            "--gradient",
+            "central,smooth",
+            "--plot",
+            plot_arg,
+        ],
+        &json,
+    );
+    let runs = v["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["gradient"].as_str().unwrap()).collect();
+    assert_eq!(names, ["central", "smooth"], "{runs:?}");
+    let refs: Vec<&str> =
+        v["reference_stability"].as_array().unwrap().iter().map(|r| r["gradient"].as_str().unwrap()).collect();
+    assert_eq!(refs, ["central", "smooth"]);
+    // Different normals, so different lit images: neither run can be the other's reference.
+    assert!(runs.iter().all(|r| r["psnr_db"].as_f64().unwrap().is_finite()), "{runs:?}");
+    let r = voxwarp_json(
+        &[
+            "render",
+            "--volume",
+            "builtin:sphere:24",
+            "--shading",
+            "--gradient",
+            "smooth",
+            "--width",
+            "32",
+            "--height",
+            "24",
+            "--out",
+            dir.join("s.png").to_str().unwrap(),
+        ],
+        &dir.join("s.json"),
+    );
+    assert_eq!(r["gradient"], "smooth");
 }
 
 #[test]

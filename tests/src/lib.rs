@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests.
 
 use render_backend::io::brainsmall_path;
+use render_backend::raycast::Gradient;
 use render_backend::tf::{ControlPoint, TransferFunction};
 use render_backend::{io, Compositing, Interp, RenderSettings, Shading, Volume};
 use reprojection::{DepthHeuristic, DepthPrecision};
@@ -99,6 +100,17 @@ pub fn setting_cases() -> Vec<(&'static str, RenderSettings)> {
                 shading: Some(Shading::default()),
                 heuristic: DepthHeuristic::Gradient,
                 step_voxels: 0.6,
+                ..Default::default()
+            },
+        ),
+        // The smooth gradient's 8 corners, lit at the display (normals compared too).
+        (
+            "shaded smooth deferred",
+            RenderSettings {
+                shading: Some(Shading::default()),
+                gradient: Gradient::Smooth,
+                lighting: reprojection::shading::Lighting::Display,
+                heuristic: DepthHeuristic::Peak,
                 ..Default::default()
             },
         ),

@@ -339,3 +339,70 @@ fn mip_takes_the_maximum_and_its_position() {
     assert!(3.0 - t <= builtin::SPHERE_RADIUS * 0.5 + 1e-3, "max found outside the ball at t = {t}");
     let _ = DMat4::IDENTITY;
 }
+
+/// A noisy linear ramp along x whose isosurface is the plane x = n/2: value 0.2 + 0.6·x/(n − 1)
+/// plus uniform noise of ±`noise` per voxel (a fixed hash, so the test is the same every run).
+fn noisy_ramp(n: usize, noise: f32) -> Volume {
+    let mut data = Vec::with_capacity(n * n * n);
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let h = ((i as u32).wrapping_mul(73_856_093) ^ (j as u32).wrapping_mul(19_349_663))
+                    ^ (k as u32).wrapping_mul(83_492_791);
+                let u = (h.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32 - 0.5;
+                data.push(0.2 + 0.6 * i as f32 / (n - 1) as f32 + 2.0 * noise * u);
+            }
+        }
+    }
+    Volume::new("ramp", "noisy ramp", [n; 3], [1.0; 3], VoxelData::F32(data)).unwrap()
+}
+
+/// Mean angle (degrees) between the deferred normals of rays cast along +x and the plane's
+/// normal, over a 16×16 grid of rays away from the box's sides.
+fn mean_normal_error(vol: &Volume, gradient: render_backend::raycast::Gradient) -> f64 {
+    let settings = RenderSettings {
+        shading: Some(Default::default()),
+        lighting: render_backend::Lighting::Display,
+        gradient,
+        heuristic: DepthHeuristic::Entry,
+        ..RenderSettings::default()
+    };
+    let tf = TransferFunction::from_spec("iso:0.5").unwrap();
+    let lut = settings.lut(&tf);
+    let rc = Reference::new(vol, &lut, &settings);
+    let (lo, hi) = (vol.box_min(), vol.box_max());
+    let mut sum = 0.0;
+    for a in 0..16 {
+        for b in 0..16 {
+            let f = |t: usize, lo: f64, hi: f64| lo + (hi - lo) * (0.25 + 0.5 * t as f64 / 15.0);
+            let o = DVec3::new(lo.x - 1.0, f(a, lo.y, hi.y), f(b, lo.z, hi.z));
+            let r = rc.trace(o, DVec3::X);
+            let n = glam::Vec3::from(r.normal);
+            assert!(r.rgba[3] > 0.9 && n.length() > 0.5, "ray {a},{b} met the plane with a normal");
+            sum += (n.x.abs() / n.length()).min(1.0).acos().to_degrees() as f64;
+        }
+    }
+    sum / 256.0
+}
+
+/// The smooth gradient (`Gradient::Smooth`, the cube's 8 corners ±1 voxel) against central
+/// differences, on the normal of a plane. On a linear field both are exact (within 0.5°: the
+/// f32 samples and the 12-bit-free normal sum). With independent per-voxel noise of variance
+/// σ² each central difference has variance σ²/2, while the smooth estimate averages four
+/// differences of twice the span: σ²/8, a quarter, so its normals scatter about half as far.
+/// The bound, 0.7× central's mean angle, leaves room for trilinear interpolation correlating
+/// the samples between voxels (measured: 16.4° against 9.0°, 0.55×; printed with `--nocapture`).
+#[test]
+fn the_smooth_gradient_is_exact_on_a_plane_and_steadier_under_noise() {
+    use render_backend::raycast::Gradient;
+    let clean = noisy_ramp(40, 0.0);
+    for g in [Gradient::Central, Gradient::Smooth] {
+        let e = mean_normal_error(&clean, g);
+        assert!(e < 0.5, "{g:?} on a linear field: mean normal error {e:.3}°");
+    }
+    let noisy = noisy_ramp(40, 0.02);
+    let (central, smooth) = (mean_normal_error(&noisy, Gradient::Central), mean_normal_error(&noisy, Gradient::Smooth));
+    println!("mean normal error on the noisy plane: central {central:.2}°, smooth {smooth:.2}°");
+    assert!(central > 2.0, "the noise tilts central differences' normals (mean {central:.2}°)");
+    assert!(smooth < 0.7 * central, "smooth {smooth:.2}° against central {central:.2}° ({:.2}×)", smooth / central);
+}

@@ -54,6 +54,26 @@ pub enum InterpArg {
     Trilinear,
 }
 
+/// How shading estimates the normal (`render_backend::raycast::Gradient`).
+#[derive(ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GradientArg {
+    /// Central differences, ±1 voxel on each axis (6 samples).
+    #[default]
+    Central,
+    /// The 8 corners of the cube ±1 voxel: smoothed across each axis, so on noisy data the
+    /// lit image changes less from view to view (softens detail under two voxels).
+    Smooth,
+}
+
+impl From<GradientArg> for render_backend::raycast::Gradient {
+    fn from(g: GradientArg) -> Self {
+        match g {
+            GradientArg::Central => Self::Central,
+            GradientArg::Smooth => Self::Smooth,
+        }
+    }
+}
+
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DepthBitsArg {
     #[value(name = "8")]
@@ -177,9 +197,13 @@ pub struct RayArgs {
     /// Maximum intensity projection instead of front-to-back compositing.
     #[arg(long)]
     pub mip: bool,
-    /// Blinn–Phong shading from central-difference gradients.
+    /// Blinn–Phong shading from the volume's gradient.
     #[arg(long)]
     pub shading: bool,
+    /// With --shading: central differences, or smooth (the cube's 8 corners ±1 voxel; steadier
+    /// lighting on noisy data such as MRI).
+    #[arg(long, value_enum, default_value = "central")]
+    pub gradient: GradientArg,
     #[command(flatten)]
     pub depth: DepthArgs,
     /// Accumulated opacity at which a ray stops (front-to-back).
@@ -219,6 +243,7 @@ impl RayArgs {
                 render_backend::Compositing::FrontToBack
             },
             shading: self.shading.then(Default::default),
+            gradient: self.gradient.into(),
             step_voxels: self.step,
             heuristic,
             early_termination: self.early_termination,

@@ -511,6 +511,9 @@ pub struct DemoArgs {
     /// --preintegrated`): a longer step without the wood-grain rings that move with the view.
     #[arg(long)]
     pub preintegrated: bool,
+    /// How the servers and the ground truth estimate the normal (see `render --gradient`).
+    #[arg(long, value_enum, default_value = "central")]
+    pub gradient: super::common::GradientArg,
     /// Depth on the servers (see `render --depth-bits`).
     #[command(flatten)]
     pub depth: super::common::DepthArgs,
@@ -667,6 +670,7 @@ fn with_local<T>(a: &DemoArgs, f: impl FnOnce(&[&Client], Scene<'_>) -> Result<T
         shading: Some(Default::default()),
         step_voxels: a.step,
         preintegrated: a.preintegrated,
+        gradient: a.gradient.into(),
         ..a.depth.apply(RenderSettings::default())
     };
     let catalog = Arc::new(VolumeCatalog::new(vec![volume.clone()], None, a.tf.clone(), settings, kind));

@@ -47,6 +47,9 @@ pub struct LatencyArgs {
     /// Pre-integrated transfer function on the servers and the ground truth (see `demo`).
     #[arg(long)]
     pub preintegrated: bool,
+    /// How the servers and the ground truth estimate normals, in every run (see `demo --gradient`).
+    #[arg(long, value_enum, default_value = "central")]
+    pub gradient: super::common::GradientArg,
     /// Only the configurations whose names contain this (e.g. "all levers").
     #[arg(long)]
     pub only: Option<String>,

@@ -113,6 +113,7 @@ fn args(a: &LatencyArgs, c: &Config, out: &std::path::Path) -> Vec<String> {
         ("--frame-scale", a.frame_scale.to_string()),
         ("--step", a.step.to_string()),
         ("--depth-range", a.depth_range.name().to_string()),
+        ("--gradient", render_backend::raycast::Gradient::from(a.gradient).name().to_string()),
     ] {
         v.extend([k.to_string(), val]);
     }

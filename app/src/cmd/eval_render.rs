@@ -8,6 +8,7 @@ use crate::output::{markdown_table, median_p99, split_list, write_serialized};
 use crate::{machine, plot};
 use anyhow::{Context, Result};
 use render_backend::cpu::CpuConfig;
+use render_backend::raycast::Gradient;
 use render_backend::{BackendKind, RenderSettings, Renderer, Shading, TransferFunction, Volume};
 use reprojection::metrics::{psnr_masked, rectified_psnr, ssim};
 use reprojection::reproject::{Method, Reprojector};
@@ -39,6 +40,10 @@ pub struct RenderEvalArgs {
     /// Blinn–Phong shading, as the demo renders (a shaded isosurface shows the most grain).
     #[arg(long, value_enum, default_value = "on")]
     pub shading: super::demo::OnOff,
+    /// Which gradients shading estimates normals with, comma-separated: central, smooth, or
+    /// both (each judged against its own supersampled render; see `render --gradient`).
+    #[arg(long, default_value = "central")]
+    pub gradient: String,
     #[arg(long, default_value_t = 480)]
     pub width: u32,
     #[arg(long, default_value_t = 270)]
@@ -60,6 +65,8 @@ pub struct RenderRun {
     pub tf: String,
     pub step: f32,
     pub preintegrated: bool,
+    /// The shading's gradient estimator (`render --gradient`).
+    pub gradient: &'static str,
     /// Against the supersampled reference.
     pub psnr_db: f64,
     pub ssim: f64,
@@ -87,6 +94,7 @@ struct Report {
 struct ReferenceStability {
     volume: String,
     tf: String,
+    gradient: &'static str,
     stability_db: f64,
 }
 
@@ -116,6 +124,15 @@ fn parse_on_off(s: &str) -> Result<Vec<bool>> {
             _ => anyhow::bail!("--preintegrated: '{x}' is not on or off"),
         })
         .collect()
+}
+
+fn parse_gradients(s: &str) -> Result<Vec<Gradient>> {
+    let g: Vec<Gradient> = split_list(s)
+        .iter()
+        .map(|x| x.parse::<Gradient>().map_err(|e| anyhow::anyhow!("--gradient: {e}")))
+        .collect::<Result<_>>()?;
+    anyhow::ensure!(!g.is_empty(), "--gradient names no estimator");
+    Ok(g)
 }
 
 struct Views {
@@ -158,6 +175,7 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
     );
     let steps = parse_steps(&a.steps)?;
     let pre = parse_on_off(&a.preintegrated)?;
+    let gradients = parse_gradients(&a.gradient)?;
     let vp = Viewport::new(a.width, a.height);
     let shading = (a.shading == super::demo::OnOff::On).then(Shading::default);
     let mut runs = Vec::new();
@@ -171,32 +189,37 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
             let cam =
                 |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
             let views = Views { at: cam(a.view.yaw), turned: cam(a.view.yaw + STABILITY_DEG) };
-            let settings = |step: f32, preintegrated: bool| RenderSettings {
-                step_voxels: step,
-                preintegrated,
-                shading,
-                ..RenderSettings::default()
-            };
-            let truth = render(&vol, &tf, settings(REFERENCE_STEP, false), &views)?;
-            reference_stability.push(ReferenceStability {
-                volume: vol.name.clone(),
-                tf: tf.name.clone(),
-                stability_db: stability(&mut rp, &truth),
-            });
-            for &p in &pre {
-                for &step in &steps {
-                    let r = render(&vol, &tf, settings(step, p), &views)?;
-                    runs.push(RenderRun {
-                        volume: vol.name.clone(),
-                        tf: tf.name.clone(),
-                        step,
-                        preintegrated: p,
-                        psnr_db: psnr_masked(&r.at.color, &truth.at.color, |_| true),
-                        ssim: ssim(&r.at.color, &truth.at.color, a.width as usize, a.height as usize),
-                        ms: r.ms,
-                        samples: r.samples,
-                        stability_db: stability(&mut rp, &r),
-                    });
+            for &gradient in &gradients {
+                let settings = |step: f32, preintegrated: bool| RenderSettings {
+                    step_voxels: step,
+                    preintegrated,
+                    shading,
+                    gradient,
+                    ..RenderSettings::default()
+                };
+                let truth = render(&vol, &tf, settings(REFERENCE_STEP, false), &views)?;
+                reference_stability.push(ReferenceStability {
+                    volume: vol.name.clone(),
+                    tf: tf.name.clone(),
+                    gradient: gradient.name(),
+                    stability_db: stability(&mut rp, &truth),
+                });
+                for &p in &pre {
+                    for &step in &steps {
+                        let r = render(&vol, &tf, settings(step, p), &views)?;
+                        runs.push(RenderRun {
+                            volume: vol.name.clone(),
+                            tf: tf.name.clone(),
+                            step,
+                            preintegrated: p,
+                            gradient: gradient.name(),
+                            psnr_db: psnr_masked(&r.at.color, &truth.at.color, |_| true),
+                            ssim: ssim(&r.at.color, &truth.at.color, a.width as usize, a.height as usize),
+                            ms: r.ms,
+                            samples: r.samples,
+                            stability_db: stability(&mut rp, &r),
+                        });
+                    }
                 }
             }
             tracing::info!("evaluated {} / {}", vol.name, tf.name);
@@ -229,6 +252,7 @@ fn print_tables(a: &RenderEvalArgs, runs: &[RenderRun], reference: &[ReferenceSt
                 r.tf.clone(),
                 format!("{}", r.step),
                 if r.preintegrated { "pre-integrated" } else { "sampled" }.into(),
+                r.gradient.into(),
                 format!("{:.2}", r.psnr_db),
                 format!("{:.4}", r.ssim),
                 format!("{:.1}", r.ms),
@@ -243,18 +267,26 @@ fn print_tables(a: &RenderEvalArgs, runs: &[RenderRun], reference: &[ReferenceSt
         a.height,
         if a.shading == super::demo::OnOff::On { "on" } else { "off" }
     );
-    let header = ["volume", "tf", "step", "sampling", "PSNR dB", "SSIM", "ms", "Msamples", "stability dB"];
+    let header = ["volume", "tf", "step", "sampling", "gradient", "PSNR dB", "SSIM", "ms", "Msamples", "stability dB"];
     println!("{}", markdown_table(&header, &rows));
-    let rows: Vec<Vec<String>> =
-        reference.iter().map(|r| vec![r.volume.clone(), r.tf.clone(), format!("{:.2}", r.stability_db)]).collect();
+    let rows: Vec<Vec<String>> = reference
+        .iter()
+        .map(|r| vec![r.volume.clone(), r.tf.clone(), r.gradient.into(), format!("{:.2}", r.stability_db)])
+        .collect();
     println!("Stability of the step-1/16 reference itself (what the ½° warp alone costs):\n");
-    println!("{}", markdown_table(&["volume", "tf", "stability dB"], &rows));
+    println!("{}", markdown_table(&["volume", "tf", "gradient", "stability dB"], &rows));
 }
 
 fn plot_runs(path: &std::path::Path, runs: &[RenderRun]) -> Result<()> {
     let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for r in runs {
-        let label = format!("{} {} {}", r.volume, r.tf, if r.preintegrated { "pre-integrated" } else { "sampled" });
+        let label = format!(
+            "{} {} {} {}",
+            r.volume,
+            r.tf,
+            if r.preintegrated { "pre-integrated" } else { "sampled" },
+            r.gradient
+        );
         let point = (r.ms, r.psnr_db.min(99.0));
         match series.iter_mut().find(|(l, _)| *l == label) {
             Some((_, pts)) => pts.push(point),

@@ -109,6 +109,7 @@ pub fn run(a: Args) -> Result<()> {
             "heuristic": heuristic_why,
         },
         "heuristic": settings.heuristic.name(),
+        "gradient": settings.shading.map(|_| settings.gradient.name()),
         "holes_fraction": out.stats.holes_fraction(),
         "samples": out.stats.samples,
         "volume": vol.name,

@@ -5,7 +5,7 @@
 use super::cut::{LaneCut, LayerScratch, Layering};
 use super::simd::Simd;
 use crate::grid::{MacroGrid, COARSE};
-use crate::raycast::{Compositing, Interp, RenderSettings, HOLE_ALPHA};
+use crate::raycast::{Compositing, Gradient, Interp, RenderSettings, HOLE_ALPHA};
 use crate::tf::Lut;
 use crate::volume::{Volume, VoxelData};
 use reprojection::DepthHeuristic;
@@ -749,18 +749,38 @@ impl Scene<'_> {
         self.entry(s, self.lut.rgba.len() as i32, v)
     }
 
-    /// Blinn–Phong with a headlight from central differences, as the reference shades. When
+    /// Blinn–Phong with a headlight from the settings' gradient, as the reference shades. When
     /// deferred, the color stays unlit and the normal comes back, turned toward the eye (zero
     /// where the gradient is undefined); lit here, the normal returned is not meant for use.
     #[inline(always)]
     fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> ([S::F; 3], [S::F; 3]) {
         let Some(sh) = self.settings.shading else { return (rgb, [s.splat(0.0); 3]) };
         let mut g = [s.splat(0.0); 3];
-        for a in 0..3 {
-            let (mut pp, mut pm) = (p, p);
-            pp[a] = s.add(p[a], s.splat(self.voxel[a]));
-            pm[a] = s.sub(p[a], s.splat(self.voxel[a]));
-            g[a] = s.mul(s.sub(self.sample(s, pp, m), self.sample(s, pm, m)), s.splat(0.5));
+        match self.settings.gradient {
+            Gradient::Central => {
+                for a in 0..3 {
+                    let (mut pp, mut pm) = (p, p);
+                    pp[a] = s.add(p[a], s.splat(self.voxel[a]));
+                    pm[a] = s.sub(p[a], s.splat(self.voxel[a]));
+                    g[a] = s.mul(s.sub(self.sample(s, pp, m), self.sample(s, pm, m)), s.splat(0.5));
+                }
+            }
+            Gradient::Smooth => {
+                for c in 0..8 {
+                    let sg = Gradient::corner(c);
+                    let mut q = p;
+                    for a in 0..3 {
+                        q[a] = s.add(p[a], s.splat(sg[a] * self.voxel[a]));
+                    }
+                    let v = self.sample(s, q, m);
+                    for a in 0..3 {
+                        g[a] = if sg[a] > 0.0 { s.add(g[a], v) } else { s.sub(g[a], v) };
+                    }
+                }
+                for ga in &mut g {
+                    *ga = s.mul(*ga, s.splat(0.125));
+                }
+            }
         }
         let defined = s.ge(s.sqrt(dot3(s, g, g)), s.splat(2e-3));
         let mut q = g;

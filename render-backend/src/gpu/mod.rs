@@ -569,7 +569,8 @@ impl GpuRenderer {
             | (s.shading.is_some() as u32) << 2
             | (self.grid.is_some() as u32) << 3
             | (s.deferred() as u32) << 4
-            | ((s.uses_pairs() && self.pairs.width() > 1) as u32) << 5;
+            | ((s.uses_pairs() && self.pairs.width() > 1) as u32) << 5
+            | ((s.gradient == crate::raycast::Gradient::Smooth) as u32) << 6;
         let sh = s.shading.unwrap_or_default();
         let cells = self.grid.as_ref().map_or([1, 1, 1], |g| g.cells.map(|c| c as u32));
         let view = View {

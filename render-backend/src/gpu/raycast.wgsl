@@ -39,6 +39,8 @@ const SKIP: u32 = 8u;
 const DEFERRED: u32 = 16u;
 // Pre-integrated pieces between samples (`crate::raycast` module notes).
 const PREINT: u32 = 32u;
+// `Gradient::Smooth`: the normal from the 8 corners of the cube ±1 voxel.
+const SMOOTH_GRADIENT: u32 = 64u;
 
 // DepthHeuristic::ALL order.
 const H_ENTRY: u32 = 0u;
@@ -111,15 +113,25 @@ fn pow_int(x: f32, n0: u32) -> f32 {
     return r;
 }
 
-// The unit normal from central differences turned toward the eye (zero where the gradient is
-// undefined), as the reference computes it.
+// The unit normal from the settings' gradient (central differences, or the cube's corners)
+// turned toward the eye (zero where the gradient is undefined), as the reference computes it.
 fn normal_at(p: vec3f, d: vec3f) -> vec3f {
     let e = P.voxel.xyz;
-    let g = vec3f(
-        sample(p + vec3f(e.x, 0.0, 0.0)) - sample(p - vec3f(e.x, 0.0, 0.0)),
-        sample(p + vec3f(0.0, e.y, 0.0)) - sample(p - vec3f(0.0, e.y, 0.0)),
-        sample(p + vec3f(0.0, 0.0, e.z)) - sample(p - vec3f(0.0, 0.0, e.z)),
-    ) * 0.5;
+    var g: vec3f;
+    if (P.cfg.w & SMOOTH_GRADIENT) != 0u {
+        g = vec3f(0.0);
+        for (var c = 0u; c < 8u; c++) {
+            let sg = select(vec3f(-1.0), vec3f(1.0), vec3<bool>((c & 1u) != 0u, (c & 2u) != 0u, (c & 4u) != 0u));
+            g += sg * sample(p + sg * e);
+        }
+        g *= 0.125;
+    } else {
+        g = vec3f(
+            sample(p + vec3f(e.x, 0.0, 0.0)) - sample(p - vec3f(e.x, 0.0, 0.0)),
+            sample(p + vec3f(0.0, e.y, 0.0)) - sample(p - vec3f(0.0, e.y, 0.0)),
+            sample(p + vec3f(0.0, 0.0, e.z)) - sample(p - vec3f(0.0, 0.0, e.z)),
+        ) * 0.5;
+    }
     if length(g) < 2e-3 { return vec3f(0.0); }
     let n = -normalize(g / e);
     return select(n, -n, dot(n, d) > 0.0);

@@ -59,6 +59,45 @@ impl FromStr for Interp {
     }
 }
 
+/// How shading estimates the gradient at a point (the normal is its direction).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Gradient {
+    /// Central differences along each axis, ±1 voxel: 6 samples.
+    #[default]
+    Central,
+    /// The 8 corners of the cube ±1 voxel around the point: each axis's difference averaged
+    /// over the 4 corner pairs, so the estimate is smoothed across the axis too. On noisy data
+    /// (MRI) the normal, and with it the lit image, then moves less with the sample grid, i.e.
+    /// with the view; it softens detail finer than two voxels.
+    Smooth,
+}
+
+impl Gradient {
+    pub fn name(self) -> &'static str {
+        match self {
+            Gradient::Central => "central",
+            Gradient::Smooth => "smooth",
+        }
+    }
+
+    /// The smooth estimator's corners: signs per axis of corner `c` (bit a set: +1 on axis a).
+    #[inline(always)]
+    pub fn corner(c: usize) -> [f32; 3] {
+        [0, 1, 2].map(|a| if c >> a & 1 == 1 { 1.0 } else { -1.0 })
+    }
+}
+
+impl FromStr for Gradient {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "central" => Ok(Gradient::Central),
+            "smooth" => Ok(Gradient::Smooth),
+            _ => Err(format!("unknown gradient '{s}' (expected central or smooth)")),
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Compositing {
     /// Front-to-back "under" with early ray termination.
@@ -78,6 +117,9 @@ pub struct RenderSettings {
     /// display to light (`reprojection::shading`).
     #[serde(default)]
     pub lighting: Lighting,
+    /// With shading: how the normal is estimated.
+    #[serde(default)]
+    pub gradient: Gradient,
     /// Step in units of the shortest voxel edge (Δs₀).
     pub step_voxels: f32,
     pub heuristic: DepthHeuristic,
@@ -120,6 +162,7 @@ impl Default for RenderSettings {
             compositing: Compositing::FrontToBack,
             shading: None,
             lighting: Lighting::Server,
+            gradient: Gradient::Central,
             step_voxels: 1.0,
             heuristic: DepthHeuristic::RelativeThreshold,
             threshold: 0.8,

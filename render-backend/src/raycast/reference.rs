@@ -100,10 +100,23 @@ impl<'a> Reference<'a> {
     /// where the gradient is defined.
     fn normal(&self, p: Vec3, dir: Vec3) -> Option<Vec3> {
         let mut g = Vec3::ZERO;
-        for a in 0..3 {
-            let mut e = Vec3::ZERO;
-            e[a] = self.voxel[a];
-            g[a] = (self.sample(p + e) - self.sample(p - e)) * 0.5;
+        match self.s.gradient {
+            super::Gradient::Central => {
+                for a in 0..3 {
+                    let mut e = Vec3::ZERO;
+                    e[a] = self.voxel[a];
+                    g[a] = (self.sample(p + e) - self.sample(p - e)) * 0.5;
+                }
+            }
+            super::Gradient::Smooth => {
+                // Four differences 2 voxels apart per axis, summed in corner order (as the
+                // SIMD and GPU paths sum them).
+                for c in 0..8 {
+                    let sg = Vec3::from(super::Gradient::corner(c));
+                    g += sg * self.sample(p + sg * self.voxel);
+                }
+                g *= 0.125;
+            }
         }
         if g.length() < 2e-3 {
             return None;
