@@ -108,7 +108,7 @@ fn bad_flags_and_files_get_clear_errors() {
     let cases: [(&[&str], &str); 12] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--shading", "--gradient", "sobel", "--out", out], "invalid value 'sobel' for '--gradient"),
-        (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "unknown gradient 'sobel'"),
+        (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "invalid value 'sobel' for '--gradient"),
         (&["render", "--volume", "/nonexistent/head.nrrd", "--out", out], "/nonexistent/head.nrrd"),
         (&["render", "--volume", "builtin:teapot", "--out", out], "unknown builtin 'teapot'"),
         (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),

@@ -386,10 +386,11 @@ fn mean_normal_error(vol: &Volume, gradient: render_backend::raycast::Gradient) 
 }
 
 /// The smooth gradient (`Gradient::Smooth`, the cube's 8 corners ±1 voxel) against central
-/// differences, on the normal of a plane. On a linear field both are exact (within 0.5°: the
-/// f32 samples and the 12-bit-free normal sum). With independent per-voxel noise of variance
-/// σ² each central difference has variance σ²/2, while the smooth estimate averages four
-/// differences of twice the span: σ²/8, a quarter, so its normals scatter about half as far.
+/// differences, on the normal of a plane. On a linear field both are exact (within 0.5°: f32
+/// samples and sums; the ray's normal is not quantized here). With independent per-voxel noise
+/// of variance σ² a central difference has variance σ²/2 per axis, while the smooth estimate
+/// averages four differences of the same 2-voxel span: σ²/8, a quarter, so its normals scatter
+/// about half as far.
 /// The bound, 0.7× central's mean angle, leaves room for trilinear interpolation correlating
 /// the samples between voxels (measured: 16.4° against 9.0°, 0.55×; printed with `--nocapture`).
 #[test]

@@ -42,8 +42,8 @@ pub struct RenderEvalArgs {
     pub shading: super::demo::OnOff,
     /// Which gradients shading estimates normals with, comma-separated: central, smooth, or
     /// both (each judged against its own supersampled render; see `render --gradient`).
-    #[arg(long, default_value = "central")]
-    pub gradient: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "central")]
+    pub gradient: Vec<super::common::GradientArg>,
     #[arg(long, default_value_t = 480)]
     pub width: u32,
     #[arg(long, default_value_t = 270)]
@@ -126,15 +126,6 @@ fn parse_on_off(s: &str) -> Result<Vec<bool>> {
         .collect()
 }
 
-fn parse_gradients(s: &str) -> Result<Vec<Gradient>> {
-    let g: Vec<Gradient> = split_list(s)
-        .iter()
-        .map(|x| x.parse::<Gradient>().map_err(|e| anyhow::anyhow!("--gradient: {e}")))
-        .collect::<Result<_>>()?;
-    anyhow::ensure!(!g.is_empty(), "--gradient names no estimator");
-    Ok(g)
-}
-
 struct Views {
     at: Camera,
     turned: Camera,
@@ -175,7 +166,7 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
     );
     let steps = parse_steps(&a.steps)?;
     let pre = parse_on_off(&a.preintegrated)?;
-    let gradients = parse_gradients(&a.gradient)?;
+    let gradients: Vec<Gradient> = a.gradient.iter().map(|&g| g.into()).collect();
     let vp = Viewport::new(a.width, a.height);
     let shading = (a.shading == super::demo::OnOff::On).then(Shading::default);
     let mut runs = Vec::new();

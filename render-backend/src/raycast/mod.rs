@@ -87,17 +87,6 @@ impl Gradient {
     }
 }
 
-impl FromStr for Gradient {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "central" => Ok(Gradient::Central),
-            "smooth" => Ok(Gradient::Smooth),
-            _ => Err(format!("unknown gradient '{s}' (expected central or smooth)")),
-        }
-    }
-}
-
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Compositing {
     /// Front-to-back "under" with early ray termination.
