@@ -1263,6 +1263,34 @@ fn custom_transfer_functions_work_remotely_and_in_the_demo() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// `view --volume` renders its ground truth as the server says its frames are rendered (the
+/// Welcome's look), not with the viewer's defaults: against a server that shades with the
+/// smooth gradient at step ½, the report names that look, and the stale frames score against
+/// the truth as frames do against their own (measured 31.6 dB p50 at 96×64). The unshaded
+/// step-1 truth the viewer rendered before is 22.6 dB from these frames at the same pose, so
+/// with it they cannot reach 26.
+#[test]
+fn view_judges_frames_against_a_truth_rendered_as_their_server_renders() {
+    let shaded = ["--shading", "--gradient", "smooth", "--step", "0.5"];
+    let server = serving(&[&["--volume", "builtin:sphere:24", "--tf", "iso"][..], &shaded].concat());
+    let out = scratch("view-look");
+    let o = voxwarp_out(
+        &["view", "--connect", &server.addr, "--tf", "iso", "--volume", "builtin:sphere:24", "--mode", "headless"]
+            .into_iter()
+            .chain(["--seconds", "1", "--size", "96x64", "--predict", "off"])
+            .collect::<Vec<_>>(),
+        &out,
+    );
+    drop(server);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    let look = &r["truth_look"];
+    assert_eq!(look["gradient"], "Smooth", "{r}");
+    assert_eq!(look["step_voxels"].as_f64(), Some(0.5), "{r}");
+    assert!(look["shading"]["shininess"].as_u64().is_some(), "{r}");
+    assert!(r["psnr_no_reprojection_db"]["p50"].as_f64().unwrap() > 26.0, "{r}");
+}
+
 /// TLS end to end with certificates made here: `serve --tls-cert/--tls-key`, `view --ca`; a
 /// viewer that does not trust the certificate, or speaks plain TCP, gets no frame.
 #[test]

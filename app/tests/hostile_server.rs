@@ -7,7 +7,7 @@
 use glam::DVec3;
 use net::server::encode_frame_pair;
 use net::wire::{self, ColorCodec, DepthCodec, FramePairHeader, Kind, Message, RenderRequest, Welcome};
-use reprojection::{Camera, DepthPrecision, DepthRange, Frame25D};
+use reprojection::{Camera, DepthPrecision, DepthRange, Frame25D, Look};
 use std::process::Command;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -43,13 +43,13 @@ fn pair(req: &RenderRequest, ts: u64, mutate: impl FnOnce(&mut FramePairHeader, 
     Message::new(Kind::FramePair, &h, blobs)
 }
 
-async fn hostile(listener: TcpListener, sent_bad: Arc<AtomicU64>) {
+async fn hostile(listener: TcpListener, sent_bad: Arc<AtomicU64>, look: Option<Look>) {
     let mut n = 0u64;
     loop {
         let Ok((sock, _)) = listener.accept().await else { return };
         let (mut rd, mut wr) = sock.into_split();
         let Ok(_hello) = wire::read_message(&mut rd).await else { continue };
-        let welcome = Welcome { version: wire::VERSION, server: "hostile".into(), scenes: vec!["x".into()] };
+        let welcome = Welcome { version: wire::VERSION, server: "hostile".into(), scenes: vec!["x".into()], look };
         if wire::write_message(&mut wr, &Message::new(Kind::Welcome, &welcome, vec![])).await.is_err() {
             continue;
         }
@@ -104,7 +104,7 @@ fn a_hostile_server_cannot_crash_or_freeze_the_display() {
     let listener = rt.block_on(TcpListener::bind("127.0.0.1:0")).unwrap();
     let addr = listener.local_addr().unwrap().to_string();
     let sent_bad = Arc::new(AtomicU64::new(0));
-    rt.spawn(hostile(listener, sent_bad.clone()));
+    rt.spawn(hostile(listener, sent_bad.clone(), None));
     let out = std::env::temp_dir().join(format!("voxwarp-hostile-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
@@ -128,4 +128,34 @@ fn a_hostile_server_cannot_crash_or_freeze_the_display() {
     let vsyncs = r["displayed_frames"].as_u64().unwrap() + r["missed_vsyncs"].as_u64().unwrap();
     assert!(r["displayed_frames"].as_u64().unwrap() * 10 >= vsyncs * 9, "{r}");
     assert!(r["pairs_received"].as_u64().unwrap() > 10, "{r}");
+}
+
+/// A server whose Welcome claims a look no server renders (a step of 1e-9 voxels, which a
+/// viewer's ground truth would take hours to follow) is refused with the reason, and the
+/// viewer gives up at its connect timeout instead of rendering with it.
+#[test]
+fn a_server_that_claims_an_absurd_look_is_refused_with_the_reason() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let listener = rt.block_on(TcpListener::bind("127.0.0.1:0")).unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let look = Look {
+        interp: reprojection::Interp::Trilinear,
+        compositing: reprojection::Compositing::FrontToBack,
+        shading: None,
+        gradient: Default::default(),
+        step_voxels: 1e-9,
+        early_termination: 0.99,
+        preintegrated: false,
+    };
+    rt.spawn(hostile(listener, Arc::new(AtomicU64::new(0)), Some(look)));
+    let out = std::env::temp_dir().join(format!("voxwarp-hostile-look-{}", std::process::id()));
+    let o = Command::new(env!("CARGO_BIN_EXE_voxwarp"))
+        .args(["view", "--connect", &addr, "--mode", "headless", "--seconds", "1", "--size", "48x32"])
+        .args(["--volume", "builtin:sphere:16", "--connect-timeout", "2", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.contains("step 0.000000001 voxels outside [1/64, 64]"), "{stderr}");
 }

@@ -102,6 +102,8 @@ pub struct ClientStats {
     pub last_refusal: Mutex<Option<String>>,
     /// Scenes the server offered in its last Welcome.
     pub scenes: Mutex<Vec<String>>,
+    /// How that server renders, as its last Welcome said (`None`: it did not say).
+    pub look: Mutex<Option<reprojection::Look>>,
     pub last_error: Mutex<Option<String>>,
     /// Through a manager: the place in its queue (0 when not waiting), and how often a server
     /// was assigned, or lost while in use.
@@ -451,8 +453,14 @@ async fn session(
         return Err(SessionError::Refused(reply.decode::<ErrorMsg>()?));
     }
     let welcome: Welcome = reply.expect(Kind::Welcome)?;
+    if let Some(Err(e)) = welcome.look.as_ref().map(reprojection::Look::check) {
+        return Err(SessionError::Server(format!("its Welcome says it renders at {e}")));
+    }
     if let Ok(mut s) = stats.scenes.lock() {
         *s = welcome.scenes;
+    }
+    if let Ok(mut l) = stats.look.lock() {
+        *l = welcome.look;
     }
     if let Some(scene) = &cfg.scene {
         wire::write_message(

@@ -21,7 +21,9 @@
 //! ```
 //!
 //! A session: the client sends `Hello {version, token}`; the server answers `Welcome` with the
-//! scenes it offers, or `Error` and closes when the version or token is wrong. Then the client
+//! scenes it offers and how it renders them (its `Look`: step, interpolation, shading and
+//! gradient, pre-integration, so a viewer's own ground truth can match; a look out of bounds
+//! ends the session), or `Error` and closes when the version or token is wrong. Then the client
 //! sends `SelectScene`, `SetTransferFunction` and `RenderRequest`s (a timestamp and both eyes'
 //! view, projection and viewport); the server answers each render request it gets to (it merges
 //! those that queue up, keeping the newest) with one `FramePair` for that timestamp. `Bye` ends

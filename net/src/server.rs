@@ -363,7 +363,8 @@ async fn serve_client(
             }
         }
     };
-    let welcome = Welcome { version: wire::VERSION, server: cfg.name.clone(), scenes: catalog.scenes() };
+    let welcome =
+        Welcome { version: wire::VERSION, server: cfg.name.clone(), scenes: catalog.scenes(), look: catalog.look() };
     wire::write_message(&mut wr, &Message::new(Kind::Welcome, &welcome, Vec::new()))
         .await
         .map_err(|e| e.to_string())?;

@@ -1,7 +1,7 @@
 //! Messages and their framing. See the crate docs for the byte layout.
 
 use glam::DMat4;
-use reprojection::{DepthHeuristic, DepthPrecision, DepthRange, Eye, Viewport};
+use reprojection::{DepthHeuristic, DepthPrecision, DepthRange, Eye, Look, Viewport};
 use serde::{Deserialize, Serialize};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 
@@ -92,6 +92,10 @@ pub struct Welcome {
     pub version: u32,
     pub server: String,
     pub scenes: Vec<String>,
+    /// How the server renders its frames, so a viewer can render a ground truth that matches
+    /// them; absent from a server that does not say.
+    #[serde(default)]
+    pub look: Option<Look>,
 }
 
 /// A server's answer to [`Kind::Status`]. It says no more than its mDNS announcement, so it is

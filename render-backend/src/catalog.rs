@@ -136,6 +136,10 @@ impl Catalog for VolumeCatalog {
         self.volumes.clone()
     }
 
+    fn look(&self) -> Option<reprojection::Look> {
+        Some(self.settings.look())
+    }
+
     fn default_scene(&self) -> (String, String) {
         (self.volumes.first().cloned().unwrap_or_else(|| "builtin:marschner-lobb".into()), self.default_tf.clone())
     }

@@ -27,5 +27,5 @@ pub use frame::{
     DepthBuffer, DepthChoice, DepthHeuristic, DepthPrecision, DepthRange, Eye, Frame25D, FrameChoices, Layer,
     LayerChoice, LayerError, SegmentMid, MAX_LAYERS,
 };
-pub use shading::{Lighting, Normals, Shading};
-pub use source::{Catalog, FrameSource};
+pub use shading::{Gradient, Lighting, Normals, Shading};
+pub use source::{Catalog, Compositing, FrameSource, Interp, Look};

@@ -111,6 +111,34 @@ impl FromStr for Lighting {
     }
 }
 
+/// How shading estimates the gradient at a point (the normal is its direction).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Gradient {
+    /// Central differences along each axis, ±1 voxel: 6 samples.
+    #[default]
+    Central,
+    /// The 8 corners of the cube ±1 voxel around the point: each axis's difference averaged
+    /// over the 4 corner pairs, so the estimate is smoothed across the axis too. On noisy data
+    /// (MRI) the normal, and with it the lit image, then moves less with the sample grid, i.e.
+    /// with the view; it softens detail finer than two voxels.
+    Smooth,
+}
+
+impl Gradient {
+    pub fn name(self) -> &'static str {
+        match self {
+            Gradient::Central => "central",
+            Gradient::Smooth => "smooth",
+        }
+    }
+
+    /// The smooth estimator's corners: signs per axis of corner `c` (bit a set: +1 on axis a).
+    #[inline(always)]
+    pub fn corner(c: usize) -> [f32; 3] {
+        [0, 1, 2].map(|a| if c >> a & 1 == 1 { 1.0 } else { -1.0 })
+    }
+}
+
 /// A frame's normal buffer: octahedral 2×16 bits per pixel (x in the low half), 0 = none, and
 /// the model to light with.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

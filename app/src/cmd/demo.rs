@@ -751,19 +751,6 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
         std::time::Duration::from_secs_f64(a.discover_s),
     )?;
     let tls = tls_for(&a, &endpoint)?;
-    let truth = match &a.volume {
-        Some(v) => {
-            let c = VolumeCatalog::new(
-                vec![v.clone()],
-                None,
-                a.tf.clone(),
-                RenderSettings::default(),
-                render_backend::BackendKind::Cpu(Default::default()),
-            );
-            Some(headless::Truth::open(Arc::new(c), v, &a.tf)?)
-        }
-        None => None,
-    };
     let radius = match &a.volume {
         Some(v) => super::common::load_with_progress(v, &Default::default())?.bounding_radius(),
         None => 0.87,
@@ -780,6 +767,23 @@ pub fn view(mut a: ViewArgs) -> Result<()> {
         })
     };
     let stats = client.stats().clone();
+    // The truth is rendered as the server says its frames are (its Welcome's look): a shaded
+    // server judged against an unshaded truth would score ~15 dB whatever the display does.
+    let truth = match &a.volume {
+        Some(v) => {
+            let (v2, tf) = (v.clone(), a.tf.clone());
+            let catalog_for = move |look: Option<&reprojection::Look>| -> Arc<dyn reprojection::Catalog> {
+                let settings = RenderSettings::default();
+                let settings = look.map_or(settings.clone(), |l| settings.with_look(l));
+                let cpu = render_backend::BackendKind::Cpu(Default::default());
+                Arc::new(VolumeCatalog::new(vec![v2.clone()], None, tf.clone(), settings, cpu))
+            };
+            let said = stats.clone();
+            let look_now = move || said.look.lock().ok().and_then(|l| *l);
+            Some(headless::Truth::following(catalog_for, look_now, v, &a.tf)?)
+        }
+        None => None,
+    };
     let scene = Scene {
         radius,
         tf: a.tf.clone(),

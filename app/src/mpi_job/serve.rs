@@ -86,8 +86,10 @@ fn start(a: &Args, world: &SimpleCommunicator) -> Result<()> {
     } else {
         let luts = luts.into_iter().map(|(k, v)| (k, v.expect("built above"))).collect();
         let compositing = a.compositing;
+        let look = settings.look();
         let root = Root { b, settings, luts, next: 1, wait, failed: None, compositing };
         let catalog = MpiCatalog {
+            look,
             root: Arc::new(Mutex::new(root)),
             volume: a.volume[0].clone(),
             default_tf: a.tf.clone(),
@@ -212,9 +214,14 @@ struct MpiCatalog {
     volume: String,
     default_tf: String,
     ranks: usize,
+    look: reprojection::Look,
 }
 
 impl Catalog for MpiCatalog {
+    fn look(&self) -> Option<reprojection::Look> {
+        Some(self.look)
+    }
+
     fn scenes(&self) -> Vec<String> {
         vec![self.volume.clone()]
     }

@@ -37,65 +37,12 @@ use glam::{DVec3, DVec4, Vec4};
 use rayon::prelude::*;
 use reprojection::{Camera, DepthHeuristic, DepthPrecision, DepthRange, Frame25D};
 use serde::{Deserialize, Serialize};
-use std::str::FromStr;
 
 /// A ray that gathers less opacity than this is a hole: it gets no depth.
 pub const HOLE_ALPHA: f32 = 1.0 / 255.0;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Interp {
-    Nearest,
-    Trilinear,
-}
-
-impl FromStr for Interp {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "nearest" => Ok(Interp::Nearest),
-            "trilinear" => Ok(Interp::Trilinear),
-            _ => Err(format!("unknown interpolation '{s}' (expected nearest or trilinear)")),
-        }
-    }
-}
-
-/// How shading estimates the gradient at a point (the normal is its direction).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Gradient {
-    /// Central differences along each axis, ±1 voxel: 6 samples.
-    #[default]
-    Central,
-    /// The 8 corners of the cube ±1 voxel around the point: each axis's difference averaged
-    /// over the 4 corner pairs, so the estimate is smoothed across the axis too. On noisy data
-    /// (MRI) the normal, and with it the lit image, then moves less with the sample grid, i.e.
-    /// with the view; it softens detail finer than two voxels.
-    Smooth,
-}
-
-impl Gradient {
-    pub fn name(self) -> &'static str {
-        match self {
-            Gradient::Central => "central",
-            Gradient::Smooth => "smooth",
-        }
-    }
-
-    /// The smooth estimator's corners: signs per axis of corner `c` (bit a set: +1 on axis a).
-    #[inline(always)]
-    pub fn corner(c: usize) -> [f32; 3] {
-        [0, 1, 2].map(|a| if c >> a & 1 == 1 { 1.0 } else { -1.0 })
-    }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Compositing {
-    /// Front-to-back "under" with early ray termination.
-    FrontToBack,
-    /// Maximum intensity projection.
-    Mip,
-}
-
-pub use reprojection::shading::{Lighting, Shading};
+pub use reprojection::shading::{Gradient, Lighting, Shading};
+pub use reprojection::source::{Compositing, Interp, Look};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RenderSettings {
@@ -168,6 +115,33 @@ impl Default for RenderSettings {
 }
 
 impl RenderSettings {
+    /// What a viewer's own ground truth must match ([`Look`]).
+    pub fn look(&self) -> Look {
+        Look {
+            interp: self.interp,
+            compositing: self.compositing,
+            shading: self.shading,
+            gradient: self.gradient,
+            step_voxels: self.step_voxels,
+            early_termination: self.early_termination,
+            preintegrated: self.preintegrated,
+        }
+    }
+
+    /// These settings, with their colour rendered as `look` says.
+    pub fn with_look(self, look: &Look) -> Self {
+        Self {
+            interp: look.interp,
+            compositing: look.compositing,
+            shading: look.shading,
+            gradient: look.gradient,
+            step_voxels: look.step_voxels,
+            early_termination: look.early_termination,
+            preintegrated: look.preintegrated,
+            ..self
+        }
+    }
+
     /// Whether frames carry unlit color and normals.
     pub fn deferred(&self) -> bool {
         self.shading.is_some() && self.lighting == Lighting::Display

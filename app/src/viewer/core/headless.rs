@@ -14,9 +14,10 @@ use crate::viewer::powerwall::{Head, Wall};
 use anyhow::Result;
 use reprojection::metrics::{hole_fraction, psnr_masked, rectified_psnr, ssim};
 use reprojection::reproject::{Image, Method, Reprojector};
-use reprojection::{Camera, Frame25D, FrameSource, Lighting, Viewport};
+use reprojection::{Camera, Frame25D, FrameSource, Lighting, Look, Viewport};
 use serde::Serialize;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// The border ring of `border_holes_fraction`, pixels.
@@ -158,6 +159,9 @@ pub struct Report {
     pub frames_by_depth_bits: std::collections::BTreeMap<u8, usize>,
     /// Where the error comes from (each against real renders, never the frames judged).
     pub error_split: ErrorSplit,
+    /// How the ground truth was rendered: as the server said its frames are (`None`: no
+    /// truth, or a server that did not say, judged against this viewer's defaults).
+    pub truth_look: Option<Look>,
     pub sampled_frames: usize,
     pub width: u32,
     pub height: u32,
@@ -242,35 +246,60 @@ fn pmin(xs: &[f64]) -> PMin {
 }
 
 /// The ground truth: the scene rendered here, with the transfer function shown when the
-/// sample was taken (a Flystick may change it), each opened once.
+/// sample was taken (a Flystick may change it), and rendered as the judged frames are (their
+/// server's [`Look`]), each opened once.
 pub struct Truth {
-    catalog: std::sync::Arc<dyn reprojection::Catalog>,
+    /// The catalog that renders a look (`None`: unknown; the viewer's own settings).
+    catalog_for: Box<dyn Fn(Option<&Look>) -> Arc<dyn reprojection::Catalog> + Send + Sync>,
+    /// How the judged frames are rendered, as far as known now.
+    look_now: Box<dyn Fn() -> Option<Look> + Send + Sync>,
     scene: String,
     tf: String,
-    opened: std::sync::Mutex<Vec<(String, std::sync::Arc<dyn FrameSource>)>>,
+    opened: std::sync::Mutex<Vec<(String, Option<Look>, Arc<dyn FrameSource>)>>,
 }
 
 impl Truth {
-    /// Opens `scene` with `tf` now, so a bad scene fails before the run.
-    pub fn open(catalog: std::sync::Arc<dyn reprojection::Catalog>, scene: &str, tf: &str) -> Result<Self> {
-        let first = catalog.open(scene, tf).map_err(anyhow::Error::msg)?;
+    /// The truth from the server's own catalog (the demo's in-process servers).
+    pub fn open(catalog: Arc<dyn reprojection::Catalog>, scene: &str, tf: &str) -> Result<Self> {
+        let look = catalog.look();
+        Self::following(move |_| catalog.clone(), move || look, scene, tf)
+    }
+
+    /// A truth that follows what a remote server says of its look (`view --volume`):
+    /// `catalog_for` opens this machine's copy rendered that way. It opens the scene with `tf`
+    /// now, so a bad scene fails before the run.
+    pub fn following(
+        catalog_for: impl Fn(Option<&Look>) -> Arc<dyn reprojection::Catalog> + Send + Sync + 'static,
+        look_now: impl Fn() -> Option<Look> + Send + Sync + 'static,
+        scene: &str,
+        tf: &str,
+    ) -> Result<Self> {
+        let look = look_now();
+        let first = catalog_for(look.as_ref()).open(scene, tf).map_err(anyhow::Error::msg)?;
         Ok(Self {
-            catalog,
+            catalog_for: Box::new(catalog_for),
+            look_now: Box::new(look_now),
             scene: scene.into(),
             tf: tf.into(),
-            opened: std::sync::Mutex::new(vec![(tf.into(), first)]),
+            opened: std::sync::Mutex::new(vec![(tf.into(), look, first)]),
         })
     }
 
+    /// How the truth is rendered now: as the judged frames are, where their server said.
+    pub fn look(&self) -> Option<Look> {
+        (self.look_now)()
+    }
+
     /// The truth for transfer function `tf` (`None`: the one it was opened with).
-    pub fn source(&self, tf: Option<&str>) -> Result<std::sync::Arc<dyn FrameSource>> {
+    pub fn source(&self, tf: Option<&str>) -> Result<Arc<dyn FrameSource>> {
         let tf = tf.unwrap_or(&self.tf);
+        let look = self.look();
         let mut o = self.opened.lock().map_err(|_| anyhow::anyhow!("truth poisoned"))?;
-        if let Some((_, s)) = o.iter().find(|(t, _)| t == tf) {
+        if let Some((_, _, s)) = o.iter().find(|(t, l, _)| t == tf && *l == look) {
             return Ok(s.clone());
         }
-        let s = self.catalog.open(&self.scene, tf).map_err(anyhow::Error::msg)?;
-        o.push((tf.to_string(), s.clone()));
+        let s = (self.catalog_for)(look.as_ref()).open(&self.scene, tf).map_err(anyhow::Error::msg)?;
+        o.push((tf.to_string(), look, s.clone()));
         Ok(s)
     }
 }
@@ -442,6 +471,7 @@ pub fn run<E: EyeReprojector>(
         psnr_db: pmin(&psnr),
         psnr_no_reprojection_db: pmin(&stale_psnr),
         error_split: ErrorSplit { warp_of_truth_db: pmin(&warp_of_truth), frame_db: pmin(&frame_db) },
+        truth_look: truth.and_then(Truth::look),
         holes_fraction: pmax(&holes),
         border_holes_fraction: pmax(&border_holes),
         ssim: pmin(&ssims),
