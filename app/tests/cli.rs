@@ -105,7 +105,7 @@ fn bad_flags_and_files_get_clear_errors() {
     let out = out_png.to_str().unwrap();
     let peer = dir.join("peer");
     let peer = peer.to_str().unwrap();
-    let cases: [(&[&str], &str); 12] = [
+    let cases: [(&[&str], &str); 13] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--shading", "--gradient", "sobel", "--out", out], "invalid value 'sobel' for '--gradient"),
         (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "invalid value 'sobel' for '--gradient"),
@@ -114,6 +114,7 @@ fn bad_flags_and_files_get_clear_errors() {
         (&["render", "--tf", "rainbow", "--out", out], "unknown transfer function 'rainbow'"),
         (&["render", "--depth-bits", "12", "--out", out], "invalid value '12' for '--depth-bits"),
         (&["render", "--step", "0", "--out", out], "--step 0"),
+        (&["eval", "reproject", "--frame-scale", "3", "--plot", out], "'3' is not a frame scale from 1 to 2"),
         (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
         (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),
         (&["demo", "--color-codec", "gif"], "unknown color codec 'gif'"),
@@ -208,6 +209,49 @@ fn eval_reproject_reports_speed_against_error() {
     assert!(v.get("machine").is_some() && v.get("version").is_some());
     let img = image::open(&plot).unwrap().to_rgb8();
     assert!(img.width() > 100 && img.pixels().any(|p| p.0 != [255, 255, 255]), "plot is blank");
+}
+
+/// `eval reproject --frame-scale 2` renders the source frames 2× denser per side than the
+/// target: four times the pixels, so well over twice the bytes on the wire (the crop and the
+/// codecs keep it under four), and still a sane warp.
+#[test]
+fn eval_reproject_renders_denser_source_frames_with_frame_scale() {
+    let dir = scratch("eval-frame-scale");
+    let run = |scale: &str| {
+        let json = dir.join(format!("e{scale}.json"));
+        let o = voxwarp(&[
+            "eval",
+            "reproject",
+            "--volume",
+            "builtin:sphere:32",
+            "--tf",
+            "iso",
+            "--angles",
+            "20",
+            "--heuristics",
+            "entry",
+            "--methods",
+            "points",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--frame-scale",
+            scale,
+            "--json",
+            json.to_str().unwrap(),
+            "--plot",
+            dir.join("e.png").to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        assert_eq!(v["frame_scale"].as_f64(), Some(scale.parse().unwrap()), "{v}");
+        let r = v["runs"][0].clone();
+        assert!(r["psnr_db"].as_f64().unwrap() > 10.0, "{r}");
+        r["bytes"].as_f64().unwrap()
+    };
+    let (bytes1, bytes2) = (run("1"), run("2"));
+    assert!(bytes2 > 2.0 * bytes1, "{bytes2} bytes at 2x against {bytes1}");
 }
 
 /// `eval render`: each step with and without pre-integration against a step-1/16 render. On a

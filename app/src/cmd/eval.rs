@@ -102,6 +102,11 @@ pub struct ReprojectArgs {
     /// Ray-casting step in voxels, for the source frames and the ground truth alike.
     #[arg(long, default_value_t = 1.0)]
     pub step: f32,
+    /// Source frames this many times denser per side than the target (1 to 2, as `demo
+    /// --frame-scale`): the warp resamples a finer grid, so a silhouette is placed to a finer
+    /// fraction of a target pixel.
+    #[arg(long, default_value_t = 1.0, value_parser = super::demo::frame_scale)]
+    pub frame_scale: f64,
     /// Pre-integrated transfer functions, for the source frames and the ground truth alike:
     /// off, on, or both (off,on); a bare --preintegrated is on.
     #[arg(long, default_value = "off", num_args = 0..=1, default_missing_value = "on")]
@@ -204,7 +209,8 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             let scene = SceneArgs { volume: volume.clone(), tf: tf_spec.clone(), max_volume_mb: a.view.max_volume_mb };
             let (vol, tf) = scene.load().with_context(|| format!("setup {volume} / {tf_spec}"))?;
             let radius = vol.bounding_radius();
-            let cam = |yaw: f64| Camera::orbit(radius, yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
+            let orbit = |yaw: f64, vp| Camera::orbit(radius, yaw, a.view.pitch, 0.0, a.view.distance, 45.0, vp);
+            let (cam, src_cam) = (|yaw| orbit(yaw, vp), |yaw| orbit(yaw, vp.denser(a.frame_scale)));
             let vol = std::sync::Arc::new(vol);
             for &pre in &preint {
                 let base = RenderSettings {
@@ -217,7 +223,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     ..RenderSettings::default()
                 };
                 let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
-                let render = |h: DepthHeuristic, layers: LayerCount, bits: &str, yaw: f64| -> Result<Frame25D> {
+                let render = |h: DepthHeuristic, layers: LayerCount, bits: &str, cam: &Camera| -> Result<Frame25D> {
                     let settings = RenderSettings {
                         heuristic: h,
                         layers,
@@ -225,17 +231,17 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                         depth_bits_auto: bits == "auto",
                         ..base.clone()
                     };
-                    Ok(reference.render_with(&cam(yaw), &settings)?.frame)
+                    Ok(reference.render_with(cam, &settings)?.frame)
                 };
                 // Ground-truth color and coverage depend on none of the frame's choices.
                 let truths: Vec<Frame25D> = angles
                     .iter()
-                    .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, "16", a.view.yaw + ang))
+                    .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, "16", &cam(a.view.yaw + ang)))
                     .collect::<Result<_>>()?;
                 for &h in &heuristics {
                     for b in &bits {
                         for &layers in &layer_modes {
-                            let src = render(h, layers, b, a.view.yaw)?;
+                            let src = render(h, layers, b, &src_cam(a.view.yaw))?;
                             let bytes = wire_bytes(&src);
                             for &method in &methods {
                                 for (ang, truth) in angles.iter().zip(&truths) {
@@ -436,7 +442,7 @@ fn report(a: &ReprojectArgs, angles: &[f64], methods: &[Method], runs: &[Run]) -
         write_json(
             p,
             &json!({
-                "width": a.width, "height": a.height, "step": a.step, "preintegrated": preint_list(a),
+                "width": a.width, "height": a.height, "step": a.step, "frame_scale": a.frame_scale, "preintegrated": preint_list(a),
                 "runs": runs_json, "summary": summary_json,
                 "machine": machine::machine(), "version": machine::VERSION,
             }),
