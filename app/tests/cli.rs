@@ -105,7 +105,7 @@ fn bad_flags_and_files_get_clear_errors() {
     let out = out_png.to_str().unwrap();
     let peer = dir.join("peer");
     let peer = peer.to_str().unwrap();
-    let cases: [(&[&str], &str); 13] = [
+    let cases: [(&[&str], &str); 15] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--shading", "--gradient", "sobel", "--out", out], "invalid value 'sobel' for '--gradient"),
         (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "invalid value 'sobel' for '--gradient"),
@@ -115,6 +115,8 @@ fn bad_flags_and_files_get_clear_errors() {
         (&["render", "--depth-bits", "12", "--out", out], "invalid value '12' for '--depth-bits"),
         (&["render", "--step", "0", "--out", out], "--step 0"),
         (&["eval", "reproject", "--frame-scale", "3", "--plot", out], "'3' is not a frame scale from 1 to 2"),
+        (&["eval", "reproject", "--heuristics", "entry,deepest", "--plot", out], "unknown depth heuristic 'deepest'"),
+        (&["eval", "render", "--steps", "1,0", "--plot", out], "'0' is not a step in voxels from 1/16 to 16"),
         (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
         (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),
         (&["demo", "--color-codec", "gif"], "unknown color codec 'gif'"),
@@ -219,30 +221,13 @@ fn eval_reproject_renders_denser_source_frames_with_frame_scale() {
     let dir = scratch("eval-frame-scale");
     let run = |scale: &str| {
         let json = dir.join(format!("e{scale}.json"));
-        let o = voxwarp(&[
-            "eval",
-            "reproject",
-            "--volume",
-            "builtin:sphere:32",
-            "--tf",
-            "iso",
-            "--angles",
-            "20",
-            "--heuristics",
-            "entry",
-            "--methods",
-            "points",
-            "--width",
-            "64",
-            "--height",
-            "48",
-            "--frame-scale",
-            scale,
-            "--json",
-            json.to_str().unwrap(),
-            "--plot",
-            dir.join("e.png").to_str().unwrap(),
-        ]);
+        let args = format!(
+            "eval reproject --volume builtin:sphere:32 --tf iso --angles 20 --heuristics entry --methods points \
+             --width 64 --height 48 --frame-scale {scale} --json {} --plot {}",
+            json.display(),
+            dir.join("e.png").display()
+        );
+        let o = voxwarp(&args.split_whitespace().collect::<Vec<_>>());
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         assert_eq!(v["frame_scale"].as_f64(), Some(scale.parse().unwrap()), "{v}");

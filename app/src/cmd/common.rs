@@ -83,6 +83,17 @@ pub enum DepthBitsArg {
     Auto,
 }
 
+impl DepthBitsArg {
+    /// The flag's value, as typed.
+    pub fn name(self) -> &'static str {
+        match self {
+            DepthBitsArg::B8 => "8",
+            DepthBitsArg::B16 => "16",
+            DepthBitsArg::Auto => "auto",
+        }
+    }
+}
+
 /// `--depth-range`'s default in every command that takes it: the content's range, since the
 /// mesh's and the two-frame fill's depth tests are relative distances that do not depend on it
 /// (README, "Depth from the content").

@@ -3,7 +3,7 @@
 //! For each volume and transfer function: render a start view per depth heuristic, reproject it
 //! to views rotated about the volume's y axis, and compare with a fresh rendering of each.
 
-use super::common::{with_threads, SceneArgs};
+use super::common::{with_threads, DepthBitsArg, SceneArgs};
 use crate::output::{markdown_table, median_p99, split_list, write_json};
 use crate::{machine, plot};
 use anyhow::{Context, Result};
@@ -86,15 +86,15 @@ pub struct ReprojectArgs {
     /// Transfer functions, comma-separated: the thesis's two setups by default.
     #[arg(long, default_value = "iso,translucent")]
     pub tf: String,
-    /// Rotations about the volume's y axis, in degrees, comma-separated.
-    #[arg(long, default_value = "1,2,5,10,20")]
-    pub angles: String,
+    /// Rotations about the volume's y axis, in degrees, comma-separated (each in [-180, 180]).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,5,10,20", value_parser = angle)]
+    pub angles: Vec<f64>,
     /// Depth heuristics, comma-separated, or all.
-    #[arg(long, default_value = "all")]
-    pub heuristics: String,
+    #[arg(long, value_delimiter = ',', default_value = "all")]
+    pub heuristics: Vec<Heuristics>,
     /// Reprojection methods, comma-separated: points (the thesis), mesh.
-    #[arg(long, default_value = "points,mesh")]
-    pub methods: String,
+    #[arg(long, value_delimiter = ',', default_value = "points,mesh")]
+    pub methods: Vec<Method>,
     #[arg(long, default_value_t = 640)]
     pub width: u32,
     #[arg(long, default_value_t = 360)]
@@ -109,18 +109,18 @@ pub struct ReprojectArgs {
     pub frame_scale: f64,
     /// Pre-integrated transfer functions, for the source frames and the ground truth alike:
     /// off, on, or both (off,on); a bare --preintegrated is on.
-    #[arg(long, default_value = "off", num_args = 0..=1, default_missing_value = "on")]
-    pub preintegrated: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "off", num_args = 0..=1, default_missing_value = "on")]
+    pub preintegrated: Vec<super::demo::OnOff>,
     /// Bits per depth sample of the source frames, comma-separated: 8, 16, auto (see `render
     /// --depth-bits`).
-    #[arg(long, default_value = "8")]
-    pub depth_bits: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "8")]
+    pub depth_bits: Vec<super::common::DepthBitsArg>,
     /// The depth range codes are spread over: box, or content.
     #[arg(long, value_enum, default_value = super::common::DEFAULT_DEPTH_RANGE)]
     pub depth_range: super::common::DepthRangeArg,
     /// Layers per source frame, comma-separated: 1 to 8, auto (see `render --layers`).
-    #[arg(long, default_value = "1")]
-    pub layers: String,
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub layers: Vec<LayerCount>,
     /// The start view (eval reproject turns from it).
     #[command(flatten)]
     pub view: super::common::OrbitArgs,
@@ -152,7 +152,7 @@ struct Run {
     frame_layers: usize,
     depth_bits: u8,
     /// What the source frame asked for: 8, 16 or auto.
-    depth_bits_asked: String,
+    depth_bits_asked: &'static str,
     preintegrated: bool,
     /// The source frame on the wire (snap color, the depth codec, crop), bytes.
     bytes: usize,
@@ -163,46 +163,18 @@ struct Run {
     ms: f64,
 }
 
-fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> Result<Vec<T>>
-where
-    T::Err: std::fmt::Display,
-{
-    split_list(s).iter().map(|x| x.parse::<T>().map_err(|e| anyhow::anyhow!("--{what}: {e}"))).collect()
-}
-
 fn reproject(a: ReprojectArgs) -> Result<()> {
     anyhow::ensure!(
         a.width >= 8 && a.height >= 8 && a.width <= 8192 && a.height <= 8192,
         "--width/--height must be 8..=8192"
     );
     anyhow::ensure!(a.step > 0.0 && a.step <= 16.0, "--step {} must be in (0, 16]", a.step);
-    let angles: Vec<f64> = parse_list(&a.angles, "angles")?;
-    anyhow::ensure!(
-        !angles.is_empty() && angles.iter().all(|x| x.is_finite() && x.abs() <= 180.0),
-        "--angles must be degrees in [-180, 180]"
-    );
-    let heuristics: Vec<DepthHeuristic> =
-        if a.heuristics == "all" { DepthHeuristic::ALL.to_vec() } else { parse_list(&a.heuristics, "heuristics")? };
-    let methods: Vec<Method> = parse_list(&a.methods, "methods")?;
+    let angles = &a.angles;
+    let heuristics: Vec<DepthHeuristic> = Heuristics::expand(&a.heuristics);
+    let methods = &a.methods;
     let vp = Viewport::new(a.width, a.height);
     let mut runs = Vec::new();
-    let layer_modes: Vec<LayerCount> = parse_list(&a.layers, "layers")?;
-    let bits: Vec<String> = split_list(&a.depth_bits);
-    for b in &bits {
-        anyhow::ensure!(["8", "16", "auto"].contains(&b.as_str()), "--depth-bits {b}: expected 8, 16 or auto");
-    }
-    let preint: Vec<bool> = split_list(&a.preintegrated)
-        .iter()
-        .map(|x| match x.as_str() {
-            "off" => Ok(false),
-            "on" => Ok(true),
-            _ => anyhow::bail!("--preintegrated {x}: expected off, on, or off,on"),
-        })
-        .collect::<Result<_>>()?;
-    anyhow::ensure!(
-        !layer_modes.is_empty() && !bits.is_empty() && !preint.is_empty(),
-        "empty --layers, --depth-bits or --preintegrated"
-    );
+    let preint: Vec<bool> = a.preintegrated.iter().map(|&p| p == super::demo::OnOff::On).collect();
     let mut rp = Reprojector::new();
     for volume in split_list(&a.volume) {
         for tf_spec in split_list(&a.tf) {
@@ -223,27 +195,34 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     ..RenderSettings::default()
                 };
                 let reference = Renderer::new(vol.clone(), &tf, base.clone(), BackendKind::Reference)?;
-                let render = |h: DepthHeuristic, layers: LayerCount, bits: &str, cam: &Camera| -> Result<Frame25D> {
-                    let settings = RenderSettings {
-                        heuristic: h,
-                        layers,
-                        depth_precision: if bits == "16" { DepthPrecision::Bits16 } else { DepthPrecision::Bits8 },
-                        depth_bits_auto: bits == "auto",
-                        ..base.clone()
+                let render =
+                    |h: DepthHeuristic, layers: LayerCount, bits: DepthBitsArg, cam: &Camera| -> Result<Frame25D> {
+                        let settings = RenderSettings {
+                            heuristic: h,
+                            layers,
+                            depth_precision: if bits == DepthBitsArg::B16 {
+                                DepthPrecision::Bits16
+                            } else {
+                                DepthPrecision::Bits8
+                            },
+                            depth_bits_auto: bits == DepthBitsArg::Auto,
+                            ..base.clone()
+                        };
+                        Ok(reference.render_with(cam, &settings)?.frame)
                     };
-                    Ok(reference.render_with(cam, &settings)?.frame)
-                };
                 // Ground-truth color and coverage depend on none of the frame's choices.
                 let truths: Vec<Frame25D> = angles
                     .iter()
-                    .map(|&ang| render(DepthHeuristic::Entry, LayerCount::One, "16", &cam(a.view.yaw + ang)))
+                    .map(|&ang| {
+                        render(DepthHeuristic::Entry, LayerCount::One, DepthBitsArg::B16, &cam(a.view.yaw + ang))
+                    })
                     .collect::<Result<_>>()?;
                 for &h in &heuristics {
-                    for b in &bits {
-                        for &layers in &layer_modes {
+                    for &b in &a.depth_bits {
+                        for &layers in &a.layers {
                             let src = render(h, layers, b, &src_cam(a.view.yaw))?;
                             let bytes = wire_bytes(&src);
-                            for &method in &methods {
+                            for &method in methods {
                                 for (ang, truth) in angles.iter().zip(&truths) {
                                     let target = truth.camera();
                                     let mut times = Vec::with_capacity(3);
@@ -261,7 +240,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                                         layers,
                                         frame_layers: src.layers.len().max(1),
                                         depth_bits: src.depth.precision().bits(),
-                                        depth_bits_asked: b.clone(),
+                                        depth_bits_asked: b.name(),
                                         preintegrated: pre,
                                         bytes,
                                         angle: *ang,
@@ -279,11 +258,55 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
             tracing::info!("evaluated {} / {}", vol.name, tf.name);
         }
     }
-    report(&a, &angles, &methods, &runs)
+    report(&a, angles, methods, &runs)
 }
 
 fn preint_list(a: &ReprojectArgs) -> Vec<bool> {
-    split_list(&a.preintegrated).iter().map(|x| x == "on").collect()
+    a.preintegrated.iter().map(|&p| p == super::demo::OnOff::On).collect()
+}
+
+/// One `--heuristics` item: a depth heuristic, or all of them.
+#[derive(Clone, Copy, Debug)]
+pub enum Heuristics {
+    All,
+    One(DepthHeuristic),
+}
+
+impl std::str::FromStr for Heuristics {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "all" => Ok(Self::All),
+            _ => s.parse().map(Self::One).map_err(|e: reprojection::frame::UnknownHeuristic| format!("{e}, or all")),
+        }
+    }
+}
+
+impl Heuristics {
+    /// The heuristics a list names, in order, each once.
+    fn expand(list: &[Self]) -> Vec<DepthHeuristic> {
+        let mut out: Vec<DepthHeuristic> = Vec::new();
+        for h in list {
+            let more = match *h {
+                Self::All => DepthHeuristic::ALL.to_vec(),
+                Self::One(h) => vec![h],
+            };
+            for h in more {
+                if !out.contains(&h) {
+                    out.push(h);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One `--angles` value: degrees in [-180, 180].
+fn angle(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v.abs() <= 180.0 => Ok(v),
+        _ => Err(format!("'{s}' is not an angle in degrees from -180 to 180")),
+    }
 }
 
 /// What `f` costs on the wire with the default codecs (snap color, the depth codec, crop).

@@ -31,12 +31,12 @@ pub struct RenderEvalArgs {
     /// Transfer functions, comma-separated.
     #[arg(long, default_value = "iso,ramp")]
     pub tf: String,
-    /// Steps in voxels, comma-separated.
-    #[arg(long, default_value = "2,1,0.5,0.25")]
-    pub steps: String,
+    /// Steps in voxels, comma-separated (each in [1/16, 16]).
+    #[arg(long, value_delimiter = ',', default_value = "2,1,0.5,0.25", value_parser = step)]
+    pub steps: Vec<f32>,
     /// Which sampling: off, on, or both (comma-separated).
-    #[arg(long, default_value = "off,on")]
-    pub preintegrated: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "off,on")]
+    pub preintegrated: Vec<super::demo::OnOff>,
     /// Blinn–Phong shading, as the demo renders (a shaded isosurface shows the most grain).
     #[arg(long, value_enum, default_value = "on")]
     pub shading: super::demo::OnOff,
@@ -103,27 +103,12 @@ pub fn run(a: RenderEvalArgs) -> Result<()> {
     with_threads(threads, || evaluate(a))?
 }
 
-fn parse_steps(s: &str) -> Result<Vec<f32>> {
-    let steps: Vec<f32> = split_list(s)
-        .iter()
-        .map(|x| x.parse::<f32>().with_context(|| format!("--steps: '{x}' is not a number")))
-        .collect::<Result<_>>()?;
-    anyhow::ensure!(
-        !steps.is_empty() && steps.iter().all(|&x| x.is_finite() && (REFERENCE_STEP..=16.0).contains(&x)),
-        "--steps must be voxels in [1/16, 16]"
-    );
-    Ok(steps)
-}
-
-fn parse_on_off(s: &str) -> Result<Vec<bool>> {
-    split_list(s)
-        .iter()
-        .map(|x| match x.as_str() {
-            "on" => Ok(true),
-            "off" => Ok(false),
-            _ => anyhow::bail!("--preintegrated: '{x}' is not on or off"),
-        })
-        .collect()
+/// One `--steps` value: voxels in [1/16, 16].
+fn step(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && (REFERENCE_STEP..=16.0).contains(&v) => Ok(v),
+        _ => Err(format!("'{s}' is not a step in voxels from 1/16 to 16")),
+    }
 }
 
 struct Views {
@@ -164,8 +149,8 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
         (8..=4096).contains(&a.width) && (8..=4096).contains(&a.height),
         "--width/--height must be 8..=4096"
     );
-    let steps = parse_steps(&a.steps)?;
-    let pre = parse_on_off(&a.preintegrated)?;
+    let steps = &a.steps;
+    let pre: Vec<bool> = a.preintegrated.iter().map(|&p| p == super::demo::OnOff::On).collect();
     let gradients: Vec<Gradient> = a.gradient.iter().map(|&g| g.into()).collect();
     let vp = Viewport::new(a.width, a.height);
     let shading = (a.shading == super::demo::OnOff::On).then(Shading::default);
@@ -196,7 +181,7 @@ fn evaluate(a: RenderEvalArgs) -> Result<()> {
                     stability_db: stability(&mut rp, &truth),
                 });
                 for &p in &pre {
-                    for &step in &steps {
+                    for &step in steps {
                         let r = render(&vol, &tf, settings(step, p), &views)?;
                         runs.push(RenderRun {
                             volume: vol.name.clone(),
