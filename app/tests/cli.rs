@@ -1137,6 +1137,30 @@ fn eval_latency_ablates_each_lever_against_ground_truth() {
     assert!(num("all levers", "warp_of_truth_db_p50").is_finite());
 }
 
+/// The error split's "perfect frame" is lit as the judged frames are: with `--lighting display`
+/// it is the truth rendered deferred at the frame's pose and relit by the warp, so on a shaded
+/// sphere warped ~6° (300 ms, no prediction) the ceiling rises with the displayed PSNR
+/// (measured 22.5 → 25.5 dB, displayed 22.4 → 25.3). Judged by a lit truth warped, as it was,
+/// both runs would have the same ceiling, below what the deferred display shows.
+#[test]
+fn the_error_split_warps_a_perfect_frame_lit_as_the_judged_frames_are() {
+    let dir = scratch("split-lighting");
+    let split = |lighting: &str| {
+        let out = dir.join(lighting);
+        let args = format!(
+            "demo --headless --volume builtin:sphere:32 --tf iso --seconds 1.5 --size 96x64 --latency 300 \
+             --predict off --lighting {lighting}"
+        );
+        let o = voxwarp_out(&args.split_whitespace().collect::<Vec<_>>(), &out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r = report(&out);
+        (r["error_split"]["warp_of_truth_db"]["p50"].as_f64().unwrap(), r["psnr_db"]["p50"].as_f64().unwrap())
+    };
+    let ((server, _), (display, shown)) = (split("server"), split("display"));
+    assert!(display > server + 1.5, "perfect deferred frame {display:.1} dB against a lit one {server:.1} dB");
+    assert!(display > shown - 1.0, "ceiling {display:.1} dB under the displayed {shown:.1} dB");
+}
+
 fn report(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()
 }

@@ -170,7 +170,8 @@ pub struct Report {
 }
 
 /// The displayed error split in two. `warp_of_truth_db`: the ground truth rendered at each
-/// frame's own camera, warped to the displayed pose, against the ground truth there: what the
+/// frame's own camera (lit as the frame is: deferred where it is), warped to the displayed
+/// pose, against the ground truth there: what the
 /// warp (and the view-dependence of the render, which no warp can follow) loses with a perfect
 /// frame. `frame_db`: each frame as the display lights it at its own pose, against that ground
 /// truth: what the frame lost before any warp (deferred lighting's one normal per pixel, say).
@@ -414,11 +415,17 @@ pub fn run<E: EyeReprojector>(
             // At the time step shown (a time-varying volume).
             let step = s.src.pair.step.unwrap_or(0);
             let render =
-                |cam: &Camera| truth.render_step(step, cam, heuristic, Lighting::Server).map_err(anyhow::Error::msg);
-            let gt = render(&s.cam)?;
+                |cam: &Camera, lighting| truth.render_step(step, cam, heuristic, lighting).map_err(anyhow::Error::msg);
+            let gt = render(&s.cam, Lighting::Server)?;
             let f = s.src.frame();
-            let own = render(&f.camera())?;
-            warp_of_truth.push(rectified_psnr_of(rp.reproject(&own, &s.cam, method), &gt.color));
+            let own = render(&f.camera(), Lighting::Server)?;
+            // A perfect frame is lit as the judged one is: a deferred frame's truth is deferred
+            // too, and the warp lights it for the displayed eye.
+            let perfect = match f.normals {
+                Some(_) => &render(&f.camera(), Lighting::Display)?,
+                None => &own,
+            };
+            warp_of_truth.push(rectified_psnr_of(rp.reproject(perfect, &s.cam, method), &gt.color));
             frame_db.push(rectified_psnr_of(rp.reproject(f, &f.camera(), Method::Points), &own.color));
             psnr.push(rectified_psnr(&s.shown, &s.hole, &gt.color));
             ssims.push(ssim(&s.shown, &gt.color, w as usize, h as usize));
