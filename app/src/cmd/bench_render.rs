@@ -7,8 +7,8 @@
 use super::common::{with_threads, SceneArgs};
 use super::demo::OnOff;
 use crate::machine;
-use crate::output::{markdown_table, median_p99, split_list, write_json};
-use anyhow::{Context, Result};
+use crate::output::{markdown_table, median_p99, write_json};
+use anyhow::Result;
 use glam::{DMat4, DVec3};
 use indicatif::{ProgressBar, ProgressStyle};
 use render_backend::cpu::{CpuConfig, Scheduler, SimdPath, TileSize};
@@ -33,17 +33,17 @@ pub struct Args {
     #[arg(long, default_value_t = 3)]
     pub reference_frames: usize,
     /// Reconstruction filters, comma-separated.
-    #[arg(long, default_value = "nearest,trilinear")]
-    pub interp: String,
+    #[arg(long, value_delimiter = ',', default_value = "nearest,trilinear")]
+    pub interp: Vec<Interp>,
     /// SIMD paths, comma-separated, or all (every path this CPU runs).
-    #[arg(long, default_value = "all")]
-    pub simd: String,
-    /// Thread counts, comma-separated; default 1 up to the core count.
-    #[arg(long)]
-    pub threads: Option<String>,
+    #[arg(long, value_delimiter = ',', default_value = "all")]
+    pub simd: Vec<SimdPaths>,
+    /// Thread counts, comma-separated (1 to 256); default 1 up to the core count.
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads: Option<Vec<u16>>,
     /// Schedulers, comma-separated: rayon, pinned.
-    #[arg(long, default_value = "rayon")]
-    pub schedulers: String,
+    #[arg(long, value_delimiter = ',', default_value = "rayon")]
+    pub schedulers: Vec<Scheduler>,
     #[arg(long, default_value = "16x16")]
     pub tile: String,
     /// Turn off empty-space skipping.
@@ -131,32 +131,17 @@ pub fn run(a: Args) -> Result<()> {
     let vol = std::sync::Arc::new(vol);
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads: Vec<usize> = match &a.threads {
-        Some(t) => split_list(t).iter().map(|x| x.parse::<usize>().context("--threads")).collect::<Result<_>>()?,
+        Some(t) => t.iter().map(|&t| t as usize).collect(),
         None => (1..=cores).collect(),
     };
-    anyhow::ensure!(threads.iter().all(|&t| t >= 1 && t <= 256), "--threads must be 1..=256");
-    let paths: Vec<SimdPath> = if a.simd == "all" {
-        SimdPath::ALL.into_iter().filter(|p| p.supported()).collect()
-    } else {
-        split_list(&a.simd)
-            .iter()
-            .map(|p| p.parse::<SimdPath>().map_err(|e| anyhow::anyhow!(e)))
-            .collect::<Result<_>>()?
-    };
+    let paths = SimdPaths::expand(&a.simd);
     // A path this CPU lacks would fall back to scalar under the wrong name: leave it out.
     for p in paths.iter().filter(|p| !p.supported()) {
         eprintln!("skipping SIMD path {}: this CPU lacks it", p.name());
     }
     let paths: Vec<SimdPath> = paths.into_iter().filter(|p| p.supported()).collect();
-    anyhow::ensure!(!paths.is_empty(), "--simd {}: this CPU supports none of these paths", a.simd);
-    let interps: Vec<Interp> = split_list(&a.interp)
-        .iter()
-        .map(|i| i.parse().map_err(|e: String| anyhow::anyhow!(e)))
-        .collect::<Result<_>>()?;
-    let schedulers: Vec<Scheduler> = split_list(&a.schedulers)
-        .iter()
-        .map(|i| i.parse().map_err(|e: String| anyhow::anyhow!(e)))
-        .collect::<Result<_>>()?;
+    anyhow::ensure!(!paths.is_empty(), "--simd: this CPU supports none of these paths");
+    let (interps, schedulers) = (&a.interp, &a.schedulers);
     let (tw, th) = super::common::parse_size(&a.tile)?;
     let vp = Viewport::new(a.width, a.height);
     let base = Camera::orbit(vol.bounding_radius(), 0.0, 0.0, 0.0, 1.0, 45.0, vp);
@@ -175,7 +160,7 @@ pub fn run(a: Args) -> Result<()> {
         None
     };
     let mut configs: Vec<(BackendKind, usize, Interp, &'static str)> = Vec::new();
-    for &interp in &interps {
+    for &interp in interps {
         if let Some(ctx) = &gpu {
             let cfg = render_backend::gpu::GpuConfig { empty_space_skipping: !a.no_skip };
             configs.push((BackendKind::Gpu(Box::new(ctx.clone()), cfg), 1, interp, "-"));
@@ -188,7 +173,7 @@ pub fn run(a: Args) -> Result<()> {
             continue;
         }
         for &simd in &paths {
-            for &sched in &schedulers {
+            for &sched in schedulers {
                 for (&t, &refill) in threads.iter().flat_map(|t| a.lane_refill.iter().map(move |r| (t, r))) {
                     let cfg = CpuConfig {
                         simd,
@@ -408,4 +393,40 @@ fn report(
         )?;
     }
     Ok(())
+}
+
+/// One `--simd` item: a path, or all that this CPU runs.
+#[derive(Clone, Copy, Debug)]
+pub enum SimdPaths {
+    All,
+    One(SimdPath),
+}
+
+impl std::str::FromStr for SimdPaths {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "all" => Ok(Self::All),
+            _ => s.parse().map(Self::One),
+        }
+    }
+}
+
+impl SimdPaths {
+    /// The paths a list names, in order, each once.
+    fn expand(list: &[Self]) -> Vec<SimdPath> {
+        let mut out: Vec<SimdPath> = Vec::new();
+        for p in list {
+            let more = match *p {
+                Self::All => SimdPath::ALL.into_iter().filter(|p| p.supported()).collect(),
+                Self::One(p) => vec![p],
+            };
+            for p in more {
+                if !out.contains(&p) {
+                    out.push(p);
+                }
+            }
+        }
+        out
+    }
 }
