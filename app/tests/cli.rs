@@ -105,7 +105,7 @@ fn bad_flags_and_files_get_clear_errors() {
     let out = out_png.to_str().unwrap();
     let peer = dir.join("peer");
     let peer = peer.to_str().unwrap();
-    let cases: [(&[&str], &str); 16] = [
+    let cases: [(&[&str], &str); 18] = [
         (&["render", "--heuristic", "deepest", "--out", out], "unknown depth heuristic 'deepest'"),
         (&["render", "--shading", "--gradient", "sobel", "--out", out], "invalid value 'sobel' for '--gradient"),
         (&["eval", "render", "--gradient", "central,sobel", "--plot", out], "invalid value 'sobel' for '--gradient"),
@@ -118,6 +118,8 @@ fn bad_flags_and_files_get_clear_errors() {
         (&["eval", "reproject", "--heuristics", "entry,deepest", "--plot", out], "unknown depth heuristic 'deepest'"),
         (&["eval", "render", "--steps", "1,0", "--plot", out], "'0' is not a step in voxels from 1/16 to 16"),
         (&["bench", "render", "--simd", "avx2,neon"], "unknown SIMD path 'neon'"),
+        (&["bench", "link", "--latencies=0,-5"], "'-5' is not a number from 0 to 1e6"),
+        (&["bench", "reproject", "--sizes", "64x48,8x8"], "size 8x8 out of range"),
         (&["serve", "--color-codec", "jpeg:0"], "jpeg quality '0' must be 1 to 100"),
         (&["serve", "--color-codec", "h264"], "'h264' is not built yet"),
         (&["demo", "--color-codec", "gif"], "unknown color codec 'gif'"),

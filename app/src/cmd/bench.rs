@@ -2,7 +2,7 @@
 
 use super::common::{with_threads, SceneArgs};
 use crate::machine;
-use crate::output::{markdown_table, median_p99, split_list, write_json};
+use crate::output::{markdown_table, median_p99, write_json};
 use crate::viewer::core::Fill;
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
@@ -61,8 +61,8 @@ pub struct ReprojectArgs {
     #[arg(long, value_delimiter = ',', default_value = "points,mesh")]
     pub methods: Vec<Method>,
     /// Frame sizes WxH, comma-separated.
-    #[arg(long, default_value = "1920x1080")]
-    pub sizes: String,
+    #[arg(long, value_delimiter = ',', default_value = "1920x1080", value_parser = parse_size)]
+    pub sizes: Vec<(u32, u32)>,
     /// Hole filling, comma-separated: off, two-frame (a second, older frame 4° away warped
     /// into the same depth test).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
@@ -129,8 +129,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     };
     let mut rows = Vec::new();
     let mut runs = Vec::new();
-    for size in split_list(&a.sizes) {
-        let (w, h) = parse_size(&size)?;
+    for &(w, h) in &a.sizes {
         let vp = Viewport::new(w, h);
         let cam = |yaw: f64| Camera::orbit(vol.bounding_radius(), yaw, 15.0, 0.0, 0.8, 45.0, vp);
         // One CPU reprojector per eye, as the display keeps them (two z-buffers in turn).

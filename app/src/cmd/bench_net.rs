@@ -3,8 +3,8 @@
 
 use super::common::SceneArgs;
 use crate::machine;
-use crate::output::{markdown_table, median_p99, split_list, write_json};
-use anyhow::{Context, Result};
+use crate::output::{markdown_table, median_p99, write_json};
+use anyhow::Result;
 use net::client::{Client, ClientConfig};
 use net::codec;
 use net::link::LinkParams;
@@ -230,15 +230,15 @@ pub struct LinkArgs {
     #[command(flatten)]
     pub scene: SceneArgs,
     /// One-way latencies in ms, comma-separated.
-    #[arg(long, default_value = "0,50,100,200")]
-    pub latencies: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,50,100,200", value_parser = super::demo::non_negative)]
+    pub latencies: Vec<f64>,
     /// Bandwidth caps in Mbit/s, comma-separated; 0 means unlimited.
-    #[arg(long, default_value = "0,1000,100,20")]
-    pub bandwidths: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,1000,100,20", value_parser = super::demo::non_negative)]
+    pub bandwidths: Vec<f64>,
     /// Rate control (the client acknowledges pairs, the server renders what the link delivers
     /// and trades quality for --target-fps): on, off, or both, comma-separated.
-    #[arg(long, default_value = "on,off")]
-    pub rate_control: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "on,off")]
+    pub rate_control: Vec<super::demo::OnOff>,
     /// Colour on the wire (see `serve --color-codec`).
     #[arg(long, default_value = "jpeg", value_parser = super::common::parse_color_codec)]
     pub color_codec: super::common::ColorArg,
@@ -339,18 +339,8 @@ fn decoded_psnr(pair: &net::slot::FramePair, reference: &Renderer, vp: Viewport)
 pub fn link(a: LinkArgs) -> Result<()> {
     let (w, h) = super::common::parse_size(&a.size)?;
     let vp = Viewport::new(w, h);
-    let lat: Vec<f64> =
-        split_list(&a.latencies).iter().map(|x| x.parse().context("--latencies")).collect::<Result<_>>()?;
-    let bw: Vec<f64> =
-        split_list(&a.bandwidths).iter().map(|x| x.parse().context("--bandwidths")).collect::<Result<_>>()?;
-    let control: Vec<bool> = split_list(&a.rate_control)
-        .iter()
-        .map(|x| match x.as_str() {
-            "on" => Ok(true),
-            "off" => Ok(false),
-            _ => anyhow::bail!("--rate-control: '{x}' is not on or off"),
-        })
-        .collect::<Result<_>>()?;
+    let (lat, bw) = (&a.latencies, &a.bandwidths);
+    let control: Vec<bool> = a.rate_control.iter().map(|&c| c == super::demo::OnOff::On).collect();
     anyhow::ensure!(
         a.seconds > 0.0 && a.pose_rate > 0.0 && a.pose_rate <= 1000.0,
         "--seconds and --rate must be positive (rate ≤ 1000)"
@@ -378,8 +368,8 @@ pub fn link(a: LinkArgs) -> Result<()> {
             ..ServerConfig::default()
         };
         let server = Server::start(cfg, catalog).await?;
-        for &l in &lat {
-            for &b in &bw {
+        for &l in lat {
+            for &b in bw {
                 for &acks in &control {
                     let params = LinkParams { latency_ms: l, jitter: a.jitter, bandwidth_mbit: (b > 0.0).then_some(b) };
                     let client = Client::spawn(ClientConfig {

@@ -169,7 +169,7 @@ pub(crate) fn frame_scale(s: &str) -> Result<f64, String> {
     }
 }
 
-fn non_negative(s: &str) -> Result<f64, String> {
+pub(crate) fn non_negative(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 && v <= 1e6 => Ok(v),
         _ => Err(format!("'{s}' is not a number from 0 to 1e6")),
