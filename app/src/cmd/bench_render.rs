@@ -37,7 +37,7 @@ pub struct Args {
     pub interp: Vec<Interp>,
     /// SIMD paths, comma-separated, or all (every path this CPU runs).
     #[arg(long, value_delimiter = ',', default_value = "all")]
-    pub simd: Vec<SimdPaths>,
+    pub simd: Vec<super::common::OrAll<SimdPath>>,
     /// Thread counts, comma-separated (1 to 256); default 1 up to the core count.
     #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u16).range(1..=256))]
     pub threads: Option<Vec<u16>>,
@@ -134,7 +134,7 @@ pub fn run(a: Args) -> Result<()> {
         Some(t) => t.iter().map(|&t| t as usize).collect(),
         None => (1..=cores).collect(),
     };
-    let paths = SimdPaths::expand(&a.simd);
+    let paths = super::common::OrAll::expand(&a.simd, || SimdPath::ALL.into_iter().filter(|p| p.supported()).collect());
     // A path this CPU lacks would fall back to scalar under the wrong name: leave it out.
     for p in paths.iter().filter(|p| !p.supported()) {
         eprintln!("skipping SIMD path {}: this CPU lacks it", p.name());
@@ -393,40 +393,4 @@ fn report(
         )?;
     }
     Ok(())
-}
-
-/// One `--simd` item: a path, or all that this CPU runs.
-#[derive(Clone, Copy, Debug)]
-pub enum SimdPaths {
-    All,
-    One(SimdPath),
-}
-
-impl std::str::FromStr for SimdPaths {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "all" => Ok(Self::All),
-            _ => s.parse().map(Self::One),
-        }
-    }
-}
-
-impl SimdPaths {
-    /// The paths a list names, in order, each once.
-    fn expand(list: &[Self]) -> Vec<SimdPath> {
-        let mut out: Vec<SimdPath> = Vec::new();
-        for p in list {
-            let more = match *p {
-                Self::All => SimdPath::ALL.into_iter().filter(|p| p.supported()).collect(),
-                Self::One(p) => vec![p],
-            };
-            for p in more {
-                if !out.contains(&p) {
-                    out.push(p);
-                }
-            }
-        }
-        out
-    }
 }

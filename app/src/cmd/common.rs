@@ -492,3 +492,42 @@ pub fn positive_seconds(s: &str) -> Result<f64, String> {
         _ => Err(format!("'{s}' is not a number of seconds above 0 and at most 86400")),
     }
 }
+
+/// One item of a list flag that also takes `all` (`--heuristics all`, `--simd all`).
+#[derive(Clone, Copy, Debug)]
+pub enum OrAll<T> {
+    All,
+    One(T),
+}
+
+impl<T: std::str::FromStr> std::str::FromStr for OrAll<T>
+where
+    T::Err: std::fmt::Display,
+{
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "all" => Ok(Self::All),
+            _ => s.parse().map(Self::One).map_err(|e| format!("{e}, or all")),
+        }
+    }
+}
+
+impl<T: Copy + PartialEq> OrAll<T> {
+    /// What a list names, in order, each once; `all` is what `every` returns.
+    pub fn expand(list: &[Self], every: impl Fn() -> Vec<T>) -> Vec<T> {
+        let mut out: Vec<T> = Vec::new();
+        for item in list {
+            let more = match *item {
+                Self::All => every(),
+                Self::One(x) => vec![x],
+            };
+            for x in more {
+                if !out.contains(&x) {
+                    out.push(x);
+                }
+            }
+        }
+        out
+    }
+}

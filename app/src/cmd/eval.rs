@@ -91,7 +91,7 @@ pub struct ReprojectArgs {
     pub angles: Vec<f64>,
     /// Depth heuristics, comma-separated, or all.
     #[arg(long, value_delimiter = ',', default_value = "all")]
-    pub heuristics: Vec<Heuristics>,
+    pub heuristics: Vec<super::common::OrAll<DepthHeuristic>>,
     /// Reprojection methods, comma-separated: points (the thesis), mesh.
     #[arg(long, value_delimiter = ',', default_value = "points,mesh")]
     pub methods: Vec<Method>,
@@ -170,7 +170,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     );
     anyhow::ensure!(a.step > 0.0 && a.step <= 16.0, "--step {} must be in (0, 16]", a.step);
     let angles = &a.angles;
-    let heuristics: Vec<DepthHeuristic> = Heuristics::expand(&a.heuristics);
+    let heuristics = super::common::OrAll::expand(&a.heuristics, || DepthHeuristic::ALL.to_vec());
     let methods = &a.methods;
     let vp = Viewport::new(a.width, a.height);
     let mut runs = Vec::new();
@@ -263,42 +263,6 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
 
 fn preint_list(a: &ReprojectArgs) -> Vec<bool> {
     a.preintegrated.iter().map(|&p| p == super::demo::OnOff::On).collect()
-}
-
-/// One `--heuristics` item: a depth heuristic, or all of them.
-#[derive(Clone, Copy, Debug)]
-pub enum Heuristics {
-    All,
-    One(DepthHeuristic),
-}
-
-impl std::str::FromStr for Heuristics {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "all" => Ok(Self::All),
-            _ => s.parse().map(Self::One).map_err(|e: reprojection::frame::UnknownHeuristic| format!("{e}, or all")),
-        }
-    }
-}
-
-impl Heuristics {
-    /// The heuristics a list names, in order, each once.
-    fn expand(list: &[Self]) -> Vec<DepthHeuristic> {
-        let mut out: Vec<DepthHeuristic> = Vec::new();
-        for h in list {
-            let more = match *h {
-                Self::All => DepthHeuristic::ALL.to_vec(),
-                Self::One(h) => vec![h],
-            };
-            for h in more {
-                if !out.contains(&h) {
-                    out.push(h);
-                }
-            }
-        }
-        out
-    }
 }
 
 /// One `--angles` value: degrees in [-180, 180].
