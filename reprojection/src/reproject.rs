@@ -4,6 +4,9 @@
 //! `(z bits << 32) | rgba`. Window z of a visible point is in [0, 1], where IEEE-754 bit
 //! patterns order like the values, so `fetch_min` is the z-test and the color write in one step.
 //! Resolving a pixel also resets it, so a frame costs one pass over the target, not two.
+//! The display's colour-only resolve may use a half-size target of 32-bit keys instead
+//! ([`Reprojector::packed`], [`Packing`]): z quantized to 12 bits over the window-z span the
+//! frames can reach, above RGB at 7, 7 and 6 bits.
 //!
 //! Source rows are processed in bands of [`BAND`] rows, one rayon task each, with per-band
 //! scratch rows that live as long as the reprojector: no allocation per frame in steady state.
@@ -17,9 +20,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 const EMPTY: u64 = u64::MAX;
+const EMPTY32: u32 = u32::MAX;
 const BAND: usize = 16;
 /// Target rows one resolve task writes.
 const BLOCK: usize = 16;
@@ -124,7 +128,15 @@ pub struct Reprojector {
     /// frames): all a display shows. The warp is memory-bound (16 MB of z-buffer per 1080p
     /// eye, read and reset by every resolve), and depth would add 8 MB of writes.
     pub color_only: bool,
+    /// With [`Self::color_only`], resolve through 32-bit keys ([`Packing`]) where the frames'
+    /// span in the target allows: half the z-buffer's memory traffic, for colour within one
+    /// 7-7-6-bit step (alpha is not kept: filled pixels read as opaque) and ties between
+    /// points less than 1/4094 of that span apart. Layered frames keep 64-bit keys.
+    pub packed: bool,
     zbuf: Vec<AtomicU64>,
+    zbuf32: Vec<AtomicU32>,
+    /// Whether the last frame went through [`Self::zbuf32`].
+    used_packed: bool,
     scratch: Vec<Vec<Vert>>,
     /// A layered frame's per-layer z-buffers, drained from `zbuf` (and the fill frames' last).
     layer_keys: Vec<Vec<u64>>,
@@ -144,7 +156,10 @@ impl Reprojector {
             discontinuity: 0.04,
             slopes: false,
             color_only: false,
+            packed: false,
             zbuf: Vec::new(),
+            zbuf32: Vec::new(),
+            used_packed: false,
             scratch: Vec::new(),
             layer_keys: Vec::new(),
             out: Image::default(),
@@ -181,8 +196,23 @@ impl Reprojector {
                 hole: vec![false; n],
             };
         }
+        self.used_packed = false;
         if let Some(newest) = frames.first().filter(|f| !f.layers.is_empty()) {
             self.reproject_layered(newest, &frames[1..], target, method);
+            return &self.out;
+        }
+        let packing = (self.packed && self.color_only).then(|| Packing::spanning(frames, target)).flatten();
+        if let Some(p) = packing {
+            if self.zbuf32.len() != n {
+                self.zbuf32 = (0..n).map(|_| AtomicU32::new(EMPTY32)).collect();
+            }
+            self.used_packed = true;
+            let zbuf = std::mem::take(&mut self.zbuf32);
+            for (k, frame) in frames.iter().enumerate() {
+                self.warp_frame_into(ZBuf::Packed(&zbuf, p), frame, target, method, k > 0, None);
+            }
+            self.zbuf32 = zbuf;
+            self.resolve_packed();
             return &self.out;
         }
         for (k, frame) in frames.iter().enumerate() {
@@ -190,6 +220,11 @@ impl Reprojector {
         }
         self.resolve();
         &self.out
+    }
+
+    /// Whether the last call resolved through 32-bit keys ([`Self::packed`]).
+    pub fn used_packed(&self) -> bool {
+        self.used_packed
     }
 
     /// A layered frame: each layer is warped on its own (at its segments' middles, see
@@ -245,13 +280,28 @@ impl Reprojector {
     /// Warps one frame (or one of its layers) into the z-buffer; a `fill` frame as
     /// [`Self::reproject_all`] says.
     fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool, layer: Option<&Layer>) {
+        // The 64-bit buffer is moved out for the call, as the scratch rows borrow `self` too.
+        let zbuf = std::mem::take(&mut self.zbuf);
+        self.warp_frame_into(ZBuf::Wide(&zbuf), frame, target, method, fill, layer);
+        self.zbuf = zbuf;
+    }
+
+    fn warp_frame_into(
+        &mut self,
+        zbuf: ZBuf<'_>,
+        frame: &Frame25D,
+        target: &Camera,
+        method: Method,
+        fill: bool,
+        layer: Option<&Layer>,
+    ) {
         let (sw, sh) = (frame.width as usize, frame.height as usize);
         let bands = sh.div_ceil(BAND);
         if self.scratch.len() < bands || self.scratch.first().is_some_and(|s| s.len() < 2 * sw) {
             let w = self.scratch.first().map_or(0, |s| s.len() / 2).max(sw);
             self.scratch = (0..bands.max(self.scratch.len())).map(|_| vec![Vert::NONE; 2 * w]).collect();
         }
-        let mut ctx = Ctx::new(frame, target, &self.zbuf, self.discontinuity, fill);
+        let mut ctx = Ctx::new_into(frame, target, zbuf, self.discontinuity, fill);
         ctx.layer = layer;
         ctx.slopes = self.slopes;
         let mesh = method == Method::Mesh;
@@ -303,6 +353,113 @@ impl Reprojector {
                 .into_par_iter()
                 .for_each(|(z, color, hole, depth)| BlockRows { color, hole, depth }.write(z, bg));
         }
+    }
+}
+
+impl Reprojector {
+    /// [`Self::resolve`] for 32-bit keys: colour and holes only.
+    fn resolve_packed(&mut self) {
+        let bg = u32::from_le_bytes(self.background);
+        let n = (BLOCK * self.out.width as usize).max(1);
+        let Image { color, hole, .. } = &mut self.out;
+        (self.zbuf32.par_chunks_mut(n), color.par_chunks_mut(4 * n), hole.par_chunks_mut(n)).into_par_iter().for_each(
+            |(z, color, hole)| {
+                let keys = z.iter_mut().map(|z| std::mem::replace(z.get_mut(), EMPTY32));
+                for (k, (c, h)) in keys.zip(color.chunks_exact_mut(4).zip(hole.iter_mut())) {
+                    let empty = k == EMPTY32;
+                    c.copy_from_slice(&(if empty { bg } else { Packing::rgba(k) }).to_le_bytes());
+                    *h = empty;
+                }
+            },
+        );
+    }
+}
+
+/// The target a warp writes its keys into.
+#[derive(Clone, Copy)]
+enum ZBuf<'a> {
+    /// `(z bits << 32) | rgba`.
+    Wide(&'a [AtomicU64]),
+    /// [`Packing::key`].
+    Packed(&'a [AtomicU32], Packing),
+}
+
+/// 32-bit z-buffer keys: z quantized to [`PACKED_Z_BITS`] over the window-z span `[lo, hi]`
+/// that every point of the frames can take in the target, above RGB rounded to 7, 7 and 6
+/// bits. Comparing keys compares quantized z first, as `fetch_min` on 64-bit keys compares
+/// z. What that costs, against 64-bit keys:
+/// - colour: each channel within half a step, 1/254 (red, green) and 1/126 (blue) of full
+///   scale, and uniform rounding error over many pixels, so the image stays ≥ 49.8 dB from
+///   the 64-bit one (MSE (2²·2 + 4.05²)/36 of 255²) where both pick the same point;
+/// - visibility: two points less than one step, (hi − lo)/4094 in window z, apart in the
+///   same pixel may resolve either way (by colour). Within one surface that picks a
+///   neighbouring sample; between two surfaces, they are as close as a 12-bit depth buffer
+///   can tell apart, finer than an 8-bit frame's own depth codes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Packing {
+    lo: f32,
+    scale: f32,
+}
+
+/// Bits of quantized z in a 32-bit key.
+pub const PACKED_Z_BITS: u32 = 12;
+/// The largest z code: all ones is the empty key's.
+const PACKED_Z_MAX: u32 = (1 << PACKED_Z_BITS) - 2;
+
+impl Packing {
+    /// Quantizes window z over `[lo, hi]`.
+    pub fn new(lo: f64, hi: f64) -> Self {
+        let span = (hi - lo).max(1e-12);
+        Self { lo: lo as f32, scale: (PACKED_Z_MAX as f64 / span) as f32 }
+    }
+
+    /// The span the frames' points can reach in `target` (fill frames' biased by
+    /// [`FILL_FARTHER`]), or `None` when some frame's depth slab reaches behind the target
+    /// eye, where window z is unbounded near the eye and 12 bits over [0, 1] would not tell
+    /// surfaces apart: those targets keep 64-bit keys. Every source point lies in its frame's
+    /// slab (its viewport between the depth range's ends), a convex box whose image has w > 0
+    /// wherever its corners do, and window z, a ratio of linear forms, takes its extremes over
+    /// it at corners.
+    pub fn spanning(frames: &[&Frame25D], target: &Camera) -> Option<Self> {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for (k, f) in frames.iter().enumerate() {
+            let m = WarpChain::new(f, target).to_window;
+            let vp = f.viewport;
+            let (x0, x1, y0, y1) = (vp.l, vp.l + vp.w, vp.b, vp.b + vp.h);
+            let farther = if k > 0 { FartherBy::new(target, FILL_FARTHER) } else { FartherBy::NONE };
+            for c in 0..8 {
+                let p = m * glam::DVec4::new(
+                    if c & 1 == 0 { x0 } else { x1 },
+                    if c & 2 == 0 { y0 } else { y1 },
+                    if c & 4 == 0 { 0.0 } else { 1.0 },
+                    1.0,
+                );
+                if !(p.w > 0.0) {
+                    return None;
+                }
+                let z = farther.apply((p.z / p.w).clamp(0.0, 1.0) as f32) as f64;
+                lo = lo.min(z);
+                hi = hi.max(z);
+            }
+        }
+        (lo <= hi).then(|| Self::new(lo, hi))
+    }
+
+    /// The key of a point at window z `z` (in the span) with premultiplied colour `rgba`.
+    #[inline(always)]
+    pub fn key(self, z: f32, rgba: u32) -> u32 {
+        // A point a rounding error outside the span clamps to its end: a tie, never a reorder.
+        let code = ((z - self.lo) * self.scale + 0.5).clamp(0.0, PACKED_Z_MAX as f32) as u32;
+        let [r, g, b, _] = rgba.to_le_bytes();
+        let q = |v: u8, max: u32| (v as u32 * max + 127) / 255;
+        (code << 20) | (q(r, 127) << 13) | (q(g, 127) << 6) | q(b, 63)
+    }
+
+    /// The colour a key holds, opaque.
+    #[inline(always)]
+    pub fn rgba(key: u32) -> u32 {
+        let e = |q: u32, max: u32| ((q * 255 + max / 2) / max) as u8;
+        u32::from_le_bytes([e((key >> 13) & 127, 127), e((key >> 6) & 127, 127), e(key & 63, 63), 255])
     }
 }
 
@@ -408,7 +565,7 @@ fn floor_i32(v: f32) -> i32 {
 /// Everything one frame's warp needs, shared by the band tasks.
 struct Ctx<'a> {
     frame: &'a Frame25D,
-    zbuf: &'a [AtomicU64],
+    zbuf: ZBuf<'a>,
     /// Columns of the source → target window matrix.
     c0: Vec4,
     c1: Vec4,
@@ -455,7 +612,12 @@ struct Light<'a> {
 }
 
 impl<'a> Ctx<'a> {
+    #[cfg(test)]
     fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32, fill: bool) -> Self {
+        Self::new_into(frame, target, ZBuf::Wide(zbuf), disc, fill)
+    }
+
+    fn new_into(frame: &'a Frame25D, target: &Camera, zbuf: ZBuf<'a>, disc: f32, fill: bool) -> Self {
         let m = WarpChain::new(frame, target).window_matrix().0;
         let vp = target.viewport;
         let light = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()).map(|n| {
@@ -601,11 +763,21 @@ impl<'a> Ctx<'a> {
         if (0.0..=1.0).contains(&z) {
             // Biased past 1 still sorts behind every unbiased point, as IEEE bits order.
             let z = self.farther.apply(z);
-            let key = ((z.to_bits() as u64) << 32) | rgba as u64;
-            let cell = &self.zbuf[(row * self.tw + col) as usize];
+            let i = (row * self.tw + col) as usize;
             // Most pixels are hit once: skip the locked CAS when the point is not nearer.
-            if key < cell.load(Ordering::Relaxed) {
-                cell.fetch_min(key, Ordering::Relaxed);
+            match self.zbuf {
+                ZBuf::Wide(zbuf) => {
+                    let key = ((z.to_bits() as u64) << 32) | rgba as u64;
+                    if key < zbuf[i].load(Ordering::Relaxed) {
+                        zbuf[i].fetch_min(key, Ordering::Relaxed);
+                    }
+                }
+                ZBuf::Packed(zbuf, p) => {
+                    let key = p.key(z, rgba);
+                    if key < zbuf[i].load(Ordering::Relaxed) {
+                        zbuf[i].fetch_min(key, Ordering::Relaxed);
+                    }
+                }
             }
         }
     }
@@ -991,6 +1163,69 @@ mod tests {
             assert!(holes > 100, "τ {tau}: the block's edge opens holes ({holes})");
             assert!(differ * 1000 <= w * h, "τ {tau}: {differ} pixels differ ({holes} holes over the box)");
         }
+    }
+
+    /// 32-bit keys order by quantized z first: a point 1.5 z steps nearer wins whatever the
+    /// two colours; each channel comes back within half its step (1 of 255 for red and green,
+    /// 2 for blue); and no point's key is the empty one.
+    #[test]
+    fn packed_keys_order_by_z_and_keep_colour_within_half_a_step() {
+        let (lo, hi) = (0.9f64, 0.95f64);
+        let p = Packing::new(lo, hi);
+        let step = (hi - lo) / PACKED_Z_MAX as f64;
+        let (white, black) = (u32::MAX, 0xff00_0000u32);
+        for z in [lo, 0.91, 0.93, hi - 2.0 * step] {
+            for (near, far) in [(white, black), (black, white)] {
+                assert!(p.key(z as f32, near) < p.key((z + 1.5 * step) as f32, far), "z {z}");
+            }
+        }
+        for v in 0..=255u8 {
+            let back = Packing::rgba(p.key(0.92, u32::from_le_bytes([v, v, v, 9]))).to_le_bytes();
+            for (k, tol) in [(0, 1), (1, 1), (2, 2)] {
+                assert!((back[k] as i32 - v as i32).abs() <= tol, "channel {k} of {v}: {}", back[k]);
+            }
+            assert_eq!(back[3], 255);
+        }
+        for z in [-1.0f32, 0.0, 2.0, f32::INFINITY] {
+            assert_ne!(p.key(z, white), EMPTY32, "z {z}");
+        }
+    }
+
+    /// Every point a warp can plot (any pixel of the viewport at any depth code, a fill
+    /// frame's biased too) lies in the span `Packing::spanning` finds, for turned and
+    /// off-axis targets; a target whose eye sits inside the slab gets none.
+    #[test]
+    fn the_packed_span_holds_every_point_the_frames_can_plot() {
+        let (orbit, wall_cam) = orbit_and_wall();
+        for src in [orbit, wall_cam] {
+            let f = wall(&src);
+            for (yaw, pitch) in [(0.0f64, 0.0f64), (12.0, -5.0), (25.0, 10.0)] {
+                let turn =
+                    glam::DMat4::from_rotation_x(pitch.to_radians()) * glam::DMat4::from_rotation_y(yaw.to_radians());
+                let target = Camera { view: turn * src.view, ..src };
+                let Some(p) = Packing::spanning(&[&f, &f], &target) else { panic!("{yaw}°, {pitch}°: no span") };
+                let hi = p.lo as f64 + PACKED_Z_MAX as f64 / p.scale as f64;
+                let chain = WarpChain::new(&f, &target);
+                let vp = f.viewport;
+                for (x, y, d) in [(0.0, 0.0, 0.0), (0.5, 0.5, 1.0), (0.3, 0.9, 0.25), (1.0, 1.0, 0.6), (1.0, 0.0, 1.0)]
+                {
+                    let Some([_, _, z]) = chain.apply_f64(vp.l + x * vp.w, vp.b + y * vp.h, d) else { continue };
+                    if !(0.0..=1.0).contains(&z) {
+                        continue;
+                    }
+                    let fill = FartherBy::new(&target, FILL_FARTHER).apply(z as f32) as f64;
+                    for z in [z, fill] {
+                        assert!(z >= p.lo as f64 - 1e-6 && z <= hi + 1e-6, "{yaw}°: z {z} outside {}..{hi}", p.lo);
+                    }
+                }
+            }
+        }
+        let (orbit, _) = orbit_and_wall();
+        let f = wall(&orbit);
+        let d = orbit.eye_position().length(); // to the orbit's centre, inside the slab
+        let inside =
+            Camera { view: glam::DMat4::from_translation(glam::DVec3::new(0.0, 0.0, d)) * orbit.view, ..orbit };
+        assert_eq!(Packing::spanning(&[&f], &inside), None);
     }
 
     /// A frame whose every pixel is surface: a wall facing the eye at normalized depth ½.

@@ -49,6 +49,18 @@ pub enum Resolve {
     Full,
     /// Color and holes, as the display does.
     Color,
+    /// Color and holes through 32-bit keys (12-bit z, 7-7-6-bit RGB; `Reprojector::packed`).
+    Packed,
+}
+
+impl Resolve {
+    fn name(self) -> &'static str {
+        match self {
+            Resolve::Full => "full",
+            Resolve::Color => "color",
+            Resolve::Packed => "packed",
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -110,7 +122,6 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
 fn reproject(a: ReprojectArgs) -> Result<()> {
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     let (vol, tf) = a.scene.load()?;
-    let color_only: Vec<bool> = a.resolve.iter().map(|&r| r == Resolve::Color).collect();
     let gpu = match a.backend {
         ReprojectBackend::Gpu => {
             let ctx = GpuContext::new()?;
@@ -121,12 +132,8 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
     };
     let backend = if gpu.is_some() { "gpu" } else { "cpu" };
     // The GPU reprojector renders into a texture: there is no resolve to choose.
-    let color_only = if gpu.is_some() { vec![false] } else { color_only };
-    let resolve = |color_only: bool| match (gpu.is_some(), color_only) {
-        (true, _) => "-",
-        (false, true) => "color",
-        (false, false) => "full",
-    };
+    let resolves = if gpu.is_some() { vec![Resolve::Full] } else { a.resolve.clone() };
+    let resolve = |r: Resolve| if gpu.is_some() { "-" } else { r.name() };
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     for &(w, h) in &a.sizes {
@@ -139,13 +146,14 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
         for &m in &a.methods {
             for &f in &a.fill {
                 for &l in &a.lighting {
-                    combos.extend(color_only.iter().map(|&c| (m, f, l, c)));
+                    combos.extend(resolves.iter().map(|&r| (m, f, l, r)));
                 }
             }
         }
-        for (m, fill, lighting, color_only) in combos {
+        for (m, fill, lighting, res) in combos {
             for rp in &mut rps {
-                rp.color_only = color_only;
+                rp.color_only = res != Resolve::Full;
+                rp.packed = res == Resolve::Packed;
             }
             let settings = RenderSettings { shading: Some(Default::default()), lighting, ..RenderSettings::default() };
             let lut = settings.lut(&tf);
@@ -206,7 +214,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                     m.to_string(),
                     fill.name().into(),
                     lighting.name().into(),
-                    resolve(color_only).into(),
+                    resolve(res).into(),
                     format!("{w}x{h}"),
                     format!("{med:.2}"),
                     format!("{p99:.2}"),
@@ -216,7 +224,7 @@ fn reproject(a: ReprojectArgs) -> Result<()> {
                 ]);
                 runs.push(json!({
                     "backend": backend, "method": m.name(), "fill": fill.name(), "lighting": lighting.name(),
-                    "resolve": resolve(color_only),
+                    "resolve": resolve(res),
                     "width": w, "height": h,
                     "ms_per_eye_median": med, "ms_per_eye_p99": p99, "eyes": per_eye.len(),
                     "gpu_pass_ms_median": gpu_med.map(|g| g.0), "gpu_pass_ms_p99": gpu_med.map(|g| g.1),

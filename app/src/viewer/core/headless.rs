@@ -256,10 +256,15 @@ pub struct Truth {
     look_now: Box<dyn Fn() -> Option<Look> + Send + Sync>,
     scene: String,
     tf: String,
+    /// The newest last; at most [`Truth::MAX_OPEN`], as each may hold its own copy of the
+    /// volume and a server may change its look on every reconnection.
     opened: std::sync::Mutex<Vec<(String, Option<Look>, Arc<dyn FrameSource>)>>,
 }
 
 impl Truth {
+    /// Sources kept open at once; the one used longest ago goes first.
+    pub const MAX_OPEN: usize = 4;
+
     /// The truth from the server's own catalog (the demo's in-process servers).
     pub fn open(catalog: Arc<dyn reprojection::Catalog>, scene: &str, tf: &str) -> Result<Self> {
         let look = catalog.look();
@@ -296,10 +301,16 @@ impl Truth {
         let tf = tf.unwrap_or(&self.tf);
         let look = self.look();
         let mut o = self.opened.lock().map_err(|_| anyhow::anyhow!("truth poisoned"))?;
-        if let Some((_, _, s)) = o.iter().find(|(t, l, _)| t == tf && *l == look) {
-            return Ok(s.clone());
+        if let Some(k) = o.iter().position(|(t, l, _)| t == tf && *l == look) {
+            let hit = o.remove(k);
+            let s = hit.2.clone();
+            o.push(hit);
+            return Ok(s);
         }
         let s = (self.catalog_for)(look.as_ref()).open(&self.scene, tf).map_err(anyhow::Error::msg)?;
+        if o.len() >= Self::MAX_OPEN {
+            o.remove(0); // a sample still judging against it holds its own Arc
+        }
         o.push((tf.to_string(), look, s.clone()));
         Ok(s)
     }
@@ -529,4 +540,45 @@ fn write_stereo_pngs(samples: &[Judged], layout: Layout, w: u32, h: u32, o: &Hea
     };
     let (pw, ph) = if layout == Layout::TopBottom { (w, 2 * h) } else { (2 * w, h) };
     write_rgba_png(&o.out.join("packed.png"), pw, ph, &packed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use render_backend::catalog::VolumeCatalog;
+    use render_backend::{BackendKind, RenderSettings};
+    use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
+
+    /// A server that says a new look on every reconnection makes the truth open a source per
+    /// look, but it keeps no more than `MAX_OPEN` of them; the look in use stays open, so
+    /// asking again opens nothing.
+    #[test]
+    fn the_truth_keeps_a_bounded_number_of_looks_open() {
+        let (opens, k) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicU32::new(0)));
+        let counted = opens.clone();
+        let catalog_for = move |look: Option<&Look>| -> Arc<dyn reprojection::Catalog> {
+            counted.fetch_add(1, Ordering::Relaxed);
+            let settings = look.map_or(RenderSettings::default(), |l| RenderSettings::default().with_look(l));
+            let cpu = BackendKind::Cpu(Default::default());
+            Arc::new(VolumeCatalog::new(vec!["builtin:sphere:16".into()], None, "iso".into(), settings, cpu))
+        };
+        let said = k.clone();
+        let look_now = move || {
+            let mut l = RenderSettings::default().look();
+            l.step_voxels = 0.25 + 0.125 * said.load(Ordering::Relaxed) as f32;
+            Some(l)
+        };
+        let truth = Truth::following(catalog_for, look_now, "builtin:sphere:16", "iso").unwrap();
+        for step in 0..12 {
+            k.store(step, Ordering::Relaxed);
+            truth.source(None).unwrap();
+            truth.source(Some("ramp")).unwrap();
+            assert!(truth.opened.lock().unwrap().len() <= Truth::MAX_OPEN, "look {step}");
+        }
+        let before = opens.load(Ordering::Relaxed);
+        assert_eq!(before, 1 + 2 * 12 - 1, "one open per (tf, look), the first look's iso opened at start");
+        truth.source(None).unwrap();
+        truth.source(Some("ramp")).unwrap();
+        assert_eq!(opens.load(Ordering::Relaxed), before, "the look in use stays open");
+    }
 }
