@@ -209,7 +209,7 @@ impl Reprojector {
             self.used_packed = true;
             let zbuf = std::mem::take(&mut self.zbuf32);
             for (k, frame) in frames.iter().enumerate() {
-                self.warp_frame_into(ZBuf::Packed(&zbuf, p), frame, target, method, k > 0, None);
+                self.warp_frame_into(Packed(&zbuf, p), frame, target, method, k > 0, None);
             }
             self.zbuf32 = zbuf;
             self.resolve_packed();
@@ -282,13 +282,13 @@ impl Reprojector {
     fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool, layer: Option<&Layer>) {
         // The 64-bit buffer is moved out for the call, as the scratch rows borrow `self` too.
         let zbuf = std::mem::take(&mut self.zbuf);
-        self.warp_frame_into(ZBuf::Wide(&zbuf), frame, target, method, fill, layer);
+        self.warp_frame_into(Wide(&zbuf), frame, target, method, fill, layer);
         self.zbuf = zbuf;
     }
 
-    fn warp_frame_into(
+    fn warp_frame_into<K: Keys>(
         &mut self,
-        zbuf: ZBuf<'_>,
+        zbuf: K,
         frame: &Frame25D,
         target: &Camera,
         method: Method,
@@ -375,13 +375,40 @@ impl Reprojector {
     }
 }
 
-/// The target a warp writes its keys into.
+/// The target a warp writes its keys into; the warp is generic over it, so each kind of key
+/// gets its own loops, with no branch per point.
+trait Keys: Copy + Sync {
+    /// The z-test of a point at (biased) window z `z` into pixel `i`, colour write included.
+    fn plot(self, i: usize, z: f32, rgba: u32);
+}
+
+/// `(z bits << 32) | rgba`.
 #[derive(Clone, Copy)]
-enum ZBuf<'a> {
-    /// `(z bits << 32) | rgba`.
-    Wide(&'a [AtomicU64]),
-    /// [`Packing::key`].
-    Packed(&'a [AtomicU32], Packing),
+struct Wide<'a>(&'a [AtomicU64]);
+
+/// [`Packing::key`].
+#[derive(Clone, Copy)]
+struct Packed<'a>(&'a [AtomicU32], Packing);
+
+impl Keys for Wide<'_> {
+    #[inline(always)]
+    fn plot(self, i: usize, z: f32, rgba: u32) {
+        let key = ((z.to_bits() as u64) << 32) | rgba as u64;
+        // Most pixels are hit once: skip the locked CAS when the point is not nearer.
+        if key < self.0[i].load(Ordering::Relaxed) {
+            self.0[i].fetch_min(key, Ordering::Relaxed);
+        }
+    }
+}
+
+impl Keys for Packed<'_> {
+    #[inline(always)]
+    fn plot(self, i: usize, z: f32, rgba: u32) {
+        let key = self.1.key(z, rgba);
+        if key < self.0[i].load(Ordering::Relaxed) {
+            self.0[i].fetch_min(key, Ordering::Relaxed);
+        }
+    }
 }
 
 /// 32-bit z-buffer keys: z quantized to [`PACKED_Z_BITS`] over the window-z span `[lo, hi]`
@@ -563,9 +590,9 @@ fn floor_i32(v: f32) -> i32 {
 }
 
 /// Everything one frame's warp needs, shared by the band tasks.
-struct Ctx<'a> {
+struct Ctx<'a, K> {
     frame: &'a Frame25D,
-    zbuf: ZBuf<'a>,
+    zbuf: K,
     /// Columns of the source → target window matrix.
     c0: Vec4,
     c1: Vec4,
@@ -611,13 +638,15 @@ struct Light<'a> {
     u3: Vec4,
 }
 
-impl<'a> Ctx<'a> {
-    #[cfg(test)]
+#[cfg(test)]
+impl<'a> Ctx<'a, Wide<'a>> {
     fn new(frame: &'a Frame25D, target: &Camera, zbuf: &'a [AtomicU64], disc: f32, fill: bool) -> Self {
-        Self::new_into(frame, target, ZBuf::Wide(zbuf), disc, fill)
+        Self::new_into(frame, target, Wide(zbuf), disc, fill)
     }
+}
 
-    fn new_into(frame: &'a Frame25D, target: &Camera, zbuf: ZBuf<'a>, disc: f32, fill: bool) -> Self {
+impl<'a, K: Keys> Ctx<'a, K> {
+    fn new_into(frame: &'a Frame25D, target: &Camera, zbuf: K, disc: f32, fill: bool) -> Self {
         let m = WarpChain::new(frame, target).window_matrix().0;
         let vp = target.viewport;
         let light = frame.normals.as_ref().filter(|n| n.oct.len() == frame.pixel_count()).map(|n| {
@@ -763,22 +792,7 @@ impl<'a> Ctx<'a> {
         if (0.0..=1.0).contains(&z) {
             // Biased past 1 still sorts behind every unbiased point, as IEEE bits order.
             let z = self.farther.apply(z);
-            let i = (row * self.tw + col) as usize;
-            // Most pixels are hit once: skip the locked CAS when the point is not nearer.
-            match self.zbuf {
-                ZBuf::Wide(zbuf) => {
-                    let key = ((z.to_bits() as u64) << 32) | rgba as u64;
-                    if key < zbuf[i].load(Ordering::Relaxed) {
-                        zbuf[i].fetch_min(key, Ordering::Relaxed);
-                    }
-                }
-                ZBuf::Packed(zbuf, p) => {
-                    let key = p.key(z, rgba);
-                    if key < zbuf[i].load(Ordering::Relaxed) {
-                        zbuf[i].fetch_min(key, Ordering::Relaxed);
-                    }
-                }
-            }
+            self.zbuf.plot((row * self.tw + col) as usize, z, rgba);
         }
     }
 
