@@ -61,7 +61,7 @@ cargo test --workspace --release --features app/mpi "$@"
 if (($# == 0)); then
   log="$(mktemp)"
   XDG_CACHE_HOME="$(mktemp -d)" VK_INSTANCE_LAYERS=VK_LAYER_KHRONOS_validation VK_LOADER_DEBUG=layer \
-    cargo test --workspace --release --features app/mpi --test gpu_backend --test gpu_reprojector --test near_plane \
+    cargo test --workspace --release --features app/mpi --test integration -- gpu_backend:: gpu_reprojector:: near_plane:: \
     >"$log" 2>&1 \
     || { cat "$log"; exit 1; }
   grep -q 'Inserted device layer "VK_LAYER_KHRONOS_validation"' "$log" || { echo "validation layer not loaded"; exit 1; }

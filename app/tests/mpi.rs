@@ -94,23 +94,25 @@ fn mpi_bricks_composite_to_the_single_node_frame() {
     let dir = scratch("render");
     let (_, file) = blobs_nrrd(&dir);
     let f = file.to_str().unwrap();
-    // The cpu bricks (the default) at every rank count; the reference ones at 3 ranks (the
-    // in-process tests run them at every count).
+    // Every heuristic under both compositing methods, and the cpu bricks (the default) at
+    // every rank count, each count with two heuristics per TF (a Latin square, not the whole
+    // product: each mpirun costs half a second, and the in-process tests, sortlast.rs, run
+    // every heuristic at every count); the reference bricks at 3 ranks.
+    let heuristics =
+        ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"];
     for (backend, tfs, ranks) in
         [("cpu", &["ramp", "iso:0.3"][..], &[2, 3, 4, 8][..]), ("reference", &["iso:0.3"], &[3])]
     {
-        for &tf in tfs {
-            for h in
-                ["entry", "exit", "midpoint", "peak", "threshold", "gradient", "relative-threshold", "entry-exit-mean"]
-            {
+        for (t, &tf) in tfs.iter().enumerate() {
+            for (k, h) in heuristics.into_iter().enumerate() {
                 let args = ["--volume", f, "--tf", tf, "--heuristic", h, "--backend", backend];
                 let single = render(&dir, &format!("single-{backend}-{h}"), None, &args);
-                for &n in ranks {
-                    for how in ["direct-send", "binary-swap"] {
-                        let what = format!("{backend}: {tf}, {h}, {n} ranks, {how}");
-                        let args = [&args[..], &["--compositing", how]].concat();
-                        same(&single, &render(&dir, &format!("mpi-{backend}-{n}-{h}-{how}"), Some(n), &args), &what);
-                    }
+                // Shifted by the TF, so each TF pairs each count with other heuristics.
+                let n = ranks[(k + t) % ranks.len()];
+                for how in ["direct-send", "binary-swap"] {
+                    let what = format!("{backend}: {tf}, {h}, {n} ranks, {how}");
+                    let args = [&args[..], &["--compositing", how]].concat();
+                    same(&single, &render(&dir, &format!("mpi-{backend}-{n}-{h}-{how}"), Some(n), &args), &what);
                 }
             }
         }

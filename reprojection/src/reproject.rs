@@ -135,8 +135,6 @@ pub struct Reprojector {
     pub packed: bool,
     zbuf: Vec<AtomicU64>,
     zbuf32: Vec<AtomicU32>,
-    /// Whether the last frame went through [`Self::zbuf32`].
-    used_packed: bool,
     scratch: Vec<Vec<Vert>>,
     /// A layered frame's per-layer z-buffers, drained from `zbuf` (and the fill frames' last).
     layer_keys: Vec<Vec<u64>>,
@@ -159,7 +157,6 @@ impl Reprojector {
             packed: false,
             zbuf: Vec::new(),
             zbuf32: Vec::new(),
-            used_packed: false,
             scratch: Vec::new(),
             layer_keys: Vec::new(),
             out: Image::default(),
@@ -186,8 +183,7 @@ impl Reprojector {
         // A layered frame's resolve writes depth either way (it sorts fragments by it).
         let layered = frames.first().is_some_and(|f| !f.layers.is_empty());
         let depth_len = if self.color_only && !layered { 0 } else { n };
-        if self.zbuf.len() != n || self.out.depth.len() != depth_len {
-            self.zbuf = (0..n).map(|_| AtomicU64::new(EMPTY)).collect();
+        if self.out.hole.len() != n || self.out.depth.len() != depth_len {
             self.out = Image {
                 width: tw,
                 height: th,
@@ -196,35 +192,39 @@ impl Reprojector {
                 hole: vec![false; n],
             };
         }
-        self.used_packed = false;
+        let bg = u32::from_le_bytes(self.background);
         if let Some(newest) = frames.first().filter(|f| !f.layers.is_empty()) {
             self.reproject_layered(newest, &frames[1..], target, method);
-            return &self.out;
-        }
-        let packing = (self.packed && self.color_only).then(|| Packing::spanning(frames, target)).flatten();
-        if let Some(p) = packing {
-            if self.zbuf32.len() != n {
-                self.zbuf32 = (0..n).map(|_| AtomicU32::new(EMPTY32)).collect();
-            }
-            self.used_packed = true;
+        } else if let Some(p) = self.packing(frames, target) {
+            // Each buffer is allocated on its first use: packing halves memory, not only traffic.
+            sized(&mut self.zbuf32, n, || AtomicU32::new(EMPTY32));
             let zbuf = std::mem::take(&mut self.zbuf32);
-            for (k, frame) in frames.iter().enumerate() {
-                self.warp_frame_into(Packed(&zbuf, p), frame, target, method, k > 0, None);
-            }
+            self.warp_frames(Packed(&zbuf, p), frames, target, method);
             self.zbuf32 = zbuf;
-            self.resolve_packed();
-            return &self.out;
+            resolve(&mut self.out, &mut self.zbuf32, bg);
+        } else {
+            sized(&mut self.zbuf, n, || AtomicU64::new(EMPTY));
+            let zbuf = std::mem::take(&mut self.zbuf);
+            self.warp_frames(Wide(&zbuf), frames, target, method);
+            self.zbuf = zbuf;
+            resolve(&mut self.out, &mut self.zbuf, bg);
         }
-        for (k, frame) in frames.iter().enumerate() {
-            self.warp_frame(frame, target, method, k > 0, None);
-        }
-        self.resolve();
         &self.out
     }
 
-    /// Whether the last call resolved through 32-bit keys ([`Self::packed`]).
-    pub fn used_packed(&self) -> bool {
-        self.used_packed
+    /// The 32-bit keys [`Self::reproject_all`] resolves `frames` through in `target`, or `None`
+    /// for 64-bit keys: without [`Self::packed`] and [`Self::color_only`], for layered frames,
+    /// and where [`Packing::spanning`] finds no span.
+    pub fn packing(&self, frames: &[&Frame25D], target: &Camera) -> Option<Packing> {
+        let layered = frames.first().is_some_and(|f| !f.layers.is_empty());
+        (self.packed && self.color_only && !layered).then(|| Packing::spanning(frames, target)).flatten()
+    }
+
+    /// Warps `frames` into `keys`, the first as the newest and the rest as fill frames.
+    fn warp_frames<K: Keys>(&mut self, keys: K, frames: &[&Frame25D], target: &Camera, method: Method) {
+        for (k, frame) in frames.iter().enumerate() {
+            self.warp_frame_into(keys, frame, target, method, k > 0, None);
+        }
     }
 
     /// A layered frame: each layer is warped on its own (at its segments' middles, see
@@ -280,6 +280,8 @@ impl Reprojector {
     /// Warps one frame (or one of its layers) into the z-buffer; a `fill` frame as
     /// [`Self::reproject_all`] says.
     fn warp_frame(&mut self, frame: &Frame25D, target: &Camera, method: Method, fill: bool, layer: Option<&Layer>) {
+        let n = target.viewport.width() as usize * target.viewport.height() as usize;
+        sized(&mut self.zbuf, n, || AtomicU64::new(EMPTY));
         // The 64-bit buffer is moved out for the call, as the scratch rows borrow `self` too.
         let zbuf = std::mem::take(&mut self.zbuf);
         self.warp_frame_into(Wide(&zbuf), frame, target, method, fill, layer);
@@ -332,46 +334,54 @@ impl Reprojector {
             }
         });
     }
+}
 
-    /// Copies the z-buffer into the image and resets it for the next frame; depth only where
-    /// the image has a depth plane (not [`Self::color_only`]). One task per [`BLOCK`] target
-    /// rows, each pixel's key read once (4096-pixel tasks with a depth pass of their own took
-    /// 0.8–1.1 ms more a 1080p eye, medians of five interleaved runs).
-    fn resolve(&mut self) {
-        let bg = u32::from_le_bytes(self.background);
-        let n = (BLOCK * self.out.width as usize).max(1);
-        let Image { color, depth, hole, .. } = &mut self.out;
-        // Through `get_mut` (no writer runs now) the loops are plain loads and stores, which
-        // the compiler can put in vector lanes; atomic ones it cannot.
-        let (z, c, h) = (self.zbuf.par_chunks_mut(n), color.par_chunks_mut(4 * n), hole.par_chunks_mut(n));
-        if depth.is_empty() {
-            (z, c, h)
-                .into_par_iter()
-                .for_each(|(z, color, hole)| BlockRows { color, hole, depth: &mut [] }.write(z, bg));
-        } else {
-            (z, c, h, depth.par_chunks_mut(n))
-                .into_par_iter()
-                .for_each(|(z, color, hole, depth)| BlockRows { color, hole, depth }.write(z, bg));
-        }
+/// Copies a z-buffer into the image and resets it for the next frame; depth only where the
+/// image has a depth plane (not [`Reprojector::color_only`]). One task per [`BLOCK`] target
+/// rows, each pixel's key read once (4096-pixel tasks with a depth pass of their own took
+/// 0.8–1.1 ms more a 1080p eye, medians of five interleaved runs).
+fn resolve<S: Stored>(out: &mut Image, zbuf: &mut [S], bg: u32) {
+    let n = (BLOCK * out.width as usize).max(1);
+    let Image { color, depth, hole, .. } = out;
+    // Through `get_mut` (no writer runs now) the loops are plain loads and stores, which
+    // the compiler can put in vector lanes; atomic ones it cannot.
+    let (z, c, h) = (zbuf.par_chunks_mut(n), color.par_chunks_mut(4 * n), hole.par_chunks_mut(n));
+    if depth.is_empty() {
+        (z, c, h).into_par_iter().for_each(|(z, color, hole)| BlockRows { color, hole, depth: &mut [] }.write(z, bg));
+    } else {
+        (z, c, h, depth.par_chunks_mut(n))
+            .into_par_iter()
+            .for_each(|(z, color, hole, depth)| BlockRows { color, hole, depth }.write(z, bg));
     }
 }
 
-impl Reprojector {
-    /// [`Self::resolve`] for 32-bit keys: colour and holes only.
-    fn resolve_packed(&mut self) {
-        let bg = u32::from_le_bytes(self.background);
-        let n = (BLOCK * self.out.width as usize).max(1);
-        let Image { color, hole, .. } = &mut self.out;
-        (self.zbuf32.par_chunks_mut(n), color.par_chunks_mut(4 * n), hole.par_chunks_mut(n)).into_par_iter().for_each(
-            |(z, color, hole)| {
-                let keys = z.iter_mut().map(|z| std::mem::replace(z.get_mut(), EMPTY32));
-                for (k, (c, h)) in keys.zip(color.chunks_exact_mut(4).zip(hole.iter_mut())) {
-                    let empty = k == EMPTY32;
-                    c.copy_from_slice(&(if empty { bg } else { Packing::rgba(k) }).to_le_bytes());
-                    *h = empty;
-                }
-            },
-        );
+/// Grows (or shrinks) a z-buffer to `n` empty keys; a no-op at the same size.
+fn sized<A>(buf: &mut Vec<A>, n: usize, empty: impl Fn() -> A) {
+    if buf.len() != n {
+        *buf = (0..n).map(|_| empty()).collect();
+    }
+}
+
+/// A z-buffer key as stored, read back by [`resolve`] when no writer runs.
+trait Stored: Send {
+    /// The key's colour and window z, or `None` for an empty key; and resets it.
+    fn take(&mut self) -> Option<(u32, f32)>;
+}
+
+impl Stored for AtomicU64 {
+    #[inline(always)]
+    fn take(&mut self) -> Option<(u32, f32)> {
+        let v = std::mem::replace(self.get_mut(), EMPTY);
+        (v != EMPTY).then(|| (v as u32, f32::from_bits((v >> 32) as u32)))
+    }
+}
+
+impl Stored for AtomicU32 {
+    /// Colour only: the z code is not window z, and packed keys are resolved colour-only.
+    #[inline(always)]
+    fn take(&mut self) -> Option<(u32, f32)> {
+        let k = std::mem::replace(self.get_mut(), EMPTY32);
+        (k != EMPTY32).then(|| (Packing::rgba(k), f32::NAN))
     }
 }
 
@@ -502,21 +512,20 @@ impl BlockRows<'_> {
     /// Writes the block's keys (each read once, in order) as color, holes and depth, and
     /// resets them.
     #[inline(always)]
-    fn write(&mut self, zbuf: &mut [AtomicU64], bg: u32) {
-        let keys = zbuf.iter_mut().map(|z| std::mem::replace(z.get_mut(), EMPTY));
+    fn write<S: Stored>(&mut self, zbuf: &mut [S], bg: u32) {
+        let keys = zbuf.iter_mut().map(Stored::take);
         let pixels = self.color.chunks_exact_mut(4).zip(self.hole.iter_mut());
         if self.depth.is_empty() {
             for (v, (c, h)) in keys.zip(pixels) {
-                let empty = v == EMPTY;
-                c.copy_from_slice(&(if empty { bg } else { v as u32 }).to_le_bytes());
-                *h = empty;
+                c.copy_from_slice(&v.map_or(bg, |(rgba, _)| rgba).to_le_bytes());
+                *h = v.is_none();
             }
         } else {
             for ((v, (c, h)), d) in keys.zip(pixels).zip(self.depth.iter_mut()) {
-                let empty = v == EMPTY;
-                c.copy_from_slice(&(if empty { bg } else { v as u32 }).to_le_bytes());
-                *h = empty;
-                *d = if empty { f32::INFINITY } else { f32::from_bits((v >> 32) as u32) };
+                let (rgba, z) = v.unwrap_or((bg, f32::INFINITY));
+                c.copy_from_slice(&rgba.to_le_bytes());
+                *h = v.is_none();
+                *d = z;
             }
         }
     }

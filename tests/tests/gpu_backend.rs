@@ -286,3 +286,26 @@ fn concurrent_frames_do_not_mix() {
         }
     });
 }
+
+/// What a context shares (the ray caster's pipeline) is built once per device, whichever clone
+/// asks, and one of each type.
+#[test]
+fn the_context_builds_each_shared_object_once() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let Some(ctx) = gpu() else { return };
+    struct A(u32);
+    struct B;
+    let made = AtomicUsize::new(0);
+    let make = |v| {
+        made.fetch_add(1, Ordering::Relaxed);
+        A(v)
+    };
+    let first = ctx.shared(|_| make(7));
+    let again = ctx.clone().shared(|_| make(8));
+    assert!(Arc::ptr_eq(&first, &again) && again.0 == 7, "a second A was made");
+    ctx.shared(|_| {
+        made.fetch_add(1, Ordering::Relaxed);
+        B
+    });
+    assert_eq!(made.load(Ordering::Relaxed), 2, "one A and one B");
+}

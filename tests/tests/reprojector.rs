@@ -236,8 +236,12 @@ fn the_packed_target_shows_the_wide_targets_image_within_its_rounding() {
                         packed.color_only = true;
                         packed.packed = true;
                         let got = packed.reproject_all(&frames, &target, method).clone();
-                        assert!(packed.used_packed() && !wide.used_packed(), "{what}");
+                        assert!(
+                            packed.packing(&frames, &target).is_some() && wide.packing(&frames, &target).is_none(),
+                            "{what}"
+                        );
                         assert_eq!(got.hole, want.hole, "{what}: holes");
+                        assert_ne!(got.color, want.color, "{what}: resolved through rounded keys");
                         let step = [1.01f32, 1.01, 2.03];
                         let (mut off, mut filled) = (0usize, 0usize);
                         for i in (0..want.hole.len()).filter(|&i| !want.hole[i]) {
@@ -282,10 +286,10 @@ fn a_target_inside_the_frames_slab_keeps_64_bit_keys() {
     packed.color_only = true;
     packed.packed = true;
     let got = packed.reproject(&src, &inside, Method::Points).clone();
-    assert!(!packed.used_packed());
+    assert!(packed.packing(&[&src], &inside).is_none());
     let mut wide = Reprojector::new();
     wide.color_only = true;
     assert_eq!(got.color, wide.reproject(&src, &inside, Method::Points).color);
     assert!(packed.reproject(&src, &src.camera(), Method::Points).hole_count() < vp.width() as usize * 72);
-    assert!(packed.used_packed(), "the source's own view fits the span");
+    assert!(packed.packing(&[&src], &src.camera()).is_some(), "the source's own view fits the span");
 }

@@ -154,72 +154,15 @@ impl FrameBuffers {
     }
 }
 
-pub struct GpuRenderer {
-    ctx: GpuContext,
-    vol: Arc<Volume>,
-    settings: RenderSettings,
-    cfg: GpuConfig,
-    grid: Option<MacroGrid>,
-    /// Cells the grid computed (fewer than all where a time step's grid was seeded).
-    pub grid_cells_built: usize,
-    pipeline: wgpu::ComputePipeline,
+/// The ray caster's shader, bind group layout and pipeline: the same for every volume and
+/// settings, so built once per device ([`GpuContext::shared`]).
+struct Raycast {
     layout: wgpu::BindGroupLayout,
-    volume: wgpu::Texture,
-    sampler: wgpu::Sampler,
-    lut: wgpu::Texture,
-    /// The pair table (1×1 when not pre-integrated).
-    pairs: wgpu::Texture,
-    empty: wgpu::Buffer,
-    params: wgpu::Buffer,
-    view: wgpu::Buffer,
-    frame: Mutex<Option<FrameBuffers>>,
-    timer: Option<PassTimer>,
-    /// Volume upload time (once per volume).
-    pub upload_ms: f64,
+    pipeline: wgpu::ComputePipeline,
 }
 
-impl GpuRenderer {
-    pub fn grid(&self) -> Option<&MacroGrid> {
-        self.grid.as_ref()
-    }
-
-    pub fn new(
-        ctx: &GpuContext,
-        vol: Arc<Volume>,
-        tf: &TransferFunction,
-        settings: RenderSettings,
-        cfg: GpuConfig,
-    ) -> Result<Self, GpuRenderError> {
-        Self::new_seeded(ctx, vol, tf, settings, cfg, None)
-    }
-
-    /// As [`Self::new`], the grid rebuilt from `seed` only where the voxels changed.
-    pub fn new_seeded(
-        ctx: &GpuContext,
-        vol: Arc<Volume>,
-        tf: &TransferFunction,
-        settings: RenderSettings,
-        cfg: GpuConfig,
-        seed: crate::grid::GridSeed<'_>,
-    ) -> Result<Self, GpuRenderError> {
-        let device = &ctx.device;
-        let limits = device.limits();
-        if vol.dims.iter().any(|&d| d > limits.max_texture_dimension_3d as usize) {
-            return Err(GpuRenderError::VolumeTooLarge {
-                name: vol.name.clone(),
-                dims: vol.dims,
-                limit: limits.max_texture_dimension_3d,
-            });
-        }
-        if settings.lut_size.max(2) > limits.max_texture_dimension_2d as usize {
-            return Err(GpuRenderError::LutTooLarge {
-                size: settings.lut_size,
-                limit: limits.max_texture_dimension_2d,
-            });
-        }
-        let t = Instant::now();
-        let volume = upload_volume(ctx, &vol);
-        let upload_ms = t.elapsed().as_secs_f64() * 1e3;
+impl Raycast {
+    fn new(device: &wgpu::Device) -> Self {
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("raycast.wgsl"),
             source: wgpu::ShaderSource::Wgsl(include_str!("raycast.wgsl").into()),
@@ -296,6 +239,78 @@ impl GpuRenderer {
             compilation_options: Default::default(),
             cache: None,
         });
+        Self { layout, pipeline }
+    }
+}
+
+pub struct GpuRenderer {
+    ctx: GpuContext,
+    vol: Arc<Volume>,
+    settings: RenderSettings,
+    cfg: GpuConfig,
+    grid: Option<MacroGrid>,
+    /// Cells the grid computed (fewer than all where a time step's grid was seeded).
+    pub grid_cells_built: usize,
+    raycast: Arc<Raycast>,
+    volume: wgpu::Texture,
+    sampler: wgpu::Sampler,
+    lut: wgpu::Texture,
+    /// The pair table (1×1 when not pre-integrated).
+    pairs: wgpu::Texture,
+    empty: wgpu::Buffer,
+    params: wgpu::Buffer,
+    view: wgpu::Buffer,
+    frame: Mutex<Option<FrameBuffers>>,
+    timer: Option<PassTimer>,
+    /// Volume upload time (once per volume).
+    pub upload_ms: f64,
+}
+
+impl GpuRenderer {
+    pub fn grid(&self) -> Option<&MacroGrid> {
+        self.grid.as_ref()
+    }
+
+    pub fn new(
+        ctx: &GpuContext,
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: GpuConfig,
+    ) -> Result<Self, GpuRenderError> {
+        Self::new_seeded(ctx, vol, tf, settings, cfg, None)
+    }
+
+    /// As [`Self::new`], the grid rebuilt from `seed` only where the voxels changed.
+    pub fn new_seeded(
+        ctx: &GpuContext,
+        vol: Arc<Volume>,
+        tf: &TransferFunction,
+        settings: RenderSettings,
+        cfg: GpuConfig,
+        seed: crate::grid::GridSeed<'_>,
+    ) -> Result<Self, GpuRenderError> {
+        let device = &ctx.device;
+        let limits = device.limits();
+        if vol.dims.iter().any(|&d| d > limits.max_texture_dimension_3d as usize) {
+            return Err(GpuRenderError::VolumeTooLarge {
+                name: vol.name.clone(),
+                dims: vol.dims,
+                limit: limits.max_texture_dimension_3d,
+            });
+        }
+        if settings.lut_size.max(2) > limits.max_texture_dimension_2d as usize {
+            return Err(GpuRenderError::LutTooLarge {
+                size: settings.lut_size,
+                limit: limits.max_texture_dimension_2d,
+            });
+        }
+        let t = Instant::now();
+        let volume = upload_volume(ctx, &vol);
+        let upload_ms = t.elapsed().as_secs_f64() * 1e3;
+        // One pipeline per device: settings and volume are bound, not compiled in, so a
+        // renderer per volume or time step compiles nothing (0.3 s each on lavapipe).
+        let raycast = ctx.shared(Raycast::new);
         let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
             label: Some("volume"),
             mag_filter: wgpu::FilterMode::Linear,
@@ -348,8 +363,7 @@ impl GpuRenderer {
             cfg,
             grid,
             grid_cells_built,
-            pipeline,
-            layout,
+            raycast,
             volume,
             sampler,
             lut,
@@ -479,7 +493,7 @@ impl GpuRenderer {
                 label: Some("raycast"),
                 timestamp_writes: self.timer.as_ref().map(|t| t.compute_writes()),
             });
-            pass.set_pipeline(&self.pipeline);
+            pass.set_pipeline(&self.raycast.pipeline);
             pass.set_bind_group(0, &fb.bind, &[]);
             pass.dispatch_workgroups(w.div_ceil(WORKGROUP), h.div_ceil(WORKGROUP), 1);
         }
@@ -637,7 +651,7 @@ impl GpuRenderer {
         let pairs_view = self.pairs.create_view(&Default::default());
         let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("raycast"),
-            layout: &self.layout,
+            layout: &self.raycast.layout,
             entries: &[
                 wgpu::BindGroupEntry { binding: 0, resource: self.params.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&volume_view) },

@@ -8,7 +8,9 @@ mod reproject;
 
 pub use reproject::{GpuReprojector, ReprojectTiming};
 
-use std::sync::mpsc;
+use std::any::{Any, TypeId};
+use std::collections::HashMap;
+use std::sync::{mpsc, Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 #[derive(Debug, thiserror::Error)]
@@ -21,13 +23,25 @@ pub enum GpuError {
     Readback(String),
 }
 
-/// One adapter, its device and queue.
+/// One adapter, its device and queue; clones share them, and what [`Self::shared`] built.
 #[derive(Clone, Debug)]
 pub struct GpuContext {
     pub adapter: wgpu::Adapter,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
+    shared: Shared,
+}
+
+/// Objects built once per device, one of each type.
+#[derive(Clone, Default)]
+struct Shared(Arc<Mutex<HashMap<TypeId, Arc<dyn Any + Send + Sync>>>>);
+
+impl std::fmt::Debug for Shared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = self.0.lock().unwrap_or_else(PoisonError::into_inner).len();
+        write!(f, "Shared({n} objects)")
+    }
 }
 
 impl GpuContext {
@@ -46,13 +60,21 @@ impl GpuContext {
             ..Default::default()
         }))
         .map_err(|e| GpuError::Device { adapter: info.name.clone(), msg: e.to_string() })?;
-        Ok(Self { adapter, device, queue, info })
+        Ok(Self { adapter, device, queue, info, shared: Shared::default() })
     }
 
     /// Wraps a device someone else made (a window's, an XR runtime's).
     pub fn from_device(adapter: wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> Self {
         let info = adapter.get_info();
-        Self { adapter, device, queue, info }
+        Self { adapter, device, queue, info, shared: Shared::default() }
+    }
+
+    /// The device's one `T`, made by `make` on first use (a pipeline every renderer on this
+    /// device binds the same way). Made under the lock, so two threads never compile it twice.
+    pub fn shared<T: Any + Send + Sync>(&self, make: impl FnOnce(&wgpu::Device) -> T) -> Arc<T> {
+        let mut map = self.shared.0.lock().unwrap_or_else(PoisonError::into_inner);
+        let any = map.entry(TypeId::of::<T>()).or_insert_with(|| Arc::new(make(&self.device))).clone();
+        any.downcast().unwrap_or_else(|_| unreachable!("keyed by its own type"))
     }
 
     /// "NAME (BACKEND, DEVICE TYPE)", for reports.

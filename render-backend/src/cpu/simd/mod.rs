@@ -193,5 +193,5 @@ pub fn dispatch<W: WithSimd>(path: SimdPath, w: W) -> W::Output {
         }
     }
     let _ = path;
-    w.run(Scalar)
+    scalar::run(w)
 }

@@ -206,3 +206,8 @@ impl Simd for Scalar {
         i32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]])
     }
 }
+
+/// The scalar path's entry point, in this module's codegen unit (see the x86 entry points).
+pub(super) fn run<W: super::WithSimd>(w: W) -> W::Output {
+    w.run(Scalar)
+}

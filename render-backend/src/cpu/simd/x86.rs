@@ -631,34 +631,37 @@ impl Simd for Sse41 {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Entry points: the generic code compiles inside these, with the path's features enabled.
+// Entry points: the generic code compiles inside these, with the path's features enabled. One
+// module each: rustc puts every instance of a generic function in its module's codegen unit, so
+// with the three in one module the paths' kernels (each the whole ray caster, inlined) were
+// optimized by one LLVM thread, and render-backend took 12.6 of CI's 28 minutes to build.
 
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
-unsafe fn avx512_entry<W: super::WithSimd>(s: Avx512, w: W) -> W::Output {
-    w.run(s)
+/// A path's entry point and its safe caller, in a module of their own: `$features` enabled,
+/// `$lanes` makes the vector type the generic code runs on from the path's token.
+macro_rules! entry_point {
+    ($path:ident, $token:ident, $features:literal, $lanes:expr) => {
+        mod $path {
+            use super::{super::WithSimd, $token};
+
+            #[target_feature(enable = $features)]
+            unsafe fn entry<W: WithSimd>(s: $token, w: W) -> W::Output {
+                w.run($lanes(s))
+            }
+
+            /// The token proves the CPU has the features.
+            pub(in super::super) fn run<W: WithSimd>(s: $token, w: W) -> W::Output {
+                unsafe { entry(s, w) }
+            }
+        }
+    };
 }
 
-#[target_feature(enable = "avx2,fma")]
-/// AVX2 runs as pairs of 8-lane vectors: 16 rays a packet, two independent gather chains
-/// (23 % faster on Zen 3 than one; see the README's profile).
-unsafe fn avx2_entry<W: super::WithSimd>(s: Avx2, w: W) -> W::Output {
-    w.run(super::Pair(s))
-}
+entry_point!(avx512, Avx512, "avx512f,avx512bw,avx512vl,avx2,fma", std::convert::identity);
+// AVX2 runs as pairs of 8-lane vectors: 16 rays a packet, two independent gather chains (23 %
+// faster on Zen 3 than one; see the README's profile).
+entry_point!(avx2, Avx2, "avx2,fma", super::super::Pair);
+entry_point!(sse41, Sse41, "sse4.1", std::convert::identity);
 
-#[target_feature(enable = "sse4.1")]
-unsafe fn sse41_entry<W: super::WithSimd>(s: Sse41, w: W) -> W::Output {
-    w.run(s)
-}
-
-/// The token proves the CPU has the features.
-pub(super) fn run_avx512<W: super::WithSimd>(s: Avx512, w: W) -> W::Output {
-    unsafe { avx512_entry(s, w) }
-}
-
-pub(super) fn run_avx2<W: super::WithSimd>(s: Avx2, w: W) -> W::Output {
-    unsafe { avx2_entry(s, w) }
-}
-
-pub(super) fn run_sse41<W: super::WithSimd>(s: Sse41, w: W) -> W::Output {
-    unsafe { sse41_entry(s, w) }
-}
+pub(super) use avx2::run as run_avx2;
+pub(super) use avx512::run as run_avx512;
+pub(super) use sse41::run as run_sse41;
