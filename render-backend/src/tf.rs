@@ -200,7 +200,7 @@ impl TransferFunction {
 }
 
 /// Entries per side of the pre-integrated table: 256² entries, 1.25 MiB as f32 RGBA and `at`, so
-/// a TF change rebuilds it in tens of milliseconds and the SIMD gathers mostly hit L2.
+/// the SIMD gathers mostly hit L2. A TF change rebuilds it: 11 M sub-steps ([`PairTable::build`]).
 pub const PAIR_TABLE_SIZE: usize = 256;
 
 /// A pre-integrated transfer function (Engel, Kraus and Ertl 2001). Entry (f, b) holds the colour
@@ -233,8 +233,22 @@ impl PairTable {
     pub fn build(lut: &Lut, size: usize) -> Self {
         use rayon::prelude::*;
         let size = size.max(2);
-        // ln(1 − α) per entry; −∞ for α = 1.
+        let n = lut.rgba.len();
+        // A sub-step's opacity and where in it its colour comes from depend only on its LUT entry
+        // and the sub-step count, 2d + 1 for entries d apart: computed once per (d, entry), 1 M
+        // of them, not once per sub-step, 11 M (three transcendentals each, 38 % of the build).
+        // The same arithmetic in the same order, so the table is the direct loop's bit for bit.
         let ln_t: Vec<f32> = lut.rgba.iter().map(|e| (1.0 - e[3]).ln()).collect();
+        let mut sub = vec![(0f32, 0f32); size * n];
+        sub.par_chunks_mut(n).enumerate().skip(1).for_each(|(d, row)| {
+            let m = (2 * d + 1) as f32;
+            for ((out, e), ln_t) in row.iter_mut().zip(&lut.rgba).zip(&ln_t) {
+                if e[3] > 0.0 {
+                    let a = if e[3] >= 1.0 { 1.0 } else { 1.0 - (ln_t / m).exp() };
+                    *out = (a, mean_position(a));
+                }
+            }
+        });
         let value = |i: usize| i as f32 / (size - 1) as f32;
         let mut rgba = vec![[0f32; 4]; size * size];
         let mut at = vec![0f32; size * size];
@@ -247,19 +261,21 @@ impl PairTable {
                     continue;
                 }
                 let m = 2 * f.abs_diff(b) + 1;
+                let sub = &sub[f.abs_diff(b) * n..][..n];
                 let (vf, vb) = (value(f), value(b));
                 let (mut c, mut x, mut trans) = ([0f32; 3], 0f32, 1f32);
                 for k in 0..m {
                     let i = lut.index(vf + (vb - vf) * (k as f32 + 0.5) / m as f32);
-                    let a = lut.rgba[i][3];
+                    // Zero where the entry is transparent, or its share of the step rounds to
+                    // nothing: both add nothing.
+                    let (a, pos) = sub[i];
                     if a <= 0.0 {
                         continue;
                     }
-                    let a = if a >= 1.0 { 1.0 } else { 1.0 - (ln_t[i] / m as f32).exp() };
                     for (ch, acc) in c.iter_mut().enumerate() {
                         *acc += trans * a * lut.rgba[i][ch];
                     }
-                    x += trans * a * (k as f32 + mean_position(a)) / m as f32;
+                    x += trans * a * (k as f32 + pos) / m as f32;
                     trans *= 1.0 - a;
                 }
                 *out = [c[0], c[1], c[2], 1.0 - trans];
@@ -415,6 +431,68 @@ fn windowed(lo: f32, hi: f32) -> Vec<ControlPoint> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`PairTable::build`] as first written: each sub-step's opacity and position computed
+    /// where it is used.
+    fn pair_table_direct(lut: &Lut, size: usize) -> PairTable {
+        let ln_t: Vec<f32> = lut.rgba.iter().map(|e| (1.0 - e[3]).ln()).collect();
+        let value = |i: usize| i as f32 / (size - 1) as f32;
+        let (mut rgba, mut at) = (vec![[0f32; 4]; size * size], vec![0f32; size * size]);
+        for f in 0..size {
+            for b in 0..size {
+                let (out, at_out) = (&mut rgba[f * size + b], &mut at[f * size + b]);
+                if f == b {
+                    let [r, g, b, a] = lut.lookup(value(f));
+                    *out = [r * a, g * a, b * a, a];
+                    *at_out = a * mean_position(a);
+                    continue;
+                }
+                let m = 2 * f.abs_diff(b) + 1;
+                let (vf, vb) = (value(f), value(b));
+                let (mut c, mut x, mut trans) = ([0f32; 3], 0f32, 1f32);
+                for k in 0..m {
+                    let i = lut.index(vf + (vb - vf) * (k as f32 + 0.5) / m as f32);
+                    let a = lut.rgba[i][3];
+                    if a <= 0.0 {
+                        continue;
+                    }
+                    let a = if a >= 1.0 { 1.0 } else { 1.0 - (ln_t[i] / m as f32).exp() };
+                    for (ch, acc) in c.iter_mut().enumerate() {
+                        *acc += trans * a * lut.rgba[i][ch];
+                    }
+                    x += trans * a * (k as f32 + mean_position(a)) / m as f32;
+                    trans *= 1.0 - a;
+                }
+                *out = [c[0], c[1], c[2], 1.0 - trans];
+                *at_out = x;
+            }
+        }
+        PairTable { size, rgba, at }
+    }
+
+    /// The table's shared sub-steps change nothing: bit for bit the direct loop's, on an opaque
+    /// step, a translucent ramp and a TF with opacity 1 entries, at two steps (whose opacity
+    /// correction moves every entry) and at a small table and the real size.
+    #[test]
+    fn the_pair_table_is_the_direct_loops_bit_for_bit() {
+        let p = |x: f32, rgba: [f32; 4]| ControlPoint { x, rgba };
+        let mixed = TransferFunction::new(
+            "mixed",
+            vec![p(0.0, [0.0; 4]), p(0.4, [1.0, 0.5, 0.0, 1.0]), p(0.6, [0.0, 0.0, 1.0, 0.02]), p(1.0, [1.0; 4])],
+        )
+        .unwrap();
+        let tfs = ["iso:0.3", "ramp", "translucent"].map(|s| TransferFunction::from_spec(s).unwrap());
+        for tf in tfs.iter().chain([&mixed]) {
+            let spec = &tf.name;
+            for (step, size) in [(1.0, 64), (0.5, 64), (1.7, PAIR_TABLE_SIZE)] {
+                let lut = tf.lut(4096, step);
+                let (fast, direct) = (PairTable::build(&lut, size), pair_table_direct(&lut, size));
+                let bits =
+                    |t: &PairTable| t.rgba.iter().flatten().chain(&t.at).map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert!(bits(&fast) == bits(&direct), "{spec} at step {step}, {size}²");
+            }
+        }
+    }
 
     #[test]
     fn opacity_correction_is_exact_at_the_ends_and_composes() {
