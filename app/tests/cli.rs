@@ -583,6 +583,47 @@ fn bench_render_follows_the_protocol_keys() {
     assert!(v["resident_bytes"].as_u64().unwrap() > 0);
 }
 
+/// `bench render --cubes off,on` times the plain layout and the voxel cubes side by side, and
+/// says which run used which (only trilinear samples read them), and what they took: 8 bytes a
+/// voxel.
+#[test]
+fn bench_render_compares_the_voxel_cubes_with_the_plain_layout() {
+    let dir = scratch("bench-cubes");
+    let json = dir.join("cubes.json");
+    let o = voxwarp(&[
+        "bench",
+        "render",
+        "--volume",
+        "builtin:sphere:32",
+        "--width",
+        "48",
+        "--height",
+        "32",
+        "--frames",
+        "2",
+        "--no-reference",
+        "--simd",
+        "scalar",
+        "--threads",
+        "1",
+        "--interp",
+        "nearest,trilinear",
+        "--cubes",
+        "off,on",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let cubes: Vec<_> = v["runs"].as_array().unwrap().iter().map(|r| r["voxel_cubes"].clone()).collect();
+    // Nearest samples read single voxels, so only the trilinear run holds cubes.
+    let (no, yes) = (serde_json::json!(false), serde_json::json!(true));
+    assert_eq!(cubes, [no.clone(), no.clone(), no, yes], "{v}");
+    assert_eq!(v["cubes_bytes"].as_u64(), Some(8 * 32 * 32 * 32), "{v}");
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("| plain |") && table.contains("| cubes |"), "{table}");
+}
+
 /// A SIMD path this CPU lacks is left out by name, never timed as scalar under its name.
 #[cfg(target_arch = "x86_64")]
 #[test]

@@ -193,16 +193,78 @@ fn skipping_keeps_samples_and_schedulers_agree() {
     assert!(r.empty_fraction() > 0.2 && r.empty_fraction() < 1.0, "empty fraction {}", r.empty_fraction());
 }
 
-/// Volumes stay in their stored type: the backend adds only its LUT and grid, well under a
-/// quarter of the voxel bytes for a volume of brainsmall's size.
+/// Volumes stay in their stored type: without the u8 cubes the backend adds only its LUT and
+/// grid, well under a quarter of the voxel bytes for a volume of brainsmall's size; the cubes
+/// add 8 bytes a voxel, and only to u8 volumes.
 #[test]
 fn resident_memory_stays_under_a_quarter_of_the_voxels() {
     let vol = io::load("builtin:marschner-lobb:128", &Default::default()).unwrap();
     let tf = TransferFunction::from_spec("ramp").unwrap();
-    let r = CpuRenderer::new(Arc::new(vol.clone()), &tf, RenderSettings::default(), CpuConfig::default()).unwrap();
-    let (extra, voxels) = (r.resident_bytes(), vol.voxel_bytes());
+    let vol = Arc::new(vol);
+    let with = |cubes| {
+        CpuRenderer::new(vol.clone(), &tf, RenderSettings::default(), CpuConfig { cubes, ..Default::default() })
+    };
+    let (plain, cubed) = (with(false).unwrap(), with(true).unwrap());
+    let (extra, voxels) = (plain.resident_bytes(), vol.voxel_bytes());
     println!("voxels {voxels} B, backend {extra} B ({:.1} %)", 100.0 * extra as f64 / voxels as f64);
     assert!(extra * 4 <= voxels, "backend memory {extra} vs voxels {voxels}");
+    assert_eq!(plain.cubes_bytes(), 0);
+    assert_eq!(cubed.resident_bytes(), extra + 8 * voxels, "a u8 volume's cubes take 8 bytes a voxel");
+}
+
+/// The u8 voxel cubes (`CpuConfig::cubes`: each voxel's 2×2×2 neighbourhood in one word) change
+/// nothing but the gathers: the same voxels, blended in the same order, so every frame is bit
+/// for bit the plain layout's (color, depth, normals, samples), on every SIMD path, for every
+/// setting case and heuristic, on the reference volumes and on one of odd, unequal dimensions
+/// whose every face the rays cross. Only u8 volumes sampled trilinear get cubes.
+#[test]
+fn the_voxel_cubes_change_nothing_but_the_gathers() {
+    use render_backend::{Lighting, Shading, Volume, VoxelData};
+    let mut cases = voxwarp_tests::setting_cases();
+    cases.extend(DepthHeuristic::ALL.map(|h| ("heuristic", RenderSettings { heuristic: h, ..Default::default() })));
+    cases.push((
+        "deferred smooth",
+        RenderSettings {
+            shading: Some(Shading::default()),
+            lighting: Lighting::Display,
+            gradient: render_backend::raycast::Gradient::Smooth,
+            ..Default::default()
+        },
+    ));
+    let dims = [29, 17, 11];
+    let odd: Vec<u8> = (0..dims.iter().product::<usize>()).map(|i| ((i * 2654435761) >> 7) as u8).collect();
+    let mut volumes = voxwarp_tests::reference_volumes();
+    volumes.push((Volume::new("odd", "odd", dims, [1.0, 1.3, 0.8], VoxelData::U8(odd)).unwrap(), "ramp"));
+    let vp = Viewport::new(53, 41);
+    let mut checked = 0;
+    for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+        for (vol, tf_name) in &volumes {
+            let (vol, tf) = (Arc::new(vol.clone()), TransferFunction::from_spec(tf_name).unwrap());
+            let u8 = matches!(vol.data, VoxelData::U8(_));
+            for (yaw, pitch) in [(37.0, 21.0), (215.0, -48.0)] {
+                let cam = Camera::orbit(vol.bounding_radius(), yaw, pitch, 0.0, 0.8, 45.0, vp);
+                for (label, settings) in &cases {
+                    let render = |cubes: bool| {
+                        let cfg = CpuConfig { simd: path, cubes, ..Default::default() };
+                        let r = CpuRenderer::new(vol.clone(), &tf, settings.clone(), cfg).unwrap();
+                        let trilinear = settings.interp == render_backend::Interp::Trilinear;
+                        let want = cubes && u8 && trilinear;
+                        assert_eq!(r.cubes_bytes() > 0, want, "{}: cubes for trilinear u8 volumes only", vol.name);
+                        r.render(&cam)
+                    };
+                    let (plain, cubed) = (render(false), render(true));
+                    let what = format!("{} {} yaw {yaw} {label} {}", path.name(), vol.name, settings.heuristic);
+                    assert!(cubed.frame.color == plain.frame.color, "{what}: color differs");
+                    assert!(cubed.frame.depth == plain.frame.depth, "{what}: depth differs");
+                    assert!(cubed.frame.normals == plain.frame.normals, "{what}: normals differ");
+                    assert_eq!(cubed.stats.samples, plain.stats.samples, "{what}: samples");
+                    assert!(cubed.stats.covered_pixels > 100, "{what}: {} pixels covered", cubed.stats.covered_pixels);
+                    checked += u8 as usize;
+                }
+            }
+        }
+    }
+    println!("{checked} u8 frames the same with and without cubes");
 }
 
 /// The min/max tree's coarse level jumps whole coarse cells of empty space, and changes nothing

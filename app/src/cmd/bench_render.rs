@@ -57,6 +57,11 @@ pub struct Args {
     /// `off`, or `off,on` to compare them in one run; see `render --lane-refill`).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
     pub lane_refill: Vec<super::demo::OnOff>,
+    /// u8 volumes of up to 2 Mi voxels also held with each voxel's 2×2×2 neighbourhood in one
+    /// word, two 8-byte gathers a trilinear sample (cpu backend; `off,on` compares them; the
+    /// image is the same).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "on")]
+    pub cubes: Vec<super::demo::OnOff>,
     /// Skip the reference ray caster.
     #[arg(long)]
     pub no_reference: bool,
@@ -110,6 +115,8 @@ struct Row {
     scheduler: &'static str,
     /// The cpu backend's lanes refill (None: not the cpu backend).
     refill: Option<bool>,
+    /// The cpu backend samples the voxel cubes (None: not the cpu backend).
+    cubes: Option<bool>,
     threads: usize,
     interp: &'static str,
     frames: usize,
@@ -174,7 +181,8 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &simd in &paths {
             for &sched in schedulers {
-                for (&t, &refill) in threads.iter().flat_map(|t| a.lane_refill.iter().map(move |r| (t, r))) {
+                let runs = threads.iter().flat_map(|t| a.lane_refill.iter().map(move |r| (t, r)));
+                for ((&t, &refill), &cubes) in runs.flat_map(|tr| a.cubes.iter().map(move |c| (tr, c))) {
                     let cfg = CpuConfig {
                         simd,
                         threads: t,
@@ -183,6 +191,7 @@ pub fn run(a: Args) -> Result<()> {
                         empty_space_skipping: !a.no_skip,
                         skip_tree: !a.no_skip_tree,
                         lane_refill: refill == OnOff::On,
+                        cubes: cubes == OnOff::On,
                     };
                     configs.push((
                         BackendKind::Cpu(cfg),
@@ -206,6 +215,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut rows = Vec::new();
     let mut classify_ms = None;
     let mut resident = None;
+    let mut cubes_built = None;
     for (kind, t, interp, sched) in configs {
         let settings = RenderSettings {
             interp,
@@ -228,6 +238,10 @@ pub fn run(a: Args) -> Result<()> {
         }
         let cams: Vec<Camera> = all_views.iter().take(n).map(|r| Camera { view: base.view * *r, ..base }).collect();
         let refill = renderer.cpu().map(|c| c.config().lane_refill);
+        let cubes = renderer.cpu().map(|c| c.cubes_bytes() > 0);
+        if let Some(c) = renderer.cpu().filter(|c| c.cubes_bytes() > 0) {
+            cubes_built.get_or_insert((c.cubes_bytes(), c.cubes_build_ms));
+        }
         let (times, gpu_times, samples, covered, lanes) = with_threads(t, || -> Result<_> {
             for c in &cams {
                 std::hint::black_box(renderer.render(c)?);
@@ -260,6 +274,7 @@ pub fn run(a: Args) -> Result<()> {
             simd: renderer.simd_name(),
             scheduler: sched,
             refill,
+            cubes,
             threads: t,
             interp: if interp == Interp::Nearest { "nearest" } else { "trilinear" },
             frames: n,
@@ -272,7 +287,7 @@ pub fn run(a: Args) -> Result<()> {
         });
     }
     bar.finish_and_clear();
-    report(&a, &vol.name, &rows, classify_ms, resident, vol.voxel_bytes())
+    report(&a, &vol.name, &rows, classify_ms, resident, cubes_built, vol.voxel_bytes())
 }
 
 fn report(
@@ -281,6 +296,7 @@ fn report(
     rows: &[Row],
     classify: Option<(f64, f64, f64, f64)>,
     resident: Option<usize>,
+    cubes: Option<(usize, f64)>,
     voxel_bytes: usize,
 ) -> Result<()> {
     // Parallel efficiency: t(1 thread) / (n · t(n)) for the same backend, path, scheduler, filter.
@@ -295,6 +311,7 @@ fn report(
                     && o.simd == r.simd
                     && o.scheduler == r.scheduler
                     && o.refill == r.refill
+                    && o.cubes == r.cubes
                     && o.interp == r.interp
             })
             .map(|one| one.mean / (r.threads as f64 * r.mean))
@@ -309,6 +326,7 @@ fn report(
                 r.simd.clone(),
                 r.scheduler.into(),
                 r.refill.map_or("-".into(), |on| if on { "refill" } else { "whole" }.to_string()),
+                r.cubes.map_or("-".into(), |on| if on { "cubes" } else { "plain" }.to_string()),
                 r.threads.to_string(),
                 r.interp.into(),
                 r.frames.to_string(),
@@ -334,6 +352,7 @@ fn report(
                 "simd",
                 "scheduler",
                 "lanes",
+                "voxels",
                 "threads",
                 "interp",
                 "frames",
@@ -358,6 +377,9 @@ fn report(
             coarse * 100.0
         );
     }
+    if let Some((bytes, ms)) = cubes {
+        println!("voxel cubes: {bytes} B, built in {ms:.1} ms");
+    }
     if let Some(b) = resident {
         println!(
             "cpu backend memory beyond the voxels: {b} B ({:.2}x the voxel bytes in all)",
@@ -370,7 +392,7 @@ fn report(
             .map(|r| {
                 json!({
                     "backend": r.backend, "simd": r.simd, "scheduler": r.scheduler, "threads": r.threads, "interp": r.interp,
-                    "lane_refill": r.refill, "lane_occupancy": r.occupancy,
+                    "lane_refill": r.refill, "lane_occupancy": r.occupancy, "voxel_cubes": r.cubes,
                     "volume": volume, "width": a.width, "height": a.height, "frames": r.frames,
                     "ms_per_frame_mean": r.mean, "ms_per_frame_median": r.median,
                     "samples_per_second": r.samples_per_s, "covered_fraction": r.covered,
@@ -388,6 +410,7 @@ fn report(
                 "grid_empty_fraction": classify.map(|c| c.2),
                 "grid_coarse_empty_fraction": classify.map(|c| c.3),
                 "resident_bytes": resident, "voxel_bytes": voxel_bytes,
+                "cubes_bytes": cubes.map(|c| c.0), "cubes_build_ms": cubes.map(|c| c.1),
                 "machine": machine::machine(), "version": machine::VERSION,
             }),
         )?;

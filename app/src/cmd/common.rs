@@ -354,6 +354,11 @@ pub struct BackendArgs {
     /// march of one layer refills; pre-integration, layers and MIP keep whole packets).
     #[arg(long)]
     pub lane_refill: bool,
+    /// Sample u8 volumes from their voxels alone, without the 2×2×2 neighbourhood words (cpu
+    /// backend; 8 bytes a voxel, for volumes of up to 2 Mi voxels; the image is the same; to
+    /// measure them).
+    #[arg(long)]
+    pub no_cubes: bool,
 }
 
 impl BackendArgs {
@@ -386,6 +391,7 @@ impl BackendArgs {
                     empty_space_skipping: !self.no_skip,
                     skip_tree: !self.no_skip_tree,
                     lane_refill: self.lane_refill,
+                    cubes: !self.no_cubes,
                 }))
             }
         }

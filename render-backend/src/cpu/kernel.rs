@@ -132,6 +132,8 @@ pub(crate) struct Scene<'a> {
     /// Whether empty space is skipped a coarse cell at a time where one is empty
     /// ([`crate::grid::COARSE`]), or only a macro cell at a time.
     pub coarse: bool,
+    /// The u8 voxels' neighbourhoods ([`super::cubes`]), for trilinear samples.
+    pub cubes: Option<&'a [u64]>,
 }
 
 impl<'a> Scene<'a> {
@@ -171,6 +173,7 @@ impl<'a> Scene<'a> {
             origin,
             cut: None,
             coarse: true,
+            cubes: None,
         }
     }
 
@@ -726,8 +729,17 @@ impl Scene<'_> {
                     i1[a] = s.imin(s.iadd(i0[a], s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
                     f[a] = s.sub(c, fl);
                 }
-                // i1 − i0 is 0 or 1, so the neighbours' offsets are masks, not products.
                 let i00 = self.index(s, i0[0], i0[1], i0[2]);
+                if let Some(cubes) = self.cubes {
+                    // Rows (y, z), (y + 1, z), (y, z + 1), (y + 1, z + 1): two bytes each.
+                    let (near, far) = s.gather_u64(cubes, i00, m);
+                    let c00 = lerp(s, self.cube_byte(s, near, 0), self.cube_byte(s, near, 1), f[0]);
+                    let c10 = lerp(s, self.cube_byte(s, near, 2), self.cube_byte(s, near, 3), f[0]);
+                    let c01 = lerp(s, self.cube_byte(s, far, 0), self.cube_byte(s, far, 1), f[0]);
+                    let c11 = lerp(s, self.cube_byte(s, far, 2), self.cube_byte(s, far, 3), f[0]);
+                    return lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2]);
+                }
+                // i1 − i0 is 0 or 1, so the neighbours' offsets are masks, not products.
                 let oy = s.iand(s.isub(i0[1], i1[1]), s.splat_i(self.stride[1]));
                 let oz = s.iand(s.isub(i0[2], i1[2]), s.splat_i(self.stride[2]));
                 let c00 = self.lerp_x(s, i00, f[0], m);
@@ -737,6 +749,12 @@ impl Scene<'_> {
                 lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
             }
         }
+    }
+
+    /// Byte `k` of each lane's 32-bit half of a cube, normalized.
+    #[inline(always)]
+    fn cube_byte<S: Simd>(&self, s: S, half: S::I, k: i32) -> S::F {
+        self.norm(s, s.to_f(s.iand(s.shr(half, s.splat_i(8 * k)), s.splat_i(0xff))))
     }
 
     #[inline(always)]

@@ -5,10 +5,12 @@
 //! - [`kernel`]: the packet traversal, generic over the vector type;
 //! - [`tiles`]: the tile queue and the workers.
 //!
-//! The volume is read in its stored type through gathers; the backend's own memory is the LUT
-//! and the grid (see [`CpuRenderer::resident_bytes`]).
+//! The volume is read in its stored type through gathers; the backend's own memory is the LUT,
+//! the grid and, for u8 volumes, each voxel's neighbourhood in one word ([`cubes`]; see
+//! [`CpuRenderer::resident_bytes`]).
 
 pub mod brick;
+pub mod cubes;
 mod cut;
 mod kernel;
 pub mod simd;
@@ -50,6 +52,10 @@ pub struct CpuConfig {
     /// default: it is slower (lanes at different depths lose the packet's shared cell walls,
     /// skips and cache lines), and whole packets keep 92–98 % of their lanes busy.
     pub lane_refill: bool,
+    /// Small u8 volumes rendered trilinear are also held as [`cubes`] (8 bytes a voxel, up to
+    /// [`cubes::MAX_BYTES`]), so a sample takes one 8-byte gather. The pixels are the same either
+    /// way.
+    pub cubes: bool,
 }
 
 impl Default for CpuConfig {
@@ -62,6 +68,7 @@ impl Default for CpuConfig {
             empty_space_skipping: true,
             skip_tree: true,
             lane_refill: false,
+            cubes: true,
         }
     }
 }
@@ -77,11 +84,14 @@ pub struct CpuRenderer {
     settings: RenderSettings,
     lut: LutSoa,
     grid: Option<MacroGrid>,
+    cubes: Option<Vec<u64>>,
     cfg: CpuConfig,
     /// Time to build the min/max grid (once per volume).
     pub grid_build_ms: f64,
     /// Cells the grid computed (fewer than all where a time step's grid was seeded).
     pub grid_cells_built: usize,
+    /// Time to build the [`cubes`] (once per volume; 0 without them).
+    pub cubes_build_ms: f64,
     /// Time of the last transfer-function change (LUT and empty flags).
     pub classify_ms: f64,
 }
@@ -118,8 +128,24 @@ impl CpuRenderer {
             None => (None, 0),
         };
         let grid_build_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        // Only trilinear samples read them.
+        let trilinear = settings.interp == crate::raycast::Interp::Trilinear;
+        let cubes = (cfg.cubes && trilinear).then(|| cubes::build(&vol)).flatten();
+        let cubes_build_ms = t.elapsed().as_secs_f64() * 1e3;
         let lut = LutSoa::new(&Default::default());
-        let mut r = Self { vol, settings, lut, grid, cfg, grid_build_ms, grid_cells_built, classify_ms: 0.0 };
+        let mut r = Self {
+            vol,
+            settings,
+            lut,
+            grid,
+            cubes,
+            cfg,
+            grid_build_ms,
+            grid_cells_built,
+            cubes_build_ms,
+            classify_ms: 0.0,
+        };
         r.set_transfer_function(tf);
         Ok(r)
     }
@@ -152,9 +178,14 @@ impl CpuRenderer {
         self.grid.as_ref().map_or(0.0, |g| g.empty_fraction())
     }
 
-    /// Memory the backend holds beyond the (borrowed, stored-type) voxels: LUT and grid.
+    /// Memory the backend holds beyond the (borrowed, stored-type) voxels: LUT, grid and cubes.
     pub fn resident_bytes(&self) -> usize {
-        self.lut.bytes() + self.grid.as_ref().map_or(0, |g| g.bytes())
+        self.lut.bytes() + self.grid.as_ref().map_or(0, |g| g.bytes()) + self.cubes_bytes()
+    }
+
+    /// Memory of the u8 volume's [`cubes`] (0 where there are none).
+    pub fn cubes_bytes(&self) -> usize {
+        self.cubes.as_ref().map_or(0, |c| c.len() * 8)
     }
 
     pub fn render(&self, camera: &Camera) -> RenderOutput {
@@ -193,6 +224,7 @@ impl CpuRenderer {
             TileTarget::new(&mut frame.color, depth, normals, w, h, self.cfg.tile).with_layers(&mut frame.layers);
         let mut scene = Scene::new(vol, &self.lut, self.grid.as_ref(), settings);
         scene.coarse = self.cfg.skip_tree;
+        scene.cubes = self.cubes.as_deref();
         if let Some(cut) = cut {
             scene = scene.with_cut(cut);
         }

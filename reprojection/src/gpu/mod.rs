@@ -70,7 +70,8 @@ impl GpuContext {
     }
 
     /// The device's one `T`, made by `make` on first use (a pipeline every renderer on this
-    /// device binds the same way). Made under the lock, so two threads never compile it twice.
+    /// device binds the same way). Made under the lock, so two threads never compile it twice;
+    /// so `make` must not call `shared` itself (it would wait on its own lock).
     pub fn shared<T: Any + Send + Sync>(&self, make: impl FnOnce(&wgpu::Device) -> T) -> Arc<T> {
         let mut map = self.shared.0.lock().unwrap_or_else(PoisonError::into_inner);
         let any = map.entry(TypeId::of::<T>()).or_insert_with(|| Arc::new(make(&self.device))).clone();

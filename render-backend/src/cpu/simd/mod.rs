@@ -93,6 +93,9 @@ pub trait Simd: Copy + Send + Sync + 'static {
     /// Four little-endian bytes at `clamp(idx, 0, len − 4)` on active lanes, 0 elsewhere.
     /// `bytes` must hold at least 4 bytes.
     fn gather_u32(self, bytes: &[u8], idx: Self::I, m: Self::M) -> Self::I;
+    /// `words[idx]`'s low and high 32 bits on active lanes (idx clamped into `words`), 0
+    /// elsewhere. `words` must not be empty.
+    fn gather_u64(self, words: &[u64], idx: Self::I, m: Self::M) -> (Self::I, Self::I);
 }
 
 /// The instruction sets, best first.
@@ -194,4 +197,117 @@ pub fn dispatch<W: WithSimd>(path: SimdPath, w: W) -> W::Output {
     }
     let _ = path;
     scalar::run(w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `gather4` on `LANES` lanes of `idx` under `mask`, as arrays.
+    struct Gather4<'a> {
+        table: &'a [[f32; 4]],
+        idx: [i32; 16],
+        mask: u32,
+    }
+
+    impl WithSimd for Gather4<'_> {
+        type Output = (usize, [[f32; 16]; 4]);
+        fn run<S: Simd>(self, s: S) -> Self::Output {
+            let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
+            let got = s.gather4(self.table, idx, s.from_bits(self.mask));
+            (S::LANES, got.map(|c| s.to_array(c)))
+        }
+    }
+
+    /// `gather_u32` on `LANES` lanes of `idx` under `mask`, as an array.
+    struct Gather32<'a> {
+        bytes: &'a [u8],
+        idx: [i32; 16],
+        mask: u32,
+    }
+
+    impl WithSimd for Gather32<'_> {
+        type Output = (usize, [i32; 16]);
+        fn run<S: Simd>(self, s: S) -> Self::Output {
+            let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
+            (S::LANES, s.to_array_i(s.gather_u32(self.bytes, idx, s.from_bits(self.mask))))
+        }
+    }
+
+    /// Every path's 4-byte gather reads little-endian at the index clamped to len − 4 (so the
+    /// last voxels' reads stay inside), 0 on masked-off lanes.
+    #[test]
+    fn every_path_gathers_bytes_as_the_plain_loop_does() {
+        let bytes: Vec<u8> = (0..41u32).map(|k| (k * 37 + 11) as u8).collect();
+        let idx = [-5, 0, 37, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 38, 2, 100];
+        for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe, 0x00ff, 0xff00] {
+                let (lanes, got) = dispatch(path, Gather32 { bytes: &bytes, idx, mask });
+                for k in 0..lanes {
+                    let j = idx[k].clamp(0, 37) as usize;
+                    let want =
+                        if mask & (1 << k) != 0 { i32::from_le_bytes(bytes[j..j + 4].try_into().unwrap()) } else { 0 };
+                    assert_eq!(got[k], want, "{path:?} mask {mask:#x} lane {k}");
+                }
+            }
+        }
+    }
+
+    /// `gather_u64` on `LANES` lanes of `idx` under `mask`, as arrays.
+    struct Gather64<'a> {
+        words: &'a [u64],
+        idx: [i32; 16],
+        mask: u32,
+    }
+
+    impl WithSimd for Gather64<'_> {
+        type Output = (usize, [i32; 16], [i32; 16]);
+        fn run<S: Simd>(self, s: S) -> Self::Output {
+            let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
+            let (lo, hi) = s.gather_u64(self.words, idx, s.from_bits(self.mask));
+            (S::LANES, s.to_array_i(lo), s.to_array_i(hi))
+        }
+    }
+
+    /// Every path's 8-byte gather returns each lane's word, halves in lane order (the x86 paths
+    /// gather 4 or 8 lanes at a time and shuffle), indices clamped, masked-off lanes 0.
+    #[test]
+    fn every_path_gathers_words_as_the_plain_loop_does() {
+        let words: Vec<u64> =
+            (0..37u64).map(|k| (k + 1) * 0x0101_0101_0101_0101 ^ (k << 40) ^ 0x8000_0000_8000_0000).collect();
+        let idx = [-5, 0, 36, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100];
+        for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe, 0x00ff, 0xff00] {
+                let (lanes, lo, hi) = dispatch(path, Gather64 { words: &words, idx, mask });
+                for k in 0..lanes {
+                    let w = if mask & (1 << k) != 0 { words[idx[k].clamp(0, 36) as usize] } else { 0 };
+                    assert_eq!(
+                        (lo[k], hi[k]),
+                        (w as u32 as i32, (w >> 32) as u32 as i32),
+                        "{path:?} mask {mask:#x} lane {k}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Every path's four-channel lookup (row loads and transposes on the x86 paths) is the plain
+    /// indexed load, bit for bit: indices clamped into the table, masked-off lanes 0.
+    #[test]
+    fn every_path_gathers_rows_as_the_plain_loop_does() {
+        let table: Vec<[f32; 4]> = (0..37).map(|r| std::array::from_fn(|c| r as f32 + 0.25 * c as f32 + 1.0)).collect();
+        let idx = [-5, 0, 36, 40, 7, 7, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100];
+        for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe] {
+                let (lanes, got) = dispatch(path, Gather4 { table: &table, idx, mask });
+                for k in 0..lanes {
+                    let row = table[idx[k].clamp(0, table.len() as i32 - 1) as usize];
+                    for c in 0..4 {
+                        let want = if mask & (1 << k) != 0 { row[c] } else { 0.0 };
+                        assert_eq!(got[c][k].to_bits(), want.to_bits(), "{path:?} mask {mask:#x} lane {k} channel {c}");
+                    }
+                }
+            }
+        }
+    }
 }

@@ -140,4 +140,9 @@ impl<S: Simd> Simd for Pair<S> {
     fn gather_u32(self, bytes: &[u8], idx: Self::I, m: Self::M) -> Self::I {
         (self.0.gather_u32(bytes, idx.0, m.0), self.0.gather_u32(bytes, idx.1, m.1))
     }
+    #[inline(always)]
+    fn gather_u64(self, words: &[u64], idx: Self::I, m: Self::M) -> (Self::I, Self::I) {
+        let (a, b) = (self.0.gather_u64(words, idx.0, m.0), self.0.gather_u64(words, idx.1, m.1));
+        ((a.0, b.0), (a.1, b.1))
+    }
 }

@@ -205,6 +205,14 @@ impl Simd for Scalar {
         let i = (idx.max(0) as usize).min(bytes.len() - 4);
         i32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]])
     }
+    #[inline(always)]
+    fn gather_u64(self, words: &[u64], idx: i32, m: bool) -> (i32, i32) {
+        if !m {
+            return (0, 0);
+        }
+        let w = words[(idx.max(0) as usize).min(words.len() - 1)];
+        (w as u32 as i32, (w >> 32) as u32 as i32)
+    }
 }
 
 /// The scalar path's entry point, in this module's codegen unit (see the x86 entry points).

@@ -27,6 +27,40 @@ detect_type!(Avx512, "avx512f", "avx512bw", "avx512vl", "avx2", "fma");
 detect_type!(Avx2, "avx2", "fma");
 detect_type!(Sse41, "sse4.1");
 
+/// Lane indices clamped into `table` for [`Simd::gather4`]'s row loads; `None` for an empty one.
+#[inline(always)]
+fn row_indices<S: Simd>(s: S, table: &[[f32; 4]], idx: S::I) -> Option<[i32; 16]> {
+    if table.is_empty() {
+        return None;
+    }
+    Some(s.to_array_i(clamp_idx(s, idx, table.len() as i32 - 1)))
+}
+
+/// One 16-byte row of `table` at lane `k` of the clamped indices `i`. A macro, not a closure: a
+/// closure would compile without the path's target features, and the load would not inline.
+macro_rules! load_row {
+    ($table:expr, $i:expr, $k:expr) => {
+        _mm_loadu_ps($table.as_ptr().add($i[$k] as usize) as *const f32)
+    };
+}
+
+/// The 8-byte words of `words` at lanes `k` and `k + 1` of the clamped indices `i`, in one
+/// register.
+macro_rules! two_words {
+    ($words:expr, $i:expr, $k:expr) => {
+        _mm_unpacklo_epi64(
+            _mm_loadl_epi64($words.as_ptr().add($i[$k] as usize) as *const __m128i),
+            _mm_loadl_epi64($words.as_ptr().add($i[$k + 1] as usize) as *const __m128i),
+        )
+    };
+}
+
+/// Indices clamped to [0, max]: the bound that keeps gathers inside their slice.
+#[inline(always)]
+fn clamp_idx<S: Simd>(s: S, idx: S::I, max: i32) -> S::I {
+    s.imin(s.imax(idx, s.splat_i(0)), s.splat_i(max))
+}
+
 // ---------------------------------------------------------------------------------------------
 // AVX-512
 
@@ -194,34 +228,86 @@ impl Simd for Avx512 {
         let idx = clamp_idx(self, idx, table.len() as i32 - 1);
         unsafe { _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, table.as_ptr() as _) }
     }
+    /// Sixteen row loads and a transpose in each 128-bit lane, as on AVX2: four 16-lane gathers
+    /// of 4 bytes each wait longer on Zen 4 than 16 loads of 16 bytes.
+    #[inline(always)]
+    fn gather4(self, table: &[[f32; 4]], idx: __m512i, m: __mmask16) -> [__m512; 4] {
+        let Some(i) = row_indices(self, table, idx) else { return [self.splat(0.0); 4] };
+        // SAFETY: `row_indices` clamps every index into 0..table.len(), and a row is 16 bytes.
+        unsafe {
+            // a_k holds rows k, k + 4, k + 8, k + 12, one per 128-bit lane.
+            macro_rules! quad {
+                ($k:expr) => {{
+                    let lo = _mm512_castps128_ps512(load_row!(table, i, $k));
+                    let lo = _mm512_insertf32x4::<1>(lo, load_row!(table, i, $k + 4));
+                    let lo = _mm512_insertf32x4::<2>(lo, load_row!(table, i, $k + 8));
+                    _mm512_insertf32x4::<3>(lo, load_row!(table, i, $k + 12))
+                }};
+            }
+            let (a0, a1, a2, a3) = (quad!(0), quad!(1), quad!(2), quad!(3));
+            // The 4×4 transpose within each 128-bit lane: lane j of channel c holds rows 4j..4j+3.
+            let (t0, t1) = (_mm512_unpacklo_ps(a0, a1), _mm512_unpackhi_ps(a0, a1));
+            let (t2, t3) = (_mm512_unpacklo_ps(a2, a3), _mm512_unpackhi_ps(a2, a3));
+            [
+                _mm512_maskz_mov_ps(m, _mm512_shuffle_ps::<0x44>(t0, t2)),
+                _mm512_maskz_mov_ps(m, _mm512_shuffle_ps::<0xEE>(t0, t2)),
+                _mm512_maskz_mov_ps(m, _mm512_shuffle_ps::<0x44>(t1, t3)),
+                _mm512_maskz_mov_ps(m, _mm512_shuffle_ps::<0xEE>(t1, t3)),
+            ]
+        }
+    }
+    /// Sixteen 4-byte loads, as [`Simd::gather_u64`] does.
     #[inline(always)]
     fn gather_u32(self, bytes: &[u8], idx: __m512i, m: __mmask16) -> __m512i {
-        let idx = clamp_idx(self, idx, bytes.len() as i32 - 4);
-        unsafe { _mm512_mask_i32gather_epi32::<1>(_mm512_setzero_si512(), m, idx, bytes.as_ptr() as _) }
+        let i = self.to_array_i(clamp_idx(self, idx, bytes.len() as i32 - 4));
+        // SAFETY: every index is clamped into 0..=len − 4, so each 4-byte read is inside `bytes`.
+        unsafe {
+            macro_rules! word {
+                ($k:expr) => {
+                    (bytes.as_ptr().add(i[$k] as usize) as *const i32).read_unaligned()
+                };
+            }
+            macro_rules! four {
+                ($k:expr) => {
+                    _mm_setr_epi32(word!($k), word!($k + 1), word!($k + 2), word!($k + 3))
+                };
+            }
+            let a = _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(four!(0)), four!(4));
+            let b = _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(four!(8)), four!(12));
+            _mm512_maskz_mov_epi32(m, _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b))
+        }
     }
-}
-
-/// Lane indices clamped into `table` for [`Simd::gather4`]'s row loads; `None` for an empty one.
-#[inline(always)]
-fn row_indices<S: Simd>(s: S, table: &[[f32; 4]], idx: S::I) -> Option<[i32; 16]> {
-    if table.is_empty() {
-        return None;
+    /// Sixteen 8-byte loads, each split into its halves by truncating moves: as with
+    /// [`Simd::gather4`], loads beat two 8-lane gathers on Zen 4.
+    #[inline(always)]
+    fn gather_u64(self, words: &[u64], idx: __m512i, m: __mmask16) -> (__m512i, __m512i) {
+        let i = self.to_array_i(clamp_idx(self, idx, words.len() as i32 - 1));
+        // SAFETY: every index is clamped into 0..words.len(); a word is 8 bytes.
+        unsafe {
+            macro_rules! eight {
+                ($k:expr) => {{
+                    let a = _mm256_inserti128_si256::<1>(
+                        _mm256_castsi128_si256(two_words!(words, i, $k)),
+                        two_words!(words, i, $k + 2),
+                    );
+                    let b = _mm256_inserti128_si256::<1>(
+                        _mm256_castsi128_si256(two_words!(words, i, $k + 4)),
+                        two_words!(words, i, $k + 6),
+                    );
+                    _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b)
+                }};
+            }
+            let g0 = _mm512_maskz_mov_epi64(m as u8, eight!(0));
+            let g1 = _mm512_maskz_mov_epi64((m >> 8) as u8, eight!(8));
+            let (lo0, lo1) = (_mm512_cvtepi64_epi32(g0), _mm512_cvtepi64_epi32(g1));
+            let hi0 = _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(g0));
+            let hi1 = _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(g1));
+            (
+                _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo0), lo1),
+                _mm512_inserti64x4::<1>(_mm512_castsi256_si512(hi0), hi1),
+            )
+        }
     }
-    Some(s.to_array_i(clamp_idx(s, idx, table.len() as i32 - 1)))
-}
-
-/// One 16-byte row of `table` at lane `k` of the clamped indices `i`. A macro, not a closure: a
-/// closure would compile without the path's target features, and the load would not inline.
-macro_rules! load_row {
-    ($table:expr, $i:expr, $k:expr) => {
-        _mm_loadu_ps($table.as_ptr().add($i[$k] as usize) as *const f32)
-    };
-}
-
-/// Indices clamped to [0, max]: the bound that keeps gathers inside their slice.
-#[inline(always)]
-fn clamp_idx<S: Simd>(s: S, idx: S::I, max: i32) -> S::I {
-    s.imin(s.imax(idx, s.splat_i(0)), s.splat_i(max))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -420,6 +506,31 @@ impl Simd for Avx2 {
         let idx = clamp_idx(self, idx, bytes.len() as i32 - 4);
         unsafe {
             _mm256_mask_i32gather_epi32::<1>(_mm256_setzero_si256(), bytes.as_ptr() as _, idx, _mm256_castps_si256(m))
+        }
+    }
+    /// Eight 8-byte loads, their halves picked by a shuffle and put in lane order.
+    #[inline(always)]
+    fn gather_u64(self, words: &[u64], idx: __m256i, m: __m256) -> (__m256i, __m256i) {
+        let i = self.to_array_i(clamp_idx(self, idx, words.len() as i32 - 1));
+        // SAFETY: every index is clamped into 0..words.len(); a word is 8 bytes.
+        unsafe {
+            let mi = _mm256_castps_si256(m);
+            // A 64-bit lane is on when its 32-bit mask is: the mask, sign-extended.
+            let (m0, m1) = (
+                _mm256_cvtepi32_epi64(_mm256_castsi256_si128(mi)),
+                _mm256_cvtepi32_epi64(_mm256_extracti128_si256::<1>(mi)),
+            );
+            let w0 =
+                _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(two_words!(words, i, 0)), two_words!(words, i, 2));
+            let w1 =
+                _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(two_words!(words, i, 4)), two_words!(words, i, 6));
+            let g0 = _mm256_castsi256_ps(_mm256_and_si256(w0, m0));
+            let g1 = _mm256_castsi256_ps(_mm256_and_si256(w1, m1));
+            // Per 128-bit lane [g0 k, g0 k+1, g1 k, g1 k+1]'s halves; 0xD8 puts the 64-bit
+            // quarters back in lane order.
+            let lo = _mm256_permute4x64_epi64::<0xD8>(_mm256_castps_si256(_mm256_shuffle_ps::<0x88>(g0, g1)));
+            let hi = _mm256_permute4x64_epi64::<0xD8>(_mm256_castps_si256(_mm256_shuffle_ps::<0xDD>(g0, g1)));
+            (lo, hi)
         }
     }
 }
@@ -627,6 +738,15 @@ impl Simd for Sse41 {
             i32::from_le_bytes([bytes[j], bytes[j + 1], bytes[j + 2], bytes[j + 3]])
         };
         unsafe { _mm_setr_epi32(g(0), g(1), g(2), g(3)) }
+    }
+    #[inline(always)]
+    fn gather_u64(self, words: &[u64], idx: __m128i, m: __m128) -> (__m128i, __m128i) {
+        let (i, on) = (self.to_array_i(idx), self.bits(m));
+        let g = |k: usize| if on & (1 << k) != 0 { words[(i[k].max(0) as usize).min(words.len() - 1)] } else { 0 };
+        let (w0, w1, w2, w3) = (g(0), g(1), g(2), g(3));
+        let lo = |w: u64| w as u32 as i32;
+        let hi = |w: u64| (w >> 32) as u32 as i32;
+        unsafe { (_mm_setr_epi32(lo(w0), lo(w1), lo(w2), lo(w3)), _mm_setr_epi32(hi(w0), hi(w1), hi(w2), hi(w3))) }
     }
 }
 
