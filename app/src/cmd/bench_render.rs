@@ -58,7 +58,7 @@ pub struct Args {
     #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
     pub lane_refill: Vec<super::demo::OnOff>,
     /// u8 volumes of up to 2 Mi voxels also held with each voxel's 2×2×2 neighbourhood in one
-    /// word, two 8-byte gathers a trilinear sample (cpu backend; `off,on` compares them; the
+    /// word, one 8-byte read a lane for a trilinear sample (cpu backend; `off,on` compares them; the
     /// image is the same).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "on")]
     pub cubes: Vec<super::demo::OnOff>,

@@ -53,8 +53,8 @@ pub struct CpuConfig {
     /// skips and cache lines), and whole packets keep 92–98 % of their lanes busy.
     pub lane_refill: bool,
     /// Small u8 volumes rendered trilinear are also held as [`cubes`] (8 bytes a voxel, up to
-    /// [`cubes::MAX_BYTES`]), so a sample takes one 8-byte gather. The pixels are the same either
-    /// way.
+    /// [`cubes::MAX_BYTES`]), so a sample reads one 8-byte word a lane, not four 4-byte ones.
+    /// The pixels are the same either way.
     pub cubes: bool,
 }
 
