@@ -8,7 +8,7 @@
 //! owns a sample. Empty-space skipping reads a macro grid over the brick's own voxels.
 
 use super::kernel::{LutSoa, OpacityRecord, PartialAsk, Scene};
-use super::simd::{self, Simd, SimdPath, WithSimd};
+use super::simd::{self, Simd, SimdPath, WithSimd, MAX_LANES};
 use super::{ndc, rays, slab};
 use crate::bricks::Brick;
 use crate::grid::MacroGrid;
@@ -77,7 +77,7 @@ impl<'a> CpuBrick<'a> {
             Scene::brick(self.geometry, self.data, Some(self.origin), &self.lut, self.grid.as_ref(), self.settings);
         let width = camera.viewport.width() as usize;
         let mut out = vec![Partial::default(); asked.len()];
-        out.par_chunks_mut(PACKETS_PER_TASK * 16).zip(asked.par_chunks(PACKETS_PER_TASK * 16)).for_each(
+        out.par_chunks_mut(PACKETS_PER_TASK * MAX_LANES).zip(asked.par_chunks(PACKETS_PER_TASK * MAX_LANES)).for_each(
             |(out, asked)| {
                 let job = Packets { brick: self, scene: &scene, setup: &setup, width, asked, out };
                 simd::dispatch(self.simd, job);
@@ -87,7 +87,7 @@ impl<'a> CpuBrick<'a> {
     }
 }
 
-/// Packets one rayon task traces (of up to 16 rays each).
+/// Packets one rayon task traces (of up to `MAX_LANES` rays each).
 const PACKETS_PER_TASK: usize = 32;
 
 impl BrickCaster for CpuBrick<'_> {
@@ -135,14 +135,14 @@ impl WithSimd for Packets<'_, '_> {
         let (sc, b) = (self.scene, self.brick);
         let mut record = OpacityRecord::default();
         for (asked, out) in self.asked.chunks(S::LANES).zip(self.out.chunks_mut(S::LANES)) {
-            let (mut u, mut v) = ([0f32; 16], [0f32; 16]);
-            let (mut a_in, mut target) = ([0f32; 16], [f32::NAN; 16]);
+            let (mut u, mut v) = ([0f32; MAX_LANES], [0f32; MAX_LANES]);
+            let (mut a_in, mut target) = ([0f32; MAX_LANES], [f32::NAN; MAX_LANES]);
             for (k, &(i, a, t)) in asked.iter().enumerate() {
                 let i = i as usize;
                 (u[k], v[k]) = ndc(self.setup, i % self.width, i / self.width);
                 (a_in[k], target[k]) = (a, t);
             }
-            let valid = (1u32 << asked.len()) - 1;
+            let valid = simd::low_bits(asked.len());
             let mut r = rays(s, self.setup, sc, &u, &v, valid);
             let hit = s.bits(r.hit);
             if hit == 0 {

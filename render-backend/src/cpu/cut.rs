@@ -6,7 +6,7 @@
 //! [`LayerScratch`] when a contribution lands in a later slab, at most once per slab. The
 //! probe that places the slabs adds each contribution's opacity to a histogram instead.
 
-use super::simd::Simd;
+use super::simd::{Simd, MAX_LANES};
 use reprojection::MAX_LAYERS;
 
 /// How a frame's rays are cut.
@@ -29,7 +29,7 @@ impl LaneCut<'_> {
 /// A packet's segments, lanes as traced, and the probe's histogram: per worker, reused.
 pub(crate) struct LayerScratch {
     /// Per slab: premultiplied RGBA of the segment on its own, then its front and back t.
-    pub seg: [[[f32; 16]; 6]; MAX_LAYERS],
+    pub seg: [[[f32; MAX_LANES]; 6]; MAX_LAYERS],
     /// Per slab: the lanes that have a segment there.
     pub has: [u32; MAX_LAYERS],
     pub hist: Vec<f64>,
@@ -37,7 +37,7 @@ pub(crate) struct LayerScratch {
 
 impl Default for LayerScratch {
     fn default() -> Self {
-        Self { seg: [[[0.0; 16]; 6]; MAX_LAYERS], has: [0; MAX_LAYERS], hist: Vec::new() }
+        Self { seg: [[[0.0; MAX_LANES]; 6]; MAX_LAYERS], has: [0; MAX_LAYERS], hist: Vec::new() }
     }
 }
 
@@ -56,9 +56,9 @@ pub(crate) struct Layering<'x, S: Simd> {
     next: S::F,
     /// What changes only where a segment opens, kept out of registers: its slab, its front t
     /// and the ray's opacity in front of it.
-    cur: [f32; 16],
-    front: [f32; 16],
-    before: [f32; 16],
+    cur: [f32; MAX_LANES],
+    front: [f32; MAX_LANES],
+    before: [f32; MAX_LANES],
 }
 
 impl<'x, S: Simd> Layering<'x, S> {
@@ -79,9 +79,9 @@ impl<'x, S: Simd> Layering<'x, S> {
             sum: [zero; 4],
             back: zero,
             next: zero,
-            cur: [0.0; 16],
-            front: [0.0; 16],
-            before: [0.0; 16],
+            cur: [0.0; MAX_LANES],
+            front: [0.0; MAX_LANES],
+            before: [0.0; MAX_LANES],
         }
     }
 

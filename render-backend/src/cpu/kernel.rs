@@ -3,7 +3,7 @@
 //! indexing, same heuristic state machine — so that the two agree to rounding.
 
 use super::cut::{LaneCut, LayerScratch, Layering};
-use super::simd::Simd;
+use super::simd::{Simd, MAX_LANES};
 use crate::grid::{MacroGrid, COARSE};
 use crate::raycast::{Compositing, Gradient, Interp, RenderSettings, HOLE_ALPHA};
 use crate::tf::Lut;
@@ -220,13 +220,13 @@ pub(crate) struct PartialLanes<S: Simd> {
     terminated: S::M,
     samples: S::F,
     /// Each lane's opacity steps from its own target ([`crate::sortlast::Partial::own`]).
-    own: [Option<crate::sortlast::OwnSteps>; 16],
+    own: [Option<crate::sortlast::OwnSteps>; MAX_LANES],
 }
 
 impl<S: Simd> PartialLanes<S> {
     /// The parts of lanes `hit` (whose ray meets the volume's box) and `reached` (that meet
     /// the brick's box too; the others hit and have nothing, as the reference reports them).
-    pub fn unpack(&self, s: S, hit: u32, reached: u32) -> [crate::sortlast::Partial; 16] {
+    pub fn unpack(&self, s: S, hit: u32, reached: u32) -> [crate::sortlast::Partial; MAX_LANES] {
         let a = |v: S::F| s.to_array(v);
         let (rgba, normal) = (self.rgba.map(a), self.normal.map(a));
         let tr = &self.tr;
@@ -419,7 +419,7 @@ impl<S: Simd> Tracker<S> {
 /// is the sample the second march would stop at.
 #[derive(Default)]
 pub(crate) struct OpacityRecord {
-    steps: Vec<[[f32; 16]; 2]>,
+    steps: Vec<[[f32; MAX_LANES]; 2]>,
 }
 
 impl OpacityRecord {
@@ -1120,7 +1120,7 @@ impl Scene<'_> {
         let own = if needs_own {
             let target = self.target(s, &tr, acc[3]);
             let (target, a_in, hit) = (s.to_array(target), s.to_array(q.a_in), s.bits(r.hit));
-            let mut own = [None; 16];
+            let mut own = [None; MAX_LANES];
             for (k, slot) in own.iter_mut().enumerate().take(S::LANES) {
                 if hit & (1 << k) != 0 {
                     let lane = record.steps.iter().map(|[t, acc]| (t[k], acc[k]));
@@ -1129,7 +1129,7 @@ impl Scene<'_> {
             }
             own
         } else {
-            [None; 16]
+            [None; MAX_LANES]
         };
         PartialLanes { rgba: acc, normal: nacc, tr, terminated, samples, own }
     }
@@ -1285,7 +1285,7 @@ impl Scene<'_> {
             // The rest of the ray, a fraction of a step past the last sample, at its value.
             let at = self.pair_at(s, pairs, last_v, last_v, rest);
             let (a, ratio) = (s.to_array(at.a), s.to_array(s.div(s.sub(r.t1, last_t), s.splat(self.dt))));
-            let mut out = [0f32; 16];
+            let mut out = [0f32; MAX_LANES];
             for (k, o) in out.iter_mut().enumerate().take(S::LANES) {
                 *o = crate::tf::piece_alpha(a[k], ratio[k]);
             }

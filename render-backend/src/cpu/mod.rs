@@ -29,7 +29,7 @@ use cut::LaneCut;
 use glam::Vec4;
 use kernel::{LutSoa, Packet, Scene};
 use reprojection::{Camera, DepthBuffer, Frame25D, Layer, MAX_LAYERS};
-use simd::{Simd, WithSimd};
+use simd::{Simd, WithSimd, MAX_LANES};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -277,7 +277,14 @@ fn to_u8<S: Simd>(s: S, c: S::F) -> S::I {
 /// Ray setup (thesis Algorithm 2) through the normalized device coordinates `u`, `v` of
 /// lanes `valid_bits`, clipped to the volume's box.
 #[inline(always)]
-fn rays<S: Simd>(s: S, f: &FrameSetup, sc: &Scene, u: &[f32; 16], v: &[f32; 16], valid_bits: u32) -> Packet<S> {
+fn rays<S: Simd>(
+    s: S,
+    f: &FrameSetup,
+    sc: &Scene,
+    u: &[f32; MAX_LANES],
+    v: &[f32; MAX_LANES],
+    valid_bits: u32,
+) -> Packet<S> {
     let (u, v) = (s.load(u), s.load(v));
     // Homogeneous near (z = 0) and far (z = 1) points: inv · (u, v, z, 1).
     let zero = s.splat(0.0);
@@ -351,7 +358,7 @@ impl WithSimd for TileJob<'_, '_> {
                 self.stream(s, &mut tw, &mut st, &mut scratch);
                 continue;
             }
-            // Packets are 2D blocks (4×4 for 16 lanes): neighbouring rays have similar lengths,
+            // Packets are 2D blocks (4 wide, e.g. 4×4 for 16 lanes): neighbouring rays have similar lengths,
             // so fewer lanes idle while the longest ray finishes, and gathers hit nearby voxels.
             let pw = S::LANES.min(4);
             let ph = S::LANES / pw;
@@ -384,7 +391,7 @@ impl TileJob<'_, '_> {
         let f = self.setup;
         let sc = self.scene;
         let t = tw.tile;
-        let (mut u, mut v, mut valid_bits) = ([0f32; 16], [0f32; 16], 0u32);
+        let (mut u, mut v, mut valid_bits) = ([0f32; MAX_LANES], [0f32; MAX_LANES], 0u32);
         let lane_pixel = |k: usize| (x + k % pw, y + k / pw);
         for k in 0..S::LANES {
             let (px, py) = lane_pixel(k);
@@ -400,7 +407,7 @@ impl TileJob<'_, '_> {
             return;
         }
         let r = sc.trace(s, &rays, scratch);
-        let mut pixels = [(0, 0); 16];
+        let mut pixels = [(0, 0); MAX_LANES];
         for (k, p) in pixels.iter_mut().enumerate().take(S::LANES) {
             *p = lane_pixel(k);
         }
@@ -438,7 +445,7 @@ impl TileJob<'_, '_> {
         rays: &Packet<S>,
         r: &kernel::PacketResult<S>,
         bits: u32,
-        pixels: &[(usize, usize); 16],
+        pixels: &[(usize, usize); MAX_LANES],
         tw: &mut tiles::TileWriter,
         st: &mut RenderStats,
     ) {
@@ -447,7 +454,7 @@ impl TileJob<'_, '_> {
         st.hole_pixels += (bits & !s.bits(r.has_depth)).count_ones() as usize;
         let code = depth_code(s, f, rays.o, rays.d, r.depth_t, r.has_depth);
         let [cr, cg, cb, ca] = rgba_u8(s, r.rgba);
-        let mut oct = [0u32; 16];
+        let mut oct = [0u32; MAX_LANES];
         if self.scene.settings.deferred() {
             let (n, alpha) = (r.normal.map(|c| s.to_array(c)), s.to_array(r.rgba[3]));
             for (k, o) in oct.iter_mut().enumerate().take(S::LANES) {
@@ -478,10 +485,10 @@ impl TileJob<'_, '_> {
             let (b, k) = (i / S::LANES, i % S::LANES);
             (t.x0 + (b % blocks_x) * pw + k % pw, t.y0 + (b / blocks_x) * ph + k / pw)
         };
-        let all = (1u32 << S::LANES) - 1;
+        let all = simd::low_bits(S::LANES);
         let refill_at = (S::LANES / REFILL_PARTS).max(1);
         let mut q = sc.stream(s);
-        let mut pixels = [(0, 0); 16];
+        let mut pixels = [(0, 0); MAX_LANES];
         // Lanes holding a pixel whose ray meets the volume's box, and the next pixel to take.
         let (mut held, mut next) = (0u32, 0usize);
         loop {
@@ -493,7 +500,7 @@ impl TileJob<'_, '_> {
                     held &= !ended;
                 }
                 sc.compact(s, &mut q, held, scratch);
-                let (mut u, mut v, mut fresh, mut free) = ([0f32; 16], [0f32; 16], 0u32, all & !held);
+                let (mut u, mut v, mut fresh, mut free) = ([0f32; MAX_LANES], [0f32; MAX_LANES], 0u32, all & !held);
                 while free != 0 && next < total {
                     let (px, py) = pixel_at(next);
                     next += 1;
@@ -527,13 +534,13 @@ impl TileJob<'_, '_> {
 
 /// A stream takes new pixels once `LANES / REFILL_PARTS` of its lanes have ended their rays:
 /// each refill sets up a whole vector of rays and writes a whole vector of pixels, so waiting
-/// for a few amortizes them. Measured (README, "Speed against VTK"): 1, 4, 8 and 12 of 16
-/// lanes are all 1.7–2.5× slower than whole packets; 4 was the least slow.
+/// for a few amortizes them. Measured (README, "Speed against VTK"), with 16-lane packets: 1, 4,
+/// 8 and 12 of 16 lanes are all 1.7–2.5× slower than whole packets; 4 was the least slow.
 const REFILL_PARTS: usize = 4;
 
 /// Each channel's lanes as the reference writes color ([`to_u8`]).
 #[inline(always)]
-fn rgba_u8<S: Simd>(s: S, c: [S::F; 4]) -> [[i32; 16]; 4] {
+fn rgba_u8<S: Simd>(s: S, c: [S::F; 4]) -> [[i32; MAX_LANES]; 4] {
     [
         s.to_array_i(to_u8(s, c[0])),
         s.to_array_i(to_u8(s, c[1])),
@@ -545,7 +552,7 @@ fn rgba_u8<S: Simd>(s: S, c: [S::F; 4]) -> [[i32; 16]; 4] {
 /// Depth codes of the points at `t` on lanes `m` (0 elsewhere): window z, normalized to the
 /// depth range and quantized.
 #[inline(always)]
-fn depth_code<S: Simd>(s: S, f: &FrameSetup, o: [S::F; 3], d: [S::F; 3], t: S::F, m: S::M) -> [i32; 16] {
+fn depth_code<S: Simd>(s: S, f: &FrameSetup, o: [S::F; 3], d: [S::F; 3], t: S::F, m: S::M) -> [i32; MAX_LANES] {
     let mut p = o;
     for a in 0..3 {
         p[a] = s.add(o[a], s.mul(d[a], t));

@@ -17,6 +17,21 @@ pub use scalar::Scalar;
 #[cfg(target_arch = "x86_64")]
 pub use x86::{Avx2, Avx512, Sse41};
 
+/// The most lanes a packet has (AVX-512 as a [`Pair`]): per-lane arrays are this long, and lane
+/// masks fit a `u32`.
+pub const MAX_LANES: usize = 32;
+
+/// A mask with the first `lanes` bits set (`lanes` ≤ 32; `1 << 32` would overflow).
+#[inline(always)]
+pub fn low_bits(lanes: usize) -> u32 {
+    debug_assert!(lanes <= 32);
+    if lanes == 0 {
+        0
+    } else {
+        u32::MAX >> (32 - lanes)
+    }
+}
+
 /// Lane-wise f32 (`F`), i32 (`I`) and mask (`M`) vectors of one instruction set.
 pub trait Simd: Copy + Send + Sync + 'static {
     const LANES: usize;
@@ -28,9 +43,9 @@ pub trait Simd: Copy + Send + Sync + 'static {
     fn splat(self, v: f32) -> Self::F;
     fn splat_i(self, v: i32) -> Self::I;
     /// Loads the first `LANES` values.
-    fn load(self, v: &[f32; 16]) -> Self::F;
-    fn to_array(self, v: Self::F) -> [f32; 16];
-    fn to_array_i(self, v: Self::I) -> [i32; 16];
+    fn load(self, v: &[f32; MAX_LANES]) -> Self::F;
+    fn to_array(self, v: Self::F) -> [f32; MAX_LANES];
+    fn to_array_i(self, v: Self::I) -> [i32; MAX_LANES];
 
     fn add(self, a: Self::F, b: Self::F) -> Self::F;
     fn sub(self, a: Self::F, b: Self::F) -> Self::F;
@@ -121,8 +136,8 @@ impl SimdPath {
 
     pub fn lanes(self) -> usize {
         match self {
-            SimdPath::Avx512 => 16,
-            SimdPath::Avx2 => 16, // two vectors of 8 (simd::Pair)
+            SimdPath::Avx512 => 32, // two vectors of 16 (simd::Pair)
+            SimdPath::Avx2 => 16,   // two vectors of 8 (simd::Pair)
             SimdPath::Sse41 => 4,
             SimdPath::Scalar => 1,
         }
@@ -203,15 +218,58 @@ pub fn dispatch<W: WithSimd>(path: SimdPath, w: W) -> W::Output {
 mod tests {
     use super::*;
 
+    /// Masks over 32 lanes: all, none, alternating, the ends of each 16-lane half, one half.
+    const MASKS: [u32; 9] =
+        [u32::MAX, 0, 0xa5a5_5a5a, 0x8001_8001, 0x7ffe_fffe, 0x0000_ffff, 0xffff_0000, 0x0001_8000, 0x00ff_ff00];
+
+    /// 16 indices and their mirror (reversed, shifted by one) for the upper 16 lanes.
+    fn lanes32(low: [i32; 16]) -> [i32; MAX_LANES] {
+        std::array::from_fn(|k| if k < 16 { low[k] } else { low[31 - k].saturating_add(1) })
+    }
+
+    #[test]
+    fn low_bits_covers_every_lane_count_up_to_32() {
+        assert_eq!(low_bits(0), 0);
+        assert_eq!(low_bits(1), 1);
+        assert_eq!(low_bits(16), 0xffff);
+        assert_eq!(low_bits(31), 0x7fff_ffff);
+        assert_eq!(low_bits(32), u32::MAX);
+    }
+
+    /// A mask through `from_bits` and back.
+    struct MaskTrip(u32);
+
+    impl WithSimd for MaskTrip {
+        type Output = (usize, u32, bool);
+        fn run<S: Simd>(self, s: S) -> Self::Output {
+            let m = s.from_bits(self.0);
+            (S::LANES, s.bits(m), s.any(m))
+        }
+    }
+
+    /// Every path keeps the lanes it has and drops the bits above them; on the pairs (AVX2: 16
+    /// lanes, AVX-512: 32) bit k lands in the half that holds lane k and comes back in place.
+    #[test]
+    fn every_path_round_trips_its_lane_masks() {
+        for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
+            for mask in MASKS {
+                let (lanes, bits, any) = dispatch(path, MaskTrip(mask));
+                assert_eq!(lanes, path.lanes(), "{path:?}");
+                assert_eq!(bits, mask & low_bits(lanes), "{path:?} mask {mask:#x}");
+                assert_eq!(any, bits != 0, "{path:?} mask {mask:#x}");
+            }
+        }
+    }
+
     /// `gather4` on `LANES` lanes of `idx` under `mask`, as arrays.
     struct Gather4<'a> {
         table: &'a [[f32; 4]],
-        idx: [i32; 16],
+        idx: [i32; MAX_LANES],
         mask: u32,
     }
 
     impl WithSimd for Gather4<'_> {
-        type Output = (usize, [[f32; 16]; 4]);
+        type Output = (usize, [[f32; MAX_LANES]; 4]);
         fn run<S: Simd>(self, s: S) -> Self::Output {
             let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
             let got = s.gather4(self.table, idx, s.from_bits(self.mask));
@@ -222,12 +280,12 @@ mod tests {
     /// `gather_u32` on `LANES` lanes of `idx` under `mask`, as an array.
     struct Gather32<'a> {
         bytes: &'a [u8],
-        idx: [i32; 16],
+        idx: [i32; MAX_LANES],
         mask: u32,
     }
 
     impl WithSimd for Gather32<'_> {
-        type Output = (usize, [i32; 16]);
+        type Output = (usize, [i32; MAX_LANES]);
         fn run<S: Simd>(self, s: S) -> Self::Output {
             let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
             (S::LANES, s.to_array_i(s.gather_u32(self.bytes, idx, s.from_bits(self.mask))))
@@ -239,9 +297,9 @@ mod tests {
     #[test]
     fn every_path_gathers_bytes_as_the_plain_loop_does() {
         let bytes: Vec<u8> = (0..41u32).map(|k| (k * 37 + 11) as u8).collect();
-        let idx = [-5, 0, 37, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 38, 2, 100];
+        let idx = lanes32([-5, 0, 37, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 38, 2, 100]);
         for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
-            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe, 0x00ff, 0xff00] {
+            for mask in MASKS {
                 let (lanes, got) = dispatch(path, Gather32 { bytes: &bytes, idx, mask });
                 for k in 0..lanes {
                     let j = idx[k].clamp(0, 37) as usize;
@@ -256,12 +314,12 @@ mod tests {
     /// `gather_u64` on `LANES` lanes of `idx` under `mask`, as arrays.
     struct Gather64<'a> {
         words: &'a [u64],
-        idx: [i32; 16],
+        idx: [i32; MAX_LANES],
         mask: u32,
     }
 
     impl WithSimd for Gather64<'_> {
-        type Output = (usize, [i32; 16], [i32; 16]);
+        type Output = (usize, [i32; MAX_LANES], [i32; MAX_LANES]);
         fn run<S: Simd>(self, s: S) -> Self::Output {
             let idx = s.to_i(s.load(&self.idx.map(|i| i as f32)));
             let (lo, hi) = s.gather_u64(self.words, idx, s.from_bits(self.mask));
@@ -275,9 +333,9 @@ mod tests {
     fn every_path_gathers_words_as_the_plain_loop_does() {
         let words: Vec<u64> =
             (0..37u64).map(|k| (k + 1) * 0x0101_0101_0101_0101 ^ (k << 40) ^ 0x8000_0000_8000_0000).collect();
-        let idx = [-5, 0, 36, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100];
+        let idx = lanes32([-5, 0, 36, 40, 7, 8, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100]);
         for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
-            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe, 0x00ff, 0xff00] {
+            for mask in MASKS {
                 let (lanes, lo, hi) = dispatch(path, Gather64 { words: &words, idx, mask });
                 for k in 0..lanes {
                     let w = if mask & (1 << k) != 0 { words[idx[k].clamp(0, 36) as usize] } else { 0 };
@@ -296,9 +354,9 @@ mod tests {
     #[test]
     fn every_path_gathers_rows_as_the_plain_loop_does() {
         let table: Vec<[f32; 4]> = (0..37).map(|r| std::array::from_fn(|c| r as f32 + 0.25 * c as f32 + 1.0)).collect();
-        let idx = [-5, 0, 36, 40, 7, 7, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100];
+        let idx = lanes32([-5, 0, 36, 40, 7, 7, 1, 35, 12, 20, 3, i32::MIN / 2, 29, 18, 2, 100]);
         for path in SimdPath::ALL.into_iter().filter(|p| p.supported()) {
-            for mask in [0xffff, 0x0000, 0xa5a5, 0x8001, 0x7ffe] {
+            for mask in MASKS {
                 let (lanes, got) = dispatch(path, Gather4 { table: &table, idx, mask });
                 for k in 0..lanes {
                     let row = table[idx[k].clamp(0, table.len() as i32 - 1) as usize];

@@ -3,7 +3,7 @@
 //! halves gives the core a second chain to work on while the first waits. Safe code only: every
 //! operation is the inner type's, applied to each half.
 
-use super::Simd;
+use super::{Simd, MAX_LANES};
 
 #[derive(Clone, Copy)]
 pub struct Pair<S>(pub S);
@@ -29,8 +29,8 @@ macro_rules! each {
 impl<S: Simd> Pair<S> {
     /// Lanes `L..2L` of `v`, as the inner type loads its first `L`.
     #[inline(always)]
-    fn upper(v: &[f32; 16]) -> [f32; 16] {
-        let mut u = [0f32; 16];
+    fn upper(v: &[f32; MAX_LANES]) -> [f32; MAX_LANES] {
+        let mut u = [0f32; MAX_LANES];
         u[..S::LANES].copy_from_slice(&v[S::LANES..2 * S::LANES]);
         u
     }
@@ -38,7 +38,7 @@ impl<S: Simd> Pair<S> {
 
 impl<S: Simd> Simd for Pair<S> {
     const LANES: usize = {
-        assert!(2 * S::LANES <= 16, "a pair holds at most 16 lanes");
+        assert!(2 * S::LANES <= MAX_LANES, "a pair holds at most MAX_LANES lanes");
         2 * S::LANES
     };
     const NAME: &'static str = S::NAME;
@@ -57,17 +57,17 @@ impl<S: Simd> Simd for Pair<S> {
         (x, x)
     }
     #[inline(always)]
-    fn load(self, v: &[f32; 16]) -> Self::F {
+    fn load(self, v: &[f32; MAX_LANES]) -> Self::F {
         (self.0.load(v), self.0.load(&Self::upper(v)))
     }
     #[inline(always)]
-    fn to_array(self, v: Self::F) -> [f32; 16] {
+    fn to_array(self, v: Self::F) -> [f32; MAX_LANES] {
         let (mut a, b) = (self.0.to_array(v.0), self.0.to_array(v.1));
         a[S::LANES..2 * S::LANES].copy_from_slice(&b[..S::LANES]);
         a
     }
     #[inline(always)]
-    fn to_array_i(self, v: Self::I) -> [i32; 16] {
+    fn to_array_i(self, v: Self::I) -> [i32; MAX_LANES] {
         let (mut a, b) = (self.0.to_array_i(v.0), self.0.to_array_i(v.1));
         a[S::LANES..2 * S::LANES].copy_from_slice(&b[..S::LANES]);
         a
@@ -115,7 +115,7 @@ impl<S: Simd> Simd for Pair<S> {
     }
     #[inline(always)]
     fn from_bits(self, bits: u32) -> Self::M {
-        let low = (1u32 << S::LANES) - 1;
+        let low = super::low_bits(S::LANES);
         (self.0.from_bits(bits & low), self.0.from_bits((bits >> S::LANES) & low))
     }
     #[inline(always)]

@@ -1,7 +1,7 @@
 //! One lane, plain Rust: the packet kernel with `LANES = 1`, for CPUs without the others and to
 //! test the generic code itself.
 
-use super::Simd;
+use super::{Simd, MAX_LANES};
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Scalar;
@@ -22,18 +22,18 @@ impl Simd for Scalar {
         v
     }
     #[inline(always)]
-    fn load(self, v: &[f32; 16]) -> f32 {
+    fn load(self, v: &[f32; MAX_LANES]) -> f32 {
         v[0]
     }
     #[inline(always)]
-    fn to_array(self, v: f32) -> [f32; 16] {
-        let mut a = [0.0; 16];
+    fn to_array(self, v: f32) -> [f32; MAX_LANES] {
+        let mut a = [0.0; MAX_LANES];
         a[0] = v;
         a
     }
     #[inline(always)]
-    fn to_array_i(self, v: i32) -> [i32; 16] {
-        let mut a = [0; 16];
+    fn to_array_i(self, v: i32) -> [i32; MAX_LANES] {
+        let mut a = [0; MAX_LANES];
         a[0] = v;
         a
     }

@@ -7,7 +7,7 @@
 //! clamped to the slice first (see `clamp_idx`), so every lane reads inside the slice.
 #![allow(clippy::missing_safety_doc)]
 
-use super::Simd;
+use super::{Simd, MAX_LANES};
 use std::arch::x86_64::*;
 
 macro_rules! detect_type {
@@ -29,7 +29,7 @@ detect_type!(Sse41, "sse4.1");
 
 /// Lane indices clamped into `table` for [`Simd::gather4`]'s row loads; `None` for an empty one.
 #[inline(always)]
-fn row_indices<S: Simd>(s: S, table: &[[f32; 4]], idx: S::I) -> Option<[i32; 16]> {
+fn row_indices<S: Simd>(s: S, table: &[[f32; 4]], idx: S::I) -> Option<[i32; MAX_LANES]> {
     if table.is_empty() {
         return None;
     }
@@ -80,18 +80,18 @@ impl Simd for Avx512 {
         unsafe { _mm512_set1_epi32(v) }
     }
     #[inline(always)]
-    fn load(self, v: &[f32; 16]) -> __m512 {
+    fn load(self, v: &[f32; MAX_LANES]) -> __m512 {
         unsafe { _mm512_loadu_ps(v.as_ptr()) }
     }
     #[inline(always)]
-    fn to_array(self, v: __m512) -> [f32; 16] {
-        let mut a = [0f32; 16];
+    fn to_array(self, v: __m512) -> [f32; MAX_LANES] {
+        let mut a = [0f32; MAX_LANES];
         unsafe { _mm512_storeu_ps(a.as_mut_ptr(), v) };
         a
     }
     #[inline(always)]
-    fn to_array_i(self, v: __m512i) -> [i32; 16] {
-        let mut a = [0i32; 16];
+    fn to_array_i(self, v: __m512i) -> [i32; MAX_LANES] {
+        let mut a = [0i32; MAX_LANES];
         unsafe { _mm512_storeu_si512(a.as_mut_ptr() as *mut _, v) };
         a
     }
@@ -329,18 +329,18 @@ impl Simd for Avx2 {
         unsafe { _mm256_set1_epi32(v) }
     }
     #[inline(always)]
-    fn load(self, v: &[f32; 16]) -> __m256 {
+    fn load(self, v: &[f32; MAX_LANES]) -> __m256 {
         unsafe { _mm256_loadu_ps(v.as_ptr()) }
     }
     #[inline(always)]
-    fn to_array(self, v: __m256) -> [f32; 16] {
-        let mut a = [0f32; 16];
+    fn to_array(self, v: __m256) -> [f32; MAX_LANES] {
+        let mut a = [0f32; MAX_LANES];
         unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
         a
     }
     #[inline(always)]
-    fn to_array_i(self, v: __m256i) -> [i32; 16] {
-        let mut a = [0i32; 16];
+    fn to_array_i(self, v: __m256i) -> [i32; MAX_LANES] {
+        let mut a = [0i32; MAX_LANES];
         unsafe { _mm256_storeu_si256(a.as_mut_ptr() as *mut __m256i, v) };
         a
     }
@@ -554,18 +554,18 @@ impl Simd for Sse41 {
         unsafe { _mm_set1_epi32(v) }
     }
     #[inline(always)]
-    fn load(self, v: &[f32; 16]) -> __m128 {
+    fn load(self, v: &[f32; MAX_LANES]) -> __m128 {
         unsafe { _mm_loadu_ps(v.as_ptr()) }
     }
     #[inline(always)]
-    fn to_array(self, v: __m128) -> [f32; 16] {
-        let mut a = [0f32; 16];
+    fn to_array(self, v: __m128) -> [f32; MAX_LANES] {
+        let mut a = [0f32; MAX_LANES];
         unsafe { _mm_storeu_ps(a.as_mut_ptr(), v) };
         a
     }
     #[inline(always)]
-    fn to_array_i(self, v: __m128i) -> [i32; 16] {
-        let mut a = [0i32; 16];
+    fn to_array_i(self, v: __m128i) -> [i32; MAX_LANES] {
+        let mut a = [0i32; MAX_LANES];
         unsafe { _mm_storeu_si128(a.as_mut_ptr() as *mut __m128i, v) };
         a
     }
@@ -776,9 +776,10 @@ macro_rules! entry_point {
     };
 }
 
-entry_point!(avx512, Avx512, "avx512f,avx512bw,avx512vl,avx2,fma", std::convert::identity);
-// AVX2 runs as pairs of 8-lane vectors: 16 rays a packet, two independent gather chains (23 %
-// faster on Zen 3 than one; see the README's profile).
+// AVX-512 and AVX2 run as pairs of vectors (32 and 16 rays a packet): two independent chains of
+// loads, so the core works on one while the other waits (AVX2: 23 % faster on Zen 3 than one
+// vector; AVX-512: see the README's "Two chains on AVX-512").
+entry_point!(avx512, Avx512, "avx512f,avx512bw,avx512vl,avx2,fma", super::super::Pair);
 entry_point!(avx2, Avx2, "avx2,fma", super::super::Pair);
 entry_point!(sse41, Sse41, "sse4.1", std::convert::identity);
 
