@@ -169,6 +169,8 @@ fn settings_bricks_cannot_composite_are_refused_by_name() {
         (&["--preintegrated"][..], "not pre-integrated"),
         (&["--backend", "gpu"], "--backend cpu or reference, not gpu"),
         (&["--tile", "8x8"], "not to --mpi"),
+        (&["--no-skip-tree"], "not to --mpi"),
+        (&["--no-cubes"], "not to --mpi"),
     ] {
         let out = mpirun_voxwarp(2, &["render", "--mpi"])
             .args(["--volume", "builtin:sphere:16"])

@@ -99,8 +99,14 @@ impl BrickBackend {
         use crate::cmd::common::BackendArg;
         // Each rank's caster spreads over every core it has; mpirun places the ranks.
         anyhow::ensure!(
-            a.threads == 0 && a.tile == "16x16" && a.scheduler == "rayon" && !a.lane_refill && !a.no_cubes,
-            "--threads, --tile, --scheduler, --lane-refill and --no-cubes apply to one node's cpu backend, not to --mpi"
+            a.threads == 0
+                && a.tile == "16x16"
+                && a.scheduler == "rayon"
+                && !a.lane_refill
+                && !a.no_skip_tree
+                && !a.no_cubes,
+            "--threads, --tile, --scheduler, --lane-refill, --no-skip-tree and --no-cubes apply to one node's cpu \
+             backend, not to --mpi"
         );
         match a.backend {
             BackendArg::Reference => Ok(Self::Reference),
