@@ -1,4 +1,5 @@
-//! AVX-512 (16 lanes, mask registers, hardware gathers), AVX2 + FMA (8 lanes, gathers) and
+//! AVX-512 (16 lanes, mask registers; hardware gathers for single floats, scalar loads for the
+//! transfer function's rows and the voxels), AVX2 + FMA (8 lanes, gathers; rows loaded) and
 //! SSE4.1 (4 lanes; gathers emulated by storing the indices and loading one by one, thesis 5.1.4).
 //!
 //! SAFETY, for every `unsafe` block in this file: the intrinsics need the ISA of the type whose
