@@ -48,6 +48,11 @@ cargo build --release -p voxwarp-xr-test-runtime
 # build with the feature took 6 of CI's 30 minutes.
 cargo test --workspace --release --features app/mpi "$@"
 
+# render-backend's own unit tests (its lib has `test = false`): in the dev profile, because a
+# release test harness compiles the SIMD kernel a second time (~22 CPU-minutes); dev deps and
+# harness take ~2 minutes from nothing, the tests ~10 s.
+cargo test -p render-backend --lib "$@"
+
 # The fuzz targets' corpora are replayed above, by tests/tests/fuzz_replay.rs: it compiles the
 # fuzz bodies inside the workspace (tests/fuzz is its own workspace, for cargo fuzz, and a
 # separate build of it took 8 of CI's 34 minutes).
