@@ -39,11 +39,6 @@ if [ ! -f "$VOXWARP_DICOM_DATA/.fetched" ]; then
   touch "$VOXWARP_DICOM_DATA/.fetched"
 fi
 
-# The test build carries no debug info (the release profile's line tables are for `perf`): less
-# for LLVM to emit and the linker to write, on CI's two cores. Panics still name their file and
-# line; backtraces lose theirs.
-export CARGO_PROFILE_RELEASE_DEBUG="${CARGO_PROFILE_RELEASE_DEBUG:-false}"
-
 # A private runtime folder quiets lavapipe's warning about a missing XDG_RUNTIME_DIR.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The OpenXR test's scripted runtime is a cdylib, which `cargo test` does not build on its own.
