@@ -487,9 +487,9 @@ fn bench_composite_reports_per_rank_figures() {
         assert_eq!((run["width"].as_u64(), run["height"].as_u64()), (Some(w), Some(h)), "{run}");
         let ms = |k: &str| run[k].as_f64().unwrap();
         assert!(ms("render_ms") > 0.0 && ms("composite_ms") > 0.0, "{run}");
-        // Rank 0's frame holds its composite, and the barrier after the slowest parts (up to
-        // the ranks' skew leaving the barrier before the frame, well under a millisecond).
-        assert!(ms("frame_ms") >= ms("composite_ms") && ms("frame_ms") + 1.0 >= ms("render_ms"), "{run}");
+        // Rank 0's frame holds its composite. (Against the slowest rank's render time it is
+        // off by the ranks' skew at the barrier, 2.6 ms on a loaded CI run: not asserted.)
+        assert!(ms("frame_ms") >= ms("composite_ms"), "{run}");
         let sent = run["bytes_sent_per_rank"].as_f64().unwrap();
         // Binary swap over 2 ranks, the mean of both, all sparse: each sends half its pieces
         // (up to 21 floats a pixel), the front one the chain (up to 1 float a pixel), and rank
