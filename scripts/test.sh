@@ -49,8 +49,9 @@ cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release --features app/mpi "$@"
 
 # render-backend's own unit tests (its lib has `test = false`): in the dev profile, because a
-# release test harness compiles the SIMD kernel a second time (~22 CPU-minutes); dev deps and
-# harness take ~2 minutes from nothing, the tests ~10 s.
+# release test harness compiles the SIMD kernel a second time (~4 CPU-minutes, 22 before the
+# gradient loop in `Scene::shade`); dev deps and harness take ~2 minutes from nothing, the tests
+# ~10 s.
 cargo test -p render-backend --lib "$@"
 
 # The fuzz targets' corpora are replayed above, by tests/tests/fuzz_replay.rs: it compiles the

@@ -640,6 +640,26 @@ impl<S: Simd> PieceSink<S> for Reach<S> {
     fn skipped(&mut self, _: S, _: S::M, _: S::F) {}
 }
 
+/// A sample position's coordinate on one axis, in voxels: the voxel below it and the next one
+/// (clamped), with the weight of the next; nearest sampling reads `i0` alone.
+#[derive(Clone, Copy)]
+struct Axis<S: Simd> {
+    i0: S::I,
+    i1: S::I,
+    f: S::F,
+}
+
+impl<S: Simd> Axis<S> {
+    #[inline(always)]
+    fn zero(s: S) -> Self {
+        Axis { i0: s.splat_i(0), i1: s.splat_i(0), f: s.splat(0.0) }
+    }
+}
+
+/// Where a gradient tap sits on an axis: [`Scene::shade`]'s `axes[a]` holds −1, 0, +1 voxel.
+const MINUS: usize = 0;
+const PLUS: usize = 2;
+
 // No closures and no `array::from_fn` on the hot path: a closure is its own function, compiled
 // without the path's target features, and the intrinsics inside it would not inline.
 
@@ -708,47 +728,53 @@ impl Scene<'_> {
     /// Normalized value at object-space `p`, as [`crate::Volume`]'s samplers compute it.
     #[inline(always)]
     fn sample<S: Simd>(&self, s: S, p: [S::F; 3], m: S::M) -> S::F {
+        self.sample_at(s, [self.axis(s, p[0], 0), self.axis(s, p[1], 1), self.axis(s, p[2], 2)], m)
+    }
+
+    /// Object-space coordinate `x` on axis `a`, in voxels of the filter.
+    #[inline(always)]
+    fn axis<S: Simd>(&self, s: S, x: S::F, a: usize) -> Axis<S> {
         match self.settings.interp {
             Interp::Nearest => {
-                let mut i = [s.splat_i(0); 3];
-                for a in 0..3 {
-                    let r = s.max(s.floor(s.add(self.voxel_coord(s, p[a], a), s.splat(0.5))), s.splat(0.0));
-                    i[a] = s.imin(s.to_i(r), s.splat_i(self.dim_max_i[a]));
-                }
-                let idx = self.index(s, i[0], i[1], i[2]);
-                self.norm(s, self.voxels.pair(s, idx, m).0)
+                let r = s.max(s.floor(s.add(self.voxel_coord(s, x, a), s.splat(0.5))), s.splat(0.0));
+                let i = s.imin(s.to_i(r), s.splat_i(self.dim_max_i[a]));
+                Axis { i0: i, i1: i, f: s.splat(0.0) }
             }
             Interp::Trilinear => {
-                let mut i0 = [s.splat_i(0); 3];
-                let mut i1 = [s.splat_i(0); 3];
-                let mut f = [s.splat(0.0); 3];
-                for a in 0..3 {
-                    let c = s.min(s.max(self.voxel_coord(s, p[a], a), s.splat(0.0)), s.splat(self.dim_max[a]));
-                    let fl = s.floor(c);
-                    i0[a] = s.to_i(fl);
-                    i1[a] = s.imin(s.iadd(i0[a], s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
-                    f[a] = s.sub(c, fl);
-                }
-                let i00 = self.index(s, i0[0], i0[1], i0[2]);
-                if let Some(cubes) = self.cubes {
-                    // Rows (y, z), (y + 1, z), (y, z + 1), (y + 1, z + 1): two bytes each.
-                    let (near, far) = s.gather_u64(cubes, i00, m);
-                    let c00 = lerp(s, self.cube_byte(s, near, 0), self.cube_byte(s, near, 1), f[0]);
-                    let c10 = lerp(s, self.cube_byte(s, near, 2), self.cube_byte(s, near, 3), f[0]);
-                    let c01 = lerp(s, self.cube_byte(s, far, 0), self.cube_byte(s, far, 1), f[0]);
-                    let c11 = lerp(s, self.cube_byte(s, far, 2), self.cube_byte(s, far, 3), f[0]);
-                    return lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2]);
-                }
-                // i1 − i0 is 0 or 1, so the neighbours' offsets are masks, not products.
-                let oy = s.iand(s.isub(i0[1], i1[1]), s.splat_i(self.stride[1]));
-                let oz = s.iand(s.isub(i0[2], i1[2]), s.splat_i(self.stride[2]));
-                let c00 = self.lerp_x(s, i00, f[0], m);
-                let c10 = self.lerp_x(s, s.iadd(i00, oy), f[0], m);
-                let c01 = self.lerp_x(s, s.iadd(i00, oz), f[0], m);
-                let c11 = self.lerp_x(s, s.iadd(s.iadd(i00, oy), oz), f[0], m);
-                lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
+                let c = s.min(s.max(self.voxel_coord(s, x, a), s.splat(0.0)), s.splat(self.dim_max[a]));
+                let fl = s.floor(c);
+                let i0 = s.to_i(fl);
+                let i1 = s.imin(s.iadd(i0, s.splat_i(1)), s.splat_i(self.dim_max_i[a]));
+                Axis { i0, i1, f: s.sub(c, fl) }
             }
         }
+    }
+
+    /// The sample at the voxel coordinates `[x, y, z]` ([`Self::axis`]).
+    #[inline(always)]
+    fn sample_at<S: Simd>(&self, s: S, [x, y, z]: [Axis<S>; 3], m: S::M) -> S::F {
+        let i00 = self.index(s, x.i0, y.i0, z.i0);
+        if self.settings.interp == Interp::Nearest {
+            return self.norm(s, self.voxels.pair(s, i00, m).0);
+        }
+        let f = [x.f, y.f, z.f];
+        if let Some(cubes) = self.cubes {
+            // Rows (y, z), (y + 1, z), (y, z + 1), (y + 1, z + 1): two bytes each.
+            let (near, far) = s.gather_u64(cubes, i00, m);
+            let c00 = lerp(s, self.cube_byte(s, near, 0), self.cube_byte(s, near, 1), f[0]);
+            let c10 = lerp(s, self.cube_byte(s, near, 2), self.cube_byte(s, near, 3), f[0]);
+            let c01 = lerp(s, self.cube_byte(s, far, 0), self.cube_byte(s, far, 1), f[0]);
+            let c11 = lerp(s, self.cube_byte(s, far, 2), self.cube_byte(s, far, 3), f[0]);
+            return lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2]);
+        }
+        // i1 − i0 is 0 or 1, so the neighbours' offsets are masks, not products.
+        let oy = s.iand(s.isub(y.i0, y.i1), s.splat_i(self.stride[1]));
+        let oz = s.iand(s.isub(z.i0, z.i1), s.splat_i(self.stride[2]));
+        let c00 = self.lerp_x(s, i00, f[0], m);
+        let c10 = self.lerp_x(s, s.iadd(i00, oy), f[0], m);
+        let c01 = self.lerp_x(s, s.iadd(i00, oz), f[0], m);
+        let c11 = self.lerp_x(s, s.iadd(s.iadd(i00, oy), oz), f[0], m);
+        lerp(s, lerp(s, c00, c10, f[1]), lerp(s, c01, c11, f[1]), f[2])
     }
 
     /// Byte `k` of each lane's 32-bit half of a cube, normalized.
@@ -773,26 +799,54 @@ impl Scene<'_> {
     #[inline(always)]
     fn shade<S: Simd>(&self, s: S, p: [S::F; 3], d: [S::F; 3], rgb: [S::F; 3], m: S::M) -> ([S::F; 3], [S::F; 3]) {
         let Some(sh) = self.settings.shading else { return (rgb, [s.splat(0.0); 3]) };
+        // The taps go through one `sample_at` in a loop: it inlines whole (every interpolation
+        // path), and a copy per tap (14 in all) made render-backend's release build 3.6× as
+        // long. Each axis's coordinates at −1, 0 and +1 voxel are worked out once (9 for central
+        // differences, 6 for the corners), as the unrolled taps shared them; `picks[j]` says
+        // which tap `j` reads on each axis. Central taps: +x, −x, +y, −y, +z, −z.
+        let central = self.settings.gradient == Gradient::Central;
+        let mut axes = [[Axis::zero(s); 3]; 3];
+        for a in 0..3 {
+            let h = s.splat(self.voxel[a]);
+            axes[a][MINUS] = self.axis(s, s.sub(p[a], h), a);
+            axes[a][PLUS] = self.axis(s, s.add(p[a], h), a);
+            if central {
+                axes[a][1] = self.axis(s, p[a], a);
+            }
+        }
+        let mut picks = [[1; 3]; 8];
+        let n = if central {
+            for (j, pick) in picks.iter_mut().enumerate().take(6) {
+                pick[j / 2] = if j % 2 == 0 { PLUS } else { MINUS };
+            }
+            6
+        } else {
+            for (c, pick) in picks.iter_mut().enumerate() {
+                let sg = Gradient::corner(c);
+                for a in 0..3 {
+                    pick[a] = if sg[a] > 0.0 { PLUS } else { MINUS };
+                }
+            }
+            8
+        };
+        let mut v = [s.splat(0.0); 8];
+        let mut j = 0;
+        while j < n {
+            let [px, py, pz] = picks[j];
+            v[j] = self.sample_at(s, [axes[0][px], axes[1][py], axes[2][pz]], m);
+            j += 1;
+        }
         let mut g = [s.splat(0.0); 3];
         match self.settings.gradient {
             Gradient::Central => {
                 for a in 0..3 {
-                    let (mut pp, mut pm) = (p, p);
-                    pp[a] = s.add(p[a], s.splat(self.voxel[a]));
-                    pm[a] = s.sub(p[a], s.splat(self.voxel[a]));
-                    g[a] = s.mul(s.sub(self.sample(s, pp, m), self.sample(s, pm, m)), s.splat(0.5));
+                    g[a] = s.mul(s.sub(v[2 * a], v[2 * a + 1]), s.splat(0.5));
                 }
             }
             Gradient::Smooth => {
-                for c in 0..8 {
-                    let sg = Gradient::corner(c);
-                    let mut q = p;
+                for (c, &vc) in v.iter().enumerate() {
                     for a in 0..3 {
-                        q[a] = s.add(p[a], s.splat(sg[a] * self.voxel[a]));
-                    }
-                    let v = self.sample(s, q, m);
-                    for a in 0..3 {
-                        g[a] = if sg[a] > 0.0 { s.add(g[a], v) } else { s.sub(g[a], v) };
+                        g[a] = if picks[c][a] == PLUS { s.add(g[a], vc) } else { s.sub(g[a], vc) };
                     }
                 }
                 for ga in &mut g {
