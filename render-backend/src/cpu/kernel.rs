@@ -658,6 +658,7 @@ impl<S: Simd> Axis<S> {
 
 /// Where a gradient tap sits on an axis: [`Scene::shade`]'s `axes[a]` holds −1, 0, +1 voxel.
 const MINUS: usize = 0;
+const MID: usize = 1;
 const PLUS: usize = 2;
 
 // No closures and no `array::from_fn` on the hot path: a closure is its own function, compiled
@@ -811,10 +812,10 @@ impl Scene<'_> {
             axes[a][MINUS] = self.axis(s, s.sub(p[a], h), a);
             axes[a][PLUS] = self.axis(s, s.add(p[a], h), a);
             if central {
-                axes[a][1] = self.axis(s, p[a], a);
+                axes[a][MID] = self.axis(s, p[a], a);
             }
         }
-        let mut picks = [[1; 3]; 8];
+        let mut picks = [[MID; 3]; 8];
         let n = if central {
             for (j, pick) in picks.iter_mut().enumerate().take(6) {
                 pick[j / 2] = if j % 2 == 0 { PLUS } else { MINUS };
