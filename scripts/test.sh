@@ -49,8 +49,8 @@ cargo build --release -p voxwarp-xr-test-runtime
 cargo test --workspace --release --features app/mpi "$@"
 
 # render-backend's own unit tests (its lib has `test = false`): in the dev profile, because a
-# release test harness compiles the SIMD kernel a second time (~4 CPU-minutes, 22 before the
-# gradient loop in `Scene::shade`); dev deps and harness take ~2 minutes from nothing, the tests
+# release test harness compiles the SIMD kernel a second time (~11 CPU-minutes on a slow hour
+# here, 22 before the gradient loop in `Scene::shade`); dev deps and harness take ~2 minutes from nothing, the tests
 # ~10 s.
 cargo test -p render-backend --lib "$@"
 

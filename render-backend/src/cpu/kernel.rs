@@ -134,6 +134,8 @@ pub(crate) struct Scene<'a> {
     pub coarse: bool,
     /// The u8 voxels' neighbourhoods ([`super::cubes`]), for trilinear samples.
     pub cubes: Option<&'a [u64]>,
+    /// The settings' gradient taps, for [`Scene::shade`].
+    pub taps: GradientTaps,
 }
 
 impl<'a> Scene<'a> {
@@ -174,6 +176,7 @@ impl<'a> Scene<'a> {
             cut: None,
             coarse: true,
             cubes: None,
+            taps: GradientTaps::of(settings.gradient),
         }
     }
 
@@ -656,6 +659,35 @@ impl<S: Simd> Axis<S> {
     }
 }
 
+/// Which of [`Scene::shade`]'s −1, 0, +1 voxel coordinates each gradient tap reads on each axis
+/// (`picks[j]`, for the first `n` taps). Central differences: +x, −x, +y, −y, +z, −z; smooth:
+/// [`Gradient::corner`] 0 to 7.
+pub(crate) struct GradientTaps {
+    picks: [[usize; 3]; 8],
+    n: usize,
+}
+
+impl GradientTaps {
+    fn of(gradient: Gradient) -> Self {
+        let mut picks = [[MID; 3]; 8];
+        let n = match gradient {
+            Gradient::Central => {
+                for (j, pick) in picks.iter_mut().enumerate().take(6) {
+                    pick[j / 2] = if j % 2 == 0 { PLUS } else { MINUS };
+                }
+                6
+            }
+            Gradient::Smooth => {
+                for (c, pick) in picks.iter_mut().enumerate() {
+                    *pick = Gradient::corner(c).map(|sg| if sg > 0.0 { PLUS } else { MINUS });
+                }
+                8
+            }
+        };
+        GradientTaps { picks, n }
+    }
+}
+
 /// Where a gradient tap sits on an axis: [`Scene::shade`]'s `axes[a]` holds −1, 0, +1 voxel.
 const MINUS: usize = 0;
 const MID: usize = 1;
@@ -803,8 +835,7 @@ impl Scene<'_> {
         // The taps go through one `sample_at` in a loop: it inlines whole (every interpolation
         // path), and a copy per tap (14 in all) made render-backend's release build 3.6× as
         // long. Each axis's coordinates at −1, 0 and +1 voxel are worked out once (9 for central
-        // differences, 6 for the corners), as the unrolled taps shared them; `picks[j]` says
-        // which tap `j` reads on each axis. Central taps: +x, −x, +y, −y, +z, −z.
+        // differences, 6 for the corners), as the unrolled taps shared them.
         let central = self.settings.gradient == Gradient::Central;
         let mut axes = [[Axis::zero(s); 3]; 3];
         for a in 0..3 {
@@ -815,24 +846,10 @@ impl Scene<'_> {
                 axes[a][MID] = self.axis(s, p[a], a);
             }
         }
-        let mut picks = [[MID; 3]; 8];
-        let n = if central {
-            for (j, pick) in picks.iter_mut().enumerate().take(6) {
-                pick[j / 2] = if j % 2 == 0 { PLUS } else { MINUS };
-            }
-            6
-        } else {
-            for (c, pick) in picks.iter_mut().enumerate() {
-                let sg = Gradient::corner(c);
-                for a in 0..3 {
-                    pick[a] = if sg[a] > 0.0 { PLUS } else { MINUS };
-                }
-            }
-            8
-        };
+        let GradientTaps { picks, n } = &self.taps;
         let mut v = [s.splat(0.0); 8];
         let mut j = 0;
-        while j < n {
+        while j < *n {
             let [px, py, pz] = picks[j];
             v[j] = self.sample_at(s, [axes[0][px], axes[1][py], axes[2][pz]], m);
             j += 1;
